@@ -1,0 +1,128 @@
+"""Per-frame problems of the static methods: ``A sigma = b``, ``0 <= sigma <= ub``.
+
+``A = M^-1 R diag(pcsa)`` (eqs. 6-8; rad/s^2 per N/cm^2) and ``b = qdd - qdd_ge`` with
+``qdd_ge = M^-1 (V + G + E)`` (eqs. 5, 9).  Everything is batched over frames.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from problems.equations import ArmModel, evaluate_batched
+from problems.motions import Motion
+
+
+class FrameError(ValueError):
+    """Bad input to a frame problem; the message names the array and the frame."""
+
+
+@dataclass(frozen=True)
+class FrameProblem:
+    """One frame: find ``sigma`` (m,) N/cm^2 with ``A sigma = b`` and ``lb <= sigma <= ub``."""
+
+    A: np.ndarray  # (n, m) rad/s^2 per N/cm^2
+    b: np.ndarray  # (n,) rad/s^2
+    lb: np.ndarray  # (m,) N/cm^2
+    ub: np.ndarray  # (m,) N/cm^2
+    index: int = -1
+    t_s: float = float("nan")
+
+    def __post_init__(self) -> None:
+        check_problem_arrays(self.A[None], self.b[None], self.lb[None], self.ub[None],
+                             f"frame {self.index}")
+
+
+def check_problem_arrays(A, b, lb, ub, where: str = "frames") -> None:
+    """Validate stacked frame arrays (F, n, m), (F, n), (F, m), (F, m); raise FrameError."""
+    if A.ndim != 3:
+        raise FrameError(f"{where}: A must be (frames, n, m), got shape {A.shape}")
+    frames, n, m = A.shape
+    for name, arr, shape in (("b", b, (frames, n)), ("lb", lb, (frames, m)), ("ub", ub, (frames, m))):
+        if arr.shape != shape:
+            raise FrameError(f"{where}: {name} has shape {arr.shape}, expected {shape} "
+                             f"to match A {A.shape}")
+    for name, arr in (("A", A), ("b", b), ("lb", lb)):
+        bad = np.argwhere(~np.isfinite(arr))
+        if bad.size:
+            raise FrameError(f"{where}: {name} is not finite at frame {int(bad[0][0])} "
+                             f"(index {tuple(int(v) for v in bad[0][1:])})")
+    if np.any(np.isnan(ub)):
+        f = int(np.argwhere(np.isnan(ub))[0][0])
+        raise FrameError(f"{where}: ub is NaN at frame {f}")
+    neg = np.argwhere(ub < lb)
+    if neg.size:
+        f, j = (int(v) for v in neg[0])
+        raise FrameError(f"{where}: ub < lb at frame {f}, muscle {j} ({ub[f, j]} < {lb[f, j]})")
+
+
+@dataclass(frozen=True)
+class FrameSet:
+    """Stacked frame problems and the model terms behind them (F frames, n DOF, m muscles)."""
+
+    t_s: np.ndarray  # (F,)
+    q_rad: np.ndarray  # (F, n)
+    qd_rad_s: np.ndarray  # (F, n)
+    qdd_rad_s2: np.ndarray  # (F, n) desired accelerations
+    f_hand_N: np.ndarray  # (F, 3)
+    M_kgm2: np.ndarray  # (F, n, n)
+    bias_Nm: np.ndarray  # (F, n)  V + G + E
+    R_m: np.ndarray  # (F, n, m)
+    L_m: np.ndarray  # (F, m)
+    Ldot_m_s: np.ndarray  # (F, m)
+    A: np.ndarray  # (F, n, m)
+    qdd_ge_rad_s2: np.ndarray  # (F, n)
+    b: np.ndarray  # (F, n)
+    lb: np.ndarray  # (F, m)
+    ub: np.ndarray  # (F, m)
+    f_L: np.ndarray  # (F, m)
+    f_V: np.ndarray  # (F, m)
+    cos_alpha: np.ndarray  # (F, m)
+    pcsa_cm2: np.ndarray  # (m,)
+    muscles: tuple[str, ...]
+    dofs: tuple[str, ...]
+
+    @property
+    def n_frames(self) -> int:
+        return self.t_s.shape[0]
+
+    def frame(self, k: int) -> FrameProblem:
+        return FrameProblem(self.A[k], self.b[k], self.lb[k], self.ub[k], k, float(self.t_s[k]))
+
+
+def build_frames(model: ArmModel, t_s, q_rad, qd_rad_s, qdd_rad_s2, f_hand_N) -> FrameSet:
+    """Frame problems at the given states (each (F, n); ``f_hand_N`` (F, 3))."""
+    data = model.data
+    q, qd, qdd = (np.atleast_2d(np.asarray(a, dtype=float)) for a in (q_rad, qd_rad_s, qdd_rad_s2))
+    f_hand = np.atleast_2d(np.asarray(f_hand_N, dtype=float))
+    for name, arr, width in (("q", q, data.n_dof), ("qd", qd, data.n_dof),
+                             ("qdd", qdd, data.n_dof), ("f_hand", f_hand, 3)):
+        if arr.shape != (q.shape[0], width):
+            raise FrameError(f"build_frames: {name} has shape {arr.shape}, expected "
+                             f"({q.shape[0]}, {width})")
+        bad = np.argwhere(~np.isfinite(arr))
+        if bad.size:
+            raise FrameError(f"build_frames: {name} is not finite at frame {int(bad[0][0])}, "
+                             f"column {int(bad[0][1])}")
+    mass, bias, moment_arms, lengths, ldot = evaluate_batched(model.frame_terms, q, qd, f_hand)
+    ub, f_l, f_v, cos_alpha = evaluate_batched(model.capacity, lengths, ldot)
+    pcsa = data.pcsa_cm2
+    # One batched LU of M per frame for both right-hand sides.
+    rhs = np.concatenate([moment_arms * pcsa, bias[:, :, None]], axis=2)
+    solved = np.linalg.solve(mass, rhs)
+    a_mat, qdd_ge = solved[:, :, :-1], solved[:, :, -1]
+    return FrameSet(
+        t_s=np.asarray(t_s, dtype=float).reshape(-1), q_rad=q, qd_rad_s=qd, qdd_rad_s2=qdd,
+        f_hand_N=f_hand, M_kgm2=mass, bias_Nm=bias, R_m=moment_arms, L_m=lengths,
+        Ldot_m_s=ldot, A=a_mat, qdd_ge_rad_s2=qdd_ge, b=qdd - qdd_ge,
+        lb=np.zeros_like(ub), ub=ub, f_L=f_l, f_V=f_v, cos_alpha=cos_alpha, pcsa_cm2=pcsa,
+        muscles=data.muscle_names, dofs=data.coordinates,
+    )
+
+
+def motion_frames(model: ArmModel, motion: Motion) -> FrameSet:
+    """Frame problems on a motion's desired states (open loop)."""
+    motion.validate(model.data)
+    return build_frames(model, motion.t_s, motion.q_rad, motion.qd_rad_s, motion.qdd_rad_s2,
+                        motion.f_hand_N)

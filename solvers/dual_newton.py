@@ -1,0 +1,90 @@
+"""Our own exact path: a batched semismooth Newton method on the n-dimensional dual.
+
+For ``min sum sigma^p / p  s.t.  A sigma = b, 0 <= sigma <= ub`` (p > 1) the minimiser of
+the Lagrangian for fixed multipliers ``lam`` (n,) is explicit,
+``sigma(z) = clip(max(z, 0)^(1/(p-1)), 0, ub)`` with ``z = A^T lam``, so the problem reduces
+to the smooth convex dual ``psi(lam) = sum(z sigma - sigma^p/p) - lam^T b`` with gradient
+``A sigma(z) - b`` and (generalised) Hessian ``A diag(dsigma/dz) A^T`` (n x n).  Newton steps
+with Armijo backtracking, all frames at once; for p = 2 the iteration is finite (the step
+is exact once the active set is right), so the answer is exact to rounding.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+MAX_SLOPE = 1e8  # cap on dsigma/dz for p > 2 near sigma = 0
+
+
+def primal_from_dual(z: np.ndarray, ub: np.ndarray, p: float) -> tuple[np.ndarray, np.ndarray]:
+    """sigma(z) and dsigma/dz (both shaped like z)."""
+    zp = np.maximum(z, 0.0)
+    if p == 2:
+        raw = zp
+        slope = (z > 0).astype(float)
+    else:
+        raw = zp ** (1.0 / (p - 1.0))
+        with np.errstate(divide="ignore"):
+            slope = np.where(z > 0, raw / ((p - 1.0) * np.maximum(zp, 1e-300)), 0.0)
+        slope = np.minimum(slope, MAX_SLOPE)
+    inside = raw < ub
+    return np.where(inside, raw, ub), np.where(inside, slope, 0.0)
+
+
+def _psi(lam, A, b, ub, p):
+    z = np.einsum("fnm,fn->fm", A, lam)
+    sigma, slope = primal_from_dual(z, ub, p)
+    value = np.sum(z * sigma - sigma**p / p, axis=1) - np.sum(lam * b, axis=1)
+    return value, sigma, slope
+
+
+def dual_newton(A, b, ub, p: float = 2.0, lam0=None, tol_rel: float = 1e-12,
+                max_iterations: int = 100):
+    """Solve F frames; returns (sigma (F, m), lam (F, n), iterations (F,), converged (F,)).
+
+    ``ub`` may hold ``inf`` (no upper bound).  Frames that do not converge are flagged; the
+    caller decides whether they are infeasible (see ``solvers.feasibility``).
+    """
+    A = np.asarray(A, dtype=float)
+    b = np.asarray(b, dtype=float)
+    frames, n, _ = A.shape
+    if lam0 is None:
+        gram = A @ A.transpose(0, 2, 1)
+        lam = np.linalg.solve(gram, b[:, :, None])[:, :, 0]
+    else:
+        lam = np.array(lam0, dtype=float)
+    tol = tol_rel * np.maximum(1.0, np.abs(b).max(axis=1))
+    iterations = np.zeros(frames, dtype=int)
+    converged = np.zeros(frames, dtype=bool)
+    sigma = np.zeros((frames, A.shape[2]))
+    active = np.arange(frames)
+    eye = np.eye(n)
+    for _ in range(max_iterations):
+        a, bb, uu, ll = A[active], b[active], ub[active], lam[active]
+        val, sig, slope = _psi(ll, a, bb, uu, p)
+        grad = np.einsum("fnm,fm->fn", a, sig) - bb
+        sigma[active] = sig
+        done = np.abs(grad).max(axis=1) <= tol[active]
+        converged[active[done]] = True
+        keep = ~done
+        active, a, bb, uu, ll = active[keep], a[keep], bb[keep], uu[keep], ll[keep]
+        val, grad, slope = val[keep], grad[keep], slope[keep]
+        if active.size == 0:
+            break
+        iterations[active] += 1
+        hess = np.einsum("fnm,fm,fkm->fnk", a, slope, a)
+        reg = 1e-12 * np.maximum(np.trace(hess, axis1=1, axis2=2), 1e-300) / n + 1e-14
+        step = -np.linalg.solve(hess + reg[:, None, None] * eye, grad[:, :, None])[:, :, 0]
+        slope_dir = np.sum(grad * step, axis=1)
+        t = np.ones(active.size)
+        pending = np.ones(active.size, dtype=bool)
+        for _ in range(40):
+            trial = ll + t[:, None] * step
+            new_val, _, _ = _psi(trial, a, bb, uu, p)
+            ok = new_val <= val + 1e-4 * t * slope_dir + 1e-14 * np.abs(val)
+            pending &= ~ok
+            if not pending.any():
+                break
+            t = np.where(pending, 0.5 * t, t)
+        lam[active] = ll + t[:, None] * step
+    return sigma, lam, iterations, converged

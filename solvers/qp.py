@@ -1,0 +1,215 @@
+"""Exact static optimisation, p = 2: ``min sum sigma^2  s.t.  A sigma = b, 0 <= sigma (<= ub)``.
+
+``qp_nonneg`` drops the upper bound (the problem the note's heuristic approximates);
+``qp_bounded`` keeps ``sigma <= ub``.  Backends: our batched dual Newton (``dual_newton``,
+the default and fastest), every qpsolvers backend installed, OSQP with a persistent
+warm-started solver object (``osqp_warm``), and cvxpy with a parameterised (DPP) problem
+built once (``cvxpy``).  Each answer is judged by our own certificate (``solvers.base``).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from solvers.base import BatchSolution, Solution, Status, TOLERANCES, certify
+from solvers.dual_newton import dual_newton
+from solvers.feasibility import min_residual
+
+#: Tight options per qpsolvers backend, so that every backend is exact to ~1e-9.
+QPSOLVERS_OPTIONS = {
+    "daqp": {},
+    "quadprog": {},
+    "proxqp": {"eps_abs": 1e-10, "eps_rel": 0.0},
+    "osqp": {"eps_abs": 1e-10, "eps_rel": 1e-10, "polishing": True, "max_iter": 200000,
+             "verbose": False},
+    "clarabel": {"tol_gap_abs": 1e-11, "tol_gap_rel": 1e-11, "tol_feas": 1e-11},
+    "highs": {"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10},
+    "piqp": {"eps_abs": 1e-10, "eps_rel": 1e-12},
+    "scs": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200000},
+}
+OWN_BACKENDS = {
+    "dual_newton": "our batched semismooth Newton on the 5x5 dual (exact, numpy)",
+    "osqp_warm": "OSQP solver object kept across frames and warm-started (eps 1e-10, polish)",
+    "cvxpy": "cvxpy DPP problem built once, parameters updated per frame (Clarabel)",
+}
+
+
+class UnknownBackendError(ValueError):
+    pass
+
+
+def qpsolvers_backends() -> list[str]:
+    import qpsolvers
+
+    return [b for b in QPSOLVERS_OPTIONS if b in qpsolvers.available_solvers]
+
+
+def backend_names() -> list[str]:
+    return list(OWN_BACKENDS) + qpsolvers_backends()
+
+
+def judge(A, b, lb, ub, sigma, solver_ok: np.ndarray) -> tuple[list[Status], list[str]]:
+    """Per-frame status from our certificate; a failed frame is checked for feasibility."""
+    sigma = np.where(np.isfinite(sigma), sigma, np.nan)
+    res, viol, ok = certify(A, b, lb, ub, np.nan_to_num(sigma, nan=0.0))
+    statuses, messages = [], []
+    for f in range(A.shape[0]):
+        if ok[f] and np.isfinite(sigma[f]).all():
+            statuses.append(Status.SOLVED)
+            messages.append("")
+            continue
+        shortfall = min_residual(A[f], b[f], lb[f], ub[f])
+        scale = max(1.0, float(np.abs(b[f]).max()))
+        if shortfall > TOLERANCES.residual_rel * scale:
+            statuses.append(Status.INFEASIBLE)
+            messages.append(f"frame {f}: infeasible; smallest reachable ||A s - b||_inf = "
+                            f"{shortfall:.3g} rad/s^2")
+        else:
+            statuses.append(Status.INACCURATE if solver_ok[f] else Status.FAILED)
+            messages.append(f"frame {f}: residual {res[f]:.3g}, bound violation {viol[f]:.3g}")
+    return statuses, messages
+
+
+class QPSolver:
+    """Per-frame exact QP.  ``solve_frames`` works on stacked frames (F, n, m)."""
+
+    def __init__(self, bounded: bool = True, backend: str = "dual_newton", warm: bool = True):
+        names = backend_names()
+        if backend not in names:
+            raise UnknownBackendError(f"unknown QP backend '{backend}' (valid: {', '.join(names)})")
+        self.bounded = bounded
+        self.backend = backend
+        self.warm = warm
+        self.name = "qp_bounded" if bounded else "qp_nonneg"
+        self.description = ("exact QP: min sum s^2, A s = b, 0 <= s <= ub" if bounded
+                            else "exact QP: min sum s^2, A s = b, s >= 0")
+        self._impl = None
+        self._last: np.ndarray | None = None
+
+    # -- interface ---------------------------------------------------------------------
+    def setup(self, n: int, m: int) -> None:
+        """Build persistent solver objects (timed as setup by the harness)."""
+        if self.backend == "osqp_warm":
+            self._impl = _OsqpWarm(n, m)
+        elif self.backend == "cvxpy":
+            self._impl = _CvxpyDpp(n, m, bounded=self.bounded, p=2)
+        self._last = None
+
+    def _bounds(self, ub: np.ndarray) -> np.ndarray:
+        return ub if self.bounded else np.full_like(ub, np.inf)
+
+    def solve_frames(self, A, b, lb, ub) -> BatchSolution:
+        A, b, lb = (np.asarray(x, dtype=float) for x in (A, b, lb))
+        ub = self._bounds(np.asarray(ub, dtype=float))
+        t0 = time.perf_counter()
+        if self.backend == "dual_newton":
+            sigma, _, iters, conv = dual_newton(A, b, ub, p=2)
+            elapsed = time.perf_counter() - t0
+            statuses, messages = judge(A, b, lb, ub, sigma, conv)
+            return BatchSolution(sigma, statuses, iters, np.full(A.shape[0], elapsed / A.shape[0]),
+                                 0.0, elapsed, messages, [{} for _ in statuses])
+        if self._impl is None and self.backend in ("osqp_warm", "cvxpy"):
+            self.setup(A.shape[1], A.shape[2])
+        sols = [self.solve_frame(A[f], b[f], lb[f], ub[f]) for f in range(A.shape[0])]
+        return BatchSolution.from_solutions(sols, 0.0, time.perf_counter() - t0)
+
+    def solve_frame(self, A, b, lb, ub) -> Solution:
+        ub = self._bounds(np.asarray(ub, dtype=float))
+        t0 = time.perf_counter()
+        try:
+            if self.backend == "dual_newton":
+                sigma, _, iters, conv = dual_newton(A[None], b[None], ub[None], p=2)
+                sigma, iters, ok = sigma[0], int(iters[0]), bool(conv[0])
+            elif self.backend in ("osqp_warm", "cvxpy"):
+                if self._impl is None:
+                    self.setup(*A.shape)
+                sigma, iters, ok = self._impl.solve(A, b, ub)
+            else:
+                sigma, iters, ok = self._qpsolvers(A, b, lb, ub)
+            message = ""
+        except Exception as exc:  # a backend's crash is a failed frame, not a dead run
+            sigma, iters, ok, message = np.full(A.shape[1], np.nan), 0, False, repr(exc)
+        elapsed = time.perf_counter() - t0
+        if sigma is None:
+            sigma = np.full(A.shape[1], np.nan)
+        statuses, messages = judge(A[None], b[None], lb[None], ub[None], sigma[None],
+                                   np.array([ok]))
+        if self.warm and statuses[0] is Status.SOLVED:
+            self._last = sigma
+        return Solution(sigma, statuses[0], iters, elapsed, message or messages[0])
+
+    def _qpsolvers(self, A, b, lb, ub):
+        import qpsolvers
+
+        m = A.shape[1]
+        ub_q = None if not np.isfinite(ub).any() else np.where(np.isfinite(ub), ub, 1e20)
+        problem = qpsolvers.Problem(2.0 * np.eye(m), np.zeros(m), None, None, A, b, lb, ub_q)
+        init = self._last if (self.warm and self._last is not None) else None
+        sol = qpsolvers.solve_problem(problem, solver=self.backend, initvals=init,
+                                      **QPSOLVERS_OPTIONS[self.backend])
+        iters = int(sol.extras.get("iter", sol.extras.get("iterations", 0)) or 0) \
+            if isinstance(sol.extras, dict) else 0
+        return (sol.x if sol.x is not None else None), iters, bool(sol.found)
+
+
+class _OsqpWarm:
+    """One OSQP object for all frames; A's values and the bounds are updated per frame."""
+
+    def __init__(self, n: int, m: int):
+        import osqp
+        from scipy import sparse
+
+        self.n, self.m = n, m
+        p_mat = sparse.triu(2.0 * sparse.eye(m), format="csc")
+        dense = np.vstack([np.ones((n, m)), np.eye(m)])
+        self.c_mat = sparse.csc_matrix(dense)
+        self.solver = osqp.OSQP()
+        self.solver.setup(p_mat, np.zeros(m), self.c_mat, np.zeros(n + m), np.ones(n + m),
+                          eps_abs=1e-10, eps_rel=1e-10, polishing=True, max_iter=200000,
+                          verbose=False, warm_starting=True)
+        # Column-major positions of A's entries inside the stacked constraint matrix.
+        self._rows = self.c_mat.indices
+        self._mask = self._rows < n
+
+    def solve(self, A, b, ub):
+        values = np.empty(self.c_mat.nnz)
+        cols = np.repeat(np.arange(self.m), np.diff(self.c_mat.indptr))
+        values[self._mask] = A[self._rows[self._mask], cols[self._mask]]
+        values[~self._mask] = 1.0
+        lower = np.concatenate([b, np.zeros(self.m)])
+        upper = np.concatenate([b, np.where(np.isfinite(ub), ub, 1e30)])
+        self.solver.update(Ax=values, l=lower, u=upper)
+        res = self.solver.solve()
+        ok = res.info.status_val in (1, 2)  # solved, solved inaccurate
+        return res.x, int(res.info.iter), ok
+
+
+class _CvxpyDpp:
+    """cvxpy problem with Parameters A, b, ub: canonicalised once, re-solved per frame."""
+
+    def __init__(self, n: int, m: int, bounded: bool, p: float):
+        import cvxpy as cp
+
+        self.sigma = cp.Variable(m, nonneg=True)
+        self.a = cp.Parameter((n, m))
+        self.b = cp.Parameter(n)
+        self.ub = cp.Parameter(m, nonneg=True)
+        cons = [self.a @ self.sigma == self.b]
+        if bounded:
+            cons.append(self.sigma <= self.ub)
+        cost = cp.sum_squares(self.sigma) if p == 2 else cp.sum(cp.power(self.sigma, p))
+        self.problem = cp.Problem(cp.Minimize(cost), cons)
+        self.bounded = bounded
+
+    def solve(self, A, b, ub):
+        import cvxpy as cp
+
+        self.a.value, self.b.value = A, b
+        self.ub.value = np.where(np.isfinite(ub), ub, 1e6)
+        self.problem.solve(solver=cp.CLARABEL, tol_gap_abs=1e-11, tol_gap_rel=1e-11,
+                           tol_feas=1e-11)
+        ok = self.problem.status in ("optimal", "optimal_inaccurate")
+        iters = int(self.problem.solver_stats.num_iters or 0)
+        return self.sigma.value, iters, ok
