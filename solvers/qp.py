@@ -10,6 +10,7 @@ built once (``cvxpy``).  Each answer is judged by our own certificate (``solvers
 from __future__ import annotations
 
 import time
+import warnings
 
 import numpy as np
 
@@ -25,7 +26,8 @@ QPSOLVERS_OPTIONS = {
     "osqp": {"eps_abs": 1e-10, "eps_rel": 1e-10, "polishing": True, "max_iter": 200000,
              "verbose": False},
     "clarabel": {"tol_gap_abs": 1e-11, "tol_gap_rel": 1e-11, "tol_feas": 1e-11},
-    "highs": {"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10},
+    "highs": {"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10,
+              "output_flag": False},
     "piqp": {"eps_abs": 1e-10, "eps_rel": 1e-12},
     "scs": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200000},
 }
@@ -147,11 +149,23 @@ class QPSolver:
         ub_q = None if not np.isfinite(ub).any() else np.where(np.isfinite(ub), ub, 1e20)
         problem = qpsolvers.Problem(2.0 * np.eye(m), np.zeros(m), None, None, A, b, lb, ub_q)
         init = self._last if (self.warm and self._last is not None) else None
-        sol = qpsolvers.solve_problem(problem, solver=self.backend, initvals=init,
-                                      **QPSOLVERS_OPTIONS[self.backend])
-        iters = int(sol.extras.get("iter", sol.extras.get("iterations", 0)) or 0) \
-            if isinstance(sol.extras, dict) else 0
-        return (sol.x if sol.x is not None else None), iters, bool(sol.found)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # qpsolvers' sparse-conversion and warm-start notes
+            sol = qpsolvers.solve_problem(problem, solver=self.backend, initvals=init,
+                                          **QPSOLVERS_OPTIONS[self.backend])
+        return sol.x, _iterations(sol.extras), bool(sol.found)
+
+
+def _iterations(extras) -> int:
+    """Iteration count from a qpsolvers ``extras`` dict, whatever the backend calls it."""
+    if not isinstance(extras, dict):
+        return 0
+    for key in ("iter", "iterations", "num_iter", "iter_count"):
+        if key in extras:
+            value = np.asarray(extras[key]).ravel()
+            return int(value[0]) if value.size else 0
+    info = extras.get("info")
+    return int(getattr(info, "iter", 0) or 0)
 
 
 class _OsqpWarm:
@@ -208,8 +222,10 @@ class _CvxpyDpp:
 
         self.a.value, self.b.value = A, b
         self.ub.value = np.where(np.isfinite(ub), ub, 1e6)
-        self.problem.solve(solver=cp.CLARABEL, tol_gap_abs=1e-11, tol_gap_rel=1e-11,
-                           tol_feas=1e-11)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # cvxpy's "may be inaccurate": our certificate judges
+            self.problem.solve(solver=cp.CLARABEL, tol_gap_abs=1e-11, tol_gap_rel=1e-11,
+                               tol_feas=1e-11)
         ok = self.problem.status in ("optimal", "optimal_inaccurate")
         iters = int(self.problem.solver_stats.num_iters or 0)
         return self.sigma.value, iters, ok

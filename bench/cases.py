@@ -1,0 +1,132 @@
+"""Benchmark cases: (problem, solver, backend, mode), and running one of them.
+
+Modes: ``open_loop`` (the per-frame solver on the desired frames, batched where the solver
+can) and ``tracking`` (inside the forward-dynamic loop with on-line correction).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from problems.frames import FrameSet, motion_frames
+from problems.muscles import activation_from_stress
+from problems.registry import Problem, get_problem
+from solvers.base import Status
+from solvers.registry import backends_for, make_solver
+from solvers.tracking import TrackingSettings, track
+
+MODES = ("open_loop", "tracking")
+
+
+@dataclass(frozen=True)
+class Case:
+    problem: str
+    solver: str
+    backend: str
+    mode: str
+
+    @property
+    def key(self) -> tuple[str, str, str, str]:
+        return (self.problem, self.solver, self.backend, self.mode)
+
+    def label(self) -> str:
+        return f"{self.problem}/{self.solver}[{self.backend}]/{self.mode}"
+
+
+@dataclass
+class CaseResult:
+    """What a case produced, on the frames the solver actually faced."""
+
+    case: Case
+    t_s: np.ndarray  # (F,)
+    A: np.ndarray  # (F, n, m)
+    b: np.ndarray  # (F, n)
+    lb: np.ndarray
+    ub: np.ndarray  # (F, m)
+    sigma_Ncm2: np.ndarray  # (F, m) NaN where not solved / not reached
+    activation: np.ndarray  # (F, m)
+    status: list[Status]
+    iterations: np.ndarray
+    time_frame_s: np.ndarray
+    time_setup_s: float
+    time_solve_s: float
+    eliminated: np.ndarray  # (F,) count (pinv), else 0
+    saturated: np.ndarray  # (F,)
+    error_deg: np.ndarray | None  # (F, n) tracking error, None for open loop
+    q_rad: np.ndarray | None  # (F, n) simulated
+    message: str = ""
+
+
+def _counts(info: list[dict], key: str) -> np.ndarray:
+    return np.array([len(i.get(key, [])) for i in info], dtype=float)
+
+
+def run_open_loop(case: Case, problem: Problem, frames: FrameSet, solver) -> CaseResult:
+    t0 = time.perf_counter()
+    solver.setup(frames.A.shape[1], frames.A.shape[2])
+    setup_s = time.perf_counter() - t0
+    sol = solver.solve_frames(frames.A, frames.b, frames.lb, frames.ub)
+    sigma = np.where(np.array([s is Status.SOLVED or s is Status.INACCURATE
+                               for s in sol.status])[:, None], sol.sigma_Ncm2, np.nan)
+    act = activation_from_stress(sigma, frames.ub)
+    bad = [m for m in sol.messages if m]
+    return CaseResult(case, frames.t_s, frames.A, frames.b, frames.lb, frames.ub, sigma, act,
+                      sol.status, sol.iterations, sol.time_frame_s, setup_s, sol.time_solve_s,
+                      _counts(sol.info, "eliminated"), _counts(sol.info, "saturated"), None, None,
+                      "; ".join(bad[:3]))
+
+
+def run_tracking(case: Case, problem: Problem, solver, settings: TrackingSettings) -> CaseResult:
+    t0 = time.perf_counter()
+    solver.setup(problem.model.data.n_dof, problem.model.data.n_muscles)
+    setup_s = time.perf_counter() - t0
+    res = track(problem.model, problem.motion, solver, settings)
+    status = [s if k < res.frames_done else Status.FAILED for k, s in enumerate(res.status)]
+    bad = [m for m in res.messages[: res.frames_done + 1] if m and m != "not reached"]
+    return CaseResult(case, res.t_s, res.A, res.b, np.zeros_like(res.ub), res.ub, res.sigma_Ncm2,
+                      res.activation, status, res.iterations, res.time_frame_s, setup_s,
+                      res.time_total_s, _counts(res.info, "eliminated"),
+                      _counts(res.info, "saturated"), res.error_deg(problem.motion), res.q_rad,
+                      "; ".join(bad[:3]))
+
+
+def run_case(case: Case, settings: dict, cache: dict) -> CaseResult:
+    """Run one case.  ``cache`` shares problems and open-loop frames between cases."""
+    if case.problem not in cache:
+        problem = get_problem(case.problem)
+        cache[case.problem] = (problem, motion_frames(problem.model, problem.motion))
+    problem, frames = cache[case.problem]
+    solver = make_solver(case.solver, case.backend)
+    if case.mode == "open_loop":
+        return run_open_loop(case, problem, frames, solver)
+    if case.mode == "tracking":
+        return run_tracking(case, problem, solver, TrackingSettings(**settings["tracking"]))
+    raise ValueError(f"unknown mode '{case.mode}' (valid: {', '.join(MODES)})")
+
+
+#: Backends run in tracking mode in the full run (each qpsolvers backend also runs open loop).
+def all_cases(problems: list[str], quick: bool) -> list[Case]:
+    """The case list of ``bench all`` (``quick``: the CI subset)."""
+    cases = []
+    for prob in problems:
+        for solver in ("pinv", "qp_nonneg", "qp_bounded", "nlp_p3"):
+            backends = backends_for(solver)
+            if quick:
+                backends = {"pinv": ["numpy"], "qp_nonneg": ["dual_newton"],
+                            "qp_bounded": ["dual_newton", "daqp", "osqp_warm"],
+                            "nlp_p3": ["dual_newton"]}[solver]
+            for backend in backends:
+                cases.append(Case(prob, solver, backend, "open_loop"))
+                tracked = backend in ("numpy", "dual_newton") or (not quick and backend in (
+                    "daqp", "quadprog", "osqp_warm", "proxqp", "casadi"))
+                if tracked:
+                    cases.append(Case(prob, solver, backend, "tracking"))
+    return cases
+
+
+def default_settings() -> dict:
+    return {"tracking": asdict(TrackingSettings()), "active_threshold_Ncm2": 0.01 * 31.39,
+            "case_time_limit_s": 300.0}

@@ -1,0 +1,74 @@
+"""Result files: written case by case so that an interrupted run loses nothing finished."""
+
+from __future__ import annotations
+
+import json
+import platform
+import subprocess
+import sys
+from datetime import datetime, timezone
+from importlib import metadata
+from pathlib import Path
+
+import pandas as pd
+
+KEY = ["problem", "solver", "backend", "mode"]
+PACKAGES = ("numpy", "scipy", "pandas", "casadi", "cvxpy", "osqp", "qpsolvers", "daqp", "quadprog",
+            "proxsuite", "clarabel", "highspy", "piqp", "matplotlib", "opensim")
+
+
+def append_csv(path: Path, df: pd.DataFrame) -> None:
+    """Append rows (header only when the file is new)."""
+    df.to_csv(path, mode="a", header=not path.exists(), index=False, float_format="%.9g")
+
+
+def done_keys(out: Path) -> set[tuple]:
+    """Cases already in ``summary.csv`` (for ``--resume``)."""
+    path = out / "summary.csv"
+    if not path.exists():
+        return set()
+    df = pd.read_csv(path, keep_default_na=False)
+    return set(map(tuple, df[KEY].astype(str).values.tolist()))
+
+
+def _cpu() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _git_commit() -> str:
+    try:
+        root = Path(__file__).resolve().parent.parent
+        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True,
+                              text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def manifest(settings: dict, command: list[str]) -> dict:
+    versions = {}
+    for name in PACKAGES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = None
+    return {
+        "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "git_commit": _git_commit(), "command": command,
+        "python": sys.version.split()[0], "platform": platform.platform(), "cpu": _cpu(),
+        "cpu_count": __import__("os").cpu_count(), "packages": versions,
+        "settings": settings, "seed": settings.get("seed", 0),
+    }
+
+
+def write_manifest(out: Path, data: dict) -> None:
+    (out / "manifest.json").write_text(json.dumps(data, indent=1, default=str) + "\n")
+
+
+def default_out_dir(root: Path = Path("results")) -> Path:
+    return root / datetime.now().strftime("%Y%m%d-%H%M%S")

@@ -1,0 +1,21 @@
+"""Export a problem's frame problems as ``.npz`` (see README for the keys and units)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from problems.frames import motion_frames
+from problems.registry import Problem
+
+
+def export_frames(problem: Problem, path: Path) -> None:
+    """Write ``t, q, qd, qdd, M, R, L, A, b, ub, pcsa, muscles, dofs`` (and more) to ``path``."""
+    fs = motion_frames(problem.model, problem.motion)
+    np.savez_compressed(
+        path, t=fs.t_s, q=fs.q_rad, qd=fs.qd_rad_s, qdd=fs.qdd_rad_s2, M=fs.M_kgm2, R=fs.R_m,
+        L=fs.L_m, Ldot=fs.Ldot_m_s, A=fs.A, b=fs.b, lb=fs.lb, ub=fs.ub, qdd_ge=fs.qdd_ge_rad_s2,
+        bias=fs.bias_Nm, f_hand=fs.f_hand_N, pcsa=fs.pcsa_cm2, muscles=np.array(fs.muscles),
+        dofs=np.array(fs.dofs),
+    )

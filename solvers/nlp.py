@@ -1,0 +1,126 @@
+"""Nonlinear criterion: ``min sum sigma^p  s.t.  A sigma = b, 0 <= sigma <= ub`` (eq. 1).
+
+``nlp_p3`` is p = 3, the criterion Crowninshield and Brand preferred.  Backends:
+
+* ``dual_newton``: our batched exact dual Newton (``solvers.dual_newton``), general p > 1;
+* ``casadi``: CasADi + IPOPT (exact Hessian), built once, warm-started from the last frame;
+* ``cvxpy``: cvxpy DPP problem with ``power(sigma, p)`` (a power cone), Clarabel.
+
+``p = 1`` and ``p = inf`` (min/max stress) are linear programs (:func:`solve_lp`).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from scipy.optimize import linprog
+
+from solvers.base import BatchSolution, Solution
+from solvers.dual_newton import dual_newton
+from solvers.qp import UnknownBackendError, _CvxpyDpp, judge
+
+NLP_BACKENDS = {
+    "dual_newton": "our batched dual Newton, exact, any p > 1",
+    "casadi": "CasADi + IPOPT (exact Hessian, tol 1e-10), built once, warm-started",
+    "cvxpy": "cvxpy DPP problem with a power cone (Clarabel)",
+}
+
+
+class NLPSolver:
+    def __init__(self, p: float = 3.0, backend: str = "dual_newton", warm: bool = True):
+        if backend not in NLP_BACKENDS:
+            raise UnknownBackendError(f"unknown NLP backend '{backend}' "
+                                      f"(valid: {', '.join(NLP_BACKENDS)})")
+        if not p > 1:
+            raise ValueError(f"NLPSolver needs p > 1 (got {p}); use solve_lp for p = 1 or inf")
+        self.p, self.backend, self.warm = float(p), backend, warm
+        self.name = "nlp_p3" if p == 3 else f"nlp_p{p:g}"
+        self.description = f"exact min sum s^{p:g}, A s = b, 0 <= s <= ub"
+        self._impl = None
+        self._last = None
+
+    def setup(self, n: int, m: int) -> None:
+        if self.backend == "casadi":
+            self._impl = _CasadiNlp(n, m, self.p)
+        elif self.backend == "cvxpy":
+            self._impl = _CvxpyDpp(n, m, bounded=True, p=self.p)
+        self._last = None
+
+    def solve_frames(self, A, b, lb, ub) -> BatchSolution:
+        A, b, lb, ub = (np.asarray(x, dtype=float) for x in (A, b, lb, ub))
+        t0 = time.perf_counter()
+        if self.backend == "dual_newton":
+            sigma, _, iters, conv = dual_newton(A, b, ub, p=self.p)
+            elapsed = time.perf_counter() - t0
+            statuses, messages = judge(A, b, lb, ub, sigma, conv)
+            return BatchSolution(sigma, statuses, iters, np.full(A.shape[0], elapsed / A.shape[0]),
+                                 0.0, elapsed, messages, [{} for _ in statuses])
+        if self._impl is None:
+            self.setup(A.shape[1], A.shape[2])
+        sols = [self.solve_frame(A[f], b[f], lb[f], ub[f]) for f in range(A.shape[0])]
+        return BatchSolution.from_solutions(sols, 0.0, time.perf_counter() - t0)
+
+    def solve_frame(self, A, b, lb, ub) -> Solution:
+        t0 = time.perf_counter()
+        message = ""
+        try:
+            if self.backend == "dual_newton":
+                sigma, _, iters, conv = dual_newton(A[None], b[None], ub[None], p=self.p)
+                sigma, iters, ok = sigma[0], int(iters[0]), bool(conv[0])
+            else:
+                if self._impl is None:
+                    self.setup(*A.shape)
+                if isinstance(self._impl, _CasadiNlp):
+                    sigma, iters, ok, message = self._impl.solve(A, b, ub, self._last)
+                else:
+                    sigma, iters, ok = self._impl.solve(A, b, ub)
+        except Exception as exc:  # a backend crash is a failed frame
+            sigma, iters, ok, message = None, 0, False, repr(exc)
+        if sigma is None:
+            sigma = np.full(A.shape[1], np.nan)
+        elapsed = time.perf_counter() - t0
+        statuses, messages = judge(A[None], b[None], lb[None], ub[None], sigma[None], np.array([ok]))
+        if self.warm and np.isfinite(sigma).all():
+            self._last = sigma
+        return Solution(sigma, statuses[0], iters, elapsed, messages[0] or message)
+
+
+class _CasadiNlp:
+    """IPOPT on parameters (A, b, ub), built once; ``x0`` warm start from the previous frame."""
+
+    def __init__(self, n: int, m: int, p: float):
+        import casadi as ca
+
+        x = ca.MX.sym("sigma", m)
+        par = ca.MX.sym("par", n * m + n)
+        a_mat = ca.reshape(par[: n * m], n, m)
+        b = par[n * m:]
+        nlp = {"x": x, "p": par, "f": ca.sum1(x**p), "g": a_mat @ x - b}
+        opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.tol": 1e-10,
+                "ipopt.sb": "yes", "ipopt.warm_start_init_point": "yes"}
+        self.solver = ca.nlpsol("nlp_p", "ipopt", nlp, opts)
+        self.n, self.m = n, m
+
+    def solve(self, A, b, ub, x0):
+        par = np.concatenate([A.reshape(-1, order="F"), b])
+        x0 = np.full(self.m, 1.0) if x0 is None else np.clip(x0, 0, ub)
+        res = self.solver(x0=x0, p=par, lbx=0.0, ubx=ub, lbg=0.0, ubg=0.0)
+        stats = self.solver.stats()
+        return (np.asarray(res["x"]).ravel(), int(stats.get("iter_count", 0)),
+                bool(stats.get("success", False)), str(stats.get("return_status", "")))
+
+
+def solve_lp(A: np.ndarray, b: np.ndarray, ub: np.ndarray, p: float) -> np.ndarray | None:
+    """p = 1 (min sum sigma) or p = inf (min max sigma) for one frame; None if infeasible."""
+    n, m = A.shape
+    if p == 1:
+        res = linprog(np.ones(m), A_eq=A, b_eq=b, bounds=list(zip(np.zeros(m), ub)), method="highs")
+        return res.x if res.status == 0 else None
+    if np.isinf(p):
+        cost = np.r_[np.zeros(m), 1.0]
+        a_ub = np.hstack([np.eye(m), -np.ones((m, 1))])
+        res = linprog(cost, A_ub=a_ub, b_ub=np.zeros(m), A_eq=np.hstack([A, np.zeros((n, 1))]),
+                      b_eq=b, bounds=list(zip(np.zeros(m), ub)) + [(0, None)], method="highs")
+        return res.x[:m] if res.status == 0 else None
+    raise ValueError(f"solve_lp handles p = 1 and p = inf only (got {p})")

@@ -1,0 +1,54 @@
+"""Named per-frame solvers and their backends: one place the harness and the CLI look up."""
+
+from __future__ import annotations
+
+from solvers.nlp import NLP_BACKENDS, NLPSolver
+from solvers.pinv import PinvSolver
+from solvers.qp import OWN_BACKENDS, QPSolver, UnknownBackendError, backend_names
+
+SOLVER_DESCRIPTIONS = {
+    "pinv": PinvSolver.description,
+    "qp_nonneg": "exact QP: min sum s^2, A s = b, s >= 0 (what the note's heuristic approximates)",
+    "qp_bounded": "exact QP: min sum s^2, A s = b, 0 <= s <= ub (deliverable stress)",
+    "nlp_p3": "exact min sum s^3, A s = b, 0 <= s <= ub (Crowninshield-Brand p = 3)",
+}
+
+
+class UnknownSolverError(ValueError):
+    pass
+
+
+def solver_names() -> tuple[str, ...]:
+    return tuple(SOLVER_DESCRIPTIONS)
+
+
+def backends_for(solver: str) -> list[str]:
+    """Valid backends of a solver (``pinv`` has one, named ``numpy``)."""
+    if solver == "pinv":
+        return ["numpy"]
+    if solver in ("qp_nonneg", "qp_bounded"):
+        return backend_names()
+    if solver == "nlp_p3":
+        return list(NLP_BACKENDS)
+    raise UnknownSolverError(f"unknown solver '{solver}' (valid: {', '.join(solver_names())})")
+
+
+def backend_description(solver: str, backend: str) -> str:
+    if solver == "pinv":
+        return "batched numpy"
+    if solver == "nlp_p3":
+        return NLP_BACKENDS[backend]
+    return OWN_BACKENDS.get(backend, f"{backend} through qpsolvers (tight tolerances)")
+
+
+def make_solver(name: str, backend: str | None = None, **settings):
+    """A fresh solver object; unknown names and backends raise errors listing the valid ones."""
+    valid = backends_for(name)
+    backend = backend or valid[0]
+    if backend not in valid:
+        raise UnknownBackendError(f"unknown backend '{backend}' for {name} (valid: {', '.join(valid)})")
+    if name == "pinv":
+        return PinvSolver(**settings)
+    if name in ("qp_nonneg", "qp_bounded"):
+        return QPSolver(bounded=(name == "qp_bounded"), backend=backend, **settings)
+    return NLPSolver(p=3.0, backend=backend, **settings)
