@@ -1,0 +1,99 @@
+"""The note's pseudoinverse method: closed-form cases, elimination, saturation, Z sweep."""
+
+import numpy as np
+import pytest
+
+from solvers.base import Status
+from solvers.pinv import PinvSolver
+
+
+def solve(A, b, ub=None, **kw):
+    A = np.atleast_2d(np.asarray(A, dtype=float))
+    ub = np.full(A.shape[1], np.inf) if ub is None else np.asarray(ub, dtype=float)
+    return PinvSolver(**kw).solve_frame(A, np.atleast_1d(np.asarray(b, dtype=float)),
+                                        np.zeros(A.shape[1]), ub)
+
+
+def test_minimum_norm_solution_one_dof_two_muscles():
+    sol = solve([[2.0, 1.0]], [5.0])
+    assert sol.status is Status.SOLVED
+    assert np.allclose(sol.sigma_Ncm2, [2.0, 1.0])  # A^T b / (A A^T) = [2, 1] * 5 / 5
+    assert sol.info["eliminated"] == []
+
+
+def test_negative_muscle_is_eliminated_and_answer_approaches_removal():
+    sol = solve([[1.0, -1.0, 2.0]], [1.0])
+    assert sol.info["eliminated"] == [1]
+    assert np.allclose(sol.sigma_Ncm2, [0.2, 0.0, 0.4], atol=1e-6)  # [1, 2] / 5 without it
+    assert sol.sigma_Ncm2[1] >= -0.01
+
+
+def test_elimination_order_is_most_negative_first():
+    sol = solve([[1.0, -1.0, -2.0, 3.0]], [1.0])
+    assert sol.info["eliminated"] == [2, 1]
+    assert sol.iterations == 3
+
+
+def test_saturation_fixes_muscle_at_its_bound():
+    sol = solve([[1.0, 1.0]], [3.0], ub=[1.0, 10.0])
+    assert sol.info["saturated"] == [0]
+    assert np.allclose(sol.sigma_Ncm2, [1.0, 2.0])
+    off = solve([[1.0, 1.0]], [3.0], ub=[1.0, 10.0], saturation=False)
+    assert np.allclose(off.sigma_Ncm2, [1.5, 1.5])
+
+
+def test_z_to_infinity_approaches_hard_removal(salute_frames):
+    fs = salute_frames
+    sl = slice(0, 601, 20)
+    hard = PinvSolver(Z=np.inf).solve_frames(fs.A[sl], fs.b[sl], fs.lb[sl], fs.ub[sl])
+    prev = None
+    for z in (1e2, 1e3, 1e5, 1e7):
+        soft = PinvSolver(Z=z).solve_frames(fs.A[sl], fs.b[sl], fs.lb[sl], fs.ub[sl])
+        # Hard removal can make A A^T singular (why the note divides by Z instead):
+        # compare on frames where it did not and the same muscles were eliminated.
+        same = np.array([a["eliminated"] == b["eliminated"] and s is Status.SOLVED
+                         for a, b, s in zip(soft.info, hard.info, hard.status)])
+        assert same.sum() >= 5
+        diff = np.abs(soft.sigma_Ncm2[same] - hard.sigma_Ncm2[same]).max()
+        if prev is not None:
+            assert diff <= prev * 1.01
+        prev = diff
+    assert prev < 1e-4
+
+
+def test_solution_satisfies_equations_and_costs_no_less_than_qp(salute_frames):
+    from solvers.qp import QPSolver
+
+    fs = salute_frames
+    sol = PinvSolver().solve_frames(fs.A, fs.b, fs.lb, fs.ub)
+    qp = QPSolver(bounded=True).solve_frames(fs.A, fs.b, fs.lb, fs.ub)
+    res = np.abs(np.einsum("fnm,fm->fn", fs.A, sol.sigma_Ncm2) - fs.b).max()
+    assert res < 1e-9
+    # Any solution of A s = b costs at least the unconstrained minimum norm x = A+ b.
+    x0 = np.einsum("fnm,fn->fm", fs.A, np.linalg.solve(fs.A @ fs.A.transpose(0, 2, 1), fs.b[:, :, None])[:, :, 0])
+    cost = np.sum(sol.sigma_Ncm2**2, axis=1)
+    assert np.all(cost >= np.sum(x0**2, axis=1) * (1 - 1e-12))
+    assert sol.sigma_Ncm2.min() >= -0.01
+    # The exact nonnegative optimum is never beaten by more than the xi slack allows.
+    assert np.sum(np.maximum(sol.sigma_Ncm2, 0) ** 2) >= 0.99 * np.sum(qp.sigma_Ncm2**2)
+
+
+def test_batched_equals_per_frame(salute_frames):
+    fs = salute_frames
+    batch = PinvSolver().solve_frames(fs.A[:50], fs.b[:50], fs.lb[:50], fs.ub[:50])
+    for k in (0, 17, 49):
+        one = PinvSolver().solve_frame(fs.A[k], fs.b[k], fs.lb[k], fs.ub[k])
+        assert np.allclose(one.sigma_Ncm2, batch.sigma_Ncm2[k], rtol=1e-12, atol=1e-12)
+        assert one.info["eliminated"] == batch.info[k]["eliminated"]
+
+
+def test_rank_deficient_and_nan_are_reported_not_solved():
+    rank = solve([[1.0, 2.0, 3.0], [2.0, 4.0, 6.0]], [1.0, 2.0])
+    assert rank.status is Status.RANK_DEFICIENT and "singular" in rank.message
+    nan = solve([[1.0, np.nan]], [1.0])
+    assert nan.status is Status.INVALID_INPUT and "NaN" in nan.message
+
+
+def test_bad_z_rejected():
+    with pytest.raises(ValueError, match="Z must be > 1"):
+        PinvSolver(Z=0.5)

@@ -1,0 +1,85 @@
+"""Exact static optimisation: backends agree, KKT holds, p-limits, infeasibility, bad input."""
+
+import numpy as np
+import pytest
+
+from solvers.base import Status, kkt_residual
+from solvers.nlp import NLPSolver, solve_lp
+from solvers.qp import QPSolver, UnknownBackendError, backend_names
+from solvers.registry import make_solver
+
+SUB = slice(0, 601, 25)
+
+
+@pytest.fixture(scope="module")
+def frames(salute_frames):
+    fs = salute_frames
+    return fs.A[SUB], fs.b[SUB], fs.lb[SUB], fs.ub[SUB]
+
+
+@pytest.fixture(scope="module")
+def reference(frames):
+    return QPSolver(True, "daqp").solve_frames(*frames)
+
+
+@pytest.mark.parametrize("backend", backend_names())
+def test_every_backend_agrees_with_daqp(frames, reference, backend):
+    sol = QPSolver(True, backend).solve_frames(*frames)
+    assert all(s is Status.SOLVED for s in sol.status), sol.messages
+    c = np.sum(sol.sigma_Ncm2**2, axis=1)
+    c_ref = np.sum(reference.sigma_Ncm2**2, axis=1)
+    assert np.max(np.abs(c - c_ref) / c_ref) < 1e-6
+
+
+def test_dual_newton_exact_against_quadprog_and_kkt(frames):
+    A, b, lb, ub = frames
+    ours = QPSolver(True, "dual_newton").solve_frames(A, b, lb, ub)
+    qp = QPSolver(True, "quadprog").solve_frames(A, b, lb, ub)
+    assert np.abs(ours.sigma_Ncm2 - qp.sigma_Ncm2).max() < 1e-9
+    assert kkt_residual(A, ours.sigma_Ncm2, lb, ub, 2 * ours.sigma_Ncm2).max() < 1e-9
+
+
+def test_kkt_detects_a_wrong_answer(frames):
+    A, b, lb, ub = frames
+    sol = QPSolver(True).solve_frames(A, b, lb, ub).sigma_Ncm2.copy()
+    worse = sol + 0.05 * (sol > 0)  # not optimal any more
+    assert kkt_residual(A, worse, lb, ub, 2 * worse).max() > 1e-3
+
+
+def test_p3_backends_agree_and_satisfy_kkt(frames):
+    A, b, lb, ub = frames
+    ref = NLPSolver(3, "dual_newton").solve_frames(A, b, lb, ub)
+    assert kkt_residual(A, ref.sigma_Ncm2, lb, ub, 3 * ref.sigma_Ncm2**2).max() < 1e-6
+    for backend in ("casadi", "cvxpy"):
+        sol = NLPSolver(3, backend).solve_frames(A[:6], b[:6], lb[:6], ub[:6])
+        c, c_ref = (np.sum(s**3, axis=1) for s in (sol.sigma_Ncm2, ref.sigma_Ncm2[:6]))
+        assert np.max(np.abs(c - c_ref) / c_ref) < 1e-6
+
+
+def test_p2_through_nonlinear_path_equals_qp(frames):
+    A, b, lb, ub = frames
+    qp = QPSolver(True).solve_frames(A, b, lb, ub)
+    nlp = NLPSolver(2, "casadi").solve_frames(A[:5], b[:5], lb[:5], ub[:5])
+    assert np.abs(nlp.sigma_Ncm2 - qp.sigma_Ncm2[:5]).max() < 1e-6
+
+
+def test_large_p_approaches_min_max(frames):
+    A, b, lb, ub = frames
+    minmax = np.array([solve_lp(A[f], b[f], ub[f], np.inf).max() for f in range(4)])
+    high = NLPSolver(40, "dual_newton").solve_frames(A[:4], b[:4], lb[:4], ub[:4]).sigma_Ncm2
+    assert np.all(high.max(axis=1) >= minmax - 1e-9)
+    assert np.all(high.max(axis=1) <= minmax * 1.05)
+
+
+def test_infeasible_frame_is_reported_with_its_shortfall(frames):
+    A, b, lb, ub = frames
+    sol = QPSolver(True).solve_frame(A[0], b[0] * 1e4, lb[0], ub[0])
+    assert sol.status is Status.INFEASIBLE
+    assert "smallest reachable" in sol.message
+
+
+def test_unknown_backend_names_valid_choices():
+    with pytest.raises(UnknownBackendError, match="valid: dual_newton"):
+        QPSolver(True, "gurobi_free")
+    with pytest.raises(Exception, match="valid:"):
+        make_solver("qp_magic")
