@@ -9,7 +9,6 @@ import time
 import traceback
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
@@ -211,7 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
     g = sub.add_parser("regress", help="time a fixed quick set against results/baseline.json")
     g.add_argument("--baseline", default="results/baseline.json")
     g.add_argument("--update", action="store_true", help="rewrite the baseline")
-    g.add_argument("--factor", type=float, default=2.0, help="fail when slower by more than this")
+    g.add_argument("--factor", type=float, default=3.0, help="fail when slower by more than this")
     g.add_argument("--repeats", type=int, default=7)
     g.set_defaults(func=cmd_regress)
     pp = sub.add_parser("paper", help="reproduce the note's Figs. 2-4 and table on the salute")

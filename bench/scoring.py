@@ -51,14 +51,17 @@ def score(res: CaseResult, threshold_Ncm2: float, dofs: tuple[str, ...]) -> tupl
         with np.errstate(invalid="ignore", divide="ignore"):
             frames[f"gap_p{p}_pct"] = 100 * (c - opt) / opt
     sig0 = np.nan_to_num(sigma)
-    frames["residual"] = np.where(solved, residual_inf(np.nan_to_num(res.A), sig0, np.nan_to_num(res.b)), np.nan)
-    frames["bound_violation_Ncm2"] = np.where(solved, bound_violation(sig0, res.lb, np.nan_to_num(res.ub)), np.nan)
+    resid = residual_inf(np.nan_to_num(res.A), sig0, np.nan_to_num(res.b))
+    frames["residual"] = np.where(solved, resid, np.nan)
+    viol = bound_violation(sig0, res.lb, np.nan_to_num(res.ub))
+    frames["bound_violation_Ncm2"] = np.where(solved, viol, np.nan)
     frames["active"] = np.where(solved, np.sum(sig0 > threshold_Ncm2, axis=1), np.nan)
     frames["eliminated"] = res.eliminated
     frames["saturated"] = res.saturated
     frames["iterations"] = res.iterations
     frames["time_s"] = res.time_frame_s
-    frames["activation_max"] = np.where(solved, np.nanmax(np.nan_to_num(res.activation, nan=0), axis=1), np.nan)
+    act_max = np.max(np.nan_to_num(res.activation, nan=0.0), axis=1)
+    frames["activation_max"] = np.where(solved, act_max, np.nan)
     for j, d in enumerate(dofs):
         tracked = res.error_deg is not None
         frames[f"err_{d}_deg"] = res.error_deg[:, j] if tracked else np.nan

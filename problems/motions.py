@@ -76,7 +76,7 @@ class Motion:
                 frame = int(bad[0][0])
                 col = f", column {int(bad[0][1])}" if arr.ndim > 1 else ""
                 raise MotionError(f"motion '{self.name}': {key} is not finite at frame {frame}"
-                                  f"{col} (t = {self.t_s[frame] if np.isfinite(self.t_s[frame]) else 'nan'} s)")
+                                  f"{col} (t = {self.t_s[frame]} s)")
         lo, hi = data.ranges_rad[:, 0], data.ranges_rad[:, 1]
         out = np.argwhere((self.q_rad < lo - 1e-9) | (self.q_rad > hi + 1e-9))
         if out.size:

@@ -14,7 +14,7 @@ import warnings
 
 import numpy as np
 
-from solvers.base import BatchSolution, Solution, Status, TOLERANCES, certify
+from solvers.base import TOLERANCES, BatchSolution, Solution, Status, certify
 from solvers.dual_newton import dual_newton
 from solvers.feasibility import min_residual
 

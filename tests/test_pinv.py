@@ -70,7 +70,8 @@ def test_solution_satisfies_equations_and_costs_no_less_than_qp(salute_frames):
     res = np.abs(np.einsum("fnm,fm->fn", fs.A, sol.sigma_Ncm2) - fs.b).max()
     assert res < 1e-9
     # Any solution of A s = b costs at least the unconstrained minimum norm x = A+ b.
-    x0 = np.einsum("fnm,fn->fm", fs.A, np.linalg.solve(fs.A @ fs.A.transpose(0, 2, 1), fs.b[:, :, None])[:, :, 0])
+    y = np.linalg.solve(fs.A @ fs.A.transpose(0, 2, 1), fs.b[:, :, None])[:, :, 0]
+    x0 = np.einsum("fnm,fn->fm", fs.A, y)
     cost = np.sum(sol.sigma_Ncm2**2, axis=1)
     assert np.all(cost >= np.sum(x0**2, axis=1) * (1 - 1e-12))
     assert sol.sigma_Ncm2.min() >= -0.01

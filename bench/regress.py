@@ -1,0 +1,90 @@
+"""Speed regression: time a fixed quick set and compare with ``results/baseline.json``.
+
+Each timing is divided by a reference computation timed in the same run (a fixed numpy
+workload: batched 5x5 solves and matrix products shaped like the frame problems), so the
+ratios carry across machines; a solver fails when its ratio exceeds the baseline's by more
+than ``factor``.  Medians over ``repeats``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from problems.frames import motion_frames
+from problems.registry import get_problem
+from solvers.registry import make_solver
+
+
+def _reference_workload() -> None:
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((601, 5, 30))
+    for _ in range(20):
+        g = a @ a.transpose(0, 2, 1)
+        np.linalg.solve(g, a[:, :, :1])
+
+
+def _median_time(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def measure(repeats: int = 7) -> dict:
+    """Per-solver median seconds and their ratio to the reference workload."""
+    p = get_problem("salute")
+    fs = motion_frames(p.model, p.motion)
+    sub = slice(0, 601, 10)
+    jobs = {
+        "pinv/numpy/601": (make_solver("pinv"), slice(None)),
+        "qp_bounded/dual_newton/601": (make_solver("qp_bounded", "dual_newton"), slice(None)),
+        "nlp_p3/dual_newton/601": (make_solver("nlp_p3", "dual_newton"), slice(None)),
+        "qp_bounded/daqp/61": (make_solver("qp_bounded", "daqp"), sub),
+        "qp_bounded/osqp_warm/61": (make_solver("qp_bounded", "osqp_warm"), sub),
+    }
+    ref = _median_time(_reference_workload, repeats)
+    out = {"reference_s": ref, "solvers": {}}
+    for name, (solver, sl) in jobs.items():
+        solver.setup(5, 30)
+        args = (fs.A[sl], fs.b[sl], fs.lb[sl], fs.ub[sl])
+        solver.solve_frames(*args)  # warm-up (imports, caches)
+        t = _median_time(lambda: solver.solve_frames(*args), repeats)
+        out["solvers"][name] = {"median_s": t, "ratio": t / ref}
+    return out
+
+
+def regress(baseline: Path, update: bool = False, factor: float = 2.0, repeats: int = 7) -> int:
+    """Exit status: 0 when no solver is slower than the baseline by more than ``factor``."""
+    now = measure(repeats)
+    if update or not baseline.exists():
+        baseline.parent.mkdir(parents=True, exist_ok=True)
+        baseline.write_text(json.dumps({**now, "factor": factor}, indent=1) + "\n")
+        print(f"wrote baseline {baseline}")
+        return 0
+    base = json.loads(baseline.read_text())
+    failed = []
+    print(f"reference workload: {now['reference_s'] * 1e3:.2f} ms (baseline "
+          f"{base['reference_s'] * 1e3:.2f} ms)")
+    print(f"{'solver':32s} {'median ms':>10s} {'ratio':>8s} {'baseline':>9s} {'x slower':>9s}")
+    for name, cur in now["solvers"].items():
+        old = base["solvers"].get(name)
+        if old is None:
+            print(f"{name:32s} {cur['median_s'] * 1e3:10.3f} {cur['ratio']:8.3f}   (new)")
+            continue
+        slow = cur["ratio"] / old["ratio"]
+        flag = "  FAIL" if slow > factor else ""
+        print(f"{name:32s} {cur['median_s'] * 1e3:10.3f} {cur['ratio']:8.3f} {old['ratio']:9.3f} "
+              f"{slow:9.2f}{flag}")
+        if slow > factor:
+            failed.append(name)
+    if failed:
+        print(f"slower than baseline by more than {factor}x: {', '.join(failed)}")
+        return 1
+    print(f"no solver slower than {factor}x its baseline ratio")
+    return 0

@@ -1,0 +1,44 @@
+"""The harness end to end on a tiny case list, resume, and its error messages."""
+
+import pandas as pd
+
+from bench.cases import Case, default_settings
+from bench.cli import main, run_cases
+from bench.report import build
+
+
+def test_cases_write_summary_frames_and_report(tmp_path):
+    cases = [Case("salute", "pinv", "numpy", "open_loop"),
+             Case("salute", "qp_bounded", "dual_newton", "open_loop"),
+             Case("salute", "qp_bounded", "daqp", "open_loop")]
+    run_cases(cases, tmp_path, default_settings(), resume=False, write_stresses=True, progress=False)
+    s = pd.read_csv(tmp_path / "summary.csv")
+    assert len(s) == 3 and (s["status"] == "ok").all()
+    exact = s[s["solver"] == "qp_bounded"]
+    assert exact["gap_p2_pct"].abs().max() < 1e-6
+    assert s.loc[s["solver"] == "pinv", "gap_p2_pct"].iloc[0] >= -1e-6
+    frames = pd.read_csv(tmp_path / "frames.csv")
+    assert len(frames) == 3 * 601
+    st = pd.read_csv(tmp_path / "stresses.csv")
+    assert set(st.columns) >= {"problem", "solver", "backend", "mode", "frame", "t_s", "muscle",
+                               "stress_Ncm2", "activation"}
+    report = build(tmp_path, with_plots=True)
+    assert "salute" in report.read_text()
+    assert (tmp_path / "cost_vs_runtime.png").exists()
+    # resume skips finished cases
+    run_cases(cases, tmp_path, default_settings(), resume=True, write_stresses=True, progress=False)
+    assert len(pd.read_csv(tmp_path / "summary.csv")) == 3
+
+
+def test_crash_becomes_a_row(tmp_path):
+    run_cases([Case("salute", "pinv", "numpy", "sideways")], tmp_path, default_settings(),
+              resume=False, write_stresses=False, progress=False)
+    s = pd.read_csv(tmp_path / "summary.csv")
+    assert s["status"].iloc[0] == "error" and "sideways" in s["message"].iloc[0]
+
+
+def test_cli_errors_name_valid_choices(capsys, tmp_path):
+    assert main(["run", "--problem", "salute", "--solver", "magic", "--out", str(tmp_path)]) == 2
+    assert "valid:" in capsys.readouterr().err
+    assert main(["list"]) == 0
+    assert "qp_bounded" in capsys.readouterr().out
