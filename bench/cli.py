@@ -149,8 +149,16 @@ def cmd_export(args) -> int:
     from problems.registry import get_problem
 
     problem = get_problem(args.problem)
-    export_frames(problem, Path(args.frames))
-    print(f"wrote {args.frames}")
+    if not (args.frames or args.osim):
+        raise ValueError("export: give --frames F.npz and/or --osim M.osim")
+    if args.frames:
+        export_frames(problem, Path(args.frames))
+        print(f"wrote {args.frames}")
+    if args.osim:
+        from problems.osim_export import write_osim
+
+        write_osim(problem.model.data, Path(args.osim))
+        print(f"wrote {args.osim}")
     return 0
 
 
@@ -196,9 +204,10 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("dir")
     rep.add_argument("--no-plots", action="store_true")
     rep.set_defaults(func=cmd_report)
-    e = sub.add_parser("export", help="write a problem's frame problems (.npz)")
+    e = sub.add_parser("export", help="write a problem's frames (.npz) and/or the model (.osim)")
     e.add_argument("--problem", default="salute")
-    e.add_argument("--frames", required=True, help="output .npz")
+    e.add_argument("--frames", help="output .npz")
+    e.add_argument("--osim", help="output OpenSim 4 model (.osim)")
     e.set_defaults(func=cmd_export)
     g = sub.add_parser("regress", help="time a fixed quick set against results/baseline.json")
     g.add_argument("--baseline", default="results/baseline.json")

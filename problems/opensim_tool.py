@@ -1,0 +1,98 @@
+"""OpenSim work in a process of its own.
+
+OpenSim's wheel bundles its own CasADi library, which cannot share a process with the
+``casadi`` package, so everything that touches OpenSim runs here, in a child process that
+never imports casadi (``python -m problems.opensim_tool ...``), and talks through files.
+
+    python -m problems.opensim_tool export --out M.osim
+    python -m problems.opensim_tool evaluate --model M.osim --postures Q.npy --out R.npz
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def available() -> bool:
+    """Whether ``import opensim`` works in a fresh interpreter."""
+    proc = subprocess.run([sys.executable, "-c", "import opensim"], capture_output=True)
+    return proc.returncode == 0
+
+
+def run(*args: str) -> None:
+    """Run this tool in a child process; raise with OpenSim's message when it fails."""
+    proc = subprocess.run([sys.executable, "-m", "problems.opensim_tool", *args],
+                          capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise RuntimeError(f"opensim_tool {' '.join(args)} failed:\n{proc.stderr[-2000:]}")
+
+
+def evaluate(model_path: Path, postures: np.ndarray) -> dict[str, np.ndarray]:
+    """OpenSim's numbers at postures (P, n) or states (P, 2n) = [q, qd].
+
+    Returns mass matrix ``M`` (P, n, n), gravity torques ``G`` (P, n), velocity plus gravity
+    torques ``VG`` (P, n) (from inverse dynamics at zero acceleration, muscles off), muscle
+    lengths ``L`` (P, m) and moment arms ``R`` (P, n, m).
+    """
+    import opensim as osim
+
+    osim.Logger.setLevelString("error")
+    model = osim.Model(str(model_path))
+    state = model.initSystem()
+    coords = [model.getCoordinateSet().get(i) for i in range(model.getCoordinateSet().getSize())]
+    muscles = [model.getMuscles().get(i) for i in range(model.getMuscles().getSize())]
+    n = len(coords)
+    out = {k: [] for k in ("M", "G", "VG", "L", "R")}
+    solver = osim.InverseDynamicsSolver(model)
+    for mu in muscles:  # gravity alone: no passive muscle force in the inverse dynamics
+        mu.setAppliesForce(state, False)
+    for row in postures:
+        q, qd = row[:n], (row[n:] if row.size == 2 * n else np.zeros(n))
+        for c, v in zip(coords, q):
+            c.setValue(state, float(v), False)
+        for c, v in zip(coords, qd):
+            c.setSpeedValue(state, float(v))
+        model.realizeDynamics(state)
+        tau_vg = solver.solve(state, osim.Vector(n, 0.0))
+        out["VG"].append([-tau_vg.get(i) for i in range(n)])
+        for c in coords:
+            c.setSpeedValue(state, 0.0)
+        model.realizeDynamics(state)
+        mat = osim.Matrix()
+        model.getMatterSubsystem().calcM(state, mat)
+        out["M"].append([[mat.get(i, j) for j in range(n)] for i in range(n)])
+        tau = solver.solve(state, osim.Vector(n, 0.0))  # = -G at rest with no muscle force
+        out["G"].append([-tau.get(i) for i in range(n)])
+        out["L"].append([mu.getLength(state) for mu in muscles])
+        out["R"].append([[mu.computeMomentArm(state, c) for mu in muscles] for c in coords])
+    return {k: np.array(v) for k, v in out.items()}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    e = sub.add_parser("export")
+    e.add_argument("--out", required=True)
+    e.add_argument("--model-file", default=None)
+    v = sub.add_parser("evaluate")
+    v.add_argument("--model", required=True)
+    v.add_argument("--postures", required=True)
+    v.add_argument("--out", required=True)
+    args = parser.parse_args(argv)
+    if args.cmd == "export":
+        from problems.model_data import DEFAULT_MODEL_FILE, load_model_data
+        from problems.osim_export import write_osim
+
+        write_osim(load_model_data(args.model_file or DEFAULT_MODEL_FILE), Path(args.out))
+    else:
+        np.savez(args.out, **evaluate(Path(args.model), np.load(args.postures)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,114 @@
+"""Write the arm model as an OpenSim 4 model file (plain XML; no OpenSim needed to write it).
+
+The thorax is OpenSim's ground.  Each of our rotations becomes one single-axis
+``CustomJoint``; a body with several rotations (the Y-X-Y shoulder) is reached through
+massless intermediate bodies (``<body>_r1``, ``<body>_r2``), as MoBL-ARMS does, because
+one OpenSim ``SpatialTransform`` cannot repeat an axis.  Massless bodies add nothing to the
+mass matrix, so the dynamics are ours exactly.  Muscles are ``Thelen2003Muscle`` with our
+optimal fibre length, tendon slack length, pennation, F_max = 31.39 N/cm^2 * PCSA and the
+same fixed path points, so lengths and moment arms are ours exactly.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from xml.sax.saxutils import escape
+
+import numpy as np
+
+from problems.model_data import ModelData
+
+
+def _v(x) -> str:
+    return " ".join(repr(float(a)) for a in np.ravel(x))
+
+
+def _spare_axes(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors completing ``axis`` to an orthonormal basis."""
+    helper = np.eye(3)[int(np.argmin(np.abs(axis)))]
+    a = np.cross(axis, helper)
+    a /= np.linalg.norm(a)
+    return a, np.cross(axis, a)
+
+
+def _offset(name: str, parent_path: str, translation, orientation) -> str:
+    return (f'<PhysicalOffsetFrame name="{name}"><socket_parent>{parent_path}</socket_parent>'
+            f"<translation>{_v(translation)}</translation>"
+            f"<orientation>{_v(orientation)}</orientation></PhysicalOffsetFrame>")
+
+
+def _axis(name: str, axis, coordinate: str | None) -> str:
+    fn = ('<LinearFunction name="function"><coefficients>1 0</coefficients></LinearFunction>'
+          if coordinate else '<Constant name="function"><value>0</value></Constant>')
+    return (f'<TransformAxis name="{name}"><coordinates>{coordinate or ""}</coordinates>'
+            f"<axis>{_v(axis)}</axis>{fn}</TransformAxis>")
+
+
+def _joint(name, parent_path, child_path, translation, orientation, axis, coordinate, rng) -> str:
+    s1, s2 = _spare_axes(axis)
+    axes = [_axis("rotation1", axis, coordinate), _axis("rotation2", s1, None),
+            _axis("rotation3", s2, None)]
+    axes += [_axis(f"translation{k + 1}", np.eye(3)[k], None) for k in range(3)]
+    return (f'<CustomJoint name="{name}"><socket_parent_frame>{name}_parent</socket_parent_frame>'
+            f"<socket_child_frame>{name}_child</socket_child_frame>"
+            f'<coordinates><Coordinate name="{coordinate}"><default_value>0</default_value>'
+            f"<range>{_v(rng)}</range><clamped>false</clamped><locked>false</locked></Coordinate>"
+            f"</coordinates><frames>{_offset(name + '_parent', parent_path, translation, orientation)}"
+            f"{_offset(name + '_child', child_path, np.zeros(3), np.zeros(3))}</frames>"
+            f"<SpatialTransform>{''.join(axes)}</SpatialTransform></CustomJoint>")
+
+
+def _body(name: str, mass: float, com, inertia) -> str:
+    i = np.asarray(inertia)
+    six = [i[0, 0], i[1, 1], i[2, 2], i[0, 1], i[0, 2], i[1, 2]]
+    return (f'<Body name="{name}"><mass>{float(mass)!r}</mass><mass_center>{_v(com)}</mass_center>'
+            f"<inertia>{_v(six)}</inertia></Body>")
+
+
+def osim_xml(data: ModelData) -> str:
+    """The model as an OpenSim 4 (``Version="40000"``) document."""
+    ranges = dict(zip(data.coordinates, data.ranges_rad))
+    path_of = {"thorax": "/ground"}
+    bodies, joints = [], []
+    for body in data.bodies:
+        parent_path = path_of[body.parent]
+        translation, orientation = body.location_in_parent_m, body.orientation_in_parent_xyz_rad
+        for k, rot in enumerate(body.rotations):
+            last = k == len(body.rotations) - 1
+            child = body.name if last else f"{body.name}_r{k + 1}"
+            if last:
+                bodies.append(_body(child, body.mass_kg, body.com_m, body.inertia_kgm2))
+            else:
+                bodies.append(_body(child, 0.0, np.zeros(3), np.zeros((3, 3))))
+            joints.append(_joint(f"{child}_joint", parent_path, f"/bodyset/{child}", translation,
+                                 orientation, rot.axis, rot.coordinate, ranges[rot.coordinate]))
+            parent_path = f"/bodyset/{child}"
+            translation, orientation = np.zeros(3), np.zeros(3)
+        path_of[body.name] = f"/bodyset/{body.name}"
+    forces = []
+    for mus in data.muscles:
+        points = "".join(
+            f'<PathPoint name="{mus.name}-P{k + 1}"><socket_parent_frame>{path_of[p.body]}'
+            f"</socket_parent_frame><location>{_v(p.location_m)}</location></PathPoint>"
+            for k, p in enumerate(mus.points))
+        forces.append(
+            f'<Thelen2003Muscle name="{mus.name}"><GeometryPath name="path"><PathPointSet>'
+            f"<objects>{points}</objects></PathPointSet></GeometryPath>"
+            f"<max_isometric_force>{data.max_stress_Ncm2 * mus.pcsa_cm2!r}</max_isometric_force>"
+            f"<optimal_fiber_length>{mus.optimal_fiber_length_m!r}</optimal_fiber_length>"
+            f"<tendon_slack_length>{mus.tendon_slack_length_m!r}</tendon_slack_length>"
+            f"<pennation_angle_at_optimal>{mus.pennation_rad!r}</pennation_angle_at_optimal>"
+            f"</Thelen2003Muscle>")
+    credits = escape(data.raw.get("citation", ""))
+    return ('<?xml version="1.0" encoding="UTF-8" ?>\n<OpenSimDocument Version="40000">'
+            f'<Model name="{data.name}"><credits>{credits}</credits>'
+            f"<gravity>{_v(data.gravity_m_s2)}</gravity><Ground name=\"ground\" />"
+            f'<BodySet name="bodyset"><objects>{"".join(bodies)}</objects></BodySet>'
+            f'<JointSet name="jointset"><objects>{"".join(joints)}</objects></JointSet>'
+            f'<ForceSet name="forceset"><objects>{"".join(forces)}</objects></ForceSet>'
+            "</Model></OpenSimDocument>\n")
+
+
+def write_osim(data: ModelData, path: Path) -> None:
+    """Write the model to ``path`` (.osim)."""
+    Path(path).write_text(osim_xml(data))
