@@ -186,6 +186,8 @@ def build(reference_dir: Path) -> dict:
         points = []
         for i in range(pps.getSize()):
             pp = pps.get(i)
+            if pp.getConcreteClassName() == "ConditionalPathPoint":
+                continue  # active only over part of the range: the via-point fit replaces it
             frame = pp.getParentFrame().getName()
             loc = np.array(_vec(pp.getLocation(state)))
             target = BODY_MAP[frame]
@@ -197,6 +199,17 @@ def build(reference_dir: Path) -> dict:
                 rot, pos = np.eye(3), np.zeros(3)
             points.append({"body": target, "location_m": _rounded(pos + rot @ loc),
                            "source": f"{pp.getName()} ({pp.getConcreteClassName()} on {frame})"})
+        if len(points) == 2:
+            # A straight line cannot follow a wrap: add one via point, on the first point's
+            # body, at the segment's midpoint at the freeze posture (problems.fit_paths moves it).
+            ends = []
+            for p in points:
+                rot, pos = (np.eye(3), np.zeros(3)) if p["body"] == "thorax" else in_thorax(p["body"])
+                ends.append(pos + rot @ np.array(p["location_m"]))
+            rot, pos = (np.eye(3), np.zeros(3)) if points[0]["body"] == "thorax" else in_thorax(points[0]["body"])
+            mid = rot.T @ (0.5 * (ends[0] + ends[1]) - pos)
+            points.insert(1, {"body": points[0]["body"], "location_m": _rounded(mid),
+                              "source": "added via point (segment midpoint at the freeze posture)"})
         f_max = mus.getMaxIsometricForce()
         muscles.append({
             "name": name,
@@ -206,8 +219,8 @@ def build(reference_dir: Path) -> dict:
             "pennation_rad": mus.getPennationAngleAtOptimalFiberLength(),
             "points": points,
             "source": f"{ref}: muscle {name}; PCSA = max_isometric_force {f_max} N / "
-                      f"{MAX_STRESS_NCM2} N/cm2; wrapping surfaces dropped; moving points frozen "
-                      "and conditional points kept at the freeze posture",
+                      f"{MAX_STRESS_NCM2} N/cm2; wrapping surfaces and conditional points dropped; "
+                      "moving points frozen at the freeze posture; via points fitted (fit_paths)",
         })
 
     ranges = {}

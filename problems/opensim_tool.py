@@ -6,6 +6,8 @@ never imports casadi (``python -m problems.opensim_tool ...``), and talks throug
 
     python -m problems.opensim_tool export --out M.osim
     python -m problems.opensim_tool evaluate --model M.osim --postures Q.npy --out R.npz
+    python -m problems.opensim_tool reference --reference-dir DIR --postures Q.npy \
+        --muscles DELT1,... --out R.npz
 """
 
 from __future__ import annotations
@@ -73,6 +75,49 @@ def evaluate(model_path: Path, postures: np.ndarray) -> dict[str, np.ndarray]:
     return {k: np.array(v) for k, v in out.items()}
 
 
+REFERENCE_FILE = "MoBL_ARMS_tutorial_33/MoBL_ARMS_module6_7_CMC.osim"
+
+
+def reference_geometry(reference_dir: Path, postures: np.ndarray, muscles: list[str],
+                       step_rad: float = 1e-4) -> dict[str, np.ndarray]:
+    """The wrapped MoBL-ARMS reference at our postures (P, 5): lengths (P, m) and moment
+    arms (P, 5, m) as -dL/dq by central differences (coupled girdle coordinates assembled).
+
+    Our shoulder is a pure Y-X-Y sequence; MoBL's third rotation is ``shoulder_rot`` plus the
+    coupled ``shoulder1_r2``, so MoBL's ``shoulder_rot`` is set to ours minus that coupling.
+    """
+    import opensim as osim
+
+    osim.Logger.setLevelString("error")
+    model = osim.Model(str(reference_dir / REFERENCE_FILE))
+    state = model.initSystem()
+    cs = model.getCoordinateSet()
+    names = ["elv_angle", "shoulder_elv", "shoulder_rot", "elbow_flexion", "pro_sup"]
+    coords = [cs.get(n) for n in names]
+    coupled = cs.get("shoulder1_r2")
+    muscle_objs = [model.getMuscles().get(n) for n in muscles]
+
+    def lengths(q: np.ndarray) -> np.ndarray:
+        for c, v in zip(coords, q):
+            c.setValue(state, float(v), False)
+        model.assemble(state)
+        coords[2].setValue(state, float(q[2] - coupled.getValue(state)), False)
+        model.assemble(state)
+        model.realizePosition(state)
+        return np.array([mu.getLength(state) for mu in muscle_objs])
+
+    out_l, out_r = [], []
+    for q in postures:
+        out_l.append(lengths(q))
+        arms = []
+        for j in range(5):
+            dq = np.zeros(5)
+            dq[j] = step_rad
+            arms.append(-(lengths(q + dq) - lengths(q - dq)) / (2 * step_rad))
+        out_r.append(arms)
+    return {"L": np.array(out_l), "R": np.array(out_r), "q": np.asarray(postures)}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
@@ -83,8 +128,17 @@ def main(argv: list[str] | None = None) -> int:
     v.add_argument("--model", required=True)
     v.add_argument("--postures", required=True)
     v.add_argument("--out", required=True)
+    r = sub.add_parser("reference")
+    r.add_argument("--reference-dir", required=True)
+    r.add_argument("--postures", required=True)
+    r.add_argument("--muscles", required=True, help="comma-separated names")
+    r.add_argument("--out", required=True)
     args = parser.parse_args(argv)
-    if args.cmd == "export":
+    if args.cmd == "reference":
+        res = reference_geometry(Path(args.reference_dir), np.load(args.postures),
+                                 args.muscles.split(","))
+        np.savez(args.out, **res)
+    elif args.cmd == "export":
         from problems.model_data import DEFAULT_MODEL_FILE, load_model_data
         from problems.osim_export import write_osim
 

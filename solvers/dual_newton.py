@@ -47,6 +47,9 @@ def dual_newton(A, b, ub, p: float = 2.0, lam0=None, tol_rel: float = 1e-12,
     """
     A = np.asarray(A, dtype=float)
     b = np.asarray(b, dtype=float)
+    ub = np.asarray(ub, dtype=float)
+    if p != 2 and lam0 is None:
+        return _scaled(A, b, ub, p, tol_rel, max_iterations)
     frames, n, _ = A.shape
     if lam0 is None:
         gram = A @ A.transpose(0, 2, 1)
@@ -88,3 +91,22 @@ def dual_newton(A, b, ub, p: float = 2.0, lam0=None, tol_rel: float = 1e-12,
             t = np.where(pending, 0.5 * t, t)
         lam[active] = ll + t[:, None] * step
     return sigma, lam, iterations, converged
+
+
+def _scaled(A, b, ub, p, tol_rel, max_iterations):
+    """p != 2: solve in u = sigma / s, s the p = 2 solution's peak stress, from a warm start.
+
+    Scaling puts the stresses near 1, so ``u^(p-1)`` stays well conditioned for large p; the
+    multipliers start from the least-squares fit of ``A_s^T lam = u_2^(p-1)`` over the
+    p = 2 solution's active muscles.
+    """
+    sigma2, _, it2, conv2 = dual_newton(A, b, ub, 2.0, None, tol_rel, max_iterations)
+    scale = np.maximum(sigma2.max(axis=1), 1e-9)
+    a_s = A * scale[:, None, None]
+    u2 = sigma2 / scale[:, None]
+    lam0 = np.empty(b.shape)
+    for f in range(A.shape[0]):
+        active = u2[f] > 1e-9
+        lam0[f] = np.linalg.lstsq(a_s[f][:, active].T, u2[f, active] ** (p - 1), rcond=None)[0]
+    u, lam, iters, conv = dual_newton(a_s, b, ub / scale[:, None], p, lam0, tol_rel, max_iterations)
+    return u * scale[:, None], lam, iters + it2, conv & conv2

@@ -92,22 +92,27 @@ class _CasadiNlp:
     def __init__(self, n: int, m: int, p: float):
         import casadi as ca
 
-        x = ca.MX.sym("sigma", m)
-        par = ca.MX.sym("par", n * m + n)
+        # Decision variable u = sigma / s with s the frame's scale (parameter), so that the
+        # objective sum u^p stays well conditioned for large p.
+        x = ca.MX.sym("u", m)
+        par = ca.MX.sym("par", n * m + n + 1)
         a_mat = ca.reshape(par[: n * m], n, m)
-        b = par[n * m:]
-        nlp = {"x": x, "p": par, "f": ca.sum1(x**p), "g": a_mat @ x - b}
+        b = par[n * m:n * m + n]
+        scale = par[-1]
+        nlp = {"x": x, "p": par, "f": ca.sum1(x**p), "g": a_mat @ (scale * x) - b}
         opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.tol": 1e-10,
                 "ipopt.sb": "yes", "ipopt.warm_start_init_point": "yes"}
         self.solver = ca.nlpsol("nlp_p", "ipopt", nlp, opts)
         self.n, self.m = n, m
 
     def solve(self, A, b, ub, x0):
-        par = np.concatenate([A.reshape(-1, order="F"), b])
-        x0 = np.full(self.m, 1.0) if x0 is None else np.clip(x0, 0, ub)
-        res = self.solver(x0=x0, p=par, lbx=0.0, ubx=ub, lbg=0.0, ubg=0.0)
+        x_min_norm = A.T @ np.linalg.solve(A @ A.T, b)
+        scale = max(float(np.abs(x_min_norm).max()), 1e-6)
+        par = np.concatenate([A.reshape(-1, order="F"), b, [scale]])
+        u0 = np.full(self.m, 0.5) if x0 is None else np.clip(x0, 0, ub) / scale
+        res = self.solver(x0=u0, p=par, lbx=0.0, ubx=ub / scale, lbg=0.0, ubg=0.0)
         stats = self.solver.stats()
-        return (np.asarray(res["x"]).ravel(), int(stats.get("iter_count", 0)),
+        return (scale * np.asarray(res["x"]).ravel(), int(stats.get("iter_count", 0)),
                 bool(stats.get("success", False)), str(stats.get("return_status", "")))
 
 

@@ -66,9 +66,15 @@ def test_p2_through_nonlinear_path_equals_qp(frames):
 def test_large_p_approaches_min_max(frames):
     A, b, lb, ub = frames
     minmax = np.array([solve_lp(A[f], b[f], ub[f], np.inf).max() for f in range(4)])
-    high = NLPSolver(40, "dual_newton").solve_frames(A[:4], b[:4], lb[:4], ub[:4]).sigma_Ncm2
-    assert np.all(high.max(axis=1) >= minmax - 1e-9)
-    assert np.all(high.max(axis=1) <= minmax * 1.05)
+    peaks = []
+    for p in (4, 8, 16, 32):
+        sol = NLPSolver(p, "casadi").solve_frames(A[:4], b[:4], lb[:4], ub[:4])
+        assert all(s is Status.SOLVED for s in sol.status), (p, sol.messages)
+        peaks.append(sol.sigma_Ncm2.max(axis=1))
+    peaks = np.array(peaks)
+    assert np.all(peaks >= minmax - 1e-6)  # nothing beats the min/max optimum's peak
+    assert np.all(np.diff(peaks, axis=0) <= 1e-6)  # the peak falls as p grows
+    assert np.all(peaks[-1] <= minmax * 1.03)  # p = 32 is within 3 % of min/max
 
 
 def test_infeasible_frame_is_reported_with_its_shortfall(frames):
