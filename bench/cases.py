@@ -7,7 +7,7 @@ can) and ``tracking`` (inside the forward-dynamic loop with on-line correction).
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
@@ -18,7 +18,9 @@ from solvers.base import Status
 from solvers.registry import backends_for, make_solver
 from solvers.tracking import TrackingSettings, track
 
-MODES = ("open_loop", "tracking")
+MODES = ("open_loop", "tracking", "trajectory")
+#: Whole-trajectory solvers (mode "trajectory"); backends are transcription schemes.
+TRAJECTORY_SOLVERS = {"dc_p2": 2.0, "dc_p3": 3.0}
 
 
 @dataclass(frozen=True)
@@ -58,6 +60,7 @@ class CaseResult:
     error_deg: np.ndarray | None  # (F, n) tracking error, None for open loop
     q_rad: np.ndarray | None  # (F, n) simulated
     message: str = ""
+    extra: dict = field(default_factory=dict)  # solver-specific summary columns
 
 
 def _counts(info: list[dict], key: str) -> np.ndarray:
@@ -93,12 +96,40 @@ def run_tracking(case: Case, problem: Problem, solver, settings: TrackingSetting
                       "; ".join(bad[:3]))
 
 
+def run_trajectory(case: Case, problem: Problem, settings: dict) -> CaseResult:
+    """Direct collocation over the whole motion, scored at the mesh nodes."""
+    from solvers.collocation import CollocationSettings, forward_replay, nodes_frame_problems, solve_collocation
+
+    opts = {**settings["collocation"], "p": TRAJECTORY_SOLVERS[case.solver], "scheme": case.backend}
+    res = solve_collocation(problem.model, problem.motion, CollocationSettings(**opts))
+    fs = nodes_frame_problems(problem.model, res)
+    frames = res.t_s.size
+    status = [Status.SOLVED if res.success else Status.FAILED] * frames
+    drift = forward_replay(problem.model, res) if res.success else np.full_like(res.q_rad, np.nan)
+    over = np.flatnonzero(np.nanmax(np.abs(drift), axis=1) > 1.0)
+    time_to_1deg = float(res.t_s[over[0]] - res.t_s[0]) if over.size else np.nan
+    per_frame = np.full(frames, res.time_solve_s / max(frames - 1, 1))
+    return CaseResult(case, res.t_s, fs.A, fs.b, fs.lb, fs.ub, res.sigma_Ncm2, res.activation, status,
+                      np.full(frames, res.iterations), per_frame, res.time_setup_s, res.time_solve_s,
+                      np.zeros(frames), np.zeros(frames), np.degrees(res.q_rad - res.q_desired_rad),
+                      res.q_rad, "" if res.success else f"IPOPT: {res.status}",
+                      {"replay_drift_deg_max": float(np.nanmax(np.abs(drift))),
+                       "replay_time_to_1deg_s": time_to_1deg,
+                       "constraint_violation_max": res.max_violation, "ipopt_status": res.status,
+                       "mesh_intervals": opts["intervals"]})
+
+
 def run_case(case: Case, settings: dict, cache: dict) -> CaseResult:
     """Run one case.  ``cache`` shares problems and open-loop frames between cases."""
     if case.problem not in cache:
         problem = get_problem(case.problem)
         cache[case.problem] = (problem, motion_frames(problem.model, problem.motion))
     problem, frames = cache[case.problem]
+    if case.mode == "trajectory":
+        if case.solver not in TRAJECTORY_SOLVERS:
+            raise ValueError(f"'{case.solver}' is a per-frame solver; mode trajectory is for "
+                             f"{', '.join(TRAJECTORY_SOLVERS)}")
+        return run_trajectory(case, problem, settings)
     solver = make_solver(case.solver, case.backend)
     if case.mode == "open_loop":
         return run_open_loop(case, problem, frames, solver)
@@ -124,9 +155,19 @@ def all_cases(problems: list[str], quick: bool) -> list[Case]:
                     "daqp", "quadprog", "osqp_warm", "proxqp", "casadi"))
                 if tracked:
                     cases.append(Case(prob, solver, backend, "tracking"))
+        for solver in TRAJECTORY_SOLVERS:
+            # Hermite-Simpson costs about twice the trapezoidal solve: on the salute only.
+            schemes = ["trapezoidal"] + (["hermite_simpson"] if prob == "salute" and not quick else [])
+            for scheme in schemes:
+                cases.append(Case(prob, solver, scheme, "trajectory"))
     return cases
 
 
 def default_settings() -> dict:
+    from solvers.collocation import CollocationSettings
+
     return {"tracking": asdict(TrackingSettings()), "active_threshold_Ncm2": 0.01 * 31.39,
-            "case_time_limit_s": 300.0}
+            "case_time_limit_s": 300.0,
+            "collocation": {**{k: v for k, v in asdict(CollocationSettings()).items()
+                               if k not in ("p", "scheme")},
+                            "intervals": 50, "activation_dynamics": True}}

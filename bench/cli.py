@@ -77,7 +77,7 @@ def run_cases(cases: list[Case], out: Path, settings: dict, resume: bool, write_
 
 
 def _print_summary(df: pd.DataFrame) -> None:
-    cols = [c for c in ("problem", "solver", "backend", "mode", "status", "gap_p2_pct",
+    cols = [c for c in ("problem", "solver", "backend", "mode", "status", "gap_p2_pct", "gap_p3_pct",
                         "rms_error_deg_max", "active_mean", "time_solve_s") if c in df]
     with pd.option_context("display.width", 200, "display.max_rows", 500,
                            "display.float_format", "{:.4g}".format):
@@ -116,8 +116,12 @@ def cmd_run(args) -> int:
     backend = args.backend or backends_for(args.solver)[0]
     case = Case(args.problem, args.solver, backend, args.mode)
     out = Path(args.out) if args.out else output.default_out_dir()
-    df = run_cases([case], out, default_settings(), resume=False, write_stresses=True,
-                   progress=False)
+    settings = default_settings()
+    if args.intervals:
+        settings["collocation"]["intervals"] = args.intervals
+    if args.no_activation_dynamics:
+        settings["collocation"]["activation_dynamics"] = False
+    df = run_cases([case], out, settings, resume=False, write_stresses=True, progress=False)
     _print_summary(df)
     return 1 if len(_unexpected(df)) else 0
 
@@ -198,6 +202,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--backend")
     r.add_argument("--mode", default="open_loop", choices=MODES)
     r.add_argument("--out")
+    r.add_argument("--intervals", type=int, help="collocation mesh intervals (trajectory mode)")
+    r.add_argument("--no-activation-dynamics", action="store_true",
+                   help="collocation without activation dynamics (trajectory mode)")
     r.set_defaults(func=cmd_run)
     sub.add_parser("list", help="problems, solvers, backends").set_defaults(func=cmd_list)
     rep = sub.add_parser("report", help="rebuild report.md and plots from a run's CSV files")

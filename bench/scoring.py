@@ -99,6 +99,7 @@ def score(res: CaseResult, threshold_Ncm2: float, dofs: tuple[str, ...]) -> tupl
         "time_frame_p90_s": float(np.nanpercentile(res.time_frame_s, 90)),
         "iterations_mean": float(np.mean(res.iterations)),
         "message": res.message,
+        **res.extra,
     }
     for d in dofs:
         row[f"rms_error_{d}_deg"] = np.nan
@@ -122,7 +123,9 @@ def summary_columns(dofs) -> list[str]:
             "saturated_mean", "activation_over_1_frames", "time_setup_s", "time_solve_s",
             "time_frame_median_s", "time_frame_p90_s", "iterations_mean"]
     per_dof = [f"{k}_error_{d}_deg" for d in dofs for k in ("rms", "max")]
-    return base + per_dof + ["wall_s", "message"]
+    extra = ["replay_drift_deg_max", "replay_time_to_1deg_s", "constraint_violation_max", "ipopt_status",
+             "mesh_intervals"]
+    return base + per_dof + extra + ["wall_s", "message"]
 
 
 def stresses_long(res: CaseResult, muscles: tuple[str, ...]) -> pd.DataFrame:

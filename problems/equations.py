@@ -175,6 +175,26 @@ class ArmModel:
                            ["q_rad", "qd_rad_s", "sigma_Ncm2", "f_hand_N"], ["qdd_rad_s2"])
 
     @cached_property
+    def dynamics_residual(self) -> ca.Function:
+        """Implicit eq. (2): ``M(q) qdd - R diag(pcsa) sigma - (V + G + E)`` (n,) N m."""
+        q, qd, f = self._q, self._qd, self._f_hand
+        qdd = ca.SX.sym("qdd_rad_s2", self.data.n_dof)
+        sigma = ca.SX.sym("sigma_Ncm2", self.data.n_muscles)
+        v, g, e = self.generalized_forces(q, qd, f)
+        force = ca.DM(self.data.pcsa_cm2) * sigma
+        torque = -ca.jtimes(self._muscle_lengths_expr(), q, force, True)
+        residual = self.mass_matrix(q) @ qdd - torque - (v + g + e)
+        return ca.Function("dynamics_residual", [q, qd, qdd, sigma, f], [residual],
+                           ["q_rad", "qd_rad_s", "qdd_rad_s2", "sigma_Ncm2", "f_hand_N"], ["residual_Nm"])
+
+    @cached_property
+    def deliverable_stress(self) -> ca.Function:
+        """``ub`` (m,) N/cm^2 as a function of the state (q, qd): geometry then muscle curves."""
+        lengths, ldot, _ = self.muscle_geometry(self._q, self._qd)
+        ub = self.capacity(lengths, ldot)[0]
+        return ca.Function("deliverable_stress", [self._q, self._qd], [ub], ["q_rad", "qd_rad_s"], ["ub_Ncm2"])
+
+    @cached_property
     def state_derivative(self) -> ca.Function:
         """``d/dt [q; qd]`` (2n,) for state ``x = [q; qd]`` (2n,)."""
         n = self.data.n_dof

@@ -11,6 +11,8 @@ SOLVER_DESCRIPTIONS = {
     "qp_nonneg": "exact QP: min sum s^2, A s = b, s >= 0 (what the note's heuristic approximates)",
     "qp_bounded": "exact QP: min sum s^2, A s = b, 0 <= s <= ub (deliverable stress)",
     "nlp_p3": "exact min sum s^3, A s = b, 0 <= s <= ub (Crowninshield-Brand p = 3)",
+    "dc_p2": "direct collocation, whole motion: min integral sum s^2 + tracking (CasADi + IPOPT)",
+    "dc_p3": "direct collocation, whole motion: min integral sum s^3 + tracking (CasADi + IPOPT)",
 }
 
 
@@ -30,6 +32,10 @@ def backends_for(solver: str) -> list[str]:
         return backend_names()
     if solver == "nlp_p3":
         return list(NLP_BACKENDS)
+    if solver in ("dc_p2", "dc_p3"):
+        from solvers.collocation import SCHEMES
+
+        return list(SCHEMES)
     raise UnknownSolverError(f"unknown solver '{solver}' (valid: {', '.join(solver_names())})")
 
 
@@ -38,12 +44,16 @@ def backend_description(solver: str, backend: str) -> str:
         return "batched numpy"
     if solver == "nlp_p3":
         return NLP_BACKENDS[backend]
+    if solver in ("dc_p2", "dc_p3"):
+        return f"{backend} transcription"
     return OWN_BACKENDS.get(backend, f"{backend} through qpsolvers (tight tolerances)")
 
 
 def make_solver(name: str, backend: str | None = None, **settings):
     """A fresh solver object; unknown names and backends raise errors listing the valid ones."""
     valid = backends_for(name)
+    if name in ("dc_p2", "dc_p3"):
+        raise UnknownSolverError(f"{name} is a whole-trajectory method: run it with mode 'trajectory'")
     backend = backend or valid[0]
     if backend not in valid:
         raise UnknownBackendError(f"unknown backend '{backend}' for {name} (valid: {', '.join(valid)})")
