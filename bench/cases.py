@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -125,6 +126,10 @@ def run_case(case: Case, settings: dict, cache: dict) -> CaseResult:
         problem = get_problem(case.problem)
         cache[case.problem] = (problem, motion_frames(problem.model, problem.motion))
     problem, frames = cache[case.problem]
+    from bench.opensim_cases import OPENSIM_SOLVERS, run_opensim_so
+
+    if case.solver in OPENSIM_SOLVERS:
+        return run_opensim_so(case, problem, frames, settings, Path(cache.get("_out", ".")))
     if case.mode == "trajectory":
         if case.solver not in TRAJECTORY_SOLVERS:
             raise ValueError(f"'{case.solver}' is a per-frame solver; mode trajectory is for "
@@ -155,6 +160,9 @@ def all_cases(problems: list[str], quick: bool) -> list[Case]:
                     "daqp", "quadprog", "osqp_warm", "proxqp", "casadi"))
                 if tracked:
                     cases.append(Case(prob, solver, backend, "tracking"))
+        for backend in ("physiology_off", "physiology_on"):
+            if not quick or backend == "physiology_off":
+                cases.append(Case(prob, "opensim_so", backend, "open_loop"))
         for solver in TRAJECTORY_SOLVERS:
             # Hermite-Simpson costs about twice the trapezoidal solve: on the salute only.
             schemes = ["trapezoidal"] + (["hermite_simpson"] if prob == "salute" and not quick else [])
@@ -170,4 +178,6 @@ def default_settings() -> dict:
             "case_time_limit_s": 300.0,
             "collocation": {**{k: v for k, v in asdict(CollocationSettings()).items()
                                if k not in ("p", "scheme")},
-                            "intervals": 50, "activation_dynamics": True}}
+                            "intervals": 50, "activation_dynamics": True},
+            # OpenSim's own default tolerance, so the timing is what a user of SO gets.
+            "opensim": {"so_tolerance": 1e-4}}

@@ -14,6 +14,7 @@ from tqdm import tqdm
 
 from bench import output, report
 from bench.cases import Case, all_cases, default_settings, run_case
+from bench.opensim_cases import CaseSkipped
 from bench.scoring import score, stresses_long, summary_columns
 
 
@@ -41,7 +42,7 @@ def run_cases(cases: list[Case], out: Path, settings: dict, resume: bool, write_
     if not resume:
         for name in ("summary.csv", "frames.csv", "stresses.csv"):
             (out / name).unlink(missing_ok=True)
-    cache: dict = {}
+    cache: dict = {"_out": out}
     rows = []
     bar = tqdm(cases, desc="cases", disable=not progress, file=sys.stderr)
     for case in bar:
@@ -59,6 +60,8 @@ def run_cases(cases: list[Case], out: Path, settings: dict, resume: bool, write_
             output.append_csv(out / "frames.csv", frames)
             if write_stresses:
                 output.append_csv(out / "stresses.csv", stresses_long(res, muscles))
+        except CaseSkipped as exc:
+            row = {**dict(zip(output.KEY, case.key)), "status": "skipped", "message": str(exc)}
         except CaseTimeout:
             row = {**dict(zip(output.KEY, case.key)), "status": "timeout",
                    "message": f"exceeded {settings['case_time_limit_s']} s"}

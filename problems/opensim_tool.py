@@ -118,6 +118,49 @@ def reference_geometry(reference_dir: Path, postures: np.ndarray, muscles: list[
     return {"L": np.array(out_l), "R": np.array(out_r), "q": np.asarray(postures)}
 
 
+SO_SETUP = """<?xml version="1.0" encoding="UTF-8" ?>
+<OpenSimDocument Version="40000"><AnalyzeTool name="arm30">
+<model_file>{model}</model_file><replace_force_set>false</replace_force_set><force_set_files />
+<results_directory>{out}</results_directory><output_precision>12</output_precision>
+<initial_time>{t0}</initial_time><final_time>{t1}</final_time>
+<solve_for_equilibrium_for_auxiliary_states>false</solve_for_equilibrium_for_auxiliary_states>
+<AnalysisSet name="Analyses"><objects><StaticOptimization name="StaticOptimization">
+<on>true</on><start_time>{t0}</start_time><end_time>{t1}</end_time><step_interval>1</step_interval>
+<in_degrees>true</in_degrees><use_model_force_set>true</use_model_force_set>
+<activation_exponent>2</activation_exponent><use_muscle_physiology>{physiology}</use_muscle_physiology>
+<optimizer_convergence_criterion>{tolerance}</optimizer_convergence_criterion>
+<optimizer_max_iterations>200</optimizer_max_iterations>
+</StaticOptimization></objects><groups /></AnalysisSet>
+<ControllerSet name="Controllers"><objects /><groups /></ControllerSet>
+<external_loads_file /><states_file /><coordinates_file>{motion}</coordinates_file><speeds_file />
+<lowpass_cutoff_frequency_for_coordinates>-1</lowpass_cutoff_frequency_for_coordinates>
+</AnalyzeTool></OpenSimDocument>
+"""
+
+
+def static_optimization(model_path: Path, motion_path: Path, out_dir: Path, physiology: bool,
+                        tolerance: float, t0: float, t1: float) -> dict:
+    """OpenSim's Static Optimization (AnalyzeTool + StaticOptimization, exponent 2, no
+    filtering) on our model and motion, from a setup file written to ``out_dir``; OpenSim's
+    result files land there too.  Returns the tool's wall time and the result paths."""
+    import time
+
+    import opensim as osim
+
+    osim.Logger.setLevelString("error")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    setup = out_dir / "so_setup.xml"
+    setup.write_text(SO_SETUP.format(model=model_path.resolve(), out=out_dir.resolve(), t0=t0, t1=t1,
+                                     physiology="true" if physiology else "false",
+                                     tolerance=tolerance, motion=motion_path.resolve()))
+    tool = osim.AnalyzeTool(str(setup))
+    start = time.perf_counter()
+    tool.run()
+    return {"wall_s": time.perf_counter() - start, "setup_file": str(setup),
+            "activation_file": str(out_dir / "arm30_StaticOptimization_activation.sto"),
+            "force_file": str(out_dir / "arm30_StaticOptimization_force.sto")}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
@@ -133,8 +176,22 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--postures", required=True)
     r.add_argument("--muscles", required=True, help="comma-separated names")
     r.add_argument("--out", required=True)
+    so = sub.add_parser("so")
+    so.add_argument("--model", required=True)
+    so.add_argument("--motion", required=True)
+    so.add_argument("--out", required=True)
+    so.add_argument("--physiology", type=int, default=0)
+    so.add_argument("--tolerance", type=float, default=1e-4)
+    so.add_argument("--t0", type=float, required=True)
+    so.add_argument("--t1", type=float, required=True)
     args = parser.parse_args(argv)
-    if args.cmd == "reference":
+    if args.cmd == "so":
+        import json
+
+        res = static_optimization(Path(args.model), Path(args.motion), Path(args.out),
+                                  bool(args.physiology), args.tolerance, args.t0, args.t1)
+        (Path(args.out) / "so_run.json").write_text(json.dumps(res))
+    elif args.cmd == "reference":
         res = reference_geometry(Path(args.reference_dir), np.load(args.postures),
                                  args.muscles.split(","))
         np.savez(args.out, **res)

@@ -65,8 +65,16 @@ def _body(name: str, mass: float, com, inertia) -> str:
             f"<inertia>{_v(six)}</inertia></Body>")
 
 
-def osim_xml(data: ModelData) -> str:
-    """The model as an OpenSim 4 (``Version="40000"``) document."""
+def osim_xml(data: ModelData, actuators: str = "muscles") -> str:
+    """The model as an OpenSim 4 (``Version="40000"``) document.
+
+    ``actuators``: ``"muscles"`` (Thelen2003Muscle, the default; Thelen's minimum activation is
+    0.01) or ``"path_actuators"`` (PathActuator with optimal force F_max and controls in
+    [0, 1]: what Static Optimization with muscle physiology off optimises, without Thelen's
+    0.01 activation floor, which would put a 0.31 N/cm^2 floor under every stress).
+    """
+    if actuators not in ("muscles", "path_actuators"):
+        raise ValueError(f"unknown actuators '{actuators}' (valid: muscles, path_actuators)")
     ranges = dict(zip(data.coordinates, data.ranges_rad))
     path_of = {"thorax": "/ground"}
     bodies, joints = [], []
@@ -91,10 +99,17 @@ def osim_xml(data: ModelData) -> str:
             f'<PathPoint name="{mus.name}-P{k + 1}"><socket_parent_frame>{path_of[p.body]}'
             f"</socket_parent_frame><location>{_v(p.location_m)}</location></PathPoint>"
             for k, p in enumerate(mus.points))
+        path = (f'<GeometryPath name="path"><PathPointSet><objects>{points}</objects></PathPointSet>'
+                "</GeometryPath>")
+        f_max = data.max_stress_Ncm2 * mus.pcsa_cm2
+        if actuators == "path_actuators":
+            forces.append(f'<PathActuator name="{mus.name}"><min_control>0</min_control>'
+                          f"<max_control>1</max_control><optimal_force>{f_max!r}</optimal_force>"
+                          f"{path}</PathActuator>")
+            continue
         forces.append(
-            f'<Thelen2003Muscle name="{mus.name}"><GeometryPath name="path"><PathPointSet>'
-            f"<objects>{points}</objects></PathPointSet></GeometryPath>"
-            f"<max_isometric_force>{data.max_stress_Ncm2 * mus.pcsa_cm2!r}</max_isometric_force>"
+            f'<Thelen2003Muscle name="{mus.name}">{path}'
+            f"<max_isometric_force>{f_max!r}</max_isometric_force>"
             f"<optimal_fiber_length>{mus.optimal_fiber_length_m!r}</optimal_fiber_length>"
             f"<tendon_slack_length>{mus.tendon_slack_length_m!r}</tendon_slack_length>"
             f"<pennation_angle_at_optimal>{mus.pennation_rad!r}</pennation_angle_at_optimal>"
@@ -109,6 +124,6 @@ def osim_xml(data: ModelData) -> str:
             "</Model></OpenSimDocument>\n")
 
 
-def write_osim(data: ModelData, path: Path) -> None:
-    """Write the model to ``path`` (.osim)."""
-    Path(path).write_text(osim_xml(data))
+def write_osim(data: ModelData, path: Path, actuators: str = "muscles") -> None:
+    """Write the model to ``path`` (.osim); see :func:`osim_xml` for ``actuators``."""
+    Path(path).write_text(osim_xml(data, actuators))

@@ -40,3 +40,29 @@ def test_agrees_with_opensim(comparison, key):
     ours, ref = comparison
     scale = np.abs(ref[key]).max()
     assert np.abs(ours[key] - ref[key]).max() <= 1e-8 * scale
+
+
+def test_static_optimization_agrees_with_our_exact_qp(tmp_path, salute):
+    """OpenSim SO, muscle physiology off (PathActuators, F = a F_max, a in [0, 1]), minimises
+    sum a^2 = sum (sigma / 31.39)^2: the same optimum as qp_nonneg (no stress reaches 31.39).
+    Tolerance: OpenSim differentiates the coordinates itself (splines), so its accelerations
+    differ from our analytic ones by ~1e-3 rad/s^2 inside the motion and more at the ends;
+    with IPOPT at 1e-8 the interior stresses agree to 0.02 N/cm^2 (0.06 % of 31.39)."""
+    from problems.frames import motion_frames
+    from problems.opensim_io import read_storage, write_motion
+    from solvers.qp import QPSolver
+
+    model = salute.model
+    keep = slice(100, 201)  # 0.5 s to 1.0 s
+    write_osim(model.data, tmp_path / "arm30.osim", "path_actuators")
+    write_motion(tmp_path / "m.mot", salute.motion.t_s[keep], salute.motion.q_rad[keep],
+                 list(model.data.coordinates))
+    opensim_tool.run("so", "--model", str(tmp_path / "arm30.osim"), "--motion", str(tmp_path / "m.mot"),
+                     "--out", str(tmp_path), "--tolerance", "1e-8", "--t0", "0.5", "--t1", "1.0")
+    _, labels, t, force = read_storage(tmp_path / "arm30_StaticOptimization_force.sto")
+    assert np.allclose(t, salute.motion.t_s[keep])
+    sigma_so = force[:, [labels.index(m) for m in model.data.muscle_names]] / model.data.pcsa_cm2
+    fs = motion_frames(model, salute.motion)
+    ours = QPSolver(bounded=False).solve_frames(fs.A[keep], fs.b[keep], fs.lb[keep], fs.ub[keep]).sigma_Ncm2
+    interior = slice(5, -5)
+    assert np.abs(sigma_so - ours)[interior].max() < 0.02

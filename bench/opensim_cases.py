@@ -1,0 +1,59 @@
+"""OpenSim side by side: Static Optimization on our exported model, scored like any case.
+
+OpenSim runs in a child process (``problems.opensim_tool``); its input and result files stay
+in ``<out>/opensim/<problem>_<case>/`` so they can be opened in the OpenSim GUI.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from problems import opensim_tool
+from problems.opensim_io import read_storage, write_motion
+from problems.osim_export import write_osim
+from solvers.base import Status
+
+OPENSIM_SOLVERS = {"opensim_so": ["physiology_off", "physiology_on"]}
+
+
+class CaseSkipped(RuntimeError):
+    """A case that cannot run here (for example OpenSim is not installed): a 'skipped' row."""
+
+
+def run_opensim_so(case, problem, frames, settings: dict, out_dir: Path):
+    """OpenSim Static Optimization on the desired motion; stresses = force / PCSA."""
+    from bench.cases import CaseResult
+
+    if not opensim_tool.available():
+        raise CaseSkipped("OpenSim is not installed (pip install opensim)")
+    opts = settings["opensim"]
+    work = out_dir / "opensim" / f"{case.problem}_{case.solver}_{case.backend}"
+    work.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    physiology = case.backend == "physiology_on"
+    data = problem.model.data
+    write_osim(data, work / "arm30.osim", "muscles" if physiology else "path_actuators")
+    write_motion(work / "motion.mot", problem.motion.t_s, problem.motion.q_rad, list(data.coordinates))
+    setup_s = time.perf_counter() - t0
+    opensim_tool.run("so", "--model", str(work / "arm30.osim"), "--motion", str(work / "motion.mot"),
+                     "--out", str(work), "--physiology", str(int(physiology)),
+                     "--tolerance", str(opts["so_tolerance"]),
+                     "--t0", str(problem.motion.t_s[0]), "--t1", str(problem.motion.t_s[-1]))
+    run = json.loads((work / "so_run.json").read_text())
+    _, labels, t_so, force = read_storage(Path(run["force_file"]))
+    cols = [labels.index(m) for m in data.muscle_names]
+    sigma = np.full((frames.n_frames, data.n_muscles), np.nan)
+    idx = np.clip(np.searchsorted(frames.t_s, t_so - 1e-9), 0, frames.n_frames - 1)
+    sigma[idx] = force[:, cols] / data.pcsa_cm2
+    done = np.isfinite(sigma).all(axis=1)
+    status = [Status.SOLVED if ok else Status.FAILED for ok in done]
+    act = sigma / np.maximum(frames.ub, 1e-12)
+    per_frame = np.full(frames.n_frames, run["wall_s"] / frames.n_frames)
+    return CaseResult(case, frames.t_s, frames.A, frames.b, frames.lb, frames.ub, sigma, act, status,
+                      np.zeros(frames.n_frames), per_frame, setup_s, run["wall_s"],
+                      np.zeros(frames.n_frames), np.zeros(frames.n_frames), None, None,
+                      f"OpenSim files in {work}")

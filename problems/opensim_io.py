@@ -1,0 +1,68 @@
+"""OpenSim storage files (``.mot`` / ``.sto``): write motions and results, read them back.
+
+Plain text, numpy only, so it works without OpenSim.  Coordinates are written in degrees
+(``inDegrees=yes``, OpenSim's convention for rotational coordinates); stresses, activations
+and states keep their own units (named in the column labels where we choose them).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def write_storage(path: Path, t_s: np.ndarray, columns: list[str], data: np.ndarray,
+                  name: str = "", in_degrees: bool = False) -> None:
+    """Write a table (F, C) with a time column; ``.mot`` and ``.sto`` share this format."""
+    data = np.asarray(data, dtype=float)
+    if data.shape != (len(t_s), len(columns)):
+        raise ValueError(f"write_storage: data {data.shape} does not match {len(t_s)} times x "
+                         f"{len(columns)} columns")
+    lines = [name or Path(path).stem, "version=1", f"nRows={len(t_s)}", f"nColumns={len(columns) + 1}",
+             f"inDegrees={'yes' if in_degrees else 'no'}", "endheader", "\t".join(["time", *columns])]
+    rows = np.column_stack([t_s, data])
+    lines += ["\t".join(f"{v:.12g}" for v in row) for row in rows]
+    Path(path).write_text("\n".join(lines) + "\n")
+
+
+def read_storage(path: Path) -> tuple[dict, list[str], np.ndarray, np.ndarray]:
+    """(header dict, column labels without time, time (F,), data (F, C))."""
+    text = Path(path).read_text().splitlines()
+    try:
+        end = next(i for i, line in enumerate(text) if line.strip().lower() == "endheader")
+    except StopIteration:
+        raise ValueError(f"{path}: no 'endheader' line") from None
+    header = {}
+    for line in text[:end]:
+        if "=" in line:
+            k, v = line.split("=", 1)
+            header[k.strip()] = v.strip()
+    labels = text[end + 1].split()
+    if not labels or labels[0].lower() != "time":
+        raise ValueError(f"{path}: first column must be 'time', got {labels[:1]}")
+    table = np.loadtxt(text[end + 2:], ndmin=2) if len(text) > end + 2 else np.zeros((0, len(labels)))
+    return header, labels[1:], table[:, 0], table[:, 1:]
+
+
+def write_motion(path: Path, t_s: np.ndarray, q_rad: np.ndarray, coordinates: list[str]) -> None:
+    """A coordinates ``.mot`` in degrees, as OpenSim's tools expect."""
+    write_storage(path, t_s, list(coordinates), np.degrees(q_rad), name="coordinates", in_degrees=True)
+
+
+def read_motion(path: Path, coordinates: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """(time (F,), q (F, n) in rad) for the named coordinates of a ``.mot``/``.sto``."""
+    header, labels, t, data = read_storage(path)
+    missing = [c for c in coordinates if c not in labels and not any(lb.endswith(f"/{c}/value") for lb in labels)]
+    if missing:
+        raise ValueError(f"{path}: no column for {missing} (columns: {labels})")
+
+    def column(c):
+        if c in labels:
+            return labels.index(c)
+        return next(i for i, lb in enumerate(labels) if lb.endswith(f"/{c}/value"))
+
+    q = data[:, [column(c) for c in coordinates]]
+    if header.get("inDegrees", "no").lower() == "yes":
+        q = np.radians(q)
+    return t, q
