@@ -126,10 +126,12 @@ def run_case(case: Case, settings: dict, cache: dict) -> CaseResult:
         problem = get_problem(case.problem)
         cache[case.problem] = (problem, motion_frames(problem.model, problem.motion))
     problem, frames = cache[case.problem]
-    from bench.opensim_cases import OPENSIM_SOLVERS, run_opensim_so
+    from bench.opensim_cases import run_moco_inverse, run_opensim_so
 
-    if case.solver in OPENSIM_SOLVERS:
+    if case.solver == "opensim_so":
         return run_opensim_so(case, problem, frames, settings, Path(cache.get("_out", ".")))
+    if case.solver == "moco_inverse":
+        return run_moco_inverse(case, problem, frames, settings, Path(cache.get("_out", ".")))
     if case.mode == "trajectory":
         if case.solver not in TRAJECTORY_SOLVERS:
             raise ValueError(f"'{case.solver}' is a per-frame solver; mode trajectory is for "
@@ -163,6 +165,8 @@ def all_cases(problems: list[str], quick: bool) -> list[Case]:
         for backend in ("physiology_off", "physiology_on"):
             if not quick or backend == "physiology_off":
                 cases.append(Case(prob, "opensim_so", backend, "open_loop"))
+        if not quick:
+            cases.append(Case(prob, "moco_inverse", "degroote_fregly", "trajectory"))
         for solver in TRAJECTORY_SOLVERS:
             # Hermite-Simpson costs about twice the trapezoidal solve: on the salute only.
             schemes = ["trapezoidal"] + (["hermite_simpson"] if prob == "salute" and not quick else [])
@@ -180,4 +184,4 @@ def default_settings() -> dict:
                                if k not in ("p", "scheme")},
                             "intervals": 50, "activation_dynamics": True},
             # OpenSim's own default tolerance, so the timing is what a user of SO gets.
-            "opensim": {"so_tolerance": 1e-4}}
+            "opensim": {"so_tolerance": 1e-4, "moco_mesh_interval_s": 0.06, "moco_tolerance": 1e-3}}

@@ -17,7 +17,7 @@ from problems.opensim_io import read_storage, write_motion
 from problems.osim_export import write_osim
 from solvers.base import Status
 
-OPENSIM_SOLVERS = {"opensim_so": ["physiology_off", "physiology_on"]}
+OPENSIM_SOLVERS = {"opensim_so": ["physiology_off", "physiology_on"], "moco_inverse": ["degroote_fregly"]}
 
 
 class CaseSkipped(RuntimeError):
@@ -57,3 +57,41 @@ def run_opensim_so(case, problem, frames, settings: dict, out_dir: Path):
                       np.zeros(frames.n_frames), per_frame, setup_s, run["wall_s"],
                       np.zeros(frames.n_frames), np.zeros(frames.n_frames), None, None,
                       f"OpenSim files in {work}")
+
+
+def run_moco_inverse(case, problem, frames, settings: dict, out_dir: Path):
+    """OpenSim MocoInverse on the desired motion.  Moco reports activations; stresses are
+    ``a * ub`` with our muscle curves at the desired state (DGF's curves are close to ours,
+    not identical), on the frames at Moco's mesh times."""
+    from bench.cases import CaseResult
+
+    if not opensim_tool.available():
+        raise CaseSkipped("OpenSim is not installed (pip install opensim)")
+    opts = settings["opensim"]
+    work = out_dir / "opensim" / f"{case.problem}_{case.solver}"
+    work.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    data = problem.model.data
+    write_osim(data, work / "arm30.osim", "muscles")
+    write_motion(work / "motion.mot", problem.motion.t_s, problem.motion.q_rad, list(data.coordinates))
+    setup_s = time.perf_counter() - t0
+    opensim_tool.run("moco", "--model", str(work / "arm30.osim"), "--motion", str(work / "motion.mot"),
+                     "--out", str(work), "--mesh", str(opts["moco_mesh_interval_s"]),
+                     "--tolerance", str(opts["moco_tolerance"]),
+                     "--t0", str(problem.motion.t_s[0]), "--t1", str(problem.motion.t_s[-1]))
+    run = json.loads((work / "moco_run.json").read_text())
+    _, labels, t_mesh, table = read_storage(Path(run["solution_file"]))
+    idx = np.clip(np.searchsorted(frames.t_s, t_mesh - 1e-9), 0, frames.n_frames - 1)
+    cols = [labels.index(f"/forceset/{m}/activation") for m in data.muscle_names]
+    act = table[:, cols]
+    q_cols = [next(i for i, lb in enumerate(labels) if lb.endswith(f"/{c}/value")) for c in data.coordinates]
+    ub = frames.ub[idx]
+    sigma = act * ub
+    status = [Status.SOLVED if run["success"] else Status.FAILED] * len(idx)
+    n = len(idx)
+    return CaseResult(case, frames.t_s[idx], frames.A[idx], frames.b[idx], frames.lb[idx], ub, sigma, act,
+                      status, np.full(n, run["iterations"]), np.full(n, run["wall_s"] / max(n - 1, 1)),
+                      setup_s, run["wall_s"], np.zeros(n), np.zeros(n),
+                      np.degrees(table[:, q_cols] - problem.motion.q_rad[idx]), table[:, q_cols],
+                      "" if run["success"] else f"Moco: {run['status']}",
+                      {"ipopt_status": run["status"], "mesh_intervals": n - 1})

@@ -161,6 +161,44 @@ def static_optimization(model_path: Path, motion_path: Path, out_dir: Path, phys
             "force_file": str(out_dir / "arm30_StaticOptimization_force.sto")}
 
 
+def moco_inverse(model_path: Path, motion_path: Path, out_dir: Path, mesh_interval_s: float,
+                 t0: float, t1: float, tolerance: float) -> dict:
+    """OpenSim MocoInverse on our model (muscles replaced by DeGrooteFregly2016, rigid tendons,
+    no passive fibre force, reserves of 1 N m on each coordinate); writes the solution .sto."""
+    import time
+
+    import opensim as osim
+
+    osim.Logger.setLevelString("error")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    processor = osim.ModelProcessor(str(model_path))
+    processor.append(osim.ModOpReplaceMusclesWithDeGrooteFregly2016())
+    processor.append(osim.ModOpIgnoreTendonCompliance())
+    processor.append(osim.ModOpIgnorePassiveFiberForcesDGF())
+    processor.append(osim.ModOpAddReserves(1.0))
+    inverse = osim.MocoInverse()
+    inverse.setName("arm30_moco_inverse")
+    inverse.setModel(processor)
+    inverse.setKinematics(osim.TableProcessor(str(motion_path)))
+    inverse.set_initial_time(t0)
+    inverse.set_final_time(t1)
+    inverse.set_mesh_interval(mesh_interval_s)
+    inverse.set_convergence_tolerance(tolerance)
+    inverse.set_kinematics_allow_extra_columns(True)
+    start = time.perf_counter()
+    solution = inverse.solve()
+    wall = time.perf_counter() - start
+    sol = solution.getMocoSolution()
+    success = bool(sol.success())
+    if not success:
+        sol.unseal()
+    path = out_dir / "moco_inverse_solution.sto"
+    sol.write(str(path))
+    return {"wall_s": wall, "success": success, "status": sol.getStatus(),
+            "iterations": int(sol.getNumIterations()), "objective": float(sol.getObjective()),
+            "solution_file": str(path)}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
@@ -184,8 +222,22 @@ def main(argv: list[str] | None = None) -> int:
     so.add_argument("--tolerance", type=float, default=1e-4)
     so.add_argument("--t0", type=float, required=True)
     so.add_argument("--t1", type=float, required=True)
+    mo = sub.add_parser("moco")
+    mo.add_argument("--model", required=True)
+    mo.add_argument("--motion", required=True)
+    mo.add_argument("--out", required=True)
+    mo.add_argument("--mesh", type=float, default=0.02)
+    mo.add_argument("--tolerance", type=float, default=1e-3)
+    mo.add_argument("--t0", type=float, required=True)
+    mo.add_argument("--t1", type=float, required=True)
     args = parser.parse_args(argv)
-    if args.cmd == "so":
+    if args.cmd == "moco":
+        import json
+
+        res = moco_inverse(Path(args.model), Path(args.motion), Path(args.out), args.mesh, args.t0,
+                           args.t1, args.tolerance)
+        (Path(args.out) / "moco_run.json").write_text(json.dumps(res))
+    elif args.cmd == "so":
         import json
 
         res = static_optimization(Path(args.model), Path(args.motion), Path(args.out),

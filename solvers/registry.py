@@ -12,6 +12,7 @@ SOLVER_DESCRIPTIONS = {
     "qp_bounded": "exact QP: min sum s^2, A s = b, 0 <= s <= ub (deliverable stress)",
     "nlp_p3": "exact min sum s^3, A s = b, 0 <= s <= ub (Crowninshield-Brand p = 3)",
     "opensim_so": "OpenSim 4.6 Static Optimization (sum a^2) on our exported model (optional extra)",
+    "moco_inverse": "OpenSim Moco MocoInverse (DeGrooteFregly2016 muscles, finite differences; optional extra)",
     "dc_p2": "direct collocation, whole motion: min integral sum s^2 + tracking (CasADi + IPOPT)",
     "dc_p3": "direct collocation, whole motion: min integral sum s^3 + tracking (CasADi + IPOPT)",
 }
@@ -35,6 +36,8 @@ def backends_for(solver: str) -> list[str]:
         return list(NLP_BACKENDS)
     if solver == "opensim_so":
         return ["physiology_off", "physiology_on"]
+    if solver == "moco_inverse":
+        return ["degroote_fregly"]
     if solver in ("dc_p2", "dc_p3"):
         from solvers.collocation import SCHEMES
 
@@ -49,6 +52,8 @@ def backend_description(solver: str, backend: str) -> str:
         return NLP_BACKENDS[backend]
     if solver in ("dc_p2", "dc_p3"):
         return f"{backend} transcription"
+    if solver == "moco_inverse":
+        return "rigid tendon, no passive fibre force, 1 N m reserves, mesh from the settings"
     if solver == "opensim_so":
         return {"physiology_off": "PathActuators, F = a F_max (same criterion as qp_nonneg)",
                 "physiology_on": "Thelen2003 muscles, F = a F_max f_L f_V cos(alpha)"}[backend]
