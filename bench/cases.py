@@ -126,10 +126,12 @@ def run_case(case: Case, settings: dict, cache: dict) -> CaseResult:
         problem = get_problem(case.problem)
         cache[case.problem] = (problem, motion_frames(problem.model, problem.motion))
     problem, frames = cache[case.problem]
-    from bench.opensim_cases import run_moco_inverse, run_opensim_so
+    from bench.opensim_cases import run_cmc, run_moco_inverse, run_opensim_so
 
     if case.solver == "opensim_so":
         return run_opensim_so(case, problem, frames, settings, Path(cache.get("_out", ".")))
+    if case.solver == "opensim_cmc":
+        return run_cmc(case, problem, settings, Path(cache.get("_out", ".")))
     if case.solver == "moco_inverse":
         return run_moco_inverse(case, problem, frames, settings, Path(cache.get("_out", ".")))
     if case.mode == "trajectory":
@@ -167,6 +169,8 @@ def all_cases(problems: list[str], quick: bool) -> list[Case]:
                 cases.append(Case(prob, "opensim_so", backend, "open_loop"))
         if not quick:
             cases.append(Case(prob, "moco_inverse", "degroote_fregly", "trajectory"))
+            if prob == "salute":  # CMC takes minutes per simulated second: the salute only
+                cases.append(Case(prob, "opensim_cmc", "thelen", "tracking"))
         for solver in TRAJECTORY_SOLVERS:
             # Hermite-Simpson costs about twice the trapezoidal solve: on the salute only.
             schemes = ["trapezoidal"] + (["hermite_simpson"] if prob == "salute" and not quick else [])
@@ -184,4 +188,5 @@ def default_settings() -> dict:
                                if k not in ("p", "scheme")},
                             "intervals": 50, "activation_dynamics": True},
             # OpenSim's own default tolerance, so the timing is what a user of SO gets.
-            "opensim": {"so_tolerance": 1e-4, "moco_mesh_interval_s": 0.06, "moco_tolerance": 1e-3}}
+            "opensim": {"so_tolerance": 1e-4, "moco_mesh_interval_s": 0.06, "moco_tolerance": 1e-3,
+                        "cmc_reserve_Nm": 1.0, "cmc_duration_s": 3.0, "cmc_time_limit_s": 1200.0}}

@@ -22,7 +22,13 @@ class CaseTimeout(Exception):
     pass
 
 
+_FIRED: list[bool] = []
+
+
 def _alarm(signum, frame):
+    # A solver may catch the exception (IPOPT turns it into "NonIpopt_Exception_Thrown"),
+    # so the flag records that the limit passed whatever happens to the exception.
+    _FIRED.append(True)
     raise CaseTimeout()
 
 
@@ -50,12 +56,18 @@ def run_cases(cases: list[Case], out: Path, settings: dict, resume: bool, write_
         if case.key in skip:
             continue
         t0 = time.perf_counter()
+        limit = settings["case_time_limit_s"]
+        if case.solver == "opensim_cmc":
+            limit = settings["opensim"]["cmc_time_limit_s"]
         use_alarm = hasattr(signal, "SIGALRM")
         if use_alarm:
             old = signal.signal(signal.SIGALRM, _alarm)
-            signal.alarm(int(settings["case_time_limit_s"]))
+            signal.alarm(int(limit))
+        _FIRED.clear()
         try:
             res = run_case(case, settings, cache)
+            if _FIRED:
+                raise CaseTimeout()
             row, frames = score(res, settings["active_threshold_Ncm2"], dofs)
             output.append_csv(out / "frames.csv", frames)
             if write_stresses:
@@ -64,7 +76,7 @@ def run_cases(cases: list[Case], out: Path, settings: dict, resume: bool, write_
             row = {**dict(zip(output.KEY, case.key)), "status": "skipped", "message": str(exc)}
         except CaseTimeout:
             row = {**dict(zip(output.KEY, case.key)), "status": "timeout",
-                   "message": f"exceeded {settings['case_time_limit_s']} s"}
+                   "message": f"exceeded its time limit ({limit:.0f} s)"}
         except Exception as exc:  # a crash is a row with its message; the run goes on
             row = {**dict(zip(output.KEY, case.key)), "status": "error",
                    "message": f"{type(exc).__name__}: {exc}"}

@@ -17,7 +17,8 @@ from problems.opensim_io import read_storage, write_motion
 from problems.osim_export import write_osim
 from solvers.base import Status
 
-OPENSIM_SOLVERS = {"opensim_so": ["physiology_off", "physiology_on"], "moco_inverse": ["degroote_fregly"]}
+OPENSIM_SOLVERS = {"opensim_so": ["physiology_off", "physiology_on"], "moco_inverse": ["degroote_fregly"],
+                   "opensim_cmc": ["thelen"]}
 
 
 class CaseSkipped(RuntimeError):
@@ -95,3 +96,54 @@ def run_moco_inverse(case, problem, frames, settings: dict, out_dir: Path):
                       np.degrees(table[:, q_cols] - problem.motion.q_rad[idx]), table[:, q_cols],
                       "" if run["success"] else f"Moco: {run['status']}",
                       {"ipopt_status": run["status"], "mesh_intervals": n - 1})
+
+
+def run_cmc(case, problem, settings: dict, out_dir: Path):
+    """OpenSim CMC (Thelen muscles, 1 N m reserves, fast target) tracking the desired motion
+    with our correction gains; its states and forces are resampled on our 5 ms frames and the
+    frame problems rebuilt at its simulated states, as for our own tracking loop."""
+    from bench.cases import CaseResult
+    from problems.frames import build_frames
+
+    if not opensim_tool.available():
+        raise CaseSkipped("OpenSim is not installed (pip install opensim)")
+    opts = settings["opensim"]
+    tr = settings["tracking"]
+    work = out_dir / "opensim" / f"{case.problem}_{case.solver}"
+    work.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    data, motion = problem.model.data, problem.motion
+    write_osim(data, work / "arm30.osim", "muscles", reserves_Nm=opts["cmc_reserve_Nm"])
+    write_motion(work / "motion.mot", motion.t_s, motion.q_rad, list(data.coordinates))
+    t_end = min(motion.t_s[-1], motion.t_s[0] + opts["cmc_duration_s"])
+    setup_s = time.perf_counter() - t0
+    opensim_tool.run("cmc", "--model", str(work / "arm30.osim"), "--motion", str(work / "motion.mot"),
+                     "--out", str(work), "--coordinates", ",".join(data.coordinates),
+                     "--kp", str(tr["omega_rad_s"] ** 2), "--kv", str(2 * tr["omega_rad_s"]),
+                     "--t0", str(motion.t_s[0]), "--t1", str(t_end))
+    run = json.loads((work / "cmc_run.json").read_text())
+    if not Path(run["states_file"]).exists():
+        raise RuntimeError(f"CMC wrote no states (see {work / 'opensim.log'})")
+    _, s_lab, t_cmc, states = read_storage(Path(run["states_file"]))
+    _, f_lab, t_f, force = read_storage(Path(run["force_file"]))
+    keep = (motion.t_s >= t_cmc[0] - 1e-9) & (motion.t_s <= t_cmc[-1] + 1e-9)
+    t = motion.t_s[keep]
+
+    def col(labels, suffix):
+        return next(i for i, lb in enumerate(labels) if lb.endswith(suffix))
+
+    interp = lambda tt, y: np.array([np.interp(t, tt, y[:, j]) for j in range(y.shape[1])]).T  # noqa: E731
+    q = interp(t_cmc, states[:, [col(s_lab, f"/{c}/value") for c in data.coordinates]])
+    qd = interp(t_cmc, states[:, [col(s_lab, f"/{c}/speed") for c in data.coordinates]])
+    sigma = interp(t_f, force[:, [f_lab.index(m) for m in data.muscle_names]]) / data.pcsa_cm2
+    reserves = interp(t_f, force[:, [f_lab.index(f"reserve_{c}") for c in data.coordinates]])
+    kp, kv = tr["omega_rad_s"] ** 2, 2 * tr["omega_rad_s"]
+    target = (motion.qdd_rad_s2[keep] + kv * (motion.qd_rad_s[keep] - qd) + kp * (motion.q_rad[keep] - q))
+    fs = build_frames(problem.model, t, q, qd, target, motion.f_hand_N[keep])
+    n = t.size
+    status = [Status.SOLVED if run["success"] else Status.FAILED] * n
+    return CaseResult(case, t, fs.A, fs.b, fs.lb, fs.ub, sigma, sigma / np.maximum(fs.ub, 1e-12), status,
+                      np.zeros(n), np.full(n, run["wall_s"] / n), setup_s, run["wall_s"], np.zeros(n),
+                      np.zeros(n), np.degrees(q - motion.q_rad[keep]), q,
+                      "" if run["success"] else f"CMC failed (see {work / 'opensim.log'})",
+                      {"reserve_max_Nm": float(np.abs(reserves).max())})

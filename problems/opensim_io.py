@@ -38,11 +38,25 @@ def read_storage(path: Path) -> tuple[dict, list[str], np.ndarray, np.ndarray]:
         if "=" in line:
             k, v = line.split("=", 1)
             header[k.strip()] = v.strip()
-    labels = text[end + 1].split()
+    # The label row may wrap onto following lines (OpenSim's CMC writes "time" alone, then a
+    # tab-led line of labels): take every line up to the first numeric one.
+    labels, first = [], end + 1
+    while first < len(text) and not _numeric(text[first]):
+        labels += text[first].split()
+        first += 1
     if not labels or labels[0].lower() != "time":
         raise ValueError(f"{path}: first column must be 'time', got {labels[:1]}")
-    table = np.loadtxt(text[end + 2:], ndmin=2) if len(text) > end + 2 else np.zeros((0, len(labels)))
+    rows = [line for line in text[first:] if line.strip()]
+    table = np.loadtxt(rows, ndmin=2) if rows else np.zeros((0, len(labels)))
     return header, labels[1:], table[:, 0], table[:, 1:]
+
+
+def _numeric(line: str) -> bool:
+    try:
+        float(line.split()[0])
+        return True
+    except (IndexError, ValueError):
+        return False
 
 
 def write_motion(path: Path, t_s: np.ndarray, q_rad: np.ndarray, coordinates: list[str]) -> None:

@@ -199,6 +199,59 @@ def moco_inverse(model_path: Path, motion_path: Path, out_dir: Path, mesh_interv
             "solution_file": str(path)}
 
 
+CMC_SETUP = """<?xml version="1.0" encoding="UTF-8" ?>
+<OpenSimDocument Version="40000"><CMCTool name="arm30">
+<model_file>{model}</model_file><replace_force_set>false</replace_force_set><force_set_files />
+<results_directory>{out}</results_directory><output_precision>12</output_precision>
+<initial_time>{t0}</initial_time><final_time>{t1}</final_time>
+<solve_for_equilibrium_for_auxiliary_states>true</solve_for_equilibrium_for_auxiliary_states>
+<maximum_number_of_integrator_steps>30000</maximum_number_of_integrator_steps>
+<maximum_integrator_step_size>1</maximum_integrator_step_size>
+<minimum_integrator_step_size>1e-8</minimum_integrator_step_size>
+<integrator_error_tolerance>1e-5</integrator_error_tolerance>
+<AnalysisSet name="Analyses"><objects /><groups /></AnalysisSet>
+<ControllerSet name="Controllers"><objects /><groups /></ControllerSet>
+<external_loads_file /><desired_kinematics_file>{motion}</desired_kinematics_file>
+<task_set_file>{tasks}</task_set_file><constraints_file />
+<lowpass_cutoff_frequency>-1</lowpass_cutoff_frequency><cmc_time_window>{window}</cmc_time_window>
+<use_curvature_filter>false</use_curvature_filter><use_fast_optimization_target>true</use_fast_optimization_target>
+<optimizer_algorithm>ipopt</optimizer_algorithm><numerical_derivative_step_size>0.0001</numerical_derivative_step_size>
+<optimization_convergence_tolerance>1e-05</optimization_convergence_tolerance>
+<optimizer_max_iterations>2000</optimizer_max_iterations><use_verbose_printing>false</use_verbose_printing>
+</CMCTool></OpenSimDocument>
+"""
+CMC_TASK = ("<CMC_Joint name=\"{c}\"><on>true</on><wrt_body>-1</wrt_body><express_body>-1</express_body>"
+            "<active>true false false</active><weight>1 1 1</weight><kp>{kp} 1 1</kp><kv>{kv} 1 1</kv>"
+            "<ka>1 1 1</ka><r0>0 0 0</r0><r1>0 0 0</r1><r2>0 0 0</r2><coordinate>{c}</coordinate>"
+            "<limit>0</limit></CMC_Joint>")
+
+
+def computed_muscle_control(model_path: Path, motion_path: Path, out_dir: Path, coordinates: list[str],
+                            kp: float, kv: float, window_s: float, t0: float, t1: float) -> dict:
+    """OpenSim CMC on our model (Thelen muscles) tracking the motion: joint tasks with gains
+    ``kp``, ``kv`` (the same law as our tracking loop), fast target, IPOPT."""
+    import time
+
+    import opensim as osim
+
+    osim.Logger.setLevelString("error")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tasks = out_dir / "cmc_tasks.xml"
+    tasks.write_text('<?xml version="1.0" encoding="UTF-8" ?><OpenSimDocument Version="40000">'
+                     '<CMC_TaskSet name="tasks"><objects>'
+                     + "".join(CMC_TASK.format(c=c, kp=kp, kv=kv) for c in coordinates)
+                     + "</objects><groups /></CMC_TaskSet></OpenSimDocument>\n")
+    setup = out_dir / "cmc_setup.xml"
+    setup.write_text(CMC_SETUP.format(model=model_path.resolve(), out=out_dir.resolve(), t0=t0, t1=t1,
+                                      motion=motion_path.resolve(), tasks=tasks.resolve(), window=window_s))
+    tool = osim.CMCTool(str(setup))
+    start = time.perf_counter()
+    ok = bool(tool.run())
+    return {"wall_s": time.perf_counter() - start, "success": ok,
+            "states_file": str(out_dir / "arm30_states.sto"),
+            "force_file": str(out_dir / "arm30_Actuation_force.sto")}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
@@ -230,8 +283,25 @@ def main(argv: list[str] | None = None) -> int:
     mo.add_argument("--tolerance", type=float, default=1e-3)
     mo.add_argument("--t0", type=float, required=True)
     mo.add_argument("--t1", type=float, required=True)
+    cm = sub.add_parser("cmc")
+    cm.add_argument("--model", required=True)
+    cm.add_argument("--motion", required=True)
+    cm.add_argument("--out", required=True)
+    cm.add_argument("--coordinates", required=True)
+    cm.add_argument("--kp", type=float, default=400.0)
+    cm.add_argument("--kv", type=float, default=40.0)
+    cm.add_argument("--window", type=float, default=0.01)
+    cm.add_argument("--t0", type=float, required=True)
+    cm.add_argument("--t1", type=float, required=True)
     args = parser.parse_args(argv)
-    if args.cmd == "moco":
+    if args.cmd == "cmc":
+        import json
+
+        res = computed_muscle_control(Path(args.model), Path(args.motion), Path(args.out),
+                                      args.coordinates.split(","), args.kp, args.kv, args.window,
+                                      args.t0, args.t1)
+        (Path(args.out) / "cmc_run.json").write_text(json.dumps(res))
+    elif args.cmd == "moco":
         import json
 
         res = moco_inverse(Path(args.model), Path(args.motion), Path(args.out), args.mesh, args.t0,

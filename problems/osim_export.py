@@ -65,13 +65,15 @@ def _body(name: str, mass: float, com, inertia) -> str:
             f"<inertia>{_v(six)}</inertia></Body>")
 
 
-def osim_xml(data: ModelData, actuators: str = "muscles") -> str:
+def osim_xml(data: ModelData, actuators: str = "muscles", reserves_Nm: float = 0.0) -> str:
     """The model as an OpenSim 4 (``Version="40000"``) document.
 
     ``actuators``: ``"muscles"`` (Thelen2003Muscle, the default; Thelen's minimum activation is
     0.01) or ``"path_actuators"`` (PathActuator with optimal force F_max and controls in
     [0, 1]: what Static Optimization with muscle physiology off optimises, without Thelen's
     0.01 activation floor, which would put a 0.31 N/cm^2 floor under every stress).
+    ``reserves_Nm`` > 0 adds a CoordinateActuator of that optimal force on every coordinate
+    (reserve actuators, as OpenSim's CMC usually needs).
     """
     if actuators not in ("muscles", "path_actuators"):
         raise ValueError(f"unknown actuators '{actuators}' (valid: muscles, path_actuators)")
@@ -114,6 +116,11 @@ def osim_xml(data: ModelData, actuators: str = "muscles") -> str:
             f"<tendon_slack_length>{mus.tendon_slack_length_m!r}</tendon_slack_length>"
             f"<pennation_angle_at_optimal>{mus.pennation_rad!r}</pennation_angle_at_optimal>"
             f"</Thelen2003Muscle>")
+    if reserves_Nm > 0:
+        for c in data.coordinates:
+            forces.append(f'<CoordinateActuator name="reserve_{c}"><min_control>-inf</min_control>'
+                          f"<max_control>inf</max_control><optimal_force>{float(reserves_Nm)!r}</optimal_force>"
+                          f"<coordinate>{c}</coordinate></CoordinateActuator>")
     credits = escape(data.raw.get("citation", ""))
     return ('<?xml version="1.0" encoding="UTF-8" ?>\n<OpenSimDocument Version="40000">'
             f'<Model name="{data.name}"><credits>{credits}</credits>'
@@ -124,6 +131,6 @@ def osim_xml(data: ModelData, actuators: str = "muscles") -> str:
             "</Model></OpenSimDocument>\n")
 
 
-def write_osim(data: ModelData, path: Path, actuators: str = "muscles") -> None:
-    """Write the model to ``path`` (.osim); see :func:`osim_xml` for ``actuators``."""
-    Path(path).write_text(osim_xml(data, actuators))
+def write_osim(data: ModelData, path: Path, actuators: str = "muscles", reserves_Nm: float = 0.0) -> None:
+    """Write the model to ``path`` (.osim); see :func:`osim_xml` for the options."""
+    Path(path).write_text(osim_xml(data, actuators, reserves_Nm))

@@ -66,3 +66,41 @@ def test_static_optimization_agrees_with_our_exact_qp(tmp_path, salute):
     ours = QPSolver(bounded=False).solve_frames(fs.A[keep], fs.b[keep], fs.lb[keep], fs.ub[keep]).sigma_Ncm2
     interior = slice(5, -5)
     assert np.abs(sigma_so - ours)[interior].max() < 0.02
+
+
+def _write_short(tmp_path, salute, frames, actuators, reserves=0.0):
+    from problems.opensim_io import write_motion
+
+    write_osim(salute.model.data, tmp_path / "arm30.osim", actuators, reserves)
+    write_motion(tmp_path / "m.mot", salute.motion.t_s[:frames], salute.motion.q_rad[:frames],
+                 list(salute.model.data.coordinates))
+
+
+def test_cmc_runs_on_a_short_motion_and_tracks(tmp_path, salute):
+    import json
+
+    from problems.opensim_io import read_storage
+
+    _write_short(tmp_path, salute, 31, "muscles", reserves=1.0)
+    opensim_tool.run("cmc", "--model", str(tmp_path / "arm30.osim"), "--motion", str(tmp_path / "m.mot"),
+                     "--out", str(tmp_path), "--coordinates", ",".join(salute.model.data.coordinates),
+                     "--t0", "0", "--t1", "0.12")
+    run = json.loads((tmp_path / "cmc_run.json").read_text())
+    assert run["success"]
+    _, labels, t, states = read_storage(tmp_path / "arm30_states.sto")
+    q = states[:, [next(i for i, lb in enumerate(labels) if lb.endswith(f"/{c}/value"))
+                   for c in salute.model.data.coordinates]]
+    from problems.motions import salute_kinematics
+
+    assert np.degrees(np.abs(q - salute_kinematics(t)[0])).max() < 1.0
+
+
+def test_moco_inverse_runs_on_a_short_motion(tmp_path, salute):
+    import json
+
+    _write_short(tmp_path, salute, 41, "muscles")
+    opensim_tool.run("moco", "--model", str(tmp_path / "arm30.osim"), "--motion", str(tmp_path / "m.mot"),
+                     "--out", str(tmp_path), "--mesh", "0.05", "--t0", "0", "--t1", "0.2")
+    run = json.loads((tmp_path / "moco_run.json").read_text())
+    assert run["status"] and run["success"], run
+    assert (tmp_path / "moco_inverse_solution.sto").exists()
