@@ -64,6 +64,63 @@ class ArmModel:
             poses[body.name] = BodyPose(rot, origin, omega)
         return poses
 
+    def _inverse_dynamics_expr(self, q, qd, qdd) -> ca.SX:
+        """Recursive Newton-Euler: ``M(q) qdd - V(q, qd) - G(q)`` (n,), in O(n) operations.
+
+        Every rotation is a joint of its own (a body with several rotations is reached through
+        massless intermediate links); quantities are in each link's frame.  Gravity enters as
+        an upward acceleration of the thorax.  Same bodies and axes as :meth:`_kinematics`;
+        tests check it against the Lagrangian M, V and G.
+        """
+        index = {c: i for i, c in enumerate(self.data.coordinates)}
+        links = []  # (parent link index or -1, R_parent_link, p_in_parent, axis, coord, mass, com, inertia)
+        last_link = {"thorax": -1}
+        for body in self.data.bodies:
+            parent = last_link[body.parent]
+            for k, rot in enumerate(body.rotations):
+                first, last = k == 0, k == len(body.rotations) - 1
+                links.append((parent, body.orientation_in_parent if first else np.eye(3),
+                              body.location_in_parent_m if first else np.zeros(3), rot.axis,
+                              index[rot.coordinate], body.mass_kg if last else 0.0,
+                              body.com_m if last else np.zeros(3),
+                              body.inertia_kgm2 if last else np.zeros((3, 3))))
+                parent = len(links) - 1
+            last_link[body.name] = parent
+        omega, alpha, acc, rots = [], [], [], []
+        base_acc = -ca.DM(self.data.gravity_m_s2)
+        for parent, r_off, p_loc, axis, j, _, _, _ in links:
+            r = ca.DM(r_off) @ _axis_rotation(axis, q[j])  # child -> parent
+            a = ca.DM(axis)
+            w_p = omega[parent] if parent >= 0 else ca.SX.zeros(3)
+            al_p = alpha[parent] if parent >= 0 else ca.SX.zeros(3)
+            ac_p = acc[parent] if parent >= 0 else base_acc
+            p = ca.DM(p_loc)
+            w_in = r.T @ w_p
+            omega.append(w_in + a * qd[j])
+            alpha.append(r.T @ al_p + a * qdd[j] + ca.cross(w_in, a * qd[j]))
+            acc.append(r.T @ (ac_p + ca.cross(al_p, p) + ca.cross(w_p, ca.cross(w_p, p))))
+            rots.append(r)
+        force = [ca.SX.zeros(3) for _ in links]
+        moment = [ca.SX.zeros(3) for _ in links]
+        tau = [None] * len(links)
+        for i in reversed(range(len(links))):
+            parent, _, p_loc, axis, j, mass, com, inertia = links[i]
+            if mass > 0:
+                c, inert = ca.DM(com), ca.DM(inertia)
+                a_com = acc[i] + ca.cross(alpha[i], c) + ca.cross(omega[i], ca.cross(omega[i], c))
+                f_com = mass * a_com
+                force[i] += f_com
+                moment[i] += inert @ alpha[i] + ca.cross(omega[i], inert @ omega[i]) + ca.cross(c, f_com)
+            tau[i] = (ca.dot(ca.DM(axis), moment[i]), j)
+            if parent >= 0:
+                f_up = rots[i] @ force[i]
+                force[parent] += f_up
+                moment[parent] += rots[i] @ moment[i] + ca.cross(ca.DM(p_loc), f_up)
+        out = [None] * self.data.n_dof
+        for value, j in tau:
+            out[j] = value
+        return ca.vertcat(*out)
+
     def _point(self, point: PathPoint) -> ca.SX:
         pose = self._poses[point.body]
         return pose.origin_m + pose.rotation @ ca.DM(point.location_m)
@@ -147,10 +204,10 @@ class ArmModel:
     def frame_terms(self) -> ca.Function:
         """Everything a frame problem needs: ``M``, ``V+G+E``, ``R``, ``L``, ``Ldot``."""
         q, qd, f = self._q, self._qd, self._f_hand
-        v, g, e = self.generalized_forces(q, qd, f)
+        bias = -self._inverse_dynamics_expr(q, qd, ca.SX.zeros(self.data.n_dof)) + self._external_expr()
         lengths, ldot, moment_arms = self.muscle_geometry(q, qd)
         return ca.Function("frame_terms", [q, qd, f],
-                           [self.mass_matrix(q), v + g + e, moment_arms, lengths, ldot],
+                           [self.mass_matrix(q), bias, moment_arms, lengths, ldot],
                            ["q_rad", "qd_rad_s", "f_hand_N"],
                            ["M_kgm2", "bias_Nm", "R_m", "L_m", "Ldot_m_s"])
 
@@ -166,13 +223,26 @@ class ArmModel:
         """``qdd`` (n,) rad/s^2 from ``(q, qd, sigma, f_hand)``: eq. (2) solved for qdd."""
         q, qd, f = self._q, self._qd, self._f_hand
         sigma = ca.SX.sym("sigma_Ncm2", self.data.n_muscles)
-        v, g, e = self.generalized_forces(q, qd, f)
-        # T = R F = -(dL/dq)^T F: one reverse sweep instead of the full moment-arm matrix.
+        # T = R F = -(dL/dq)^T F: one reverse sweep instead of the full moment-arm matrix;
+        # V + G = -ID(q, qd, 0) by recursive Newton-Euler.
         force = ca.DM(self.data.pcsa_cm2) * sigma
         torque = -ca.jtimes(self._muscle_lengths_expr(), q, force, True)
-        qdd = ca.solve(self.mass_matrix(q), torque + v + g + e)
+        bias = -self._inverse_dynamics_expr(q, qd, ca.SX.zeros(self.data.n_dof)) + self._external_expr()
+        qdd = ca.solve(self.mass_matrix(q), torque + bias)
         return ca.Function("forward_dynamics", [q, qd, sigma, f], [qdd],
                            ["q_rad", "qd_rad_s", "sigma_Ncm2", "f_hand_N"], ["qdd_rad_s2"])
+
+    @cached_property
+    def inverse_dynamics(self) -> ca.Function:
+        """``M(q) qdd - V(q, qd) - G(q)`` (n,) N m by recursive Newton-Euler."""
+        qdd = ca.SX.sym("qdd_rad_s2", self.data.n_dof)
+        return ca.Function("inverse_dynamics", [self._q, self._qd, qdd],
+                           [self._inverse_dynamics_expr(self._q, self._qd, qdd)],
+                           ["q_rad", "qd_rad_s", "qdd_rad_s2"], ["tau_Nm"])
+
+    def _external_expr(self) -> ca.SX:
+        """``E = J_hand(q)^T f_hand`` (n,)."""
+        return ca.jtimes(self._point(self.data.hand_point), self._q, self._f_hand, True)
 
     @cached_property
     def dynamics_residual(self) -> ca.Function:
@@ -180,10 +250,9 @@ class ArmModel:
         q, qd, f = self._q, self._qd, self._f_hand
         qdd = ca.SX.sym("qdd_rad_s2", self.data.n_dof)
         sigma = ca.SX.sym("sigma_Ncm2", self.data.n_muscles)
-        v, g, e = self.generalized_forces(q, qd, f)
         force = ca.DM(self.data.pcsa_cm2) * sigma
         torque = -ca.jtimes(self._muscle_lengths_expr(), q, force, True)
-        residual = self.mass_matrix(q) @ qdd - torque - (v + g + e)
+        residual = self._inverse_dynamics_expr(q, qd, qdd) - torque - self._external_expr()
         return ca.Function("dynamics_residual", [q, qd, qdd, sigma, f], [residual],
                            ["q_rad", "qd_rad_s", "qdd_rad_s2", "sigma_Ncm2", "f_hand_N"], ["residual_Nm"])
 
@@ -218,7 +287,8 @@ def evaluate_batched(fn: ca.Function, *args: np.ndarray) -> list[np.ndarray]:
     key = (id(fn), frames)
     mapped = _MAP_CACHE.get(key)
     if mapped is None:
-        mapped = fn.map(frames, "serial")
+        # Two threads for wider batches (this machine class has 2 cores); serial otherwise.
+        mapped = fn.map(frames, "thread", 2) if frames >= 16 else fn.map(frames, "serial")
         _MAP_CACHE[key] = mapped
     outs = mapped(*[np.ascontiguousarray(a, dtype=float).T for a in args])
     outs = outs if isinstance(outs, tuple) else (outs,)

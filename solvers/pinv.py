@@ -27,8 +27,29 @@ import numpy as np
 
 from solvers.base import BatchSolution, Solution, Status
 
-#: Smallest eigenvalue ratio of A A^T accepted as full rank.
+#: A A^T counts as singular when a (squared) Cholesky pivot falls below this times its
+#: largest diagonal entry; the compiled backend applies the same rule.
 RANK_RTOL = 1e-13
+
+
+def _singular(gram: np.ndarray) -> np.ndarray:
+    """Per frame: is any squared Cholesky pivot of ``gram`` (F, n, n) <= RANK_RTOL * max diag?
+
+    The squared pivots are ratios of leading principal minors, ``d_k = D_k / D_(k-1)``.
+    """
+    n = gram.shape[1]
+    minors = np.stack([np.linalg.det(gram[:, :k, :k]) for k in range(1, n + 1)], axis=1)
+    prev = np.concatenate([np.ones((gram.shape[0], 1)), minors[:, :-1]], axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pivots = np.where(prev > 0, minors / prev, -np.inf)
+    biggest = np.max(np.diagonal(gram, axis1=1, axis2=2), axis=1)
+    return ~np.all(pivots > RANK_RTOL * biggest[:, None], axis=1)
+
+
+BACKENDS = {"numba": "compiled loops over frames (numba), in parallel; the fast path",
+            "numpy": "stacked numpy over all frames at once; the independent reference"}
+_STATUS = {0: Status.SOLVED, 1: Status.RANK_DEFICIENT, 2: Status.INFEASIBLE, 3: Status.FAILED,
+           4: Status.INVALID_INPUT}
 
 
 @dataclass(frozen=True)
@@ -36,8 +57,9 @@ class PinvSettings:
     xi_Ncm2: float = -0.01
     Z: float = 1000.0
     saturation: bool = True
-    saturation_tol_Ncm2: float = 1e-9
+    saturation_tol_Ncm2: float = 1e-7
     max_iterations: int = 200
+    backend: str = "numba"
 
 
 class PinvSolver:
@@ -51,17 +73,55 @@ class PinvSolver:
         self.settings = PinvSettings(**{**base.__dict__, **overrides})
         if not self.settings.Z > 1:
             raise ValueError(f"pinv: Z must be > 1 (got {self.settings.Z})")
+        if self.settings.backend not in BACKENDS:
+            raise ValueError(f"pinv: unknown backend '{self.settings.backend}' (valid: {', '.join(BACKENDS)})")
+        self.backend = self.settings.backend
 
     def setup(self, n: int, m: int) -> None:
         """Nothing to build: the method is closed form."""
 
+    def _args(self):
+        s = self.settings
+        return (float(s.xi_Ncm2), float(s.Z), bool(s.saturation), float(s.saturation_tol_Ncm2),
+                int(s.max_iterations))
+
     def solve_frame(self, A, b, lb, ub) -> Solution:
+        if self.backend == "numba":
+            from solvers.pinv_compiled import pinv_one
+
+            start = time.perf_counter()
+            sigma, st, it, elim, sat = pinv_one(np.ascontiguousarray(A, dtype=float),
+                                                np.ascontiguousarray(b, dtype=float),
+                                                np.ascontiguousarray(ub, dtype=float), *self._args())
+            elapsed = time.perf_counter() - start
+            status = _STATUS[int(st)]
+            return Solution(sigma, status, int(it), elapsed, _message(status, 0, A.shape[0], self.settings),
+                            _info(elim, sat))
         out = self.solve_frames(A[None], b[None], lb[None], ub[None])
         return Solution(out.sigma_Ncm2[0], out.status[0], int(out.iterations[0]),
                         out.time_solve_s, out.messages[0], out.info[0])
 
     def solve_frames(self, A, b, lb, ub) -> BatchSolution:
         """Solve F stacked frames: A (F, n, m), b (F, n), lb/ub (F, m) -> BatchSolution."""
+        if self.backend == "numba":
+            return self._solve_frames_compiled(A, b, ub)
+        return self._solve_frames_numpy(A, b, ub)
+
+    def _solve_frames_compiled(self, A, b, ub) -> BatchSolution:
+        from solvers.pinv_compiled import pinv_frames
+
+        start = time.perf_counter()
+        sigma, st, it, elim, sat, counts = pinv_frames(np.ascontiguousarray(A, dtype=float),
+                                               np.ascontiguousarray(b, dtype=float),
+                                               np.ascontiguousarray(ub, dtype=float), *self._args())
+        elapsed = time.perf_counter() - start
+        frames, n = A.shape[:2]
+        status = [_STATUS[int(v)] for v in st]
+        return BatchSolution(sigma, status, it, np.full(frames, elapsed / frames), 0.0, elapsed,
+                             [_message(status[f], f, n, self.settings) for f in range(frames)],
+                             [_info(elim[f, :counts[f, 0]], sat[f, :counts[f, 1]]) for f in range(frames)])
+
+    def _solve_frames_numpy(self, A, b, ub) -> BatchSolution:
         start = time.perf_counter()
         s = self.settings
         A = np.asarray(A, dtype=float)
@@ -89,8 +149,7 @@ class PinvSolver:
             a_s = A[active] * col[:, None, :]
             rhs = b[active] - np.einsum("fnm,fm->fn", A[active], fixed_val[active])
             gram = a_s @ a_s.transpose(0, 2, 1)
-            eig = np.linalg.eigvalsh(gram)
-            singular = eig[:, 0] <= RANK_RTOL * np.maximum(eig[:, -1], 1e-300)
+            singular = _singular(gram)
             if singular.any():
                 lost = active[singular]
                 for f in lost:
@@ -123,19 +182,26 @@ class PinvSolver:
         for f in active:
             status[f] = Status.FAILED
         elapsed = time.perf_counter() - start
-        messages = []
-        for f in range(frames):
-            msg = ""
-            if status[f] is Status.RANK_DEFICIENT:
-                msg = f"frame {f}: A A^T is singular (rank < {n}); the pseudoinverse is undefined"
-            elif status[f] is Status.INFEASIBLE:
-                msg = f"frame {f}: the unsaturated muscles cannot span the DOF after saturation"
-            elif status[f] is Status.INVALID_INPUT:
-                msg = f"frame {f}: A or b contains NaN or inf"
-            elif status[f] is Status.FAILED:
-                msg = f"frame {f}: no convergence in {s.max_iterations} iterations"
-            messages.append(msg)
+        messages = [_message(status[f], f, n, s) for f in range(frames)]
         info = [{"eliminated": eliminated[f], "saturated": saturated[f],
                  "scaled": np.flatnonzero(scale[f] < 1).tolist()} for f in range(frames)]
         return BatchSolution(sigma, status, iterations, np.full(frames, elapsed / frames),
                              0.0, elapsed, messages, info)
+
+
+def _message(status: Status, f: int, n: int, s: PinvSettings) -> str:
+    if status is Status.RANK_DEFICIENT:
+        return f"frame {f}: A A^T is singular (rank < {n}); the pseudoinverse is undefined"
+    if status is Status.INFEASIBLE:
+        return f"frame {f}: the unsaturated muscles cannot span the DOF after saturation"
+    if status is Status.INVALID_INPUT:
+        return f"frame {f}: A or b contains NaN or inf"
+    if status is Status.FAILED:
+        return f"frame {f}: no convergence in {s.max_iterations} iterations"
+    return ""
+
+
+def _info(elim: np.ndarray, sat: np.ndarray) -> dict:
+    """Per-frame record from the compiled kernel's index arrays (in elimination order)."""
+    eliminated = elim.tolist()
+    return {"eliminated": eliminated, "saturated": sat.tolist(), "scaled": sorted(set(eliminated))}

@@ -30,7 +30,9 @@ def solver_names() -> tuple[str, ...]:
 def backends_for(solver: str) -> list[str]:
     """Valid backends of a solver (``pinv`` has one, named ``numpy``)."""
     if solver == "pinv":
-        return ["numpy"]
+        from solvers.pinv import BACKENDS
+
+        return list(BACKENDS)
     if solver in ("qp_nonneg", "qp_bounded"):
         return backend_names()
     if solver == "nlp_p3":
@@ -50,7 +52,9 @@ def backends_for(solver: str) -> list[str]:
 
 def backend_description(solver: str, backend: str) -> str:
     if solver == "pinv":
-        return "batched numpy"
+        from solvers.pinv import BACKENDS
+
+        return BACKENDS[backend]
     if solver == "nlp_p3":
         return NLP_BACKENDS[backend]
     if solver in ("dc_p2", "dc_p3"):
@@ -74,7 +78,7 @@ def make_solver(name: str, backend: str | None = None, **settings):
     if backend not in valid:
         raise UnknownBackendError(f"unknown backend '{backend}' for {name} (valid: {', '.join(valid)})")
     if name == "pinv":
-        return PinvSolver(**settings)
+        return PinvSolver(backend=backend, **settings)
     if name in ("qp_nonneg", "qp_bounded"):
         return QPSolver(bounded=(name == "qp_bounded"), backend=backend, **settings)
     return NLPSolver(p=3.0, backend=backend, **settings)

@@ -98,3 +98,20 @@ def test_rank_deficient_and_nan_are_reported_not_solved():
 def test_bad_z_rejected():
     with pytest.raises(ValueError, match="Z must be > 1"):
         PinvSolver(Z=0.5)
+
+
+@pytest.mark.parametrize("z", [1000.0, np.inf])
+def test_compiled_and_numpy_backends_agree(salute_frames, z):
+    fs = salute_frames
+    a = PinvSolver(backend="numpy", Z=z).solve_frames(fs.A, fs.b, fs.lb, fs.ub)
+    b = PinvSolver(backend="numba", Z=z).solve_frames(fs.A, fs.b, fs.lb, fs.ub)
+    assert a.status == b.status
+    assert np.nanmax(np.abs(a.sigma_Ncm2 - b.sigma_Ncm2)) < 1e-8
+    # TRIlat and TRImed are the same muscle, so their order may swap on an exact tie.
+    assert all(sorted(x["eliminated"]) == sorted(y["eliminated"]) for x, y in zip(a.info, b.info))
+    assert np.array_equal(a.iterations, b.iterations)
+
+
+def test_unknown_backend_lists_valid():
+    with pytest.raises(ValueError, match="valid: numba, numpy"):
+        PinvSolver(backend="fortran")
