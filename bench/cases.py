@@ -155,12 +155,12 @@ def all_cases(problems: list[str], quick: bool) -> list[Case]:
         for solver in ("pinv", "qp_nonneg", "qp_bounded", "nlp_p3"):
             backends = backends_for(solver)
             if quick:
-                backends = {"pinv": ["numpy"], "qp_nonneg": ["dual_newton"],
+                backends = {"pinv": ["numba"], "qp_nonneg": ["dual_newton"],
                             "qp_bounded": ["dual_newton", "daqp", "osqp_warm"],
                             "nlp_p3": ["dual_newton"]}[solver]
             for backend in backends:
                 cases.append(Case(prob, solver, backend, "open_loop"))
-                tracked = backend in ("numpy", "dual_newton") or (not quick and backend in (
+                tracked = backend in ("numba", "dual_newton") or (not quick and backend in (
                     "daqp", "quadprog", "osqp_warm", "proxqp", "casadi"))
                 if tracked:
                     cases.append(Case(prob, solver, backend, "tracking"))

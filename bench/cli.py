@@ -188,6 +188,12 @@ def cmd_regress(args) -> int:
                    repeats=args.repeats)
 
 
+def cmd_perf(args) -> int:
+    from bench.perf import perf
+
+    return perf(args.repeats, args.collocation)
+
+
 def cmd_paper(args) -> int:
     from bench.paper import paper
 
@@ -237,6 +243,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--factor", type=float, default=3.0, help="fail when slower by more than this")
     g.add_argument("--repeats", type=int, default=7)
     g.set_defaults(func=cmd_regress)
+    pf = sub.add_parser("perf", help="measure the speed targets (pinv, QP, p = 3, tracking, collocation)")
+    pf.add_argument("--repeats", type=int, default=5)
+    pf.add_argument("--collocation", action="store_true", help="also time dc_p2 at 100 and 600 intervals (slow)")
+    pf.set_defaults(func=cmd_perf)
     pp = sub.add_parser("paper", help="reproduce the note's Figs. 2-4 and table on the salute")
     pp.add_argument("--out", default="results/paper")
     pp.set_defaults(func=cmd_paper)

@@ -116,7 +116,7 @@ def save_all(out: Path, summary: pd.DataFrame, frames: pd.DataFrame, stresses_df
             written.append(f"tracking_error_{prob}")
         st = stresses_df[(stresses_df["problem"] == prob)]
         for (solver, backend, mode), g in st.groupby(["solver", "backend", "mode"], sort=False):
-            if backend not in ("numpy", "dual_newton"):
+            if backend not in ("numba", "dual_newton", "trapezoidal", "physiology_off", "degroote_fregly", "thelen"):
                 continue
             fig, ax = plt.subplots(figsize=(8, 4.5))
             stresses(ax, g, pcsa)

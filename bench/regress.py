@@ -42,7 +42,8 @@ def measure(repeats: int = 7) -> dict:
     fs = motion_frames(p.model, p.motion)
     sub = slice(0, 601, 10)
     jobs = {
-        "pinv/numpy/601": (make_solver("pinv"), slice(None)),
+        "pinv/numba/601": (make_solver("pinv", "numba"), slice(None)),
+        "pinv/numpy/601": (make_solver("pinv", "numpy"), slice(None)),
         "qp_bounded/dual_newton/601": (make_solver("qp_bounded", "dual_newton"), slice(None)),
         "nlp_p3/dual_newton/601": (make_solver("nlp_p3", "dual_newton"), slice(None)),
         "qp_bounded/daqp/61": (make_solver("qp_bounded", "daqp"), sub),

@@ -114,12 +114,20 @@ class PinvSolver:
         sigma, st, it, elim, sat, counts = pinv_frames(np.ascontiguousarray(A, dtype=float),
                                                np.ascontiguousarray(b, dtype=float),
                                                np.ascontiguousarray(ub, dtype=float), *self._args())
-        elapsed = time.perf_counter() - start
         frames, n = A.shape[:2]
-        status = [_STATUS[int(v)] for v in st]
+        codes = st.tolist()
+        status = [_STATUS[v] for v in codes]
+        messages = [_message(status[f], f, n, self.settings) if codes[f] else "" for f in range(frames)]
+        ne, ns = counts[:, 0].tolist(), counts[:, 1].tolist()
+        el = elim[:, : max(ne, default=0)].tolist()
+        sa = sat[:, : max(ns, default=0)].tolist()
+        info = []
+        for f in range(frames):
+            e = el[f][: ne[f]]
+            info.append({"eliminated": e, "saturated": sa[f][: ns[f]], "scaled": sorted(set(e))})
+        elapsed = time.perf_counter() - start
         return BatchSolution(sigma, status, it, np.full(frames, elapsed / frames), 0.0, elapsed,
-                             [_message(status[f], f, n, self.settings) for f in range(frames)],
-                             [_info(elim[f, :counts[f, 0]], sat[f, :counts[f, 1]]) for f in range(frames)])
+                             messages, info)
 
     def _solve_frames_numpy(self, A, b, ub) -> BatchSolution:
         start = time.perf_counter()
