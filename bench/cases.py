@@ -68,6 +68,12 @@ def _counts(info: list[dict], key: str) -> np.ndarray:
     return np.array([len(i.get(key, [])) for i in info], dtype=float)
 
 
+def _reserve_extra(info: list[dict]) -> dict:
+    """Largest reserve acceleration (rad/s^2) when the solver ran with reserves."""
+    used = [np.abs(i["reserve_rad_s2"]).max() for i in info if "reserve_rad_s2" in i]
+    return {"reserve_max_rad_s2": float(max(used))} if used else {}
+
+
 def run_open_loop(case: Case, problem: Problem, frames: FrameSet, solver) -> CaseResult:
     t0 = time.perf_counter()
     solver.setup(frames.A.shape[1], frames.A.shape[2])
@@ -80,7 +86,7 @@ def run_open_loop(case: Case, problem: Problem, frames: FrameSet, solver) -> Cas
     return CaseResult(case, frames.t_s, frames.A, frames.b, frames.lb, frames.ub, sigma, act,
                       sol.status, sol.iterations, sol.time_frame_s, setup_s, sol.time_solve_s,
                       _counts(sol.info, "eliminated"), _counts(sol.info, "saturated"), None, None,
-                      "; ".join(bad[:3]))
+                      "; ".join(bad[:3]), _reserve_extra(sol.info))
 
 
 def run_tracking(case: Case, problem: Problem, solver, settings: TrackingSettings) -> CaseResult:
@@ -94,7 +100,7 @@ def run_tracking(case: Case, problem: Problem, solver, settings: TrackingSetting
                       res.activation, status, res.iterations, res.time_frame_s, setup_s,
                       res.time_total_s, _counts(res.info, "eliminated"),
                       _counts(res.info, "saturated"), res.error_deg(problem.motion), res.q_rad,
-                      "; ".join(bad[:3]))
+                      "; ".join(bad[:3]), _reserve_extra(res.info[: res.frames_done]))
 
 
 def run_trajectory(case: Case, problem: Problem, settings: dict) -> CaseResult:
@@ -139,7 +145,9 @@ def run_case(case: Case, settings: dict, cache: dict) -> CaseResult:
             raise ValueError(f"'{case.solver}' is a per-frame solver; mode trajectory is for "
                              f"{', '.join(TRAJECTORY_SOLVERS)}")
         return run_trajectory(case, problem, settings)
-    solver = make_solver(case.solver, case.backend)
+    extra = {"reserve_weight": settings["reserve_weight"]} if (
+        settings.get("reserve_weight") and case.solver.startswith("qp_")) else {}
+    solver = make_solver(case.solver, case.backend, **extra)
     if case.mode == "open_loop":
         return run_open_loop(case, problem, frames, solver)
     if case.mode == "tracking":
@@ -183,6 +191,7 @@ def default_settings() -> dict:
     from solvers.collocation import CollocationSettings
 
     return {"tracking": asdict(TrackingSettings()), "active_threshold_Ncm2": 0.01 * 31.39,
+            "reserve_weight": None,  # acceleration reserves for the QP solvers (cost w r^2)
             "case_time_limit_s": 300.0,
             "collocation": {**{k: v for k, v in asdict(CollocationSettings()).items()
                                if k not in ("p", "scheme")},

@@ -136,6 +136,8 @@ def cmd_run(args) -> int:
         settings["collocation"]["intervals"] = args.intervals
     if args.no_activation_dynamics:
         settings["collocation"]["activation_dynamics"] = False
+    if args.reserves:
+        settings["reserve_weight"] = args.reserves
     df = run_cases([case], out, settings, resume=False, write_stresses=True, progress=False)
     _print_summary(df)
     return 1 if len(_unexpected(df)) else 0
@@ -189,9 +191,13 @@ def cmd_regress(args) -> int:
 
 
 def cmd_perf(args) -> int:
-    from bench.perf import perf
+    from bench.perf import backend_table, perf, print_backend_table
 
-    return perf(args.repeats, args.collocation)
+    status = perf(args.repeats, args.collocation)
+    if args.backends:
+        print()
+        print_backend_table(backend_table())
+    return status
 
 
 def cmd_paper(args) -> int:
@@ -224,6 +230,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--mode", default="open_loop", choices=MODES)
     r.add_argument("--out")
     r.add_argument("--intervals", type=int, help="collocation mesh intervals (trajectory mode)")
+    r.add_argument("--reserves", type=float, metavar="W",
+                   help="QP solvers: acceleration reserves r costing W r^2 (infeasible frames still solve)")
     r.add_argument("--no-activation-dynamics", action="store_true",
                    help="collocation without activation dynamics (trajectory mode)")
     r.set_defaults(func=cmd_run)
@@ -246,6 +254,7 @@ def build_parser() -> argparse.ArgumentParser:
     pf = sub.add_parser("perf", help="measure the speed targets (pinv, QP, p = 3, tracking, collocation)")
     pf.add_argument("--repeats", type=int, default=5)
     pf.add_argument("--collocation", action="store_true", help="also time dc_p2 at 100 and 600 intervals (slow)")
+    pf.add_argument("--backends", action="store_true", help="also every QP backend, warm and cold")
     pf.set_defaults(func=cmd_perf)
     pp = sub.add_parser("paper", help="reproduce the note's Figs. 2-4 and table on the salute")
     pp.add_argument("--out", default="results/paper")

@@ -25,21 +25,27 @@ class CaseSkipped(RuntimeError):
     """A case that cannot run here (for example OpenSim is not installed): a 'skipped' row."""
 
 
+def _prepare(case, problem, out_dir: Path, actuators: str, reserves_Nm: float = 0.0) -> tuple[Path, float]:
+    """Write the model and the desired motion for an OpenSim case; (work dir, seconds taken)."""
+    if not opensim_tool.available():
+        raise CaseSkipped("OpenSim is not installed (pip install opensim)")
+    work = out_dir / "opensim" / f"{case.problem}_{case.solver}_{case.backend}"
+    work.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    data = problem.model.data
+    write_osim(data, work / "arm30.osim", actuators, reserves_Nm)
+    write_motion(work / "motion.mot", problem.motion.t_s, problem.motion.q_rad, list(data.coordinates))
+    return work, time.perf_counter() - t0
+
+
 def run_opensim_so(case, problem, frames, settings: dict, out_dir: Path):
     """OpenSim Static Optimization on the desired motion; stresses = force / PCSA."""
     from bench.cases import CaseResult
 
-    if not opensim_tool.available():
-        raise CaseSkipped("OpenSim is not installed (pip install opensim)")
     opts = settings["opensim"]
-    work = out_dir / "opensim" / f"{case.problem}_{case.solver}_{case.backend}"
-    work.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
     physiology = case.backend == "physiology_on"
     data = problem.model.data
-    write_osim(data, work / "arm30.osim", "muscles" if physiology else "path_actuators")
-    write_motion(work / "motion.mot", problem.motion.t_s, problem.motion.q_rad, list(data.coordinates))
-    setup_s = time.perf_counter() - t0
+    work, setup_s = _prepare(case, problem, out_dir, "muscles" if physiology else "path_actuators")
     opensim_tool.run("so", "--model", str(work / "arm30.osim"), "--motion", str(work / "motion.mot"),
                      "--out", str(work), "--physiology", str(int(physiology)),
                      "--tolerance", str(opts["so_tolerance"]),
@@ -66,16 +72,9 @@ def run_moco_inverse(case, problem, frames, settings: dict, out_dir: Path):
     not identical), on the frames at Moco's mesh times."""
     from bench.cases import CaseResult
 
-    if not opensim_tool.available():
-        raise CaseSkipped("OpenSim is not installed (pip install opensim)")
     opts = settings["opensim"]
-    work = out_dir / "opensim" / f"{case.problem}_{case.solver}"
-    work.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
     data = problem.model.data
-    write_osim(data, work / "arm30.osim", "muscles")
-    write_motion(work / "motion.mot", problem.motion.t_s, problem.motion.q_rad, list(data.coordinates))
-    setup_s = time.perf_counter() - t0
+    work, setup_s = _prepare(case, problem, out_dir, "muscles")
     opensim_tool.run("moco", "--model", str(work / "arm30.osim"), "--motion", str(work / "motion.mot"),
                      "--out", str(work), "--mesh", str(opts["moco_mesh_interval_s"]),
                      "--tolerance", str(opts["moco_tolerance"]),
@@ -105,18 +104,11 @@ def run_cmc(case, problem, settings: dict, out_dir: Path):
     from bench.cases import CaseResult
     from problems.frames import build_frames
 
-    if not opensim_tool.available():
-        raise CaseSkipped("OpenSim is not installed (pip install opensim)")
     opts = settings["opensim"]
     tr = settings["tracking"]
-    work = out_dir / "opensim" / f"{case.problem}_{case.solver}"
-    work.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
     data, motion = problem.model.data, problem.motion
-    write_osim(data, work / "arm30.osim", "muscles", reserves_Nm=opts["cmc_reserve_Nm"])
-    write_motion(work / "motion.mot", motion.t_s, motion.q_rad, list(data.coordinates))
+    work, setup_s = _prepare(case, problem, out_dir, "muscles", opts["cmc_reserve_Nm"])
     t_end = min(motion.t_s[-1], motion.t_s[0] + opts["cmc_duration_s"])
-    setup_s = time.perf_counter() - t0
     opensim_tool.run("cmc", "--model", str(work / "arm30.osim"), "--motion", str(work / "motion.mot"),
                      "--out", str(work), "--coordinates", ",".join(data.coordinates),
                      "--kp", str(tr["omega_rad_s"] ** 2), "--kv", str(2 * tr["omega_rad_s"]),

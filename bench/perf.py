@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 
+from bench.regress import median_time
 from problems.frames import motion_frames
 from problems.registry import get_problem
 from solvers.registry import make_solver
@@ -17,13 +18,8 @@ from solvers.tracking import TrackingSettings, track
 
 
 def _median(fn, repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+    fn()  # warm-up: JIT, CasADi maps, imports
+    return median_time(fn, repeats)
 
 
 def _per_frame(solver, fs) -> float:
@@ -80,3 +76,41 @@ def _fmt(seconds: float) -> str:
     if seconds < 1:
         return f"{seconds * 1e3:.2f} ms"
     return f"{seconds:.2f} s"
+
+
+def backend_table(frames_step: int = 1) -> list[dict]:
+    """Every bounded-QP backend, warm-started and cold: per-frame median and p90, total, and
+    accuracy (largest relative cost difference to our dual Newton) on the salute's frames."""
+    from solvers.qp import QPSolver, backend_names
+
+    p = get_problem("salute")
+    fs = motion_frames(p.model, p.motion)
+    sl = slice(0, None, frames_step)
+    A, b, lb, ub = fs.A[sl], fs.b[sl], fs.lb[sl], fs.ub[sl]
+    ref = np.sum(QPSolver(True).solve_frames(A, b, lb, ub).sigma_Ncm2 ** 2, axis=1)
+    rows = []
+    for backend in backend_names():
+        for warm in (True, False):
+            if backend in ("dual_newton", "cvxpy") and not warm:
+                continue  # no warm start to switch off
+            solver = QPSolver(True, backend, warm=warm)
+            solver.setup(A.shape[1], A.shape[2])
+            t0 = time.perf_counter()
+            out = solver.solve_frames(A, b, lb, ub)
+            total = time.perf_counter() - t0
+            cost = np.sum(out.sigma_Ncm2 ** 2, axis=1)
+            rows.append({"backend": backend, "warm": warm, "frames": len(out.status),
+                         "solved": sum(s.value == "solved" for s in out.status),
+                         "median_us": 1e6 * float(np.median(out.time_frame_s)),
+                         "p90_us": 1e6 * float(np.percentile(out.time_frame_s, 90)),
+                         "total_ms": 1e3 * total,
+                         "max_rel_cost_diff": float(np.nanmax(np.abs(cost - ref) / ref))})
+    return rows
+
+
+def print_backend_table(rows: list[dict]) -> None:
+    print(f"{'backend':12s} {'warm':>5s} {'solved':>9s} {'median us':>10s} {'p90 us':>9s} {'total ms':>9s} "
+          f"{'max rel cost diff':>18s}")
+    for r in rows:
+        print(f"{r['backend']:12s} {str(r['warm']):>5s} {r['solved']:>4d}/{r['frames']:<4d} {r['median_us']:10.1f} "
+              f"{r['p90_us']:9.1f} {r['total_ms']:9.1f} {r['max_rel_cost_diff']:18.2e}")

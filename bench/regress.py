@@ -27,7 +27,8 @@ def _reference_workload() -> None:
         np.linalg.solve(g, a[:, :, :1])
 
 
-def _median_time(fn, repeats: int) -> float:
+def median_time(fn, repeats: int) -> float:
+    """Median wall time (s) of ``repeats`` calls of ``fn``."""
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -49,13 +50,13 @@ def measure(repeats: int = 7) -> dict:
         "qp_bounded/daqp/61": (make_solver("qp_bounded", "daqp"), sub),
         "qp_bounded/osqp_warm/61": (make_solver("qp_bounded", "osqp_warm"), sub),
     }
-    ref = _median_time(_reference_workload, repeats)
+    ref = median_time(_reference_workload, repeats)
     out = {"reference_s": ref, "solvers": {}}
     for name, (solver, sl) in jobs.items():
         solver.setup(5, 30)
         args = (fs.A[sl], fs.b[sl], fs.lb[sl], fs.ub[sl])
         solver.solve_frames(*args)  # warm-up (imports, caches)
-        t = _median_time(lambda: solver.solve_frames(*args), repeats)
+        t = median_time(lambda: solver.solve_frames(*args), repeats)
         out["solvers"][name] = {"median_s": t, "ratio": t / ref}
     return out
 

@@ -14,7 +14,7 @@ import numpy as np
 import pandas as pd
 
 from bench.cases import CaseResult
-from solvers.base import Status, bound_violation, residual_inf
+from solvers.base import Status, bound_violation, kkt_residual, residual_inf
 from solvers.dual_newton import dual_newton
 
 
@@ -60,6 +60,13 @@ def score(res: CaseResult, threshold_Ncm2: float, dofs: tuple[str, ...]) -> tupl
     frames["saturated"] = res.saturated
     frames["iterations"] = res.iterations
     frames["time_s"] = res.time_frame_s
+    # Stationarity of the bounded p = 2 and p = 3 problems at this solution (0 at their optima).
+    for p in (2, 3):
+        kkt = np.full(len(solved), np.nan)
+        if solved.any():
+            s_ok = sig0[solved]
+            kkt[solved] = kkt_residual(res.A[solved], s_ok, res.lb[solved], res.ub[solved], p * np.abs(s_ok) ** (p - 1))
+        frames[f"kkt_p{p}"] = kkt
     act_max = np.max(np.nan_to_num(res.activation, nan=0.0), axis=1)
     frames["activation_max"] = np.where(solved, act_max, np.nan)
     for j, d in enumerate(dofs):
@@ -87,6 +94,8 @@ def score(res: CaseResult, threshold_Ncm2: float, dofs: tuple[str, ...]) -> tupl
         "gap_p2_pct": gap(2), "gap_p3_pct": gap(3),
         "gap_p2_frames_over_1pct": int(np.sum(frames["gap_p2_pct"][both] > 1.0)),
         "residual_max": float(np.nanmax(frames["residual"])) if n_solved else np.nan,
+        "kkt_p2_max": float(np.nanmax(frames["kkt_p2"])) if n_solved else np.nan,
+        "kkt_p3_max": float(np.nanmax(frames["kkt_p3"])) if n_solved else np.nan,
         "bound_violation_max_Ncm2": float(np.nanmax(frames["bound_violation_Ncm2"])) if n_solved else np.nan,
         "rms_error_deg_max": np.nan, "max_error_deg": np.nan,
         "active_mean": float(np.nanmean(frames["active"])) if n_solved else np.nan,
@@ -118,13 +127,13 @@ def summary_columns(dofs) -> list[str]:
     """The fixed column order of summary.csv."""
     base = ["problem", "solver", "backend", "mode", "status", "frames", "frames_solved",
             "frames_infeasible", "cost_p2", "cost_p3", "gap_p2_pct", "gap_p3_pct",
-            "gap_p2_frames_over_1pct", "residual_max", "bound_violation_max_Ncm2",
+            "gap_p2_frames_over_1pct", "residual_max", "kkt_p2_max", "kkt_p3_max", "bound_violation_max_Ncm2",
             "rms_error_deg_max", "max_error_deg", "active_mean", "active_max", "eliminated_mean",
             "saturated_mean", "activation_over_1_frames", "time_setup_s", "time_solve_s",
             "time_frame_median_s", "time_frame_p90_s", "iterations_mean"]
     per_dof = [f"{k}_error_{d}_deg" for d in dofs for k in ("rms", "max")]
     extra = ["replay_drift_deg_max", "replay_time_to_1deg_s", "constraint_violation_max", "ipopt_status",
-             "mesh_intervals", "reserve_max_Nm"]
+             "mesh_intervals", "reserve_max_Nm", "reserve_max_rad_s2"]
     return base + per_dof + extra + ["wall_s", "message"]
 
 

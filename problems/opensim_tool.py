@@ -252,6 +252,17 @@ def computed_muscle_control(model_path: Path, motion_path: Path, out_dir: Path, 
             "force_file": str(out_dir / "arm30_Actuation_force.sto")}
 
 
+def _tool_parser(sub, name: str):
+    """A subcommand running one OpenSim tool on a model and a motion over [t0, t1]."""
+    p = sub.add_parser(name)
+    p.add_argument("--model", required=True)
+    p.add_argument("--motion", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--t0", type=float, required=True)
+    p.add_argument("--t1", type=float, required=True)
+    return p
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
@@ -267,32 +278,17 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--postures", required=True)
     r.add_argument("--muscles", required=True, help="comma-separated names")
     r.add_argument("--out", required=True)
-    so = sub.add_parser("so")
-    so.add_argument("--model", required=True)
-    so.add_argument("--motion", required=True)
-    so.add_argument("--out", required=True)
+    so = _tool_parser(sub, "so")
     so.add_argument("--physiology", type=int, default=0)
     so.add_argument("--tolerance", type=float, default=1e-4)
-    so.add_argument("--t0", type=float, required=True)
-    so.add_argument("--t1", type=float, required=True)
-    mo = sub.add_parser("moco")
-    mo.add_argument("--model", required=True)
-    mo.add_argument("--motion", required=True)
-    mo.add_argument("--out", required=True)
+    mo = _tool_parser(sub, "moco")
     mo.add_argument("--mesh", type=float, default=0.02)
     mo.add_argument("--tolerance", type=float, default=1e-3)
-    mo.add_argument("--t0", type=float, required=True)
-    mo.add_argument("--t1", type=float, required=True)
-    cm = sub.add_parser("cmc")
-    cm.add_argument("--model", required=True)
-    cm.add_argument("--motion", required=True)
-    cm.add_argument("--out", required=True)
+    cm = _tool_parser(sub, "cmc")
     cm.add_argument("--coordinates", required=True)
     cm.add_argument("--kp", type=float, default=400.0)
     cm.add_argument("--kv", type=float, default=40.0)
     cm.add_argument("--window", type=float, default=0.01)
-    cm.add_argument("--t0", type=float, required=True)
-    cm.add_argument("--t1", type=float, required=True)
     args = parser.parse_args(argv)
     if args.cmd == "cmc":
         import json

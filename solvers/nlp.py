@@ -16,6 +16,7 @@ import time
 import numpy as np
 from scipy.optimize import linprog
 
+from problems.frames import check_problem_arrays
 from solvers.base import BatchSolution, Solution
 from solvers.dual_newton import dual_newton
 from solvers.qp import UnknownBackendError, _CvxpyDpp, judge
@@ -49,6 +50,7 @@ class NLPSolver:
 
     def solve_frames(self, A, b, lb, ub) -> BatchSolution:
         A, b, lb, ub = (np.asarray(x, dtype=float) for x in (A, b, lb, ub))
+        check_problem_arrays(A, b, lb, ub, self.name)
         t0 = time.perf_counter()
         if self.backend == "dual_newton":
             sigma, _, iters, conv = dual_newton(A, b, ub, p=self.p)
@@ -62,6 +64,8 @@ class NLPSolver:
         return BatchSolution.from_solutions(sols, 0.0, time.perf_counter() - t0)
 
     def solve_frame(self, A, b, lb, ub) -> Solution:
+        A, b, lb, ub = (np.asarray(x, dtype=float) for x in (A, b, lb, ub))
+        check_problem_arrays(A[None], b[None], lb[None], ub[None], self.name)
         t0 = time.perf_counter()
         message = ""
         try:

@@ -14,9 +14,10 @@ import warnings
 
 import numpy as np
 
+from problems.frames import check_problem_arrays
 from solvers.base import TOLERANCES, BatchSolution, Solution, Status, certify
 from solvers.dual_newton import dual_newton
-from solvers.feasibility import min_residual
+from solvers.feasibility import min_residual, reserve_accelerations, with_reserves
 
 #: Tight options per qpsolvers backend, so that every backend is exact to ~1e-9.
 QPSOLVERS_OPTIONS = {
@@ -77,7 +78,8 @@ def judge(A, b, lb, ub, sigma, solver_ok: np.ndarray) -> tuple[list[Status], lis
 class QPSolver:
     """Per-frame exact QP.  ``solve_frames`` works on stacked frames (F, n, m)."""
 
-    def __init__(self, bounded: bool = True, backend: str = "dual_newton", warm: bool = True):
+    def __init__(self, bounded: bool = True, backend: str = "dual_newton", warm: bool = True,
+                 reserve_weight: float | None = None):
         names = backend_names()
         if backend not in names:
             raise UnknownBackendError(f"unknown QP backend '{backend}' (valid: {', '.join(names)})")
@@ -89,6 +91,11 @@ class QPSolver:
                             else "exact QP: min sum s^2, A s = b, s >= 0")
         self._impl = None
         self._last: np.ndarray | None = None
+        #: With a weight w, acceleration reserves r (rad/s^2) join the problem at cost w r^2 so
+        #: that a frame the muscles cannot produce still gets an answer; ``info`` reports them.
+        self.reserve_weight = reserve_weight
+        if reserve_weight is not None and not reserve_weight > 0:
+            raise ValueError(f"reserve_weight must be > 0, got {reserve_weight}")
 
     # -- interface ---------------------------------------------------------------------
     def setup(self, n: int, m: int) -> None:
@@ -104,7 +111,19 @@ class QPSolver:
 
     def solve_frames(self, A, b, lb, ub) -> BatchSolution:
         A, b, lb = (np.asarray(x, dtype=float) for x in (A, b, lb))
-        ub = self._bounds(np.asarray(ub, dtype=float))
+        check_problem_arrays(A, b, lb, np.asarray(ub, dtype=float), self.name)
+        if self.reserve_weight is None:
+            return self._solve_frames(A, b, lb, ub)
+        m = A.shape[2]
+        a_aug, ub_aug = with_reserves(A, self._bounds(np.asarray(ub, dtype=float)), self.reserve_weight)
+        out = self._solve_frames(a_aug, b, np.zeros_like(ub_aug), ub_aug, augmented=True)
+        reserves = reserve_accelerations(out.sigma_Ncm2, m, self.reserve_weight)
+        out.sigma_Ncm2 = out.sigma_Ncm2[:, :m]
+        out.info = [{**i, "reserve_rad_s2": r.tolist()} for i, r in zip(out.info, reserves)]
+        return out
+
+    def _solve_frames(self, A, b, lb, ub, augmented: bool = False) -> BatchSolution:
+        ub = np.asarray(ub, dtype=float) if augmented else self._bounds(np.asarray(ub, dtype=float))
         t0 = time.perf_counter()
         if self.backend == "dual_newton":
             sigma, _, iters, conv = dual_newton(A, b, ub, p=2)
@@ -112,13 +131,21 @@ class QPSolver:
             statuses, messages = judge(A, b, lb, ub, sigma, conv)
             return BatchSolution(sigma, statuses, iters, np.full(A.shape[0], elapsed / A.shape[0]),
                                  0.0, elapsed, messages, [{} for _ in statuses])
-        if self._impl is None and self.backend in ("osqp_warm", "cvxpy"):
+        if self.backend in ("osqp_warm", "cvxpy") and (self._impl is None or self._impl.shape != A.shape[1:]):
             self.setup(A.shape[1], A.shape[2])
-        sols = [self.solve_frame(A[f], b[f], lb[f], ub[f]) for f in range(A.shape[0])]
+        sols = [self._solve_one(A[f], b[f], lb[f], ub[f]) for f in range(A.shape[0])]
         return BatchSolution.from_solutions(sols, 0.0, time.perf_counter() - t0)
 
     def solve_frame(self, A, b, lb, ub) -> Solution:
-        ub = self._bounds(np.asarray(ub, dtype=float))
+        check_problem_arrays(np.asarray(A, dtype=float)[None], np.asarray(b, dtype=float)[None],
+                             np.asarray(lb, dtype=float)[None], np.asarray(ub, dtype=float)[None], self.name)
+        if self.reserve_weight is not None:
+            out = self.solve_frames(A[None], b[None], lb[None], ub[None])
+            return Solution(out.sigma_Ncm2[0], out.status[0], int(out.iterations[0]), out.time_solve_s,
+                            out.messages[0], out.info[0])
+        return self._solve_one(A, b, lb, self._bounds(np.asarray(ub, dtype=float)))
+
+    def _solve_one(self, A, b, lb, ub) -> Solution:
         t0 = time.perf_counter()
         try:
             if self.backend == "dual_newton":
@@ -176,6 +203,7 @@ class _OsqpWarm:
         from scipy import sparse
 
         self.n, self.m = n, m
+        self.shape = (n, m)
         p_mat = sparse.triu(2.0 * sparse.eye(m), format="csc")
         dense = np.vstack([np.ones((n, m)), np.eye(m)])
         self.c_mat = sparse.csc_matrix(dense)
@@ -216,6 +244,7 @@ class _CvxpyDpp:
         cost = cp.sum_squares(self.sigma) if p == 2 else cp.sum(cp.power(self.sigma, p))
         self.problem = cp.Problem(cp.Minimize(cost), cons)
         self.bounded = bounded
+        self.shape = (n, m)
 
     def solve(self, A, b, ub):
         import cvxpy as cp

@@ -16,6 +16,7 @@ def test_cases_write_summary_frames_and_report(tmp_path):
     assert len(s) == 3 and (s["status"] == "ok").all()
     exact = s[s["solver"] == "qp_bounded"]
     assert exact["gap_p2_pct"].abs().max() < 1e-6
+    assert exact["kkt_p2_max"].max() < 1e-6  # our stationarity check at the exact optimum
     assert s.loc[s["solver"] == "pinv", "gap_p2_pct"].iloc[0] >= -1e-6
     frames = pd.read_csv(tmp_path / "frames.csv")
     assert len(frames) == 3 * 601

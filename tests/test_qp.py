@@ -89,3 +89,33 @@ def test_unknown_backend_names_valid_choices():
         QPSolver(True, "gurobi_free")
     with pytest.raises(Exception, match="valid:"):
         make_solver("qp_magic")
+
+
+def test_bad_input_names_array_and_frame(frames):
+    from problems.frames import FrameError
+
+    A, b, lb, ub = (x.copy() for x in frames)
+    b[3, 2] = np.nan
+    with pytest.raises(FrameError, match="b is not finite at frame 3"):
+        QPSolver(True).solve_frames(A, b, lb, ub)
+    with pytest.raises(FrameError, match="shape"):
+        QPSolver(True).solve_frames(A, b[:, :4], lb, ub)
+    ub2 = ub.copy()
+    ub2[1, 7] = -1.0
+    with pytest.raises(FrameError, match="ub < lb at frame 1, muscle 7"):
+        NLPSolver(3).solve_frames(A, frames[1], lb, ub2)
+
+
+def test_reserves_carry_what_the_muscles_cannot(frames):
+    A, b, lb, ub = frames
+    heavy = b.copy()
+    heavy[0] *= 1e3  # infeasible for the muscles alone
+    plain = QPSolver(True).solve_frames(A[:2], heavy[:2], lb[:2], ub[:2])
+    assert plain.status[0] is Status.INFEASIBLE and plain.status[1] is Status.SOLVED
+    res = QPSolver(True, reserve_weight=1e4).solve_frames(A[:2], heavy[:2], lb[:2], ub[:2])
+    assert all(s is Status.SOLVED for s in res.status)
+    reserve = np.array(res.info[0]["reserve_rad_s2"])
+    # muscles plus reserves produce the demanded accelerations exactly
+    assert np.allclose(A[0] @ res.sigma_Ncm2[0] + reserve, heavy[0], atol=1e-6 * np.abs(heavy[0]).max())
+    assert np.abs(reserve).max() > 1.0
+    assert np.abs(res.info[1]["reserve_rad_s2"]).max() < 1e-2  # feasible frame: a costly reserve idles
