@@ -20,6 +20,9 @@ from solvers.registry import backends_for, make_solver
 from solvers.tracking import TrackingSettings, track
 
 MODES = ("open_loop", "tracking", "trajectory")
+#: One backend per solver stands for it in the per-case plots and OpenSim .sto files
+#: (the others give the same stresses to solver precision, as summary.csv shows).
+PRIMARY_BACKENDS = ("numba", "dual_newton", "trapezoidal", "physiology_off", "degroote_fregly", "thelen")
 #: Whole-trajectory solvers (mode "trajectory"); backends are transcription schemes.
 TRAJECTORY_SOLVERS = {"dc_p2": 2.0, "dc_p3": 3.0}
 

@@ -13,7 +13,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from bench import output, report
-from bench.cases import Case, all_cases, default_settings, run_case
+from bench.cases import PRIMARY_BACKENDS, Case, all_cases, default_settings, run_case
 from bench.opensim_cases import CaseSkipped
 from bench.scoring import score, stresses_long, summary_columns
 
@@ -72,6 +72,8 @@ def run_cases(cases: list[Case], out: Path, settings: dict, resume: bool, write_
             output.append_csv(out / "frames.csv", frames)
             if write_stresses:
                 output.append_csv(out / "stresses.csv", stresses_long(res, muscles))
+                if case.backend in PRIMARY_BACKENDS:
+                    output.write_opensim_results(out, res, muscles, dofs)
         except CaseSkipped as exc:
             row = {**dict(zip(output.KEY, case.key)), "status": "skipped", "message": str(exc)}
         except CaseTimeout:

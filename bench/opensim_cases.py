@@ -114,8 +114,8 @@ def run_cmc(case, problem, settings: dict, out_dir: Path):
                      "--kp", str(tr["omega_rad_s"] ** 2), "--kv", str(2 * tr["omega_rad_s"]),
                      "--t0", str(motion.t_s[0]), "--t1", str(t_end))
     run = json.loads((work / "cmc_run.json").read_text())
-    if not Path(run["states_file"]).exists():
-        raise RuntimeError(f"CMC wrote no states (see {work / 'opensim.log'})")
+    if not (run["success"] and Path(run["force_file"]).exists()):
+        return _failed_cmc(case, problem, work, run, setup_s)
     _, s_lab, t_cmc, states = read_storage(Path(run["states_file"]))
     _, f_lab, t_f, force = read_storage(Path(run["force_file"]))
     keep = (motion.t_s >= t_cmc[0] - 1e-9) & (motion.t_s <= t_cmc[-1] + 1e-9)
@@ -139,3 +139,22 @@ def run_cmc(case, problem, settings: dict, out_dir: Path):
                       np.zeros(n), np.degrees(q - motion.q_rad[keep]), q,
                       "" if run["success"] else f"CMC failed (see {work / 'opensim.log'})",
                       {"reserve_max_Nm": float(np.abs(reserves).max())})
+
+
+def _failed_cmc(case, problem, work: Path, run: dict, setup_s: float):
+    """CMC gave up: an honest failure, recorded with OpenSim's own reason."""
+    import re
+
+    from bench.cases import CaseResult
+
+    log = (work / "opensim.log").read_text() if (work / "opensim.log").exists() else ""
+    found = re.findall(r"Unable to find a feasible solution at time = ([0-9.eE+-]+)", log)
+    reason = (f"CMC found no feasible solution at t = {found[-1]} s ('model cannot generate the forces "
+              f"necessary'); see {work / 'opensim.log'}") if found else f"CMC failed; see {work / 'opensim.log'}"
+    t = problem.motion.t_s
+    n, m = t.size, problem.model.data.n_muscles
+    nan = np.full((n, m), np.nan)
+    nd = problem.model.data.n_dof
+    return CaseResult(case, t, np.full((n, nd, m), np.nan), np.full((n, nd), np.nan), np.zeros((n, m)),
+                      np.full((n, m), np.nan), nan, nan, [Status.FAILED] * n, np.zeros(n), np.full(n, np.nan),
+                      setup_s, run["wall_s"], np.zeros(n), np.zeros(n), None, None, reason)

@@ -10,6 +10,7 @@ from datetime import datetime, timezone
 from importlib import metadata
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 KEY = ["problem", "solver", "backend", "mode"]
@@ -72,3 +73,24 @@ def write_manifest(out: Path, data: dict) -> None:
 
 def default_out_dir(root: Path = Path("results")) -> Path:
     return root / datetime.now().strftime("%Y%m%d-%H%M%S")
+
+
+def write_opensim_results(out: Path, res, muscles, coordinates) -> list[Path]:
+    """Stresses and activations (.sto) and, where the case has a trajectory, its coordinates
+    (.mot, degrees) under ``out/sto/``, so that the OpenSim GUI can show a result beside the
+    exported model (``python -m bench export --osim``)."""
+    from problems.opensim_io import write_motion, write_storage
+
+    folder = out / "sto"
+    folder.mkdir(exist_ok=True)
+    stem = "_".join(res.case.key)
+    written = []
+    for name, data in (("stress_Ncm2", res.sigma_Ncm2), ("activation", res.activation)):
+        path = folder / f"{stem}_{name}.sto"
+        write_storage(path, res.t_s, list(muscles), np.nan_to_num(data, nan=0.0), name=f"{stem} {name}")
+        written.append(path)
+    if res.q_rad is not None:
+        path = folder / f"{stem}_coordinates.mot"
+        write_motion(path, res.t_s, np.nan_to_num(res.q_rad), list(coordinates))
+        written.append(path)
+    return written

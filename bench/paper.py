@@ -3,7 +3,7 @@
 Runs the salute with ``pinv`` in the tracking loop: instantaneous and interval
 accelerations, each with and without on-line correction, and writes to ``OUT``:
 ``fig2_trajectories``, ``fig3_rms_error``, ``fig4_stresses`` (PNG and PDF) and
-``table.csv`` / ``table.md``.
+``table.csv`` / ``table.md``, and a sweep over Z (``z_sweep.csv`` / ``.md``).
 """
 
 from __future__ import annotations
@@ -51,6 +51,9 @@ def paper(out: Path) -> pd.DataFrame:
     table = pd.DataFrame(rows)
     table.to_csv(out / "table.csv", index=False, float_format="%.6g")
     (out / "table.md").write_text(_markdown(table))
+    sweep = z_sweep(prob)
+    sweep.to_csv(out / "z_sweep.csv", index=False, float_format="%.6g")
+    (out / "z_sweep.md").write_text(_markdown(sweep))
 
     best = runs[("interval", True)]
     fig, ax = plt.subplots(figsize=(7, 4))
@@ -80,6 +83,30 @@ def paper(out: Path) -> pd.DataFrame:
     plots.save(fig, out, "fig4_stresses")
     print(_markdown(table))
     return table
+
+
+def z_sweep(prob, values=(10.0, 100.0, 1e3, 1e4, 1e6, np.inf)) -> pd.DataFrame:
+    """How pinv's open-loop answer on the salute depends on Z (Z = inf: hard removal)."""
+    from problems.frames import motion_frames
+    from solvers.qp import QPSolver
+
+    fs = motion_frames(prob.model, prob.motion)
+    opt = np.sum(QPSolver(True).solve_frames(fs.A, fs.b, fs.lb, fs.ub).sigma_Ncm2 ** 2, axis=1)
+    hard = PinvSolver(Z=np.inf).solve_frames(fs.A, fs.b, fs.lb, fs.ub).sigma_Ncm2
+    rows = []
+    for z in values:
+        sol = PinvSolver(Z=z).solve_frames(fs.A, fs.b, fs.lb, fs.ub)
+        ok = np.array([s.value == "solved" for s in sol.status])
+        cost = np.sum(np.maximum(sol.sigma_Ncm2, 0) ** 2, axis=1)
+        gap = 100 * (cost[ok] - opt[ok]) / opt[ok]
+        both = ok & np.isfinite(hard).all(axis=1)
+        rows.append({"Z": z, "frames_solved": int(ok.sum()),
+                     "frames_rank_deficient": int(sum(s.value == "rank_deficient" for s in sol.status)),
+                     "eliminated_mean": float(np.mean([len(i["eliminated"]) for i in sol.info])),
+                     "gap_p2_pct_mean": float(gap.mean()), "gap_p2_pct_max": float(gap.max()),
+                     "min_stress_Ncm2": float(np.nanmin(sol.sigma_Ncm2)),
+                     "max_diff_to_hard_removal_Ncm2": float(np.abs(sol.sigma_Ncm2[both] - hard[both]).max())})
+    return pd.DataFrame(rows)
 
 
 def _markdown(df: pd.DataFrame) -> str:

@@ -11,6 +11,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
+from bench.cases import PRIMARY_BACKENDS  # noqa: E402
+
 MAX_STRESS_NCM2 = 31.39
 
 
@@ -116,7 +118,7 @@ def save_all(out: Path, summary: pd.DataFrame, frames: pd.DataFrame, stresses_df
             written.append(f"tracking_error_{prob}")
         st = stresses_df[(stresses_df["problem"] == prob)]
         for (solver, backend, mode), g in st.groupby(["solver", "backend", "mode"], sort=False):
-            if backend not in ("numba", "dual_newton", "trapezoidal", "physiology_off", "degroote_fregly", "thelen"):
+            if backend not in PRIMARY_BACKENDS:
                 continue
             fig, ax = plt.subplots(figsize=(8, 4.5))
             stresses(ax, g, pcsa)

@@ -8,7 +8,7 @@ from bench.report import build
 
 
 def test_cases_write_summary_frames_and_report(tmp_path):
-    cases = [Case("salute", "pinv", "numpy", "open_loop"),
+    cases = [Case("salute", "pinv", "numba", "open_loop"),
              Case("salute", "qp_bounded", "dual_newton", "open_loop"),
              Case("salute", "qp_bounded", "daqp", "open_loop")]
     run_cases(cases, tmp_path, default_settings(), resume=False, write_stresses=True, progress=False)
@@ -23,6 +23,8 @@ def test_cases_write_summary_frames_and_report(tmp_path):
     st = pd.read_csv(tmp_path / "stresses.csv")
     assert set(st.columns) >= {"problem", "solver", "backend", "mode", "frame", "t_s", "muscle",
                                "stress_Ncm2", "activation"}
+    sto = tmp_path / "sto" / "salute_pinv_numba_open_loop_stress_Ncm2.sto"
+    assert sto.exists()  # OpenSim-readable results of the primary backends
     report = build(tmp_path, with_plots=True)
     assert "salute" in report.read_text()
     assert (tmp_path / "cost_vs_runtime.png").exists()
@@ -32,7 +34,7 @@ def test_cases_write_summary_frames_and_report(tmp_path):
 
 
 def test_crash_becomes_a_row(tmp_path):
-    run_cases([Case("salute", "pinv", "numpy", "sideways")], tmp_path, default_settings(),
+    run_cases([Case("salute", "pinv", "numba", "sideways")], tmp_path, default_settings(),
               resume=False, write_stresses=False, progress=False)
     s = pd.read_csv(tmp_path / "summary.csv")
     assert s["status"].iloc[0] == "error" and "sideways" in s["message"].iloc[0]
