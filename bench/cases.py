@@ -201,4 +201,6 @@ def default_settings() -> dict:
                             "intervals": 50, "activation_dynamics": True},
             # OpenSim's own default tolerance, so the timing is what a user of SO gets.
             "opensim": {"so_tolerance": 1e-4, "moco_mesh_interval_s": 0.06, "moco_tolerance": 1e-3,
-                        "cmc_reserve_Nm": 1.0, "cmc_duration_s": 3.0, "cmc_time_limit_s": 1200.0}}
+                        # CMC takes about 5 min per simulated second here and, with 1 N m reserves,
+                        # finds no feasible solution at 0.56 s: 10 N m reserves, first 0.5 s.
+                        "cmc_reserve_Nm": 10.0, "cmc_duration_s": 0.5, "cmc_time_limit_s": 1200.0}}
