@@ -22,7 +22,7 @@ from solvers.tracking import TrackingSettings, track
 MODES = ("open_loop", "tracking", "trajectory")
 #: One backend per solver stands for it in the per-case plots and OpenSim .sto files
 #: (the others give the same stresses to solver precision, as summary.csv shows).
-PRIMARY_BACKENDS = ("numba", "dual_newton", "trapezoidal", "physiology_off", "degroote_fregly", "thelen")
+PRIMARY_BACKENDS = ("numba", "dual_newton", "trapezoidal", "physiology_off", "degroote_fregly")
 #: Whole-trajectory solvers (mode "trajectory"); backends are transcription schemes.
 TRAJECTORY_SOLVERS = {"dc_p2": 2.0, "dc_p3": 3.0}
 
@@ -180,8 +180,7 @@ def all_cases(problems: list[str], quick: bool) -> list[Case]:
                 cases.append(Case(prob, "opensim_so", backend, "open_loop"))
         if not quick:
             cases.append(Case(prob, "moco_inverse", "degroote_fregly", "trajectory"))
-            if prob == "salute":  # CMC takes minutes per simulated second: the salute only
-                cases.append(Case(prob, "opensim_cmc", "thelen", "tracking"))
+            cases.append(Case(prob, "opensim_cmc", "degroote_fregly", "tracking"))
         for solver in TRAJECTORY_SOLVERS:
             # Hermite-Simpson costs about twice the trapezoidal solve: on the salute only.
             schemes = ["trapezoidal"] + (["hermite_simpson"] if prob == "salute" and not quick else [])
@@ -201,6 +200,8 @@ def default_settings() -> dict:
                             "intervals": 50, "activation_dynamics": True},
             # OpenSim's own default tolerance, so the timing is what a user of SO gets.
             "opensim": {"so_tolerance": 1e-4, "moco_mesh_interval_s": 0.06, "moco_tolerance": 1e-3,
-                        # CMC takes about 5 min per simulated second here and, with 1 N m reserves,
-                        # finds no feasible solution at 0.56 s: 10 N m reserves, first 0.5 s.
-                        "cmc_reserve_Nm": 10.0, "cmc_duration_s": 0.5, "cmc_time_limit_s": 1200.0}}
+                        # CMC with Thelen muscles (compliant tendons, passive force) takes ~5 min per
+                        # simulated second and fails at 0.56 s; with rigid-tendon DGF muscles and no
+                        # passive force (our muscle model) it tracks the whole salute in ~40 s.
+                        "cmc_muscles": "rigid_muscles", "cmc_reserve_Nm": 1.0, "cmc_duration_s": 3.0,
+                        "cmc_time_limit_s": 1200.0}}

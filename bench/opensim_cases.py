@@ -18,7 +18,7 @@ from problems.osim_export import write_osim
 from solvers.base import Status
 
 OPENSIM_SOLVERS = {"opensim_so": ["physiology_off", "physiology_on"], "moco_inverse": ["degroote_fregly"],
-                   "opensim_cmc": ["thelen"]}
+                   "opensim_cmc": ["degroote_fregly"]}
 
 
 class CaseSkipped(RuntimeError):
@@ -29,6 +29,8 @@ def _prepare(case, problem, out_dir: Path, actuators: str, reserves_Nm: float = 
     """Write the model and the desired motion for an OpenSim case; (work dir, seconds taken)."""
     if not opensim_tool.available():
         raise CaseSkipped("OpenSim is not installed (pip install opensim)")
+    if np.any(problem.motion.f_hand_N != 0):
+        raise CaseSkipped("the hand load is not exported to OpenSim (no ExternalLoads yet): unloaded problems only")
     work = out_dir / "opensim" / f"{case.problem}_{case.solver}_{case.backend}"
     work.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -98,7 +100,8 @@ def run_moco_inverse(case, problem, frames, settings: dict, out_dir: Path):
 
 
 def run_cmc(case, problem, settings: dict, out_dir: Path):
-    """OpenSim CMC (Thelen muscles, 1 N m reserves, fast target) tracking the desired motion
+    """OpenSim CMC (rigid-tendon DGF muscles without passive force by default; 1 N m reserves;
+    fast target) tracking the desired motion
     with our correction gains; its states and forces are resampled on our 5 ms frames and the
     frame problems rebuilt at its simulated states, as for our own tracking loop."""
     from bench.cases import CaseResult
@@ -107,7 +110,7 @@ def run_cmc(case, problem, settings: dict, out_dir: Path):
     opts = settings["opensim"]
     tr = settings["tracking"]
     data, motion = problem.model.data, problem.motion
-    work, setup_s = _prepare(case, problem, out_dir, "muscles", opts["cmc_reserve_Nm"])
+    work, setup_s = _prepare(case, problem, out_dir, opts["cmc_muscles"], opts["cmc_reserve_Nm"])
     t_end = min(motion.t_s[-1], motion.t_s[0] + opts["cmc_duration_s"])
     opensim_tool.run("cmc", "--model", str(work / "arm30.osim"), "--motion", str(work / "motion.mot"),
                      "--out", str(work), "--coordinates", ",".join(data.coordinates),

@@ -48,6 +48,10 @@ def read_storage(path: Path) -> tuple[dict, list[str], np.ndarray, np.ndarray]:
         raise ValueError(f"{path}: first column must be 'time', got {labels[:1]}")
     rows = [line for line in text[first:] if line.strip()]
     table = np.loadtxt(rows, ndmin=2) if rows else np.zeros((0, len(labels)))
+    if rows and len(labels) > table.shape[1]:
+        # OpenSim's CMC states file breaks "time" across lines ("time", then "e\t..."): the
+        # data columns are time and the last labels.
+        labels = labels[:1] + labels[len(labels) - table.shape[1] + 1:]
     return header, labels[1:], table[:, 0], table[:, 1:]
 
 

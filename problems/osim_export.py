@@ -65,18 +65,23 @@ def _body(name: str, mass: float, com, inertia) -> str:
             f"<inertia>{_v(six)}</inertia></Body>")
 
 
+ACTUATORS = ("muscles", "path_actuators", "rigid_muscles")
+
+
 def osim_xml(data: ModelData, actuators: str = "muscles", reserves_Nm: float = 0.0) -> str:
     """The model as an OpenSim 4 (``Version="40000"``) document.
 
     ``actuators``: ``"muscles"`` (Thelen2003Muscle, the default; Thelen's minimum activation is
     0.01) or ``"path_actuators"`` (PathActuator with optimal force F_max and controls in
     [0, 1]: what Static Optimization with muscle physiology off optimises, without Thelen's
-    0.01 activation floor, which would put a 0.31 N/cm^2 floor under every stress).
+    0.01 activation floor, which would put a 0.31 N/cm^2 floor under every stress), or
+    ``"rigid_muscles"`` (DeGrooteFregly2016Muscle with rigid tendons and no passive fibre
+    force: the closest OpenSim muscle to ours, for forward simulations such as CMC).
     ``reserves_Nm`` > 0 adds a CoordinateActuator of that optimal force on every coordinate
     (reserve actuators, as OpenSim's CMC usually needs).
     """
-    if actuators not in ("muscles", "path_actuators"):
-        raise ValueError(f"unknown actuators '{actuators}' (valid: muscles, path_actuators)")
+    if actuators not in ACTUATORS:
+        raise ValueError(f"unknown actuators '{actuators}' (valid: {', '.join(ACTUATORS)})")
     ranges = dict(zip(data.coordinates, data.ranges_rad))
     path_of = {"thorax": "/ground"}
     bodies, joints = [], []
@@ -108,6 +113,17 @@ def osim_xml(data: ModelData, actuators: str = "muscles", reserves_Nm: float = 0
             forces.append(f'<PathActuator name="{mus.name}"><min_control>0</min_control>'
                           f"<max_control>1</max_control><optimal_force>{f_max!r}</optimal_force>"
                           f"{path}</PathActuator>")
+            continue
+        if actuators == "rigid_muscles":
+            forces.append(
+                f'<DeGrooteFregly2016Muscle name="{mus.name}">{path}'
+                f"<max_isometric_force>{f_max!r}</max_isometric_force>"
+                f"<optimal_fiber_length>{mus.optimal_fiber_length_m!r}</optimal_fiber_length>"
+                f"<tendon_slack_length>{mus.tendon_slack_length_m!r}</tendon_slack_length>"
+                f"<pennation_angle_at_optimal>{mus.pennation_rad!r}</pennation_angle_at_optimal>"
+                "<ignore_tendon_compliance>true</ignore_tendon_compliance>"
+                "<ignore_passive_fiber_force>true</ignore_passive_fiber_force>"
+                "</DeGrooteFregly2016Muscle>")
             continue
         forces.append(
             f'<Thelen2003Muscle name="{mus.name}">{path}'

@@ -13,7 +13,7 @@ SOLVER_DESCRIPTIONS = {
     "nlp_p3": "exact min sum s^3, A s = b, 0 <= s <= ub (Crowninshield-Brand p = 3)",
     "opensim_so": "OpenSim 4.6 Static Optimization (sum a^2) on our exported model (optional extra)",
     "moco_inverse": "OpenSim Moco MocoInverse (DeGrooteFregly2016 muscles, finite differences; optional extra)",
-    "opensim_cmc": "OpenSim Computed Muscle Control (Thelen muscles, 1 N m reserves; optional extra)",
+    "opensim_cmc": "OpenSim Computed Muscle Control (rigid-tendon DGF muscles, 1 N m reserves; optional extra)",
     "dc_p2": "direct collocation, whole motion: min integral sum s^2 + tracking (CasADi + IPOPT)",
     "dc_p3": "direct collocation, whole motion: min integral sum s^3 + tracking (CasADi + IPOPT)",
 }
@@ -42,7 +42,7 @@ def backends_for(solver: str) -> list[str]:
     if solver == "moco_inverse":
         return ["degroote_fregly"]
     if solver == "opensim_cmc":
-        return ["thelen"]
+        return ["degroote_fregly"]
     if solver in ("dc_p2", "dc_p3"):
         from solvers.collocation import SCHEMES
 
@@ -60,7 +60,7 @@ def backend_description(solver: str, backend: str) -> str:
     if solver in ("dc_p2", "dc_p3"):
         return f"{backend} transcription"
     if solver == "opensim_cmc":
-        return "Thelen2003 muscles (compliant tendon, activation dynamics), fast target, 10 ms window"
+        return "DeGrooteFregly2016 muscles, rigid tendon, no passive force, fast target, 10 ms window"
     if solver == "moco_inverse":
         return "rigid tendon, no passive fibre force, 1 N m reserves, mesh from the settings"
     if solver == "opensim_so":

@@ -81,7 +81,7 @@ def test_cmc_runs_on_a_short_motion_and_tracks(tmp_path, salute):
 
     from problems.opensim_io import read_storage
 
-    _write_short(tmp_path, salute, 31, "muscles", reserves=1.0)
+    _write_short(tmp_path, salute, 31, "rigid_muscles", reserves=1.0)
     opensim_tool.run("cmc", "--model", str(tmp_path / "arm30.osim"), "--motion", str(tmp_path / "m.mot"),
                      "--out", str(tmp_path), "--coordinates", ",".join(salute.model.data.coordinates),
                      "--t0", "0", "--t1", "0.12")
