@@ -22,9 +22,10 @@ def _case_label(row) -> str:
 
 def stresses(ax, df: pd.DataFrame, pcsa_cm2: dict | None = None) -> None:
     """Fig. 4 style: each muscle's stress over time, % of 31.39 N/cm^2 (one case)."""
-    for muscle, g in df.groupby("muscle", sort=False):
+    for i, (muscle, g) in enumerate(df.groupby("muscle", sort=False)):
         label = f"{muscle} ({pcsa_cm2[muscle]:.1f})" if pcsa_cm2 else muscle
-        ax.plot(g["t_s"], 100 * g["stress_Ncm2"] / MAX_STRESS_NCM2, lw=0.9, label=label)
+        style = ("-", "--", ":")[(i // 10) % 3]  # ten colours, so every ten muscles change dash
+        ax.plot(g["t_s"], 100 * g["stress_Ncm2"] / MAX_STRESS_NCM2, lw=0.9, ls=style, label=label)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("stress (% of 31.39 N/cm²)")
     ax.legend(fontsize=5, ncol=3, loc="upper right", title="muscle (PCSA cm²)", title_fontsize=6)
