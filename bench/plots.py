@@ -56,13 +56,14 @@ def trajectories(ax, t_s, q_desired_deg, q_sim_deg, dofs) -> None:
 
 
 def cost_vs_runtime(ax, summary: pd.DataFrame) -> None:
-    """Mean p = 2 criterion against total solve time, every case."""
-    for mode, marker in (("open_loop", "o"), ("tracking", "s")):
-        s = summary[summary["mode"] == mode]
-        ax.scatter(s["time_solve_s"], s["cost_p2"], marker=marker, label=mode)
-        for _, row in s.iterrows():
-            ax.annotate(f"{row['solver']}[{row['backend']}]", (row["time_solve_s"], row["cost_p2"]),
-                        fontsize=5)
+    """Mean p = 2 criterion against total solve time for the cases of one problem; the
+    primary backend of each solver is labelled."""
+    for mode, marker in (("open_loop", "o"), ("tracking", "s"), ("trajectory", "^")):
+        s = summary[(summary["mode"] == mode) & summary["cost_p2"].notna()]
+        ax.scatter(s["time_solve_s"], s["cost_p2"], marker=marker, label=mode, alpha=0.8)
+        for _, row in s[s["backend"].isin(PRIMARY_BACKENDS)].iterrows():
+            ax.annotate(row["solver"], (row["time_solve_s"], row["cost_p2"]), fontsize=6,
+                        xytext=(3, 3), textcoords="offset points")
     ax.set_xscale("log")
     ax.set_xlabel("solve time, whole motion (s)")
     ax.set_ylabel("mean C (p = 2), N/cm²")
@@ -91,7 +92,7 @@ def pinv_gap(ax, frames: pd.DataFrame) -> None:
 
 def save(fig, out: Path, name: str) -> None:
     for ext in ("png", "pdf"):
-        fig.savefig(out / f"{name}.{ext}", dpi=150, bbox_inches="tight")
+        fig.savefig(out / f"{name}.{ext}", dpi=110, bbox_inches="tight")
     plt.close(fig)
 
 
@@ -99,11 +100,12 @@ def save_all(out: Path, summary: pd.DataFrame, frames: pd.DataFrame, stresses_df
              dofs: list[str], pcsa: dict) -> list[str]:
     """All standard plots, per problem; returns the file stems written."""
     written = []
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    cost_vs_runtime(ax, summary)
-    save(fig, out, "cost_vs_runtime")
-    written.append("cost_vs_runtime")
     for prob, fr in frames.groupby("problem", sort=False):
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        cost_vs_runtime(ax, summary[summary["problem"] == prob])
+        ax.set_title(prob)
+        save(fig, out, f"cost_vs_runtime_{prob}")
+        written.append(f"cost_vs_runtime_{prob}")
         for name, fn in (("active_counts", active_counts), ("pinv_gap", pinv_gap)):
             fig, ax = plt.subplots(figsize=(7, 3.5))
             fn(ax, fr)

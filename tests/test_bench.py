@@ -27,7 +27,7 @@ def test_cases_write_summary_frames_and_report(tmp_path):
     assert sto.exists()  # OpenSim-readable results of the primary backends
     report = build(tmp_path, with_plots=True)
     assert "salute" in report.read_text()
-    assert (tmp_path / "cost_vs_runtime.png").exists()
+    assert (tmp_path / "cost_vs_runtime_salute.png").exists()
     # resume skips finished cases
     run_cases(cases, tmp_path, default_settings(), resume=True, write_stresses=True, progress=False)
     assert len(pd.read_csv(tmp_path / "summary.csv")) == 3
