@@ -34,7 +34,7 @@ QPSOLVERS_OPTIONS = {
 }
 OWN_BACKENDS = {
     "dual_newton": "our batched semismooth Newton on the 5x5 dual (exact, numpy)",
-    "osqp_warm": "OSQP solver object kept across frames and warm-started (eps 1e-10, polish)",
+    "osqp_warm": "OSQP solver object kept across frames, warm-started unless warm=False (eps 1e-10, polish)",
     "cvxpy": "cvxpy DPP problem built once, parameters updated per frame (Clarabel)",
 }
 
@@ -101,7 +101,7 @@ class QPSolver:
     def setup(self, n: int, m: int) -> None:
         """Build persistent solver objects (timed as setup by the harness)."""
         if self.backend == "osqp_warm":
-            self._impl = _OsqpWarm(n, m)
+            self._impl = _OsqpWarm(n, m, warm=self.warm)
         elif self.backend == "cvxpy":
             self._impl = _CvxpyDpp(n, m, bounded=self.bounded, p=2)
         self._last = None
@@ -198,7 +198,7 @@ def _iterations(extras) -> int:
 class _OsqpWarm:
     """One OSQP object for all frames; A's values and the bounds are updated per frame."""
 
-    def __init__(self, n: int, m: int):
+    def __init__(self, n: int, m: int, warm: bool = True):
         import osqp
         from scipy import sparse
 
@@ -210,7 +210,7 @@ class _OsqpWarm:
         self.solver = osqp.OSQP()
         self.solver.setup(p_mat, np.zeros(m), self.c_mat, np.zeros(n + m), np.ones(n + m),
                           eps_abs=1e-10, eps_rel=1e-10, polishing=True, max_iter=200000,
-                          verbose=False, warm_starting=True)
+                          verbose=False, warm_starting=warm)
         # Column-major positions of A's entries inside the stacked constraint matrix.
         self._rows = self.c_mat.indices
         self._mask = self._rows < n
