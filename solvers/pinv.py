@@ -78,7 +78,14 @@ class PinvSolver:
         self.backend = self.settings.backend
 
     def setup(self, n: int, m: int) -> None:
-        """Nothing to build: the method is closed form."""
+        """The method is closed form; for the compiled backend this loads (or JIT-compiles)
+        the kernel on a tiny frame, so that compilation counts as setup, not as solve time."""
+        if self.backend == "numba":
+            from solvers.pinv_compiled import pinv_frames, pinv_one
+
+            a = np.eye(n, m) + 0.1
+            pinv_one(a, np.ones(n), np.full(m, 30.0), *self._args())
+            pinv_frames(a[None], np.ones((1, n)), np.full((1, m), 30.0), *self._args())
 
     def _args(self):
         s = self.settings
