@@ -158,9 +158,12 @@ def run_case(case: Case, settings: dict, cache: dict) -> CaseResult:
     raise ValueError(f"unknown mode '{case.mode}' (valid: {', '.join(MODES)})")
 
 
-#: Backends run in tracking mode in the full run (each qpsolvers backend also runs open loop).
 def all_cases(problems: list[str], quick: bool) -> list[Case]:
-    """The case list of ``bench all`` (``quick``: the CI subset)."""
+    """The case list of ``bench all`` (``quick``: the CI subset).
+
+    Every per-frame backend runs open loop; the fast or warm-startable ones also run in the
+    tracking loop; collocation and the OpenSim tools run once per problem.
+    """
     cases = []
     for prob in problems:
         for solver in ("pinv", "qp_nonneg", "qp_bounded", "nlp_p3"):
