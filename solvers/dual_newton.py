@@ -14,6 +14,9 @@ from __future__ import annotations
 import numpy as np
 
 MAX_SLOPE = 1e8  # cap on dsigma/dz for p > 2 near sigma = 0
+#: Above this p the problem is solved in scaled stresses from a p = 2 warm start (see _scaled);
+#: up to it the plain iteration converges in ~15 steps and is faster.
+SCALE_ABOVE_P = 4.0
 
 
 def primal_from_dual(z: np.ndarray, ub: np.ndarray, p: float) -> tuple[np.ndarray, np.ndarray]:
@@ -48,7 +51,7 @@ def dual_newton(A, b, ub, p: float = 2.0, lam0=None, tol_rel: float = 1e-12,
     A = np.asarray(A, dtype=float)
     b = np.asarray(b, dtype=float)
     ub = np.asarray(ub, dtype=float)
-    if p != 2 and lam0 is None:
+    if p > SCALE_ABOVE_P and lam0 is None:
         return _scaled(A, b, ub, p, tol_rel, max_iterations)
     frames, n, _ = A.shape
     if lam0 is None:
@@ -94,7 +97,7 @@ def dual_newton(A, b, ub, p: float = 2.0, lam0=None, tol_rel: float = 1e-12,
 
 
 def _scaled(A, b, ub, p, tol_rel, max_iterations):
-    """p != 2: solve in u = sigma / s, s the p = 2 solution's peak stress, from a warm start.
+    """p > SCALE_ABOVE_P: solve in u = sigma / s, s the p = 2 solution's peak stress, from a warm start.
 
     Scaling puts the stresses near 1, so ``u^(p-1)`` stays well conditioned for large p; the
     multipliers start from the least-squares fit of ``A_s^T lam = u_2^(p-1)`` over the

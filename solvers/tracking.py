@@ -109,12 +109,30 @@ def simulate(model: ArmModel, x0: np.ndarray, sigma: np.ndarray, f_hand: np.ndar
     return states
 
 
-def _interval_terms(model: ArmModel, x: np.ndarray, f_hand: np.ndarray, h: float,
-                    substeps: int) -> tuple[np.ndarray, np.ndarray]:
-    """The note's interval accelerations: A (n, m) and qdd_ge (n,) from m + 1 integrations."""
+def _interval_terms(model: ArmModel, x: np.ndarray, f_hand: np.ndarray, h: float, substeps: int,
+                    a_now: np.ndarray | None = None, qdd_ge_now: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """The note's interval accelerations: A (n, m) and qdd_ge (n,) from m + 1 integrations.
+
+    All m + 1 trajectories start at the same state, where the dynamics are affine in the
+    stresses: the first RK4 stage of trajectory j is the zero-stress one plus column j of the
+    instantaneous A.  Given ``a_now`` and ``qdd_ge_now`` (the frame's instantaneous terms) that
+    stage is formed exactly without evaluating the model 31 times.
+    """
     n, m = model.data.n_dof, model.data.n_muscles
     stresses = np.vstack([np.zeros(m), np.eye(m)])  # row 0: zero stress; row j: unit in j-1
-    ends = _rk4(model, np.tile(x, (m + 1, 1)), stresses, np.tile(f_hand, (m + 1, 1)), h, substeps)
+    states = np.tile(x, (m + 1, 1))
+    forces = np.tile(f_hand, (m + 1, 1))
+    if a_now is None or substeps != 1:
+        ends = _rk4(model, states, stresses, forces, h, substeps)
+    else:
+        fn = model.state_derivative
+        k1 = np.tile(np.concatenate([x[n:], qdd_ge_now]), (m + 1, 1))
+        k1[1:, n:] += a_now.T
+        k2 = evaluate_batched(fn, states + 0.5 * h * k1, stresses, forces)[0]
+        k3 = evaluate_batched(fn, states + 0.5 * h * k2, stresses, forces)[0]
+        k4 = evaluate_batched(fn, states + h * k3, stresses, forces)[0]
+        ends = states + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
     v0 = ends[0, n:]
     return ((ends[1:, n:] - v0) / h).T, (v0 - x[n:]) / h
 
@@ -151,7 +169,8 @@ def track(model: ArmModel, motion: Motion, solver, settings: TrackingSettings | 
         fs = build_frames(model, t[k:k + 1], x[None, :n], x[None, n:], motion.qdd_rad_s2[k:k + 1],
                           motion.f_hand_N[k:k + 1])
         if settings.accelerations == "interval" and k + 1 < frames:
-            a_mat, qdd_ge = _interval_terms(model, x, motion.f_hand_N[k], h, settings.substeps)
+            a_mat, qdd_ge = _interval_terms(model, x, motion.f_hand_N[k], h, settings.substeps,
+                                            fs.A[0], fs.qdd_ge_rad_s2[0])
             target = (motion.qd_rad_s[k + 1] - motion.qd_rad_s[k]) / h + correction
         else:
             a_mat, qdd_ge = fs.A[0], fs.qdd_ge_rad_s2[0]

@@ -49,3 +49,15 @@ def test_interval_mode_tracks(salute):
     res = track(salute.model, short, PinvSolver(), TrackingSettings(accelerations="interval"))
     assert res.frames_done == 41
     assert np.abs(res.error_deg(short)).max() < 0.5
+
+
+def test_interval_first_stage_shortcut_is_exact(salute):
+    """The interval terms' first RK4 stage taken from the instantaneous A equals evaluating it."""
+    model, m = salute.model, salute.motion
+    k = 222
+    x = np.r_[m.q_rad[k], m.qd_rad_s[k]]
+    fs = build_frames(model, [0], x[None, :5], x[None, 5:], np.zeros((1, 5)), m.f_hand_N[k:k + 1])
+    full = _interval_terms(model, x, m.f_hand_N[k], 0.005, 1)
+    fast = _interval_terms(model, x, m.f_hand_N[k], 0.005, 1, fs.A[0], fs.qdd_ge_rad_s2[0])
+    assert np.abs(full[0] - fast[0]).max() <= 1e-12 * np.abs(full[0]).max()
+    assert np.allclose(full[1], fast[1], rtol=1e-12, atol=1e-9)
