@@ -195,12 +195,6 @@ class ArmModel:
         return ca.Function("hand_position", [self._q], [self._point(self.data.hand_point)])
 
     @cached_property
-    def body_origins(self) -> ca.Function:
-        """Origins (3, bodies) m of every moving body, for plots and checks."""
-        origins = ca.horzcat(*[self._poses[b.name].origin_m for b in self.data.bodies])
-        return ca.Function("body_origins", [self._q], [origins])
-
-    @cached_property
     def frame_terms(self) -> ca.Function:
         """Everything a frame problem needs: ``M``, ``V+G+E``, ``R``, ``L``, ``Ldot``."""
         q, qd, f = self._q, self._qd, self._f_hand

@@ -18,22 +18,6 @@ class FrameError(ValueError):
     """Bad input to a frame problem; the message names the array and the frame."""
 
 
-@dataclass(frozen=True)
-class FrameProblem:
-    """One frame: find ``sigma`` (m,) N/cm^2 with ``A sigma = b`` and ``lb <= sigma <= ub``."""
-
-    A: np.ndarray  # (n, m) rad/s^2 per N/cm^2
-    b: np.ndarray  # (n,) rad/s^2
-    lb: np.ndarray  # (m,) N/cm^2
-    ub: np.ndarray  # (m,) N/cm^2
-    index: int = -1
-    t_s: float = float("nan")
-
-    def __post_init__(self) -> None:
-        check_problem_arrays(self.A[None], self.b[None], self.lb[None], self.ub[None],
-                             f"frame {self.index}")
-
-
 def check_problem_arrays(A, b, lb, ub, where: str = "frames") -> None:
     """Validate stacked frame arrays (F, n, m), (F, n), (F, m), (F, m); raise FrameError."""
     if A.ndim != 3:
@@ -86,9 +70,6 @@ class FrameSet:
     @property
     def n_frames(self) -> int:
         return self.t_s.shape[0]
-
-    def frame(self, k: int) -> FrameProblem:
-        return FrameProblem(self.A[k], self.b[k], self.lb[k], self.ub[k], k, float(self.t_s[k]))
 
 
 def build_frames(model: ArmModel, t_s, q_rad, qd_rad_s, qdd_rad_s2, f_hand_N) -> FrameSet:

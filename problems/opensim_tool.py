@@ -4,7 +4,6 @@ OpenSim's wheel bundles its own CasADi library, which cannot share a process wit
 ``casadi`` package, so everything that touches OpenSim runs here, in a child process that
 never imports casadi (``python -m problems.opensim_tool ...``), and talks through files.
 
-    python -m problems.opensim_tool export --out M.osim
     python -m problems.opensim_tool evaluate --model M.osim --postures Q.npy --out R.npz
     python -m problems.opensim_tool reference --reference-dir DIR --postures Q.npy \
         --muscles DELT1,... --out R.npz
@@ -13,6 +12,7 @@ never imports casadi (``python -m problems.opensim_tool ...``), and talks throug
 from __future__ import annotations
 
 import argparse
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -266,9 +266,6 @@ def _tool_parser(sub, name: str):
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
-    e = sub.add_parser("export")
-    e.add_argument("--out", required=True)
-    e.add_argument("--model-file", default=None)
     v = sub.add_parser("evaluate")
     v.add_argument("--model", required=True)
     v.add_argument("--postures", required=True)
@@ -291,21 +288,15 @@ def main(argv: list[str] | None = None) -> int:
     cm.add_argument("--window", type=float, default=0.01)
     args = parser.parse_args(argv)
     if args.cmd == "cmc":
-        import json
-
         res = computed_muscle_control(Path(args.model), Path(args.motion), Path(args.out),
                                       args.coordinates.split(","), args.kp, args.kv, args.window,
                                       args.t0, args.t1)
         (Path(args.out) / "cmc_run.json").write_text(json.dumps(res))
     elif args.cmd == "moco":
-        import json
-
         res = moco_inverse(Path(args.model), Path(args.motion), Path(args.out), args.mesh, args.t0,
                            args.t1, args.tolerance)
         (Path(args.out) / "moco_run.json").write_text(json.dumps(res))
     elif args.cmd == "so":
-        import json
-
         res = static_optimization(Path(args.model), Path(args.motion), Path(args.out),
                                   bool(args.physiology), args.tolerance, args.t0, args.t1)
         (Path(args.out) / "so_run.json").write_text(json.dumps(res))
@@ -313,11 +304,6 @@ def main(argv: list[str] | None = None) -> int:
         res = reference_geometry(Path(args.reference_dir), np.load(args.postures),
                                  args.muscles.split(","))
         np.savez(args.out, **res)
-    elif args.cmd == "export":
-        from problems.model_data import DEFAULT_MODEL_FILE, load_model_data
-        from problems.osim_export import write_osim
-
-        write_osim(load_model_data(args.model_file or DEFAULT_MODEL_FILE), Path(args.out))
     else:
         np.savez(args.out, **evaluate(Path(args.model), np.load(args.postures)))
     return 0
