@@ -253,7 +253,10 @@ class ArmModel:
     @cached_property
     def deliverable_stress(self) -> ca.Function:
         """``ub`` (m,) N/cm^2 as a function of the state (q, qd): geometry then muscle curves."""
-        lengths, ldot, _ = self.muscle_geometry(self._q, self._qd)
+        # Lengthening velocity as one forward directional derivative (not the full moment arms):
+        # this function sits inside every collocation node's constraints and their derivatives.
+        lengths = self._muscle_lengths_expr()
+        ldot = ca.jtimes(lengths, self._q, self._qd)
         ub = self.capacity(lengths, ldot)[0]
         return ca.Function("deliverable_stress", [self._q, self._qd], [ub], ["q_rad", "qd_rad_s"], ["ub_Ncm2"])
 
