@@ -23,8 +23,24 @@ def criterion(sigma: np.ndarray, p: float) -> np.ndarray:
     return np.sum(np.abs(sigma) ** p, axis=1) ** (1.0 / p)
 
 
+#: Open-loop cases of one problem share the same frame arrays: their optimum is computed once.
+#: Keyed by the arrays' identity; the arrays themselves are held so an id cannot be reused.
+_OPTIMA: dict[tuple[int, int, float], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
 def exact_optimum(res: CaseResult, p: float) -> np.ndarray:
     """The bounded optimum's criterion on the case's frames (NaN where not computable)."""
+    key = (id(res.A), id(res.ub), p)
+    hit = _OPTIMA.get(key)
+    if hit is not None and hit[0] is res.A and hit[1] is res.ub:
+        return hit[2]
+    out = _exact_optimum(res, p)
+    if res.case.mode == "open_loop":  # only these share frames; others would just hold memory
+        _OPTIMA[key] = (res.A, res.ub, out)
+    return out
+
+
+def _exact_optimum(res: CaseResult, p: float) -> np.ndarray:
     ok = np.isfinite(res.A).all(axis=(1, 2)) & np.isfinite(res.b).all(axis=1)
     out = np.full(res.t_s.size, np.nan)
     if ok.any():
