@@ -1,211 +1,126 @@
-"""Benchmark cases: (problem, solver, backend, mode), and running one of them.
-
-Modes: ``open_loop`` (the per-frame solver on the desired frames, batched where the solver
-can) and ``tracking`` (inside the forward-dynamic loop with on-line correction).
-"""
+"""Benchmark cases: (problem, method, backend, mode, parameters), their ids, the case list
+of ``bench all`` (as data), and running one case through the Method contract."""
 
 from __future__ import annotations
 
-import time
-from dataclasses import asdict, dataclass, field
+import hashlib
+import json
+from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
+from bench.settings import apply_overrides
+from solvers.method import MODES, Run  # noqa: F401  (MODES re-exported for the CLI)
+from solvers.registry import check_case, get_method
 
-from problems.frames import FrameSet, motion_frames
-from problems.muscles import activation_from_stress
-from problems.registry import Problem, get_problem
-from solvers.base import Status
-from solvers.registry import backends_for, make_solver
-from solvers.tracking import TrackingSettings, track
-
-MODES = ("open_loop", "tracking", "trajectory")
-#: One backend per solver stands for it in the per-case plots and OpenSim .sto files
+#: One backend per method stands for it in the per-case plots and OpenSim .sto files
 #: (the others give the same stresses to solver precision, as summary.csv shows).
 PRIMARY_BACKENDS = ("numba", "dual_newton", "trapezoidal", "physiology_off", "degroote_fregly")
-#: Whole-trajectory solvers (mode "trajectory"); backends are transcription schemes.
-TRAJECTORY_SOLVERS = {"dc_p2": 2.0, "dc_p3": 3.0}
+
+
+def _fmt(value) -> str:
+    return json.dumps(value, sort_keys=True, default=str) if isinstance(value, (dict, list)) else str(value)
 
 
 @dataclass(frozen=True)
 class Case:
     problem: str
-    solver: str
+    solver: str  # the method's name
     backend: str
     mode: str
+    params: tuple = field(default=())  # sorted (dotted setting key, value) overrides
+
+    @classmethod
+    def make(cls, problem: str, solver: str, backend: str, mode: str, params: dict | None = None) -> "Case":
+        return cls(problem, solver, backend, mode, tuple(sorted((params or {}).items())))
 
     @property
-    def key(self) -> tuple[str, str, str, str]:
-        return (self.problem, self.solver, self.backend, self.mode)
+    def id(self) -> str:
+        """``problem/method[backend]/mode`` plus ``?key=value&...`` for every override."""
+        base = f"{self.problem}/{self.solver}[{self.backend}]/{self.mode}"
+        return base + ("?" + "&".join(f"{k}={_fmt(v)}" for k, v in self.params) if self.params else "")
 
     def label(self) -> str:
-        return f"{self.problem}/{self.solver}[{self.backend}]/{self.mode}"
+        return self.id
+
+    @property
+    def slug(self) -> str:
+        """A file name for the case: readable head, hash of the whole id."""
+        digest = hashlib.sha1(self.id.encode()).hexdigest()[:12]
+        return f"{self.problem}__{self.solver}__{self.backend}__{self.mode}__{digest}"
+
+    def settings(self, base: dict) -> dict:
+        return apply_overrides(base, dict(self.params))
+
+    def fingerprint(self, base: dict) -> str:
+        """Hash of every setting that changes this case's answer (the method says which), so
+        that a stored result made under other settings is not taken for this case."""
+        method = get_method(self.solver)
+        used = method.parameters(self.backend, self.mode, self.settings(base))
+        return hashlib.sha1(json.dumps(used, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-@dataclass
-class CaseResult:
-    """What a case produced, on the frames the solver actually faced."""
+@dataclass(frozen=True)
+class Entry:
+    """One line of the case list: a method's backend in some modes (``quick_modes`` in the CI
+    subset), on every problem or only on ``problems``."""
 
-    case: Case
-    t_s: np.ndarray  # (F,)
-    A: np.ndarray  # (F, n, m)
-    b: np.ndarray  # (F, n)
-    lb: np.ndarray
-    ub: np.ndarray  # (F, m)
-    sigma_Ncm2: np.ndarray  # (F, m) NaN where not solved / not reached
-    activation: np.ndarray  # (F, m)
-    status: list[Status]
-    iterations: np.ndarray
-    time_frame_s: np.ndarray
-    time_setup_s: float
-    time_solve_s: float
-    eliminated: np.ndarray  # (F,) count (pinv), else 0
-    saturated: np.ndarray  # (F,)
-    error_deg: np.ndarray | None  # (F, n) tracking error, None for open loop
-    q_rad: np.ndarray | None  # (F, n) simulated
-    message: str = ""
-    extra: dict = field(default_factory=dict)  # solver-specific summary columns
+    method: str
+    backend: str
+    modes: tuple[str, ...]
+    quick_modes: tuple[str, ...] = ()
+    problems: tuple[str, ...] | None = None
 
 
-def _counts(info: list[dict], key: str) -> np.ndarray:
-    return np.array([len(i.get(key, [])) for i in info], dtype=float)
+OL, TR, TJ = ("open_loop",), ("open_loop", "tracking"), ("trajectory",)
+_QP = [("dual_newton", TR, TR), ("osqp_warm", TR, ()), ("cvxpy", OL, ()), ("daqp", TR, ()),
+       ("quadprog", TR, ()), ("proxqp", TR, ()), ("osqp", OL, ()), ("clarabel", OL, ()), ("highs", OL, ()),
+       ("piqp", OL, ()), ("scs", OL, ())]
+#: The case list of ``bench all``, per problem, in this order.
+BENCH_ALL: list[Entry] = [
+    Entry("pinv", "numba", TR, TR),
+    Entry("pinv", "numpy", OL),
+    *[Entry("qp_nonneg", b, m, q) for b, m, q in _QP],
+    *[Entry("qp_bounded", b, m, q + (OL if b in ("daqp", "osqp_warm") and not q else ())) for b, m, q in _QP],
+    Entry("nlp_p3", "dual_newton", TR, TR),
+    Entry("nlp_p3", "casadi", TR),
+    Entry("nlp_p3", "cvxpy", OL),
+    Entry("opensim_so", "physiology_off", OL, OL),
+    Entry("opensim_so", "physiology_on", OL),
+    Entry("moco_inverse", "degroote_fregly", TJ),
+    Entry("opensim_cmc", "degroote_fregly", ("tracking",)),
+    Entry("dc_p2", "trapezoidal", TJ, TJ),
+    # Hermite-Simpson costs about four times the trapezoidal solve: on the salute only.
+    Entry("dc_p2", "hermite_simpson", TJ, problems=("salute",)),
+    Entry("dc_p3", "trapezoidal", TJ, TJ),
+    Entry("dc_p3", "hermite_simpson", TJ, problems=("salute",)),
+]
 
 
-def _reserve_extra(info: list[dict]) -> dict:
-    """Largest reserve acceleration (rad/s^2) when the solver ran with reserves."""
-    used = [np.abs(i["reserve_rad_s2"]).max() for i in info if "reserve_rad_s2" in i]
-    return {"reserve_max_rad_s2": float(max(used))} if used else {}
-
-
-def run_open_loop(case: Case, problem: Problem, frames: FrameSet, solver) -> CaseResult:
-    t0 = time.perf_counter()
-    solver.setup(frames.A.shape[1], frames.A.shape[2])
-    setup_s = time.perf_counter() - t0
-    sol = solver.solve_frames(frames.A, frames.b, frames.lb, frames.ub)
-    sigma = np.where(np.array([s is Status.SOLVED or s is Status.INACCURATE
-                               for s in sol.status])[:, None], sol.sigma_Ncm2, np.nan)
-    act = activation_from_stress(sigma, frames.ub)
-    bad = [m for m in sol.messages if m]
-    return CaseResult(case, frames.t_s, frames.A, frames.b, frames.lb, frames.ub, sigma, act,
-                      sol.status, sol.iterations, sol.time_frame_s, setup_s, sol.time_solve_s,
-                      _counts(sol.info, "eliminated"), _counts(sol.info, "saturated"), None, None,
-                      "; ".join(bad[:3]), _reserve_extra(sol.info))
-
-
-def run_tracking(case: Case, problem: Problem, solver, settings: TrackingSettings) -> CaseResult:
-    t0 = time.perf_counter()
-    solver.setup(problem.model.data.n_dof, problem.model.data.n_muscles)
-    setup_s = time.perf_counter() - t0
-    res = track(problem.model, problem.motion, solver, settings)
-    status = [s if k < res.frames_done else Status.FAILED for k, s in enumerate(res.status)]
-    bad = [m for m in res.messages[: res.frames_done + 1] if m and m != "not reached"]
-    return CaseResult(case, res.t_s, res.A, res.b, np.zeros_like(res.ub), res.ub, res.sigma_Ncm2,
-                      res.activation, status, res.iterations, res.time_frame_s, setup_s,
-                      res.time_total_s, _counts(res.info, "eliminated"),
-                      _counts(res.info, "saturated"), res.error_deg(problem.motion), res.q_rad,
-                      "; ".join(bad[:3]), _reserve_extra(res.info[: res.frames_done]))
-
-
-def run_trajectory(case: Case, problem: Problem, settings: dict) -> CaseResult:
-    """Direct collocation over the whole motion, scored at the mesh nodes."""
-    from solvers.collocation import CollocationSettings, forward_replay, nodes_frame_problems, solve_collocation
-
-    opts = {**settings["collocation"], "p": TRAJECTORY_SOLVERS[case.solver], "scheme": case.backend}
-    res = solve_collocation(problem.model, problem.motion, CollocationSettings(**opts))
-    fs = nodes_frame_problems(problem.model, res)
-    frames = res.t_s.size
-    status = [Status.SOLVED if res.success else Status.FAILED] * frames
-    drift = forward_replay(problem.model, res) if res.success else np.full_like(res.q_rad, np.nan)
-    over = np.flatnonzero(np.nanmax(np.abs(drift), axis=1) > 1.0)
-    time_to_1deg = float(res.t_s[over[0]] - res.t_s[0]) if over.size else np.nan
-    per_frame = np.full(frames, res.time_solve_s / max(frames - 1, 1))
-    return CaseResult(case, res.t_s, fs.A, fs.b, fs.lb, fs.ub, res.sigma_Ncm2, res.activation, status,
-                      np.full(frames, res.iterations), per_frame, res.time_setup_s, res.time_solve_s,
-                      np.zeros(frames), np.zeros(frames), np.degrees(res.q_rad - res.q_desired_rad),
-                      res.q_rad, "" if res.success else f"IPOPT: {res.status}",
-                      {"replay_drift_deg_max": float(np.nanmax(np.abs(drift))),
-                       "replay_time_to_1deg_s": time_to_1deg,
-                       "constraint_violation_max": res.max_violation, "ipopt_status": res.status,
-                       "mesh_intervals": opts["intervals"], "compile_s": res.info.get("compile_s", 0.0),
-                       "derivatives": res.info.get("derivatives", "")})
-
-
-def run_case(case: Case, settings: dict, cache: dict) -> CaseResult:
-    """Run one case.  ``cache`` shares problems and open-loop frames between cases."""
-    if case.problem not in cache:
-        problem = get_problem(case.problem)
-        cache[case.problem] = (problem, motion_frames(problem.model, problem.motion))
-    problem, frames = cache[case.problem]
-    from bench.opensim_cases import run_cmc, run_moco_inverse, run_opensim_so
-
-    if case.solver == "opensim_so":
-        return run_opensim_so(case, problem, frames, settings, Path(cache.get("_out", ".")))
-    if case.solver == "opensim_cmc":
-        return run_cmc(case, problem, settings, Path(cache.get("_out", ".")))
-    if case.solver == "moco_inverse":
-        return run_moco_inverse(case, problem, frames, settings, Path(cache.get("_out", ".")))
-    if case.mode == "trajectory":
-        if case.solver not in TRAJECTORY_SOLVERS:
-            raise ValueError(f"'{case.solver}' is a per-frame solver; mode trajectory is for "
-                             f"{', '.join(TRAJECTORY_SOLVERS)}")
-        return run_trajectory(case, problem, settings)
-    extra = {"reserve_weight": settings["reserve_weight"]} if (
-        settings.get("reserve_weight") and case.solver.startswith("qp_")) else {}
-    solver = make_solver(case.solver, case.backend, **extra)
-    if case.mode == "open_loop":
-        return run_open_loop(case, problem, frames, solver)
-    if case.mode == "tracking":
-        return run_tracking(case, problem, solver, TrackingSettings(**settings["tracking"]))
-    raise ValueError(f"unknown mode '{case.mode}' (valid: {', '.join(MODES)})")
-
-
-def all_cases(problems: list[str], quick: bool) -> list[Case]:
-    """The case list of ``bench all`` (``quick``: the CI subset).
-
-    Every per-frame backend runs open loop; the fast or warm-startable ones also run in the
-    tracking loop; collocation and the OpenSim tools run once per problem.
-    """
+def all_cases(problems: list[str], quick: bool, table: list[Entry] | None = None) -> list[Case]:
+    """Expand the case list (``quick``: the CI subset); entries whose backend is not
+    installed here are left out."""
     cases = []
     for prob in problems:
-        for solver in ("pinv", "qp_nonneg", "qp_bounded", "nlp_p3"):
-            backends = backends_for(solver)
-            if quick:
-                backends = {"pinv": ["numba"], "qp_nonneg": ["dual_newton"],
-                            "qp_bounded": ["dual_newton", "daqp", "osqp_warm"],
-                            "nlp_p3": ["dual_newton"]}[solver]
-            for backend in backends:
-                cases.append(Case(prob, solver, backend, "open_loop"))
-                tracked = backend in ("numba", "dual_newton") or (not quick and backend in (
-                    "daqp", "quadprog", "osqp_warm", "proxqp", "casadi"))
-                if tracked:
-                    cases.append(Case(prob, solver, backend, "tracking"))
-        for backend in ("physiology_off", "physiology_on"):
-            if not quick or backend == "physiology_off":
-                cases.append(Case(prob, "opensim_so", backend, "open_loop"))
-        if not quick:
-            cases.append(Case(prob, "moco_inverse", "degroote_fregly", "trajectory"))
-            cases.append(Case(prob, "opensim_cmc", "degroote_fregly", "tracking"))
-        for solver in TRAJECTORY_SOLVERS:
-            # Hermite-Simpson costs about twice the trapezoidal solve: on the salute only.
-            schemes = ["trapezoidal"] + (["hermite_simpson"] if prob == "salute" and not quick else [])
-            for scheme in schemes:
-                cases.append(Case(prob, solver, scheme, "trajectory"))
+        for e in table or BENCH_ALL:
+            if e.problems is not None and prob not in e.problems:
+                continue
+            if e.backend not in get_method(e.method).backends:
+                continue
+            for mode in (e.quick_modes if quick else e.modes):
+                cases.append(Case(prob, e.method, e.backend, mode))
     return cases
 
 
-def default_settings() -> dict:
-    from solvers.collocation import CollocationSettings
+def run_case(case: Case, settings: dict, problems: dict, workdir: Path) -> tuple[Run | None, str | None]:
+    """Run one case: (Run, None), or (None, reason) when the method skips it.  ``problems``
+    caches Problem objects (and so their desired frames) between cases."""
+    from problems.registry import get_problem
 
-    return {"tracking": asdict(TrackingSettings()), "active_threshold_Ncm2": 0.01 * 31.39,
-            "reserve_weight": None,  # acceleration reserves for the QP solvers (cost w r^2)
-            "case_time_limit_s": 300.0,
-            "collocation": {**{k: v for k, v in asdict(CollocationSettings()).items()
-                               if k not in ("p", "scheme")},
-                            "intervals": 100, "activation_dynamics": True},
-            # OpenSim's own default tolerance, so the timing is what a user of SO gets.
-            "opensim": {"so_tolerance": 1e-4, "moco_mesh_interval_s": 0.06, "moco_tolerance": 1e-3,
-                        # CMC with Thelen muscles (compliant tendons, passive force) takes ~5 min per
-                        # simulated second and fails at 0.56 s; with rigid-tendon DGF muscles and no
-                        # passive force (our muscle model) it tracks the whole salute in ~40 s.
-                        "cmc_muscles": "rigid_muscles", "cmc_reserve_Nm": 1.0, "cmc_duration_s": 3.0,
-                        "cmc_time_limit_s": 1200.0}}
+    method = check_case(case.solver, case.backend, case.mode)
+    if case.problem not in problems:
+        problems[case.problem] = get_problem(case.problem)
+    problem = problems[case.problem]
+    reason = method.skip(problem, case.backend, case.mode)
+    if reason:
+        return None, reason
+    return method.run(problem, case.backend, case.mode, case.settings(settings), workdir), None

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
+import threading
 import time
 import traceback
 from pathlib import Path
@@ -13,9 +15,12 @@ import pandas as pd
 from tqdm import tqdm
 
 from bench import output, report
-from bench.cases import PRIMARY_BACKENDS, Case, all_cases, default_settings, run_case
-from bench.opensim_cases import CaseSkipped
-from bench.scoring import score, stresses_long, summary_columns
+from bench.cases import PRIMARY_BACKENDS, Case, all_cases, run_case
+from bench.scoring import score, stresses_wide, summary_columns
+from bench.settings import default_settings
+from bench.store import Store
+from solvers.method import MethodSkipped
+from solvers.registry import get_method
 
 
 class CaseTimeout(Exception):
@@ -32,9 +37,41 @@ def _alarm(signum, frame):
     raise CaseTimeout()
 
 
-def run_cases(cases: list[Case], out: Path, settings: dict, resume: bool, write_stresses: bool,
+def _key_row(case) -> dict:
+    return {"case_id": case.id, "problem": case.problem, "solver": case.solver, "backend": case.backend,
+            "mode": case.mode}
+
+
+def _time_limit(case, settings: dict) -> float:
+    if case.solver == "opensim_cmc":
+        return float(settings["opensim"]["cmc_time_limit_s"])
+    return float(settings["case_time_limit_s"])
+
+
+def _run_limited(case, settings: dict, problems: dict, out: Path):
+    """Run the method's own work under the case's time limit (the limit is disarmed before
+    anything is scored or written)."""
+    limit = _time_limit(case, settings)
+    use_alarm = hasattr(signal, "setitimer") and threading.current_thread() is threading.main_thread()
+    if use_alarm:
+        old = signal.signal(signal.SIGALRM, _alarm)
+        signal.setitimer(signal.ITIMER_REAL, limit)
+    _FIRED.clear()
+    try:
+        result = run_case(case, settings, problems, out)
+    finally:
+        if use_alarm:
+            signal.setitimer(signal.ITIMER_REAL, 0)
+            signal.signal(signal.SIGALRM, old)
+    if _FIRED:
+        raise CaseTimeout()
+    return result
+
+
+def run_cases(cases: list[Case], out: Path, settings: dict, resume: bool, write_stresses: bool = True,
               progress: bool = True) -> pd.DataFrame:
-    """Run cases one by one, appending each finished case to the CSV files in ``out``."""
+    """Run cases one by one; each finished case is stored whole (``bench.store``), then
+    ``summary.csv`` and ``frames.csv`` are derived from the store."""
     from problems.equations import load_model
 
     out.mkdir(parents=True, exist_ok=True)
@@ -44,52 +81,51 @@ def run_cases(cases: list[Case], out: Path, settings: dict, resume: bool, write_
     man["dofs"], man["muscles"] = list(dofs), list(muscles)
     man["pcsa_cm2"] = dict(zip(muscles, model.data.pcsa_cm2.round(3).tolist()))
     output.write_manifest(out, man)
-    skip = output.done_keys(out) if resume else set()
+    store = Store(out)
     if not resume:
+        store.clear()
         for name in ("summary.csv", "frames.csv", "stresses.csv"):
             (out / name).unlink(missing_ok=True)
-    cache: dict = {"_out": out}
+    problems: dict = {}
     rows = []
     bar = tqdm(cases, desc="cases", disable=not progress, file=sys.stderr)
     for case in bar:
         bar.set_postfix_str(case.label())
-        if case.key in skip:
-            continue
         t0 = time.perf_counter()
-        limit = settings["case_time_limit_s"]
-        if case.solver == "opensim_cmc":
-            limit = settings["opensim"]["cmc_time_limit_s"]
-        use_alarm = hasattr(signal, "SIGALRM")
-        if use_alarm:
-            old = signal.signal(signal.SIGALRM, _alarm)
-            signal.alarm(int(limit))
-        _FIRED.clear()
+        frames = None
         try:
-            res = run_case(case, settings, cache)
-            if _FIRED:
-                raise CaseTimeout()
-            row, frames = score(res, settings["active_threshold_Ncm2"], dofs)
-            output.append_csv(out / "frames.csv", frames)
-            if write_stresses:
-                output.append_csv(out / "stresses.csv", stresses_long(res, muscles))
-                if case.backend in PRIMARY_BACKENDS:
-                    output.write_opensim_results(out, res, muscles, dofs)
-        except CaseSkipped as exc:
-            row = {**dict(zip(output.KEY, case.key)), "status": "skipped", "message": str(exc)}
-        except CaseTimeout:
-            row = {**dict(zip(output.KEY, case.key)), "status": "timeout",
-                   "message": f"exceeded its time limit ({limit:.0f} s)"}
-        except Exception as exc:  # a crash is a row with its message; the run goes on
-            row = {**dict(zip(output.KEY, case.key)), "status": "error",
-                   "message": f"{type(exc).__name__}: {exc}"}
-            traceback.print_exc(file=sys.stderr)
-        finally:
-            if use_alarm:
-                signal.alarm(0)
-                signal.signal(signal.SIGALRM, old)
+            fingerprint = case.fingerprint(settings)
+        except Exception as exc:  # unknown method or setting: a row that says so
+            fingerprint = ""
+            row = {**_key_row(case), "status": "error", "message": f"{type(exc).__name__}: {exc}"}
+        else:
+            if resume and store.done(case, fingerprint):
+                continue
+            try:
+                run, skipped = _run_limited(case, settings, problems, out)
+                if skipped:
+                    row = {**_key_row(case), "status": "skipped", "message": skipped}
+                else:
+                    method = get_method(case.solver)
+                    tol = method.tolerances(case.backend, case.settings(settings))
+                    row, frames = score(case, run, settings["active_threshold_Ncm2"], dofs, tol)
+                    if write_stresses:
+                        frames = pd.concat([frames, pd.DataFrame(stresses_wide(run, muscles))], axis=1)
+                        if case.backend in PRIMARY_BACKENDS:
+                            output.write_opensim_results(out, case, run, muscles, dofs)
+            except MethodSkipped as exc:
+                row = {**_key_row(case), "status": "skipped", "message": str(exc)}
+            except CaseTimeout:
+                row = {**_key_row(case), "status": "timeout",
+                       "message": f"exceeded its time limit ({_time_limit(case, settings):g} s)"}
+            except Exception as exc:  # a crash is a row with its message; the run goes on
+                row = {**_key_row(case), "status": "error", "message": f"{type(exc).__name__}: {exc}"}
+                traceback.print_exc(file=sys.stderr)
+        row["settings_fingerprint"] = fingerprint
         row["wall_s"] = time.perf_counter() - t0
-        output.append_csv(out / "summary.csv", pd.DataFrame([row]).reindex(columns=summary_columns(dofs)))
+        store.write(case, row, frames)
         rows.append(row)
+    store.export(summary_columns(dofs), order=[c.id for c in cases])
     return pd.DataFrame(rows)
 
 
@@ -107,9 +143,9 @@ def _unexpected(df: pd.DataFrame) -> pd.DataFrame:
 
 
 def cmd_all(args) -> int:
-    from problems.registry import problem_names
+    from problems.registry import select
 
-    problems = args.problems or (["salute"] if args.quick else list(problem_names()))
+    problems = select(args.problem, default=["salute"] if args.quick else None)
     cases = all_cases(problems, quick=args.quick)
     out = Path(args.out) if args.out else output.default_out_dir()
     settings = default_settings()
@@ -127,41 +163,68 @@ def cmd_all(args) -> int:
     return 0
 
 
+def _parse_value(text: str):
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def case_params(args) -> dict:
+    """The settings a ``bench run`` command line overrides, as dotted keys (part of the case id)."""
+    params = {}
+    if args.intervals:
+        params["collocation.intervals"] = args.intervals
+    if args.no_activation_dynamics:
+        params["collocation.activation_dynamics"] = False
+    if args.hard_tracking:
+        params["collocation.tracking"] = "hard"
+    if args.max_iter:
+        params["collocation.max_iter"] = args.max_iter
+    if args.reserves is not None:
+        params["reserve_weight"] = args.reserves
+    if args.Z is not None:
+        params["pinv.Z"] = args.Z
+    if args.xi is not None:
+        params["pinv.xi_Ncm2"] = args.xi
+    for item in args.set or []:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set expects KEY=VALUE, got '{item}'")
+        params[key] = _parse_value(value)
+    return params
+
+
 def cmd_run(args) -> int:
+    from problems.registry import select
     from solvers.registry import backends_for
 
     backend = args.backend or backends_for(args.solver)[0]
-    case = Case(args.problem, args.solver, backend, args.mode)
+    params = case_params(args)
+    cases = [Case.make(p, args.solver, backend, args.mode, params) for p in select(args.problem)]
     out = Path(args.out) if args.out else output.default_out_dir()
     settings = default_settings()
-    if args.intervals:
-        settings["collocation"]["intervals"] = args.intervals
-    if args.no_activation_dynamics:
-        settings["collocation"]["activation_dynamics"] = False
-    if args.hard_tracking:
-        settings["collocation"]["tracking"] = "hard"
-    if args.max_iter:
-        settings["collocation"]["max_iter"] = args.max_iter
-    if args.reserves:
-        settings["reserve_weight"] = args.reserves
-    df = run_cases([case], out, settings, resume=False, write_stresses=True, progress=False)
+    for c in cases:
+        c.settings(settings)  # unknown keys fail here, before anything runs
+    df = run_cases(cases, out, settings, resume=False, write_stresses=True, progress=False)
     _print_summary(df)
     return 1 if len(_unexpected(df)) else 0
 
 
 def cmd_list(args) -> int:
     from problems.registry import get_problem, problem_names
-    from solvers.registry import SOLVER_DESCRIPTIONS, backend_description, backends_for
+    from solvers.registry import methods
 
     print("problems:")
     for name in problem_names():
         print(f"  {name:18s} {get_problem(name).description}")
-    print("solvers (backends):")
-    for name, desc in SOLVER_DESCRIPTIONS.items():
-        print(f"  {name:18s} {desc}")
-        for b in backends_for(name):
-            print(f"      {b:14s} {backend_description(name, b)}")
-    print("modes: open_loop (desired frames), tracking (forward-dynamic loop with correction)")
+    print("solvers (backends) [modes]:")
+    for name, method in methods().items():
+        print(f"  {name:18s} {method.description} [{', '.join(method.modes)}]")
+        for b, desc in method.backends.items():
+            print(f"      {b:14s} {desc}")
+    print("modes: open_loop (desired frames), tracking (forward-dynamic loop with correction), "
+          "trajectory (whole motion)")
     return 0
 
 
@@ -173,9 +236,12 @@ def cmd_report(args) -> int:
 
 def cmd_export(args) -> int:
     from problems.export import export_frames
-    from problems.registry import get_problem
+    from problems.registry import get_problem, select
 
-    problem = get_problem(args.problem)
+    names = select(args.problem, default=["salute"])
+    if len(names) != 1:
+        raise ValueError(f"export writes one problem; got {len(names)} ({', '.join(names)})")
+    problem = get_problem(names[0])
     if not (args.frames or args.osim):
         raise ValueError("export: give --frames F.npz and/or --osim M.osim")
     if args.frames:
@@ -215,6 +281,7 @@ def cmd_paper(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from bench.cases import MODES
+    from problems.registry import add_selector
 
     p = argparse.ArgumentParser(prog="python -m bench", description=(
         "Benchmark of muscle-force distribution methods on one 5-DOF, 30-muscle arm: the "
@@ -224,13 +291,13 @@ def build_parser() -> argparse.ArgumentParser:
     a = sub.add_parser("all", help="every solver on every problem; CSV files, plots, report")
     a.add_argument("--quick", action="store_true", help="the CI subset (salute, a few backends)")
     a.add_argument("--out", help="output directory (default results/<date-time>/)")
-    a.add_argument("--resume", action="store_true", help="skip cases already in OUT/summary.csv")
-    a.add_argument("--problems", nargs="+", help="restrict to these problems")
+    a.add_argument("--resume", action="store_true", help="skip cases already stored in OUT/cases/")
+    add_selector(a, help_default="every problem (--quick: salute)")
     a.add_argument("--no-plots", action="store_true")
     a.add_argument("--no-stresses", action="store_true", help="do not write stresses.csv")
     a.set_defaults(func=cmd_all)
     r = sub.add_parser("run", help="one case")
-    r.add_argument("--problem", required=True)
+    add_selector(r, required=True)
     r.add_argument("--solver", required=True)
     r.add_argument("--backend")
     r.add_argument("--mode", default="open_loop", choices=MODES)
@@ -243,6 +310,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--hard-tracking", action="store_true",
                    help="collocation with q = q_d at the nodes instead of the weighted tracking term")
     r.add_argument("--max-iter", type=int, help="collocation: IPOPT's iteration limit (default 500)")
+    r.add_argument("--Z", type=float, help="pinv: the column divisor Z (default 1000)")
+    r.add_argument("--xi", type=float, help="pinv: the elimination threshold xi in N/cm^2 (default -0.01)")
+    r.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="any setting by dotted key, e.g. tracking.omega_rad_s=10 (repeatable)")
     r.set_defaults(func=cmd_run)
     sub.add_parser("list", help="problems, solvers, backends").set_defaults(func=cmd_list)
     rep = sub.add_parser("report", help="rebuild report.md and plots from a run's CSV files")
@@ -250,7 +321,7 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--no-plots", action="store_true")
     rep.set_defaults(func=cmd_report)
     e = sub.add_parser("export", help="write a problem's frames (.npz) and/or the model (.osim)")
-    e.add_argument("--problem", default="salute")
+    add_selector(e, help_default="salute")
     e.add_argument("--frames", help="output .npz")
     e.add_argument("--osim", help="output OpenSim 4 model (.osim)")
     e.set_defaults(func=cmd_export)

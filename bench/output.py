@@ -1,4 +1,4 @@
-"""Result files: written case by case so that an interrupted run loses nothing finished."""
+"""The run's manifest, its output folder, and OpenSim-readable result files per case."""
 
 from __future__ import annotations
 
@@ -11,25 +11,9 @@ from importlib import metadata
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 
-KEY = ["problem", "solver", "backend", "mode"]
 PACKAGES = ("numpy", "scipy", "pandas", "casadi", "cvxpy", "osqp", "qpsolvers", "daqp", "quadprog",
             "proxsuite", "clarabel", "highspy", "piqp", "matplotlib", "opensim")
-
-
-def append_csv(path: Path, df: pd.DataFrame) -> None:
-    """Append rows (header only when the file is new)."""
-    df.to_csv(path, mode="a", header=not path.exists(), index=False, float_format="%.9g")
-
-
-def done_keys(out: Path) -> set[tuple]:
-    """Cases already in ``summary.csv`` (for ``--resume``)."""
-    path = out / "summary.csv"
-    if not path.exists():
-        return set()
-    df = pd.read_csv(path, keep_default_na=False)
-    return set(map(tuple, df[KEY].astype(str).values.tolist()))
 
 
 def _cpu() -> str:
@@ -63,7 +47,7 @@ def manifest(settings: dict, command: list[str]) -> dict:
         "git_commit": _git_commit(), "command": command,
         "python": sys.version.split()[0], "platform": platform.platform(), "cpu": _cpu(),
         "cpu_count": __import__("os").cpu_count(), "packages": versions,
-        "settings": settings, "seed": settings.get("seed", 0),
+        "settings": settings,
     }
 
 
@@ -75,7 +59,7 @@ def default_out_dir(root: Path = Path("results")) -> Path:
     return root / datetime.now().strftime("%Y%m%d-%H%M%S")
 
 
-def write_opensim_results(out: Path, res, muscles, coordinates) -> list[Path]:
+def write_opensim_results(out: Path, case, res, muscles, coordinates) -> list[Path]:
     """Stresses and activations (.sto) and, where the case has a trajectory, its coordinates
     (.mot, degrees) under ``out/sto/``, so that the OpenSim GUI can show a result beside the
     exported model (``python -m bench export --osim``)."""
@@ -83,13 +67,15 @@ def write_opensim_results(out: Path, res, muscles, coordinates) -> list[Path]:
 
     folder = out / "sto"
     folder.mkdir(exist_ok=True)
-    stem = "_".join(res.case.key)
+    stem = "_".join((case.problem, case.solver, case.backend, case.mode))
+    if case.params:
+        stem += "_" + case.slug.rsplit("__", 1)[-1]
     written = []
     for name, data in (("stress_Ncm2", res.sigma_Ncm2), ("activation", res.activation)):
         path = folder / f"{stem}_{name}.sto"
         write_storage(path, res.t_s, list(muscles), np.nan_to_num(data, nan=0.0), name=f"{stem} {name}")
         written.append(path)
-    if res.q_rad is not None:
+    if res.q_desired_rad is not None:
         path = folder / f"{stem}_coordinates.mot"
         write_motion(path, res.t_s, np.nan_to_num(res.q_rad), list(coordinates))
         written.append(path)

@@ -8,6 +8,7 @@ from pathlib import Path
 import pandas as pd
 
 from bench import plots
+from bench.store import Store, stresses_long
 
 SUMMARY_COLUMNS = ["problem", "solver", "backend", "mode", "status", "frames_solved", "cost_p2",
                    "cost_p3", "gap_p2_pct", "gap_p3_pct", "residual_max",
@@ -46,10 +47,15 @@ def build(out: Path, with_plots: bool = True) -> Path:
     if len(failed):
         lines += ["## Cases not fully solved", "", _table(failed[["problem", "solver", "backend",
                                                                     "mode", "status", "message"]]), ""]
-    if with_plots and (out / "frames.csv").exists():
-        frames = pd.read_csv(out / "frames.csv")
-        stresses = pd.read_csv(out / "stresses.csv") if (out / "stresses.csv").exists() else pd.DataFrame(
-            columns=["problem", "solver", "backend", "mode", "t_s", "muscle", "stress_Ncm2"])
+    store = Store(out)
+    if with_plots and (store.dir.exists() or (out / "frames.csv").exists()):
+        muscles = man.get("muscles") or []
+        if store.dir.exists():
+            frames = store.frames()
+            stresses = stresses_long(frames, muscles)
+        else:
+            frames = pd.read_csv(out / "frames.csv")
+            stresses = stresses_long(frames.iloc[:0], muscles)
         dofs = man.get("dofs") or [c[4:-4] for c in frames.columns if c.startswith("err_")]
         written = plots.save_all(out, summary, frames, stresses, dofs, man.get("pcsa_cm2", {}))
         lines += ["## Plots", ""] + [f"![{w}]({w}.png)" for w in written] + [""]

@@ -1,9 +1,13 @@
-"""One scoring code for every case, under every criterion, on the frames it faced.
+"""One certificate and one scoring code for every case, on the frames it faced.
 
+* **Certificate** (the one meaning of *solved*): a frame is solved when the stresses are
+  finite, ``||A sigma - b||_inf <= residual_rel * max(1, ||b||_inf)`` and the bound violation
+  is at most ``bound_Ncm2``, with the method's tolerances (``Method.tolerances``; the default
+  1e-6, 1e-6 N/cm^2; pinv accepts stresses down to its ξ).  The method's own claim is kept
+  in its own column (``method_status``) and counted (``frames_method_solved``).
 * ``cost_p`` of eq. (1): ``C_p = (sum_j sigma_j^p)^(1/p)`` per frame (N/cm^2), averaged over
   the solved frames; ``gap_p_pct = 100 (mean C_p - mean C_p*) / mean C_p*`` against the
-  exact optimum ``C_p*`` of the bounded problem on the same frames (our dual Newton).
-* ``residual`` ``||A sigma - b||_inf`` (rad/s^2) and bound violation (N/cm^2).
+  exact optimum ``C_p*`` of the bounded problem (lb <= sigma <= ub) on the same frames.
 * active muscles: stress above the threshold in the settings (default 1 % of 31.39 N/cm^2).
 * tracking error per DOF (deg): RMS and max over frames, where there is a trajectory.
 """
@@ -13,9 +17,12 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from bench.cases import CaseResult
-from solvers.base import Status, bound_violation, kkt_residual, residual_inf
+from solvers.base import TOLERANCES, Status, Tolerances, bound_violation, kkt_residual, residual_inf
 from solvers.dual_newton import dual_newton
+from solvers.method import Run
+
+#: Below this (in the reserve's own unit, rad/s^2 or N m) a reserve counts as unused.
+RESERVE_USED = 1e-6
 
 
 def criterion(sigma: np.ndarray, p: float) -> np.ndarray:
@@ -23,72 +30,114 @@ def criterion(sigma: np.ndarray, p: float) -> np.ndarray:
     return np.sum(np.abs(sigma) ** p, axis=1) ** (1.0 / p)
 
 
-#: Open-loop cases of one problem share the same frame arrays: their optimum is computed once.
-#: Keyed by the arrays' identity; the arrays themselves are held so an id cannot be reused.
-_OPTIMA: dict[tuple[int, int, float], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+#: Cases that share a problem's desired frames share their optimum: keyed by the arrays'
+#: identity, with the arrays held so that an id cannot be reused.
+_OPTIMA: dict[tuple[int, int, int, float], tuple] = {}
 
 
-def exact_optimum(res: CaseResult, p: float) -> np.ndarray:
-    """The bounded optimum's criterion on the case's frames (NaN where not computable)."""
-    key = (id(res.A), id(res.ub), p)
+def exact_optimum(run: Run, p: float, lb_relaxation_Ncm2: float = 0.0) -> np.ndarray:
+    """The bounded optimum's criterion on the run's frames (NaN where not computable), with
+    the lower bounds lowered by ``lb_relaxation_Ncm2`` (the method's accepted violation)."""
+    key = (id(run.A), id(run.lb), id(run.ub), p, lb_relaxation_Ncm2)
     hit = _OPTIMA.get(key)
-    if hit is not None and hit[0] is res.A and hit[1] is res.ub:
-        return hit[2]
-    out = _exact_optimum(res, p)
-    if res.case.mode == "open_loop":  # only these share frames; others would just hold memory
-        _OPTIMA[key] = (res.A, res.ub, out)
-    return out
-
-
-def _exact_optimum(res: CaseResult, p: float) -> np.ndarray:
-    ok = np.isfinite(res.A).all(axis=(1, 2)) & np.isfinite(res.b).all(axis=1)
-    out = np.full(res.t_s.size, np.nan)
+    if hit is not None and hit[0] is run.A and hit[1] is run.lb and hit[2] is run.ub:
+        return hit[3]
+    lb = run.lb - lb_relaxation_Ncm2 if lb_relaxation_Ncm2 else run.lb
+    ok = np.isfinite(run.A).all(axis=(1, 2)) & np.isfinite(run.b).all(axis=1) & np.isfinite(run.ub).all(axis=1)
+    out = np.full(run.n_frames, np.nan)
     if ok.any():
-        sigma, _, _, conv = dual_newton(res.A[ok], res.b[ok], res.ub[ok], p=p)
+        sigma, _, _, conv = dual_newton(run.A[ok], run.b[ok], run.ub[ok], p=p, lb=lb[ok])
         c = criterion(sigma, p)
         c[~conv] = np.nan
         out[ok] = c
+    if len(_OPTIMA) > 64:
+        _OPTIMA.clear()
+    _OPTIMA[key] = (run.A, run.lb, run.ub, out)
     return out
 
 
-def score(res: CaseResult, threshold_Ncm2: float, dofs: tuple[str, ...]) -> tuple[dict, pd.DataFrame]:
+def certify_run(run: Run, tol: Tolerances = TOLERANCES) -> dict[str, np.ndarray]:
+    """Our certificate on every frame of a run: residual (F,), bound violation (F,), passed (F,)."""
+    sigma = np.asarray(run.sigma_Ncm2, dtype=float)
+    finite = (np.isfinite(sigma).all(axis=1) & np.isfinite(run.A).all(axis=(1, 2))
+              & np.isfinite(run.b).all(axis=1))
+    sig0 = np.where(finite[:, None], sigma, 0.0)
+    resid = np.where(finite, residual_inf(np.nan_to_num(run.A), sig0, np.nan_to_num(run.b)), np.nan)
+    viol = np.where(finite, bound_violation(sig0, run.lb, np.nan_to_num(run.ub, nan=np.inf)), np.nan)
+    scale = np.maximum(1.0, np.max(np.abs(np.nan_to_num(run.b)), axis=1))
+    with np.errstate(invalid="ignore"):
+        passed = finite & (resid <= tol.residual_rel * scale) & (viol <= tol.bound_Ncm2)
+    return {"residual": resid, "violation": viol, "passed": passed, "finite": finite}
+
+
+def frame_status(method_status: list, passed: np.ndarray, finite: np.ndarray) -> list[str]:
+    """Certified per-frame status: ``solved`` where the certificate passed; otherwise the
+    method's own non-success status, or ``inaccurate`` where it claimed success (or gave
+    finite stresses) that the certificate rejects."""
+    out = []
+    for claim, ok, fin in zip(method_status, passed, finite):
+        claim = Status(claim)
+        if ok:
+            out.append(Status.SOLVED.value)
+        elif claim is Status.SOLVED or (fin and claim is Status.INACCURATE):
+            out.append(Status.INACCURATE.value)
+        else:
+            out.append(claim.value)
+    return out
+
+
+def score(case, run: Run, threshold_Ncm2: float, dofs: tuple[str, ...], tol: Tolerances = TOLERANCES
+          ) -> tuple[dict, pd.DataFrame]:
     """Summary row (dict) and per-frame table for one case."""
-    case = res.case
-    solved = np.array([s is Status.SOLVED for s in res.status]) & np.isfinite(res.sigma_Ncm2).all(axis=1)
-    sigma = np.where(solved[:, None], res.sigma_Ncm2, np.nan)
-    frames = pd.DataFrame({"problem": case.problem, "solver": case.solver, "backend": case.backend,
-                           "mode": case.mode, "frame": np.arange(res.t_s.size), "t_s": res.t_s,
-                           "status": [s.value for s in res.status]})
+    cert = certify_run(run, tol)
+    solved, finite = cert["passed"], cert["finite"]
+    statuses = frame_status(run.method_status, solved, finite)
+    sigma = np.where(solved[:, None], run.sigma_Ncm2, np.nan)
+    n_frames = run.n_frames
+    frames = pd.DataFrame({"case_id": case.id, "problem": case.problem, "solver": case.solver,
+                           "backend": case.backend, "mode": case.mode, "frame": np.arange(n_frames),
+                           "t_s": run.t_s, "status": statuses,
+                           "method_status": [Status(s).value for s in run.method_status]})
     for p in (2, 3):
         c = criterion(sigma, p)
-        opt = exact_optimum(res, p)
+        opt = exact_optimum(run, p)
         frames[f"cost_p{p}"] = c
         frames[f"opt_p{p}"] = opt
         with np.errstate(invalid="ignore", divide="ignore"):
             frames[f"gap_p{p}_pct"] = 100 * (c - opt) / opt
     sig0 = np.nan_to_num(sigma)
-    resid = residual_inf(np.nan_to_num(res.A), sig0, np.nan_to_num(res.b))
-    frames["residual"] = np.where(solved, resid, np.nan)
-    viol = bound_violation(sig0, res.lb, np.nan_to_num(res.ub))
-    frames["bound_violation_Ncm2"] = np.where(solved, viol, np.nan)
+    frames["residual"] = np.where(solved, cert["residual"], np.nan)
+    frames["residual_any"] = cert["residual"]  # also where the certificate failed
+    frames["bound_violation_Ncm2"] = np.where(solved, cert["violation"], np.nan)
+    if run.A_desired is not None:
+        frames["residual_desired"] = np.where(finite, residual_inf(
+            run.A_desired, np.nan_to_num(run.sigma_Ncm2), run.b_desired), np.nan)
     frames["active"] = np.where(solved, np.sum(sig0 > threshold_Ncm2, axis=1), np.nan)
-    frames["eliminated"] = res.eliminated
-    frames["saturated"] = res.saturated
-    frames["iterations"] = res.iterations
-    frames["time_s"] = res.time_frame_s
+    zeros = np.zeros(n_frames)
+    eliminated = run.eliminated if run.eliminated is not None else zeros
+    saturated = run.saturated if run.saturated is not None else zeros
+    frames["eliminated"] = eliminated
+    frames["saturated"] = saturated
+    frames["iterations"] = run.iterations
+    frames["time_s"] = run.time_frame_s
+    reserve_max = None
+    if run.reserves is not None:
+        reserve_max = np.nanmax(np.abs(run.reserves), axis=1) if run.reserves.size else zeros
+        frames[f"reserve_max_{run.reserve_unit}"] = reserve_max
     # Stationarity of the bounded p = 2 and p = 3 problems at this solution (0 at their optima).
     for p in (2, 3):
-        kkt = np.full(len(solved), np.nan)
+        kkt = np.full(n_frames, np.nan)
         if solved.any():
             s_ok = sig0[solved]
-            kkt[solved] = kkt_residual(res.A[solved], s_ok, res.lb[solved], res.ub[solved], p * np.abs(s_ok) ** (p - 1))
+            kkt[solved] = kkt_residual(run.A[solved], s_ok, run.lb[solved], run.ub[solved],
+                                       p * np.abs(s_ok) ** (p - 1))
         frames[f"kkt_p{p}"] = kkt
-    act_max = np.max(np.nan_to_num(res.activation, nan=0.0), axis=1)
+    act_max = np.max(np.nan_to_num(run.activation, nan=0.0), axis=1)
     frames["activation_max"] = np.where(solved, act_max, np.nan)
+    err = run.error_deg
     for j, d in enumerate(dofs):
-        tracked = res.error_deg is not None
-        frames[f"err_{d}_deg"] = res.error_deg[:, j] if tracked else np.nan
-        frames[f"q_{d}_rad"] = res.q_rad[:, j] if tracked else np.nan
+        frames[f"err_{d}_deg"] = err[:, j] if err is not None else np.nan
+        frames[f"q_{d}_rad"] = run.q_rad[:, j] if err is not None else np.nan
     both = solved & np.isfinite(frames["opt_p2"]) & np.isfinite(frames["opt_p3"])
 
     def gap(p):
@@ -97,40 +146,50 @@ def score(res: CaseResult, threshold_Ncm2: float, dofs: tuple[str, ...]) -> tupl
         c, o = frames[f"cost_p{p}"][both].mean(), frames[f"opt_p{p}"][both].mean()
         return 100 * (c - o) / o
 
+    def worst(col):
+        return float(np.nanmax(frames[col])) if frames[col].notna().any() else np.nan
+
+    timed = bool(np.isfinite(run.time_frame_s).any())
     n_solved = int(solved.sum())
-    infeasible = sum(s is Status.INFEASIBLE for s in res.status)
-    status = ("ok" if n_solved == len(res.status) else
+    infeasible = sum(s == Status.INFEASIBLE.value for s in statuses)
+    status = ("ok" if n_solved == n_frames else
               "infeasible_frames" if infeasible else "partial" if n_solved else "failed")
     row = {
-        "problem": case.problem, "solver": case.solver, "backend": case.backend, "mode": case.mode,
-        "status": status, "frames": len(res.status), "frames_solved": n_solved,
+        "case_id": case.id, "problem": case.problem, "solver": case.solver, "backend": case.backend,
+        "mode": case.mode, "status": status, "frames": n_frames, "frames_solved": n_solved,
         "frames_infeasible": infeasible,
+        "frames_method_solved": int(sum(Status(s) is Status.SOLVED for s in run.method_status)),
+        "frames_uncertified": int(sum(s == Status.INACCURATE.value for s in statuses)),
         "cost_p2": float(np.nanmean(frames["cost_p2"])) if n_solved else np.nan,
         "cost_p3": float(np.nanmean(frames["cost_p3"])) if n_solved else np.nan,
         "gap_p2_pct": gap(2), "gap_p3_pct": gap(3),
         "gap_p2_frames_over_1pct": int(np.sum(frames["gap_p2_pct"][both] > 1.0)),
-        "residual_max": float(np.nanmax(frames["residual"])) if n_solved else np.nan,
-        "kkt_p2_max": float(np.nanmax(frames["kkt_p2"])) if n_solved else np.nan,
-        "kkt_p3_max": float(np.nanmax(frames["kkt_p3"])) if n_solved else np.nan,
-        "bound_violation_max_Ncm2": float(np.nanmax(frames["bound_violation_Ncm2"])) if n_solved else np.nan,
+        "residual_max": worst("residual"),
+        "residual_uncertified_max": float(np.nanmax(np.where(solved, np.nan, cert["residual"])))
+        if (finite & ~solved).any() else np.nan,
+        "residual_desired_max": worst("residual_desired") if "residual_desired" in frames else np.nan,
+        "residual_tolerance_rel": tol.residual_rel, "bound_tolerance_Ncm2": tol.bound_Ncm2,
+        "kkt_p2_max": worst("kkt_p2"), "kkt_p3_max": worst("kkt_p3"),
+        "bound_violation_max_Ncm2": worst("bound_violation_Ncm2"),
         "rms_error_deg_max": np.nan, "max_error_deg": np.nan,
         "active_mean": float(np.nanmean(frames["active"])) if n_solved else np.nan,
-        "active_max": float(np.nanmax(frames["active"])) if n_solved else np.nan,
-        "eliminated_mean": float(res.eliminated.mean()),
-        "saturated_mean": float(res.saturated.mean()),
+        "active_max": worst("active"),
+        "eliminated_mean": float(np.mean(eliminated)), "saturated_mean": float(np.mean(saturated)),
         "activation_over_1_frames": int(np.sum(frames["activation_max"] > 1.0 + 1e-9)),
-        "time_setup_s": res.time_setup_s, "time_solve_s": res.time_solve_s,
-        "time_frame_median_s": float(np.nanmedian(res.time_frame_s)),
-        "time_frame_p90_s": float(np.nanpercentile(res.time_frame_s, 90)),
-        "iterations_mean": float(np.mean(res.iterations)),
-        "message": res.message,
-        **res.extra,
+        "time_setup_s": run.time_setup_s, "time_solve_s": run.time_solve_s,
+        "time_frame_median_s": float(np.nanmedian(run.time_frame_s)) if timed else np.nan,
+        "time_frame_p90_s": float(np.nanpercentile(run.time_frame_s, 90)) if timed else np.nan,
+        "iterations_mean": float(np.mean(run.iterations)),
+        "message": run.message,
+        **run.extras,
     }
+    if reserve_max is not None:
+        row[f"reserve_max_{run.reserve_unit}"] = float(np.nanmax(reserve_max)) if reserve_max.size else 0.0
+        row["frames_needing_reserves"] = int(np.sum(reserve_max > RESERVE_USED))
     for d in dofs:
         row[f"rms_error_{d}_deg"] = np.nan
         row[f"max_error_{d}_deg"] = np.nan
-    if res.error_deg is not None:
-        err = res.error_deg
+    if err is not None:
         row["rms_error_deg_max"] = float(np.nanmax(np.sqrt(np.nanmean(err**2, axis=0))))
         row["max_error_deg"] = float(np.nanmax(np.abs(err)))
         for j, d in enumerate(dofs):
@@ -140,26 +199,25 @@ def score(res: CaseResult, threshold_Ncm2: float, dofs: tuple[str, ...]) -> tupl
 
 
 def summary_columns(dofs) -> list[str]:
-    """The fixed column order of summary.csv."""
-    base = ["problem", "solver", "backend", "mode", "status", "frames", "frames_solved",
-            "frames_infeasible", "cost_p2", "cost_p3", "gap_p2_pct", "gap_p3_pct",
-            "gap_p2_frames_over_1pct", "residual_max", "kkt_p2_max", "kkt_p3_max", "bound_violation_max_Ncm2",
-            "rms_error_deg_max", "max_error_deg", "active_mean", "active_max", "eliminated_mean",
-            "saturated_mean", "activation_over_1_frames", "time_setup_s", "time_solve_s",
+    """The column order of summary.csv (columns a row adds beyond these follow them)."""
+    base = ["case_id", "problem", "solver", "backend", "mode", "status", "frames", "frames_solved",
+            "frames_infeasible", "frames_method_solved", "frames_uncertified", "cost_p2", "cost_p3",
+            "gap_p2_pct", "gap_p3_pct", "gap_p2_frames_over_1pct", "residual_max", "residual_uncertified_max",
+            "residual_desired_max", "residual_tolerance_rel", "bound_tolerance_Ncm2", "kkt_p2_max", "kkt_p3_max",
+            "bound_violation_max_Ncm2", "rms_error_deg_max", "max_error_deg", "active_mean", "active_max",
+            "eliminated_mean", "saturated_mean", "activation_over_1_frames", "time_setup_s", "time_solve_s",
             "time_frame_median_s", "time_frame_p90_s", "iterations_mean"]
     per_dof = [f"{k}_error_{d}_deg" for d in dofs for k in ("rms", "max")]
     extra = ["replay_drift_deg_max", "replay_time_to_1deg_s", "constraint_violation_max", "ipopt_status",
-             "mesh_intervals", "compile_s", "derivatives", "reserve_max_Nm", "reserve_max_rad_s2"]
-    return base + per_dof + extra + ["wall_s", "message"]
+             "mesh_intervals", "compile_s", "derivatives", "reserve_max_Nm", "reserve_max_rad_s2",
+             "frames_needing_reserves"]
+    return base + per_dof + extra + ["settings_fingerprint", "wall_s", "message"]
 
 
-def stresses_long(res: CaseResult, muscles: tuple[str, ...]) -> pd.DataFrame:
-    """Long table: one row per case, frame and muscle."""
-    f, m = res.sigma_Ncm2.shape
-    case = res.case
-    return pd.DataFrame({
-        "problem": case.problem, "solver": case.solver, "backend": case.backend, "mode": case.mode,
-        "frame": np.repeat(np.arange(f), m), "t_s": np.repeat(res.t_s, m),
-        "muscle": np.tile(np.array(muscles), f), "stress_Ncm2": res.sigma_Ncm2.ravel(),
-        "activation": res.activation.ravel(),
-    })
+def stresses_wide(run: Run, muscles: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """Per-frame stress and activation columns, one per muscle (for the results store)."""
+    out = {}
+    for j, mu in enumerate(muscles):
+        out[f"stress_{mu}_Ncm2"] = run.sigma_Ncm2[:, j]
+        out[f"activation_{mu}"] = run.activation[:, j]
+    return out

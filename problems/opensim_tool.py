@@ -258,6 +258,33 @@ def computed_muscle_control(model_path: Path, motion_path: Path, out_dir: Path, 
             "force_file": str(out_dir / "arm30_Actuation_force.sto")}
 
 
+def spline_kinematics(model_path: Path, motion_path: Path, times: np.ndarray) -> dict[str, np.ndarray]:
+    """The kinematics OpenSim's Static Optimization uses: the coordinates file in radians,
+    a quintic ``GCVSplineSet`` of it, and its first and second derivatives at ``times``
+    (speeds and target accelerations).  ``q`` is the spline's value there (the data at
+    sample times).  Returns ``t``, ``q``, ``qd``, ``qdd`` (T,), (T, n) in the order of the
+    model's coordinates."""
+    import opensim as osim
+
+    osim.Logger.setLevelString("error")
+    model = osim.Model(str(model_path))
+    model.initSystem()
+    store = osim.Storage(str(motion_path))
+    if store.isInDegrees():
+        model.getSimbodyEngine().convertDegreesToRadians(store)
+    splines = osim.GCVSplineSet(5, store)
+    cs = model.getCoordinateSet()
+    names = [cs.get(i).getName() for i in range(cs.getSize())]
+    index = [splines.getIndex(name) for name in names]
+    missing = [n for n, i in zip(names, index) if i < 0]
+    if missing:
+        raise ValueError(f"{motion_path}: no column for coordinate(s) {', '.join(missing)}")
+    out = {"t": np.asarray(times, dtype=float)}
+    for key, order in (("q", 0), ("qd", 1), ("qdd", 2)):
+        out[key] = np.array([[splines.evaluate(i, order, float(t)) for i in index] for t in out["t"]])
+    return out
+
+
 def _external(path: Path | None) -> str:
     """An ``<external_loads_file>`` entry: the absolute path, or empty for no loads."""
     return "" if path is None else str(Path(path).resolve())
@@ -298,8 +325,15 @@ def main(argv: list[str] | None = None) -> int:
     cm.add_argument("--kp", type=float, default=400.0)
     cm.add_argument("--kv", type=float, default=40.0)
     cm.add_argument("--window", type=float, default=0.01)
+    k = sub.add_parser("kinematics")
+    k.add_argument("--model", required=True)
+    k.add_argument("--motion", required=True)
+    k.add_argument("--times", required=True, help=".npy of times (s)")
+    k.add_argument("--out", required=True, help="output .npz")
     args = parser.parse_args(argv)
-    if args.cmd == "cmc":
+    if args.cmd == "kinematics":
+        np.savez(args.out, **spline_kinematics(Path(args.model), Path(args.motion), np.load(args.times)))
+    elif args.cmd == "cmc":
         res = computed_muscle_control(Path(args.model), Path(args.motion), Path(args.out),
                                       args.coordinates.split(","), args.kp, args.kv, args.window,
                                       args.t0, args.t1, args.external_loads)

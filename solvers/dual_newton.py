@@ -1,9 +1,9 @@
 """Our own exact path: a batched semismooth Newton method on the n-dimensional dual.
 
-For ``min sum sigma^p / p  s.t.  A sigma = b, 0 <= sigma <= ub`` (p > 1) the minimiser of
-the Lagrangian for fixed multipliers ``lam`` (n,) is explicit,
-``sigma(z) = clip(max(z, 0)^(1/(p-1)), 0, ub)`` with ``z = A^T lam``, so the problem reduces
-to the smooth convex dual ``psi(lam) = sum(z sigma - sigma^p/p) - lam^T b`` with gradient
+For ``min sum |sigma|^p / p  s.t.  A sigma = b, lb <= sigma <= ub`` (p > 1; lb = 0 unless
+given) the minimiser of the Lagrangian for fixed multipliers ``lam`` (n,) is explicit,
+``sigma(z) = clip(sign(z) |z|^(1/(p-1)), lb, ub)`` with ``z = A^T lam``, so the problem reduces
+to the smooth convex dual ``psi(lam) = sum(z sigma - |sigma|^p/p) - lam^T b`` with gradient
 ``A sigma(z) - b`` and (generalised) Hessian ``A diag(dsigma/dz) A^T`` (n x n).  Newton steps
 with Armijo backtracking, all frames at once; for p = 2 the iteration is finite (the step
 is exact once the active set is right), so the answer is exact to rounding.
@@ -19,40 +19,48 @@ MAX_SLOPE = 1e8  # cap on dsigma/dz for p > 2 near sigma = 0
 SCALE_ABOVE_P = 4.0
 
 
-def primal_from_dual(z: np.ndarray, ub: np.ndarray, p: float) -> tuple[np.ndarray, np.ndarray]:
-    """sigma(z) and dsigma/dz (both shaped like z)."""
-    zp = np.maximum(z, 0.0)
+def primal_from_dual(z: np.ndarray, ub: np.ndarray, p: float, lb: np.ndarray | float = 0.0
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """sigma(z) = clip(sign(z) |z|^(1/(p-1)), lb, ub) and dsigma/dz (both shaped like z)."""
     if p == 2:
-        raw = zp
-        slope = (z > 0).astype(float)
+        raw = z
+        slope = np.ones_like(z)
     else:
-        raw = zp ** (1.0 / (p - 1.0))
-        with np.errstate(divide="ignore"):
-            slope = np.where(z > 0, raw / ((p - 1.0) * np.maximum(zp, 1e-300)), 0.0)
+        za = np.abs(z)
+        mag = za ** (1.0 / (p - 1.0))
+        raw = np.sign(z) * mag
+        with np.errstate(divide="ignore", invalid="ignore"):
+            slope = np.where(za > 0, mag / ((p - 1.0) * np.maximum(za, 1e-300)), MAX_SLOPE)
         slope = np.minimum(slope, MAX_SLOPE)
-    inside = raw < ub
-    return np.where(inside, raw, ub), np.where(inside, slope, 0.0)
+    inside = (raw > lb) & (raw < ub)
+    sigma = np.minimum(np.maximum(raw, lb), ub)
+    return sigma, np.where(inside, slope, 0.0)
 
 
-def _psi(lam, A, b, ub, p):
+def _psi(lam, A, b, ub, p, lb=0.0):
     z = np.einsum("fnm,fn->fm", A, lam)
-    sigma, slope = primal_from_dual(z, ub, p)
-    value = np.sum(z * sigma - sigma**p / p, axis=1) - np.sum(lam * b, axis=1)
+    sigma, slope = primal_from_dual(z, ub, p, lb)
+    value = np.sum(z * sigma - np.abs(sigma) ** p / p, axis=1) - np.sum(lam * b, axis=1)
     return value, sigma, slope
 
 
 def dual_newton(A, b, ub, p: float = 2.0, lam0=None, tol_rel: float = 1e-12,
-                max_iterations: int = 100):
+                max_iterations: int = 100, lb=None):
     """Solve F frames; returns (sigma (F, m), lam (F, n), iterations (F,), converged (F,)).
 
-    ``ub`` may hold ``inf`` (no upper bound).  Frames that do not converge are flagged; the
-    caller decides whether they are infeasible (see ``solvers.feasibility``).
+    ``ub`` may hold ``inf`` (no upper bound); ``lb`` (F, m) defaults to 0 and may hold
+    ``-inf``.  Frames that do not converge are flagged; the caller decides whether they are
+    infeasible (see ``solvers.feasibility``).
     """
     A = np.asarray(A, dtype=float)
     b = np.asarray(b, dtype=float)
     ub = np.asarray(ub, dtype=float)
+    lb = np.zeros_like(ub) if lb is None else np.broadcast_to(np.asarray(lb, dtype=float), ub.shape)
+    if np.any(lb > ub):
+        f, j = (int(v) for v in np.argwhere(lb > ub)[0])
+        raise ValueError(f"dual_newton: lb > ub at frame {f}, muscle {j} ({lb[f, j]} > {ub[f, j]})")
     if p > SCALE_ABOVE_P and lam0 is None:
-        return _scaled(A, b, ub, p, tol_rel, max_iterations)
+        return _scaled(A, b, ub, p, tol_rel, max_iterations, lb)
     frames, n, _ = A.shape
     if lam0 is None:
         gram = A @ A.transpose(0, 2, 1)
@@ -66,14 +74,14 @@ def dual_newton(A, b, ub, p: float = 2.0, lam0=None, tol_rel: float = 1e-12,
     active = np.arange(frames)
     eye = np.eye(n)
     for _ in range(max_iterations):
-        a, bb, uu, ll = A[active], b[active], ub[active], lam[active]
-        val, sig, slope = _psi(ll, a, bb, uu, p)
+        a, bb, uu, ll, lo = A[active], b[active], ub[active], lam[active], lb[active]
+        val, sig, slope = _psi(ll, a, bb, uu, p, lo)
         grad = np.einsum("fnm,fm->fn", a, sig) - bb
         sigma[active] = sig
         done = np.abs(grad).max(axis=1) <= tol[active]
         converged[active[done]] = True
         keep = ~done
-        active, a, bb, uu, ll = active[keep], a[keep], bb[keep], uu[keep], ll[keep]
+        active, a, bb, uu, ll, lo = active[keep], a[keep], bb[keep], uu[keep], ll[keep], lo[keep]
         val, grad, slope = val[keep], grad[keep], slope[keep]
         if active.size == 0:
             break
@@ -86,7 +94,7 @@ def dual_newton(A, b, ub, p: float = 2.0, lam0=None, tol_rel: float = 1e-12,
         pending = np.ones(active.size, dtype=bool)
         for _ in range(40):
             trial = ll + t[:, None] * step
-            new_val, _, _ = _psi(trial, a, bb, uu, p)
+            new_val, _, _ = _psi(trial, a, bb, uu, p, lo)
             ok = new_val <= val + 1e-4 * t * slope_dir + 1e-14 * np.abs(val)
             pending &= ~ok
             if not pending.any():
@@ -96,14 +104,14 @@ def dual_newton(A, b, ub, p: float = 2.0, lam0=None, tol_rel: float = 1e-12,
     return sigma, lam, iterations, converged
 
 
-def _scaled(A, b, ub, p, tol_rel, max_iterations):
+def _scaled(A, b, ub, p, tol_rel, max_iterations, lb):
     """p > SCALE_ABOVE_P: solve in u = sigma / s, s the p = 2 solution's peak stress, from a warm start.
 
     Scaling puts the stresses near 1, so ``u^(p-1)`` stays well conditioned for large p; the
     multipliers start from the least-squares fit of ``A_s^T lam = u_2^(p-1)`` over the
     p = 2 solution's active muscles.
     """
-    sigma2, _, it2, conv2 = dual_newton(A, b, ub, 2.0, None, tol_rel, max_iterations)
+    sigma2, _, it2, conv2 = dual_newton(A, b, ub, 2.0, None, tol_rel, max_iterations, lb)
     scale = np.maximum(sigma2.max(axis=1), 1e-9)
     a_s = A * scale[:, None, None]
     u2 = sigma2 / scale[:, None]
@@ -111,5 +119,6 @@ def _scaled(A, b, ub, p, tol_rel, max_iterations):
     for f in range(A.shape[0]):
         active = u2[f] > 1e-9
         lam0[f] = np.linalg.lstsq(a_s[f][:, active].T, u2[f, active] ** (p - 1), rcond=None)[0]
-    u, lam, iters, conv = dual_newton(a_s, b, ub / scale[:, None], p, lam0, tol_rel, max_iterations)
+    u, lam, iters, conv = dual_newton(a_s, b, ub / scale[:, None], p, lam0, tol_rel, max_iterations,
+                                      lb / scale[:, None])
     return u * scale[:, None], lam, iters + it2, conv & conv2

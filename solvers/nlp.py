@@ -53,7 +53,7 @@ class NLPSolver:
         check_problem_arrays(A, b, lb, ub, self.name)
         t0 = time.perf_counter()
         if self.backend == "dual_newton":
-            sigma, _, iters, conv = dual_newton(A, b, ub, p=self.p)
+            sigma, _, iters, conv = dual_newton(A, b, ub, p=self.p, lb=lb)
             elapsed = time.perf_counter() - t0
             statuses, messages = judge(A, b, lb, ub, sigma, conv)
             return BatchSolution(sigma, statuses, iters, np.full(A.shape[0], elapsed / A.shape[0]),
@@ -70,15 +70,15 @@ class NLPSolver:
         message = ""
         try:
             if self.backend == "dual_newton":
-                sigma, _, iters, conv = dual_newton(A[None], b[None], ub[None], p=self.p)
+                sigma, _, iters, conv = dual_newton(A[None], b[None], ub[None], p=self.p, lb=lb[None])
                 sigma, iters, ok = sigma[0], int(iters[0]), bool(conv[0])
             else:
                 if self._impl is None:
                     self.setup(*A.shape)
                 if isinstance(self._impl, _CasadiNlp):
-                    sigma, iters, ok, message = self._impl.solve(A, b, ub, self._last)
+                    sigma, iters, ok, message = self._impl.solve(A, b, lb, ub, self._last)
                 else:
-                    sigma, iters, ok = self._impl.solve(A, b, ub)
+                    sigma, iters, ok = self._impl.solve(A, b, ub, lb)
         except Exception as exc:  # a backend crash is a failed frame
             sigma, iters, ok, message = None, 0, False, repr(exc)
         if sigma is None:
@@ -109,12 +109,12 @@ class _CasadiNlp:
         self.solver = ca.nlpsol("nlp_p", "ipopt", nlp, opts)
         self.n, self.m = n, m
 
-    def solve(self, A, b, ub, x0):
+    def solve(self, A, b, lb, ub, x0):
         x_min_norm = A.T @ np.linalg.solve(A @ A.T, b)
         scale = max(float(np.abs(x_min_norm).max()), 1e-6)
         par = np.concatenate([A.reshape(-1, order="F"), b, [scale]])
-        u0 = np.full(self.m, 0.5) if x0 is None else np.clip(x0, 0, ub) / scale
-        res = self.solver(x0=u0, p=par, lbx=0.0, ubx=ub / scale, lbg=0.0, ubg=0.0)
+        u0 = np.full(self.m, 0.5) if x0 is None else np.clip(x0, lb, ub) / scale
+        res = self.solver(x0=u0, p=par, lbx=lb / scale, ubx=ub / scale, lbg=0.0, ubg=0.0)
         stats = self.solver.stats()
         return (scale * np.asarray(res["x"]).ravel(), int(stats.get("iter_count", 0)),
                 bool(stats.get("success", False)), str(stats.get("return_status", "")))

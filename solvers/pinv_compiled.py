@@ -129,7 +129,9 @@ def _solve_one(A, b, ub, xi, z, saturation, sat_tol, max_iter, sigma, eliminated
         else:
             # Final answer from an exact Gram matrix: the downdates' rounding stays out of it.
             _gram(A, scale, fixed, full)
-            _stresses(A, ub, scale, fixed, full, rhs, gram, sigma)
+            ok, _, _, _, _ = _stresses(A, ub, scale, fixed, full, rhs, gram, sigma)
+            if not ok:  # the exact Gram matrix is singular (very large Z): no answer
+                return (INFEASIBLE if n_sat > 0 else RANK_DEFICIENT), it, n_elim, n_sat
             return SOLVED, it, n_elim, n_sat
     return FAILED, max_iter, n_elim, n_sat
 

@@ -126,7 +126,7 @@ class QPSolver:
         ub = np.asarray(ub, dtype=float) if augmented else self._bounds(np.asarray(ub, dtype=float))
         t0 = time.perf_counter()
         if self.backend == "dual_newton":
-            sigma, _, iters, conv = dual_newton(A, b, ub, p=2)
+            sigma, _, iters, conv = dual_newton(A, b, ub, p=2, lb=lb)
             elapsed = time.perf_counter() - t0
             statuses, messages = judge(A, b, lb, ub, sigma, conv)
             return BatchSolution(sigma, statuses, iters, np.full(A.shape[0], elapsed / A.shape[0]),
@@ -149,12 +149,12 @@ class QPSolver:
         t0 = time.perf_counter()
         try:
             if self.backend == "dual_newton":
-                sigma, _, iters, conv = dual_newton(A[None], b[None], ub[None], p=2)
+                sigma, _, iters, conv = dual_newton(A[None], b[None], ub[None], p=2, lb=lb[None])
                 sigma, iters, ok = sigma[0], int(iters[0]), bool(conv[0])
             elif self.backend in ("osqp_warm", "cvxpy"):
                 if self._impl is None:
                     self.setup(*A.shape)
-                sigma, iters, ok = self._impl.solve(A, b, ub)
+                sigma, iters, ok = self._impl.solve(A, b, ub, lb)
             else:
                 sigma, iters, ok = self._qpsolvers(A, b, lb, ub)
             message = ""
@@ -215,12 +215,12 @@ class _OsqpWarm:
         self._rows = self.c_mat.indices
         self._mask = self._rows < n
 
-    def solve(self, A, b, ub):
+    def solve(self, A, b, ub, lb):
         values = np.empty(self.c_mat.nnz)
         cols = np.repeat(np.arange(self.m), np.diff(self.c_mat.indptr))
         values[self._mask] = A[self._rows[self._mask], cols[self._mask]]
         values[~self._mask] = 1.0
-        lower = np.concatenate([b, np.zeros(self.m)])
+        lower = np.concatenate([b, np.where(np.isfinite(lb), lb, -1e30)])
         upper = np.concatenate([b, np.where(np.isfinite(ub), ub, 1e30)])
         self.solver.update(Ax=values, l=lower, u=upper)
         res = self.solver.solve()
@@ -229,32 +229,48 @@ class _OsqpWarm:
 
 
 class _CvxpyDpp:
-    """cvxpy problem with Parameters A, b, ub: canonicalised once, re-solved per frame."""
+    """cvxpy problem with Parameters A, b, ub (and lb where a frame has lb != 0): canonicalised
+    once per variant, re-solved per frame."""
 
     def __init__(self, n: int, m: int, bounded: bool, p: float):
-        import cvxpy as cp
-
-        self.sigma = cp.Variable(m, nonneg=True)
-        self.a = cp.Parameter((n, m))
-        self.b = cp.Parameter(n)
-        self.ub = cp.Parameter(m, nonneg=True)
-        cons = [self.a @ self.sigma == self.b]
-        if bounded:
-            cons.append(self.sigma <= self.ub)
-        cost = cp.sum_squares(self.sigma) if p == 2 else cp.sum(cp.power(self.sigma, p))
-        self.problem = cp.Problem(cp.Minimize(cost), cons)
+        self.n, self.m, self.p = n, m, p
         self.bounded = bounded
         self.shape = (n, m)
+        self._variants: dict[bool, tuple] = {}
 
-    def solve(self, A, b, ub):
+    def _variant(self, general_lb: bool):
         import cvxpy as cp
 
-        self.a.value, self.b.value = A, b
-        self.ub.value = np.where(np.isfinite(ub), ub, 1e6)
+        if general_lb not in self._variants:
+            n, m, p = self.n, self.m, self.p
+            # With lb = 0 the variable is declared nonnegative (the power cone needs it for
+            # p != 2); with a general lb it is bounded by a parameter (lb >= 0 for p != 2:
+            # the Methods' skip() keeps negative lower bounds from the p != 2 path).
+            sigma = cp.Variable(m) if general_lb else cp.Variable(m, nonneg=True)
+            a, b, ub = cp.Parameter((n, m)), cp.Parameter(n), cp.Parameter(m, nonneg=True)
+            lb = cp.Parameter(m) if general_lb else None
+            cons = [a @ sigma == b]
+            if general_lb:
+                cons.append(sigma >= lb)
+            if self.bounded:
+                cons.append(sigma <= ub)
+            body = cp.pos(sigma) if general_lb else sigma
+            cost = cp.sum_squares(sigma) if p == 2 else cp.sum(cp.power(body, p))
+            self._variants[general_lb] = (cp.Problem(cp.Minimize(cost), cons), sigma, a, b, ub, lb)
+        return self._variants[general_lb]
+
+    def solve(self, A, b, ub, lb):
+        import cvxpy as cp
+
+        general = bool(np.any(lb != 0))
+        problem, sigma, a_par, b_par, ub_par, lb_par = self._variant(general)
+        a_par.value, b_par.value = A, b
+        ub_par.value = np.where(np.isfinite(ub), np.maximum(ub, 0.0), 1e6)
+        if general:
+            lb_par.value = np.where(np.isfinite(lb), lb, -1e6)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # cvxpy's "may be inaccurate": our certificate judges
-            self.problem.solve(solver=cp.CLARABEL, tol_gap_abs=1e-11, tol_gap_rel=1e-11,
-                               tol_feas=1e-11)
-        ok = self.problem.status in ("optimal", "optimal_inaccurate")
-        iters = int(self.problem.solver_stats.num_iters or 0)
-        return self.sigma.value, iters, ok
+            problem.solve(solver=cp.CLARABEL, tol_gap_abs=1e-11, tol_gap_rel=1e-11, tol_feas=1e-11)
+        ok = problem.status in ("optimal", "optimal_inaccurate")
+        iters = int(problem.solver_stats.num_iters or 0)
+        return sigma.value, iters, ok

@@ -1,84 +1,115 @@
-"""Named per-frame solvers and their backends: one place the harness and the CLI look up."""
+"""The one registry of methods.  A module that defines methods lists them in ``METHODS``;
+adding a method is that module plus its name in :data:`BUILTIN` (or one call of
+:func:`register_module` / :func:`register`)."""
 
 from __future__ import annotations
 
-from solvers.nlp import NLP_BACKENDS, NLPSolver
-from solvers.pinv import PinvSolver
-from solvers.qp import OWN_BACKENDS, QPSolver, UnknownBackendError, backend_names
+import importlib
 
-SOLVER_DESCRIPTIONS = {
-    "pinv": PinvSolver.description,
-    "qp_nonneg": "exact QP: min sum s^2, A s = b, s >= 0 (what the note's heuristic approximates)",
-    "qp_bounded": "exact QP: min sum s^2, A s = b, 0 <= s <= ub (deliverable stress)",
-    "nlp_p3": "exact min sum s^3, A s = b, 0 <= s <= ub (Crowninshield-Brand p = 3)",
-    "opensim_so": "OpenSim 4.6 Static Optimization (sum a^2) on our exported model (optional extra)",
-    "moco_inverse": "OpenSim Moco MocoInverse (DeGrooteFregly2016 muscles, finite differences; optional extra)",
-    "opensim_cmc": "OpenSim Computed Muscle Control (rigid-tendon DGF muscles, 1 N m reserves; optional extra)",
-    "dc_p2": "direct collocation, whole motion: min integral sum s^2 + tracking (CasADi + IPOPT)",
-    "dc_p3": "direct collocation, whole motion: min integral sum s^3 + tracking (CasADi + IPOPT)",
-}
+from solvers.method import Method, PerFrameMethod
+from solvers.qp import UnknownBackendError
+
+#: Modules whose ``METHODS`` are registered on first use, in this order.
+BUILTIN = [
+    "solvers.static_methods",
+    "solvers.opensim_so",
+    "solvers.moco_inverse",
+    "solvers.opensim_cmc",
+    "solvers.collocation_method",
+]
+
+_METHODS: dict[str, Method] = {}
+_LOADED: list[bool] = []
 
 
 class UnknownSolverError(ValueError):
     pass
 
 
+def register(method: Method) -> Method:
+    """Add a method (its ``name`` must be new, or the same object again)."""
+    for attr in ("name", "backends", "modes", "run"):
+        if not hasattr(method, attr):
+            raise TypeError(f"{method!r} is not a Method: it has no '{attr}' (see solvers.method.Method)")
+    old = _METHODS.get(method.name)
+    if old is not None and old is not method:
+        raise ValueError(f"a method named '{method.name}' is already registered")
+    _METHODS[method.name] = method
+    return method
+
+
+def register_module(module_name: str) -> list[Method]:
+    """Import a module and register every method in its ``METHODS`` list."""
+    module = importlib.import_module(module_name)
+    methods = getattr(module, "METHODS", None)
+    if methods is None:
+        raise ValueError(f"module '{module_name}' has no METHODS list")
+    return [register(m) for m in methods]
+
+
+def per_frame(solver_class, backends: dict | None = None) -> PerFrameMethod:
+    """A per-frame solver class (``name``, ``description``, ``setup``, ``solve_frame``,
+    ``solve_frames``; constructed without arguments, or with ``backend=``) as a Method."""
+    table = backends or getattr(solver_class, "backends", None) or {"default": solver_class.description}
+
+    def make(backend: str, settings: dict):
+        return solver_class(backend=backend) if backends or hasattr(solver_class, "backends") else solver_class()
+
+    return PerFrameMethod(name=solver_class.name, description=solver_class.description, factory=make,
+                          backend_table=table)
+
+
+def _ensure() -> None:
+    if not _LOADED:
+        _LOADED.append(True)
+        for name in BUILTIN:
+            register_module(name)
+
+
+def methods() -> dict[str, Method]:
+    _ensure()
+    return dict(_METHODS)
+
+
 def solver_names() -> tuple[str, ...]:
-    return tuple(SOLVER_DESCRIPTIONS)
+    return tuple(methods())
 
 
-def backends_for(solver: str) -> list[str]:
-    """Valid backends of a solver (``pinv`` has one, named ``numpy``)."""
-    if solver == "pinv":
-        from solvers.pinv import BACKENDS
-
-        return list(BACKENDS)
-    if solver in ("qp_nonneg", "qp_bounded"):
-        return backend_names()
-    if solver == "nlp_p3":
-        return list(NLP_BACKENDS)
-    if solver == "opensim_so":
-        return ["physiology_off", "physiology_on"]
-    if solver == "moco_inverse":
-        return ["degroote_fregly"]
-    if solver == "opensim_cmc":
-        return ["degroote_fregly"]
-    if solver in ("dc_p2", "dc_p3"):
-        from solvers.collocation import SCHEMES
-
-        return list(SCHEMES)
-    raise UnknownSolverError(f"unknown solver '{solver}' (valid: {', '.join(solver_names())})")
+def get_method(name: str) -> Method:
+    _ensure()
+    if name not in _METHODS:
+        raise UnknownSolverError(f"unknown solver '{name}' (valid: {', '.join(_METHODS)})")
+    return _METHODS[name]
 
 
-def backend_description(solver: str, backend: str) -> str:
-    if solver == "pinv":
-        from solvers.pinv import BACKENDS
-
-        return BACKENDS[backend]
-    if solver == "nlp_p3":
-        return NLP_BACKENDS[backend]
-    if solver in ("dc_p2", "dc_p3"):
-        return f"{backend} transcription"
-    if solver == "opensim_cmc":
-        return "DeGrooteFregly2016 muscles, rigid tendon, no passive force, fast target, 10 ms window"
-    if solver == "moco_inverse":
-        return "rigid tendon, no passive fibre force, 1 N m reserves, mesh from the settings"
-    if solver == "opensim_so":
-        return {"physiology_off": "PathActuators, F = a F_max (same criterion as qp_nonneg)",
-                "physiology_on": "Thelen2003 muscles, F = a F_max f_L f_V cos(alpha)"}[backend]
-    return OWN_BACKENDS.get(backend, f"{backend} through qpsolvers (tight tolerances)")
+def backends_for(name: str) -> list[str]:
+    """Valid backends of a method, the default first."""
+    return list(get_method(name).backends)
 
 
-def make_solver(name: str, backend: str | None = None, **settings):
-    """A fresh solver object; unknown names and backends raise errors listing the valid ones."""
-    valid = backends_for(name)
-    if name in ("dc_p2", "dc_p3"):
-        raise UnknownSolverError(f"{name} is a whole-trajectory method: run it with mode 'trajectory'")
-    backend = backend or valid[0]
+def check_case(name: str, backend: str, mode: str) -> Method:
+    """The method, once its backend and mode are known to be valid (else a message listing
+    the valid ones)."""
+    method = get_method(name)
+    valid = list(method.backends)
     if backend not in valid:
         raise UnknownBackendError(f"unknown backend '{backend}' for {name} (valid: {', '.join(valid)})")
-    if name == "pinv":
-        return PinvSolver(backend=backend, **settings)
-    if name in ("qp_nonneg", "qp_bounded"):
-        return QPSolver(bounded=(name == "qp_bounded"), backend=backend, **settings)
-    return NLPSolver(p=3.0, backend=backend, **settings)
+    if mode not in method.modes:
+        raise ValueError(f"{name} has no mode '{mode}' (valid: {', '.join(method.modes)})")
+    return method
+
+
+def make_solver(name: str, backend: str | None = None, settings: dict | None = None, **overrides):
+    """A fresh per-frame solver object (for benchmarks and tests that call solvers directly)."""
+    method = get_method(name)
+    if not isinstance(method, PerFrameMethod):
+        raise UnknownSolverError(f"{name} is not a per-frame solver (modes: {', '.join(method.modes)})")
+    backend = backend or next(iter(method.backends))
+    check_case(name, backend, method.modes[0])
+    merged = dict(settings or {})  # each factory falls back to its solver's own defaults
+    if overrides:
+        if name == "pinv":
+            merged["pinv"] = {**merged.get("pinv", {}), **overrides}
+        else:
+            merged.update(overrides)
+    return method.make(backend, merged)

@@ -69,7 +69,9 @@ class TrackingResult:
     activation: np.ndarray  # (F, m)
     A: np.ndarray  # (F, n, m) the problems the solver faced
     b: np.ndarray  # (F, n)
+    lb: np.ndarray  # (F, m)
     ub: np.ndarray  # (F, m)
+    qdd_target_rad_s2: np.ndarray  # (F, n) the accelerations asked for (desired + correction)
     status: list[Status]
     iterations: np.ndarray  # (F,)
     time_frame_s: np.ndarray  # (F,) solver time per frame
@@ -152,6 +154,8 @@ def track(model: ArmModel, motion: Motion, solver, settings: TrackingSettings | 
     a_faced = np.full((frames, n, m), np.nan)
     b_faced = np.full((frames, n), np.nan)
     ub_faced = np.full((frames, m), np.nan)
+    lb_faced = np.full((frames, m), np.nan)
+    target_faced = np.full((frames, n), np.nan)
     status: list[Status] = [Status.FAILED] * frames
     iterations = np.zeros(frames, dtype=int)
     times = np.full(frames, np.nan)
@@ -176,7 +180,8 @@ def track(model: ArmModel, motion: Motion, solver, settings: TrackingSettings | 
             a_mat, qdd_ge = fs.A[0], fs.qdd_ge_rad_s2[0]
             target = motion.qdd_rad_s2[k] + correction
         b = target - qdd_ge
-        a_faced[k], b_faced[k], ub_faced[k] = a_mat, b, fs.ub[0]
+        a_faced[k], b_faced[k], ub_faced[k], lb_faced[k] = a_mat, b, fs.ub[0], fs.lb[0]
+        target_faced[k] = target
         if not (np.isfinite(a_mat).all() and np.isfinite(b).all()):
             status[k], messages[k] = Status.INVALID_INPUT, f"frame {k}: non-finite state"
             break
@@ -195,5 +200,5 @@ def track(model: ArmModel, motion: Motion, solver, settings: TrackingSettings | 
         if k + 1 < frames:
             x = _rk4(model, x[None], sigma[k][None], motion.f_hand_N[k][None], h,
                      settings.substeps)[0]
-    return TrackingResult(t, q, qd, sigma, act, a_faced, b_faced, ub_faced, status, iterations,
-                          times, messages, info, done, time.perf_counter() - start, settings)
+    return TrackingResult(t, q, qd, sigma, act, a_faced, b_faced, lb_faced, ub_faced, target_faced, status,
+                          iterations, times, messages, info, done, time.perf_counter() - start, settings)

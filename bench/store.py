@@ -1,0 +1,148 @@
+"""The results store: one Parquet file per case under ``<out>/cases/``, keyed by case id.
+
+A case's summary row (in the file's metadata) and its per-frame table (with each muscle's
+stress and activation) are written together to a temporary name and renamed into place, so
+a case is stored whole or not at all.  The harness's main process is the only writer.
+``summary.csv`` and ``frames.csv`` are derived from the store (:meth:`Store.export`)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+ROW_KEY = b"bench_row"
+#: Statuses that ``--resume`` runs again (a crash may have been fixed since).
+RERUN_ON_RESUME = ("error",)
+
+
+def _jsonable(value):
+    if isinstance(value, (np.floating, float)):
+        v = float(value)
+        return None if math.isnan(v) else v
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.bool_):
+        return bool(value)
+    return value
+
+
+class Store:
+    def __init__(self, out: Path):
+        self.out = Path(out)
+        self.dir = self.out / "cases"
+
+    def path(self, case) -> Path:
+        return self.dir / f"{case.slug}.parquet"
+
+    def clear(self) -> None:
+        if self.dir.exists():
+            shutil.rmtree(self.dir)
+
+    def write(self, case, row: dict, frames: pd.DataFrame | None) -> Path:
+        """Store one case atomically (temporary file, then rename)."""
+        self.dir.mkdir(parents=True, exist_ok=True)
+        table = pa.Table.from_pandas(frames if frames is not None else pd.DataFrame(), preserve_index=False)
+        meta = dict(table.schema.metadata or {})
+        meta[ROW_KEY] = json.dumps({k: _jsonable(v) for k, v in row.items()}, default=str).encode()
+        table = table.replace_schema_metadata(meta)
+        final = self.path(case)
+        tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}")
+        pq.write_table(table, tmp)
+        os.replace(tmp, final)
+        return final
+
+    @staticmethod
+    def read_row(path: Path) -> dict:
+        meta = pq.read_schema(path).metadata or {}
+        if ROW_KEY not in meta:
+            raise ValueError(f"{path}: not a case file of this suite (no summary row in its metadata)")
+        return json.loads(meta[ROW_KEY])
+
+    def rows(self) -> list[dict]:
+        if not self.dir.exists():
+            return []
+        return [self.read_row(p) for p in sorted(self.dir.glob("*.parquet"))]
+
+    def done(self, case, fingerprint: str) -> bool:
+        """Whether the store holds this case, made with the same settings, not to be rerun."""
+        path = self.path(case)
+        if not path.exists():
+            return False
+        try:
+            row = self.read_row(path)
+        except (OSError, ValueError, pa.ArrowException):
+            return False
+        return (row.get("case_id") == case.id and row.get("settings_fingerprint") == fingerprint
+                and row.get("status") not in RERUN_ON_RESUME)
+
+    def frames(self, columns: list[str] | None = None) -> pd.DataFrame:
+        """Every stored case's per-frame table, concatenated (optionally only some columns)."""
+        parts = []
+        for p in sorted(self.dir.glob("*.parquet")) if self.dir.exists() else []:
+            table = pq.read_table(p)
+            if table.num_rows == 0:
+                continue
+            names = table.column_names if columns is None else [c for c in columns if c in table.column_names]
+            parts.append(table.select(names).to_pandas())
+        return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()
+
+    def case_frames(self, case_id: str) -> pd.DataFrame:
+        for p in sorted(self.dir.glob("*.parquet")):
+            if self.read_row(p).get("case_id") == case_id:
+                return pq.read_table(p).to_pandas()
+        raise KeyError(f"no case '{case_id}' in {self.dir}")
+
+    def export(self, columns: list[str], order: list[str] | None = None) -> pd.DataFrame:
+        """Write ``summary.csv`` and ``frames.csv`` (without the per-muscle columns) from the
+        store; rows in ``order`` (case ids) first, then the rest.  Returns the summary."""
+        rows = self.rows()
+        rank = {cid: i for i, cid in enumerate(order or [])}
+        rows.sort(key=lambda r: (rank.get(r.get("case_id"), len(rank)), str(r.get("case_id"))))
+        summary = pd.DataFrame(rows)
+        extra = [c for c in summary.columns if c not in columns]
+        summary = summary.reindex(columns=list(columns) + extra)
+        _atomic_csv(summary, self.out / "summary.csv")
+        ids = [r["case_id"] for r in rows]
+        frames = []
+        for p in sorted(self.dir.glob("*.parquet")) if self.dir.exists() else []:
+            table = pq.read_table(p)
+            if table.num_rows:
+                keep = [c for c in table.column_names if not c.startswith(("stress_", "activation_"))
+                        or c == "activation_max"]
+                frames.append(table.select(keep).to_pandas())
+        if frames:
+            df = pd.concat(frames, ignore_index=True)
+            df["_rank"] = df["case_id"].map({cid: i for i, cid in enumerate(ids)})
+            df = df.sort_values(["_rank", "frame"], kind="stable").drop(columns="_rank")
+            _atomic_csv(df, self.out / "frames.csv")
+        return summary
+
+
+def _atomic_csv(df: pd.DataFrame, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    df.to_csv(tmp, index=False, float_format="%.9g")
+    os.replace(tmp, path)
+
+
+def stresses_long(frames: pd.DataFrame, muscles: list[str]) -> pd.DataFrame:
+    """Long table (case, frame, muscle, stress, activation) from stored per-frame tables."""
+    keys = ["case_id", "problem", "solver", "backend", "mode", "frame", "t_s"]
+    parts = []
+    for mu in muscles:
+        col = f"stress_{mu}_Ncm2"
+        if col not in frames:
+            continue
+        part = frames[keys].copy()
+        part["muscle"] = mu
+        part["stress_Ncm2"] = frames[col].to_numpy()
+        part["activation"] = frames[f"activation_{mu}"].to_numpy()
+        parts.append(part)
+    return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=keys + ["muscle", "stress_Ncm2"])

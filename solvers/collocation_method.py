@@ -1,0 +1,69 @@
+"""``dc_p2``, ``dc_p3``: direct collocation over the whole motion as Methods (mode
+``trajectory``), certified at the mesh nodes against the frames at its own node states."""
+
+from __future__ import annotations
+
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from solvers.base import Status
+from solvers.method import BaseMethod, Run
+
+
+def collocation_settings() -> dict:
+    """Default ``settings["collocation"]`` (p and scheme come from the method and backend)."""
+    from solvers.collocation import CollocationSettings
+
+    base = {k: v for k, v in asdict(CollocationSettings()).items() if k not in ("p", "scheme")}
+    return {**base, "intervals": 100, "activation_dynamics": True}
+
+
+class CollocationMethod(BaseMethod):
+    modes = ("trajectory",)
+    settings_sections = ("collocation",)
+
+    def __init__(self, p: float):
+        self.p = float(p)
+        self.name = f"dc_p{p:g}"
+        self.description = (f"direct collocation, whole motion: min integral sum s^{p:g} + tracking "
+                            "(CasADi + IPOPT)")
+
+    @property
+    def backends(self) -> dict:
+        from solvers.collocation import SCHEMES
+
+        return {s: f"{s} transcription" for s in SCHEMES}
+
+    def skip(self, problem, backend: str, mode: str) -> str | None:
+        if problem.has_lower_bounds:
+            return f"{self.name} bounds stresses below by 0 only (this problem has lb != 0)"
+        return None
+
+    def run(self, problem, backend: str, mode: str, settings: dict, workdir: Path) -> Run:
+        from solvers.collocation import CollocationSettings, forward_replay, nodes_frame_problems, solve_collocation
+
+        opts = {**settings["collocation"], "p": self.p, "scheme": backend}
+        res = solve_collocation(problem.model, problem.motion, CollocationSettings(**opts))
+        fs = nodes_frame_problems(problem.model, res)
+        frames = res.t_s.size
+        drift = forward_replay(problem.model, res) if res.success else np.full_like(res.q_rad, np.nan)
+        over = np.flatnonzero(np.nanmax(np.abs(drift), axis=1) > 1.0)
+        claim = Status.SOLVED if res.success else Status.FAILED
+        return Run(t_s=res.t_s, q_rad=res.q_rad, qd_rad_s=res.qd_rad_s, qdd_rad_s2=res.qdd_rad_s2,
+                   f_hand_N=fs.f_hand_N, A=fs.A, b=fs.b, lb=fs.lb, ub=fs.ub, sigma_Ncm2=res.sigma_Ncm2,
+                   activation=res.activation, method_status=[claim] * frames,
+                   iterations=np.full(frames, res.iterations),
+                   time_frame_s=np.full(frames, res.time_solve_s / max(frames - 1, 1)),
+                   time_setup_s=res.time_setup_s, time_solve_s=res.time_solve_s,
+                   q_desired_rad=res.q_desired_rad,
+                   message="" if res.success else f"IPOPT: {res.status}",
+                   extras={"replay_drift_deg_max": float(np.nanmax(np.abs(drift))),
+                           "replay_time_to_1deg_s": float(res.t_s[over[0]] - res.t_s[0]) if over.size else np.nan,
+                           "constraint_violation_max": res.max_violation, "ipopt_status": res.status,
+                           "mesh_intervals": opts["intervals"], "compile_s": res.info.get("compile_s", 0.0),
+                           "derivatives": res.info.get("derivatives", "")})
+
+
+METHODS = [CollocationMethod(2.0), CollocationMethod(3.0)]

@@ -1,0 +1,230 @@
+"""The one contract every method of the benchmark meets, and the one result it returns.
+
+A *method* (``pinv``, ``qp_bounded``, ``dc_p2``, ``opensim_so``, ...) has backends and modes
+and turns a problem into a :class:`Run`: the frames it faced (enough to rebuild them), its
+stresses, its own per-frame claim, iterations and times.  Whether a frame is *solved* is not
+the method's to say: the harness certifies every frame of every Run in one place
+(``bench.scoring``), against the frames in the Run, with the method's :class:`Tolerances`.
+
+A per-frame solver (``setup``, ``solve_frame``, ``solve_frames``; :mod:`solvers.base`) becomes
+a method through :class:`PerFrameMethod`, whose two adapters run it open loop (batched, on
+the desired frames) and in the tracking loop (frames built at the simulated state).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from solvers.base import TOLERANCES, Status, Tolerances
+
+MODES = ("open_loop", "tracking", "trajectory")
+
+
+class MethodSkipped(RuntimeError):
+    """A case that cannot run here or on this problem: a ``skipped`` row with the reason."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class Run:
+    """What one case produced (F frames faced, n DOF, m muscles).
+
+    ``A, b, lb, ub`` are the frame problems the method faced and is certified against;
+    ``t_s, q_rad, qd_rad_s, qdd_rad_s2, f_hand_N`` the states and target accelerations they
+    were built from.  ``A_desired``/``b_desired`` (optional): the problem's own desired frames
+    at the same times, for methods that differentiate the motion themselves (OpenSim), so that
+    the residual on our frames is reported beside the certified one.
+    """
+
+    t_s: np.ndarray  # (F,)
+    q_rad: np.ndarray  # (F, n) state the frame was built at
+    qd_rad_s: np.ndarray  # (F, n)
+    qdd_rad_s2: np.ndarray  # (F, n) target accelerations
+    f_hand_N: np.ndarray  # (F, 3)
+    A: np.ndarray  # (F, n, m) rad/s^2 per N/cm^2
+    b: np.ndarray  # (F, n) rad/s^2
+    lb: np.ndarray  # (F, m) N/cm^2
+    ub: np.ndarray  # (F, m) N/cm^2
+    sigma_Ncm2: np.ndarray  # (F, m), NaN where the method gave no answer
+    activation: np.ndarray  # (F, m)
+    method_status: list  # the method's own claim per frame (Status)
+    iterations: np.ndarray  # (F,)
+    time_frame_s: np.ndarray  # (F,)
+    time_setup_s: float
+    time_solve_s: float
+    messages: list = field(default_factory=list)  # per frame, "" where nothing to say
+    q_desired_rad: np.ndarray | None = None  # (F, n) for tracking and trajectory rows
+    eliminated: np.ndarray | None = None  # (F,) pinv's serial eliminations
+    saturated: np.ndarray | None = None  # (F,)
+    reserves: np.ndarray | None = None  # (F, k) what a relaxing option (reserves) supplied
+    reserve_unit: str = ""  # unit of ``reserves`` ("rad_s2", "Nm")
+    A_desired: np.ndarray | None = None
+    b_desired: np.ndarray | None = None
+    message: str = ""
+    extras: dict = field(default_factory=dict)  # method-specific summary columns
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.t_s.shape[0])
+
+    @property
+    def error_deg(self) -> np.ndarray | None:
+        """Tracking error (F, n) in degrees where the row has a desired trajectory."""
+        if self.q_desired_rad is None:
+            return None
+        return np.degrees(self.q_rad - self.q_desired_rad)
+
+
+@runtime_checkable
+class Method(Protocol):
+    """Everything the harness knows about a method."""
+
+    name: str
+    description: str
+    backends: Mapping[str, str]  # backend name -> one-line description
+    modes: tuple[str, ...]
+
+    def skip(self, problem, backend: str, mode: str) -> str | None:
+        """Why this (problem, backend, mode) cannot run, or None."""
+
+    def tolerances(self, backend: str, settings: dict) -> Tolerances:
+        """The certificate's tolerances for this method (documented where they differ)."""
+
+    def parameters(self, backend: str, mode: str, settings: dict) -> dict:
+        """The settings that change this method's answer (part of the case's identity)."""
+
+    def run(self, problem, backend: str, mode: str, settings: dict, workdir: Path) -> Run:
+        """Solve; failures of single frames are values in the Run, not exceptions."""
+
+
+class BaseMethod:
+    """Defaults for the optional parts of :class:`Method`."""
+
+    name = ""
+    description = ""
+    backends: Mapping[str, str] = {}
+    modes: tuple[str, ...] = ()
+    settings_sections: tuple[str, ...] = ()  # sections of the settings this method reads
+
+    def skip(self, problem, backend: str, mode: str) -> str | None:
+        return None
+
+    def tolerances(self, backend: str, settings: dict) -> Tolerances:
+        return TOLERANCES
+
+    def parameters(self, backend: str, mode: str, settings: dict) -> dict:
+        return {s: settings.get(s) for s in self.settings_sections}
+
+    def run(self, problem, backend: str, mode: str, settings: dict, workdir: Path) -> Run:
+        raise NotImplementedError
+
+
+def _counts(info, key: str) -> np.ndarray:
+    return np.array([len(i.get(key, [])) for i in info], dtype=float)
+
+
+def _reserves(info) -> np.ndarray | None:
+    rows = [i.get("reserve_rad_s2") for i in info]
+    if not any(r is not None for r in rows):
+        return None
+    width = len(next(r for r in rows if r is not None))
+    return np.array([r if r is not None else [np.nan] * width for r in rows], dtype=float)
+
+
+def run_open_loop(solver, frames, setup_args: tuple[int, int]) -> Run:
+    """Adapter 1: a per-frame solver on a problem's desired frames (batched)."""
+    from problems.muscles import activation_from_stress
+
+    t0 = time.perf_counter()
+    solver.setup(*setup_args)
+    setup_s = time.perf_counter() - t0
+    sol = solver.solve_frames(frames.A, frames.b, frames.lb, frames.ub)
+    sigma = np.asarray(sol.sigma_Ncm2, dtype=float)
+    return Run(t_s=frames.t_s, q_rad=frames.q_rad, qd_rad_s=frames.qd_rad_s, qdd_rad_s2=frames.qdd_rad_s2,
+               f_hand_N=frames.f_hand_N, A=frames.A, b=frames.b, lb=frames.lb, ub=frames.ub,
+               sigma_Ncm2=sigma, activation=activation_from_stress(sigma, frames.ub),
+               method_status=list(sol.status), iterations=np.asarray(sol.iterations),
+               time_frame_s=np.asarray(sol.time_frame_s), time_setup_s=setup_s,
+               time_solve_s=sol.time_solve_s, messages=list(sol.messages),
+               eliminated=_counts(sol.info, "eliminated"), saturated=_counts(sol.info, "saturated"),
+               reserves=_reserves(sol.info), reserve_unit="rad_s2",
+               message="; ".join([m for m in sol.messages if m][:3]))
+
+
+def run_tracking(solver, problem, tracking_settings) -> Run:
+    """Adapter 2: a per-frame solver driving the forward simulation (frames at the simulated
+    state; see :mod:`solvers.tracking`)."""
+    from solvers.tracking import track
+
+    data = problem.model.data
+    t0 = time.perf_counter()
+    solver.setup(data.n_dof, data.n_muscles)
+    setup_s = time.perf_counter() - t0
+    res = track(problem.model, problem.motion, solver, tracking_settings)
+    status = [s if k < res.frames_done else Status.FAILED for k, s in enumerate(res.status)]
+    shown = [m for m in res.messages[: res.frames_done + 1] if m and m != "not reached"]
+    reached = res.frames_done
+    info = list(res.info[:reached]) + [{} for _ in range(res.t_s.size - reached)]
+    motion = problem.motion
+    return Run(t_s=res.t_s, q_rad=res.q_rad, qd_rad_s=res.qd_rad_s, qdd_rad_s2=res.qdd_target_rad_s2,
+               f_hand_N=motion.f_hand_N, A=res.A, b=res.b, lb=res.lb, ub=res.ub,
+               sigma_Ncm2=res.sigma_Ncm2, activation=res.activation, method_status=status,
+               iterations=res.iterations, time_frame_s=res.time_frame_s, time_setup_s=setup_s,
+               time_solve_s=res.time_total_s, messages=list(res.messages), q_desired_rad=motion.q_rad,
+               eliminated=_counts(info, "eliminated"), saturated=_counts(info, "saturated"),
+               reserves=_reserves(info[:reached]) if reached else None, reserve_unit="rad_s2",
+               message="; ".join(shown[:3]))
+
+
+@dataclass(kw_only=True, eq=False)
+class PerFrameMethod(BaseMethod):
+    """Lifts a per-frame solver to a :class:`Method` (modes ``open_loop`` and ``tracking``).
+
+    ``factory(backend, settings)`` returns a fresh solver object; ``backends`` maps backend
+    names to descriptions (a callable is evaluated when first asked, for optional packages).
+    """
+
+    name: str
+    description: str
+    factory: Callable[[str, dict], Any]
+    backend_table: Mapping[str, str] | Callable[[], Mapping[str, str]]
+    modes: tuple[str, ...] = ("open_loop", "tracking")
+    settings_sections: tuple[str, ...] = ()
+    skip_rule: Callable[[Any, str, str], str | None] | None = None
+    tolerance_rule: Callable[[str, dict], Tolerances] | None = None
+
+    @property
+    def backends(self) -> Mapping[str, str]:  # type: ignore[override]
+        table = self.backend_table
+        return table() if callable(table) else table
+
+    def skip(self, problem, backend: str, mode: str) -> str | None:
+        return self.skip_rule(problem, backend, mode) if self.skip_rule else None
+
+    def tolerances(self, backend: str, settings: dict) -> Tolerances:
+        return self.tolerance_rule(backend, settings) if self.tolerance_rule else TOLERANCES
+
+    def parameters(self, backend: str, mode: str, settings: dict) -> dict:
+        out = {s: settings.get(s) for s in self.settings_sections}
+        if mode == "tracking":
+            out["tracking"] = settings.get("tracking")
+        return out
+
+    def make(self, backend: str, settings: dict):
+        return self.factory(backend, settings)
+
+    def run(self, problem, backend: str, mode: str, settings: dict, workdir: Path) -> Run:
+        from solvers.tracking import TrackingSettings
+
+        solver = self.make(backend, settings)
+        data = problem.model.data
+        if mode == "open_loop":
+            return run_open_loop(solver, problem.frames(), (data.n_dof, data.n_muscles))
+        if mode == "tracking":
+            return run_tracking(solver, problem, TrackingSettings(**settings["tracking"]))
+        raise ValueError(f"{self.name}: unknown mode '{mode}' (valid: {', '.join(self.modes)})")

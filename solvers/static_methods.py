@@ -1,0 +1,65 @@
+"""The per-frame methods: the note's ``pinv``, the exact QPs and the p = 3 criterion.
+
+Each is a per-frame solver lifted to a Method by :class:`solvers.method.PerFrameMethod`
+(open loop and tracking).  Tolerances differ from the default in one documented place:
+``pinv`` accepts stresses down to its ξ (the note's method stops eliminating at ξ), so its
+bound tolerance is ``max(1e-6, -ξ)`` N/cm².
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, replace
+
+from solvers.base import TOLERANCES, Tolerances
+from solvers.method import PerFrameMethod
+from solvers.nlp import NLP_BACKENDS, NLPSolver
+from solvers.pinv import BACKENDS as PINV_BACKENDS
+from solvers.pinv import PinvSettings, PinvSolver
+from solvers.qp import OWN_BACKENDS, QPSolver, backend_names
+
+
+def pinv_settings() -> dict:
+    """Default ``settings["pinv"]``: the note's ξ = -0.01 N/cm², Z = 1000, saturation pass."""
+    return {k: v for k, v in asdict(PinvSettings()).items() if k != "backend"}
+
+
+def _pinv(backend: str, settings: dict) -> PinvSolver:
+    return PinvSolver(backend=backend, **settings.get("pinv", {}))
+
+
+def _pinv_skip(problem, backend: str, mode: str) -> str | None:
+    if problem.has_lower_bounds:
+        return ("pinv cannot honour lower bounds other than 0: the note's method only removes "
+                "negative stresses (this problem has lb != 0)")
+    return None
+
+
+def _pinv_tolerances(backend: str, settings: dict) -> Tolerances:
+    xi = settings.get("pinv", {}).get("xi_Ncm2", PinvSettings().xi_Ncm2)
+    return replace(TOLERANCES, bound_Ncm2=max(TOLERANCES.bound_Ncm2, -float(xi)))
+
+
+def _qp_backends() -> dict:
+    return {b: OWN_BACKENDS.get(b, f"{b} through qpsolvers (tight tolerances)") for b in backend_names()}
+
+
+def _qp(bounded: bool):
+    def make(backend: str, settings: dict) -> QPSolver:
+        return QPSolver(bounded=bounded, backend=backend, reserve_weight=settings.get("reserve_weight"))
+    return make
+
+
+METHODS = [
+    PerFrameMethod(name="pinv", description=PinvSolver.description, factory=_pinv,
+                   backend_table=PINV_BACKENDS, settings_sections=("pinv",), skip_rule=_pinv_skip,
+                   tolerance_rule=_pinv_tolerances),
+    PerFrameMethod(name="qp_nonneg", factory=_qp(False), backend_table=_qp_backends,
+                   description="exact QP: min sum s^2, A s = b, s >= lb (what the note's heuristic approximates)",
+                   settings_sections=("reserve_weight",)),
+    PerFrameMethod(name="qp_bounded", factory=_qp(True), backend_table=_qp_backends,
+                   description="exact QP: min sum s^2, A s = b, lb <= s <= ub (deliverable stress)",
+                   settings_sections=("reserve_weight",)),
+    PerFrameMethod(name="nlp_p3", factory=lambda backend, settings: NLPSolver(p=3.0, backend=backend),
+                   backend_table=NLP_BACKENDS,
+                   description="exact min sum s^3, A s = b, lb <= s <= ub (Crowninshield-Brand p = 3)"),
+]
