@@ -35,18 +35,16 @@ def criterion(sigma: np.ndarray, p: float) -> np.ndarray:
 _OPTIMA: dict[tuple[int, int, int, float], tuple] = {}
 
 
-def exact_optimum(run: Run, p: float, lb_relaxation_Ncm2: float = 0.0) -> np.ndarray:
-    """The bounded optimum's criterion on the run's frames (NaN where not computable), with
-    the lower bounds lowered by ``lb_relaxation_Ncm2`` (the method's accepted violation)."""
-    key = (id(run.A), id(run.lb), id(run.ub), p, lb_relaxation_Ncm2)
+def exact_optimum(run: Run, p: float) -> np.ndarray:
+    """The bounded optimum's criterion on the run's frames (NaN where not computable)."""
+    key = (id(run.A), id(run.lb), id(run.ub), p)
     hit = _OPTIMA.get(key)
     if hit is not None and hit[0] is run.A and hit[1] is run.lb and hit[2] is run.ub:
         return hit[3]
-    lb = run.lb - lb_relaxation_Ncm2 if lb_relaxation_Ncm2 else run.lb
     ok = np.isfinite(run.A).all(axis=(1, 2)) & np.isfinite(run.b).all(axis=1) & np.isfinite(run.ub).all(axis=1)
     out = np.full(run.n_frames, np.nan)
     if ok.any():
-        sigma, _, _, conv = dual_newton(run.A[ok], run.b[ok], run.ub[ok], p=p, lb=lb[ok])
+        sigma, _, _, conv = dual_newton(run.A[ok], run.b[ok], run.ub[ok], p=p, lb=run.lb[ok])
         c = criterion(sigma, p)
         c[~conv] = np.nan
         out[ok] = c

@@ -73,6 +73,7 @@ def dual_newton(A, b, ub, p: float = 2.0, lam0=None, tol_rel: float = 1e-12,
     sigma = np.zeros((frames, A.shape[2]))
     active = np.arange(frames)
     eye = np.eye(n)
+    scale_a = np.einsum("fnm,fnm->f", A, A) / n  # trace(A A^T) / n per frame
     for _ in range(max_iterations):
         a, bb, uu, ll, lo = A[active], b[active], ub[active], lam[active], lb[active]
         val, sig, slope = _psi(ll, a, bb, uu, p, lo)
@@ -87,7 +88,9 @@ def dual_newton(A, b, ub, p: float = 2.0, lam0=None, tol_rel: float = 1e-12,
             break
         iterations[active] += 1
         hess = np.einsum("fnm,fm,fkm->fnk", a, slope, a)
-        reg = 1e-12 * np.maximum(np.trace(hess, axis1=1, axis2=2), 1e-300) / n + 1e-14
+        # Regularised relative to the frame's A A^T as well, so that a frame whose muscles all
+        # sit on a bound (generalised Hessian ~ 0) takes a scaled gradient step, not a huge one.
+        reg = 1e-12 * np.maximum(np.trace(hess, axis1=1, axis2=2), 1e-300) / n + 1e-14 + 1e-12 * scale_a[active]
         step = -np.linalg.solve(hess + reg[:, None, None] * eye, grad[:, :, None])[:, :, 0]
         slope_dir = np.sum(grad * step, axis=1)
         t = np.ones(active.size)

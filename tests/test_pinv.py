@@ -115,3 +115,42 @@ def test_compiled_and_numpy_backends_agree(salute_frames, z):
 def test_unknown_backend_lists_valid():
     with pytest.raises(ValueError, match="valid: numba, numpy"):
         PinvSolver(backend="fortran")
+
+
+def test_compiled_backend_honours_a_singular_final_solve(salute_frames):
+    """With Z = 1e9 the final exact Gram matrix is singular on some frames: the compiled
+    kernel reports them (as the numpy backend does) instead of returning garbage as solved."""
+    from solvers.base import certify
+
+    fs = salute_frames
+    args = (fs.A, fs.b, fs.lb, fs.ub)
+    compiled = PinvSolver(Z=1e9, backend="numba").solve_frames(*args)
+    reference = PinvSolver(Z=1e9, backend="numpy").solve_frames(*args)
+    claimed = np.array([s is Status.SOLVED for s in compiled.status])
+    assert 0 < claimed.sum() < len(claimed)
+    res, _, _ = certify(fs.A[claimed], fs.b[claimed], fs.lb[claimed], fs.ub[claimed],
+                        compiled.sigma_Ncm2[claimed])
+    assert res.max() <= 1e-6 * max(1.0, np.abs(fs.b).max())
+    ref_claimed = np.array([s is Status.SOLVED for s in reference.status])
+    assert (claimed == ref_claimed).mean() > 0.95
+
+
+def test_pinv_skips_problems_with_lower_bounds(salute):
+    from dataclasses import replace
+
+    from solvers.registry import get_method
+
+    frames = salute.frames()
+    bounded = replace(frames, lb=np.full_like(frames.lb, 0.3139))
+
+    class WithBounds:
+        name, model, motion = salute.name, salute.model, salute.motion
+        has_lower_bounds = True
+
+        def frames(self):
+            return bounded
+
+    reason = get_method("pinv").skip(WithBounds(), "numba", "open_loop")
+    assert reason and "lower bounds" in reason
+    assert get_method("pinv").skip(salute, "numba", "open_loop") is None
+    assert get_method("qp_bounded").skip(WithBounds(), "dual_newton", "open_loop") is None

@@ -119,3 +119,49 @@ def test_reserves_carry_what_the_muscles_cannot(frames):
     assert np.allclose(A[0] @ res.sigma_Ncm2[0] + reserve, heavy[0], atol=1e-6 * np.abs(heavy[0]).max())
     assert np.abs(reserve).max() > 1.0
     assert np.abs(res.info[1]["reserve_rad_s2"]).max() < 1e-2  # feasible frame: a costly reserve idles
+
+
+def _lb_frames(frames):
+    """The salute frames with OpenSim's min_control 0.01 (sigma >= 0.3139 N/cm^2) on every
+    muscle, and a few muscles forced higher."""
+    A, b, lb, ub = frames
+    lb = np.full_like(ub, 0.01 * 31.39)
+    lb[:, [3, 11]] = 2.0
+    return A, b, lb, np.maximum(ub, lb + 1.0)
+
+
+@pytest.mark.parametrize("backend", ["dual_newton", "osqp_warm", "cvxpy", "quadprog", "clarabel"])
+def test_general_lower_bounds_every_backend_agrees_with_daqp(frames, backend):
+    A, b, lb, ub = _lb_frames(frames)
+    ref = QPSolver(True, "daqp").solve_frames(A, b, lb, ub)
+    assert all(s is Status.SOLVED for s in ref.status), ref.messages
+    sol = QPSolver(True, backend).solve_frames(A, b, lb, ub)
+    assert all(s is Status.SOLVED for s in sol.status), sol.messages
+    assert sol.sigma_Ncm2.min() >= lb.min() - 1e-6 and (sol.sigma_Ncm2[:, 3] >= 2.0 - 1e-6).all()
+    c, c_ref = (np.sum(s**2, axis=1) for s in (sol.sigma_Ncm2, ref.sigma_Ncm2))
+    assert np.max(np.abs(c - c_ref) / c_ref) < 1e-6
+    # the lower bound binds: the answer differs from the lb = 0 optimum
+    free = QPSolver(True, "dual_newton").solve_frames(A, b, np.zeros_like(lb), ub)
+    assert np.abs(free.sigma_Ncm2 - sol.sigma_Ncm2).max() > 0.1
+
+
+def test_general_lower_bounds_dual_newton_kkt_p2_and_p3(frames):
+    A, b, lb, ub = _lb_frames(frames)
+    qp = QPSolver(True, "dual_newton").solve_frames(A, b, lb, ub)
+    assert kkt_residual(A, qp.sigma_Ncm2, lb, ub, 2 * qp.sigma_Ncm2).max() < 1e-9
+    p3 = NLPSolver(3, "dual_newton").solve_frames(A, b, lb, ub)
+    assert all(s is Status.SOLVED for s in p3.status), p3.messages
+    assert kkt_residual(A, p3.sigma_Ncm2, lb, ub, 3 * p3.sigma_Ncm2**2).max() < 1e-6
+    ipopt = NLPSolver(3, "casadi").solve_frames(A[:5], b[:5], lb[:5], ub[:5])
+    c, c_ref = (np.sum(s**3, axis=1) for s in (ipopt.sigma_Ncm2, p3.sigma_Ncm2[:5]))
+    assert np.max(np.abs(c - c_ref) / c_ref) < 1e-6
+
+
+def test_negative_lower_bound_p2_analytic():
+    """One DOF, two equal muscles, lb = -inf: min s1^2 + s2^2 s.t. s1 - s2 = 2 -> (1, -1)."""
+    from solvers.dual_newton import dual_newton
+
+    A = np.array([[[1.0, -1.0]]])
+    sigma, _, _, conv = dual_newton(A, np.array([[2.0]]), np.full((1, 2), np.inf), p=2,
+                                    lb=np.full((1, 2), -np.inf))
+    assert conv[0] and np.allclose(sigma[0], [1.0, -1.0], atol=1e-12)
