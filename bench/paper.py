@@ -87,20 +87,27 @@ def paper(out: Path) -> pd.DataFrame:
 
 def z_sweep(prob, values=(10.0, 100.0, 1e3, 1e4, 1e6, np.inf)) -> pd.DataFrame:
     """How pinv's open-loop answer on the salute depends on Z (Z = inf: hard removal)."""
+    from dataclasses import replace
+
     from problems.frames import motion_frames
+    from solvers.base import TOLERANCES, certify
     from solvers.qp import QPSolver
 
     fs = motion_frames(prob.model, prob.motion)
+    tol = replace(TOLERANCES, bound_Ncm2=-PinvSolver().settings.xi_Ncm2)
     opt = np.sum(QPSolver(True).solve_frames(fs.A, fs.b, fs.lb, fs.ub).sigma_Ncm2 ** 2, axis=1)
     hard = PinvSolver(Z=np.inf).solve_frames(fs.A, fs.b, fs.lb, fs.ub).sigma_Ncm2
     rows = []
     for z in values:
         sol = PinvSolver(Z=z).solve_frames(fs.A, fs.b, fs.lb, fs.ub)
-        ok = np.array([s.value == "solved" for s in sol.status])
+        claimed = np.array([s.value == "solved" for s in sol.status])
+        # Solved = our certificate passed (pinv's tolerance: stresses down to xi), as in bench all.
+        _, _, ok = certify(fs.A, fs.b, fs.lb, fs.ub, np.nan_to_num(sol.sigma_Ncm2), tol)
+        ok &= claimed
         cost = np.sum(np.maximum(sol.sigma_Ncm2, 0) ** 2, axis=1)
         gap = 100 * (cost[ok] - opt[ok]) / opt[ok]
         both = ok & np.isfinite(hard).all(axis=1)
-        rows.append({"Z": z, "frames_solved": int(ok.sum()),
+        rows.append({"Z": z, "frames_solved": int(ok.sum()), "frames_claimed": int(claimed.sum()),
                      "frames_rank_deficient": int(sum(s.value == "rank_deficient" for s in sol.status)),
                      "eliminated_mean": float(np.mean([len(i["eliminated"]) for i in sol.info])),
                      "gap_p2_pct_mean": float(gap.mean()), "gap_p2_pct_max": float(gap.max()),

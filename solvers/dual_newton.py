@@ -88,8 +88,9 @@ def dual_newton(A, b, ub, p: float = 2.0, lam0=None, tol_rel: float = 1e-12,
             break
         iterations[active] += 1
         hess = np.einsum("fnm,fm,fkm->fnk", a, slope, a)
-        # Regularised relative to the frame's A A^T as well, so that a frame whose muscles all
-        # sit on a bound (generalised Hessian ~ 0) takes a scaled gradient step, not a huge one.
+        # Regularised relative to the frame's A A^T as well (1e-12): where the generalised
+        # Hessian is rank deficient (many muscles on a bound, e.g. with general lb) the Newton
+        # step stays a scaled gradient step in its null space instead of a huge one.
         reg = 1e-12 * np.maximum(np.trace(hess, axis1=1, axis2=2), 1e-300) / n + 1e-14 + 1e-12 * scale_a[active]
         step = -np.linalg.solve(hess + reg[:, None, None] * eye, grad[:, :, None])[:, :, 0]
         slope_dir = np.sum(grad * step, axis=1)
