@@ -68,16 +68,16 @@ def certify_run(run: Run, tol: Tolerances = TOLERANCES) -> dict[str, np.ndarray]
     return {"residual": resid, "violation": viol, "passed": passed, "finite": finite}
 
 
-def frame_status(method_status: list, passed: np.ndarray, finite: np.ndarray) -> list[str]:
+def frame_status(method_status: list, passed: np.ndarray) -> list[str]:
     """Certified per-frame status: ``solved`` where the certificate passed; otherwise the
-    method's own non-success status, or ``inaccurate`` where it claimed success (or gave
-    finite stresses) that the certificate rejects."""
+    method's own non-success status, or ``inaccurate`` where it claimed success (or an
+    inaccurate answer) that the certificate rejects."""
     out = []
-    for claim, ok, fin in zip(method_status, passed, finite):
+    for claim, ok in zip(method_status, passed):
         claim = Status(claim)
         if ok:
             out.append(Status.SOLVED.value)
-        elif claim is Status.SOLVED or (fin and claim is Status.INACCURATE):
+        elif claim in (Status.SOLVED, Status.INACCURATE):
             out.append(Status.INACCURATE.value)
         else:
             out.append(claim.value)
@@ -89,7 +89,7 @@ def score(case, run: Run, threshold_Ncm2: float, dofs: tuple[str, ...], tol: Tol
     """Summary row (dict) and per-frame table for one case."""
     cert = certify_run(run, tol)
     solved, finite = cert["passed"], cert["finite"]
-    statuses = frame_status(run.method_status, solved, finite)
+    statuses = frame_status(run.method_status, solved)
     sigma = np.where(solved[:, None], run.sigma_Ncm2, np.nan)
     n_frames = run.n_frames
     frames = pd.DataFrame({"case_id": case.id, "problem": case.problem, "solver": case.solver,
