@@ -120,7 +120,13 @@ def run_case(case: Case, settings: dict, problems: dict, workdir: Path) -> tuple
     if case.problem not in problems:
         problems[case.problem] = get_problem(case.problem)
     problem = problems[case.problem]
-    reason = method.skip(problem, case.backend, case.mode)
+    honoured = getattr(method, "actuator_modes", ())
+    if problem.actuators and case.mode not in honoured:
+        reason = (f"{case.solver} in mode {case.mode} does not honour declared actuators "
+                  f"(problem {case.problem} declares {len(problem.actuators)}; "
+                  f"modes that do: {', '.join(honoured) or 'none'})")
+    else:
+        reason = method.skip(problem, case.backend, case.mode)
     if reason:
         return None, reason
     return method.run(problem, case.backend, case.mode, case.settings(settings), workdir), None

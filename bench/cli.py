@@ -215,9 +215,11 @@ def cmd_list(args) -> int:
     from problems.registry import get_problem, problem_names
     from solvers.registry import methods
 
-    print("problems:")
+    print("problems (* runs in `bench all` only when named):")
+    default = problem_names(default_only=True)
     for name in problem_names():
-        print(f"  {name:18s} {get_problem(name).description}")
+        mark = " " if name in default else "*"
+        print(f" {mark}{name:22s} {get_problem(name).description}")
     print("solvers (backends) [modes]:")
     for name, method in methods().items():
         print(f"  {name:18s} {method.description} [{', '.join(method.modes)}]")

@@ -71,9 +71,14 @@ def write_opensim_results(out: Path, case, res, muscles, coordinates) -> list[Pa
     if case.params:
         stem += "_" + case.slug.rsplit("__", 1)[-1]
     written = []
-    for name, data in (("stress_Ncm2", res.sigma_Ncm2), ("activation", res.activation)):
+    m = res.n_muscles
+    tables = [("stress_Ncm2", list(muscles), res.sigma_Ncm2[:, :m]),
+              ("activation", list(muscles), res.activation[:, :m])]
+    if res.actuators:
+        tables.append(("actuator_Nm", list(res.actuators), res.actuator_Nm))
+    for name, labels, data in tables:
         path = folder / f"{stem}_{name}.sto"
-        write_storage(path, res.t_s, list(muscles), np.nan_to_num(data, nan=0.0), name=f"{stem} {name}")
+        write_storage(path, res.t_s, labels, np.nan_to_num(data, nan=0.0), name=f"{stem} {name}")
         written.append(path)
     if res.q_desired_rad is not None:
         path = folder / f"{stem}_coordinates.mot"

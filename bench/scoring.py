@@ -5,10 +5,12 @@
   is at most ``bound_Ncm2``, with the method's tolerances (``Method.tolerances``; the default
   1e-6, 1e-6 N/cm^2; pinv accepts stresses down to its ξ).  The method's own claim is kept
   in its own column (``method_status``) and counted (``frames_method_solved``).
-* ``cost_p`` of eq. (1): ``C_p = (sum_j sigma_j^p)^(1/p)`` per frame (N/cm^2), averaged over
-  the solved frames; ``gap_p_pct = 100 (mean C_p - mean C_p*) / mean C_p*`` against the
-  exact optimum ``C_p*`` of the bounded problem (lb <= sigma <= ub) on the same frames.
-* active muscles: stress above the threshold in the settings (default 1 % of 31.39 N/cm^2).
+* ``cost_p`` of eq. (1): ``C_p = (sum_j |sigma_j|^p)^(1/p)`` per frame (N/cm^2; every column,
+  declared actuators included), averaged over the solved frames; ``gap_p_pct = 100 (mean C_p -
+  mean C_p*) / mean C_p*`` against the exact optimum ``C_p*`` on the same frames of the problem
+  in the Run (lb <= sigma <= ub; a method that relaxes a bound, as qp_nonneg, says so in its Run).
+* active muscles: muscle stress above the threshold in the settings (default 1 % of 31.39
+  N/cm^2); declared actuators are reported in N m in their own columns.
 * tracking error per DOF (deg): RMS and max over frames, where there is a trajectory.
 """
 
@@ -41,7 +43,7 @@ def exact_optimum(run: Run, p: float) -> np.ndarray:
     hit = _OPTIMA.get(key)
     if hit is not None and hit[0] is run.A and hit[1] is run.lb and hit[2] is run.ub:
         return hit[3]
-    ok = np.isfinite(run.A).all(axis=(1, 2)) & np.isfinite(run.b).all(axis=1) & np.isfinite(run.ub).all(axis=1)
+    ok = np.isfinite(run.A).all(axis=(1, 2)) & np.isfinite(run.b).all(axis=1) & ~np.isnan(run.ub).any(axis=1)
     out = np.full(run.n_frames, np.nan)
     if ok.any():
         sigma, _, _, conv = dual_newton(run.A[ok], run.b[ok], run.ub[ok], p=p, lb=run.lb[ok])
@@ -110,7 +112,15 @@ def score(case, run: Run, threshold_Ncm2: float, dofs: tuple[str, ...], tol: Tol
     if run.A_desired is not None:
         frames["residual_desired"] = np.where(finite, residual_inf(
             run.A_desired, np.nan_to_num(run.sigma_Ncm2), run.b_desired), np.nan)
-    frames["active"] = np.where(solved, np.sum(sig0 > threshold_Ncm2, axis=1), np.nan)
+    m = run.n_muscles
+    frames["active"] = np.where(solved, np.sum(sig0[:, :m] > threshold_Ncm2, axis=1), np.nan)
+    actuator_max = None
+    if run.actuators:
+        torque = run.actuator_Nm
+        for j, name in enumerate(run.actuators):
+            frames[f"actuator_{name}_Nm"] = np.where(solved, torque[:, j], np.nan)
+        actuator_max = np.where(solved, np.max(np.abs(np.nan_to_num(torque)), axis=1), np.nan)
+        frames["actuator_max_Nm"] = actuator_max
     zeros = np.zeros(n_frames)
     eliminated = run.eliminated if run.eliminated is not None else zeros
     saturated = run.saturated if run.saturated is not None else zeros
@@ -130,7 +140,7 @@ def score(case, run: Run, threshold_Ncm2: float, dofs: tuple[str, ...], tol: Tol
             kkt[solved] = kkt_residual(run.A[solved], s_ok, run.lb[solved], run.ub[solved],
                                        p * np.abs(s_ok) ** (p - 1))
         frames[f"kkt_p{p}"] = kkt
-    act_max = np.max(np.nan_to_num(run.activation, nan=0.0), axis=1)
+    act_max = np.max(np.nan_to_num(run.activation[:, :m], nan=0.0), axis=1)
     frames["activation_max"] = np.where(solved, act_max, np.nan)
     err = run.error_deg
     for j, d in enumerate(dofs):
@@ -181,6 +191,10 @@ def score(case, run: Run, threshold_Ncm2: float, dofs: tuple[str, ...], tol: Tol
         "message": run.message,
         **run.extras,
     }
+    if actuator_max is not None:
+        row["actuators"] = len(run.actuators)
+        row["actuator_max_Nm"] = worst("actuator_max_Nm")
+        row["frames_using_actuators"] = int(np.sum(actuator_max > RESERVE_USED))
     if reserve_max is not None:
         row[f"reserve_max_{run.reserve_unit}"] = float(np.nanmax(reserve_max)) if reserve_max.size else 0.0
         row["frames_needing_reserves"] = int(np.sum(reserve_max > RESERVE_USED))
@@ -208,12 +222,13 @@ def summary_columns(dofs) -> list[str]:
     per_dof = [f"{k}_error_{d}_deg" for d in dofs for k in ("rms", "max")]
     extra = ["replay_drift_deg_max", "replay_time_to_1deg_s", "constraint_violation_max", "ipopt_status",
              "mesh_intervals", "compile_s", "derivatives", "reserve_max_Nm", "reserve_max_rad_s2",
-             "frames_needing_reserves"]
+             "frames_needing_reserves", "actuators", "actuator_max_Nm", "frames_using_actuators"]
     return base + per_dof + extra + ["settings_fingerprint", "wall_s", "message"]
 
 
 def stresses_wide(run: Run, muscles: tuple[str, ...]) -> dict[str, np.ndarray]:
-    """Per-frame stress and activation columns, one per muscle (for the results store)."""
+    """Per-frame stress and activation columns, one per muscle (for the results store;
+    declared actuators have their own columns in the frames table)."""
     out = {}
     for j, mu in enumerate(muscles):
         out[f"stress_{mu}_Ncm2"] = run.sigma_Ncm2[:, j]

@@ -1,4 +1,4 @@
-"""Per-frame problems of the static methods: ``A sigma = b``, ``0 <= sigma <= ub``.
+"""Per-frame problems of the static methods: ``A sigma = b``, ``lb <= sigma <= ub``.
 
 ``A = M^-1 R diag(pcsa)`` (eqs. 6-8; rad/s^2 per N/cm^2) and ``b = qdd - qdd_ge`` with
 ``qdd_ge = M^-1 (V + G + E)`` (eqs. 5, 9).  Everything is batched over frames.
@@ -66,10 +66,18 @@ class FrameSet:
     pcsa_cm2: np.ndarray  # (m,)
     muscles: tuple[str, ...]
     dofs: tuple[str, ...]
+    #: Declared actuators (:mod:`problems.actuators`): their columns follow the muscles'
+    #: in A, lb and ub; ``actuator_Nm_per_unit`` (k,) turns their variable into N m.
+    actuators: tuple[str, ...] = ()
+    actuator_Nm_per_unit: np.ndarray | None = None
 
     @property
     def n_frames(self) -> int:
         return self.t_s.shape[0]
+
+    @property
+    def n_muscles(self) -> int:
+        return len(self.muscles)
 
 
 def build_frames(model: ArmModel, t_s, q_rad, qd_rad_s, qdd_rad_s2, f_hand_N) -> FrameSet:

@@ -1,13 +1,18 @@
-"""Named problems: a model and a desired motion (``salute``, ``salute_loaded``, ...), and the
-one problem selector the command line shares (``--problem NAME [NAME ...]``)."""
+"""Named problems: a model, a desired motion and any declared actuators (``salute``,
+``salute_loaded``, ...), and the one problem selector the command line shares
+(``--problem NAME [NAME ...]``).
+
+``bench all`` runs the problems marked ``default``; the others run when named."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, partial
 
+from problems.actuators import Actuator, reserves, with_actuators
 from problems.equations import ArmModel, load_model
-from problems.motions import MOTIONS, Motion
+from problems.motions import MOTIONS, Motion, salute_loaded
 
 
 class UnknownProblemError(KeyError):
@@ -20,16 +25,19 @@ class Problem:
     name: str
     model: ArmModel
     motion: Motion
+    actuators: tuple[Actuator, ...] = ()
+    description_text: str = ""
 
     @property
     def description(self) -> str:
-        return self.motion.description
+        return self.description_text or self.motion.description
 
     @cached_property
     def _frames(self):
         from problems.frames import motion_frames
 
-        return motion_frames(self.model, self.motion)
+        frames = motion_frames(self.model, self.motion)
+        return with_actuators(frames, self.actuators, self.model.data.max_stress_Ncm2)
 
     def frames(self):
         """The frame problems on the desired motion (built once per Problem object)."""
@@ -41,25 +49,51 @@ class Problem:
         return bool((self.frames().lb != 0).any())
 
 
-def problem_names() -> tuple[str, ...]:
-    return tuple(MOTIONS)
+@dataclass(frozen=True)
+class ProblemSpec:
+    """A registered problem: its motion (``motion(dt_s=...)``), actuators and description."""
+
+    motion: Callable[..., Motion]
+    actuators: Callable[[tuple[str, ...]], tuple[Actuator, ...]] | None = None
+    description: str = ""
+    default: bool = True  # part of `bench all` without naming it
+
+
+HEAVY_LOAD_KG = 10.0
+PROBLEMS: dict[str, ProblemSpec] = {name: ProblemSpec(factory) for name, factory in MOTIONS.items()}
+PROBLEMS["salute_heavy_reserves"] = ProblemSpec(
+    partial(salute_loaded, load_kg=HEAVY_LOAD_KG),
+    actuators=reserves,
+    description=(f"salute holding {HEAVY_LOAD_KG:g} kg, more than the muscles can hold on some frames, "
+                 "with a reserve actuator on every coordinate (1 N m optimal force, |control| <= 100)"),
+    default=False)
+
+
+def problem_names(default_only: bool = False) -> tuple[str, ...]:
+    return tuple(n for n, spec in PROBLEMS.items() if spec.default or not default_only)
+
+
+def _check(name: str) -> ProblemSpec:
+    if name not in PROBLEMS:
+        raise UnknownProblemError(f"unknown problem '{name}' (valid: {', '.join(PROBLEMS)})")
+    return PROBLEMS[name]
 
 
 def get_problem(name: str, dt_s: float | None = None) -> Problem:
     """The named problem on the built-in arm model; unknown names list the valid ones."""
-    if name not in MOTIONS:
-        raise UnknownProblemError(f"unknown problem '{name}' (valid: {', '.join(MOTIONS)})")
-    motion = MOTIONS[name]() if dt_s is None else MOTIONS[name](dt_s=dt_s)
-    return Problem(name, load_model(), motion)
+    spec = _check(name)
+    motion = spec.motion() if dt_s is None else spec.motion(dt_s=dt_s)
+    model = load_model()
+    actuators = spec.actuators(model.data.coordinates) if spec.actuators else ()
+    return Problem(name, model, motion, actuators, spec.description)
 
 
 def select(names: list[str] | None, default: list[str] | None = None) -> list[str]:
     """The problem selector: names checked against the registry (unknown ones named with the
-    valid choices); ``None`` means ``default`` (or every problem)."""
-    chosen = list(names) if names else list(default or problem_names())
+    valid choices); ``None`` means ``default`` (or every default problem)."""
+    chosen = list(names) if names else list(default or problem_names(default_only=True))
     for name in chosen:
-        if name not in MOTIONS:
-            raise UnknownProblemError(f"unknown problem '{name}' (valid: {', '.join(MOTIONS)})")
+        _check(name)
     return chosen
 
 

@@ -65,12 +65,27 @@ class Run:
     reserve_unit: str = ""  # unit of ``reserves`` ("rad_s2", "Nm")
     A_desired: np.ndarray | None = None
     b_desired: np.ndarray | None = None
+    #: The problem's declared actuators: the last k columns of A, lb, ub and sigma_Ncm2 are
+    #: theirs (``problems.actuators``); ``actuator_Nm_per_unit`` (k,) turns them into N m.
+    actuators: tuple[str, ...] = ()
+    actuator_Nm_per_unit: np.ndarray | None = None
     message: str = ""
     extras: dict = field(default_factory=dict)  # method-specific summary columns
 
     @property
     def n_frames(self) -> int:
         return int(self.t_s.shape[0])
+
+    @property
+    def n_muscles(self) -> int:
+        return int(self.A.shape[2]) - len(self.actuators)
+
+    @property
+    def actuator_Nm(self) -> np.ndarray | None:
+        """Actuator torques (F, k) in N m, or None when the problem declares none."""
+        if not self.actuators:
+            return None
+        return self.sigma_Ncm2[:, self.n_muscles:] * self.actuator_Nm_per_unit
 
     @property
     def error_deg(self) -> np.ndarray | None:
@@ -88,6 +103,9 @@ class Method(Protocol):
     description: str
     backends: Mapping[str, str]  # backend name -> one-line description
     modes: tuple[str, ...]
+    #: Modes that honour a problem's declared actuators (the harness skips the others, with
+    #: the reason, on problems that declare some).
+    actuator_modes: tuple[str, ...]
 
     def skip(self, problem, backend: str, mode: str) -> str | None:
         """Why this (problem, backend, mode) cannot run, or None."""
@@ -109,6 +127,7 @@ class BaseMethod:
     description = ""
     backends: Mapping[str, str] = {}
     modes: tuple[str, ...] = ()
+    actuator_modes: tuple[str, ...] = ()
     settings_sections: tuple[str, ...] = ()  # sections of the settings this method reads
 
     def skip(self, problem, backend: str, mode: str) -> str | None:
@@ -136,23 +155,33 @@ def _reserves(info) -> np.ndarray | None:
     return np.array([r if r is not None else [np.nan] * width for r in rows], dtype=float)
 
 
-def run_open_loop(solver, frames, setup_args: tuple[int, int]) -> Run:
-    """Adapter 1: a per-frame solver on a problem's desired frames (batched)."""
+def solved_bounds(solver, lb: np.ndarray, ub: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The bounds of the problem a per-frame solver solves: the frames' own, unless the
+    solver relaxes them (optional ``problem_bounds(lb, ub)``, e.g. ``qp_nonneg`` drops ub)."""
+    relax = getattr(solver, "problem_bounds", None)
+    return relax(lb, ub) if relax else (lb, ub)
+
+
+def run_open_loop(solver, frames) -> Run:
+    """Adapter 1: a per-frame solver on a problem's desired frames (batched), declared
+    actuators included (columns after the muscles')."""
     from problems.muscles import activation_from_stress
 
     t0 = time.perf_counter()
-    solver.setup(*setup_args)
+    solver.setup(*frames.A.shape[1:])
     setup_s = time.perf_counter() - t0
     sol = solver.solve_frames(frames.A, frames.b, frames.lb, frames.ub)
     sigma = np.asarray(sol.sigma_Ncm2, dtype=float)
+    lb, ub = solved_bounds(solver, frames.lb, frames.ub)
     return Run(t_s=frames.t_s, q_rad=frames.q_rad, qd_rad_s=frames.qd_rad_s, qdd_rad_s2=frames.qdd_rad_s2,
-               f_hand_N=frames.f_hand_N, A=frames.A, b=frames.b, lb=frames.lb, ub=frames.ub,
+               f_hand_N=frames.f_hand_N, A=frames.A, b=frames.b, lb=lb, ub=ub,
                sigma_Ncm2=sigma, activation=activation_from_stress(sigma, frames.ub),
                method_status=list(sol.status), iterations=np.asarray(sol.iterations),
                time_frame_s=np.asarray(sol.time_frame_s), time_setup_s=setup_s,
                time_solve_s=sol.time_solve_s, messages=list(sol.messages),
                eliminated=_counts(sol.info, "eliminated"), saturated=_counts(sol.info, "saturated"),
                reserves=_reserves(sol.info), reserve_unit="rad_s2",
+               actuators=frames.actuators, actuator_Nm_per_unit=frames.actuator_Nm_per_unit,
                message="; ".join([m for m in sol.messages if m][:3]))
 
 
@@ -171,8 +200,9 @@ def run_tracking(solver, problem, tracking_settings) -> Run:
     reached = res.frames_done
     info = list(res.info[:reached]) + [{} for _ in range(res.t_s.size - reached)]
     motion = problem.motion
+    lb, ub = solved_bounds(solver, res.lb, res.ub)
     return Run(t_s=res.t_s, q_rad=res.q_rad, qd_rad_s=res.qd_rad_s, qdd_rad_s2=res.qdd_target_rad_s2,
-               f_hand_N=motion.f_hand_N, A=res.A, b=res.b, lb=res.lb, ub=res.ub,
+               f_hand_N=motion.f_hand_N, A=res.A, b=res.b, lb=lb, ub=ub,
                sigma_Ncm2=res.sigma_Ncm2, activation=res.activation, method_status=status,
                iterations=res.iterations, time_frame_s=res.time_frame_s, time_setup_s=setup_s,
                time_solve_s=res.time_total_s, messages=list(res.messages), q_desired_rad=motion.q_rad,
@@ -194,6 +224,7 @@ class PerFrameMethod(BaseMethod):
     factory: Callable[[str, dict], Any]
     backend_table: Mapping[str, str] | Callable[[], Mapping[str, str]]
     modes: tuple[str, ...] = ("open_loop", "tracking")
+    actuator_modes: tuple[str, ...] = ("open_loop",)
     settings_sections: tuple[str, ...] = ()
     skip_rule: Callable[[Any, str, str], str | None] | None = None
     tolerance_rule: Callable[[str, dict], Tolerances] | None = None
@@ -222,9 +253,8 @@ class PerFrameMethod(BaseMethod):
         from solvers.tracking import TrackingSettings
 
         solver = self.make(backend, settings)
-        data = problem.model.data
         if mode == "open_loop":
-            return run_open_loop(solver, problem.frames(), (data.n_dof, data.n_muscles))
+            return run_open_loop(solver, problem.frames())
         if mode == "tracking":
             return run_tracking(solver, problem, TrackingSettings(**settings["tracking"]))
         raise ValueError(f"{self.name}: unknown mode '{mode}' (valid: {', '.join(self.modes)})")

@@ -1,4 +1,4 @@
-"""Nonlinear criterion: ``min sum sigma^p  s.t.  A sigma = b, 0 <= sigma <= ub`` (eq. 1).
+"""Nonlinear criterion: ``min sum |sigma|^p  s.t.  A sigma = b, lb <= sigma <= ub`` (eq. 1).
 
 ``nlp_p3`` is p = 3, the criterion Crowninshield and Brand preferred.  Backends:
 
@@ -37,7 +37,7 @@ class NLPSolver:
             raise ValueError(f"NLPSolver needs p > 1 (got {p}); use solve_lp for p = 1 or inf")
         self.p, self.backend, self.warm = float(p), backend, warm
         self.name = "nlp_p3" if p == 3 else f"nlp_p{p:g}"
-        self.description = f"exact min sum s^{p:g}, A s = b, 0 <= s <= ub"
+        self.description = f"exact min sum |s|^{p:g}, A s = b, lb <= s <= ub"
         self._impl = None
         self._last = None
 
@@ -103,7 +103,9 @@ class _CasadiNlp:
         a_mat = ca.reshape(par[: n * m], n, m)
         b = par[n * m:n * m + n]
         scale = par[-1]
-        nlp = {"x": x, "p": par, "f": ca.sum1(x**p), "g": a_mat @ (scale * x) - b}
+        # |u|^p: declared actuators may push or pull (lb < 0); twice differentiable for p >= 2.
+        cost = ca.sum1(x**2) if p == 2 else ca.sum1(ca.fabs(x) ** p)
+        nlp = {"x": x, "p": par, "f": cost, "g": a_mat @ (scale * x) - b}
         opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.tol": 1e-10,
                 "ipopt.sb": "yes", "ipopt.warm_start_init_point": "yes"}
         self.solver = ca.nlpsol("nlp_p", "ipopt", nlp, opts)

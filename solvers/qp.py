@@ -109,6 +109,11 @@ class QPSolver:
     def _bounds(self, ub: np.ndarray) -> np.ndarray:
         return ub if self.bounded else np.full_like(ub, np.inf)
 
+    def problem_bounds(self, lb: np.ndarray, ub: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The bounds of the problem this solver solves (``qp_nonneg``: no upper bound), which
+        the harness certifies against; a stress above ``ub`` shows as activation over 1."""
+        return lb, self._bounds(np.asarray(ub, dtype=float))
+
     def solve_frames(self, A, b, lb, ub) -> BatchSolution:
         A, b, lb = (np.asarray(x, dtype=float) for x in (A, b, lb))
         check_problem_arrays(A, b, lb, np.asarray(ub, dtype=float), self.name)
@@ -116,7 +121,8 @@ class QPSolver:
             return self._solve_frames(A, b, lb, ub)
         m = A.shape[2]
         a_aug, ub_aug = with_reserves(A, self._bounds(np.asarray(ub, dtype=float)), self.reserve_weight)
-        out = self._solve_frames(a_aug, b, np.zeros_like(ub_aug), ub_aug, augmented=True)
+        lb_aug = np.concatenate([lb, np.zeros((lb.shape[0], ub_aug.shape[1] - m))], axis=1)
+        out = self._solve_frames(a_aug, b, lb_aug, ub_aug, augmented=True)
         reserves = reserve_accelerations(out.sigma_Ncm2, m, self.reserve_weight)
         out.sigma_Ncm2 = out.sigma_Ncm2[:, :m]
         out.info = [{**i, "reserve_rad_s2": r.tolist()} for i, r in zip(out.info, reserves)]
@@ -243,9 +249,8 @@ class _CvxpyDpp:
 
         if general_lb not in self._variants:
             n, m, p = self.n, self.m, self.p
-            # With lb = 0 the variable is declared nonnegative (the power cone needs it for
-            # p != 2); with a general lb it is bounded by a parameter (lb >= 0 for p != 2:
-            # the Methods' skip() keeps negative lower bounds from the p != 2 path).
+            # With lb = 0 the variable is declared nonnegative; with a general lb (negative
+            # for declared actuators) it is bounded by a parameter and costs |sigma|^p.
             sigma = cp.Variable(m) if general_lb else cp.Variable(m, nonneg=True)
             a, b, ub = cp.Parameter((n, m)), cp.Parameter(n), cp.Parameter(m, nonneg=True)
             lb = cp.Parameter(m) if general_lb else None
@@ -254,7 +259,7 @@ class _CvxpyDpp:
                 cons.append(sigma >= lb)
             if self.bounded:
                 cons.append(sigma <= ub)
-            body = cp.pos(sigma) if general_lb else sigma
+            body = cp.abs(sigma) if general_lb else sigma
             cost = cp.sum_squares(sigma) if p == 2 else cp.sum(cp.power(body, p))
             self._variants[general_lb] = (cp.Problem(cp.Minimize(cost), cons), sigma, a, b, ub, lb)
         return self._variants[general_lb]

@@ -1,0 +1,127 @@
+"""Problem-declared actuators (reserve actuators as OpenSim's pipelines declare them): their
+columns, their certification with the muscles, their report in N m, and the methods that
+cannot honour them saying so."""
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from bench.cases import Case
+from bench.cli import run_cases
+from bench.settings import default_settings
+from bench.store import Store
+from problems.actuators import Actuator, ActuatorError, reserves, with_actuators
+from problems.registry import Problem, get_problem
+from solvers.dual_newton import dual_newton
+from solvers.registry import make_solver
+
+
+@pytest.fixture(scope="module")
+def heavy():
+    return get_problem("salute_heavy_reserves")
+
+
+def test_actuator_column_is_the_acceleration_of_its_torque(salute, salute_frames):
+    """A control u on an actuator of optimal force F about coordinate j accelerates the arm by
+    M^-1 e_j u F: the variable x = u sigma_max times its column must give exactly that."""
+    data = salute.model.data
+    acts = (Actuator("r_elbow", "elbow_flexion", optimal_force_Nm=2.5, min_control=-3, max_control=4),)
+    ext = with_actuators(salute_frames, acts, data.max_stress_Ncm2)
+    m = data.n_muscles
+    assert ext.A.shape[2] == m + 1 and ext.actuators == ("r_elbow",)
+    u = 0.7
+    x = u * data.max_stress_Ncm2
+    j = data.coordinates.index("elbow_flexion")
+    torque = np.zeros((salute_frames.n_frames, data.n_dof))
+    torque[:, j] = u * 2.5
+    expected = np.linalg.solve(salute_frames.M_kgm2, torque[:, :, None])[:, :, 0]
+    np.testing.assert_allclose(ext.A[:, :, m] * x, expected, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(ext.lb[:, m], -3 * data.max_stress_Ncm2)
+    np.testing.assert_allclose(ext.ub[:, m], 4 * data.max_stress_Ncm2)
+    np.testing.assert_array_equal(ext.A[:, :, :m], salute_frames.A)  # muscles untouched
+
+
+@pytest.mark.parametrize("bad, words", [
+    (Actuator("a", "no_such_dof"), "no coordinate 'no_such_dof'"),
+    (Actuator("a", "elbow_flexion", optimal_force_Nm=0.0), "optimal_force_Nm must be > 0"),
+    (Actuator("a", "elbow_flexion", min_control=1.0, max_control=-1.0), "min_control <= max_control"),
+])
+def test_bad_actuator_is_named(salute, salute_frames, bad, words):
+    with pytest.raises(ActuatorError, match=words):
+        with_actuators(salute_frames, (bad,), salute.model.data.max_stress_Ncm2)
+
+
+def test_heavy_load_needs_the_reserves(heavy):
+    """Muscles alone cannot hold the 10 kg salute on some frames; with the reserves every
+    frame has an exact solution, and the torques it reports account for the shortfall."""
+    f = heavy.frames()
+    m = f.n_muscles
+    _, _, _, conv = dual_newton(f.A[:, :, :m], f.b, f.ub[:, :m], lb=f.lb[:, :m])
+    assert (~conv).sum() > 0  # some frames out of the muscles' reach
+    sigma, _, _, conv = dual_newton(f.A, f.b, f.ub, lb=f.lb)
+    assert conv.all()
+    # what the muscles leave over, as generalized forces, is the reserve torque
+    shortfall = f.b - np.einsum("fnm,fm->fn", f.A[:, :, :m], sigma[:, :m])
+    torque = np.einsum("fnk,fk->fn", f.M_kgm2, shortfall)
+    coords = [f.dofs.index(a.coordinate) for a in heavy.actuators]
+    np.testing.assert_allclose(torque[:, coords], sigma[:, m:] * f.actuator_Nm_per_unit, atol=1e-8)
+
+
+def test_declared_actuators_through_the_harness(tmp_path, heavy):
+    cases = [Case("salute_heavy_reserves", "qp_bounded", "dual_newton", "open_loop"),
+             Case("salute_heavy_reserves", "qp_bounded", "daqp", "open_loop"),
+             Case("salute_heavy_reserves", "nlp_p3", "dual_newton", "open_loop"),
+             Case("salute_heavy_reserves", "qp_bounded", "dual_newton", "tracking"),
+             Case("salute_heavy_reserves", "pinv", "numba", "open_loop"),
+             Case("salute_heavy_reserves", "dc_p2", "trapezoidal", "trajectory")]
+    run_cases(cases, tmp_path, default_settings(), resume=False, write_stresses=True, progress=False)
+    s = pd.read_csv(tmp_path / "summary.csv").set_index("case_id")
+    dn, dq, p3, tr, pv, dc = (s.loc[c.id] for c in cases)
+    for row in (dn, dq, p3):
+        assert row["status"] == "ok" and row["actuators"] == len(heavy.actuators)
+        assert row["frames_using_actuators"] > 0 and row["actuator_max_Nm"] > 0
+    assert abs(dn["gap_p2_pct"]) < 1e-6 and abs(dq["gap_p2_pct"]) < 1e-6  # two QP codes agree
+    assert dq["actuator_max_Nm"] == pytest.approx(dn["actuator_max_Nm"], rel=1e-6)
+    assert abs(p3["gap_p3_pct"]) < 1e-6
+    # active counts are muscles only
+    assert dn["active_max"] <= heavy.model.data.n_muscles
+    for row, words in ((tr, "does not honour declared actuators"), (pv, "lower bounds"),
+                       (dc, "does not honour declared actuators")):
+        assert row["status"] == "skipped" and words in row["message"]
+    frames = Store(tmp_path).case_frames(cases[0].id)
+    cols = [f"actuator_{a.name}_Nm" for a in heavy.actuators]
+    assert set(cols) <= set(frames.columns)
+    assert "stress_reserve_elbow_flexion_Ncm2" not in frames.columns  # muscles' columns only
+    assert (tmp_path / "sto" / "salute_heavy_reserves_qp_bounded_dual_newton_open_loop_actuator_Nm.sto").exists()
+
+
+def test_qp_nonneg_is_certified_on_its_own_problem(salute):
+    """qp_nonneg drops the upper bound: a stress above the deliverable one is its answer
+    (activation over 1), not a failed certificate; qp_bounded on the same frames is honest
+    about the frames that the bounds make infeasible."""
+    from bench.scoring import certify_run
+    from problems.motions import salute_loaded
+    from solvers.method import run_open_loop
+
+    heavy_no_reserves = Problem("h", salute.model, salute_loaded(load_kg=10.0, dt_s=0.05))
+    frames = heavy_no_reserves.frames()
+    nn = run_open_loop(make_solver("qp_nonneg", "dual_newton"), frames)
+    assert np.isinf(nn.ub).all()
+    assert (nn.sigma_Ncm2 > frames.ub + 1e-6).any()
+    assert certify_run(nn)["passed"].all()
+    bd = run_open_loop(make_solver("qp_bounded", "dual_newton"), frames)
+    assert (np.array([s.value for s in bd.method_status]) == "infeasible").any()
+
+
+def test_reserves_option_keeps_general_lower_bounds(salute_frames):
+    """--reserves relaxes the equality only: lb still holds for the muscles."""
+    lb = np.full_like(salute_frames.lb, 0.5)
+    sol = make_solver("qp_bounded", "dual_newton", reserve_weight=1.0).solve_frames(
+        salute_frames.A[:20], salute_frames.b[:20], lb[:20], salute_frames.ub[:20])
+    assert sol.sigma_Ncm2.min() >= 0.5 - 1e-9
+
+
+def test_reserve_helper_names_each_coordinate(salute):
+    acts = reserves(salute.model.data.coordinates, optimal_force_Nm=2.0)
+    assert [a.coordinate for a in acts] == list(salute.model.data.coordinates)
+    assert all(a.min_control == -a.max_control for a in acts)
