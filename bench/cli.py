@@ -19,22 +19,9 @@ from bench.cases import PRIMARY_BACKENDS, Case, all_cases, run_case
 from bench.scoring import score, stresses_wide, summary_columns
 from bench.settings import default_settings
 from bench.store import Store
+from bench.worker import CaseFailed, CaseRunner, CaseTimeout, WorkerDied
 from solvers.method import MethodSkipped
-from solvers.registry import get_method
-
-
-class CaseTimeout(Exception):
-    pass
-
-
-_FIRED: list[bool] = []
-
-
-def _alarm(signum, frame):
-    # A solver may catch the exception (IPOPT turns it into "NonIpopt_Exception_Thrown"),
-    # so the flag records that the limit passed whatever happens to the exception.
-    _FIRED.append(True)
-    raise CaseTimeout()
+from solvers.registry import get_method, importable
 
 
 def _key_row(case) -> dict:
@@ -48,14 +35,23 @@ def _time_limit(case, settings: dict) -> float:
     return float(settings["case_time_limit_s"])
 
 
-def _run_limited(case, settings: dict, problems: dict, out: Path):
-    """Run the method's own work under the case's time limit (the limit is disarmed before
-    anything is scored or written)."""
-    limit = _time_limit(case, settings)
+_FIRED: list[bool] = []
+
+
+def _alarm(signum, frame):
+    # A solver may catch the exception (IPOPT turns it into "NonIpopt_Exception_Thrown"),
+    # so the flag records that the limit passed whatever happens to the exception.
+    _FIRED.append(True)
+    raise CaseTimeout()
+
+
+def _run_in_process(case, settings: dict, problems: dict, out: Path, limit_s: float):
+    """A method registered as an object only (no module a worker could import), or
+    ``in_process=True``: run here, under an interval timer where one can be used."""
     use_alarm = hasattr(signal, "setitimer") and threading.current_thread() is threading.main_thread()
     if use_alarm:
         old = signal.signal(signal.SIGALRM, _alarm)
-        signal.setitimer(signal.ITIMER_REAL, limit)
+        signal.setitimer(signal.ITIMER_REAL, limit_s)
     _FIRED.clear()
     try:
         result = run_case(case, settings, problems, out)
@@ -69,9 +65,11 @@ def _run_limited(case, settings: dict, problems: dict, out: Path):
 
 
 def run_cases(cases: list[Case], out: Path, settings: dict, resume: bool, write_stresses: bool = True,
-              progress: bool = True) -> pd.DataFrame:
-    """Run cases one by one; each finished case is stored whole (``bench.store``), then
-    ``summary.csv`` and ``frames.csv`` are derived from the store."""
+              progress: bool = True, in_process: bool = False) -> pd.DataFrame:
+    """Run cases one by one, each method's own work in a worker process that is killed when
+    the case's time limit passes (``bench.worker``; ``in_process`` runs it here instead).
+    Each finished case is stored whole (``bench.store``), then ``summary.csv`` and
+    ``frames.csv`` are derived from the store."""
     from problems.equations import load_model
 
     out.mkdir(parents=True, exist_ok=True)
@@ -82,6 +80,7 @@ def run_cases(cases: list[Case], out: Path, settings: dict, resume: bool, write_
     man["pcsa_cm2"] = dict(zip(muscles, model.data.pcsa_cm2.round(3).tolist()))
     output.write_manifest(out, man)
     store = Store(out)
+    store.remove_temporaries()
     if not resume:
         store.clear()
         for name in ("summary.csv", "frames.csv", "stresses.csv"):
@@ -89,44 +88,60 @@ def run_cases(cases: list[Case], out: Path, settings: dict, resume: bool, write_
     problems: dict = {}
     rows = []
     bar = tqdm(cases, desc="cases", disable=not progress, file=sys.stderr)
-    for case in bar:
-        bar.set_postfix_str(case.label())
-        t0 = time.perf_counter()
-        frames = None
-        try:
-            fingerprint = case.fingerprint(settings)
-        except Exception as exc:  # unknown method or setting: a row that says so
-            fingerprint = ""
-            row = {**_key_row(case), "status": "error", "message": f"{type(exc).__name__}: {exc}"}
-        else:
-            if resume and store.done(case, fingerprint):
-                continue
+    with CaseRunner() as runner:
+        for case in bar:
+            bar.set_postfix_str(case.label())
+            t0 = time.perf_counter()
             try:
-                run, skipped = _run_limited(case, settings, problems, out)
-                if skipped:
-                    row = {**_key_row(case), "status": "skipped", "message": skipped}
-                else:
-                    method = get_method(case.solver)
-                    tol = method.tolerances(case.backend, case.settings(settings))
-                    row, frames = score(case, run, settings["active_threshold_Ncm2"], dofs, tol)
-                    if write_stresses:
-                        frames = pd.concat([frames, pd.DataFrame(stresses_wide(run, muscles))], axis=1)
-                        if case.backend in PRIMARY_BACKENDS:
-                            output.write_opensim_results(out, case, run, muscles, dofs)
-            except MethodSkipped as exc:
-                row = {**_key_row(case), "status": "skipped", "message": str(exc)}
-            except CaseTimeout:
-                row = {**_key_row(case), "status": "timeout",
-                       "message": f"exceeded its time limit ({_time_limit(case, settings):g} s)"}
-            except Exception as exc:  # a crash is a row with its message; the run goes on
+                fingerprint = case.fingerprint(settings)
+            except Exception as exc:  # unknown method or setting: a row that says so
+                fingerprint, frames = "", None
                 row = {**_key_row(case), "status": "error", "message": f"{type(exc).__name__}: {exc}"}
-                traceback.print_exc(file=sys.stderr)
-        row["settings_fingerprint"] = fingerprint
-        row["wall_s"] = time.perf_counter() - t0
-        store.write(case, row, frames)
-        rows.append(row)
+            else:
+                if resume and store.done(case, fingerprint):
+                    continue
+                row, frames = _one_case(case, settings, out, problems, runner, in_process, write_stresses,
+                                        dofs, muscles)
+            row["settings_fingerprint"] = fingerprint
+            row["wall_s"] = time.perf_counter() - t0
+            store.write(case, row, frames)
+            rows.append(row)
     store.export(summary_columns(dofs), order=[c.id for c in cases])
     return pd.DataFrame(rows)
+
+
+def _one_case(case, settings, out, problems, runner, in_process, write_stresses, dofs, muscles):
+    """(summary row, per-frame table or None) for one case; every failure is a row."""
+    frames = None
+    limit = _time_limit(case, settings)
+    try:
+        if in_process or not importable(case.solver):
+            run, skipped = _run_in_process(case, settings, problems, out, limit)
+        else:
+            run, skipped = runner.run(case, settings, out, limit)
+        if skipped:
+            return {**_key_row(case), "status": "skipped", "message": skipped}, None
+        method = get_method(case.solver)
+        tol = method.tolerances(case.backend, case.settings(settings))
+        row, frames = score(case, run, settings["active_threshold_Ncm2"], dofs, tol)
+        if write_stresses:
+            frames = pd.concat([frames, pd.DataFrame(stresses_wide(run, muscles))], axis=1)
+            if case.backend in PRIMARY_BACKENDS:
+                output.write_opensim_results(out, case, run, muscles, dofs)
+        return row, frames
+    except MethodSkipped as exc:
+        return {**_key_row(case), "status": "skipped", "message": str(exc)}, None
+    except CaseTimeout:
+        return {**_key_row(case), "status": "timeout",
+                "message": f"exceeded its time limit ({limit:g} s); stopped"}, None
+    except WorkerDied as exc:
+        return {**_key_row(case), "status": "error", "message": str(exc)}, None
+    except CaseFailed as exc:  # raised in the worker: its traceback, then a row
+        print(exc.trace, file=sys.stderr)
+        return {**_key_row(case), "status": "error", "message": str(exc)}, None
+    except Exception as exc:  # a crash is a row with its message; the run goes on
+        traceback.print_exc(file=sys.stderr)
+        return {**_key_row(case), "status": "error", "message": f"{type(exc).__name__}: {exc}"}, None
 
 
 def _print_summary(df: pd.DataFrame) -> None:

@@ -16,6 +16,8 @@
 
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
 import pandas as pd
 
@@ -32,17 +34,26 @@ def criterion(sigma: np.ndarray, p: float) -> np.ndarray:
     return np.sum(np.abs(sigma) ** p, axis=1) ** (1.0 / p)
 
 
-#: Cases that share a problem's desired frames share their optimum: keyed by the arrays'
-#: identity, with the arrays held so that an id cannot be reused.
-_OPTIMA: dict[tuple[int, int, int, float], tuple] = {}
+#: Cases that share frames share their optimum: keyed by the frames' content (a hash of A, b,
+#: lb, ub) and p, so that runs that come back from worker processes as new arrays still hit.
+_OPTIMA: dict[tuple[str, float], np.ndarray] = {}
+
+
+def _content_key(*arrays: np.ndarray) -> str:
+    h = hashlib.blake2b(digest_size=20)
+    for a in arrays:
+        a = np.ascontiguousarray(a, dtype=float)
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
 
 
 def exact_optimum(run: Run, p: float) -> np.ndarray:
-    """The bounded optimum's criterion on the run's frames (NaN where not computable)."""
-    key = (id(run.A), id(run.lb), id(run.ub), p)
+    """The exact optimum's criterion on the run's frames (its lb, ub; NaN where not computable)."""
+    key = (_content_key(run.A, run.b, run.lb, run.ub), float(p))
     hit = _OPTIMA.get(key)
-    if hit is not None and hit[0] is run.A and hit[1] is run.lb and hit[2] is run.ub:
-        return hit[3]
+    if hit is not None:
+        return hit.copy()
     ok = np.isfinite(run.A).all(axis=(1, 2)) & np.isfinite(run.b).all(axis=1) & ~np.isnan(run.ub).any(axis=1)
     out = np.full(run.n_frames, np.nan)
     if ok.any():
@@ -52,8 +63,8 @@ def exact_optimum(run: Run, p: float) -> np.ndarray:
         out[ok] = c
     if len(_OPTIMA) > 64:
         _OPTIMA.clear()
-    _OPTIMA[key] = (run.A, run.lb, run.ub, out)
-    return out
+    _OPTIMA[key] = out
+    return out.copy()
 
 
 def certify_run(run: Run, tol: Tolerances = TOLERANCES) -> dict[str, np.ndarray]:

@@ -8,6 +8,7 @@ from __future__ import annotations
 import copy
 from dataclasses import asdict
 
+from problems.errors import UsageError
 from solvers.collocation_method import collocation_settings
 from solvers.static_methods import pinv_settings
 from solvers.tracking import TrackingSettings
@@ -30,6 +31,11 @@ def default_settings() -> dict:
                         "cmc_time_limit_s": 1200.0}}
 
 
+class SettingError(UsageError, KeyError):
+    def __str__(self) -> str:  # KeyError quotes its message; keep it readable
+        return str(self.args[0])
+
+
 def apply_overrides(settings: dict, params: dict) -> dict:
     """A copy of ``settings`` with dotted-key overrides applied; unknown keys are an error
     naming the key and the valid ones at that level."""
@@ -39,10 +45,10 @@ def apply_overrides(settings: dict, params: dict) -> dict:
         parts = key.split(".")
         for part in parts[:-1]:
             if not isinstance(node.get(part), dict):
-                raise KeyError(f"unknown setting '{key}' ('{part}' is not a section; sections: "
+                raise SettingError(f"unknown setting '{key}' ('{part}' is not a section; sections: "
                                f"{', '.join(k for k, v in node.items() if isinstance(v, dict))})")
             node = node[part]
         if parts[-1] not in node:
-            raise KeyError(f"unknown setting '{key}' (valid here: {', '.join(node)})")
+            raise SettingError(f"unknown setting '{key}' (valid here: {', '.join(node)})")
         node[parts[-1]] = value
     return out

@@ -11,6 +11,7 @@ import json
 import math
 import os
 import shutil
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +20,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 ROW_KEY = b"bench_row"
+#: What reading a damaged case file can raise.
+DAMAGE = (OSError, ValueError, pa.ArrowException)
 #: Statuses that ``--resume`` runs again (a crash may have been fixed since).
 RERUN_ON_RESUME = ("error",)
 
@@ -46,6 +49,16 @@ class Store:
         if self.dir.exists():
             shutil.rmtree(self.dir)
 
+    def remove_temporaries(self) -> list[Path]:
+        """Delete files an interrupted write left under their temporary names (the caller
+        holds the output folder's lock, so no other writer is using them)."""
+        gone = []
+        for folder in (self.out, self.dir):
+            for p in folder.glob(".*.tmp-*") if folder.exists() else []:
+                p.unlink(missing_ok=True)
+                gone.append(p)
+        return gone
+
     def write(self, case, row: dict, frames: pd.DataFrame | None) -> Path:
         """Store one case atomically (temporary file, then rename)."""
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -66,10 +79,23 @@ class Store:
             raise ValueError(f"{path}: not a case file of this suite (no summary row in its metadata)")
         return json.loads(meta[ROW_KEY])
 
+    def files(self) -> list[Path]:
+        """The readable case files; a damaged one is named in a warning (``--resume`` runs
+        that case again and replaces it)."""
+        good = []
+        for p in sorted(self.dir.glob("*.parquet")) if self.dir.exists() else []:
+            try:
+                self.read_row(p)
+                pq.read_metadata(p)
+            except DAMAGE as exc:
+                warn(f"{p} is damaged and left out ({type(exc).__name__}: {exc}); "
+                     "`--resume` runs its case again")
+                continue
+            good.append(p)
+        return good
+
     def rows(self) -> list[dict]:
-        if not self.dir.exists():
-            return []
-        return [self.read_row(p) for p in sorted(self.dir.glob("*.parquet"))]
+        return [self.read_row(p) for p in self.files()]
 
     def done(self, case, fingerprint: str) -> bool:
         """Whether the store holds this case, made with the same settings, not to be rerun."""
@@ -78,7 +104,8 @@ class Store:
             return False
         try:
             row = self.read_row(path)
-        except (OSError, ValueError, pa.ArrowException):
+            pq.read_metadata(path)
+        except DAMAGE:
             return False
         return (row.get("case_id") == case.id and row.get("settings_fingerprint") == fingerprint
                 and row.get("status") not in RERUN_ON_RESUME)
@@ -86,7 +113,7 @@ class Store:
     def frames(self, columns: list[str] | None = None) -> pd.DataFrame:
         """Every stored case's per-frame table, concatenated (optionally only some columns)."""
         parts = []
-        for p in sorted(self.dir.glob("*.parquet")) if self.dir.exists() else []:
+        for p in self.files():
             table = pq.read_table(p)
             if table.num_rows == 0:
                 continue
@@ -95,7 +122,7 @@ class Store:
         return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()
 
     def case_frames(self, case_id: str) -> pd.DataFrame:
-        for p in sorted(self.dir.glob("*.parquet")):
+        for p in self.files():
             if self.read_row(p).get("case_id") == case_id:
                 return pq.read_table(p).to_pandas()
         raise KeyError(f"no case '{case_id}' in {self.dir}")
@@ -103,7 +130,8 @@ class Store:
     def export(self, columns: list[str], order: list[str] | None = None) -> pd.DataFrame:
         """Write ``summary.csv`` and ``frames.csv`` (without the per-muscle columns) from the
         store; rows in ``order`` (case ids) first, then the rest.  Returns the summary."""
-        rows = self.rows()
+        files = self.files()
+        rows = [self.read_row(p) for p in files]
         rank = {cid: i for i, cid in enumerate(order or [])}
         rows.sort(key=lambda r: (rank.get(r.get("case_id"), len(rank)), str(r.get("case_id"))))
         summary = pd.DataFrame(rows)
@@ -112,7 +140,7 @@ class Store:
         _atomic_csv(summary, self.out / "summary.csv")
         ids = [r["case_id"] for r in rows]
         frames = []
-        for p in sorted(self.dir.glob("*.parquet")) if self.dir.exists() else []:
+        for p in files:
             table = pq.read_table(p)
             if table.num_rows:
                 keep = [c for c in table.column_names if not c.startswith(("stress_", "activation_"))
@@ -124,6 +152,10 @@ class Store:
             df = df.sort_values(["_rank", "frame"], kind="stable").drop(columns="_rank")
             _atomic_csv(df, self.out / "frames.csv")
         return summary
+
+
+def warn(message: str) -> None:
+    print(f"warning: {message}", file=sys.stderr)
 
 
 def _atomic_csv(df: pd.DataFrame, path: Path) -> None:

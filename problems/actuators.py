@@ -17,8 +17,10 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from problems.errors import UsageError
 
-class ActuatorError(ValueError):
+
+class ActuatorError(UsageError):
     """A malformed actuator declaration; the message names the actuator."""
 
 

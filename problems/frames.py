@@ -11,15 +11,17 @@ from dataclasses import dataclass
 import numpy as np
 
 from problems.equations import ArmModel, evaluate_batched
+from problems.errors import UsageError
 from problems.motions import Motion
 
 
-class FrameError(ValueError):
+class FrameError(UsageError):
     """Bad input to a frame problem; the message names the array and the frame."""
 
 
-def check_problem_arrays(A, b, lb, ub, where: str = "frames") -> None:
-    """Validate stacked frame arrays (F, n, m), (F, n), (F, m), (F, m); raise FrameError."""
+def check_problem_arrays(A, b, lb, ub, where: str = "frames", finite: bool = True) -> None:
+    """Validate stacked frame arrays (F, n, m), (F, n), (F, m), (F, m); raise FrameError.
+    ``finite=False`` leaves non-finite A and b to the solver (a per-frame status)."""
     if A.ndim != 3:
         raise FrameError(f"{where}: A must be (frames, n, m), got shape {A.shape}")
     frames, n, m = A.shape
@@ -27,7 +29,7 @@ def check_problem_arrays(A, b, lb, ub, where: str = "frames") -> None:
         if arr.shape != shape:
             raise FrameError(f"{where}: {name} has shape {arr.shape}, expected {shape} "
                              f"to match A {A.shape}")
-    for name, arr in (("A", A), ("b", b), ("lb", lb)):
+    for name, arr in (("A", A), ("b", b), ("lb", lb)) if finite else (("lb", lb),):
         bad = np.argwhere(~np.isfinite(arr))
         if bad.size:
             raise FrameError(f"{where}: {name} is not finite at frame {int(bad[0][0])} "

@@ -12,11 +12,13 @@ from pathlib import Path
 
 import numpy as np
 
+from problems.errors import UsageError
+
 DATA_DIR = Path(__file__).parent / "data"
 DEFAULT_MODEL_FILE = DATA_DIR / "arm30.json"
 
 
-class ModelDataError(ValueError):
+class ModelDataError(UsageError):
     """The model file is malformed; the message names the file and the entry."""
 
 

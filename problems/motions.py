@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from problems.errors import UsageError
 from problems.model_data import ModelData
 
 GRAVITY_M_S2 = 9.80665
@@ -34,7 +35,7 @@ _SEGMENTS = ((0.0, 1.2, "rest", "salute"), (1.2, 1.8, "salute", "salute"),
              (1.8, 3.0, "salute", "rest"))
 
 
-class MotionError(ValueError):
+class MotionError(UsageError):
     """A motion is malformed; the message names the motion and the offending entry."""
 
 

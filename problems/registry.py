@@ -12,10 +12,11 @@ from functools import cached_property, partial
 
 from problems.actuators import Actuator, reserves, with_actuators
 from problems.equations import ArmModel, load_model
+from problems.errors import UsageError
 from problems.motions import MOTIONS, Motion, salute_loaded
 
 
-class UnknownProblemError(KeyError):
+class UnknownProblemError(UsageError, KeyError):
     def __str__(self) -> str:  # KeyError quotes its message; keep it readable
         return str(self.args[0])
 

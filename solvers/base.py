@@ -11,6 +11,12 @@ from enum import Enum
 
 import numpy as np
 
+from problems.errors import UsageError
+
+
+class UnknownBackendError(UsageError):
+    """A backend name a solver does not have (the message lists the valid ones)."""
+
 
 class Status(str, Enum):
     SOLVED = "solved"  # our certificate passed
@@ -64,6 +70,11 @@ class BatchSolution:
         return cls(np.array([s.sigma_Ncm2 for s in sols]), [s.status for s in sols],
                    np.array([s.iterations for s in sols]), np.array([s.solve_time_s for s in sols]),
                    setup_s, solve_s, [s.message for s in sols], [s.info for s in sols])
+
+
+def per_frame_times(elapsed_s: float, frames: int) -> np.ndarray:
+    """A batched solve's time spread over its frames (an empty batch has none)."""
+    return np.full(frames, elapsed_s / max(frames, 1))
 
 
 def residual_inf(A: np.ndarray, sigma: np.ndarray, b: np.ndarray) -> np.ndarray:

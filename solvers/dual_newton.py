@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from problems.frames import FrameError
+
 MAX_SLOPE = 1e8  # cap on dsigma/dz for p > 2 near sigma = 0
 #: Above this p the problem is solved in scaled stresses from a p = 2 warm start (see _scaled);
 #: up to it the plain iteration converges in ~15 steps and is faster.
@@ -58,13 +60,18 @@ def dual_newton(A, b, ub, p: float = 2.0, lam0=None, tol_rel: float = 1e-12,
     lb = np.zeros_like(ub) if lb is None else np.broadcast_to(np.asarray(lb, dtype=float), ub.shape)
     if np.any(lb > ub):
         f, j = (int(v) for v in np.argwhere(lb > ub)[0])
-        raise ValueError(f"dual_newton: lb > ub at frame {f}, muscle {j} ({lb[f, j]} > {ub[f, j]})")
+        raise FrameError(f"dual_newton: lb > ub at frame {f}, muscle {j} ({lb[f, j]} > {ub[f, j]})")
     if p > SCALE_ABOVE_P and lam0 is None:
         return _scaled(A, b, ub, p, tol_rel, max_iterations, lb)
     frames, n, _ = A.shape
     if lam0 is None:
+        # Least-squares start (a pseudoinverse: a rank-deficient frame, e.g. a zero or a
+        # repeated row of A, gets a start too, and its own convergence flag, not an error).
         gram = A @ A.transpose(0, 2, 1)
-        lam = np.linalg.solve(gram, b[:, :, None])[:, :, 0]
+        try:
+            lam = np.linalg.solve(gram, b[:, :, None])[:, :, 0]
+        except np.linalg.LinAlgError:
+            lam = (np.linalg.pinv(gram, hermitian=True) @ b[:, :, None])[:, :, 0]
     else:
         lam = np.array(lam0, dtype=float)
     tol = tol_rel * np.maximum(1.0, np.abs(b).max(axis=1))

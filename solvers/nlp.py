@@ -17,7 +17,7 @@ import numpy as np
 from scipy.optimize import linprog
 
 from problems.frames import check_problem_arrays
-from solvers.base import BatchSolution, Solution
+from solvers.base import BatchSolution, Solution, per_frame_times
 from solvers.dual_newton import dual_newton
 from solvers.qp import UnknownBackendError, _CvxpyDpp, judge
 
@@ -56,7 +56,7 @@ class NLPSolver:
             sigma, _, iters, conv = dual_newton(A, b, ub, p=self.p, lb=lb)
             elapsed = time.perf_counter() - t0
             statuses, messages = judge(A, b, lb, ub, sigma, conv)
-            return BatchSolution(sigma, statuses, iters, np.full(A.shape[0], elapsed / A.shape[0]),
+            return BatchSolution(sigma, statuses, iters, per_frame_times(elapsed, A.shape[0]),
                                  0.0, elapsed, messages, [{} for _ in statuses])
         if self._impl is None:
             self.setup(A.shape[1], A.shape[2])

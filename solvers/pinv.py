@@ -26,7 +26,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from solvers.base import BatchSolution, Solution, Status
+from problems.errors import UsageError
+from problems.frames import FrameError, check_problem_arrays
+from solvers.base import BatchSolution, Solution, Status, UnknownBackendError, per_frame_times
 
 #: A A^T counts as singular when a (squared) Cholesky pivot falls below this times its
 #: largest diagonal entry; the compiled backend applies the same rule.
@@ -51,6 +53,11 @@ BACKENDS = {"numba": "compiled loops over frames (numba), in parallel; the fast 
             "numpy": "stacked numpy over all frames at once; the independent reference"}
 _STATUS = {0: Status.SOLVED, 1: Status.RANK_DEFICIENT, 2: Status.INFEASIBLE, 3: Status.FAILED,
            4: Status.INVALID_INPUT}
+
+
+#: The most negative elimination threshold accepted: pinv's answer may hold stresses down to
+#: xi (its certificate's bound tolerance), so a larger |xi| would pass negative muscle forces.
+XI_MIN_NCM2 = -1.0
 
 
 @dataclass(frozen=True)
@@ -91,12 +98,29 @@ class PinvSolver:
 
     def __init__(self, settings: PinvSettings | None = None, **overrides):
         base = settings or PinvSettings()
-        self.settings = PinvSettings(**{**base.__dict__, **overrides})
-        if not self.settings.Z > 1:
-            raise ValueError(f"pinv: Z must be > 1 (got {self.settings.Z})")
-        if self.settings.backend not in BACKENDS:
-            raise ValueError(f"pinv: unknown backend '{self.settings.backend}' (valid: {', '.join(BACKENDS)})")
-        self.backend = self.settings.backend
+        unknown = set(overrides) - set(base.__dict__)
+        if unknown:
+            raise UsageError(f"pinv: unknown setting(s) {', '.join(sorted(unknown))} "
+                             f"(valid: {', '.join(base.__dict__)})")
+        self.settings = s = PinvSettings(**{**base.__dict__, **overrides})
+        for name in ("Z", "xi_Ncm2", "saturation_tol_Ncm2"):
+            value = getattr(s, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or np.isnan(value):
+                raise UsageError(f"pinv: {name} must be a number (got {value!r})")
+        if not s.Z > 1:  # Z = inf is hard removal, the limit the note's Z approximates
+            raise UsageError(f"pinv: Z must be > 1 (got {s.Z})")
+        if not XI_MIN_NCM2 <= s.xi_Ncm2 <= 0:
+            raise UsageError(f"pinv: xi_Ncm2 must be in [{XI_MIN_NCM2:g}, 0] N/cm^2 (got {s.xi_Ncm2}): "
+                             "stresses down to xi are accepted as the method's answer")
+        if not s.saturation_tol_Ncm2 >= 0:
+            raise UsageError(f"pinv: saturation_tol_Ncm2 must be >= 0 (got {s.saturation_tol_Ncm2})")
+        if isinstance(s.max_iterations, bool) or not isinstance(s.max_iterations, int) or s.max_iterations < 1:
+            raise UsageError(f"pinv: max_iterations must be an integer >= 1 (got {s.max_iterations!r})")
+        if not isinstance(s.saturation, bool):
+            raise UsageError(f"pinv: saturation must be true or false (got {s.saturation!r})")
+        if s.backend not in BACKENDS:
+            raise UnknownBackendError(f"pinv: unknown backend '{s.backend}' (valid: {', '.join(BACKENDS)})")
+        self.backend = s.backend
 
     def setup(self, n: int, m: int) -> None:
         """The method is closed form; for the compiled backend this loads (or JIT-compiles)
@@ -114,6 +138,11 @@ class PinvSolver:
                 int(s.max_iterations))
 
     def solve_frame(self, A, b, lb, ub) -> Solution:
+        A, b, lb, ub = (np.ascontiguousarray(x, dtype=float) for x in (A, b, lb, ub))
+        check_problem_arrays(A[None], b[None], lb[None], ub[None], "pinv", finite=False)
+        if np.any(lb != 0):
+            raise FrameError(f"pinv: lb must be 0 (the note's method only removes negative stresses); "
+                             f"got {lb[lb != 0][0]}")
         if self.backend == "numba":
             from solvers.pinv_compiled import pinv_one
 
@@ -130,7 +159,18 @@ class PinvSolver:
                         out.time_solve_s, out.messages[0], out.info[0])
 
     def solve_frames(self, A, b, lb, ub) -> BatchSolution:
-        """Solve F stacked frames: A (F, n, m), b (F, n), lb/ub (F, m) -> BatchSolution."""
+        """Solve F stacked frames: A (F, n, m), b (F, n), lb/ub (F, m) -> BatchSolution.
+        Shapes are checked and ``lb`` must be 0 (the note's method only removes negative
+        stresses); a frame with NaN or inf in A or b gets the status ``invalid_input``."""
+        A, b, lb, ub = (np.ascontiguousarray(x, dtype=float) for x in (A, b, lb, ub))
+        check_problem_arrays(A, b, lb, ub, "pinv", finite=False)
+        if np.any(lb != 0):
+            f, j = (int(v) for v in np.argwhere(lb != 0)[0])
+            raise FrameError(f"pinv: lb must be 0 (the note's method only removes negative stresses); "
+                             f"lb = {lb[f, j]} at frame {f}, muscle {j}")
+        if A.shape[0] == 0:
+            return BatchSolution(np.zeros((0, A.shape[2])), [], np.zeros(0, dtype=int), np.zeros(0),
+                                 0.0, 0.0, [], [])
         if self.backend == "numba":
             return self._solve_frames_compiled(A, b, ub)
         return self._solve_frames_numpy(A, b, ub)
@@ -148,7 +188,7 @@ class PinvSolver:
         messages = [_message(status[f], f, n, self.settings) if codes[f] else "" for f in range(frames)]
         info = _FrameInfo(elim, sat, counts)
         elapsed = time.perf_counter() - start
-        return BatchSolution(sigma, status, it, np.full(frames, elapsed / frames), 0.0, elapsed,
+        return BatchSolution(sigma, status, it, per_frame_times(elapsed, frames), 0.0, elapsed,
                              messages, info)
 
     def _solve_frames_numpy(self, A, b, ub) -> BatchSolution:
@@ -215,7 +255,7 @@ class PinvSolver:
         messages = [_message(status[f], f, n, s) for f in range(frames)]
         info = [{"eliminated": eliminated[f], "saturated": saturated[f],
                  "scaled": np.flatnonzero(scale[f] < 1).tolist()} for f in range(frames)]
-        return BatchSolution(sigma, status, iterations, np.full(frames, elapsed / frames),
+        return BatchSolution(sigma, status, iterations, per_frame_times(elapsed, frames),
                              0.0, elapsed, messages, info)
 
 

@@ -14,8 +14,9 @@ import warnings
 
 import numpy as np
 
+from problems.errors import UsageError
 from problems.frames import check_problem_arrays
-from solvers.base import TOLERANCES, BatchSolution, Solution, Status, certify
+from solvers.base import TOLERANCES, BatchSolution, Solution, Status, UnknownBackendError, certify, per_frame_times
 from solvers.dual_newton import dual_newton
 from solvers.feasibility import min_residual, reserve_accelerations, with_reserves
 
@@ -39,10 +40,6 @@ OWN_BACKENDS = {
 }
 
 
-class UnknownBackendError(ValueError):
-    pass
-
-
 def qpsolvers_backends() -> list[str]:
     import qpsolvers
 
@@ -53,8 +50,9 @@ def backend_names() -> list[str]:
     return list(OWN_BACKENDS) + qpsolvers_backends()
 
 
-def judge(A, b, lb, ub, sigma, solver_ok: np.ndarray) -> tuple[list[Status], list[str]]:
-    """Per-frame status from our certificate; a failed frame is checked for feasibility."""
+def judge(A, b, lb, ub, sigma, solver_ok: np.ndarray, first_frame: int = 0) -> tuple[list[Status], list[str]]:
+    """Per-frame status from our certificate; a failed frame is checked for feasibility.
+    Messages number the frames from ``first_frame`` (a per-frame call passes its index)."""
     sigma = np.where(np.isfinite(sigma), sigma, np.nan)
     res, viol, ok = certify(A, b, lb, ub, np.nan_to_num(sigma, nan=0.0))
     statuses, messages = [], []
@@ -67,11 +65,11 @@ def judge(A, b, lb, ub, sigma, solver_ok: np.ndarray) -> tuple[list[Status], lis
         scale = max(1.0, float(np.abs(b[f]).max()))
         if shortfall > TOLERANCES.residual_rel * scale:
             statuses.append(Status.INFEASIBLE)
-            messages.append(f"frame {f}: infeasible; smallest reachable ||A s - b||_inf = "
+            messages.append(f"frame {first_frame + f}: infeasible; smallest reachable ||A s - b||_inf = "
                             f"{shortfall:.3g} rad/s^2")
         else:
             statuses.append(Status.INACCURATE if solver_ok[f] else Status.FAILED)
-            messages.append(f"frame {f}: residual {res[f]:.3g}, bound violation {viol[f]:.3g}")
+            messages.append(f"frame {first_frame + f}: residual {res[f]:.3g}, bound violation {viol[f]:.3g}")
     return statuses, messages
 
 
@@ -94,8 +92,8 @@ class QPSolver:
         #: With a weight w, acceleration reserves r (rad/s^2) join the problem at cost w r^2 so
         #: that a frame the muscles cannot produce still gets an answer; ``info`` reports them.
         self.reserve_weight = reserve_weight
-        if reserve_weight is not None and not reserve_weight > 0:
-            raise ValueError(f"reserve_weight must be > 0, got {reserve_weight}")
+        if reserve_weight is not None and not (np.isfinite(reserve_weight) and reserve_weight > 0):
+            raise UsageError(f"reserve_weight must be finite and > 0, got {reserve_weight}")
 
     # -- interface ---------------------------------------------------------------------
     def setup(self, n: int, m: int) -> None:
@@ -135,11 +133,11 @@ class QPSolver:
             sigma, _, iters, conv = dual_newton(A, b, ub, p=2, lb=lb)
             elapsed = time.perf_counter() - t0
             statuses, messages = judge(A, b, lb, ub, sigma, conv)
-            return BatchSolution(sigma, statuses, iters, np.full(A.shape[0], elapsed / A.shape[0]),
+            return BatchSolution(sigma, statuses, iters, per_frame_times(elapsed, A.shape[0]),
                                  0.0, elapsed, messages, [{} for _ in statuses])
         if self.backend in ("osqp_warm", "cvxpy") and (self._impl is None or self._impl.shape != A.shape[1:]):
             self.setup(A.shape[1], A.shape[2])
-        sols = [self._solve_one(A[f], b[f], lb[f], ub[f]) for f in range(A.shape[0])]
+        sols = [self._solve_one(A[f], b[f], lb[f], ub[f], frame=f) for f in range(A.shape[0])]
         return BatchSolution.from_solutions(sols, 0.0, time.perf_counter() - t0)
 
     def solve_frame(self, A, b, lb, ub) -> Solution:
@@ -151,7 +149,7 @@ class QPSolver:
                             out.messages[0], out.info[0])
         return self._solve_one(A, b, lb, self._bounds(np.asarray(ub, dtype=float)))
 
-    def _solve_one(self, A, b, lb, ub) -> Solution:
+    def _solve_one(self, A, b, lb, ub, frame: int = 0) -> Solution:
         t0 = time.perf_counter()
         try:
             if self.backend == "dual_newton":
@@ -170,7 +168,7 @@ class QPSolver:
         if sigma is None:
             sigma = np.full(A.shape[1], np.nan)
         statuses, messages = judge(A[None], b[None], lb[None], ub[None], sigma[None],
-                                   np.array([ok]))
+                                   np.array([ok]), first_frame=frame)
         if self.warm and statuses[0] is Status.SOLVED:
             self._last = sigma
         return Solution(sigma, statuses[0], iters, elapsed, message or messages[0])

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib
 
+from problems.errors import UsageError
 from solvers.method import Method, PerFrameMethod
 from solvers.qp import UnknownBackendError
 
@@ -20,9 +21,13 @@ BUILTIN = [
 
 _METHODS: dict[str, Method] = {}
 _LOADED: list[bool] = []
+#: Modules registered beyond BUILTIN (so that a worker process can register them too), and
+#: methods registered as objects only (those run in the harness's own process).
+_EXTRA_MODULES: dict[str, tuple[str, ...]] = {}
+_OBJECT_ONLY: set[str] = set()
 
 
-class UnknownSolverError(ValueError):
+class UnknownSolverError(UsageError):
     pass
 
 
@@ -35,6 +40,7 @@ def register(method: Method) -> Method:
     if old is not None and old is not method:
         raise ValueError(f"a method named '{method.name}' is already registered")
     _METHODS[method.name] = method
+    _OBJECT_ONLY.add(method.name)
     return method
 
 
@@ -44,7 +50,25 @@ def register_module(module_name: str) -> list[Method]:
     methods = getattr(module, "METHODS", None)
     if methods is None:
         raise ValueError(f"module '{module_name}' has no METHODS list")
-    return [register(m) for m in methods]
+    out = [register(m) for m in methods]
+    _OBJECT_ONLY.difference_update(m.name for m in out)
+    if module_name not in BUILTIN:
+        _EXTRA_MODULES[module_name] = tuple(m.name for m in out)
+    return out
+
+
+def extra_modules() -> list[str]:
+    """Modules registered beyond :data:`BUILTIN` whose methods are still registered, in order
+    (a worker process registers them too)."""
+    return [mod for mod, names in _EXTRA_MODULES.items()
+            if any(_METHODS.get(n) is not None for n in names)]
+
+
+def importable(name: str) -> bool:
+    """Whether a worker process can find this method by importing modules (not an object
+    registered by :func:`register` alone)."""
+    get_method(name)
+    return name not in _OBJECT_ONLY
 
 
 def per_frame(solver_class, backends: dict | None = None) -> PerFrameMethod:
@@ -95,7 +119,7 @@ def check_case(name: str, backend: str, mode: str) -> Method:
     if backend not in valid:
         raise UnknownBackendError(f"unknown backend '{backend}' for {name} (valid: {', '.join(valid)})")
     if mode not in method.modes:
-        raise ValueError(f"{name} has no mode '{mode}' (valid: {', '.join(method.modes)})")
+        raise UsageError(f"{name} has no mode '{mode}' (valid: {', '.join(method.modes)})")
     return method
 
 

@@ -6,7 +6,7 @@ import pytest
 from solvers.base import Status, kkt_residual
 from solvers.nlp import NLPSolver, solve_lp
 from solvers.qp import QPSolver, UnknownBackendError, backend_names
-from solvers.registry import make_solver
+from solvers.registry import UnknownSolverError, make_solver
 
 SUB = slice(0, 601, 25)
 
@@ -87,7 +87,7 @@ def test_infeasible_frame_is_reported_with_its_shortfall(frames):
 def test_unknown_backend_names_valid_choices():
     with pytest.raises(UnknownBackendError, match="valid: dual_newton"):
         QPSolver(True, "gurobi_free")
-    with pytest.raises(Exception, match="valid:"):
+    with pytest.raises(UnknownSolverError, match="unknown solver 'qp_magic' .valid: pinv"):
         make_solver("qp_magic")
 
 
