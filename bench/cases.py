@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from bench.settings import apply_overrides
+from problems.errors import UsageError
 from solvers.method import MODES, Run  # noqa: F401  (MODES re-exported for the CLI)
 from solvers.registry import check_case, get_method
 
@@ -109,6 +110,32 @@ def all_cases(problems: list[str], quick: bool, table: list[Entry] | None = None
             for mode in (e.quick_modes if quick else e.modes):
                 cases.append(Case(prob, e.method, e.backend, mode))
     return cases
+
+
+#: Settings of the harness itself (how a case runs or is scored), valid with any method.
+HARNESS_KEYS = ("case_time_limit_s", "active_threshold_Ncm2")
+
+
+def validate_case(case: Case, base: dict) -> None:
+    """Every mistake in a case that can be found without running it (unknown method, backend,
+    mode or setting; a setting the method refuses), as a :class:`UsageError` naming the case."""
+    method = check_case(case.solver, case.backend, case.mode)
+    settings = case.settings(base)
+    used = method.parameters(case.backend, case.mode, base)
+    for key, _ in case.params:
+        section = key.split(".")[0]
+        if section not in HARNESS_KEYS and section not in used:
+            raise UsageError(f"{case.id}: setting '{key}' does not change what {case.solver} "
+                             f"({case.mode}) computes; it reads: {', '.join(used) or 'no settings'}")
+    check = getattr(method, "check", None)
+    if check is None:
+        return
+    try:
+        check(case.backend, case.mode, settings)
+    except UsageError as exc:
+        raise UsageError(f"{case.id}: {exc}") from None
+    except (ValueError, TypeError) as exc:  # a constructor's own check of a setting
+        raise UsageError(f"{case.id}: {exc}") from None
 
 
 def run_case(case: Case, settings: dict, problems: dict, workdir: Path) -> tuple[Run | None, str | None]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import threading
@@ -15,11 +16,12 @@ import pandas as pd
 from tqdm import tqdm
 
 from bench import output, report
-from bench.cases import PRIMARY_BACKENDS, Case, all_cases, run_case
+from bench.cases import PRIMARY_BACKENDS, Case, all_cases, run_case, validate_case
 from bench.scoring import score, stresses_wide, summary_columns
 from bench.settings import default_settings
 from bench.store import Store
 from bench.worker import CaseFailed, CaseRunner, CaseTimeout, WorkerDied
+from problems.errors import UsageError
 from solvers.method import MethodSkipped
 from solvers.registry import get_method, importable
 
@@ -68,16 +70,27 @@ def run_cases(cases: list[Case], out: Path, settings: dict, resume: bool, write_
               progress: bool = True, in_process: bool = False) -> pd.DataFrame:
     """Run cases one by one, each method's own work in a worker process that is killed when
     the case's time limit passes (``bench.worker``; ``in_process`` runs it here instead).
-    Each finished case is stored whole (``bench.store``), then ``summary.csv`` and
-    ``frames.csv`` are derived from the store."""
+    The output folder is locked for the run; each finished case is stored whole
+    (``bench.store``), then ``summary.csv`` and ``frames.csv`` are derived from the store."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    with output.locked(out):
+        return _run_locked(cases, out, settings, resume, write_stresses, progress, in_process)
+
+
+def _run_locked(cases, out: Path, settings, resume, write_stresses, progress, in_process) -> pd.DataFrame:
     from problems.equations import load_model
 
-    out.mkdir(parents=True, exist_ok=True)
     model = load_model()
     dofs, muscles = model.data.coordinates, model.data.muscle_names
     man = output.manifest(settings, sys.argv)
     man["dofs"], man["muscles"] = list(dofs), list(muscles)
     man["pcsa_cm2"] = dict(zip(muscles, model.data.pcsa_cm2.round(3).tolist()))
+    ids = [c.id for c in cases]
+    if resume:
+        man = output.resumed_manifest(out, man)
+        ids += [i for i in man.get("cases", []) if i not in set(ids)]
+    man["cases"] = ids
     output.write_manifest(out, man)
     store = Store(out)
     store.remove_temporaries()
@@ -106,7 +119,7 @@ def run_cases(cases: list[Case], out: Path, settings: dict, resume: bool, write_
             row["wall_s"] = time.perf_counter() - t0
             store.write(case, row, frames)
             rows.append(row)
-    store.export(summary_columns(dofs), order=[c.id for c in cases])
+    store.export(summary_columns(dofs), order=ids)
     return pd.DataFrame(rows)
 
 
@@ -157,17 +170,29 @@ def _unexpected(df: pd.DataFrame) -> pd.DataFrame:
     return df[df["status"].isin(["error", "timeout"])] if len(df) else df
 
 
+def _harness_settings(args) -> dict:
+    """The default settings with the harness options of the command line (not part of any
+    case id: they change how cases run, not their answers)."""
+    settings = default_settings()
+    if getattr(args, "time_limit", None) is not None:
+        settings["case_time_limit_s"] = args.time_limit
+    return settings
+
+
 def cmd_all(args) -> int:
     from problems.registry import select
 
     problems = select(args.problem, default=["salute"] if args.quick else None)
     cases = all_cases(problems, quick=args.quick)
-    out = Path(args.out) if args.out else output.default_out_dir()
-    settings = default_settings()
+    settings = _harness_settings(args)
+    for c in cases:
+        validate_case(c, settings)
+    out = output.prepare_out(args.out, args.resume)
     t0 = time.perf_counter()
-    df = run_cases(cases, out, settings, args.resume, write_stresses=not args.no_stresses)
+    df = run_cases(cases, out, settings, args.resume, write_stresses=not args.no_stresses,
+                   in_process=args.in_process)
     path = report.build(out, with_plots=not args.no_plots)
-    summary = pd.read_csv(out / "summary.csv", keep_default_na=False, na_values=[""])
+    summary = report.read_summary(out)
     _print_summary(summary)
     print(f"\n{len(df)} cases run in {time.perf_counter() - t0:.1f} s; results in {out} ({path.name})")
     bad = _unexpected(summary)
@@ -188,13 +213,13 @@ def _parse_value(text: str):
 def case_params(args) -> dict:
     """The settings a ``bench run`` command line overrides, as dotted keys (part of the case id)."""
     params = {}
-    if args.intervals:
+    if args.intervals is not None:
         params["collocation.intervals"] = args.intervals
     if args.no_activation_dynamics:
         params["collocation.activation_dynamics"] = False
     if args.hard_tracking:
         params["collocation.tracking"] = "hard"
-    if args.max_iter:
+    if args.max_iter is not None:
         params["collocation.max_iter"] = args.max_iter
     if args.reserves is not None:
         params["reserve_weight"] = args.reserves
@@ -205,7 +230,7 @@ def case_params(args) -> dict:
     for item in args.set or []:
         key, sep, value = item.partition("=")
         if not sep:
-            raise ValueError(f"--set expects KEY=VALUE, got '{item}'")
+            raise UsageError(f"--set expects KEY=VALUE, got '{item}'")
         params[key] = _parse_value(value)
     return params
 
@@ -217,12 +242,14 @@ def cmd_run(args) -> int:
     backend = args.backend or backends_for(args.solver)[0]
     params = case_params(args)
     cases = [Case.make(p, args.solver, backend, args.mode, params) for p in select(args.problem)]
-    out = Path(args.out) if args.out else output.default_out_dir()
-    settings = default_settings()
+    settings = _harness_settings(args)
     for c in cases:
-        c.settings(settings)  # unknown keys fail here, before anything runs
-    df = run_cases(cases, out, settings, resume=False, write_stresses=True, progress=False)
+        validate_case(c, settings)  # every mistake is found here, before a folder is made
+    out = output.prepare_out(args.out, resume=False)
+    df = run_cases(cases, out, settings, resume=False, write_stresses=True, progress=False,
+                   in_process=args.in_process)
     _print_summary(df)
+    print(f"results in {out}")
     return 1 if len(_unexpected(df)) else 0
 
 
@@ -255,12 +282,21 @@ def cmd_export(args) -> int:
     from problems.export import export_frames
     from problems.registry import get_problem, select
 
+    if not (args.frames or args.osim):
+        raise UsageError("export: give --frames F.npz and/or --osim M.osim")
     names = select(args.problem, default=["salute"])
     if len(names) != 1:
-        raise ValueError(f"export writes one problem; got {len(names)} ({', '.join(names)})")
+        raise UsageError(f"export writes one problem; got {len(names)} ({', '.join(names)})")
+    targets = [Path(x) for x in (args.frames, args.osim) if x]
+    for path, suffix in ((args.frames, ".npz"), (args.osim, ".osim")):
+        if path and Path(path).suffix != suffix:
+            raise UsageError(f"export: {path} should end in {suffix}")
+    for path in targets:
+        if path.is_dir():
+            raise UsageError(f"export: {path} is a folder")
+        if not path.parent.is_dir():
+            raise UsageError(f"export: folder {path.parent} does not exist")
     problem = get_problem(names[0])
-    if not (args.frames or args.osim):
-        raise ValueError("export: give --frames F.npz and/or --osim M.osim")
     if args.frames:
         export_frames(problem, Path(args.frames))
         print(f"wrote {args.frames}")
@@ -290,50 +326,102 @@ def cmd_perf(args) -> int:
 
 
 def cmd_paper(args) -> int:
-    from bench.paper import paper
+    from bench.paper import COMMITTED, paper
 
-    paper(Path(args.out))
+    if args.update_committed and args.out:
+        raise UsageError("paper: give --out DIR or --update-committed, not both")
+    out = COMMITTED if args.update_committed else output.prepare_out(args.out, resume=False)
+    paper(out)
+    print(f"results in {out}")
     return 0
+
+
+class _Parser(argparse.ArgumentParser):
+    """Command-line mistakes in one line (the usage stays one ``--help`` away)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got '{text}'") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got '{text}'") from None
+    if not (value > 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text}")
+    return value
+
+
+def _number(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got '{text}'") from None
+    if value != value:
+        raise argparse.ArgumentTypeError("expected a number, got NaN")
+    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
     from bench.cases import MODES
+    from bench.regress import DEFAULT_FACTOR
     from problems.registry import add_selector
 
-    p = argparse.ArgumentParser(prog="python -m bench", description=(
+    p = _Parser(prog="python -m bench", description=(
         "Benchmark of muscle-force distribution methods on one 5-DOF, 30-muscle arm: the "
         "pseudoinverse method of Yamaguchi, Moran and Si (1995) beside exact static "
         "optimisation (QP, p = 3)."))
-    sub = p.add_subparsers(dest="command", required=True)
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    def harness_options(parser) -> None:
+        parser.add_argument("--out", help="output directory (default: a new results/<date-time>/)")
+        parser.add_argument("--time-limit", type=_positive_float, metavar="S",
+                            help="per-case limit on the method's own work, s (default 300; CMC 1200)")
+        parser.add_argument("--in-process", action="store_true",
+                            help="run methods in this process (for debuggers; the time limit then "
+                                 "needs the main thread)")
+
     a = sub.add_parser("all", help="every solver on every problem; CSV files, plots, report")
     a.add_argument("--quick", action="store_true", help="the CI subset (salute, a few backends)")
-    a.add_argument("--out", help="output directory (default results/<date-time>/)")
-    a.add_argument("--resume", action="store_true", help="skip cases already stored in OUT/cases/")
-    add_selector(a, help_default="every problem (--quick: salute)")
+    harness_options(a)
+    a.add_argument("--resume", action="store_true",
+                   help="skip cases already stored in OUT/cases/ (without --out: the latest run)")
+    add_selector(a, help_default="every default problem (--quick: salute)")
     a.add_argument("--no-plots", action="store_true")
-    a.add_argument("--no-stresses", action="store_true", help="do not write stresses.csv")
+    a.add_argument("--no-stresses", action="store_true", help="do not store per-muscle stresses")
     a.set_defaults(func=cmd_all)
     r = sub.add_parser("run", help="one case")
     add_selector(r, required=True)
     r.add_argument("--solver", required=True)
     r.add_argument("--backend")
     r.add_argument("--mode", default="open_loop", choices=MODES)
-    r.add_argument("--out")
-    r.add_argument("--intervals", type=int, help="collocation mesh intervals (trajectory mode)")
-    r.add_argument("--reserves", type=float, metavar="W",
+    harness_options(r)
+    r.add_argument("--intervals", type=_positive_int, help="collocation mesh intervals (trajectory mode)")
+    r.add_argument("--reserves", type=_positive_float, metavar="W",
                    help="QP solvers: acceleration reserves r costing W r^2 (infeasible frames still solve)")
     r.add_argument("--no-activation-dynamics", action="store_true",
                    help="collocation without activation dynamics (trajectory mode)")
     r.add_argument("--hard-tracking", action="store_true",
                    help="collocation with q = q_d at the nodes instead of the weighted tracking term")
-    r.add_argument("--max-iter", type=int, help="collocation: IPOPT's iteration limit (default 500)")
-    r.add_argument("--Z", type=float, help="pinv: the column divisor Z (default 1000)")
-    r.add_argument("--xi", type=float, help="pinv: the elimination threshold xi in N/cm^2 (default -0.01)")
+    r.add_argument("--max-iter", type=_positive_int, help="collocation: IPOPT's iteration limit (default 500)")
+    r.add_argument("--Z", type=_number, help="pinv: the column divisor Z > 1 (default 1000)")
+    r.add_argument("--xi", type=_number, help="pinv: the elimination threshold xi in [-1, 0] N/cm^2 (default -0.01)")
     r.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="any setting by dotted key, e.g. tracking.omega_rad_s=10 (repeatable)")
     r.set_defaults(func=cmd_run)
     sub.add_parser("list", help="problems, solvers, backends").set_defaults(func=cmd_list)
-    rep = sub.add_parser("report", help="rebuild report.md and plots from a run's CSV files")
+    rep = sub.add_parser("report", help="rebuild report.md and plots from a run's results store")
     rep.add_argument("dir")
     rep.add_argument("--no-plots", action="store_true")
     rep.set_defaults(func=cmd_report)
@@ -344,17 +432,20 @@ def build_parser() -> argparse.ArgumentParser:
     e.set_defaults(func=cmd_export)
     g = sub.add_parser("regress", help="time a fixed quick set against results/baseline.json")
     g.add_argument("--baseline", default="results/baseline.json")
-    g.add_argument("--update", action="store_true", help="rewrite the baseline")
-    g.add_argument("--factor", type=float, default=3.0, help="fail when slower by more than this")
-    g.add_argument("--repeats", type=int, default=7)
+    g.add_argument("--update", action="store_true", help="write (or rewrite) the baseline")
+    g.add_argument("--factor", type=_positive_float, default=DEFAULT_FACTOR,
+                   help=f"fail when slower by more than this (default {DEFAULT_FACTOR:g})")
+    g.add_argument("--repeats", type=_positive_int, default=7)
     g.set_defaults(func=cmd_regress)
     pf = sub.add_parser("perf", help="measure the speed targets (pinv, QP, p = 3, tracking, collocation)")
-    pf.add_argument("--repeats", type=int, default=5)
+    pf.add_argument("--repeats", type=_positive_int, default=5)
     pf.add_argument("--collocation", action="store_true", help="also time dc_p2 at 100 and 600 intervals (slow)")
     pf.add_argument("--backends", action="store_true", help="also every QP backend, warm and cold")
     pf.set_defaults(func=cmd_perf)
     pp = sub.add_parser("paper", help="reproduce the note's Figs. 2-4 and table on the salute")
-    pp.add_argument("--out", default="results/paper")
+    pp.add_argument("--out", help="output directory (default: a new results/<date-time>/)")
+    pp.add_argument("--update-committed", action="store_true",
+                    help="refresh the committed results/paper/ instead")
     pp.set_defaults(func=cmd_paper)
     return p
 
@@ -363,9 +454,13 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (KeyError, ValueError) as exc:
+    except UsageError as exc:  # the user's mistake, named where it was found; bugs keep their traceback
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # e.g. `python -m bench list | head -3`
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":

@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
+import fcntl
 import json
+import os
 import platform
 import subprocess
 import sys
+from contextlib import contextmanager
 from datetime import datetime, timezone
 from importlib import metadata
 from pathlib import Path
 
 import numpy as np
+
+from problems.errors import UsageError
 
 PACKAGES = ("numpy", "scipy", "pandas", "casadi", "cvxpy", "osqp", "qpsolvers", "daqp", "quadprog",
             "proxsuite", "clarabel", "highspy", "piqp", "matplotlib", "opensim")
@@ -46,17 +51,120 @@ def manifest(settings: dict, command: list[str]) -> dict:
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "git_commit": _git_commit(), "command": command,
         "python": sys.version.split()[0], "platform": platform.platform(), "cpu": _cpu(),
-        "cpu_count": __import__("os").cpu_count(), "packages": versions,
+        "cpu_count": os.cpu_count(), "packages": versions,
         "settings": settings,
     }
 
 
 def write_manifest(out: Path, data: dict) -> None:
-    (out / "manifest.json").write_text(json.dumps(data, indent=1, default=str) + "\n")
+    path = out / "manifest.json"
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=1, default=str) + "\n")
+    os.replace(tmp, path)
 
 
-def default_out_dir(root: Path = Path("results")) -> Path:
-    return root / datetime.now().strftime("%Y%m%d-%H%M%S")
+def read_manifest(out: Path, required: bool = False) -> dict:
+    """The run's manifest; a missing one is {} (or an error when ``required``), a damaged one
+    is an error naming the file."""
+    path = Path(out) / "manifest.json"
+    if not path.exists():
+        if required:
+            raise UsageError(f"{path}: not found")
+        return {}
+    try:
+        data = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise UsageError(f"{path} is damaged ({exc}); delete it or rerun without --resume") from None
+    if not isinstance(data, dict):
+        raise UsageError(f"{path} is damaged (not a JSON object)")
+    return data
+
+
+def resumed_manifest(out: Path, new: dict) -> dict:
+    """On ``--resume``: the original run's date, command and commit stay; this run is
+    appended to ``history``."""
+    old = read_manifest(out)
+    if not old:
+        return new
+    entry = {k: new.get(k) for k in ("date", "command", "git_commit")}
+    history = list(old.get("history") or [{k: old.get(k) for k in ("date", "command", "git_commit")}])
+    merged = {**new, **{k: old[k] for k in ("date", "command", "git_commit") if k in old}}
+    merged["history"] = history + [{**entry, "resumed": True}]
+    return merged
+
+
+RESULTS_ROOT = Path("results")
+
+
+def default_out_dir(root: Path = RESULTS_ROOT) -> Path:
+    """A new folder ``results/<date-time>`` (``-2``, ``-3``, ... if that name is taken), created
+    here so that two runs started in the same second do not share it."""
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    root.mkdir(parents=True, exist_ok=True)
+    for k in range(1, 1000):
+        path = root / (stamp if k == 1 else f"{stamp}-{k}")
+        try:
+            path.mkdir()
+            return path
+        except FileExistsError:
+            continue
+    raise UsageError(f"{root}: cannot find a free folder name for {stamp}")
+
+
+def latest_out_dir(root: Path = RESULTS_ROOT) -> Path:
+    """The newest run folder under ``root`` (what ``--resume`` without ``--out`` resumes)."""
+    runs = sorted((p for p in root.glob("2*") if (p / "manifest.json").exists()),
+                  key=lambda p: (p / "manifest.json").stat().st_mtime) if root.exists() else []
+    if not runs:
+        raise UsageError(f"--resume without --out: no earlier run under {root}/ to resume; "
+                         "give --out DIR")
+    return runs[-1]
+
+
+def prepare_out(out: str | Path | None, resume: bool) -> Path:
+    """The output folder for a run: ``--out`` (created if needed; a file or an unwritable
+    place is an error naming it), the latest run (``--resume`` alone) or a new one."""
+    if out is None:
+        if resume:
+            path = latest_out_dir()
+            print(f"resuming {path}", file=sys.stderr)
+            return path
+        return default_out_dir()
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"--out {path}: is a file, not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"--out {path}: cannot create it ({exc.strerror or exc})") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise UsageError(f"--out {path}: not writable")
+    return path
+
+
+@contextmanager
+def locked(out: Path):
+    """Hold ``OUT/.lock`` for a run: a second run on the same folder refuses in one line."""
+    path = Path(out) / ".lock"
+    try:
+        fh = open(path, "a+")
+    except OSError as exc:
+        raise UsageError(f"{path}: cannot open the lock file ({exc.strerror or exc})") from None
+    try:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            fh.seek(0)
+            holder = fh.read().strip() or "another process"
+            raise UsageError(f"{out} is in use by another run ({holder}); wait for it to finish "
+                             "or choose another --out") from None
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"pid {os.getpid()}")
+        fh.flush()
+        yield
+    finally:
+        fh.close()
 
 
 def write_opensim_results(out: Path, case, res, muscles, coordinates) -> list[Path]:

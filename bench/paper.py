@@ -26,6 +26,10 @@ from solvers.tracking import TrackingSettings, track  # noqa: E402
 VARIANTS = [("instantaneous", True), ("instantaneous", False), ("interval", True), ("interval", False)]
 
 
+#: The committed reproduction (``python -m bench paper --update-committed`` refreshes it).
+COMMITTED = Path("results/paper")
+
+
 def paper(out: Path) -> pd.DataFrame:
     out.mkdir(parents=True, exist_ok=True)
     prob = get_problem("salute")

@@ -97,9 +97,15 @@ def _ipopt_share(res) -> float:
 def perf(repeats: int = 5, collocation: bool = False) -> int:
     rows = measure(repeats, collocation)
     print(f"{'measurement':66s} {'measured':>12s} {'target':>10s}  ")
+    missed = []
     for what, value, target, note in rows:
         flag = "" if np.isnan(target) else "ok" if value <= target else "MISSED"
+        if flag == "MISSED":
+            missed.append(what)
         print(f"{what:66s} {_fmt(value):>12s} {_fmt(target):>10s}  {flag} {note}")
+    if missed:
+        print(f"{len(missed)} target(s) missed: {'; '.join(missed)}")
+        return 1
     return 0
 
 

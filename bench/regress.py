@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from problems.errors import UsageError
 from problems.frames import motion_frames
 from problems.registry import get_problem
 from solvers.registry import make_solver
@@ -79,15 +80,44 @@ def _collocation_job(problem):
     return run
 
 
-def regress(baseline: Path, update: bool = False, factor: float = 2.0, repeats: int = 7) -> int:
-    """Exit status: 0 when no solver is slower than the baseline by more than ``factor``."""
+DEFAULT_FACTOR = 3.0  # what CI uses: these 2-core machines are noisy
+
+
+def read_baseline(path: Path) -> dict:
+    """A baseline file, checked: an error names the file and what is wrong with it."""
+    if not path.exists():
+        raise UsageError(f"baseline {path} not found (write one with `python -m bench regress "
+                         f"--baseline {path} --update`)")
+    try:
+        base = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise UsageError(f"baseline {path} is not valid JSON ({exc})") from None
+    if not isinstance(base, dict):
+        raise UsageError(f"baseline {path}: expected a JSON object, got {type(base).__name__}")
+    ref = base.get("reference_s")
+    if not isinstance(ref, (int, float)) or isinstance(ref, bool) or not ref > 0:
+        raise UsageError(f"baseline {path}: 'reference_s' must be a number > 0, got {ref!r}")
+    solvers = base.get("solvers")
+    if not isinstance(solvers, dict) or not solvers:
+        raise UsageError(f"baseline {path}: 'solvers' must be a non-empty object of timings")
+    for name, entry in solvers.items():
+        ratio = entry.get("ratio") if isinstance(entry, dict) else None
+        if not isinstance(ratio, (int, float)) or isinstance(ratio, bool) or not ratio > 0:
+            raise UsageError(f"baseline {path}: solver '{name}' needs a 'ratio' > 0, got {ratio!r}")
+    return base
+
+
+def regress(baseline: Path, update: bool = False, factor: float = DEFAULT_FACTOR, repeats: int = 7) -> int:
+    """Exit status: 0 when no solver is slower than the baseline by more than ``factor``, 1
+    when one is or when a baseline solver was not measured; a missing or malformed baseline is
+    an error (only ``update`` writes one)."""
+    base = None if update else read_baseline(baseline)
     now = measure(repeats)
-    if update or not baseline.exists():
+    if update:
         baseline.parent.mkdir(parents=True, exist_ok=True)
         baseline.write_text(json.dumps({**now, "factor": factor}, indent=1) + "\n")
         print(f"wrote baseline {baseline}")
         return 0
-    base = json.loads(baseline.read_text())
     failed = []
     print(f"reference workload: {now['reference_s'] * 1e3:.2f} ms (baseline "
           f"{base['reference_s'] * 1e3:.2f} ms)")
@@ -103,8 +133,12 @@ def regress(baseline: Path, update: bool = False, factor: float = 2.0, repeats: 
               f"{slow:9.2f}{flag}")
         if slow > factor:
             failed.append(name)
+    missing = [n for n in base["solvers"] if n not in now["solvers"]]
+    if missing:
+        print(f"in the baseline but not measured: {', '.join(missing)}")
     if failed:
         print(f"slower than baseline by more than {factor}x: {', '.join(failed)}")
+    if failed or missing:
         return 1
     print(f"no solver slower than {factor}x its baseline ratio")
     return 0

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import pandas as pd
 
 from bench import plots
-from bench.store import Store, stresses_long
+from bench.output import read_manifest
+from bench.scoring import summary_columns
+from bench.store import Store, stresses_long, warn
+from problems.errors import UsageError
 
 SUMMARY_COLUMNS = ["problem", "solver", "backend", "mode", "status", "frames_solved", "cost_p2",
                    "cost_p3", "gap_p2_pct", "gap_p3_pct", "residual_max",
@@ -27,11 +29,67 @@ def _table(df: pd.DataFrame) -> str:
     return "\n".join([head, rule, *rows])
 
 
+def read_summary(out: Path) -> pd.DataFrame:
+    """``summary.csv`` of a run, re-derived from its results store when it has one (which
+    repairs a cut or damaged ``summary.csv``/``frames.csv``, with a warning naming the file);
+    without a store, a damaged file is an error naming it."""
+    out = Path(out)
+    if not out.is_dir():
+        raise UsageError(f"{out}: no such folder")
+    path = out / "summary.csv"
+    store = Store(out)
+    if store.files():
+        before = path.read_bytes() if path.exists() else None
+        problem = _readable(path)
+        man = _manifest(out)
+        summary = store.export(summary_columns(man.get("dofs") or _dofs_from(store)), order=man.get("cases"))
+        if before is not None and before != path.read_bytes():
+            warn(f"{path} did not match the results store ({problem or 'rows differ'}); "
+                 f"rewritten from {store.dir}")
+        return summary
+    if not path.exists():
+        raise UsageError(f"{out}: no results here (neither {store.dir.name}/ nor summary.csv)")
+    problem = _readable(path)
+    if problem is not None:
+        raise UsageError(f"{path} is damaged ({problem}) and there is no results store to rebuild it from")
+    return pd.read_csv(path, keep_default_na=False, na_values=[""])
+
+
+def _readable(path: Path) -> str | None:
+    """None when ``path`` is absent or a whole summary table; otherwise what is wrong."""
+    if not path.exists():
+        return None
+    try:
+        df = pd.read_csv(path, keep_default_na=False, na_values=[""])
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+        return f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1]}"
+    missing = [c for c in ("case_id", "status") if c not in df.columns]
+    if missing:
+        return f"no column {', '.join(missing)}"
+    if df["case_id"].isna().any() or df["status"].isna().any():
+        return "a row without case_id or status (cut short?)"
+    return None
+
+
+def _manifest(out: Path) -> dict:
+    try:
+        return read_manifest(out)
+    except UsageError as exc:
+        warn(f"{exc}; the report goes on without it")
+        return {}
+
+
+def _dofs_from(store: Store) -> list[str]:
+    rows = store.rows()
+    return sorted({k[len("rms_error_"):-len("_deg")] for r in rows for k in r
+                   if k.startswith("rms_error_") and k.endswith("_deg") and k != "rms_error_deg_max"})
+
+
 def build(out: Path, with_plots: bool = True) -> Path:
     """Write ``report.md`` (and plots) for the run in ``out``; returns the report path."""
     out = Path(out)
-    summary = pd.read_csv(out / "summary.csv", keep_default_na=False, na_values=[""])
-    man = json.loads((out / "manifest.json").read_text()) if (out / "manifest.json").exists() else {}
+    summary = read_summary(out)
+    man = _manifest(out)
     lines = ["# Benchmark report", ""]
     if man:
         pk = man.get("packages", {})

@@ -6,16 +6,21 @@ from pathlib import Path
 
 import numpy as np
 
-from problems.frames import motion_frames
 from problems.registry import Problem
 
 
 def export_frames(problem: Problem, path: Path) -> None:
-    """Write ``t, q, qd, qdd, M, R, L, A, b, ub, pcsa, muscles, dofs`` (and more) to ``path``."""
-    fs = motion_frames(problem.model, problem.motion)
-    np.savez_compressed(
-        path, t=fs.t_s, q=fs.q_rad, qd=fs.qd_rad_s, qdd=fs.qdd_rad_s2, M=fs.M_kgm2, R=fs.R_m,
-        L=fs.L_m, Ldot=fs.Ldot_m_s, A=fs.A, b=fs.b, lb=fs.lb, ub=fs.ub, qdd_ge=fs.qdd_ge_rad_s2,
-        bias=fs.bias_Nm, f_hand=fs.f_hand_N, pcsa=fs.pcsa_cm2, muscles=np.array(fs.muscles),
-        dofs=np.array(fs.dofs),
-    )
+    """Write ``t, q, qd, qdd, M, R, L, A, b, ub, pcsa, muscles, dofs`` (and more) to exactly
+    ``path``.  A and lb/ub include the problem's declared actuators (named in ``actuators``,
+    their columns after the muscles', ``actuator_Nm_per_unit``)."""
+    fs = problem.frames()
+    extra = {}
+    if fs.actuators:
+        extra = {"actuators": np.array(fs.actuators), "actuator_Nm_per_unit": fs.actuator_Nm_per_unit}
+    with open(path, "wb") as fh:  # a file object: numpy adds no ".npz" to the name
+        np.savez_compressed(
+            fh, t=fs.t_s, q=fs.q_rad, qd=fs.qd_rad_s, qdd=fs.qdd_rad_s2, M=fs.M_kgm2, R=fs.R_m,
+            L=fs.L_m, Ldot=fs.Ldot_m_s, A=fs.A, b=fs.b, lb=fs.lb, ub=fs.ub, qdd_ge=fs.qdd_ge_rad_s2,
+            bias=fs.bias_Nm, f_hand=fs.f_hand_N, pcsa=fs.pcsa_cm2, muscles=np.array(fs.muscles),
+            dofs=np.array(fs.dofs), **extra,
+        )

@@ -66,6 +66,11 @@ class BatchSolution:
     info: list[dict]
 
     @classmethod
+    def empty(cls, m: int) -> "BatchSolution":
+        """The answer to an empty batch (0 frames of m muscles)."""
+        return cls(np.zeros((0, m)), [], np.zeros(0, dtype=int), np.zeros(0), 0.0, 0.0, [], [])
+
+    @classmethod
     def from_solutions(cls, sols: list[Solution], setup_s: float, solve_s: float) -> "BatchSolution":
         return cls(np.array([s.sigma_Ncm2 for s in sols]), [s.status for s in sols],
                    np.array([s.iterations for s in sols]), np.array([s.solve_time_s for s in sols]),

@@ -41,6 +41,11 @@ class CollocationMethod(BaseMethod):
             return f"{self.name} bounds stresses below by 0 only (this problem has lb != 0)"
         return None
 
+    def check(self, backend: str, mode: str, settings: dict) -> None:
+        from solvers.collocation import CollocationSettings
+
+        CollocationSettings(**{**settings["collocation"], "p": self.p, "scheme": backend})
+
     def run(self, problem, backend: str, mode: str, settings: dict, workdir: Path) -> Run:
         from solvers.collocation import CollocationSettings, forward_replay, nodes_frame_problems, solve_collocation
 

@@ -113,6 +113,10 @@ class Method(Protocol):
     def tolerances(self, backend: str, settings: dict) -> Tolerances:
         """The certificate's tolerances for this method (documented where they differ)."""
 
+    def check(self, backend: str, mode: str, settings: dict) -> None:
+        """Refuse settings this method cannot run with (raise UsageError naming the setting),
+        before anything runs."""
+
     def parameters(self, backend: str, mode: str, settings: dict) -> dict:
         """The settings that change this method's answer (part of the case's identity)."""
 
@@ -135,6 +139,9 @@ class BaseMethod:
 
     def tolerances(self, backend: str, settings: dict) -> Tolerances:
         return TOLERANCES
+
+    def check(self, backend: str, mode: str, settings: dict) -> None:
+        return None
 
     def parameters(self, backend: str, mode: str, settings: dict) -> dict:
         return {s: settings.get(s) for s in self.settings_sections}
@@ -248,6 +255,14 @@ class PerFrameMethod(BaseMethod):
 
     def make(self, backend: str, settings: dict):
         return self.factory(backend, settings)
+
+    def check(self, backend: str, mode: str, settings: dict) -> None:
+        """Building the solver runs its own checks of the settings (Z, xi, reserve weight)."""
+        self.make(backend, settings)
+        if mode == "tracking":
+            from solvers.tracking import TrackingSettings
+
+            TrackingSettings(**settings["tracking"])
 
     def run(self, problem, backend: str, mode: str, settings: dict, workdir: Path) -> Run:
         from solvers.tracking import TrackingSettings

@@ -51,6 +51,8 @@ class NLPSolver:
     def solve_frames(self, A, b, lb, ub) -> BatchSolution:
         A, b, lb, ub = (np.asarray(x, dtype=float) for x in (A, b, lb, ub))
         check_problem_arrays(A, b, lb, ub, self.name)
+        if A.shape[0] == 0:
+            return BatchSolution.empty(A.shape[2])
         t0 = time.perf_counter()
         if self.backend == "dual_newton":
             sigma, _, iters, conv = dual_newton(A, b, ub, p=self.p, lb=lb)

@@ -169,8 +169,7 @@ class PinvSolver:
             raise FrameError(f"pinv: lb must be 0 (the note's method only removes negative stresses); "
                              f"lb = {lb[f, j]} at frame {f}, muscle {j}")
         if A.shape[0] == 0:
-            return BatchSolution(np.zeros((0, A.shape[2])), [], np.zeros(0, dtype=int), np.zeros(0),
-                                 0.0, 0.0, [], [])
+            return BatchSolution.empty(A.shape[2])
         if self.backend == "numba":
             return self._solve_frames_compiled(A, b, ub)
         return self._solve_frames_numpy(A, b, ub)

@@ -115,6 +115,8 @@ class QPSolver:
     def solve_frames(self, A, b, lb, ub) -> BatchSolution:
         A, b, lb = (np.asarray(x, dtype=float) for x in (A, b, lb))
         check_problem_arrays(A, b, lb, np.asarray(ub, dtype=float), self.name)
+        if A.shape[0] == 0:
+            return BatchSolution.empty(A.shape[2])
         if self.reserve_weight is None:
             return self._solve_frames(A, b, lb, ub)
         m = A.shape[2]

@@ -9,6 +9,7 @@ import textwrap
 import threading
 import time
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -179,3 +180,196 @@ def test_sigkill_while_writing_then_resume_gives_a_clean_runs_rows(tmp_path, kil
     for got, want in zip(_tables(out), _tables(clean)):
         pd.testing.assert_frame_equal(got.reset_index(drop=True), want.reset_index(drop=True),
                                       check_exact=False, rtol=1e-12)
+
+
+# --- damaged files: named, repaired from the store, or rerun ---------------------------------
+
+def _two_cases():
+    return [Case("salute", "qp_bounded", "dual_newton", "open_loop"),
+            Case("salute", "pinv", "numpy", "open_loop")]
+
+
+def test_cut_summary_is_rebuilt_from_the_store_with_a_warning(tmp_path, capsys):
+    from bench.report import build
+
+    run_cases(_two_cases(), tmp_path, default_settings(), resume=False, write_stresses=False, progress=False)
+    whole = pd.read_csv(tmp_path / "summary.csv")
+    text = (tmp_path / "summary.csv").read_text()
+    (tmp_path / "summary.csv").write_text(text[: len(text) - len(text.splitlines()[-1]) // 2 - 1])
+    capsys.readouterr()
+    build(tmp_path, with_plots=False)
+    assert str(tmp_path / "summary.csv") in capsys.readouterr().err
+    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "summary.csv"), whole)
+    # cut after the key: resume does not take the case for done; the store decides
+    (tmp_path / "summary.csv").write_text(text.splitlines()[0] + "\n" + whole["case_id"][0] + ",salute\n")
+    ran = run_cases(_two_cases(), tmp_path, default_settings(), resume=True, write_stresses=False,
+                    progress=False)
+    assert len(ran) == 0
+    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "summary.csv").drop(columns="wall_s"),
+                                  whole.drop(columns="wall_s"))
+
+
+def test_damaged_case_file_is_named_and_rerun_by_resume(tmp_path, capsys):
+    from bench.report import build
+
+    cases = _two_cases()
+    run_cases(cases, tmp_path, default_settings(), resume=False, write_stresses=False, progress=False)
+    victim = Store(tmp_path).path(cases[1])
+    victim.write_bytes(victim.read_bytes()[:200])
+    capsys.readouterr()
+    build(tmp_path, with_plots=False)
+    err = capsys.readouterr().err
+    assert str(victim) in err and "--resume" in err
+    ran = run_cases(cases, tmp_path, default_settings(), resume=True, write_stresses=False, progress=False)
+    assert list(ran["case_id"]) == [cases[1].id]
+    assert list(pd.read_csv(tmp_path / "summary.csv")["case_id"]) == [c.id for c in cases]
+
+
+def test_damaged_summary_without_a_store_is_an_error_naming_it(tmp_path):
+    from bench.report import build
+    from problems.errors import UsageError
+
+    run_cases(_two_cases(), tmp_path, default_settings(), resume=False, write_stresses=False, progress=False)
+    import shutil
+
+    shutil.rmtree(tmp_path / "cases")
+    (tmp_path / "summary.csv").write_bytes(b"\xff\xfe\x00garbage")
+    with pytest.raises(UsageError, match=str(tmp_path / "summary.csv")):
+        build(tmp_path, with_plots=False)
+
+
+def test_damaged_manifest_is_named_and_the_report_goes_on(tmp_path, capsys):
+    from bench.report import build
+
+    run_cases(_two_cases(), tmp_path, default_settings(), resume=False, write_stresses=False, progress=False)
+    (tmp_path / "manifest.json").write_text("{not json")
+    capsys.readouterr()
+    assert build(tmp_path, with_plots=False).exists()
+    assert str(tmp_path / "manifest.json") in capsys.readouterr().err
+
+
+# --- one output folder, one run; resume keeps the history -------------------------------------
+
+def test_second_run_on_a_locked_folder_refuses_in_one_line(tmp_path, capsys):
+    from bench import output
+    from bench.cli import main
+
+    out = tmp_path / "out"
+    out.mkdir()
+    with output.locked(out):
+        rc = main(["run", "--problem", "salute", "--solver", "pinv", "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "in use by another run" in err[0]
+    assert not (out / "cases").exists()
+
+
+def test_concurrent_processes_on_one_out(tmp_path):
+    """Two real `bench run` processes on one folder: one runs, the other refuses (exit 2)."""
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "bench", "run", "--problem", "salute", "salute_loaded", "salute_load_step",
+           "--solver", "qp_bounded", "--backend", "daqp", "--mode", "tracking", "--out", str(out)]
+    first = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not (out / "manifest.json").exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    second = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    first.communicate(timeout=600)
+    assert first.returncode == 0
+    assert second.returncode == 2 and "in use by another run" in second.stderr
+    assert len(pd.read_csv(out / "summary.csv")) == 3
+    assert len(pd.read_csv(out / "frames.csv")) == 3 * 601
+
+
+def test_new_folders_never_collide(tmp_path):
+    from bench.output import default_out_dir
+
+    made = {default_out_dir(tmp_path) for _ in range(3)}
+    assert len(made) == 3
+
+
+def test_resume_without_out_takes_the_latest_run_or_refuses(tmp_path, monkeypatch, capsys):
+    from bench import output
+    from bench.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    assert main(["all", "--resume", "--problem", "salute", "--quick", "--no-plots"]) == 2
+    assert "no earlier run" in capsys.readouterr().err
+    assert not (tmp_path / "results").exists() or not any((tmp_path / "results").iterdir())
+    first = output.default_out_dir(tmp_path / "results")
+    run_cases(_two_cases(), first, default_settings(), resume=False, write_stresses=False, progress=False)
+    assert output.latest_out_dir(tmp_path / "results") == first
+
+
+def test_resume_appends_to_the_manifest_history(tmp_path):
+    import json
+
+    run_cases(_two_cases()[:1], tmp_path, default_settings(), resume=False, write_stresses=False, progress=False)
+    original = json.loads((tmp_path / "manifest.json").read_text())
+    run_cases(_two_cases(), tmp_path, default_settings(), resume=True, write_stresses=False, progress=False)
+    now = json.loads((tmp_path / "manifest.json").read_text())
+    assert now["date"] == original["date"] and now["command"] == original["command"]
+    assert len(now["history"]) == 2 and now["history"][1]["resumed"]
+    assert now["cases"] == [c.id for c in _two_cases()]
+
+
+# --- the compile cache: a damaged library is rebuilt, an unwritable cache falls back ----------
+
+def _tiny_build():
+    import casadi as ca
+
+    x = ca.SX.sym("x", 2)
+    return [ca.Function("tiny_f", [x], [ca.sin(x) * x[0]])]
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    from solvers import compiled
+
+    if compiled.compiler() is None:
+        pytest.skip("no C compiler on this machine")
+    monkeypatch.setenv("REDUNDANCY_BENCH_CACHE", str(tmp_path / "cache"))
+    return tmp_path / "cache"
+
+
+@pytest.mark.parametrize("damage", ["truncate", "garbage", "empty", "no_checksum"])
+def test_damaged_cached_library_is_rebuilt(cache, damage, capsys):
+    from solvers.compiled import compile_functions
+
+    first, reason = compile_functions(_tiny_build, ["tiny_f"], b"tiny", "tiny")
+    assert first is not None and not first.from_cache, reason
+    lib = first.library
+    data = lib.read_bytes()
+    # Damage as an interrupted copy would: a new file under the name (this process still maps
+    # the old one; cutting a mapped library in place would kill this very process).
+    bad = {"truncate": data[: len(data) // 3], "garbage": b"\x7fELF" + b"\x00" * 64, "empty": b""}
+    if damage in bad:
+        tmp = lib.with_name("damaged.tmp")
+        tmp.write_bytes(bad[damage])
+        os.replace(tmp, lib)
+    else:
+        lib.with_name(lib.name + ".sha256").unlink()
+    capsys.readouterr()
+    again, reason = compile_functions(_tiny_build, ["tiny_f"], b"tiny", "tiny")
+    assert again is not None and not again.from_cache, reason
+    assert str(lib) in capsys.readouterr().err
+    assert float(again.functions["tiny_f"]([1.0, 2.0])[1]) == pytest.approx(np.sin(2.0))
+    third, _ = compile_functions(_tiny_build, ["tiny_f"], b"tiny", "tiny")
+    assert third.from_cache
+
+
+def test_unwritable_cache_falls_back_with_the_reason(cache, monkeypatch):
+    from solvers.compiled import compile_functions
+
+    cache.mkdir()
+    cache.chmod(0o500)
+    try:
+        if not os.access(cache, os.W_OK):  # read-only folder (not for root, who writes anyway)
+            result, reason = compile_functions(_tiny_build, ["tiny_f"], b"tiny", "tiny")
+            assert result is None and "cannot write the cache directory" in reason
+    finally:
+        cache.chmod(0o700)
+    blocker = cache / "a_file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv("REDUNDANCY_BENCH_CACHE", str(blocker / "cache"))  # cannot be created, even by root
+    result, reason = compile_functions(_tiny_build, ["tiny_f"], b"tiny", "tiny")
+    assert result is None and "cannot write the cache directory" in reason and str(blocker) in reason

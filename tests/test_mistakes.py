@@ -1,0 +1,220 @@
+"""Every user mistake is answered in one line naming what and where (exit 2, no traceback, no
+results folder left behind); bad solver input is refused or becomes a per-frame status."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from bench.cli import main
+from problems.errors import UsageError
+from problems.frames import FrameError
+from solvers.base import Status
+from solvers.registry import make_solver
+
+MISTAKES = [
+    (["run", "--problem", "salut", "--solver", "pinv"], "unknown problem 'salut'"),
+    (["all", "--problems", "salut"], "unknown problem 'salut'"),
+    (["run", "--problem", "salute", "--solver", "nope"], "unknown solver 'nope'"),
+    (["run", "--problem", "salute", "--solver", "pinv", "--backend", "daqp"], "unknown backend 'daqp' for pinv"),
+    (["run", "--problem", "salute", "--solver", "pinv", "--mode", "trajectory"], "pinv has no mode 'trajectory'"),
+    (["run", "--problem", "salute", "--solver", "dc_p2", "--mode", "trajectory", "--intervals", "-5"],
+     "--intervals: expected an integer >= 1"),
+    (["run", "--problem", "salute", "--solver", "dc_p2", "--mode", "trajectory", "--intervals", "0"],
+     "--intervals: expected an integer >= 1"),
+    (["run", "--problem", "salute", "--solver", "qp_bounded", "--reserves", "-1"], "--reserves: expected a finite"),
+    (["run", "--problem", "salute", "--solver", "qp_bounded", "--reserves", "0"], "--reserves: expected a finite"),
+    (["run", "--problem", "salute", "--solver", "pinv", "--xi", "nan"], "--xi: expected a number, got NaN"),
+    (["run", "--problem", "salute", "--solver", "pinv", "--xi=-1e9"], "xi_Ncm2 must be in [-1, 0]"),
+    (["run", "--problem", "salute", "--solver", "pinv", "--Z", "0.5"], "Z must be > 1"),
+    (["run", "--problem", "salute", "--solver", "pinv", "--set", "pinv.Zed=3"], "unknown setting 'pinv.Zed'"),
+    (["run", "--problem", "salute", "--solver", "pinv", "--set", "collocation.intervals=50"],
+     "does not change what pinv"),
+    (["run", "--problem", "salute", "--solver", "dc_p2", "--mode", "trajectory", "--set",
+      "collocation.intervals=-3"], "intervals must be >= 1"),
+    (["run", "--problem", "salute", "--solver", "pinv", "--set", "x"], "--set expects KEY=VALUE"),
+    (["run", "--problem", "salute", "--solver", "pinv", "--out", "/proc/no/such"], "/proc/no/such: cannot create"),
+    (["report", "nowhere"], "nowhere: no such folder"),
+    (["report", "."], "no results here"),
+    (["export", "--frames", "F.txt"], "F.txt should end in .npz"),
+    (["export", "--frames", "no_such_dir/F.npz"], "folder no_such_dir does not exist"),
+    (["export"], "give --frames"),
+    (["regress", "--baseline", "typo.json"], "baseline typo.json not found"),
+    (["paper", "--out", "x", "--update-committed"], "not both"),
+]
+
+
+@pytest.mark.parametrize("argv, words", MISTAKES, ids=[" ".join(a) for a, _ in MISTAKES])
+def test_cli_mistake_is_one_line_and_leaves_nothing(argv, words, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    try:
+        rc = main(argv)
+    except SystemExit as exc:  # argparse's own refusals
+        rc = exc.code
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2
+    assert len(err) == 1, err
+    assert words in err[0] and "Traceback" not in err[0]
+    assert not (tmp_path / "results").exists()  # no results folder left behind
+
+
+def test_out_that_is_a_file(tmp_path, capsys):
+    target = tmp_path / "a_file"
+    target.write_text("x")
+    assert main(["run", "--problem", "salute", "--solver", "pinv", "--out", str(target)]) == 2
+    assert "is a file" in capsys.readouterr().err
+
+
+def test_export_writes_exactly_the_path_given(tmp_path, capsys):
+    target = tmp_path / "frames.npz"
+    assert main(["export", "--frames", str(target)]) == 0
+    assert target.exists() and not (tmp_path / "frames.npz.npz").exists()
+    with np.load(target) as data:
+        assert data["A"].shape[0] == data["t"].shape[0]
+
+
+def test_list_into_a_closed_pipe_is_quiet():
+    proc = subprocess.run(f"{sys.executable} -m bench list | head -2", shell=True, capture_output=True,
+                          text=True, timeout=120)
+    assert len(proc.stdout.splitlines()) == 2
+    assert "Traceback" not in proc.stderr and "BrokenPipe" not in proc.stderr
+
+
+def test_run_prints_where_it_wrote(tmp_path, capsys):
+    out = tmp_path / "o"
+    assert main(["run", "--problem", "salute", "--solver", "pinv", "--out", str(out)]) == 0
+    assert f"results in {out}" in capsys.readouterr().out
+
+
+# --- regress and perf: a check that can fail --------------------------------------------------
+
+@pytest.mark.parametrize("content, words", [
+    ("[1, 2]", "expected a JSON object"),
+    ('{"reference_s": 0.01, "solvers": {}}', "non-empty"),
+    ('{"reference_s": 0.01, "solvers": {"pinv/numba/601": {"ratio": "fast"}}}', "needs a 'ratio' > 0"),
+    ('{"solvers": {"a": {"ratio": 1}}}', "'reference_s' must be a number"),
+    ("{broken", "not valid JSON"),
+])
+def test_malformed_baseline_is_named(tmp_path, content, words):
+    from bench.regress import regress
+
+    path = tmp_path / "baseline.json"
+    path.write_text(content)
+    with pytest.raises(UsageError, match=words) as info:
+        regress(path)
+    assert str(path) in str(info.value)
+
+
+def test_regress_fails_on_a_baseline_solver_not_measured(tmp_path, monkeypatch):
+    from bench import regress as module
+
+    fake = {"reference_s": 1.0, "solvers": {"x": {"median_s": 1.0, "ratio": 1.0}}}
+    monkeypatch.setattr(module, "measure", lambda repeats: fake)
+    path = tmp_path / "b.json"
+    path.write_text(json.dumps({"reference_s": 1.0, "solvers": {"x": {"ratio": 1.0}, "gone": {"ratio": 1.0}}}))
+    assert module.regress(path) == 1
+    path.write_text(json.dumps({"reference_s": 1.0, "solvers": {"x": {"ratio": 0.2}}}))
+    assert module.regress(path) == 1  # 5x slower than its baseline ratio
+    path.write_text(json.dumps({"reference_s": 1.0, "solvers": {"x": {"ratio": 1.0}}}))
+    assert module.regress(path) == 0
+
+
+def test_factor_has_one_default():
+    import inspect
+
+    from bench.cli import build_parser
+    from bench.regress import DEFAULT_FACTOR, regress
+
+    assert inspect.signature(regress).parameters["factor"].default == DEFAULT_FACTOR == 3.0
+    args = build_parser().parse_args(["regress"])
+    assert args.factor == DEFAULT_FACTOR
+
+
+def test_perf_exits_1_when_a_target_is_missed(monkeypatch, capsys):
+    from bench import perf as module
+
+    monkeypatch.setattr(module, "measure", lambda repeats, collocation: [("a", 2.0, 1.0, ""), ("b", 0.5, 1.0, "")])
+    assert module.perf() == 1
+    assert "MISSED" in capsys.readouterr().out
+    monkeypatch.setattr(module, "measure", lambda repeats, collocation: [("b", 0.5, 1.0, "")])
+    assert module.perf() == 0
+
+
+# --- solver input: refused with its name, or a per-frame status -------------------------------
+
+@pytest.fixture(scope="module")
+def few(salute_frames):
+    f = salute_frames
+    return (f.A[:6].copy(), f.b[:6].copy(), f.lb[:6].copy(), f.ub[:6].copy())
+
+
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_pinv_refuses_bad_shapes_and_lower_bounds(few, backend):
+    A, b, lb, ub = few
+    solver = make_solver("pinv", backend)
+    with pytest.raises(FrameError, match="ub has shape"):
+        solver.solve_frames(A, b, lb, ub[:, :-1])
+    with pytest.raises(FrameError, match="b has shape"):
+        solver.solve_frames(A, b[:-1], lb, ub)
+    with pytest.raises(FrameError, match="lb must be 0 .* frame 2, muscle 4"):
+        lb2 = lb.copy()
+        lb2[2, 4] = 0.3
+        solver.solve_frames(A, b, lb2, ub)
+    with pytest.raises(FrameError, match="ub < lb at frame 1"):
+        ub2 = ub.copy()
+        ub2[1, 0] = -1.0
+        solver.solve_frames(A, b, lb, ub2)
+
+
+@pytest.mark.parametrize("xi", [float("nan"), -1e9, 0.5])
+def test_pinv_refuses_xi_outside_its_meaning(xi):
+    with pytest.raises(UsageError, match="xi_Ncm2"):
+        make_solver("pinv", "numba", xi_Ncm2=xi)
+
+
+@pytest.mark.parametrize("name, backend", [("pinv", "numba"), ("pinv", "numpy"), ("qp_bounded", "dual_newton"),
+                                           ("qp_bounded", "daqp"), ("qp_bounded", "osqp_warm"),
+                                           ("nlp_p3", "dual_newton")])
+def test_empty_batch(few, name, backend):
+    A, b, lb, ub = (x[:0] for x in few)
+    sol = make_solver(name, backend).solve_frames(A, b, lb, ub)
+    assert sol.sigma_Ncm2.shape == (0, few[0].shape[2]) and len(sol.status) == 0
+
+
+@pytest.mark.parametrize("name, backend", [("pinv", "numba"), ("pinv", "numpy"), ("qp_bounded", "dual_newton"),
+                                           ("qp_bounded", "daqp"), ("nlp_p3", "dual_newton")])
+def test_rank_deficient_frames_get_a_status_and_the_rest_solve(few, name, backend):
+    """A zero row of A, a repeated row with another target, and A = 0: those frames get a
+    status (no LinAlgError for the batch); the other frames are solved; scoring's exact
+    optimum copes too."""
+    from bench.scoring import exact_optimum
+    from solvers.method import run_open_loop
+
+    A, b, lb, ub = (x.copy() for x in few)
+    A[1, 2] = 0.0
+    A[2, 3] = A[2, 1]
+    b[2, 3] = b[2, 1] + 1.0
+    A[3] = 0.0
+    sol = make_solver(name, backend).solve_frames(A, b, lb, ub)
+    status = [Status(s) for s in sol.status]
+    assert all(status[f] in (Status.RANK_DEFICIENT, Status.INFEASIBLE) for f in (1, 2, 3)), status
+    assert all(status[f] is Status.SOLVED for f in (0, 4, 5)), status
+
+    class Frames:  # the frames a Run is built from
+        t_s, q_rad, qd_rad_s, qdd_rad_s2 = np.arange(6.0), np.zeros((6, 5)), np.zeros((6, 5)), np.zeros((6, 5))
+        f_hand_N, actuators, actuator_Nm_per_unit = np.zeros((6, 3)), (), None
+
+    Frames.A, Frames.b, Frames.lb, Frames.ub = A, b, lb, ub
+    run = run_open_loop(make_solver(name, backend), Frames)
+    opt = exact_optimum(run, 2.0)
+    assert np.isfinite(opt[[0, 4, 5]]).all() and np.isnan(opt[[1, 2, 3]]).all()
+
+
+def test_qpsolvers_backend_names_the_frame_it_judged(few):
+    A, b, lb, ub = (x.copy() for x in few)
+    b[4] *= 1e4  # out of reach
+    sol = make_solver("qp_bounded", "daqp").solve_frames(A, b, lb, ub)
+    assert Status(sol.status[4]) is Status.INFEASIBLE
+    assert sol.messages[4].startswith("frame 4:")
