@@ -85,6 +85,27 @@ def _dofs_from(store: Store) -> list[str]:
                    if k.startswith("rms_error_") and k.endswith("_deg") and k != "rms_error_deg_max"})
 
 
+def _frames(out: Path, muscles: list[str]):
+    """Per-frame tables to plot: from the store, else ``frames.csv`` (a damaged one is named
+    in a warning and the plots are left out)."""
+    store = Store(out)
+    if store.files():
+        frames = store.frames()
+        return frames, stresses_long(frames, muscles)
+    path = out / "frames.csv"
+    if not path.exists():
+        return None, None
+    try:
+        frames = pd.read_csv(path)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+        warn(f"{path} is damaged ({type(exc).__name__}); the report has no plots")
+        return None, None
+    if not {"problem", "case_id", "t_s"} <= set(frames.columns):
+        warn(f"{path} is not a frames table of this suite; the report has no plots")
+        return None, None
+    return frames, stresses_long(frames.iloc[:0], muscles)
+
+
 def build(out: Path, with_plots: bool = True) -> Path:
     """Write ``report.md`` (and plots) for the run in ``out``; returns the report path."""
     out = Path(out)
@@ -105,18 +126,13 @@ def build(out: Path, with_plots: bool = True) -> Path:
     if len(failed):
         lines += ["## Cases not fully solved", "", _table(failed[["problem", "solver", "backend",
                                                                     "mode", "status", "message"]]), ""]
-    store = Store(out)
-    if with_plots and (store.dir.exists() or (out / "frames.csv").exists()):
-        muscles = man.get("muscles") or []
-        if store.dir.exists():
-            frames = store.frames()
-            stresses = stresses_long(frames, muscles)
-        else:
-            frames = pd.read_csv(out / "frames.csv")
-            stresses = stresses_long(frames.iloc[:0], muscles)
+    frames, stresses = _frames(out, man.get("muscles") or []) if with_plots else (None, None)
+    if frames is not None and len(frames) and {"problem", "case_id", "t_s"} <= set(frames.columns):
         dofs = man.get("dofs") or [c[4:-4] for c in frames.columns if c.startswith("err_")]
         written = plots.save_all(out, summary, frames, stresses, dofs, man.get("pcsa_cm2", {}))
         lines += ["## Plots", ""] + [f"![{w}]({w}.png)" for w in written] + [""]
+    elif with_plots:
+        lines += ["(no per-frame results to plot)", ""]
     path = out / "report.md"
     path.write_text("\n".join(lines))
     return path

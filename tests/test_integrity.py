@@ -373,3 +373,25 @@ def test_unwritable_cache_falls_back_with_the_reason(cache, monkeypatch):
     monkeypatch.setenv("REDUNDANCY_BENCH_CACHE", str(blocker / "cache"))  # cannot be created, even by root
     result, reason = compile_functions(_tiny_build, ["tiny_f"], b"tiny", "tiny")
     assert result is None and "cannot write the cache directory" in reason and str(blocker) in reason
+
+
+def test_report_of_a_run_with_nothing_to_plot(tmp_path):
+    from bench.report import build
+
+    run_cases([Case("salute_heavy_reserves", "pinv", "numba", "open_loop")], tmp_path, default_settings(),
+              resume=False, write_stresses=False, progress=False)
+    text = build(tmp_path, with_plots=True).read_text()
+    assert "skipped" in text and "no per-frame results to plot" in text
+
+
+def test_damaged_frames_csv_without_a_store_is_named(tmp_path, capsys):
+    import shutil
+
+    from bench.report import build
+
+    run_cases(_two_cases(), tmp_path, default_settings(), resume=False, write_stresses=False, progress=False)
+    shutil.rmtree(tmp_path / "cases")
+    (tmp_path / "frames.csv").write_bytes(b"\x00\xff\xfe")
+    capsys.readouterr()
+    assert build(tmp_path, with_plots=True).exists()
+    assert str(tmp_path / "frames.csv") in capsys.readouterr().err
