@@ -22,7 +22,7 @@ import numpy as np
 import pandas as pd
 
 from solvers.base import TOLERANCES, Status, Tolerances, bound_violation, kkt_residual, residual_inf
-from solvers.dual_newton import dual_newton
+from solvers.dual_newton import solve_dual
 from solvers.method import Run
 
 #: Below this (in the reserve's own unit, rad/s^2 or N m) a reserve counts as unused.
@@ -57,7 +57,7 @@ def exact_optimum(run: Run, p: float) -> np.ndarray:
     ok = np.isfinite(run.A).all(axis=(1, 2)) & np.isfinite(run.b).all(axis=1) & ~np.isnan(run.ub).any(axis=1)
     out = np.full(run.n_frames, np.nan)
     if ok.any():
-        sigma, _, _, conv = dual_newton(run.A[ok], run.b[ok], run.ub[ok], p=p, lb=run.lb[ok])
+        sigma, _, _, conv = solve_dual(run.A[ok], run.b[ok], run.ub[ok], p=p, lb=run.lb[ok])
         c = criterion(sigma, p)
         c[~conv] = np.nan
         out[ok] = c

@@ -133,3 +133,21 @@ def _scaled(A, b, ub, p, tol_rel, max_iterations, lb):
     u, lam, iters, conv = dual_newton(a_s, b, ub / scale[:, None], p, lam0, tol_rel, max_iterations,
                                       lb / scale[:, None])
     return u * scale[:, None], lam, iters + it2, conv & conv2
+
+
+def solve_dual(A, b, ub, p: float = 2.0, lb=None, compiled: bool = True):
+    """The exact batched solve every caller uses: the compiled kernel
+    (:mod:`solvers.dual_newton_compiled`) for p <= SCALE_ABOVE_P, this module's numpy
+    iteration otherwise or when ``compiled`` is False (the independent reference)."""
+    if compiled and p <= SCALE_ABOVE_P:
+        from solvers.dual_newton_compiled import dual_newton_compiled
+
+        A = np.asarray(A, dtype=float)
+        ub = np.asarray(ub, dtype=float)
+        lb_full = np.zeros_like(ub) if lb is None else np.broadcast_to(np.asarray(lb, dtype=float), ub.shape)
+        if np.any(lb_full > ub):
+            f, j = (int(v) for v in np.argwhere(lb_full > ub)[0])
+            raise FrameError(f"dual_newton: lb > ub at frame {f}, muscle {j} ({lb_full[f, j]} > {ub[f, j]})")
+        return dual_newton_compiled(A, b, ub, p=p, lb=lb_full)
+    return dual_newton(A, b, ub, p=p, lb=lb)
+

@@ -18,11 +18,12 @@ from scipy.optimize import linprog
 
 from problems.frames import check_problem_arrays
 from solvers.base import BatchSolution, Solution, per_frame_times
-from solvers.dual_newton import dual_newton
+from solvers.dual_newton import solve_dual
 from solvers.qp import UnknownBackendError, _CvxpyDpp, judge
 
 NLP_BACKENDS = {
-    "dual_newton": "our batched dual Newton, exact, any p > 1",
+    "dual_newton": "our batched dual Newton, exact, any p > 1 (compiled for p <= 4)",
+    "dual_newton_numpy": "the same iteration in numpy (the independent reference)",
     "casadi": "CasADi + IPOPT (exact Hessian, tol 1e-10), built once, warm-started",
     "cvxpy": "cvxpy DPP problem with a power cone (Clarabel)",
 }
@@ -42,6 +43,10 @@ class NLPSolver:
         self._last = None
 
     def setup(self, n: int, m: int) -> None:
+        if self.backend == "dual_newton" and self.p <= 4.0:
+            from solvers.dual_newton_compiled import warm_up
+
+            warm_up(n, m, self.p)
         if self.backend == "casadi":
             self._impl = _CasadiNlp(n, m, self.p)
         elif self.backend == "cvxpy":
@@ -54,8 +59,8 @@ class NLPSolver:
         if A.shape[0] == 0:
             return BatchSolution.empty(A.shape[2])
         t0 = time.perf_counter()
-        if self.backend == "dual_newton":
-            sigma, _, iters, conv = dual_newton(A, b, ub, p=self.p, lb=lb)
+        if self.backend in ("dual_newton", "dual_newton_numpy"):
+            sigma, _, iters, conv = solve_dual(A, b, ub, p=self.p, lb=lb, compiled=self.backend == "dual_newton")
             elapsed = time.perf_counter() - t0
             statuses, messages = judge(A, b, lb, ub, sigma, conv)
             return BatchSolution(sigma, statuses, iters, per_frame_times(elapsed, A.shape[0]),
@@ -71,8 +76,9 @@ class NLPSolver:
         t0 = time.perf_counter()
         message = ""
         try:
-            if self.backend == "dual_newton":
-                sigma, _, iters, conv = dual_newton(A[None], b[None], ub[None], p=self.p, lb=lb[None])
+            if self.backend in ("dual_newton", "dual_newton_numpy"):
+                sigma, _, iters, conv = solve_dual(A[None], b[None], ub[None], p=self.p, lb=lb[None],
+                                                   compiled=self.backend == "dual_newton")
                 sigma, iters, ok = sigma[0], int(iters[0]), bool(conv[0])
             else:
                 if self._impl is None:

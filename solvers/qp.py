@@ -17,7 +17,7 @@ import numpy as np
 from problems.errors import UsageError
 from problems.frames import check_problem_arrays
 from solvers.base import TOLERANCES, BatchSolution, Solution, Status, UnknownBackendError, certify, per_frame_times
-from solvers.dual_newton import dual_newton
+from solvers.dual_newton import solve_dual
 from solvers.feasibility import min_residual, reserve_accelerations, with_reserves
 
 #: Tight options per qpsolvers backend, so that every backend is exact to ~1e-9.
@@ -34,7 +34,8 @@ QPSOLVERS_OPTIONS = {
     "scs": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200000},
 }
 OWN_BACKENDS = {
-    "dual_newton": "our batched semismooth Newton on the 5x5 dual (exact, numpy)",
+    "dual_newton": "our batched semismooth Newton on the n x n dual (exact; compiled, numba)",
+    "dual_newton_numpy": "the same iteration in numpy (the independent reference for the compiled one)",
     "osqp_warm": "OSQP solver object kept across frames, warm-started unless warm=False (eps 1e-10, polish)",
     "cvxpy": "cvxpy DPP problem built once, parameters updated per frame (Clarabel)",
 }
@@ -98,6 +99,10 @@ class QPSolver:
     # -- interface ---------------------------------------------------------------------
     def setup(self, n: int, m: int) -> None:
         """Build persistent solver objects (timed as setup by the harness)."""
+        if self.backend == "dual_newton":
+            from solvers.dual_newton_compiled import warm_up
+
+            warm_up(n, m, 2.0)
         if self.backend == "osqp_warm":
             self._impl = _OsqpWarm(n, m, warm=self.warm)
         elif self.backend == "cvxpy":
@@ -131,8 +136,8 @@ class QPSolver:
     def _solve_frames(self, A, b, lb, ub, augmented: bool = False) -> BatchSolution:
         ub = np.asarray(ub, dtype=float) if augmented else self._bounds(np.asarray(ub, dtype=float))
         t0 = time.perf_counter()
-        if self.backend == "dual_newton":
-            sigma, _, iters, conv = dual_newton(A, b, ub, p=2, lb=lb)
+        if self.backend in ("dual_newton", "dual_newton_numpy"):
+            sigma, _, iters, conv = solve_dual(A, b, ub, p=2, lb=lb, compiled=self.backend == "dual_newton")
             elapsed = time.perf_counter() - t0
             statuses, messages = judge(A, b, lb, ub, sigma, conv)
             return BatchSolution(sigma, statuses, iters, per_frame_times(elapsed, A.shape[0]),
@@ -154,8 +159,9 @@ class QPSolver:
     def _solve_one(self, A, b, lb, ub, frame: int = 0) -> Solution:
         t0 = time.perf_counter()
         try:
-            if self.backend == "dual_newton":
-                sigma, _, iters, conv = dual_newton(A[None], b[None], ub[None], p=2, lb=lb[None])
+            if self.backend in ("dual_newton", "dual_newton_numpy"):
+                sigma, _, iters, conv = solve_dual(A[None], b[None], ub[None], p=2, lb=lb[None],
+                                                   compiled=self.backend == "dual_newton")
                 sigma, iters, ok = sigma[0], int(iters[0]), bool(conv[0])
             elif self.backend in ("osqp_warm", "cvxpy"):
                 if self._impl is None:

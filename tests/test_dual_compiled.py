@@ -1,0 +1,90 @@
+"""The compiled dual Newton kernel against the numpy iteration, DAQP, and the KKT conditions."""
+
+import numpy as np
+import pytest
+
+from problems.registry import get_problem
+from solvers.base import certify, kkt_residual
+from solvers.dual_newton import dual_newton
+from solvers.dual_newton_compiled import dual_newton_compiled
+from solvers.registry import make_solver
+
+
+@pytest.fixture(scope="module")
+def load_step():
+    return get_problem("salute_load_step").frames()
+
+
+@pytest.fixture(scope="module")
+def heavy():
+    return get_problem("salute_heavy_reserves").frames()  # negative lb (actuators)
+
+
+@pytest.mark.parametrize("p", [2.0, 3.0, 1.5, 4.0])
+def test_compiled_equals_numpy_iteration(load_step, p):
+    f = load_step
+    lb = np.where(np.arange(f.ub.shape[1]) % 3 == 0, 0.2, 0.0) * np.ones_like(f.ub)  # general lb
+    ref = dual_newton(f.A, f.b, f.ub, p=p, lb=lb)
+    got = dual_newton_compiled(f.A, f.b, f.ub, p=p, lb=lb)
+    if p < 4:
+        np.testing.assert_array_equal(got[3], ref[3])  # same frames converge
+    else:  # p = 4 stalls on some frames with this lb (README: large p); rounding decides a few
+        assert (got[3] != ref[3]).mean() <= 0.01
+    both = got[3] & ref[3]
+    assert both.mean() > 0.5
+    scale = np.abs(ref[0]).max()
+    assert np.abs(got[0][both] - ref[0][both]).max() <= 1e-9 * scale
+
+
+def test_p2_is_exact_kkt_and_certificate(load_step, heavy):
+    for f in (load_step, heavy):
+        sigma, lam, _, conv = dual_newton_compiled(f.A, f.b, f.ub, p=2.0, lb=f.lb)
+        assert conv.all()
+        _, _, ok = certify(f.A, f.b, f.lb, f.ub, sigma)
+        assert ok.all()
+        kkt = kkt_residual(f.A, sigma, f.lb, f.ub, 2 * sigma)
+        assert kkt.max() <= 1e-9
+
+
+def test_agrees_with_daqp_called_directly():
+    """Random feasible frames shaped like ours (n = 7, m = 40, mixed-sign moment arms):
+    the compiled kernel and the DAQP C library give the same minimiser."""
+    import daqp
+
+    rng = np.random.default_rng(3)
+    frames, n, m = 40, 7, 40
+    A = rng.normal(size=(frames, n, m)) * (rng.random((frames, n, m)) < 0.4)
+    A += 0.05 * rng.normal(size=(frames, n, m))
+    ub = rng.uniform(5, 30, size=(frames, m))
+    x_feasible = rng.uniform(0, 1, size=(frames, m)) * ub * 0.5
+    b = np.einsum("fnm,fm->fn", A, x_feasible)
+    lb = np.zeros_like(ub)
+    sigma, _, _, conv = dual_newton_compiled(A, b, ub, p=2.0, lb=lb)
+    assert conv.all()
+    for k in range(frames):
+        H = np.eye(m)
+        f = np.zeros(m)
+        upper = np.concatenate([ub[k], b[k]])
+        lower = np.concatenate([lb[k], b[k]])
+        sense = np.concatenate([np.zeros(m), np.full(n, 5)]).astype(np.intc)  # 5: equality
+        x, _, flag, _ = daqp.solve(H, f, A[k], upper, lower, sense)
+        assert flag == 1
+        assert np.abs(x - sigma[k]).max() <= 1e-7 * max(1.0, np.abs(x).max())
+
+
+def test_parallel_chunks_give_the_serial_answer(load_step):
+    f = load_step
+    A, b, ub, lb = (np.concatenate([x] * 40) for x in (f.A, f.b, f.ub, f.lb))  # 24,040 frames
+    one = dual_newton_compiled(A, b, ub, p=2.0, lb=lb, threads=1)
+    two = dual_newton_compiled(A, b, ub, p=2.0, lb=lb, threads=2)
+    for x, y in zip(one, two):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_backends_compiled_and_numpy_agree_through_the_solvers(load_step):
+    f = load_step
+    for name in ("qp_bounded", "nlp_p3"):
+        a = make_solver(name, "dual_newton").solve_frames(f.A, f.b, f.lb, f.ub)
+        b = make_solver(name, "dual_newton_numpy").solve_frames(f.A, f.b, f.lb, f.ub)
+        assert [s.value for s in a.status] == [s.value for s in b.status]
+        assert np.abs(a.sigma_Ncm2 - b.sigma_Ncm2).max() <= 1e-8
