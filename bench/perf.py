@@ -7,7 +7,7 @@ construction and imports are excluded), on the salute's 601 frames unless stated
 from __future__ import annotations
 
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -34,29 +34,109 @@ def _per_frame(solver, fs) -> float:
     return float(np.median(times))
 
 
-def measure(repeats: int = 5, collocation: bool = False) -> list[tuple[str, float, float, str]]:
-    """Rows (what, measured seconds, target seconds, unit note)."""
+@dataclass(frozen=True)
+class Row:
+    """One measurement: ``value`` in seconds (or a ratio when ``unit == "x"``) against its
+    target (an upper bound, or a lower bound when ``at_least``)."""
+
+    what: str
+    value: float
+    target: float = float("nan")
+    note: str = ""
+    unit: str = "s"
+    at_least: bool = False
+
+    @property
+    def flag(self) -> str:
+        if np.isnan(self.target):
+            return ""
+        if np.isnan(self.value):
+            return "MISSED"
+        met = self.value >= self.target if self.at_least else self.value <= self.target
+        return "ok" if met else "MISSED"
+
+
+def daqp_direct(A, b, lb, ub):
+    """DAQP's C library through its own binding, frame by frame (no qpsolvers, no checks):
+    min 1/2 s's, lb <= s <= ub, A s = b.  The reference the exact methods are timed against."""
+    import daqp
+
+    frames, n, m = A.shape
+    H, f = np.eye(m), np.zeros(m)
+    sense = np.concatenate([np.zeros(m), np.full(n, 5)]).astype(np.intc)  # 5: equality rows
+    upper = np.ascontiguousarray(np.concatenate([ub, b], axis=1))
+    lower = np.ascontiguousarray(np.concatenate([lb, b], axis=1))
+    out = np.empty((frames, m))
+    for k in range(frames):
+        out[k] = daqp.solve(H, f, A[k], upper[k], lower[k], sense)[0]
+    return out
+
+
+def measure(repeats: int = 5, collocation: bool = False, opensim: bool = True) -> list[Row]:
+    """The speed targets, every ratio measured in this same run."""
     p = get_problem("salute")
     fs = motion_frames(p.model, p.motion)
     args = (fs.A, fs.b, fs.lb, fs.ub)
+    n, m = fs.A.shape[1:]
     rows = []
     pinv = make_solver("pinv")
-    rows.append(("pinv, one 5x30 frame (median over 601)", _per_frame(pinv, fs), 20e-6, "per frame"))
-    rows.append(("pinv, 601 frames batched", _median(lambda: pinv.solve_frames(*args), repeats), 5e-3, ""))
+    rows.append(Row("pinv, one 5x30 frame (median over 601)", _per_frame(pinv, fs), 20e-6, "per frame"))
+    t_pinv = _median(lambda: pinv.solve_frames(*args), repeats)
+    rows.append(Row("pinv, 601 frames batched", t_pinv, 5e-3))
     qp = make_solver("qp_bounded", "dual_newton")
-    rows.append(("qp_bounded dual Newton, 601 frames", _median(lambda: qp.solve_frames(*args), repeats), 10e-3, ""))
+    qp.setup(n, m)
+    t_qp = _median(lambda: qp.solve_frames(*args), repeats)
+    rows.append(Row("qp_bounded dual Newton (compiled), 601 frames", t_qp, 10e-3))
+    qp_np = make_solver("qp_bounded", "dual_newton_numpy")
+    rows.append(Row("qp_bounded dual Newton (numpy), 601 frames", _median(lambda: qp_np.solve_frames(*args), repeats)))
     p3 = make_solver("nlp_p3", "dual_newton")
-    rows.append(("nlp_p3 dual Newton, 601 frames", _median(lambda: p3.solve_frames(*args), repeats), 50e-3, ""))
+    p3.setup(n, m)
+    t_p3 = _median(lambda: p3.solve_frames(*args), repeats)
+    rows.append(Row("nlp_p3 dual Newton (compiled), 601 frames", t_p3, 50e-3))
+    try:
+        t_daqp = _median(lambda: daqp_direct(*args), repeats)
+    except ImportError:
+        t_daqp = float("nan")
+    rows.append(Row("DAQP called directly (C library, per frame), 601 frames", t_daqp, note="reference"))
+    for what, t, target in (("qp_bounded", t_qp, 0.15), ("pinv", t_pinv, 0.3), ("nlp_p3", t_p3, 1.2)):
+        rows.append(Row(f"{what} / DAQP direct (same frames, same run)", t / t_daqp, target, unit="x"))
+    if opensim:
+        rows += _opensim_rows(p, t_qp / fs.n_frames)
     for mode, target in (("instantaneous", 1.0), ("interval", 3.0)):
         settings = TrackingSettings(accelerations=mode)
         t = _median(lambda: track(p.model, p.motion, make_solver("pinv"), settings), max(1, repeats // 2))
-        rows.append((f"tracking loop, pinv, {mode} accelerations, 3 s", t, target, ""))
+        rows.append(Row(f"tracking loop, pinv, {mode} accelerations, 3 s", t, target))
     if collocation:
         rows += _collocation_rows(max(1, repeats // 2))
     return rows
 
 
-def _collocation_rows(repeats: int) -> list[tuple[str, float, float, str]]:
+def _opensim_rows(problem, qp_per_frame_s: float) -> list[Row]:
+    """OpenSim's Static Optimization on the same model and motion (its own child process;
+    its solve time per frame), against the exact QP per frame."""
+    import tempfile
+    from pathlib import Path
+
+    from bench.settings import default_settings
+    from solvers.method import MethodSkipped
+    from solvers.registry import get_method
+
+    method = get_method("opensim_so")
+    reason = method.skip(problem, "physiology_off", "open_loop")
+    if reason:
+        return [Row(f"OpenSim SO: skipped ({reason})", float("nan"))]
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            run = method.run(problem, "physiology_off", "open_loop", default_settings(), Path(tmp))
+        except MethodSkipped as exc:
+            return [Row(f"OpenSim SO: skipped ({exc})", float("nan"))]
+    so_per_frame = run.time_solve_s / run.n_frames
+    return [Row("OpenSim SO (physiology off), time per frame", so_per_frame, note="its own solve time"),
+            Row("OpenSim SO per frame / qp_bounded per frame", so_per_frame / qp_per_frame_s, 5000.0,
+                unit="x", at_least=True)]
+
+
+def _collocation_rows(repeats: int) -> list[Row]:
     """dc_p2 with activation dynamics on the salute and the load step, 100 and 600 intervals.
 
     The first call compiles the per-point C code (once per machine, then cached on disk); it
@@ -68,10 +148,10 @@ def _collocation_rows(repeats: int) -> list[tuple[str, float, float, str]]:
     first = solve_collocation(get_problem("salute").model, get_problem("salute").motion,
                               replace(settings, intervals=2))
     compiled_now = first.info["compile_s"] > 0
-    rows = [("dc: compile the per-point C code (once; cached)" if compiled_now
-             else "dc: per-point C code from the cache (compiled earlier)",
-             first.info["compile_s"] if compiled_now else float("nan"), float("nan"),
-             f"{first.info['derivatives']} {first.info.get('library', '')}")]
+    rows = [Row("dc: compile the per-point C code (once; cached)" if compiled_now
+                else "dc: per-point C code from the cache (compiled earlier)",
+                first.info["compile_s"] if compiled_now else float("nan"),
+                note=f"{first.info['derivatives']} {first.info.get('library', '')}")]
     for intervals, target in ((100, 5.0), (600, 30.0)):
         for name in ("salute", "salute_load_step"):
             prob = get_problem(name)
@@ -82,8 +162,8 @@ def _collocation_rows(repeats: int) -> list[tuple[str, float, float, str]]:
 
             t = median_time(run, repeats if intervals <= 100 else 1)
             res = results[-1]
-            rows.append((f"dc_p2 + activation dynamics, {name}, {intervals} intervals", t, target,
-                         f"{res.status}, {res.iterations} it, IPOPT+MUMPS {_ipopt_share(res):.0%}"))
+            rows.append(Row(f"dc_p2 + activation dynamics, {name}, {intervals} intervals", t, target,
+                            f"{res.status}, {res.iterations} it, IPOPT+MUMPS {_ipopt_share(res):.0%}"))
     return rows
 
 
@@ -96,27 +176,27 @@ def _ipopt_share(res) -> float:
 
 def perf(repeats: int = 5, collocation: bool = False) -> int:
     rows = measure(repeats, collocation)
-    print(f"{'measurement':66s} {'measured':>12s} {'target':>10s}  ")
-    missed = []
-    for what, value, target, note in rows:
-        flag = "" if np.isnan(target) else "ok" if value <= target else "MISSED"
-        if flag == "MISSED":
-            missed.append(what)
-        print(f"{what:66s} {_fmt(value):>12s} {_fmt(target):>10s}  {flag} {note}")
+    print(f"{'measurement':66s} {'measured':>12s} {'target':>12s}  ")
+    for r in rows:
+        target = ("" if np.isnan(r.target) else (">= " if r.at_least else "<= ") + _fmt(r.target, r.unit))
+        print(f"{r.what:66s} {_fmt(r.value, r.unit):>12s} {target:>12s}  {r.flag} {r.note}")
+    missed = [r.what for r in rows if r.flag == "MISSED"]
     if missed:
         print(f"{len(missed)} target(s) missed: {'; '.join(missed)}")
         return 1
     return 0
 
 
-def _fmt(seconds: float) -> str:
-    if np.isnan(seconds):
+def _fmt(value: float, unit: str = "s") -> str:
+    if np.isnan(value):
         return "-"
-    if seconds < 1e-3:
-        return f"{seconds * 1e6:.1f} us"
-    if seconds < 1:
-        return f"{seconds * 1e3:.2f} ms"
-    return f"{seconds:.2f} s"
+    if unit == "x":
+        return f"{value:.3g}x"
+    if value < 1e-3:
+        return f"{value * 1e6:.1f} us"
+    if value < 1:
+        return f"{value * 1e3:.2f} ms"
+    return f"{value:.2f} s"
 
 
 def backend_table(frames_step: int = 1) -> list[dict]:

@@ -29,17 +29,17 @@ def check_problem_arrays(A, b, lb, ub, where: str = "frames", finite: bool = Tru
         if arr.shape != shape:
             raise FrameError(f"{where}: {name} has shape {arr.shape}, expected {shape} "
                              f"to match A {A.shape}")
+    # Each check is one pass over the array; the offending entry is located only on failure.
     for name, arr in (("A", A), ("b", b), ("lb", lb)) if finite else (("lb", lb),):
-        bad = np.argwhere(~np.isfinite(arr))
-        if bad.size:
+        if not np.isfinite(arr).all():
+            bad = np.argwhere(~np.isfinite(arr))
             raise FrameError(f"{where}: {name} is not finite at frame {int(bad[0][0])} "
                              f"(index {tuple(int(v) for v in bad[0][1:])})")
-    if np.any(np.isnan(ub)):
-        f = int(np.argwhere(np.isnan(ub))[0][0])
-        raise FrameError(f"{where}: ub is NaN at frame {f}")
-    neg = np.argwhere(ub < lb)
-    if neg.size:
-        f, j = (int(v) for v in neg[0])
+    if not (ub >= lb).all():  # also false where ub is NaN
+        if np.isnan(ub).any():
+            f = int(np.argwhere(np.isnan(ub))[0][0])
+            raise FrameError(f"{where}: ub is NaN at frame {f}")
+        f, j = (int(v) for v in np.argwhere(ub < lb)[0])
         raise FrameError(f"{where}: ub < lb at frame {f}, muscle {j} ({ub[f, j]} < {lb[f, j]})")
 
 

@@ -1,12 +1,14 @@
 """The batched dual Newton method of :mod:`solvers.dual_newton`, compiled with numba.
 
-Same algorithm, same start, same steps, same stopping rule and regularisation, written as
-plain loops over one frame: ``z = A^T lam``, ``sigma = clip(sign(z) |z|^(1/(p-1)), lb, ub)``,
+Same iteration, stopping rule and regularisation, written as plain loops over one frame:
+``z = A^T lam``, ``sigma = clip(sign(z) |z|^(1/(p-1)), lb, ub)``,
 the n x n generalised Hessian ``A diag(dsigma/dz) A^T`` factorised by a hand-written
 Cholesky (no LAPACK call, no allocation inside the frame loop: each chunk of frames gets
-its scratch arrays once), Armijo backtracking on the dual function.  Frames run in chunks,
-in parallel for large batches; small batches run on one thread, where thread start-up would
-cost more than it saves and where a busy neighbour process cannot stall a straggling thread.
+its scratch arrays once), Armijo backtracking on the dual function.  Each frame starts from
+the previous frame's multipliers (frames of a motion are close: 1.7 instead of 3.3 Newton
+steps on the salute), or with ``warm=False`` from the numpy path's start.  Frames run in
+fixed chunks (so the answer does not depend on the thread count), in parallel only for large
+batches: see :data:`PARALLEL_FROM_FRAMES`.
 
 The numpy path stays as the independent implementation the tests compare this one with
 (``qp_bounded[dual_newton_numpy]``, ``nlp_p3[dual_newton_numpy]``).
@@ -16,32 +18,49 @@ from __future__ import annotations
 
 import os
 
-import numpy as np
-from numba import njit, prange
+# OpenMP threads that spin while waiting would compete with other processes for the cores;
+# set before numba's threading layer starts (a user's own setting wins).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np  # noqa: E402
+from numba import njit, prange  # noqa: E402
 
 MAX_SLOPE = 1e8  # as in solvers.dual_newton
-#: Below this many frames one thread does the batch.
-PARALLEL_FROM_FRAMES = 20000
-#: Chunks per thread (several, so that a thread slowed by another process hands work over).
-CHUNKS_PER_THREAD = 8
+#: Reassociation and contraction let LLVM vectorise the sums; no "finite-math" flags, since
+#: bounds may be infinite (qp_nonneg's ub).
+FAST = {"reassoc", "contract", "nsz"}
+#: Below this many frames one thread does the batch.  Measured on the 2-core machine (601
+#: salute frames, beside one busy process): two threads cost 2.9x (pinv) to 11.7x (qp_bounded)
+#: their idle time, since a thread preempted mid-chunk holds the others at the barrier for a
+#: scheduler time slice (ms), as long as the whole batch; one thread costs 1.0-1.06x.  Above
+#: this size (>= ~50 ms of work) a time slice is small beside the batch.
+PARALLEL_FROM_FRAMES = 50000
+#: Frames per chunk: the unit of parallel work (many chunks per thread, so that a thread
+#: slowed by another process leaves its share to the others) and of warm starts.  The
+#: serial path walks the same chunks, so the answer does not depend on the thread count.
+CHUNK_FRAMES = 64
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, fastmath=FAST, inline="always")
 def _primal(z, lb, ub, p, sigma, slope):
     """sigma(z) and dsigma/dz (0 on a bound) for one frame, in place."""
     m = z.shape[0]
+    if p == 2.0:  # the loop without the power: min(max(z, lb), ub), slope 1 inside
+        for j in range(m):
+            raw = z[j]
+            lo, hi = lb[j], ub[j]
+            inside = raw > lo and raw < hi
+            sigma[j] = min(max(raw, lo), hi)
+            slope[j] = 1.0 if inside else 0.0
+        return
     for j in range(m):
         zj = z[j]
-        if p == 2.0:
-            raw = zj
-            s = 1.0
-        else:
-            za = abs(zj)
-            mag = np.sqrt(za) if p == 3.0 else za ** (1.0 / (p - 1.0))
-            raw = mag if zj > 0 else (-mag if zj < 0 else 0.0)
-            s = mag / ((p - 1.0) * za) if za > 0 else MAX_SLOPE
-            if s > MAX_SLOPE:
-                s = MAX_SLOPE
+        za = abs(zj)
+        mag = np.sqrt(za) if p == 3.0 else za ** (1.0 / (p - 1.0))
+        raw = mag if zj > 0 else (-mag if zj < 0 else 0.0)
+        s = mag / ((p - 1.0) * za) if za > 0 else MAX_SLOPE
+        if s > MAX_SLOPE:
+            s = MAX_SLOPE
         if raw <= lb[j]:
             sigma[j] = lb[j]
             slope[j] = 0.0
@@ -53,15 +72,16 @@ def _primal(z, lb, ub, p, sigma, slope):
             slope[j] = s
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def _psi(A, b, lb, ub, p, lam, z, sigma, slope):
     """Dual function at lam; fills z, sigma, slope."""
     n, m = A.shape
     for j in range(m):
-        acc = 0.0
-        for i in range(n):
-            acc += A[i, j] * lam[i]
-        z[j] = acc
+        z[j] = 0.0
+    for i in range(n):
+        li = lam[i]
+        for j in range(m):
+            z[j] += A[i, j] * li
     _primal(z, lb, ub, p, sigma, slope)
     value = 0.0
     if p == 2.0:
@@ -78,7 +98,7 @@ def _psi(A, b, lb, ub, p, lam, z, sigma, slope):
     return value
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def _cholesky_solve(H, rhs, out):
     """Solve H out = rhs for symmetric positive definite H (lower triangle of H is
     overwritten by its factor).  Returns False when a pivot is not positive."""
@@ -109,10 +129,12 @@ def _cholesky_solve(H, rhs, out):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=FAST)
 def _weighted_gram(A, w, H):
-    """H = A diag(w) A^T (full), returns its trace."""
+    """H = A diag(w) A^T (full), returns its trace (inner loops over the m columns, which
+    are contiguous: they vectorise)."""
     n, m = A.shape
+    tr = 0.0
     for i in range(n):
         for k in range(i + 1):
             acc = 0.0
@@ -120,21 +142,27 @@ def _weighted_gram(A, w, H):
                 acc += A[i, j] * w[j] * A[k, j]
             H[i, k] = acc
             H[k, i] = acc
-    tr = 0.0
-    for i in range(n):
         tr += H[i, i]
     return tr
 
 
-@njit(cache=True)
-def _frame(A, b, lb, ub, p, tol_rel, max_iterations, lam, z, sigma, slope, grad, H, step, trial, ones):
-    """One frame; returns (iterations, converged).  ``sigma`` and ``lam`` hold the answer."""
+@njit(cache=True, fastmath=FAST)
+def _frame(A, b, lb, ub, p, tol_rel, max_iterations, lam, z, sigma, slope, grad, H, step, trial, ones, warm):
+    """One frame; returns (iterations, converged).  ``sigma`` and ``lam`` hold the answer.
+    ``warm``: ``lam`` already holds a start (the previous frame's multipliers)."""
     n, m = A.shape
-    # start: lam = (A A^T)^-1 b (regularised only if that is singular, as the numpy path
-    # falls back to a pseudoinverse)
-    tr_a = _weighted_gram(A, ones, H)
-    scale_a = tr_a / n
-    if not _cholesky_solve(H, b, lam):
+    if warm:
+        tr_a = 0.0
+        for i in range(n):
+            for j in range(m):
+                tr_a += A[i, j] * A[i, j]
+        scale_a = tr_a / n
+    else:
+        # start: lam = (A A^T)^-1 b (regularised only if that is singular, as the numpy
+        # path falls back to a pseudoinverse)
+        tr_a = _weighted_gram(A, ones, H)
+        scale_a = tr_a / n
+    if not warm and not _cholesky_solve(H, b, lam):
         _weighted_gram(A, ones, H)
         eps = 1e-12 * max(tr_a, 1e-300) / n + 1e-300
         for i in range(n):
@@ -147,8 +175,9 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, lam, z, sigma, slope, grad,
         bmax = max(bmax, abs(b[i]))
     tol = tol_rel * bmax
     iterations = 0
+    val = _psi(A, b, lb, ub, p, lam, z, sigma, slope)
     for it in range(max_iterations + 1):
-        val = _psi(A, b, lb, ub, p, lam, z, sigma, slope)
+        # z, sigma, slope and val belong to lam here (the line search's accepted trial)
         gmax = 0.0
         for i in range(n):
             acc = -b[i]
@@ -172,6 +201,7 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, lam, z, sigma, slope, grad,
         for i in range(n):
             slope_dir += grad[i] * step[i]
         t = 1.0
+        new_val = val
         for _ in range(40):
             for i in range(n):
                 trial[i] = lam[i] + t * step[i]
@@ -180,14 +210,15 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, lam, z, sigma, slope, grad,
                 break
             t *= 0.5
         for i in range(n):
-            lam[i] = lam[i] + t * step[i]
-    # sigma at the last multipliers
-    _psi(A, b, lb, ub, p, lam, z, sigma, slope)
+            lam[i] = trial[i]  # the last trial evaluated: z, sigma, slope are its
+        val = new_val
     return iterations, False
 
 
 @njit(cache=True)
-def _chunk(A, b, lb, ub, p, tol_rel, max_iterations, start, stop, sigma, lam, iters, conv):
+def _chunk(A, b, lb, ub, p, tol_rel, max_iterations, warm, start, stop, sigma, lam, iters, conv):
+    """Frames start..stop-1 in order; with ``warm`` each starts from the previous frame's
+    multipliers when that frame converged (consecutive frames of a motion are close)."""
     n, m = A.shape[1], A.shape[2]
     z = np.empty(m)
     slope = np.empty(m)
@@ -197,26 +228,32 @@ def _chunk(A, b, lb, ub, p, tol_rel, max_iterations, start, stop, sigma, lam, it
     step = np.empty(n)
     trial = np.empty(n)
     for f in range(start, stop):
+        use = warm and f > start and conv[f - 1]
+        if use:
+            for i in range(n):
+                lam[f, i] = lam[f - 1, i]
         it, ok = _frame(A[f], b[f], lb[f], ub[f], p, tol_rel, max_iterations, lam[f], z, sigma[f], slope,
-                        grad, H, step, trial, ones)
+                        grad, H, step, trial, ones, use)
         iters[f] = it
         conv[f] = ok
 
 
 @njit(cache=True)
-def _serial(A, b, lb, ub, p, tol_rel, max_iterations, sigma, lam, iters, conv):
-    _chunk(A, b, lb, ub, p, tol_rel, max_iterations, 0, A.shape[0], sigma, lam, iters, conv)
+def _serial(A, b, lb, ub, p, tol_rel, max_iterations, warm, sigma, lam, iters, conv):
+    frames = A.shape[0]
+    for start in range(0, frames, CHUNK_FRAMES):
+        _chunk(A, b, lb, ub, p, tol_rel, max_iterations, warm, start, min(frames, start + CHUNK_FRAMES),
+               sigma, lam, iters, conv)
 
 
 @njit(cache=True, parallel=True)
-def _parallel(A, b, lb, ub, p, tol_rel, max_iterations, chunks, sigma, lam, iters, conv):
+def _parallel(A, b, lb, ub, p, tol_rel, max_iterations, warm, sigma, lam, iters, conv):
     frames = A.shape[0]
-    size = (frames + chunks - 1) // chunks
+    chunks = (frames + CHUNK_FRAMES - 1) // CHUNK_FRAMES
     for c in prange(chunks):
-        start = c * size
-        stop = min(frames, start + size)
-        if start < stop:
-            _chunk(A, b, lb, ub, p, tol_rel, max_iterations, start, stop, sigma, lam, iters, conv)
+        start = c * CHUNK_FRAMES
+        _chunk(A, b, lb, ub, p, tol_rel, max_iterations, warm, start, min(frames, start + CHUNK_FRAMES),
+               sigma, lam, iters, conv)
 
 
 def threads_for(frames: int) -> int:
@@ -231,11 +268,10 @@ def threads_for(frames: int) -> int:
 
 
 def dual_newton_compiled(A, b, ub, p: float = 2.0, tol_rel: float = 1e-12, max_iterations: int = 100,
-                         lb=None, threads: int | None = None):
+                         lb=None, threads: int | None = None, warm: bool = True):
     """As :func:`solvers.dual_newton.dual_newton` (same returns); p <= 4 (above it the numpy
-    path scales the problem first)."""
-    import numba
-
+    path scales the problem first).  ``warm``: each frame starts from the previous one's
+    multipliers (frames in motion order); the optimum does not depend on it."""
     A = np.ascontiguousarray(A, dtype=float)
     b = np.ascontiguousarray(b, dtype=float)
     ub = np.ascontiguousarray(ub, dtype=float)
@@ -247,19 +283,29 @@ def dual_newton_compiled(A, b, ub, p: float = 2.0, tol_rel: float = 1e-12, max_i
     conv = np.zeros(frames, dtype=np.bool_)
     if frames == 0:
         return sigma, lam, iters, conv
-    k = threads or threads_for(frames)
-    if k <= 1:
-        _serial(A, b, lb, ub, float(p), float(tol_rel), int(max_iterations), sigma, lam, iters, conv)
-    else:
-        k = min(k, numba.config.NUMBA_NUM_THREADS)
-        previous = numba.get_num_threads()
-        numba.set_num_threads(k)
-        try:
-            _parallel(A, b, lb, ub, float(p), float(tol_rel), int(max_iterations), k * CHUNKS_PER_THREAD,
-                      sigma, lam, iters, conv)
-        finally:
-            numba.set_num_threads(previous)
+    args = (A, b, lb, ub, float(p), float(tol_rel), int(max_iterations), bool(warm), sigma, lam, iters, conv)
+    run_batched(_serial, _parallel, args, frames, threads)
     return sigma, lam, iters, conv
+
+
+def run_batched(serial, parallel, args: tuple, frames: int, threads: int | None) -> None:
+    """Call ``serial(*args)`` on one thread, or ``parallel(*args)`` with the thread count
+    :func:`threads_for` picks (restored afterwards)."""
+    import numba
+
+    k = min(threads or threads_for(frames), numba.config.NUMBA_NUM_THREADS)
+    if k <= 1:
+        serial(*args)
+        return
+    previous = numba.get_num_threads()
+    numba.set_num_threads(k)
+    try:
+        # chunks handed out one at a time (dynamic scheduling): a thread that shares its core
+        # with another process takes fewer chunks instead of holding everyone up
+        with numba.parallel_chunksize(1):
+            parallel(*args)
+    finally:
+        numba.set_num_threads(previous)
 
 
 def warm_up(n: int, m: int, p: float = 2.0) -> None:

@@ -62,7 +62,7 @@ class NLPSolver:
         if self.backend in ("dual_newton", "dual_newton_numpy"):
             sigma, _, iters, conv = solve_dual(A, b, ub, p=self.p, lb=lb, compiled=self.backend == "dual_newton")
             elapsed = time.perf_counter() - t0
-            statuses, messages = judge(A, b, lb, ub, sigma, conv)
+            statuses, messages = judge(A, b, lb, ub, sigma, conv, converged=conv)
             return BatchSolution(sigma, statuses, iters, per_frame_times(elapsed, A.shape[0]),
                                  0.0, elapsed, messages, [{} for _ in statuses])
         if self._impl is None:

@@ -12,25 +12,26 @@ import numpy as np
 from numba import njit, prange
 
 SOLVED, RANK_DEFICIENT, INFEASIBLE, FAILED, INVALID_INPUT = 0, 1, 2, 3, 4
+CHUNK_FRAMES = 64  # frames per unit of parallel work (as solvers.dual_newton_compiled)
 PIVOT_RTOL = 1e-13
 
 
 @njit(cache=True)
 def _gram(A, scale, fixed, full):
-    """``A_s A_s^T`` (lower triangle) from scratch over the unfixed, scaled columns."""
+    """``A_s A_s^T`` (lower triangle) from scratch over the unfixed, scaled columns (inner
+    loop over the contiguous columns)."""
     n, m = A.shape
-    full[:, :] = 0.0
-    for j in range(m):
-        if fixed[j]:
-            continue
-        c2 = scale[j] * scale[j]
-        for i in range(n):
-            for k in range(i + 1):
-                full[i, k] += c2 * A[i, j] * A[k, j]
+    for i in range(n):
+        for k in range(i + 1):
+            acc = 0.0
+            for j in range(m):
+                if not fixed[j]:
+                    acc += scale[j] * scale[j] * A[i, j] * A[k, j]
+            full[i, k] = acc
 
 
 @njit(cache=True)
-def _stresses(A, ub, scale, fixed, full, rhs, gram, sigma):
+def _stresses(A, ub, scale, fixed, full, rhs, gram, sigma, y, rinv):
     """Solve ``(A_s A_s^T) y = rhs`` by Cholesky and fill the physical stresses.
 
     Returns (ok, k_neg, v_neg, k_sat, v_sat): ok is False when a squared pivot is below
@@ -38,10 +39,13 @@ def _stresses(A, ub, scale, fixed, full, rhs, gram, sigma):
     stress and the largest excess over ``ub`` among the unfixed muscles.
     """
     n, m = A.shape
-    gram[:, :] = full
     biggest = 0.0
     for i in range(n):
+        for k in range(i + 1):
+            gram[i, k] = full[i, k]
         biggest = max(biggest, gram[i, i])
+    # Cholesky with one square root and one division per pivot (inverse pivots in rinv):
+    # divisions are the slow part of a 5 x 5 solve.
     for k in range(n):
         d = gram[k, k]
         for p in range(k):
@@ -49,30 +53,38 @@ def _stresses(A, ub, scale, fixed, full, rhs, gram, sigma):
         if not d > PIVOT_RTOL * biggest:
             return False, -1, 0.0, -1, 0.0
         d = np.sqrt(d)
+        r = 1.0 / d
         gram[k, k] = d
+        rinv[k] = r
         for i in range(k + 1, n):
             s = gram[i, k]
             for p in range(k):
                 s -= gram[i, p] * gram[k, p]
-            gram[i, k] = s / d
-    y = rhs.copy()
+            gram[i, k] = s * r
+    for i in range(n):
+        y[i] = rhs[i]
     for i in range(n):
         for p in range(i):
             y[i] -= gram[i, p] * y[p]
-        y[i] /= gram[i, i]
+        y[i] *= rinv[i]
     for i in range(n - 1, -1, -1):
         for p in range(i + 1, n):
             y[i] -= gram[p, i] * y[p]
-        y[i] /= gram[i, i]
+        y[i] *= rinv[i]
+    # A^T y, accumulated row by row over the contiguous columns, in the order i = 0..n-1 of
+    # a dot product (the same rounding as summing over i per column)
+    for j in range(m):
+        sigma[j] = 0.0
+    for i in range(n):
+        yi = y[i]
+        for j in range(m):
+            sigma[j] += A[i, j] * yi
     k_neg, v_neg, k_sat, v_sat = -1, np.inf, -1, -np.inf
     for j in range(m):
         if fixed[j]:
             sigma[j] = ub[j]
             continue
-        s = 0.0
-        for i in range(n):
-            s += A[i, j] * y[i]
-        s *= scale[j] * scale[j]  # physical stress x_j * scale_j, with x_j = scale_j A_j^T y
+        s = sigma[j] * (scale[j] * scale[j])  # physical stress x_j * scale_j, x_j = scale_j A_j^T y
         sigma[j] = s
         if s < v_neg:
             k_neg, v_neg = j, s
@@ -82,7 +94,9 @@ def _stresses(A, ub, scale, fixed, full, rhs, gram, sigma):
 
 
 @njit(cache=True)
-def _solve_one(A, b, ub, xi, z, saturation, sat_tol, max_iter, sigma, eliminated, saturated):
+def _solve_one(A, b, ub, xi, z, saturation, sat_tol, max_iter, sigma, eliminated, saturated, work):
+    """One frame; ``work`` = (scale (m,), fixed (m,), full, gram (n, n), rhs, y, rinv (n,)): scratch
+    arrays reused across frames (no allocation per frame)."""
     n, m = A.shape
     for i in range(n):
         if not np.isfinite(b[i]):
@@ -90,11 +104,12 @@ def _solve_one(A, b, ub, xi, z, saturation, sat_tol, max_iter, sigma, eliminated
         for j in range(m):
             if not np.isfinite(A[i, j]):
                 return INVALID_INPUT, 0, 0, 0
-    scale = np.ones(m)
-    fixed = np.zeros(m, dtype=np.bool_)
-    full = np.zeros((n, n))  # A_s A_s^T (lower triangle), kept up to date by rank-one updates
-    gram = np.empty((n, n))
-    rhs = b.copy()
+    scale, fixed, full, gram, rhs, y, rinv = work
+    for j in range(m):
+        scale[j] = 1.0
+        fixed[j] = False
+    for i in range(n):
+        rhs[i] = b[i]  # full: A_s A_s^T (lower triangle), kept up to date by rank-one updates
     n_elim = 0
     n_sat = 0
     rebuild = True
@@ -104,7 +119,7 @@ def _solve_one(A, b, ub, xi, z, saturation, sat_tol, max_iter, sigma, eliminated
             # a downdate by a large column would leave rounding where the matrix is singular.
             _gram(A, scale, fixed, full)
             rebuild = False
-        ok, k_neg, v_neg, k_sat, v_sat = _stresses(A, ub, scale, fixed, full, rhs, gram, sigma)
+        ok, k_neg, v_neg, k_sat, v_sat = _stresses(A, ub, scale, fixed, full, rhs, gram, sigma, y, rinv)
         if not ok:
             return (INFEASIBLE if n_sat > 0 else RANK_DEFICIENT), it - 1, n_elim, n_sat  # solves completed
         if v_neg < xi:
@@ -129,18 +144,59 @@ def _solve_one(A, b, ub, xi, z, saturation, sat_tol, max_iter, sigma, eliminated
         else:
             # Final answer from an exact Gram matrix: the downdates' rounding stays out of it.
             _gram(A, scale, fixed, full)
-            ok, _, _, _, _ = _stresses(A, ub, scale, fixed, full, rhs, gram, sigma)
+            ok, _, _, _, _ = _stresses(A, ub, scale, fixed, full, rhs, gram, sigma, y, rinv)
             if not ok:  # the exact Gram matrix is singular (very large Z): no answer
                 return (INFEASIBLE if n_sat > 0 else RANK_DEFICIENT), it, n_elim, n_sat
             return SOLVED, it, n_elim, n_sat
     return FAILED, max_iter, n_elim, n_sat
 
 
+@njit(cache=True)
+def _workspace(n, m):
+    return (np.ones(m), np.zeros(m, dtype=np.bool_), np.zeros((n, n)), np.empty((n, n)), np.empty(n),
+            np.empty(n), np.empty(n))
+
+
+@njit(cache=True)
+def _range(A, b, ub, xi, z, saturation, sat_tol, max_iter, start, stop, sigma, status, iterations,
+           eliminated, saturated, counts):
+    work = _workspace(A.shape[1], A.shape[2])
+    for f in range(start, stop):
+        st, it, ne, ns = _solve_one(A[f], b[f], ub[f], xi, z, saturation, sat_tol, max_iter,
+                                    sigma[f], eliminated[f], saturated[f], work)
+        status[f] = st
+        iterations[f] = it
+        counts[f, 0] = ne
+        counts[f, 1] = ns
+        if st != SOLVED:
+            sigma[f, :] = np.nan
+
+
+@njit(cache=True)
+def _serial(A, b, ub, xi, z, saturation, sat_tol, max_iter, sigma, status, iterations, eliminated,
+            saturated, counts):
+    _range(A, b, ub, xi, z, saturation, sat_tol, max_iter, 0, A.shape[0], sigma, status, iterations,
+           eliminated, saturated, counts)
+
+
 @njit(cache=True, parallel=True)
-def pinv_frames(A, b, ub, xi, z, saturation, sat_tol, max_iter):
+def _parallel(A, b, ub, xi, z, saturation, sat_tol, max_iter, sigma, status, iterations, eliminated,
+              saturated, counts):
+    frames = A.shape[0]
+    chunks = (frames + CHUNK_FRAMES - 1) // CHUNK_FRAMES
+    for c in prange(chunks):
+        start = c * CHUNK_FRAMES
+        _range(A, b, ub, xi, z, saturation, sat_tol, max_iter, start, min(frames, start + CHUNK_FRAMES), sigma,
+               status, iterations, eliminated, saturated, counts)
+
+
+def pinv_frames(A, b, ub, xi, z, saturation, sat_tol, max_iter, threads: int | None = None):
     """All frames: A (F, n, m), b (F, n), ub (F, m) -> sigma (F, m), status (F,), iterations
     (F,), eliminated (F, max_iter) and saturated (F, m) muscle indices in order (-1 padded),
-    and their counts (F, 2)."""
+    and their counts (F, 2).  One thread for small batches, chunks in parallel for large ones
+    (:func:`solvers.dual_newton_compiled.run_batched`)."""
+    from solvers.dual_newton_compiled import run_batched
+
     frames, _, m = A.shape
     sigma = np.full((frames, m), np.nan)
     status = np.empty(frames, dtype=np.int64)
@@ -148,15 +204,8 @@ def pinv_frames(A, b, ub, xi, z, saturation, sat_tol, max_iter):
     eliminated = np.full((frames, max_iter), -1, dtype=np.int64)
     saturated = np.full((frames, m), -1, dtype=np.int64)
     counts = np.zeros((frames, 2), dtype=np.int64)
-    for f in prange(frames):
-        st, it, ne, ns = _solve_one(A[f], b[f], ub[f], xi, z, saturation, sat_tol, max_iter,
-                                    sigma[f], eliminated[f], saturated[f])
-        status[f] = st
-        iterations[f] = it
-        counts[f, 0] = ne
-        counts[f, 1] = ns
-        if st != SOLVED:
-            sigma[f, :] = np.nan
+    args = (A, b, ub, xi, z, saturation, sat_tol, max_iter, sigma, status, iterations, eliminated, saturated, counts)
+    run_batched(_serial, _parallel, args, frames, threads)
     return sigma, status, iterations, eliminated, saturated, counts
 
 
@@ -167,7 +216,8 @@ def pinv_one(A, b, ub, xi, z, saturation, sat_tol, max_iter):
     sigma = np.full(m, np.nan)
     eliminated = np.full(max_iter, -1, dtype=np.int64)
     saturated = np.full(m, -1, dtype=np.int64)
-    st, it, ne, ns = _solve_one(A, b, ub, xi, z, saturation, sat_tol, max_iter, sigma, eliminated, saturated)
+    st, it, ne, ns = _solve_one(A, b, ub, xi, z, saturation, sat_tol, max_iter, sigma, eliminated, saturated,
+                                _workspace(A.shape[0], A.shape[1]))
     if st != SOLVED:
         sigma[:] = np.nan
     return sigma, st, it, eliminated[:ne], saturated[:ns]

@@ -51,26 +51,33 @@ def backend_names() -> list[str]:
     return list(OWN_BACKENDS) + qpsolvers_backends()
 
 
-def judge(A, b, lb, ub, sigma, solver_ok: np.ndarray, first_frame: int = 0) -> tuple[list[Status], list[str]]:
+def judge(A, b, lb, ub, sigma, solver_ok: np.ndarray, first_frame: int = 0,
+          converged: np.ndarray | None = None) -> tuple[list[Status], list[str]]:
     """Per-frame status from our certificate; a failed frame is checked for feasibility.
-    Messages number the frames from ``first_frame`` (a per-frame call passes its index)."""
-    sigma = np.where(np.isfinite(sigma), sigma, np.nan)
-    res, viol, ok = certify(A, b, lb, ub, np.nan_to_num(sigma, nan=0.0))
-    statuses, messages = [], []
-    for f in range(A.shape[0]):
-        if ok[f] and np.isfinite(sigma[f]).all():
-            statuses.append(Status.SOLVED)
-            messages.append("")
-            continue
+    Messages number the frames from ``first_frame`` (a per-frame call passes its index).
+    ``converged``: frames whose own test is stricter than the certificate (the dual Newton
+    stops at ||A s - b||_inf <= 1e-12 max(1, ||b||_inf) with s clipped into [lb, ub]); only the
+    others are checked here (the harness certifies every frame again)."""
+    todo = np.arange(A.shape[0]) if converged is None else np.flatnonzero(~converged)
+    ok = np.ones(A.shape[0], dtype=bool)
+    res = np.zeros(A.shape[0])
+    viol = np.zeros(A.shape[0])
+    if todo.size:
+        sub = np.where(np.isfinite(sigma[todo]), sigma[todo], np.nan)
+        res[todo], viol[todo], ok[todo] = certify(A[todo], b[todo], lb[todo], ub[todo], np.nan_to_num(sub, nan=0.0))
+        ok[todo] &= np.isfinite(sub).all(axis=1)
+    statuses = [Status.SOLVED] * len(ok)
+    messages = [""] * len(ok)
+    for f in np.flatnonzero(~ok):  # only the frames that failed: an LP each
         shortfall = min_residual(A[f], b[f], lb[f], ub[f])
         scale = max(1.0, float(np.abs(b[f]).max()))
         if shortfall > TOLERANCES.residual_rel * scale:
-            statuses.append(Status.INFEASIBLE)
-            messages.append(f"frame {first_frame + f}: infeasible; smallest reachable ||A s - b||_inf = "
-                            f"{shortfall:.3g} rad/s^2")
+            statuses[f] = Status.INFEASIBLE
+            messages[f] = (f"frame {first_frame + f}: infeasible; smallest reachable ||A s - b||_inf = "
+                           f"{shortfall:.3g} rad/s^2")
         else:
-            statuses.append(Status.INACCURATE if solver_ok[f] else Status.FAILED)
-            messages.append(f"frame {first_frame + f}: residual {res[f]:.3g}, bound violation {viol[f]:.3g}")
+            statuses[f] = Status.INACCURATE if solver_ok[f] else Status.FAILED
+            messages[f] = f"frame {first_frame + f}: residual {res[f]:.3g}, bound violation {viol[f]:.3g}"
     return statuses, messages
 
 
@@ -139,7 +146,7 @@ class QPSolver:
         if self.backend in ("dual_newton", "dual_newton_numpy"):
             sigma, _, iters, conv = solve_dual(A, b, ub, p=2, lb=lb, compiled=self.backend == "dual_newton")
             elapsed = time.perf_counter() - t0
-            statuses, messages = judge(A, b, lb, ub, sigma, conv)
+            statuses, messages = judge(A, b, lb, ub, sigma, conv, converged=conv)
             return BatchSolution(sigma, statuses, iters, per_frame_times(elapsed, A.shape[0]),
                                  0.0, elapsed, messages, [{} for _ in statuses])
         if self.backend in ("osqp_warm", "cvxpy") and (self._impl is None or self._impl.shape != A.shape[1:]):

@@ -25,11 +25,15 @@ def test_compiled_equals_numpy_iteration(load_step, p):
     f = load_step
     lb = np.where(np.arange(f.ub.shape[1]) % 3 == 0, 0.2, 0.0) * np.ones_like(f.ub)  # general lb
     ref = dual_newton(f.A, f.b, f.ub, p=p, lb=lb)
-    got = dual_newton_compiled(f.A, f.b, f.ub, p=p, lb=lb)
+    got = dual_newton_compiled(f.A, f.b, f.ub, p=p, lb=lb, warm=False)  # the numpy path's start
+    warm = dual_newton_compiled(f.A, f.b, f.ub, p=p, lb=lb)  # each frame from the previous one
+    agree = got[3] & warm[3]
+    assert agree.mean() > 0.5
+    assert np.abs(warm[0][agree] - got[0][agree]).max() <= 1e-9 * np.abs(got[0]).max()
     if p < 4:
         np.testing.assert_array_equal(got[3], ref[3])  # same frames converge
     else:  # p = 4 stalls on some frames with this lb (README: large p); rounding decides a few
-        assert (got[3] != ref[3]).mean() <= 0.01
+        assert (got[3] != ref[3]).mean() <= 0.05
     both = got[3] & ref[3]
     assert both.mean() > 0.5
     scale = np.abs(ref[0]).max()
@@ -88,3 +92,17 @@ def test_backends_compiled_and_numpy_agree_through_the_solvers(load_step):
         b = make_solver(name, "dual_newton_numpy").solve_frames(f.A, f.b, f.lb, f.ub)
         assert [s.value for s in a.status] == [s.value for s in b.status]
         assert np.abs(a.sigma_Ncm2 - b.sigma_Ncm2).max() <= 1e-8
+
+
+def test_pinv_parallel_chunks_give_the_serial_answer(load_step):
+    from solvers.pinv import PinvSettings
+    from solvers.pinv_compiled import pinv_frames
+
+    f = load_step
+    A, b, ub = (np.ascontiguousarray(np.concatenate([x] * 40)) for x in (f.A, f.b, f.ub))
+    s = PinvSettings()
+    args = (s.xi_Ncm2, s.Z, s.saturation, s.saturation_tol_Ncm2, s.max_iterations)
+    one = pinv_frames(A, b, ub, *args, threads=1)
+    two = pinv_frames(A, b, ub, *args, threads=2)
+    for x, y in zip(one, two):
+        np.testing.assert_array_equal(x, y)

@@ -135,11 +135,15 @@ def test_factor_has_one_default():
 def test_perf_exits_1_when_a_target_is_missed(monkeypatch, capsys):
     from bench import perf as module
 
-    monkeypatch.setattr(module, "measure", lambda repeats, collocation: [("a", 2.0, 1.0, ""), ("b", 0.5, 1.0, "")])
+    Row = module.Row
+    monkeypatch.setattr(module, "measure", lambda repeats, collocation: [Row("a", 2.0, 1.0), Row("b", 0.5, 1.0)])
     assert module.perf() == 1
     assert "MISSED" in capsys.readouterr().out
-    monkeypatch.setattr(module, "measure", lambda repeats, collocation: [("b", 0.5, 1.0, "")])
+    monkeypatch.setattr(module, "measure", lambda repeats, collocation: [Row("b", 0.5, 1.0)])
     assert module.perf() == 0
+    at_least = [Row("speed-up", 4000.0, 5000.0, unit="x", at_least=True)]
+    monkeypatch.setattr(module, "measure", lambda repeats, collocation: at_least)
+    assert module.perf() == 1
 
 
 # --- solver input: refused with its name, or a per-frame status -------------------------------
