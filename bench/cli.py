@@ -309,16 +309,19 @@ def cmd_export(args) -> int:
 
 
 def cmd_regress(args) -> int:
+    from bench.perf import busy_loop
     from bench.regress import regress
 
-    return regress(Path(args.baseline), update=args.update, factor=args.factor,
-                   repeats=args.repeats)
+    if args.busy and args.update:
+        raise UsageError("regress: a baseline is written on an idle machine (drop --busy or --update)")
+    with busy_loop(args.busy):
+        return regress(Path(args.baseline), update=args.update, factor=args.factor, repeats=args.repeats)
 
 
 def cmd_perf(args) -> int:
     from bench.perf import backend_table, perf, print_backend_table
 
-    status = perf(args.repeats, args.collocation)
+    status = perf(args.repeats, args.collocation, busy=args.busy)
     if args.backends:
         print()
         print_backend_table(backend_table())
@@ -332,6 +335,20 @@ def cmd_paper(args) -> int:
         raise UsageError("paper: give --out DIR or --update-committed, not both")
     out = COMMITTED if args.update_committed else output.prepare_out(args.out, resume=False)
     paper(out)
+    print(f"results in {out}")
+    return 0
+
+
+def cmd_scale(args) -> int:
+    from bench.scale import COMMITTED, QUICK, Plan, scale
+
+    if args.update_committed and args.out:
+        raise UsageError("scale: give --out DIR or --update-committed, not both")
+    out = COMMITTED if args.update_committed else output.prepare_out(args.out, resume=False)
+    plan = QUICK if args.quick else Plan()
+    if args.budget is not None:
+        plan = Plan(plan.m_sweep, plan.n_sweep, plan.f_sweep, plan.size_frames, args.budget)
+    scale(out, plan, include_slow=not args.batched_only)
     print(f"results in {out}")
     return 0
 
@@ -436,12 +453,21 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--factor", type=_positive_float, default=DEFAULT_FACTOR,
                    help=f"fail when slower by more than this (default {DEFAULT_FACTOR:g})")
     g.add_argument("--repeats", type=_positive_int, default=7)
+    g.add_argument("--busy", action="store_true", help="measure beside one busy process (robustness check)")
     g.set_defaults(func=cmd_regress)
     pf = sub.add_parser("perf", help="measure the speed targets (pinv, QP, p = 3, tracking, collocation)")
     pf.add_argument("--repeats", type=_positive_int, default=5)
     pf.add_argument("--collocation", action="store_true", help="also time dc_p2 at 100 and 600 intervals (slow)")
     pf.add_argument("--backends", action="store_true", help="also every QP backend, warm and cold")
+    pf.add_argument("--busy", action="store_true", help="measure beside one busy single-threaded process")
     pf.set_defaults(func=cmd_perf)
+    sc = sub.add_parser("scale", help="how each per-frame method's time grows with m, n and frames")
+    sc.add_argument("--quick", action="store_true", help="a tiny grid (a check that it runs)")
+    sc.add_argument("--budget", type=_positive_float, metavar="S", help="time budget per point (default 10 s)")
+    sc.add_argument("--batched-only", action="store_true", help="only the batched kernels (pinv, dual Newton)")
+    sc.add_argument("--out", help="output directory (default: a new results/<date-time>/)")
+    sc.add_argument("--update-committed", action="store_true", help="write the committed results/scale/")
+    sc.set_defaults(func=cmd_scale)
     pp = sub.add_parser("paper", help="reproduce the note's Figs. 2-4 and table on the salute")
     pp.add_argument("--out", help="output directory (default: a new results/<date-time>/)")
     pp.add_argument("--update-committed", action="store_true",

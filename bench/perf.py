@@ -6,7 +6,10 @@ construction and imports are excluded), on the salute's 601 frames unless stated
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -32,6 +35,22 @@ def _per_frame(solver, fs) -> float:
         solver.solve_frame(fs.A[k], fs.b[k], fs.lb[k], fs.ub[k])
         times.append(time.perf_counter() - t0)
     return float(np.median(times))
+
+
+@contextmanager
+def busy_loop(enabled: bool = True):
+    """One single-threaded busy process (a Python ``while True``) beside the measurement, as
+    on a shared CI machine; stopped afterwards."""
+    if not enabled:
+        yield
+        return
+    proc = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        time.sleep(0.5)  # let it take its core
+        yield
+    finally:
+        proc.kill()
+        proc.wait()
 
 
 @dataclass(frozen=True)
@@ -174,8 +193,11 @@ def _ipopt_share(res) -> float:
     return max(0.0, 1.0 - evals / max(res.time_solve_s, 1e-12))
 
 
-def perf(repeats: int = 5, collocation: bool = False) -> int:
-    rows = measure(repeats, collocation)
+def perf(repeats: int = 5, collocation: bool = False, busy: bool = False) -> int:
+    with busy_loop(busy):
+        rows = measure(repeats, collocation)
+    if busy:
+        print("(measured beside one busy single-threaded process)")
     print(f"{'measurement':66s} {'measured':>12s} {'target':>12s}  ")
     for r in rows:
         target = ("" if np.isnan(r.target) else (">= " if r.at_least else "<= ") + _fmt(r.target, r.unit))

@@ -72,7 +72,7 @@ def _primal(z, lb, ub, p, sigma, slope):
             slope[j] = s
 
 
-@njit(cache=True, fastmath=FAST)
+@njit(cache=True, fastmath=FAST, inline="always")
 def _psi(A, b, lb, ub, p, lam, z, sigma, slope):
     """Dual function at lam; fills z, sigma, slope."""
     n, m = A.shape
@@ -98,7 +98,7 @@ def _psi(A, b, lb, ub, p, lam, z, sigma, slope):
     return value
 
 
-@njit(cache=True, fastmath=FAST)
+@njit(cache=True, fastmath=FAST, inline="always")
 def _cholesky_solve(H, rhs, out):
     """Solve H out = rhs for symmetric positive definite H (lower triangle of H is
     overwritten by its factor).  Returns False when a pivot is not positive."""
@@ -129,7 +129,7 @@ def _cholesky_solve(H, rhs, out):
     return True
 
 
-@njit(cache=True, fastmath=FAST)
+@njit(cache=True, fastmath=FAST, inline="always")
 def _weighted_gram(A, w, H):
     """H = A diag(w) A^T (full), returns its trace (inner loops over the m columns, which
     are contiguous: they vectorise)."""
@@ -311,6 +311,11 @@ def run_batched(serial, parallel, args: tuple, frames: int, threads: int | None)
 def warm_up(n: int, m: int, p: float = 2.0) -> None:
     """Compile (or load from numba's cache) the serial kernel for these shapes' types, so
     that compilation counts as a solver's setup, not as its solve time."""
+    import numba
+
     a = np.eye(n, m) + 0.1
-    dual_newton_compiled(a[None], np.ones((1, n)), np.full((1, m), 30.0), p=p, threads=1)
+    args = (a[None], np.ones((1, n)), np.full((1, m), 30.0))
+    dual_newton_compiled(*args, p=p, threads=1)
+    if numba.config.NUMBA_NUM_THREADS > 1:  # the parallel variant too, for large batches
+        dual_newton_compiled(*args, p=p, threads=2)
 

@@ -130,7 +130,8 @@ class PinvSolver:
 
             a = np.eye(n, m) + 0.1
             pinv_one(a, np.ones(n), np.full(m, 30.0), *self._args())
-            pinv_frames(a[None], np.ones((1, n)), np.full((1, m), 30.0), *self._args())
+            pinv_frames(a[None], np.ones((1, n)), np.full((1, m), 30.0), *self._args(), threads=1)
+            pinv_frames(a[None], np.ones((1, n)), np.full((1, m), 30.0), *self._args(), threads=2)
 
     def _args(self):
         s = self.settings
@@ -138,18 +139,23 @@ class PinvSolver:
                 int(s.max_iterations))
 
     def solve_frame(self, A, b, lb, ub) -> Solution:
+        """One frame (the tracking loop's call): the same checks as ``solve_frames``, in the
+        few numpy calls a single frame can afford."""
         A, b, lb, ub = (np.ascontiguousarray(x, dtype=float) for x in (A, b, lb, ub))
-        check_problem_arrays(A[None], b[None], lb[None], ub[None], "pinv", finite=False)
-        if np.any(lb != 0):
+        if A.ndim != 2 or b.shape != A.shape[:1] or lb.shape != A.shape[1:] or ub.shape != A.shape[1:]:
+            check_problem_arrays(A[None], b[None], lb[None], ub[None], "pinv", finite=False)  # names it
+            raise FrameError(f"pinv: A must be (n, m) with b (n,), lb and ub (m,); got {A.shape}, {b.shape}, "
+                             f"{lb.shape}, {ub.shape}")
+        if lb.any():
             raise FrameError(f"pinv: lb must be 0 (the note's method only removes negative stresses); "
                              f"got {lb[lb != 0][0]}")
+        if not (ub >= 0).all():  # lb = 0: ub >= lb, and no NaN
+            check_problem_arrays(A[None], b[None], lb[None], ub[None], "pinv", finite=False)
         if self.backend == "numba":
             from solvers.pinv_compiled import pinv_one
 
             start = time.perf_counter()
-            sigma, st, it, elim, sat = pinv_one(np.ascontiguousarray(A, dtype=float),
-                                                np.ascontiguousarray(b, dtype=float),
-                                                np.ascontiguousarray(ub, dtype=float), *self._args())
+            sigma, st, it, elim, sat = pinv_one(A, b, ub, *self._args())
             elapsed = time.perf_counter() - start
             status = _STATUS[int(st)]
             return Solution(sigma, status, int(it), elapsed, _message(status, 0, A.shape[0], self.settings),

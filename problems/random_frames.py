@@ -1,0 +1,73 @@
+"""Random feasible frame problems of controlled size, built the way our frames are.
+
+``A = M^-1 R diag(PCSA)``: a chain of ``n`` joints with a symmetric positive definite mass
+matrix whose inertias fall along the chain (0.1 down to 0.005 kg m^2, coupled to neighbours),
+``m >= n`` muscles each crossing one to three neighbouring joints (uni- and multi-articular, as
+in the arm) with moment arms of 0.5-5 cm and a random sign per joint, every joint crossed by a
+flexor (and by an extensor when m >= 2n); PCSA 1-30 cm^2; deliverable stress 31.39 N/cm^2 times 0.5-1.  The
+frames of one problem follow a smooth "motion": the mass matrix and moment arms vary by a few
+per cent over time and the target accelerations are produced by stresses of up to 30 % of
+the deliverable ones, so every frame is feasible by construction.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+MAX_STRESS_NCM2 = 31.39
+
+
+@dataclass(frozen=True)
+class RandomFrames:
+    A: np.ndarray  # (F, n, m) rad/s^2 per N/cm^2
+    b: np.ndarray  # (F, n) rad/s^2
+    lb: np.ndarray  # (F, m) N/cm^2
+    ub: np.ndarray  # (F, m) N/cm^2
+    sigma_feasible_Ncm2: np.ndarray  # (F, m): one feasible answer (not the optimum)
+
+
+def _structure(n: int, m: int, rng: np.random.Generator):
+    if m < n:
+        raise ValueError(f"need at least as many muscles as joints (n={n}, m={m})")
+    inertia = np.geomspace(0.1, 0.005, n)
+    mass = np.diag(inertia)
+    for i in range(n - 1):  # coupling to the next joint (a chain)
+        c = 0.3 * np.sqrt(inertia[i] * inertia[i + 1]) * rng.uniform(-1, 1)
+        mass[i, i + 1] = mass[i + 1, i] = c
+    arms = np.zeros((n, m))
+    for j in range(m):
+        if j < 2 * n:  # the first muscles: a flexor and an extensor of every joint (as many as m allows)
+            first, span = j % n, 1
+            signs = np.array([1.0 if j < n else -1.0])
+        else:
+            span = int(rng.integers(1, 4))
+            first = int(rng.integers(0, max(1, n - span + 1)))
+            span = min(span, n - first)
+            signs = rng.choice([-1.0, 1.0], size=span)
+        arms[first:first + span, j] = signs * rng.uniform(0.005, 0.05, size=span)
+    pcsa = rng.uniform(1.0, 30.0, size=m)
+    capacity = MAX_STRESS_NCM2 * rng.uniform(0.5, 1.0, size=m)
+    return mass, arms, pcsa, capacity
+
+
+def random_frames(n: int, m: int, frames: int, seed: int = 0, start: int = 0) -> RandomFrames:
+    """``frames`` frames (``start`` offsets the time, for generating a long motion in chunks
+    with the same structure: same ``seed``)."""
+    rng = np.random.default_rng(seed)
+    mass, arms, pcsa, capacity = _structure(n, m, rng)
+    w_arm = rng.uniform(0.5, 2.0, size=(n, m))
+    phase_arm = rng.uniform(0, 2 * np.pi, size=(n, m))
+    w_act = rng.uniform(0.5, 3.0, size=m)
+    phase_act = rng.uniform(0, 2 * np.pi, size=m)
+    used = rng.random(m) < 0.6
+    t = (start + np.arange(frames)) * 0.005
+    R = arms[None] * (1.0 + 0.05 * np.sin(w_arm[None] * t[:, None, None] + phase_arm[None]))
+    M = mass[None] * (1.0 + 0.03 * np.sin(t)[:, None, None])
+    A = np.linalg.solve(M, R * pcsa[None, None, :])
+    ub = np.tile(capacity, (frames, 1))
+    level = 0.15 * (1.0 + np.sin(w_act[None] * t[:, None] + phase_act[None]))  # 0 .. 0.3
+    sigma = ub * level * used[None]
+    b = np.einsum("fnm,fm->fn", A, sigma)
+    return RandomFrames(A=np.ascontiguousarray(A), b=b, lb=np.zeros_like(ub), ub=ub, sigma_feasible_Ncm2=sigma)

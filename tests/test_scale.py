@@ -1,0 +1,56 @@
+"""``bench scale``: random frames built like ours are feasible, every timed point is certified,
+budgets stop a backend, slopes are fitted from the points."""
+
+import numpy as np
+import pandas as pd
+
+from bench import scale
+from problems.random_frames import random_frames
+from solvers.dual_newton_compiled import dual_newton_compiled
+
+
+def test_random_frames_are_feasible_and_shaped_like_ours():
+    for n, m in ((2, 6), (5, 30), (12, 120), (40, 300)):
+        r = random_frames(n, m, 50, seed=4)
+        assert r.A.shape == (50, n, m) and r.ub.shape == (50, m)
+        np.testing.assert_allclose(np.einsum("fnm,fm->fn", r.A, r.sigma_feasible_Ncm2), r.b, atol=1e-9)
+        assert (r.sigma_feasible_Ncm2 >= 0).all() and (r.sigma_feasible_Ncm2 <= r.ub).all()
+        assert (np.linalg.matrix_rank(r.A) == n).all()
+        _, _, _, conv = dual_newton_compiled(r.A, r.b, r.ub, lb=r.lb)
+        assert conv.all()
+
+
+def test_chunks_continue_one_motion():
+    whole = random_frames(5, 30, 10, seed=2)
+    tail = random_frames(5, 30, 4, seed=2, start=6)
+    np.testing.assert_array_equal(whole.A[6:], tail.A)
+
+
+def test_sweep_times_certifies_and_stops_at_the_budget():
+    methods = [("qp_bounded", "dual_newton"), ("pinv", "numba")]
+    rows = scale._sweep("frames", "F", [(5, 30, f) for f in (50, 100, 200, 400)], methods, budget_s=60.0,
+                        progress=lambda msg: None)
+    df = pd.DataFrame(rows)
+    assert (df["status"] == "ok").all() and (df["frames_certified"] == df["F"]).all()
+    sl = scale.slopes(df)
+    assert set(sl["method"]) == {"qp_bounded", "pinv"}
+    assert ((sl["slope"] > 0.3) & (sl["slope"] < 1.7)).all()  # time grows about linearly with frames
+    tight = pd.DataFrame(scale._sweep("frames", "F", [(5, 30, f) for f in (50, 100, 200)],
+                                      [("qp_bounded", "dual_newton_numpy")], budget_s=1e-9,
+                                      progress=lambda msg: None))
+    assert list(tight["status"]) == ["ok", "not run", "not run"]
+    assert "budget" in tight["note"].iloc[1]
+
+
+def test_plot_takes_a_frame_and_an_axes():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = scale._sweep("muscles", "m", [(5, m, 20) for m in (10, 30)], [("qp_bounded", "dual_newton")],
+                        budget_s=60.0, progress=lambda msg: None)
+    fig, ax = plt.subplots()
+    scale.plot_sweep(ax, pd.DataFrame(rows), "m")
+    assert len(ax.lines) == 1
+    plt.close(fig)
