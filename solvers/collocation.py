@@ -339,7 +339,7 @@ def transcribe(model: ArmModel, motion: Motion, settings: CollocationSettings) -
     tracking_weight = settings.tracking_weight if settings.tracking == "weighted" else 0.0
 
     # The NLP over x = vec(W), W = [w_0 ... w_{k-1}]: local constraints, then the defects.
-    par = ("thread", 2) if k >= 16 else ("serial",)
+    par = ("serial",)
     x, p_nlp = ca.MX.sym("x", nw * k), ca.MX.sym("p", 0)
     lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", nc * k + d_w.size1())
     w_mx = ca.reshape(x, nw, k)
