@@ -56,7 +56,9 @@ class Case:
         """Hash of every setting that changes this case's answer (the method says which), so
         that a stored result made under other settings is not taken for this case."""
         method = get_method(self.solver)
-        used = method.parameters(self.backend, self.mode, self.settings(base))
+        settings = self.settings(base)
+        used = method.parameters(self.backend, self.mode, settings)
+        used = {**used, "problem": settings.get("problem")}  # the problem's own settings, for every method
         return hashlib.sha1(json.dumps(used, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
@@ -113,14 +115,20 @@ def all_cases(problems: list[str], quick: bool, table: list[Entry] | None = None
 
 
 #: Settings of the harness itself (how a case runs or is scored), valid with any method.
-HARNESS_KEYS = ("case_time_limit_s", "active_threshold_Ncm2")
+HARNESS_KEYS = ("case_time_limit_s", "active_threshold_Ncm2", "problem")
 
 
 def validate_case(case: Case, base: dict) -> None:
     """Every mistake in a case that can be found without running it (unknown method, backend,
     mode or setting; a setting the method refuses), as a :class:`UsageError` naming the case."""
+    from problems.variants import check as check_problem
+
     method = check_case(case.solver, case.backend, case.mode)
     settings = case.settings(base)
+    try:
+        check_problem(settings.get("problem", {}))
+    except UsageError as exc:
+        raise UsageError(f"{case.id}: {exc}") from None
     used = method.parameters(case.backend, case.mode, base)
     for key, _ in case.params:
         section = key.split(".")[0]
@@ -144,11 +152,17 @@ def run_case(case: Case, settings: dict, problems: dict, workdir: Path) -> tuple
     from problems.registry import get_problem
 
     method = check_case(case.solver, case.backend, case.mode)
-    if case.problem not in problems:
-        problems[case.problem] = get_problem(case.problem)
-    problem = problems[case.problem]
-    honoured = getattr(method, "actuator_modes", ())
-    if problem.actuators and case.mode not in honoured:
+    settings = case.settings(settings)
+    params = settings.get("problem") or {}
+    key = (case.problem, json.dumps(params, sort_keys=True, default=str))
+    if key not in problems:
+        problems[key] = get_problem(case.problem, params=params)
+    problem = problems[key]
+    honoured = getattr(method, "frame_modes", ())
+    if problem.frame_only and case.mode not in honoured:
+        reason = (f"problem setting strength_scale changes the frame problems, not the model that "
+                  f"{case.solver} in mode {case.mode} works on (modes that do: {', '.join(honoured) or 'none'})")
+    elif problem.actuators and case.mode not in honoured:
         reason = (f"{case.solver} in mode {case.mode} does not honour declared actuators "
                   f"(problem {case.problem} declares {len(problem.actuators)}; "
                   f"modes that do: {', '.join(honoured) or 'none'})")
@@ -156,4 +170,4 @@ def run_case(case: Case, settings: dict, problems: dict, workdir: Path) -> tuple
         reason = method.skip(problem, case.backend, case.mode)
     if reason:
         return None, reason
-    return method.run(problem, case.backend, case.mode, case.settings(settings), workdir), None
+    return method.run(problem, case.backend, case.mode, settings, workdir), None

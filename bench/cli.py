@@ -5,80 +5,37 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import sys
-import threading
 import time
-import traceback
 from pathlib import Path
 
 import pandas as pd
 from tqdm import tqdm
 
 from bench import output, report
-from bench.cases import PRIMARY_BACKENDS, Case, all_cases, run_case, validate_case
-from bench.scoring import score, stresses_wide, summary_columns
+from bench.cases import Case, all_cases, validate_case
+from bench.execute import _key_row, one_case
+from bench.scoring import summary_columns
 from bench.settings import default_settings
 from bench.store import Store
-from bench.worker import CaseFailed, CaseRunner, CaseTimeout, WorkerDied
+from bench.worker import CaseRunner
 from problems.errors import UsageError
-from solvers.method import MethodSkipped
-from solvers.registry import get_method, importable
-
-
-def _key_row(case) -> dict:
-    return {"case_id": case.id, "problem": case.problem, "solver": case.solver, "backend": case.backend,
-            "mode": case.mode}
-
-
-def _time_limit(case, settings: dict) -> float:
-    if case.solver == "opensim_cmc":
-        return float(settings["opensim"]["cmc_time_limit_s"])
-    return float(settings["case_time_limit_s"])
-
-
-_FIRED: list[bool] = []
-
-
-def _alarm(signum, frame):
-    # A solver may catch the exception (IPOPT turns it into "NonIpopt_Exception_Thrown"),
-    # so the flag records that the limit passed whatever happens to the exception.
-    _FIRED.append(True)
-    raise CaseTimeout()
-
-
-def _run_in_process(case, settings: dict, problems: dict, out: Path, limit_s: float):
-    """A method registered as an object only (no module a worker could import), or
-    ``in_process=True``: run here, under an interval timer where one can be used."""
-    use_alarm = hasattr(signal, "setitimer") and threading.current_thread() is threading.main_thread()
-    if use_alarm:
-        old = signal.signal(signal.SIGALRM, _alarm)
-        signal.setitimer(signal.ITIMER_REAL, limit_s)
-    _FIRED.clear()
-    try:
-        result = run_case(case, settings, problems, out)
-    finally:
-        if use_alarm:
-            signal.setitimer(signal.ITIMER_REAL, 0)
-            signal.signal(signal.SIGALRM, old)
-    if _FIRED:
-        raise CaseTimeout()
-    return result
 
 
 def run_cases(cases: list[Case], out: Path, settings: dict, resume: bool, write_stresses: bool = True,
-              progress: bool = True, in_process: bool = False) -> pd.DataFrame:
-    """Run cases one by one, each method's own work in a worker process that is killed when
-    the case's time limit passes (``bench.worker``; ``in_process`` runs it here instead).
-    The output folder is locked for the run; each finished case is stored whole
-    (``bench.store``), then ``summary.csv`` and ``frames.csv`` are derived from the store."""
+              progress: bool = True, in_process: bool = False, engine=None) -> pd.DataFrame:
+    """Run cases, each method's own work in a worker process that is killed when the case's
+    time limit passes (``bench.worker``; ``in_process`` runs it here instead), one after
+    another, or on ``engine`` (``bench.engine.DaskEngine``: cases in parallel on a cluster).
+    The output folder is locked for the run; this process alone writes the store, one whole
+    case at a time (``bench.store``); ``summary.csv`` and ``frames.csv`` are derived from it."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     with output.locked(out):
-        return _run_locked(cases, out, settings, resume, write_stresses, progress, in_process)
+        return _run_locked(cases, out, settings, resume, write_stresses, progress, in_process, engine)
 
 
-def _run_locked(cases, out: Path, settings, resume, write_stresses, progress, in_process) -> pd.DataFrame:
+def _run_locked(cases, out: Path, settings, resume, write_stresses, progress, in_process, engine) -> pd.DataFrame:
     from problems.equations import load_model
 
     model = load_model()
@@ -86,6 +43,7 @@ def _run_locked(cases, out: Path, settings, resume, write_stresses, progress, in
     man = output.manifest(settings, sys.argv)
     man["dofs"], man["muscles"] = list(dofs), list(muscles)
     man["pcsa_cm2"] = dict(zip(muscles, model.data.pcsa_cm2.round(3).tolist()))
+    man["engine"] = engine.describe() if engine is not None else "serial (one case at a time)"
     ids = [c.id for c in cases]
     if resume:
         man = output.resumed_manifest(out, man)
@@ -98,63 +56,43 @@ def _run_locked(cases, out: Path, settings, resume, write_stresses, progress, in
         store.clear()
         for name in ("summary.csv", "frames.csv", "stresses.csv"):
             (out / name).unlink(missing_ok=True)
-    problems: dict = {}
     rows = []
-    bar = tqdm(cases, desc="cases", disable=not progress, file=sys.stderr)
-    with CaseRunner() as runner:
-        for case in bar:
-            bar.set_postfix_str(case.label())
-            t0 = time.perf_counter()
-            try:
-                fingerprint = case.fingerprint(settings)
-            except Exception as exc:  # unknown method or setting: a row that says so
-                fingerprint, frames = "", None
-                row = {**_key_row(case), "status": "error", "message": f"{type(exc).__name__}: {exc}"}
-            else:
-                if resume and store.done(case, fingerprint):
-                    continue
-                row, frames = _one_case(case, settings, out, problems, runner, in_process, write_stresses,
-                                        dofs, muscles)
-            row["settings_fingerprint"] = fingerprint
-            row["wall_s"] = time.perf_counter() - t0
-            store.write(case, row, frames)
-            rows.append(row)
+
+    def keep(case, fingerprint, row, frames, wall_s) -> None:
+        for key, value in case.params:  # a sweep's parameters as columns
+            row[f"param_{key}"] = value
+        row["settings_fingerprint"] = fingerprint
+        row["wall_s"] = wall_s
+        row.setdefault("timing", "exclusive")
+        store.write(case, row, frames)
+        rows.append(row)
+
+    pending = []
+    for case in cases:
+        try:
+            fingerprint = case.fingerprint(settings)
+        except Exception as exc:  # unknown method or setting: a row that says so
+            keep(case, "", {**_key_row(case), "status": "error", "message": f"{type(exc).__name__}: {exc}"},
+                 None, 0.0)
+            continue
+        if not (resume and store.done(case, fingerprint)):
+            pending.append((case, fingerprint))
+    if engine is not None:
+        for case, fingerprint, row, frames, wall_s in engine.run(pending, settings, out, write_stresses, dofs,
+                                                                  muscles, progress):
+            keep(case, fingerprint, row, frames, wall_s)
+    else:
+        problems: dict = {}
+        bar = tqdm(pending, desc="cases", disable=not progress, file=sys.stderr)
+        with CaseRunner() as runner:
+            for case, fingerprint in bar:
+                bar.set_postfix_str(case.label())
+                t0 = time.perf_counter()
+                row, frames = one_case(case, settings, out, problems, runner, in_process, write_stresses,
+                                       dofs, muscles)
+                keep(case, fingerprint, row, frames, time.perf_counter() - t0)
     store.export(summary_columns(dofs), order=ids)
     return pd.DataFrame(rows)
-
-
-def _one_case(case, settings, out, problems, runner, in_process, write_stresses, dofs, muscles):
-    """(summary row, per-frame table or None) for one case; every failure is a row."""
-    frames = None
-    limit = _time_limit(case, settings)
-    try:
-        if in_process or not importable(case.solver):
-            run, skipped = _run_in_process(case, settings, problems, out, limit)
-        else:
-            run, skipped = runner.run(case, settings, out, limit)
-        if skipped:
-            return {**_key_row(case), "status": "skipped", "message": skipped}, None
-        method = get_method(case.solver)
-        tol = method.tolerances(case.backend, case.settings(settings))
-        row, frames = score(case, run, settings["active_threshold_Ncm2"], dofs, tol)
-        if write_stresses:
-            frames = pd.concat([frames, pd.DataFrame(stresses_wide(run, muscles))], axis=1)
-            if case.backend in PRIMARY_BACKENDS:
-                output.write_opensim_results(out, case, run, muscles, dofs)
-        return row, frames
-    except MethodSkipped as exc:
-        return {**_key_row(case), "status": "skipped", "message": str(exc)}, None
-    except CaseTimeout:
-        return {**_key_row(case), "status": "timeout",
-                "message": f"exceeded its time limit ({limit:g} s); stopped"}, None
-    except WorkerDied as exc:
-        return {**_key_row(case), "status": "error", "message": str(exc)}, None
-    except CaseFailed as exc:  # raised in the worker: its traceback, then a row
-        print(exc.trace, file=sys.stderr)
-        return {**_key_row(case), "status": "error", "message": str(exc)}, None
-    except Exception as exc:  # a crash is a row with its message; the run goes on
-        traceback.print_exc(file=sys.stderr)
-        return {**_key_row(case), "status": "error", "message": f"{type(exc).__name__}: {exc}"}, None
 
 
 def _print_summary(df: pd.DataFrame) -> None:
@@ -353,6 +291,33 @@ def cmd_scale(args) -> int:
     return 0
 
 
+def cmd_sweep(args) -> int:
+    from bench.engine import DaskEngine
+    from bench.sweep import expand, load_spec, spec_path, write_plots
+
+    path = spec_path(args.spec)
+    spec = load_spec(path)
+    settings = _harness_settings(args)
+    cases = expand(spec, settings, args.problem)
+    if args.scheduler is None and args.jobs < 1:
+        raise UsageError(f"--jobs must be >= 1, got {args.jobs}")
+    out = output.prepare_out(args.out, args.resume)
+    t0 = time.perf_counter()
+    with DaskEngine(jobs=args.jobs, scheduler=args.scheduler) as engine:
+        ran = run_cases(cases, out, settings, args.resume, write_stresses=args.stresses, engine=engine)
+        workers = engine.workers()
+    wall = time.perf_counter() - t0
+    summary = report.read_summary(out)
+    written = write_plots(out, summary, spec.get("sweep", {}).get("plots", []))
+    report.build(out, with_plots=False)
+    counts = summary["status"].value_counts().to_dict()
+    print(f"{len(ran)} of {len(cases)} cases run on {workers} worker(s) in {wall:.1f} s "
+          f"({len(ran) / wall:.2f} cases/s); statuses {counts}; results in {out}")
+    for w in written:
+        print(f"wrote {w}")
+    return 1 if len(_unexpected(summary)) else 0
+
+
 class _Parser(argparse.ArgumentParser):
     """Command-line mistakes in one line (the usage stays one ``--help`` away)."""
 
@@ -461,6 +426,16 @@ def build_parser() -> argparse.ArgumentParser:
     pf.add_argument("--backends", action="store_true", help="also every QP backend, warm and cold")
     pf.add_argument("--busy", action="store_true", help="measure beside one busy single-threaded process")
     pf.set_defaults(func=cmd_perf)
+    sw = sub.add_parser("sweep", help="a grid of cases from a spec file, on Dask (see bench/sweep.py)")
+    sw.add_argument("spec", help="a .toml spec, or the name of a study in bench/studies/")
+    sw.add_argument("--jobs", type=_positive_int, default=max(1, len(os.sched_getaffinity(0))),
+                    help="worker processes of the embedded LocalCluster (default: the cores here)")
+    sw.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://host:8786")
+    sw.add_argument("--resume", action="store_true", help="skip cases already stored (without --out: the latest run)")
+    sw.add_argument("--stresses", action="store_true", help="also store every muscle's stress per frame")
+    harness_options(sw)
+    add_selector(sw, help_default="the spec's")
+    sw.set_defaults(func=cmd_sweep)
     sc = sub.add_parser("scale", help="how each per-frame method's time grows with m, n and frames")
     sc.add_argument("--quick", action="store_true", help="a tiny grid (a check that it runs)")
     sc.add_argument("--budget", type=_positive_float, metavar="S", help="time budget per point (default 10 s)")

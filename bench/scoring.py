@@ -157,12 +157,15 @@ def score(case, run: Run, threshold_Ncm2: float, dofs: tuple[str, ...], tol: Tol
     for j, d in enumerate(dofs):
         frames[f"err_{d}_deg"] = err[:, j] if err is not None else np.nan
         frames[f"q_{d}_rad"] = run.q_rad[:, j] if err is not None else np.nan
-    both = solved & np.isfinite(frames["opt_p2"]) & np.isfinite(frames["opt_p3"])
+    # Each criterion's gap over the certified frames where its own exact optimum exists (a
+    # p = 3 optimum that did not converge on a frame leaves the p = 2 gap alone).
+    has_opt = {p: solved & np.isfinite(frames[f"opt_p{p}"]) for p in (2, 3)}
 
     def gap(p):
-        if not both.any():
+        used = has_opt[p]
+        if not used.any():
             return np.nan
-        c, o = frames[f"cost_p{p}"][both].mean(), frames[f"opt_p{p}"][both].mean()
+        c, o = frames[f"cost_p{p}"][used].mean(), frames[f"opt_p{p}"][used].mean()
         return 100 * (c - o) / o
 
     def worst(col):
@@ -182,7 +185,8 @@ def score(case, run: Run, threshold_Ncm2: float, dofs: tuple[str, ...], tol: Tol
         "cost_p2": float(np.nanmean(frames["cost_p2"])) if n_solved else np.nan,
         "cost_p3": float(np.nanmean(frames["cost_p3"])) if n_solved else np.nan,
         "gap_p2_pct": gap(2), "gap_p3_pct": gap(3),
-        "gap_p2_frames_over_1pct": int(np.sum(frames["gap_p2_pct"][both] > 1.0)),
+        "gap_p2_frames_over_1pct": int(np.sum(frames["gap_p2_pct"][has_opt[2]] > 1.0)),
+        "frames_without_optimum_p3": int(np.sum(solved & ~np.isfinite(frames["opt_p3"]))),
         "residual_max": worst("residual"),
         "residual_uncertified_max": float(np.nanmax(np.where(solved, np.nan, cert["residual"])))
         if (finite & ~solved).any() else np.nan,
@@ -225,7 +229,8 @@ def summary_columns(dofs) -> list[str]:
     """The column order of summary.csv (columns a row adds beyond these follow them)."""
     base = ["case_id", "problem", "solver", "backend", "mode", "status", "frames", "frames_solved",
             "frames_infeasible", "frames_method_solved", "frames_uncertified", "cost_p2", "cost_p3",
-            "gap_p2_pct", "gap_p3_pct", "gap_p2_frames_over_1pct", "residual_max", "residual_uncertified_max",
+            "gap_p2_pct", "gap_p3_pct", "gap_p2_frames_over_1pct", "frames_without_optimum_p3", "residual_max",
+            "residual_uncertified_max",
             "residual_desired_max", "residual_tolerance_rel", "bound_tolerance_Ncm2", "kkt_p2_max", "kkt_p3_max",
             "bound_violation_max_Ncm2", "rms_error_deg_max", "max_error_deg", "active_mean", "active_max",
             "eliminated_mean", "saturated_mean", "activation_over_1_frames", "time_setup_s", "time_solve_s",

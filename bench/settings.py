@@ -9,8 +9,9 @@ import copy
 from dataclasses import asdict
 
 from problems.errors import UsageError
+from problems.variants import problem_settings
 from solvers.collocation_method import collocation_settings
-from solvers.static_methods import pinv_settings
+from solvers.static_methods import criterion_settings, pinv_settings
 from solvers.tracking import TrackingSettings
 
 MAX_STRESS_NCM2 = 31.39
@@ -19,6 +20,9 @@ MAX_STRESS_NCM2 = 31.39
 def default_settings() -> dict:
     return {"tracking": asdict(TrackingSettings()), "active_threshold_Ncm2": 0.01 * MAX_STRESS_NCM2,
             "pinv": pinv_settings(),
+            "criterion": criterion_settings(),  # nlp_p's exponent
+            # the problem itself (problems.variants): load, speed, noise, strength; part of every case id
+            "problem": problem_settings(),
             "reserve_weight": None,  # acceleration reserves for the QP solvers (cost w r^2): relaxes the problem
             "case_time_limit_s": 300.0,
             "collocation": collocation_settings(),

@@ -14,6 +14,7 @@ from problems.actuators import Actuator, reserves, with_actuators
 from problems.equations import ArmModel, load_model
 from problems.errors import UsageError
 from problems.motions import MOTIONS, Motion, salute_loaded
+from problems.variants import DEFAULTS, vary_frames, vary_motion
 
 
 class UnknownProblemError(UsageError, KeyError):
@@ -28,6 +29,13 @@ class Problem:
     motion: Motion
     actuators: tuple[Actuator, ...] = ()
     description_text: str = ""
+    params: tuple = ()  # (key, value) problem settings applied (problems.variants), sorted
+
+    @property
+    def frame_only(self) -> bool:
+        """Whether a parameter changes the frame problems but not the model (strength): modes
+        that simulate the model itself cannot honour it."""
+        return dict(self.params).get("strength_scale", 1.0) != 1.0
 
     @property
     def description(self) -> str:
@@ -38,6 +46,7 @@ class Problem:
         from problems.frames import motion_frames
 
         frames = motion_frames(self.model, self.motion)
+        frames = vary_frames(frames, dict(self.params))
         return with_actuators(frames, self.actuators, self.model.data.max_stress_Ncm2)
 
     def frames(self):
@@ -80,13 +89,19 @@ def _check(name: str) -> ProblemSpec:
     return PROBLEMS[name]
 
 
-def get_problem(name: str, dt_s: float | None = None) -> Problem:
-    """The named problem on the built-in arm model; unknown names list the valid ones."""
+def get_problem(name: str, dt_s: float | None = None, params: dict | None = None) -> Problem:
+    """The named problem on the built-in arm model, with problem settings applied
+    (:mod:`problems.variants`: load, speed, noise, strength); unknown names list the valid ones."""
     spec = _check(name)
     motion = spec.motion() if dt_s is None else spec.motion(dt_s=dt_s)
     model = load_model()
     actuators = spec.actuators(model.data.coordinates) if spec.actuators else ()
-    return Problem(name, model, motion, actuators, spec.description)
+    used = {k: v for k, v in (params or {}).items() if DEFAULTS.get(k, object()) != v}
+    description = spec.description
+    if used:
+        motion = vary_motion(motion, used)
+        description = motion.description if not description else f"{description}; {used}"
+    return Problem(name, model, motion, actuators, description, tuple(sorted(used.items())))
 
 
 def select(names: list[str] | None, default: list[str] | None = None) -> list[str]:

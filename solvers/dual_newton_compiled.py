@@ -234,6 +234,10 @@ def _chunk(A, b, lb, ub, p, tol_rel, max_iterations, warm, start, stop, sigma, l
                 lam[f, i] = lam[f - 1, i]
         it, ok = _frame(A[f], b[f], lb[f], ub[f], p, tol_rel, max_iterations, lam[f], z, sigma[f], slope,
                         grad, H, step, trial, ones, use)
+        if use and not ok:  # the warm start led astray (rare, p != 2): the numpy path's start
+            it2, ok = _frame(A[f], b[f], lb[f], ub[f], p, tol_rel, max_iterations, lam[f], z, sigma[f], slope,
+                             grad, H, step, trial, ones, False)
+            it += it2
         iters[f] = it
         conv[f] = ok
 

@@ -103,9 +103,10 @@ class Method(Protocol):
     description: str
     backends: Mapping[str, str]  # backend name -> one-line description
     modes: tuple[str, ...]
-    #: Modes that honour a problem's declared actuators (the harness skips the others, with
-    #: the reason, on problems that declare some).
-    actuator_modes: tuple[str, ...]
+    #: Modes whose answer comes from the problem's own frame problems (``problem.frames()``):
+    #: they honour what a problem declares at the frame level (actuators, strength_scale); the
+    #: harness skips the other modes, with the reason, on problems that declare such things.
+    frame_modes: tuple[str, ...]
 
     def skip(self, problem, backend: str, mode: str) -> str | None:
         """Why this (problem, backend, mode) cannot run, or None."""
@@ -131,7 +132,7 @@ class BaseMethod:
     description = ""
     backends: Mapping[str, str] = {}
     modes: tuple[str, ...] = ()
-    actuator_modes: tuple[str, ...] = ()
+    frame_modes: tuple[str, ...] = ()
     settings_sections: tuple[str, ...] = ()  # sections of the settings this method reads
 
     def skip(self, problem, backend: str, mode: str) -> str | None:
@@ -231,7 +232,7 @@ class PerFrameMethod(BaseMethod):
     factory: Callable[[str, dict], Any]
     backend_table: Mapping[str, str] | Callable[[], Mapping[str, str]]
     modes: tuple[str, ...] = ("open_loop", "tracking")
-    actuator_modes: tuple[str, ...] = ("open_loop",)
+    frame_modes: tuple[str, ...] = ("open_loop",)
     settings_sections: tuple[str, ...] = ()
     skip_rule: Callable[[Any, str, str], str | None] | None = None
     tolerance_rule: Callable[[str, dict], Tolerances] | None = None

@@ -10,6 +10,9 @@ from __future__ import annotations
 
 from dataclasses import asdict, replace
 
+import numpy as np
+
+from problems.errors import UsageError
 from solvers.base import TOLERANCES, Tolerances
 from solvers.method import PerFrameMethod
 from solvers.nlp import NLP_BACKENDS, NLPSolver
@@ -49,6 +52,18 @@ def _qp(bounded: bool):
     return make
 
 
+def criterion_settings() -> dict:
+    """Default ``settings["criterion"]``: the exponent of ``nlp_p`` (sweeps vary it)."""
+    return {"p": 3.0}
+
+
+def _nlp_p(backend: str, settings: dict) -> NLPSolver:
+    p = settings.get("criterion", criterion_settings())["p"]
+    if isinstance(p, bool) or not isinstance(p, (int, float)) or not np.isfinite(p) or not p > 1:
+        raise UsageError(f"criterion.p must be a finite number > 1, got {p!r}")
+    return NLPSolver(p=float(p), backend=backend)
+
+
 METHODS = [
     PerFrameMethod(name="pinv", description=PinvSolver.description, factory=_pinv,
                    backend_table=PINV_BACKENDS, settings_sections=("pinv",), skip_rule=_pinv_skip,
@@ -62,4 +77,6 @@ METHODS = [
     PerFrameMethod(name="nlp_p3", factory=lambda backend, settings: NLPSolver(p=3.0, backend=backend),
                    backend_table=NLP_BACKENDS,
                    description="exact min sum s^3, A s = b, lb <= s <= ub (Crowninshield-Brand p = 3)"),
+    PerFrameMethod(name="nlp_p", factory=_nlp_p, backend_table=NLP_BACKENDS, settings_sections=("criterion",),
+                   description="exact min sum |s|^p, A s = b, lb <= s <= ub, p = criterion.p (default 3; sweeps)"),
 ]

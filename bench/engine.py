@@ -1,0 +1,139 @@
+"""Cases in parallel on Dask (``dask.distributed``).
+
+:class:`DaskEngine` sends each pending case to a worker (an embedded ``LocalCluster`` by
+default, or any cluster by its scheduler address), where :func:`bench.execute.one_case` runs
+the method in a child process that is killed at the case's time limit and scores it; the
+summary row and per-frame table come back to the harness, the store's single writer.  One
+thread per worker, and numba, BLAS and OpenMP capped at one thread inside it, so that the
+workers do not oversubscribe the cores.  A worker that dies loses nothing: the scheduler
+gives its cases to another worker, and a case that kills workers repeatedly becomes an
+``error`` row saying so.  Rows run with more than one worker say ``timing: contended`` (the
+timed benchmarks, ``perf``, ``regress`` and ``bench all`` by default, run one case at a time).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+
+#: Environment for the workers (and the case processes they start): one thread each.
+WORKER_ENV = {"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
+              "MKL_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE"}
+
+#: Per worker process: the case runner and the problems it built (reused across cases).
+_STATE: dict = {}
+
+
+def _run_on_worker(case, settings: dict, out: str, write_stresses: bool, dofs, muscles):
+    """A task: one case on a Dask worker -> (row, frames, wall_s)."""
+    from bench.execute import one_case
+    from bench.worker import CaseRunner
+
+    try:
+        from distributed import get_worker
+
+        where = get_worker().address
+    except (ImportError, ValueError):
+        where = "local"
+    runner = _STATE.setdefault("runner", CaseRunner())
+    problems = _STATE.setdefault("problems", {})
+    t0 = time.perf_counter()
+    row, frames = one_case(case, settings, Path(out), problems, runner, False, write_stresses, dofs, muscles,
+                           opensim_files=False)
+    row["worker"] = where
+    return row, frames, time.perf_counter() - t0
+
+
+class DaskEngine:
+    """Run cases on ``jobs`` local worker processes, or on the cluster at ``scheduler``."""
+
+    def __init__(self, jobs: int = 2, scheduler: str | None = None, retries: int = 1):
+        if scheduler is None and jobs < 1:
+            raise ValueError(f"jobs must be >= 1, got {jobs}")
+        self.jobs, self.scheduler, self.retries = jobs, scheduler, retries
+        self.client = None
+        self.cluster = None
+
+    def describe(self) -> str:
+        if self.scheduler:
+            return f"dask cluster at {self.scheduler}"
+        return f"dask LocalCluster, {self.jobs} worker process(es), 1 thread each"
+
+    def start(self):
+        if self.client is not None:
+            return self.client
+        import dask
+        from distributed import Client, LocalCluster
+
+        for key, value in WORKER_ENV.items():  # inherited by local workers' processes
+            os.environ.setdefault(key, value)
+        # Workers start the case processes that time limits kill: they may not be daemons.
+        dask.config.set({"distributed.worker.daemon": False,
+                         "distributed.nanny.pre-spawn-environ": dict(WORKER_ENV),
+                         "distributed.scheduler.allowed-failures": 2})
+        if self.scheduler:
+            self.client = Client(self.scheduler)
+        else:
+            self.cluster = LocalCluster(n_workers=self.jobs, threads_per_worker=1, processes=True,
+                                        dashboard_address=None, silence_logs=40)
+            self.client = Client(self.cluster)
+        self.client.run(_prepare_worker, list(sys.path))
+        return self.client
+
+    def workers(self) -> int:
+        return len(self.start().scheduler_info()["workers"])
+
+    def run(self, pending, settings: dict, out: Path, write_stresses: bool, dofs, muscles, progress: bool):
+        """Yield (case, fingerprint, row, frames, wall_s) as cases finish, in any order."""
+        from distributed import as_completed
+        from tqdm import tqdm
+
+        from bench.execute import _key_row
+
+        if not pending:
+            return
+        client = self.start()
+        contended = self.scheduler is not None or self.jobs > 1
+        futures = {}
+        for case, fingerprint in pending:
+            fut = client.submit(_run_on_worker, case, settings, str(out), write_stresses, tuple(dofs),
+                                tuple(muscles), key=f"case-{case.slug}-{fingerprint}", pure=False,
+                                retries=self.retries)
+            futures[fut] = (case, fingerprint)
+        bar = tqdm(total=len(futures), desc="cases", disable=not progress, file=sys.stderr)
+        for fut in as_completed(futures):
+            case, fingerprint = futures.pop(fut)
+            try:
+                row, frames, wall_s = fut.result()
+            except Exception as exc:  # the worker died running it, more than once, or the task failed
+                row = {**_key_row(case), "status": "error",
+                       "message": f"on the cluster: {type(exc).__name__}: {exc}"[:500]}
+                frames, wall_s = None, float("nan")
+            row["timing"] = "contended" if contended else "exclusive"
+            bar.update(1)
+            bar.set_postfix_str(case.label())
+            yield case, fingerprint, row, frames, wall_s
+        bar.close()
+
+    def close(self) -> None:
+        if self.client is not None:
+            self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+        self.client = self.cluster = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+
+def _prepare_worker(path: list[str]) -> None:
+    """On every worker: the harness's import path (for methods registered from user files)."""
+    for entry in path:
+        if entry not in sys.path:
+            sys.path.append(entry)

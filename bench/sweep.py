@@ -1,0 +1,165 @@
+"""``python -m bench sweep SPEC.toml``: a grid of cases from one spec file.
+
+The spec (TOML)::
+
+    [sweep]
+    name = "pinv_z"                      # optional; the default output folder's label
+    description = "..."                  # optional
+    problems = ["salute", "salute_loaded"]
+    modes = ["open_loop"]                # default ["open_loop"]; each method runs the ones it has
+    plots = [["gap_p2_pct", "pinv.Z"]]   # optional: metric against parameter, one PNG each
+
+    [[methods]]                          # one table per method
+    method = "pinv"
+    backends = ["numba"]                 # default: the method's first backend
+    modes = ["open_loop", "tracking"]    # optional: overrides [sweep].modes for this method
+
+    [grid]                               # every combination of these (dotted setting keys)
+    "pinv.Z" = [10.0, 1000.0, 1e6]
+    "problem.load_kg" = [0.0, 2.0]
+
+    [[points]]                           # and/or explicit combinations, each a table
+    "pinv.Z" = 1e9
+
+Keys are any setting (``python -m bench run --set`` takes the same): a method's own section
+(``pinv.*``, ``criterion.p``, ``collocation.*``, ``reserve_weight``, ``tracking.*``) and the
+problem's (``problem.load_kg``, ``problem.duration_s``, ``problem.noise_deg``, ``problem.noise_seed``,
+``problem.lowpass_hz``, ``problem.strength_scale``; see ``problems/variants.py``).  A key applies to the
+methods that read it; for the others it is dropped, so a grid over ``pinv.Z`` runs ``qp_bounded``
+once per other combination.  Every point is a case with its parameters in its case id and as
+``param_<key>`` columns of ``summary.csv``.  The spec files the suite ships are in ``bench/studies/`` and can be
+named without their path (``python -m bench sweep z_and_load``).
+"""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import tomllib
+
+from bench.cases import HARNESS_KEYS, Case, validate_case
+from problems.errors import UsageError
+
+STUDIES = Path(__file__).resolve().parent / "studies"
+_TOP = {"sweep", "methods", "grid", "points"}
+_SWEEP_KEYS = {"name", "description", "problems", "modes", "plots"}
+_METHOD_KEYS = {"method", "backends", "modes"}
+
+
+def spec_path(name_or_path: str) -> Path:
+    """A spec file by path, or a shipped study by name."""
+    path = Path(name_or_path)
+    if path.exists():
+        return path
+    shipped = STUDIES / (name_or_path if name_or_path.endswith(".toml") else f"{name_or_path}.toml")
+    if shipped.exists():
+        return shipped
+    names = ", ".join(sorted(p.stem for p in STUDIES.glob("*.toml")))
+    raise UsageError(f"sweep spec '{name_or_path}' not found (a file, or a shipped study: {names})")
+
+
+def load_spec(path: Path) -> dict:
+    try:
+        spec = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise UsageError(f"{path}: not valid TOML ({exc})") from None
+    unknown = set(spec) - _TOP
+    if unknown:
+        raise UsageError(f"{path}: unknown table(s) {', '.join(sorted(unknown))} (valid: {', '.join(sorted(_TOP))})")
+    sweep = spec.get("sweep", {})
+    if set(sweep) - _SWEEP_KEYS:
+        raise UsageError(f"{path}: unknown key(s) in [sweep]: {', '.join(sorted(set(sweep) - _SWEEP_KEYS))}")
+    if not spec.get("methods"):
+        raise UsageError(f"{path}: no [[methods]] table")
+    for k, entry in enumerate(spec["methods"]):
+        if "method" not in entry or set(entry) - _METHOD_KEYS:
+            raise UsageError(f"{path}: [[methods]] entry {k + 1} needs 'method' and takes only "
+                             f"{', '.join(sorted(_METHOD_KEYS))}")
+    grid = spec.get("grid", {})
+    for key, values in grid.items():
+        if not isinstance(values, list) or not values:
+            raise UsageError(f"{path}: [grid] '{key}' must be a non-empty list")
+    return spec
+
+
+def _combinations(spec: dict) -> list[dict]:
+    grid = spec.get("grid", {})
+    combos = [dict(zip(grid, values)) for values in itertools.product(*grid.values())] if grid else []
+    combos += [dict(p) for p in spec.get("points", [])]
+    return combos or [{}]
+
+
+def expand(spec: dict, base_settings: dict, problems: list[str] | None = None) -> list[Case]:
+    """The cases of a spec, in order, without repeats; every one validated."""
+    from problems.registry import select
+    from solvers.registry import get_method
+
+    sweep = spec.get("sweep", {})
+    chosen = select(problems or sweep.get("problems") or ["salute"])
+    cases, seen = [], set()
+    for prob in chosen:
+        for entry in spec["methods"]:
+            method = get_method(entry["method"])
+            backends = entry.get("backends") or [next(iter(method.backends))]
+            modes = entry.get("modes") or sweep.get("modes") or ["open_loop"]
+            for backend in backends:
+                for mode in modes:
+                    if mode not in method.modes:
+                        continue
+                    reads = set(method.parameters(backend, mode, base_settings)) | set(HARNESS_KEYS)
+                    for combo in _combinations(spec):
+                        params = {k: v for k, v in combo.items() if k.split(".")[0] in reads}
+                        case = Case.make(prob, entry["method"], backend, mode, params)
+                        if case.id in seen:
+                            continue
+                        seen.add(case.id)
+                        validate_case(case, base_settings)
+                        cases.append(case)
+    if not cases:
+        raise UsageError("the sweep has no cases (no method has the modes asked for)")
+    return cases
+
+
+def plot_metric(ax, summary, metric: str, param: str) -> None:
+    """One metric of a sweep against one parameter (``param_<key>`` column): per problem and
+    method[backend] the median over the other parameters, their range shaded (cases not
+    ``ok`` left out)."""
+    col = f"param_{param}"
+    if col not in summary or metric not in summary:
+        raise UsageError(f"plot: no column '{metric}' or '{col}' in the sweep's summary")
+    ok = summary[(summary["status"] == "ok") & summary[col].notna()].copy()
+    ok[col] = ok[col].astype(float)
+    ok[metric] = ok[metric].astype(float)
+    for (prob, method, backend), g in ok.groupby(["problem", "solver", "backend"], sort=False):
+        # over the sweep's other parameters: the median, and their range as a band
+        stats = g.groupby(col)[metric].agg(["median", "min", "max"]).sort_index()
+        line, = ax.plot(stats.index, stats["median"], marker="o", ms=3, lw=1, label=f"{prob}: {method}[{backend}]")
+        if (stats["max"] > stats["min"]).any():
+            ax.fill_between(stats.index, stats["min"], stats["max"], color=line.get_color(), alpha=0.15, lw=0)
+    ax.set_xlabel(param)
+    ax.set_ylabel(metric)
+    values = ok[col].astype(float)
+    if len(values) and values.min() > 0 and values.max() / values.min() > 50:
+        ax.set_xscale("log")
+    ax.grid(True, lw=0.3, alpha=0.5)
+    if len(ok):
+        ax.legend(fontsize=6)
+
+
+def write_plots(out: Path, summary, plots: list) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    for metric, param in plots:
+        fig, ax = plt.subplots(figsize=(6.5, 4))
+        plot_metric(ax, summary, metric, param)
+        fig.tight_layout()
+        path = out / f"sweep_{metric}_vs_{param.replace('.', '_')}.png"
+        fig.savefig(path, dpi=130)
+        plt.close(fig)
+        written.append(path)
+    return written
