@@ -127,8 +127,14 @@ def cmd_all(args) -> int:
         validate_case(c, settings)
     out = output.prepare_out(args.out, args.resume)
     t0 = time.perf_counter()
-    df = run_cases(cases, out, settings, args.resume, write_stresses=not args.no_stresses,
-                   in_process=args.in_process)
+    if args.jobs > 1 or args.scheduler:  # the sweep engine; timings then say "contended"
+        from bench.engine import DaskEngine
+
+        with DaskEngine(jobs=args.jobs, scheduler=args.scheduler) as engine:
+            df = run_cases(cases, out, settings, args.resume, write_stresses=not args.no_stresses, engine=engine)
+    else:
+        df = run_cases(cases, out, settings, args.resume, write_stresses=not args.no_stresses,
+                       in_process=args.in_process)
     path = report.build(out, with_plots=not args.no_plots)
     summary = report.read_summary(out)
     _print_summary(summary)
@@ -382,6 +388,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_selector(a, help_default="every default problem (--quick: salute)")
     a.add_argument("--no-plots", action="store_true")
     a.add_argument("--no-stresses", action="store_true", help="do not store per-muscle stresses")
+    a.add_argument("--jobs", type=_positive_int, default=1,
+                   help="cases in parallel on a Dask LocalCluster of this many workers (default 1: one at a "
+                        "time, so that timings are not contended)")
+    a.add_argument("--scheduler", metavar="ADDRESS", help="run the cases on an existing Dask cluster")
     a.set_defaults(func=cmd_all)
     r = sub.add_parser("run", help="one case")
     add_selector(r, required=True)
