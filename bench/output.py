@@ -71,12 +71,17 @@ def read_manifest(out: Path, required: bool = False) -> dict:
         if required:
             raise UsageError(f"{path}: not found")
         return {}
+    return read_json_object(path, f"{path} is damaged", "delete it or rerun without --resume")
+
+
+def read_json_object(path: Path, what: str, hint: str = "") -> dict:
+    """A JSON object from ``path``; anything else is a UsageError starting with ``what``."""
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(Path(path).read_text())
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise UsageError(f"{path} is damaged ({exc}); delete it or rerun without --resume") from None
+        raise UsageError(f"{what}: not valid JSON ({exc}){'; ' + hint if hint else ''}") from None
     if not isinstance(data, dict):
-        raise UsageError(f"{path} is damaged (not a JSON object)")
+        raise UsageError(f"{what}: expected a JSON object, got {type(data).__name__}")
     return data
 
 

@@ -88,12 +88,9 @@ def read_baseline(path: Path) -> dict:
     if not path.exists():
         raise UsageError(f"baseline {path} not found (write one with `python -m bench regress "
                          f"--baseline {path} --update`)")
-    try:
-        base = json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise UsageError(f"baseline {path} is not valid JSON ({exc})") from None
-    if not isinstance(base, dict):
-        raise UsageError(f"baseline {path}: expected a JSON object, got {type(base).__name__}")
+    from bench.output import read_json_object
+
+    base = read_json_object(path, f"baseline {path}")
     ref = base.get("reference_s")
     if not isinstance(ref, (int, float)) or isinstance(ref, bool) or not ref > 0:
         raise UsageError(f"baseline {path}: 'reference_s' must be a number > 0, got {ref!r}")

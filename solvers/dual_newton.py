@@ -21,6 +21,16 @@ MAX_SLOPE = 1e8  # cap on dsigma/dz for p > 2 near sigma = 0
 SCALE_ABOVE_P = 4.0
 
 
+def _bounds(ub, lb) -> tuple[np.ndarray, np.ndarray]:
+    """ub and lb (0 when None) as float arrays of one shape; lb > ub is an error naming the frame."""
+    ub = np.asarray(ub, dtype=float)
+    lb = np.zeros_like(ub) if lb is None else np.broadcast_to(np.asarray(lb, dtype=float), ub.shape)
+    if np.any(lb > ub):
+        f, j = (int(v) for v in np.argwhere(lb > ub)[0])
+        raise FrameError(f"dual_newton: lb > ub at frame {f}, muscle {j} ({lb[f, j]} > {ub[f, j]})")
+    return ub, lb
+
+
 def primal_from_dual(z: np.ndarray, ub: np.ndarray, p: float, lb: np.ndarray | float = 0.0
                      ) -> tuple[np.ndarray, np.ndarray]:
     """sigma(z) = clip(sign(z) |z|^(1/(p-1)), lb, ub) and dsigma/dz (both shaped like z)."""
@@ -56,11 +66,7 @@ def dual_newton(A, b, ub, p: float = 2.0, lam0=None, tol_rel: float = 1e-12,
     """
     A = np.asarray(A, dtype=float)
     b = np.asarray(b, dtype=float)
-    ub = np.asarray(ub, dtype=float)
-    lb = np.zeros_like(ub) if lb is None else np.broadcast_to(np.asarray(lb, dtype=float), ub.shape)
-    if np.any(lb > ub):
-        f, j = (int(v) for v in np.argwhere(lb > ub)[0])
-        raise FrameError(f"dual_newton: lb > ub at frame {f}, muscle {j} ({lb[f, j]} > {ub[f, j]})")
+    ub, lb = _bounds(ub, lb)
     if p > SCALE_ABOVE_P and lam0 is None:
         return _scaled(A, b, ub, p, tol_rel, max_iterations, lb)
     frames, n, _ = A.shape
@@ -142,12 +148,7 @@ def solve_dual(A, b, ub, p: float = 2.0, lb=None, compiled: bool = True):
     if compiled and p <= SCALE_ABOVE_P:
         from solvers.dual_newton_compiled import dual_newton_compiled
 
-        A = np.asarray(A, dtype=float)
-        ub = np.asarray(ub, dtype=float)
-        lb_full = np.zeros_like(ub) if lb is None else np.broadcast_to(np.asarray(lb, dtype=float), ub.shape)
-        if np.any(lb_full > ub):
-            f, j = (int(v) for v in np.argwhere(lb_full > ub)[0])
-            raise FrameError(f"dual_newton: lb > ub at frame {f}, muscle {j} ({lb_full[f, j]} > {ub[f, j]})")
-        return dual_newton_compiled(A, b, ub, p=p, lb=lb_full)
+        ub, lb_full = _bounds(ub, lb)
+        return dual_newton_compiled(np.asarray(A, dtype=float), b, ub, p=p, lb=lb_full)
     return dual_newton(A, b, ub, p=p, lb=lb)
 

@@ -72,16 +72,24 @@ def _primal(z, lb, ub, p, sigma, slope):
             slope[j] = s
 
 
+@njit(cache=True, inline="always")
+def transpose_times(A, v, out):
+    """out = A^T v, row by row over the contiguous columns (summed over i = 0..n-1 in order,
+    the rounding of a dot product per column)."""
+    n, m = A.shape
+    for j in range(m):
+        out[j] = 0.0
+    for i in range(n):
+        vi = v[i]
+        for j in range(m):
+            out[j] += A[i, j] * vi
+
+
 @njit(cache=True, fastmath=FAST, inline="always")
 def _psi(A, b, lb, ub, p, lam, z, sigma, slope):
     """Dual function at lam; fills z, sigma, slope."""
     n, m = A.shape
-    for j in range(m):
-        z[j] = 0.0
-    for i in range(n):
-        li = lam[i]
-        for j in range(m):
-            z[j] += A[i, j] * li
+    transpose_times(A, lam, z)
     _primal(z, lb, ub, p, sigma, slope)
     value = 0.0
     if p == 2.0:

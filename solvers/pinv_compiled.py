@@ -11,6 +11,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from solvers.dual_newton_compiled import transpose_times
+
 SOLVED, RANK_DEFICIENT, INFEASIBLE, FAILED, INVALID_INPUT = 0, 1, 2, 3, 4
 CHUNK_FRAMES = 64  # frames per unit of parallel work (as solvers.dual_newton_compiled)
 PIVOT_RTOL = 1e-13
@@ -71,14 +73,7 @@ def _stresses(A, ub, scale, fixed, full, rhs, gram, sigma, y, rinv):
         for p in range(i + 1, n):
             y[i] -= gram[p, i] * y[p]
         y[i] *= rinv[i]
-    # A^T y, accumulated row by row over the contiguous columns, in the order i = 0..n-1 of
-    # a dot product (the same rounding as summing over i per column)
-    for j in range(m):
-        sigma[j] = 0.0
-    for i in range(n):
-        yi = y[i]
-        for j in range(m):
-            sigma[j] += A[i, j] * yi
+    transpose_times(A, y, sigma)  # A^T y
     k_neg, v_neg, k_sat, v_sat = -1, np.inf, -1, -np.inf
     for j in range(m):
         if fixed[j]:

@@ -26,7 +26,7 @@ MISTAKES = [
      "--intervals: expected an integer >= 1"),
     (["run", "--problem", "salute", "--solver", "qp_bounded", "--reserves", "-1"], "--reserves: expected a finite"),
     (["run", "--problem", "salute", "--solver", "qp_bounded", "--reserves", "0"], "--reserves: expected a finite"),
-    (["run", "--problem", "salute", "--solver", "pinv", "--xi", "nan"], "--xi: expected a number, got NaN"),
+    (["run", "--problem", "salute", "--solver", "pinv", "--xi", "nan"], "--xi: expected a number, not NaN, got nan"),
     (["run", "--problem", "salute", "--solver", "pinv", "--xi=-1e9"], "xi_Ncm2 must be in [-1, 0]"),
     (["run", "--problem", "salute", "--solver", "pinv", "--Z", "0.5"], "Z must be > 1"),
     (["run", "--problem", "salute", "--solver", "pinv", "--set", "pinv.Zed=3"], "unknown setting 'pinv.Zed'"),
