@@ -283,6 +283,22 @@ def cmd_paper(args) -> int:
     return 0
 
 
+def cmd_studies(args) -> int:
+    from bench.study import COMMITTED, STUDIES, studies
+
+    if args.update_committed and args.out:
+        raise UsageError("studies: give --out DIR or --update-committed, not both")
+    names = tuple(args.only or STUDIES)
+    unknown = [n for n in names if n not in STUDIES]
+    if unknown:
+        raise UsageError(f"unknown stud{'y' if len(unknown) == 1 else 'ies'} {', '.join(unknown)} "
+                         f"(valid: {', '.join(STUDIES)})")
+    out = COMMITTED if args.update_committed else output.prepare_out(args.out, resume=False)
+    studies(out, names, jobs=args.jobs, scheduler=args.scheduler)
+    print(f"results in {out} (README.md lists the readings)")
+    return 0
+
+
 def cmd_scale(args) -> int:
     from bench.scale import COMMITTED, QUICK, Plan, scale
 
@@ -435,6 +451,13 @@ def build_parser() -> argparse.ArgumentParser:
     harness_options(sw)
     add_selector(sw, help_default="the spec's")
     sw.set_defaults(func=cmd_sweep)
+    st = sub.add_parser("studies", help="the studies of the note's claims (bench/studies/), run and read")
+    st.add_argument("--only", nargs="+", metavar="STUDY", help="some of them (default: all)")
+    st.add_argument("--jobs", type=_positive_int, default=max(1, len(os.sched_getaffinity(0))))
+    st.add_argument("--scheduler", metavar="ADDRESS")
+    st.add_argument("--out", help="output directory (default: a new results/<date-time>/)")
+    st.add_argument("--update-committed", action="store_true", help="write the committed results/studies/")
+    st.set_defaults(func=cmd_studies)
     sc = sub.add_parser("scale", help="how each per-frame method's time grows with m, n and frames")
     sc.add_argument("--quick", action="store_true", help="a tiny grid (a check that it runs)")
     sc.add_argument("--budget", type=_positive_float, metavar="S", help="time budget per point (default 10 s)")

@@ -1,0 +1,264 @@
+"""``python -m bench studies``: the studies that test the note's claims, each a sweep spec in
+``bench/studies/``, run on the sweep engine, then read: every number in a study's
+``reading.md`` is computed here from its results (nothing typed in).
+
+* ``p_criterion``: does p = 2 predict the active muscles that other exponents give?
+* ``pinv_departure``: where does the note's method depart from the exact optimum (load, speed,
+  noise, strength), and on which frames?
+* ``z_and_xi``: how the answer depends on Z and xi, with the conditioning of A_s A_s^T.
+* performance profiles (Dolan-More) of time and cost over the departure study's cases.
+
+Each study writes ``OUT/<study>/`` (the sweep's results store, ``summary.csv``, plots) and
+``OUT/<study>/reading.md``; ``OUT/README.md`` lists them.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+STUDIES = ("p_criterion", "pinv_departure", "z_and_xi")
+#: The committed results (``python -m bench studies --update-committed``).
+COMMITTED = Path("results/studies")
+
+
+def run_study(name: str, out: Path, engine, settings: dict) -> pd.DataFrame:
+    from bench.cli import run_cases
+    from bench.report import read_summary
+    from bench.sweep import expand, load_spec, spec_path, write_plots
+
+    spec = load_spec(spec_path(name))
+    cases = expand(spec, settings)
+    run_cases(cases, out, settings, resume=False, write_stresses=True, progress=True, engine=engine)
+    summary = read_summary(out)
+    write_plots(out, summary, spec.get("sweep", {}).get("plots", []))
+    return summary
+
+
+def _active_sets(out: Path, case_id: str, threshold: float):
+    """(F, m) booleans: muscles above the active threshold per frame (from the store), the
+    muscle names, and which frames the certificate accepted."""
+    from bench.store import Store
+
+    frames = Store(out).case_frames(case_id)
+    cols = [c for c in frames.columns if c.startswith("stress_") and c.endswith("_Ncm2")]
+    solved = (frames["status"] == "solved").to_numpy()
+    return frames[cols].to_numpy() > threshold, [c[len("stress_"):-len("_Ncm2")] for c in cols], solved
+
+
+def _fmt(v, digits: int = 3) -> str:
+    if v is None or (isinstance(v, float) and not np.isfinite(v)):
+        return "-"
+    return f"{v:.{digits}g}"
+
+
+def read_p(out: Path, summary: pd.DataFrame, threshold: float) -> list[str]:
+    rows = summary[summary["solver"] == "nlp_p"].copy()
+    rows["p"] = rows["param_criterion.p"].astype(float)
+    lines = ["# Does p = 2 predict the active muscles? (`p_criterion`)", "",
+             f"Active: stress above {threshold:.4g} N/cm² (1 % of 31.39). Every exponent solved exactly "
+             "(nlp_p, dual Newton); a case is only read where its frames are certified.", "",
+             "| problem | p | status | certified frames | active (mean) | muscles that differ from p = 2, "
+             "per frame (mean) | frames with a different active set | muscles most often added or dropped |",
+             "|---|---|---|---|---|---|---|---|"]
+    headline = []
+    for prob, g in rows.groupby("problem", sort=False):
+        base = g[g["p"] == 2.0]
+        if base.empty:
+            continue
+        ref, names, ref_ok = _active_sets(out, base["case_id"].iloc[0], threshold)
+        for r in g.sort_values("p").itertuples():
+            sets, _, solved = _active_sets(out, r.case_id, threshold)
+            ok = solved & ref_ok
+            diff = (sets != ref)[ok]
+            changed = diff.any(axis=1)
+            counts = diff.sum(axis=0)
+            top = ", ".join(f"{names[j]} ({int(counts[j])})" for j in np.argsort(-counts)[:3] if counts[j] > 0)
+            lines.append(f"| {prob} | {r.p:g} | {r.status} | {int(r.frames_solved)}/{int(r.frames)} | "
+                         f"{_fmt(r.active_mean)} | {_fmt(diff.sum(axis=1).mean())} | "
+                         f"{int(changed.sum())} / {int(ok.sum())} | {top or '-'} |")
+            if prob == "salute":
+                headline.append((r.p, r.active_mean, diff.sum(axis=1).mean()))
+    lines.append("")
+    if headline:
+        by_p = {p: (a, d) for p, a, d in headline}
+        if 2.0 in by_p and 3.0 in by_p and 4.0 in by_p:
+            lines.append(f"**Reading.** On the salute p = 2 activates {_fmt(by_p[2.0][0])} muscles on average, "
+                         f"p = 3 {_fmt(by_p[3.0][0])}, p = 4 {_fmt(by_p[4.0][0])}; per frame the active set of p = 3 "
+                         f"differs from p = 2's by {_fmt(by_p[3.0][1])} muscles, p = 4's by {_fmt(by_p[4.0][1])}.")
+            lines.append("")
+    lines += ["![active vs p](sweep_active_mean_vs_criterion_p.png)", ""]
+    return lines
+
+
+def read_departure(out: Path, summary: pd.DataFrame, threshold: float) -> list[str]:
+    from bench.store import Store
+
+    params = [c for c in summary.columns if c.startswith("param_problem.")]
+    pinv = summary[summary["solver"] == "pinv"]
+    exact = summary[(summary["solver"] == "qp_bounded") & (summary["backend"] == "dual_newton")]
+
+    def point(row):
+        return tuple((c, row[c]) for c in params if pd.notna(row[c]))
+
+    exact_by = {point(r): r for _, r in exact.iterrows()}
+
+    def short(col: str) -> str:
+        return col.removeprefix("param_problem.")
+
+    lines = ["# Where the note's method departs from the exact optimum (`pinv_departure`)", "",
+             "One factor at a time around the salute; pinv[numba] against the exact bounded QP on the same frames.", "",
+             "| parameter | value | pinv status | gap p=2 mean (%) | worst frame (%) | frames > 1 % | "
+             "active-set disagreement with the QP (muscles per frame) |", "|---|---|---|---|---|---|---|"]
+    worst = (None, -np.inf, None)
+    for _, r in pinv.iterrows():
+        key = point(r)
+        name, value = key[0] if key else ("(none)", "")
+        frames = Store(out).case_frames(r["case_id"])
+        gap = frames["gap_p2_pct"].to_numpy()
+        worst_frame = float(np.nanmax(gap)) if np.isfinite(gap).any() else np.nan
+        disagreement = np.nan
+        if key in exact_by:
+            a, _, a_ok = _active_sets(out, r["case_id"], threshold)
+            b, names, b_ok = _active_sets(out, exact_by[key]["case_id"], threshold)
+            both = a_ok & b_ok
+            disagreement = float((a != b)[both].sum(axis=1).mean()) if both.any() else np.nan
+            gap = np.where(both, gap, np.nan)
+            worst_frame = float(np.nanmax(gap)) if np.isfinite(gap).any() else np.nan
+            if np.isfinite(worst_frame) and worst_frame > worst[1]:
+                f = int(np.nanargmax(gap))
+                dropped = [names[j] for j in np.flatnonzero(b[f] & ~a[f])]
+                added = [names[j] for j in np.flatnonzero(a[f] & ~b[f])]
+                act = float(frames["activation_max"].iloc[f])
+                where = f"{short(name)} = {value}, frame {f} (t = {frames['t_s'].iloc[f]:.3f} s)"
+                worst = (where, worst_frame, (dropped, added, act))
+        over = r["gap_p2_frames_over_1pct"]
+        lines.append(f"| {short(name)} | {value} | {r['status']} | {_fmt(r['gap_p2_pct'])} | "
+                     f"{_fmt(worst_frame)} | {int(over) if pd.notna(over) else '-'} | {_fmt(disagreement)} |")
+    lines.append("")
+    if worst[0] is not None:
+        dropped, added, act = worst[2]
+        lines.append(f"**Worst frame:** {worst[0]}: {_fmt(worst[1])} % above the optimum; the optimum uses "
+                     f"{', '.join(dropped) or 'no muscle'} that pinv eliminated, pinv uses "
+                     f"{', '.join(added) or 'no muscle'} that the optimum leaves at rest; pinv's largest "
+                     f"activation there {_fmt(act)}.")
+        lines.append("")
+    lines += [f"![gap vs {short(p)}](sweep_gap_p2_pct_vs_problem_{short(p)}.png)" for p in params] + [""]
+    return lines
+
+
+def _pinv_conditioning(problem_name: str, z: float, xi: float) -> tuple[float, float]:
+    """Median and largest condition number of A_s A_s^T at pinv's final column scaling."""
+    from problems.registry import get_problem
+    from solvers.pinv import PinvSolver
+
+    fs = get_problem(problem_name).frames()
+    sol = PinvSolver(backend="numpy", Z=z, xi_Ncm2=xi).solve_frames(fs.A, fs.b, fs.lb, fs.ub)
+    scale = np.ones(fs.ub.shape)
+    for f, info in enumerate(sol.info):
+        for j in info["eliminated"]:
+            scale[f, j] /= z
+    a_s = fs.A * scale[:, None, :]
+    cond = np.linalg.cond(a_s @ a_s.transpose(0, 2, 1))
+    return float(np.median(cond)), float(np.max(cond))
+
+
+def read_z(out: Path, summary: pd.DataFrame) -> list[str]:
+    pinv = summary[summary["solver"] == "pinv"].copy()
+    pinv["Z"] = pinv["param_pinv.Z"].astype(float)
+    pinv["xi"] = pinv["param_pinv.xi_Ncm2"].astype(float)
+    lines = ["# Z and ξ (`z_and_xi`)", "",
+             "pinv[numba] on the desired frames; cond = condition number of A_s A_sᵀ at pinv's final scaling "
+             "(ξ = −0.01, numpy backend, median / largest over the frames).", "",
+             "| problem | Z | ξ (N/cm²) | status | certified | uncertified (claimed solved) | gap p=2 (%) | "
+             "cond median | cond max |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in pinv.sort_values(["problem", "Z", "xi"]).itertuples():
+        cmed, cmax = _pinv_conditioning(r.problem, r.Z, r.xi) if r.xi == -0.01 else (np.nan, np.nan)
+        lines.append(f"| {r.problem} | {r.Z:g} | {r.xi:g} | {r.status} | {int(r.frames_solved)}/{int(r.frames)} | "
+                     f"{int(r.frames_uncertified)} | {_fmt(r.gap_p2_pct)} | {_fmt(cmed)} | {_fmt(cmax)} |")
+    ok = pinv[(pinv["problem"] == "salute") & (pinv["xi"] == -0.01)].sort_values("Z")
+    lines.append("")
+    if len(ok):
+        steps = "; ".join(f"Z = {r.Z:g}: {_fmt(r.gap_p2_pct)} % ({int(r.frames_solved)}/{int(r.frames)} certified)"
+                          for r in ok.itertuples())
+        lines.append(f"**Reading.** On the salute with ξ = −0.01, pinv's gap to the exact optimum (over its "
+                     f"certified frames) and how many frames pass: {steps}.")
+        lines.append("")
+    lines += ["![gap vs Z](sweep_gap_p2_pct_vs_pinv_Z.png)",
+              "![certified frames vs Z](sweep_frames_solved_vs_pinv_Z.png)", ""]
+    return lines
+
+
+def performance_profiles(out: Path, summary: pd.DataFrame) -> list[str]:
+    """Dolan-More profiles over the departure study's points: for each method[backend], the
+    fraction of points it solved (status ok) within tau times the best time (and cost)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    params = [c for c in summary.columns if c.startswith("param_problem.")]
+    df = summary.copy()
+    df["point"] = [repr(tuple(row)) for row in df[params].itertuples(index=False)]
+    df["label"] = df["solver"] + "[" + df["backend"] + "]"
+    ok = df[df["status"] == "ok"]
+    taus = np.logspace(0, 3, 200)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    lines = ["# Performance profiles (Dolan–Moré) over the `pinv_departure` points", "",
+             "| method | solved (ok) | within 1.1× best time | within 10× best time | cost within 1.001× best |",
+             "|---|---|---|---|---|"]
+    best_t = ok.groupby("point")["time_solve_s"].min()
+    best_c = ok.groupby("point")["cost_p2"].min()
+    points = df["point"].nunique()
+    for label, g in df.groupby("label", sort=False):
+        g_ok = g[g["status"] == "ok"]
+        rt = (g_ok["time_solve_s"] / g_ok["point"].map(best_t)).to_numpy()
+        rc = (g_ok["cost_p2"] / g_ok["point"].map(best_c)).to_numpy()
+        axes[0].step(taus, [(rt <= t).sum() / points for t in taus], where="post", label=label)
+        axes[1].step(1 + (taus - 1) / 1000, [(rc <= 1 + (t - 1) / 1000).sum() / points for t in taus], where="post",
+                     label=label)
+        lines.append(f"| {label} | {len(g_ok)}/{len(g)} | {(rt <= 1.1).sum() / points:.2f} | "
+                     f"{(rt <= 10).sum() / points:.2f} | {(rc <= 1.001).sum() / points:.2f} |")
+    axes[0].set_xscale("log")
+    axes[0].set_xlabel("τ (time / best time at the point)")
+    axes[1].set_xlabel("τ (mean p = 2 criterion / best at the point)")
+    for ax in axes:
+        ax.set_ylabel("fraction of points")
+        ax.grid(True, lw=0.3, alpha=0.5)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "performance_profiles.png", dpi=130)
+    plt.close(fig)
+    return lines + ["", "![profiles](performance_profiles.png)", ""]
+
+
+def studies(out: Path, names: tuple[str, ...] = STUDIES, jobs: int = 2, scheduler: str | None = None) -> Path:
+    from bench.engine import DaskEngine
+    from bench.settings import default_settings
+
+    settings = default_settings()
+    threshold = settings["active_threshold_Ncm2"]
+    out.mkdir(parents=True, exist_ok=True)
+    index = ["# Studies (`python -m bench studies`)", ""]
+    t_all = time.perf_counter()
+    with DaskEngine(jobs=jobs, scheduler=scheduler) as engine:
+        for name in names:
+            t0 = time.perf_counter()
+            folder = out / name
+            summary = run_study(name, folder, engine, settings)
+            if name == "p_criterion":
+                lines = read_p(folder, summary, threshold)
+            elif name == "pinv_departure":
+                lines = read_departure(folder, summary, threshold)
+                lines += [""] + performance_profiles(folder, summary)
+            else:
+                lines = read_z(folder, summary)
+            (folder / "reading.md").write_text("\n".join(lines) + "\n")
+            index.append(f"- [{name}]({name}/reading.md): {len(summary)} cases, {time.perf_counter() - t0:.0f} s")
+    index += ["", f"All studies: {time.perf_counter() - t_all:.0f} s on {engine.describe()}.", ""]
+    (out / "README.md").write_text("\n".join(index))
+    return out

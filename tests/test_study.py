@@ -1,0 +1,19 @@
+"""``bench studies``: a study runs on the sweep engine and its reading is computed from its results."""
+
+import pandas as pd
+import pytest
+
+
+def test_p_study_reading_is_computed_from_its_results(tmp_path):
+    pytest.importorskip("distributed")
+    from bench.study import studies
+
+    studies(tmp_path, ("p_criterion",), jobs=2)
+    folder = tmp_path / "p_criterion"
+    summary = pd.read_csv(folder / "summary.csv")
+    reading = (folder / "reading.md").read_text()
+    assert len(summary) == 21 and (folder / "sweep_active_mean_vs_criterion_p.png").exists()
+    row = summary[(summary["problem"] == "salute") & (summary["param_criterion.p"] == 2.0)].iloc[0]
+    # the table's p = 2 row: its active count is the summary's, and it differs from itself by nothing
+    assert f"| salute | 2 | ok | 601/601 | {row['active_mean']:.3g} | 0 | 0 / 601 | - |" in reading
+    assert "studies" in (tmp_path / "README.md").read_text().lower()
