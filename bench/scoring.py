@@ -210,6 +210,7 @@ def score(case, run: Run, threshold_Ncm2: float, dofs: tuple[str, ...], tol: Tol
         row["actuators"] = len(run.actuators)
         row["actuator_max_Nm"] = worst("actuator_max_Nm")
         row["frames_using_actuators"] = int(np.sum(actuator_max > RESERVE_USED))
+    row.update(_against_desired(run, frames, solved))
     if reserve_max is not None:
         row[f"reserve_max_{run.reserve_unit}"] = float(np.nanmax(reserve_max)) if reserve_max.size else 0.0
         row["frames_needing_reserves"] = int(np.sum(reserve_max > RESERVE_USED))
@@ -225,6 +226,50 @@ def score(case, run: Run, threshold_Ncm2: float, dofs: tuple[str, ...], tol: Tol
     return row, frames
 
 
+#: A trajectory row is flagged when more than this share of its interior nodes ...
+ARTEFACT_NODE_SHARE = 0.01
+#: ... are more than this far (%) above or below the desired frames' static optimum ...
+ARTEFACT_GAP_PCT = 1.0
+#: ... while it tracks the desired motion closer than this (deg): the transcription shaped the answer.
+ARTEFACT_TRACKING_DEG = 0.01
+
+
+def _against_desired(run: Run, frames: pd.DataFrame, solved: np.ndarray) -> dict:
+    """Scores against the motion that was asked for (rows that carry the desired frames at
+    their own times: trajectory and OpenSim rows): per node the static optimum of the desired
+    frame and the gap to it; the row's mean and worst gap, the largest rate errors, and the
+    transcription-artefact flag."""
+    if run.ub_desired is None or run.A_desired is None:
+        return {}
+    from dataclasses import replace
+
+    desired = replace(run, A=run.A_desired, b=run.b_desired, lb=run.lb_desired, ub=run.ub_desired)
+    opt = exact_optimum(desired, 2.0)
+    cost = criterion(np.where(solved[:, None], run.sigma_Ncm2, np.nan), 2.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        gap = 100 * (cost - opt) / opt
+    frames["opt_desired_p2"] = opt
+    frames["gap_desired_p2_pct"] = gap
+    ok = np.isfinite(gap)
+    mean_gap = 100 * (cost[ok].mean() - opt[ok].mean()) / opt[ok].mean() if ok.any() else np.nan
+    out = {"gap_desired_p2_pct": float(mean_gap),
+           "gap_desired_p2_worst_pct": float(np.nanmax(np.abs(gap))) if ok.any() else np.nan}
+    if run.qd_desired_rad_s is not None:
+        out["qd_error_max_rad_s"] = float(np.nanmax(np.abs(run.qd_rad_s - run.qd_desired_rad_s)))
+        out["qdd_error_max_rad_s2"] = float(np.nanmax(np.abs(run.qdd_rad_s2 - run.qdd_desired_rad_s2)))
+    n = run.n_frames
+    edge = max(1, int(round(0.05 * n)))
+    interior = np.zeros(n, dtype=bool)
+    interior[edge:n - edge] = True
+    off = interior & ok & (np.abs(np.nan_to_num(gap)) > ARTEFACT_GAP_PCT)
+    share = off.sum() / max(1, (interior & ok).sum())
+    err = run.error_deg
+    tracks = err is not None and float(np.nanmax(np.abs(err))) < ARTEFACT_TRACKING_DEG
+    out["interior_nodes_off_desired_share"] = float(share)
+    out["transcription_artefact"] = bool(tracks and share > ARTEFACT_NODE_SHARE)
+    return out
+
+
 def summary_columns(dofs) -> list[str]:
     """The column order of summary.csv (columns a row adds beyond these follow them)."""
     base = ["case_id", "problem", "solver", "backend", "mode", "status", "frames", "frames_solved",
@@ -238,7 +283,9 @@ def summary_columns(dofs) -> list[str]:
     per_dof = [f"{k}_error_{d}_deg" for d in dofs for k in ("rms", "max")]
     extra = ["replay_drift_deg_max", "replay_time_to_1deg_s", "constraint_violation_max", "ipopt_status",
              "mesh_intervals", "compile_s", "derivatives", "reserve_max_Nm", "reserve_max_rad_s2",
-             "frames_needing_reserves", "actuators", "actuator_max_Nm", "frames_using_actuators"]
+             "frames_needing_reserves", "actuators", "actuator_max_Nm", "frames_using_actuators",
+             "gap_desired_p2_pct", "gap_desired_p2_worst_pct", "qd_error_max_rad_s", "qdd_error_max_rad_s2",
+             "interior_nodes_off_desired_share", "transcription_artefact"]
     return base + per_dof + extra + ["settings_fingerprint", "wall_s", "message"]
 
 

@@ -65,6 +65,13 @@ class Run:
     reserve_unit: str = ""  # unit of ``reserves`` ("rad_s2", "Nm")
     A_desired: np.ndarray | None = None
     b_desired: np.ndarray | None = None
+    #: With A_desired/b_desired: the desired frames' bounds and rates at the same times, so
+    #: that a row is also scored against the motion that was asked for (its static optimum,
+    #: the gap to it, |qd - qd_d|, |qdd - qdd_d|): ``Run.desired`` fills all of them.
+    lb_desired: np.ndarray | None = None
+    ub_desired: np.ndarray | None = None
+    qd_desired_rad_s: np.ndarray | None = None
+    qdd_desired_rad_s2: np.ndarray | None = None
     #: The problem's declared actuators: the last k columns of A, lb, ub and sigma_Ncm2 are
     #: theirs (``problems.actuators``); ``actuator_Nm_per_unit`` (k,) turns them into N m.
     actuators: tuple[str, ...] = ()
@@ -75,6 +82,15 @@ class Run:
     @property
     def n_frames(self) -> int:
         return int(self.t_s.shape[0])
+
+    @staticmethod
+    def desired(problem, t_s: np.ndarray) -> dict:
+        """The problem's desired frames at the motion samples nearest to ``t_s`` (as keyword
+        arguments of Run: A_desired, b_desired, lb_desired, ub_desired, qd/qdd_desired)."""
+        fs = problem.frames()
+        idx = np.clip(np.searchsorted(fs.t_s, t_s - 1e-9), 0, fs.n_frames - 1)
+        return {"A_desired": fs.A[idx], "b_desired": fs.b[idx], "lb_desired": fs.lb[idx], "ub_desired": fs.ub[idx],
+                "qd_desired_rad_s": fs.qd_rad_s[idx], "qdd_desired_rad_s2": fs.qdd_rad_s2[idx]}
 
     @property
     def n_muscles(self) -> int:

@@ -48,7 +48,7 @@ class MocoInverse(OpenSimMethod):
                    time_frame_s=np.full(n, run["wall_s"] / max(n - 1, 1)), time_setup_s=setup_s,
                    time_solve_s=run["wall_s"], q_desired_rad=motion.q_rad[idx],
                    reserves=table[:, reserve_cols] if reserve_cols else None, reserve_unit="Nm",
-                   A_desired=desired.A[idx], b_desired=desired.b[idx],
+                   **Run.desired(problem, desired.t_s[idx]),
                    message="" if run["success"] else f"Moco: {run['status']}",
                    extras={"ipopt_status": run["status"], "mesh_intervals": n - 1})
 

@@ -46,7 +46,7 @@ class OpenSimSO(OpenSimMethod):
                    activation=sigma / np.maximum(fs.ub, 1e-12),
                    method_status=[Status.SOLVED if ok else Status.FAILED for ok in done],
                    iterations=np.zeros(n), time_frame_s=np.full(n, run["wall_s"] / n), time_setup_s=setup_s,
-                   time_solve_s=run["wall_s"], A_desired=desired.A[idx], b_desired=desired.b[idx],
+                   time_solve_s=run["wall_s"], **Run.desired(problem, desired.t_s[idx]),
                    message=f"OpenSim files in {work}")
 
 

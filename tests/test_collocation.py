@@ -121,3 +121,26 @@ def test_failing_compiler_falls_back_to_the_vm(salute, short, tmp_path, monkeypa
 def test_bad_derivatives_setting_names_valid_choices():
     with pytest.raises(ValueError, match="valid: compiled, vm, casadi"):
         CollocationSettings(derivatives="jit")
+
+
+def test_trajectory_rows_are_scored_against_the_desired_motion(tmp_path):
+    """Hard tracking without activation dynamics: trapezoidal leaves an alternating mode in
+    qd and qdd that the effort uses (nodes far from the desired frames' optimum while q is
+    exact: flagged as a transcription artefact); the row still matches its own-state optimum."""
+    import pandas as pd
+
+    from bench.cases import Case
+    from bench.cli import run_cases
+    from bench.settings import default_settings
+
+    params = {"collocation.intervals": 40, "collocation.tracking": "hard",
+              "collocation.activation_dynamics": False, "collocation.derivatives": "vm"}
+    case = Case.make("salute", "dc_p2", "trapezoidal", "trajectory", params)
+    run_cases([case], tmp_path, default_settings(), resume=False, write_stresses=False, progress=False)
+    row = pd.read_csv(tmp_path / "summary.csv").iloc[0]
+    assert row["status"] == "ok" and abs(row["gap_p2_pct"]) < 1e-4  # its own states' optimum
+    assert row["max_error_deg"] < 1e-6
+    assert row["interior_nodes_off_desired_share"] > 0.5 and bool(row["transcription_artefact"])
+    assert row["qdd_error_max_rad_s2"] > 1.0  # the alternating mode in qdd
+    frames = pd.read_csv(tmp_path / "frames.csv")
+    assert {"opt_desired_p2", "gap_desired_p2_pct"} <= set(frames.columns)
