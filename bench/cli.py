@@ -161,8 +161,8 @@ def case_params(args) -> dict:
         params["collocation.intervals"] = args.intervals
     if args.no_activation_dynamics:
         params["collocation.activation_dynamics"] = False
-    if args.hard_tracking:
-        params["collocation.tracking"] = "hard"
+    if args.hard_tracking or args.prescribed_motion:
+        params["collocation.tracking"] = "prescribed"
     if args.max_iter is not None:
         params["collocation.max_iter"] = args.max_iter
     if args.reserves is not None:
@@ -409,8 +409,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="QP solvers: acceleration reserves r costing W r^2 (infeasible frames still solve)")
     r.add_argument("--no-activation-dynamics", action="store_true",
                    help="collocation without activation dynamics (trajectory mode)")
-    r.add_argument("--hard-tracking", action="store_true",
-                   help="collocation with q = q_d at the nodes instead of the weighted tracking term")
+    r.add_argument("--prescribed-motion", action="store_true",
+                   help="collocation with q, qd, qdd prescribed from the desired motion and the kinematic "
+                        "defects dropped, as MocoInverse (--set collocation.tracking=hard pins q alone)")
+    r.add_argument("--hard-tracking", action="store_true", help="the same as --prescribed-motion (its old name)")
     r.add_argument("--max-iter", type=_positive_int, help="collocation: IPOPT's iteration limit (default 500)")
     r.add_argument("--Z", type=_number, help="pinv: the column divisor Z > 1 (default 1000)")
     r.add_argument("--xi", type=_number, help="pinv: the elimination threshold xi in [-1, 0] N/cm^2 (default -0.01)")

@@ -93,12 +93,18 @@ DERIVATIVES = ("compiled", "vm", "casadi")
 IPOPT_LINEAR_OPTIONS = {"mumps_pivot_order": 5, "mumps_permuting_scaling": 0, "mumps_scaling": 0}
 
 
+TRACKING = ("weighted", "hard", "prescribed")
+
+
 @dataclass(frozen=True)
 class CollocationSettings:
     p: float = 2.0
     scheme: str = "trapezoidal"
     intervals: int = 100
-    tracking: str = "weighted"  # or "hard"
+    # "weighted": w |q - q_d|^2 in the cost; "hard": q = q_d at the nodes; "prescribed": q, qd
+    # and qdd all equal the desired motion at every point and the kinematic defects are dropped
+    # (as MocoInverse does): what is left is the muscles' (and activations') problem alone.
+    tracking: str = "weighted"
     tracking_weight: float = 1e6  # per rad^2, in the cost units per second
     activation_dynamics: bool = False
     tau_activation_s: float = 0.015
@@ -115,8 +121,8 @@ class CollocationSettings:
     def __post_init__(self) -> None:
         if self.scheme not in SCHEMES:
             raise ValueError(f"unknown scheme '{self.scheme}' (valid: {', '.join(SCHEMES)})")
-        if self.tracking not in ("weighted", "hard"):
-            raise ValueError(f"unknown tracking '{self.tracking}' (valid: weighted, hard)")
+        if self.tracking not in TRACKING:
+            raise ValueError(f"unknown tracking '{self.tracking}' (valid: {', '.join(TRACKING)})")
         if self.derivatives not in DERIVATIVES:
             raise ValueError(f"unknown derivatives '{self.derivatives}' (valid: {', '.join(DERIVATIVES)})")
         if self.intervals < 1:
@@ -297,6 +303,7 @@ class Transcription:
     d_w: ca.DM
     d_r: ca.DM
     info: dict
+    kept_defects: np.ndarray | None = None  # (rows,) False where a defect is dropped (prescribed motion)
 
     def evaluate(self, x: np.ndarray) -> dict[str, np.ndarray]:
         """Point values at ``x``: local constraints, rates, effort, track, sigma, ub (rows, k)
@@ -377,11 +384,20 @@ def transcribe(model: ArmModel, motion: Motion, settings: CollocationSettings) -
     fixed = nodes if settings.tracking == "hard" else nodes[:1]
     lbw[rows["q"], fixed] = ubw[rows["q"], fixed] = q_des[fixed].T
     lbw[rows["qd"], 0] = ubw[rows["qd"], 0] = qd_des[0]
+    kept = np.ones(d_w.size1(), dtype=bool)
+    if settings.tracking == "prescribed":
+        for key, values in (("q", q_des), ("qd", qd_des), ("qdd", qdd_des)):
+            lbw[rows[key]] = ubw[rows[key]] = values.T
+        # the kinematic defects (rows that involve q or qd) are dropped: free constraints
+        kin_cols = np.zeros(nw, dtype=bool)
+        kin_cols[rows["q"]] = kin_cols[rows["qd"]] = True
+        dense = np.abs(np.asarray(d_w.full())) > 0
+        kept = ~dense[:, np.tile(kin_cols, k)].any(axis=1)
     lbg_local = np.zeros((nc, k))
     if not act:
         lbg_local[n:] = -np.inf  # u - ub <= 0
-    lbg = np.concatenate([lbg_local.ravel(order="F"), np.zeros(d_w.size1())])
-    ubg = np.zeros_like(lbg)
+    lbg = np.concatenate([lbg_local.ravel(order="F"), np.where(kept, 0.0, -np.inf)])
+    ubg = np.concatenate([np.zeros(nc * k), np.where(kept, 0.0, np.inf)])
 
     # Initial guess: the desired kinematics and the bounded QP at the desired states.
     fs = build_frames(model, t_pts, q_des, qd_des, qdd_des, f_hand)
@@ -391,7 +407,7 @@ def transcribe(model: ArmModel, motion: Motion, settings: CollocationSettings) -
     w0 = np.clip(w0, lbw, ubw)
     return Transcription(nlp, custom, lbw.ravel(order="F"), ubw.ravel(order="F"), lbg, ubg, w0.ravel(order="F"),
                          k, rows, t_pts, nodes, weights, q_des, f_hand, tracking_weight, point, d_w, d_r,
-                         deriv_info)
+                         deriv_info, kept)
 
 
 def solve_collocation(model: ArmModel, motion: Motion, settings: CollocationSettings | None = None
@@ -420,7 +436,8 @@ def solve_collocation(model: ArmModel, motion: Motion, settings: CollocationSett
     stats = solver.stats()
     val = tr.evaluate(x_opt)
     w_opt = val["w"]
-    g = np.abs(np.concatenate([val["defects"], val["local"][:n].ravel()]))
+    kept = tr.kept_defects if tr.kept_defects is not None else np.ones(val["defects"].size, dtype=bool)
+    g = np.abs(np.concatenate([val["defects"][kept], val["local"][:n].ravel()]))
     cost = float((val["effort"] + tr.tracking_weight * val["track"]).ravel() @ tr.weights)
     sig_v, ub_v = val["sigma_Ncm2"].T, val["ub_Ncm2"].T
     act_v = w_opt[rows["a"]].T if act else sig_v / np.maximum(ub_v, 1e-12)

@@ -169,11 +169,14 @@ def test_readme_recipe_adds_a_solver_in_one_file_and_one_line(tmp_path, monkeypa
 
 
 def test_cli_collocation_options_reach_the_solver(tmp_path):
-    """`bench run` in trajectory mode: --intervals and --hard-tracking arrive (q = q_d at the
-    nodes: zero tracking error; the scored nodes are the mesh's) and are in the case id."""
+    """`bench run` in trajectory mode: --intervals and --hard-tracking (the old name of
+    --prescribed-motion) arrive (q = q_d at the nodes: zero tracking error; the scored nodes
+    are the mesh's) and are in the case id; CasADi's VM, so nothing is compiled."""
     assert main(["run", "--problem", "salute", "--solver", "dc_p2", "--mode", "trajectory",
-                 "--intervals", "12", "--hard-tracking", "--no-activation-dynamics", "--out", str(tmp_path)]) == 0
+                 "--intervals", "12", "--hard-tracking", "--no-activation-dynamics",
+                 "--set", "collocation.derivatives=vm", "--out", str(tmp_path)]) == 0
     s = pd.read_csv(tmp_path / "summary.csv").iloc[0]
-    assert "collocation.intervals=12" in s["case_id"] and "collocation.tracking=hard" in s["case_id"]
+    assert "collocation.intervals=12" in s["case_id"] and "collocation.tracking=prescribed" in s["case_id"]
     assert s["status"] == "ok" and s["frames"] == 13 and s["mesh_intervals"] == 12
+    assert s["derivatives"] == "vm"
     assert s["rms_error_deg_max"] < 1e-9
