@@ -245,6 +245,9 @@ def _against_desired(run: Run, frames: pd.DataFrame, solved: np.ndarray) -> dict
 
     desired = replace(run, A=run.A_desired, b=run.b_desired, lb=run.lb_desired, ub=run.ub_desired)
     opt = exact_optimum(desired, 2.0)
+    sigma_opt, _, _, conv = solve_dual(run.A_desired, run.b_desired, run.ub_desired, p=2.0, lb=run.lb_desired)
+    m = run.n_muscles
+    dev = np.where((solved & conv)[:, None], np.abs(run.sigma_Ncm2[:, :m] - sigma_opt[:, :m]), np.nan)
     cost = criterion(np.where(solved[:, None], run.sigma_Ncm2, np.nan), 2.0)
     with np.errstate(invalid="ignore", divide="ignore"):
         gap = 100 * (cost - opt) / opt
@@ -253,7 +256,8 @@ def _against_desired(run: Run, frames: pd.DataFrame, solved: np.ndarray) -> dict
     ok = np.isfinite(gap)
     mean_gap = 100 * (cost[ok].mean() - opt[ok].mean()) / opt[ok].mean() if ok.any() else np.nan
     out = {"gap_desired_p2_pct": float(mean_gap),
-           "gap_desired_p2_worst_pct": float(np.nanmax(np.abs(gap))) if ok.any() else np.nan}
+           "gap_desired_p2_worst_pct": float(np.nanmax(np.abs(gap))) if ok.any() else np.nan,
+           "stress_desired_dev_max_Ncm2": float(np.nanmax(dev)) if np.isfinite(dev).any() else np.nan}
     if run.qd_desired_rad_s is not None:
         out["qd_error_max_rad_s"] = float(np.nanmax(np.abs(run.qd_rad_s - run.qd_desired_rad_s)))
         out["qdd_error_max_rad_s2"] = float(np.nanmax(np.abs(run.qdd_rad_s2 - run.qdd_desired_rad_s2)))
@@ -284,7 +288,8 @@ def summary_columns(dofs) -> list[str]:
     extra = ["replay_drift_deg_max", "replay_time_to_1deg_s", "constraint_violation_max", "ipopt_status",
              "mesh_intervals", "compile_s", "derivatives", "reserve_max_Nm", "reserve_max_rad_s2",
              "frames_needing_reserves", "actuators", "actuator_max_Nm", "frames_using_actuators",
-             "gap_desired_p2_pct", "gap_desired_p2_worst_pct", "qd_error_max_rad_s", "qdd_error_max_rad_s2",
+             "gap_desired_p2_pct", "gap_desired_p2_worst_pct", "stress_desired_dev_max_Ncm2", "qd_error_max_rad_s",
+             "qdd_error_max_rad_s2",
              "interior_nodes_off_desired_share", "transcription_artefact"]
     return base + per_dof + extra + ["settings_fingerprint", "wall_s", "message"]
 

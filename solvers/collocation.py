@@ -391,8 +391,10 @@ def transcribe(model: ArmModel, motion: Motion, settings: CollocationSettings) -
         # the kinematic defects (rows that involve q or qd) are dropped: free constraints
         kin_cols = np.zeros(nw, dtype=bool)
         kin_cols[rows["q"]] = kin_cols[rows["qd"]] = True
-        dense = np.abs(np.asarray(d_w.full())) > 0
-        kept = ~dense[:, np.tile(kin_cols, k)].any(axis=1)
+        rows_nz, cols_nz = (np.asarray(v) for v in d_w.sparsity().get_triplet())  # sparse: no dense copy
+        kinematic = np.zeros(d_w.size1(), dtype=bool)
+        kinematic[rows_nz[kin_cols[cols_nz % nw]]] = True
+        kept = ~kinematic
     lbg_local = np.zeros((nc, k))
     if not act:
         lbg_local[n:] = -np.inf  # u - ub <= 0
