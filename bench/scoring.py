@@ -257,6 +257,8 @@ def _against_desired(run: Run, frames: pd.DataFrame, solved: np.ndarray) -> dict
     mean_gap = 100 * (cost[ok].mean() - opt[ok].mean()) / opt[ok].mean() if ok.any() else np.nan
     out = {"gap_desired_p2_pct": float(mean_gap),
            "gap_desired_p2_worst_pct": float(np.nanmax(np.abs(gap))) if ok.any() else np.nan,
+           "gap_desired_p2_worst_t_s": float(run.t_s[np.nanargmax(np.abs(gap))]) if ok.any() else np.nan,
+           "nodes_off_desired": int(np.sum(ok & (np.abs(np.nan_to_num(gap)) > ARTEFACT_GAP_PCT))),
            "stress_desired_dev_max_Ncm2": float(np.nanmax(dev)) if np.isfinite(dev).any() else np.nan}
     if run.qd_desired_rad_s is not None:
         out["qd_error_max_rad_s"] = float(np.nanmax(np.abs(run.qd_rad_s - run.qd_desired_rad_s)))
@@ -288,7 +290,8 @@ def summary_columns(dofs) -> list[str]:
     extra = ["replay_drift_deg_max", "replay_time_to_1deg_s", "constraint_violation_max", "ipopt_status",
              "mesh_intervals", "compile_s", "derivatives", "reserve_max_Nm", "reserve_max_rad_s2",
              "frames_needing_reserves", "actuators", "actuator_max_Nm", "frames_using_actuators",
-             "gap_desired_p2_pct", "gap_desired_p2_worst_pct", "stress_desired_dev_max_Ncm2", "qd_error_max_rad_s",
+             "gap_desired_p2_pct", "gap_desired_p2_worst_pct", "gap_desired_p2_worst_t_s", "nodes_off_desired",
+             "stress_desired_dev_max_Ncm2", "qd_error_max_rad_s",
              "qdd_error_max_rad_s2",
              "interior_nodes_off_desired_share", "transcription_artefact"]
     return base + per_dof + extra + ["settings_fingerprint", "wall_s", "message"]
