@@ -30,6 +30,10 @@ def _key_row(case) -> dict:
 
 
 def _time_limit(case, settings: dict) -> float:
+    """The case's limit: its own ``case_time_limit_s`` override, else the harness's (CMC: its own)."""
+    own = dict(case.params)
+    if "case_time_limit_s" in own:
+        return float(own["case_time_limit_s"])
     if case.solver == "opensim_cmc":
         return float(settings["opensim"]["cmc_time_limit_s"])
     return float(settings["case_time_limit_s"])

@@ -81,7 +81,8 @@ def test_time_limit_below_a_second_stops_the_method_and_what_it_started(tmp_path
     cases = [Case("salute", "sleeper", "default", "open_loop"),
              Case("salute", "crasher", "default", "open_loop"),
              Case("salute", "raiser", "default", "open_loop"),
-             Case("salute", "qp_bounded", "dual_newton", "open_loop")]
+             # its own limit: a fresh worker first builds the problem, which takes longer than 0.4 s
+             Case.make("salute", "qp_bounded", "dual_newton", "open_loop", {"case_time_limit_s": 120.0})]
     out = tmp_path / "out"
     t0 = time.perf_counter()
     run_cases(cases, out, settings, resume=False, write_stresses=False, progress=False)
