@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -39,6 +40,22 @@ class Case:
         """``problem/method[backend]/mode`` plus ``?key=value&...`` for every override."""
         base = f"{self.problem}/{self.solver}[{self.backend}]/{self.mode}"
         return base + ("?" + "&".join(f"{k}={_fmt(v)}" for k, v in self.params) if self.params else "")
+
+    @classmethod
+    def parse(cls, case_id: str) -> "Case":
+        """The case of an id (``problem/method[backend]/mode?key=value&...``)."""
+        m = re.fullmatch(r"([^/]+)/([^/\[]+)\[([^\]]+)\]/([^?]+)(?:\?(.*))?", case_id)
+        if not m:
+            raise UsageError(f"not a case id: '{case_id}'")
+        problem, solver, backend, mode, query = m.groups()
+        params = {}
+        for item in query.split("&") if query else []:
+            key, _, text = item.partition("=")
+            try:
+                params[key] = json.loads(text)
+            except json.JSONDecodeError:
+                params[key] = text
+        return cls.make(problem, solver, backend, mode, params)
 
     def label(self) -> str:
         return self.id

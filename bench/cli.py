@@ -14,7 +14,7 @@ from tqdm import tqdm
 
 from bench import output, report
 from bench.cases import Case, all_cases, validate_case
-from bench.execute import _key_row, one_case
+from bench.execute import key_row, one_case
 from bench.scoring import summary_columns
 from bench.settings import default_settings
 from bench.store import Store
@@ -72,7 +72,7 @@ def _run_locked(cases, out: Path, settings, resume, write_stresses, progress, in
         try:
             fingerprint = case.fingerprint(settings)
         except Exception as exc:  # unknown method or setting: a row that says so
-            keep(case, "", {**_key_row(case), "status": "error", "message": f"{type(exc).__name__}: {exc}"},
+            keep(case, "", {**key_row(case), "status": "error", "message": f"{type(exc).__name__}: {exc}"},
                  None, 0.0)
             continue
         if not (resume and store.done(case, fingerprint)):

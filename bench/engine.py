@@ -90,7 +90,7 @@ class DaskEngine:
         from distributed import as_completed
         from tqdm import tqdm
 
-        from bench.execute import _key_row
+        from bench.execute import key_row
 
         if not pending:
             return
@@ -108,7 +108,7 @@ class DaskEngine:
             try:
                 row, frames, wall_s = fut.result()
             except Exception as exc:  # the worker died running it, more than once, or the task failed
-                row = {**_key_row(case), "status": "error",
+                row = {**key_row(case), "status": "error",
                        "message": f"on the cluster: {type(exc).__name__}: {exc}"[:500]}
                 frames, wall_s = None, float("nan")
             row["timing"] = "contended" if contended else "exclusive"

@@ -24,7 +24,7 @@ from solvers.method import MethodSkipped
 from solvers.registry import get_method, importable
 
 
-def _key_row(case) -> dict:
+def key_row(case) -> dict:
     return {"case_id": case.id, "problem": case.problem, "solver": case.solver, "backend": case.backend,
             "mode": case.mode}
 
@@ -79,7 +79,7 @@ def one_case(case, settings, out, problems, runner, in_process, write_stresses, 
         else:
             run, skipped = runner.run(case, settings, out, limit)
         if skipped:
-            return {**_key_row(case), "status": "skipped", "message": skipped}, None
+            return {**key_row(case), "status": "skipped", "message": skipped}, None
         method = get_method(case.solver)
         tol = method.tolerances(case.backend, case.settings(settings))
         row, frames = score(case, run, settings["active_threshold_Ncm2"], dofs, tol)
@@ -89,17 +89,17 @@ def one_case(case, settings, out, problems, runner, in_process, write_stresses, 
                 output.write_opensim_results(out, case, run, muscles, dofs)
         return row, frames
     except MethodSkipped as exc:
-        return {**_key_row(case), "status": "skipped", "message": str(exc)}, None
+        return {**key_row(case), "status": "skipped", "message": str(exc)}, None
     except CaseTimeout:
-        return {**_key_row(case), "status": "timeout",
+        return {**key_row(case), "status": "timeout",
                 "message": f"exceeded its time limit ({limit:g} s); stopped"}, None
     except WorkerDied as exc:
-        return {**_key_row(case), "status": "error", "message": str(exc)}, None
+        return {**key_row(case), "status": "error", "message": str(exc)}, None
     except CaseFailed as exc:  # raised in the worker: its traceback, then a row
         print(exc.trace, file=sys.stderr)
-        return {**_key_row(case), "status": "error", "message": str(exc)}, None
+        return {**key_row(case), "status": "error", "message": str(exc)}, None
     except Exception as exc:  # a crash is a row with its message; the run goes on
         traceback.print_exc(file=sys.stderr)
-        return {**_key_row(case), "status": "error", "message": f"{type(exc).__name__}: {exc}"}, None
+        return {**key_row(case), "status": "error", "message": f"{type(exc).__name__}: {exc}"}, None
 
 

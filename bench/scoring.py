@@ -241,11 +241,8 @@ def _against_desired(run: Run, frames: pd.DataFrame, solved: np.ndarray) -> dict
     transcription-artefact flag."""
     if run.ub_desired is None or run.A_desired is None:
         return {}
-    from dataclasses import replace
-
-    desired = replace(run, A=run.A_desired, b=run.b_desired, lb=run.lb_desired, ub=run.ub_desired)
-    opt = exact_optimum(desired, 2.0)
     sigma_opt, _, _, conv = solve_dual(run.A_desired, run.b_desired, run.ub_desired, p=2.0, lb=run.lb_desired)
+    opt = np.where(conv, criterion(sigma_opt, 2.0), np.nan)
     m = run.n_muscles
     dev = np.where((solved & conv)[:, None], np.abs(run.sigma_Ncm2[:, :m] - sigma_opt[:, :m]), np.nan)
     cost = criterion(np.where(solved[:, None], run.sigma_Ncm2, np.nan), 2.0)

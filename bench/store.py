@@ -122,7 +122,17 @@ class Store:
         return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()
 
     def case_frames(self, case_id: str) -> pd.DataFrame:
-        for p in self.files():
+        """One case's per-frame table, read from its own file (named by its id's slug)."""
+        from bench.cases import Case
+
+        path = self.path(Case.parse(case_id))
+        if path.exists():
+            try:
+                if self.read_row(path).get("case_id") == case_id:
+                    return pq.read_table(path).to_pandas()
+            except DAMAGE:
+                pass
+        for p in self.files():  # a value printed differently in the id than when stored
             if self.read_row(p).get("case_id") == case_id:
                 return pq.read_table(p).to_pandas()
         raise KeyError(f"no case '{case_id}' in {self.dir}")

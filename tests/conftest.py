@@ -1,8 +1,18 @@
-import numpy as np
+import importlib.util
+
 import pytest
 
-from problems.frames import motion_frames
-from problems.registry import get_problem
+_MISSING = [m for m in ("numpy", "casadi", "numba", "pyarrow", "pandas", "distributed")
+            if importlib.util.find_spec(m) is None]
+if _MISSING:  # e.g. pytest run outside the project's environment
+    pytest.exit(f"the suite's dependencies are not installed here (missing: {', '.join(_MISSING)}); "
+                "set up with: python3 -m venv .venv && . .venv/bin/activate && pip install -e '.[test,opensim]'",
+                returncode=4)
+
+import numpy as np  # noqa: E402
+
+from problems.frames import motion_frames  # noqa: E402
+from problems.registry import get_problem  # noqa: E402
 
 
 @pytest.fixture(scope="session")
