@@ -30,9 +30,10 @@ MAX_SLOPE = 1e8  # as in solvers.dual_newton
 #: bounds may be infinite (qp_nonneg's ub).
 FAST = {"reassoc", "contract", "nsz"}
 #: Below this many frames one thread does the batch.  Measured on the 2-core machine (601
-#: salute frames, beside one busy process): two threads cost 2.9x (pinv) to 11.7x (qp_bounded)
-#: their idle time, since a thread preempted mid-chunk holds the others at the barrier for a
-#: scheduler time slice (ms), as long as the whole batch; one thread costs 1.0-1.06x.  Above
+#: salute frames, beside one busy process): two threads cost 1.0-11.7x their idle time, varying
+#: from run to run (``BENCH_THREADS=2 python -m bench perf --busy``), since a thread preempted
+#: mid-chunk holds the others at the barrier for a scheduler time slice (ms), as long as the
+#: whole batch; one thread costs 1.0-1.08x.  Above
 #: this size (>= ~50 ms of work) a time slice is small beside the batch.
 PARALLEL_FROM_FRAMES = 50000
 #: Frames per chunk: the unit of parallel work (many chunks per thread, so that a thread
