@@ -76,6 +76,9 @@ class Case:
         settings = self.settings(base)
         used = method.parameters(self.backend, self.mode, settings)
         used = {**used, "problem": settings.get("problem")}  # the problem's own settings, for every method
+        source = (settings.get("problem_files") or {}).get(self.problem)
+        if source is not None:  # a problem from OpenSim files: its files' content and settings
+            used["problem_file"] = source
         return hashlib.sha1(json.dumps(used, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
@@ -172,11 +175,19 @@ def run_case(case: Case, settings: dict, problems: dict, workdir: Path) -> tuple
     settings = case.settings(settings)
     params = settings.get("problem") or {}
     key = (case.problem, json.dumps(params, sort_keys=True, default=str))
+    files = settings.get("problem_files") or {}
+    if case.problem in files:
+        key = (case.problem, json.dumps(files[case.problem], sort_keys=True))
     if key not in problems:
-        problems[key] = get_problem(case.problem, params=params)
+        problems[key] = get_problem(case.problem, params=params, files=files)
     problem = problems[key]
     honoured = getattr(method, "frame_modes", ())
-    if problem.frame_only and case.mode not in honoured:
+    on_files = getattr(method, "file_modes", honoured)  # modes that work on problems from OpenSim files
+    if problem.model is None and case.mode not in on_files:
+        reason = (f"problem {case.problem} comes from OpenSim files: {case.solver} in mode {case.mode} needs "
+                  f"our CasADi model or a forward simulation of the OpenSim model "
+                  f"(modes that work on it: {', '.join(on_files) or 'none'})")
+    elif problem.frame_only and case.mode not in honoured:
         reason = (f"problem setting strength_scale changes the frame problems, not the model that "
                   f"{case.solver} in mode {case.mode} works on (modes that do: {', '.join(honoured) or 'none'})")
     elif problem.actuators and case.mode not in honoured:

@@ -117,12 +117,24 @@ def _harness_settings(args) -> dict:
     return settings
 
 
-def cmd_all(args) -> int:
-    from problems.registry import select
+def _problems(args, default: list[str] | None = None) -> tuple[list[str], dict]:
+    """The problems a command line selects (names, and any from OpenSim files) and the
+    settings' ``problem_files``; a problem from files is built here (or read from the cache), so
+    that a mistake in the files is found before an output folder is made."""
+    from problems.registry import file_problems, get_problem, select
 
-    problems = select(args.problem, default=["salute"] if args.quick else None)
+    files = file_problems(args)
+    names = select(args.problem, default=default, files=files)
+    for name in files:
+        get_problem(name, files=files).frames()
+    return names, files
+
+
+def cmd_all(args) -> int:
+    problems, files = _problems(args, default=["salute"] if args.quick else None)
     cases = all_cases(problems, quick=args.quick)
     settings = _harness_settings(args)
+    settings["problem_files"] = files
     for c in cases:
         validate_case(c, settings)
     out = output.prepare_out(args.out, args.resume)
@@ -180,13 +192,16 @@ def case_params(args) -> dict:
 
 
 def cmd_run(args) -> int:
-    from problems.registry import select
     from solvers.registry import backends_for
 
+    if not (args.problem or args.osim):
+        raise UsageError("run: give --problem NAME or --osim M.osim --motion ik.mot")
     backend = args.backend or backends_for(args.solver)[0]
     params = case_params(args)
-    cases = [Case.make(p, args.solver, backend, args.mode, params) for p in select(args.problem)]
+    names, files = _problems(args)
+    cases = [Case.make(p, args.solver, backend, args.mode, params) for p in names]
     settings = _harness_settings(args)
+    settings["problem_files"] = files
     for c in cases:
         validate_case(c, settings)  # every mistake is found here, before a folder is made
     out = output.prepare_out(args.out, resume=False)
@@ -224,15 +239,18 @@ def cmd_report(args) -> int:
 
 def cmd_export(args) -> int:
     from problems.export import export_frames
-    from problems.registry import get_problem, select
+    from problems.registry import get_problem
 
-    if not (args.frames or args.osim):
-        raise UsageError("export: give --frames F.npz and/or --osim M.osim")
-    names = select(args.problem, default=["salute"])
+    if not (args.frames or args.model_out):
+        raise UsageError("export: give --frames F.npz and/or --model-out M.osim")
+    names, files = _problems(args, default=["salute"])
     if len(names) != 1:
         raise UsageError(f"export writes one problem; got {len(names)} ({', '.join(names)})")
-    targets = [Path(x) for x in (args.frames, args.osim) if x]
-    for path, suffix in ((args.frames, ".npz"), (args.osim, ".osim")):
+    if args.model_out and files:
+        raise UsageError("export: --model-out writes the built-in arm; the problem from "
+                         f"{args.osim} has its own model file")
+    targets = [Path(x) for x in (args.frames, args.model_out) if x]
+    for path, suffix in ((args.frames, ".npz"), (args.model_out, ".osim")):
         if path and Path(path).suffix != suffix:
             raise UsageError(f"export: {path} should end in {suffix}")
     for path in targets:
@@ -240,15 +258,15 @@ def cmd_export(args) -> int:
             raise UsageError(f"export: {path} is a folder")
         if not path.parent.is_dir():
             raise UsageError(f"export: folder {path.parent} does not exist")
-    problem = get_problem(names[0])
+    problem = get_problem(names[0], files=files)
     if args.frames:
         export_frames(problem, Path(args.frames))
         print(f"wrote {args.frames}")
-    if args.osim:
+    if args.model_out:
         from problems.osim_export import write_osim
 
-        write_osim(problem.model.data, Path(args.osim))
-        print(f"wrote {args.osim}")
+        write_osim(problem.model.data, Path(args.model_out))
+        print(f"wrote {args.model_out}")
     return 0
 
 
@@ -399,7 +417,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--scheduler", metavar="ADDRESS", help="run the cases on an existing Dask cluster")
     a.set_defaults(func=cmd_all)
     r = sub.add_parser("run", help="one case")
-    add_selector(r, required=True)
+    add_selector(r, help_default="none: give one, or --osim/--motion")
     r.add_argument("--solver", required=True)
     r.add_argument("--backend")
     r.add_argument("--mode", default="open_loop", choices=MODES)
@@ -424,10 +442,10 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("dir")
     rep.add_argument("--no-plots", action="store_true")
     rep.set_defaults(func=cmd_report)
-    e = sub.add_parser("export", help="write a problem's frames (.npz) and/or the model (.osim)")
+    e = sub.add_parser("export", help="write a problem's frames (.npz) and/or the built-in model (.osim)")
     add_selector(e, help_default="salute")
     e.add_argument("--frames", help="output .npz")
-    e.add_argument("--osim", help="output OpenSim 4 model (.osim)")
+    e.add_argument("--model-out", metavar="M.osim", help="write the built-in arm as an OpenSim 4 model (.osim)")
     e.set_defaults(func=cmd_export)
     g = sub.add_parser("regress", help="time a fixed quick set against results/baseline.json")
     g.add_argument("--baseline", default="results/baseline.json")
@@ -451,7 +469,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--resume", action="store_true", help="skip cases already stored (without --out: the latest run)")
     sw.add_argument("--stresses", action="store_true", help="also store every muscle's stress per frame")
     harness_options(sw)
-    add_selector(sw, help_default="the spec's")
+    add_selector(sw, help_default="the spec's", with_files=False)
     sw.set_defaults(func=cmd_sweep)
     st = sub.add_parser("studies", help="the studies of the note's claims (bench/studies/), run and read")
     st.add_argument("--only", nargs="+", metavar="STUDY", help="some of them (default: all)")

@@ -81,6 +81,7 @@ def one_case(case, settings, out, problems, runner, in_process, write_stresses, 
         if skipped:
             return {**key_row(case), "status": "skipped", "message": skipped}, None
         method = get_method(case.solver)
+        dofs, muscles = run.dofs or dofs, run.muscles or muscles  # the problem's own model's names
         tol = method.tolerances(case.backend, case.settings(settings))
         row, frames = score(case, run, settings["active_threshold_Ncm2"], dofs, tol)
         if write_stresses:

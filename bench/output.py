@@ -175,7 +175,7 @@ def locked(out: Path):
 def write_opensim_results(out: Path, case, res, muscles, coordinates) -> list[Path]:
     """Stresses and activations (.sto) and, where the case has a trajectory, its coordinates
     (.mot, degrees) under ``out/sto/``, so that the OpenSim GUI can show a result beside the
-    exported model (``python -m bench export --osim``)."""
+    exported model (``python -m bench export --model-out``)."""
     from problems.opensim_io import write_motion, write_storage
 
     folder = out / "sto"

@@ -9,8 +9,9 @@
   declared actuators included), averaged over the solved frames; ``gap_p_pct = 100 (mean C_p -
   mean C_p*) / mean C_p*`` against the exact optimum ``C_p*`` on the same frames of the problem
   in the Run (lb <= sigma <= ub; a method that relaxes a bound, as qp_nonneg, says so in its Run).
-* active muscles: muscle stress above the threshold in the settings (default 1 % of 31.39
-  N/cm^2); declared actuators are reported in N m in their own columns.
+* active muscles: muscle stress above its lower bound by more than the threshold in the
+  settings (default 1 % of 31.39 N/cm^2; the bound is 0 on the built-in problems, min_control
+  times 31.39 on OpenSim models); declared actuators are reported in N m in their own columns.
 * tracking error per DOF (deg): RMS and max over frames, where there is a trajectory.
 """
 
@@ -124,7 +125,8 @@ def score(case, run: Run, threshold_Ncm2: float, dofs: tuple[str, ...], tol: Tol
         frames["residual_desired"] = np.where(finite, residual_inf(
             run.A_desired, np.nan_to_num(run.sigma_Ncm2), run.b_desired), np.nan)
     m = run.n_muscles
-    frames["active"] = np.where(solved, np.sum(sig0[:, :m] > threshold_Ncm2, axis=1), np.nan)
+    above = sig0[:, :m] - np.nan_to_num(run.lb[:, :m])  # a muscle held at its minimum is not recruited
+    frames["active"] = np.where(solved, np.sum(above > threshold_Ncm2, axis=1), np.nan)
     actuator_max = None
     if run.actuators:
         torque = run.actuator_Nm

@@ -23,6 +23,9 @@ def default_settings() -> dict:
             "criterion": criterion_settings(),  # nlp_p's exponent
             # the problem itself (problems.variants): load, speed, noise, strength; part of every case id
             "problem": problem_settings(),
+            # problems from OpenSim files, by name (problems.osim_problem.OsimSource as dicts): set by
+            # --osim/--motion; a case names the problem, its fingerprint covers the files' content
+            "problem_files": {},
             "reserve_weight": None,  # acceleration reserves for the QP solvers (cost w r^2): relaxes the problem
             "case_time_limit_s": 300.0,
             "collocation": collocation_settings(),

@@ -98,17 +98,26 @@ def build_frames(model: ArmModel, t_s, q_rad, qd_rad_s, qdd_rad_s2, f_hand_N) ->
                              f"column {int(bad[0][1])}")
     mass, bias, moment_arms, lengths, ldot = evaluate_batched(model.frame_terms, q, qd, f_hand)
     ub, f_l, f_v, cos_alpha = evaluate_batched(model.capacity, lengths, ldot)
-    pcsa = data.pcsa_cm2
+    return assemble(t_s, q, qd, qdd, f_hand, mass, bias, moment_arms, lengths, ldot, data.pcsa_cm2,
+                    np.zeros_like(ub), ub, (f_l, f_v, cos_alpha), data.muscle_names, data.coordinates)
+
+
+def assemble(t_s, q, qd, qdd, f_hand, mass, bias, moment_arms, lengths, ldot, pcsa, lb, ub, capacity,
+             muscles, dofs) -> FrameSet:
+    """The frame problems from the model terms at each frame (eqs. 5-9), whoever computed the
+    terms (our CasADi model, or OpenSim: :mod:`problems.osim_problem`).  ``capacity`` is
+    (f_L, f_V, cos_alpha), each (F, m)."""
     # One batched LU of M per frame for both right-hand sides.
     rhs = np.concatenate([moment_arms * pcsa, bias[:, :, None]], axis=2)
     solved = np.linalg.solve(mass, rhs)
     a_mat, qdd_ge = solved[:, :, :-1], solved[:, :, -1]
+    f_l, f_v, cos_alpha = capacity
     return FrameSet(
         t_s=np.asarray(t_s, dtype=float).reshape(-1), q_rad=q, qd_rad_s=qd, qdd_rad_s2=qdd,
         f_hand_N=f_hand, M_kgm2=mass, bias_Nm=bias, R_m=moment_arms, L_m=lengths,
         Ldot_m_s=ldot, A=a_mat, qdd_ge_rad_s2=qdd_ge, b=qdd - qdd_ge,
-        lb=np.zeros_like(ub), ub=ub, f_L=f_l, f_V=f_v, cos_alpha=cos_alpha, pcsa_cm2=pcsa,
-        muscles=data.muscle_names, dofs=data.coordinates,
+        lb=lb, ub=ub, f_L=f_l, f_V=f_v, cos_alpha=cos_alpha, pcsa_cm2=pcsa,
+        muscles=tuple(muscles), dofs=tuple(dofs),
     )
 
 

@@ -26,10 +26,19 @@ def available() -> bool:
     return proc.returncode == 0
 
 
+#: The exit status of a mistake in the user's files (the message is the last line of stderr).
+INPUT_ERROR = 3
+
+
 def run(*args: str) -> None:
-    """Run this tool in a child process; raise with OpenSim's message when it fails."""
+    """Run this tool in a child process; a mistake in the user's files raises UsageError with
+    its one-line message, anything else RuntimeError with OpenSim's output."""
     proc = subprocess.run([sys.executable, "-m", "problems.opensim_tool", *args],
                           capture_output=True, text=True)
+    if proc.returncode == INPUT_ERROR:
+        from problems.errors import UsageError
+
+        raise UsageError(proc.stderr.strip().splitlines()[-1])
     if proc.returncode != 0:
         raise RuntimeError(f"opensim_tool {' '.join(args)} failed:\n{proc.stderr[-2000:]}")
 
@@ -137,16 +146,18 @@ SO_SETUP = """<?xml version="1.0" encoding="UTF-8" ?>
 <ControllerSet name="Controllers"><objects /><groups /></ControllerSet>
 <external_loads_file>{external}</external_loads_file><states_file />
 <coordinates_file>{motion}</coordinates_file><speeds_file />
-<lowpass_cutoff_frequency_for_coordinates>-1</lowpass_cutoff_frequency_for_coordinates>
+<lowpass_cutoff_frequency_for_coordinates>{lowpass}</lowpass_cutoff_frequency_for_coordinates>
 </AnalyzeTool></OpenSimDocument>
 """
 
 
 def static_optimization(model_path: Path, motion_path: Path, out_dir: Path, physiology: bool,
-                        tolerance: float, t0: float, t1: float, external_loads: Path | None = None) -> dict:
-    """OpenSim's Static Optimization (AnalyzeTool + StaticOptimization, exponent 2, no
-    filtering) on our model and motion, from a setup file written to ``out_dir``; OpenSim's
-    result files land there too.  Returns the tool's wall time and the result paths."""
+                        tolerance: float, t0: float, t1: float, external_loads: Path | None = None,
+                        lowpass_hz: float | None = None) -> dict:
+    """OpenSim's Static Optimization (AnalyzeTool + StaticOptimization, exponent 2; the
+    coordinates low-passed at ``lowpass_hz`` or, by default, not filtered) on a model and
+    motion, from a setup file written to ``out_dir``; OpenSim's result files land there too.
+    Returns the tool's wall time and the result paths."""
     import time
 
     import opensim as osim
@@ -157,7 +168,8 @@ def static_optimization(model_path: Path, motion_path: Path, out_dir: Path, phys
     setup.write_text(SO_SETUP.format(model=model_path.resolve(), out=out_dir.resolve(), t0=t0, t1=t1,
                                      physiology="true" if physiology else "false",
                                      tolerance=tolerance, motion=motion_path.resolve(),
-                                     external=_external(external_loads)))
+                                     external=_external(external_loads),
+                                     lowpass=-1 if lowpass_hz is None else lowpass_hz))
     tool = osim.AnalyzeTool(str(setup))
     start = time.perf_counter()
     tool.run()
@@ -317,6 +329,7 @@ def main(argv: list[str] | None = None) -> int:
     so = _tool_parser(sub, "so")
     so.add_argument("--physiology", type=int, default=0)
     so.add_argument("--tolerance", type=float, default=1e-4)
+    so.add_argument("--lowpass-hz", type=float, default=None)
     mo = _tool_parser(sub, "moco")
     mo.add_argument("--mesh", type=float, default=0.02)
     mo.add_argument("--tolerance", type=float, default=1e-3)
@@ -325,13 +338,31 @@ def main(argv: list[str] | None = None) -> int:
     cm.add_argument("--kp", type=float, default=400.0)
     cm.add_argument("--kv", type=float, default=40.0)
     cm.add_argument("--window", type=float, default=0.01)
+    fr = sub.add_parser("frames", help="frame terms of a model along a motion (problems.osim_builder)")
+    fr.add_argument("--model", required=True)
+    fr.add_argument("--motion")
+    fr.add_argument("--states", help=".npz of t, q, qd, qdd over the free coordinates (instead of --motion)")
+    fr.add_argument("--lowpass-hz", type=float)
+    fr.add_argument("--start", type=float)
+    fr.add_argument("--end", type=float)
+    fr.add_argument("--out", required=True, help="output .npz")
     k = sub.add_parser("kinematics")
     k.add_argument("--model", required=True)
     k.add_argument("--motion", required=True)
     k.add_argument("--times", required=True, help=".npy of times (s)")
     k.add_argument("--out", required=True, help="output .npz")
     args = parser.parse_args(argv)
-    if args.cmd == "kinematics":
+    if args.cmd == "frames":
+        from problems.osim_builder import InputError, build
+
+        try:
+            res = build(Path(args.model), Path(args.motion) if args.motion else None, args.lowpass_hz,
+                        args.start, args.end, dict(np.load(args.states)) if args.states else None)
+        except InputError as exc:
+            print(exc, file=sys.stderr)
+            return INPUT_ERROR
+        np.savez(args.out, **res)
+    elif args.cmd == "kinematics":
         np.savez(args.out, **spline_kinematics(Path(args.model), Path(args.motion), np.load(args.times)))
     elif args.cmd == "cmc":
         res = computed_muscle_control(Path(args.model), Path(args.motion), Path(args.out),
@@ -345,7 +376,7 @@ def main(argv: list[str] | None = None) -> int:
     elif args.cmd == "so":
         res = static_optimization(Path(args.model), Path(args.motion), Path(args.out),
                                   bool(args.physiology), args.tolerance, args.t0, args.t1,
-                                  args.external_loads)
+                                  args.external_loads, args.lowpass_hz)
         (Path(args.out) / "so_run.json").write_text(json.dumps(res))
     elif args.cmd == "reference":
         res = reference_geometry(Path(args.reference_dir), np.load(args.postures),

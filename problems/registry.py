@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property, partial
@@ -89,9 +90,19 @@ def _check(name: str) -> ProblemSpec:
     return PROBLEMS[name]
 
 
-def get_problem(name: str, dt_s: float | None = None, params: dict | None = None) -> Problem:
+def get_problem(name: str, dt_s: float | None = None, params: dict | None = None, files: dict | None = None):
     """The named problem on the built-in arm model, with problem settings applied
-    (:mod:`problems.variants`: load, speed, noise, strength); unknown names list the valid ones."""
+    (:mod:`problems.variants`: load, speed, noise, strength); unknown names list the valid ones.
+    ``files`` maps the names of problems from OpenSim files to their source
+    (:class:`problems.osim_problem.OsimSource` as a dict; ``settings["problem_files"]``)."""
+    if files and name in files:
+        from problems.osim_problem import OsimProblem, OsimSource
+
+        used = {k: v for k, v in (params or {}).items() if DEFAULTS.get(k, object()) != v}
+        if used or dt_s is not None:
+            raise UsageError(f"problem {name} comes from OpenSim files: the problem settings "
+                             f"{', '.join(used) or 'dt_s'} apply to the built-in motions only")
+        return OsimProblem(name, OsimSource.from_dict(files[name]))
     spec = _check(name)
     motion = spec.motion() if dt_s is None else spec.motion(dt_s=dt_s)
     model = load_model()
@@ -104,17 +115,55 @@ def get_problem(name: str, dt_s: float | None = None, params: dict | None = None
     return Problem(name, model, motion, actuators, description, tuple(sorted(used.items())))
 
 
-def select(names: list[str] | None, default: list[str] | None = None) -> list[str]:
+def select(names: list[str] | None, default: list[str] | None = None, files: dict | None = None) -> list[str]:
     """The problem selector: names checked against the registry (unknown ones named with the
-    valid choices); ``None`` means ``default`` (or every default problem)."""
-    chosen = list(names) if names else list(default or problem_names(default_only=True))
+    valid choices); ``None`` means ``default`` (or every default problem).  With ``files``
+    (problems from OpenSim files, by name) and no names, those problems alone; named, they join."""
+    files = files or {}
+    if names:
+        chosen = list(names) + [n for n in files if n not in names]
+    else:
+        chosen = list(files) or list(default or problem_names(default_only=True))
     for name in chosen:
-        _check(name)
+        if name not in files:
+            _check(name)
     return chosen
 
 
-def add_selector(parser, required: bool = False, help_default: str = "every problem") -> None:
+def file_problems(args) -> dict:
+    """``{name: source}`` of the problem a command line gives by ``--osim M.osim --motion
+    ik.mot`` (empty without ``--osim``); the files are checked here, before anything runs."""
+    if not getattr(args, "osim", None):
+        if getattr(args, "motion", None):
+            raise UsageError("--motion needs --osim M.osim (the model it moves)")
+        return {}
+    if not args.motion:
+        raise UsageError("--osim needs --motion ik.mot (coordinates from inverse kinematics)")
+    from pathlib import Path
+
+    from problems.osim_problem import OsimSource
+
+    name = args.name or Path(args.osim).stem
+    if name in PROBLEMS:
+        raise UsageError(f"problem name '{name}' is a built-in problem's; give --name for {args.osim}")
+    if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
+        raise UsageError(f"--name must be letters, digits, '_', '.' or '-', got '{name}'")
+    source = OsimSource.make(args.osim, args.motion, args.lowpass_hz, args.start, args.end)
+    return {name: source.as_dict()}
+
+
+def add_selector(parser, required: bool = False, help_default: str = "every problem", with_files: bool = True) -> None:
     """``--problem NAME [NAME ...]`` (``--problems`` is the same option) on a subcommand."""
     parser.add_argument("--problem", "--problems", dest="problem", nargs="+", metavar="NAME",
                         required=required,
                         help=f"problem(s) by name (see `python -m bench list`; default: {help_default})")
+    if not with_files:
+        return
+    g = parser.add_argument_group("a problem from OpenSim files (needs OpenSim)")
+    g.add_argument("--osim", metavar="M.osim", help="an OpenSim model (with --motion)")
+    g.add_argument("--motion", metavar="IK.mot", help="its coordinates over time (.mot/.sto, e.g. from IK)")
+    g.add_argument("--lowpass-hz", type=float, metavar="F",
+                   help="low-pass the coordinates at F Hz as OpenSim's tools do (default: no filter)")
+    g.add_argument("--start", type=float, metavar="S", help="first time of the window, s (default: the motion's)")
+    g.add_argument("--end", type=float, metavar="E", help="last time of the window, s (default: the motion's)")
+    g.add_argument("--name", help="the problem's name in results (default: the model file's stem)")

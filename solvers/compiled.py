@@ -30,12 +30,9 @@ from pathlib import Path
 
 import casadi as ca
 
+from problems.cache import cache_dir
+
 FLAGS = ("-O1", "-fPIC", "-shared")
-
-
-def cache_dir() -> Path:
-    root = os.environ.get("REDUNDANCY_BENCH_CACHE")
-    return Path(root) if root else Path.home() / ".cache" / "redundancy_bench"
 
 
 def compiler() -> str | None:

@@ -76,6 +76,9 @@ class Run:
     #: theirs (``problems.actuators``); ``actuator_Nm_per_unit`` (k,) turns them into N m.
     actuators: tuple[str, ...] = ()
     actuator_Nm_per_unit: np.ndarray | None = None
+    #: Names of the coordinates (n) and muscles (m) of the problem's model; empty: the built-in arm's.
+    dofs: tuple[str, ...] = ()
+    muscles: tuple[str, ...] = ()
     message: str = ""
     extras: dict = field(default_factory=dict)  # method-specific summary columns
 
@@ -206,6 +209,7 @@ def run_open_loop(solver, frames) -> Run:
                eliminated=_counts(sol.info, "eliminated"), saturated=_counts(sol.info, "saturated"),
                reserves=_reserves(sol.info), reserve_unit="rad_s2",
                actuators=frames.actuators, actuator_Nm_per_unit=frames.actuator_Nm_per_unit,
+               dofs=tuple(getattr(frames, "dofs", ())), muscles=tuple(getattr(frames, "muscles", ())),
                message="; ".join([m for m in sol.messages if m][:3]))
 
 

@@ -1,7 +1,10 @@
-"""``opensim_so``: OpenSim 4.6 Static Optimization on our exported model, as a Method.
+"""``opensim_so``: OpenSim 4.6 Static Optimization, as a Method.
 
-Its answer is certified on our frames rebuilt at OpenSim's own kinematics (the GCV spline
-SO differentiates); the residual on our analytic desired frames is reported beside it."""
+On the built-in problems SO runs on our exported model; its answer is certified on our frames
+rebuilt at OpenSim's own kinematics (the GCV spline SO differentiates), and the residual on our
+analytic desired frames is reported beside it.  On a problem from OpenSim files
+(:mod:`problems.osim_problem`) SO runs on the user's own files, with the problem's filter and
+window; the problem's frames follow SO's own recipe, so they are certified directly."""
 
 from __future__ import annotations
 
@@ -13,18 +16,29 @@ import numpy as np
 from problems import opensim_tool
 from problems.opensim_io import read_storage
 from solvers.base import Status
-from solvers.method import Run
-from solvers.opensim_common import OpenSimMethod, opensim_frames
+from solvers.method import MethodSkipped, Run
+from solvers.opensim_common import OpenSimMethod, nearest_frames, opensim_frames
 
 
 class OpenSimSO(OpenSimMethod):
     name = "opensim_so"
-    description = "OpenSim 4.6 Static Optimization (sum a^2) on our exported model (optional extra)"
+    description = "OpenSim 4.6 Static Optimization (sum a^2) on our exported model or the user's (optional extra)"
     backends = {"physiology_off": "PathActuators, F = a F_max (same criterion as qp_nonneg)",
                 "physiology_on": "Thelen2003 muscles, F = a F_max f_L f_V cos(alpha)"}
     modes = ("open_loop",)
+    file_modes = ("open_loop",)  # runs on problems from OpenSim files too
+
+    def skip(self, problem, backend: str, mode: str) -> str | None:
+        if getattr(problem, "source", None) is None:
+            return super().skip(problem, backend, mode)
+        if backend == "physiology_on":
+            return (f"{self.name}[physiology_on]: the frames of a problem from OpenSim files have physiology "
+                    "off (bounds from min/max control); force-length-velocity bounds are not built yet")
+        return None
 
     def run(self, problem, backend: str, mode: str, settings: dict, workdir: Path) -> Run:
+        if getattr(problem, "source", None) is not None:
+            return self._run_on_files(problem, settings, workdir)
         opts = settings["opensim"]
         physiology = backend == "physiology_on"
         data, motion = problem.model.data, problem.motion
@@ -48,6 +62,46 @@ class OpenSimSO(OpenSimMethod):
                    iterations=np.zeros(n), time_frame_s=np.full(n, run["wall_s"] / n), time_setup_s=setup_s,
                    time_solve_s=run["wall_s"], **Run.desired(problem, desired.t_s[idx]),
                    message=f"OpenSim files in {work}")
+
+    def _run_on_files(self, problem, settings: dict, workdir: Path) -> Run:
+        """SO (physiology off) on the user's model and motion, over the problem's frames."""
+        from problems.model_data import load_model_data
+
+        if not opensim_tool.available():
+            raise MethodSkipped("OpenSim is not installed (pip install opensim)")
+        source, fs = problem.source, problem.frames()
+        work = Path(workdir) / "opensim" / f"{problem.name}_{self.name}_physiology_off"
+        work.mkdir(parents=True, exist_ok=True)
+        args = ["so", "--model", source.model, "--motion", source.motion, "--out", str(work), "--physiology", "0",
+                "--tolerance", str(settings["opensim"]["so_tolerance"]),
+                "--t0", repr(float(fs.t_s[0])), "--t1", repr(float(fs.t_s[-1]))]
+        if source.lowpass_hz is not None:
+            args += ["--lowpass-hz", repr(source.lowpass_hz)]
+        opensim_tool.run(*args)
+        run = json.loads((work / "so_run.json").read_text())
+        _, labels, t_so, force = read_storage(Path(run["force_file"]))
+        idx = nearest_frames(fs.t_s, t_so)
+        off = np.abs(fs.t_s[idx] - t_so)
+        if off.max() > 1e-6:
+            raise RuntimeError(f"SO's times differ from the problem's frames by up to {off.max():.3g} s")
+        sigma_max = load_model_data().max_stress_Ncm2
+        # Muscles: F = a F_max = sigma pcsa; actuators: F = control * optimal force, x = control sigma_max.
+        scale = np.concatenate([fs.pcsa_cm2, [a.optimal_force_Nm / sigma_max for a in problem.actuators]])
+        names = list(fs.muscles) + list(fs.actuators)
+        missing = [n for n in names if n not in labels]
+        if missing:
+            raise RuntimeError(f"SO's force file {run['force_file']} has no column for {', '.join(missing)}")
+        sigma = force[:, [labels.index(n) for n in names]] / scale
+        n = t_so.size
+        done = np.isfinite(sigma).all(axis=1)
+        ub = fs.ub[idx]
+        return Run(t_s=t_so, q_rad=fs.q_rad[idx], qd_rad_s=fs.qd_rad_s[idx], qdd_rad_s2=fs.qdd_rad_s2[idx],
+                   f_hand_N=fs.f_hand_N[idx], A=fs.A[idx], b=fs.b[idx], lb=fs.lb[idx], ub=ub, sigma_Ncm2=sigma,
+                   activation=sigma / np.maximum(ub, 1e-12),
+                   method_status=[Status.SOLVED if ok else Status.FAILED for ok in done],
+                   iterations=np.zeros(n), time_frame_s=np.full(n, run["wall_s"] / n), time_setup_s=0.0,
+                   time_solve_s=run["wall_s"], actuators=fs.actuators, actuator_Nm_per_unit=fs.actuator_Nm_per_unit,
+                   dofs=fs.dofs, muscles=fs.muscles, message=f"OpenSim files in {work}")
 
 
 METHODS = [OpenSimSO()]

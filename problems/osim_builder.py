@@ -1,0 +1,282 @@
+"""Frame problems of any OpenSim model and motion, built by OpenSim itself (child-process side).
+
+Runs inside :mod:`problems.opensim_tool` (never beside casadi).  The kinematics follow the
+recipe of OpenSim's AnalyzeTool and Static Optimization, so that our frames and SO's describe
+the same motion: the coordinates ``Storage``; when a cut-off is given, ``pad(size / 2)`` then
+``lowpassIIR(F)`` (no filter otherwise, OpenSim's default); degrees to radians; speeds as the
+first derivative of a quintic ``GCVSplineSet`` of the coordinates at the sample times; target
+accelerations as the first derivative of a quintic ``GCVSplineSet`` of those speeds (SO's
+``_statesSplineSet.constructStorage(1)``).  Per frame, at (q, q'): the mass matrix, the bias
+(inverse dynamics at zero acceleration with every actuator off: gravity, velocity terms and
+the model's other forces, with the sign of an applied force), each muscle's moment arm about
+each free coordinate (OpenSim's own, wrapping included), lengths and lengthening speeds.
+Coordinates that are locked (or otherwise constrained) are left out of the problem, as SO
+leaves them out of its acceleration constraints.
+
+Input mistakes raise :class:`InputError`; the tool prints its message on one line.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+class InputError(ValueError):
+    """A problem with the user's files, named in one line."""
+
+
+def _load_model(model_path: Path):
+    import opensim as osim
+
+    if not model_path.is_file():
+        raise InputError(f"{model_path}: no such model file")
+    try:
+        model = osim.Model(str(model_path))
+        state = model.initSystem()
+    except Exception as exc:  # OpenSim's own parse or build error
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise InputError(f"{model_path}: OpenSim cannot build this model ({first})") from None
+    return model, state
+
+
+def _check_model(model, state, model_path: Path) -> None:
+    constraints = model.getConstraintSet()
+    for i in range(constraints.getSize()):
+        c = constraints.get(i)
+        if c.isEnforced(state):
+            raise InputError(
+                f"{model_path}: constraint '{c.getName()}' ({c.getConcreteClassName()}) is not handled "
+                "by the frame builder (models without kinematic constraints only)")
+    for i in range(model.getActuators().getSize()):
+        act = model.getActuators().get(i)
+        if not act.get_appliesForce():
+            continue
+        kind = act.getConcreteClassName()
+        if _path_actuator(act) is None and kind != "CoordinateActuator":
+            raise InputError(f"{model_path}: actuator '{act.getName()}' is a {kind}; the frame builder takes "
+                             "muscles (and other path actuators) and CoordinateActuators")
+    if not _paths(model):
+        raise InputError(f"{model_path}: the model has no muscles")
+
+
+def _path_actuator(act):
+    """The actuator as a PathActuator (every Muscle is one), or None."""
+    import opensim as osim
+
+    return osim.PathActuator.safeDownCast(act)
+
+
+def _force_per_unit_control(path) -> float:
+    """SO with physiology off: F = control * this (a muscle's F_max, else the optimal force)."""
+    import opensim as osim
+
+    muscle = osim.Muscle.safeDownCast(path)
+    return muscle.getMaxIsometricForce() if muscle is not None else path.getOptimalForce()
+
+
+def _paths(model) -> list:
+    """The model's muscles and other path actuators that apply force: the columns of A."""
+    acts = [model.getActuators().get(i) for i in range(model.getActuators().getSize())]
+    return [p for p in (_path_actuator(a) for a in acts if a.get_appliesForce()) if p is not None]
+
+
+def _columns(store, model, motion_path: Path, model_path: Path, free: list[str]) -> dict[str, int]:
+    """Motion column index (in the storage's data, time excluded) of every coordinate."""
+    labels = store.getColumnLabels()
+    names = [labels.get(i) for i in range(1, labels.getSize())]
+    coords = model.getCoordinateSet()
+    by_path = {}
+    for i in range(coords.getSize()):
+        c = coords.get(i)
+        by_path[c.getName()] = c.getName()
+        by_path[c.getAbsolutePathString() + "/value"] = c.getName()
+    extra = [n for n in names if n not in by_path]
+    if extra:
+        raise InputError(f"{motion_path}: column(s) {', '.join(extra)} name no coordinate of {model_path}")
+    index = {by_path[n]: j for j, n in enumerate(names)}
+    missing = [c for c in free if c not in index]
+    if missing:
+        raise InputError(f"{motion_path}: no column for coordinate(s) {', '.join(missing)} of {model_path}")
+    return index
+
+
+def _storage_rows(store) -> tuple[np.ndarray, np.ndarray]:
+    """(times (T,), data (T, columns)) of a Storage."""
+    size = store.getSize()
+    t = np.array([store.getStateVector(i).getTime() for i in range(size)])
+    rows = []
+    for i in range(size):
+        data = store.getStateVector(i).getData()
+        rows.append([data.get(j) for j in range(data.getSize())])
+    return t, np.array(rows, dtype=float)
+
+
+def _kinematics(model, motion_path: Path, model_path: Path, lowpass_hz: float | None, free: list[str],
+                all_names: list[str]):
+    """Sample times, q of every coordinate, and q', q'' of every coordinate (OpenSim's recipe)."""
+    import opensim as osim
+
+    if not motion_path.is_file():
+        raise InputError(f"{motion_path}: no such motion file")
+    try:
+        store = osim.Storage(str(motion_path))
+    except Exception as exc:
+        raise InputError(f"{motion_path}: OpenSim cannot read it ({str(exc).strip()[:200]})") from None
+    if store.getSize() < 6:
+        raise InputError(f"{motion_path}: {store.getSize()} rows; a quintic spline needs at least 6")
+    index = _columns(store, model, motion_path, model_path, free)
+    t_raw, raw = _storage_rows(store)
+    bad = np.argwhere(~np.isfinite(raw))
+    if bad.size:
+        labels = store.getColumnLabels()
+        raise InputError(f"{motion_path}: value not finite at time {t_raw[bad[0][0]]:g} s, column "
+                         f"'{labels.get(int(bad[0][1]) + 1)}'")
+    if np.any(np.diff(t_raw) <= 0):
+        raise InputError(f"{motion_path}: times do not increase (row {int(np.argmax(np.diff(t_raw) <= 0)) + 1})")
+    if lowpass_hz is not None:
+        store.pad(store.getSize() // 2)
+        store.lowpassIIR(float(lowpass_hz))
+    if store.isInDegrees():
+        model.getSimbodyEngine().convertDegreesToRadians(store)
+    t_all, data = _storage_rows(store)
+    coords = model.getCoordinateSet()
+    q_all = np.empty((t_all.size, len(all_names)))
+    for k, name in enumerate(all_names):
+        if name in index:
+            q_all[:, k] = data[:, index[name]]
+        else:  # a constrained coordinate the motion leaves out: its default value
+            q_all[:, k] = coords.get(name).getDefaultValue()
+    q_store = _make_storage(t_all, q_all, all_names)
+    qd = _spline_derivative(q_store, all_names)
+    qdd = _spline_derivative(_make_storage(t_all, qd, all_names), all_names)
+    return t_raw, t_all, q_all, qd, qdd
+
+
+def _make_storage(t: np.ndarray, values: np.ndarray, names: list[str]):
+    import opensim as osim
+
+    store = osim.Storage()
+    labels = osim.ArrayStr()
+    labels.append("time")
+    for n in names:
+        labels.append(n)
+    store.setColumnLabels(labels)
+    for time, row in zip(t, values):
+        vec = osim.Vector(len(names), 0.0)
+        for j, v in enumerate(row):
+            vec.set(j, float(v))
+        store.append(float(time), vec)
+    return store
+
+
+def _spline_derivative(store, names: list[str]) -> np.ndarray:
+    """First derivative of a quintic GCV spline of every column, at the storage's times."""
+    import opensim as osim
+
+    splines = osim.GCVSplineSet(5, store)
+    t, _ = _storage_rows(store)
+    index = [splines.getIndex(n) for n in names]
+    return np.array([[splines.evaluate(i, 1, float(time)) for i in index] for time in t])
+
+
+def _speed_index(model, state, coords) -> list[int]:
+    """The mobility (u) index of each coordinate: set its speed alone to 1 and look."""
+    out = []
+    for c in coords:
+        for other in coords:
+            other.setSpeedValue(state, 0.0)
+        c.setSpeedValue(state, 1.0)
+        u = state.getU()
+        hits = [i for i in range(u.size()) if u.get(i) == 1.0]
+        if len(hits) != 1:
+            raise InputError(f"coordinate '{c.getName()}' has no single generalized speed (quaternion joint?)")
+        out.append(hits[0])
+    for c in coords:
+        c.setSpeedValue(state, 0.0)
+    return out
+
+
+def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float | None = None,
+          start_s: float | None = None, end_s: float | None = None,
+          states: dict | None = None) -> dict:
+    """The frame terms of ``model_path`` along the motion (or at given ``states``: t, q, qd,
+    qdd (T, n) over the model's free coordinates, no filter or spline), as arrays for .npz."""
+    import time
+
+    import opensim as osim
+
+    osim.Logger.setLevelString("error")
+    model_path = Path(model_path)
+    model, state = _load_model(model_path)
+    _check_model(model, state, model_path)
+    coords_set = model.getCoordinateSet()
+    coords = [coords_set.get(i) for i in range(coords_set.getSize())]
+    all_names = [c.getName() for c in coords]
+    free = [c.getName() for c in coords if not c.isConstrained(state)]
+    free_idx = [all_names.index(n) for n in free]
+    if states is None:
+        if motion_path is None:
+            raise InputError("a motion file is needed")
+        t_raw, t_all, q_all, qd_all, qdd_all = _kinematics(model, Path(motion_path), model_path, lowpass_hz,
+                                                           free, all_names)
+        lo = t_raw[0] if start_s is None else start_s
+        hi = t_raw[-1] if end_s is None else end_s
+        if lo < t_raw[0] - 1e-9 or hi > t_raw[-1] + 1e-9 or hi <= lo:
+            raise InputError(f"{motion_path}: window [{lo:g}, {hi:g}] s is not inside the motion "
+                             f"[{t_raw[0]:g}, {t_raw[-1]:g}] s")
+        # The padding lies outside the motion; a filter on unevenly spaced times resamples it
+        # (as OpenSim does), and the frames are then at the resampled times.
+        keep = (t_all >= lo - 1e-9) & (t_all <= hi + 1e-9)
+        t_s, q_all, qd_all, qdd_all = t_all[keep], q_all[keep], qd_all[keep], qdd_all[keep]
+    else:
+        t_s = np.asarray(states["t"], dtype=float)
+        q_all = np.array([[c.getDefaultValue() for c in coords]] * t_s.size)
+        qd_all, qdd_all = np.zeros_like(q_all), np.zeros_like(q_all)
+        for arr, key in ((q_all, "q"), (qd_all, "qd"), (qdd_all, "qdd")):
+            arr[:, free_idx] = np.asarray(states[key], dtype=float)
+    muscles = _paths(model)
+    actuators = [model.getActuators().get(i) for i in range(model.getActuators().getSize())]
+    coordinate_actuators = [osim.CoordinateActuator.safeDownCast(a) for a in actuators
+                            if a.get_appliesForce() and a.getConcreteClassName() == "CoordinateActuator"]
+    u_index = _speed_index(model, state, coords)
+    for act in actuators:  # the bias: every force but the actuators'
+        act.setAppliesForce(state, False)
+    solver = osim.InverseDynamicsSolver(model)
+    nu = state.getNU()
+    free_u = [u_index[k] for k in free_idx]
+    out = {k: [] for k in ("M", "bias", "R", "L", "Ldot")}
+    start = time.perf_counter()
+    for q, qd in zip(q_all, qd_all):
+        for c, v, w in zip(coords, q, qd):
+            c.setValue(state, float(v), False)
+            c.setSpeedValue(state, float(w))
+        model.realizeDynamics(state)
+        tau = solver.solve(state, osim.Vector(nu, 0.0))
+        out["bias"].append([-tau.get(i) for i in free_u])
+        mat = osim.Matrix()
+        model.getMatterSubsystem().calcM(state, mat)
+        out["M"].append([[mat.get(i, j) for j in free_u] for i in free_u])
+        out["R"].append([[mu.computeMomentArm(state, coords[k]) for mu in muscles] for k in free_idx])
+        out["L"].append([mu.getLength(state) for mu in muscles])
+        out["Ldot"].append([mu.getLengtheningSpeed(state) for mu in muscles])
+    per_frame_s = (time.perf_counter() - start) / max(len(t_s), 1)
+    result = {k: np.array(v, dtype=float) for k, v in out.items()}
+    result.update(
+        t=t_s, q=q_all[:, free_idx], qd=qd_all[:, free_idx], qdd=qdd_all[:, free_idx],
+        dofs=np.array(free), muscles=np.array([mu.getName() for mu in muscles]),
+        max_isometric_force_N=np.array([_force_per_unit_control(mu) for mu in muscles]),
+        min_control=np.array([mu.getMinControl() for mu in muscles]),
+        max_control=np.array([mu.getMaxControl() for mu in muscles]),
+        actuator_names=np.array([a.getName() for a in coordinate_actuators], dtype=str),
+        actuator_coordinates=np.array([a.get_coordinate() for a in coordinate_actuators], dtype=str),
+        actuator_optimal_force=np.array([a.getOptimalForce() for a in coordinate_actuators], dtype=float),
+        actuator_min_control=np.array([a.getMinControl() for a in coordinate_actuators], dtype=float),
+        actuator_max_control=np.array([a.getMaxControl() for a in coordinate_actuators], dtype=float),
+        build_s_per_frame=np.array(per_frame_s))
+    constrained = [c for c in coordinate_actuators if c.get_coordinate() not in free]
+    if constrained:
+        raise InputError(f"{model_path}: actuator '{constrained[0].getName()}' acts on the constrained "
+                         f"coordinate '{constrained[0].get_coordinate()}'")
+    return result

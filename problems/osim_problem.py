@@ -1,0 +1,210 @@
+"""A benchmark problem from a user's OpenSim files: a model (``.osim``) and a coordinates
+motion (``.mot``/``.sto`` from inverse kinematics, degrees or radians as its header says).
+
+OpenSim builds the frames, in a child process (:mod:`problems.osim_builder`, run through
+:mod:`problems.opensim_tool`), along the recipe of its own Static Optimization; this module
+turns those terms into the same :class:`~problems.frames.FrameSet` as the built-in problems:
+``A = M^-1 R diag(pcsa)`` with ``pcsa = F_max / sigma_max`` (sigma_max = the built-in model's
+31.39 N/cm^2), bounds ``[min_control, max_control] * sigma_max`` (muscle physiology off, as SO
+with ``use_muscle_physiology`` false), and the model's CoordinateActuators as declared actuators.
+
+The frames are cached by the content of both files and the settings (``cache_dir()/osim_frames``):
+a hit skips OpenSim, so workers of a sweep build nothing twice.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from dataclasses import asdict, dataclass
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+
+from problems.actuators import Actuator, with_actuators
+from problems.cache import cache_dir
+from problems.errors import UsageError
+
+#: Bump when the builder's output changes, so that cached frames are rebuilt.
+BUILDER_VERSION = 1
+MOTION_SUFFIXES = (".mot", ".sto")
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+@dataclass(frozen=True)
+class OsimSource:
+    """Where a file problem comes from; ``digest`` covers both files' bytes and the settings."""
+
+    model: str  # absolute path of the .osim
+    motion: str  # absolute path of the coordinates file
+    lowpass_hz: float | None = None  # None: no filter (OpenSim's default)
+    start_s: float | None = None
+    end_s: float | None = None
+    digest: str = ""
+
+    @classmethod
+    def make(cls, model, motion, lowpass_hz=None, start_s=None, end_s=None) -> "OsimSource":
+        """Check the arguments (files exist and have the right kind; numbers make sense)."""
+        model, motion = Path(model).expanduser(), Path(motion).expanduser()
+        for path, suffixes, what in ((model, (".osim",), "model"), (motion, MOTION_SUFFIXES, "motion")):
+            if not path.is_file():
+                raise UsageError(f"{path}: no such {what} file")
+            if path.suffix.lower() not in suffixes:
+                raise UsageError(f"{path}: a {what} file should end in {' or '.join(suffixes)}")
+        _check_motion_values(motion)
+        if lowpass_hz is not None and not (np.isfinite(lowpass_hz) and lowpass_hz > 0):
+            raise UsageError(f"--lowpass-hz must be a finite number > 0, got {lowpass_hz}")
+        for name, v in (("--start", start_s), ("--end", end_s)):
+            if v is not None and not np.isfinite(v):
+                raise UsageError(f"{name} must be a finite time in s, got {v}")
+        if start_s is not None and end_s is not None and end_s <= start_s:
+            raise UsageError(f"--end ({end_s:g} s) must come after --start ({start_s:g} s)")
+        fields = {"model": str(model.resolve()), "motion": str(motion.resolve()),
+                  "lowpass_hz": None if lowpass_hz is None else float(lowpass_hz),
+                  "start_s": None if start_s is None else float(start_s),
+                  "end_s": None if end_s is None else float(end_s)}
+        key = json.dumps({**fields, "model_sha256": _sha256(model), "motion_sha256": _sha256(motion),
+                          "builder": BUILDER_VERSION}, sort_keys=True)
+        return cls(**fields, digest=hashlib.sha256(key.encode()).hexdigest()[:20])
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "OsimSource":
+        return cls(**d)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+    def describe(self) -> str:
+        window = ""
+        if self.start_s is not None or self.end_s is not None:
+            window = f", {self.start_s if self.start_s is not None else 'start'}-{self.end_s or 'end'} s"
+        filt = f", low-pass {self.lowpass_hz:g} Hz" if self.lowpass_hz else ", unfiltered"
+        return f"OpenSim files {Path(self.model).name} + {Path(self.motion).name}{filt}{window}"
+
+
+def _check_motion_values(path: Path) -> None:
+    """Refuse what OpenSim's Storage would read silently wrong: a value that is not a finite
+    number (Storage stops reading there), times that do not increase, rows of unequal length."""
+    from problems.opensim_io import read_storage
+
+    try:
+        _, labels, t, data = read_storage(path)
+    except ValueError as exc:
+        raise UsageError(f"{path}: not a readable motion ({str(exc).splitlines()[0][:200]})") from None
+    bad = np.argwhere(~np.isfinite(data))
+    if bad.size:
+        raise UsageError(f"{path}: value not finite at time {t[bad[0][0]]:g} s, column '{labels[bad[0][1]]}'")
+    if not np.isfinite(t).all() or np.any(np.diff(t) <= 0):
+        k = int(np.argmax(~np.isfinite(t[1:]) | (np.diff(t) <= 0))) + 1
+        raise UsageError(f"{path}: times do not increase at row {k + 1} (t = {t[k]:g} s)")
+
+
+def build_terms(source: OsimSource, use_cache: bool = True) -> dict[str, np.ndarray]:
+    """OpenSim's frame terms along the motion (from the cache when the files are unchanged)."""
+    from problems import opensim_tool
+
+    cached = cache_dir() / "osim_frames" / f"{source.digest}.npz"
+    if use_cache and cached.is_file():
+        try:
+            with np.load(cached) as d:
+                return dict(d)
+        except (OSError, ValueError):  # a damaged cache entry: rebuild it
+            cached.unlink(missing_ok=True)
+    if not opensim_tool.available():
+        raise UsageError(f"{source.model}: OpenSim problems need OpenSim (pip install opensim)")
+    cached.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".npz", dir=cached.parent)
+    os.close(fd)
+    args = ["frames", "--model", source.model, "--motion", source.motion, "--out", tmp]
+    for flag, value in (("--lowpass-hz", source.lowpass_hz), ("--start", source.start_s),
+                        ("--end", source.end_s)):
+        if value is not None:
+            args += [flag, repr(value)]
+    try:
+        opensim_tool.run(*args)
+        os.replace(tmp, cached)  # whole or not at all
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+    with np.load(cached) as d:
+        return dict(d)
+
+
+def terms_at_states(model_path: Path, t_s, q, qd, qdd, workdir: Path) -> dict[str, np.ndarray]:
+    """OpenSim's frame terms of a model at given states (no filter, no spline): the check that
+    the builder is right, on our own exported arm."""
+    from problems import opensim_tool
+
+    workdir.mkdir(parents=True, exist_ok=True)
+    np.savez(workdir / "states.npz", t=t_s, q=q, qd=qd, qdd=qdd)
+    opensim_tool.run("frames", "--model", str(model_path), "--states", str(workdir / "states.npz"),
+                     "--out", str(workdir / "terms.npz"))
+    with np.load(workdir / "terms.npz") as d:
+        return dict(d)
+
+
+def frames_from_terms(terms: dict, max_stress_Ncm2: float):
+    """The FrameSet of OpenSim's terms (physiology off), the model's CoordinateActuators appended."""
+    from problems.frames import assemble, check_problem_arrays
+
+    t = terms["t"]
+    f, m = t.size, terms["muscles"].size
+    pcsa = terms["max_isometric_force_N"] / max_stress_Ncm2
+    lb = np.broadcast_to(terms["min_control"] * max_stress_Ncm2, (f, m)).copy()
+    ub = np.broadcast_to(terms["max_control"] * max_stress_Ncm2, (f, m)).copy()
+    ones = np.ones((f, m))
+    frames = assemble(t, terms["q"], terms["qd"], terms["qdd"], np.zeros((f, 3)), terms["M"], terms["bias"],
+                      terms["R"], terms["L"], terms["Ldot"], pcsa, lb, ub, (ones, ones, ones),
+                      [str(x) for x in terms["muscles"]], [str(x) for x in terms["dofs"]])
+    actuators = tuple(Actuator(str(n), str(c), float(fo), float(lo), float(hi)) for n, c, fo, lo, hi in zip(
+        terms["actuator_names"], terms["actuator_coordinates"], terms["actuator_optimal_force"],
+        terms["actuator_min_control"], terms["actuator_max_control"]))
+    frames = with_actuators(frames, actuators, max_stress_Ncm2)
+    check_problem_arrays(frames.A, frames.b, frames.lb, frames.ub, where="OpenSim frames")
+    return frames, actuators
+
+
+@dataclass(frozen=True, eq=False)
+class OsimProblem:
+    """A problem whose frames OpenSim built from the user's files.  It has no CasADi model of
+    ours (``model`` is None): modes that simulate our model (tracking, trajectory) skip it."""
+
+    name: str
+    source: OsimSource
+    params: tuple = ()
+    model = None
+    motion = None
+    frame_only = False
+
+    @property
+    def description(self) -> str:
+        return self.source.describe()
+
+    @cached_property
+    def _built(self):
+        from problems.model_data import load_model_data
+
+        terms = build_terms(self.source)
+        frames, actuators = frames_from_terms(terms, load_model_data().max_stress_Ncm2)
+        return frames, actuators, float(terms["build_s_per_frame"])
+
+    def frames(self):
+        return self._built[0]
+
+    @property
+    def actuators(self) -> tuple[Actuator, ...]:
+        return self._built[1]
+
+    @property
+    def build_s_per_frame(self) -> float:
+        """OpenSim's time to evaluate one frame's terms, when they were built (not cached)."""
+        return self._built[2]
+
+    @property
+    def has_lower_bounds(self) -> bool:
+        return bool((self.frames().lb != 0).any())

@@ -1,0 +1,185 @@
+"""Problems from OpenSim files (problems.osim_problem): built by OpenSim, checked on our own arm
+against the native frames, and on OpenSim's arm26 against OpenSim's own Static Optimization.
+
+arm26 is reference data in ../shared/opensim-models/ (never copied into the project): the tests
+that need it skip, saying why, where it is absent."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bench.cli import main
+from bench.scoring import certify_run
+from bench.settings import default_settings
+from problems import opensim_tool
+from problems.errors import UsageError
+from problems.osim_export import write_osim
+from problems.osim_problem import OsimProblem, OsimSource, build_terms, frames_from_terms, terms_at_states
+from solvers.registry import get_method
+
+pytestmark = pytest.mark.skipif(not opensim_tool.available(), reason="OpenSim is not installed (pip install opensim)")
+
+ARM26 = Path(__file__).resolve().parents[2] / "shared" / "opensim-models" / "arm26"
+needs_arm26 = pytest.mark.skipif(
+    not (ARM26 / "arm26.osim").is_file(),
+    reason=f"OpenSim's arm26 example is not at {ARM26} (reference data beside the project)")
+
+
+@pytest.fixture(scope="module")
+def arm26():
+    source = OsimSource.make(ARM26 / "arm26.osim", ARM26 / "arm26_InverseKinematics.mot", lowpass_hz=6.0)
+    return OsimProblem("arm26", source)
+
+
+def test_our_arm_through_the_builder_equals_the_native_frames(tmp_path, salute, salute_frames):
+    """Our exported arm (path actuators, min_control 0) evaluated by the OpenSim builder at the
+    native frames' states: M, b, moment arms and bounds equal ours to 1e-8 relative."""
+    data = salute.model.data
+    write_osim(data, tmp_path / "arm30.osim", "path_actuators")
+    fs = salute_frames
+    pick = np.arange(0, fs.n_frames, 25)
+    terms = terms_at_states(tmp_path / "arm30.osim", fs.t_s[pick], fs.q_rad[pick], fs.qd_rad_s[pick],
+                            fs.qdd_rad_s2[pick], tmp_path)
+    theirs, actuators = frames_from_terms(terms, data.max_stress_Ncm2)
+    assert actuators == () and theirs.dofs == data.coordinates and theirs.muscles == data.muscle_names
+    for name in ("M_kgm2", "bias_Nm", "R_m", "A", "b", "lb", "L_m", "Ldot_m_s"):
+        ours, other = getattr(fs, name)[pick], getattr(theirs, name)
+        scale = max(np.abs(ours).max(), 1e-12)
+        assert np.abs(ours - other).max() <= 1e-8 * scale, name
+    # the native ub is 31.39 f_L f_V cos(alpha); with physiology off it is 31.39 itself
+    physiology = (fs.f_L * fs.f_V * fs.cos_alpha)[pick]
+    assert np.abs(fs.ub[pick] / physiology - theirs.ub).max() <= 1e-8 * data.max_stress_Ncm2
+    assert np.allclose(theirs.pcsa_cm2, data.pcsa_cm2, rtol=1e-12)
+
+
+@needs_arm26
+def test_arm26_frames(arm26):
+    fs = arm26.frames()
+    assert fs.dofs == ("r_shoulder_elev", "r_elbow_flex")
+    assert fs.muscles == ("TRIlong", "TRIlat", "TRImed", "BIClong", "BICshort", "BRA")
+    sigma_max = 31.39
+    assert np.allclose(fs.lb, 0.01 * sigma_max) and np.allclose(fs.ub, sigma_max)  # min/max control
+    assert np.allclose(fs.pcsa_cm2[0], 798.52 / sigma_max)
+    # A = M^-1 R diag(pcsa): M A = R pcsa, and b = qdd - M^-1 bias
+    assert np.allclose(np.einsum("fij,fjk->fik", fs.M_kgm2, fs.A), fs.R_m * fs.pcsa_cm2, atol=1e-10)
+    assert np.allclose(np.einsum("fij,fj->fi", fs.M_kgm2, fs.qdd_rad_s2 - fs.b), fs.bias_Nm, atol=1e-10)
+    # the elbow flexes (the motion's point) and the biceps' moment arm about it is positive
+    assert np.degrees(fs.q_rad[-1, 1] - fs.q_rad[0, 1]) > 60
+    assert (fs.R_m[:, 1, fs.muscles.index("BIClong")] > 0).all()
+    assert (fs.R_m[:, 1, fs.muscles.index("TRIlong")] < 0).all()
+
+
+@needs_arm26
+def test_arm26_exact_qp_equals_opensim_static_optimization(arm26, tmp_path):
+    """OpenSim SO (physiology off, converged to 1e-8) on the same files and filter against our
+    exact bounded QP on the problem's frames: forces agree to 1e-3 of the peak force on the
+    interior frames (the outer 10 % of the window dropped); SO's answer meets the dynamics to 1e-5."""
+    settings = default_settings()
+    settings["opensim"]["so_tolerance"] = 1e-8
+    so = get_method("opensim_so").run(arm26, "physiology_off", "open_loop", settings, tmp_path)
+    qp = get_method("qp_bounded").run(arm26, "dual_newton", "open_loop", settings, tmp_path)
+    assert certify_run(qp)["passed"].all()
+    # SO meets the dynamics to IPOPT's constraint tolerance (~2e-6 rad/s^2 here), not always our 1e-6
+    assert np.nanmax(certify_run(so)["residual"]) < 1e-5
+    idx = np.searchsorted(qp.t_s, so.t_s - 1e-9)
+    assert np.abs(qp.t_s[idx] - so.t_s).max() < 1e-6
+    pcsa = arm26.frames().pcsa_cm2
+    f_qp, f_so = qp.sigma_Ncm2[idx] * pcsa, so.sigma_Ncm2 * pcsa
+    k = len(idx) // 10
+    interior = slice(k, len(idx) - k)
+    peak = np.abs(f_qp).max()
+    assert np.abs(f_qp - f_so)[interior].max() <= 1e-3 * peak
+
+
+@needs_arm26
+def test_arm26_through_the_harness(tmp_path, capsys):
+    out = tmp_path / "run"
+    code = main(["run", "--osim", str(ARM26 / "arm26.osim"), "--motion", str(ARM26 / "arm26_InverseKinematics.mot"),
+                 "--lowpass-hz", "6", "--solver", "pinv", "--out", str(out)])
+    assert code == 0
+    import pandas as pd
+
+    row = pd.read_csv(out / "summary.csv").iloc[0]
+    assert row["problem"] == "arm26" and row["status"] == "skipped" and "lb != 0" in row["message"]
+    code = main(["run", "--osim", str(ARM26 / "arm26.osim"), "--motion", str(ARM26 / "arm26_InverseKinematics.mot"),
+                 "--lowpass-hz", "6", "--solver", "qp_bounded", "--mode", "tracking", "--out", str(tmp_path / "t")])
+    row = pd.read_csv(tmp_path / "t" / "summary.csv").iloc[0]
+    assert row["status"] == "skipped" and "comes from OpenSim files" in row["message"]
+
+
+@needs_arm26
+def test_frames_are_cached_by_content(tmp_path, monkeypatch):
+    monkeypatch.setenv("REDUNDANCY_BENCH_CACHE", str(tmp_path / "cache"))
+    motion = tmp_path / "ik.mot"
+    motion.write_bytes((ARM26 / "arm26_InverseKinematics.mot").read_bytes())
+    source = OsimSource.make(ARM26 / "arm26.osim", motion)
+    first = build_terms(source)
+    assert len(list((tmp_path / "cache" / "osim_frames").glob("*.npz"))) == 1
+    again = build_terms(source)
+    assert all(np.array_equal(first[k], again[k]) for k in first if k != "build_s_per_frame")
+    # an edited motion is another problem
+    text = motion.read_text().replace("-0.05440752", "-0.05440000")
+    motion.write_text(text)
+    assert OsimSource.make(ARM26 / "arm26.osim", motion).digest != source.digest
+
+
+def _write_mot(path: Path, columns: list[str], rows: np.ndarray) -> Path:
+    header = (f"Coordinates\nversion=1\nnRows={len(rows)}\nnColumns={len(columns) + 1}\ninDegrees=yes\nendheader\n"
+              + "\t".join(["time", *columns]) + "\n")
+    path.write_text(header + "".join("\t".join(f"{v:.8f}" for v in r) + "\n" for r in rows))
+    return path
+
+
+@needs_arm26
+@pytest.mark.parametrize("case", ["missing_column", "extra_column", "window", "no_muscles", "missing_file",
+                                  "nan"])
+def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, case):
+    t = np.linspace(0, 1, 61)
+    model, motion, extra = ARM26 / "arm26.osim", ARM26 / "arm26_InverseKinematics.mot", []
+    if case == "missing_column":
+        motion = _write_mot(tmp_path / "m.mot", ["r_shoulder_elev"], np.c_[t, 10 * t])
+        expect = ["m.mot", "no column for coordinate(s) r_elbow_flex"]
+    elif case == "extra_column":
+        motion = _write_mot(tmp_path / "m.mot", ["r_shoulder_elev", "r_elbow_flex", "wrist"],
+                            np.c_[t, 10 * t, 90 * t, t])
+        expect = ["m.mot", "wrist", "name no coordinate"]
+    elif case == "window":
+        extra = ["--start", "0.5", "--end", "3.0"]
+        expect = ["arm26_InverseKinematics.mot", "window [0.5, 3] s is not inside the motion"]
+    elif case == "no_muscles":
+        text = (ARM26 / "arm26.osim").read_text()
+        start, end = text.index("<ForceSet"), text.index("</ForceSet>") + len("</ForceSet>")
+        model = tmp_path / "bare.osim"
+        model.write_text(text[:start] + '<ForceSet name="forceset"><objects /></ForceSet>' + text[end:])
+        expect = ["bare.osim", "no muscles"]
+    elif case == "missing_file":
+        motion = tmp_path / "nowhere.mot"
+        expect = ["nowhere.mot", "no such motion file"]
+    else:
+        rows = np.c_[t, 10 * t, 90 * t]
+        rows[20, 2] = np.nan
+        motion = _write_mot(tmp_path / "m.mot", ["r_shoulder_elev", "r_elbow_flex"], rows)
+        expect = ["m.mot", "not finite", "r_elbow_flex"]
+    out = tmp_path / "out"
+    code = main(["run", "--osim", str(model), "--motion", str(motion), "--solver", "qp_bounded", "--out", str(out),
+                 *extra])
+    err = capsys.readouterr().err.strip()
+    assert code == 2
+    assert len(err.splitlines()) == 1, err
+    for text in expect:
+        assert text in err
+    assert not out.exists()
+
+
+def test_a_name_of_a_built_in_problem_is_refused(tmp_path):
+    model, motion = tmp_path / "salute.osim", tmp_path / "m.mot"
+    model.write_text("<OpenSimDocument />")
+    motion.write_text("")
+    from argparse import Namespace
+
+    from problems.registry import file_problems
+
+    args = Namespace(osim=str(model), motion=str(motion), lowpass_hz=None, start=None, end=None, name=None)
+    with pytest.raises(UsageError, match="built-in problem"):
+        file_problems(args)
