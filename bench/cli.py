@@ -194,7 +194,7 @@ def case_params(args) -> dict:
 def cmd_run(args) -> int:
     from solvers.registry import backends_for
 
-    if not (args.problem or args.osim):
+    if not (args.problem or args.osim or args.motion):
         raise UsageError("run: give --problem NAME or --osim M.osim --motion ik.mot")
     backend = args.backend or backends_for(args.solver)[0]
     params = case_params(args)

@@ -46,10 +46,13 @@ class OsimSource:
     lowpass_hz: float | None = None  # None: no filter (OpenSim's default)
     start_s: float | None = None
     end_s: float | None = None
+    #: Every muscle's min_control replaced by this (None: the model's own), e.g. 0 for the
+    #: pseudoinverse, which needs lb = 0; OpenSim SO then runs on a copy of the model edited so.
+    min_control: float | None = None
     digest: str = ""
 
     @classmethod
-    def make(cls, model, motion, lowpass_hz=None, start_s=None, end_s=None) -> "OsimSource":
+    def make(cls, model, motion, lowpass_hz=None, start_s=None, end_s=None, min_control=None) -> "OsimSource":
         """Check the arguments (files exist and have the right kind; numbers make sense)."""
         model, motion = Path(model).expanduser(), Path(motion).expanduser()
         for path, suffixes, what in ((model, (".osim",), "model"), (motion, MOTION_SUFFIXES, "motion")):
@@ -63,12 +66,15 @@ class OsimSource:
         for name, v in (("--start", start_s), ("--end", end_s)):
             if v is not None and not np.isfinite(v):
                 raise UsageError(f"{name} must be a finite time in s, got {v}")
+        if min_control is not None and not (np.isfinite(min_control) and 0 <= min_control <= 1):
+            raise UsageError(f"--min-control must be in [0, 1], got {min_control}")
         if start_s is not None and end_s is not None and end_s <= start_s:
             raise UsageError(f"--end ({end_s:g} s) must come after --start ({start_s:g} s)")
         fields = {"model": str(model.resolve()), "motion": str(motion.resolve()),
                   "lowpass_hz": None if lowpass_hz is None else float(lowpass_hz),
                   "start_s": None if start_s is None else float(start_s),
-                  "end_s": None if end_s is None else float(end_s)}
+                  "end_s": None if end_s is None else float(end_s),
+                  "min_control": None if min_control is None else float(min_control)}
         key = json.dumps({**fields, "model_sha256": _sha256(model), "motion_sha256": _sha256(motion),
                           "builder": BUILDER_VERSION}, sort_keys=True)
         return cls(**fields, digest=hashlib.sha256(key.encode()).hexdigest()[:20])
@@ -85,7 +91,8 @@ class OsimSource:
         if self.start_s is not None or self.end_s is not None:
             window = f", {self.start_s if self.start_s is not None else 'start'}-{self.end_s or 'end'} s"
         filt = f", low-pass {self.lowpass_hz:g} Hz" if self.lowpass_hz else ", unfiltered"
-        return f"OpenSim files {Path(self.model).name} + {Path(self.motion).name}{filt}{window}"
+        floor = "" if self.min_control is None else f", min_control {self.min_control:g}"
+        return f"OpenSim files {Path(self.model).name} + {Path(self.motion).name}{filt}{window}{floor}"
 
 
 def _check_motion_values(path: Path) -> None:
@@ -148,14 +155,16 @@ def terms_at_states(model_path: Path, t_s, q, qd, qdd, workdir: Path) -> dict[st
         return dict(d)
 
 
-def frames_from_terms(terms: dict, max_stress_Ncm2: float):
-    """The FrameSet of OpenSim's terms (physiology off), the model's CoordinateActuators appended."""
+def frames_from_terms(terms: dict, max_stress_Ncm2: float, min_control: float | None = None):
+    """The FrameSet of OpenSim's terms (physiology off), the model's CoordinateActuators appended;
+    ``min_control`` replaces every muscle's own."""
     from problems.frames import assemble, check_problem_arrays
 
     t = terms["t"]
     f, m = t.size, terms["muscles"].size
     pcsa = terms["max_isometric_force_N"] / max_stress_Ncm2
-    lb = np.broadcast_to(terms["min_control"] * max_stress_Ncm2, (f, m)).copy()
+    floor = terms["min_control"] if min_control is None else np.full(m, min_control)
+    lb = np.broadcast_to(floor * max_stress_Ncm2, (f, m)).copy()
     ub = np.broadcast_to(terms["max_control"] * max_stress_Ncm2, (f, m)).copy()
     ones = np.ones((f, m))
     frames = assemble(t, terms["q"], terms["qd"], terms["qdd"], np.zeros((f, 3)), terms["M"], terms["bias"],
@@ -190,7 +199,7 @@ class OsimProblem:
         from problems.model_data import load_model_data
 
         terms = build_terms(self.source)
-        frames, actuators = frames_from_terms(terms, load_model_data().max_stress_Ncm2)
+        frames, actuators = frames_from_terms(terms, load_model_data().max_stress_Ncm2, self.source.min_control)
         return frames, actuators, float(terms["build_s_per_frame"])
 
     def frames(self):

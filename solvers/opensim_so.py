@@ -31,6 +31,9 @@ class OpenSimSO(OpenSimMethod):
     def skip(self, problem, backend: str, mode: str) -> str | None:
         if getattr(problem, "source", None) is None:
             return super().skip(problem, backend, mode)
+        if problem.source.min_control is not None:
+            return (f"{self.name}: the problem replaces the model's min_control (--min-control); SO runs on the "
+                    "model as it is (OpenSim's Thelen muscles refuse a min_control below 0.01)")
         if backend == "physiology_on":
             return (f"{self.name}[physiology_on]: the frames of a problem from OpenSim files have physiology "
                     "off (bounds from min/max control); force-length-velocity bounds are not built yet")
@@ -77,6 +80,7 @@ class OpenSimSO(OpenSimMethod):
                 "--t0", repr(float(fs.t_s[0])), "--t1", repr(float(fs.t_s[-1]))]
         if source.lowpass_hz is not None:
             args += ["--lowpass-hz", repr(source.lowpass_hz)]
+
         opensim_tool.run(*args)
         run = json.loads((work / "so_run.json").read_text())
         _, labels, t_so, force = read_storage(Path(run["force_file"]))

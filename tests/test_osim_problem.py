@@ -180,6 +180,35 @@ def test_a_name_of_a_built_in_problem_is_refused(tmp_path):
 
     from problems.registry import file_problems
 
-    args = Namespace(osim=str(model), motion=str(motion), lowpass_hz=None, start=None, end=None, name=None)
+    args = Namespace(osim=str(model), motion=str(motion), lowpass_hz=None, start=None, end=None, name=None,
+                     min_control=None)
     with pytest.raises(UsageError, match="built-in problem"):
         file_problems(args)
+
+
+@needs_arm26
+def test_min_control_zero_lets_the_pseudoinverse_run(tmp_path):
+    import pandas as pd
+
+    out = tmp_path / "floor0"
+    args = ["--osim", str(ARM26 / "arm26.osim"), "--motion", str(ARM26 / "arm26_InverseKinematics.mot"),
+            "--lowpass-hz", "6", "--min-control", "0", "--out", str(out)]
+    assert main(["run", *args, "--solver", "pinv"]) == 0
+    row = pd.read_csv(out / "summary.csv").iloc[0]
+    assert row["status"] == "ok" and row["frames_solved"] == row["frames"]
+    # its cost is never below the exact optimum's by more than its certificate's slack
+    assert row["gap_p2_pct"] > -0.01
+
+
+MOBL = Path(__file__).resolve().parents[2] / "shared" / "reference-models" / "MoBL_ARMS_tutorial_33"
+
+
+@pytest.mark.skipif(not (MOBL / "MoBL_ARMS_module6_7_CMC.osim").is_file(),
+                    reason=f"MoBL-ARMS is not at {MOBL} (reference data beside the project)")
+@needs_arm26
+def test_a_model_with_coupled_coordinates_is_refused_naming_the_constraint(tmp_path, capsys):
+    code = main(["run", "--osim", str(MOBL / "MoBL_ARMS_module6_7_CMC.osim"), "--motion",
+                 str(ARM26 / "arm26_InverseKinematics.mot"), "--solver", "qp_bounded", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "CoordinateCouplerConstraint" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "o").exists()
