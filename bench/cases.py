@@ -190,7 +190,7 @@ def run_case(case: Case, settings: dict, problems: dict, workdir: Path) -> tuple
     elif problem.frame_only and case.mode not in honoured:
         reason = (f"problem setting strength_scale changes the frame problems, not the model that "
                   f"{case.solver} in mode {case.mode} works on (modes that do: {', '.join(honoured) or 'none'})")
-    elif problem.actuators and case.mode not in honoured:
+    elif problem.actuators and case.mode not in honoured and not (problem.model is None and case.mode in on_files):
         reason = (f"{case.solver} in mode {case.mode} does not honour declared actuators "
                   f"(problem {case.problem} declares {len(problem.actuators)}; "
                   f"modes that do: {', '.join(honoured) or 'none'})")

@@ -188,7 +188,8 @@ def write_opensim_results(out: Path, case, res, muscles, coordinates) -> list[Pa
     tables = [("stress_Ncm2", list(muscles), res.sigma_Ncm2[:, :m]),
               ("activation", list(muscles), res.activation[:, :m])]
     if res.actuators:
-        tables.append(("actuator_Nm", list(res.actuators), res.actuator_Nm))
+        labels = [f"{a}_{u}" for a, u in zip(res.actuators, res.units)]
+        tables.append(("actuator_force", labels, res.actuator_force))
     for name, labels, data in tables:
         path = folder / f"{stem}_{name}.sto"
         write_storage(path, res.t_s, labels, np.nan_to_num(data, nan=0.0), name=f"{stem} {name}")

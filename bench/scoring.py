@@ -128,12 +128,17 @@ def score(case, run: Run, threshold_Ncm2: float, dofs: tuple[str, ...], tol: Tol
     above = sig0[:, :m] - np.nan_to_num(run.lb[:, :m])  # a muscle held at its minimum is not recruited
     frames["active"] = np.where(solved, np.sum(above > threshold_Ncm2, axis=1), np.nan)
     actuator_max = None
+    units_present = ()
     if run.actuators:
-        torque = run.actuator_Nm
+        force = run.actuator_force
         for j, name in enumerate(run.actuators):
-            frames[f"actuator_{name}_Nm"] = np.where(solved, torque[:, j], np.nan)
-        actuator_max = np.where(solved, np.max(np.abs(np.nan_to_num(torque)), axis=1), np.nan)
-        frames["actuator_max_Nm"] = actuator_max
+            frames[f"actuator_{name}_{run.units[j]}"] = np.where(solved, force[:, j], np.nan)
+        units_present = tuple(u for u in ("Nm", "N") if u in run.units)
+        for unit in units_present:  # torques and forces apart
+            cols = [j for j, u in enumerate(run.units) if u == unit]
+            frames[f"actuator_max_{unit}"] = np.where(
+                solved, np.max(np.abs(np.nan_to_num(force[:, cols])), axis=1), np.nan)
+        actuator_max = np.where(solved, np.max(np.abs(np.nan_to_num(force)), axis=1), np.nan)
     zeros = np.zeros(n_frames)
     eliminated = run.eliminated if run.eliminated is not None else zeros
     saturated = run.saturated if run.saturated is not None else zeros
@@ -210,7 +215,8 @@ def score(case, run: Run, threshold_Ncm2: float, dofs: tuple[str, ...], tol: Tol
     }
     if actuator_max is not None:
         row["actuators"] = len(run.actuators)
-        row["actuator_max_Nm"] = worst("actuator_max_Nm")
+        for unit in units_present:
+            row[f"actuator_max_{unit}"] = worst(f"actuator_max_{unit}")
         row["frames_using_actuators"] = int(np.sum(actuator_max > RESERVE_USED))
     row.update(_against_desired(run, frames, solved))
     if reserve_max is not None:
@@ -288,7 +294,7 @@ def summary_columns(dofs) -> list[str]:
     per_dof = [f"{k}_error_{d}_deg" for d in dofs for k in ("rms", "max")]
     extra = ["replay_drift_deg_max", "replay_time_to_1deg_s", "constraint_violation_max", "ipopt_status",
              "mesh_intervals", "compile_s", "derivatives", "reserve_max_Nm", "reserve_max_rad_s2",
-             "frames_needing_reserves", "actuators", "actuator_max_Nm", "frames_using_actuators",
+             "frames_needing_reserves", "actuators", "actuator_max_Nm", "actuator_max_N", "frames_using_actuators",
              "gap_desired_p2_pct", "gap_desired_p2_worst_pct", "gap_desired_p2_worst_t_s", "nodes_off_desired",
              "stress_desired_dev_max_Ncm2", "qd_error_max_rad_s",
              "qdd_error_max_rad_s2",

@@ -62,15 +62,31 @@ def with_actuators(frames, actuators: tuple[Actuator, ...], max_stress_Ncm2: flo
     for a in actuators:
         a.check(frames.dofs)
     n, k = len(frames.dofs), len(actuators)
-    per_unit_Nm = np.array([a.optimal_force_Nm / max_stress_Ncm2 for a in actuators])
     select = np.zeros((n, k))
     for j, a in enumerate(actuators):
-        select[frames.dofs.index(a.coordinate), j] = per_unit_Nm[j]
-    cols = np.linalg.solve(frames.M_kgm2, np.broadcast_to(select, (frames.n_frames, n, k)))
-    lo = np.array([a.min_control for a in actuators]) * max_stress_Ncm2
-    hi = np.array([a.max_control for a in actuators]) * max_stress_Ncm2
+        select[frames.dofs.index(a.coordinate), j] = a.optimal_force_Nm
+    return append_actuator_columns(
+        frames, names, np.broadcast_to(select, (frames.n_frames, n, k)),
+        np.array([a.min_control for a in actuators]), np.array([a.max_control for a in actuators]),
+        np.array([a.optimal_force_Nm for a in actuators]), ("Nm",) * k, max_stress_Ncm2)
+
+
+def append_actuator_columns(frames, names, per_control, min_control, max_control, optimal_force, units,
+                            max_stress_Ncm2: float):
+    """The frame set with actuator columns appended, for any actuator whose generalized force
+    at control 1 is known per frame: ``per_control`` (F, n, k) (e.g. OpenSim's PointActuators,
+    whose generalized force depends on the posture).  The variable is ``x = control * sigma_max``;
+    the column is ``M^-1 per_control / sigma_max``; bounds ``[min, max]_control * sigma_max``
+    (infinite where the control is unbounded, as in OpenSim's reserve files)."""
+    k = len(names)
+    if k == 0:
+        return frames
+    cols = np.linalg.solve(frames.M_kgm2, np.asarray(per_control, dtype=float) / max_stress_Ncm2)
+    lo = np.asarray(min_control, dtype=float) * max_stress_Ncm2
+    hi = np.asarray(max_control, dtype=float) * max_stress_Ncm2
     f = frames.n_frames
     return replace(frames, A=np.concatenate([frames.A, cols], axis=2),
                    lb=np.concatenate([frames.lb, np.broadcast_to(lo, (f, k))], axis=1),
                    ub=np.concatenate([frames.ub, np.broadcast_to(hi, (f, k))], axis=1),
-                   actuators=tuple(names), actuator_Nm_per_unit=per_unit_Nm)
+                   actuators=tuple(names), actuator_force_per_unit=np.asarray(optimal_force, float) / max_stress_Ncm2,
+                   actuator_units=tuple(units))

@@ -12,11 +12,12 @@ from problems.registry import Problem
 def export_frames(problem: Problem, path: Path) -> None:
     """Write ``t, q, qd, qdd, M, R, L, A, b, ub, pcsa, muscles, dofs`` (and more) to exactly
     ``path``.  A and lb/ub include the problem's declared actuators (named in ``actuators``,
-    their columns after the muscles', ``actuator_Nm_per_unit``)."""
+    their columns after the muscles', ``actuator_force_per_unit`` into ``actuator_units``)."""
     fs = problem.frames()
     extra = {}
     if fs.actuators:
-        extra = {"actuators": np.array(fs.actuators), "actuator_Nm_per_unit": fs.actuator_Nm_per_unit}
+        extra = {"actuators": np.array(fs.actuators), "actuator_force_per_unit": fs.actuator_force_per_unit,
+                 "actuator_units": np.array(fs.actuator_units or ("Nm",) * len(fs.actuators))}
     with open(path, "wb") as fh:  # a file object: numpy adds no ".npz" to the name
         np.savez_compressed(
             fh, t=fs.t_s, q=fs.q_rad, qd=fs.qd_rad_s, qdd=fs.qdd_rad_s2, M=fs.M_kgm2, R=fs.R_m,

@@ -30,11 +30,15 @@ def check_problem_arrays(A, b, lb, ub, where: str = "frames", finite: bool = Tru
             raise FrameError(f"{where}: {name} has shape {arr.shape}, expected {shape} "
                              f"to match A {A.shape}")
     # Each check is one pass over the array; the offending entry is located only on failure.
-    for name, arr in (("A", A), ("b", b), ("lb", lb)) if finite else (("lb", lb),):
+    for name, arr in (("A", A), ("b", b)) if finite else ():
         if not np.isfinite(arr).all():
             bad = np.argwhere(~np.isfinite(arr))
             raise FrameError(f"{where}: {name} is not finite at frame {int(bad[0][0])} "
                              f"(index {tuple(int(v) for v in bad[0][1:])})")
+    if not (lb < np.inf).all():  # -inf is an unbounded actuator (OpenSim's reserves); NaN or +inf is wrong
+        bad = np.argwhere(~(lb < np.inf))
+        raise FrameError(f"{where}: lb is NaN or +inf at frame {int(bad[0][0])} "
+                         f"(index {tuple(int(v) for v in bad[0][1:])})")
     if not (ub >= lb).all():  # also false where ub is NaN
         if np.isnan(ub).any():
             f = int(np.argwhere(np.isnan(ub))[0][0])
@@ -69,9 +73,11 @@ class FrameSet:
     muscles: tuple[str, ...]
     dofs: tuple[str, ...]
     #: Declared actuators (:mod:`problems.actuators`): their columns follow the muscles'
-    #: in A, lb and ub; ``actuator_Nm_per_unit`` (k,) turns their variable into N m.
+    #: in A, lb and ub; ``actuator_force_per_unit`` (k,) turns their variable into their force
+    #: in ``actuator_units`` ("Nm" for torques, "N" for forces).
     actuators: tuple[str, ...] = ()
-    actuator_Nm_per_unit: np.ndarray | None = None
+    actuator_force_per_unit: np.ndarray | None = None
+    actuator_units: tuple[str, ...] = ()
 
     @property
     def n_frames(self) -> int:

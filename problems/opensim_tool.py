@@ -128,7 +128,7 @@ def reference_geometry(reference_dir: Path, postures: np.ndarray, muscles: list[
 
 
 # The part of a tool setup file that every tool here shares: model, output, time range.
-_TOOL_COMMON = """<model_file>{model}</model_file><replace_force_set>false</replace_force_set><force_set_files />
+_TOOL_COMMON = """<model_file>{model}</model_file><replace_force_set>false</replace_force_set>{force_set}
 <results_directory>{out}</results_directory><output_precision>12</output_precision>
 <initial_time>{t0}</initial_time><final_time>{t1}</final_time>
 """
@@ -153,10 +153,11 @@ SO_SETUP = """<?xml version="1.0" encoding="UTF-8" ?>
 
 def static_optimization(model_path: Path, motion_path: Path, out_dir: Path, physiology: bool,
                         tolerance: float, t0: float, t1: float, external_loads: Path | None = None,
-                        lowpass_hz: float | None = None) -> dict:
+                        lowpass_hz: float | None = None, actuators: Path | None = None) -> dict:
     """OpenSim's Static Optimization (AnalyzeTool + StaticOptimization, exponent 2; the
     coordinates low-passed at ``lowpass_hz`` or, by default, not filtered) on a model and
-    motion, from a setup file written to ``out_dir``; OpenSim's result files land there too.
+    motion (plus the actuators of a ForceSet file, e.g. reserves), from a setup file written to
+    ``out_dir``; OpenSim's result files land there too.
     Returns the tool's wall time and the result paths."""
     import time
 
@@ -166,6 +167,7 @@ def static_optimization(model_path: Path, motion_path: Path, out_dir: Path, phys
     out_dir.mkdir(parents=True, exist_ok=True)
     setup = out_dir / "so_setup.xml"
     setup.write_text(SO_SETUP.format(model=model_path.resolve(), out=out_dir.resolve(), t0=t0, t1=t1,
+                                     force_set=_force_set(actuators),
                                      physiology="true" if physiology else "false",
                                      tolerance=tolerance, motion=motion_path.resolve(),
                                      external=_external(external_loads),
@@ -260,6 +262,7 @@ def computed_muscle_control(model_path: Path, motion_path: Path, out_dir: Path, 
                      + "</objects><groups /></CMC_TaskSet></OpenSimDocument>\n")
     setup = out_dir / "cmc_setup.xml"
     setup.write_text(CMC_SETUP.format(model=model_path.resolve(), out=out_dir.resolve(), t0=t0, t1=t1,
+                                      force_set=_force_set(None),
                                       motion=motion_path.resolve(), tasks=tasks.resolve(), window=window_s,
                                       external=_external(external_loads)))
     tool = osim.CMCTool(str(setup))
@@ -297,6 +300,39 @@ def spline_kinematics(model_path: Path, motion_path: Path, times: np.ndarray) ->
     return out
 
 
+def inverse_dynamics(model_path: Path, motion_path: Path, out_dir: Path, t0: float, t1: float,
+                     lowpass_hz: float | None = None, external_loads: Path | None = None) -> dict:
+    """OpenSim's InverseDynamicsTool with the muscles excluded: the generalized forces the
+    motion needs (N m, N), one column per coordinate."""
+    import opensim as osim
+
+    osim.Logger.setLevelString("error")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    model = osim.Model(str(model_path))  # kept alive while the tool uses it
+    model.initSystem()
+    tool = osim.InverseDynamicsTool()
+    tool.setModel(model)
+    tool.setCoordinatesFileName(str(motion_path))
+    tool.setLowpassCutoffFrequency(-1.0 if lowpass_hz is None else float(lowpass_hz))
+    if external_loads is not None:
+        tool.setExternalLoadsFileName(str(external_loads))
+    tool.setStartTime(t0)
+    tool.setEndTime(t1)
+    excluded = osim.ArrayStr()
+    excluded.append("Muscles")
+    tool.setExcludedForces(excluded)
+    tool.setResultsDir(str(out_dir))
+    tool.setOutputGenForceFileName("inverse_dynamics.sto")
+    if not tool.run():
+        raise RuntimeError("InverseDynamicsTool failed")
+    return {"file": str(out_dir / "inverse_dynamics.sto")}
+
+
+def _force_set(path: Path | None) -> str:
+    """A ``<force_set_files>`` entry: actuators added to the model's own (not replacing them)."""
+    return "<force_set_files />" if path is None else f"<force_set_files>{Path(path).resolve()}</force_set_files>"
+
+
 def _external(path: Path | None) -> str:
     """An ``<external_loads_file>`` entry: the absolute path, or empty for no loads."""
     return "" if path is None else str(Path(path).resolve())
@@ -330,6 +366,7 @@ def main(argv: list[str] | None = None) -> int:
     so.add_argument("--physiology", type=int, default=0)
     so.add_argument("--tolerance", type=float, default=1e-4)
     so.add_argument("--lowpass-hz", type=float, default=None)
+    so.add_argument("--actuators", type=Path, default=None, help="a ForceSet .xml added to the model's forces")
     mo = _tool_parser(sub, "moco")
     mo.add_argument("--mesh", type=float, default=0.02)
     mo.add_argument("--tolerance", type=float, default=1e-3)
@@ -345,19 +382,29 @@ def main(argv: list[str] | None = None) -> int:
     fr.add_argument("--lowpass-hz", type=float)
     fr.add_argument("--start", type=float)
     fr.add_argument("--end", type=float)
+    fr.add_argument("--external-loads", help="an OpenSim ExternalLoads .xml")
+    fr.add_argument("--actuators", help="an OpenSim ForceSet .xml of Coordinate/Point/TorqueActuators")
     fr.add_argument("--out", required=True, help="output .npz")
+    idt = _tool_parser(sub, "id")
+    idt.add_argument("--lowpass-hz", type=float, default=None)
     k = sub.add_parser("kinematics")
     k.add_argument("--model", required=True)
     k.add_argument("--motion", required=True)
     k.add_argument("--times", required=True, help=".npy of times (s)")
     k.add_argument("--out", required=True, help="output .npz")
     args = parser.parse_args(argv)
-    if args.cmd == "frames":
+    if args.cmd == "id":
+        res = inverse_dynamics(Path(args.model), Path(args.motion), Path(args.out), args.t0, args.t1,
+                               args.lowpass_hz, args.external_loads)
+        (Path(args.out) / "id_run.json").write_text(json.dumps(res))
+    elif args.cmd == "frames":
         from problems.osim_builder import InputError, build
 
         try:
             res = build(Path(args.model), Path(args.motion) if args.motion else None, args.lowpass_hz,
-                        args.start, args.end, dict(np.load(args.states)) if args.states else None)
+                        args.start, args.end, dict(np.load(args.states)) if args.states else None,
+                        Path(args.external_loads) if args.external_loads else None,
+                        Path(args.actuators) if args.actuators else None)
         except InputError as exc:
             print(exc, file=sys.stderr)
             return INPUT_ERROR
@@ -376,7 +423,7 @@ def main(argv: list[str] | None = None) -> int:
     elif args.cmd == "so":
         res = static_optimization(Path(args.model), Path(args.motion), Path(args.out),
                                   bool(args.physiology), args.tolerance, args.t0, args.t1,
-                                  args.external_loads, args.lowpass_hz)
+                                  args.external_loads, args.lowpass_hz, args.actuators)
         (Path(args.out) / "so_run.json").write_text(json.dumps(res))
     elif args.cmd == "reference":
         res = reference_geometry(Path(args.reference_dir), np.load(args.postures),

@@ -27,18 +27,61 @@ class InputError(ValueError):
     """A problem with the user's files, named in one line."""
 
 
-def _load_model(model_path: Path):
+def _load_model(model_path: Path, external_loads: Path | None = None, actuators_file: Path | None = None):
+    """The model with the external loads and the actuators of a ForceSet file added, built."""
     import opensim as osim
 
     if not model_path.is_file():
         raise InputError(f"{model_path}: no such model file")
     try:
         model = osim.Model(str(model_path))
+    except Exception as exc:  # OpenSim's own parse error
+        raise InputError(f"{model_path}: OpenSim cannot read this model ({_first_line(exc)})") from None
+    if actuators_file is not None:
+        _add_actuators(model, Path(actuators_file))
+    if external_loads is not None:
+        try:
+            model.addModelComponent(osim.ExternalLoads(str(external_loads), True))
+        except Exception as exc:
+            raise InputError(f"{external_loads}: OpenSim cannot read these external loads ({_first_line(exc)})"
+                             ) from None
+    try:
         state = model.initSystem()
-    except Exception as exc:  # OpenSim's own parse or build error
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise InputError(f"{model_path}: OpenSim cannot build this model ({first})") from None
+    except Exception as exc:  # e.g. a load applied to a body the model lacks
+        where = external_loads if external_loads is not None else model_path
+        raise InputError(f"{where}: OpenSim cannot build the model with it ({_first_line(exc)})") from None
     return model, state
+
+
+def _first_line(exc: Exception) -> str:
+    text = str(exc).strip()
+    return (text.splitlines()[0] if text else type(exc).__name__)[:300]
+
+
+ACTUATOR_KINDS = ("CoordinateActuator", "PointActuator", "TorqueActuator")
+
+
+def _add_actuators(model, path: Path) -> None:
+    """The actuators of an OpenSim ForceSet file (a pipeline's reserves), added to the model."""
+    import opensim as osim
+
+    try:
+        forces = osim.ForceSet(str(path))
+    except Exception as exc:
+        raise InputError(f"{path}: OpenSim cannot read this ForceSet ({_first_line(exc)})") from None
+    coords = model.getCoordinateSet()
+    for i in range(forces.getSize()):
+        force = forces.get(i)
+        kind = force.getConcreteClassName()
+        if kind not in ACTUATOR_KINDS:
+            raise InputError(f"{path}: '{force.getName()}' is a {kind}; an actuator file holds "
+                             f"{', '.join(ACTUATOR_KINDS)}")
+        if kind == "CoordinateActuator":
+            coordinate = osim.CoordinateActuator.safeDownCast(force).get_coordinate()
+            if not coords.contains(coordinate):
+                raise InputError(f"{path}: actuator '{force.getName()}' acts on coordinate '{coordinate}', "
+                                 "which the model does not have")
+        model.addForce(force.clone())
 
 
 def _check_model(model, state, model_path: Path) -> None:
@@ -54,9 +97,9 @@ def _check_model(model, state, model_path: Path) -> None:
         if not act.get_appliesForce():
             continue
         kind = act.getConcreteClassName()
-        if _path_actuator(act) is None and kind != "CoordinateActuator":
+        if _path_actuator(act) is None and kind not in ACTUATOR_KINDS:
             raise InputError(f"{model_path}: actuator '{act.getName()}' is a {kind}; the frame builder takes "
-                             "muscles (and other path actuators) and CoordinateActuators")
+                             f"muscles (and other path actuators) and {', '.join(ACTUATOR_KINDS)}")
     if not _paths(model):
         raise InputError(f"{model_path}: the model has no muscles")
 
@@ -149,9 +192,9 @@ def _kinematics(model, motion_path: Path, model_path: Path, lowpass_hz: float | 
         else:  # a constrained coordinate the motion leaves out: its default value
             q_all[:, k] = coords.get(name).getDefaultValue()
     q_store = _make_storage(t_all, q_all, all_names)
-    qd = _spline_derivative(q_store, all_names)
-    qdd = _spline_derivative(_make_storage(t_all, qd, all_names), all_names)
-    return t_raw, t_all, q_all, qd, qdd
+    qd, qdd_of_q = _spline_derivative(q_store, all_names, orders=(1, 2))
+    (qdd,) = _spline_derivative(_make_storage(t_all, qd, all_names), all_names)
+    return t_raw, t_all, q_all, qd, qdd, qdd_of_q
 
 
 def _make_storage(t: np.ndarray, values: np.ndarray, names: list[str]):
@@ -171,14 +214,14 @@ def _make_storage(t: np.ndarray, values: np.ndarray, names: list[str]):
     return store
 
 
-def _spline_derivative(store, names: list[str]) -> np.ndarray:
-    """First derivative of a quintic GCV spline of every column, at the storage's times."""
+def _spline_derivative(store, names: list[str], orders=(1,)) -> list[np.ndarray]:
+    """Derivatives of a quintic GCV spline of every column, at the storage's times."""
     import opensim as osim
 
     splines = osim.GCVSplineSet(5, store)
     t, _ = _storage_rows(store)
     index = [splines.getIndex(n) for n in names]
-    return np.array([[splines.evaluate(i, 1, float(time)) for i in index] for time in t])
+    return [np.array([[splines.evaluate(i, k, float(time)) for i in index] for time in t]) for k in orders]
 
 
 def _speed_index(model, state, coords) -> list[int]:
@@ -198,18 +241,33 @@ def _speed_index(model, state, coords) -> list[int]:
     return out
 
 
+def _unit(act, model) -> str:
+    """The unit of an actuator's force: N m for torques (and rotational coordinates), N else."""
+    import opensim as osim
+
+    kind = act.getConcreteClassName()
+    if kind == "PointActuator":
+        return "N"
+    if kind == "CoordinateActuator":
+        c = model.getCoordinateSet().get(osim.CoordinateActuator.safeDownCast(act).get_coordinate())
+        return "N" if str(c.getMotionType()) == "2" else "Nm"  # 2: translational
+    return "Nm"
+
+
 def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float | None = None,
-          start_s: float | None = None, end_s: float | None = None,
-          states: dict | None = None) -> dict:
+          start_s: float | None = None, end_s: float | None = None, states: dict | None = None,
+          external_loads: Path | None = None, actuators_file: Path | None = None) -> dict:
     """The frame terms of ``model_path`` along the motion (or at given ``states``: t, q, qd,
-    qdd (T, n) over the model's free coordinates, no filter or spline), as arrays for .npz."""
+    qdd (T, n) over the model's free coordinates, no filter or spline), as arrays for .npz.
+    External loads are applied in the bias at each frame's time; the non-path actuators (the
+    model's own and those of ``actuators_file``) give their generalized force per unit control."""
     import time
 
     import opensim as osim
 
     osim.Logger.setLevelString("error")
     model_path = Path(model_path)
-    model, state = _load_model(model_path)
+    model, state = _load_model(model_path, external_loads, actuators_file)
     _check_model(model, state, model_path)
     coords_set = model.getCoordinateSet()
     coords = [coords_set.get(i) for i in range(coords_set.getSize())]
@@ -219,8 +277,8 @@ def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float |
     if states is None:
         if motion_path is None:
             raise InputError("a motion file is needed")
-        t_raw, t_all, q_all, qd_all, qdd_all = _kinematics(model, Path(motion_path), model_path, lowpass_hz,
-                                                           free, all_names)
+        t_raw, t_all, q_all, qd_all, qdd_all, qdd_q = _kinematics(model, Path(motion_path), model_path,
+                                                                  lowpass_hz, free, all_names)
         lo = t_raw[0] if start_s is None else start_s
         hi = t_raw[-1] if end_s is None else end_s
         if lo < t_raw[0] - 1e-9 or hi > t_raw[-1] + 1e-9 or hi <= lo:
@@ -228,33 +286,52 @@ def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float |
                              f"[{t_raw[0]:g}, {t_raw[-1]:g}] s")
         # The padding lies outside the motion; a filter on unevenly spaced times resamples it
         # (as OpenSim does), and the frames are then at the resampled times.
-        keep = (t_all >= lo - 1e-9) & (t_all <= hi + 1e-9)
-        t_s, q_all, qd_all, qdd_all = t_all[keep], q_all[keep], qd_all[keep], qdd_all[keep]
+        keep = (t_all >= lo - 1e-6) & (t_all <= hi + 1e-6)  # times as files print them (8 decimals)
+        t_s, q_all, qd_all, qdd_all, qdd_q = t_all[keep], q_all[keep], qd_all[keep], qdd_all[keep], qdd_q[keep]
     else:
         t_s = np.asarray(states["t"], dtype=float)
         q_all = np.array([[c.getDefaultValue() for c in coords]] * t_s.size)
         qd_all, qdd_all = np.zeros_like(q_all), np.zeros_like(q_all)
         for arr, key in ((q_all, "q"), (qd_all, "qd"), (qdd_all, "qdd")):
             arr[:, free_idx] = np.asarray(states[key], dtype=float)
+        qdd_q = qdd_all
     muscles = _paths(model)
     actuators = [model.getActuators().get(i) for i in range(model.getActuators().getSize())]
-    coordinate_actuators = [osim.CoordinateActuator.safeDownCast(a) for a in actuators
-                            if a.get_appliesForce() and a.getConcreteClassName() == "CoordinateActuator"]
+    others = [osim.ScalarActuator.safeDownCast(a) for a in actuators
+              if a.get_appliesForce() and a.getConcreteClassName() in ACTUATOR_KINDS]
     u_index = _speed_index(model, state, coords)
     for act in actuators:  # the bias: every force but the actuators'
         act.setAppliesForce(state, False)
     solver = osim.InverseDynamicsSolver(model)
     nu = state.getNU()
     free_u = [u_index[k] for k in free_idx]
-    out = {k: [] for k in ("M", "bias", "R", "L", "Ldot")}
+    zero = osim.Vector(nu, 0.0)
+
+    def applied() -> list[float]:
+        """Generalized forces applied at the current state (inverse dynamics at zero acceleration)."""
+        model.realizeDynamics(state)
+        tau = solver.solve(state, zero)
+        return [-tau.get(i) for i in free_u]
+
+    out = {k: [] for k in ("M", "bias", "R", "L", "Ldot", "actuator_gen_force")}
     start = time.perf_counter()
-    for q, qd in zip(q_all, qd_all):
+    for t, q, qd in zip(t_s, q_all, qd_all):
+        state.setTime(float(t))  # external loads are functions of time
         for c, v, w in zip(coords, q, qd):
             c.setValue(state, float(v), False)
             c.setSpeedValue(state, float(w))
+        bias = applied()
+        out["bias"].append(bias)
+        per_control = []
+        for act in others:  # each actuator alone at control 1 (force = its optimal force)
+            act.setAppliesForce(state, True)
+            act.overrideActuation(state, True)
+            act.setOverrideActuation(state, act.getOptimalForce())
+            per_control.append(np.array(applied()) - bias)
+            act.overrideActuation(state, False)
+            act.setAppliesForce(state, False)
+        out["actuator_gen_force"].append(np.array(per_control).reshape(len(others), len(free_u)).T)
         model.realizeDynamics(state)
-        tau = solver.solve(state, osim.Vector(nu, 0.0))
-        out["bias"].append([-tau.get(i) for i in free_u])
         mat = osim.Matrix()
         model.getMatterSubsystem().calcM(state, mat)
         out["M"].append([[mat.get(i, j) for j in free_u] for i in free_u])
@@ -263,20 +340,19 @@ def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float |
         out["Ldot"].append([mu.getLengtheningSpeed(state) for mu in muscles])
     per_frame_s = (time.perf_counter() - start) / max(len(t_s), 1)
     result = {k: np.array(v, dtype=float) for k, v in out.items()}
+    result["actuator_gen_force"] = result["actuator_gen_force"].reshape(len(t_s), len(free_u), len(others))
     result.update(
         t=t_s, q=q_all[:, free_idx], qd=qd_all[:, free_idx], qdd=qdd_all[:, free_idx],
+        # the second derivative of the coordinates' own spline: what OpenSim's InverseDynamicsTool uses
+        qdd_of_q_spline=qdd_q[:, free_idx],
         dofs=np.array(free), muscles=np.array([mu.getName() for mu in muscles]),
         max_isometric_force_N=np.array([_force_per_unit_control(mu) for mu in muscles]),
         min_control=np.array([mu.getMinControl() for mu in muscles]),
         max_control=np.array([mu.getMaxControl() for mu in muscles]),
-        actuator_names=np.array([a.getName() for a in coordinate_actuators], dtype=str),
-        actuator_coordinates=np.array([a.get_coordinate() for a in coordinate_actuators], dtype=str),
-        actuator_optimal_force=np.array([a.getOptimalForce() for a in coordinate_actuators], dtype=float),
-        actuator_min_control=np.array([a.getMinControl() for a in coordinate_actuators], dtype=float),
-        actuator_max_control=np.array([a.getMaxControl() for a in coordinate_actuators], dtype=float),
+        actuator_names=np.array([a.getName() for a in others], dtype=str),
+        actuator_units=np.array([_unit(a, model) for a in others], dtype=str),
+        actuator_optimal_force=np.array([a.getOptimalForce() for a in others], dtype=float),
+        actuator_min_control=np.array([a.getMinControl() for a in others], dtype=float),
+        actuator_max_control=np.array([a.getMaxControl() for a in others], dtype=float),
         build_s_per_frame=np.array(per_frame_s))
-    constrained = [c for c in coordinate_actuators if c.get_coordinate() not in free]
-    if constrained:
-        raise InputError(f"{model_path}: actuator '{constrained[0].getName()}' acts on the constrained "
-                         f"coordinate '{constrained[0].get_coordinate()}'")
     return result

@@ -24,12 +24,12 @@ from pathlib import Path
 
 import numpy as np
 
-from problems.actuators import Actuator, with_actuators
+from problems.actuators import append_actuator_columns
 from problems.cache import cache_dir
 from problems.errors import UsageError
 
 #: Bump when the builder's output changes, so that cached frames are rebuilt.
-BUILDER_VERSION = 1
+BUILDER_VERSION = 2
 MOTION_SUFFIXES = (".mot", ".sto")
 
 
@@ -49,17 +49,29 @@ class OsimSource:
     #: Every muscle's min_control replaced by this (None: the model's own), e.g. 0 for the
     #: pseudoinverse, which needs lb = 0; OpenSim SO then runs on a copy of the model edited so.
     min_control: float | None = None
+    external_loads: str | None = None  # an OpenSim ExternalLoads .xml (ground reactions)
+    external_loads_data: str | None = None  # its data file, resolved as OpenSim resolves it
+    actuators: str | None = None  # an OpenSim ForceSet .xml of reserve/residual actuators
     digest: str = ""
 
     @classmethod
-    def make(cls, model, motion, lowpass_hz=None, start_s=None, end_s=None, min_control=None) -> "OsimSource":
+    def make(cls, model, motion, lowpass_hz=None, start_s=None, end_s=None, min_control=None,
+             external_loads=None, actuators=None) -> "OsimSource":
         """Check the arguments (files exist and have the right kind; numbers make sense)."""
         model, motion = Path(model).expanduser(), Path(motion).expanduser()
-        for path, suffixes, what in ((model, (".osim",), "model"), (motion, MOTION_SUFFIXES, "motion")):
+        files = [(model, (".osim",), "model"), (motion, MOTION_SUFFIXES, "motion")]
+        if external_loads is not None:
+            external_loads = Path(external_loads).expanduser()
+            files.append((external_loads, (".xml",), "external loads"))
+        if actuators is not None:
+            actuators = Path(actuators).expanduser()
+            files.append((actuators, (".xml",), "actuator (ForceSet)"))
+        for path, suffixes, what in files:
             if not path.is_file():
                 raise UsageError(f"{path}: no such {what} file")
             if path.suffix.lower() not in suffixes:
                 raise UsageError(f"{path}: a {what} file should end in {' or '.join(suffixes)}")
+        data = _external_loads_data(external_loads) if external_loads is not None else None
         _check_motion_values(motion)
         if lowpass_hz is not None and not (np.isfinite(lowpass_hz) and lowpass_hz > 0):
             raise UsageError(f"--lowpass-hz must be a finite number > 0, got {lowpass_hz}")
@@ -74,9 +86,13 @@ class OsimSource:
                   "lowpass_hz": None if lowpass_hz is None else float(lowpass_hz),
                   "start_s": None if start_s is None else float(start_s),
                   "end_s": None if end_s is None else float(end_s),
-                  "min_control": None if min_control is None else float(min_control)}
-        key = json.dumps({**fields, "model_sha256": _sha256(model), "motion_sha256": _sha256(motion),
-                          "builder": BUILDER_VERSION}, sort_keys=True)
+                  "min_control": None if min_control is None else float(min_control),
+                  "external_loads": None if external_loads is None else str(external_loads.resolve()),
+                  "external_loads_data": None if data is None else str(data),
+                  "actuators": None if actuators is None else str(actuators.resolve())}
+        contents = {k: _sha256(Path(v)) for k, v in fields.items()
+                    if k in ("model", "motion", "external_loads", "external_loads_data", "actuators") and v}
+        key = json.dumps({**fields, "sha256": contents, "builder": BUILDER_VERSION}, sort_keys=True)
         return cls(**fields, digest=hashlib.sha256(key.encode()).hexdigest()[:20])
 
     @classmethod
@@ -92,7 +108,28 @@ class OsimSource:
             window = f", {self.start_s if self.start_s is not None else 'start'}-{self.end_s or 'end'} s"
         filt = f", low-pass {self.lowpass_hz:g} Hz" if self.lowpass_hz else ", unfiltered"
         floor = "" if self.min_control is None else f", min_control {self.min_control:g}"
-        return f"OpenSim files {Path(self.model).name} + {Path(self.motion).name}{filt}{window}{floor}"
+        more = "".join(f" + {Path(f).name}" for f in (self.external_loads, self.actuators) if f)
+        return f"OpenSim files {Path(self.model).name} + {Path(self.motion).name}{more}{filt}{window}{floor}"
+
+
+def _external_loads_data(xml: Path) -> Path:
+    """The data file an ExternalLoads file names, where OpenSim finds it (as given, else beside
+    the .xml); a missing one is refused naming both."""
+    import xml.etree.ElementTree as ET
+
+    try:
+        root = ET.parse(xml).getroot()
+    except ET.ParseError as exc:
+        raise UsageError(f"{xml}: not an XML file ({exc})") from None
+    node = root.find(".//ExternalLoads/datafile")
+    if node is None or not (node.text or "").strip():
+        raise UsageError(f"{xml}: no ExternalLoads with a <datafile>")
+    name = Path(node.text.strip())
+    for candidate in (name, xml.parent / name):
+        if candidate.is_file():
+            _check_motion_values(candidate)
+            return candidate.resolve()
+    raise UsageError(f"{xml}: its data file '{name}' is neither at that path nor beside {xml.name}")
 
 
 def _check_motion_values(path: Path) -> None:
@@ -132,7 +169,10 @@ def build_terms(source: OsimSource, use_cache: bool = True) -> dict[str, np.ndar
     for flag, value in (("--lowpass-hz", source.lowpass_hz), ("--start", source.start_s),
                         ("--end", source.end_s)):
         if value is not None:
-            args += [flag, repr(value)]
+            args.append(f"{flag}={value!r}")  # "=": a time may be negative
+    for flag, path in (("--external-loads", source.external_loads), ("--actuators", source.actuators)):
+        if path is not None:
+            args += [flag, path]
     try:
         opensim_tool.run(*args)
         os.replace(tmp, cached)  # whole or not at all
@@ -170,12 +210,12 @@ def frames_from_terms(terms: dict, max_stress_Ncm2: float, min_control: float | 
     frames = assemble(t, terms["q"], terms["qd"], terms["qdd"], np.zeros((f, 3)), terms["M"], terms["bias"],
                       terms["R"], terms["L"], terms["Ldot"], pcsa, lb, ub, (ones, ones, ones),
                       [str(x) for x in terms["muscles"]], [str(x) for x in terms["dofs"]])
-    actuators = tuple(Actuator(str(n), str(c), float(fo), float(lo), float(hi)) for n, c, fo, lo, hi in zip(
-        terms["actuator_names"], terms["actuator_coordinates"], terms["actuator_optimal_force"],
-        terms["actuator_min_control"], terms["actuator_max_control"]))
-    frames = with_actuators(frames, actuators, max_stress_Ncm2)
+    names = [str(x) for x in terms["actuator_names"]]
+    frames = append_actuator_columns(frames, names, terms["actuator_gen_force"], terms["actuator_min_control"],
+                                     terms["actuator_max_control"], terms["actuator_optimal_force"],
+                                     [str(u) for u in terms["actuator_units"]], max_stress_Ncm2)
     check_problem_arrays(frames.A, frames.b, frames.lb, frames.ub, where="OpenSim frames")
-    return frames, actuators
+    return frames, tuple(names)
 
 
 @dataclass(frozen=True, eq=False)
@@ -206,7 +246,8 @@ class OsimProblem:
         return self._built[0]
 
     @property
-    def actuators(self) -> tuple[Actuator, ...]:
+    def actuators(self) -> tuple[str, ...]:
+        """Names of the non-path actuators (the model's and the actuator file's)."""
         return self._built[1]
 
     @property

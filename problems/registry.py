@@ -148,7 +148,8 @@ def file_problems(args) -> dict:
         raise UsageError(f"problem name '{name}' is a built-in problem's; give --name for {args.osim}")
     if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
         raise UsageError(f"--name must be letters, digits, '_', '.' or '-', got '{name}'")
-    source = OsimSource.make(args.osim, args.motion, args.lowpass_hz, args.start, args.end, args.min_control)
+    source = OsimSource.make(args.osim, args.motion, args.lowpass_hz, args.start, args.end, args.min_control,
+                             args.external_loads, args.actuators)
     return {name: source.as_dict()}
 
 
@@ -166,6 +167,10 @@ def add_selector(parser, required: bool = False, help_default: str = "every prob
                    help="low-pass the coordinates at F Hz as OpenSim's tools do (default: no filter)")
     g.add_argument("--start", type=float, metavar="S", help="first time of the window, s (default: the motion's)")
     g.add_argument("--end", type=float, metavar="E", help="last time of the window, s (default: the motion's)")
+    g.add_argument("--external-loads", metavar="GRF.xml",
+                   help="an OpenSim ExternalLoads file (e.g. ground reactions; its data file as OpenSim finds it)")
+    g.add_argument("--actuators", metavar="RESERVES.xml",
+                   help="an OpenSim ForceSet of Coordinate/Point/TorqueActuators (a pipeline's reserves)")
     g.add_argument("--min-control", type=float, metavar="A",
                    help="every muscle's minimum activation (default: the model's; 0 lets pinv run)")
     g.add_argument("--name", help="the problem's name in results (default: the model file's stem)")

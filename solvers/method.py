@@ -73,9 +73,11 @@ class Run:
     qd_desired_rad_s: np.ndarray | None = None
     qdd_desired_rad_s2: np.ndarray | None = None
     #: The problem's declared actuators: the last k columns of A, lb, ub and sigma_Ncm2 are
-    #: theirs (``problems.actuators``); ``actuator_Nm_per_unit`` (k,) turns them into N m.
+    #: theirs (``problems.actuators``); ``actuator_force_per_unit`` (k,) turns them into the
+    #: actuator's force in ``actuator_units`` ("Nm" for torques, "N" for forces).
     actuators: tuple[str, ...] = ()
-    actuator_Nm_per_unit: np.ndarray | None = None
+    actuator_force_per_unit: np.ndarray | None = None
+    actuator_units: tuple[str, ...] = ()  # per actuator; empty: all "Nm"
     #: Names of the coordinates (n) and muscles (m) of the problem's model; empty: the built-in arm's.
     dofs: tuple[str, ...] = ()
     muscles: tuple[str, ...] = ()
@@ -100,11 +102,16 @@ class Run:
         return int(self.A.shape[2]) - len(self.actuators)
 
     @property
-    def actuator_Nm(self) -> np.ndarray | None:
-        """Actuator torques (F, k) in N m, or None when the problem declares none."""
+    def actuator_force(self) -> np.ndarray | None:
+        """Actuator torques (N m) and forces (N) (F, k) (``units``), or None when the problem
+        declares none."""
         if not self.actuators:
             return None
-        return self.sigma_Ncm2[:, self.n_muscles:] * self.actuator_Nm_per_unit
+        return self.sigma_Ncm2[:, self.n_muscles:] * self.actuator_force_per_unit
+
+    @property
+    def units(self) -> tuple[str, ...]:
+        return self.actuator_units or ("Nm",) * len(self.actuators)
 
     @property
     def error_deg(self) -> np.ndarray | None:
@@ -208,7 +215,8 @@ def run_open_loop(solver, frames) -> Run:
                time_solve_s=sol.time_solve_s, messages=list(sol.messages),
                eliminated=_counts(sol.info, "eliminated"), saturated=_counts(sol.info, "saturated"),
                reserves=_reserves(sol.info), reserve_unit="rad_s2",
-               actuators=frames.actuators, actuator_Nm_per_unit=frames.actuator_Nm_per_unit,
+               actuators=frames.actuators, actuator_force_per_unit=frames.actuator_force_per_unit,
+               actuator_units=tuple(getattr(frames, "actuator_units", ())),
                dofs=tuple(getattr(frames, "dofs", ())), muscles=tuple(getattr(frames, "muscles", ())),
                message="; ".join([m for m in sol.messages if m][:3]))
 

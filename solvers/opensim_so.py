@@ -68,8 +68,6 @@ class OpenSimSO(OpenSimMethod):
 
     def _run_on_files(self, problem, settings: dict, workdir: Path) -> Run:
         """SO (physiology off) on the user's model and motion, over the problem's frames."""
-        from problems.model_data import load_model_data
-
         if not opensim_tool.available():
             raise MethodSkipped("OpenSim is not installed (pip install opensim)")
         source, fs = problem.source, problem.frames()
@@ -77,9 +75,12 @@ class OpenSimSO(OpenSimMethod):
         work.mkdir(parents=True, exist_ok=True)
         args = ["so", "--model", source.model, "--motion", source.motion, "--out", str(work), "--physiology", "0",
                 "--tolerance", str(settings["opensim"]["so_tolerance"]),
-                "--t0", repr(float(fs.t_s[0])), "--t1", repr(float(fs.t_s[-1]))]
+                f"--t0={float(fs.t_s[0])!r}", f"--t1={float(fs.t_s[-1])!r}"]  # "=": a time may be negative
         if source.lowpass_hz is not None:
             args += ["--lowpass-hz", repr(source.lowpass_hz)]
+        for flag, path in (("--external-loads", source.external_loads), ("--actuators", source.actuators)):
+            if path is not None:
+                args += [flag, path]
 
         opensim_tool.run(*args)
         run = json.loads((work / "so_run.json").read_text())
@@ -88,9 +89,9 @@ class OpenSimSO(OpenSimMethod):
         off = np.abs(fs.t_s[idx] - t_so)
         if off.max() > 1e-6:
             raise RuntimeError(f"SO's times differ from the problem's frames by up to {off.max():.3g} s")
-        sigma_max = load_model_data().max_stress_Ncm2
         # Muscles: F = a F_max = sigma pcsa; actuators: F = control * optimal force, x = control sigma_max.
-        scale = np.concatenate([fs.pcsa_cm2, [a.optimal_force_Nm / sigma_max for a in problem.actuators]])
+        per_unit = fs.actuator_force_per_unit if fs.actuators else np.zeros(0)
+        scale = np.concatenate([fs.pcsa_cm2, per_unit])
         names = list(fs.muscles) + list(fs.actuators)
         missing = [n for n in names if n not in labels]
         if missing:
@@ -104,7 +105,8 @@ class OpenSimSO(OpenSimMethod):
                    activation=sigma / np.maximum(ub, 1e-12),
                    method_status=[Status.SOLVED if ok else Status.FAILED for ok in done],
                    iterations=np.zeros(n), time_frame_s=np.full(n, run["wall_s"] / n), time_setup_s=0.0,
-                   time_solve_s=run["wall_s"], actuators=fs.actuators, actuator_Nm_per_unit=fs.actuator_Nm_per_unit,
+                   time_solve_s=run["wall_s"], actuators=fs.actuators,
+                   actuator_force_per_unit=fs.actuator_force_per_unit, actuator_units=fs.actuator_units,
                    dofs=fs.dofs, muscles=fs.muscles, message=f"OpenSim files in {work}")
 
 

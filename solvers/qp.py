@@ -192,8 +192,11 @@ class QPSolver:
         import qpsolvers
 
         m = A.shape[1]
-        ub_q = None if not np.isfinite(ub).any() else np.where(np.isfinite(ub), ub, 1e20)
-        problem = qpsolvers.Problem(2.0 * np.eye(m), np.zeros(m), None, None, A, b, lb, ub_q)
+        # Infinite bounds go to qpsolvers as they are (unbounded actuators): a large finite stand-in
+        # (1e20) made PIQP return a feasible, far from optimal point that it called solved.
+        ub_q = None if not np.isfinite(ub).any() else ub
+        lb_q = None if not np.isfinite(lb).any() else lb
+        problem = qpsolvers.Problem(2.0 * np.eye(m), np.zeros(m), None, None, A, b, lb_q, ub_q)
         init = self._last if (self.warm and self._last is not None) else None
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # qpsolvers' sparse-conversion and warm-start notes

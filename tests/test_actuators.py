@@ -64,7 +64,7 @@ def test_heavy_load_needs_the_reserves(heavy):
     shortfall = f.b - np.einsum("fnm,fm->fn", f.A[:, :, :m], sigma[:, :m])
     torque = np.einsum("fnk,fk->fn", f.M_kgm2, shortfall)
     coords = [f.dofs.index(a.coordinate) for a in heavy.actuators]
-    np.testing.assert_allclose(torque[:, coords], sigma[:, m:] * f.actuator_Nm_per_unit, atol=1e-8)
+    np.testing.assert_allclose(torque[:, coords], sigma[:, m:] * f.actuator_force_per_unit, atol=1e-8)
 
 
 def test_declared_actuators_through_the_harness(tmp_path, heavy):
@@ -92,7 +92,7 @@ def test_declared_actuators_through_the_harness(tmp_path, heavy):
     cols = [f"actuator_{a.name}_Nm" for a in heavy.actuators]
     assert set(cols) <= set(frames.columns)
     assert "stress_reserve_elbow_flexion_Ncm2" not in frames.columns  # muscles' columns only
-    assert (tmp_path / "sto" / "salute_heavy_reserves_qp_bounded_dual_newton_open_loop_actuator_Nm.sto").exists()
+    assert (tmp_path / "sto" / "salute_heavy_reserves_qp_bounded_dual_newton_open_loop_actuator_force.sto").exists()
 
 
 def test_qp_nonneg_is_certified_on_its_own_problem(salute):

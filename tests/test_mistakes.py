@@ -208,7 +208,7 @@ def test_rank_deficient_frames_get_a_status_and_the_rest_solve(few, name, backen
 
     class Frames:  # the frames a Run is built from
         t_s, q_rad, qd_rad_s, qdd_rad_s2 = np.arange(6.0), np.zeros((6, 5)), np.zeros((6, 5)), np.zeros((6, 5))
-        f_hand_N, actuators, actuator_Nm_per_unit = np.zeros((6, 3)), (), None
+        f_hand_N, actuators, actuator_force_per_unit = np.zeros((6, 3)), (), None
 
     Frames.A, Frames.b, Frames.lb, Frames.ub = A, b, lb, ub
     run = run_open_loop(make_solver(name, backend), Frames)

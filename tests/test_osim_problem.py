@@ -181,7 +181,7 @@ def test_a_name_of_a_built_in_problem_is_refused(tmp_path):
     from problems.registry import file_problems
 
     args = Namespace(osim=str(model), motion=str(motion), lowpass_hz=None, start=None, end=None, name=None,
-                     min_control=None)
+                     min_control=None, external_loads=None, actuators=None)
     with pytest.raises(UsageError, match="built-in problem"):
         file_problems(args)
 
@@ -212,3 +212,93 @@ def test_a_model_with_coupled_coordinates_is_refused_naming_the_constraint(tmp_p
     err = capsys.readouterr().err.strip()
     assert code == 2 and "CoordinateCouplerConstraint" in err and len(err.splitlines()) == 1
     assert not (tmp_path / "o").exists()
+
+
+GAIT = Path(__file__).resolve().parents[2] / "shared" / "opensim-models" / "gait10dof18musc"
+needs_gait = pytest.mark.skipif(
+    not (GAIT / "subject01.osim").is_file(),
+    reason=f"OpenSim's gait10dof18musc example is not at {GAIT} (reference data beside the project)")
+
+
+def _gait(**extra) -> OsimSource:
+    return OsimSource.make(GAIT / "subject01.osim", GAIT / "subject01_walk_IK.mot", lowpass_hz=6.0, start_s=0.6,
+                           end_s=1.8, **extra)
+
+
+@needs_gait
+def test_gait_bias_equals_opensim_inverse_dynamics(tmp_path):
+    """With muscles excluded, the generalized forces the motion needs (M qdd - bias, qdd from the
+    coordinates' own spline as the tool uses) equal OpenSim's InverseDynamicsTool on the same
+    files and filter; without the ground reactions they would be hundreds of newtons off."""
+    from problems.opensim_io import read_storage
+
+    source = _gait(external_loads=GAIT / "subject01_walk_grf.xml")
+    terms = build_terms(source)
+    opensim_tool.run("id", "--model", source.model, "--motion", source.motion, "--lowpass-hz", "6",
+                     f"--t0={float(terms['t'][0])!r}", f"--t1={float(terms['t'][-1])!r}",
+                     "--external-loads", source.external_loads, "--out", str(tmp_path))
+    _, labels, t, tau = read_storage(tmp_path / "inverse_dynamics.sto")
+    dofs = [str(d) for d in terms["dofs"]]
+    tau = tau[:, [next(i for i, label in enumerate(labels) if label.rsplit("_", 1)[0] == d) for d in dofs]]
+    assert t.shape == terms["t"].shape and np.abs(t - terms["t"]).max() < 1e-9
+    needed = np.einsum("fij,fj->fi", terms["M"], terms["qdd_of_q_spline"]) - terms["bias"]
+    assert np.abs(needed - tau).max() <= 1e-7 * np.abs(tau).max()
+    bare = build_terms(_gait())
+    without = np.einsum("fij,fj->fi", bare["M"], bare["qdd_of_q_spline"]) - bare["bias"]
+    assert np.abs(without - tau).max() > 100.0
+
+
+@needs_gait
+def test_gait_exact_qp_against_static_optimization(tmp_path):
+    """gait10dof18musc walking 0.6-1.8 s with its ground reactions and reserve/residual actuators
+    (point, torque and coordinate actuators, unbounded controls): OpenSim SO (physiology off, 1e-8)
+    never beats the exact optimum, and where it reaches it (cost within 1e-9) the muscle and
+    actuator forces agree to 1e-3 of their peaks, on nearly every interior frame."""
+    problem = OsimProblem("gait", _gait(external_loads=GAIT / "subject01_walk_grf.xml",
+                                        actuators=GAIT / "gait10dof_Reserve_Actuators.xml"))
+    fs = problem.frames()
+    assert fs.actuator_units[:3] == ("N", "N", "Nm") and len(fs.actuators) == 10
+    settings = default_settings()
+    settings["opensim"]["so_tolerance"] = 1e-8
+    so = get_method("opensim_so").run(problem, "physiology_off", "open_loop", settings, tmp_path)
+    qp = get_method("qp_bounded").run(problem, "quadprog", "open_loop", settings, tmp_path)
+    assert certify_run(qp)["passed"].all()
+    idx = np.searchsorted(qp.t_s, so.t_s - 1e-9)
+    m = fs.n_muscles
+    cost_qp, cost_so = (qp.sigma_Ncm2[idx] ** 2).sum(1), (so.sigma_Ncm2 ** 2).sum(1)
+    assert (cost_so >= cost_qp * (1 - 1e-9)).all()
+    reached = cost_so <= cost_qp * (1 + 1e-9)
+    k = len(idx) // 10
+    interior = np.zeros(len(idx), bool)
+    interior[k:len(idx) - k] = True
+    assert reached[interior].mean() >= 0.9
+    f_qp, f_so = qp.sigma_Ncm2[idx, :m] * fs.pcsa_cm2, so.sigma_Ncm2[:, :m] * fs.pcsa_cm2
+    use = interior & reached
+    assert np.abs(f_qp - f_so)[use].max() <= 1e-3 * np.abs(f_qp).max()
+    a_qp, a_so = qp.actuator_force[idx], so.actuator_force
+    assert np.abs(a_qp - a_so)[use].max() <= 1e-3 * np.abs(a_qp).max()
+
+
+@needs_gait
+@pytest.mark.parametrize("case", ["missing_data", "bad_actuator"])
+def test_gait_bad_input_is_one_line(tmp_path, capsys, case):
+    extra = []
+    if case == "missing_data":
+        xml = tmp_path / "grf.xml"
+        xml.write_text((GAIT / "subject01_walk_grf.xml").read_text())  # its data file is not beside it
+        extra = ["--external-loads", str(xml)]
+        expect = ["grf.xml", "subject01_walk_grf.mot", "neither"]
+    else:
+        text = (GAIT / "gait10dof_Reserve_Actuators.xml").read_text()
+        xml = tmp_path / "reserves.xml"
+        xml.write_text(text.replace("<coordinate>knee_angle_r</coordinate>", "<coordinate>knee_angle_x</coordinate>"))
+        extra = ["--actuators", str(xml)]
+        expect = ["reserves.xml", "knee_angle_r_reserve", "knee_angle_x"]
+    out = tmp_path / "out"
+    code = main(["run", "--osim", str(GAIT / "subject01.osim"), "--motion", str(GAIT / "subject01_walk_IK.mot"),
+                 "--solver", "qp_bounded", "--out", str(out), *extra])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1, err
+    for text in expect:
+        assert text in err
+    assert not out.exists()
