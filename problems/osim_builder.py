@@ -313,7 +313,8 @@ def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float |
         tau = solver.solve(state, zero)
         return [-tau.get(i) for i in free_u]
 
-    out = {k: [] for k in ("M", "bias", "R", "L", "Ldot", "actuator_gen_force")}
+    out = {k: [] for k in ("M", "bias", "R", "L", "Ldot", "actuator_gen_force", "active_force_N")}
+    as_muscle = [osim.Muscle.safeDownCast(p) for p in muscles]
     start = time.perf_counter()
     for t, q, qd in zip(t_s, q_all, qd_all):
         state.setTime(float(t))  # external loads are functions of time
@@ -338,6 +339,10 @@ def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float |
         out["R"].append([[mu.computeMomentArm(state, coords[k]) for mu in muscles] for k in free_idx])
         out["L"].append([mu.getLength(state) for mu in muscles])
         out["Ldot"].append([mu.getLengtheningSpeed(state) for mu in muscles])
+        # SO with physiology on: F = a * this (active fibre force along the path at full
+        # activation, rigid tendon); a path actuator that is no muscle: its optimal force
+        out["active_force_N"].append([mu.calcInextensibleTendonActiveFiberForce(state, 1.0) if mu is not None
+                                      else p.getOptimalForce() for mu, p in zip(as_muscle, muscles)])
     per_frame_s = (time.perf_counter() - start) / max(len(t_s), 1)
     result = {k: np.array(v, dtype=float) for k, v in out.items()}
     result["actuator_gen_force"] = result["actuator_gen_force"].reshape(len(t_s), len(free_u), len(others))

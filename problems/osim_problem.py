@@ -29,7 +29,7 @@ from problems.cache import cache_dir
 from problems.errors import UsageError
 
 #: Bump when the builder's output changes, so that cached frames are rebuilt.
-BUILDER_VERSION = 2
+BUILDER_VERSION = 3
 MOTION_SUFFIXES = (".mot", ".sto")
 
 
@@ -52,11 +52,14 @@ class OsimSource:
     external_loads: str | None = None  # an OpenSim ExternalLoads .xml (ground reactions)
     external_loads_data: str | None = None  # its data file, resolved as OpenSim resolves it
     actuators: str | None = None  # an OpenSim ForceSet .xml of reserve/residual actuators
+    #: Muscle physiology on: bounds from the muscles' own force-length-velocity curves (the
+    #: active fibre force at full activation, rigid tendon), as SO with use_muscle_physiology.
+    physiology: bool = False
     digest: str = ""
 
     @classmethod
     def make(cls, model, motion, lowpass_hz=None, start_s=None, end_s=None, min_control=None,
-             external_loads=None, actuators=None) -> "OsimSource":
+             external_loads=None, actuators=None, physiology=False) -> "OsimSource":
         """Check the arguments (files exist and have the right kind; numbers make sense)."""
         model, motion = Path(model).expanduser(), Path(motion).expanduser()
         files = [(model, (".osim",), "model"), (motion, MOTION_SUFFIXES, "motion")]
@@ -89,7 +92,8 @@ class OsimSource:
                   "min_control": None if min_control is None else float(min_control),
                   "external_loads": None if external_loads is None else str(external_loads.resolve()),
                   "external_loads_data": None if data is None else str(data),
-                  "actuators": None if actuators is None else str(actuators.resolve())}
+                  "actuators": None if actuators is None else str(actuators.resolve()),
+                  "physiology": bool(physiology)}
         contents = {k: _sha256(Path(v)) for k, v in fields.items()
                     if k in ("model", "motion", "external_loads", "external_loads_data", "actuators") and v}
         key = json.dumps({**fields, "sha256": contents, "builder": BUILDER_VERSION}, sort_keys=True)
@@ -109,6 +113,7 @@ class OsimSource:
         filt = f", low-pass {self.lowpass_hz:g} Hz" if self.lowpass_hz else ", unfiltered"
         floor = "" if self.min_control is None else f", min_control {self.min_control:g}"
         more = "".join(f" + {Path(f).name}" for f in (self.external_loads, self.actuators) if f)
+        more += ", physiology on" if self.physiology else ""
         return f"OpenSim files {Path(self.model).name} + {Path(self.motion).name}{more}{filt}{window}{floor}"
 
 
@@ -195,20 +200,23 @@ def terms_at_states(model_path: Path, t_s, q, qd, qdd, workdir: Path) -> dict[st
         return dict(d)
 
 
-def frames_from_terms(terms: dict, max_stress_Ncm2: float, min_control: float | None = None):
-    """The FrameSet of OpenSim's terms (physiology off), the model's CoordinateActuators appended;
-    ``min_control`` replaces every muscle's own."""
+def frames_from_terms(terms: dict, max_stress_Ncm2: float, min_control: float | None = None,
+                      physiology: bool = False):
+    """The FrameSet of OpenSim's terms, the non-path actuators appended; ``min_control`` replaces
+    every muscle's own.  Physiology off: sigma in [min, max]_control * sigma_max.  On: times the
+    muscle's active force at full activation over F_max (f_L f_V cos(alpha), kept in ``f_L``)."""
     from problems.frames import assemble, check_problem_arrays
 
     t = terms["t"]
     f, m = t.size, terms["muscles"].size
     pcsa = terms["max_isometric_force_N"] / max_stress_Ncm2
     floor = terms["min_control"] if min_control is None else np.full(m, min_control)
-    lb = np.broadcast_to(floor * max_stress_Ncm2, (f, m)).copy()
-    ub = np.broadcast_to(terms["max_control"] * max_stress_Ncm2, (f, m)).copy()
     ones = np.ones((f, m))
+    capacity = terms["active_force_N"] / terms["max_isometric_force_N"] if physiology else ones
+    lb = floor * max_stress_Ncm2 * capacity
+    ub = terms["max_control"] * max_stress_Ncm2 * capacity
     frames = assemble(t, terms["q"], terms["qd"], terms["qdd"], np.zeros((f, 3)), terms["M"], terms["bias"],
-                      terms["R"], terms["L"], terms["Ldot"], pcsa, lb, ub, (ones, ones, ones),
+                      terms["R"], terms["L"], terms["Ldot"], pcsa, lb, ub, (capacity, ones, ones),
                       [str(x) for x in terms["muscles"]], [str(x) for x in terms["dofs"]])
     names = [str(x) for x in terms["actuator_names"]]
     frames = append_actuator_columns(frames, names, terms["actuator_gen_force"], terms["actuator_min_control"],
@@ -239,7 +247,8 @@ class OsimProblem:
         from problems.model_data import load_model_data
 
         terms = build_terms(self.source)
-        frames, actuators = frames_from_terms(terms, load_model_data().max_stress_Ncm2, self.source.min_control)
+        frames, actuators = frames_from_terms(terms, load_model_data().max_stress_Ncm2, self.source.min_control,
+                                              self.source.physiology)
         return frames, actuators, float(terms["build_s_per_frame"])
 
     def frames(self):

@@ -149,7 +149,7 @@ def file_problems(args) -> dict:
     if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
         raise UsageError(f"--name must be letters, digits, '_', '.' or '-', got '{name}'")
     source = OsimSource.make(args.osim, args.motion, args.lowpass_hz, args.start, args.end, args.min_control,
-                             args.external_loads, args.actuators)
+                             args.external_loads, args.actuators, args.physiology)
     return {name: source.as_dict()}
 
 
@@ -171,6 +171,8 @@ def add_selector(parser, required: bool = False, help_default: str = "every prob
                    help="an OpenSim ExternalLoads file (e.g. ground reactions; its data file as OpenSim finds it)")
     g.add_argument("--actuators", metavar="RESERVES.xml",
                    help="an OpenSim ForceSet of Coordinate/Point/TorqueActuators (a pipeline's reserves)")
+    g.add_argument("--physiology", action="store_true",
+                   help="muscle physiology on: bounds from the muscles' force-length-velocity curves (rigid tendon)")
     g.add_argument("--min-control", type=float, metavar="A",
                    help="every muscle's minimum activation (default: the model's; 0 lets pinv run)")
     g.add_argument("--name", help="the problem's name in results (default: the model file's stem)")

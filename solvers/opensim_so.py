@@ -34,14 +34,16 @@ class OpenSimSO(OpenSimMethod):
         if problem.source.min_control is not None:
             return (f"{self.name}: the problem replaces the model's min_control (--min-control); SO runs on the "
                     "model as it is (OpenSim's Thelen muscles refuse a min_control below 0.01)")
-        if backend == "physiology_on":
-            return (f"{self.name}[physiology_on]: the frames of a problem from OpenSim files have physiology "
-                    "off (bounds from min/max control); force-length-velocity bounds are not built yet")
+        physiology = problem.source.physiology
+        if (backend == "physiology_on") != physiology:
+            return (f"{self.name}[{backend}]: problem {problem.name} has muscle physiology "
+                    f"{'on' if physiology else 'off'} (its bounds); the {'physiology_on' if physiology else 'physiology_off'}"
+                    " backend runs on it")
         return None
 
     def run(self, problem, backend: str, mode: str, settings: dict, workdir: Path) -> Run:
         if getattr(problem, "source", None) is not None:
-            return self._run_on_files(problem, settings, workdir)
+            return self._run_on_files(problem, backend, settings, workdir)
         opts = settings["opensim"]
         physiology = backend == "physiology_on"
         data, motion = problem.model.data, problem.motion
@@ -66,14 +68,15 @@ class OpenSimSO(OpenSimMethod):
                    time_solve_s=run["wall_s"], **Run.desired(problem, desired.t_s[idx]),
                    message=f"OpenSim files in {work}")
 
-    def _run_on_files(self, problem, settings: dict, workdir: Path) -> Run:
-        """SO (physiology off) on the user's model and motion, over the problem's frames."""
+    def _run_on_files(self, problem, backend: str, settings: dict, workdir: Path) -> Run:
+        """SO on the user's model and motion (physiology as the problem has it), over its frames."""
         if not opensim_tool.available():
             raise MethodSkipped("OpenSim is not installed (pip install opensim)")
         source, fs = problem.source, problem.frames()
-        work = Path(workdir) / "opensim" / f"{problem.name}_{self.name}_physiology_off"
+        work = Path(workdir) / "opensim" / f"{problem.name}_{self.name}_{backend}"
         work.mkdir(parents=True, exist_ok=True)
-        args = ["so", "--model", source.model, "--motion", source.motion, "--out", str(work), "--physiology", "0",
+        args = ["so", "--model", source.model, "--motion", source.motion, "--out", str(work),
+                "--physiology", str(int(source.physiology)),
                 "--tolerance", str(settings["opensim"]["so_tolerance"]),
                 f"--t0={float(fs.t_s[0])!r}", f"--t1={float(fs.t_s[-1])!r}"]  # "=": a time may be negative
         if source.lowpass_hz is not None:

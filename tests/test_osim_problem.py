@@ -181,7 +181,7 @@ def test_a_name_of_a_built_in_problem_is_refused(tmp_path):
     from problems.registry import file_problems
 
     args = Namespace(osim=str(model), motion=str(motion), lowpass_hz=None, start=None, end=None, name=None,
-                     min_control=None, external_loads=None, actuators=None)
+                     min_control=None, external_loads=None, actuators=None, physiology=False)
     with pytest.raises(UsageError, match="built-in problem"):
         file_problems(args)
 
@@ -302,3 +302,29 @@ def test_gait_bad_input_is_one_line(tmp_path, capsys, case):
     for text in expect:
         assert text in err
     assert not out.exists()
+
+
+@needs_arm26
+def test_arm26_physiology_on_bounds_are_opensim_s(tmp_path):
+    """Physiology on: SO minimises sum a^2 with F = a F_active(l, v) from the muscles' own curves.
+    With our physiology-on bounds ub = F_active / pcsa, that is min sum y^2 over y = sigma / ub on
+    the frames A diag(ub): our exact QP there gives SO's activations (to 1e-3 of the largest)."""
+    from solvers.qp import QPSolver
+
+    source = OsimSource.make(ARM26 / "arm26.osim", ARM26 / "arm26_InverseKinematics.mot", lowpass_hz=6.0,
+                             physiology=True)
+    problem = OsimProblem("arm26_physiology", source)
+    fs = problem.frames()
+    off = OsimProblem("arm26", OsimSource.make(source.model, source.motion, lowpass_hz=6.0)).frames()
+    ratio = fs.ub / off.ub  # f_L f_V cos(alpha): below 1 mostly, above 1 when lengthening
+    assert 0.2 < ratio.min() < 0.95 and ratio.max() < 1.8
+    settings = default_settings()
+    settings["opensim"]["so_tolerance"] = 1e-8
+    so = get_method("opensim_so").run(problem, "physiology_on", "open_loop", settings, tmp_path)
+    scaled = QPSolver(bounded=True, backend="quadprog").solve_frames(
+        fs.A * fs.ub[:, None, :], fs.b, fs.lb / fs.ub, np.ones_like(fs.ub))
+    idx = np.searchsorted(fs.t_s, so.t_s - 1e-9)
+    a_so = so.sigma_Ncm2 / fs.ub[idx]
+    k = len(idx) // 10
+    interior = slice(k, len(idx) - k)
+    assert np.abs(scaled.sigma_Ncm2[idx] - a_so)[interior].max() <= 1e-3 * np.abs(a_so).max()
