@@ -194,8 +194,8 @@ def case_params(args) -> dict:
 def cmd_run(args) -> int:
     from solvers.registry import backends_for
 
-    if not (args.problem or args.osim or args.motion):
-        raise UsageError("run: give --problem NAME or --osim M.osim --motion ik.mot")
+    if not (args.problem or args.osim or args.motion or args.problem_file):
+        raise UsageError("run: give --problem NAME, --osim M.osim --motion ik.mot, or --problem-file P.toml")
     backend = args.backend or backends_for(args.solver)[0]
     params = case_params(args)
     names, files = _problems(args)
@@ -248,7 +248,7 @@ def cmd_export(args) -> int:
         raise UsageError(f"export writes one problem; got {len(names)} ({', '.join(names)})")
     if args.model_out and files:
         raise UsageError("export: --model-out writes the built-in arm; the problem from "
-                         f"{args.osim} has its own model file")
+                         f"{args.osim or args.problem_file[0]} has its own model file")
     targets = [Path(x) for x in (args.frames, args.model_out) if x]
     for path, suffix in ((args.frames, ".npz"), (args.model_out, ".osim")):
         if path and Path(path).suffix != suffix:
@@ -333,11 +333,12 @@ def cmd_scale(args) -> int:
 
 def cmd_sweep(args) -> int:
     from bench.engine import DaskEngine
-    from bench.sweep import expand, load_spec, spec_path, write_plots
+    from bench.sweep import expand, load_spec, spec_path, spec_problem_files, write_plots
 
     path = spec_path(args.spec)
     spec = load_spec(path)
     settings = _harness_settings(args)
+    settings["problem_files"] = spec_problem_files(spec, path)
     cases = expand(spec, settings, args.problem)
     if args.scheduler is None and args.jobs < 1:
         raise UsageError(f"--jobs must be >= 1, got {args.jobs}")

@@ -6,6 +6,8 @@ The spec (TOML)::
     name = "pinv_z"                      # optional; the default output folder's label
     description = "..."                  # optional
     problems = ["salute", "salute_loaded"]
+    problem_files = ["gait.toml"]        # optional: problems from OpenSim files (problems/problem_file.py),
+                                         # paths relative to this spec; they join `problems` by name
     modes = ["open_loop"]                # default ["open_loop"]; each method runs the ones it has
     plots = [["gap_p2_pct", "pinv.Z"]]   # optional: metric against parameter, one PNG each
 
@@ -34,16 +36,15 @@ named without their path (``python -m bench sweep z_and_load``).
 from __future__ import annotations
 
 import itertools
-from pathlib import Path
-
 import tomllib
+from pathlib import Path
 
 from bench.cases import HARNESS_KEYS, Case, validate_case
 from problems.errors import UsageError
 
 STUDIES = Path(__file__).resolve().parent / "studies"
 _TOP = {"sweep", "methods", "grid", "points"}
-_SWEEP_KEYS = {"name", "description", "problems", "modes", "plots"}
+_SWEEP_KEYS = {"name", "description", "problems", "problem_files", "modes", "plots"}
 _METHOD_KEYS = {"method", "backends", "modes"}
 
 
@@ -83,6 +84,23 @@ def load_spec(path: Path) -> dict:
     return spec
 
 
+def spec_problem_files(spec: dict, path: Path) -> dict:
+    """``{name: source}`` of the problem files a spec names (relative to the spec), each built
+    here (or read from the cache) so that a mistake in them is found before anything runs."""
+    from problems import problem_file
+    from problems.registry import get_problem
+
+    out: dict = {}
+    for entry in spec.get("sweep", {}).get("problem_files", []):
+        for name, source in problem_file.read(Path(path).parent / entry).items():
+            if name in out:
+                raise UsageError(f"{path}: problem name '{name}' repeats across its problem files")
+            out[name] = source
+    for name in out:
+        get_problem(name, files=out).frames()
+    return out
+
+
 def _combinations(spec: dict) -> list[dict]:
     grid = spec.get("grid", {})
     combos = [dict(zip(grid, values)) for values in itertools.product(*grid.values())] if grid else []
@@ -96,7 +114,9 @@ def expand(spec: dict, base_settings: dict, problems: list[str] | None = None) -
     from solvers.registry import get_method
 
     sweep = spec.get("sweep", {})
-    chosen = select(problems or sweep.get("problems") or ["salute"])
+    files = base_settings.get("problem_files") or {}
+    named = problems or sweep.get("problems")
+    chosen = select(named, default=["salute"], files=files) if named or not files else list(files)
     cases, seen = [], set()
     for prob in chosen:
         for entry in spec["methods"]:

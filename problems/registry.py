@@ -6,7 +6,6 @@
 
 from __future__ import annotations
 
-import re
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property, partial
@@ -131,26 +130,35 @@ def select(names: list[str] | None, default: list[str] | None = None, files: dic
 
 
 def file_problems(args) -> dict:
-    """``{name: source}`` of the problem a command line gives by ``--osim M.osim --motion
-    ik.mot`` (empty without ``--osim``); the files are checked here, before anything runs."""
+    """``{name: source}`` of the problems a command line gives from files: ``--osim M.osim
+    --motion ik.mot [...]`` and/or ``--problem-file P.toml ...`` (:mod:`problems.problem_file`);
+    empty without either.  The files are checked here, before anything runs."""
+    from pathlib import Path
+
+    from problems import problem_file
+
+    out: dict = {}
+    for path in getattr(args, "problem_file", None) or []:
+        for name, source in problem_file.read(path).items():
+            if name in out:
+                raise UsageError(f"{path}: problem name '{name}' is already taken")
+            out[name] = source
     if not getattr(args, "osim", None):
         if getattr(args, "motion", None):
             raise UsageError("--motion needs --osim M.osim (the model it moves)")
-        return {}
+        return out
     if not args.motion:
         raise UsageError("--osim needs --motion ik.mot (coordinates from inverse kinematics)")
-    from pathlib import Path
-
     from problems.osim_problem import OsimSource
 
     name = args.name or Path(args.osim).stem
-    if name in PROBLEMS:
-        raise UsageError(f"problem name '{name}' is a built-in problem's; give --name for {args.osim}")
-    if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
-        raise UsageError(f"--name must be letters, digits, '_', '.' or '-', got '{name}'")
+    problem_file.check_name(name, f"--osim {args.osim} (--name)")
+    if name in out:
+        raise UsageError(f"--osim {args.osim}: problem name '{name}' is already taken (give --name)")
     source = OsimSource.make(args.osim, args.motion, args.lowpass_hz, args.start, args.end, args.min_control,
                              args.external_loads, args.actuators, args.physiology)
-    return {name: source.as_dict()}
+    out[name] = source.as_dict()
+    return out
 
 
 def add_selector(parser, required: bool = False, help_default: str = "every problem", with_files: bool = True) -> None:
@@ -160,7 +168,9 @@ def add_selector(parser, required: bool = False, help_default: str = "every prob
                         help=f"problem(s) by name (see `python -m bench list`; default: {help_default})")
     if not with_files:
         return
-    g = parser.add_argument_group("a problem from OpenSim files (needs OpenSim)")
+    g = parser.add_argument_group("problems from OpenSim files (need OpenSim)")
+    g.add_argument("--problem-file", nargs="+", metavar="P.toml",
+                   help="problems declared in TOML files (schema: problems/problem_file.py, README)")
     g.add_argument("--osim", metavar="M.osim", help="an OpenSim model (with --motion)")
     g.add_argument("--motion", metavar="IK.mot", help="its coordinates over time (.mot/.sto, e.g. from IK)")
     g.add_argument("--lowpass-hz", type=float, metavar="F",

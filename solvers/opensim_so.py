@@ -36,9 +36,9 @@ class OpenSimSO(OpenSimMethod):
                     "model as it is (OpenSim's Thelen muscles refuse a min_control below 0.01)")
         physiology = problem.source.physiology
         if (backend == "physiology_on") != physiology:
+            wanted = "physiology_on" if physiology else "physiology_off"
             return (f"{self.name}[{backend}]: problem {problem.name} has muscle physiology "
-                    f"{'on' if physiology else 'off'} (its bounds); the {'physiology_on' if physiology else 'physiology_off'}"
-                    " backend runs on it")
+                    f"{'on' if physiology else 'off'} (its bounds); the {wanted} backend runs on it")
         return None
 
     def run(self, problem, backend: str, mode: str, settings: dict, workdir: Path) -> Run:

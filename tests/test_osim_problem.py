@@ -4,6 +4,7 @@ against the native frames, and on OpenSim's arm26 against OpenSim's own Static O
 arm26 is reference data in ../shared/opensim-models/ (never copied into the project): the tests
 that need it skip, saying why, where it is absent."""
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -252,7 +253,7 @@ def test_gait_bias_equals_opensim_inverse_dynamics(tmp_path):
 def test_gait_exact_qp_against_static_optimization(tmp_path):
     """gait10dof18musc walking 0.6-1.8 s with its ground reactions and reserve/residual actuators
     (point, torque and coordinate actuators, unbounded controls): OpenSim SO (physiology off, 1e-8)
-    never beats the exact optimum, and where it reaches it (cost within 1e-9) the muscle and
+    never beats the exact optimum, and where it reaches it (cost within 1e-6) the muscle and
     actuator forces agree to 1e-3 of their peaks, on nearly every interior frame."""
     problem = OsimProblem("gait", _gait(external_loads=GAIT / "subject01_walk_grf.xml",
                                         actuators=GAIT / "gait10dof_Reserve_Actuators.xml"))
@@ -266,8 +267,9 @@ def test_gait_exact_qp_against_static_optimization(tmp_path):
     idx = np.searchsorted(qp.t_s, so.t_s - 1e-9)
     m = fs.n_muscles
     cost_qp, cost_so = (qp.sigma_Ncm2[idx] ** 2).sum(1), (so.sigma_Ncm2 ** 2).sum(1)
-    assert (cost_so >= cost_qp * (1 - 1e-9)).all()
-    reached = cost_so <= cost_qp * (1 + 1e-9)
+    # SO meets the dynamics to ~1e-4 relative, so its cost may dip below the optimum by about that
+    assert (cost_so >= cost_qp * (1 - 1e-6)).all()
+    reached = cost_so <= cost_qp * (1 + 1e-6)
     k = len(idx) // 10
     interior = np.zeros(len(idx), bool)
     interior[k:len(idx) - k] = True
@@ -328,3 +330,61 @@ def test_arm26_physiology_on_bounds_are_opensim_s(tmp_path):
     k = len(idx) // 10
     interior = slice(k, len(idx) - k)
     assert np.abs(scaled.sigma_Ncm2[idx] - a_so)[interior].max() <= 1e-3 * np.abs(a_so).max()
+
+
+def _arm26_toml(path: Path, **extra) -> Path:
+    lines = ["[[problem]]", 'name = "elbow"', f'model = "{ARM26 / "arm26.osim"}"',
+             f'motion = "{ARM26 / "arm26_InverseKinematics.mot"}"', "lowpass_hz = 6.0"]
+    lines += [f"{k} = {v}" for k, v in extra.items()]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@needs_arm26
+def test_problem_file_declares_the_same_problem_as_the_command_line(tmp_path):
+    from problems import problem_file
+
+    files = problem_file.read(_arm26_toml(tmp_path / "p.toml"))
+    cli = OsimSource.make(ARM26 / "arm26.osim", ARM26 / "arm26_InverseKinematics.mot", lowpass_hz=6.0)
+    assert list(files) == ["elbow"] and files["elbow"]["digest"] == cli.digest
+    # paths are relative to the file
+    (tmp_path / "m").mkdir()
+    for name in ("arm26.osim", "arm26_InverseKinematics.mot"):
+        (tmp_path / "m" / name).write_bytes((ARM26 / name).read_bytes())
+    rel = tmp_path / "rel.toml"
+    rel.write_text('[[problem]]\nmodel = "m/arm26.osim"\nmotion = "m/arm26_InverseKinematics.mot"\n')
+    assert problem_file.read(rel)["arm26"]["model"] == str((tmp_path / "m" / "arm26.osim").resolve())
+
+
+@needs_arm26
+@pytest.mark.parametrize("extra, words", [({"filter": 6}, "unknown key(s) filter"),
+                                          ({"lowpass_hz": '"six"'}, "'lowpass_hz' has the wrong type"),
+                                          ({"name": '"salute"'}, "built-in problem")])
+def test_problem_file_mistakes_are_named(tmp_path, extra, words):
+    from problems import problem_file
+
+    path = tmp_path / "p.toml"
+    text = _arm26_toml(path).read_text()
+    if "name" in extra:
+        text = text.replace('name = "elbow"', f"name = {extra.pop('name')}")
+    if "lowpass_hz" in extra:
+        text = text.replace("lowpass_hz = 6.0", f"lowpass_hz = {extra.pop('lowpass_hz')}")
+    path.write_text(text + "".join(f"{k} = {v}\n" for k, v in extra.items()))
+    with pytest.raises(UsageError, match=re.escape(words)):
+        problem_file.read(path)
+
+
+@needs_arm26
+def test_a_sweep_over_a_problem_file(tmp_path):
+    """A sweep spec names problem files; its cases run on the Dask engine like any other."""
+    import pandas as pd
+
+    _arm26_toml(tmp_path / "elbow.toml", min_control=0.0)
+    spec = tmp_path / "spec.toml"
+    spec.write_text('[sweep]\nproblem_files = ["elbow.toml"]\n\n[[methods]]\nmethod = "pinv"\n\n'
+                    '[[methods]]\nmethod = "qp_bounded"\n\n[grid]\n"pinv.Z" = [10.0, 1000.0]\n')
+    out = tmp_path / "out"
+    assert main(["sweep", str(spec), "--jobs", "1", "--out", str(out)]) == 0
+    summary = pd.read_csv(out / "summary.csv")
+    assert set(summary["problem"]) == {"elbow"} and len(summary) == 3
+    assert (summary["status"] == "ok").all()

@@ -1,0 +1,81 @@
+"""Problems declared in a TOML file (``--problem-file P.toml``; a sweep spec's
+``[sweep] problem_files``): OpenSim models and motions with their loads, actuators, window and
+filter, in one schema::
+
+    [[problem]]                          # one table per problem
+    name = "gait"                        # default: the model file's stem
+    model = "subject01.osim"             # paths are relative to this file
+    motion = "subject01_walk_IK.mot"     # coordinates (.mot/.sto), degrees or radians
+    lowpass_hz = 6.0                     # default: no filter (OpenSim's default)
+    start_s = 0.6                        # default: the motion's own window
+    end_s = 1.8
+    external_loads = "subject01_walk_grf.xml"        # an OpenSim ExternalLoads file
+    actuators = "gait10dof_Reserve_Actuators.xml"    # an OpenSim ForceSet of reserves
+    min_control = 0.0                    # default: each muscle's own
+    physiology = false                   # default false: bounds from min/max control only
+
+Every key but ``model`` and ``motion`` is optional; a key outside this list is refused naming it.
+"""
+
+from __future__ import annotations
+
+import re
+import tomllib
+from pathlib import Path
+
+from problems.errors import UsageError
+
+KEYS = {"name": str, "model": str, "motion": str, "lowpass_hz": (int, float), "start_s": (int, float),
+        "end_s": (int, float), "external_loads": str, "actuators": str, "min_control": (int, float),
+        "physiology": bool}
+PATH_KEYS = ("model", "motion", "external_loads", "actuators")
+
+
+def read(path: Path | str) -> dict[str, dict]:
+    """``{name: source as dict}`` of the problems a file declares (files checked, paths made
+    absolute relative to the file)."""
+    from problems.osim_problem import OsimSource
+
+    path = Path(path)
+    if not path.is_file():
+        raise UsageError(f"{path}: no such problem file")
+    try:
+        doc = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise UsageError(f"{path}: not valid TOML ({exc})") from None
+    if set(doc) != {"problem"}:
+        raise UsageError(f"{path}: a problem file holds [[problem]] tables only (found: {', '.join(doc) or 'nothing'})")
+    tables = doc["problem"] if isinstance(doc["problem"], list) else [doc["problem"]]
+    out: dict[str, dict] = {}
+    for k, table in enumerate(tables, start=1):
+        where = f"{path} [[problem]] {k}"
+        unknown = set(table) - set(KEYS)
+        if unknown:
+            raise UsageError(f"{where}: unknown key(s) {', '.join(sorted(unknown))} (valid: {', '.join(KEYS)})")
+        for key in ("model", "motion"):
+            if key not in table:
+                raise UsageError(f"{where}: '{key}' is required")
+        for key, value in table.items():
+            kind = KEYS[key]
+            if not isinstance(value, kind) or (kind is not bool and isinstance(value, bool)):
+                raise UsageError(f"{where}: '{key}' has the wrong type ({type(value).__name__})")
+        files = {key: (path.parent / table[key]) for key in PATH_KEYS if key in table}
+        name = table.get("name") or Path(table["model"]).stem
+        check_name(name, where)
+        if name in out:
+            raise UsageError(f"{where}: problem name '{name}' repeats")
+        source = OsimSource.make(files["model"], files["motion"], table.get("lowpass_hz"), table.get("start_s"),
+                                 table.get("end_s"), table.get("min_control"), files.get("external_loads"),
+                                 files.get("actuators"), table.get("physiology", False))
+        out[name] = source.as_dict()
+    return out
+
+
+def check_name(name: str, where: str) -> None:
+    """A file problem's name: plain, and not a built-in problem's."""
+    from problems.registry import PROBLEMS
+
+    if name in PROBLEMS:
+        raise UsageError(f"{where}: problem name '{name}' is a built-in problem's; give it another name")
+    if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
+        raise UsageError(f"{where}: a problem name is letters, digits, '_', '.' or '-', got '{name}'")
