@@ -36,13 +36,18 @@ def run_cases(cases: list[Case], out: Path, settings: dict, resume: bool, write_
 
 
 def _run_locked(cases, out: Path, settings, resume, write_stresses, progress, in_process, engine) -> pd.DataFrame:
-    from problems.equations import load_model
+    from problems.registry import model_names
 
-    model = load_model()
-    dofs, muscles = model.data.coordinates, model.data.muscle_names
+    files = settings.get("problem_files") or {}
+    models = {p: model_names(p, files) for p in dict.fromkeys(c.problem for c in cases)}
+    dofs = {p: m["dofs"] for p, m in models.items()}
+    muscles = {p: m["muscles"] for p, m in models.items()}
     man = output.manifest(settings, sys.argv)
-    man["dofs"], man["muscles"] = list(dofs), list(muscles)
-    man["pcsa_cm2"] = dict(zip(muscles, model.data.pcsa_cm2.round(3).tolist()))
+    man["models"] = models  # each problem's coordinates, muscles and PCSA
+    # every problem's names together (the columns of summary.csv and the plots' labels)
+    man["dofs"] = list(dict.fromkeys(d for m in models.values() for d in m["dofs"]))
+    man["muscles"] = list(dict.fromkeys(mu for m in models.values() for mu in m["muscles"]))
+    man["pcsa_cm2"] = {k: v for m in models.values() for k, v in m["pcsa_cm2"].items()}
     man["engine"] = engine.describe() if engine is not None else "serial (one case at a time)"
     ids = [c.id for c in cases]
     if resume:
@@ -89,9 +94,9 @@ def _run_locked(cases, out: Path, settings, resume, write_stresses, progress, in
                 bar.set_postfix_str(case.label())
                 t0 = time.perf_counter()
                 row, frames = one_case(case, settings, out, problems, runner, in_process, write_stresses,
-                                       dofs, muscles)
+                                       dofs[case.problem], muscles[case.problem])
                 keep(case, fingerprint, row, frames, time.perf_counter() - t0)
-    store.export(summary_columns(dofs), order=ids)
+    store.export(summary_columns(man["dofs"]), order=ids)
     return pd.DataFrame(rows)
 
 

@@ -86,6 +86,7 @@ class DaskEngine:
         return len(self.start().scheduler_info()["workers"])
 
     def run(self, pending, settings: dict, out: Path, write_stresses: bool, dofs, muscles, progress: bool):
+        """``dofs`` and ``muscles``: the names of each problem's model, by problem."""
         """Yield (case, fingerprint, row, frames, wall_s) as cases finish, in any order."""
         from distributed import as_completed
         from tqdm import tqdm
@@ -98,8 +99,9 @@ class DaskEngine:
         contended = self.scheduler is not None or self.jobs > 1
         futures = {}
         for case, fingerprint in pending:
-            fut = client.submit(_run_on_worker, case, settings, str(out), write_stresses, tuple(dofs),
-                                tuple(muscles), key=f"case-{case.slug}-{fingerprint}", pure=False,
+            fut = client.submit(_run_on_worker, case, settings, str(out), write_stresses,
+                                tuple(dofs[case.problem]), tuple(muscles[case.problem]),
+                                key=f"case-{case.slug}-{fingerprint}", pure=False,
                                 retries=self.retries)
             futures[fut] = (case, fingerprint)
         bar = tqdm(total=len(futures), desc="cases", disable=not progress, file=sys.stderr)

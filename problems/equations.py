@@ -305,9 +305,13 @@ _MODEL_CACHE: dict[str, ArmModel] = {}
 
 def load_model(path=None) -> ArmModel:
     """The project's arm model (cached per file)."""
+    import hashlib
+    from pathlib import Path
+
     from problems.model_data import DEFAULT_MODEL_FILE
 
-    key = str(path or DEFAULT_MODEL_FILE)
+    file = Path(path or DEFAULT_MODEL_FILE)
+    key = hashlib.sha256(file.read_bytes()).hexdigest()  # by content: an edited file is another model
     if key not in _MODEL_CACHE:
-        _MODEL_CACHE[key] = ArmModel(load_model_data(key))
+        _MODEL_CACHE[key] = ArmModel(load_model_data(file))
     return _MODEL_CACHE[key]

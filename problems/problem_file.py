@@ -15,6 +15,9 @@ filter, in one schema::
     physiology = false                   # default false: bounds from min/max control only
 
 Every key but ``model`` and ``motion`` is optional; a key outside this list is refused naming it.
+A ``model`` ending in ``.json`` is a model of the suite's own data format (like
+``problems/data/arm30.json``; :mod:`problems.native_problem`): every method and mode runs on it;
+it takes ``name``, ``model``, ``motion``, ``lowpass_hz``, ``start_s`` and ``end_s``.
 """
 
 from __future__ import annotations
@@ -29,6 +32,8 @@ KEYS = {"name": str, "model": str, "motion": str, "lowpass_hz": (int, float), "s
         "end_s": (int, float), "external_loads": str, "actuators": str, "min_control": (int, float),
         "physiology": bool}
 PATH_KEYS = ("model", "motion", "external_loads", "actuators")
+#: A model of the suite's own format (``.json``, problems.native_problem) takes these only.
+NATIVE_KEYS = {"name", "model", "motion", "lowpass_hz", "start_s", "end_s"}
 
 
 def read(path: Path | str) -> dict[str, dict]:
@@ -64,6 +69,15 @@ def read(path: Path | str) -> dict[str, dict]:
         check_name(name, where)
         if name in out:
             raise UsageError(f"{where}: problem name '{name}' repeats")
+        if files["model"].suffix.lower() == ".json":  # a model of our own data format
+            from problems.native_problem import NativeSource
+
+            other = sorted(set(table) - NATIVE_KEYS)
+            if other:
+                raise UsageError(f"{where}: {', '.join(other)} apply to OpenSim models only (this is a .json model)")
+            out[name] = NativeSource.make(files["model"], files["motion"], table.get("lowpass_hz"),
+                                          table.get("start_s"), table.get("end_s")).as_dict()
+            continue
         source = OsimSource.make(files["model"], files["motion"], table.get("lowpass_hz"), table.get("start_s"),
                                  table.get("end_s"), table.get("min_control"), files.get("external_loads"),
                                  files.get("actuators"), table.get("physiology", False))

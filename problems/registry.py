@@ -10,6 +10,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property, partial
 
+import numpy as np
+
 from problems.actuators import Actuator, reserves, with_actuators
 from problems.equations import ArmModel, load_model
 from problems.errors import UsageError
@@ -99,8 +101,12 @@ def get_problem(name: str, dt_s: float | None = None, params: dict | None = None
 
         used = {k: v for k, v in (params or {}).items() if DEFAULTS.get(k, object()) != v}
         if used or dt_s is not None:
-            raise UsageError(f"problem {name} comes from OpenSim files: the problem settings "
+            raise UsageError(f"problem {name} comes from files: the problem settings "
                              f"{', '.join(used) or 'dt_s'} apply to the built-in motions only")
+        if files[name].get("kind") == "native":
+            from problems.native_problem import NativeSource, native_problem
+
+            return native_problem(name, NativeSource(**files[name]))
         return OsimProblem(name, OsimSource.from_dict(files[name]))
     spec = _check(name)
     motion = spec.motion() if dt_s is None else spec.motion(dt_s=dt_s)
@@ -127,6 +133,22 @@ def select(names: list[str] | None, default: list[str] | None = None, files: dic
         if name not in files:
             _check(name)
     return chosen
+
+
+def model_names(name: str, files: dict | None = None) -> dict:
+    """The coordinates, muscles and PCSA (cm^2) of a problem's model, by problem name (a name
+    that is no problem gets the built-in arm's, so that its error row still has columns)."""
+    try:
+        problem = get_problem(name, files=files)
+    except UsageError:
+        problem = None
+    if problem is not None and problem.model is None:  # from OpenSim files: its frames say
+        fs = problem.frames()
+        dofs, muscles, pcsa = fs.dofs, fs.muscles, fs.pcsa_cm2
+    else:
+        data = (problem.model if problem is not None else load_model()).data
+        dofs, muscles, pcsa = data.coordinates, data.muscle_names, data.pcsa_cm2
+    return {"dofs": list(dofs), "muscles": list(muscles), "pcsa_cm2": dict(zip(muscles, np.round(pcsa, 3).tolist()))}
 
 
 def file_problems(args) -> dict:

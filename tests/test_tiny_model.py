@@ -1,0 +1,97 @@
+"""A model that is not the arm: a synthetic planar 2-DOF, 4-muscle arm in the suite's data format
+(tests/data/tiny2dof.json), declared in a problem file with a motion file.  No code names it:
+it runs through the same problem selector, harness and every registered method.
+
+The conformance test runs every method x backend x mode on its first 11 frames and checks the
+contract: a skip says why; a Run has the problem's shapes and names, and the harness scores it;
+where the harness says "ok" the certificate passed, and an exact method's answer is the optimum."""
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from bench.cases import Case, run_case
+from bench.cli import main
+from bench.scoring import certify_run, score
+from bench.settings import default_settings
+from problems.opensim_io import write_motion
+from problems.problem_file import read
+from solvers.registry import get_method, methods
+
+TINY = Path(__file__).parent / "data" / "tiny2dof.json"
+EXACT = {"qp_nonneg": 2, "qp_bounded": 2, "nlp_p3": 3}  # method -> the criterion it solves exactly
+
+
+def _problem_file(folder: Path, end_s: float | None = None) -> Path:
+    t = np.linspace(0.0, 1.0, 101)
+    s = 0.5 - 0.5 * np.cos(np.pi * t)
+    write_motion(folder / "tiny.mot", t, np.c_[0.3 + 0.7 * s, 0.6 + 0.8 * s], ["shoulder", "elbow"])
+    window = "" if end_s is None else f"end_s = {end_s}\n"
+    path = folder / "tiny.toml"
+    path.write_text(f'[[problem]]\nname = "tiny"\nmodel = "{TINY}"\nmotion = "tiny.mot"\n{window}')
+    return path
+
+
+@pytest.fixture(scope="module")
+def short_files(tmp_path_factory):
+    return read(_problem_file(tmp_path_factory.mktemp("tiny"), end_s=0.1))
+
+
+def _cases():
+    out = []
+    for name, method in methods().items():
+        for backend in method.backends:
+            for mode in method.modes:
+                out.append((name, backend, mode))
+    return out
+
+
+@pytest.mark.parametrize("solver, backend, mode", _cases())
+def test_every_method_backend_and_mode_meets_the_contract(short_files, tmp_path, solver, backend, mode):
+    settings = default_settings()
+    settings["problem_files"] = short_files
+    settings["collocation"].update(intervals=10, derivatives="vm")  # no C compiler needed
+    case = Case.make("tiny", solver, backend, mode)
+    run, skipped = run_case(case, settings, {}, tmp_path)
+    if skipped:
+        assert isinstance(skipped, str) and len(skipped) > 10
+        return
+    f = run.n_frames
+    n, m = 2, 4
+    assert run.A.shape == (f, n, m + len(run.actuators)) and run.b.shape == (f, n)
+    assert run.sigma_Ncm2.shape == (f, m + len(run.actuators)) and run.lb.shape == run.ub.shape == run.sigma_Ncm2.shape
+    assert len(run.method_status) == f and run.iterations.shape == (f,) and run.time_frame_s.shape == (f,)
+    assert run.time_solve_s >= 0 and np.all(run.t_s[1:] > run.t_s[:-1])
+    if run.muscles:
+        assert run.muscles == ("shoulder_flexor", "elbow_flexor", "biarticular_flexor", "biarticular_extensor")
+    method = get_method(solver)
+    tol = method.tolerances(backend, settings)
+    row, frames = score(case, run, settings["active_threshold_Ncm2"], ("shoulder", "elbow"), tol)
+    assert len(frames) == f and row["frames"] == f
+    passed = certify_run(run, tol)["passed"]
+    assert row["frames_solved"] == int(passed.sum())
+    if row["status"] == "ok":
+        assert passed.all()
+        if solver in EXACT:
+            assert abs(row[f"gap_p{EXACT[solver]}_pct"]) < 1e-4
+
+
+def test_bench_all_on_the_tiny_model(tmp_path):
+    """`bench all --quick` style grid on the tiny model: every case that runs is ok (OpenSim SO
+    differentiates the motion itself and may miss our certificate at the ends), and the
+    results name its coordinates and muscles."""
+    files = _problem_file(tmp_path)
+    out = tmp_path / "out"
+    code = main(["all", "--problem-file", str(files), "--quick", "--out", str(out), "--no-plots"])
+    assert code == 0
+    summary = pd.read_csv(out / "summary.csv")
+    assert set(summary["problem"]) == {"tiny"}
+    ran = summary[(summary["status"] != "skipped") & (summary["solver"] != "opensim_so")]
+    assert len(ran) >= 10 and (ran["status"] == "ok").all(), ran[["case_id", "status", "message"]]
+    assert {"rms_error_shoulder_deg", "max_error_elbow_deg"} <= set(summary.columns)
+    tracked = summary[summary["mode"] == "tracking"]
+    assert (tracked["rms_error_deg_max"] < 1.0).all()
+    frames = pd.read_parquet(next((out / "cases").glob("tiny__qp_bounded__dual_newton__open_loop__*.parquet")))
+    assert "stress_biarticular_extensor_Ncm2" in frames.columns
