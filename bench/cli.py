@@ -23,19 +23,21 @@ from problems.errors import UsageError
 
 
 def run_cases(cases: list[Case], out: Path, settings: dict, resume: bool, write_stresses: bool = True,
-              progress: bool = True, in_process: bool = False, engine=None) -> pd.DataFrame:
+              progress: bool = True, in_process: bool = False, engine=None, csv: bool = False) -> pd.DataFrame:
     """Run cases, each method's own work in a worker process that is killed when the case's
     time limit passes (``bench.worker``; ``in_process`` runs it here instead), one after
     another, or on ``engine`` (``bench.engine.DaskEngine``: cases in parallel on a cluster).
     The output folder is locked for the run; this process alone writes the store, one whole
-    case at a time (``bench.store``); ``summary.csv`` and ``frames.csv`` are derived from it."""
+    case at a time (``bench.store``); ``summary.csv`` (and with ``csv``, ``frames.csv`` and the
+    OpenSim ``.sto`` files) are derived from it."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     with output.locked(out):
-        return _run_locked(cases, out, settings, resume, write_stresses, progress, in_process, engine)
+        return _run_locked(cases, out, settings, resume, write_stresses, progress, in_process, engine, csv)
 
 
-def _run_locked(cases, out: Path, settings, resume, write_stresses, progress, in_process, engine) -> pd.DataFrame:
+def _run_locked(cases, out: Path, settings, resume, write_stresses, progress, in_process, engine,
+                csv: bool = False) -> pd.DataFrame:
     from problems.registry import model_names
 
     files = settings.get("problem_files") or {}
@@ -96,7 +98,8 @@ def _run_locked(cases, out: Path, settings, resume, write_stresses, progress, in
                 row, frames = one_case(case, settings, out, problems, runner, in_process, write_stresses,
                                        dofs[case.problem], muscles[case.problem])
                 keep(case, fingerprint, row, frames, time.perf_counter() - t0)
-    store.export(summary_columns(man["dofs"]), order=ids)
+    report.export_tables(store, summary_columns(man["dofs"]), ids, csv)
+    output.archive_opensim(out)
     return pd.DataFrame(rows)
 
 
@@ -148,9 +151,10 @@ def cmd_all(args) -> int:
         from bench.engine import DaskEngine
 
         with DaskEngine(jobs=args.jobs, scheduler=args.scheduler) as engine:
-            df = run_cases(cases, out, settings, args.resume, write_stresses=not args.no_stresses, engine=engine)
+            df = run_cases(cases, out, settings, args.resume, write_stresses=not args.no_stresses, engine=engine,
+                           csv=args.csv)
     else:
-        df = run_cases(cases, out, settings, args.resume, write_stresses=not args.no_stresses,
+        df = run_cases(cases, out, settings, args.resume, write_stresses=not args.no_stresses, csv=args.csv,
                        in_process=args.in_process)
     path = report.build(out, with_plots=not args.no_plots)
     summary = report.read_summary(out)
@@ -210,7 +214,7 @@ def cmd_run(args) -> int:
     for c in cases:
         validate_case(c, settings)  # every mistake is found here, before a folder is made
     out = output.prepare_out(args.out, resume=False)
-    df = run_cases(cases, out, settings, resume=False, write_stresses=True, progress=False,
+    df = run_cases(cases, out, settings, resume=False, write_stresses=True, progress=False, csv=args.csv,
                    in_process=args.in_process)
     _print_summary(df)
     print(f"results in {out}")
@@ -237,6 +241,10 @@ def cmd_list(args) -> int:
 
 
 def cmd_report(args) -> int:
+    if args.csv:
+        out = Path(args.dir)
+        summary = report.read_summary(out)
+        report.export_tables(Store(out), list(summary.columns), list(summary["case_id"]), csv=True)
     path = report.build(Path(args.dir), with_plots=not args.no_plots)
     print(f"wrote {path}")
     return 0
@@ -350,7 +358,8 @@ def cmd_sweep(args) -> int:
     out = output.prepare_out(args.out, args.resume)
     t0 = time.perf_counter()
     with DaskEngine(jobs=args.jobs, scheduler=args.scheduler) as engine:
-        ran = run_cases(cases, out, settings, args.resume, write_stresses=args.stresses, engine=engine)
+        ran = run_cases(cases, out, settings, args.resume, write_stresses=args.stresses, engine=engine,
+                        csv=args.csv)
         workers = engine.workers()
     wall = time.perf_counter() - t0
     summary = report.read_summary(out)
@@ -405,6 +414,9 @@ def build_parser() -> argparse.ArgumentParser:
         parser.add_argument("--out", help="output directory (default: a new results/<date-time>/)")
         parser.add_argument("--time-limit", type=_positive_float, metavar="S",
                             help="per-case limit on the method's own work, s (default 300; CMC 1200)")
+        parser.add_argument("--csv", action="store_true",
+                            help="also write frames.csv and OpenSim .sto/.mot files (out/sto/) from the store "
+                                 "(later: python -m bench report DIR --csv)")
         parser.add_argument("--in-process", action="store_true",
                             help="run methods in this process (for debuggers; the time limit then "
                                  "needs the main thread)")
@@ -447,6 +459,7 @@ def build_parser() -> argparse.ArgumentParser:
     rep = sub.add_parser("report", help="rebuild report.md and plots from a run's results store")
     rep.add_argument("dir")
     rep.add_argument("--no-plots", action="store_true")
+    rep.add_argument("--csv", action="store_true", help="also write frames.csv and the OpenSim .sto/.mot files")
     rep.set_defaults(func=cmd_report)
     e = sub.add_parser("export", help="write a problem's frames (.npz) and/or the built-in model (.osim)")
     add_selector(e, help_default="salute")

@@ -40,8 +40,7 @@ def _run_on_worker(case, settings: dict, out: str, write_stresses: bool, dofs, m
     runner = _STATE.setdefault("runner", CaseRunner())
     problems = _STATE.setdefault("problems", {})
     t0 = time.perf_counter()
-    row, frames = one_case(case, settings, Path(out), problems, runner, False, write_stresses, dofs, muscles,
-                           opensim_files=False)
+    row, frames = one_case(case, settings, Path(out), problems, runner, False, write_stresses, dofs, muscles)
     row["worker"] = where
     return row, frames, time.perf_counter() - t0
 

@@ -16,8 +16,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from bench import output
-from bench.cases import PRIMARY_BACKENDS, run_case
+from bench.cases import run_case
 from bench.scoring import score, stresses_wide
 from bench.worker import CaseFailed, CaseTimeout, WorkerDied
 from solvers.method import MethodSkipped
@@ -68,8 +67,7 @@ def _run_in_process(case, settings: dict, problems: dict, out: Path, limit_s: fl
     return result
 
 
-def one_case(case, settings, out, problems, runner, in_process, write_stresses, dofs, muscles,
-             opensim_files: bool = True):
+def one_case(case, settings, out, problems, runner, in_process, write_stresses, dofs, muscles):
     """(summary row, per-frame table or None) for one case; every failure is a row."""
     frames = None
     limit = _time_limit(case, settings)
@@ -86,8 +84,6 @@ def one_case(case, settings, out, problems, runner, in_process, write_stresses, 
         row, frames = score(case, run, settings["active_threshold_Ncm2"], dofs, tol)
         if write_stresses:
             frames = pd.concat([frames, pd.DataFrame(stresses_wide(run, muscles))], axis=1)
-            if opensim_files and case.backend in PRIMARY_BACKENDS:
-                output.write_opensim_results(out, case, run, muscles, dofs)
         return row, frames
     except MethodSkipped as exc:
         return {**key_row(case), "status": "skipped", "message": str(exc)}, None

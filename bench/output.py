@@ -172,10 +172,11 @@ def locked(out: Path):
         fh.close()
 
 
-def write_opensim_results(out: Path, case, res, muscles, coordinates) -> list[Path]:
-    """Stresses and activations (.sto) and, where the case has a trajectory, its coordinates
-    (.mot, degrees) under ``out/sto/``, so that the OpenSim GUI can show a result beside the
-    exported model (``python -m bench export --model-out``)."""
+def write_sto(out: Path, case, frames) -> list[Path]:
+    """A case's stresses, activations and actuator forces (.sto) and, where it has a trajectory,
+    its coordinates (.mot, degrees) under ``out/sto/``, from its per-frame table in the store,
+    so that the OpenSim GUI can show a result beside the exported model
+    (``python -m bench export --model-out``)."""
     from problems.opensim_io import write_motion, write_storage
 
     folder = out / "sto"
@@ -183,19 +184,46 @@ def write_opensim_results(out: Path, case, res, muscles, coordinates) -> list[Pa
     stem = "_".join((case.problem, case.solver, case.backend, case.mode))
     if case.params:
         stem += "_" + case.slug.rsplit("__", 1)[-1]
+    t = frames["t_s"].to_numpy()
+    muscles = [c[len("stress_"):-len("_Ncm2")] for c in frames.columns
+               if c.startswith("stress_") and c.endswith("_Ncm2")]
+    actuators = [c for c in frames.columns if c.startswith("actuator_") and not c.startswith("actuator_max_")]
+    tables = [("stress_Ncm2", muscles, [f"stress_{m}_Ncm2" for m in muscles]),
+              ("activation", muscles, [f"activation_{m}" for m in muscles])]
+    if actuators:
+        tables.append(("actuator_force", [c[len("actuator_"):] for c in actuators], actuators))
     written = []
-    m = res.n_muscles
-    tables = [("stress_Ncm2", list(muscles), res.sigma_Ncm2[:, :m]),
-              ("activation", list(muscles), res.activation[:, :m])]
-    if res.actuators:
-        labels = [f"{a}_{u}" for a, u in zip(res.actuators, res.units)]
-        tables.append(("actuator_force", labels, res.actuator_force))
-    for name, labels, data in tables:
+    for name, labels, cols in tables:
+        if not labels:
+            continue
         path = folder / f"{stem}_{name}.sto"
-        write_storage(path, res.t_s, labels, np.nan_to_num(data, nan=0.0), name=f"{stem} {name}")
+        data = np.nan_to_num(frames[cols].to_numpy(dtype=float), nan=0.0)
+        write_storage(path, t, labels, data, name=f"{stem} {name}")
         written.append(path)
-    if res.q_desired_rad is not None:
+    dofs = [c[len("q_"):-len("_rad")] for c in frames.columns if c.startswith("q_") and c.endswith("_rad")]
+    q = frames[[f"q_{d}_rad" for d in dofs]].to_numpy(dtype=float)
+    if dofs and np.isfinite(q).any():
         path = folder / f"{stem}_coordinates.mot"
-        write_motion(path, res.t_s, np.nan_to_num(res.q_rad), list(coordinates))
+        write_motion(path, t, np.nan_to_num(q), dofs)
         written.append(path)
     return written
+
+
+def archive_opensim(out: Path) -> list[Path]:
+    """Each OpenSim work folder under ``out/opensim/`` (setup files, the model and motion given
+    to OpenSim, and everything OpenSim wrote) packed into ``<folder>.tar.xz`` and the folder
+    removed: the same files at a tenth of the size."""
+    import shutil
+    import tarfile
+
+    root = Path(out) / "opensim"
+    packed = []
+    for folder in sorted(p for p in root.glob("*") if p.is_dir()) if root.is_dir() else []:
+        target = folder.with_name(folder.name + ".tar.xz")
+        tmp = target.with_name(f".{target.name}.tmp-{os.getpid()}")
+        with tarfile.open(tmp, "w:xz") as tar:
+            tar.add(folder, arcname=folder.name)
+        os.replace(tmp, target)
+        shutil.rmtree(folder)
+        packed.append(target)
+    return packed

@@ -29,6 +29,26 @@ def _table(df: pd.DataFrame) -> str:
     return "\n".join([head, rule, *rows])
 
 
+def export_tables(store: Store, columns: list[str], order: list[str] | None, csv: bool) -> pd.DataFrame:
+    """``summary.csv`` from the store; with ``csv`` also ``frames.csv`` and, for the cases of the
+    backends that stand for their method, OpenSim ``.sto``/``.mot`` files (``out/sto/``)."""
+    from bench import output
+    from bench.cases import PRIMARY_BACKENDS, Case
+
+    summary = store.export(columns, order=order, csv=csv)
+    if csv:
+        for case_id in summary["case_id"]:
+            case = Case.parse(case_id)
+            if case.backend in PRIMARY_BACKENDS:
+                try:
+                    frames = store.case_frames(case_id)
+                except KeyError:
+                    continue
+                if len(frames) and "t_s" in frames:
+                    output.write_sto(store.out, case, frames)
+    return summary
+
+
 def read_summary(out: Path) -> pd.DataFrame:
     """``summary.csv`` of a run, re-derived from its results store when it has one (which
     repairs a cut or damaged ``summary.csv``/``frames.csv``, with a warning naming the file);

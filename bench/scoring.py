@@ -183,6 +183,8 @@ def score(case, run: Run, threshold_Ncm2: float, dofs: tuple[str, ...], tol: Tol
     infeasible = sum(s == Status.INFEASIBLE.value for s in statuses)
     status = ("ok" if n_solved == n_frames else
               "infeasible_frames" if infeasible else "partial" if n_solved else "failed")
+    if status == "ok" and run.converged is False:  # every node certified, the whole solve not
+        status = "unconverged"
     row = {
         "case_id": case.id, "problem": case.problem, "solver": case.solver, "backend": case.backend,
         "mode": case.mode, "status": status, "frames": n_frames, "frames_solved": n_solved,

@@ -25,13 +25,15 @@ STUDIES = ("p_criterion", "pinv_departure", "z_and_xi")
 COMMITTED = Path("results/studies")
 
 
-def run_study(name: str, out: Path, engine, settings: dict) -> pd.DataFrame:
+def run_study(name: str, out: Path, engine, settings: dict, problems: list[str] | None = None) -> pd.DataFrame:
     from bench.cli import run_cases
     from bench.report import read_summary
-    from bench.sweep import expand, load_spec, spec_path, write_plots
+    from bench.sweep import expand, load_spec, spec_path, spec_problem_files, write_plots
 
-    spec = load_spec(spec_path(name))
-    cases = expand(spec, settings)
+    path = spec_path(name)
+    spec = load_spec(path)
+    settings = {**settings, "problem_files": spec_problem_files(spec, path)}
+    cases = expand(spec, settings, problems)
     run_cases(cases, out, settings, resume=False, write_stresses=True, progress=True, engine=engine)
     summary = read_summary(out)
     write_plots(out, summary, spec.get("sweep", {}).get("plots", []))
@@ -55,29 +57,62 @@ def _fmt(v, digits: int = 3) -> str:
     return f"{v:.{digits}g}"
 
 
+def _stresses(out: Path, case_id: str) -> np.ndarray:
+    from bench.store import Store
+
+    frames = Store(out).case_frames(case_id)
+    return frames[[c for c in frames.columns if c.startswith("stress_") and c.endswith("_Ncm2")]].to_numpy()
+
+
+def _best_per_p(g: pd.DataFrame) -> pd.DataFrame:
+    """Per p, the backend's row with the most certified frames (the first listed on a tie)."""
+    order = g.assign(_rank=-g["frames_solved"].fillna(-1)).sort_values(["p", "_rank"], kind="stable")
+    return order.groupby("p", sort=True).head(1).drop(columns="_rank")
+
+
+def _agreement(out: Path, g: pd.DataFrame, p: float) -> float | None:
+    """Largest |sigma difference| (N/cm^2) between the backends at this p, on frames all certified."""
+    rows = g[(g["p"] == p) & g["status"].isin(["ok", "partial"])]
+    if len(rows) < 2:
+        return None
+    runs = [(_stresses(out, cid), _active_sets(out, cid, 0.0)[2]) for cid in rows["case_id"]]
+    both = np.logical_and.reduce([ok for _, ok in runs])
+    if not both.any():
+        return None
+    return float(max(np.abs(s[both] - runs[0][0][both]).max() for s, _ in runs[1:]))
+
+
 def read_p(out: Path, summary: pd.DataFrame, threshold: float) -> list[str]:
     rows = summary[summary["solver"] == "nlp_p"].copy()
     rows["p"] = rows["param_criterion.p"].astype(float)
+    backends = ", ".join(dict.fromkeys(rows["backend"]))
     lines = ["# Does p = 2 predict the active muscles? (`p_criterion`)", "",
-             f"Active: stress above {threshold:.4g} N/cm² (1 % of 31.39). Every exponent solved exactly "
-             "(nlp_p, dual Newton); a case is only read where its frames are certified.", "",
-             "| problem | p | status | certified frames | active (mean) | muscles that differ from p = 2, "
-             "per frame (mean) | frames with a different active set | muscles most often added or dropped |",
-             "|---|---|---|---|---|---|---|---|"]
+             f"Active: stress above {threshold:.4g} N/cm² (1 % of 31.39). Every exponent solved exactly by "
+             f"nlp_p with each backend ({backends}); per problem and p the table reads the backend with the "
+             "most certified frames, and only on certified frames. *Backends agree*: the largest stress "
+             "difference between the backends on the frames both certified.", "",
+             "| problem | p | backend | status | certified frames (per backend) | backends agree (N/cm²) "
+             "| active (mean) | muscles that differ from p = 2, per frame (mean) | frames with a different active "
+             "set | muscles most often added or dropped |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     headline = []
     for prob, g in rows.groupby("problem", sort=False):
-        base = g[g["p"] == 2.0]
+        best = _best_per_p(g)
+        base = best[best["p"] == 2.0]
         if base.empty:
             continue
         ref, names, ref_ok = _active_sets(out, base["case_id"].iloc[0], threshold)
-        for r in g.sort_values("p").itertuples():
+        for r in best.itertuples():
             sets, _, solved = _active_sets(out, r.case_id, threshold)
             ok = solved & ref_ok
             diff = (sets != ref)[ok]
             changed = diff.any(axis=1)
             counts = diff.sum(axis=0)
             top = ", ".join(f"{names[j]} ({int(counts[j])})" for j in np.argsort(-counts)[:3] if counts[j] > 0)
-            lines.append(f"| {prob} | {r.p:g} | {r.status} | {int(r.frames_solved)}/{int(r.frames)} | "
+            per_backend = ", ".join(f"{b.backend} {int(b.frames_solved) if b.frames_solved == b.frames_solved else 0}"
+                                    for b in g[g["p"] == r.p].itertuples())
+            lines.append(f"| {prob} | {r.p:g} | {r.backend} | {r.status} | {int(r.frames_solved)}/{int(r.frames)} "
+                         f"({per_backend}) | {_fmt(_agreement(out, g, r.p), 2)} | "
                          f"{_fmt(r.active_mean)} | {_fmt(diff.sum(axis=1).mean())} | "
                          f"{int(changed.sum())} / {int(ok.sum())} | {top or '-'} |")
             if prob == "salute":
@@ -236,7 +271,9 @@ def performance_profiles(out: Path, summary: pd.DataFrame) -> list[str]:
     return lines + ["", "![profiles](performance_profiles.png)", ""]
 
 
-def studies(out: Path, names: tuple[str, ...] = STUDIES, jobs: int = 2, scheduler: str | None = None) -> Path:
+def studies(out: Path, names: tuple[str, ...] = STUDIES, jobs: int = 2, scheduler: str | None = None,
+            problems: list[str] | None = None) -> Path:
+    """Run and read the studies (``problems``: only these of each study's problems)."""
     from bench.engine import DaskEngine
     from bench.settings import default_settings
 
@@ -249,7 +286,7 @@ def studies(out: Path, names: tuple[str, ...] = STUDIES, jobs: int = 2, schedule
         for name in names:
             t0 = time.perf_counter()
             folder = out / name
-            summary = run_study(name, folder, engine, settings)
+            summary = run_study(name, folder, engine, settings, problems)
             if name == "p_criterion":
                 lines = read_p(folder, summary, threshold)
             elif name == "pinv_departure":

@@ -8,6 +8,7 @@ The spec (TOML)::
     problems = ["salute", "salute_loaded"]
     problem_files = ["gait.toml"]        # optional: problems from OpenSim files (problems/problem_file.py),
                                          # paths relative to this spec; they join `problems` by name
+    problem_files_if_present = ["x.toml"]  # the same, but a problem whose files are absent is left out
     modes = ["open_loop"]                # default ["open_loop"]; each method runs the ones it has
     plots = [["gap_p2_pct", "pinv.Z"]]   # optional: metric against parameter, one PNG each
 
@@ -44,7 +45,7 @@ from problems.errors import UsageError
 
 STUDIES = Path(__file__).resolve().parent / "studies"
 _TOP = {"sweep", "methods", "grid", "points"}
-_SWEEP_KEYS = {"name", "description", "problems", "problem_files", "modes", "plots"}
+_SWEEP_KEYS = {"name", "description", "problems", "problem_files", "problem_files_if_present", "modes", "plots"}
 _METHOD_KEYS = {"method", "backends", "modes"}
 
 
@@ -91,8 +92,12 @@ def spec_problem_files(spec: dict, path: Path) -> dict:
     from problems.registry import get_problem
 
     out: dict = {}
-    for entry in spec.get("sweep", {}).get("problem_files", []):
-        for name, source in problem_file.read(Path(path).parent / entry).items():
+    sweep = spec.get("sweep", {})
+    entries = [(e, False) for e in sweep.get("problem_files", [])]
+    entries += [(e, True) for e in sweep.get("problem_files_if_present", [])]
+    for entry, optional in entries:
+        file = Path(path).parent / entry
+        for name, source in problem_file.read(file, skip_absent=optional).items():
             if name in out:
                 raise UsageError(f"{path}: problem name '{name}' repeats across its problem files")
             out[name] = source
@@ -117,6 +122,8 @@ def expand(spec: dict, base_settings: dict, problems: list[str] | None = None) -
     files = base_settings.get("problem_files") or {}
     named = problems or sweep.get("problems")
     chosen = select(named, default=["salute"], files=files) if named or not files else list(files)
+    if problems:  # named on the command line: those alone
+        chosen = [p for p in chosen if p in problems]
     cases, seen = [], set()
     for prob in chosen:
         for entry in spec["methods"]:

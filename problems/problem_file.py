@@ -36,9 +36,12 @@ PATH_KEYS = ("model", "motion", "external_loads", "actuators")
 NATIVE_KEYS = {"name", "model", "motion", "lowpass_hz", "start_s", "end_s"}
 
 
-def read(path: Path | str) -> dict[str, dict]:
+def read(path: Path | str, skip_absent: bool = False) -> dict[str, dict]:
     """``{name: source as dict}`` of the problems a file declares (files checked, paths made
-    absolute relative to the file)."""
+    absolute relative to the file).  ``skip_absent``: a problem whose model or motion file is
+    not there is left out, with a note on stderr (reference data that may not be present)."""
+    import sys
+
     from problems.osim_problem import OsimSource
 
     path = Path(path)
@@ -66,6 +69,10 @@ def read(path: Path | str) -> dict[str, dict]:
                 raise UsageError(f"{where}: '{key}' has the wrong type ({type(value).__name__})")
         files = {key: (path.parent / table[key]) for key in PATH_KEYS if key in table}
         name = table.get("name") or Path(table["model"]).stem
+        absent = [str(f) for f in files.values() if not f.exists()]
+        if skip_absent and absent:
+            print(f"note: {where}: problem '{name}' left out ({absent[0]} is not there)", file=sys.stderr)
+            continue
         check_name(name, where)
         if name in out:
             raise UsageError(f"{where}: problem name '{name}' repeats")

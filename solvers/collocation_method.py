@@ -63,7 +63,7 @@ class CollocationMethod(BaseMethod):
                    time_frame_s=np.full(frames, res.time_solve_s / max(frames - 1, 1)),
                    time_setup_s=res.time_setup_s, time_solve_s=res.time_solve_s,
                    q_desired_rad=res.q_desired_rad, **Run.desired(problem, res.t_s),
-                   message="" if res.success else f"IPOPT: {res.status}",
+                   converged=bool(res.success), message="" if res.success else f"IPOPT: {res.status}",
                    extras={"replay_drift_deg_max": float(np.nanmax(np.abs(drift))),
                            "replay_time_to_1deg_s": float(res.t_s[over[0]] - res.t_s[0]) if over.size else np.nan,
                            "constraint_violation_max": res.max_violation, "ipopt_status": res.status,

@@ -81,6 +81,10 @@ class Run:
     #: Names of the coordinates (n) and muscles (m) of the problem's model; empty: the built-in arm's.
     dofs: tuple[str, ...] = ()
     muscles: tuple[str, ...] = ()
+    #: Whole-trajectory methods: whether the method's own solve of the whole motion converged
+    #: (IPOPT's status).  Each node can meet its own dynamics while the trajectory is not a
+    #: solution of the method's problem; such a row is "unconverged", never "ok".
+    converged: bool | None = None
     message: str = ""
     extras: dict = field(default_factory=dict)  # method-specific summary columns
 

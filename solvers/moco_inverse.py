@@ -49,7 +49,7 @@ class MocoInverse(OpenSimMethod):
                    time_solve_s=run["wall_s"], q_desired_rad=motion.q_rad[idx],
                    reserves=table[:, reserve_cols] if reserve_cols else None, reserve_unit="Nm",
                    **Run.desired(problem, desired.t_s[idx]),
-                   message="" if run["success"] else f"Moco: {run['status']}",
+                   converged=bool(run["success"]), message="" if run["success"] else f"Moco: {run['status']}",
                    extras={"ipopt_status": run["status"], "mesh_intervals": n - 1})
 
 

@@ -28,8 +28,8 @@ def _failure_reason(work: Path) -> str:
     found = re.findall(r"Unable to find a feasible solution at time = ([0-9.eE+-]+)", log)
     if found:
         return (f"CMC found no feasible solution at t = {found[-1]} s ('model cannot generate the forces "
-                f"necessary'); see {work / 'opensim.log'}")
-    return f"CMC failed; see {work / 'opensim.log'}"
+                f"necessary'); see opensim.log in {work}.tar.xz")
+    return f"CMC failed; see opensim.log in {work}.tar.xz"
 
 
 class OpenSimCMC(OpenSimMethod):
@@ -84,7 +84,7 @@ class OpenSimCMC(OpenSimMethod):
                    method_status=[Status.SOLVED] * n, iterations=np.zeros(n),
                    time_frame_s=np.full(n, run["wall_s"] / n), time_setup_s=setup_s, time_solve_s=run["wall_s"],
                    q_desired_rad=motion.q_rad[keep], reserves=reserves, reserve_unit="Nm",
-                   message=f"OpenSim files in {work}")
+                   message=f"OpenSim files in {work}.tar.xz")
 
     @staticmethod
     def _failed(problem, work: Path, run: dict, setup_s: float) -> Run:

@@ -66,7 +66,7 @@ class OpenSimSO(OpenSimMethod):
                    method_status=[Status.SOLVED if ok else Status.FAILED for ok in done],
                    iterations=np.zeros(n), time_frame_s=np.full(n, run["wall_s"] / n), time_setup_s=setup_s,
                    time_solve_s=run["wall_s"], **Run.desired(problem, desired.t_s[idx]),
-                   message=f"OpenSim files in {work}")
+                   message=f"OpenSim files in {work}.tar.xz")
 
     def _run_on_files(self, problem, backend: str, settings: dict, workdir: Path) -> Run:
         """SO on the user's model and motion (physiology as the problem has it), over its frames."""
@@ -110,7 +110,7 @@ class OpenSimSO(OpenSimMethod):
                    iterations=np.zeros(n), time_frame_s=np.full(n, run["wall_s"] / n), time_setup_s=0.0,
                    time_solve_s=run["wall_s"], actuators=fs.actuators,
                    actuator_force_per_unit=fs.actuator_force_per_unit, actuator_units=fs.actuator_units,
-                   dofs=fs.dofs, muscles=fs.muscles, message=f"OpenSim files in {work}")
+                   dofs=fs.dofs, muscles=fs.muscles, message=f"OpenSim files in {work}.tar.xz")
 
 
 METHODS = [OpenSimSO()]

@@ -74,7 +74,7 @@ def test_declared_actuators_through_the_harness(tmp_path, heavy):
              Case("salute_heavy_reserves", "qp_bounded", "dual_newton", "tracking"),
              Case("salute_heavy_reserves", "pinv", "numba", "open_loop"),
              Case("salute_heavy_reserves", "dc_p2", "trapezoidal", "trajectory")]
-    run_cases(cases, tmp_path, default_settings(), resume=False, write_stresses=True, progress=False)
+    run_cases(cases, tmp_path, default_settings(), resume=False, write_stresses=True, progress=False, csv=True)
     s = pd.read_csv(tmp_path / "summary.csv").set_index("case_id")
     dn, dq, p3, tr, pv, dc = (s.loc[c.id] for c in cases)
     for row in (dn, dq, p3):

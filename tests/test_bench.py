@@ -20,9 +20,10 @@ def test_cases_write_store_summary_frames_and_report(tmp_path):
     cases = [Case("salute", "pinv", "numba", "open_loop"),
              Case("salute", "qp_bounded", "dual_newton", "open_loop"),
              Case("salute", "qp_bounded", "daqp", "open_loop")]
-    run_cases(cases, tmp_path, default_settings(), resume=False, write_stresses=True, progress=False)
+    run_cases(cases, tmp_path, default_settings(), resume=False, write_stresses=True, progress=False, csv=True)
     s = pd.read_csv(tmp_path / "summary.csv")
     assert list(s["case_id"]) == [c.id for c in cases]
+    assert len(pd.read_csv(tmp_path / "frames.csv")) == 3 * 601  # --csv: the long table as CSV too
     assert (s["status"] == "ok").all()
     exact = s[s["solver"] == "qp_bounded"]
     assert exact["gap_p2_pct"].abs().max() < 1e-6
@@ -30,7 +31,7 @@ def test_cases_write_store_summary_frames_and_report(tmp_path):
     assert s.loc[s["solver"] == "pinv", "gap_p2_pct"].iloc[0] >= -1e-6
     # pinv is certified with its own bound tolerance (stresses down to xi), and says so
     assert s.loc[s["solver"] == "pinv", "bound_tolerance_Ncm2"].iloc[0] == pytest.approx(0.01)
-    frames = pd.read_csv(tmp_path / "frames.csv")
+    frames = Store(tmp_path).frames_table()
     assert len(frames) == 3 * 601 and set(frames["case_id"]) == {c.id for c in cases}
     store = Store(tmp_path)
     assert len(list(store.dir.glob("*.parquet"))) == 3
@@ -47,7 +48,7 @@ def test_cases_write_store_summary_frames_and_report(tmp_path):
     assert len(ran) == 0
     assert {p.name: p.stat().st_mtime_ns for p in store.dir.glob("*.parquet")} == before
     assert len(pd.read_csv(tmp_path / "summary.csv")) == 3
-    assert len(pd.read_csv(tmp_path / "frames.csv")) == 3 * 601
+    assert len(Store(tmp_path).frames_table()) == 3 * 601
 
 
 def test_case_ids_carry_parameters_and_resume_keys_on_them(tmp_path):
@@ -83,7 +84,7 @@ def test_ok_means_certified_reserves_and_large_z(tmp_path):
     assert not (r["gap_p2_pct"] < 0)  # NaN (nothing certified) or >= 0
     z = s.loc[big_z.id]
     assert z["status"] != "ok" and z["frames_solved"] < z["frames"]
-    frames = pd.read_csv(tmp_path / "frames.csv")
+    frames = Store(tmp_path).frames_table()
     zf = frames[frames["case_id"] == big_z.id]
     tol = 1e-6 * np.maximum(1.0, 1.0)
     assert (zf.loc[zf["status"] == "solved", "residual"] <= tol * 1e3).all()

@@ -132,6 +132,7 @@ def test_trajectory_rows_are_scored_against_the_desired_motion(tmp_path):
     from bench.cases import Case
     from bench.cli import run_cases
     from bench.settings import default_settings
+    from bench.store import Store
 
     params = {"collocation.intervals": 40, "collocation.tracking": "hard",
               "collocation.activation_dynamics": False, "collocation.derivatives": "vm"}
@@ -142,7 +143,7 @@ def test_trajectory_rows_are_scored_against_the_desired_motion(tmp_path):
     assert row["max_error_deg"] < 1e-6
     assert row["interior_nodes_off_desired_share"] > 0.5 and bool(row["transcription_artefact"])
     assert row["qdd_error_max_rad_s2"] > 1.0  # the alternating mode in qdd
-    frames = pd.read_csv(tmp_path / "frames.csv")
+    frames = Store(tmp_path).frames_table()
     assert {"opt_desired_p2", "gap_desired_p2_pct"} <= set(frames.columns)
 
 

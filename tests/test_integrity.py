@@ -101,7 +101,7 @@ def test_time_limit_below_a_second_stops_the_method_and_what_it_started(tmp_path
     assert not _alive(pid), "the method's own child process outlived the time limit"
     # the timed-out case left a row only: no frames, nothing half written
     assert not list(Store(out).dir.glob(".*tmp*"))
-    frames = pd.read_csv(out / "frames.csv")
+    frames = Store(out).frames_table()
     assert set(frames["case_id"]) == {cases[3].id}
 
 
@@ -158,7 +158,7 @@ def _cases():
 
 def _tables(out):
     summary = pd.read_csv(out / "summary.csv")
-    frames = pd.read_csv(out / "frames.csv")
+    frames = Store(out).frames_table()
     store = Store(out).frames()
     timing = [c for c in summary.columns if c.startswith("time") or c == "wall_s"]
     return (summary.drop(columns=timing), frames.drop(columns=["time_s"]),
@@ -278,7 +278,7 @@ def test_concurrent_processes_on_one_out(tmp_path):
     assert first.returncode == 0
     assert second.returncode == 2 and "in use by another run" in second.stderr
     assert len(pd.read_csv(out / "summary.csv")) == 3
-    assert len(pd.read_csv(out / "frames.csv")) == 3 * 601
+    assert len(Store(out).frames_table()) == 3 * 601
 
 
 def test_new_folders_never_collide(tmp_path):

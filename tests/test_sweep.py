@@ -9,6 +9,7 @@ import pytest
 
 from bench.cli import run_cases
 from bench.settings import default_settings
+from bench.store import Store
 from bench.sweep import expand, load_spec, spec_path
 from problems.errors import UsageError
 
@@ -70,7 +71,7 @@ def _table(out):
     drop = ["wall_s", "worker", "timing", "time_setup_s", "time_solve_s", "time_frame_median_s", "time_frame_p90_s"]
     s = pd.read_csv(out / "summary.csv")
     s = s.drop(columns=[c for c in drop if c in s]).sort_values("case_id").reset_index(drop=True)
-    f = pd.read_csv(out / "frames.csv")
+    f = Store(out).frames_table()
     f = f.drop(columns=[c for c in ("time_s",) if c in f]).sort_values(["case_id", "frame"]).reset_index(drop=True)
     return s, f
 

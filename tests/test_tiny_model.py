@@ -95,3 +95,17 @@ def test_bench_all_on_the_tiny_model(tmp_path):
     assert (tracked["rms_error_deg_max"] < 1.0).all()
     frames = pd.read_parquet(next((out / "cases").glob("tiny__qp_bounded__dual_newton__open_loop__*.parquet")))
     assert "stress_biarticular_extensor_Ncm2" in frames.columns
+
+
+def test_a_trajectory_whose_own_solve_failed_is_never_ok(short_files, tmp_path):
+    """Every node may meet its own dynamics while the whole-motion solve did not converge
+    (IPOPT's status): such a row is 'unconverged'; with the solve converged it is 'ok'."""
+    from dataclasses import replace
+
+    settings = default_settings()
+    settings["problem_files"] = short_files
+    case = Case.make("tiny", "qp_bounded", "dual_newton", "open_loop")
+    run, _ = run_case(case, settings, {}, tmp_path)
+    threshold = settings["active_threshold_Ncm2"]
+    assert score(case, replace(run, converged=True), threshold, ("shoulder", "elbow"))[0]["status"] == "ok"
+    assert score(case, replace(run, converged=False), threshold, ("shoulder", "elbow"))[0]["status"] == "unconverged"
