@@ -62,16 +62,22 @@ class Store:
     def write(self, case, row: dict, frames: pd.DataFrame | None) -> Path:
         """Store one case atomically (temporary file, then rename)."""
         self.dir.mkdir(parents=True, exist_ok=True)
-        table = pa.Table.from_pandas(frames if frames is not None else pd.DataFrame(), preserve_index=False)
+        frames = frames if frames is not None else pd.DataFrame()
+        # Activations (sigma / ub, for display) to 7 significant digits; stresses and every
+        # metric stay float64 (the certificate's inputs)
+        per_muscle = [c for c in frames.columns if c.startswith("activation_") and c != "activation_max"]
+        if per_muscle:
+            frames = frames.astype({c: "float32" for c in per_muscle})
+        table = pa.Table.from_pandas(frames, preserve_index=False)
         meta = dict(table.schema.metadata or {})
         meta[ROW_KEY] = json.dumps({k: _jsonable(v) for k, v in row.items()}, default=str).encode()
         table = table.replace_schema_metadata(meta)
         final = self.path(case)
         tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}")
         floats = [f.name for f in table.schema if pa.types.is_floating(f.type)]
-        # Lossless and compact: floats byte-split then zstd (-23 % against snappy on a full run)
+        # Compact: floats byte-split then zstd (lossless; -23 % against snappy on a full run)
         pq.write_table(table, tmp, compression="zstd", compression_level=3, use_byte_stream_split=floats,
-                       use_dictionary=[c for c in table.column_names if c not in floats])
+                       use_dictionary=[c for c in table.column_names if c not in floats], write_statistics=False)
         os.replace(tmp, final)
         return final
 
