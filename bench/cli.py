@@ -245,7 +245,7 @@ def cmd_report(args) -> int:
         out = Path(args.dir)
         summary = report.read_summary(out)
         report.export_tables(Store(out), list(summary.columns), list(summary["case_id"]), csv=True)
-    path = report.build(Path(args.dir), with_plots=not args.no_plots)
+    path = report.build(Path(args.dir), with_plots=not args.no_plots, all_backends=args.all_backends)
     print(f"wrote {path}")
     return 0
 
@@ -460,6 +460,9 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("dir")
     rep.add_argument("--no-plots", action="store_true")
     rep.add_argument("--csv", action="store_true", help="also write frames.csv and the OpenSim .sto/.mot files")
+    rep.add_argument("--all-backends", action="store_true",
+                     help="per-case plots for every backend (default: each method's primary one, physiology_on, "
+                          "hermite_simpson)")
     rep.set_defaults(func=cmd_report)
     e = sub.add_parser("export", help="write a problem's frames (.npz) and/or the built-in model (.osim)")
     add_selector(e, help_default="salute")

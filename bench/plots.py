@@ -14,25 +14,39 @@ import pandas as pd  # noqa: E402
 from bench.cases import PRIMARY_BACKENDS  # noqa: E402
 
 MAX_STRESS_NCM2 = 31.39
+#: Backends that solve a different problem from their method's primary one (muscle physiology,
+#: another transcription): plotted beside the primary backends.
+DISTINCT_BACKENDS = ("physiology_on", "hermite_simpson")
 
 
 def _case_label(row) -> str:
     return f"{row['solver']}[{row['backend']}] {row['mode']}"
 
 
+def plotted(backend: str, all_backends: bool = False) -> bool:
+    """Whether a backend gets its own per-case plots (the others give the same stresses to
+    solver precision, as summary.csv shows); ``all_backends``: every one."""
+    return all_backends or backend in PRIMARY_BACKENDS or backend in DISTINCT_BACKENDS
+
+
 def stresses(ax, df: pd.DataFrame, pcsa_cm2: dict | None = None) -> None:
     """Fig. 4 style: each muscle's stress over time, % of 31.39 N/cm^2 (one case)."""
+    df = df[df.groupby("muscle")["stress_Ncm2"].transform(lambda s: s.notna().any())]  # this model's muscles
     for i, (muscle, g) in enumerate(df.groupby("muscle", sort=False)):
         label = f"{muscle} ({pcsa_cm2[muscle]:.1f})" if pcsa_cm2 else muscle
         style = ("-", "--", ":")[(i // 10) % 3]  # ten colours, so every ten muscles change dash
         ax.plot(g["t_s"], 100 * g["stress_Ncm2"] / MAX_STRESS_NCM2, lw=0.9, ls=style, label=label)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("stress (% of 31.39 N/cm²)")
-    ax.legend(fontsize=5, ncol=3, loc="upper right", title="muscle (PCSA cm²)", title_fontsize=6)
+    # beside the axes, never over the data
+    ax.legend(fontsize=5, ncol=1 if df["muscle"].nunique() <= 16 else 2, loc="upper left", bbox_to_anchor=(1.01, 1.0),
+              title="muscle (PCSA cm²)", title_fontsize=6, borderaxespad=0.0)
 
 
 def tracking_error(ax, frames: pd.DataFrame, dofs: list[str]) -> None:
-    """Fig. 3 style: RMS over DOF of the tracking error, per case, over time."""
+    """Fig. 3 style: RMS over DOF of the tracking error, per case, over time (the plotted
+    backends only: the other backends of a method track to the same curve)."""
+    frames = frames[frames["backend"].map(plotted)]
     for key, g in frames.groupby(["solver", "backend", "mode"], sort=False):
         cols = [f"err_{d}_deg" for d in dofs if f"err_{d}_deg" in g]
         if not cols:
@@ -55,19 +69,31 @@ def trajectories(ax, t_s, q_desired_deg, q_sim_deg, dofs) -> None:
     ax.legend(fontsize=7)
 
 
-def cost_vs_runtime(ax, summary: pd.DataFrame) -> None:
-    """Mean p = 2 criterion against total solve time for the cases of one problem; the
-    primary backend of each solver is labelled."""
-    for mode, marker in (("open_loop", "o"), ("tracking", "s"), ("trajectory", "^")):
-        s = summary[(summary["mode"] == mode) & summary["cost_p2"].notna()]
-        ax.scatter(s["time_solve_s"], s["cost_p2"], marker=marker, label=mode, alpha=0.8)
-        for _, row in s[s["backend"].isin(PRIMARY_BACKENDS)].iterrows():
-            ax.annotate(row["solver"], (row["time_solve_s"], row["cost_p2"]), fontsize=6,
-                        xytext=(3, 3), textcoords="offset points")
-    ax.set_xscale("log")
-    ax.set_xlabel("solve time, whole motion (s)")
-    ax.set_ylabel("mean C (p = 2), N/cm²")
-    ax.legend(fontsize=7)
+def cost_vs_runtime(axes, summary: pd.DataFrame) -> None:
+    """Every case of one problem, one row each (``solver[backend] mode``, fastest first): its
+    solve time for the whole motion (left, log scale) and its gap to the exact optimum of
+    the p = 2 criterion (right, %), so that every backend is named and no label overlaps."""
+    ax_t, ax_g = axes
+    s = summary[summary["time_solve_s"].notna() & summary["status"].isin(["ok", "partial", "unconverged",
+                                                                           "infeasible_frames"])]
+    s = s.sort_values("time_solve_s", ascending=False)
+    y = np.arange(len(s))
+    colours = {m: c for m, c in zip(("open_loop", "tracking", "trajectory"), ("C0", "C1", "C2"))}
+    col = [colours.get(m, "C7") for m in s["mode"]]
+    ax_t.scatter(s["time_solve_s"], y, c=col, s=14)
+    ax_t.set_xscale("log")
+    ax_t.set_yticks(y, [_case_label(r) + ("" if r["status"] == "ok" else f" ({r['status']})")
+                        for _, r in s.iterrows()], fontsize=5)
+    ax_t.set_xlabel("solve time, whole motion (s)")
+    ax_g.scatter(s["gap_p2_pct"], y, c=col, s=14)
+    ax_g.set_xscale("symlog", linthresh=1e-3)
+    ax_g.axvline(0.0, color="0.6", lw=0.6)
+    ax_g.set_xlabel("gap to the exact optimum, p = 2 (%)")
+    for ax in axes:
+        ax.grid(True, axis="x", lw=0.3, alpha=0.5)
+        ax.set_ylim(-0.8, len(s) - 0.2)
+    handles = [plt.Line2D([], [], ls="", marker="o", color=c, label=m) for m, c in colours.items()]
+    ax_g.legend(handles=handles, fontsize=6, loc="lower right")
 
 
 def active_counts(ax, frames: pd.DataFrame) -> None:
@@ -97,13 +123,15 @@ def save(fig, out: Path, name: str) -> None:
 
 
 def save_all(out: Path, summary: pd.DataFrame, frames: pd.DataFrame, stresses_df: pd.DataFrame,
-             dofs: list[str], pcsa: dict) -> list[str]:
-    """All standard plots, per problem; returns the file stems written."""
+             dofs: list[str], pcsa: dict, all_backends: bool = False) -> list[str]:
+    """All standard plots, per problem; returns the file stems written.  Per-case plots are
+    made for the plotted backends (:func:`plotted`), or with ``all_backends`` for every one."""
     written = []
     for prob, fr in frames.groupby("problem", sort=False):
-        fig, ax = plt.subplots(figsize=(7, 4.5))
-        cost_vs_runtime(ax, summary[summary["problem"] == prob])
-        ax.set_title(prob)
+        rows = summary[summary["problem"] == prob]
+        fig, axes = plt.subplots(1, 2, figsize=(9, 1.2 + 0.13 * max(len(rows), 8)), sharey=True)
+        cost_vs_runtime(axes, rows)
+        fig.suptitle(f"{prob}: time and cost of every case")
         save(fig, out, f"cost_vs_runtime_{prob}")
         written.append(f"cost_vs_runtime_{prob}")
         for name, fn in (("active_counts", active_counts), ("pinv_gap", pinv_gap)):
@@ -121,13 +149,14 @@ def save_all(out: Path, summary: pd.DataFrame, frames: pd.DataFrame, stresses_df
             written.append(f"tracking_error_{prob}")
         st = stresses_df[(stresses_df["problem"] == prob)]
         for (solver, backend, mode), g in st.groupby(["solver", "backend", "mode"], sort=False):
-            if backend not in PRIMARY_BACKENDS:
+            if not plotted(backend, all_backends):
                 continue
-            fig, ax = plt.subplots(figsize=(8, 4.5))
+            fig, ax = plt.subplots(figsize=(9, 4.5))
             stresses(ax, g, pcsa)
-            ax.set_title(f"{prob}: {solver} {mode}")
-            save(fig, out, f"stresses_{prob}_{solver}_{mode}")
-            written.append(f"stresses_{prob}_{solver}_{mode}")
+            ax.set_title(f"{prob}: {solver}[{backend}] {mode}")
+            stem = f"stresses_{prob}_{solver}_{mode}" + ("" if backend in PRIMARY_BACKENDS else f"_{backend}")
+            save(fig, out, stem)
+            written.append(stem)
         pin = fr[(fr["solver"] == "pinv") & (fr["mode"] == "tracking")]
         if len(pin) and f"q_{dofs[0]}_rad" in pin:
             qs = np.degrees(pin[[f"q_{d}_rad" for d in dofs]].to_numpy())

@@ -126,8 +126,9 @@ def _frames(out: Path, muscles: list[str]):
     return frames, stresses_long(frames.iloc[:0], muscles)
 
 
-def build(out: Path, with_plots: bool = True) -> Path:
-    """Write ``report.md`` (and plots) for the run in ``out``; returns the report path."""
+def build(out: Path, with_plots: bool = True, all_backends: bool = False) -> Path:
+    """Write ``report.md`` (and plots) for the run in ``out``; returns the report path.
+    ``all_backends``: per-case plots for every backend, not only the plotted ones."""
     out = Path(out)
     summary = read_summary(out)
     man = _manifest(out)
@@ -149,7 +150,7 @@ def build(out: Path, with_plots: bool = True) -> Path:
     frames, stresses = _frames(out, man.get("muscles") or []) if with_plots else (None, None)
     if frames is not None and len(frames) and {"problem", "case_id", "t_s"} <= set(frames.columns):
         dofs = man.get("dofs") or [c[4:-4] for c in frames.columns if c.startswith("err_")]
-        written = plots.save_all(out, summary, frames, stresses, dofs, man.get("pcsa_cm2", {}))
+        written = plots.save_all(out, summary, frames, stresses, dofs, man.get("pcsa_cm2", {}), all_backends)
         lines += ["## Plots", ""] + [f"![{w}]({w}.png)" for w in written] + [""]
     elif with_plots:
         lines += ["(no per-frame results to plot)", ""]
