@@ -228,39 +228,44 @@ def read_z(out: Path, summary: pd.DataFrame) -> list[str]:
     return lines
 
 
-def performance_profiles(out: Path, summary: pd.DataFrame) -> list[str]:
-    """Dolan-More profiles over the departure study's points: for each method[backend], the
-    fraction of points it solved (status ok) within tau times the best time (and cost)."""
+def performance_profiles(out: Path, summary: pd.DataFrame, study: str, params: list[str],
+                         cost: str | None = "cost_p2") -> list[str]:
+    """Dolan-More profiles over a study's points (a point: the problem and the ``params``
+    columns): for each method[backend], the fraction of points it solved (status ok) within
+    tau times the best time there, and (with ``cost``) within tau times the best cost."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    params = [c for c in summary.columns if c.startswith("param_problem.")]
     df = summary.copy()
-    df["point"] = [repr(tuple(row)) for row in df[params].itertuples(index=False)]
+    df["point"] = [repr(tuple(row)) for row in df[["problem", *params]].itertuples(index=False)]
     df["label"] = df["solver"] + "[" + df["backend"] + "]"
     ok = df[df["status"] == "ok"]
     taus = np.logspace(0, 3, 200)
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    lines = ["# Performance profiles (Dolan–Moré) over the `pinv_departure` points", "",
-             "| method | solved (ok) | within 1.1× best time | within 10× best time | cost within 1.001× best |",
-             "|---|---|---|---|---|"]
+    fig, axes = plt.subplots(1, 2 if cost else 1, figsize=(10 if cost else 5.5, 4), squeeze=False)
+    axes = axes[0]
+    head = "| method | solved (ok) | within 1.1× best time | within 10× best time |"
+    lines = [f"# Performance profiles (Dolan–Moré) over the `{study}` points", "",
+             head + (" cost within 1.001× best |" if cost else ""), "|---|---|---|---|" + ("---|" if cost else "")]
     best_t = ok.groupby("point")["time_solve_s"].min()
-    best_c = ok.groupby("point")["cost_p2"].min()
+    best_c = ok.groupby("point")[cost].min() if cost else None
     points = df["point"].nunique()
     for label, g in df.groupby("label", sort=False):
         g_ok = g[g["status"] == "ok"]
         rt = (g_ok["time_solve_s"] / g_ok["point"].map(best_t)).to_numpy()
-        rc = (g_ok["cost_p2"] / g_ok["point"].map(best_c)).to_numpy()
         axes[0].step(taus, [(rt <= t).sum() / points for t in taus], where="post", label=label)
-        axes[1].step(1 + (taus - 1) / 1000, [(rc <= 1 + (t - 1) / 1000).sum() / points for t in taus], where="post",
-                     label=label)
-        lines.append(f"| {label} | {len(g_ok)}/{len(g)} | {(rt <= 1.1).sum() / points:.2f} | "
-                     f"{(rt <= 10).sum() / points:.2f} | {(rc <= 1.001).sum() / points:.2f} |")
+        row = f"| {label} | {len(g_ok)}/{len(g)} | {(rt <= 1.1).sum() / points:.2f} | {(rt <= 10).sum() / points:.2f} |"
+        if cost:
+            rc = (g_ok[cost] / g_ok["point"].map(best_c)).to_numpy()
+            axes[1].step(1 + (taus - 1) / 1000, [(rc <= 1 + (t - 1) / 1000).sum() / points for t in taus],
+                         where="post", label=label)
+            row += f" {(rc <= 1.001).sum() / points:.2f} |"
+        lines.append(row)
     axes[0].set_xscale("log")
     axes[0].set_xlabel("τ (time / best time at the point)")
-    axes[1].set_xlabel("τ (mean p = 2 criterion / best at the point)")
+    if cost:
+        axes[1].set_xlabel(f"τ ({cost} / best at the point)")
     for ax in axes:
         ax.set_ylabel("fraction of points")
         ax.grid(True, lw=0.3, alpha=0.5)
@@ -287,12 +292,15 @@ def studies(out: Path, names: tuple[str, ...] = STUDIES, jobs: int = 2, schedule
             t0 = time.perf_counter()
             folder = out / name
             summary = run_study(name, folder, engine, settings, problems)
-            if name == "p_criterion":
+            params = [c for c in summary.columns if c.startswith("param_")]
+            if name == "p_criterion":  # two exact backends of one criterion: time only
                 lines = read_p(folder, summary, threshold)
+                lines += [""] + performance_profiles(folder, summary, name, params, cost=None)
             elif name == "pinv_departure":
                 lines = read_departure(folder, summary, threshold)
-                lines += [""] + performance_profiles(folder, summary)
-            else:
+                lines += [""] + performance_profiles(folder, summary, name,
+                                                     [c for c in params if c.startswith("param_problem.")])
+            else:  # one method at many settings: no profile across methods to draw
                 lines = read_z(folder, summary)
             (folder / "reading.md").write_text("\n".join(lines) + "\n")
             index.append(f"- [{name}]({name}/reading.md): {len(summary)} cases, {time.perf_counter() - t0:.0f} s")

@@ -54,7 +54,8 @@ class CollocationMethod(BaseMethod):
         fs = nodes_frame_problems(problem.model, res)
         frames = res.t_s.size
         drift = forward_replay(problem.model, res) if res.success else np.full_like(res.q_rad, np.nan)
-        over = np.flatnonzero(np.nanmax(np.abs(drift), axis=1) > 1.0)
+        worst = np.fmax.reduce(np.abs(drift), axis=1)  # NaN (not replayed) where a row has no number
+        over = np.flatnonzero(worst > 1.0)
         claim = Status.SOLVED if res.success else Status.FAILED
         return Run(t_s=res.t_s, q_rad=res.q_rad, qd_rad_s=res.qd_rad_s, qdd_rad_s2=res.qdd_rad_s2,
                    f_hand_N=fs.f_hand_N, A=fs.A, b=fs.b, lb=fs.lb, ub=fs.ub, sigma_Ncm2=res.sigma_Ncm2,
@@ -64,7 +65,7 @@ class CollocationMethod(BaseMethod):
                    time_setup_s=res.time_setup_s, time_solve_s=res.time_solve_s,
                    q_desired_rad=res.q_desired_rad, **Run.desired(problem, res.t_s),
                    converged=bool(res.success), message="" if res.success else f"IPOPT: {res.status}",
-                   extras={"replay_drift_deg_max": float(np.nanmax(np.abs(drift))),
+                   extras={"replay_drift_deg_max": float(np.fmax.reduce(worst)),
                            "replay_time_to_1deg_s": float(res.t_s[over[0]] - res.t_s[0]) if over.size else np.nan,
                            "constraint_violation_max": res.max_violation, "ipopt_status": res.status,
                            "mesh_intervals": opts["intervals"], "compile_s": res.info.get("compile_s", 0.0),
