@@ -328,6 +328,17 @@ def inverse_dynamics(model_path: Path, motion_path: Path, out_dir: Path, t0: flo
     return {"file": str(out_dir / "inverse_dynamics.sto")}
 
 
+def _log_to(folder: Path | None) -> None:
+    """OpenSim's log into ``folder/opensim.log`` (a tool's own work folder), never into the
+    current directory (OpenSim's default file sink)."""
+    import opensim as osim
+
+    osim.Logger.removeFileSink()
+    if folder is not None:
+        folder.mkdir(parents=True, exist_ok=True)
+        osim.Logger.addFileSink(str(folder / "opensim.log"))
+
+
 def _force_set(path: Path | None) -> str:
     """A ``<force_set_files>`` entry: actuators added to the model's own (not replacing them)."""
     return "<force_set_files />" if path is None else f"<force_set_files>{Path(path).resolve()}</force_set_files>"
@@ -393,6 +404,7 @@ def main(argv: list[str] | None = None) -> int:
     k.add_argument("--times", required=True, help=".npy of times (s)")
     k.add_argument("--out", required=True, help="output .npz")
     args = parser.parse_args(argv)
+    _log_to(Path(args.out) if args.cmd in ("so", "moco", "cmc", "id") else None)
     if args.cmd == "id":
         res = inverse_dynamics(Path(args.model), Path(args.motion), Path(args.out), args.t0, args.t1,
                                args.lowpass_hz, args.external_loads)
