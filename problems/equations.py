@@ -226,14 +226,6 @@ class ArmModel:
         return ca.Function("forward_dynamics", [q, qd, sigma, f], [qdd],
                            ["q_rad", "qd_rad_s", "sigma_Ncm2", "f_hand_N"], ["qdd_rad_s2"])
 
-    @cached_property
-    def inverse_dynamics(self) -> ca.Function:
-        """``M(q) qdd - V(q, qd) - G(q)`` (n,) N m by recursive Newton-Euler."""
-        qdd = ca.SX.sym("qdd_rad_s2", self.data.n_dof)
-        return ca.Function("inverse_dynamics", [self._q, self._qd, qdd],
-                           [self._inverse_dynamics_expr(self._q, self._qd, qdd)],
-                           ["q_rad", "qd_rad_s", "qdd_rad_s2"], ["tau_Nm"])
-
     def _external_expr(self) -> ca.SX:
         """``E = J_hand(q)^T f_hand`` (n,)."""
         return ca.jtimes(self._point(self.data.hand_point), self._q, self._f_hand, True)

@@ -7,7 +7,7 @@ velocity and acceleration), sampled every 5 ms (601 frames for 3 s).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -55,7 +55,6 @@ class Motion:
     qdd_rad_s2: np.ndarray
     f_hand_N: np.ndarray
     load_kg: np.ndarray
-    meta: dict = field(default_factory=dict)
 
     @property
     def n_frames(self) -> int:
@@ -113,11 +112,11 @@ def salute_kinematics(t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarr
     return q, qd, qdd
 
 
-def _salute(name: str, description: str, load_kg: np.ndarray, t: np.ndarray, **meta) -> Motion:
+def _salute(name: str, description: str, load_kg: np.ndarray, t: np.ndarray) -> Motion:
     q, qd, qdd = salute_kinematics(t)
     f_hand = np.zeros((t.size, 3))
     f_hand[:, 1] = -GRAVITY_M_S2 * load_kg
-    return Motion(name, description, t, q, qd, qdd, f_hand, load_kg, meta)
+    return Motion(name, description, t, q, qd, qdd, f_hand, load_kg)
 
 
 def _times(dt_s: float) -> np.ndarray:
@@ -135,7 +134,7 @@ def salute_loaded(dt_s: float = DT_S, load_kg: float = 2.0) -> Motion:
     """The salute holding a mass in the hand (its weight as a force at the hand)."""
     t = _times(dt_s)
     return _salute("salute_loaded", f"salute holding {load_kg} kg in the hand",
-                   np.full(t.size, load_kg), t, load_mass_kg=load_kg)
+                   np.full(t.size, load_kg), t)
 
 
 def salute_load_step(dt_s: float = DT_S, load_kg: float = 3.0, step_s: float = 1.0) -> Motion:
@@ -143,7 +142,7 @@ def salute_load_step(dt_s: float = DT_S, load_kg: float = 3.0, step_s: float = 1
     t = _times(dt_s)
     load = np.where(t >= step_s - 1e-12, load_kg, 0.0)
     return _salute("salute_load_step", f"salute; {load_kg} kg appears in the hand at {step_s} s",
-                   load, t, load_mass_kg=load_kg, step_time_s=step_s)
+                   load, t)
 
 
 MOTIONS = {"salute": salute, "salute_loaded": salute_loaded, "salute_load_step": salute_load_step}

@@ -33,7 +33,6 @@ class Tolerances:
 
     residual_rel: float = 1e-6  # ||A s - b||_inf <= residual_rel * max(1, ||b||_inf)
     bound_Ncm2: float = 1e-6  # max violation of lb <= s <= ub
-    kkt_rel: float = 1e-5  # stationarity residual relative to max(1, ||grad||_inf)
     active_Ncm2: float = 1e-7  # |s - bound| below this counts as on the bound
 
 

@@ -29,6 +29,7 @@ independent path the tests compare against).
 
 from __future__ import annotations
 
+import hashlib
 import pickle
 import time
 from dataclasses import dataclass, field
@@ -227,7 +228,8 @@ def _point_functions(model: ArmModel, settings: CollocationSettings) -> tuple[di
     """The per-point functions by name, compiled (cached on disk) or in the VM, and a note
     of which ones ran and what compiling cost."""
     shape = (float(settings.p), settings.activation_dynamics, settings.tau_activation_s, settings.tau_deactivation_s)
-    key = (id(model), shape, settings.derivatives)
+    # by the model's content (an object's id can be reused by another model once it is freed)
+    key = (hashlib.sha1(pickle.dumps(model.data, protocol=4)).hexdigest(), shape, settings.derivatives)
     if key in _POINT_CACHE:
         funcs, info = _POINT_CACHE[key]
         return funcs, {**info, "compile_s": 0.0}

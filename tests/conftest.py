@@ -9,7 +9,6 @@ if _MISSING:  # e.g. pytest run outside the project's environment
                 "set up with: python3 -m venv .venv && . .venv/bin/activate && pip install -e '.[test,opensim]'",
                 returncode=4)
 
-import numpy as np  # noqa: E402
 
 from problems.frames import motion_frames  # noqa: E402
 from problems.registry import get_problem  # noqa: E402
@@ -24,7 +23,3 @@ def salute():
 def salute_frames(salute):
     return motion_frames(salute.model, salute.motion)
 
-
-@pytest.fixture
-def rng():
-    return np.random.default_rng(12345)

@@ -59,13 +59,19 @@ def test_activation_dynamics_changes_the_answer_and_stays_bounded(salute, short)
     assert res.success, res.status
     assert res.activation.min() >= -1e-8 and res.activation.max() <= 1 + 1e-8
     assert res.excitation is not None and res.excitation.shape == res.activation.shape
+    plain = solve_collocation(salute.model, short, CollocationSettings(intervals=8, activation_dynamics=False, **VM))
+    assert plain.success and plain.excitation is None
+    # the activations lag their excitations, so the stresses differ from the run without them
+    assert np.abs(res.sigma_Ncm2 - plain.sigma_Ncm2).max() > 1e-3
 
 
 def test_infeasible_load_is_a_failure_status_not_an_exception(salute, short):
     heavy = short.__class__(**{**short.__dict__, "f_hand_N": np.tile([0.0, -5000.0, 0.0], (short.n_frames, 1))})
     res = solve_collocation(salute.model, heavy, CollocationSettings(tracking="hard", intervals=4, max_iter=100, **VM))
     assert not res.success
-    assert res.status  # IPOPT's own return status, e.g. Infeasible_Problem_Detected
+    # IPOPT's own name for how it failed
+    assert res.status in ("Infeasible_Problem_Detected", "Maximum_Iterations_Exceeded", "Restoration_Failed",
+                          "Search_Direction_Becomes_Too_Small", "Error_In_Step_Computation"), res.status
 
 
 def test_bad_settings_name_valid_choices():

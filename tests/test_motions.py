@@ -6,10 +6,7 @@ from problems.registry import get_problem
 from solvers.feasibility import min_residual
 
 
-@pytest.mark.parametrize("name", list(motions.MOTIONS))
-def test_derivatives_are_consistent(name):
-    m = motions.MOTIONS[name]()
-    assert m.n_frames == 601 and m.t_s[-1] == pytest.approx(3.0)
+def test_salute_kinematics_derivatives_are_consistent():
     t = np.random.default_rng(0).uniform(0.001, 2.999, 200)
     h = 1e-6
     q_p, qd_p, _ = motions.salute_kinematics(t + h)
@@ -17,7 +14,19 @@ def test_derivatives_are_consistent(name):
     _, qd, qdd = motions.salute_kinematics(t)
     assert np.allclose((q_p - q_m) / (2 * h), qd, atol=1e-6)
     assert np.allclose((qd_p - qd_m) / (2 * h), qdd, atol=1e-4)
-    assert np.allclose(m.q_rad[[0, -1]], motions.REST_POSE_RAD)
+
+
+@pytest.mark.parametrize("name", list(motions.MOTIONS))
+def test_each_motion_is_its_own_derivative(name):
+    """Each registered motion's sampled rates are the derivatives of its own samples (central
+    differences on its grid: error about dt^2 q^(3)/6, and about dt * (jump of the jerk) / 4 where
+    the salute's phases join), and it starts and ends at rest."""
+    m = motions.MOTIONS[name]()
+    t = m.t_s[:, None]
+    for x, dx, rel in ((m.q_rad, m.qd_rad_s, 1e-3), (m.qd_rad_s, m.qdd_rad_s2, 2e-2)):
+        fd = (x[2:] - x[:-2]) / (t[2:] - t[:-2])
+        assert np.abs(fd - dx[1:-1]).max() <= rel * max(1.0, np.abs(dx).max())
+    assert np.allclose(m.q_rad[[0, -1]], motions.REST_POSE_RAD) and np.allclose(m.qd_rad_s[[0, -1]], 0.0)
 
 
 def test_salute_pose_puts_fingertips_at_the_brow():

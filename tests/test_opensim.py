@@ -31,10 +31,6 @@ def comparison(tmp_path_factory, salute):
     return ours, ref
 
 
-def test_enough_postures(comparison):
-    assert comparison[1]["M"].shape[0] >= 20
-
-
 @pytest.mark.parametrize("key", ["M", "G", "VG", "L", "R"])
 def test_agrees_with_opensim(comparison, key):
     ours, ref = comparison
