@@ -114,7 +114,9 @@ def z_sweep(prob, values=(10.0, 100.0, 1e3, 1e4, 1e6, np.inf)) -> pd.DataFrame:
         rows.append({"Z": z, "frames_solved": int(ok.sum()), "frames_claimed": int(claimed.sum()),
                      "frames_rank_deficient": int(sum(s.value == "rank_deficient" for s in sol.status)),
                      "eliminated_mean": float(np.mean([len(i["eliminated"]) for i in sol.info])),
-                     "gap_p2_pct_mean": float(gap.mean()), "gap_p2_pct_max": float(gap.max()),
+                     # per frame, on the sum of squares itself (summary.csv's gap_p2_pct is on
+                     # the mean of C = (sum sigma^2)^(1/2): another quantity, so another name)
+                     "gap_sum_sq_frame_mean_pct": float(gap.mean()), "gap_sum_sq_frame_max_pct": float(gap.max()),
                      "min_stress_Ncm2": float(np.nanmin(sol.sigma_Ncm2)),
                      "max_diff_to_hard_removal_Ncm2": float(np.abs(sol.sigma_Ncm2[both] - hard[both]).max())})
     return pd.DataFrame(rows)
