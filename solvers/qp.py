@@ -81,6 +81,12 @@ def judge(A, b, lb, ub, sigma, solver_ok: np.ndarray, first_frame: int = 0,
     return statuses, messages
 
 
+#: OSQP's own infinity (OSQP_INFTY): bounds at or beyond it are no bounds.
+OSQP_INFINITY = 1e30
+#: A cvxpy Parameter cannot hold inf: an absent bound stands in as this stress, far beyond any
+#: a muscle or declared actuator reaches in these problems.
+CVXPY_UNBOUNDED_NCM2 = 1e6
+
 class QPSolver:
     """Per-frame exact QP.  ``solve_frames`` works on stacked frames (F, n, m)."""
 
@@ -242,8 +248,8 @@ class _OsqpWarm:
         cols = np.repeat(np.arange(self.m), np.diff(self.c_mat.indptr))
         values[self._mask] = A[self._rows[self._mask], cols[self._mask]]
         values[~self._mask] = 1.0
-        lower = np.concatenate([b, np.where(np.isfinite(lb), lb, -1e30)])
-        upper = np.concatenate([b, np.where(np.isfinite(ub), ub, 1e30)])
+        lower = np.concatenate([b, np.where(np.isfinite(lb), lb, -OSQP_INFINITY)])
+        upper = np.concatenate([b, np.where(np.isfinite(ub), ub, OSQP_INFINITY)])
         self.solver.update(Ax=values, l=lower, u=upper)
         res = self.solver.solve()
         ok = res.info.status_val in (1, 2)  # solved, solved inaccurate
@@ -286,9 +292,9 @@ class _CvxpyDpp:
         general = bool(np.any(lb != 0))
         problem, sigma, a_par, b_par, ub_par, lb_par = self._variant(general)
         a_par.value, b_par.value = A, b
-        ub_par.value = np.where(np.isfinite(ub), np.maximum(ub, 0.0), 1e6)
+        ub_par.value = np.where(np.isfinite(ub), np.maximum(ub, 0.0), CVXPY_UNBOUNDED_NCM2)
         if general:
-            lb_par.value = np.where(np.isfinite(lb), lb, -1e6)
+            lb_par.value = np.where(np.isfinite(lb), lb, -CVXPY_UNBOUNDED_NCM2)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # cvxpy's "may be inaccurate": our certificate judges
             problem.solve(solver=cp.CLARABEL, tol_gap_abs=1e-11, tol_gap_rel=1e-11, tol_feas=1e-11)
