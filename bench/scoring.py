@@ -233,6 +233,7 @@ def score(case, run: Run, threshold_Ncm2: float, dofs: tuple[str, ...], tol: Tol
         for j, d in enumerate(dofs):
             row[f"rms_error_{d}_deg"] = float(np.sqrt(np.nanmean(err[:, j] ** 2)))
             row[f"max_error_{d}_deg"] = float(np.nanmax(np.abs(err[:, j])))
+    check_row(row, dofs)
     return row, frames
 
 
@@ -283,8 +284,30 @@ def _against_desired(run: Run, frames: pd.DataFrame, solved: np.ndarray) -> dict
     return out
 
 
+class UndeclaredColumnError(KeyError):
+    """A summary row (or a method's ``Run.extras``) holds a column that :func:`summary_columns`
+    does not declare: every column is declared there once, so that its name has one meaning."""
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
+#: Columns the harness adds to a scored row (not metrics): timing and provenance.
+HARNESS_COLUMNS = ("settings_fingerprint", "wall_s", "timing", "worker")
+
+
+def check_row(row: dict, dofs) -> None:
+    """Raise :class:`UndeclaredColumnError` naming any column of a scored row that is not declared."""
+    declared = set(summary_columns(dofs)) | set(HARNESS_COLUMNS)
+    unknown = sorted(k for k in row if k not in declared)
+    if unknown:
+        raise UndeclaredColumnError(f"summary column(s) {', '.join(unknown)} not declared in "
+                                    "bench.scoring.summary_columns (declare each once, with its unit)")
+
+
 def summary_columns(dofs) -> list[str]:
-    """The column order of summary.csv (columns a row adds beyond these follow them)."""
+    """Every column of summary.csv, in its order: the one declaration of each (units in the
+    names); a scored row with any other column raises (:func:`check_row`)."""
     base = ["case_id", "problem", "solver", "backend", "mode", "status", "frames", "frames_solved",
             "frames_infeasible", "frames_method_solved", "frames_uncertified", "cost_p2", "cost_p3",
             "gap_p2_pct", "gap_p3_pct", "gap_p2_frames_over_1pct", "frames_without_optimum_p3", "residual_max",

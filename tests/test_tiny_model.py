@@ -109,3 +109,18 @@ def test_a_trajectory_whose_own_solve_failed_is_never_ok(short_files, tmp_path):
     threshold = settings["active_threshold_Ncm2"]
     assert score(case, replace(run, converged=True), threshold, ("shoulder", "elbow"))[0]["status"] == "ok"
     assert score(case, replace(run, converged=False), threshold, ("shoulder", "elbow"))[0]["status"] == "unconverged"
+
+
+def test_an_undeclared_summary_column_raises(short_files, tmp_path):
+    """Every summary column is declared once (bench.scoring.summary_columns); a method's extra
+    column that is not is an error naming it, not a silently new meaning."""
+    from dataclasses import replace
+
+    from bench.scoring import UndeclaredColumnError
+
+    settings = default_settings()
+    settings["problem_files"] = short_files
+    case = Case.make("tiny", "qp_bounded", "dual_newton", "open_loop")
+    run, _ = run_case(case, settings, {}, tmp_path)
+    with pytest.raises(UndeclaredColumnError, match="gap_pct_somehow"):
+        score(case, replace(run, extras={"gap_pct_somehow": 1.0}), 0.3139, ("shoulder", "elbow"))
