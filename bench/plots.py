@@ -113,7 +113,8 @@ def pinv_gap(ax, frames: pd.DataFrame) -> None:
         ax.plot(g["t_s"], g["gap_p2_pct"], label=mode, lw=1)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("pinv gap to exact optimum, p = 2 (%)")
-    ax.legend(fontsize=7)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7)
 
 
 def save(fig, out: Path, name: str) -> None:
@@ -123,11 +124,15 @@ def save(fig, out: Path, name: str) -> None:
 
 
 def save_all(out: Path, summary: pd.DataFrame, frames: pd.DataFrame, stresses_df: pd.DataFrame,
-             dofs: list[str], pcsa: dict, all_backends: bool = False) -> list[str]:
+             dofs: list[str], pcsa: dict, all_backends: bool = False, models: dict | None = None) -> list[str]:
     """All standard plots, per problem; returns the file stems written.  Per-case plots are
-    made for the plotted backends (:func:`plotted`), or with ``all_backends`` for every one."""
+    made for the plotted backends (:func:`plotted`), or with ``all_backends`` for every one.
+    ``models``: each problem's own coordinates and PCSA (the manifest's), where problems differ."""
     written = []
+    all_dofs, all_pcsa = dofs, pcsa
     for prob, fr in frames.groupby("problem", sort=False):
+        own = (models or {}).get(prob, {})
+        dofs, pcsa = own.get("dofs", all_dofs), own.get("pcsa_cm2", all_pcsa)
         rows = summary[summary["problem"] == prob]
         fig, axes = plt.subplots(1, 2, figsize=(9, 1.2 + 0.13 * max(len(rows), 8)), sharey=True)
         cost_vs_runtime(axes, rows)
@@ -135,6 +140,8 @@ def save_all(out: Path, summary: pd.DataFrame, frames: pd.DataFrame, stresses_df
         save(fig, out, f"cost_vs_runtime_{prob}")
         written.append(f"cost_vs_runtime_{prob}")
         for name, fn in (("active_counts", active_counts), ("pinv_gap", pinv_gap)):
+            if name == "pinv_gap" and not fr["gap_p2_pct"][fr["solver"] == "pinv"].notna().any():
+                continue  # no pinv frames here (skipped where lb != 0): no empty plot
             fig, ax = plt.subplots(figsize=(7, 3.5))
             fn(ax, fr)
             ax.set_title(prob)

@@ -150,7 +150,8 @@ def build(out: Path, with_plots: bool = True, all_backends: bool = False) -> Pat
     frames, stresses = _frames(out, man.get("muscles") or []) if with_plots else (None, None)
     if frames is not None and len(frames) and {"problem", "case_id", "t_s"} <= set(frames.columns):
         dofs = man.get("dofs") or [c[4:-4] for c in frames.columns if c.startswith("err_")]
-        written = plots.save_all(out, summary, frames, stresses, dofs, man.get("pcsa_cm2", {}), all_backends)
+        written = plots.save_all(out, summary, frames, stresses, dofs, man.get("pcsa_cm2", {}), all_backends,
+                                 models=man.get("models"))
         lines += ["## Plots", ""] + [f"![{w}]({w}.png)" for w in written] + [""]
     elif with_plots:
         lines += ["(no per-frame results to plot)", ""]
