@@ -126,7 +126,55 @@ def read_p(out: Path, summary: pd.DataFrame, threshold: float) -> list[str]:
                          f"differs from p = 2's by {_fmt(by_p[3.0][1])} muscles, p = 4's by {_fmt(by_p[4.0][1])}.")
             lines.append("")
     lines += ["![active vs p](sweep_active_mean_vs_criterion_p.png)", ""]
+    lines += _stress_pattern(out, rows)
     return lines
+
+
+def _stress_pattern(out: Path, rows: pd.DataFrame, problem: str = "salute", t_s: float = 1.5) -> list[str]:
+    """The stresses' pattern against p: every muscle's stress at one frame of one problem (the
+    held salute pose), for each p, from the backend the table reads."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    g = rows[rows["problem"] == problem]
+    if g.empty:
+        return []
+    best = _best_per_p(g)
+    fig, ax = plt.subplots(figsize=(10, 4))
+    names = None
+    for r in best.itertuples():
+        frames = _stresses_at(out, r.case_id, t_s)
+        if frames is None:
+            continue
+        names, values = frames
+        ax.plot(np.arange(len(names)), values, marker="o", ms=3, lw=0.8, label=f"p = {r.p:g} ({r.backend})")
+    if names is None:
+        plt.close(fig)
+        return []
+    ax.set_xticks(np.arange(len(names)), names, rotation=90, fontsize=6)
+    ax.set_ylabel("stress (N/cm²)")
+    ax.set_title(f"{problem} at t = {t_s:g} s: every muscle's stress for each p")
+    ax.grid(True, lw=0.3, alpha=0.5)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(out / "stress_pattern_vs_p.png", dpi=130)
+    plt.close(fig)
+    return [f"The stresses' pattern at one frame (the {problem} at {t_s:g} s), for each p:", "",
+            "![stresses vs p](stress_pattern_vs_p.png)", ""]
+
+
+def _stresses_at(out: Path, case_id: str, t_s: float):
+    """(muscle names, stresses) of a case at the frame nearest ``t_s``, or None if not certified there."""
+    from bench.store import Store
+
+    frames = Store(out).case_frames(case_id)
+    k = int(np.argmin(np.abs(frames["t_s"].to_numpy() - t_s)))
+    if frames["status"].iloc[k] != "solved":
+        return None
+    cols = [c for c in frames.columns if c.startswith("stress_") and c.endswith("_Ncm2")]
+    return [c[len("stress_"):-len("_Ncm2")] for c in cols], frames[cols].iloc[k].to_numpy(dtype=float)
 
 
 def read_departure(out: Path, summary: pd.DataFrame, threshold: float) -> list[str]:
