@@ -90,11 +90,12 @@ def read_p(out: Path, summary: pd.DataFrame, threshold: float) -> list[str]:
              f"Active: stress above {threshold:.4g} N/cm² (1 % of 31.39). Every exponent solved exactly by "
              f"nlp_p with each backend ({backends}); per problem and p the table reads the backend with the "
              "most certified frames, and only on certified frames. *Backends agree*: the largest stress "
-             "difference between the backends on the frames both certified.", "",
+             "difference between the backends on the frames both certified. *C_p*: eq. (1), (Σ|σ|^p)^(1/p), "
+             "over the muscles, mean over certified frames.", "",
              "| problem | p | backend | status | certified frames (per backend) | backends agree (N/cm²) "
-             "| active (mean) | muscles that differ from p = 2, per frame (mean) | frames with a different active "
-             "set | muscles most often added or dropped |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| C_p (mean, N/cm²) | active (mean) | muscles that differ from p = 2, per frame (mean) "
+             "| frames with a different active set | muscles most often added or dropped |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     headline = []
     for prob, g in rows.groupby("problem", sort=False):
         best = _best_per_p(g)
@@ -111,8 +112,10 @@ def read_p(out: Path, summary: pd.DataFrame, threshold: float) -> list[str]:
             top = ", ".join(f"{names[j]} ({int(counts[j])})" for j in np.argsort(-counts)[:3] if counts[j] > 0)
             per_backend = ", ".join(f"{b.backend} {int(b.frames_solved) if b.frames_solved == b.frames_solved else 0}"
                                     for b in g[g["p"] == r.p].itertuples())
+            stress = _stresses(out, r.case_id)[solved]  # its own criterion, eq. (1), on certified frames
+            c_p = float(np.mean(np.sum(np.abs(stress) ** r.p, axis=1) ** (1.0 / r.p))) if len(stress) else None
             lines.append(f"| {prob} | {r.p:g} | {r.backend} | {r.status} | {int(r.frames_solved)}/{int(r.frames)} "
-                         f"({per_backend}) | {_fmt(_agreement(out, g, r.p), 2)} | "
+                         f"({per_backend}) | {_fmt(_agreement(out, g, r.p), 2)} | {_fmt(c_p)} | "
                          f"{_fmt(r.active_mean)} | {_fmt(diff.sum(axis=1).mean())} | "
                          f"{int(changed.sum())} / {int(ok.sum())} | {top or '-'} |")
             if prob == "salute":

@@ -17,7 +17,7 @@ def test_p_study_reading_is_computed_from_its_results(tmp_path):
     row = p2[p2["backend"] == "dual_newton"].iloc[0]
     # the table's p = 2 row: its active count is the summary's, and it differs from itself by nothing
     assert "| salute | 2 | dual_newton | ok | 601/601 (dual_newton 601, casadi 601) |" in reading
-    assert f"| {row['active_mean']:.3g} | 0 | 0 / 601 | - |" in reading
+    assert f"| {row['cost_p2']:.3g} | {row['active_mean']:.3g} | 0 | 0 / 601 | - |" in reading  # C_2 = cost_p2
     # two exact backends agree where both certified (the column is computed from their stresses)
     line = next(x for x in reading.splitlines() if x.startswith("| salute | 3 |"))
     assert float(line.split("|")[6]) < 1e-3
