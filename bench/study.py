@@ -14,6 +14,7 @@ Each study writes ``OUT/<study>/`` (the sweep's results store, ``summary.csv``, 
 
 from __future__ import annotations
 
+import functools
 import time
 from pathlib import Path
 
@@ -40,15 +41,23 @@ def run_study(name: str, out: Path, engine, settings: dict, problems: list[str] 
     return summary
 
 
-def _active_sets(out: Path, case_id: str, threshold: float):
-    """(F, m) booleans: muscles above the active threshold per frame (from the store), the
-    muscle names, and which frames the certificate accepted."""
+@functools.lru_cache(maxsize=256)
+def _case_stresses(out: Path, case_id: str):
+    """A stored case's muscle names, stresses (F, m), certified frames (F,) and times (F,),
+    read once per case for all the readings."""
     from bench.store import Store
 
     frames = Store(out).case_frames(case_id)
     cols = [c for c in frames.columns if c.startswith("stress_") and c.endswith("_Ncm2")]
-    solved = (frames["status"] == "solved").to_numpy()
-    return frames[cols].to_numpy() > threshold, [c[len("stress_"):-len("_Ncm2")] for c in cols], solved
+    return ([c[len("stress_"):-len("_Ncm2")] for c in cols], frames[cols].to_numpy(dtype=float),
+            (frames["status"] == "solved").to_numpy(), frames["t_s"].to_numpy())
+
+
+def _active_sets(out: Path, case_id: str, threshold: float):
+    """(F, m) booleans: muscles above the active threshold per frame (from the store), the
+    muscle names, and which frames the certificate accepted."""
+    names, stress, solved, _ = _case_stresses(out, case_id)
+    return stress > threshold, names, solved
 
 
 def _fmt(v, digits: int = 3) -> str:
@@ -58,10 +67,7 @@ def _fmt(v, digits: int = 3) -> str:
 
 
 def _stresses(out: Path, case_id: str) -> np.ndarray:
-    from bench.store import Store
-
-    frames = Store(out).case_frames(case_id)
-    return frames[[c for c in frames.columns if c.startswith("stress_") and c.endswith("_Ncm2")]].to_numpy()
+    return _case_stresses(out, case_id)[1]
 
 
 def _best_per_p(g: pd.DataFrame) -> pd.DataFrame:
@@ -170,14 +176,9 @@ def _stress_pattern(out: Path, rows: pd.DataFrame, problem: str = "salute", t_s:
 
 def _stresses_at(out: Path, case_id: str, t_s: float):
     """(muscle names, stresses) of a case at the frame nearest ``t_s``, or None if not certified there."""
-    from bench.store import Store
-
-    frames = Store(out).case_frames(case_id)
-    k = int(np.argmin(np.abs(frames["t_s"].to_numpy() - t_s)))
-    if frames["status"].iloc[k] != "solved":
-        return None
-    cols = [c for c in frames.columns if c.startswith("stress_") and c.endswith("_Ncm2")]
-    return [c[len("stress_"):-len("_Ncm2")] for c in cols], frames[cols].iloc[k].to_numpy(dtype=float)
+    names, stress, solved, t = _case_stresses(out, case_id)
+    k = int(np.argmin(np.abs(t - t_s)))
+    return (names, stress[k]) if solved[k] else None
 
 
 def read_departure(out: Path, summary: pd.DataFrame, threshold: float) -> list[str]:
@@ -343,6 +344,7 @@ def studies(out: Path, names: tuple[str, ...] = STUDIES, jobs: int = 2, schedule
             t0 = time.perf_counter()
             folder = out / name
             summary = run_study(name, folder, engine, settings, problems)
+            _case_stresses.cache_clear()  # the store was just (re)written
             params = [c for c in summary.columns if c.startswith("param_")]
             if name == "p_criterion":  # two exact backends of one criterion: time only
                 lines = read_p(folder, summary, threshold)
