@@ -198,4 +198,9 @@ def run_case(case: Case, settings: dict, problems: dict, workdir: Path) -> tuple
         reason = method.skip(problem, case.backend, case.mode)
     if reason:
         return None, reason
-    return method.run(problem, case.backend, case.mode, settings, workdir), None
+    from dataclasses import replace
+
+    from bench.runs import plan
+
+    run = method.run(problem, case.backend, case.mode, settings, workdir)
+    return replace(run, rebuildable=plan(run, problem)), None  # what the stored run can leave out

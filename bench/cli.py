@@ -15,7 +15,7 @@ from tqdm import tqdm
 from bench import output, report
 from bench.cases import Case, all_cases, validate_case
 from bench.execute import key_row, one_case
-from bench.scoring import summary_columns
+from bench.metrics import summary_columns
 from bench.settings import default_settings
 from bench.store import Store
 from bench.worker import CaseRunner
@@ -225,6 +225,16 @@ def cmd_list(args) -> int:
     from problems.registry import get_problem, problem_names
     from solvers.registry import methods
 
+    if args.columns:
+        from bench.metrics import glossary
+        from problems.model_data import load_model_data
+
+        print("summary.csv columns (per-DOF columns shown for the built-in arm; other models use their "
+              "own coordinate names):")
+        for col, text in glossary(load_model_data().coordinates).items():
+            print(f"  {col:34s} {text}")
+        return 0
+
     print("problems (* runs in `bench all` only when named):")
     default = problem_names(default_only=True)
     for name in problem_names():
@@ -241,6 +251,14 @@ def cmd_list(args) -> int:
 
 
 def cmd_report(args) -> int:
+    if args.rescore:
+        from bench.rescore import rescore
+
+        done = rescore(Path(args.dir))
+        print(done.describe())
+        man = output.read_manifest(Path(args.dir))
+        report.export_tables(Store(Path(args.dir)), summary_columns(man.get("dofs") or []), man.get("cases"),
+                             csv=args.csv or None)
     if args.csv:
         out = Path(args.dir)
         summary = report.read_summary(out)
@@ -455,11 +473,15 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="any setting by dotted key, e.g. tracking.omega_rad_s=10 (repeatable)")
     r.set_defaults(func=cmd_run)
-    sub.add_parser("list", help="problems, solvers, backends").set_defaults(func=cmd_list)
+    ls = sub.add_parser("list", help="problems, solvers, backends; --columns: every summary column")
+    ls.add_argument("--columns", action="store_true", help="every column of summary.csv with its meaning and unit")
+    ls.set_defaults(func=cmd_list)
     rep = sub.add_parser("report", help="rebuild report.md and plots from a run's results store")
     rep.add_argument("dir")
     rep.add_argument("--no-plots", action="store_true")
     rep.add_argument("--csv", action="store_true", help="also write frames.csv and the OpenSim .sto/.mot files")
+    rep.add_argument("--rescore", action="store_true",
+                     help="recompute every metric from the runs stored in DIR (no method runs again)")
     rep.add_argument("--all-backends", action="store_true",
                      help="per-case plots for every backend (default: each method's primary one, physiology_on, "
                           "hermite_simpson)")

@@ -17,10 +17,22 @@ from pathlib import Path
 import pandas as pd
 
 from bench.cases import run_case
-from bench.scoring import score, stresses_wide
+from bench.runs import RUN_KEY, columns
+from bench.scoring import score
 from bench.worker import CaseFailed, CaseTimeout, WorkerDied
 from solvers.method import MethodSkipped
 from solvers.registry import get_method, importable
+
+
+def keep_run(frames: pd.DataFrame, run, muscles) -> pd.DataFrame:
+    """The per-frame table with the run's own columns (each muscle's stress, the arrays its
+    problem cannot rebuild) and per-muscle activations for display; the run's metadata rides in
+    ``frames.attrs`` to the store."""
+    cols, meta = columns(run, run.rebuildable, muscles)
+    display = {f"activation_{mu}": run.activation[:, j] for j, mu in enumerate(muscles)}
+    out = pd.concat([frames, pd.DataFrame({**cols, **display})], axis=1)
+    out.attrs[RUN_KEY.decode()] = meta
+    return out
 
 
 def key_row(case) -> dict:
@@ -82,8 +94,8 @@ def one_case(case, settings, out, problems, runner, in_process, write_stresses, 
         dofs, muscles = run.dofs or dofs, run.muscles or muscles  # the problem's own model's names
         tol = method.tolerances(case.backend, case.settings(settings))
         row, frames = score(case, run, settings["active_threshold_Ncm2"], dofs, tol)
-        if write_stresses:
-            frames = pd.concat([frames, pd.DataFrame(stresses_wide(run, muscles))], axis=1)
+        if write_stresses:  # the stresses, and the run kept for `bench report --rescore`
+            frames = keep_run(frames, run, muscles)
         return row, frames
     except MethodSkipped as exc:
         return {**key_row(case), "status": "skipped", "message": str(exc)}, None

@@ -7,15 +7,10 @@ from pathlib import Path
 import pandas as pd
 
 from bench import plots
+from bench.metrics import glossary, report_columns, summary_columns
 from bench.output import read_manifest
-from bench.scoring import summary_columns
 from bench.store import Store, stresses_long, warn
 from problems.errors import UsageError
-
-SUMMARY_COLUMNS = ["problem", "solver", "backend", "mode", "status", "frames_solved", "cost_p2",
-                   "cost_p3", "gap_p2_pct", "gap_p3_pct", "residual_max",
-                   "bound_violation_max_Ncm2", "rms_error_deg_max", "active_mean",
-                   "eliminated_mean", "saturated_mean", "time_solve_s", "time_frame_median_s"]
 
 
 def _table(df: pd.DataFrame) -> str:
@@ -140,7 +135,7 @@ def build(out: Path, with_plots: bool = True, all_backends: bool = False) -> Pat
                   "- packages: " + ", ".join(f"{k} {v}" for k, v in pk.items() if v),
                   f"- active-muscle threshold: {man.get('settings', {}).get('active_threshold_Ncm2')} N/cm²",
                   f"- tracking: {man.get('settings', {}).get('tracking')}", ""]
-    cols = [c for c in SUMMARY_COLUMNS if c in summary]
+    cols = [c for c in report_columns() if c in summary]
     for prob, g in summary.groupby("problem", sort=False):
         lines += [f"## {prob}", "", _table(g[cols]), ""]
     failed = summary[summary["status"] != "ok"]
@@ -155,6 +150,9 @@ def build(out: Path, with_plots: bool = True, all_backends: bool = False) -> Pat
         lines += ["## Plots", ""] + [f"![{w}]({w}.png)" for w in written] + [""]
     elif with_plots:
         lines += ["(no per-frame results to plot)", ""]
+    words = glossary(man.get("dofs") or [])
+    lines += ["## Columns", "", *[f"- `{c}`: {words[c]}" for c in cols if c in words],
+              "- every column of summary.csv: `python -m bench list --columns`", ""]
     path = out / "report.md"
     path.write_text("\n".join(lines))
     return path

@@ -20,6 +20,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 ROW_KEY = b"bench_row"
+#: The run kept for rescoring (``bench.runs``), beside the row.
+RUN_KEY = b"bench_run"
 #: What reading a damaged case file can raise.
 DAMAGE = (OSError, ValueError, pa.ArrowException)
 #: Statuses that ``--resume`` runs again (a crash may have been fixed since).
@@ -68,9 +70,14 @@ class Store:
         per_muscle = [c for c in frames.columns if c.startswith("activation_") and c != "activation_max"]
         if per_muscle:
             frames = frames.astype({c: "float32" for c in per_muscle})
+        run_meta = frames.attrs.get(RUN_KEY.decode())
+        frames = frames.copy(deep=False)
+        frames.attrs = {}
         table = pa.Table.from_pandas(frames, preserve_index=False)
         meta = dict(table.schema.metadata or {})
         meta[ROW_KEY] = json.dumps({k: _jsonable(v) for k, v in row.items()}, default=str).encode()
+        if run_meta is not None:
+            meta[RUN_KEY] = run_meta
         table = table.replace_schema_metadata(meta)
         final = self.path(case)
         tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}")
@@ -176,7 +183,7 @@ class Store:
         df = self.frames()
         if df.empty:
             return None
-        df = df.drop(columns=[c for c in df.columns if c.startswith(("stress_", "activation_"))
+        df = df.drop(columns=[c for c in df.columns if c.startswith(("stress_", "activation_", "run:"))
                               and c != "activation_max"])
         ids = order or list(dict.fromkeys(df["case_id"]))
         df["_rank"] = df["case_id"].map({cid: i for i, cid in enumerate(ids)})

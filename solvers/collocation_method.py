@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from solvers.base import Status
-from solvers.method import BaseMethod, Run
+from solvers.method import IPOPT_COLUMNS, BaseMethod, Run
 
 
 def collocation_settings() -> dict:
@@ -23,6 +23,12 @@ def collocation_settings() -> dict:
 class CollocationMethod(BaseMethod):
     modes = ("trajectory",)
     settings_sections = ("collocation",)
+    extra_columns = {**IPOPT_COLUMNS,
+                     "replay_drift_deg_max": "largest angle drift when the stresses are replayed forward (deg)",
+                     "replay_time_to_1deg_s": "time until the forward replay drifts 1 deg (s)",
+                     "constraint_violation_max": "IPOPT's largest constraint violation at its solution",
+                     "compile_s": "time to generate and compile the derivatives (s; 0 when cached)",
+                     "derivatives": "how derivatives were evaluated: compiled C or CasADi's VM"}
 
     def __init__(self, p: float):
         self.p = float(p)

@@ -87,6 +87,9 @@ class Run:
     converged: bool | None = None
     message: str = ""
     extras: dict = field(default_factory=dict)  # method-specific summary columns
+    #: Set by the harness (``bench.runs.plan``): which arrays the problem rebuilds exactly, so
+    #: that the stored run leaves them out.
+    rebuildable: dict = field(default_factory=dict)
 
     @property
     def n_frames(self) -> int:
@@ -123,6 +126,11 @@ class Run:
         if self.q_desired_rad is None:
             return None
         return np.degrees(self.q_rad - self.q_desired_rad)
+
+
+#: Columns of methods that solve the whole motion with IPOPT (collocation, MocoInverse).
+IPOPT_COLUMNS = {"ipopt_status": "IPOPT's return status of the whole-motion solve",
+                 "mesh_intervals": "mesh intervals of the transcription"}
 
 
 @runtime_checkable
@@ -164,6 +172,8 @@ class BaseMethod:
     modes: tuple[str, ...] = ()
     frame_modes: tuple[str, ...] = ()
     settings_sections: tuple[str, ...] = ()  # sections of the settings this method reads
+    #: Summary columns this method reports itself (``Run.extras``): name -> description with unit
+    extra_columns: Mapping[str, str] = {}
 
     def skip(self, problem, backend: str, mode: str) -> str | None:
         return None

@@ -15,7 +15,7 @@ import numpy as np
 from problems import opensim_tool
 from problems.opensim_io import read_storage
 from solvers.base import Status
-from solvers.method import Run
+from solvers.method import IPOPT_COLUMNS, Run
 from solvers.opensim_common import OpenSimMethod, opensim_frames
 
 
@@ -24,6 +24,7 @@ class MocoInverse(OpenSimMethod):
     description = "OpenSim Moco MocoInverse (DeGrooteFregly2016 muscles, finite differences; optional extra)"
     backends = {"degroote_fregly": "rigid tendon, no passive fibre force, 1 N m reserves, mesh from the settings"}
     modes = ("trajectory",)
+    extra_columns = IPOPT_COLUMNS
 
     def run(self, problem, backend: str, mode: str, settings: dict, workdir: Path) -> Run:
         opts = settings["opensim"]

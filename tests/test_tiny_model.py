@@ -112,11 +112,11 @@ def test_a_trajectory_whose_own_solve_failed_is_never_ok(short_files, tmp_path):
 
 
 def test_an_undeclared_summary_column_raises(short_files, tmp_path):
-    """Every summary column is declared once (bench.scoring.summary_columns); a method's extra
+    """Every summary column is declared once (bench.metrics); a method's extra
     column that is not is an error naming it, not a silently new meaning."""
     from dataclasses import replace
 
-    from bench.scoring import UndeclaredColumnError
+    from bench.metrics import UndeclaredColumnError
 
     settings = default_settings()
     settings["problem_files"] = short_files

@@ -1,0 +1,94 @@
+"""``bench report DIR --rescore``: every metric recomputed from the runs stored in DIR.
+
+Each stored case's run (``bench.runs``) is restored, its rebuilt frames checked against the
+run's checksum, and scored again by today's metrics with the settings the run was made with
+(the manifest's, and the case's own overrides); its file is then replaced whole (as a run
+writes it), so an interrupted rescore leaves every case either as it was or rescored.  Rows
+without a stored run (skipped, failed or timed-out cases; runs made with ``--no-stresses``;
+stores from before runs were kept) keep their rows, and the count of each is printed.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pandas as pd
+import pyarrow.parquet as pq
+
+from bench import output
+from bench.cases import Case
+from bench.runs import RUN_KEY, RunNotRestorable, restore
+from bench.scoring import score
+from bench.store import Store, warn
+from problems.errors import UsageError
+from solvers.registry import get_method
+
+#: Row entries that are not metrics: kept from the stored row.
+KEPT = ("settings_fingerprint", "wall_s", "timing", "worker")
+
+
+@dataclass
+class Rescored:
+    rescored: list[str] = field(default_factory=list)
+    without_run: list[str] = field(default_factory=list)
+    refused: dict[str, str] = field(default_factory=dict)
+
+    def describe(self) -> str:
+        text = f"rescored {len(self.rescored)} case(s)"
+        if self.without_run:
+            text += f"; {len(self.without_run)} without a stored run kept their rows"
+        if self.refused:
+            text += f"; {len(self.refused)} refused (named above)"
+        return text
+
+
+def rescore(out: Path) -> Rescored:
+    """Rescore every case stored in ``out`` (locked while it runs); see the module's docstring."""
+    out = Path(out)
+    store = Store(out)
+    if not store.files():
+        raise UsageError(f"{out}: no results store to rescore ({store.dir} has no case files)")
+    man = output.read_manifest(out, required=True)
+    base = man.get("settings")
+    if not isinstance(base, dict):
+        raise UsageError(f"{out / 'manifest.json'} has no settings: the runs cannot be rescored with the "
+                         "settings they were made with")
+    from problems.registry import get_problem
+
+    done = Rescored()
+    problems: dict = {}
+    with output.locked(out):
+        for path in store.files():
+            row = store.read_row(path)
+            meta = pq.read_schema(path).metadata or {}
+            if RUN_KEY not in meta:
+                done.without_run.append(row.get("case_id", path.name))
+                continue
+            case = Case.parse(row["case_id"])
+            settings = case.settings(base)
+            params = settings.get("problem") or {}
+            files = settings.get("problem_files") or {}
+            key = (case.problem, json.dumps(params, sort_keys=True, default=str),
+                   json.dumps(files.get(case.problem), sort_keys=True, default=str))
+            try:
+                if key not in problems:
+                    problems[key] = get_problem(case.problem, params=params, files=files)
+                table = pq.read_table(path).to_pandas()
+                run = restore(table, meta[RUN_KEY], problems[key])
+            except (RunNotRestorable, UsageError, KeyError, ValueError) as exc:
+                warn(f"{case.id}: not rescored ({type(exc).__name__}: {exc}); its row is kept")
+                done.refused[case.id] = str(exc)
+                continue
+            tol = get_method(case.solver).tolerances(case.backend, settings)
+            dofs = run.dofs or tuple(man.get("models", {}).get(case.problem, {}).get("dofs") or man.get("dofs") or ())
+            new_row, frames = score(case, run, settings["active_threshold_Ncm2"], dofs, tol)
+            new_row.update({k: row[k] for k in row if k in KEPT or k.startswith("param_")})
+            kept = [c for c in table.columns
+                    if c.startswith(("stress_", "activation_", "run:")) and c != "activation_max"]
+            frames = pd.concat([frames, table[kept]], axis=1)
+            frames.attrs[RUN_KEY.decode()] = meta[RUN_KEY]
+            store.write(case, new_row, frames)
+            done.rescored.append(case.id)
+    return done
