@@ -9,7 +9,6 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from bench.settings import apply_overrides
 from problems.errors import UsageError
 from solvers.method import MODES, Run  # noqa: F401  (MODES re-exported for the CLI)
 from solvers.registry import check_case, get_method
@@ -66,17 +65,18 @@ class Case:
         digest = hashlib.sha1(self.id.encode()).hexdigest()[:12]
         return f"{self.problem}__{self.solver}__{self.backend}__{self.mode}__{digest}"
 
-    def settings(self, base: dict) -> dict:
-        return apply_overrides(base, dict(self.params))
+    def settings(self, base):
+        """The harness's settings (:class:`bench.settings.Settings`) with this case's overrides."""
+        return base.with_overrides(dict(self.params))
 
-    def fingerprint(self, base: dict) -> str:
+    def fingerprint(self, base) -> str:
         """Hash of every setting that changes this case's answer (the method says which), so
         that a stored result made under other settings is not taken for this case."""
         method = get_method(self.solver)
         settings = self.settings(base)
         used = method.parameters(self.backend, self.mode, settings)
-        used = {**used, "problem": settings.get("problem")}  # the problem's own settings, for every method
-        source = (settings.get("problem_files") or {}).get(self.problem)
+        used = {**used, "problem": settings.section("problem")}  # the problem's own settings, for every method
+        source = settings.problem_files.get(self.problem)
         if source is not None:  # a problem from OpenSim files: its files' content and settings
             used["problem_file"] = source
         return hashlib.sha1(json.dumps(used, sort_keys=True, default=str).encode()).hexdigest()[:16]
@@ -138,15 +138,12 @@ def all_cases(problems: list[str], quick: bool, table: list[Entry] | None = None
 HARNESS_KEYS = ("case_time_limit_s", "active_threshold_Ncm2", "problem")
 
 
-def validate_case(case: Case, base: dict) -> None:
+def validate_case(case: Case, base) -> None:
     """Every mistake in a case that can be found without running it (unknown method, backend,
     mode or setting; a setting the method refuses), as a :class:`UsageError` naming the case."""
-    from problems.variants import check as check_problem
-
     method = check_case(case.solver, case.backend, case.mode)
-    settings = case.settings(base)
     try:
-        check_problem(settings.get("problem", {}))
+        settings = case.settings(base)  # each section checks its own values
     except UsageError as exc:
         raise UsageError(f"{case.id}: {exc}") from None
     used = method.parameters(case.backend, case.mode, base)
@@ -166,16 +163,16 @@ def validate_case(case: Case, base: dict) -> None:
         raise UsageError(f"{case.id}: {exc}") from None
 
 
-def run_case(case: Case, settings: dict, problems: dict, workdir: Path) -> tuple[Run | None, str | None]:
+def run_case(case: Case, settings, problems: dict, workdir: Path) -> tuple[Run | None, str | None]:
     """Run one case: (Run, None), or (None, reason) when the method skips it.  ``problems``
     caches Problem objects (and so their desired frames) between cases."""
     from problems.registry import get_problem
 
     method = check_case(case.solver, case.backend, case.mode)
     settings = case.settings(settings)
-    params = settings.get("problem") or {}
+    params = settings.section("problem")
     key = (case.problem, json.dumps(params, sort_keys=True, default=str))
-    files = settings.get("problem_files") or {}
+    files = settings.problem_files
     if case.problem in files:
         key = (case.problem, json.dumps(files[case.problem], sort_keys=True))
     if key not in problems:

@@ -40,11 +40,11 @@ def _run_locked(cases, out: Path, settings, resume, write_stresses, progress, in
                 csv: bool = False) -> pd.DataFrame:
     from problems.registry import model_names
 
-    files = settings.get("problem_files") or {}
+    files = settings.problem_files
     models = {p: model_names(p, files) for p in dict.fromkeys(c.problem for c in cases)}
     dofs = {p: m["dofs"] for p, m in models.items()}
     muscles = {p: m["muscles"] for p, m in models.items()}
-    man = output.manifest(settings, sys.argv)
+    man = output.manifest(settings.to_dict(), sys.argv)
     man["models"] = models  # each problem's coordinates, muscles and PCSA
     # every problem's names together (the columns of summary.csv and the plots' labels)
     man["dofs"] = list(dict.fromkeys(d for m in models.values() for d in m["dofs"]))
@@ -121,7 +121,7 @@ def _harness_settings(args) -> dict:
     case id: they change how cases run, not their answers)."""
     settings = default_settings()
     if getattr(args, "time_limit", None) is not None:
-        settings["case_time_limit_s"] = args.time_limit
+        settings = settings.with_overrides({"case_time_limit_s": args.time_limit})
     return settings
 
 
@@ -142,7 +142,7 @@ def cmd_all(args) -> int:
     problems, files = _problems(args, default=["salute"] if args.quick else None)
     cases = all_cases(problems, quick=args.quick)
     settings = _harness_settings(args)
-    settings["problem_files"] = files
+    settings = settings.with_overrides({"problem_files": files})
     for c in cases:
         validate_case(c, settings)
     out = output.prepare_out(args.out, args.resume)
@@ -210,7 +210,7 @@ def cmd_run(args) -> int:
     names, files = _problems(args)
     cases = [Case.make(p, args.solver, backend, args.mode, params) for p in names]
     settings = _harness_settings(args)
-    settings["problem_files"] = files
+    settings = settings.with_overrides({"problem_files": files})
     for c in cases:
         validate_case(c, settings)  # every mistake is found here, before a folder is made
     out = output.prepare_out(args.out, resume=False)
@@ -369,7 +369,7 @@ def cmd_sweep(args) -> int:
     path = spec_path(args.spec)
     spec = load_spec(path)
     settings = _harness_settings(args)
-    settings["problem_files"] = spec_problem_files(spec, path)
+    settings = settings.with_overrides({"problem_files": spec_problem_files(spec, path)})
     cases = expand(spec, settings, args.problem)
     if args.scheduler is None and args.jobs < 1:
         raise UsageError(f"--jobs must be >= 1, got {args.jobs}")

@@ -40,14 +40,14 @@ def key_row(case) -> dict:
             "mode": case.mode}
 
 
-def _time_limit(case, settings: dict) -> float:
+def _time_limit(case, settings) -> float:
     """The case's limit: its own ``case_time_limit_s`` override, else the harness's (CMC: its own)."""
     own = dict(case.params)
     if "case_time_limit_s" in own:
         return float(own["case_time_limit_s"])
     if case.solver == "opensim_cmc":
-        return float(settings["opensim"]["cmc_time_limit_s"])
-    return float(settings["case_time_limit_s"])
+        return float(settings.opensim.cmc_time_limit_s)
+    return float(settings.case_time_limit_s)
 
 
 _FIRED: list[bool] = []
@@ -60,7 +60,7 @@ def _alarm(signum, frame):
     raise CaseTimeout()
 
 
-def _run_in_process(case, settings: dict, problems: dict, out: Path, limit_s: float):
+def _run_in_process(case, settings, problems: dict, out: Path, limit_s: float):
     """A method registered as an object only (no module a worker could import), or
     ``in_process=True``: run here, under an interval timer where one can be used."""
     use_alarm = hasattr(signal, "setitimer") and threading.current_thread() is threading.main_thread()
@@ -93,7 +93,7 @@ def one_case(case, settings, out, problems, runner, in_process, write_stresses, 
         method = get_method(case.solver)
         dofs, muscles = run.dofs or dofs, run.muscles or muscles  # the problem's own model's names
         tol = method.tolerances(case.backend, case.settings(settings))
-        row, frames = score(case, run, settings["active_threshold_Ncm2"], dofs, tol)
+        row, frames = score(case, run, settings.active_threshold_Ncm2, dofs, tol)
         if write_stresses:  # the stresses, and the run kept for `bench report --rescore`
             frames = keep_run(frames, run, muscles)
         return row, frames

@@ -163,7 +163,7 @@ def _collocation_rows(repeats: int) -> list[Row]:
     loads the cached library and builds the NLP, plus IPOPT's solve)."""
     from solvers.collocation import CollocationSettings, solve_collocation
 
-    settings = CollocationSettings(activation_dynamics=True)
+    settings = CollocationSettings()  # the harness default: 100 intervals, activation dynamics
     first = solve_collocation(get_problem("salute").model, get_problem("salute").motion,
                               replace(settings, intervals=2))
     compiled_now = first.info["compile_s"] > 0

@@ -71,7 +71,7 @@ def _collocation_job(problem):
     30 intervals on the salute: catches a slower transcription, derivative path or IPOPT setup."""
     from solvers.collocation import CollocationSettings, solve_collocation
 
-    settings = CollocationSettings(intervals=30, activation_dynamics=True)
+    settings = CollocationSettings(intervals=30)
 
     def run():
         res = solve_collocation(problem.model, problem.motion, settings)

@@ -51,10 +51,15 @@ def rescore(out: Path) -> Rescored:
     if not store.files():
         raise UsageError(f"{out}: no results store to rescore ({store.dir} has no case files)")
     man = output.read_manifest(out, required=True)
-    base = man.get("settings")
-    if not isinstance(base, dict):
+    from bench.settings import Settings
+
+    if not isinstance(man.get("settings"), dict):
         raise UsageError(f"{out / 'manifest.json'} has no settings: the runs cannot be rescored with the "
                          "settings they were made with")
+    try:
+        base = Settings.from_dict(man["settings"])
+    except UsageError as exc:
+        raise UsageError(f"{out / 'manifest.json'}: its settings are not this version's ({exc})") from None
     from problems.registry import get_problem
 
     done = Rescored()
@@ -68,8 +73,7 @@ def rescore(out: Path) -> Rescored:
                 continue
             case = Case.parse(row["case_id"])
             settings = case.settings(base)
-            params = settings.get("problem") or {}
-            files = settings.get("problem_files") or {}
+            params, files = settings.section("problem"), settings.problem_files
             key = (case.problem, json.dumps(params, sort_keys=True, default=str),
                    json.dumps(files.get(case.problem), sort_keys=True, default=str))
             try:
@@ -83,7 +87,7 @@ def rescore(out: Path) -> Rescored:
                 continue
             tol = get_method(case.solver).tolerances(case.backend, settings)
             dofs = run.dofs or tuple(man.get("models", {}).get(case.problem, {}).get("dofs") or man.get("dofs") or ())
-            new_row, frames = score(case, run, settings["active_threshold_Ncm2"], dofs, tol)
+            new_row, frames = score(case, run, settings.active_threshold_Ncm2, dofs, tol)
             new_row.update({k: row[k] for k in row if k in KEPT or k.startswith("param_")})
             kept = [c for c in table.columns
                     if c.startswith(("stress_", "activation_", "run:")) and c != "activation_max"]

@@ -1,41 +1,34 @@
-"""The harness's default settings: one nested dict, one section per method family.
+"""The harness's settings: one typed :class:`Settings`, one dataclass per section, each default
+stated once, in the section's own class (``solvers.tracking.TrackingSettings``,
+``solvers.pinv.PinvSettings``, ``solvers.collocation.CollocationSettings``,
+``solvers.opensim_common.OpenSimSettings``, ``solvers.static_methods.CriterionSettings``,
+``problems.variants.ProblemSettings``).
 
 A case may override any entry by a dotted key (``pinv.Z``, ``collocation.intervals``,
-``reserve_weight``); those overrides are part of its case id (``bench.cases``)."""
+``reserve_weight``); :meth:`Settings.with_overrides` checks the key and the section checks the
+value; the overrides are part of the case id (``bench.cases``)."""
 
 from __future__ import annotations
 
-import copy
-from dataclasses import asdict
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
 
 from problems.errors import UsageError
-from problems.variants import problem_settings
-from solvers.collocation_method import collocation_settings
-from solvers.static_methods import criterion_settings, pinv_settings
+from problems.model_data import load_model_data
+from problems.variants import ProblemSettings
+from solvers.collocation import CollocationSettings
+from solvers.opensim_common import OpenSimSettings
+from solvers.pinv import PinvSettings
+from solvers.static_methods import CriterionSettings
 from solvers.tracking import TrackingSettings
 
-MAX_STRESS_NCM2 = 31.39
+#: Section entries the method and backend set (not settings a case can override).
+FIXED = {"collocation": ("p", "scheme")}
 
 
-def default_settings() -> dict:
-    return {"tracking": asdict(TrackingSettings()), "active_threshold_Ncm2": 0.01 * MAX_STRESS_NCM2,
-            "pinv": pinv_settings(),
-            "criterion": criterion_settings(),  # nlp_p's exponent
-            # the problem itself (problems.variants): load, speed, noise, strength; part of every case id
-            "problem": problem_settings(),
-            # problems from OpenSim files, by name (problems.osim_problem.OsimSource as dicts): set by
-            # --osim/--motion; a case names the problem, its fingerprint covers the files' content
-            "problem_files": {},
-            "reserve_weight": None,  # acceleration reserves for the QP solvers (cost w r^2): relaxes the problem
-            "case_time_limit_s": 300.0,
-            "collocation": collocation_settings(),
-            # OpenSim's own default tolerance, so the timing is what a user of SO gets.
-            "opensim": {"so_tolerance": 1e-4, "moco_mesh_interval_s": 0.06, "moco_tolerance": 1e-3,
-                        # CMC with Thelen muscles (compliant tendons, passive force) takes ~5 min per
-                        # simulated second and fails at 0.56 s; with rigid-tendon DGF muscles and no
-                        # passive force (our muscle model) it tracks the whole salute in ~40 s.
-                        "cmc_muscles": "rigid_muscles", "cmc_reserve_Nm": 1.0, "cmc_duration_s": 3.0,
-                        "cmc_time_limit_s": 1200.0}}
+def _default_threshold() -> float:
+    """1 % of the built-in model's maximum isometric stress (N/cm²), read from the model's data."""
+    return 0.01 * load_model_data().max_stress_Ncm2
 
 
 class SettingError(UsageError, KeyError):
@@ -43,19 +36,86 @@ class SettingError(UsageError, KeyError):
         return str(self.args[0])
 
 
-def apply_overrides(settings: dict, params: dict) -> dict:
-    """A copy of ``settings`` with dotted-key overrides applied; unknown keys are an error
-    naming the key and the valid ones at that level."""
-    out = copy.deepcopy(settings)
-    for key, value in params.items():
-        node = out
-        parts = key.split(".")
-        for part in parts[:-1]:
-            if not isinstance(node.get(part), dict):
-                raise SettingError(f"unknown setting '{key}' ('{part}' is not a section; sections: "
-                               f"{', '.join(k for k, v in node.items() if isinstance(v, dict))})")
-            node = node[part]
-        if parts[-1] not in node:
-            raise SettingError(f"unknown setting '{key}' (valid here: {', '.join(node)})")
-        node[parts[-1]] = value
-    return out
+@dataclass(frozen=True)
+class Settings:
+    tracking: TrackingSettings = field(default_factory=TrackingSettings)
+    pinv: PinvSettings = field(default_factory=PinvSettings)
+    criterion: CriterionSettings = field(default_factory=CriterionSettings)  # nlp_p's exponent
+    #: the problem itself (problems.variants): load, speed, noise, strength; part of every case id
+    problem: ProblemSettings = field(default_factory=ProblemSettings)
+    collocation: CollocationSettings = field(default_factory=CollocationSettings)
+    opensim: OpenSimSettings = field(default_factory=OpenSimSettings)
+    #: a muscle is active when its stress is this far above its lower bound (N/cm²)
+    active_threshold_Ncm2: float = field(default_factory=_default_threshold)
+    #: acceleration reserves for the QP solvers (cost w r^2; relaxes the problem); None: none
+    reserve_weight: float | None = None
+    case_time_limit_s: float = 300.0
+    #: problems from OpenSim (or our) files, by name (problems.osim_problem.OsimSource as dicts):
+    #: set by --osim/--motion and problem files; a case's fingerprint covers the files' content
+    problem_files: Mapping[str, dict] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name in ("active_threshold_Ncm2", "case_time_limit_s"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
+                raise SettingError(f"{name} must be a number >= 0, got {value!r}")
+
+    def section(self, name: str, without: tuple[str, ...] = ()):
+        """A section as a plain dict (or a top-level value as it is), for case fingerprints."""
+        value = getattr(self, name)
+        if is_dataclass(value):
+            return {k: v for k, v in asdict(value).items() if k not in without}
+        return value
+
+    def to_dict(self) -> dict:
+        """Every setting as plain data (the manifest's ``settings``)."""
+        return {f.name: self.section(f.name) for f in fields(self)}
+
+    def with_overrides(self, params: Mapping) -> "Settings":
+        """These settings with dotted-key overrides applied; an unknown key is an error naming the
+        valid ones at its level, a bad value the section's own error."""
+        out = self
+        for key, value in params.items():
+            head, _, rest = key.partition(".")
+            names = [f.name for f in fields(self)]
+            if head not in names:
+                raise SettingError(f"unknown setting '{key}' (valid: {', '.join(names)})")
+            current = getattr(out, head)
+            if not rest:
+                if is_dataclass(current):
+                    raise SettingError(f"'{key}' is a section; set one of its entries ({head}.<name>)")
+                out = replace(out, **{head: value})
+                continue
+            if not is_dataclass(current):
+                sections = [f.name for f in fields(self) if is_dataclass(getattr(self, f.name))]
+                raise SettingError(f"unknown setting '{key}' ('{head}' is not a section; sections: "
+                                   f"{', '.join(sections)})")
+            entries = [f.name for f in fields(current) if f.name not in FIXED.get(head, ())]
+            if rest not in entries:
+                raise SettingError(f"unknown setting '{key}' (valid here: {', '.join(entries)})")
+            try:
+                out = replace(out, **{head: replace(current, **{rest: value})})
+            except (TypeError, ValueError) as exc:
+                if isinstance(exc, UsageError):
+                    raise
+                raise SettingError(f"setting '{key}' = {value!r}: {exc}") from None
+        return out
+
+    @classmethod
+    def from_dict(cls, data: Mapping) -> "Settings":
+        """Settings from :meth:`to_dict`'s form (a run's manifest)."""
+        flat = {}
+        for key, value in data.items():
+            if isinstance(value, dict) and key != "problem_files":
+                flat.update({f"{key}.{k}": v for k, v in value.items() if k not in FIXED.get(key, ())})
+            else:
+                flat[key] = value
+        return cls().with_overrides(flat)
+
+
+def default_settings() -> Settings:
+    return Settings()
+
+
+def apply_overrides(settings: Settings, params: dict) -> Settings:
+    return settings.with_overrides(params)

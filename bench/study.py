@@ -33,7 +33,7 @@ def run_study(name: str, out: Path, engine, settings: dict, problems: list[str] 
 
     path = spec_path(name)
     spec = load_spec(path)
-    settings = {**settings, "problem_files": spec_problem_files(spec, path)}
+    settings = settings.with_overrides({"problem_files": spec_problem_files(spec, path)})
     cases = expand(spec, settings, problems)
     run_cases(cases, out, settings, resume=False, write_stresses=True, progress=True, engine=engine)
     summary = read_summary(out)
@@ -335,7 +335,7 @@ def studies(out: Path, names: tuple[str, ...] = STUDIES, jobs: int = 2, schedule
     from bench.settings import default_settings
 
     settings = default_settings()
-    threshold = settings["active_threshold_Ncm2"]
+    threshold = settings.active_threshold_Ncm2
     out.mkdir(parents=True, exist_ok=True)
     index = ["# Studies (`python -m bench studies`)", ""]
     t_all = time.perf_counter()

@@ -119,7 +119,7 @@ def expand(spec: dict, base_settings: dict, problems: list[str] | None = None) -
     from solvers.registry import get_method
 
     sweep = spec.get("sweep", {})
-    files = base_settings.get("problem_files") or {}
+    files = base_settings.problem_files
     named = problems or sweep.get("problems")
     chosen = select(named, default=["salute"], files=files) if named or not files else list(files)
     if problems:  # named on the command line: those alone

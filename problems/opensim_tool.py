@@ -247,7 +247,7 @@ CMC_TASK = ("<CMC_Joint name=\"{c}\"><on>true</on><wrt_body>-1</wrt_body><expres
 def computed_muscle_control(model_path: Path, motion_path: Path, out_dir: Path, coordinates: list[str],
                             kp: float, kv: float, window_s: float, t0: float, t1: float,
                             external_loads: Path | None = None) -> dict:
-    """OpenSim CMC on our exported model (its muscles as ``settings["opensim"]["cmc_muscles"]``
+    """OpenSim CMC on our exported model (its muscles as ``settings.opensim.cmc_muscles``
     chose them: rigid-tendon DeGrooteFregly2016 by default) tracking the motion: joint tasks with
     gains ``kp``, ``kv`` (the same law as our tracking loop), fast target, IPOPT."""
     import time

@@ -95,7 +95,7 @@ def get_problem(name: str, dt_s: float | None = None, params: dict | None = None
     """The named problem on the built-in arm model, with problem settings applied
     (:mod:`problems.variants`: load, speed, noise, strength); unknown names list the valid ones.
     ``files`` maps the names of problems from OpenSim files to their source
-    (:class:`problems.osim_problem.OsimSource` as a dict; ``settings["problem_files"]``)."""
+    (:class:`problems.osim_problem.OsimSource` as a dict; ``Settings.problem_files``)."""
     if files and name in files:
         from problems.osim_problem import OsimProblem, OsimSource
 

@@ -16,20 +16,31 @@ part of the case id, like any other); the defaults leave a problem as it is.
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 
 from problems.errors import UsageError
 from problems.motions import GRAVITY_M_S2, Motion
 
-DEFAULTS = {"load_kg": None, "duration_s": None, "noise_deg": 0.0, "noise_seed": 0, "lowpass_hz": 6.0,
-            "strength_scale": 1.0}
+
+@dataclass(frozen=True)
+class ProblemSettings:
+    """The harness's ``problem`` section (each a setting ``problem.<name>``)."""
+
+    load_kg: float | None = None
+    duration_s: float | None = None
+    noise_deg: float = 0.0
+    noise_seed: int = 0
+    lowpass_hz: float = 6.0
+    strength_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        check(asdict(self))
 
 
-def problem_settings() -> dict:
-    """Default ``settings["problem"]``."""
-    return dict(DEFAULTS)
+#: The defaults as a dict (what leaves a problem as it is).
+DEFAULTS = {f.name: f.default for f in fields(ProblemSettings)}
 
 
 def is_default(params: dict) -> bool:

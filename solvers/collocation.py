@@ -107,7 +107,7 @@ class CollocationSettings:
     # (as MocoInverse does): what is left is the muscles' (and activations') problem alone.
     tracking: str = "weighted"
     tracking_weight: float = 1e6  # per rad^2, in the cost units per second
-    activation_dynamics: bool = False
+    activation_dynamics: bool = True
     tau_activation_s: float = 0.015
     tau_deactivation_s: float = 0.060
     tol: float = 1e-8

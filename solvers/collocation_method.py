@@ -3,21 +3,13 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from solvers.base import Status
 from solvers.method import IPOPT_COLUMNS, BaseMethod, Run
-
-
-def collocation_settings() -> dict:
-    """Default ``settings["collocation"]`` (p and scheme come from the method and backend)."""
-    from solvers.collocation import CollocationSettings
-
-    base = {k: v for k, v in asdict(CollocationSettings()).items() if k not in ("p", "scheme")}
-    return {**base, "intervals": 100, "activation_dynamics": True}
 
 
 class CollocationMethod(BaseMethod):
@@ -47,16 +39,21 @@ class CollocationMethod(BaseMethod):
             return f"{self.name} bounds stresses below by 0 only (this problem has lb != 0)"
         return None
 
-    def check(self, backend: str, mode: str, settings: dict) -> None:
-        from solvers.collocation import CollocationSettings
+    def options(self, backend: str, settings):
+        """The harness's ``collocation`` section with this method's p and the backend's scheme."""
+        return replace(settings.collocation, p=self.p, scheme=backend)
 
-        CollocationSettings(**{**settings["collocation"], "p": self.p, "scheme": backend})
+    def check(self, backend: str, mode: str, settings) -> None:
+        self.options(backend, settings)
 
-    def run(self, problem, backend: str, mode: str, settings: dict, workdir: Path) -> Run:
-        from solvers.collocation import CollocationSettings, forward_replay, nodes_frame_problems, solve_collocation
+    def parameters(self, backend: str, mode: str, settings) -> dict:
+        return {"collocation": settings.section("collocation", without=("p", "scheme"))}
 
-        opts = {**settings["collocation"], "p": self.p, "scheme": backend}
-        res = solve_collocation(problem.model, problem.motion, CollocationSettings(**opts))
+    def run(self, problem, backend: str, mode: str, settings, workdir: Path) -> Run:
+        from solvers.collocation import forward_replay, nodes_frame_problems, solve_collocation
+
+        opts = self.options(backend, settings)
+        res = solve_collocation(problem.model, problem.motion, opts)
         fs = nodes_frame_problems(problem.model, res)
         frames = res.t_s.size
         drift = forward_replay(problem.model, res) if res.success else np.full_like(res.q_rad, np.nan)
@@ -74,7 +71,7 @@ class CollocationMethod(BaseMethod):
                    extras={"replay_drift_deg_max": float(np.fmax.reduce(worst)),
                            "replay_time_to_1deg_s": float(res.t_s[over[0]] - res.t_s[0]) if over.size else np.nan,
                            "constraint_violation_max": res.max_violation, "ipopt_status": res.status,
-                           "mesh_intervals": opts["intervals"], "compile_s": res.info.get("compile_s", 0.0),
+                           "mesh_intervals": opts.intervals, "compile_s": res.info.get("compile_s", 0.0),
                            "derivatives": res.info.get("derivatives", "")})
 
 

@@ -149,17 +149,17 @@ class Method(Protocol):
     def skip(self, problem, backend: str, mode: str) -> str | None:
         """Why this (problem, backend, mode) cannot run, or None."""
 
-    def tolerances(self, backend: str, settings: dict) -> Tolerances:
+    def tolerances(self, backend: str, settings) -> Tolerances:
         """The certificate's tolerances for this method (documented where they differ)."""
 
-    def check(self, backend: str, mode: str, settings: dict) -> None:
+    def check(self, backend: str, mode: str, settings) -> None:
         """Refuse settings this method cannot run with (raise UsageError naming the setting),
         before anything runs."""
 
-    def parameters(self, backend: str, mode: str, settings: dict) -> dict:
+    def parameters(self, backend: str, mode: str, settings) -> dict:
         """The settings that change this method's answer (part of the case's identity)."""
 
-    def run(self, problem, backend: str, mode: str, settings: dict, workdir: Path) -> Run:
+    def run(self, problem, backend: str, mode: str, settings, workdir: Path) -> Run:
         """Solve; failures of single frames are values in the Run, not exceptions."""
 
 
@@ -178,16 +178,16 @@ class BaseMethod:
     def skip(self, problem, backend: str, mode: str) -> str | None:
         return None
 
-    def tolerances(self, backend: str, settings: dict) -> Tolerances:
+    def tolerances(self, backend: str, settings) -> Tolerances:
         return TOLERANCES
 
-    def check(self, backend: str, mode: str, settings: dict) -> None:
+    def check(self, backend: str, mode: str, settings) -> None:
         return None
 
-    def parameters(self, backend: str, mode: str, settings: dict) -> dict:
-        return {s: settings.get(s) for s in self.settings_sections}
+    def parameters(self, backend: str, mode: str, settings) -> dict:
+        return {s: settings.section(s) for s in self.settings_sections}
 
-    def run(self, problem, backend: str, mode: str, settings: dict, workdir: Path) -> Run:
+    def run(self, problem, backend: str, mode: str, settings, workdir: Path) -> Run:
         raise NotImplementedError
 
 
@@ -271,13 +271,13 @@ class PerFrameMethod(BaseMethod):
 
     name: str
     description: str
-    factory: Callable[[str, dict], Any]
+    factory: Callable[[str, Any], Any]
     backend_table: Mapping[str, str] | Callable[[], Mapping[str, str]]
     modes: tuple[str, ...] = ("open_loop", "tracking")
     frame_modes: tuple[str, ...] = ("open_loop",)
     settings_sections: tuple[str, ...] = ()
     skip_rule: Callable[[Any, str, str], str | None] | None = None
-    tolerance_rule: Callable[[str, dict], Tolerances] | None = None
+    tolerance_rule: Callable[[str, Any], Tolerances] | None = None
 
     @property
     def backends(self) -> Mapping[str, str]:  # type: ignore[override]
@@ -287,32 +287,26 @@ class PerFrameMethod(BaseMethod):
     def skip(self, problem, backend: str, mode: str) -> str | None:
         return self.skip_rule(problem, backend, mode) if self.skip_rule else None
 
-    def tolerances(self, backend: str, settings: dict) -> Tolerances:
+    def tolerances(self, backend: str, settings) -> Tolerances:
         return self.tolerance_rule(backend, settings) if self.tolerance_rule else TOLERANCES
 
-    def parameters(self, backend: str, mode: str, settings: dict) -> dict:
-        out = {s: settings.get(s) for s in self.settings_sections}
+    def parameters(self, backend: str, mode: str, settings) -> dict:
+        out = {s: settings.section(s) for s in self.settings_sections}
         if mode == "tracking":
-            out["tracking"] = settings.get("tracking")
+            out["tracking"] = settings.section("tracking")
         return out
 
-    def make(self, backend: str, settings: dict):
+    def make(self, backend: str, settings):
         return self.factory(backend, settings)
 
-    def check(self, backend: str, mode: str, settings: dict) -> None:
+    def check(self, backend: str, mode: str, settings) -> None:
         """Building the solver runs its own checks of the settings (Z, xi, reserve weight)."""
-        self.make(backend, settings)
-        if mode == "tracking":
-            from solvers.tracking import TrackingSettings
+        self.make(backend, settings)  # the tracking section checked itself when it was made
 
-            TrackingSettings(**settings["tracking"])
-
-    def run(self, problem, backend: str, mode: str, settings: dict, workdir: Path) -> Run:
-        from solvers.tracking import TrackingSettings
-
+    def run(self, problem, backend: str, mode: str, settings, workdir: Path) -> Run:
         solver = self.make(backend, settings)
         if mode == "open_loop":
             return run_open_loop(solver, problem.frames())
         if mode == "tracking":
-            return run_tracking(solver, problem, TrackingSettings(**settings["tracking"]))
+            return run_tracking(solver, problem, settings.tracking)
         raise ValueError(f"{self.name}: unknown mode '{mode}' (valid: {', '.join(self.modes)})")

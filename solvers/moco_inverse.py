@@ -26,13 +26,13 @@ class MocoInverse(OpenSimMethod):
     modes = ("trajectory",)
     extra_columns = IPOPT_COLUMNS
 
-    def run(self, problem, backend: str, mode: str, settings: dict, workdir: Path) -> Run:
-        opts = settings["opensim"]
+    def run(self, problem, backend: str, mode: str, settings, workdir: Path) -> Run:
+        opts = settings.opensim
         data, motion = problem.model.data, problem.motion
         work, setup_s, extra = self.prepare(self.name, problem, backend, workdir, "muscles")
         opensim_tool.run("moco", *extra, "--model", str(work / "arm30.osim"), "--motion", str(work / "motion.mot"),
-                         "--out", str(work), "--mesh", str(opts["moco_mesh_interval_s"]),
-                         "--tolerance", str(opts["moco_tolerance"]),
+                         "--out", str(work), "--mesh", str(opts.moco_mesh_interval_s),
+                         "--tolerance", str(opts.moco_tolerance),
                          "--t0", str(motion.t_s[0]), "--t1", str(motion.t_s[-1]))
         run = json.loads((work / "moco_run.json").read_text())
         _, labels, t_mesh, table = read_storage(Path(run["solution_file"]))

@@ -40,15 +40,15 @@ class OpenSimCMC(OpenSimMethod):
     modes = ("tracking",)
     settings_sections = ("opensim", "tracking")
 
-    def run(self, problem, backend: str, mode: str, settings: dict, workdir: Path) -> Run:
-        opts, tr = settings["opensim"], settings["tracking"]
+    def run(self, problem, backend: str, mode: str, settings, workdir: Path) -> Run:
+        opts, tr = settings.opensim, settings.tracking
         data, motion = problem.model.data, problem.motion
-        work, setup_s, extra = self.prepare(self.name, problem, backend, workdir, opts["cmc_muscles"],
-                                            opts["cmc_reserve_Nm"])
-        t_end = min(motion.t_s[-1], motion.t_s[0] + opts["cmc_duration_s"])
+        work, setup_s, extra = self.prepare(self.name, problem, backend, workdir, opts.cmc_muscles,
+                                            opts.cmc_reserve_Nm)
+        t_end = min(motion.t_s[-1], motion.t_s[0] + opts.cmc_duration_s)
         opensim_tool.run("cmc", *extra, "--model", str(work / "arm30.osim"), "--motion", str(work / "motion.mot"),
                          "--out", str(work), "--coordinates", ",".join(data.coordinates),
-                         "--kp", str(tr["omega_rad_s"] ** 2), "--kv", str(2 * tr["omega_rad_s"]),
+                         "--kp", str(tr.omega_rad_s ** 2), "--kv", str(2 * tr.omega_rad_s),
                          "--t0", str(motion.t_s[0]), "--t1", str(t_end))
         run = json.loads((work / "cmc_run.json").read_text())
         if not (run["success"] and Path(run["force_file"]).exists()):

@@ -6,6 +6,7 @@ answer on the motion OpenSim itself differentiated."""
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,28 @@ from problems.frames import build_frames
 from problems.opensim_io import write_external_loads, write_motion
 from problems.osim_export import write_osim
 from solvers.method import BaseMethod, MethodSkipped
+
+
+@dataclass(frozen=True)
+class OpenSimSettings:
+    """The harness's ``opensim`` section.  SO's tolerance is OpenSim's own default, so that the
+    timing is what a user of SO gets.  CMC with Thelen muscles (compliant tendons, passive force)
+    takes ~5 min per simulated second and fails at 0.56 s; with rigid-tendon DeGroote-Fregly
+    muscles and no passive force (our muscle model) it tracks the whole salute in ~40 s."""
+
+    so_tolerance: float = 1e-4
+    moco_mesh_interval_s: float = 0.06
+    moco_tolerance: float = 1e-3
+    cmc_muscles: str = "rigid_muscles"
+    cmc_reserve_Nm: float = 1.0
+    cmc_duration_s: float = 3.0
+    cmc_time_limit_s: float = 1200.0
+
+    def __post_init__(self) -> None:
+        for name in ("so_tolerance", "moco_mesh_interval_s", "moco_tolerance", "cmc_duration_s", "cmc_time_limit_s"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+                raise ValueError(f"opensim.{name} must be a number > 0, got {value!r}")
 
 
 class OpenSimMethod(BaseMethod):

@@ -41,17 +41,17 @@ class OpenSimSO(OpenSimMethod):
                     f"{'on' if physiology else 'off'} (its bounds); the {wanted} backend runs on it")
         return None
 
-    def run(self, problem, backend: str, mode: str, settings: dict, workdir: Path) -> Run:
+    def run(self, problem, backend: str, mode: str, settings, workdir: Path) -> Run:
         if getattr(problem, "source", None) is not None:
             return self._run_on_files(problem, backend, settings, workdir)
-        opts = settings["opensim"]
+        opts = settings.opensim
         physiology = backend == "physiology_on"
         data, motion = problem.model.data, problem.motion
         work, setup_s, extra = self.prepare(self.name, problem, backend, workdir,
                                             "muscles" if physiology else "path_actuators")
         opensim_tool.run("so", *extra, "--model", str(work / "arm30.osim"), "--motion", str(work / "motion.mot"),
                          "--out", str(work), "--physiology", str(int(physiology)),
-                         "--tolerance", str(opts["so_tolerance"]),
+                         "--tolerance", str(opts.so_tolerance),
                          "--t0", str(motion.t_s[0]), "--t1", str(motion.t_s[-1]))
         run = json.loads((work / "so_run.json").read_text())
         _, labels, t_so, force = read_storage(Path(run["force_file"]))
@@ -68,7 +68,7 @@ class OpenSimSO(OpenSimMethod):
                    time_solve_s=run["wall_s"], **Run.desired(problem, desired.t_s[idx]),
                    message=f"OpenSim files in {work}.tar.xz")
 
-    def _run_on_files(self, problem, backend: str, settings: dict, workdir: Path) -> Run:
+    def _run_on_files(self, problem, backend: str, settings, workdir: Path) -> Run:
         """SO on the user's model and motion (physiology as the problem has it), over its frames."""
         if not opensim_tool.available():
             raise MethodSkipped("OpenSim is not installed (pip install opensim)")
@@ -77,7 +77,7 @@ class OpenSimSO(OpenSimMethod):
         work.mkdir(parents=True, exist_ok=True)
         args = ["so", "--model", source.model, "--motion", source.motion, "--out", str(work),
                 "--physiology", str(int(source.physiology)),
-                "--tolerance", str(settings["opensim"]["so_tolerance"]),
+                "--tolerance", str(settings.opensim.so_tolerance),
                 f"--t0={float(fs.t_s[0])!r}", f"--t1={float(fs.t_s[-1])!r}"]  # "=": a time may be negative
         if source.lowpass_hz is not None:
             args += ["--lowpass-hz", repr(source.lowpass_hz)]

@@ -67,7 +67,6 @@ class PinvSettings:
     saturation: bool = True
     saturation_tol_Ncm2: float = 1e-7
     max_iterations: int = 200
-    backend: str = "numba"
 
 
 class _FrameInfo(Sequence):
@@ -96,7 +95,7 @@ class PinvSolver:
     name = "pinv"
     description = "pseudoinverse A+ = A^T (A A^T)^-1 with the note's serial elimination (Z, xi)"
 
-    def __init__(self, settings: PinvSettings | None = None, **overrides):
+    def __init__(self, settings: PinvSettings | None = None, backend: str = "numba", **overrides):
         base = settings or PinvSettings()
         unknown = set(overrides) - set(base.__dict__)
         if unknown:
@@ -118,9 +117,9 @@ class PinvSolver:
             raise UsageError(f"pinv: max_iterations must be an integer >= 1 (got {s.max_iterations!r})")
         if not isinstance(s.saturation, bool):
             raise UsageError(f"pinv: saturation must be true or false (got {s.saturation!r})")
-        if s.backend not in BACKENDS:
-            raise UnknownBackendError(f"pinv: unknown backend '{s.backend}' (valid: {', '.join(BACKENDS)})")
-        self.backend = s.backend
+        if backend not in BACKENDS:
+            raise UnknownBackendError(f"pinv: unknown backend '{backend}' (valid: {', '.join(BACKENDS)})")
+        self.backend = backend
 
     def setup(self, n: int, m: int) -> None:
         """The method is closed form; for the compiled backend this loads (or JIT-compiles)

@@ -8,7 +8,7 @@ bound tolerance is ``max(1e-6, -ξ)`` N/cm².
 
 from __future__ import annotations
 
-from dataclasses import asdict, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -17,17 +17,13 @@ from solvers.base import TOLERANCES, Tolerances
 from solvers.method import PerFrameMethod
 from solvers.nlp import NLP_BACKENDS, NLPSolver
 from solvers.pinv import BACKENDS as PINV_BACKENDS
-from solvers.pinv import PinvSettings, PinvSolver
+from solvers.pinv import PinvSolver
 from solvers.qp import OWN_BACKENDS, QPSolver, backend_names
 
 
-def pinv_settings() -> dict:
-    """Default ``settings["pinv"]``: the note's ξ = -0.01 N/cm², Z = 1000, saturation pass."""
-    return {k: v for k, v in asdict(PinvSettings()).items() if k != "backend"}
-
-
-def _pinv(backend: str, settings: dict) -> PinvSolver:
-    return PinvSolver(backend=backend, **settings.get("pinv", {}))
+def _pinv(backend: str, settings) -> PinvSolver:
+    """``settings.pinv``: the note's ξ = -0.01 N/cm², Z = 1000, saturation pass by default."""
+    return PinvSolver(settings.pinv, backend=backend)
 
 
 def _pinv_skip(problem, backend: str, mode: str) -> str | None:
@@ -37,9 +33,8 @@ def _pinv_skip(problem, backend: str, mode: str) -> str | None:
     return None
 
 
-def _pinv_tolerances(backend: str, settings: dict) -> Tolerances:
-    xi = settings.get("pinv", {}).get("xi_Ncm2", PinvSettings().xi_Ncm2)
-    return replace(TOLERANCES, bound_Ncm2=max(TOLERANCES.bound_Ncm2, -float(xi)))
+def _pinv_tolerances(backend: str, settings) -> Tolerances:
+    return replace(TOLERANCES, bound_Ncm2=max(TOLERANCES.bound_Ncm2, -float(settings.pinv.xi_Ncm2)))
 
 
 def _qp_backends() -> dict:
@@ -47,21 +42,25 @@ def _qp_backends() -> dict:
 
 
 def _qp(bounded: bool):
-    def make(backend: str, settings: dict) -> QPSolver:
-        return QPSolver(bounded=bounded, backend=backend, reserve_weight=settings.get("reserve_weight"))
+    def make(backend: str, settings) -> QPSolver:
+        return QPSolver(bounded=bounded, backend=backend, reserve_weight=settings.reserve_weight)
     return make
 
 
-def criterion_settings() -> dict:
-    """Default ``settings["criterion"]``: the exponent of ``nlp_p`` (sweeps vary it)."""
-    return {"p": 3.0}
+@dataclass(frozen=True)
+class CriterionSettings:
+    """The harness's ``criterion`` section: the exponent of ``nlp_p`` (sweeps vary it)."""
+
+    p: float = 3.0
+
+    def __post_init__(self) -> None:
+        p = self.p
+        if isinstance(p, bool) or not isinstance(p, (int, float)) or not np.isfinite(p) or not p > 1:
+            raise UsageError(f"criterion.p must be a finite number > 1, got {p!r}")
 
 
-def _nlp_p(backend: str, settings: dict) -> NLPSolver:
-    p = settings.get("criterion", criterion_settings())["p"]
-    if isinstance(p, bool) or not isinstance(p, (int, float)) or not np.isfinite(p) or not p > 1:
-        raise UsageError(f"criterion.p must be a finite number > 1, got {p!r}")
-    return NLPSolver(p=float(p), backend=backend)
+def _nlp_p(backend: str, settings) -> NLPSolver:
+    return NLPSolver(p=float(settings.criterion.p), backend=backend)
 
 
 METHODS = [

@@ -62,7 +62,7 @@ def test_case_ids_carry_parameters_and_resume_keys_on_them(tmp_path):
     assert s.loc[z10.id, "cost_p2"] != pytest.approx(s.loc[plain.id, "cost_p2"], rel=1e-6)
     # a stored case made under other settings is not taken for this one
     changed = default_settings()
-    changed["pinv"]["xi_Ncm2"] = -0.1
+    changed = changed.with_overrides({"pinv.xi_Ncm2": -0.1})
     ran = run_cases([plain], tmp_path, changed, resume=True, write_stresses=False, progress=False)
     assert len(ran) == 1
     with pytest.raises(KeyError, match="unknown setting 'pinv.Zed'"):

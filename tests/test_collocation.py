@@ -11,6 +11,7 @@ from solvers.dual_newton import dual_newton
 # The formulation tests run the per-point blocks in CasADi's VM (the same functions the C
 # compiler gets); test_compiled_equals_vm_and_generic_ad checks the compiled path once.
 VM = {"derivatives": "vm"}
+PLAIN = {**VM, "activation_dynamics": False}  # excitation = activation
 
 
 def _short(motion, frames):
@@ -27,7 +28,7 @@ def short(salute):
 def test_hard_tracking_equals_per_node_static_optimum(salute, short, p):
     """Without activation dynamics and with q = q_d at the nodes, the dynamic optimum is the
     per-node static optimum at the same states (the note's Bellman argument)."""
-    res = solve_collocation(salute.model, short, CollocationSettings(p=p, tracking="hard", intervals=8, **VM))
+    res = solve_collocation(salute.model, short, CollocationSettings(p=p, tracking="hard", intervals=8, **PLAIN))
     assert res.success, res.status
     fs = nodes_frame_problems(salute.model, res)
     static, _, _, conv = dual_newton(fs.A, fs.b, fs.ub, p=p)
@@ -37,7 +38,7 @@ def test_hard_tracking_equals_per_node_static_optimum(salute, short, p):
 
 
 def test_defects_vanish_and_replay_starts_on_the_trajectory(salute, short):
-    res = solve_collocation(salute.model, short, CollocationSettings(intervals=8, **VM))
+    res = solve_collocation(salute.model, short, CollocationSettings(intervals=8, **PLAIN))
     assert res.success and res.max_violation < 1e-7
     drift = forward_replay(salute.model, res)
     assert np.abs(drift[1]).max() < 0.05  # first node after 25 ms: replay still on it
@@ -48,7 +49,7 @@ def test_schemes_agree_as_mesh_refines(salute):
     gaps = []
     for intervals in (2, 4, 8):
         sols = [solve_collocation(salute.model, motion, CollocationSettings(
-            tracking="hard", intervals=intervals, scheme=s, **VM)) for s in ("trapezoidal", "hermite_simpson")]
+            tracking="hard", intervals=intervals, scheme=s, **PLAIN)) for s in ("trapezoidal", "hermite_simpson")]
         assert all(s.success for s in sols)
         gaps.append(np.abs(sols[0].sigma_Ncm2 - sols[1].sigma_Ncm2)[-1].max())
     assert gaps[2] < gaps[1] < gaps[0]
@@ -59,7 +60,7 @@ def test_activation_dynamics_changes_the_answer_and_stays_bounded(salute, short)
     assert res.success, res.status
     assert res.activation.min() >= -1e-8 and res.activation.max() <= 1 + 1e-8
     assert res.excitation is not None and res.excitation.shape == res.activation.shape
-    plain = solve_collocation(salute.model, short, CollocationSettings(intervals=8, activation_dynamics=False, **VM))
+    plain = solve_collocation(salute.model, short, CollocationSettings(intervals=8, **PLAIN))
     assert plain.success and plain.excitation is None
     # the activations lag their excitations, so the stresses differ from the run without them
     assert np.abs(res.sigma_Ncm2 - plain.sigma_Ncm2).max() > 1e-3
@@ -67,7 +68,8 @@ def test_activation_dynamics_changes_the_answer_and_stays_bounded(salute, short)
 
 def test_infeasible_load_is_a_failure_status_not_an_exception(salute, short):
     heavy = short.__class__(**{**short.__dict__, "f_hand_N": np.tile([0.0, -5000.0, 0.0], (short.n_frames, 1))})
-    res = solve_collocation(salute.model, heavy, CollocationSettings(tracking="hard", intervals=4, max_iter=100, **VM))
+    opts = CollocationSettings(tracking="hard", intervals=4, max_iter=100, **PLAIN)
+    res = solve_collocation(salute.model, heavy, opts)
     assert not res.success
     # IPOPT's own name for how it failed
     assert res.status in ("Infeasible_Problem_Detected", "Maximum_Iterations_Exceeded", "Restoration_Failed",

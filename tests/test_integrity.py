@@ -77,7 +77,7 @@ def _alive(pid: int) -> bool:
 
 def test_time_limit_below_a_second_stops_the_method_and_what_it_started(tmp_path, misbehaving):
     settings = default_settings()
-    settings["case_time_limit_s"] = 0.4
+    settings = settings.with_overrides({"case_time_limit_s": 0.4})
     cases = [Case("salute", "sleeper", "default", "open_loop"),
              Case("salute", "crasher", "default", "open_loop"),
              Case("salute", "raiser", "default", "open_loop"),
@@ -107,7 +107,7 @@ def test_time_limit_below_a_second_stops_the_method_and_what_it_started(tmp_path
 
 def test_time_limit_works_off_the_main_thread(tmp_path, misbehaving):
     settings = default_settings()
-    settings["case_time_limit_s"] = 0.3
+    settings = settings.with_overrides({"case_time_limit_s": 0.3})
     box = {}
 
     def work():

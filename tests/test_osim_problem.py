@@ -77,7 +77,7 @@ def test_arm26_exact_qp_equals_opensim_static_optimization(arm26, tmp_path):
     exact bounded QP on the problem's frames: forces agree to 1e-3 of the peak force on the
     interior frames (the outer 10 % of the window dropped); SO's answer meets the dynamics to 1e-5."""
     settings = default_settings()
-    settings["opensim"]["so_tolerance"] = 1e-8
+    settings = settings.with_overrides({"opensim.so_tolerance": 1e-8})
     so = get_method("opensim_so").run(arm26, "physiology_off", "open_loop", settings, tmp_path)
     qp = get_method("qp_bounded").run(arm26, "dual_newton", "open_loop", settings, tmp_path)
     assert certify_run(qp)["passed"].all()
@@ -260,7 +260,7 @@ def test_gait_exact_qp_against_static_optimization(tmp_path):
     fs = problem.frames()
     assert fs.actuator_units[:3] == ("N", "N", "Nm") and len(fs.actuators) == 10
     settings = default_settings()
-    settings["opensim"]["so_tolerance"] = 1e-8
+    settings = settings.with_overrides({"opensim.so_tolerance": 1e-8})
     so = get_method("opensim_so").run(problem, "physiology_off", "open_loop", settings, tmp_path)
     qp = get_method("qp_bounded").run(problem, "quadprog", "open_loop", settings, tmp_path)
     assert certify_run(qp)["passed"].all()
@@ -321,7 +321,7 @@ def test_arm26_physiology_on_bounds_are_opensim_s(tmp_path):
     ratio = fs.ub / off.ub  # f_L f_V cos(alpha): below 1 mostly, above 1 when lengthening
     assert 0.2 < ratio.min() < 0.95 and ratio.max() < 1.8
     settings = default_settings()
-    settings["opensim"]["so_tolerance"] = 1e-8
+    settings = settings.with_overrides({"opensim.so_tolerance": 1e-8})
     so = get_method("opensim_so").run(problem, "physiology_on", "open_loop", settings, tmp_path)
     scaled = QPSolver(bounded=True, backend="quadprog").solve_frames(
         fs.A * fs.ub[:, None, :], fs.b, fs.lb / fs.ub, np.ones_like(fs.ub))

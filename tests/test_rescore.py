@@ -42,7 +42,7 @@ CASES = [Case.make("tiny", "pinv", "numpy", "open_loop"),
 
 def _run(out: Path, files: dict, cases=CASES, write_stresses=True):
     settings = default_settings()
-    settings["problem_files"] = files
+    settings = settings.with_overrides({"problem_files": files})
     run_cases(cases, out, settings, resume=False, write_stresses=write_stresses, progress=False)
 
 

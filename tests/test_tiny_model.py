@@ -51,8 +51,8 @@ def _cases():
 @pytest.mark.parametrize("solver, backend, mode", _cases())
 def test_every_method_backend_and_mode_meets_the_contract(short_files, tmp_path, solver, backend, mode):
     settings = default_settings()
-    settings["problem_files"] = short_files
-    settings["collocation"].update(intervals=10, derivatives="vm")  # no C compiler needed
+    settings = settings.with_overrides({"problem_files": short_files})
+    settings = settings.with_overrides({"collocation.intervals": 10, "collocation.derivatives": "vm"})  # no C compiler
     case = Case.make("tiny", solver, backend, mode)
     run, skipped = run_case(case, settings, {}, tmp_path)
     if skipped:
@@ -68,7 +68,7 @@ def test_every_method_backend_and_mode_meets_the_contract(short_files, tmp_path,
         assert run.muscles == ("shoulder_flexor", "elbow_flexor", "biarticular_flexor", "biarticular_extensor")
     method = get_method(solver)
     tol = method.tolerances(backend, settings)
-    row, frames = score(case, run, settings["active_threshold_Ncm2"], ("shoulder", "elbow"), tol)
+    row, frames = score(case, run, settings.active_threshold_Ncm2, ("shoulder", "elbow"), tol)
     assert len(frames) == f and row["frames"] == f
     passed = certify_run(run, tol)["passed"]
     assert row["frames_solved"] == int(passed.sum())
@@ -103,10 +103,10 @@ def test_a_trajectory_whose_own_solve_failed_is_never_ok(short_files, tmp_path):
     from dataclasses import replace
 
     settings = default_settings()
-    settings["problem_files"] = short_files
+    settings = settings.with_overrides({"problem_files": short_files})
     case = Case.make("tiny", "qp_bounded", "dual_newton", "open_loop")
     run, _ = run_case(case, settings, {}, tmp_path)
-    threshold = settings["active_threshold_Ncm2"]
+    threshold = settings.active_threshold_Ncm2
     assert score(case, replace(run, converged=True), threshold, ("shoulder", "elbow"))[0]["status"] == "ok"
     assert score(case, replace(run, converged=False), threshold, ("shoulder", "elbow"))[0]["status"] == "unconverged"
 
@@ -119,7 +119,7 @@ def test_an_undeclared_summary_column_raises(short_files, tmp_path):
     from bench.metrics import UndeclaredColumnError
 
     settings = default_settings()
-    settings["problem_files"] = short_files
+    settings = settings.with_overrides({"problem_files": short_files})
     case = Case.make("tiny", "qp_bounded", "dual_newton", "open_loop")
     run, _ = run_case(case, settings, {}, tmp_path)
     with pytest.raises(UndeclaredColumnError, match="gap_pct_somehow"):
