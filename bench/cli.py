@@ -251,11 +251,13 @@ def cmd_list(args) -> int:
 
 
 def cmd_report(args) -> int:
+    refused = False
     if args.rescore:
         from bench.rescore import rescore
 
         done = rescore(Path(args.dir))
         print(done.describe())
+        refused = bool(done.refused)
         man = output.read_manifest(Path(args.dir))
         report.export_tables(Store(Path(args.dir)), summary_columns(man.get("dofs") or []), man.get("cases"),
                              csv=args.csv or None)
@@ -265,7 +267,7 @@ def cmd_report(args) -> int:
         report.export_tables(Store(out), list(summary.columns), list(summary["case_id"]), csv=True)
     path = report.build(Path(args.dir), with_plots=not args.no_plots, all_backends=args.all_backends)
     print(f"wrote {path}")
-    return 0
+    return 1 if refused else 0  # a rescore that had to keep an old row says so in its exit code
 
 
 def cmd_export(args) -> int:

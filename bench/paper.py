@@ -82,7 +82,7 @@ def paper(out: Path) -> pd.DataFrame:
                          "muscle": np.tile(np.array(data.muscle_names), motion.n_frames),
                          "stress_Ncm2": best.sigma_Ncm2.ravel()})
     fig, ax = plt.subplots(figsize=(8, 5))
-    plots.stresses(ax, long, dict(zip(data.muscle_names, data.pcsa_cm2)))
+    plots.stresses(ax, long, dict(zip(data.muscle_names, data.pcsa_cm2)), data.max_stress_Ncm2)
     ax.set_title("Fig. 4 analogue: pinv stresses (interval, with correction)")
     plots.save(fig, out, "fig4_stresses")
     print(_markdown(table))

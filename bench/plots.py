@@ -13,7 +13,6 @@ import pandas as pd  # noqa: E402
 
 from bench.cases import PRIMARY_BACKENDS  # noqa: E402
 
-MAX_STRESS_NCM2 = 31.39
 #: Backends that solve a different problem from their method's primary one (muscle physiology,
 #: another transcription): plotted beside the primary backends.
 DISTINCT_BACKENDS = ("physiology_on", "hermite_simpson")
@@ -29,15 +28,17 @@ def plotted(backend: str, all_backends: bool = False) -> bool:
     return all_backends or backend in PRIMARY_BACKENDS or backend in DISTINCT_BACKENDS
 
 
-def stresses(ax, df: pd.DataFrame, pcsa_cm2: dict | None = None) -> None:
-    """Fig. 4 style: each muscle's stress over time, % of 31.39 N/cm^2 (one case)."""
+def stresses(ax, df: pd.DataFrame, pcsa_cm2: dict | None = None, max_stress_Ncm2: float | None = None) -> None:
+    """Fig. 4 style: each muscle's stress over time, in % of the model's sigma_max where it is
+    given (the manifest's), else in N/cm² (one case)."""
     df = df[df.groupby("muscle")["stress_Ncm2"].transform(lambda s: s.notna().any())]  # this model's muscles
     for i, (muscle, g) in enumerate(df.groupby("muscle", sort=False)):
         label = f"{muscle} ({pcsa_cm2[muscle]:.1f})" if pcsa_cm2 else muscle
         style = ("-", "--", ":")[(i // 10) % 3]  # ten colours, so every ten muscles change dash
-        ax.plot(g["t_s"], 100 * g["stress_Ncm2"] / MAX_STRESS_NCM2, lw=0.9, ls=style, label=label)
+        y = 100 * g["stress_Ncm2"] / max_stress_Ncm2 if max_stress_Ncm2 else g["stress_Ncm2"]
+        ax.plot(g["t_s"], y, lw=0.9, ls=style, label=label)
     ax.set_xlabel("time (s)")
-    ax.set_ylabel("stress (% of 31.39 N/cm²)")
+    ax.set_ylabel(f"stress (% of {max_stress_Ncm2:g} N/cm²)" if max_stress_Ncm2 else "stress (N/cm²)")
     # beside the axes, never over the data
     ax.legend(fontsize=5, ncol=1 if df["muscle"].nunique() <= 16 else 2, loc="upper left", bbox_to_anchor=(1.01, 1.0),
               title="muscle (PCSA cm²)", title_fontsize=6, borderaxespad=0.0)
@@ -159,7 +160,7 @@ def save_all(out: Path, summary: pd.DataFrame, frames: pd.DataFrame, stresses_df
             if not plotted(backend, all_backends):
                 continue
             fig, ax = plt.subplots(figsize=(9, 4.5))
-            stresses(ax, g, pcsa)
+            stresses(ax, g, pcsa, own.get("max_stress_Ncm2"))
             ax.set_title(f"{prob}: {solver}[{backend}] {mode}")
             stem = f"stresses_{prob}_{solver}_{mode}" + ("" if backend in PRIMARY_BACKENDS else f"_{backend}")
             save(fig, out, stem)

@@ -21,7 +21,7 @@ from bench import output
 from bench.cases import Case
 from bench.runs import RUN_KEY, RunNotRestorable, restore
 from bench.scoring import score
-from bench.store import Store, warn
+from bench.store import Store, file_metadata, warn
 from problems.errors import UsageError
 from solvers.registry import get_method
 
@@ -67,7 +67,7 @@ def rescore(out: Path) -> Rescored:
     with output.locked(out):
         for path in store.files():
             row = store.read_row(path)
-            meta = pq.read_schema(path).metadata or {}
+            meta = file_metadata(path)
             if RUN_KEY not in meta:
                 done.without_run.append(row.get("case_id", path.name))
                 continue

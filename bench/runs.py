@@ -31,6 +31,8 @@ RUN_KEY = b"bench_run"
 FRAME_FIELDS = ("A", "b", "lb", "ub")
 DESIRED_FIELDS = ("t_s", "q_rad", "qd_rad_s", "qdd_rad_s2", "f_hand_N", *FRAME_FIELDS)
 DESIRED_AT_FIELDS = ("A_desired", "b_desired", "lb_desired", "ub_desired", "qd_desired_rad_s", "qdd_desired_rad_s2")
+#: Run fields that are lists of one string per frame.
+PER_FRAME_LISTS = ("method_status", "messages")
 #: Relative agreement of the rebuilt arrays' per-frame checksum with the stored one.
 CHECK_RTOL = 1e-9
 
@@ -138,8 +140,9 @@ def columns(run: Run, rebuild: dict[str, str], muscles) -> tuple[dict[str, np.nd
         name, value = f.name, getattr(run, f.name)
         if name == "rebuildable":
             continue
-        if name == "method_status":
-            meta[name] = [Status(s).value for s in value]
+        if name in PER_FRAME_LISTS and len(value) == n:  # strings per frame: a (dictionary-encoded) column
+            cols[f"run:{name}"] = np.array([Status(v).value if name == "method_status" else str(v) for v in value],
+                                           dtype=object)
         elif (isinstance(value, np.ndarray) and value.ndim >= 1 and value.shape[0] == n
               and name != "actuator_force_per_unit"):
             if name in rebuild:
@@ -188,6 +191,9 @@ def restore(table, meta: bytes, problem) -> Run:
             else:
                 width = int(np.prod(shape[1:]))
                 kw[name] = np.column_stack([table[f"run:{name}:{j}"].to_numpy() for j in range(width)]).reshape(shape)
+        elif name in PER_FRAME_LISTS and f"run:{name}" in table:
+            value = [str(v) for v in table[f"run:{name}"]]
+            kw[name] = [Status(v) for v in value] if name == "method_status" else value
         elif name in info and name not in rebuild and name != "rebuildable":
             value = _from_json(info[name])
             if name in ("actuators", "actuator_units", "dofs", "muscles") and value is not None:

@@ -10,8 +10,9 @@
   mean C_p*) / mean C_p*`` against the exact optimum ``C_p*`` on the same frames of the problem
   in the Run (lb <= sigma <= ub; a method that relaxes a bound, as qp_nonneg, says so in its Run).
 * active muscles: muscle stress above its lower bound by more than the threshold in the
-  settings (default 1 % of 31.39 N/cm^2; the bound is 0 on the built-in problems, min_control
-  times 31.39 on OpenSim models); declared actuators are reported in N m in their own columns.
+  settings (default 1 % of the model data's sigma_max, 31.39 N/cm^2; the bound is 0 on the
+  built-in problems, min_control times sigma_max on OpenSim models); declared actuators are
+  reported in N m (or N) in their own columns.
 * tracking error per DOF (deg): RMS and max over frames, where there is a trajectory.
 
 Each of these is a registered metric in :mod:`bench.metrics`, which declares every summary

@@ -74,7 +74,9 @@ class Store:
         frames = frames.copy(deep=False)
         frames.attrs = {}
         table = pa.Table.from_pandas(frames, preserve_index=False)
-        meta = dict(table.schema.metadata or {})
+        # No pandas metadata in the footer (with ~150 columns it was a quarter of a small case's
+        # file, twice: Arrow's schema holds a copy); the columns' own types read back as written.
+        meta = {k: v for k, v in (table.schema.metadata or {}).items() if k != b"pandas"}
         meta[ROW_KEY] = json.dumps({k: _jsonable(v) for k, v in row.items()}, default=str).encode()
         if run_meta is not None:
             meta[RUN_KEY] = run_meta
@@ -90,7 +92,7 @@ class Store:
 
     @staticmethod
     def read_row(path: Path) -> dict:
-        meta = pq.read_schema(path).metadata or {}
+        meta = file_metadata(path)
         if ROW_KEY not in meta:
             raise ValueError(f"{path}: not a case file of this suite (no summary row in its metadata)")
         return json.loads(meta[ROW_KEY])
@@ -188,6 +190,11 @@ class Store:
         ids = order or list(dict.fromkeys(df["case_id"]))
         df["_rank"] = df["case_id"].map({cid: i for i, cid in enumerate(ids)})
         return df.sort_values(["_rank", "frame"], kind="stable").drop(columns="_rank").reset_index(drop=True)
+
+
+def file_metadata(path: Path) -> dict:
+    """A case file's key-value metadata (its summary row, its run)."""
+    return pq.read_metadata(path).metadata or {}
 
 
 def warn(message: str) -> None:

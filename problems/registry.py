@@ -136,7 +136,7 @@ def select(names: list[str] | None, default: list[str] | None = None, files: dic
 
 
 def model_names(name: str, files: dict | None = None) -> dict:
-    """The coordinates, muscles and PCSA (cm^2) of a problem's model, by problem name (a name
+    """The coordinates, muscles, PCSA (cm^2) and sigma_max (N/cm^2) of a problem's model, by problem name (a name
     that is no problem gets the built-in arm's, so that its error row still has columns)."""
     try:
         problem = get_problem(name, files=files)
@@ -145,10 +145,13 @@ def model_names(name: str, files: dict | None = None) -> dict:
     if problem is not None and problem.model is None:  # from OpenSim files: its frames say
         fs = problem.frames()
         dofs, muscles, pcsa = fs.dofs, fs.muscles, fs.pcsa_cm2
+        max_stress = load_model().data.max_stress_Ncm2  # PCSA = F_max / the built-in model's sigma_max
     else:
         data = (problem.model if problem is not None else load_model()).data
         dofs, muscles, pcsa = data.coordinates, data.muscle_names, data.pcsa_cm2
-    return {"dofs": list(dofs), "muscles": list(muscles), "pcsa_cm2": dict(zip(muscles, np.round(pcsa, 3).tolist()))}
+        max_stress = data.max_stress_Ncm2
+    return {"dofs": list(dofs), "muscles": list(muscles), "pcsa_cm2": dict(zip(muscles, np.round(pcsa, 3).tolist())),
+            "max_stress_Ncm2": float(max_stress)}
 
 
 def file_problems(args) -> dict:

@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import pyarrow.parquet as pq
 import pytest
 
 from bench import metrics
@@ -15,7 +14,7 @@ from bench.cases import Case
 from bench.cli import main, run_cases
 from bench.rescore import rescore
 from bench.settings import default_settings
-from bench.store import Store
+from bench.store import Store, file_metadata
 from problems.opensim_io import write_motion
 from problems.problem_file import read
 
@@ -77,7 +76,7 @@ def test_the_stored_run_leaves_out_what_the_problem_rebuilds(stored):
     store = Store(stored[0])
     plans = {}
     for path in store.files():
-        meta = pq.read_schema(path).metadata
+        meta = file_metadata(path)
         plans[store.read_row(path)["case_id"]] = json.loads(meta[b"bench_run"])["rebuild"]
     assert plans["tiny/pinv[numpy]/open_loop"]["A"] == "desired"
     assert "ub" not in plans["tiny/qp_nonneg[dual_newton]/open_loop"]
