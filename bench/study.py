@@ -88,12 +88,19 @@ def _agreement(out: Path, g: pd.DataFrame, p: float) -> float | None:
     return float(max(np.abs(s[both] - runs[0][0][both]).max() for s, _ in runs[1:]))
 
 
+def _max_stress_Ncm2() -> float:
+    from problems.model_data import load_model_data
+
+    return load_model_data().max_stress_Ncm2
+
+
 def read_p(out: Path, summary: pd.DataFrame, threshold: float) -> list[str]:
     rows = summary[summary["solver"] == "nlp_p"].copy()
     rows["p"] = rows["param_criterion.p"].astype(float)
     backends = ", ".join(dict.fromkeys(rows["backend"]))
     lines = ["# Does p = 2 predict the active muscles? (`p_criterion`)", "",
-             f"Active: stress above {threshold:.4g} N/cm² (1 % of 31.39). Every exponent solved exactly by "
+             f"Active: stress above {threshold:.4g} N/cm² ({100 * threshold / _max_stress_Ncm2():.3g} % of the "
+             f"model's σ_max). Every exponent solved exactly by "
              f"nlp_p with each backend ({backends}); per problem and p the table reads the backend with the "
              "most certified frames, and only on certified frames. *Backends agree*: the largest stress "
              "difference between the backends on the frames both certified. *C_p*: eq. (1), (Σ|σ|^p)^(1/p), "
