@@ -115,7 +115,3 @@ class Settings:
 
 def default_settings() -> Settings:
     return Settings()
-
-
-def apply_overrides(settings: Settings, params: dict) -> Settings:
-    return settings.with_overrides(params)
