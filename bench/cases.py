@@ -163,21 +163,25 @@ def validate_case(case: Case, base) -> None:
         raise UsageError(f"{case.id}: {exc}") from None
 
 
+def case_problem(case: Case, settings, problems: dict):
+    """The case's Problem under its own settings (``case.settings(base)``), built once per
+    problem and settings (or files) and kept in ``problems``."""
+    from problems.registry import get_problem
+
+    params, files = settings.section("problem"), settings.problem_files
+    key = (case.problem, json.dumps(files[case.problem], sort_keys=True) if case.problem in files
+           else json.dumps(params, sort_keys=True, default=str))
+    if key not in problems:
+        problems[key] = get_problem(case.problem, params=params, files=files)
+    return problems[key]
+
+
 def run_case(case: Case, settings, problems: dict, workdir: Path) -> tuple[Run | None, str | None]:
     """Run one case: (Run, None), or (None, reason) when the method skips it.  ``problems``
     caches Problem objects (and so their desired frames) between cases."""
-    from problems.registry import get_problem
-
     method = check_case(case.solver, case.backend, case.mode)
     settings = case.settings(settings)
-    params = settings.section("problem")
-    key = (case.problem, json.dumps(params, sort_keys=True, default=str))
-    files = settings.problem_files
-    if case.problem in files:
-        key = (case.problem, json.dumps(files[case.problem], sort_keys=True))
-    if key not in problems:
-        problems[key] = get_problem(case.problem, params=params, files=files)
-    problem = problems[key]
+    problem = case_problem(case, settings, problems)
     honoured = getattr(method, "frame_modes", ())
     on_files = getattr(method, "file_modes", honoured)  # modes that work on problems from OpenSim files
     if problem.model is None and case.mode not in on_files:

@@ -260,8 +260,8 @@ def cmd_report(args) -> int:
         refused = bool(done.refused)
         man = output.read_manifest(Path(args.dir))
         report.export_tables(Store(Path(args.dir)), summary_columns(man.get("dofs") or []), man.get("cases"),
-                             csv=args.csv or None)
-    if args.csv:
+                             csv=args.csv or None)  # with --csv, frames.csv and .sto too
+    elif args.csv:
         out = Path(args.dir)
         summary = report.read_summary(out)
         report.export_tables(Store(out), list(summary.columns), list(summary["case_id"]), csv=True)

@@ -17,8 +17,9 @@ from pathlib import Path
 import pandas as pd
 
 from bench.cases import run_case
-from bench.runs import RUN_KEY, columns
+from bench.runs import columns
 from bench.scoring import score
+from bench.store import RUN_KEY
 from bench.worker import CaseFailed, CaseTimeout, WorkerDied
 from solvers.method import MethodSkipped
 from solvers.registry import get_method, importable

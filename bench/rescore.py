@@ -10,7 +10,6 @@ stores from before runs were kept) keep their rows, and the count of each is pri
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -18,10 +17,10 @@ import pandas as pd
 import pyarrow.parquet as pq
 
 from bench import output
-from bench.cases import Case
-from bench.runs import RUN_KEY, RunNotRestorable, restore
+from bench.cases import Case, case_problem
+from bench.runs import RunNotRestorable, restore
 from bench.scoring import score
-from bench.store import Store, file_metadata, warn
+from bench.store import RUN_KEY, Store, file_metadata, warn
 from problems.errors import UsageError
 from solvers.registry import get_method
 
@@ -60,8 +59,6 @@ def rescore(out: Path) -> Rescored:
         base = Settings.from_dict(man["settings"])
     except UsageError as exc:
         raise UsageError(f"{out / 'manifest.json'}: its settings are not this version's ({exc})") from None
-    from problems.registry import get_problem
-
     done = Rescored()
     problems: dict = {}
     with output.locked(out):
@@ -73,14 +70,9 @@ def rescore(out: Path) -> Rescored:
                 continue
             case = Case.parse(row["case_id"])
             settings = case.settings(base)
-            params, files = settings.section("problem"), settings.problem_files
-            key = (case.problem, json.dumps(params, sort_keys=True, default=str),
-                   json.dumps(files.get(case.problem), sort_keys=True, default=str))
             try:
-                if key not in problems:
-                    problems[key] = get_problem(case.problem, params=params, files=files)
                 table = pq.read_table(path).to_pandas()
-                run = restore(table, meta[RUN_KEY], problems[key])
+                run = restore(table, meta[RUN_KEY], case_problem(case, settings, problems))
             except (RunNotRestorable, UsageError, KeyError, ValueError) as exc:
                 warn(f"{case.id}: not rescored ({type(exc).__name__}: {exc}); its row is kept")
                 done.refused[case.id] = str(exc)

@@ -12,7 +12,7 @@ scoring other frames than the method faced.
 In a case file the run is: its per-frame arrays as columns (``stress_<muscle>_Ncm2`` for the
 muscles' stresses, which the store keeps anyway; ``run:<field>`` for (F,) and
 ``run:<field>:<j>`` for (F, ...) arrays, flattened), and everything else as JSON in the file's
-metadata (:data:`RUN_KEY`).
+metadata (``bench.store.RUN_KEY``).
 """
 
 from __future__ import annotations
@@ -25,7 +25,6 @@ import numpy as np
 from solvers.base import Status
 from solvers.method import Run
 
-RUN_KEY = b"bench_run"
 #: Arrays a problem can rebuild, by source: the desired frames, the model at the run's states,
 #: the desired frames at the run's times, and activation from stress (sigma / ub).
 FRAME_FIELDS = ("A", "b", "lb", "ub")
@@ -83,17 +82,27 @@ def _rebuild(source: str, problem, run: Run):
     raise ValueError(f"unknown rebuild source '{source}'")
 
 
+def _sources(problem, run: Run):
+    """The rebuilds of one run, each computed once when first asked for."""
+    cache: dict[str, dict] = {}
+
+    def get(source: str) -> dict:
+        if source not in cache:
+            cache[source] = _rebuild(source, problem, run)
+        return cache[source]
+    return get
+
+
 def plan(run: Run, problem) -> dict[str, str]:
     """Which of the run's arrays its problem rebuilds bit for bit: field -> source."""
     out: dict[str, str] = {}
+    built = _sources(problem, run)
     for source, names in (("desired", DESIRED_FIELDS), ("states", FRAME_FIELDS), ("desired_at", DESIRED_AT_FIELDS)):
         todo = [k for k in names if k not in out and getattr(run, k) is not None]
-        if not todo:
-            continue
-        built = _rebuild(source, problem, run)
-        out.update({k: source for k in todo if _same(getattr(run, k), built.get(k))})
+        if todo:
+            out.update({k: source for k in todo if _same(getattr(run, k), built(source).get(k))})
     for ub_source in ("ub", "desired", "states"):  # activation = sigma / the ub it was computed with
-        ub = run.ub if ub_source == "ub" else _rebuild(ub_source, problem, run).get("ub")
+        ub = run.ub if ub_source == "ub" else built(ub_source).get("ub")
         if ub is not None and ub.shape == run.sigma_Ncm2.shape and _same(run.activation, _activation(run, ub)):
             out["activation"] = f"stress/{ub_source}"
             break
@@ -205,18 +214,22 @@ def restore(table, meta: bytes, problem) -> Run:
     run = Run(**{f.name: kw.get(f.name, placeholder) for f in fields(Run)
                  if f.name in kw or (f.default is MISSING and f.default_factory is MISSING)})
     # rebuild in dependency order: desired (states, times), then the model at the states, then the rest
+    built: dict[str, dict] = {}
     for source in ("desired", "states", "desired_at"):
         names = [k for k, s in rebuild.items() if s == source]
         if names:
-            built = _rebuild(source, problem, run)
-            missing = [k for k in names if k not in built]
+            built[source] = _rebuild(source, problem, run)
+            missing = [k for k in names if k not in built[source]]
             if missing:
                 raise RunNotRestorable(f"the problem cannot rebuild {', '.join(missing)} ({source})")
-            run = replace(run, **{k: built[k] for k in names})
+            run = replace(run, **{k: built[source][k] for k in names})
     act = rebuild.get("activation")
     if act:
         ub_source = act.split("/", 1)[1]
-        ub = run.ub if ub_source == "ub" else _rebuild(ub_source, problem, run)["ub"]
+        if ub_source == "ub":
+            ub = run.ub
+        else:
+            ub = (built.get(ub_source) or _rebuild(ub_source, problem, run))["ub"]
         run = replace(run, activation=_activation(run, ub))
     if info.get("rebuilt"):
         want = table["run:check"].to_numpy(float)

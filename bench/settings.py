@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
+from functools import lru_cache
 
 from problems.errors import UsageError
 from problems.model_data import load_model_data
@@ -26,6 +27,7 @@ from solvers.tracking import TrackingSettings
 FIXED = {"collocation": ("p", "scheme")}
 
 
+@lru_cache(maxsize=1)
 def _default_threshold() -> float:
     """1 % of the built-in model's maximum isometric stress (N/cm²), read from the model's data."""
     return 0.01 * load_model_data().max_stress_Ncm2
