@@ -62,8 +62,9 @@ class Case:
     @property
     def slug(self) -> str:
         """A file name for the case: readable head, hash of the whole id."""
-        digest = hashlib.sha1(self.id.encode()).hexdigest()[:12]
-        return f"{self.problem}__{self.solver}__{self.backend}__{self.mode}__{digest}"
+        from bench.store import slug_digest
+
+        return f"{self.problem}__{self.solver}__{self.backend}__{self.mode}__{slug_digest(self.id)}"
 
     def settings(self, base):
         """The harness's settings (:class:`bench.settings.Settings`) with this case's overrides."""

@@ -329,6 +329,8 @@ def cmd_paper(args) -> int:
     if args.update_committed and args.out:
         raise UsageError("paper: give --out DIR or --update-committed, not both")
     out = COMMITTED if args.update_committed else output.prepare_out(args.out, resume=False)
+    if not args.update_committed:
+        output.mark_run_folder(out)
     paper(out)
     print(f"results in {out}")
     return 0
@@ -345,6 +347,8 @@ def cmd_studies(args) -> int:
         raise UsageError(f"unknown stud{'y' if len(unknown) == 1 else 'ies'} {', '.join(unknown)} "
                          f"(valid: {', '.join(STUDIES)})")
     out = COMMITTED if args.update_committed else output.prepare_out(args.out, resume=False)
+    if not args.update_committed:
+        output.mark_run_folder(out)
     studies(out, names, jobs=args.jobs, scheduler=args.scheduler)
     print(f"results in {out} (README.md lists the readings)")
     return 0
@@ -359,6 +363,8 @@ def cmd_scale(args) -> int:
     plan = QUICK if args.quick else Plan()
     if args.budget is not None:
         plan = Plan(plan.m_sweep, plan.n_sweep, plan.f_sweep, plan.size_frames, args.budget)
+    if not args.update_committed:
+        output.mark_run_folder(out)
     scale(out, plan, include_slow=not args.batched_only)
     print(f"results in {out}")
     return 0

@@ -135,9 +135,14 @@ def prepare_out(out: str | Path | None, resume: bool) -> Path:
             print(f"resuming {path}", file=sys.stderr)
             return path
         return default_out_dir()
+    if not str(out).strip():
+        raise UsageError("--out '': give a folder name (the current folder is never used as a run folder)")
     path = Path(out)
     if path.exists() and not path.is_dir():
         raise UsageError(f"--out {path}: is a file, not a folder")
+    if path.is_dir() and not is_run_folder(path) and any(path.iterdir()):
+        raise UsageError(f"--out {path}: holds files and is not a run folder of this suite (no manifest.json); "
+                         "give a new or empty folder (nothing in it is deleted or overwritten)")
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -145,6 +150,18 @@ def prepare_out(out: str | Path | None, resume: bool) -> Path:
     if not os.access(path, os.W_OK | os.X_OK):
         raise UsageError(f"--out {path}: not writable")
     return path
+
+
+def is_run_folder(path: Path) -> bool:
+    """Whether ``path`` is a folder this suite wrote (it holds the manifest a run writes first)."""
+    return (Path(path) / "manifest.json").is_file()
+
+
+def mark_run_folder(out: Path, settings: dict | None = None) -> None:
+    """Write a manifest into a folder a command other than a case run fills (paper, studies,
+    scale), so that a later ``--out`` on it is known to be this suite's."""
+    if not is_run_folder(out):
+        write_manifest(out, manifest(settings or {}, sys.argv))
 
 
 @contextmanager

@@ -14,13 +14,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pandas as pd
-import pyarrow.parquet as pq
 
 from bench import output
 from bench.cases import Case, case_problem
 from bench.runs import RunNotRestorable, restore
 from bench.scoring import score
-from bench.store import RUN_KEY, Store, file_metadata, warn
+from bench.store import DAMAGE, RUN_KEY, Store, file_metadata, warn
 from problems.errors import UsageError
 from solvers.registry import get_method
 
@@ -71,9 +70,9 @@ def rescore(out: Path) -> Rescored:
             case = Case.parse(row["case_id"])
             settings = case.settings(base)
             try:
-                table = pq.read_table(path).to_pandas()
+                table = store.read_table(path).to_pandas()
                 run = restore(table, meta[RUN_KEY], case_problem(case, settings, problems))
-            except (RunNotRestorable, UsageError, KeyError, ValueError) as exc:
+            except (RunNotRestorable, UsageError, KeyError, *DAMAGE) as exc:
                 warn(f"{case.id}: not rescored ({type(exc).__name__}: {exc}); its row is kept")
                 done.refused[case.id] = str(exc)
                 continue

@@ -7,10 +7,11 @@ a case is stored whole or not at all.  The harness's main process is the only wr
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
-import shutil
+import re
 import sys
 from pathlib import Path
 
@@ -24,6 +25,9 @@ ROW_KEY = b"bench_row"
 RUN_KEY = b"bench_run"
 #: What reading a damaged case file can raise.
 DAMAGE = (OSError, ValueError, pa.ArrowException)
+#: A case file's name (``bench.cases.Case.slug``: ``problem__solver__backend__mode__<sha1 of the id>``) or
+#: a temporary of one.
+CASE_FILE = re.compile(r"\.?[^/]+__[0-9a-f]{12}\.parquet(\.tmp-\d+)?")
 #: Statuses that ``--resume`` runs again (a crash may have been fixed since).
 RERUN_ON_RESUME = ("error",)
 
@@ -39,17 +43,30 @@ def _jsonable(value):
     return value
 
 
+#: What :meth:`Store.check` found, by (path, size, modification time).
+_CHECKED: dict[tuple, str | None] = {}
+
+
 class Store:
     def __init__(self, out: Path):
         self.out = Path(out)
         self.dir = self.out / "cases"
+        self._warned: set[Path] = set()
 
     def path(self, case) -> Path:
         return self.dir / f"{case.slug}.parquet"
 
-    def clear(self) -> None:
-        if self.dir.exists():
-            shutil.rmtree(self.dir)
+    def clear(self) -> list[Path]:
+        """Delete the case files this suite wrote (named ``<slug>.parquet``, or a temporary of
+        one); any other file under ``cases/`` is the user's and stays."""
+        gone = []
+        for p in sorted(self.dir.iterdir()) if self.dir.is_dir() else []:
+            if p.is_file() and CASE_FILE.fullmatch(p.name):
+                p.unlink()
+                gone.append(p)
+        if self.dir.is_dir() and not any(self.dir.iterdir()):
+            self.dir.rmdir()
+        return gone
 
     def remove_temporaries(self) -> list[Path]:
         """Delete files an interrupted write left under their temporary names (the caller
@@ -86,7 +103,8 @@ class Store:
         floats = [f.name for f in table.schema if pa.types.is_floating(f.type)]
         # Compact: floats byte-split then zstd (lossless; -23 % against snappy on a full run)
         pq.write_table(table, tmp, compression="zstd", compression_level=3, use_byte_stream_split=floats,
-                       use_dictionary=[c for c in table.column_names if c not in floats], write_statistics=False)
+                       use_dictionary=[c for c in table.column_names if c not in floats], write_statistics=False,
+                       write_page_checksum=True)  # a damaged page is found on reading, not decoded
         os.replace(tmp, final)
         return final
 
@@ -97,17 +115,47 @@ class Store:
             raise ValueError(f"{path}: not a case file of this suite (no summary row in its metadata)")
         return json.loads(meta[ROW_KEY])
 
+    @staticmethod
+    def read_table(path: Path, columns: list[str] | None = None) -> pa.Table:
+        """A case file's per-frame table, every page checked against its checksum (a damaged
+        file raises one of :data:`DAMAGE`)."""
+        return pq.read_table(path, columns=columns, page_checksum_verification=True)
+
+    def check(self, path: Path) -> str | None:
+        """What is wrong with a case file (None: nothing): unreadable metadata or data, or a
+        summary row for another case than the one its name stands for.  Each file is checked
+        once per content (size and modification time) in this process."""
+        path = Path(path)
+        try:
+            st = path.stat()
+        except OSError as exc:
+            return f"cannot be read ({exc.strerror or exc})"
+        key = (str(path), st.st_size, st.st_mtime_ns)
+        if key not in _CHECKED:
+            _CHECKED[key] = self._problem(path)
+        return _CHECKED[key]
+
+    def _problem(self, path: Path) -> str | None:
+        try:
+            row = self.read_row(path)
+            self.read_table(path)
+        except DAMAGE as exc:
+            return f"is damaged ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})"
+        case_id = row.get("case_id")
+        if not isinstance(case_id, str) or not path.name.endswith(f"__{slug_digest(case_id)}.parquet"):
+            return f"holds case '{case_id}', not the case its file name stands for (copied or renamed?)"
+        return None
+
     def files(self) -> list[Path]:
-        """The readable case files; a damaged one is named in a warning (``--resume`` runs
-        that case again and replaces it)."""
+        """The sound case files; a damaged or misplaced one is named in a warning and left out
+        (``--resume`` runs its case again and replaces it)."""
         good = []
         for p in sorted(self.dir.glob("*.parquet")) if self.dir.exists() else []:
-            try:
-                self.read_row(p)
-                pq.read_metadata(p)
-            except DAMAGE as exc:
-                warn(f"{p} is damaged and left out ({type(exc).__name__}: {exc}); "
-                     "`--resume` runs its case again")
+            problem = self.check(p)
+            if problem is not None:
+                if p not in self._warned:
+                    warn(f"{p} {problem}; left out, and `--resume` runs its case again")
+                    self._warned.add(p)
                 continue
             good.append(p)
         return good
@@ -118,13 +166,9 @@ class Store:
     def done(self, case, fingerprint: str) -> bool:
         """Whether the store holds this case, made with the same settings, not to be rerun."""
         path = self.path(case)
-        if not path.exists():
+        if not path.exists() or self.check(path) is not None:
             return False
-        try:
-            row = self.read_row(path)
-            pq.read_metadata(path)
-        except DAMAGE:
-            return False
+        row = self.read_row(path)
         return (row.get("case_id") == case.id and row.get("settings_fingerprint") == fingerprint
                 and row.get("status") not in RERUN_ON_RESUME)
 
@@ -132,7 +176,7 @@ class Store:
         """Every stored case's per-frame table, concatenated (optionally only some columns)."""
         parts = []
         for p in self.files():
-            table = pq.read_table(p)
+            table = self.read_table(p)
             if table.num_rows == 0:
                 continue
             names = table.column_names if columns is None else [c for c in columns if c in table.column_names]
@@ -144,15 +188,11 @@ class Store:
         from bench.cases import Case
 
         path = self.path(Case.parse(case_id))
-        if path.exists():
-            try:
-                if self.read_row(path).get("case_id") == case_id:
-                    return pq.read_table(path).to_pandas()
-            except DAMAGE:
-                pass
+        if path.exists() and self.check(path) is None and self.read_row(path).get("case_id") == case_id:
+            return self.read_table(path).to_pandas()
         for p in self.files():  # a value printed differently in the id than when stored
             if self.read_row(p).get("case_id") == case_id:
-                return pq.read_table(p).to_pandas()
+                return self.read_table(p).to_pandas()
         raise KeyError(f"no case '{case_id}' in {self.dir}")
 
     def export(self, columns: list[str], order: list[str] | None = None, csv: bool | None = None) -> pd.DataFrame:
@@ -190,6 +230,11 @@ class Store:
         ids = order or list(dict.fromkeys(df["case_id"]))
         df["_rank"] = df["case_id"].map({cid: i for i, cid in enumerate(ids)})
         return df.sort_values(["_rank", "frame"], kind="stable").drop(columns="_rank").reset_index(drop=True)
+
+
+def slug_digest(case_id: str) -> str:
+    """The hash that ends a case file's name (``bench.cases.Case.slug``)."""
+    return hashlib.sha1(case_id.encode()).hexdigest()[:12]
 
 
 def file_metadata(path: Path) -> dict:

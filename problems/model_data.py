@@ -100,9 +100,53 @@ def _vector(entry: dict, key: str, where: str, size: int = 3) -> np.ndarray:
         value = np.asarray(entry[key], dtype=float)
     except KeyError:
         raise ModelDataError(f"{where}: missing '{key}'") from None
+    except (TypeError, ValueError):
+        raise ModelDataError(f"{where}: '{key}' must be {size} finite numbers, got {entry[key]!r}") from None
     if value.shape != (size,) or not np.all(np.isfinite(value)):
         raise ModelDataError(f"{where}: '{key}' must be {size} finite numbers, got {entry[key]!r}")
     return value
+
+
+def _number(entry: dict, key: str, where: str, lo: float = -np.inf, hi: float = np.inf,
+            lo_open: bool = False, hi_open: bool = False, wanted: str = "a finite number") -> float:
+    """``entry[key]`` as a finite float in [lo, hi] (``lo_open``/``hi_open``: that end
+    excluded); else a ModelDataError naming ``where`` and the value."""
+    if key not in entry:
+        raise ModelDataError(f"{where}: missing '{key}'")
+    raw = entry[key]
+    try:
+        if isinstance(raw, bool):
+            raise TypeError
+        value = float(raw)
+    except (TypeError, ValueError):
+        raise ModelDataError(f"{where}: '{key}' must be {wanted}, got {raw!r}") from None
+    if (not np.isfinite(value) or value < lo or value > hi or (lo_open and value == lo)
+            or (hi_open and value == hi)):
+        raise ModelDataError(f"{where}: '{key}' must be {wanted}, got {raw!r}")
+    return value
+
+
+def _entries(raw: dict, key: str, where: str, at_least: int = 0) -> list:
+    value = raw.get(key)
+    if not isinstance(value, list) or not all(isinstance(e, dict) for e in value):
+        raise ModelDataError(f"{where}: '{key}' must be a list of objects")
+    if len(value) < at_least:
+        raise ModelDataError(f"{where}: '{key}' needs at least {at_least} entr{'y' if at_least == 1 else 'ies'}, "
+                             f"got {len(value)}")
+    return value
+
+
+def _unique_names(entries: list, what: str, where: str) -> tuple[str, ...]:
+    names = []
+    for i, e in enumerate(entries):
+        name = e.get("name")
+        if not isinstance(name, str) or not name:
+            raise ModelDataError(f"{where}: {what} #{i + 1} has no name")
+        if name in names:
+            raise ModelDataError(f"{where}: two {what}s named '{name}' (#{names.index(name) + 1} and #{i + 1}); "
+                                 "names must be unique")
+        names.append(name)
+    return tuple(names)
 
 
 def _inertia(values: np.ndarray) -> np.ndarray:
@@ -111,49 +155,80 @@ def _inertia(values: np.ndarray) -> np.ndarray:
 
 
 def load_model_data(path: Path | str = DEFAULT_MODEL_FILE) -> ModelData:
-    """Read and check a model file; errors name the file and the offending entry."""
+    """Read and check a model file; errors name the file and the offending entry (every
+    number finite and in its physical range, names unique)."""
     path = Path(path)
-    raw = json.loads(path.read_text())
-    coords = tuple(c["name"] for c in raw["coordinates"])
-    ranges = np.array([c["range_rad"] for c in raw["coordinates"]], dtype=float)
+    try:
+        raw = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ModelDataError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(raw, dict):
+        raise ModelDataError(f"{path}: expected a JSON object, got {type(raw).__name__}")
+    try:
+        return _model_data(path, raw)
+    except (KeyError, TypeError) as exc:  # a missing key or a wrong type deep inside an entry
+        raise ModelDataError(f"{path.name}: malformed ({type(exc).__name__}: {exc})") from None
+
+
+def _model_data(path: Path, raw: dict) -> ModelData:
+    where = path.name
+    coords = _unique_names(_entries(raw, "coordinates", where, 1), "coordinate", where)
+    ranges = []
+    for c in raw["coordinates"]:
+        r = _vector(c, "range_rad", f"{where}: coordinate '{c['name']}'", 2)
+        if r[0] > r[1]:
+            raise ModelDataError(f"{where}: coordinate '{c['name']}': range_rad {list(r)} is reversed")
+        ranges.append(r)
+    ranges = np.array(ranges, dtype=float)
     bodies = []
     known_bodies = {"thorax"}
+    _unique_names(_entries(raw, "bodies", where, 1), "body", where)
     for b in raw["bodies"]:
-        where = f"{path.name}: body '{b.get('name')}'"
-        if b["parent"] not in known_bodies:
-            raise ModelDataError(f"{where}: parent '{b['parent']}' is not defined before it")
+        at = f"{where}: body '{b.get('name')}'"
+        if b.get("parent") not in known_bodies:
+            raise ModelDataError(f"{at}: parent '{b.get('parent')}' is not defined before it")
         rots = []
-        for r in b["rotations"]:
-            if r["coordinate"] not in coords:
-                raise ModelDataError(f"{where}: unknown coordinate '{r['coordinate']}'")
-            axis = _vector(r, "axis", where)
+        for r in b.get("rotations", []):
+            if r.get("coordinate") not in coords:
+                raise ModelDataError(f"{at}: unknown coordinate '{r.get('coordinate')}'")
+            axis = _vector(r, "axis", at)
+            if not np.linalg.norm(axis) > 0:
+                raise ModelDataError(f"{at}: rotation axis of '{r['coordinate']}' is zero")
             rots.append(Rotation(r["coordinate"], axis / np.linalg.norm(axis)))
-        angles = _vector(b, "orientation_in_parent_xyz_rad", where)
-        inertia = _inertia(_vector(b, "inertia_kgm2", where, 6))
-        if b["mass_kg"] <= 0 or np.any(np.linalg.eigvalsh(inertia) <= 0):
-            raise ModelDataError(f"{where}: mass and inertia must be positive definite")
-        bodies.append(Body(b["name"], b["parent"], _vector(b, "location_in_parent_m", where),
-                           rotation_xyz(angles), angles, tuple(rots), float(b["mass_kg"]),
-                           _vector(b, "com_m", where), inertia))
+        angles = _vector(b, "orientation_in_parent_xyz_rad", at)
+        inertia = _inertia(_vector(b, "inertia_kgm2", at, 6))
+        mass = _number(b, "mass_kg", at, 0.0, lo_open=True, wanted="a finite mass > 0 kg")
+        if np.any(np.linalg.eigvalsh(inertia) <= 0):
+            raise ModelDataError(f"{at}: inertia must be positive definite")
+        bodies.append(Body(b["name"], b["parent"], _vector(b, "location_in_parent_m", at),
+                           rotation_xyz(angles), angles, tuple(rots), mass,
+                           _vector(b, "com_m", at), inertia))
         known_bodies.add(b["name"])
     muscles = []
+    _unique_names(_entries(raw, "muscles", where, 1), "muscle", where)
     for m in raw["muscles"]:
-        where = f"{path.name}: muscle '{m.get('name')}'"
+        at = f"{where}: muscle '{m.get('name')}'"
         points = []
-        for p in m["points"]:
-            if p["body"] not in known_bodies:
-                raise ModelDataError(f"{where}: path point on unknown body '{p['body']}'")
-            points.append(PathPoint(p["body"], _vector(p, "location_m", where)))
-        if len(points) < 2 or m["pcsa_cm2"] <= 0:
-            raise ModelDataError(f"{where}: needs >= 2 path points and a positive PCSA")
-        muscles.append(Muscle(m["name"], float(m["pcsa_cm2"]), float(m["optimal_fiber_length_m"]),
-                              float(m["tendon_slack_length_m"]), float(m["pennation_rad"]),
-                              tuple(points)))
+        for p in m.get("points", []):
+            if p.get("body") not in known_bodies:
+                raise ModelDataError(f"{at}: path point on unknown body '{p.get('body')}'")
+            points.append(PathPoint(p["body"], _vector(p, "location_m", at)))
+        if len(points) < 2:
+            raise ModelDataError(f"{at}: needs >= 2 path points, got {len(points)}")
+        muscles.append(Muscle(
+            m["name"], _number(m, "pcsa_cm2", at, 0.0, lo_open=True, wanted="a finite PCSA > 0 cm²"),
+            _number(m, "optimal_fiber_length_m", at, 0.0, lo_open=True, wanted="a finite length > 0 m"),
+            _number(m, "tendon_slack_length_m", at, 0.0, wanted="a finite length >= 0 m"),
+            _number(m, "pennation_rad", at, 0.0, np.pi / 2, hi_open=True, wanted="an angle in [0, pi/2) rad"),
+            tuple(points)))
     hp = raw["hand_point"]
+    if not isinstance(hp, dict) or hp.get("body") not in known_bodies:
+        raise ModelDataError(f"{where}: hand_point must name a body of the model")
     return ModelData(
-        name=raw["name"], coordinates=coords, ranges_rad=ranges, bodies=tuple(bodies),
-        muscles=tuple(muscles), gravity_m_s2=np.asarray(raw["gravity_m_s2"], dtype=float),
-        max_stress_Ncm2=float(raw["max_isometric_stress_Ncm2"]),
-        hand_point=PathPoint(hp["body"], _vector(hp, "location_m", f"{path.name}: hand_point")),
+        name=str(raw["name"]), coordinates=coords, ranges_rad=ranges, bodies=tuple(bodies),
+        muscles=tuple(muscles), gravity_m_s2=_vector(raw, "gravity_m_s2", where),
+        max_stress_Ncm2=_number(raw, "max_isometric_stress_Ncm2", where, 0.0, lo_open=True,
+                                wanted="a finite stress > 0 N/cm²"),
+        hand_point=PathPoint(hp["body"], _vector(hp, "location_m", f"{where}: hand_point")),
         raw=raw,
     )

@@ -33,7 +33,7 @@ class NativeSource:
 
     @classmethod
     def make(cls, model, motion, lowpass_hz=None, start_s=None, end_s=None) -> "NativeSource":
-        from problems.model_data import load_model_data
+        from problems.model_data import ModelDataError, load_model_data
         from problems.osim_problem import MOTION_SUFFIXES
 
         model, motion = Path(model), Path(motion)
@@ -44,6 +44,8 @@ class NativeSource:
             raise UsageError(f"{motion}: a motion file should end in {' or '.join(MOTION_SUFFIXES)}")
         try:
             load_model_data(model)
+        except ModelDataError:  # names the file and the entry already
+            raise
         except (KeyError, TypeError, ValueError) as exc:
             raise UsageError(f"{model}: not a model of this suite's format ({type(exc).__name__}: {exc})") from None
         if lowpass_hz is not None and not (np.isfinite(lowpass_hz) and lowpass_hz > 0):
