@@ -18,8 +18,21 @@ from solvers.registry import check_case, get_method
 PRIMARY_BACKENDS = ("numba", "dual_newton", "trapezoidal", "physiology_off", "degroote_fregly")
 
 
+#: Characters a value in a case id stands in for (the id's own separators, and the escape).
+_ESCAPES = (("%", "%25"), ("&", "%26"), ("=", "%3D"))
+
+
 def _fmt(value) -> str:
-    return json.dumps(value, sort_keys=True, default=str) if isinstance(value, (dict, list)) else str(value)
+    text = json.dumps(value, sort_keys=True, default=str) if isinstance(value, (dict, list)) else str(value)
+    for char, code in _ESCAPES:
+        text = text.replace(char, code)
+    return text
+
+
+def _unfmt(text: str) -> str:
+    for char, code in reversed(_ESCAPES):
+        text = text.replace(code, char)
+    return text
 
 
 @dataclass(frozen=True)
@@ -50,6 +63,7 @@ class Case:
         params = {}
         for item in query.split("&") if query else []:
             key, _, text = item.partition("=")
+            text = _unfmt(text)
             try:
                 params[key] = json.loads(text)
             except json.JSONDecodeError:
@@ -143,8 +157,11 @@ def validate_case(case: Case, base) -> None:
     """Every mistake in a case that can be found without running it (unknown method, backend,
     mode or setting; a setting the method refuses), as a :class:`UsageError` naming the case."""
     method = check_case(case.solver, case.backend, case.mode)
+    from problems.registry import check_problem_settings
+
     try:
         settings = case.settings(base)  # each section checks its own values
+        check_problem_settings(case.problem, settings.section("problem"), settings.problem_files)
     except UsageError as exc:
         raise UsageError(f"{case.id}: {exc}") from None
     used = method.parameters(case.backend, case.mode, base)

@@ -145,15 +145,19 @@ def cmd_all(args) -> int:
     settings = settings.with_overrides({"problem_files": files})
     for c in cases:
         validate_case(c, settings)
-    out = output.prepare_out(args.out, args.resume)
-    t0 = time.perf_counter()
     if args.jobs > 1 or args.scheduler:  # the sweep engine; timings then say "contended"
         from bench.engine import DaskEngine
 
         with DaskEngine(jobs=args.jobs, scheduler=args.scheduler) as engine:
+            if args.scheduler:
+                engine.start()  # an address where no scheduler answers is refused before a folder is made
+            out = output.prepare_out(args.out, args.resume)
+            t0 = time.perf_counter()
             df = run_cases(cases, out, settings, args.resume, write_stresses=not args.no_stresses, engine=engine,
                            csv=args.csv)
     else:
+        out = output.prepare_out(args.out, args.resume)
+        t0 = time.perf_counter()
         df = run_cases(cases, out, settings, args.resume, write_stresses=not args.no_stresses, csv=args.csv,
                        in_process=args.in_process)
     path = report.build(out, with_plots=not args.no_plots)
@@ -252,6 +256,12 @@ def cmd_list(args) -> int:
 
 def cmd_report(args) -> int:
     refused = False
+    if not Path(args.dir).is_dir():
+        raise UsageError(f"{args.dir}: no such folder")
+    for folder in (Path(args.dir), Path(args.dir) / "cases") if args.rescore else (Path(args.dir),):
+        if folder.is_dir():
+            output.check_writable(folder, "report writes report.md and summary.csv into the run folder "
+                                          "(copy it somewhere writable first)")
     if args.rescore:
         from bench.rescore import rescore
 
@@ -372,18 +382,21 @@ def cmd_scale(args) -> int:
 
 def cmd_sweep(args) -> int:
     from bench.engine import DaskEngine
-    from bench.sweep import expand, load_spec, spec_path, spec_problem_files, write_plots
+    from bench.sweep import check_plots, expand, load_spec, spec_path, spec_problem_files, write_plots
 
     path = spec_path(args.spec)
     spec = load_spec(path)
     settings = _harness_settings(args)
     settings = settings.with_overrides({"problem_files": spec_problem_files(spec, path)})
     cases = expand(spec, settings, args.problem)
+    check_plots(path, spec, cases, settings)
     if args.scheduler is None and args.jobs < 1:
         raise UsageError(f"--jobs must be >= 1, got {args.jobs}")
-    out = output.prepare_out(args.out, args.resume)
-    t0 = time.perf_counter()
     with DaskEngine(jobs=args.jobs, scheduler=args.scheduler) as engine:
+        if args.scheduler:
+            engine.start()  # an address where no scheduler answers is refused before a folder is made
+        out = output.prepare_out(args.out, args.resume)
+        t0 = time.perf_counter()
         ran = run_cases(cases, out, settings, args.resume, write_stresses=args.stresses, engine=engine,
                         csv=args.csv)
         workers = engine.workers()
@@ -551,6 +564,10 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except UsageError as exc:  # the user's mistake, named where it was found; bugs keep their traceback
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except PermissionError as exc:  # e.g. a read-only run folder: what could not be written, in one line
+        print(f"error: {exc.filename or ''}: {exc.strerror or exc} (a read-only folder? copy it somewhere "
+              "writable first)", file=sys.stderr)
         return 2
     except BrokenPipeError:  # e.g. `python -m bench list | head -3`
         devnull = os.open(os.devnull, os.O_WRONLY)

@@ -73,7 +73,7 @@ class DaskEngine:
                          "distributed.nanny.pre-spawn-environ": dict(WORKER_ENV),
                          "distributed.scheduler.allowed-failures": 2})
         if self.scheduler:
-            self.client = Client(self.scheduler)
+            self.client = connect(self.scheduler)
         else:
             self.cluster = LocalCluster(n_workers=self.jobs, threads_per_worker=1, processes=True,
                                         dashboard_address=None, silence_logs=40)
@@ -131,6 +131,41 @@ class DaskEngine:
     def __exit__(self, *exc):
         self.close()
         return False
+
+
+#: How long to wait for a scheduler at ``--scheduler`` to answer, s.
+CONNECT_TIMEOUT_S = 10.0
+
+
+def connect(address: str):
+    """A Client of the scheduler at ``address`` (``tcp://host:port``, or ``host:port``); an address
+    that is not one, or one where no scheduler answers within :data:`CONNECT_TIMEOUT_S`, is a
+    UsageError naming it."""
+    from distributed import Client
+    from distributed.comm import parse_address
+    from distributed.comm.addressing import parse_host_port
+
+    from problems.errors import UsageError
+
+    try:
+        scheme, location = parse_address(address if "://" in address else f"tcp://{address}")
+        host_port = parse_host_port(location) if scheme in ("tcp", "tls") else None  # raises without a port
+    except (ValueError, TypeError) as exc:
+        raise UsageError(f"--scheduler {address!r}: not a Dask scheduler address like tcp://host:8786 "
+                         f"({exc})") from None
+    if host_port is not None:  # nothing listening there: say so at once (Dask would retry until its timeout)
+        import socket
+
+        try:
+            socket.create_connection(host_port, timeout=CONNECT_TIMEOUT_S).close()
+        except OSError as exc:
+            raise UsageError(f"--scheduler {address}: cannot connect ({exc.strerror or type(exc).__name__}); "
+                             "start one with `dask scheduler` or check the address") from None
+    try:
+        return Client(address, timeout=CONNECT_TIMEOUT_S)
+    except (OSError, TimeoutError) as exc:
+        raise UsageError(f"--scheduler {address}: no Dask scheduler answered within {CONNECT_TIMEOUT_S:g} s "
+                         f"({type(exc).__name__}); start one with `dask scheduler` or check the address") from None
 
 
 def _prepare_worker(path: list[str]) -> None:

@@ -93,8 +93,9 @@ def one_case(case, settings, out, problems, runner, in_process, write_stresses, 
             return {**key_row(case), "status": "skipped", "message": skipped}, None
         method = get_method(case.solver)
         dofs, muscles = run.dofs or dofs, run.muscles or muscles  # the problem's own model's names
-        tol = method.tolerances(case.backend, case.settings(settings))
-        row, frames = score(case, run, settings.active_threshold_Ncm2, dofs, tol)
+        own = case.settings(settings)  # the case's overrides (e.g. its active threshold) apply to its score too
+        tol = method.tolerances(case.backend, own)
+        row, frames = score(case, run, own.active_threshold_Ncm2, dofs, tol)
         if write_stresses:  # the stresses, and the run kept for `bench report --rescore`
             frames = keep_run(frames, run, muscles)
         return row, frames

@@ -140,7 +140,11 @@ def prepare_out(out: str | Path | None, resume: bool) -> Path:
     path = Path(out)
     if path.exists() and not path.is_dir():
         raise UsageError(f"--out {path}: is a file, not a folder")
-    if path.is_dir() and not is_run_folder(path) and any(path.iterdir()):
+    if resume and not is_run_folder(path):
+        raise UsageError(f"--resume --out {path}: nothing to resume there "
+                         f"({'no such folder' if not path.exists() else 'no manifest.json: not a run of this suite'}); "
+                         "drop --resume to start a run there")
+    if path.is_dir() and not is_run_folder(path) and any(p.name != ".lock" for p in path.iterdir()):
         raise UsageError(f"--out {path}: holds files and is not a run folder of this suite (no manifest.json); "
                          "give a new or empty folder (nothing in it is deleted or overwritten)")
     try:
@@ -150,6 +154,17 @@ def prepare_out(out: str | Path | None, resume: bool) -> Path:
     if not os.access(path, os.W_OK | os.X_OK):
         raise UsageError(f"--out {path}: not writable")
     return path
+
+
+def check_writable(folder: Path, what: str) -> None:
+    """A UsageError naming ``folder`` unless a file can be made in it (permissions, a read-only
+    or immutable folder), before a command writes anything there."""
+    probe = Path(folder) / f".write-test-{os.getpid()}"
+    try:
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise UsageError(f"{folder}: cannot write there ({exc.strerror or exc}); {what}") from None
 
 
 def is_run_folder(path: Path) -> bool:

@@ -88,6 +88,8 @@ def read_baseline(path: Path) -> dict:
     if not path.exists():
         raise UsageError(f"baseline {path} not found (write one with `python -m bench regress "
                          f"--baseline {path} --update`)")
+    if path.is_dir():
+        raise UsageError(f"baseline {path} is a folder; give the baseline's .json file")
     from bench.output import read_json_object
 
     base = read_json_object(path, f"baseline {path}")
@@ -110,6 +112,8 @@ def regress(baseline: Path, update: bool = False, factor: float = DEFAULT_FACTOR
     an error (only ``update`` writes one)."""
     base = None if update else read_baseline(baseline)
     now = measure(repeats)
+    if update and baseline.is_dir():
+        raise UsageError(f"baseline {baseline} is a folder; give the .json file to write")
     if update:
         baseline.parent.mkdir(parents=True, exist_ok=True)
         baseline.write_text(json.dumps({**now, "factor": factor}, indent=1) + "\n")

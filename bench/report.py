@@ -81,6 +81,15 @@ def _readable(path: Path) -> str | None:
     missing = [c for c in ("case_id", "status") if c not in df.columns]
     if missing:
         return f"no column {', '.join(missing)}"
+    import csv
+
+    with open(path, newline="") as fh:
+        records = list(csv.reader(fh))
+    short = [k for k, r in enumerate(records[1:], start=2) if r and len(r) != len(records[0])]
+    if short:
+        return f"line {short[0]} has {len(records[short[0] - 1])} fields, the header {len(records[0])} (cut short?)"
+    if path.stat().st_size and not path.read_bytes().endswith(b"\n"):
+        return "the last line does not end (cut short?)"
     if df["case_id"].isna().any() or df["status"].isna().any():
         return "a row without case_id or status (cut short?)"
     return None

@@ -16,7 +16,7 @@ from pathlib import Path
 import pandas as pd
 
 from bench import output
-from bench.cases import Case, case_problem
+from bench.cases import Case, case_problem, validate_case
 from bench.runs import RunNotRestorable, restore
 from bench.scoring import score
 from bench.store import DAMAGE, RUN_KEY, Store, file_metadata, warn
@@ -58,6 +58,11 @@ def rescore(out: Path) -> Rescored:
         base = Settings.from_dict(man["settings"])
     except UsageError as exc:
         raise UsageError(f"{out / 'manifest.json'}: its settings are not this version's ({exc})") from None
+    for path in store.files():  # the manifest's settings and each case's own, checked as `--set` checks them
+        try:
+            validate_case(Case.parse(store.read_row(path)["case_id"]), base)
+        except UsageError as exc:
+            raise UsageError(f"{out / 'manifest.json'}: {exc}; nothing rescored") from None
     done = Rescored()
     problems: dict = {}
     with output.locked(out):

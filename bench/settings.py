@@ -10,9 +10,11 @@ value; the overrides are part of the case id (``bench.cases``)."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
 from functools import lru_cache
+from typing import get_type_hints
 
 from problems.errors import UsageError
 from problems.model_data import load_model_data
@@ -38,6 +40,31 @@ class SettingError(UsageError, KeyError):
         return str(self.args[0])
 
 
+_KINDS = {float: "a finite number", int: "an integer", bool: "true or false", str: "a string", dict: "a table"}
+
+
+def check_type(key: str, value, annotation):
+    """``value`` as the type a setting declares (``float``, ``int``, ``bool``, ``str``, ``dict``, or
+    one of them ``| None``): an int where a float is declared becomes a float; anything else that
+    does not fit (a bool for a number, 1.5 for an int, NaN or inf, a string for a number) is a
+    SettingError naming the key, the value and what was wanted."""
+    options = [a for a in getattr(annotation, "__args__", (annotation,))]
+    if value is None and type(None) in options:
+        return None
+    for kind in options:
+        if kind is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+            if math.isfinite(value):
+                return float(value)
+        elif kind is int and isinstance(value, int) and not isinstance(value, bool):
+            return value
+        elif kind in (bool, str, dict) and isinstance(value, kind):
+            return value
+        elif kind not in _KINDS and kind is not type(None):
+            return value  # a type this check does not know: the section's own check decides
+    wanted = " or ".join(_KINDS.get(k, "none") if k is not type(None) else "none" for k in options)
+    raise SettingError(f"setting '{key}' = {value!r}: expected {wanted}")
+
+
 @dataclass(frozen=True)
 class Settings:
     tracking: TrackingSettings = field(default_factory=TrackingSettings)
@@ -57,10 +84,15 @@ class Settings:
     problem_files: Mapping[str, dict] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        for name in ("active_threshold_Ncm2", "case_time_limit_s"):
+        for name, positive in (("active_threshold_Ncm2", False), ("case_time_limit_s", True)):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
-                raise SettingError(f"{name} must be a number >= 0, got {value!r}")
+            if (isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value)
+                    or not (value > 0 if positive else value >= 0)):
+                raise SettingError(f"{name} must be a finite number {'>' if positive else '>='} 0, got {value!r}")
+        w = self.reserve_weight
+        if w is not None and (isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w)
+                              or not w > 0):
+            raise SettingError(f"reserve_weight must be a finite number > 0 (or none), got {w!r}")
 
     def section(self, name: str, without: tuple[str, ...] = ()):
         """A section as a plain dict (or a top-level value as it is), for case fingerprints."""
@@ -86,6 +118,8 @@ class Settings:
             if not rest:
                 if is_dataclass(current):
                     raise SettingError(f"'{key}' is a section; set one of its entries ({head}.<name>)")
+                if head != "problem_files":
+                    value = check_type(key, value, get_type_hints(Settings)[head])
                 out = replace(out, **{head: value})
                 continue
             if not is_dataclass(current):
@@ -95,6 +129,7 @@ class Settings:
             entries = [f.name for f in fields(current) if f.name not in FIXED.get(head, ())]
             if rest not in entries:
                 raise SettingError(f"unknown setting '{key}' (valid here: {', '.join(entries)})")
+            value = check_type(key, value, get_type_hints(type(current))[rest])
             try:
                 out = replace(out, **{head: replace(current, **{rest: value})})
             except (TypeError, ValueError) as exc:

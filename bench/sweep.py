@@ -52,6 +52,8 @@ _METHOD_KEYS = {"method", "backends", "modes"}
 def spec_path(name_or_path: str) -> Path:
     """A spec file by path, or a shipped study by name."""
     path = Path(name_or_path)
+    if path.is_dir():
+        raise UsageError(f"sweep spec {path} is a folder; give a .toml spec file (or a shipped study's name)")
     if path.exists():
         return path
     shipped = STUDIES / (name_or_path if name_or_path.endswith(".toml") else f"{name_or_path}.toml")
@@ -70,19 +72,91 @@ def load_spec(path: Path) -> dict:
     if unknown:
         raise UsageError(f"{path}: unknown table(s) {', '.join(sorted(unknown))} (valid: {', '.join(sorted(_TOP))})")
     sweep = spec.get("sweep", {})
+    if not isinstance(sweep, dict):
+        raise UsageError(f"{path}: [sweep] must be a table, got {type(sweep).__name__}")
     if set(sweep) - _SWEEP_KEYS:
         raise UsageError(f"{path}: unknown key(s) in [sweep]: {', '.join(sorted(set(sweep) - _SWEEP_KEYS))}")
-    if not spec.get("methods"):
+    for key in ("problems", "problem_files", "problem_files_if_present", "modes"):
+        if key in sweep and not (isinstance(sweep[key], list) and all(isinstance(v, str) for v in sweep[key])):
+            raise UsageError(f"{path}: [sweep] '{key}' must be a list of strings, got {sweep[key]!r}")
+    methods = spec.get("methods")
+    if not methods:
         raise UsageError(f"{path}: no [[methods]] table")
-    for k, entry in enumerate(spec["methods"]):
+    if not isinstance(methods, list) or not all(isinstance(e, dict) for e in methods):
+        raise UsageError(f"{path}: 'methods' must be [[methods]] tables, got {methods!r}")
+    for k, entry in enumerate(methods):
         if "method" not in entry or set(entry) - _METHOD_KEYS:
             raise UsageError(f"{path}: [[methods]] entry {k + 1} needs 'method' and takes only "
                              f"{', '.join(sorted(_METHOD_KEYS))}")
+        for key in ("backends", "modes"):
+            if key in entry and not (isinstance(entry[key], list) and all(isinstance(v, str) for v in entry[key])):
+                raise UsageError(f"{path}: [[methods]] entry {k + 1}: '{key}' must be a list of strings")
     grid = spec.get("grid", {})
+    if not isinstance(grid, dict):
+        raise UsageError(f"{path}: [grid] must be a table of setting = [values], got {type(grid).__name__}")
     for key, values in grid.items():
         if not isinstance(values, list) or not values:
             raise UsageError(f"{path}: [grid] '{key}' must be a non-empty list")
+    points = spec.get("points", [])
+    if not isinstance(points, list) or not all(isinstance(p, dict) for p in points):
+        raise UsageError(f"{path}: 'points' must be [[points]] tables of setting = value, got {points!r}")
+    _check_settings(path, grid, points)
+    _check_modes(path, spec)
+    plots = sweep.get("plots", [])
+    if not isinstance(plots, list) or not all(isinstance(p, list) and len(p) == 2 and all(isinstance(x, str) for x in p)
+                                              for p in plots):
+        raise UsageError(f"{path}: [sweep] plots must be a list of [metric, parameter] pairs, got {plots!r}")
+    swept = set(grid) | {k for p in points for k in p}
+    for metric, param in plots:
+        if param not in swept:
+            raise UsageError(f"{path}: plot [{metric!r}, {param!r}]: '{param}' is not a parameter of this sweep "
+                             f"(its parameters: {', '.join(sorted(swept)) or 'none'})")
     return spec
+
+
+def _check_settings(path: Path, grid: dict, points: list) -> None:
+    """Every grid and point key a setting, every value one it takes (as ``--set`` checks them)."""
+    from bench.settings import default_settings
+
+    base = default_settings()
+    for where, entries in [("[grid]", {k: v for k, vs in grid.items() for v in vs[:1]})] + [
+            (f"[[points]] {i + 1}", p) for i, p in enumerate(points)]:
+        for key, value in entries.items():
+            try:
+                base.with_overrides({key: value})
+            except UsageError as exc:
+                raise UsageError(f"{path}: {where}: {exc}") from None
+    for key, values in grid.items():
+        for value in values[1:]:
+            try:
+                base.with_overrides({key: value})
+            except UsageError as exc:
+                raise UsageError(f"{path}: [grid]: {exc}") from None
+
+
+def _check_modes(path: Path, spec: dict) -> None:
+    from bench.cases import MODES
+
+    asked = list(spec.get("sweep", {}).get("modes", [])) + [m for e in spec["methods"] for m in e.get("modes", [])]
+    unknown = [m for m in asked if m not in MODES]
+    if unknown:
+        raise UsageError(f"{path}: unknown mode(s) {', '.join(dict.fromkeys(unknown))} (valid: {', '.join(MODES)})")
+
+
+def check_plots(path: Path, spec: dict, cases: list[Case], settings) -> None:
+    """Every plot's metric a column the sweep's summary will have, before anything runs."""
+    from bench.metrics import glossary
+    from problems.registry import model_names
+
+    plots = spec.get("sweep", {}).get("plots", [])
+    if not plots:
+        return
+    dofs = [d for p in dict.fromkeys(c.problem for c in cases) for d in model_names(p, settings.problem_files)["dofs"]]
+    columns = glossary(dofs)
+    for metric, param in plots:
+        if metric not in columns:
+            raise UsageError(f"{path}: plot [{metric!r}, {param!r}]: '{metric}' is not a summary column "
+                             "(python -m bench list --columns names them)")
 
 
 def spec_problem_files(spec: dict, path: Path) -> dict:
@@ -124,7 +198,7 @@ def expand(spec: dict, base_settings: dict, problems: list[str] | None = None) -
     chosen = select(named, default=["salute"], files=files) if named or not files else list(files)
     if problems:  # named on the command line: those alone
         chosen = [p for p in chosen if p in problems]
-    cases, seen = [], set()
+    cases, seen, read_by_some = [], set(), set()
     for prob in chosen:
         for entry in spec["methods"]:
             method = get_method(entry["method"])
@@ -135,6 +209,7 @@ def expand(spec: dict, base_settings: dict, problems: list[str] | None = None) -
                     if mode not in method.modes:
                         continue
                     reads = set(method.parameters(backend, mode, base_settings)) | set(HARNESS_KEYS)
+                    read_by_some.update(reads)
                     for combo in _combinations(spec):
                         params = {k: v for k, v in combo.items() if k.split(".")[0] in reads}
                         case = Case.make(prob, entry["method"], backend, mode, params)
@@ -145,6 +220,11 @@ def expand(spec: dict, base_settings: dict, problems: list[str] | None = None) -
                         cases.append(case)
     if not cases:
         raise UsageError("the sweep has no cases (no method has the modes asked for)")
+    keys = set(spec.get("grid", {})) | {k for p in spec.get("points", []) for k in p}
+    unread = sorted(k for k in keys if k.split(".")[0] not in read_by_some)
+    if unread:
+        raise UsageError(f"sweep: setting(s) {', '.join(unread)} change nothing any of its methods compute "
+                         "(a typo, or a method missing from [[methods]]?)")
     return cases
 
 

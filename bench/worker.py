@@ -46,6 +46,9 @@ STARTUP_LIMIT_S = 300.0
 def _serve(conn, path: list[str], modules: list[str]) -> None:
     """The worker's loop: receive (case, settings, workdir), send ("ok", result) /
     ("skipped", reason) / ("error", kind, message, traceback); stop on None."""
+    from problems.lifeline import die_with_parent
+
+    die_with_parent()  # a killed harness (or Dask worker) leaves no orphan behind
     os.setpgrp()  # its own process group: the harness can kill it with what it started
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the harness's to handle
     sys.path[:] = path
@@ -97,7 +100,16 @@ class CaseRunner:
         parent, child = ctx.Pipe()
         proc = ctx.Process(target=_serve, args=(child, list(sys.path), extra_modules()),
                            name="bench-case-worker", daemon=True)
-        proc.start()
+        me = mp.current_process()
+        daemonic = me._config.get("daemon", False)
+        # A Dask worker started by `dask worker` runs tasks in a daemonic process, where
+        # multiprocessing refuses to start children (it could not clean them up at exit). Ours
+        # dies with its parent by itself (problems.lifeline), so the rule's reason does not apply.
+        me._config["daemon"] = False
+        try:
+            proc.start()
+        finally:
+            me._config["daemon"] = daemonic
         child.close()
         self._proc, self._conn = proc, parent
         if not parent.poll(STARTUP_LIMIT_S):

@@ -50,6 +50,7 @@ class NativeSource:
             raise UsageError(f"{model}: not a model of this suite's format ({type(exc).__name__}: {exc})") from None
         if lowpass_hz is not None and not (np.isfinite(lowpass_hz) and lowpass_hz > 0):
             raise UsageError(f"{motion}: lowpass_hz must be a finite number > 0, got {lowpass_hz}")
+        check_window(motion, start_s, end_s)
         fields = {"model": str(model.resolve()), "motion": str(motion.resolve()),
                   "lowpass_hz": None if lowpass_hz is None else float(lowpass_hz),
                   "start_s": None if start_s is None else float(start_s),
@@ -74,11 +75,11 @@ class NativeSource:
 
         from problems.model_data import load_model_data
         from problems.motions import Motion
-        from problems.opensim_io import read_storage
+        from problems.opensim_io import in_degrees, read_storage
 
         data = load_model_data(self.model)
         try:
-            header, labels, t, values = read_storage(Path(self.motion))
+            header, labels, t, values = read_storage(Path(self.motion), increasing=True)
         except ValueError as exc:
             raise UsageError(str(exc)) from None
         extra = [c for c in labels if c not in data.coordinates]
@@ -94,7 +95,11 @@ class NativeSource:
         if t.size < 6 or np.any(np.diff(t) <= 0):
             raise UsageError(f"{self.motion}: needs >= 6 rows at increasing times")
         q = values[:, [labels.index(c) for c in data.coordinates]]
-        if header.get("inDegrees", "no").lower() == "yes":
+        try:
+            degrees = in_degrees(header, Path(self.motion))
+        except ValueError as exc:
+            raise UsageError(f"{self.motion}: {exc}") from None
+        if degrees:
             q = np.radians(q)
         if self.lowpass_hz is not None:
             nyquist = 0.5 / float(np.median(np.diff(t)))
@@ -111,11 +116,28 @@ class NativeSource:
                              f"[{t[0]:g}, {t[-1]:g}] s")
         keep = (t >= lo - 1e-9) & (t <= hi + 1e-9)
         ts = t[keep]
+        if ts.size < MIN_WINDOW_FRAMES:
+            raise UsageError(f"{self.motion}: the window [{lo:g}, {hi:g}] s holds {ts.size} sample(s) of the motion; "
+                             f"a problem needs at least {MIN_WINDOW_FRAMES}")
         motion = Motion(name=Path(self.motion).stem, description=self.describe(), t_s=ts, q_rad=q[keep],
                         qd_rad_s=spline.derivative(1)(ts), qdd_rad_s2=spline.derivative(2)(ts),
                         f_hand_N=np.zeros((ts.size, 3)), load_kg=np.zeros(ts.size))
         motion.validate(data)
         return motion
+
+
+#: The fewest frames a problem's window may hold (a motion needs a start, a middle and an end).
+MIN_WINDOW_FRAMES = 3
+
+
+def check_window(where, start_s, end_s) -> None:
+    """``start_s``/``end_s`` (either may be None) finite, and the end after the start; else a
+    UsageError naming ``where``."""
+    for name, v in (("start_s", start_s), ("end_s", end_s)):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v)):
+            raise UsageError(f"{where}: {name} must be a finite time in s, got {v!r}")
+    if start_s is not None and end_s is not None and not end_s > start_s:
+        raise UsageError(f"{where}: end_s ({end_s:g} s) must come after start_s ({start_s:g} s)")
 
 
 def native_problem(name: str, source: NativeSource):

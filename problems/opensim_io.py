@@ -26,8 +26,10 @@ def write_storage(path: Path, t_s: np.ndarray, columns: list[str], data: np.ndar
     Path(path).write_text("\n".join(lines) + "\n")
 
 
-def read_storage(path: Path) -> tuple[dict, list[str], np.ndarray, np.ndarray]:
-    """(header dict, column labels without time, time (F,), data (F, C))."""
+def read_storage(path: Path, increasing: bool = False) -> tuple[dict, list[str], np.ndarray, np.ndarray]:
+    """(header dict, column labels without time, time (F,), data (F, C)).  Every row has as many
+    numbers as the first and a finite time; ``increasing``: strictly increasing times too (an input
+    motion; OpenSim's own outputs may repeat a time, as CMC's states file does)."""
     text = Path(path).read_text().splitlines()
     try:
         end = next(i for i, line in enumerate(text) if line.strip().lower() == "endheader")
@@ -46,13 +48,64 @@ def read_storage(path: Path) -> tuple[dict, list[str], np.ndarray, np.ndarray]:
         first += 1
     if not labels or labels[0].lower() != "time":
         raise ValueError(f"{path}: first column must be 'time', got {labels[:1]}")
-    rows = [line for line in text[first:] if line.strip()]
-    table = np.loadtxt(rows, ndmin=2) if rows else np.zeros((0, len(labels)))
-    if rows and len(labels) > table.shape[1]:
+    rows, numbers = [], []
+    for lineno, line in enumerate(text[first:], start=first + 1):
+        if not line.strip():
+            continue
+        try:
+            values = [float(v) for v in line.split()]
+        except ValueError:
+            bad = next(v for v in line.split() if not _is_float(v))
+            raise ValueError(f"{path}: line {lineno}: '{bad[:40]}' is not a number") from None
+        if numbers and len(values) != len(numbers[0]):
+            raise ValueError(f"{path}: line {lineno} has {len(values)} values, line {rows[0]} has "
+                             f"{len(numbers[0])}")
+        rows.append(lineno)
+        numbers.append(values)
+    table = np.array(numbers, dtype=float) if numbers else np.zeros((0, len(labels)))
+    if numbers and len(labels) > table.shape[1]:
         # OpenSim's CMC states file breaks "time" across lines ("time", then "e\t..."): the
         # data columns are time and the last labels.
         labels = labels[:1] + labels[len(labels) - table.shape[1] + 1:]
-    return header, labels[1:], table[:, 0], table[:, 1:]
+    if numbers and len(labels) != table.shape[1]:
+        raise ValueError(f"{path}: {table.shape[1]} values per row, {len(labels)} column labels")
+    t = table[:, 0]
+    if not np.isfinite(t).all():
+        k = int(np.argmax(~np.isfinite(t)))
+        raise ValueError(f"{path}: line {rows[k]}: time is {t[k]!r}, not a finite number")
+    if increasing and np.any(np.diff(t) <= 0):
+        k = int(np.argmax(np.diff(t) <= 0)) + 1
+        raise ValueError(f"{path}: line {rows[k]}: time {t[k]:g} s does not come after {t[k - 1]:g} s")
+    return header, labels[1:], t, table[:, 1:]
+
+
+def _is_float(text: str) -> bool:
+    try:
+        float(text)
+        return True
+    except ValueError:
+        return False
+
+
+def in_degrees(header: dict, path: Path) -> bool:
+    """Whether OpenSim reads a storage file's rotational coordinates as degrees: ``inDegrees``
+    ``yes``/``y`` (any case); without the line, a ``.mot`` of version < 1; else radians.  A value
+    OpenSim would read as radians although it looks like a yes (``true``, ``1``), or any other
+    word, is a ValueError: say ``yes`` or ``no``."""
+    value = header.get("inDegrees")
+    if value is None:
+        try:
+            version = float(header.get("version", "1"))
+        except ValueError:
+            version = 1.0
+        return Path(path).suffix.lower() == ".mot" and version < 1
+    word = value.strip().lower()
+    if word in ("yes", "y"):
+        return True
+    if word in ("no", "n"):
+        return False
+    raise ValueError(f"inDegrees={value}: OpenSim reads only yes/y as degrees and anything else as radians; "
+                     "write inDegrees=yes or inDegrees=no")
 
 
 def _numeric(line: str) -> bool:
@@ -70,7 +123,7 @@ def write_motion(path: Path, t_s: np.ndarray, q_rad: np.ndarray, coordinates: li
 
 def read_motion(path: Path, coordinates: list[str]) -> tuple[np.ndarray, np.ndarray]:
     """(time (F,), q (F, n) in rad) for the named coordinates of a ``.mot``/``.sto``."""
-    header, labels, t, data = read_storage(path)
+    header, labels, t, data = read_storage(path, increasing=True)
     missing = [c for c in coordinates if c not in labels and not any(lb.endswith(f"/{c}/value") for lb in labels)]
     if missing:
         raise ValueError(f"{path}: no column for {missing} (columns: {labels})")
@@ -81,7 +134,7 @@ def read_motion(path: Path, coordinates: list[str]) -> tuple[np.ndarray, np.ndar
         return next(i for i, lb in enumerate(labels) if lb.endswith(f"/{c}/value"))
 
     q = data[:, [column(c) for c in coordinates]]
-    if header.get("inDegrees", "no").lower() == "yes":
+    if in_degrees(header, path):
         q = np.radians(q)
     return t, q
 

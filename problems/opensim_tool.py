@@ -33,8 +33,10 @@ INPUT_ERROR = 3
 def run(*args: str) -> None:
     """Run this tool in a child process; a mistake in the user's files raises UsageError with
     its one-line message, anything else RuntimeError with OpenSim's output."""
+    from problems.lifeline import preexec
+
     proc = subprocess.run([sys.executable, "-m", "problems.opensim_tool", *args],
-                          capture_output=True, text=True)
+                          capture_output=True, text=True, preexec_fn=preexec)  # ends with its parent
     if proc.returncode == INPUT_ERROR:
         from problems.errors import UsageError
 

@@ -59,6 +59,8 @@ def _first_line(exc: Exception) -> str:
 
 
 ACTUATOR_KINDS = ("CoordinateActuator", "PointActuator", "TorqueActuator")
+#: The least force per unit control a muscle may have (N): below it its column of A is noise.
+MIN_FORCE_N = 1e-3
 
 
 def _add_actuators(model, path: Path) -> None:
@@ -69,6 +71,9 @@ def _add_actuators(model, path: Path) -> None:
         forces = osim.ForceSet(str(path))
     except Exception as exc:
         raise InputError(f"{path}: OpenSim cannot read this ForceSet ({_first_line(exc)})") from None
+    if forces.getSize() == 0:
+        raise InputError(f"{path}: OpenSim reads no actuator in this ForceSet file (an empty or unreadable "
+                         "<objects> list); an actuator file holds " + ", ".join(ACTUATOR_KINDS))
     coords = model.getCoordinateSet()
     for i in range(forces.getSize()):
         force = forces.get(i)
@@ -102,6 +107,31 @@ def _check_model(model, state, model_path: Path) -> None:
                              f"muscles (and other path actuators) and {', '.join(ACTUATOR_KINDS)}")
     if not _paths(model):
         raise InputError(f"{model_path}: the model has no muscles")
+    for path in _paths(model):
+        force = _force_per_unit_control(path)
+        if not (np.isfinite(force) and force >= MIN_FORCE_N):
+            what = "max_isometric_force" if _is_muscle(path) else "optimal_force"
+            raise InputError(f"{model_path}: muscle '{path.getName()}' has {what} {force!r} N; it must be a "
+                             f"finite force >= {MIN_FORCE_N:g} N (its column of A is its force per unit control)")
+    for i in range(model.getActuators().getSize()):
+        act = model.getActuators().get(i)
+        if act.getConcreteClassName() in ACTUATOR_KINDS and act.get_appliesForce():
+            force = _scalar(act).getOptimalForce()
+            if not (np.isfinite(force) and force > 0):
+                raise InputError(f"{model_path}: actuator '{act.getName()}' has optimal_force {force!r}; it must "
+                                 "be a finite force > 0")
+
+
+def _is_muscle(path) -> bool:
+    import opensim as osim
+
+    return osim.Muscle.safeDownCast(path) is not None
+
+
+def _scalar(act):
+    import opensim as osim
+
+    return osim.ScalarActuator.safeDownCast(act)
 
 
 def _path_actuator(act):
@@ -351,6 +381,8 @@ def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float |
         # the second derivative of the coordinates' own spline: what OpenSim's InverseDynamicsTool uses
         qdd_of_q_spline=qdd_q[:, free_idx],
         dofs=np.array(free), muscles=np.array([mu.getName() for mu in muscles]),
+        range_min=np.array([coords[k].getRangeMin() for k in free_idx], dtype=float),
+        range_max=np.array([coords[k].getRangeMax() for k in free_idx], dtype=float),
         max_isometric_force_N=np.array([_force_per_unit_control(mu) for mu in muscles]),
         min_control=np.array([mu.getMinControl() for mu in muscles]),
         max_control=np.array([mu.getMaxControl() for mu in muscles]),

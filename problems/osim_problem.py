@@ -17,7 +17,9 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sys
 import tempfile
+import zipfile
 from dataclasses import asdict, dataclass
 from functools import cached_property
 from pathlib import Path
@@ -29,7 +31,7 @@ from problems.cache import cache_dir
 from problems.errors import UsageError
 
 #: Bump when the builder's output changes, so that cached frames are rebuilt.
-BUILDER_VERSION = 3
+BUILDER_VERSION = 4  # 4: coordinate ranges in the terms
 MOTION_SUFFIXES = (".mot", ".sto")
 
 
@@ -75,7 +77,7 @@ class OsimSource:
             if path.suffix.lower() not in suffixes:
                 raise UsageError(f"{path}: a {what} file should end in {' or '.join(suffixes)}")
         data = _external_loads_data(external_loads) if external_loads is not None else None
-        _check_motion_values(motion)
+        t_motion = _check_motion_values(motion)
         if lowpass_hz is not None and not (np.isfinite(lowpass_hz) and lowpass_hz > 0):
             raise UsageError(f"--lowpass-hz must be a finite number > 0, got {lowpass_hz}")
         for name, v in (("--start", start_s), ("--end", end_s)):
@@ -85,6 +87,14 @@ class OsimSource:
             raise UsageError(f"--min-control must be in [0, 1], got {min_control}")
         if start_s is not None and end_s is not None and end_s <= start_s:
             raise UsageError(f"--end ({end_s:g} s) must come after --start ({start_s:g} s)")
+        if data is not None:  # OpenSim extrapolates loads outside their data: refuse that instead
+            lo = t_motion[0] if start_s is None else start_s
+            hi = t_motion[-1] if end_s is None else end_s
+            t_loads = _check_motion_values(data)
+            if t_loads[0] > lo + 1e-6 or t_loads[-1] < hi - 1e-6:
+                raise UsageError(f"{data}: the external loads cover {t_loads[0]:g}-{t_loads[-1]:g} s, not the "
+                                 f"window {lo:g}-{hi:g} s of {motion.name} (OpenSim would extrapolate them); "
+                                 "give --start/--end inside the loads' times")
         fields = {"model": str(model.resolve()), "motion": str(motion.resolve()),
                   "lowpass_hz": None if lowpass_hz is None else float(lowpass_hz),
                   "start_s": None if start_s is None else float(start_s),
@@ -137,13 +147,16 @@ def _external_loads_data(xml: Path) -> Path:
     raise UsageError(f"{xml}: its data file '{name}' is neither at that path nor beside {xml.name}")
 
 
-def _check_motion_values(path: Path) -> None:
+def _check_motion_values(path: Path) -> np.ndarray:
     """Refuse what OpenSim's Storage would read silently wrong: a value that is not a finite
-    number (Storage stops reading there), times that do not increase, rows of unequal length."""
-    from problems.opensim_io import read_storage
+    number (Storage stops reading there), times that do not increase, rows of unequal length, an
+    ``inDegrees`` that OpenSim would read as radians although it says otherwise.  Returns the
+    file's times."""
+    from problems.opensim_io import in_degrees, read_storage
 
     try:
-        _, labels, t, data = read_storage(path)
+        header, labels, t, data = read_storage(path, increasing=True)
+        in_degrees(header, path)
     except ValueError as exc:
         raise UsageError(f"{path}: not a readable motion ({str(exc).splitlines()[0][:200]})") from None
     bad = np.argwhere(~np.isfinite(data))
@@ -152,6 +165,14 @@ def _check_motion_values(path: Path) -> None:
     if not np.isfinite(t).all() or np.any(np.diff(t) <= 0):
         k = int(np.argmax(~np.isfinite(t[1:]) | (np.diff(t) <= 0))) + 1
         raise UsageError(f"{path}: times do not increase at row {k + 1} (t = {t[k]:g} s)")
+    return t
+
+
+#: What a frame-cache entry must hold (``osim_builder.build``'s arrays).
+TERM_KEYS = ("M", "bias", "R", "L", "Ldot", "actuator_gen_force", "active_force_N", "t", "q", "qd", "qdd",
+             "qdd_of_q_spline", "dofs", "muscles", "range_min", "range_max", "max_isometric_force_N",
+             "min_control", "max_control", "actuator_names", "actuator_units", "actuator_optimal_force",
+             "actuator_min_control", "actuator_max_control", "build_s_per_frame")
 
 
 def build_terms(source: OsimSource, use_cache: bool = True) -> dict[str, np.ndarray]:
@@ -162,8 +183,13 @@ def build_terms(source: OsimSource, use_cache: bool = True) -> dict[str, np.ndar
     if use_cache and cached.is_file():
         try:
             with np.load(cached) as d:
-                return dict(d)
-        except (OSError, ValueError):  # a damaged cache entry: rebuild it
+                terms = dict(d)
+            missing = [k for k in TERM_KEYS if k not in terms]
+            if missing:
+                raise KeyError(f"missing {', '.join(missing)}")
+            return terms
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:  # damaged: rebuild it
+            print(f"warning: {cached}: damaged frame cache ({type(exc).__name__}); rebuilding it", file=sys.stderr)
             cached.unlink(missing_ok=True)
     if not opensim_tool.available():
         raise UsageError(f"{source.model}: OpenSim problems need OpenSim (pip install opensim)")
@@ -226,6 +252,23 @@ def frames_from_terms(terms: dict, max_stress_Ncm2: float, min_control: float | 
     return frames, tuple(names)
 
 
+def warn_out_of_range(motion: str, terms: dict) -> list[str]:
+    """One warning line per coordinate whose motion leaves the model's range by more than a
+    tenth of the range (e.g. degrees read as radians; OpenSim reads them as the header says)."""
+    lines = []
+    lo, hi, q = terms["range_min"], terms["range_max"], terms["q"]
+    for k, name in enumerate(terms["dofs"]):
+        span = max(hi[k] - lo[k], 1e-9)
+        qmin, qmax = float(q[:, k].min()), float(q[:, k].max())
+        if qmin < lo[k] - 0.1 * span or qmax > hi[k] + 0.1 * span:
+            lines.append(f"warning: {motion}: coordinate '{name}' reaches {qmin:.4g} to {qmax:.4g}, outside its "
+                         f"range [{lo[k]:.4g}, {hi[k]:.4g}] in the model (a file in degrees without "
+                         "inDegrees=yes is read as radians, as OpenSim reads it)")
+    for line in lines:
+        print(line, file=sys.stderr)
+    return lines
+
+
 @dataclass(frozen=True, eq=False)
 class OsimProblem:
     """A problem whose frames OpenSim built from the user's files.  It has no CasADi model of
@@ -247,6 +290,7 @@ class OsimProblem:
         from problems.model_data import load_model_data
 
         terms = build_terms(self.source)
+        warn_out_of_range(self.source.motion, terms)
         frames, actuators = frames_from_terms(terms, load_model_data().max_stress_Ncm2, self.source.min_control,
                                               self.source.physiology)
         return frames, actuators, float(terms["build_s_per_frame"])

@@ -55,8 +55,13 @@ def read(path: Path | str, skip_absent: bool = False) -> dict[str, dict]:
         raise UsageError(f"{path}: a problem file holds [[problem]] tables only (found: {', '.join(doc) or 'nothing'})")
     tables = doc["problem"] if isinstance(doc["problem"], list) else [doc["problem"]]
     out: dict[str, dict] = {}
+    if not tables:
+        raise UsageError(f"{path}: no [[problem]] table")
     for k, table in enumerate(tables, start=1):
         where = f"{path} [[problem]] {k}"
+        if not isinstance(table, dict):
+            raise UsageError(f"{where}: a problem is a [[problem]] table of keys, got {type(table).__name__} "
+                             f"{table!r}")
         unknown = set(table) - set(KEYS)
         if unknown:
             raise UsageError(f"{where}: unknown key(s) {', '.join(sorted(unknown))} (valid: {', '.join(KEYS)})")

@@ -91,6 +91,16 @@ def _check(name: str) -> ProblemSpec:
     return PROBLEMS[name]
 
 
+def check_problem_settings(name: str, params: dict | None, files: dict | None, dt_s: float | None = None) -> None:
+    """A problem from files takes no problem settings (they vary the built-in motions): any that
+    is not its default is a UsageError naming it."""
+    if files and name in files:
+        used = {k: v for k, v in (params or {}).items() if DEFAULTS.get(k, object()) != v}
+        if used or dt_s is not None:
+            raise UsageError(f"problem {name} comes from files: the problem settings "
+                             f"{', '.join(used) or 'dt_s'} apply to the built-in motions only")
+
+
 def get_problem(name: str, dt_s: float | None = None, params: dict | None = None, files: dict | None = None):
     """The named problem on the built-in arm model, with problem settings applied
     (:mod:`problems.variants`: load, speed, noise, strength); unknown names list the valid ones.
@@ -99,10 +109,7 @@ def get_problem(name: str, dt_s: float | None = None, params: dict | None = None
     if files and name in files:
         from problems.osim_problem import OsimProblem, OsimSource
 
-        used = {k: v for k, v in (params or {}).items() if DEFAULTS.get(k, object()) != v}
-        if used or dt_s is not None:
-            raise UsageError(f"problem {name} comes from files: the problem settings "
-                             f"{', '.join(used) or 'dt_s'} apply to the built-in motions only")
+        check_problem_settings(name, params, files, dt_s)
         if files[name].get("kind") == "native":
             from problems.native_problem import NativeSource, native_problem
 

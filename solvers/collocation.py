@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import hashlib
 import pickle
+import re
 import time
 from dataclasses import dataclass, field
 
@@ -128,6 +129,28 @@ class CollocationSettings:
             raise ValueError(f"unknown derivatives '{self.derivatives}' (valid: {', '.join(DERIVATIVES)})")
         if self.intervals < 1:
             raise ValueError(f"intervals must be >= 1, got {self.intervals}")
+        if self.max_iter < 1:
+            raise ValueError(f"max_iter must be >= 1, got {self.max_iter}")
+        for name in ("tol", "tracking_weight", "tau_activation_s", "tau_deactivation_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if self.casadi_options:
+            check_casadi_options(self.casadi_options)
+
+
+def check_casadi_options(options: dict) -> None:
+    """Options for CasADi's IPOPT interface as IPOPT itself checks them, on a one-variable
+    problem (an unknown option or a wrong type is a ValueError naming it, before any case runs)."""
+    if not isinstance(options, dict) or not all(isinstance(k, str) for k in options):
+        raise ValueError(f"casadi_options must be a table of option names, got {options!r}")
+    x = ca.SX.sym("x")
+    try:
+        ca.nlpsol("check", "ipopt", {"x": x, "f": x**2},
+                  {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes", **options})
+    except RuntimeError as exc:
+        last = [line for line in str(exc).splitlines() if line.strip()][-1]
+        reason = re.sub(r"^.*?\.(cpp|hpp):\d+:\s*", "", last).strip()
+        raise ValueError(f"casadi_options {options!r}: {reason}") from None
 
 
 @dataclass

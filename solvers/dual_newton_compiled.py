@@ -17,6 +17,7 @@ The numpy path stays as the independent implementation the tests compare this on
 from __future__ import annotations
 
 import os
+import sys
 
 # OpenMP threads that spin while waiting would compete with other processes for the cores;
 # set before numba's threading layer starts (a user's own setting wins).
@@ -326,9 +327,15 @@ def warm_up(n: int, m: int, p: float = 2.0) -> None:
     that compilation counts as a solver's setup, not as its solve time."""
     import numba
 
+    from solvers.jit_cache import healed
+
     a = np.eye(n, m) + 0.1
     args = (a[None], np.ones((1, n)), np.full((1, m), 30.0))
-    dual_newton_compiled(*args, p=p, threads=1)
-    if numba.config.NUMBA_NUM_THREADS > 1:  # the parallel variant too, for large batches
-        dual_newton_compiled(*args, p=p, threads=2)
+
+    def warm() -> None:
+        dual_newton_compiled(*args, p=p, threads=1)
+        if numba.config.NUMBA_NUM_THREADS > 1:  # the parallel variant too, for large batches
+            dual_newton_compiled(*args, p=p, threads=2)
+
+    healed(sys.modules[__name__], warm)  # a damaged cache is rebuilt, not an error row
 

@@ -125,12 +125,18 @@ class PinvSolver:
         """The method is closed form; for the compiled backend this loads (or JIT-compiles)
         the kernel on a tiny frame, so that compilation counts as setup, not as solve time."""
         if self.backend == "numba":
+            from solvers import pinv_compiled
+            from solvers.jit_cache import healed
             from solvers.pinv_compiled import pinv_frames, pinv_one
 
             a = np.eye(n, m) + 0.1
-            pinv_one(a, np.ones(n), np.full(m, 30.0), *self._args())
-            pinv_frames(a[None], np.ones((1, n)), np.full((1, m), 30.0), *self._args(), threads=1)
-            pinv_frames(a[None], np.ones((1, n)), np.full((1, m), 30.0), *self._args(), threads=2)
+
+            def warm() -> None:
+                pinv_one(a, np.ones(n), np.full(m, 30.0), *self._args())
+                pinv_frames(a[None], np.ones((1, n)), np.full((1, m), 30.0), *self._args(), threads=1)
+                pinv_frames(a[None], np.ones((1, n)), np.full((1, m), 30.0), *self._args(), threads=2)
+
+            healed(pinv_compiled, warm)  # a damaged cache is rebuilt, not an error row
 
     def _args(self):
         s = self.settings

@@ -48,6 +48,8 @@ class TrackingSettings:
                              f"(valid: {', '.join(MODES)})")
         if self.substeps < 1:
             raise ValueError(f"substeps must be >= 1, got {self.substeps}")
+        if not self.omega_rad_s >= 0:
+            raise ValueError(f"omega_rad_s must be >= 0, got {self.omega_rad_s}")
 
     @property
     def kp_1_s2(self) -> float:

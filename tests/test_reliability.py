@@ -153,3 +153,241 @@ def test_bad_json_model_is_refused_at_load_naming_the_entry(tmp_path, capsys, ed
     out = tmp_path / "out"
     _refused(["run", "--problem-file", str(problem_file), "--solver", "qp_bounded", "--out", str(out)], capsys,
              "m.json", *words, out=out)
+
+
+# --- S1, S8, C6, U1, U2, U11: settings checked where --set is parsed; the run applies its own --------
+
+def test_a_cases_active_threshold_applies_to_its_run_and_rescore_agrees(tmp_path, capsys):
+    out = tmp_path / "a"
+    assert main(["run", "--problem", "salute", "--solver", "qp_bounded", "--set", "active_threshold_Ncm2=5",
+                 "--out", str(out)]) == 0
+    ran = pd.read_csv(out / "summary.csv")
+    assert main(["report", str(out), "--rescore", "--no-plots"]) == 0
+    rescored = pd.read_csv(out / "summary.csv")
+    assert ran["active_mean"][0] == pytest.approx(rescored["active_mean"][0], rel=1e-12)
+    # the threshold counts: the default one (0.31 N/cm^2) finds more muscles active
+    default = tmp_path / "d"
+    assert main(["run", "--problem", "salute", "--solver", "qp_bounded", "--out", str(default)]) == 0
+    assert pd.read_csv(default / "summary.csv")["active_mean"][0] > ran["active_mean"][0]
+
+
+def test_rescore_checks_the_manifests_settings_as_set_does(tmp_path, capsys):
+    out = tmp_path / "p"
+    assert main(["run", "--problem", "salute", "--solver", "pinv", "--out", str(out)]) == 0
+    before = (out / "summary.csv").read_text()
+    man = json.loads((out / "manifest.json").read_text())
+    man["settings"]["pinv"]["xi_Ncm2"] = -5.0
+    (out / "manifest.json").write_text(json.dumps(man))
+    _refused(["report", str(out), "--rescore", "--no-plots"], capsys, "manifest.json", "xi_Ncm2")
+    assert (out / "summary.csv").read_text() == before
+
+
+def test_a_setting_holding_the_ids_separators_round_trips():
+    options = {"ipopt.linear_solver": "mumps", "ipopt.output_file": "a&b=c%d.txt"}
+    case = Case.make("salute", "dc_p2", "trapezoidal", "trajectory", {"collocation.casadi_options": options,
+                                                                        "pinv.Z": 10.0})
+    again = Case.parse(case.id)
+    assert again == case and dict(again.params)["collocation.casadi_options"] == options
+    assert case.id.count("&") == 1  # the one between the two settings
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--solver", "pinv", "--set", "case_time_limit_s=0"], ["case_time_limit_s", "> 0"]),
+    (["--solver", "pinv", "--mode", "tracking", "--set", 'tracking.omega_rad_s="fast"'], ["omega_rad_s", "fast"]),
+    (["--solver", "pinv", "--mode", "tracking", "--set", "tracking.substeps=1.5"], ["substeps", "integer"]),
+    (["--solver", "dc_p2", "--mode", "trajectory", "--set", "collocation.intervals=2.5"], ["intervals", "integer"]),
+    (["--solver", "dc_p2", "--mode", "trajectory", "--set", "collocation.tol=-1"], ["tol", "> 0"]),
+    (["--solver", "dc_p2", "--mode", "trajectory", "--set", 'collocation.casadi_options={"ipopt.foo": 1}'],
+     ["casadi_options", "foo"]),
+    (["--solver", "qp_bounded", "--set", "problem.load_kg=5"], ["load_kg", "built-in motions only"]),
+    (["--solver", "qp_bounded", "--set", 'reserve_weight="abc"'], ["reserve_weight", "abc"]),
+])
+def test_bad_setting_values_are_refused_before_any_worker(tmp_path, capsys, argv, words):
+    out = tmp_path / "x"
+    _refused(["run", "--problem-file", str(DATA / "tiny2dof.toml"), *argv, "--out", str(out)], capsys,
+             *words, out=out)
+
+
+# --- U4, U5, U11: motions and problem files with bad rows, times, windows and types --------------
+
+def _motion_problem(tmp_path, lines_edit=None, extra: str = "") -> Path:
+    text = (DATA / "tiny2dof_reach.mot").read_text().splitlines()
+    if lines_edit:
+        text = lines_edit(text)
+    (tmp_path / "m.mot").write_text("\n".join(text) + "\n")
+    shutil.copy(DATA / "tiny2dof.json", tmp_path)
+    path = tmp_path / "p.toml"
+    path.write_text(f'[[problem]]\nname="edited"\nmodel="tiny2dof.json"\nmotion="m.mot"\n{extra}')
+    return path
+
+
+def _data_line(text: list[str], k: int) -> int:
+    end = next(i for i, line in enumerate(text) if line.strip().lower() == "endheader")
+    return end + 2 + k  # after the labels
+
+
+def _edit_line(k: int, change):
+    def edit(text):
+        i = _data_line(text, k)
+        text[i] = change(text[i].split("\t"))
+        return text
+    return edit
+
+
+@pytest.mark.parametrize("edit, extra, words", [
+    (_edit_line(50, lambda v: "\t".join(["nan", *v[1:]])), "", ["line", "time", "nan"]),
+    (_edit_line(50, lambda v: "\t".join(["inf", *v[1:]])), "", ["line", "time", "inf"]),
+    (_edit_line(50, lambda v: "\t".join(v[:2])), "", ["line", "2 values"]),
+    (_edit_line(50, lambda v: "\t".join([v[0], "abc", *v[2:]])), "", ["'abc' is not a number"]),
+    (None, "start_s=0.505\nend_s=0.507\n", ["window", "needs at least 3"]),
+    (None, "start_s=nan\n", ["start_s", "finite"]),
+    (None, "start_s=0.8\nend_s=0.2\n", ["end_s", "after"]),
+])
+def test_bad_motion_rows_times_and_windows_are_refused(tmp_path, capsys, edit, extra, words):
+    problem = _motion_problem(tmp_path, edit, extra)
+    out = tmp_path / "out"
+    _refused(["run", "--problem-file", str(problem), "--solver", "pinv", "--out", str(out)], capsys, *words,
+             out=out)
+
+
+def test_indegrees_that_opensim_would_misread_is_refused(tmp_path, capsys):
+    def edit(text):
+        return [line.replace("inDegrees=no", "inDegrees=true").replace("inDegrees=yes", "inDegrees=true")
+                for line in text]
+
+    problem = _motion_problem(tmp_path, edit)
+    assert "inDegrees=true" in (tmp_path / "m.mot").read_text()
+    _refused(["run", "--problem-file", str(problem), "--solver", "pinv", "--out", str(tmp_path / "o")], capsys,
+             "inDegrees=true", "yes/y")
+
+
+@pytest.mark.parametrize("text, words", [
+    ("problem = 5\n", ["[[problem]] 1", "int"]),
+    ("problem = [1, 2]\n", ["[[problem]] 1", "int"]),
+])
+def test_problem_file_of_the_wrong_shape_is_refused(tmp_path, capsys, text, words):
+    (tmp_path / "p.toml").write_text(text)
+    _refused(["run", "--problem-file", str(tmp_path / "p.toml"), "--solver", "pinv"], capsys, "p.toml", *words)
+
+
+# --- U5, U6, U7, U9: sweep specs checked before anything runs -----------------------------------
+
+@pytest.mark.parametrize("text, words", [
+    ('points = [1, 2]\n[[methods]]\nmethod = "pinv"\n', ["points", "tables"]),
+    ('[[methods]]\nmethod = "pinv"\n[grid]\n"pnv.Z" = [10.0, 1000.0]\n', ["pnv.Z", "unknown setting"]),
+    ('[sweep]\nmodes = ["open_loop", "trackng"]\n[[methods]]\nmethod = "pinv"\n', ["trackng", "unknown mode"]),
+    ('[[methods]]\nmethod = "pinv"\n[grid]\n"collocation.intervals" = [10, 20]\n',
+     ["collocation.intervals", "change nothing"]),
+    ('[sweep]\nplots = ["gap_p2_pct"]\n[[methods]]\nmethod = "pinv"\n[grid]\n"pinv.Z" = [10.0, 1000.0]\n',
+     ["plots", "pairs"]),
+    ('[sweep]\nplots = [["gap_p2_pc", "pinv.Z"]]\n[[methods]]\nmethod = "pinv"\n[grid]\n"pinv.Z" = [10.0, 1e3]\n',
+     ["gap_p2_pc", "not a summary column"]),
+    ('[sweep]\nplots = [["gap_p2_pct", "pinv.xi_Ncm2"]]\n[[methods]]\nmethod = "pinv"\n[grid]\n"pinv.Z" = [10.0]\n',
+     ["pinv.xi_Ncm2", "not a parameter"]),
+    ('[[methods]]\nmethod = "pinv"\n[grid]\n"pinv.Z" = [10.0, "big"]\n', ["pinv.Z", "big"]),
+])
+def test_sweep_spec_mistakes_are_refused_before_any_case(tmp_path, capsys, text, words):
+    (tmp_path / "s.toml").write_text(text)
+    out = tmp_path / "out"
+    _refused(["sweep", str(tmp_path / "s.toml"), "--jobs", "1", "--out", str(out)], capsys, *words, out=out)
+
+
+def test_a_folder_where_a_file_is_wanted_is_refused(tmp_path, capsys):
+    _refused(["sweep", str(tmp_path)], capsys, str(tmp_path), "folder")
+    _refused(["regress", "--baseline", str(tmp_path)], capsys, str(tmp_path), "folder")
+
+
+# --- U10, C4, C5: resume, read-only folders, a cut summary ---------------------------------------
+
+def test_resume_into_a_missing_folder_is_refused(tmp_path, capsys):
+    out = tmp_path / "typo"
+    _refused(["all", "--quick", "--resume", "--out", str(out)], capsys, "nothing to resume", out=out)
+
+
+def test_read_only_run_folder_is_one_line(tmp_path, capsys):
+    import os
+    import stat
+
+    out = tmp_path / "r"
+    run_cases([Case("salute", "pinv", "numpy", "open_loop")], out, default_settings(), resume=False,
+              write_stresses=True, progress=False)
+    if os.geteuid() == 0:
+        pytest.skip("running as root: permissions do not stop root (the immutable-flag case needs chattr)")
+    mode = out.stat().st_mode
+    out.chmod(stat.S_IRUSR | stat.S_IXUSR)
+    try:
+        _refused(["report", str(out), "--no-plots"], capsys, str(out), "cannot write")
+        _refused(["report", str(out), "--rescore", "--no-plots"], capsys, str(out), "cannot write")
+    finally:
+        out.chmod(mode)
+
+
+def test_read_only_run_folder_as_root_with_the_immutable_flag(tmp_path, capsys):
+    import os
+    import subprocess
+
+    out = tmp_path / "r"
+    run_cases([Case("salute", "pinv", "numpy", "open_loop")], out, default_settings(), resume=False,
+              write_stresses=True, progress=False)
+    if os.geteuid() != 0 or shutil.which("chattr") is None:
+        pytest.skip("needs root and chattr (the immutable flag stops even root)")
+    if subprocess.run(["chattr", "+i", str(out)], capture_output=True).returncode != 0:
+        pytest.skip(f"chattr +i is not supported on {out}'s file system")
+    try:
+        before = (out / "summary.csv").read_bytes()
+        _refused(["report", str(out), "--no-plots"], capsys, str(out), "cannot write")
+        _refused(["report", str(out), "--rescore", "--no-plots"], capsys, str(out), "cannot write")
+        assert (out / "summary.csv").read_bytes() == before
+    finally:
+        subprocess.run(["chattr", "-i", str(out)], check=True)
+
+
+def test_summary_cut_mid_row_without_a_store_is_named(tmp_path, capsys):
+    cases = [Case("salute", "pinv", "numpy", "open_loop"), Case("salute", "qp_bounded", "dual_newton", "open_loop")]
+    run_cases(cases, tmp_path, default_settings(), resume=False, write_stresses=False, progress=False)
+    shutil.rmtree(tmp_path / "cases")
+    text = (tmp_path / "summary.csv").read_bytes()
+    (tmp_path / "summary.csv").write_bytes(text[: len(text) - len(text.splitlines()[-1]) // 2])
+    _refused(["report", str(tmp_path), "--no-plots"], capsys, "summary.csv", "cut short")
+
+
+# --- C3: a damaged numba cache is rebuilt --------------------------------------------------------
+
+KERNEL = """
+from numba import njit
+
+
+@njit(cache=True)
+def plus_one(x):
+    return x + 1.0
+"""
+
+CALL = """
+import sys
+sys.path.insert(0, sys.argv[1])
+import kernel_mod
+from solvers.jit_cache import healed
+print(healed(kernel_mod, lambda: kernel_mod.plus_one(1.0)))
+"""
+
+
+def test_damaged_numba_cache_is_deleted_and_the_kernel_compiled_again(tmp_path):
+    """The mechanism pinv[numba] and the dual Newton kernels use (solvers.jit_cache.healed), on a
+    throwaway cached kernel: a garbage cache file is named, deleted and rebuilt; the answer is right."""
+    import subprocess
+    import sys
+
+    (tmp_path / "kernel_mod.py").write_text(KERNEL)
+    run = [sys.executable, "-c", CALL, str(tmp_path)]
+    first = subprocess.run(run, capture_output=True, text=True, timeout=300)
+    assert first.returncode == 0 and first.stdout.split() == ["2.0"], first.stderr
+    cached = list((tmp_path / "__pycache__").glob("kernel_mod.*.nbc"))
+    assert cached, "numba wrote no cache file"
+    for p in cached:
+        p.write_bytes(np.random.default_rng(1).integers(0, 256, 200, dtype=np.uint8).tobytes())
+    second = subprocess.run(run, capture_output=True, text=True, timeout=300)
+    assert second.returncode == 0, second.stderr
+    assert second.stdout.split() == ["2.0"]
+    assert "numba's cache of kernel_mod.py could not be loaded" in second.stderr
+    third = subprocess.run(run, capture_output=True, text=True, timeout=300)  # healed for good
+    assert third.returncode == 0 and "could not be loaded" not in third.stderr
