@@ -134,7 +134,10 @@ def _problems(args, default: list[str] | None = None) -> tuple[list[str], dict]:
     files = file_problems(args)
     names = select(args.problem, default=default, files=files)
     for name in files:
-        get_problem(name, files=files).frames()
+        problem = get_problem(name, files=files)
+        problem.frames()
+        for line in getattr(problem, "warnings", tuple)():
+            print(f"warning: {line}", file=sys.stderr)
     return names, files
 
 

@@ -37,6 +37,7 @@ named without their path (``python -m bench sweep z_and_load``).
 from __future__ import annotations
 
 import itertools
+import sys
 import tomllib
 from pathlib import Path
 
@@ -176,7 +177,10 @@ def spec_problem_files(spec: dict, path: Path) -> dict:
                 raise UsageError(f"{path}: problem name '{name}' repeats across its problem files")
             out[name] = source
     for name in out:
-        get_problem(name, files=out).frames()
+        problem = get_problem(name, files=out)
+        problem.frames()
+        for line in getattr(problem, "warnings", tuple)():
+            print(f"warning: {line}", file=sys.stderr)
     return out
 
 

@@ -252,21 +252,21 @@ def frames_from_terms(terms: dict, max_stress_Ncm2: float, min_control: float | 
     return frames, tuple(names)
 
 
-def warn_out_of_range(motion: str, terms: dict) -> list[str]:
-    """One warning line per coordinate whose motion leaves the model's range by more than a
-    tenth of the range (e.g. degrees read as radians; OpenSim reads them as the header says)."""
-    lines = []
+def out_of_range(motion: str, terms: dict) -> list[str]:
+    """One warning line naming the coordinates whose motion leaves the model's range by more
+    than a tenth of the range (e.g. degrees read as radians; OpenSim reads them as the header says),
+    or none."""
+    outside = []
     lo, hi, q = terms["range_min"], terms["range_max"], terms["q"]
     for k, name in enumerate(terms["dofs"]):
         span = max(hi[k] - lo[k], 1e-9)
         qmin, qmax = float(q[:, k].min()), float(q[:, k].max())
         if qmin < lo[k] - 0.1 * span or qmax > hi[k] + 0.1 * span:
-            lines.append(f"warning: {motion}: coordinate '{name}' reaches {qmin:.4g} to {qmax:.4g}, outside its "
-                         f"range [{lo[k]:.4g}, {hi[k]:.4g}] in the model (a file in degrees without "
-                         "inDegrees=yes is read as radians, as OpenSim reads it)")
-    for line in lines:
-        print(line, file=sys.stderr)
-    return lines
+            outside.append(f"{name} {qmin:.4g} to {qmax:.4g} (range {lo[k]:.4g} to {hi[k]:.4g})")
+    if not outside:
+        return []
+    return [f"{motion}: {len(outside)} coordinate(s) leave their range in the model: {'; '.join(outside)} "
+            "(read as OpenSim reads the file: in degrees only with inDegrees=yes)"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -290,13 +290,16 @@ class OsimProblem:
         from problems.model_data import load_model_data
 
         terms = build_terms(self.source)
-        warn_out_of_range(self.source.motion, terms)
         frames, actuators = frames_from_terms(terms, load_model_data().max_stress_Ncm2, self.source.min_control,
                                               self.source.physiology)
-        return frames, actuators, float(terms["build_s_per_frame"])
+        return frames, actuators, float(terms["build_s_per_frame"]), tuple(out_of_range(self.source.motion, terms))
 
     def frames(self):
         return self._built[0]
+
+    def warnings(self) -> tuple[str, ...]:
+        """What is odd but allowed in the files (shown once, where the command line builds the problem)."""
+        return self._built[3]
 
     @property
     def actuators(self) -> tuple[str, ...]:

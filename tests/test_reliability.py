@@ -391,3 +391,308 @@ def test_damaged_numba_cache_is_deleted_and_the_kernel_compiled_again(tmp_path):
     assert "numba's cache of kernel_mod.py could not be loaded" in second.stderr
     third = subprocess.run(run, capture_output=True, text=True, timeout=300)  # healed for good
     assert third.returncode == 0 and "could not be loaded" not in third.stderr
+
+
+# --- S2, S3, S4, S7, C2: OpenSim files (need OpenSim) -------------------------------------------
+
+def _opensim_available() -> bool:
+    from problems import opensim_tool
+
+    return opensim_tool.available()
+
+
+needs_opensim = pytest.mark.skipif(not _opensim_available(), reason="OpenSim is not installed (pip install opensim)")
+
+
+@pytest.fixture(scope="module")
+def arm_files(tmp_path_factory, salute):
+    """Our arm as an .osim, and the salute (every 5th sample) as motions: in degrees with
+    inDegrees=yes, and the same numbers without the inDegrees line."""
+    from problems.osim_export import write_osim
+
+    folder = tmp_path_factory.mktemp("arm_files")
+    write_osim(salute.model.data, folder / "arm30.osim")
+    t, q = salute.motion.t_s[::5], np.degrees(salute.motion.q_rad[::5])
+    names = list(salute.model.data.coordinates)
+
+    def write(path, header):
+        lines = ["coordinates", "version=1", f"nRows={len(t)}", f"nColumns={len(names) + 1}", *header, "endheader",
+                 "\t".join(["time", *names])]
+        lines += ["\t".join(repr(float(v)) for v in (ti, *row)) for ti, row in zip(t, q)]
+        path.write_text("\n".join(lines) + "\n")
+
+    write(folder / "ok.mot", ["inDegrees=yes"])
+    write(folder / "nohdr.mot", [])
+    return folder
+
+
+@needs_opensim
+def test_osim_muscle_without_force_is_refused_naming_it(arm_files, tmp_path, capsys):
+    text = (arm_files / "arm30.osim").read_text()
+    import re
+
+    first = re.search(r"<max_isometric_force>([^<]+)</max_isometric_force>", text)
+    for bad in ("-1218.9", "0", "1e-300"):
+        path = tmp_path / f"bad{bad}.osim"
+        path.write_text(text[:first.start(1)] + bad + text[first.end(1):])
+        out = tmp_path / f"out{bad}"
+        _refused(["run", "--osim", str(path), "--motion", str(arm_files / "ok.mot"), "--solver", "qp_bounded",
+                  "--out", str(out)], capsys, path.name, "max_isometric_force", out=out)
+
+
+@needs_opensim
+def test_actuator_file_opensim_cannot_read_is_refused(arm_files, tmp_path, capsys):
+    (tmp_path / "act.xml").write_text("<<<\n")
+    out = tmp_path / "out"
+    _refused(["run", "--osim", str(arm_files / "arm30.osim"), "--motion", str(arm_files / "ok.mot"),
+              "--actuators", str(tmp_path / "act.xml"), "--solver", "qp_bounded", "--out", str(out)], capsys,
+             "act.xml", out=out)
+
+
+def _loads(folder: Path, until_s: float) -> Path:
+    cols = [f"hand_force_{k}{a}" for k in "vp" for a in "xyz"]
+    rows = [[i * until_s / 19, 0.0, -19.6, 0.0, 0.0, -0.2, 0.0] for i in range(20)]
+    lines = ["l", "version=1", "nRows=20", "nColumns=7", "inDegrees=no", "endheader", "\t".join(["time", *cols])]
+    (folder / "l.mot").write_text("\n".join(lines + ["\t".join(map(repr, r)) for r in rows]) + "\n")
+    xml = folder / "l.xml"
+    xml.write_text('<OpenSimDocument Version="40000"><ExternalLoads name="x"><objects><ExternalForce name="h">'
+                   "<applied_to_body>radius</applied_to_body><force_expressed_in_body>ground</force_expressed_in_body>"
+                   "<point_expressed_in_body>radius</point_expressed_in_body><force_identifier>hand_force_v"
+                   "</force_identifier><point_identifier>hand_force_p</point_identifier><data_source_name>l"
+                   f"</data_source_name></ExternalForce></objects><groups /><datafile>{folder / 'l.mot'}</datafile>"
+                   "</ExternalLoads></OpenSimDocument>")
+    return xml
+
+
+def test_external_loads_that_do_not_cover_the_window_are_refused(arm_files, tmp_path, capsys):
+    """Checked before OpenSim runs (no OpenSim needed): OpenSim would extrapolate the loads."""
+    xml = _loads(tmp_path, 0.475)
+    out = tmp_path / "out"
+    _refused(["run", "--osim", str(arm_files / "arm30.osim"), "--motion", str(arm_files / "ok.mot"),
+              "--external-loads", str(xml), "--solver", "qp_bounded", "--out", str(out)], capsys,
+             "l.mot", "0-0.475 s", out=out)
+    # inside the loads' times, the same files are taken
+    from problems.osim_problem import OsimSource
+
+    source = OsimSource.make(arm_files / "arm30.osim", arm_files / "ok.mot", start_s=0.1, end_s=0.4,
+                             external_loads=xml)
+    assert source.external_loads_data == str((tmp_path / "l.mot").resolve())
+
+
+@needs_opensim
+def test_motion_in_degrees_without_the_header_warns_once_naming_the_coordinates(arm_files, tmp_path, capsys):
+    out = tmp_path / "d"
+    capsys.readouterr()
+    main(["run", "--osim", str(arm_files / "arm30.osim"), "--motion", str(arm_files / "nohdr.mot"),
+          "--solver", "qp_bounded", "--out", str(out)])
+    warnings = [line for line in capsys.readouterr().err.splitlines() if "leave their range" in line]
+    assert len(warnings) == 1 and "nohdr.mot" in warnings[0] and "shoulder_elv" in warnings[0]
+    capsys.readouterr()
+    main(["run", "--osim", str(arm_files / "arm30.osim"), "--motion", str(arm_files / "ok.mot"),
+          "--solver", "qp_bounded", "--out", str(tmp_path / "ok")])
+    assert "leave their range" not in capsys.readouterr().err
+
+
+@needs_opensim
+@pytest.mark.parametrize("damage", [b"PK\x03\x04cut", "wrong keys"])
+def test_damaged_frame_cache_is_rebuilt(arm_files, tmp_path, monkeypatch, capsys, damage):
+    from problems.osim_problem import OsimSource, build_terms
+
+    monkeypatch.setenv("REDUNDANCY_BENCH_CACHE", str(tmp_path / "cache"))
+    source = OsimSource.make(arm_files / "arm30.osim", arm_files / "ok.mot", end_s=0.5)
+    whole = build_terms(source)
+    (entry,) = (tmp_path / "cache" / "osim_frames").glob("*.npz")
+    if damage == "wrong keys":
+        np.savez(entry, t=whole["t"])
+    else:
+        entry.write_bytes(damage)
+    capsys.readouterr()
+    again = build_terms(source)
+    assert "damaged frame cache" in capsys.readouterr().err
+    for key in ("A" if "A" in whole else "M", "bias", "R"):
+        np.testing.assert_array_equal(again[key], whole[key])
+    assert build_terms(source).keys() == whole.keys()  # healed: read from the cache again
+    assert "damaged" not in capsys.readouterr().err
+
+
+# --- D2: the case worker (and what it starts) dies with the harness --------------------------------
+
+SLEEPER = '''
+import subprocess
+import sys
+import time
+
+from problems.lifeline import preexec
+from solvers.method import BaseMethod
+
+
+class Sleeper(BaseMethod):
+    name, description, backends, modes = "sleeper", "sleeps", {"default": "sleeps"}, ("open_loop",)
+
+    def run(self, problem, backend, mode, settings, workdir):
+        # as the OpenSim tools are started (problems.opensim_tool.run)
+        child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"], preexec_fn=preexec)
+        (workdir / "grandchild.pid").write_text(str(child.pid))
+        time.sleep(120)
+
+
+METHODS = [Sleeper()]
+'''
+
+HARNESS = '''
+import sys
+from pathlib import Path
+
+sys.path.insert(0, sys.argv[1])
+from bench.cases import Case
+from bench.cli import run_cases
+from bench.settings import default_settings
+from solvers import registry
+
+registry.register_module("sleeper_methods")
+run_cases([Case("salute", "sleeper", "default", "open_loop")], Path(sys.argv[2]), default_settings(), resume=False,
+          progress=False)
+'''
+
+
+def _children(pid: int) -> list[int]:
+    import os
+
+    out = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as fh:
+                    fields = fh.read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                out.append(int(entry))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads /proc to find the processes (Linux)")
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGKILL"])
+def test_case_worker_and_its_children_die_with_the_harness(tmp_path, sig):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    (tmp_path / "sleeper_methods.py").write_text(SLEEPER)
+    out = tmp_path / "out"
+    harness = subprocess.Popen([sys.executable, "-c", HARNESS, str(tmp_path), str(out)],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 300
+        pid_file = out / "grandchild.pid"
+        while not pid_file.exists() and time.monotonic() < deadline and harness.poll() is None:
+            time.sleep(0.2)
+        assert pid_file.exists(), "the case never started"
+        grandchild = int(pid_file.read_text())
+        workers = [p for p in _children(harness.pid) if _alive(p)]
+        assert workers and all(_alive(p) for p in workers + [grandchild])
+        harness.send_signal(getattr(signal, sig))
+        harness.wait(30)
+        deadline = time.monotonic() + 10
+        while any(_alive(p) for p in workers + [grandchild]) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not [p for p in workers + [grandchild] if _alive(p)], "orphans left running"
+    finally:
+        if harness.poll() is None:
+            harness.kill()
+        path = out / "grandchild.pid"
+        if path.exists():
+            try:
+                os.kill(int(path.read_text()), signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+
+
+# --- the distributed path on a real cluster: `dask scheduler` and `dask worker` processes ----------
+
+SMALL_SWEEP = '''[sweep]
+problems = ["salute"]
+modes = ["tracking"]
+[[methods]]
+method = "pinv"
+backends = ["numpy"]
+[grid]
+"pinv.Z" = [10.0, 100.0, 1000.0, 10000.0, 100000.0, 1000000.0]
+'''
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _comparable(out: Path) -> pd.DataFrame:
+    df = pd.read_csv(out / "summary.csv")
+    drop = [c for c in df.columns if c.startswith("time") or c in ("wall_s", "worker", "timing")]
+    return df.drop(columns=drop).sort_values("case_id").reset_index(drop=True)
+
+
+def test_sweep_on_a_cluster_of_dask_worker_processes_survives_a_killed_worker(tmp_path):
+    """The README's recipe as written: `dask scheduler`, two `dask worker ADDRESS --nthreads 1`
+    (their tasks run in daemonic processes), then `bench sweep --scheduler`; one worker process
+    (not its nanny) SIGKILLed after the first case is stored; the tables equal the serial run's."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from distributed import Client
+
+    dask_cli = Path(sys.executable).with_name("dask")
+    if not dask_cli.exists():
+        pytest.skip(f"no `dask` command beside {sys.executable}")
+    spec = tmp_path / "small.toml"
+    spec.write_text(SMALL_SWEEP)
+    serial = tmp_path / "serial"
+    assert main(["sweep", str(spec), "--jobs", "1", "--out", str(serial)]) == 0
+    port = _free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    procs = [subprocess.Popen([str(dask_cli), "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                               "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              start_new_session=True)]
+    try:
+        for _ in range(2):
+            procs.append(subprocess.Popen([str(dask_cli), "worker", address, "--nthreads", "1", "--no-dashboard"],
+                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                          start_new_session=True))
+        with Client(address, timeout=60) as client:
+            client.wait_for_workers(2, timeout=120)
+            pids = list(client.run(os.getpid).values())  # the worker processes (not their nannies)
+        out = tmp_path / "cluster"
+        sweep = subprocess.Popen([sys.executable, "-m", "bench", "sweep", str(spec), "--scheduler", address,
+                                  "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 600
+        while not list((out / "cases").glob("*.parquet")) and time.monotonic() < deadline and sweep.poll() is None:
+            time.sleep(0.05)
+        os.kill(pids[0], signal.SIGKILL)  # the worker process itself; its nanny starts another
+        stdout, stderr = sweep.communicate(timeout=900)
+        assert sweep.returncode == 0, stderr[-3000:]
+        got = _comparable(out)
+        assert list(got["status"]) == list(_comparable(serial)["status"])
+        pd.testing.assert_frame_equal(got, _comparable(serial), check_exact=False, rtol=1e-9)
+    finally:
+        for p in procs:
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            p.wait(10)
