@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
@@ -74,6 +75,7 @@ def _run_locked(cases, out: Path, settings, resume, write_stresses, progress, in
         store.write(case, row, frames)
         rows.append(row)
 
+    _compile_first(cases, progress)
     pending = []
     for case in cases:
         try:
@@ -103,12 +105,66 @@ def _run_locked(cases, out: Path, settings, resume, write_stresses, progress, in
     return pd.DataFrame(rows)
 
 
+def _status_text(row) -> str:
+    """``ok``, or ``partial (1/73)``: the certified count beside every status that has frames."""
+    status = str(row.get("status"))
+    frames, solved = row.get("frames"), row.get("frames_solved")
+    if status in ("ok", "skipped", "error", "timeout") or pd.isna(frames) or pd.isna(solved):
+        return status
+    return f"{status} ({int(solved)}/{int(frames)})"
+
+
+def _notes(df: pd.DataFrame) -> list[str]:
+    """One line per row that needs a word: why it was skipped or failed, why a gap is empty."""
+    lines = []
+    for k, row in enumerate(df.to_dict("records"), start=1):
+        why = []
+        if row.get("status") != "ok" and isinstance(row.get("message"), str) and row["message"]:
+            why.append(row["message"])
+        solved = row.get("frames_solved")
+        for p in (2, 3):
+            gap = row.get(f"gap_p{p}_pct")
+            if row.get("status") in ("skipped", "error", "timeout") or not (pd.isna(gap) and solved):
+                continue
+            without = row.get(f"frames_without_optimum_p{p}")
+            if p == 3 and not pd.isna(without) and without == solved:
+                why.append("gap_p3_pct empty: the exact p = 3 optimum did not converge on any certified frame")
+            else:
+                why.append(f"gap_p{p}_pct empty: no exact p = {p} optimum on the certified frames")
+        if why:
+            lines.append(f"  [{k}] {row.get('solver')}[{row.get('backend')}] {row.get('mode')}: " + "; ".join(why))
+    return lines
+
+
+def _compile_first(cases, progress: bool) -> None:
+    """On a new machine, compile the numba kernels here, announced and timed, before any case
+    (and its progress bar's estimate) starts; the case processes then load them from the cache."""
+    from solvers.jit_cache import compile_kernels
+
+    needed = ["solvers.dual_newton_compiled"]  # scoring's exact optimum, for every case
+    if any(c.solver == "pinv" and c.backend == "numba" for c in cases):
+        needed.append("solvers.pinv_compiled")
+    compile_kernels(tuple(needed), log=lambda msg: print(msg, file=sys.stderr, flush=True))
+
+
 def _print_summary(df: pd.DataFrame) -> None:
     cols = [c for c in ("problem", "solver", "backend", "mode", "status", "gap_p2_pct", "gap_p3_pct",
                         "rms_error_deg_max", "active_mean", "time_solve_s") if c in df]
-    with pd.option_context("display.width", 200, "display.max_rows", 500,
-                           "display.float_format", "{:.4g}".format):
-        print(df[cols].to_string(index=False))
+    table = pd.DataFrame(index=range(1, len(df) + 1))
+    for c in cols:
+        values = df[c].tolist()
+        if c == "status":
+            values = [_status_text(r) for r in df.to_dict("records")]
+        elif c not in ("problem", "solver", "backend", "mode"):  # numbers; an empty one stays blank
+            values = ["" if v is None or (isinstance(v, float) and np.isnan(v)) else
+                      f"{float(v):.4g}" if isinstance(v, (int, float)) else str(v) for v in values]
+        table[c] = values
+    with pd.option_context("display.width", 200, "display.max_rows", 500):
+        print(table.to_string())
+    notes = _notes(df)
+    if notes:
+        print("notes:")
+        print("\n".join(notes))
 
 
 def _unexpected(df: pd.DataFrame) -> pd.DataFrame:
@@ -213,9 +269,10 @@ def cmd_run(args) -> int:
     if not (args.problem or args.osim or args.motion or args.problem_file):
         raise UsageError("run: give --problem NAME, --osim M.osim --motion ik.mot, or --problem-file P.toml")
     backend = args.backend or backends_for(args.solver)[0]
+    mode = args.mode or _default_mode(args.solver)
     params = case_params(args)
     names, files = _problems(args)
-    cases = [Case.make(p, args.solver, backend, args.mode, params) for p in names]
+    cases = [Case.make(p, args.solver, backend, mode, params) for p in names]
     settings = _harness_settings(args)
     settings = settings.with_overrides({"problem_files": files})
     for c in cases:
@@ -223,9 +280,20 @@ def cmd_run(args) -> int:
     out = output.prepare_out(args.out, resume=False)
     df = run_cases(cases, out, settings, resume=False, write_stresses=True, progress=False, csv=args.csv,
                    in_process=args.in_process)
-    _print_summary(df)
-    print(f"results in {out}")
+    path = report.build(out, with_plots=not args.no_plots)
+    _print_summary(report.read_summary(out))
+    print(f"results in {out} ({path.name})")
     return 1 if len(_unexpected(df)) else 0
+
+
+def _default_mode(solver: str) -> str:
+    """``bench run`` without ``--mode``: open loop where the method has it, else its one mode."""
+    from solvers.registry import get_method
+
+    modes = get_method(solver).modes
+    if "open_loop" in modes or len(modes) != 1:
+        return "open_loop"  # a method with several modes but no open loop is refused by the case check, naming them
+    return modes[0]
 
 
 def cmd_list(args) -> int:
@@ -268,7 +336,7 @@ def cmd_report(args) -> int:
     if args.rescore:
         from bench.rescore import rescore
 
-        done = rescore(Path(args.dir))
+        done = rescore(Path(args.dir), progress=True)
         print(done.describe())
         refused = bool(done.refused)
         man = output.read_manifest(Path(args.dir))
@@ -278,7 +346,7 @@ def cmd_report(args) -> int:
         out = Path(args.dir)
         summary = report.read_summary(out)
         report.export_tables(Store(out), list(summary.columns), list(summary["case_id"]), csv=True)
-    path = report.build(Path(args.dir), with_plots=not args.no_plots, all_backends=args.all_backends)
+    path = report.build(Path(args.dir), with_plots=not args.no_plots, all_backends=args.all_backends, progress=True)
     print(f"wrote {path}")
     return 1 if refused else 0  # a rescore that had to keep an old row says so in its exit code
 
@@ -378,9 +446,15 @@ def cmd_scale(args) -> int:
         plan = Plan(plan.m_sweep, plan.n_sweep, plan.f_sweep, plan.size_frames, args.budget)
     if not args.update_committed:
         output.mark_run_folder(out)
-    scale(out, plan, include_slow=not args.batched_only)
+    df = scale(out, plan, include_slow=not args.batched_only)
     print(f"results in {out}")
-    return 0
+    from bench.scale import LINEAR_IN_FRAMES, not_linear_in_frames, slopes
+
+    bad = not_linear_in_frames(slopes(df))
+    for r in bad.itertuples():
+        print(f"scale: {r.method}[{r.backend}] grows with frames at slope {r.slope:.2f}, outside "
+              f"{LINEAR_IN_FRAMES} (a busy machine, or a kernel that stopped being linear)", file=sys.stderr)
+    return 1 if len(bad) else 0
 
 
 def cmd_sweep(args) -> int:
@@ -452,6 +526,12 @@ def build_parser() -> argparse.ArgumentParser:
         "optimisation (QP, p = 3)."))
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
+    def plugin_option(parser) -> None:
+        parser.add_argument("--plugin", action="append", metavar="MODULE",
+                            help="register the methods of your own module (its METHODS list; also loaded in "
+                                 "the case workers and Dask workers); installed packages can instead declare "
+                                 "the entry-point group redundancy_bench.methods (repeatable)")
+
     def harness_options(parser) -> None:
         parser.add_argument("--out", help="output directory (default: a new results/<date-time>/)")
         parser.add_argument("--time-limit", type=_positive_float, metavar="S",
@@ -475,13 +555,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cases in parallel on a Dask LocalCluster of this many workers (default 1: one at a "
                         "time, so that timings are not contended)")
     a.add_argument("--scheduler", metavar="ADDRESS", help="run the cases on an existing Dask cluster")
+    plugin_option(a)
     a.set_defaults(func=cmd_all)
     r = sub.add_parser("run", help="one case")
     add_selector(r, help_default="none: give one, or --osim/--motion")
     r.add_argument("--solver", required=True)
     r.add_argument("--backend")
-    r.add_argument("--mode", default="open_loop", choices=MODES)
+    r.add_argument("--mode", choices=MODES,
+                   help="open_loop (default where the method has it), tracking or trajectory (the default of a "
+                        "method with that one mode, e.g. dc_p2)")
     harness_options(r)
+    r.add_argument("--no-plots", action="store_true", help="report.md without the plots")
     r.add_argument("--intervals", type=_positive_int, help="collocation mesh intervals (trajectory mode)")
     r.add_argument("--reserves", type=_positive_float, metavar="W",
                    help="QP solvers: acceleration reserves r costing W r^2 (infeasible frames still solve)")
@@ -496,9 +580,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--xi", type=_number, help="pinv: the elimination threshold xi in [-1, 0] N/cm^2 (default -0.01)")
     r.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="any setting by dotted key, e.g. tracking.omega_rad_s=10 (repeatable)")
+    plugin_option(r)
     r.set_defaults(func=cmd_run)
     ls = sub.add_parser("list", help="problems, solvers, backends; --columns: every summary column")
     ls.add_argument("--columns", action="store_true", help="every column of summary.csv with its meaning and unit")
+    plugin_option(ls)
     ls.set_defaults(func=cmd_list)
     rep = sub.add_parser("report", help="rebuild report.md and plots from a run's results store")
     rep.add_argument("dir")
@@ -509,6 +595,7 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--all-backends", action="store_true",
                      help="per-case plots for every backend (default: each method's primary one, physiology_on, "
                           "hermite_simpson)")
+    plugin_option(rep)
     rep.set_defaults(func=cmd_report)
     e = sub.add_parser("export", help="write a problem's frames (.npz) and/or the built-in model (.osim)")
     add_selector(e, help_default="salute")
@@ -538,6 +625,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--stresses", action="store_true", help="also store every muscle's stress per frame")
     harness_options(sw)
     add_selector(sw, help_default="the spec's", with_files=False)
+    plugin_option(sw)
     sw.set_defaults(func=cmd_sweep)
     st = sub.add_parser("studies", help="the studies of the note's claims (bench/studies/), run and read")
     st.add_argument("--only", nargs="+", metavar="STUDY", help="some of them (default: all)")
@@ -545,6 +633,7 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--scheduler", metavar="ADDRESS")
     st.add_argument("--out", help="output directory (default: a new results/<date-time>/)")
     st.add_argument("--update-committed", action="store_true", help="write the committed results/studies/")
+    plugin_option(st)
     st.set_defaults(func=cmd_studies)
     sc = sub.add_parser("scale", help="how each per-frame method's time grows with m, n and frames")
     sc.add_argument("--quick", action="store_true", help="a tiny grid (a check that it runs)")
@@ -564,6 +653,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        from solvers.registry import load_plugin
+
+        for module in getattr(args, "plugin", None) or []:
+            load_plugin(module)
         return int(args.func(args) or 0)
     except UsageError as exc:  # the user's mistake, named where it was found; bugs keep their traceback
         print(f"error: {exc}", file=sys.stderr)

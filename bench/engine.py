@@ -26,10 +26,16 @@ WORKER_ENV = {"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_TH
 _STATE: dict = {}
 
 
-def _run_on_worker(case, settings: dict, out: str, write_stresses: bool, dofs, muscles):
-    """A task: one case on a Dask worker -> (row, frames, wall_s)."""
+def _run_on_worker(case, settings: dict, out: str, write_stresses: bool, dofs, muscles, modules=()):
+    """A task: one case on a Dask worker -> (row, frames, wall_s).  ``modules``: the harness's
+    plugin modules (``--plugin``), registered here too (entry points load by themselves)."""
     from bench.execute import one_case
     from bench.worker import CaseRunner
+    from solvers import registry
+
+    registry.methods()
+    for name in modules:
+        registry.load_plugin(name)
 
     try:
         from distributed import get_worker
@@ -96,10 +102,13 @@ class DaskEngine:
             return
         client = self.start()
         contended = self.scheduler is not None or self.jobs > 1
+        from solvers.registry import extra_modules
+
+        modules = tuple(extra_modules())
         futures = {}
         for case, fingerprint in pending:
             fut = client.submit(_run_on_worker, case, settings, str(out), write_stresses,
-                                tuple(dofs[case.problem]), tuple(muscles[case.problem]),
+                                tuple(dofs[case.problem]), tuple(muscles[case.problem]), modules,
                                 key=f"case-{case.slug}-{fingerprint}", pure=False,
                                 retries=self.retries)
             futures[fut] = (case, fingerprint)

@@ -168,6 +168,8 @@ class Scoring:
     statuses: list[str]
     frames: pd.DataFrame
     optimum: Callable[[float], np.ndarray]
+    #: the optimum of the problem the certificate accepts answers of (bounds widened by its tolerance)
+    certified_optimum: Callable[[float], np.ndarray]
     row: dict = field(default_factory=dict)  # entries of the metrics already run
 
     @property
@@ -227,6 +229,9 @@ def status(ctx: Scoring) -> dict:
     "gap_p2_pct": "100 (mean C_2 - mean C_2*) / mean C_2*, C_2* the exact bounded optimum of the same "
                   "frames, over certified frames with an optimum (%)",
     "gap_p3_pct": "as gap_p2_pct for C_3 (%)",
+    "gap_p2_certified_pct": "as gap_p2_pct, against the optimum of the problem the row was certified on: the "
+                            "bounds widened by its bound tolerance (pinv: stresses down to xi); never below 0 but "
+                            "for solver precision (%)",
     "gap_p2_frames_over_1pct": "certified frames whose own C_2 gap exceeds 1 %",
     "frames_without_optimum_p3": "certified frames where the exact p = 3 optimum did not converge"})
 def criteria(ctx: Scoring) -> dict:
@@ -243,6 +248,11 @@ def criteria(ctx: Scoring) -> dict:
         out[f"cost_p{p}"] = float(np.nanmean(c)) if ctx.n_solved else np.nan
         out[f"gap_p{p}_pct"] = (100 * (c[used].mean() - opt[used].mean()) / opt[used].mean()
                                 if used.any() else np.nan)
+    relaxed = ctx.certified_optimum(2)
+    used = solved & np.isfinite(relaxed)
+    c2 = frames["cost_p2"].to_numpy()
+    out["gap_p2_certified_pct"] = (100 * (c2[used].mean() - relaxed[used].mean()) / relaxed[used].mean()
+                                   if used.any() else np.nan)
     used2 = solved & np.isfinite(frames["opt_p2"])
     out["gap_p2_frames_over_1pct"] = int(np.sum(frames["gap_p2_pct"][used2] > 1.0))
     out["frames_without_optimum_p3"] = int(np.sum(solved & ~np.isfinite(frames["opt_p3"])))
@@ -256,17 +266,21 @@ def criteria(ctx: Scoring) -> dict:
                             "methods that build their own frames (rad/s²)",
     "residual_tolerance_rel": "the certificate's residual tolerance, relative to max(1, ||b||_inf)",
     "bound_tolerance_Ncm2": "the certificate's bound tolerance (N/cm²)",
-    "bound_violation_max_Ncm2": "largest violation of lb <= sigma <= ub over certified frames (N/cm²)"})
+    "bound_violation_max_Ncm2": "largest violation of lb <= sigma <= ub over certified frames (N/cm²)",
+    "bound_violation_uncertified_max_Ncm2": "largest violation of lb <= sigma <= ub over finite frames the "
+                                            "certificate rejected (N/cm²)"})
 def certificate(ctx: Scoring) -> dict:
     run, frames, cert, solved = ctx.run, ctx.frames, ctx.cert, ctx.solved
     frames["residual"] = ctx.on_solved(cert["residual"])
     frames["residual_any"] = cert["residual"]  # also where the certificate failed
     frames["bound_violation_Ncm2"] = ctx.on_solved(cert["violation"])
+    frames["bound_violation_any_Ncm2"] = cert["violation"]  # also where the certificate failed
     out = {"residual_max": ctx.worst("residual"),
            "residual_uncertified_max": ctx.worst_of(np.where(solved, np.nan, cert["residual"])),
            "residual_desired_max": np.nan,
            "residual_tolerance_rel": ctx.tol.residual_rel, "bound_tolerance_Ncm2": ctx.tol.bound_Ncm2,
-           "bound_violation_max_Ncm2": ctx.worst("bound_violation_Ncm2")}
+           "bound_violation_max_Ncm2": ctx.worst("bound_violation_Ncm2"),
+           "bound_violation_uncertified_max_Ncm2": ctx.worst_of(np.where(solved, np.nan, cert["violation"]))}
     if run.A_desired is not None:
         frames["residual_desired"] = np.where(cert["finite"], residual_inf(
             run.A_desired, np.nan_to_num(run.sigma_Ncm2), run.b_desired), np.nan)

@@ -187,6 +187,7 @@ def locked(out: Path):
         fh = open(path, "a+")
     except OSError as exc:
         raise UsageError(f"{path}: cannot open the lock file ({exc.strerror or exc})") from None
+    held = False
     try:
         try:
             fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -195,12 +196,21 @@ def locked(out: Path):
             holder = fh.read().strip() or "another process"
             raise UsageError(f"{out} is in use by another run ({holder}); wait for it to finish "
                              "or choose another --out") from None
+        try:  # the file may have been removed by the run that held it just before: then it is not the lock
+            same = os.fstat(fh.fileno()).st_ino == os.stat(path).st_ino
+        except FileNotFoundError:
+            same = False
+        if not same:
+            raise UsageError(f"{out} was in use by another run that just finished; run again")
+        held = True
         fh.seek(0)
         fh.truncate()
         fh.write(f"pid {os.getpid()}")
         fh.flush()
         yield
     finally:
+        if held:  # a finished run leaves no lock file behind (removed while still holding it)
+            path.unlink(missing_ok=True)
         fh.close()
 
 

@@ -105,7 +105,8 @@ def active_counts(ax, frames: pd.DataFrame) -> None:
         ax.plot(first["t_s"], first["active"], label=solver, lw=1)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("active muscles")
-    ax.legend(fontsize=7)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7)
 
 
 def pinv_gap(ax, frames: pd.DataFrame) -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+import time
 from pathlib import Path
 
 import pandas as pd
@@ -130,10 +132,18 @@ def _frames(out: Path, muscles: list[str]):
     return frames, stresses_long(frames.iloc[:0], muscles)
 
 
-def build(out: Path, with_plots: bool = True, all_backends: bool = False) -> Path:
+def _say(progress: bool, message: str) -> None:
+    if progress:
+        print(message, file=sys.stderr, flush=True)
+
+
+def build(out: Path, with_plots: bool = True, all_backends: bool = False, progress: bool = False) -> Path:
     """Write ``report.md`` (and plots) for the run in ``out``; returns the report path.
-    ``all_backends``: per-case plots for every backend, not only the plotted ones."""
+    ``all_backends``: per-case plots for every backend, not only the plotted ones; ``progress``:
+    each stage named on stderr with its time (``bench report``)."""
+    t0 = time.perf_counter()
     out = Path(out)
+    _say(progress, f"report: reading the summary of {out} ...")
     summary = read_summary(out)
     man = _manifest(out)
     lines = ["# Benchmark report", ""]
@@ -151,11 +161,15 @@ def build(out: Path, with_plots: bool = True, all_backends: bool = False) -> Pat
     if len(failed):
         lines += ["## Cases not fully solved", "", _table(failed[["problem", "solver", "backend",
                                                                     "mode", "status", "message"]]), ""]
+    if with_plots:
+        _say(progress, f"report: reading {len(summary)} cases' per-frame tables ({time.perf_counter() - t0:.0f} s) ...")
     frames, stresses = _frames(out, man.get("muscles") or []) if with_plots else (None, None)
     if frames is not None and len(frames) and {"problem", "case_id", "t_s"} <= set(frames.columns):
         dofs = man.get("dofs") or [c[4:-4] for c in frames.columns if c.startswith("err_")]
+        _say(progress, f"report: drawing the plots ({time.perf_counter() - t0:.0f} s) ...")
         written = plots.save_all(out, summary, frames, stresses, dofs, man.get("pcsa_cm2", {}), all_backends,
                                  models=man.get("models"))
+        _say(progress, f"report: {len(written)} plots drawn ({time.perf_counter() - t0:.0f} s)")
         lines += ["## Plots", ""] + [f"![{w}]({w}.png)" for w in written] + [""]
     elif with_plots:
         lines += ["(no per-frame results to plot)", ""]

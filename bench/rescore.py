@@ -10,10 +10,12 @@ stores from before runs were kept) keep their rows, and the count of each is pri
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import pandas as pd
+from tqdm import tqdm
 
 from bench import output
 from bench.cases import Case, case_problem, validate_case
@@ -42,8 +44,9 @@ class Rescored:
         return text
 
 
-def rescore(out: Path) -> Rescored:
-    """Rescore every case stored in ``out`` (locked while it runs); see the module's docstring."""
+def rescore(out: Path, progress: bool = False) -> Rescored:
+    """Rescore every case stored in ``out`` (locked while it runs); see the module's docstring.
+    ``progress``: a progress bar on stderr."""
     out = Path(out)
     store = Store(out)
     if not store.files():
@@ -66,7 +69,7 @@ def rescore(out: Path) -> Rescored:
     done = Rescored()
     problems: dict = {}
     with output.locked(out):
-        for path in store.files():
+        for path in tqdm(store.files(), desc="rescoring", unit="case", disable=not progress, file=sys.stderr):
             row = store.read_row(path)
             meta = file_metadata(path)
             if RUN_KEY not in meta:

@@ -181,6 +181,20 @@ def slopes(df: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(out)
 
 
+#: A batched method's total time should grow about linearly with the frames: the slope's band.
+LINEAR_IN_FRAMES = (0.3, 1.7)
+
+
+def not_linear_in_frames(sl: pd.DataFrame) -> pd.DataFrame:
+    """The frames sweep's slopes outside :data:`LINEAR_IN_FRAMES` (the check ``bench scale`` makes
+    and exits 1 on; it was a unit test's, which a busy machine made fail)."""
+    lo, hi = LINEAR_IN_FRAMES
+    if sl.empty:
+        return sl
+    frames = sl[sl["axis"] == "F"]
+    return frames[(frames["slope"] < lo) | (frames["slope"] > hi)]
+
+
 def plot_sweep(ax, df: pd.DataFrame, axis: str, per_frame: bool = True) -> None:
     """Time (per frame, or total) against one size, one line per method[backend]."""
     col = "time_per_frame_s" if per_frame else "time_s"
@@ -248,7 +262,11 @@ def _write_summary(out: Path, df: pd.DataFrame, sl: pd.DataFrame, wall_s: float,
         for r in sl.itertuples():
             lines.append(f"| {r.sweep} ({r.axis}) | {r.method}[{r.backend}] | {r.slope:.2f} | {r.points} | "
                          f"{r.x_min}-{r.x_max} |")
-        lines.append("")
+        bad = not_linear_in_frames(sl)
+        lo, hi = LINEAR_IN_FRAMES
+        lines += ["", f"Linear in frames (slope in [{lo:g}, {hi:g}]): "
+                  + ("every batched method" if bad.empty else "**not** "
+                     + ", ".join(f"{r.method}[{r.backend}] ({r.slope:.2f})" for r in bad.itertuples())), ""]
     stopped = df[df["status"] != "ok"]
     if len(stopped):
         lines += ["## Points not run or not fully certified", "", "| sweep | method | n | m | F | status | note |",

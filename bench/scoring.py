@@ -33,7 +33,7 @@ from solvers.method import Run
 
 #: Cases that share frames share their optimum: keyed by the frames' content (a hash of A, b,
 #: lb, ub) and p, so that runs that come back from worker processes as new arrays still hit.
-_OPTIMA: dict[tuple[str, float], np.ndarray] = {}
+_OPTIMA: dict[tuple[str, float, float], np.ndarray] = {}
 
 
 def _content_key(*arrays: np.ndarray) -> str:
@@ -45,16 +45,19 @@ def _content_key(*arrays: np.ndarray) -> str:
     return h.hexdigest()
 
 
-def exact_optimum(run: Run, p: float) -> np.ndarray:
-    """The exact optimum's criterion on the run's frames (its lb, ub; NaN where not computable)."""
-    key = (_content_key(run.A, run.b, run.lb, run.ub), float(p))
+def exact_optimum(run: Run, p: float, relax_Ncm2: float = 0.0) -> np.ndarray:
+    """The exact optimum's criterion on the run's frames (its lb, ub, each widened by
+    ``relax_Ncm2``: the problem a certificate with that bound tolerance accepts answers of; NaN
+    where not computable)."""
+    key = (_content_key(run.A, run.b, run.lb, run.ub), float(p), float(relax_Ncm2))
     hit = _OPTIMA.get(key)
     if hit is not None:
         return hit.copy()
     ok = np.isfinite(run.A).all(axis=(1, 2)) & np.isfinite(run.b).all(axis=1) & ~np.isnan(run.ub).any(axis=1)
     out = np.full(run.n_frames, np.nan)
     if ok.any():
-        sigma, _, _, conv = solve_dual(run.A[ok], run.b[ok], run.ub[ok], p=p, lb=run.lb[ok])
+        sigma, _, _, conv = solve_dual(run.A[ok], run.b[ok], run.ub[ok] + relax_Ncm2, p=p,
+                                       lb=run.lb[ok] - relax_Ncm2)
         c = criterion(sigma, p)
         c[~conv] = np.nan
         out[ok] = c
@@ -76,6 +79,37 @@ def certify_run(run: Run, tol: Tolerances = TOLERANCES) -> dict[str, np.ndarray]
     with np.errstate(invalid="ignore"):
         passed = finite & (resid <= tol.residual_rel * scale) & (viol <= tol.bound_Ncm2)
     return {"residual": resid, "violation": viol, "passed": passed, "finite": finite}
+
+
+def certificate_verdict(run: Run, cert: dict, tol: Tolerances) -> str:
+    """What the certificate rejected, in one sentence ("" when every frame passed): how many
+    frames, which check, how far at worst, and where."""
+    failed = ~cert["passed"]
+    if not failed.any():
+        return ""
+    n, k = run.n_frames, int(failed.sum())
+    parts = []
+    bad_input = failed & ~cert["finite"]
+    if bad_input.any():
+        f = int(np.argmax(bad_input))
+        parts.append(f"{int(bad_input.sum())} with non-finite stresses or frame arrays (first at frame {f}, "
+                     f"t = {run.t_s[f]:.4g} s)")
+    scale = np.maximum(1.0, np.max(np.abs(np.nan_to_num(run.b)), axis=1))
+    with np.errstate(invalid="ignore"):
+        over_res = failed & cert["finite"] & (cert["residual"] > tol.residual_rel * scale)
+        over_bound = failed & cert["finite"] & (cert["violation"] > tol.bound_Ncm2)
+    if over_res.any():
+        f = int(np.nanargmax(np.where(over_res, cert["residual"], -np.inf)))
+        parts.append(f"{int(over_res.sum())} with residual ||A sigma - b|| above {tol.residual_rel:g} x max(1, |b|) "
+                     f"(worst {cert['residual'][f]:.3g} rad/s² at frame {f}, t = {run.t_s[f]:.4g} s)")
+    if over_bound.any():
+        f = int(np.nanargmax(np.where(over_bound, cert["violation"], -np.inf)))
+        sigma, lb = np.asarray(run.sigma_Ncm2[f], dtype=float), run.lb[f]
+        side = "below lb" if np.max(lb - sigma) >= np.max(sigma - np.nan_to_num(run.ub[f], nan=np.inf)) else "above ub"
+        parts.append(f"{int(over_bound.sum())} with stresses outside their bounds by more than "
+                     f"{tol.bound_Ncm2:g} N/cm² (worst {cert['violation'][f]:.3g} N/cm² {side} at frame {f}, "
+                     f"t = {run.t_s[f]:.4g} s)")
+    return f"certificate rejected {k} of {n} frames: " + "; ".join(parts)
 
 
 def frame_status(method_status: list, passed: np.ndarray) -> list[str]:
@@ -105,11 +139,14 @@ def score(case, run: Run, threshold_Ncm2: float, dofs: tuple[str, ...], tol: Tol
                            "t_s": run.t_s, "status": statuses,
                            "method_status": [Status(s).value for s in run.method_status]})
     ctx = Scoring(case=case, run=run, dofs=tuple(dofs), threshold_Ncm2=threshold_Ncm2, tol=tol, cert=cert,
-                  statuses=statuses, frames=frames, optimum=lambda p: exact_optimum(run, p))
+                  statuses=statuses, frames=frames, optimum=lambda p: exact_optimum(run, p),
+                  certified_optimum=lambda p: exact_optimum(run, p, tol.bound_Ncm2))
     ctx.row.update({"case_id": case.id, "problem": case.problem, "solver": case.solver,
                     "backend": case.backend, "mode": case.mode})
     for m in metrics():
         ctx.row.update(m.fn(ctx))
-    row = {**ctx.row, "message": run.message, **run.extras}
+    verdict = certificate_verdict(run, cert, tol)
+    message = "; ".join(m for m in (verdict, run.message) if m)
+    row = {**ctx.row, "message": message, **run.extras}
     check_row(row, dofs)
     return row, ctx.frames

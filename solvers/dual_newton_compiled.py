@@ -26,6 +26,8 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np  # noqa: E402
 from numba import njit, prange  # noqa: E402
 
+from solvers.base import writable  # noqa: E402
+
 MAX_SLOPE = 1e8  # as in solvers.dual_newton
 #: Reassociation and contraction let LLVM vectorise the sums; no "finite-math" flags, since
 #: bounds may be infinite (qp_nonneg's ub).
@@ -286,10 +288,8 @@ def dual_newton_compiled(A, b, ub, p: float = 2.0, tol_rel: float = 1e-12, max_i
     """As :func:`solvers.dual_newton.dual_newton` (same returns); p <= 4 (above it the numpy
     path scales the problem first).  ``warm``: each frame starts from the previous one's
     multipliers (frames in motion order); the optimum does not depend on it."""
-    A = np.ascontiguousarray(A, dtype=float)
-    b = np.ascontiguousarray(b, dtype=float)
-    ub = np.ascontiguousarray(ub, dtype=float)
-    lb = np.zeros_like(ub) if lb is None else np.ascontiguousarray(np.broadcast_to(lb, ub.shape), dtype=float)
+    A, b, ub = (writable(x) for x in (A, b, ub))
+    lb = np.zeros_like(ub) if lb is None else writable(np.broadcast_to(lb, ub.shape))
     frames, n, m = A.shape
     sigma = np.empty((frames, m))
     lam = np.empty((frames, n))

@@ -38,3 +38,43 @@ def healed(module, call):
               f"({type(exc).__name__}: {str(exc)[:120]}); deleted its {len(files)} file(s) in "
               f"{files[0].parent} and compiling again", file=sys.stderr)
         return call()
+
+
+#: The compiled kernels, by module: what a case needs them for.
+KERNELS = {"solvers.pinv_compiled": "pinv[numba]",
+           "solvers.dual_newton_compiled": "the dual Newton (exact QP and p = 3 backends, and scoring's exact optimum)"}
+
+
+def uncompiled() -> list[str]:
+    """The kernel modules numba has no cache for here yet (a new machine or a new numba)."""
+    import importlib
+
+    out = []
+    for name in KERNELS:
+        module = importlib.import_module(name)
+        if not cache_files(module):
+            out.append(name)
+    return out
+
+
+def compile_kernels(needed: tuple[str, ...] = tuple(KERNELS), log=print) -> dict[str, float]:
+    """Compile (into numba's cache) each ``needed`` kernel that has none yet, saying what and how
+    long: once per machine; later processes load them in well under a second."""
+    import time
+
+    from solvers.dual_newton_compiled import warm_up
+    from solvers.pinv import PinvSolver
+
+    todo = [name for name in uncompiled() if name in needed]
+    took = {}
+    for name in todo:
+        log(f"compiling {KERNELS[name]} ({name}) for this machine, once; this takes about a minute ...")
+        t0 = time.perf_counter()
+        if name == "solvers.pinv_compiled":
+            PinvSolver(backend="numba").setup(2, 4)
+        else:
+            for p in (2.0, 3.0):
+                warm_up(2, 4, p)
+        took[name] = time.perf_counter() - t0
+        log(f"  compiled in {took[name]:.0f} s (cached; not counted in any case's time)")
+    return took

@@ -28,7 +28,7 @@ import numpy as np
 
 from problems.errors import UsageError
 from problems.frames import FrameError, check_problem_arrays
-from solvers.base import BatchSolution, Solution, Status, UnknownBackendError, per_frame_times
+from solvers.base import BatchSolution, Solution, Status, UnknownBackendError, per_frame_times, writable
 
 #: A A^T counts as singular when a (squared) Cholesky pivot falls below this times its
 #: largest diagonal entry; the compiled backend applies the same rule.
@@ -146,7 +146,7 @@ class PinvSolver:
     def solve_frame(self, A, b, lb, ub) -> Solution:
         """One frame (the tracking loop's call): the same checks as ``solve_frames``, in the
         few numpy calls a single frame can afford."""
-        A, b, lb, ub = (np.ascontiguousarray(x, dtype=float) for x in (A, b, lb, ub))
+        A, b, lb, ub = (writable(x) for x in (A, b, lb, ub))  # one type for numba
         if A.ndim != 2 or b.shape != A.shape[:1] or lb.shape != A.shape[1:] or ub.shape != A.shape[1:]:
             check_problem_arrays(A[None], b[None], lb[None], ub[None], "pinv", finite=False)  # names it
             raise FrameError(f"pinv: A must be (n, m) with b (n,), lb and ub (m,); got {A.shape}, {b.shape}, "
@@ -173,7 +173,7 @@ class PinvSolver:
         """Solve F stacked frames: A (F, n, m), b (F, n), lb/ub (F, m) -> BatchSolution.
         Shapes are checked and ``lb`` must be 0 (the note's method only removes negative
         stresses); a frame with NaN or inf in A or b gets the status ``invalid_input``."""
-        A, b, lb, ub = (np.ascontiguousarray(x, dtype=float) for x in (A, b, lb, ub))
+        A, b, lb, ub = (writable(x) for x in (A, b, lb, ub))  # one type for numba
         check_problem_arrays(A, b, lb, ub, "pinv", finite=False)
         if np.any(lb != 0):
             f, j = (int(v) for v in np.argwhere(lb != 0)[0])
@@ -189,9 +189,7 @@ class PinvSolver:
         from solvers.pinv_compiled import pinv_frames
 
         start = time.perf_counter()
-        sigma, st, it, elim, sat, counts = pinv_frames(np.ascontiguousarray(A, dtype=float),
-                                               np.ascontiguousarray(b, dtype=float),
-                                               np.ascontiguousarray(ub, dtype=float), *self._args())
+        sigma, st, it, elim, sat, counts = pinv_frames(A, b, ub, *self._args())  # writable C arrays (solve_frames)
         frames, n = A.shape[:2]
         codes = st.tolist()
         status = [_STATUS[v] for v in codes]

@@ -26,7 +26,7 @@ QPSOLVERS_OPTIONS = {
     "quadprog": {},
     "proxqp": {"eps_abs": 1e-10, "eps_rel": 0.0},
     "osqp": {"eps_abs": 1e-10, "eps_rel": 1e-10, "polishing": True, "max_iter": 200000,
-             "verbose": False},
+             "verbose": False, "raise_error": False},
     "clarabel": {"tol_gap_abs": 1e-11, "tol_gap_rel": 1e-11, "tol_feas": 1e-11},
     "highs": {"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10,
               "output_flag": False},
@@ -251,7 +251,7 @@ class _OsqpWarm:
         lower = np.concatenate([b, np.where(np.isfinite(lb), lb, -OSQP_INFINITY)])
         upper = np.concatenate([b, np.where(np.isfinite(ub), ub, OSQP_INFINITY)])
         self.solver.update(Ax=values, l=lower, u=upper)
-        res = self.solver.solve()
+        res = self.solver.solve(raise_error=False)  # a failure is a status, as before (no warning)
         ok = res.info.status_val in (1, 2)  # solved, solved inaccurate
         return res.x, int(res.info.iter), ok
 

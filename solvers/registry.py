@@ -83,11 +83,44 @@ def per_frame(solver_class, backends: dict | None = None) -> PerFrameMethod:
                           backend_table=table)
 
 
+#: The entry-point group through which an installed package adds methods: each entry names a
+#: module with a ``METHODS`` list (``[project.entry-points."redundancy_bench.methods"]`` in its
+#: pyproject.toml, e.g. ``mine = "my_package.methods"``).
+ENTRY_POINTS = "redundancy_bench.methods"
+
+
+def load_plugin(module_name: str, where: str = "--plugin") -> list[Method]:
+    """Register the methods of a user's module (``--plugin``, or an entry point): an import
+    error or a module without ``METHODS`` is a UsageError naming it."""
+    if module_name in _EXTRA_MODULES:
+        return [_METHODS[n] for n in _EXTRA_MODULES[module_name] if n in _METHODS]
+    try:
+        return register_module(module_name)
+    except ImportError as exc:
+        raise UsageError(f"{where} {module_name}: cannot import it ({exc})") from None
+    except (ValueError, TypeError) as exc:
+        raise UsageError(f"{where} {module_name}: {exc}") from None
+
+
+def _entry_point_plugins() -> None:
+    """Every installed package's methods (the :data:`ENTRY_POINTS` group); a broken one is named
+    in a warning and left out, so that one bad plugin does not stop the suite."""
+    import sys
+    from importlib.metadata import entry_points
+
+    for ep in entry_points(group=ENTRY_POINTS):
+        try:
+            load_plugin(ep.module, where=f"entry point '{ep.name}' ({ENTRY_POINTS})")
+        except UsageError as exc:
+            print(f"warning: {exc}; its methods are left out", file=sys.stderr)
+
+
 def _ensure() -> None:
     if not _LOADED:
         _LOADED.append(True)
         for name in BUILTIN:
             register_module(name)
+        _entry_point_plugins()
 
 
 def methods() -> dict[str, Method]:

@@ -696,3 +696,88 @@ def test_sweep_on_a_cluster_of_dask_worker_processes_survives_a_killed_worker(tm
             except ProcessLookupError:
                 pass
             p.wait(10)
+
+
+# --- your own solver without editing the suite: --plugin and the entry-point group -----------------
+
+PLUGIN = '''
+import numpy as np
+
+from solvers.qp import QPSolver
+from solvers.registry import per_frame
+
+
+class ExactCopy:
+    """The exact bounded QP under another name: a plugin whose rows must certify."""
+
+    name, description = "{name}", "a plugin: the exact bounded QP"
+
+    def __init__(self):
+        self._qp = QPSolver(bounded=True, backend="dual_newton_numpy")
+
+    def setup(self, n, m):
+        self._qp.setup(n, m)
+
+    def solve_frames(self, A, b, lb, ub):
+        return self._qp.solve_frames(A, b, lb, ub)
+
+    def solve_frame(self, A, b, lb, ub):
+        return self._qp.solve_frame(A, b, lb, ub)
+
+
+METHODS = [per_frame(ExactCopy)]
+'''
+
+
+def _install(site: Path, package: str, method: str, entry_point: bool) -> None:
+    """A throwaway package installed into ``site`` as pip lays one out: the module, and (for the
+    entry-point route) its ``.dist-info`` with METADATA, entry_points.txt and RECORD."""
+    site.mkdir(parents=True, exist_ok=True)
+    (site / package).mkdir()
+    (site / package / "__init__.py").write_text("")
+    (site / package / "methods.py").write_text(PLUGIN.replace("{name}", method))
+    if entry_point:
+        info = site / f"{package}-0.1.dist-info"
+        info.mkdir()
+        (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {package}\nVersion: 0.1\n")
+        (info / "entry_points.txt").write_text(f"[redundancy_bench.methods]\n{method} = {package}.methods\n")
+        (info / "RECORD").write_text("")
+
+
+def _bench(args: list[str], site: Path):
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(site), os.environ.get("PYTHONPATH", "")])}
+    return subprocess.run([sys.executable, "-m", "bench", *args], env=env, capture_output=True, text=True,
+                          timeout=900, cwd=Path(__file__).resolve().parents[1])
+
+
+@pytest.mark.parametrize("route", ["entry_point", "plugin_option"])
+def test_a_plugin_method_runs_in_workers_and_on_dask_without_editing_the_suite(tmp_path, route):
+    site = tmp_path / "site"
+    _install(site, "bench_plugin_pkg", "plugin_qp", entry_point=route == "entry_point")
+    extra = [] if route == "entry_point" else ["--plugin", "bench_plugin_pkg.methods"]
+    listed = _bench(["list", *extra], site)
+    assert listed.returncode == 0 and "plugin_qp" in listed.stdout, listed.stderr
+    out = tmp_path / "run"  # the case runs in the harness's worker process
+    ran = _bench(["run", "--problem", "salute", "--solver", "plugin_qp", "--out", str(out), "--no-plots", *extra],
+                 site)
+    assert ran.returncode == 0, ran.stderr
+    row = pd.read_csv(out / "summary.csv").iloc[0]
+    assert row["status"] == "ok" and abs(row["gap_p2_pct"]) < 1e-6  # the exact optimum, certified
+    (tmp_path / "s.toml").write_text('[[methods]]\nmethod = "plugin_qp"\n')
+    swept = _bench(["sweep", str(tmp_path / "s.toml"), "--jobs", "1", "--out", str(tmp_path / "sweep"), *extra],
+                   site)  # on an embedded Dask worker
+    assert swept.returncode == 0, swept.stderr
+    assert list(pd.read_csv(tmp_path / "sweep" / "summary.csv")["status"]) == ["ok"]
+
+
+def test_a_broken_entry_point_is_named_and_the_suite_goes_on(tmp_path):
+    site = tmp_path / "site"
+    _install(site, "bench_broken_pkg", "broken_qp", entry_point=True)
+    (site / "bench_broken_pkg" / "methods.py").write_text("import no_such_module_here\n")
+    listed = _bench(["list"], site)
+    assert listed.returncode == 0 and "pinv" in listed.stdout
+    assert "broken_qp" in listed.stderr and "no_such_module_here" in listed.stderr

@@ -3,6 +3,7 @@ budgets stop a backend, slopes are fitted from the points."""
 
 import numpy as np
 import pandas as pd
+import pytest
 
 from bench import scale
 from problems.random_frames import random_frames
@@ -33,13 +34,24 @@ def test_sweep_times_certifies_and_stops_at_the_budget():
     df = pd.DataFrame(rows)
     assert (df["status"] == "ok").all() and (df["frames_certified"] == df["F"]).all()
     sl = scale.slopes(df)
-    assert set(sl["method"]) == {"qp_bounded", "pinv"}
-    assert ((sl["slope"] > 0.3) & (sl["slope"] < 1.7)).all()  # time grows about linearly with frames
+    assert set(sl["method"]) == {"qp_bounded", "pinv"} and (sl["points"] == 4).all()
+    assert np.isfinite(sl["slope"]).all()  # how fast time grows is `bench scale`'s to judge, not a test's
     tight = pd.DataFrame(scale._sweep("frames", "F", [(5, 30, f) for f in (50, 100, 200)],
                                       [("qp_bounded", "dual_newton_numpy")], budget_s=1e-9,
                                       progress=lambda msg: None))
     assert list(tight["status"]) == ["ok", "not run", "not run"]
     assert "budget" in tight["note"].iloc[1]
+
+
+def test_slopes_recover_a_known_power_law():
+    """time = c x^k on every point gives slope k exactly; fewer than 3 points give none."""
+    x = np.array([10, 20, 40, 80, 160])
+    rows = [{"sweep": "frames", "axis": "F", "method": "a", "backend": "b", "x": xi, "time_s": 3e-4 * xi**1.25}
+            for xi in x]
+    rows += [{"sweep": "frames", "axis": "F", "method": "c", "backend": "d", "x": xi, "time_s": 1e-3 * xi}
+             for xi in x[:2]]
+    sl = scale.slopes(pd.DataFrame(rows))
+    assert list(sl["method"]) == ["a"] and sl["slope"].iloc[0] == pytest.approx(1.25, abs=1e-12)
 
 
 def test_plot_takes_a_frame_and_an_axes():
