@@ -21,7 +21,6 @@ from bench.runs import columns
 from bench.scoring import score
 from bench.store import RUN_KEY
 from bench.worker import CaseFailed, CaseTimeout, WorkerDied
-from solvers.method import MethodSkipped
 from solvers.registry import get_method, importable
 
 
@@ -99,8 +98,6 @@ def one_case(case, settings, out, problems, runner, in_process, write_stresses, 
         if write_stresses:  # the stresses, and the run kept for `bench report --rescore`
             frames = keep_run(frames, run, muscles)
         return row, frames
-    except MethodSkipped as exc:
-        return {**key_row(case), "status": "skipped", "message": str(exc)}, None
     except CaseTimeout:
         return {**key_row(case), "status": "timeout",
                 "message": f"exceeded its time limit ({limit:g} s); stopped"}, None

@@ -137,7 +137,6 @@ def _opensim_rows(problem, qp_per_frame_s: float) -> list[Row]:
     from pathlib import Path
 
     from bench.settings import default_settings
-    from solvers.method import MethodSkipped
     from solvers.registry import get_method
 
     method = get_method("opensim_so")
@@ -145,10 +144,7 @@ def _opensim_rows(problem, qp_per_frame_s: float) -> list[Row]:
     if reason:
         return [Row(f"OpenSim SO: skipped ({reason})", float("nan"))]
     with tempfile.TemporaryDirectory() as tmp:
-        try:
-            run = method.run(problem, "physiology_off", "open_loop", default_settings(), Path(tmp))
-        except MethodSkipped as exc:
-            return [Row(f"OpenSim SO: skipped ({exc})", float("nan"))]
+        run = method.run(problem, "physiology_off", "open_loop", default_settings(), Path(tmp))
     so_per_frame = run.time_solve_s / run.n_frames
     return [Row("OpenSim SO (physiology off), time per frame", so_per_frame, note="its own solve time"),
             Row("OpenSim SO per frame / qp_bounded per frame", so_per_frame / qp_per_frame_s, 5000.0,

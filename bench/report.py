@@ -143,8 +143,7 @@ def build(out: Path, with_plots: bool = True, all_backends: bool = False, progre
     each stage named on stderr with its time (``bench report``)."""
     t0 = time.perf_counter()
     out = Path(out)
-    _say(progress, f"report: reading the summary of {out} ...")
-    summary = read_summary(out)
+    summary = read_summary(out)  # a mistake here is one line: progress starts after it
     man = _manifest(out)
     lines = ["# Benchmark report", ""]
     if man:

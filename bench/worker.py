@@ -20,8 +20,6 @@ import time
 import traceback
 from pathlib import Path
 
-from solvers.method import MethodSkipped
-
 
 class CaseTimeout(Exception):
     """The case's own work exceeded its time limit (and was stopped)."""
@@ -44,8 +42,8 @@ STARTUP_LIMIT_S = 300.0
 
 
 def _serve(conn, path: list[str], modules: list[str]) -> None:
-    """The worker's loop: receive (case, settings, workdir), send ("ok", result) /
-    ("skipped", reason) / ("error", kind, message, traceback); stop on None."""
+    """The worker's loop: receive (case, settings, workdir), send ("ok", result) or ("error", kind,
+    message, traceback); stop on None (a skip is a result: run_case returns its reason)."""
     from problems.lifeline import die_with_parent
 
     die_with_parent()  # a killed harness (or Dask worker) leaves no orphan behind
@@ -67,8 +65,6 @@ def _serve(conn, path: list[str], modules: list[str]) -> None:
         case, settings, workdir = job
         try:
             result = run_case(case, settings, problems, Path(workdir))
-        except MethodSkipped as exc:
-            conn.send(("skipped", str(exc)))
         except Exception as exc:  # sent back whole; the harness writes the row
             conn.send(("error", type(exc).__name__, str(exc), traceback.format_exc()))
         else:
@@ -125,7 +121,7 @@ class CaseRunner:
 
     def run(self, case, settings: dict, workdir: Path, limit_s: float):
         """(Run | None, skip reason) as :func:`bench.cases.run_case` returns it; raises
-        :class:`CaseTimeout`, :class:`WorkerDied`, :class:`CaseFailed` or MethodSkipped."""
+        :class:`CaseTimeout`, :class:`WorkerDied` or :class:`CaseFailed`."""
         if not (limit_s > 0):
             raise ValueError(f"time limit must be > 0 s, got {limit_s}")
         if self._proc is None or not self._proc.is_alive():
@@ -145,8 +141,6 @@ class CaseRunner:
         kind = reply[0]
         if kind == "ok":
             return reply[1]
-        if kind == "skipped":
-            raise MethodSkipped(reply[1])
         raise CaseFailed(reply[1], reply[2], reply[3])
 
     def stop(self, kill: bool = False) -> None:

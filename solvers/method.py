@@ -26,10 +26,6 @@ from solvers.base import TOLERANCES, Status, Tolerances
 MODES = ("open_loop", "tracking", "trajectory")
 
 
-class MethodSkipped(RuntimeError):
-    """A case that cannot run here or on this problem: a ``skipped`` row with the reason."""
-
-
 @dataclass(frozen=True, kw_only=True)
 class Run:
     """What one case produced (F frames faced, n DOF, m muscles).

@@ -15,7 +15,7 @@ from problems import opensim_tool
 from problems.frames import build_frames
 from problems.opensim_io import write_external_loads, write_motion
 from problems.osim_export import write_osim
-from solvers.method import BaseMethod, MethodSkipped
+from solvers.method import BaseMethod
 
 
 @dataclass(frozen=True)
@@ -40,12 +40,18 @@ class OpenSimSettings:
                 raise ValueError(f"opensim.{name} must be a number > 0, got {value!r}")
 
 
+#: The skip reason of every OpenSim method where OpenSim is absent (its one channel: ``skip``).
+NOT_INSTALLED = "OpenSim is not installed (pip install opensim, or the project's [opensim] extra)"
+
+
 class OpenSimMethod(BaseMethod):
     """Base of the OpenSim methods: skipped (with the reason) where OpenSim is not installed."""
 
     settings_sections = ("opensim",)
 
     def skip(self, problem, backend: str, mode: str) -> str | None:
+        if not opensim_tool.available():
+            return NOT_INSTALLED
         if problem.has_lower_bounds:
             return f"{self.name}: our export gives every muscle min_control 0 (this problem has lb != 0)"
         return None
@@ -55,8 +61,8 @@ class OpenSimMethod(BaseMethod):
                 ) -> tuple[Path, float, list[str]]:
         """Write the model, the desired motion and (for a loaded problem) the hand load as
         ExternalLoads; returns (work dir, seconds taken, extra tool arguments)."""
-        if not opensim_tool.available():
-            raise MethodSkipped("OpenSim is not installed (pip install opensim)")
+        if not opensim_tool.available():  # skip() says so first: reaching here is a bug
+            raise RuntimeError(NOT_INSTALLED)
         work = Path(workdir) / "opensim" / f"{problem.name}_{name}_{backend}"
         work.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()

@@ -16,8 +16,8 @@ import numpy as np
 from problems import opensim_tool
 from problems.opensim_io import read_storage
 from solvers.base import Status
-from solvers.method import MethodSkipped, Run
-from solvers.opensim_common import OpenSimMethod, nearest_frames, opensim_frames
+from solvers.method import Run
+from solvers.opensim_common import NOT_INSTALLED, OpenSimMethod, nearest_frames, opensim_frames
 
 
 class OpenSimSO(OpenSimMethod):
@@ -29,7 +29,7 @@ class OpenSimSO(OpenSimMethod):
     file_modes = ("open_loop",)  # runs on problems from OpenSim files too
 
     def skip(self, problem, backend: str, mode: str) -> str | None:
-        if getattr(problem, "source", None) is None:
+        if getattr(problem, "source", None) is None or not opensim_tool.available():
             return super().skip(problem, backend, mode)
         if problem.source.min_control is not None:
             return (f"{self.name}: the problem replaces the model's min_control (--min-control); SO runs on the "
@@ -70,8 +70,8 @@ class OpenSimSO(OpenSimMethod):
 
     def _run_on_files(self, problem, backend: str, settings, workdir: Path) -> Run:
         """SO on the user's model and motion (physiology as the problem has it), over its frames."""
-        if not opensim_tool.available():
-            raise MethodSkipped("OpenSim is not installed (pip install opensim)")
+        if not opensim_tool.available():  # skip() says so first: reaching here is a bug
+            raise RuntimeError(NOT_INSTALLED)
         source, fs = problem.source, problem.frames()
         work = Path(workdir) / "opensim" / f"{problem.name}_{self.name}_{backend}"
         work.mkdir(parents=True, exist_ok=True)

@@ -165,6 +165,16 @@ def test_readme_recipe_adds_a_solver_in_one_file_and_one_line(tmp_path, monkeypa
         assert s["frames_method_solved"] == 601
         assert s["status"] == "failed" and s["frames_uncertified"] == 601
         assert s["residual_uncertified_max"] < 1e-8  # A x = b holds; the bounds do not
+        # the row says what failed, how far and where; the violation is a number, computed here
+        # independently: the most negative minimum-norm stress over the frames
+        from problems.registry import get_problem
+
+        fs = get_problem("salute").frames()
+        x = np.einsum("fnm,fn->fm", fs.A, np.linalg.solve(fs.A @ fs.A.transpose(0, 2, 1), fs.b[:, :, None])[:, :, 0])
+        worst = float(np.max(np.maximum(fs.lb - x, x - fs.ub)))
+        assert s["bound_violation_uncertified_max_Ncm2"] == pytest.approx(worst, rel=1e-6)
+        assert "certificate rejected 601 of 601 frames" in s["message"]
+        assert "outside their bounds" in s["message"] and f"worst {worst:.3g} N/cm² below lb" in s["message"]
     finally:
         sys.modules.pop("minnorm_example", None)
 

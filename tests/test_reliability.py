@@ -781,3 +781,42 @@ def test_a_broken_entry_point_is_named_and_the_suite_goes_on(tmp_path):
     listed = _bench(["list"], site)
     assert listed.returncode == 0 and "pinv" in listed.stdout
     assert "broken_qp" in listed.stderr and "no_such_module_here" in listed.stderr
+
+
+def _descendants(pid: int) -> list[int]:
+    out, todo = [], [pid]
+    while todo:
+        kids = _children(todo.pop())
+        out += kids
+        todo += kids
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads /proc to find the processes (Linux)")
+def test_embedded_dask_workers_and_their_case_workers_die_with_the_harness(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    spec = tmp_path / "small.toml"
+    spec.write_text(SMALL_SWEEP)
+    out = tmp_path / "out"
+    harness = subprocess.Popen([sys.executable, "-m", "bench", "sweep", str(spec), "--jobs", "2", "--out", str(out)],
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 600
+        while not list((out / "cases").glob("*.parquet")) and time.monotonic() < deadline and harness.poll() is None:
+            time.sleep(0.05)
+        assert harness.poll() is None, "the sweep ended before it could be killed"
+        family = [p for p in _descendants(harness.pid) if _alive(p)]
+        assert len(family) >= 4  # two Dask workers, each with its case worker
+        harness.send_signal(signal.SIGKILL)
+        harness.wait(30)
+        deadline = time.monotonic() + 20
+        while any(_alive(p) for p in family) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not [p for p in family if _alive(p)], "processes outlived the harness"
+    finally:
+        if harness.poll() is None:
+            harness.kill()
