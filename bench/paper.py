@@ -59,13 +59,20 @@ def paper(out: Path) -> pd.DataFrame:
     sweep.to_csv(out / "z_sweep.csv", index=False, float_format="%.6g")
     (out / "z_sweep.md").write_text(_markdown(sweep))
 
+    with plt.rc_context(plots.PAPER_STYLE):  # a journal's text sizes at its column widths
+        _figures(out, prob, motion, runs, dofs)
+    print(_markdown(table))
+    return table
+
+
+def _figures(out: Path, prob, motion, runs: dict, dofs) -> None:
     best = runs[("interval", True)]
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig, ax = plt.subplots(figsize=(plots.SINGLE_COLUMN_IN, 2.6))
     plots.trajectories(ax, motion.t_s, np.degrees(motion.q_rad), np.degrees(best.q_rad), dofs)
-    ax.set_title("Fig. 2 analogue: salute, pinv, interval accelerations, with correction")
+    ax.set_title("Fig. 2 analogue: salute, pinv (interval, corrected)")
     plots.save(fig, out, "fig2_trajectories")
 
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig, ax = plt.subplots(figsize=(plots.SINGLE_COLUMN_IN, 2.6))
     for (mode, corr), res in runs.items():
         rms = np.sqrt(np.nanmean(res.error_deg(motion) ** 2, axis=1))
         ax.plot(motion.t_s, rms, label=f"{mode}, correction {'on' if corr else 'off'}")
@@ -73,7 +80,7 @@ def paper(out: Path) -> pd.DataFrame:
     ax.set_yscale("log")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("RMS error over the 5 DOF (deg)")
-    ax.legend(fontsize=7)
+    ax.legend()
     ax.set_title("Fig. 3 analogue")
     plots.save(fig, out, "fig3_rms_error")
 
@@ -81,12 +88,10 @@ def paper(out: Path) -> pd.DataFrame:
     long = pd.DataFrame({"t_s": np.repeat(motion.t_s, data.n_muscles),
                          "muscle": np.tile(np.array(data.muscle_names), motion.n_frames),
                          "stress_Ncm2": best.sigma_Ncm2.ravel()})
-    fig, ax = plt.subplots(figsize=(8, 5))
+    fig, ax = plt.subplots(figsize=(plots.DOUBLE_COLUMN_IN, 3.0))
     plots.stresses(ax, long, dict(zip(data.muscle_names, data.pcsa_cm2)), data.max_stress_Ncm2)
     ax.set_title("Fig. 4 analogue: pinv stresses (interval, with correction)")
     plots.save(fig, out, "fig4_stresses")
-    print(_markdown(table))
-    return table
 
 
 def z_sweep(prob, values=(10.0, 100.0, 1e3, 1e4, 1e6, np.inf)) -> pd.DataFrame:

@@ -28,20 +28,46 @@ def plotted(backend: str, all_backends: bool = False) -> bool:
     return all_backends or backend in PRIMARY_BACKENDS or backend in DISTINCT_BACKENDS
 
 
-def stresses(ax, df: pd.DataFrame, pcsa_cm2: dict | None = None, max_stress_Ncm2: float | None = None) -> None:
+#: Text sizes for a journal's figure (pt): nothing below 7 at the printed width.
+PAPER_STYLE = {"font.size": 7, "axes.labelsize": 7, "axes.titlesize": 8, "xtick.labelsize": 7,
+               "ytick.labelsize": 7, "legend.fontsize": 7, "legend.title_fontsize": 7, "figure.titlesize": 8,
+               "lines.linewidth": 1.0, "axes.linewidth": 0.6}
+#: Printed widths (in): a single journal column, and the full page width.
+SINGLE_COLUMN_IN, DOUBLE_COLUMN_IN = 3.5, 7.0
+#: In a stress plot, this many muscles (largest peak stress) get a colour and a legend entry.
+NAMED_MUSCLES = 8
+
+
+def figure(ncols: int = 1, width_in: float = SINGLE_COLUMN_IN, height_in: float = 2.4, **kw):
+    """A figure at a printed width, in the paper style (see :data:`PAPER_STYLE`)."""
+    with plt.rc_context(PAPER_STYLE):
+        return plt.subplots(1, ncols, figsize=(width_in, height_in), **kw)
+
+
+def stresses(ax, df: pd.DataFrame, pcsa_cm2: dict | None = None, max_stress_Ncm2: float | None = None,
+             named: int = NAMED_MUSCLES) -> None:
     """Fig. 4 style: each muscle's stress over time, in % of the model's sigma_max where it is
-    given (the manifest's), else in N/cm² (one case)."""
+    given (the manifest's), else in N/cm² (one case).  The ``named`` muscles with the largest peak
+    stress get a colour and a legend entry; the others are thin grey lines (legend: how many)."""
     df = df[df.groupby("muscle")["stress_Ncm2"].transform(lambda s: s.notna().any())]  # this model's muscles
-    for i, (muscle, g) in enumerate(df.groupby("muscle", sort=False)):
-        label = f"{muscle} ({pcsa_cm2[muscle]:.1f})" if pcsa_cm2 else muscle
-        style = ("-", "--", ":")[(i // 10) % 3]  # ten colours, so every ten muscles change dash
-        y = 100 * g["stress_Ncm2"] / max_stress_Ncm2 if max_stress_Ncm2 else g["stress_Ncm2"]
-        ax.plot(g["t_s"], y, lw=0.9, ls=style, label=label)
+    peak = df.groupby("muscle", sort=False)["stress_Ncm2"].max().sort_values(ascending=False)
+    top = list(peak.index[:named])
+    rest = [m for m in peak.index if m not in top]
+    scale = (100.0 / max_stress_Ncm2) if max_stress_Ncm2 else 1.0
+    for muscle in rest:
+        g = df[df["muscle"] == muscle]
+        ax.plot(g["t_s"], scale * g["stress_Ncm2"], lw=0.5, color="0.75", zorder=1)
+    for i, muscle in enumerate(top):
+        g = df[df["muscle"] == muscle]
+        label = f"{muscle} ({pcsa_cm2[muscle]:.1f})" if pcsa_cm2 and muscle in pcsa_cm2 else muscle
+        ax.plot(g["t_s"], scale * g["stress_Ncm2"], lw=1.0, color=f"C{i % 10}", label=label, zorder=2)
+    if rest:
+        ax.plot([], [], lw=0.5, color="0.75", label=f"{len(rest)} others")
     ax.set_xlabel("time (s)")
     ax.set_ylabel(f"stress (% of {max_stress_Ncm2:g} N/cm²)" if max_stress_Ncm2 else "stress (N/cm²)")
     # beside the axes, never over the data
-    ax.legend(fontsize=5, ncol=1 if df["muscle"].nunique() <= 16 else 2, loc="upper left", bbox_to_anchor=(1.01, 1.0),
-              title="muscle (PCSA cm²)", title_fontsize=6, borderaxespad=0.0)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), title="muscle (PCSA cm²)", borderaxespad=0.0,
+              frameon=False)
 
 
 def tracking_error(ax, frames: pd.DataFrame, dofs: list[str]) -> None:
@@ -57,7 +83,7 @@ def tracking_error(ax, frames: pd.DataFrame, dofs: list[str]) -> None:
     ax.set_yscale("log")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("RMS error over DOF (deg)")
-    ax.legend(fontsize=6)
+    ax.legend()
 
 
 def trajectories(ax, t_s, q_desired_deg, q_sim_deg, dofs) -> None:
@@ -67,34 +93,49 @@ def trajectories(ax, t_s, q_desired_deg, q_sim_deg, dofs) -> None:
         ax.plot(t_s, q_desired_deg[:, j], ls="--", color=line.get_color(), lw=0.8)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("angle (deg); dashed = desired")
-    ax.legend(fontsize=7)
+    ax.legend()
+
+
+#: Marker of each mode in the cost-vs-runtime figure.
+MODE_MARKERS = {"open_loop": "o", "tracking": "s", "trajectory": "^"}
+#: Statuses drawn as answers (the others: failed, at their time, with no gap).
+ANSWERED = ("ok", "partial", "unconverged", "infeasible_frames")
 
 
 def cost_vs_runtime(axes, summary: pd.DataFrame) -> None:
-    """Every case of one problem, one row each (``solver[backend] mode``, fastest first): its
-    solve time for the whole motion (left, log scale) and its gap to the exact optimum of
-    the p = 2 criterion (right, %), so that every backend is named and no label overlaps."""
+    """Two panels, one row per case of one problem (``solver[backend] mode``, slowest first): its
+    solve time for the whole motion (left, log scale) and its gap to the exact optimum of the
+    p = 2 criterion (right, %).  The marker gives the mode (circle open loop, square tracking,
+    triangle trajectory); a case that failed is a grey cross at its time, labelled with its status,
+    and has no gap; cases without a time (skipped) are left out."""
     ax_t, ax_g = axes
-    s = summary[summary["time_solve_s"].notna() & summary["status"].isin(["ok", "partial", "unconverged",
-                                                                           "infeasible_frames"])]
-    s = s.sort_values("time_solve_s", ascending=False)
+    s = summary[summary["time_solve_s"].notna()].sort_values("time_solve_s", ascending=False)
     y = np.arange(len(s))
-    colours = {m: c for m, c in zip(("open_loop", "tracking", "trajectory"), ("C0", "C1", "C2"))}
-    col = [colours.get(m, "C7") for m in s["mode"]]
-    ax_t.scatter(s["time_solve_s"], y, c=col, s=14)
+    answered = s["status"].isin(ANSWERED).to_numpy()
+    for mode, marker in MODE_MARKERS.items():
+        pick = (s["mode"] == mode).to_numpy() & answered
+        ax_t.scatter(s["time_solve_s"][pick], y[pick], marker=marker, s=12, color="C0")
+        ax_g.scatter(s["gap_p2_pct"][pick], y[pick], marker=marker, s=12, color="C0")
+    ax_t.scatter(s["time_solve_s"][~answered], y[~answered], marker="x", s=14, color="0.45")
+    labels = [_case_label(r) + ("" if r["status"] == "ok" else f" ({r['status']})") for _, r in s.iterrows()]
+    ax_t.set_yticks(y, labels)
+    for tick, ok in zip(ax_t.get_yticklabels(), answered):
+        if not ok:
+            tick.set_color("0.45")
     ax_t.set_xscale("log")
-    ax_t.set_yticks(y, [_case_label(r) + ("" if r["status"] == "ok" else f" ({r['status']})")
-                        for _, r in s.iterrows()], fontsize=5)
     ax_t.set_xlabel("solve time, whole motion (s)")
-    ax_g.scatter(s["gap_p2_pct"], y, c=col, s=14)
     ax_g.set_xscale("symlog", linthresh=1e-3)
     ax_g.axvline(0.0, color="0.6", lw=0.6)
     ax_g.set_xlabel("gap to the exact optimum, p = 2 (%)")
     for ax in axes:
         ax.grid(True, axis="x", lw=0.3, alpha=0.5)
         ax.set_ylim(-0.8, len(s) - 0.2)
-    handles = [plt.Line2D([], [], ls="", marker="o", color=c, label=m) for m, c in colours.items()]
-    ax_g.legend(handles=handles, fontsize=6, loc="lower right")
+    handles = [plt.Line2D([], [], ls="", marker=mk, color="C0", label=m.replace("_", " "))
+               for m, mk in MODE_MARKERS.items()]
+    handles.append(plt.Line2D([], [], ls="", marker="x", color="0.45", label="failed (no gap)"))
+    ax_g.margins(x=0.08)
+    ax_g.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.12 - 1.2 / max(len(s), 8)), ncol=4,
+                frameon=False)  # below the axes: never over a point
 
 
 def active_counts(ax, frames: pd.DataFrame) -> None:
@@ -106,17 +147,27 @@ def active_counts(ax, frames: pd.DataFrame) -> None:
     ax.set_xlabel("time (s)")
     ax.set_ylabel("active muscles")
     if ax.get_legend_handles_labels()[0]:
-        ax.legend(fontsize=7)
+        ax.legend()
 
 
 def pinv_gap(ax, frames: pd.DataFrame) -> None:
-    """Per-frame gap of pinv to the exact bounded optimum (p = 2), open loop and tracking."""
-    for mode, g in frames[frames["solver"] == "pinv"].groupby("mode"):
-        ax.plot(g["t_s"], g["gap_p2_pct"], label=mode, lw=1)
+    """Per-frame gap of pinv to the exact bounded optimum (p = 2): one line per backend and mode,
+    each over its own frames in time order."""
+    pinv = frames[frames["solver"] == "pinv"]
+    for (backend, mode), g in pinv.groupby(["backend", "mode"], sort=False):
+        g = g.sort_values("t_s")
+        ax.plot(g["t_s"], g["gap_p2_pct"], label=f"{backend}, {mode.replace('_', ' ')}", lw=1)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("pinv gap to exact optimum, p = 2 (%)")
     if ax.get_legend_handles_labels()[0]:
-        ax.legend(fontsize=7)
+        ax.legend()
+
+
+def failed_title(title: str, summary_rows: pd.DataFrame) -> str:
+    """A plot's title, with "failed" (or the status) when its case did not pass the certificate."""
+    statuses = set(summary_rows["status"]) if len(summary_rows) else {"ok"}
+    bad = sorted(st for st in statuses if st != "ok")
+    return title + (f" [{', '.join(bad)}]" if bad else "")
 
 
 def save(fig, out: Path, name: str) -> None:
@@ -127,16 +178,23 @@ def save(fig, out: Path, name: str) -> None:
 
 def save_all(out: Path, summary: pd.DataFrame, frames: pd.DataFrame, stresses_df: pd.DataFrame,
              dofs: list[str], pcsa: dict, all_backends: bool = False, models: dict | None = None) -> list[str]:
-    """All standard plots, per problem; returns the file stems written.  Per-case plots are
-    made for the plotted backends (:func:`plotted`), or with ``all_backends`` for every one.
-    ``models``: each problem's own coordinates and PCSA (the manifest's), where problems differ."""
+    """All standard plots, per problem, at a journal's printed widths and text sizes
+    (:data:`PAPER_STYLE`); returns the file stems written.  Per-case plots are made for the
+    plotted backends (:func:`plotted`), or with ``all_backends`` for every one.  ``models``: each
+    problem's own coordinates and PCSA (the manifest's), where problems differ."""
+    with plt.rc_context(PAPER_STYLE):
+        return _save_all(out, summary, frames, stresses_df, dofs, pcsa, all_backends, models)
+
+
+def _save_all(out, summary, frames, stresses_df, dofs, pcsa, all_backends, models) -> list[str]:
     written = []
     all_dofs, all_pcsa = dofs, pcsa
     for prob, fr in frames.groupby("problem", sort=False):
         own = (models or {}).get(prob, {})
         dofs, pcsa = own.get("dofs", all_dofs), own.get("pcsa_cm2", all_pcsa)
         rows = summary[summary["problem"] == prob]
-        fig, axes = plt.subplots(1, 2, figsize=(9, 1.2 + 0.13 * max(len(rows), 8)), sharey=True)
+        shown = int(rows["time_solve_s"].notna().sum())
+        fig, axes = plt.subplots(1, 2, figsize=(DOUBLE_COLUMN_IN, 0.9 + 0.14 * max(shown, 8)), sharey=True)
         cost_vs_runtime(axes, rows)
         fig.suptitle(f"{prob}: time and cost of every case")
         save(fig, out, f"cost_vs_runtime_{prob}")
@@ -144,14 +202,14 @@ def save_all(out: Path, summary: pd.DataFrame, frames: pd.DataFrame, stresses_df
         for name, fn in (("active_counts", active_counts), ("pinv_gap", pinv_gap)):
             if name == "pinv_gap" and not fr["gap_p2_pct"][fr["solver"] == "pinv"].notna().any():
                 continue  # no pinv frames here (skipped where lb != 0): no empty plot
-            fig, ax = plt.subplots(figsize=(7, 3.5))
+            fig, ax = plt.subplots(figsize=(SINGLE_COLUMN_IN, 2.4))
             fn(ax, fr)
             ax.set_title(prob)
             save(fig, out, f"{name}_{prob}")
             written.append(f"{name}_{prob}")
         tr = fr[fr["mode"] == "tracking"]
         if len(tr):
-            fig, ax = plt.subplots(figsize=(7, 3.5))
+            fig, ax = plt.subplots(figsize=(SINGLE_COLUMN_IN, 2.4))
             tracking_error(ax, tr, dofs)
             ax.set_title(f"{prob}: tracking error")
             save(fig, out, f"tracking_error_{prob}")
@@ -160,20 +218,22 @@ def save_all(out: Path, summary: pd.DataFrame, frames: pd.DataFrame, stresses_df
         for (solver, backend, mode), g in st.groupby(["solver", "backend", "mode"], sort=False):
             if not plotted(backend, all_backends):
                 continue
-            fig, ax = plt.subplots(figsize=(9, 4.5))
+            fig, ax = plt.subplots(figsize=(DOUBLE_COLUMN_IN, 2.8))
             stresses(ax, g, pcsa, own.get("max_stress_Ncm2"))
-            ax.set_title(f"{prob}: {solver}[{backend}] {mode}")
+            case_rows = rows[(rows["solver"] == solver) & (rows["backend"] == backend) & (rows["mode"] == mode)]
+            ax.set_title(failed_title(f"{prob}: {solver}[{backend}] {mode}", case_rows))
             stem = f"stresses_{prob}_{solver}_{mode}" + ("" if backend in PRIMARY_BACKENDS else f"_{backend}")
             save(fig, out, stem)
             written.append(stem)
         pin = fr[(fr["solver"] == "pinv") & (fr["mode"] == "tracking")]
+        pin = pin[pin["backend"] == pin["backend"].iloc[0]] if len(pin) else pin  # one backend's run
         if len(pin) and f"q_{dofs[0]}_rad" in pin:
             qs = np.degrees(pin[[f"q_{d}_rad" for d in dofs]].to_numpy())
             qd = qs - pin[[f"err_{d}_deg" for d in dofs]].to_numpy()
             t = pin["t_s"].to_numpy()
-            fig, ax = plt.subplots(figsize=(7, 4))
+            fig, ax = plt.subplots(figsize=(SINGLE_COLUMN_IN, 2.6))
             trajectories(ax, t, qd, qs, dofs)
-            ax.set_title(f"{prob}: pinv tracking")
+            ax.set_title(f"{prob}: pinv[{pin['backend'].iloc[0]}] tracking")
             save(fig, out, f"trajectories_{prob}")
             written.append(f"trajectories_{prob}")
     return written

@@ -154,6 +154,8 @@ def build(out: Path, with_plots: bool = True, all_backends: bool = False, progre
                   f"- active-muscle threshold: {man.get('settings', {}).get('active_threshold_Ncm2')} N/cm²",
                   f"- tracking: {man.get('settings', {}).get('tracking')}", ""]
     cols = [c for c in report_columns() if c in summary]
+    params = [c for c in summary.columns if c.startswith("param_")]  # a sweep's rows differ by these
+    cols = cols[:4] + params + cols[4:]
     for prob, g in summary.groupby("problem", sort=False):
         lines += [f"## {prob}", "", _table(g[cols]), ""]
     failed = summary[summary["status"] != "ok"]

@@ -232,30 +232,63 @@ def expand(spec: dict, base_settings: dict, problems: list[str] | None = None) -
     return cases
 
 
-def plot_metric(ax, summary, metric: str, param: str) -> None:
+#: Units of setting names by their ending (a setting's unit is in its name, as every name's here).
+_UNIT_SUFFIXES = (("_Ncm2", "N/cm²"), ("_kg", "kg"), ("_s", "s"), ("_deg", "deg"), ("_hz", "Hz"), ("_rad_s", "rad/s"),
+                  ("_Nm", "N m"))
+
+
+def axis_label(key: str) -> str:
+    """A setting's axis label: its key, with the unit its name carries (``pinv.xi_Ncm2`` ->
+    ``pinv.xi (N/cm²)``); a dimensionless one as it is."""
+    for suffix, unit in sorted(_UNIT_SUFFIXES, key=lambda su: -len(su[0])):
+        if key.endswith(suffix):
+            return f"{key[: -len(suffix)]} ({unit})"
+    return key
+
+
+def metric_label(metric: str, words: dict) -> str:
+    """A metric's axis label from the glossary: its name and the unit the glossary gives."""
+    import re
+
+    text = words.get(metric, "")
+    unit = re.search(r"\(([^()]*)\)\s*$", text)
+    return f"{metric} ({unit.group(1)})" if unit else metric
+
+
+def plot_metric(ax, summary, metric: str, param: str, words: dict | None = None) -> None:
     """One metric of a sweep against one parameter (``param_<key>`` column): per problem and
-    method[backend] the median over the other parameters, their range shaded (cases not
-    ``ok`` left out)."""
+    method[backend] the median over the other parameters as a line, their range as a band (named
+    in the legend); axes labelled with units (the glossary's, the setting name's); cases not
+    ``ok`` left out."""
+    from matplotlib.patches import Patch
+
     col = f"param_{param}"
     if col not in summary or metric not in summary:
         raise UsageError(f"plot: no column '{metric}' or '{col}' in the sweep's summary")
     ok = summary[(summary["status"] == "ok") & summary[col].notna()].copy()
     ok[col] = ok[col].astype(float)
     ok[metric] = ok[metric].astype(float)
+    banded = False
     for (prob, method, backend), g in ok.groupby(["problem", "solver", "backend"], sort=False):
         # over the sweep's other parameters: the median, and their range as a band
         stats = g.groupby(col)[metric].agg(["median", "min", "max"]).sort_index()
         line, = ax.plot(stats.index, stats["median"], marker="o", ms=3, lw=1, label=f"{prob}: {method}[{backend}]")
         if (stats["max"] > stats["min"]).any():
             ax.fill_between(stats.index, stats["min"], stats["max"], color=line.get_color(), alpha=0.15, lw=0)
-    ax.set_xlabel(param)
-    ax.set_ylabel(metric)
+            banded = True
+    ax.set_xlabel(axis_label(param))
+    ax.set_ylabel(metric_label(metric, words or {}))
+    ax.set_title(f"{metric} against {param} (median over the other parameters)")
     values = ok[col].astype(float)
     if len(values) and values.min() > 0 and values.max() / values.min() > 50:
         ax.set_xscale("log")
     ax.grid(True, lw=0.3, alpha=0.5)
-    if len(ok):
-        ax.legend(fontsize=6)
+    handles, labels = ax.get_legend_handles_labels()
+    if banded:
+        handles.append(Patch(color="0.5", alpha=0.3, lw=0))
+        labels.append("band: range over the other parameters")
+    if handles:
+        ax.legend(handles, labels)
 
 
 def write_plots(out: Path, summary, plots: list) -> list[Path]:
@@ -264,10 +297,15 @@ def write_plots(out: Path, summary, plots: list) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from bench.metrics import glossary
+    from bench.plots import PAPER_STYLE, SINGLE_COLUMN_IN
+
+    words = glossary([])
     written = []
     for metric, param in plots:
-        fig, ax = plt.subplots(figsize=(6.5, 4))
-        plot_metric(ax, summary, metric, param)
+        with plt.rc_context(PAPER_STYLE):
+            fig, ax = plt.subplots(figsize=(SINGLE_COLUMN_IN * 1.5, 3.2))
+            plot_metric(ax, summary, metric, param, words)
         fig.tight_layout()
         path = out / f"sweep_{metric}_vs_{param.replace('.', '_')}.png"
         fig.savefig(path, dpi=130)

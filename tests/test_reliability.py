@@ -820,3 +820,13 @@ def test_embedded_dask_workers_and_their_case_workers_die_with_the_harness(tmp_p
     finally:
         if harness.poll() is None:
             harness.kill()
+
+
+@pytest.mark.parametrize("address, words", [("notanaddress", ["not a Dask scheduler address"]),
+                                            ("tcp://127.0.0.1", ["port"]),
+                                            (None, ["cannot connect"])])
+def test_a_scheduler_that_is_not_there_is_one_line(tmp_path, capsys, address, words):
+    address = address or f"tcp://127.0.0.1:{_free_port()}"  # nothing listens there
+    out = tmp_path / "out"
+    _refused(["sweep", "z_and_load", "--scheduler", address, "--out", str(out)], capsys, *words, out=out)
+    _refused(["all", "--quick", "--scheduler", address, "--out", str(out)], capsys, *words, out=out)

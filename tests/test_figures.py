@@ -1,0 +1,138 @@
+"""Every figure type rendered on a small run and checked for what can be checked without eyes:
+text sizes at a journal's printed width, one line per backend in the pinv-gap plot, failed rows
+present and named, failed cases' plots titled so, sweep axes labelled with units."""
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+import pytest  # noqa: E402
+from matplotlib.text import Text  # noqa: E402
+
+from bench import plots  # noqa: E402
+from bench.cases import Case  # noqa: E402
+from bench.cli import run_cases  # noqa: E402
+from bench.report import build  # noqa: E402
+from bench.settings import default_settings  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("figures")
+    cases = [Case("salute", "pinv", "numba", "open_loop"), Case("salute", "pinv", "numba", "tracking"),
+             Case("salute", "pinv", "numpy", "open_loop"), Case("salute", "qp_bounded", "dual_newton", "open_loop"),
+             Case.make("salute", "qp_nonneg", "dual_newton", "open_loop", {"reserve_weight": 0.001})]  # fails
+    run_cases(cases, out, default_settings(), resume=False, write_stresses=True, progress=False)
+    return out, cases
+
+
+@pytest.fixture
+def captured(monkeypatch):
+    """Every figure save_all writes, kept (name -> figure) before it is closed."""
+    seen = {}
+    real = plots.save
+
+    def keep(fig, out, name):
+        seen[name] = fig
+        fig.canvas.draw()  # lay out the text as it is printed
+        seen[name + ":texts"] = [(t.get_text(), t.get_fontsize()) for t in fig.findobj(Text)
+                                 if t.get_visible() and t.get_text().strip()]
+        seen[name + ":width"] = fig.get_size_inches()[0]
+        real(fig, out, name)
+
+    monkeypatch.setattr(plots, "save", keep)
+    return seen
+
+
+def test_every_figure_is_legible_at_its_printed_width(small_run, captured):
+    out, _ = small_run
+    build(out, with_plots=True)
+    names = [k for k in captured if ":" not in k]
+    assert {"cost_vs_runtime_salute", "pinv_gap_salute", "active_counts_salute", "tracking_error_salute",
+            "trajectories_salute", "stresses_salute_pinv_open_loop"} <= set(names)
+    for name in names:
+        width = captured[name + ":width"]
+        assert width <= plots.DOUBLE_COLUMN_IN + 1e-9, (name, width)
+        small = [(text, size) for text, size in captured[name + ":texts"] if size < 7]
+        assert not small, (name, small[:5])
+
+
+def test_pinv_gap_draws_one_line_per_backend_and_mode_in_time_order(small_run):
+    from bench.store import Store
+
+    out, _ = small_run
+    frames = Store(out).frames()
+    fig, ax = plots.figure()
+    plots.pinv_gap(ax, frames)
+    pairs = frames[frames["solver"] == "pinv"].groupby(["backend", "mode"]).ngroups
+    assert pairs == 3 and len(ax.lines) == pairs
+    for line in ax.lines:
+        assert np.all(np.diff(line.get_xdata()) > 0), f"{line.get_label()} jumps back in time"
+    assert sorted(line.get_label() for line in ax.lines) == ["numba, open loop", "numba, tracking",
+                                                             "numpy, open loop"]
+
+
+def test_cost_vs_runtime_shows_failed_rows_as_failed(small_run):
+    out, cases = small_run
+    summary = pd.read_csv(out / "summary.csv")
+    failed = summary[summary["status"] == "failed"]
+    assert len(failed) == 1
+    fig, axes = plots.plt.subplots(1, 2, sharey=True)
+    plots.cost_vs_runtime(axes, summary)
+    labels = [t.get_text() for t in axes[0].get_yticklabels()]
+    assert len(labels) == summary["time_solve_s"].notna().sum()
+    assert any("qp_nonneg" in lb and "(failed)" in lb for lb in labels)
+    markers = {c.get_paths()[0].vertices.shape[0] for c in axes[0].collections if len(c.get_offsets())}
+    assert len(markers) >= 2  # circles and the failed rows' crosses differ
+    legend = [t.get_text() for t in axes[1].get_legend().get_texts()]
+    assert legend == ["open loop", "tracking", "trajectory", "failed (no gap)"]
+
+
+def test_a_failed_case_plot_says_failed(small_run, captured):
+    out, _ = small_run
+    build(out, with_plots=True)
+    titles = [text for text, _ in captured["stresses_salute_qp_nonneg_open_loop:texts"]]
+    assert any("qp_nonneg" in t and "failed" in t for t in titles)
+    assert not any("failed" in t for t, _ in captured["stresses_salute_qp_bounded_open_loop:texts"])
+
+
+def test_stress_plot_names_the_muscles_that_matter_and_greys_the_rest(small_run):
+    from bench.store import Store, stresses_long
+
+    out, cases = small_run
+    frames = Store(out).frames()
+    muscles = [c[len("stress_"):-len("_Ncm2")] for c in frames.columns if c.startswith("stress_")]
+    long = stresses_long(frames[frames["case_id"] == cases[3].id], muscles)
+    fig, ax = plots.figure(width_in=plots.DOUBLE_COLUMN_IN)
+    plots.stresses(ax, long, None, 31.39)
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert len(labels) == plots.NAMED_MUSCLES + 1 and labels[-1] == f"{30 - plots.NAMED_MUSCLES} others"
+    peak = long.groupby("muscle")["stress_Ncm2"].max().sort_values(ascending=False)
+    assert labels[:plots.NAMED_MUSCLES] == list(peak.index[:plots.NAMED_MUSCLES])
+
+
+def test_sweep_plot_axes_carry_units_and_the_band_is_named():
+    from bench.metrics import glossary
+    from bench.sweep import axis_label, metric_label, plot_metric
+
+    assert axis_label("pinv.xi_Ncm2") == "pinv.xi (N/cm²)" and axis_label("problem.load_kg") == "problem.load (kg)"
+    assert axis_label("pinv.Z") == "pinv.Z"
+    words = glossary([])
+    assert metric_label("gap_p2_pct", words) == "gap_p2_pct (%)"
+    rows = [{"problem": "salute", "solver": "pinv", "backend": "numba", "status": "ok", "param_pinv.Z": z,
+             "param_problem.load_kg": load, "gap_p2_pct": 0.1 * load + 1 / z}
+            for z in (10.0, 1000.0) for load in (0.0, 2.0)]
+    fig, ax = plots.figure()
+    plot_metric(ax, pd.DataFrame(rows), "gap_p2_pct", "pinv.Z", words)
+    assert ax.get_xlabel() == "pinv.Z" and ax.get_ylabel() == "gap_p2_pct (%)" and ax.get_title()
+    assert "band: range over the other parameters" in [t.get_text() for t in ax.get_legend().get_texts()]
+
+
+def test_sweep_report_table_shows_the_parameters(tmp_path):
+    cases = [Case.make("salute", "pinv", "numpy", "open_loop", {"pinv.Z": z}) for z in (10.0, 1000.0)]
+    run_cases(cases, tmp_path, default_settings(), resume=False, write_stresses=False, progress=False)
+    text = build(tmp_path, with_plots=False).read_text()
+    header = next(line for line in text.splitlines() if line.startswith("| problem"))
+    assert "param_pinv.Z" in header
