@@ -5,7 +5,8 @@ filter, in one schema::
     [[problem]]                          # one table per problem
     name = "gait"                        # default: the model file's stem
     model = "subject01.osim"             # paths are relative to this file
-    motion = "subject01_walk_IK.mot"     # coordinates (.mot/.sto), degrees or radians
+    motion = "subject01_walk_IK.mot"     # coordinates (.mot/.sto), degrees or radians; a path may start
+                                         # with ${REDUNDANCY_BENCH_SHARED} (problems/shared_data.py)
     lowpass_hz = 6.0                     # default: no filter (OpenSim's default)
     start_s = 0.6                        # default: the motion's own window
     end_s = 1.8
@@ -27,6 +28,7 @@ import tomllib
 from pathlib import Path
 
 from problems.errors import UsageError
+from problems.shared_data import expand
 
 KEYS = {"name": str, "model": str, "motion": str, "lowpass_hz": (int, float), "start_s": (int, float),
         "end_s": (int, float), "external_loads": str, "actuators": str, "min_control": (int, float),
@@ -72,7 +74,7 @@ def read(path: Path | str, skip_absent: bool = False) -> dict[str, dict]:
             kind = KEYS[key]
             if not isinstance(value, kind) or (kind is not bool and isinstance(value, bool)):
                 raise UsageError(f"{where}: '{key}' has the wrong type ({type(value).__name__})")
-        files = {key: (path.parent / table[key]) for key in PATH_KEYS if key in table}
+        files = {key: (path.parent / expand(table[key])) for key in PATH_KEYS if key in table}
         name = table.get("name") or Path(table["model"]).stem
         absent = [str(f) for f in files.values() if not f.exists()]
         if skip_absent and absent:

@@ -17,14 +17,15 @@ from problems import opensim_tool
 from problems.errors import UsageError
 from problems.osim_export import write_osim
 from problems.osim_problem import OsimProblem, OsimSource, build_terms, frames_from_terms, terms_at_states
+from problems.shared_data import WHERE, shared_root
 from solvers.registry import get_method
 
 pytestmark = pytest.mark.skipif(not opensim_tool.available(), reason="OpenSim is not installed (pip install opensim)")
 
-ARM26 = Path(__file__).resolve().parents[2] / "shared" / "opensim-models" / "arm26"
+ARM26 = shared_root() / "opensim-models" / "arm26"
 needs_arm26 = pytest.mark.skipif(
     not (ARM26 / "arm26.osim").is_file(),
-    reason=f"OpenSim's arm26 example is not at {ARM26} (reference data beside the project)")
+    reason=f"OpenSim's arm26 example is not at {ARM26} " + WHERE)
 
 
 @pytest.fixture(scope="module")
@@ -201,11 +202,11 @@ def test_min_control_zero_lets_the_pseudoinverse_run(tmp_path):
     assert row["gap_p2_pct"] > -0.01
 
 
-MOBL = Path(__file__).resolve().parents[2] / "shared" / "reference-models" / "MoBL_ARMS_tutorial_33"
+MOBL = shared_root() / "reference-models" / "MoBL_ARMS_tutorial_33"
 
 
 @pytest.mark.skipif(not (MOBL / "MoBL_ARMS_module6_7_CMC.osim").is_file(),
-                    reason=f"MoBL-ARMS is not at {MOBL} (reference data beside the project)")
+                    reason=f"MoBL-ARMS is not at {MOBL} " + WHERE)
 @needs_arm26
 def test_a_model_with_coupled_coordinates_is_refused_naming_the_constraint(tmp_path, capsys):
     code = main(["run", "--osim", str(MOBL / "MoBL_ARMS_module6_7_CMC.osim"), "--motion",
@@ -215,10 +216,10 @@ def test_a_model_with_coupled_coordinates_is_refused_naming_the_constraint(tmp_p
     assert not (tmp_path / "o").exists()
 
 
-GAIT = Path(__file__).resolve().parents[2] / "shared" / "opensim-models" / "gait10dof18musc"
+GAIT = shared_root() / "opensim-models" / "gait10dof18musc"
 needs_gait = pytest.mark.skipif(
     not (GAIT / "subject01.osim").is_file(),
-    reason=f"OpenSim's gait10dof18musc example is not at {GAIT} (reference data beside the project)")
+    reason=f"OpenSim's gait10dof18musc example is not at {GAIT} " + WHERE)
 
 
 def _gait(**extra) -> OsimSource:

@@ -1,16 +1,16 @@
 """Our fixed-via-point paths against the wrapped MoBL-ARMS reference (OpenSim, ../shared)."""
 
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from problems import opensim_tool
+from problems.shared_data import WHERE, shared_root
 
-REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference-models"
+REFERENCE = shared_root() / "reference-models"
 
 pytestmark = [
-    pytest.mark.skipif(not REFERENCE.exists(), reason=f"reference models not found at {REFERENCE}"),
+    pytest.mark.skipif(not REFERENCE.exists(), reason=f"reference models not found at {REFERENCE} " + WHERE),
     pytest.mark.skipif(not opensim_tool.available(), reason="OpenSim is not installed"),
 ]
 
