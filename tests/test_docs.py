@@ -1,0 +1,97 @@
+"""The docs cannot drift from the code: every ``python -m bench ...`` command quoted in README.md and
+docs/ parses with the suite's own argument parser (synopses with their placeholders filled in), and
+every relative link or image resolves."""
+
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+
+from bench.cli import build_parser
+
+ROOT = Path(__file__).resolve().parents[1]
+PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+#: A value for each placeholder a synopsis uses, of the type its option wants.
+PLACEHOLDERS = {"N": "2", "S": "1.0", "F": "6.0", "E": "2.0", "A": "0.0", "W": "1.0", "K": "5", "Z": "1000",
+                "XI": "-0.01", "P": "salute", "B": "numba", "M": "open_loop", "DIR": "/tmp/x", "SPEC": "z_and_load",
+                "ADDRESS": "tcp://localhost:8786", "KEY=VALUE": "pinv.Z=10", "MODULE": "my_methods",
+                "STUDY": "p_criterion", "M.osim": "m.osim", "ik.mot": "ik.mot", "F.npz": "f.npz", "T": "tiny.toml",
+                "P.toml": "p.toml", "FILE": "f.sto"}
+
+
+def _quoted_commands(text: str) -> list[str]:
+    """``python -m bench ...`` in inline code and in code blocks (one per line, comments and
+    shell chains cut)."""
+    found, prose, shell = [], [], None
+    for line in re.sub(r"\\\n\s*", " ", text).splitlines():  # shell continuation lines joined
+        fence = re.match(r"\s*```(\w*)", line)
+        if fence:
+            shell = None if shell is not None else fence.group(1) in ("", "bash", "sh", "console")
+            continue
+        if shell is None:
+            prose.append(line)
+        elif shell:
+            for part in re.split(r"&&|;|\|\|", line.split(" #")[0]):
+                part = part.strip()
+                if "python -m bench" in part:
+                    found.append(part[part.index("python -m bench"):])
+    found += re.findall(r"`(python -m bench[^`]*)`", "\n".join(prose))
+    return found
+
+
+def _tokens(command: str) -> list[str]:
+    """A command as the parser gets it: brackets of a synopsis opened, the first of alternatives
+    taken, ``...`` dropped, placeholders filled in."""
+    text = command.replace("\\|", "|")
+    text = re.sub(r"\[([^\[\]]*?)\s*\|[^\[\]]*\]", r"\1", text)  # [a | b] -> a
+    text = text.replace("[", " ").replace("]", " ").replace("...", " ")
+    text = re.sub(r"\s\|\s.*$", "", text)
+    tokens = shlex.split(text)[3:]  # after "python -m bench"
+    return [PLACEHOLDERS.get(t, t) for t in tokens]
+
+
+def _commands():
+    out = []
+    for page in PAGES:
+        for command in _quoted_commands(page.read_text()):
+            out.append(pytest.param(command, id=f"{page.name}: {command[16:60]}"))
+    return out
+
+
+def test_the_docs_quote_commands():
+    assert len(_commands()) >= 30
+
+
+@pytest.mark.parametrize("command", _commands())
+def test_every_quoted_command_parses(command):
+    parser = build_parser()
+    tokens = _tokens(command)
+    subcommands = parser._subparsers._group_actions[0].choices
+    if len(tokens) == 1:  # the command's name in prose (`python -m bench sweep`)
+        assert tokens[0] in subcommands, command
+        return
+    if re.search(r"(^|\s)\.\.\.(\s|$)", command.split("[")[0]):  # elided (`run ... --set X`): its options exist
+        known = {o for a in subcommands[tokens[0]]._actions for o in a.option_strings}
+        assert all(t.split("=")[0] in known for t in tokens[1:] if t.startswith("--")), command
+        return
+    try:
+        parser.parse_args(tokens)
+    except SystemExit as exc:
+        raise AssertionError(f"{command!r} does not parse as {tokens}") from exc
+
+
+def _links():
+    out = []
+    for page in PAGES:
+        text = re.sub(r"^\s*```.*?^\s*```", "", page.read_text(), flags=re.S | re.M)
+        for target in re.findall(r"\]\(([^)\s]+)\)", text):
+            if re.match(r"[a-z]+://|#|mailto:", target):
+                continue
+            out.append(pytest.param(page, target, id=f"{page.name}: {target}"))
+    return out
+
+
+@pytest.mark.parametrize("page, target", _links())
+def test_every_relative_link_resolves(page, target):
+    assert (page.parent / target.split("#")[0]).exists(), f"{page.name} links to {target}, which is not there"
