@@ -549,7 +549,7 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--resume", action="store_true",
                    help="skip cases already stored in OUT/cases/ (without --out: the latest run)")
     add_selector(a, help_default="every default problem (--quick: salute)")
-    a.add_argument("--no-plots", action="store_true")
+    a.add_argument("--no-plots", action="store_true", help="report.md and the tables without the plots")
     a.add_argument("--no-stresses", action="store_true", help="do not store per-muscle stresses")
     a.add_argument("--jobs", type=_positive_int, default=1,
                    help="cases in parallel on a Dask LocalCluster of this many workers (default 1: one at a "
@@ -559,8 +559,8 @@ def build_parser() -> argparse.ArgumentParser:
     a.set_defaults(func=cmd_all)
     r = sub.add_parser("run", help="one case")
     add_selector(r, help_default="none: give one, or --osim/--motion")
-    r.add_argument("--solver", required=True)
-    r.add_argument("--backend")
+    r.add_argument("--solver", required=True, help="the method (python -m bench list names them)")
+    r.add_argument("--backend", help="the method's backend (default: its first, as python -m bench list shows)")
     r.add_argument("--mode", choices=MODES,
                    help="open_loop (default where the method has it), tracking or trajectory (the default of a "
                         "method with that one mode, e.g. dc_p2)")
@@ -587,8 +587,8 @@ def build_parser() -> argparse.ArgumentParser:
     plugin_option(ls)
     ls.set_defaults(func=cmd_list)
     rep = sub.add_parser("report", help="rebuild report.md and plots from a run's results store")
-    rep.add_argument("dir")
-    rep.add_argument("--no-plots", action="store_true")
+    rep.add_argument("dir", help="a run folder (holds cases/ and manifest.json)")
+    rep.add_argument("--no-plots", action="store_true", help="report.md without the plots")
     rep.add_argument("--csv", action="store_true", help="also write frames.csv and the OpenSim .sto/.mot files")
     rep.add_argument("--rescore", action="store_true",
                      help="recompute every metric from the runs stored in DIR (no method runs again)")
@@ -603,15 +603,16 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--model-out", metavar="M.osim", help="write the built-in arm as an OpenSim 4 model (.osim)")
     e.set_defaults(func=cmd_export)
     g = sub.add_parser("regress", help="time a fixed quick set against results/baseline.json")
-    g.add_argument("--baseline", default="results/baseline.json")
+    g.add_argument("--baseline", default="results/baseline.json", help="the baseline's .json (default %(default)s)")
     g.add_argument("--update", action="store_true", help="write (or rewrite) the baseline")
     g.add_argument("--factor", type=_positive_float, default=DEFAULT_FACTOR,
                    help=f"fail when slower by more than this (default {DEFAULT_FACTOR:g})")
-    g.add_argument("--repeats", type=_positive_int, default=7)
+    g.add_argument("--repeats", type=_positive_int, default=7, help="timings per solver; the median counts (default 7)")
     g.add_argument("--busy", action="store_true", help="measure beside one busy process (robustness check)")
     g.set_defaults(func=cmd_regress)
     pf = sub.add_parser("perf", help="measure the speed targets (pinv, QP, p = 3, tracking, collocation)")
-    pf.add_argument("--repeats", type=_positive_int, default=5)
+    pf.add_argument("--repeats", type=_positive_int, default=5,
+                    help="timings per target; the median counts (default 5)")
     pf.add_argument("--collocation", action="store_true", help="also time dc_p2 at 100 and 600 intervals (slow)")
     pf.add_argument("--backends", action="store_true", help="also every QP backend, warm and cold")
     pf.add_argument("--busy", action="store_true", help="measure beside one busy single-threaded process")
@@ -629,8 +630,9 @@ def build_parser() -> argparse.ArgumentParser:
     sw.set_defaults(func=cmd_sweep)
     st = sub.add_parser("studies", help="the studies of the note's claims (bench/studies/), run and read")
     st.add_argument("--only", nargs="+", metavar="STUDY", help="some of them (default: all)")
-    st.add_argument("--jobs", type=_positive_int, default=max(1, len(os.sched_getaffinity(0))))
-    st.add_argument("--scheduler", metavar="ADDRESS")
+    st.add_argument("--jobs", type=_positive_int, default=max(1, len(os.sched_getaffinity(0))),
+                    help="worker processes of the embedded Dask LocalCluster (default: the cores here)")
+    st.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://host:8786")
     st.add_argument("--out", help="output directory (default: a new results/<date-time>/)")
     st.add_argument("--update-committed", action="store_true", help="write the committed results/studies/")
     plugin_option(st)

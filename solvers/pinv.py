@@ -49,7 +49,8 @@ def _singular(gram: np.ndarray) -> np.ndarray:
     return ~np.all(pivots > RANK_RTOL * biggest[:, None], axis=1)
 
 
-BACKENDS = {"numba": "compiled loops over frames (numba), in parallel; the fast path",
+BACKENDS = {"numba": "compiled loops over frames (numba; one thread below 50,000 frames, chunks in parallel above); "
+                     "the fast path",
             "numpy": "stacked numpy over all frames at once; the independent reference"}
 _STATUS = {0: Status.SOLVED, 1: Status.RANK_DEFICIENT, 2: Status.INFEASIBLE, 3: Status.FAILED,
            4: Status.INVALID_INPUT}

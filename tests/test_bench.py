@@ -152,7 +152,7 @@ def test_readme_recipe_adds_a_solver_in_one_file_and_one_line(tmp_path, monkeypa
     """The README's MinNorm example, from one file plus one registry line, runs through the
     harness open loop and in tracking, and is certified like every method: it claims every
     frame solved, but the minimum-norm answer has negative stresses, so no frame passes."""
-    readme = (__import__("pathlib").Path(__file__).resolve().parents[1] / "README.md").read_text()
+    readme = (__import__("pathlib").Path(__file__).resolve().parents[1] / "docs" / "extending.md").read_text()
     assert textwrap.dedent(README_EXAMPLE).strip() in readme
     (tmp_path / "minnorm_example.py").write_text(README_EXAMPLE)
     monkeypatch.syspath_prepend(str(tmp_path))

@@ -95,3 +95,15 @@ def _links():
 @pytest.mark.parametrize("page, target", _links())
 def test_every_relative_link_resolves(page, target):
     assert (page.parent / target.split("#")[0]).exists(), f"{page.name} links to {target}, which is not there"
+
+
+def test_every_option_has_help():
+    parser = build_parser()
+    commands = parser._subparsers._group_actions[0].choices
+    missing = [f"{name} {a.option_strings or a.dest}" for name, sub in commands.items()
+               for a in sub._actions if a.help is None and a.dest != "help"]
+    assert not missing, missing
+
+
+def test_the_front_page_is_short():
+    assert len((ROOT / "README.md").read_text().splitlines()) <= 250
