@@ -11,98 +11,14 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from tqdm import tqdm
 
 from bench import output, report
 from bench.cases import Case, all_cases, validate_case
-from bench.execute import key_row, one_case
+from bench.harness import run_cases  # noqa: F401  (the harness's entry point, as imported from here before)
 from bench.metrics import summary_columns
 from bench.settings import default_settings
 from bench.store import Store
-from bench.worker import CaseRunner
 from problems.errors import UsageError
-
-
-def run_cases(cases: list[Case], out: Path, settings: dict, resume: bool, write_stresses: bool = True,
-              progress: bool = True, in_process: bool = False, engine=None, csv: bool = False) -> pd.DataFrame:
-    """Run cases, each method's own work in a worker process that is killed when the case's
-    time limit passes (``bench.worker``; ``in_process`` runs it here instead), one after
-    another, or on ``engine`` (``bench.engine.DaskEngine``: cases in parallel on a cluster).
-    The output folder is locked for the run; this process alone writes the store, one whole
-    case at a time (``bench.store``); ``summary.csv`` (and with ``csv``, ``frames.csv`` and the
-    OpenSim ``.sto`` files) are derived from it."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    with output.locked(out):
-        return _run_locked(cases, out, settings, resume, write_stresses, progress, in_process, engine, csv)
-
-
-def _run_locked(cases, out: Path, settings, resume, write_stresses, progress, in_process, engine,
-                csv: bool = False) -> pd.DataFrame:
-    from problems.registry import model_names
-
-    files = settings.problem_files
-    models = {p: model_names(p, files) for p in dict.fromkeys(c.problem for c in cases)}
-    dofs = {p: m["dofs"] for p, m in models.items()}
-    muscles = {p: m["muscles"] for p, m in models.items()}
-    man = output.manifest(settings.to_dict(), sys.argv)
-    man["models"] = models  # each problem's coordinates, muscles and PCSA
-    # every problem's names together (the columns of summary.csv and the plots' labels)
-    man["dofs"] = list(dict.fromkeys(d for m in models.values() for d in m["dofs"]))
-    man["muscles"] = list(dict.fromkeys(mu for m in models.values() for mu in m["muscles"]))
-    man["pcsa_cm2"] = {k: v for m in models.values() for k, v in m["pcsa_cm2"].items()}
-    man["engine"] = engine.describe() if engine is not None else "serial (one case at a time)"
-    ids = [c.id for c in cases]
-    if resume:
-        man = output.resumed_manifest(out, man)
-        ids += [i for i in man.get("cases", []) if i not in set(ids)]
-    man["cases"] = ids
-    output.write_manifest(out, man)
-    store = Store(out)
-    store.remove_temporaries()
-    if not resume:
-        store.clear()
-        for name in ("summary.csv", "frames.csv", "stresses.csv"):
-            (out / name).unlink(missing_ok=True)
-    rows = []
-
-    def keep(case, fingerprint, row, frames, wall_s) -> None:
-        for key, value in case.params:  # a sweep's parameters as columns
-            row[f"param_{key}"] = value
-        row["settings_fingerprint"] = fingerprint
-        row["wall_s"] = wall_s
-        row.setdefault("timing", "exclusive")
-        store.write(case, row, frames)
-        rows.append(row)
-
-    _compile_first(cases, progress)
-    pending = []
-    for case in cases:
-        try:
-            fingerprint = case.fingerprint(settings)
-        except Exception as exc:  # unknown method or setting: a row that says so
-            keep(case, "", {**key_row(case), "status": "error", "message": f"{type(exc).__name__}: {exc}"},
-                 None, 0.0)
-            continue
-        if not (resume and store.done(case, fingerprint)):
-            pending.append((case, fingerprint))
-    if engine is not None:
-        for case, fingerprint, row, frames, wall_s in engine.run(pending, settings, out, write_stresses, dofs,
-                                                                  muscles, progress):
-            keep(case, fingerprint, row, frames, wall_s)
-    else:
-        problems: dict = {}
-        bar = tqdm(pending, desc="cases", disable=not progress, file=sys.stderr)
-        with CaseRunner() as runner:
-            for case, fingerprint in bar:
-                bar.set_postfix_str(case.label())
-                t0 = time.perf_counter()
-                row, frames = one_case(case, settings, out, problems, runner, in_process, write_stresses,
-                                       dofs[case.problem], muscles[case.problem])
-                keep(case, fingerprint, row, frames, time.perf_counter() - t0)
-    report.export_tables(store, summary_columns(man["dofs"]), ids, csv)
-    output.archive_opensim(out)
-    return pd.DataFrame(rows)
 
 
 def _status_text(row) -> str:
@@ -134,17 +50,6 @@ def _notes(df: pd.DataFrame) -> list[str]:
         if why:
             lines.append(f"  [{k}] {row.get('solver')}[{row.get('backend')}] {row.get('mode')}: " + "; ".join(why))
     return lines
-
-
-def _compile_first(cases, progress: bool) -> None:
-    """On a new machine, compile the numba kernels here, announced and timed, before any case
-    (and its progress bar's estimate) starts; the case processes then load them from the cache."""
-    from solvers.jit_cache import compile_kernels
-
-    needed = ["solvers.dual_newton_compiled"]  # scoring's exact optimum, for every case
-    if any(c.solver == "pinv" and c.backend == "numba" for c in cases):
-        needed.append("solvers.pinv_compiled")
-    compile_kernels(tuple(needed), log=lambda msg: print(msg, file=sys.stderr, flush=True))
 
 
 def _print_summary(df: pd.DataFrame) -> None:

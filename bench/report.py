@@ -9,6 +9,7 @@ from pathlib import Path
 import pandas as pd
 
 from bench import plots
+from bench.harness import export_tables  # noqa: F401  (here before; the harness writes the tables)
 from bench.metrics import glossary, report_columns, summary_columns
 from bench.output import read_manifest
 from bench.store import Store, stresses_long, warn
@@ -24,26 +25,6 @@ def _table(df: pd.DataFrame) -> str:
     rule = "|" + "---|" * len(df.columns)
     rows = ["| " + " | ".join(fmt(v) for v in r) + " |" for r in df.itertuples(index=False)]
     return "\n".join([head, rule, *rows])
-
-
-def export_tables(store: Store, columns: list[str], order: list[str] | None, csv: bool) -> pd.DataFrame:
-    """``summary.csv`` from the store; with ``csv`` also ``frames.csv`` and, for the cases of the
-    backends that stand for their method, OpenSim ``.sto``/``.mot`` files (``out/sto/``)."""
-    from bench import output
-    from bench.cases import PRIMARY_BACKENDS, Case
-
-    summary = store.export(columns, order=order, csv=csv)
-    if csv:
-        for case_id in summary["case_id"]:
-            case = Case.parse(case_id)
-            if case.backend in PRIMARY_BACKENDS:
-                try:
-                    frames = store.case_frames(case_id)
-                except KeyError:
-                    continue
-                if len(frames) and "t_s" in frames:
-                    output.write_sto(store.out, case, frames)
-    return summary
 
 
 def read_summary(out: Path) -> pd.DataFrame:

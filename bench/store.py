@@ -185,11 +185,9 @@ class Store:
 
     def case_frames(self, case_id: str) -> pd.DataFrame:
         """One case's per-frame table, read from its own file (named by its id's slug)."""
-        from bench.cases import Case
-
-        path = self.path(Case.parse(case_id))
-        if path.exists() and self.check(path) is None and self.read_row(path).get("case_id") == case_id:
-            return self.read_table(path).to_pandas()
+        for path in self.dir.glob(f"*__{slug_digest(case_id)}.parquet") if self.dir.is_dir() else []:
+            if self.check(path) is None and self.read_row(path).get("case_id") == case_id:
+                return self.read_table(path).to_pandas()
         for p in self.files():  # a value printed differently in the id than when stored
             if self.read_row(p).get("case_id") == case_id:
                 return self.read_table(p).to_pandas()

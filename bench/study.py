@@ -27,7 +27,7 @@ COMMITTED = Path("results/studies")
 
 
 def run_study(name: str, out: Path, engine, settings: dict, problems: list[str] | None = None) -> pd.DataFrame:
-    from bench.cli import run_cases
+    from bench.harness import run_cases
     from bench.report import read_summary
     from bench.sweep import expand, load_spec, spec_path, spec_problem_files, write_plots
 

@@ -164,7 +164,7 @@ def spec_problem_files(spec: dict, path: Path) -> dict:
     """``{name: source}`` of the problem files a spec names (relative to the spec), each built
     here (or read from the cache) so that a mistake in them is found before anything runs."""
     from problems import problem_file
-    from problems.registry import get_problem
+    from problems.registry import get_problem, problem_names
 
     out: dict = {}
     sweep = spec.get("sweep", {})
@@ -172,7 +172,7 @@ def spec_problem_files(spec: dict, path: Path) -> dict:
     entries += [(e, True) for e in sweep.get("problem_files_if_present", [])]
     for entry, optional in entries:
         file = Path(path).parent / entry
-        for name, source in problem_file.read(file, skip_absent=optional).items():
+        for name, source in problem_file.read(file, skip_absent=optional, reserved=problem_names()).items():
             if name in out:
                 raise UsageError(f"{path}: problem name '{name}' repeats across its problem files")
             out[name] = source

@@ -143,6 +143,6 @@ def check_window(where, start_s, end_s) -> None:
 def native_problem(name: str, source: NativeSource):
     """The registry's Problem on this model and motion (every method and mode can run on it)."""
     from problems.equations import load_model
-    from problems.registry import Problem
+    from problems.problem import Problem
 
     return Problem(name, load_model(source.model), source.motion_data(), (), source.describe())

@@ -38,10 +38,11 @@ PATH_KEYS = ("model", "motion", "external_loads", "actuators")
 NATIVE_KEYS = {"name", "model", "motion", "lowpass_hz", "start_s", "end_s"}
 
 
-def read(path: Path | str, skip_absent: bool = False) -> dict[str, dict]:
+def read(path: Path | str, skip_absent: bool = False, reserved=()) -> dict[str, dict]:
     """``{name: source as dict}`` of the problems a file declares (files checked, paths made
     absolute relative to the file).  ``skip_absent``: a problem whose model or motion file is
-    not there is left out, with a note on stderr (reference data that may not be present)."""
+    not there is left out, with a note on stderr (reference data that may not be present).
+    ``reserved``: names a file problem may not take (the registry's built-in problems)."""
     import sys
 
     from problems.osim_problem import OsimSource
@@ -80,7 +81,7 @@ def read(path: Path | str, skip_absent: bool = False) -> dict[str, dict]:
         if skip_absent and absent:
             print(f"note: {where}: problem '{name}' left out ({absent[0]} is not there)", file=sys.stderr)
             continue
-        check_name(name, where)
+        check_name(name, where, reserved)
         if name in out:
             raise UsageError(f"{where}: problem name '{name}' repeats")
         if files["model"].suffix.lower() == ".json":  # a model of our own data format
@@ -99,11 +100,9 @@ def read(path: Path | str, skip_absent: bool = False) -> dict[str, dict]:
     return out
 
 
-def check_name(name: str, where: str) -> None:
-    """A file problem's name: plain, and not a built-in problem's."""
-    from problems.registry import PROBLEMS
-
-    if name in PROBLEMS:
+def check_name(name: str, where: str, reserved=()) -> None:
+    """A file problem's name: plain, and not one of ``reserved`` (the built-in problems' names)."""
+    if name in reserved:
         raise UsageError(f"{where}: problem name '{name}' is a built-in problem's; give it another name")
     if not re.fullmatch(r"[A-Za-z0-9_.-]+", name):
         raise UsageError(f"{where}: a problem name is letters, digits, '_', '.' or '-', got '{name}'")

@@ -8,57 +8,21 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from functools import cached_property, partial
+from functools import partial
 
 import numpy as np
 
-from problems.actuators import Actuator, reserves, with_actuators
-from problems.equations import ArmModel, load_model
+from problems.actuators import Actuator, reserves
+from problems.equations import load_model
 from problems.errors import UsageError
 from problems.motions import MOTIONS, Motion, salute_loaded
-from problems.variants import DEFAULTS, vary_frames, vary_motion
+from problems.problem import Problem  # noqa: F401  (re-exported: it was defined here)
+from problems.variants import DEFAULTS, vary_motion
 
 
 class UnknownProblemError(UsageError, KeyError):
     def __str__(self) -> str:  # KeyError quotes its message; keep it readable
         return str(self.args[0])
-
-
-@dataclass(frozen=True, eq=False)
-class Problem:
-    name: str
-    model: ArmModel
-    motion: Motion
-    actuators: tuple[Actuator, ...] = ()
-    description_text: str = ""
-    params: tuple = ()  # (key, value) problem settings applied (problems.variants), sorted
-
-    @property
-    def frame_only(self) -> bool:
-        """Whether a parameter changes the frame problems but not the model (strength): modes
-        that simulate the model itself cannot honour it."""
-        return dict(self.params).get("strength_scale", 1.0) != 1.0
-
-    @property
-    def description(self) -> str:
-        return self.description_text or self.motion.description
-
-    @cached_property
-    def _frames(self):
-        from problems.frames import motion_frames
-
-        frames = motion_frames(self.model, self.motion)
-        frames = vary_frames(frames, dict(self.params))
-        return with_actuators(frames, self.actuators, self.model.data.max_stress_Ncm2)
-
-    def frames(self):
-        """The frame problems on the desired motion (built once per Problem object)."""
-        return self._frames
-
-    @property
-    def has_lower_bounds(self) -> bool:
-        """Whether any muscle must carry a stress above zero (``lb != 0`` somewhere)."""
-        return bool((self.frames().lb != 0).any())
 
 
 @dataclass(frozen=True)
@@ -171,7 +135,7 @@ def file_problems(args) -> dict:
 
     out: dict = {}
     for path in getattr(args, "problem_file", None) or []:
-        for name, source in problem_file.read(path).items():
+        for name, source in problem_file.read(path, reserved=tuple(PROBLEMS)).items():
             if name in out:
                 raise UsageError(f"{path}: problem name '{name}' is already taken")
             out[name] = source
@@ -184,7 +148,7 @@ def file_problems(args) -> dict:
     from problems.osim_problem import OsimSource
 
     name = args.name or Path(args.osim).stem
-    problem_file.check_name(name, f"--osim {args.osim} (--name)")
+    problem_file.check_name(name, f"--osim {args.osim} (--name)", tuple(PROBLEMS))
     if name in out:
         raise UsageError(f"--osim {args.osim}: problem name '{name}' is already taken (give --name)")
     source = OsimSource.make(args.osim, args.motion, args.lowpass_hz, args.start, args.end, args.min_control,
