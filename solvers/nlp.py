@@ -99,34 +99,76 @@ class NLPSolver:
 
 
 class _CasadiNlp:
-    """IPOPT on parameters (A, b, ub), built once; ``x0`` warm start from the previous frame."""
+    """IPOPT on parameters (A, b, per-variable scales), built once; ``x0`` warm start from the
+    previous frame.  An independent referee of the dual Newton, so built to be exact on gait
+    problems too:
+
+    * each variable in its own scale, ``sigma_j = s_j u_j`` with ``s_j = ub_j`` where the bound is
+      finite (a muscle: u in [lb/ub, 1]) and the minimum-norm answer's size elsewhere (a reserve or
+      residual actuator, whose forces may be 10^4 times a muscle's), the objective divided by its
+      value at the minimum-norm answer;
+    * a variable that may be negative (a two-sided actuator) split into its positive and negative
+      parts, ``u = u+ - u-`` with both >= 0 and ``|u|^p = u+^p + u-^p`` at the optimum: smooth where
+      the variable crosses 0, where ``|u|^p`` is not twice differentiable for p < 2;
+    * ``bound_relax_factor = 0``: IPOPT's default relaxes every bound by 1e-8 of its size, which in
+      one shared scale became bound violations of ~7e-6 N/cm²."""
 
     def __init__(self, n: int, m: int, p: float):
+        self.n, self.m, self.p = n, m, p
+        self._solvers: dict[tuple[int, ...], object] = {}
+
+    def _solver(self, free: tuple[int, ...]):
+        """The NLP for this set of two-sided variables (built once: a problem's actuators are the
+        same on every frame).  Only those get a negative part, so that no power is ever evaluated
+        at a fixed 0, where its second derivative is infinite for p < 2."""
+        if free in self._solvers:
+            return self._solvers[free]
         import casadi as ca
 
-        # Decision variable u = sigma / s with s the frame's scale (parameter), so that the
-        # objective sum u^p stays well conditioned for large p.
-        x = ca.MX.sym("u", m)
-        par = ca.MX.sym("par", n * m + n + 1)
+        n, m, p, k = self.n, self.m, self.p, len(free)
+        u = ca.MX.sym("u", m)  # the variables (their positive parts, where two-sided)
+        v = ca.MX.sym("v", k)  # the negative parts of the two-sided ones
+        par = ca.MX.sym("par", n * m + n + 2 * m)
         a_mat = ca.reshape(par[: n * m], n, m)
         b = par[n * m:n * m + n]
-        scale = par[-1]
-        # |u|^p: declared actuators may push or pull (lb < 0); twice differentiable for p >= 2.
-        cost = ca.sum1(x**2) if p == 2 else ca.sum1(ca.fabs(x) ** p)
-        nlp = {"x": x, "p": par, "f": cost, "g": a_mat @ (scale * x) - b}
-        opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.tol": 1e-10,
-                "ipopt.sb": "yes", "ipopt.warm_start_init_point": "yes"}
-        self.solver = ca.nlpsol("nlp_p", "ipopt", nlp, opts)
-        self.n, self.m = n, m
+        scale = par[n * m + n:n * m + n + m]
+        weight = par[n * m + n + m:]  # per variable, the objective's own units folded in
+        scatter = ca.DM(m, k)
+        for col, j in enumerate(free):
+            scatter[j, col] = 1.0
+        # u, v > 0 in the interior point iterates: their powers are smooth there, for every p > 1
+        cost = ca.dot(weight, u**p) + (ca.dot(ca.mtimes(scatter.T, weight), v**p) if k else 0)
+        sigma_scaled = u - ca.mtimes(scatter, v) if k else u
+        nlp = {"x": ca.vertcat(u, v), "p": par, "f": cost, "g": a_mat @ (scale * sigma_scaled) - b}
+        opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.tol": 1e-12, "ipopt.sb": "yes",
+                "ipopt.bound_relax_factor": 0.0, "ipopt.mu_strategy": "adaptive",
+                "ipopt.max_iter": 3000, "ipopt.warm_start_init_point": "yes"}
+        self._solvers[free] = ca.nlpsol("nlp_p", "ipopt", nlp, opts)
+        return self._solvers[free]
 
     def solve(self, A, b, lb, ub, x0):
+        m, p = self.m, self.p
         x_min_norm = A.T @ np.linalg.solve(A @ A.T, b)
-        scale = max(float(np.abs(x_min_norm).max()), 1e-6)
-        par = np.concatenate([A.reshape(-1, order="F"), b, [scale]])
-        u0 = np.full(self.m, 0.5) if x0 is None else np.clip(x0, lb, ub) / scale
-        res = self.solver(x0=u0, p=par, lbx=lb / scale, ubx=ub / scale, lbg=0.0, ubg=0.0)
-        stats = self.solver.stats()
-        return (scale * np.asarray(res["x"]).ravel(), int(stats.get("iter_count", 0)),
+        size = max(float(np.abs(x_min_norm).max()), 1e-9)
+        bounded = np.isfinite(ub) & (ub > 0)
+        with np.errstate(invalid="ignore"):
+            scale = np.where(bounded, ub, np.maximum(np.abs(x_min_norm), 1e-3 * size))
+        f0 = float(np.sum(np.abs(x_min_norm) ** p)) or 1.0
+        weight = scale**p / f0
+        par = np.concatenate([A.reshape(-1, order="F"), b, scale, weight])
+        lo, hi = lb / scale, ub / scale
+        free = tuple(int(j) for j in np.flatnonzero(lo < 0))
+        solver = self._solver(free)
+        lbx = np.concatenate([np.maximum(lo, 0.0), np.zeros(len(free))])
+        ubx = np.concatenate([np.maximum(hi, 0.0), -lo[list(free)]])
+        start = np.clip((x_min_norm if x0 is None else x0) / scale, lo, hi)
+        x_start = np.concatenate([np.maximum(start, 0.0), np.maximum(-start[list(free)], 0.0)])
+        res = solver(x0=np.clip(x_start, lbx, ubx), p=par, lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
+        stats = solver.stats()
+        xs = np.asarray(res["x"]).ravel()
+        sigma = scale * xs[:m]
+        sigma[list(free)] -= scale[list(free)] * xs[m:]
+        return (sigma, int(stats.get("iter_count", 0)),
                 bool(stats.get("success", False)), str(stats.get("return_status", "")))
 
 
