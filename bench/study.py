@@ -53,11 +53,31 @@ def _case_stresses(out: Path, case_id: str):
             (frames["status"] == "solved").to_numpy(), frames["t_s"].to_numpy())
 
 
+@functools.lru_cache(maxsize=64)
+def _muscle_floor(out: Path, case_id: str) -> np.ndarray | float:
+    """The muscles' lower bounds (F, m) on the case's problem (0 on the built-in arm; min_control
+    times sigma_max on OpenSim models), from the problem the run's manifest describes."""
+    from bench.cases import Case, case_problem
+    from bench.output import read_manifest
+    from bench.settings import Settings
+
+    man = read_manifest(out)
+    case = Case.parse(case_id)
+    settings = case.settings(Settings.from_dict(man["settings"])) if man.get("settings") else case.settings(
+        Settings())
+    lb = case_problem(case, settings, {}).frames().lb
+    return lb[:, : len(_case_stresses(out, case_id)[0])]
+
+
 def _active_sets(out: Path, case_id: str, threshold: float):
-    """(F, m) booleans: muscles above the active threshold per frame (from the store), the
-    muscle names, and which frames the certificate accepted."""
+    """(F, m) booleans: muscles more than the active threshold above their lower bound per frame
+    (the summary's definition of active; from the store), the muscle names, and which frames the
+    certificate accepted."""
     names, stress, solved, _ = _case_stresses(out, case_id)
-    return stress > threshold, names, solved
+    floor = _muscle_floor(out, case_id)
+    if np.shape(floor) != stress.shape:  # frames the method built itself (not the problem's): lb as the problem's
+        floor = np.broadcast_to(np.min(floor, axis=0), stress.shape) if np.ndim(floor) == 2 else 0.0
+    return stress > floor + threshold, names, solved
 
 
 def _fmt(v, digits: int = 3) -> str:
