@@ -371,8 +371,10 @@ def test_problem_file_mistakes_are_named(tmp_path, extra, words):
     if "lowpass_hz" in extra:
         text = text.replace("lowpass_hz = 6.0", f"lowpass_hz = {extra.pop('lowpass_hz')}")
     path.write_text(text + "".join(f"{k} = {v}\n" for k, v in extra.items()))
+    from problems.registry import problem_names
+
     with pytest.raises(UsageError, match=re.escape(words)):
-        problem_file.read(path)
+        problem_file.read(path, reserved=problem_names())  # as --problem-file and sweep specs read it
 
 
 @needs_arm26
