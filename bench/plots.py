@@ -134,8 +134,8 @@ def cost_vs_runtime(axes, summary: pd.DataFrame) -> None:
                for m, mk in MODE_MARKERS.items()]
     handles.append(plt.Line2D([], [], ls="", marker="x", color="0.45", label="failed (no gap)"))
     ax_g.margins(x=0.08)
-    ax_g.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.12 - 1.2 / max(len(s), 8)), ncol=4,
-                frameon=False)  # below the axes: never over a point
+    ax_g.legend(handles=handles, loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=2,
+                frameon=False)  # above the axes: never over a point
 
 
 def active_counts(ax, frames: pd.DataFrame) -> None:
@@ -196,7 +196,8 @@ def _save_all(out, summary, frames, stresses_df, dofs, pcsa, all_backends, model
         shown = int(rows["time_solve_s"].notna().sum())
         fig, axes = plt.subplots(1, 2, figsize=(DOUBLE_COLUMN_IN, 0.9 + 0.14 * max(shown, 8)), sharey=True)
         cost_vs_runtime(axes, rows)
-        fig.suptitle(f"{prob}: time and cost of every case")
+        axes[0].set_title(f"{prob}: time and cost of every case", loc="left")
+        fig.tight_layout()
         save(fig, out, f"cost_vs_runtime_{prob}")
         written.append(f"cost_vs_runtime_{prob}")
         for name, fn in (("active_counts", active_counts), ("pinv_gap", pinv_gap)):

@@ -161,3 +161,35 @@ def build(out: Path, with_plots: bool = True, all_backends: bool = False, progre
     path = out / "report.md"
     path.write_text("\n".join(lines))
     return path
+
+
+#: The rows of the README's "Results at a glance": (problem, method, backend, mode).
+GLANCE_ROWS = [(prob, *row) for prob in ("salute", "salute_load_step") for row in (
+    ("pinv", "numba", "open_loop"), ("pinv", "numba", "tracking"), ("qp_bounded", "dual_newton", "open_loop"),
+    ("qp_bounded", "dual_newton", "tracking"), ("nlp_p3", "dual_newton", "open_loop"),
+    ("dc_p2", "trapezoidal", "trajectory"), ("dc_p3", "trapezoidal", "trajectory"),
+    ("opensim_so", "physiology_off", "open_loop"), ("opensim_so", "physiology_on", "open_loop"),
+    ("opensim_cmc", "degroote_fregly", "tracking"), ("moco_inverse", "degroote_fregly", "trajectory"))]
+
+
+def glance_table(summary: pd.DataFrame) -> str:
+    """The README's results table, computed from a run's summary (``tests/test_docs.py`` checks the
+    README's copy against ``results/reference/summary.csv``): no number in it is typed."""
+    def g(v) -> str:
+        return "" if v is None or (isinstance(v, float) and v != v) else f"{float(v):.3g}"
+
+    lines = ["| problem | method | mode | status (certified frames) | gap p=2 (%) | gap p=3 (%) | frames >1 % above "
+             "p=2 optimum | tracking RMS, worst DOF (deg) | active muscles (mean) | worst uncertified residual "
+             "(rad/s²) | solve time (s) |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for prob, solver, backend, mode in GLANCE_ROWS:
+        hit = summary[(summary["problem"] == prob) & (summary["solver"] == solver) & (summary["backend"] == backend)
+                      & (summary["mode"] == mode) & ~summary["case_id"].str.contains("?", regex=False)]
+        if hit.empty:
+            continue
+        r = hit.iloc[0]
+        solved = int(r["frames_solved"]) if r["frames_solved"] == r["frames_solved"] else 0
+        over = f"{int(r['gap_p2_frames_over_1pct'])} / {solved}" if solved else ""
+        lines.append(f"| {prob} | {solver} [{backend}] | {mode} | {r['status']} ({solved}/{int(r['frames'])}) | "
+                     f"{g(r['gap_p2_pct'])} | {g(r['gap_p3_pct'])} | {over} | {g(r['rms_error_deg_max'])} | "
+                     f"{g(r['active_mean'])} | {g(r['residual_uncertified_max'])} | {g(r['time_solve_s'])} |")
+    return "\n".join(lines)

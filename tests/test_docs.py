@@ -107,3 +107,12 @@ def test_every_option_has_help():
 
 def test_the_front_page_is_short():
     assert len((ROOT / "README.md").read_text().splitlines()) <= 250
+
+
+def test_the_results_table_is_computed_from_the_reference_run():
+    import pandas as pd
+
+    from bench.report import glance_table
+
+    summary = pd.read_csv(ROOT / "results" / "reference" / "summary.csv")
+    assert glance_table(summary) in (ROOT / "README.md").read_text()
