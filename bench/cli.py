@@ -300,7 +300,10 @@ def cmd_regress(args) -> int:
 
 
 def cmd_perf(args) -> int:
-    from bench.perf import backend_table, perf, print_backend_table
+    from bench.perf import backend_table, first_call, perf, print_backend_table
+
+    if args.first_call:
+        return first_call(repeats=args.repeats)
 
     status = perf(args.repeats, args.collocation, busy=args.busy)
     if args.backends:
@@ -521,6 +524,9 @@ def build_parser() -> argparse.ArgumentParser:
     pf.add_argument("--collocation", action="store_true", help="also time dc_p2 at 100 and 600 intervals (slow)")
     pf.add_argument("--backends", action="store_true", help="also every QP backend, warm and cold")
     pf.add_argument("--busy", action="store_true", help="measure beside one busy single-threaded process")
+    pf.add_argument("--first-call", action="store_true",
+                    help="one case's solve time run alone (as bench run) and after other cases (as bench all), "
+                         "--repeats times each; exit 1 when they differ by more than 1.5x")
     pf.set_defaults(func=cmd_perf)
     sw = sub.add_parser("sweep", help="a grid of cases from a spec file, on Dask (see bench/sweep.py)")
     sw.add_argument("spec", help="a .toml spec, or the name of a study in bench/studies/")

@@ -253,3 +253,42 @@ def print_backend_table(rows: list[dict]) -> None:
     for r in rows:
         print(f"{r['backend']:12s} {str(r['warm']):>5s} {r['solved']:>4d}/{r['frames']:<4d} {r['median_us']:10.1f} "
               f"{r['p90_us']:9.1f} {r['total_ms']:9.1f} {r['max_rel_cost_diff']:18.2e}")
+
+
+#: ``perf --first-call``: the largest ratio allowed between a case's solve time run alone (as
+#: ``bench run`` runs it: a fresh worker process) and run after other cases (as ``bench all``).
+FIRST_CALL_FACTOR = 1.5
+
+
+def first_call(repeats: int = 3, case_id: str = "salute/qp_bounded[dual_newton]/open_loop") -> int:
+    """One per-frame case run the way ``bench run`` runs it (alone, in a fresh case worker: its
+    first call in a process) and the way ``bench all`` runs it (in a worker that has run other
+    cases first), ``repeats`` times each, in this one invocation; prints both ``time_solve_s``
+    medians and their ratio, and returns 1 when it exceeds :data:`FIRST_CALL_FACTOR` (one-time
+    costs, compile, cache loading, thread pools, landing in the solve time), else 0."""
+    import tempfile
+    from pathlib import Path
+
+    from bench.cases import Case
+    from bench.harness import run_cases
+    from bench.settings import default_settings
+
+    case = Case.parse(case_id)
+    before = [Case(case.problem, "pinv", "numpy", "open_loop"), Case(case.problem, "qp_nonneg", "dual_newton",
+                                                                     "open_loop")]
+    alone, after = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for k in range(repeats):
+            df = run_cases([case], Path(tmp) / f"alone{k}", default_settings(), resume=False, write_stresses=False,
+                           progress=False)
+            alone.append(float(df["time_solve_s"].iloc[-1]))
+            df = run_cases(before + [case], Path(tmp) / f"after{k}", default_settings(), resume=False,
+                           write_stresses=False, progress=False)
+            after.append(float(df[df["case_id"] == case.id]["time_solve_s"].iloc[0]))
+    a, b = float(np.median(alone)), float(np.median(after))
+    ratio = a / b
+    print(f"{case.id}: time_solve_s alone (as bench run) {a * 1e3:.3f} ms, after other cases (as bench all) "
+          f"{b * 1e3:.3f} ms; ratio {ratio:.2f} (limit {FIRST_CALL_FACTOR:g}); every run: alone "
+          + ", ".join(f"{x * 1e3:.3f}" for x in alone) + " ms; after " + ", ".join(f"{x * 1e3:.3f}" for x in after)
+          + " ms")
+    return 1 if ratio > FIRST_CALL_FACTOR or 1 / ratio > FIRST_CALL_FACTOR else 0
