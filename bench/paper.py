@@ -96,23 +96,24 @@ def _figures(out: Path, prob, motion, runs: dict, dofs) -> None:
 
 def z_sweep(prob, values=(10.0, 100.0, 1e3, 1e4, 1e6, np.inf)) -> pd.DataFrame:
     """How pinv's open-loop answer on the salute depends on Z (Z = inf: hard removal)."""
-    from dataclasses import replace
-
+    from bench.settings import default_settings
     from problems.frames import motion_frames
-    from solvers.base import TOLERANCES, certify
+    from solvers.base import certify
     from solvers.qp import QPSolver
+    from solvers.registry import get_method
 
     fs = motion_frames(prob.model, prob.motion)
-    tol = replace(TOLERANCES, bound_Ncm2=-PinvSolver().settings.xi_Ncm2)
+    # the one certificate: pinv's own tolerances, as bench all applies them (bound tolerance max(1e-6, |xi|))
+    tol = get_method("pinv").tolerances("numba", default_settings())
     opt = np.sum(QPSolver(True).solve_frames(fs.A, fs.b, fs.lb, fs.ub).sigma_Ncm2 ** 2, axis=1)
     hard = PinvSolver(Z=np.inf).solve_frames(fs.A, fs.b, fs.lb, fs.ub).sigma_Ncm2
     rows = []
     for z in values:
         sol = PinvSolver(Z=z).solve_frames(fs.A, fs.b, fs.lb, fs.ub)
         claimed = np.array([s.value == "solved" for s in sol.status])
-        # Solved = our certificate passed (pinv's tolerance: stresses down to xi), as in bench all.
+        # Solved = our certificate passed, as in bench all (the method's own claim is its own column)
         _, _, ok = certify(fs.A, fs.b, fs.lb, fs.ub, np.nan_to_num(sol.sigma_Ncm2), tol)
-        ok &= claimed
+        ok &= np.isfinite(sol.sigma_Ncm2).all(axis=1)
         cost = np.sum(np.maximum(sol.sigma_Ncm2, 0) ** 2, axis=1)
         gap = 100 * (cost[ok] - opt[ok]) / opt[ok]
         both = ok & np.isfinite(hard).all(axis=1)
