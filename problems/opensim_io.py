@@ -72,7 +72,7 @@ def read_storage(path: Path, increasing: bool = False) -> tuple[dict, list[str],
     t = table[:, 0]
     if not np.isfinite(t).all():
         k = int(np.argmax(~np.isfinite(t)))
-        raise ValueError(f"{path}: line {rows[k]}: time is {t[k]!r}, not a finite number")
+        raise ValueError(f"{path}: line {rows[k]}: time is {float(t[k])}, not a finite number")
     if increasing and np.any(np.diff(t) <= 0):
         k = int(np.argmax(np.diff(t) <= 0)) + 1
         raise ValueError(f"{path}: line {rows[k]}: time {t[k]:g} s does not come after {t[k - 1]:g} s")
