@@ -90,15 +90,12 @@ def _problems(args, default: list[str] | None = None) -> tuple[list[str], dict]:
     """The problems a command line selects (names, and any from OpenSim files) and the
     settings' ``problem_files``; a problem from files is built here (or read from the cache), so
     that a mistake in the files is found before an output folder is made."""
-    from problems.registry import file_problems, get_problem, select
+    from problems.registry import build_file_problems, file_problems, select
 
     files = file_problems(args)
     names = select(args.problem, default=default, files=files)
-    for name in files:
-        problem = get_problem(name, files=files)
-        problem.frames()
-        for line in getattr(problem, "warnings", tuple)():
-            print(f"warning: {line}", file=sys.stderr)
+    for line in build_file_problems(files):
+        print(f"warning: {line}", file=sys.stderr)
     return names, files
 
 

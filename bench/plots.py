@@ -39,7 +39,8 @@ NAMED_MUSCLES = 8
 
 
 def figure(ncols: int = 1, width_in: float = SINGLE_COLUMN_IN, height_in: float = 2.4, **kw):
-    """A figure at a printed width, in the paper style (see :data:`PAPER_STYLE`)."""
+    """A figure at a printed width, its axes made in the paper style (:data:`PAPER_STYLE`); text
+    drawn later takes the style only inside ``plt.rc_context(PAPER_STYLE)``, as :func:`save_all` does."""
     with plt.rc_context(PAPER_STYLE):
         return plt.subplots(1, ncols, figsize=(width_in, height_in), **kw)
 

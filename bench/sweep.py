@@ -120,19 +120,13 @@ def _check_settings(path: Path, grid: dict, points: list) -> None:
     from bench.settings import default_settings
 
     base = default_settings()
-    for where, entries in [("[grid]", {k: v for k, vs in grid.items() for v in vs[:1]})] + [
-            (f"[[points]] {i + 1}", p) for i, p in enumerate(points)]:
-        for key, value in entries.items():
-            try:
-                base.with_overrides({key: value})
-            except UsageError as exc:
-                raise UsageError(f"{path}: {where}: {exc}") from None
-    for key, values in grid.items():
-        for value in values[1:]:
-            try:
-                base.with_overrides({key: value})
-            except UsageError as exc:
-                raise UsageError(f"{path}: [grid]: {exc}") from None
+    pairs = [("[grid]", key, value) for key, values in grid.items() for value in values]
+    pairs += [(f"[[points]] {i + 1}", key, value) for i, point in enumerate(points) for key, value in point.items()]
+    for where, key, value in pairs:
+        try:
+            base.with_overrides({key: value})
+        except UsageError as exc:
+            raise UsageError(f"{path}: {where}: {exc}") from None
 
 
 def _check_modes(path: Path, spec: dict) -> None:
@@ -164,7 +158,7 @@ def spec_problem_files(spec: dict, path: Path) -> dict:
     """``{name: source}`` of the problem files a spec names (relative to the spec), each built
     here (or read from the cache) so that a mistake in them is found before anything runs."""
     from problems import problem_file
-    from problems.registry import get_problem, problem_names
+    from problems.registry import build_file_problems, problem_names
 
     out: dict = {}
     sweep = spec.get("sweep", {})
@@ -176,11 +170,8 @@ def spec_problem_files(spec: dict, path: Path) -> dict:
             if name in out:
                 raise UsageError(f"{path}: problem name '{name}' repeats across its problem files")
             out[name] = source
-    for name in out:
-        problem = get_problem(name, files=out)
-        problem.frames()
-        for line in getattr(problem, "warnings", tuple)():
-            print(f"warning: {line}", file=sys.stderr)
+    for line in build_file_problems(out):
+        print(f"warning: {line}", file=sys.stderr)
     return out
 
 

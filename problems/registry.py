@@ -91,6 +91,17 @@ def get_problem(name: str, dt_s: float | None = None, params: dict | None = None
     return Problem(name, model, motion, actuators, description, tuple(sorted(used.items())))
 
 
+def build_file_problems(files: dict) -> list[str]:
+    """Build (or read from the cache) every problem from files, so that a mistake in them is found
+    before anything runs; returns the warnings of what is odd but allowed in them."""
+    lines = []
+    for name in files:
+        problem = get_problem(name, files=files)
+        problem.frames()
+        lines += list(getattr(problem, "warnings", tuple)())
+    return lines
+
+
 def select(names: list[str] | None, default: list[str] | None = None, files: dict | None = None) -> list[str]:
     """The problem selector: names checked against the registry (unknown ones named with the
     valid choices); ``None`` means ``default`` (or every default problem).  With ``files``
