@@ -369,7 +369,7 @@ def cmd_sweep(args) -> int:
     path = spec_path(args.spec)
     spec = load_spec(path)
     settings = _harness_settings(args)
-    settings = settings.with_overrides({"problem_files": spec_problem_files(spec, path)})
+    settings = settings.with_overrides({"problem_files": spec_problem_files(spec, path, args.problem)})
     cases = expand(spec, settings, args.problem)
     check_plots(path, spec, cases, settings)
     if args.scheduler is None and args.jobs < 1:

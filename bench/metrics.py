@@ -392,16 +392,18 @@ def reserves(ctx: Scoring) -> dict:
     "actuator_max_N": "largest force of a declared force actuator over certified frames (N)",
     "frames_using_actuators": f"certified frames where some declared actuator exceeds {RESERVE_USED:g}"})
 def actuators(ctx: Scoring) -> dict:
-    run, frames = ctx.run, ctx.frames
+    run = ctx.run
     if not run.actuators:
         return {}
     force = run.actuator_force
-    for j, name in enumerate(run.actuators):
-        frames[f"actuator_{name}_{run.units[j]}"] = ctx.on_solved(force[:, j])
+    columns = {f"actuator_{name}_{run.units[j]}": ctx.on_solved(force[:, j]) for j, name in enumerate(run.actuators)}
     out = {"actuators": len(run.actuators)}
     for unit in (u for u in ("Nm", "N") if u in run.units):  # torques and forces apart
         cols = [j for j, u in enumerate(run.units) if u == unit]
-        frames[f"actuator_max_{unit}"] = ctx.on_solved(np.max(np.abs(np.nan_to_num(force[:, cols])), axis=1))
+        columns[f"actuator_max_{unit}"] = ctx.on_solved(np.max(np.abs(np.nan_to_num(force[:, cols])), axis=1))
+    # all at once: one column at a time fragments the table at a model's 30 actuators
+    ctx.frames = pd.concat([ctx.frames, pd.DataFrame(columns, index=ctx.frames.index)], axis=1)
+    for unit in (u for u in ("Nm", "N") if u in run.units):
         out[f"actuator_max_{unit}"] = ctx.worst(f"actuator_max_{unit}")
     total = ctx.on_solved(np.max(np.abs(np.nan_to_num(force)), axis=1))
     out["frames_using_actuators"] = int(np.sum(total > RESERVE_USED))

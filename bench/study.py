@@ -33,7 +33,7 @@ def run_study(name: str, out: Path, engine, settings: dict, problems: list[str] 
 
     path = spec_path(name)
     spec = load_spec(path)
-    settings = settings.with_overrides({"problem_files": spec_problem_files(spec, path)})
+    settings = settings.with_overrides({"problem_files": spec_problem_files(spec, path, problems)})
     cases = expand(spec, settings, problems)
     run_cases(cases, out, settings, resume=False, write_stresses=True, progress=True, engine=engine)
     summary = read_summary(out)

@@ -154,10 +154,13 @@ def check_plots(path: Path, spec: dict, cases: list[Case], settings) -> None:
                              "(python -m bench list --columns names them)")
 
 
-def spec_problem_files(spec: dict, path: Path) -> dict:
+def spec_problem_files(spec: dict, path: Path, only: list[str] | None = None) -> dict:
     """``{name: source}`` of the problem files a spec names (relative to the spec), each built
-    here (or read from the cache) so that a mistake in them is found before anything runs."""
-    from problems import problem_file
+    here (or read from the cache) so that a mistake in them is found before anything runs.
+    ``only`` (problems named on the command line) keeps those alone.  A problem of a
+    ``problem_files_if_present`` file that needs OpenSim is left out, with a warning, where
+    OpenSim is not installed (like the file's own absence); one of ``problem_files`` is not."""
+    from problems import opensim_tool, problem_file
     from problems.registry import build_file_problems, problem_names
 
     out: dict = {}
@@ -169,6 +172,12 @@ def spec_problem_files(spec: dict, path: Path) -> dict:
         for name, source in problem_file.read(file, skip_absent=optional, reserved=problem_names()).items():
             if name in out:
                 raise UsageError(f"{path}: problem name '{name}' repeats across its problem files")
+            if only is not None and name not in only:
+                continue
+            if optional and source.get("kind") != "native" and not opensim_tool.available():
+                print(f"note: {file}: problem '{name}' left out: OpenSim is not installed "
+                      "(pip install opensim)", file=sys.stderr)
+                continue
             out[name] = source
     for line in build_file_problems(out):
         print(f"warning: {line}", file=sys.stderr)

@@ -170,8 +170,12 @@ def static_optimization(model_path: Path, motion_path: Path, out_dir: Path, phys
 
     import opensim as osim
 
+    from problems.osim_builder import consistent_motion
+
     osim.Logger.setLevelString("error")
     out_dir.mkdir(parents=True, exist_ok=True)
+    # a model with coupler constraints: SO on a copy whose dependent columns follow them
+    motion_path = consistent_motion(model_path, motion_path, out_dir / "motion_consistent.sto")
     setup = out_dir / "so_setup.xml"
     setup.write_text(SO_SETUP.format(model=model_path.resolve(), out=out_dir.resolve(), t0=t0, t1=t1,
                                      force_set=_force_set(actuators),
@@ -182,7 +186,7 @@ def static_optimization(model_path: Path, motion_path: Path, out_dir: Path, phys
     tool = osim.AnalyzeTool(str(setup))
     start = time.perf_counter()
     tool.run()
-    return {"wall_s": time.perf_counter() - start, "setup_file": str(setup),
+    return {"wall_s": time.perf_counter() - start, "setup_file": str(setup), "motion_file": str(motion_path),
             "activation_file": str(out_dir / "arm30_StaticOptimization_activation.sto"),
             "force_file": str(out_dir / "arm30_StaticOptimization_force.sto")}
 
@@ -314,8 +318,12 @@ def inverse_dynamics(model_path: Path, motion_path: Path, out_dir: Path, t0: flo
     motion needs (N m, N), one column per coordinate."""
     import opensim as osim
 
+    from problems.osim_builder import consistent_motion
+
     osim.Logger.setLevelString("error")
     out_dir.mkdir(parents=True, exist_ok=True)
+    # a model with coupler constraints: on a copy whose dependent columns follow them
+    motion_path = consistent_motion(model_path, motion_path, out_dir / "motion_consistent.sto")
     model = osim.Model(str(model_path))  # kept alive while the tool uses it
     model.initSystem()
     tool = osim.InverseDynamicsTool()
@@ -333,7 +341,7 @@ def inverse_dynamics(model_path: Path, motion_path: Path, out_dir: Path, t0: flo
     tool.setOutputGenForceFileName("inverse_dynamics.sto")
     if not tool.run():
         raise RuntimeError("InverseDynamicsTool failed")
-    return {"file": str(out_dir / "inverse_dynamics.sto")}
+    return {"file": str(out_dir / "inverse_dynamics.sto"), "motion_file": str(motion_path)}
 
 
 def _log_to(folder: Path | None) -> None:
@@ -404,6 +412,12 @@ def main(argv: list[str] | None = None) -> int:
     fr.add_argument("--external-loads", help="an OpenSim ExternalLoads .xml")
     fr.add_argument("--actuators", help="an OpenSim ForceSet .xml of Coordinate/Point/TorqueActuators")
     fr.add_argument("--out", required=True, help="output .npz")
+    fa = sub.add_parser("accelerations", help="OpenSim's forward dynamics at given states and actuator forces")
+    fa.add_argument("--model", required=True)
+    fa.add_argument("--states", required=True, help=".npz of t, q, qd (free coordinates), names, forces")
+    fa.add_argument("--external-loads")
+    fa.add_argument("--actuators")
+    fa.add_argument("--out", required=True, help="output .npz (qdd)")
     idt = _tool_parser(sub, "id")
     idt.add_argument("--lowpass-hz", type=float, default=None)
     k = sub.add_parser("kinematics")
@@ -429,6 +443,14 @@ def main(argv: list[str] | None = None) -> int:
             print(exc, file=sys.stderr)
             return INPUT_ERROR
         np.savez(args.out, **res)
+    elif args.cmd == "accelerations":
+        from problems.osim_builder import forward_accelerations
+
+        d = np.load(args.states)
+        qdd = forward_accelerations(Path(args.model), d["t"], d["q"], d["qd"], [str(n) for n in d["names"]],
+                                    d["forces"], Path(args.external_loads) if args.external_loads else None,
+                                    Path(args.actuators) if args.actuators else None)
+        np.savez(args.out, qdd=qdd)
     elif args.cmd == "kinematics":
         np.savez(args.out, **spline_kinematics(Path(args.model), Path(args.motion), np.load(args.times)))
     elif args.cmd == "cmc":

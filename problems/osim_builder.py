@@ -13,11 +13,21 @@ each free coordinate (OpenSim's own, wrapping included), lengths and lengthening
 Coordinates that are locked (or otherwise constrained) are left out of the problem, as SO
 leaves them out of its acceleration constraints.
 
+Kinematic constraints: a ``CoordinateCouplerConstraint`` (q_dep = s f(q_ind)) is taken as OpenSim's
+tools take it when they assemble each frame: the dependent coordinate always from its constraint
+(a motion column for it is not used; one line says when it disagrees), its speed and acceleration
+q' = G q'_ind and q'' = G q''_ind + G' q'_ind with G = dq/dq_ind (chains of couplers in order).
+The dynamics are posed on the independent coordinates, the constraint forces eliminated by G^T:
+M_ind = G^T M G, bias_ind = G^T (bias - M G' q'_ind), a muscle's moment arms G^T J^T f (the
+mobility forces of a unit tension, projected: what OpenSim's ``computeMomentArm`` returns about an
+independent coordinate, for all of them at once).  Other enforced constraints are refused by name.
+
 Input mistakes raise :class:`InputError`; the tool prints its message on one line.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -89,14 +99,98 @@ def _add_actuators(model, path: Path) -> None:
         model.addForce(force.clone())
 
 
-def _check_model(model, state, model_path: Path) -> None:
+@dataclass(frozen=True)
+class Coupler:
+    """A ``CoordinateCouplerConstraint``: ``dependent = scale * function(independent...)``."""
+
+    name: str
+    dependent: str
+    independent: tuple[str, ...]
+    function: object  # the constraint's OpenSim Function
+    scale: float
+
+    def terms(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        """Value, gradient (k,) and Hessian (k, k) of ``scale * function`` at ``x`` (k,)."""
+        import opensim as osim
+
+        k = x.size
+        vec = osim.Vector(k, 0.0)
+        for j, v in enumerate(x):
+            vec.set(j, float(v))
+        f = self.function
+        grad = np.array([f.calcDerivative(osim.StdVectorInt([j]), vec) for j in range(k)])
+        hess = np.array([[f.calcDerivative(osim.StdVectorInt([i, j]), vec) for j in range(k)] for i in range(k)])
+        return self.scale * f.calcValue(vec), self.scale * grad, self.scale * hess
+
+
+def couplers(model, state, model_path: Path) -> list[Coupler]:
+    """The model's enforced coupler constraints, each after those that define its independent
+    coordinates; any other enforced constraint is refused by name, with the reason."""
+    import opensim as osim
+
+    found = []
     constraints = model.getConstraintSet()
     for i in range(constraints.getSize()):
         c = constraints.get(i)
-        if c.isEnforced(state):
+        if not c.isEnforced(state):
+            continue
+        cc = osim.CoordinateCouplerConstraint.safeDownCast(c)
+        if cc is None:
             raise InputError(
-                f"{model_path}: constraint '{c.getName()}' ({c.getConcreteClassName()}) is not handled "
-                "by the frame builder (models without kinematic constraints only)")
+                f"{model_path}: constraint '{c.getName()}' ({c.getConcreteClassName()}) is not handled by the frame "
+                "builder: it takes CoordinateCouplerConstraints (a coordinate as a function of others) and locked "
+                "coordinates; a constraint between bodies has no independent coordinates to pose the problem on")
+        names = cc.getIndependentCoordinateNames()
+        scale = osim.PropertyHelper.getValueDouble(cc.getPropertyByName("scale_factor"))
+        found.append(Coupler(cc.getName(), cc.getDependentCoordinateName(),
+                             tuple(names.get(j) for j in range(names.getSize())), cc.getFunction(), scale))
+    by_dependent: dict[str, Coupler] = {}
+    for c in found:
+        if c.dependent in by_dependent:
+            raise InputError(f"{model_path}: constraints '{by_dependent[c.dependent].name}' and '{c.name}' both "
+                             f"define coordinate '{c.dependent}'")
+        by_dependent[c.dependent] = c
+    ordered: list[Coupler] = []
+
+    def visit(c: Coupler, path: tuple[str, ...]) -> None:
+        if any(o.name == c.name for o in ordered):
+            return
+        if c.dependent in path:
+            raise InputError(f"{model_path}: coupler constraints form a cycle through {' -> '.join(path)}")
+        for name in c.independent:
+            if name in by_dependent:
+                visit(by_dependent[name], path + (c.dependent,))
+        ordered.append(c)
+
+    for c in found:
+        visit(c, ())
+    return ordered
+
+
+def couple(chain: list[Coupler], index: dict[str, int], free_idx: list[int], q: np.ndarray, qd: np.ndarray,
+           qdds: tuple[np.ndarray, ...] = ()) -> tuple[np.ndarray, np.ndarray]:
+    """The dependent coordinates of one sample from their constraints, in place: q, qd and each
+    acceleration vector of ``qdds`` (all over every coordinate).  Returns G = dq/dq_free (n, f) and
+    h = G' q'_free (n,): a consistent q'' is G q''_free + h."""
+    G = np.zeros((q.size, len(free_idx)))
+    G[free_idx, np.arange(len(free_idx))] = 1.0
+    h = np.zeros(q.size)
+    for c in chain:
+        ks = [index[n] for n in c.independent]
+        d = index[c.dependent]
+        value, grad, hess = c.terms(q[ks])
+        q[d] = value
+        qd[d] = grad @ qd[ks]
+        G[d] = grad @ G[ks]
+        quad = qd[ks] @ hess @ qd[ks]
+        h[d] = grad @ h[ks] + quad
+        for qdd in qdds:
+            qdd[d] = grad @ qdd[ks] + quad
+    return G, h
+
+
+def _check_model(model, state, model_path: Path) -> None:
+    couplers(model, state, model_path)
     for i in range(model.getActuators().getSize()):
         act = model.getActuators().get(i)
         if not act.get_appliesForce():
@@ -155,8 +249,8 @@ def _paths(model) -> list:
     return [p for p in (_path_actuator(a) for a in acts if a.get_appliesForce()) if p is not None]
 
 
-def _columns(store, model, motion_path: Path, model_path: Path, free: list[str]) -> dict[str, int]:
-    """Motion column index (in the storage's data, time excluded) of every coordinate."""
+def _columns(store, model, motion_path: Path, model_path: Path) -> dict[str, int]:
+    """Motion column index (in the storage's data, time excluded) of every coordinate it has."""
     labels = store.getColumnLabels()
     names = [labels.get(i) for i in range(1, labels.getSize())]
     coords = model.getCoordinateSet()
@@ -168,11 +262,7 @@ def _columns(store, model, motion_path: Path, model_path: Path, free: list[str])
     extra = [n for n in names if n not in by_path]
     if extra:
         raise InputError(f"{motion_path}: column(s) {', '.join(extra)} name no coordinate of {model_path}")
-    index = {by_path[n]: j for j, n in enumerate(names)}
-    missing = [c for c in free if c not in index]
-    if missing:
-        raise InputError(f"{motion_path}: no column for coordinate(s) {', '.join(missing)} of {model_path}")
-    return index
+    return {by_path[n]: j for j, n in enumerate(names)}
 
 
 def _storage_rows(store) -> tuple[np.ndarray, np.ndarray]:
@@ -187,8 +277,10 @@ def _storage_rows(store) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _kinematics(model, motion_path: Path, model_path: Path, lowpass_hz: float | None, free: list[str],
-                all_names: list[str]):
-    """Sample times, q of every coordinate, and q', q'' of every coordinate (OpenSim's recipe)."""
+                all_names: list[str], chain: list[Coupler]):
+    """Sample times, q of every coordinate, and q', q'' of every coordinate (OpenSim's recipe; the
+    dependent coordinates from their constraints), and the notes on what the file lacks or holds
+    that its constraints override."""
     import opensim as osim
 
     if not motion_path.is_file():
@@ -199,7 +291,7 @@ def _kinematics(model, motion_path: Path, model_path: Path, lowpass_hz: float | 
         raise InputError(f"{motion_path}: OpenSim cannot read it ({str(exc).strip()[:200]})") from None
     if store.getSize() < 6:
         raise InputError(f"{motion_path}: {store.getSize()} rows; a quintic spline needs at least 6")
-    index = _columns(store, model, motion_path, model_path, free)
+    index = _columns(store, model, motion_path, model_path)
     t_raw, raw = _storage_rows(store)
     bad = np.argwhere(~np.isfinite(raw))
     if bad.size:
@@ -215,16 +307,45 @@ def _kinematics(model, motion_path: Path, model_path: Path, lowpass_hz: float | 
         model.getSimbodyEngine().convertDegreesToRadians(store)
     t_all, data = _storage_rows(store)
     coords = model.getCoordinateSet()
+    dependent = {c.dependent for c in chain}
+    notes = []
+    absent = [n for n in free if n not in index]
+    if absent:
+        values = ", ".join(f"{coords.get(n).getDefaultValue():g}" for n in absent)
+        notes.append(f"{motion_path}: no column for free coordinate(s) {', '.join(absent)} of {model_path}: each "
+                     f"held at the model's default value ({values}), as OpenSim's tools do")
     q_all = np.empty((t_all.size, len(all_names)))
     for k, name in enumerate(all_names):
-        if name in index:
+        if name in index and name not in dependent:
             q_all[:, k] = data[:, index[name]]
-        else:  # a constrained coordinate the motion leaves out: its default value
+        else:  # a coordinate the motion leaves out: its default value; a dependent one: below
             q_all[:, k] = coords.get(name).getDefaultValue()
-    q_store = _make_storage(t_all, q_all, all_names)
-    qd, qdd_of_q = _spline_derivative(q_store, all_names, orders=(1, 2))
-    (qdd,) = _spline_derivative(_make_storage(t_all, qd, all_names), all_names)
-    return t_raw, t_all, q_all, qd, qdd, qdd_of_q
+    own = [n for n in all_names if n not in dependent]  # the columns the splines are of
+    own_idx = [all_names.index(n) for n in own]
+    q_store = _make_storage(t_all, q_all[:, own_idx], own)
+    qd_own, qdd_q_own = _spline_derivative(q_store, own, orders=(1, 2))
+    (qdd_own,) = _spline_derivative(_make_storage(t_all, qd_own, own), own)
+    qd, qdd, qdd_of_q = (np.zeros_like(q_all) for _ in range(3))
+    qd[:, own_idx], qdd[:, own_idx], qdd_of_q[:, own_idx] = qd_own, qdd_own, qdd_q_own
+    if chain:
+        pos = {n: k for k, n in enumerate(all_names)}
+        free_idx = [pos[n] for n in free]
+        for r in range(t_all.size):
+            couple(chain, pos, free_idx, q_all[r], qd[r], (qdd[r], qdd_of_q[r]))
+        inside = (t_all >= t_raw[0] - 1e-9) & (t_all <= t_raw[-1] + 1e-9)  # not the padding
+        for c in chain:
+            if c.dependent not in index:
+                continue
+            k = pos[c.dependent]
+            column, value = data[inside, index[c.dependent]], q_all[inside, k]
+            off = np.abs(column - value)
+            if off.max() > 1e-6:
+                hint = (" (it holds the constraint's value in degrees)"
+                        if np.allclose(column, np.degrees(value), rtol=1e-3, atol=1e-3) else "")
+                notes.append(f"{motion_path}: column '{c.dependent}' disagrees with constraint '{c.name}' by up "
+                             f"to {off.max():.4g} at {t_all[inside][int(np.argmax(off))]:g} s{hint}; the coordinate "
+                             "is taken from the constraint, as OpenSim's tools do when they assemble each frame")
+    return t_raw, t_all, q_all, qd, qdd, qdd_of_q, notes
 
 
 def _make_storage(t: np.ndarray, values: np.ndarray, names: list[str]):
@@ -299,16 +420,19 @@ def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float |
     model_path = Path(model_path)
     model, state = _load_model(model_path, external_loads, actuators_file)
     _check_model(model, state, model_path)
+    chain = couplers(model, state, model_path)
     coords_set = model.getCoordinateSet()
     coords = [coords_set.get(i) for i in range(coords_set.getSize())]
     all_names = [c.getName() for c in coords]
+    pos = {n: k for k, n in enumerate(all_names)}
     free = [c.getName() for c in coords if not c.isConstrained(state)]
-    free_idx = [all_names.index(n) for n in free]
+    free_idx = [pos[n] for n in free]
+    notes: list[str] = []
     if states is None:
         if motion_path is None:
             raise InputError("a motion file is needed")
-        t_raw, t_all, q_all, qd_all, qdd_all, qdd_q = _kinematics(model, Path(motion_path), model_path,
-                                                                  lowpass_hz, free, all_names)
+        t_raw, t_all, q_all, qd_all, qdd_all, qdd_q, notes = _kinematics(model, Path(motion_path), model_path,
+                                                                         lowpass_hz, free, all_names, chain)
         lo = t_raw[0] if start_s is None else start_s
         hi = t_raw[-1] if end_s is None else end_s
         if lo < t_raw[0] - 1e-9 or hi > t_raw[-1] + 1e-9 or hi <= lo:
@@ -324,6 +448,8 @@ def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float |
         qd_all, qdd_all = np.zeros_like(q_all), np.zeros_like(q_all)
         for arr, key in ((q_all, "q"), (qd_all, "qd"), (qdd_all, "qdd")):
             arr[:, free_idx] = np.asarray(states[key], dtype=float)
+        for r in range(t_s.size):
+            couple(chain, pos, free_idx, q_all[r], qd_all[r], (qdd_all[r],))
         qdd_q = qdd_all
     muscles = _paths(model)
     actuators = [model.getActuators().get(i) for i in range(model.getActuators().getSize())]
@@ -333,40 +459,60 @@ def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float |
     for act in actuators:  # the bias: every force but the actuators'
         act.setAppliesForce(state, False)
     solver = osim.InverseDynamicsSolver(model)
+    matter = model.getMatterSubsystem()
     nu = state.getNU()
-    free_u = [u_index[k] for k in free_idx]
+    n_bodies = model.getBodySet().getSize() + 1  # and ground
     zero = osim.Vector(nu, 0.0)
+    no_force = osim.SpatialVec(osim.Vec3(0.0), osim.Vec3(0.0))
 
-    def applied() -> list[float]:
-        """Generalized forces applied at the current state (inverse dynamics at zero acceleration)."""
+    def applied() -> np.ndarray:
+        """Generalized forces applied at the current state, over every mobility (inverse
+        dynamics at zero acceleration)."""
         model.realizeDynamics(state)
         tau = solver.solve(state, zero)
-        return [-tau.get(i) for i in free_u]
+        return -np.array([tau.get(i) for i in range(nu)])
 
-    out = {k: [] for k in ("M", "bias", "R", "L", "Ldot", "actuator_gen_force", "active_force_N")}
+    def unit_tension(path) -> np.ndarray:
+        """The mobility forces of a tension of 1 N along the path (J^T of its body forces)."""
+        body = osim.VectorOfSpatialVec(n_bodies, no_force)
+        mobility = osim.Vector(nu, 0.0)
+        path.getPath().addInEquivalentForces(state, 1.0, body, mobility)
+        gen = osim.Vector(nu, 0.0)
+        matter.multiplyBySystemJacobianTranspose(state, body, gen)
+        return np.array([gen.get(i) + mobility.get(i) for i in range(nu)])
+
+    out = {k: [] for k in ("M", "bias", "R", "L", "Ldot", "actuator_gen_force", "active_force_N", "coupling")}
+    dep_idx = [pos[c.dependent] for c in chain]
     as_muscle = [osim.Muscle.safeDownCast(p) for p in muscles]
     start = time.perf_counter()
     for t, q, qd in zip(t_s, q_all, qd_all):
+        G, h = couple(chain, pos, free_idx, q.copy(), qd.copy())  # q, qd are consistent already
+        Gu = np.zeros((nu, len(free_idx)))
+        Gu[u_index] = G  # coordinates to mobilities
+        hu = np.zeros(nu)
+        hu[u_index] = h
+        out["coupling"].append(G[dep_idx])  # d q_dependent / d q_free
         state.setTime(float(t))  # external loads are functions of time
         for c, v, w in zip(coords, q, qd):
             c.setValue(state, float(v), False)
             c.setSpeedValue(state, float(w))
         bias = applied()
-        out["bias"].append(bias)
         per_control = []
         for act in others:  # each actuator alone at control 1 (force = its optimal force)
             act.setAppliesForce(state, True)
             act.overrideActuation(state, True)
             act.setOverrideActuation(state, act.getOptimalForce())
-            per_control.append(np.array(applied()) - bias)
+            per_control.append(Gu.T @ (applied() - bias))
             act.overrideActuation(state, False)
             act.setAppliesForce(state, False)
-        out["actuator_gen_force"].append(np.array(per_control).reshape(len(others), len(free_u)).T)
+        out["actuator_gen_force"].append(np.array(per_control).reshape(len(others), len(free_idx)).T)
         model.realizeDynamics(state)
         mat = osim.Matrix()
-        model.getMatterSubsystem().calcM(state, mat)
-        out["M"].append([[mat.get(i, j) for j in free_u] for i in free_u])
-        out["R"].append([[mu.computeMomentArm(state, coords[k]) for mu in muscles] for k in free_idx])
+        matter.calcM(state, mat)
+        M = np.array([[mat.get(i, j) for j in range(nu)] for i in range(nu)])
+        out["M"].append(Gu.T @ M @ Gu)
+        out["bias"].append(Gu.T @ (bias - M @ hu))  # constraint forces gone: G^T of them is zero
+        out["R"].append(Gu.T @ np.array([unit_tension(p) for p in muscles]).T)
         out["L"].append([mu.getLength(state) for mu in muscles])
         out["Ldot"].append([mu.getLengtheningSpeed(state) for mu in muscles])
         # SO with physiology on: F = a * this (active fibre force along the path at full
@@ -375,7 +521,8 @@ def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float |
                                       else p.getOptimalForce() for mu, p in zip(as_muscle, muscles)])
     per_frame_s = (time.perf_counter() - start) / max(len(t_s), 1)
     result = {k: np.array(v, dtype=float) for k, v in out.items()}
-    result["actuator_gen_force"] = result["actuator_gen_force"].reshape(len(t_s), len(free_u), len(others))
+    result["actuator_gen_force"] = result["actuator_gen_force"].reshape(len(t_s), len(free_idx), len(others))
+    result["coupling"] = result["coupling"].reshape(len(t_s), len(chain), len(free_idx))
     result.update(
         t=t_s, q=q_all[:, free_idx], qd=qd_all[:, free_idx], qdd=qdd_all[:, free_idx],
         # the second derivative of the coordinates' own spline: what OpenSim's InverseDynamicsTool uses
@@ -391,5 +538,85 @@ def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float |
         actuator_optimal_force=np.array([a.getOptimalForce() for a in others], dtype=float),
         actuator_min_control=np.array([a.getMinControl() for a in others], dtype=float),
         actuator_max_control=np.array([a.getMaxControl() for a in others], dtype=float),
+        dependent=np.array([c.dependent for c in chain], dtype=str),
+        notes=np.array(notes, dtype=str),
         build_s_per_frame=np.array(per_frame_s))
     return result
+
+
+def consistent_motion(model_path: Path, motion_path: Path, out_path: Path) -> Path:
+    """A copy of the motion whose dependent coordinates follow the model's coupler constraints,
+    in radians, for OpenSim's own tools (SO, ID), which spline the file's columns as they are:
+    on it they solve the problem the user meant.  The motion itself where the model has no
+    coupler (nothing written)."""
+    import opensim as osim
+
+    osim.Logger.setLevelString("error")
+    model, state = _load_model(Path(model_path))
+    chain = couplers(model, state, Path(model_path))
+    if not chain:
+        return Path(motion_path)
+    store = osim.Storage(str(motion_path))
+    index = _columns(store, model, Path(motion_path), Path(model_path))
+    if store.isInDegrees():
+        model.getSimbodyEngine().convertDegreesToRadians(store)
+    t, data = _storage_rows(store)
+    coords = model.getCoordinateSet()
+    names = [coords.get(i).getName() for i in range(coords.getSize())]
+    pos = {n: k for k, n in enumerate(names)}
+    q = np.array([[coords.get(n).getDefaultValue() for n in names]] * t.size)
+    for name, j in index.items():
+        q[:, pos[name]] = data[:, j]
+    free_idx = [pos[n] for n in names if not coords.get(n).isConstrained(state)]
+    for r in range(t.size):
+        couple(chain, pos, free_idx, q[r], np.zeros(len(names)))
+    kept = [n for n in names if n in index or n in {c.dependent for c in chain}]
+    out = _make_storage(t, q[:, [pos[n] for n in kept]], kept)
+    out.setInDegrees(False)
+    out.setName(f"{Path(motion_path).stem}, dependent coordinates from their constraints")
+    out.printToFile(str(out_path), "w")
+    return Path(out_path)
+
+
+def forward_accelerations(model_path: Path, t: np.ndarray, q: np.ndarray, qd: np.ndarray, names: list[str],
+                          forces: np.ndarray, external_loads: Path | None = None,
+                          actuators_file: Path | None = None) -> np.ndarray:
+    """OpenSim's own forward dynamics (Simbody, constraint forces included) at each state
+    (t, q, qd over the free coordinates; the dependent ones from their constraints) with the named
+    actuators' forces (or torques) overridden to ``forces`` (F, k) and every other actuator off:
+    the free coordinates' accelerations (F, f).  An independent check that a frame's dynamics are
+    OpenSim's: an answer that meets our frame's equations gives back the frame's q''."""
+    import opensim as osim
+
+    osim.Logger.setLevelString("error")
+    model, state = _load_model(Path(model_path), external_loads, actuators_file)
+    chain = couplers(model, state, Path(model_path))
+    cs = model.getCoordinateSet()
+    coords = [cs.get(i) for i in range(cs.getSize())]
+    all_names = [c.getName() for c in coords]
+    pos = {n: k for k, n in enumerate(all_names)}
+    free_idx = [pos[c.getName()] for c in coords if not c.isConstrained(state)]
+    acts = {a.getName(): osim.ScalarActuator.safeDownCast(a)
+            for a in (model.getActuators().get(i) for i in range(model.getActuators().getSize()))}
+    unknown = [n for n in names if n not in acts]
+    if unknown:
+        raise InputError(f"{model_path}: no actuator named {', '.join(unknown)}")
+    for name, act in acts.items():
+        if name not in names:
+            act.setAppliesForce(state, False)
+    out = np.empty((len(t), len(free_idx)))
+    for r in range(len(t)):
+        q_all = np.array([c.getDefaultValue() for c in coords])
+        qd_all = np.zeros(len(coords))
+        q_all[free_idx], qd_all[free_idx] = q[r], qd[r]
+        couple(chain, pos, free_idx, q_all, qd_all)
+        state.setTime(float(t[r]))
+        for c, v, w in zip(coords, q_all, qd_all):
+            c.setValue(state, float(v), False)
+            c.setSpeedValue(state, float(w))
+        for name, force in zip(names, forces[r]):
+            acts[name].overrideActuation(state, True)
+            acts[name].setOverrideActuation(state, float(force))
+        model.realizeAcceleration(state)
+        out[r] = [coords[k].getAccelerationValue(state) for k in free_idx]
+    return out

@@ -31,7 +31,7 @@ from problems.cache import cache_dir
 from problems.errors import UsageError
 
 #: Bump when the builder's output changes, so that cached frames are rebuilt.
-BUILDER_VERSION = 4  # 4: coordinate ranges in the terms
+BUILDER_VERSION = 5  # 4: coordinate ranges in the terms; 5: coupler constraints, notes
 MOTION_SUFFIXES = (".mot", ".sto")
 
 
@@ -172,7 +172,8 @@ def _check_motion_values(path: Path) -> np.ndarray:
 TERM_KEYS = ("M", "bias", "R", "L", "Ldot", "actuator_gen_force", "active_force_N", "t", "q", "qd", "qdd",
              "qdd_of_q_spline", "dofs", "muscles", "range_min", "range_max", "max_isometric_force_N",
              "min_control", "max_control", "actuator_names", "actuator_units", "actuator_optimal_force",
-             "actuator_min_control", "actuator_max_control", "build_s_per_frame")
+             "actuator_min_control", "actuator_max_control", "dependent", "coupling", "notes",
+             "build_s_per_frame")
 
 
 def build_terms(source: OsimSource, use_cache: bool = True) -> dict[str, np.ndarray]:
@@ -292,7 +293,8 @@ class OsimProblem:
         terms = build_terms(self.source)
         frames, actuators = frames_from_terms(terms, load_model_data().max_stress_Ncm2, self.source.min_control,
                                               self.source.physiology)
-        return frames, actuators, float(terms["build_s_per_frame"]), tuple(out_of_range(self.source.motion, terms))
+        notes = tuple(str(x) for x in terms["notes"]) + tuple(out_of_range(self.source.motion, terms))
+        return frames, actuators, float(terms["build_s_per_frame"]), notes
 
     def frames(self):
         return self._built[0]

@@ -134,15 +134,11 @@ def _write_mot(path: Path, columns: list[str], rows: np.ndarray) -> Path:
 
 
 @needs_arm26
-@pytest.mark.parametrize("case", ["missing_column", "extra_column", "window", "no_muscles", "missing_file",
-                                  "nan"])
+@pytest.mark.parametrize("case", ["extra_column", "window", "no_muscles", "missing_file", "nan"])
 def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, case):
     t = np.linspace(0, 1, 61)
     model, motion, extra = ARM26 / "arm26.osim", ARM26 / "arm26_InverseKinematics.mot", []
-    if case == "missing_column":
-        motion = _write_mot(tmp_path / "m.mot", ["r_shoulder_elev"], np.c_[t, 10 * t])
-        expect = ["m.mot", "no column for coordinate(s) r_elbow_flex"]
-    elif case == "extra_column":
+    if case == "extra_column":
         motion = _write_mot(tmp_path / "m.mot", ["r_shoulder_elev", "r_elbow_flex", "wrist"],
                             np.c_[t, 10 * t, 90 * t, t])
         expect = ["m.mot", "wrist", "name no coordinate"]
@@ -174,6 +170,20 @@ def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, case):
     assert not out.exists()
 
 
+@needs_arm26
+def test_a_free_coordinate_without_a_column_is_held_at_its_default_with_a_note(tmp_path, capsys):
+    """OpenSim's tools take a coordinate the motion lacks at the model's default value; so do we,
+    saying so in one line (a column naming no coordinate is still refused)."""
+    t = np.linspace(0, 1, 61)
+    motion = _write_mot(tmp_path / "m.mot", ["r_shoulder_elev"], np.c_[t, 10 * t])
+    problem = OsimProblem("m", OsimSource.make(ARM26 / "arm26.osim", motion))
+    fs = problem.frames()
+    elbow = fs.dofs.index("r_elbow_flex")
+    assert np.allclose(fs.q_rad[:, elbow], fs.q_rad[0, elbow]) and np.allclose(fs.qd_rad_s[:, elbow], 0.0)
+    (note,) = problem.warnings()
+    assert "no column for free coordinate(s) r_elbow_flex" in note and "default value" in note
+
+
 def test_a_name_of_a_built_in_problem_is_refused(tmp_path):
     model, motion = tmp_path / "salute.osim", tmp_path / "m.mot"
     model.write_text("<OpenSimDocument />")
@@ -200,20 +210,6 @@ def test_min_control_zero_lets_the_pseudoinverse_run(tmp_path):
     assert row["status"] == "ok" and row["frames_solved"] == row["frames"]
     # its cost is never below the exact optimum's by more than its certificate's slack
     assert row["gap_p2_pct"] > -0.01
-
-
-MOBL = shared_root() / "reference-models" / "MoBL_ARMS_tutorial_33"
-
-
-@pytest.mark.skipif(not (MOBL / "MoBL_ARMS_module6_7_CMC.osim").is_file(),
-                    reason=f"MoBL-ARMS is not at {MOBL} " + WHERE)
-@needs_arm26
-def test_a_model_with_coupled_coordinates_is_refused_naming_the_constraint(tmp_path, capsys):
-    code = main(["run", "--osim", str(MOBL / "MoBL_ARMS_module6_7_CMC.osim"), "--motion",
-                 str(ARM26 / "arm26_InverseKinematics.mot"), "--solver", "qp_bounded", "--out", str(tmp_path / "o")])
-    err = capsys.readouterr().err.strip()
-    assert code == 2 and "CoordinateCouplerConstraint" in err and len(err.splitlines()) == 1
-    assert not (tmp_path / "o").exists()
 
 
 GAIT = shared_root() / "opensim-models" / "gait10dof18musc"
