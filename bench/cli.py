@@ -301,6 +301,10 @@ def cmd_perf(args) -> int:
 
     if args.first_call:
         return first_call(repeats=args.repeats)
+    if args.frame_build:
+        from bench.perf import frame_build
+
+        return frame_build(args.frame_build, args.problem)
 
     status = perf(args.repeats, args.collocation, busy=args.busy)
     if args.backends:
@@ -524,6 +528,10 @@ def build_parser() -> argparse.ArgumentParser:
     pf.add_argument("--first-call", action="store_true",
                     help="one case's solve time run alone (as bench run) and after other cases (as bench all), "
                          "--repeats times each; exit 1 when they differ by more than 1.5x")
+    pf.add_argument("--frame-build", metavar="PROBLEM_FILE",
+                    help="frames of each OpenSim problem of a problem file built afresh, against OpenSim SO's time "
+                         "per frame on the same files; exit 1 above 0.3x")
+    pf.add_argument("--problem", action="append", help="with --frame-build: this problem of the file alone")
     pf.set_defaults(func=cmd_perf)
     sw = sub.add_parser("sweep", help="a grid of cases from a spec file, on Dask (see bench/sweep.py)")
     sw.add_argument("spec", help="a .toml spec, or the name of a study in bench/studies/")

@@ -21,6 +21,7 @@ from bench.runs import columns
 from bench.scoring import score
 from bench.store import RUN_KEY
 from bench.worker import CaseFailed, CaseTimeout, WorkerDied
+from problems.emg import emg_of
 from solvers.registry import get_method, importable
 
 
@@ -94,7 +95,8 @@ def one_case(case, settings, out, problems, runner, in_process, write_stresses, 
         dofs, muscles = run.dofs or dofs, run.muscles or muscles  # the problem's own model's names
         own = case.settings(settings)  # the case's overrides (e.g. its active threshold) apply to its score too
         tol = method.tolerances(case.backend, own)
-        row, frames = score(case, run, own.active_threshold_Ncm2, dofs, tol)
+        row, frames = score(case, run, own.active_threshold_Ncm2, dofs, tol, emg_of(own.problem_files, case.problem),
+                            muscles)
         if write_stresses:  # the stresses, and the run kept for `bench report --rescore`
             frames = keep_run(frames, run, muscles)
         return row, frames

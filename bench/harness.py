@@ -110,6 +110,12 @@ def export_tables(store: Store, columns: list[str], order: list[str] | None, csv
     """``summary.csv`` from the store; with ``csv`` also ``frames.csv`` and, for the cases of the
     backends that stand for their method, OpenSim ``.sto``/``.mot`` files (``out/sto/``)."""
     summary = store.export(columns, order=order, csv=csv)
+    emg = emg_table(summary)
+    path = store.out / "emg.csv"
+    if len(emg):
+        emg.to_csv(path, index=False)
+    elif path.is_file() and output.is_run_folder(store.out):
+        path.unlink()  # an earlier run's: no row carries EMG now
     if csv:
         for case_id in summary["case_id"]:
             case = Case.parse(case_id)
@@ -121,6 +127,22 @@ def export_tables(store: Store, columns: list[str], order: list[str] | None, csv
                 if len(frames) and "t_s" in frames:
                     output.write_sto(store.out, case, frames)
     return summary
+
+
+def emg_table(summary: pd.DataFrame) -> pd.DataFrame:
+    """One row per case and EMG channel (``emg.csv``), from the summary's ``emg_by_channel``."""
+    import json
+
+    rows = []
+    if "emg_by_channel" in summary:
+        for _, row in summary.iterrows():
+            text = row["emg_by_channel"]
+            if not isinstance(text, str) or not text:
+                continue
+            for channel, values in json.loads(text).items():
+                rows.append({k: row[k] for k in ("case_id", "problem", "solver", "backend", "mode")}
+                            | {"channel": channel} | values)
+    return pd.DataFrame(rows)
 
 
 def _compile_first(cases, progress: bool) -> None:

@@ -171,6 +171,10 @@ class Scoring:
     #: the optimum of the problem the certificate accepts answers of (bounds widened by its tolerance)
     certified_optimum: Callable[[float], np.ndarray]
     row: dict = field(default_factory=dict)  # entries of the metrics already run
+    #: Measured activity the problem carries (problems.emg.Emg), or None
+    emg: object = None
+    #: The problem's muscle names (the run's own, else the model's), in column order
+    muscles: tuple[str, ...] = ()
 
     @property
     def solved(self) -> np.ndarray:
@@ -408,6 +412,51 @@ def actuators(ctx: Scoring) -> dict:
     total = ctx.on_solved(np.max(np.abs(np.nan_to_num(force)), axis=1))
     out["frames_using_actuators"] = int(np.sum(total > RESERVE_USED))
     return out
+
+
+@metric("emg", columns={
+    "emg_channels": "EMG channels the problem carries (each the envelope of a muscle group, normalised to its own "
+                    "peak: shape and timing are compared, not magnitude)",
+    "emg_r_mean": "mean over channels of Pearson's r between EMG and the predicted activation (mean of the "
+                  "channel's muscles, sigma/ub) at zero lag, certified frames (silent channels left out)",
+    "emg_r_best_mean": "mean over channels of the best r with EMG leading by 0-150 ms",
+    "emg_lag_ms_mean": "mean over channels of that best lag (ms; the electromechanical delay)",
+    "emg_onoff_mean": "mean over channels of the share of frames where EMG and prediction agree on on/off (on: "
+                      "above 20 % of the signal's own peak; a silent channel disagrees wherever EMG is on)",
+    "emg_silent_channels": "channels whose prediction never turns on (range below 0.01 activation): no r",
+    "emg_by_channel": "per channel, as JSON: r, r_best, lag_ms, onoff_agreement, emg_peak_t_s, pred_peak_t_s, "
+                      "silent, frames (also in emg.csv)"},
+    report=("emg_r_mean", "emg_onoff_mean"))
+def emg_agreement(ctx: Scoring) -> dict:
+    import json
+
+    from problems.emg import agreement, channel_predictions
+
+    emg, run = ctx.emg, ctx.run
+    if emg is None or ctx.n_solved == 0:
+        return {}
+    # the method's activation (sigma over the deliverable stress of the problem's frames, or its own),
+    # on certified frames
+    activation = np.where(ctx.solved[:, None], np.asarray(run.activation, dtype=float)[:, :run.n_muscles], np.nan)
+    pred = channel_predictions(activation, ctx.muscles, emg)
+    envelope = emg.at(run.t_s)
+    columns, per = {}, []
+    for c, channel in enumerate(emg.channels):
+        columns[f"emg_{channel}"] = envelope[:, c]
+        columns[f"emg_pred_{channel}"] = pred[:, c]
+        per.append(agreement(run.t_s, pred[:, c], emg, c))
+    ctx.frames = pd.concat([ctx.frames, pd.DataFrame(columns, index=ctx.frames.index)], axis=1)
+    heard = [a for a in per if not a["silent"]]
+
+    def mean(key: str, rows) -> float:
+        values = [a[key] for a in rows if np.isfinite(a[key])]
+        return float(np.mean(values)) if values else np.nan
+
+    return {"emg_channels": len(per), "emg_r_mean": mean("r", heard), "emg_r_best_mean": mean("r_best", heard),
+            "emg_lag_ms_mean": mean("lag_ms", heard), "emg_onoff_mean": mean("onoff_agreement", per),
+            "emg_silent_channels": int(sum(a["silent"] for a in per)),
+            "emg_by_channel": json.dumps({a["channel"]: {k: v for k, v in a.items() if k != "channel"} for a in per},
+                                         allow_nan=True)}
 
 
 @metric("against_desired", columns={

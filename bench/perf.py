@@ -292,3 +292,54 @@ def first_call(repeats: int = 3, case_id: str = "salute/qp_bounded[dual_newton]/
           + ", ".join(f"{x * 1e3:.3f}" for x in alone) + " ms; after " + ", ".join(f"{x * 1e3:.3f}" for x in after)
           + " ms")
     return 1 if ratio > FIRST_CALL_FACTOR or 1 / ratio > FIRST_CALL_FACTOR else 0
+
+
+#: Frame building against OpenSim SO's own time per frame on the same model: the goal.
+FRAME_BUILD_GOAL = 0.3
+
+
+def frame_build(problem_file: str, names: list[str] | None = None) -> int:
+    """Per OpenSim problem of a problem file: the frames built afresh (no cache; the builder's own
+    time per frame, OpenSim's evaluations only, and the child process's wall time per frame) and
+    OpenSim SO's solve time per frame on the same files; exit 1 where building takes more than
+    ``FRAME_BUILD_GOAL`` of SO's time (both measured here, in this run)."""
+    import tempfile
+    from pathlib import Path
+
+    from bench.settings import default_settings
+    from problems import problem_file as pf
+    from problems.osim_problem import OsimSource, build_terms
+    from problems.registry import get_problem, problem_names
+    from solvers.registry import get_method
+
+    files = pf.read(Path(problem_file), skip_absent=True, reserved=problem_names())
+    chosen = [n for n in files if not names or n in names]
+    status = 0
+    for name in chosen:
+        if files[name].get("kind") == "native":
+            continue
+        source = OsimSource.from_dict({k: v for k, v in files[name].items() if k != "emg"})
+        start = time.perf_counter()
+        terms = build_terms(source, use_cache=False)
+        wall = time.perf_counter() - start
+        frames = int(terms["t"].size)
+        problem = get_problem(name, files=files)
+        method = get_method("opensim_so")
+        reason = method.skip(problem, "physiology_off", "open_loop")
+        if reason:
+            print(f"{name}: SO skipped ({reason})")
+            continue
+        with tempfile.TemporaryDirectory() as tmp:
+            run = method.run(problem, "physiology_off", "open_loop", default_settings(), Path(tmp))
+        so = run.time_solve_s / run.n_frames
+        build = float(terms["build_s_per_frame"])
+        ratio = build / so
+        ok = ratio <= FRAME_BUILD_GOAL
+        status |= 0 if ok else 1
+        print(f"{name}: {frames} frames, {terms['muscles'].size} muscles, {terms['dofs'].size} coordinates; "
+              f"frames built in {_fmt(build)}/frame (child process {_fmt(wall / frames)}/frame with model loading "
+              f"and splines); OpenSim SO {_fmt(so)}/frame; build / SO = {ratio:.3f}x "
+              f"(goal <= {FRAME_BUILD_GOAL}x) {'ok' if ok else 'ABOVE GOAL'}")
+    if not chosen:
+        print(f"{problem_file}: no problem here (its files are absent)")
+    return status

@@ -9,7 +9,7 @@ from pathlib import Path
 import pandas as pd
 
 from bench import plots
-from bench.harness import export_tables  # noqa: F401  (here before; the harness writes the tables)
+from bench.harness import emg_table, export_tables  # noqa: F401  (export_tables here before; the harness writes the tables)
 from bench.metrics import glossary, report_columns, summary_columns
 from bench.output import read_manifest
 from bench.store import Store, stresses_long, warn
@@ -138,7 +138,15 @@ def build(out: Path, with_plots: bool = True, all_backends: bool = False, progre
     params = [c for c in summary.columns if c.startswith("param_")]  # a sweep's rows differ by these
     cols = cols[:4] + params + cols[4:]
     for prob, g in summary.groupby("problem", sort=False):
-        lines += [f"## {prob}", "", _table(g[cols]), ""]
+        shown = [c for c in cols if not (c.startswith("emg_") and g[c].isna().all())]  # EMG: problems with it
+        lines += [f"## {prob}", "", _table(g[shown]), ""]
+    emg = emg_table(summary)
+    if len(emg):
+        keep = ["problem", "solver", "backend", "mode", "channel", "muscles", "r", "r_best", "lag_ms",
+                "onoff_agreement", "emg_peak_t_s", "pred_peak_t_s", "silent"]
+        lines += ["## Measured activity (EMG), per channel", "",
+                  "EMG is normalised per channel: r and on/off compare shape and timing, not magnitude; `lag_ms` is "
+                  "the lag (EMG leading) of the best r, `r_best` (also in emg.csv).", "", _table(emg[keep]), ""]
     failed = summary[summary["status"] != "ok"]
     if len(failed):
         lines += ["## Cases not fully solved", "", _table(failed[["problem", "solver", "backend",

@@ -22,6 +22,7 @@ from bench.cases import Case, case_problem, validate_case
 from bench.runs import RunNotRestorable, restore
 from bench.scoring import score
 from bench.store import DAMAGE, RUN_KEY, Store, file_metadata, warn
+from problems.emg import emg_of
 from problems.errors import UsageError
 from solvers.registry import get_method
 
@@ -86,7 +87,9 @@ def rescore(out: Path, progress: bool = False) -> Rescored:
                 continue
             tol = get_method(case.solver).tolerances(case.backend, settings)
             dofs = run.dofs or tuple(man.get("models", {}).get(case.problem, {}).get("dofs") or man.get("dofs") or ())
-            new_row, frames = score(case, run, settings.active_threshold_Ncm2, dofs, tol)
+            muscles = tuple(man.get("models", {}).get(case.problem, {}).get("muscles") or man.get("muscles") or ())
+            new_row, frames = score(case, run, settings.active_threshold_Ncm2, dofs, tol,
+                                    emg_of(settings.problem_files, case.problem), muscles)
             new_row.update({k: row[k] for k in row if k in KEPT or k.startswith("param_")})
             kept = [c for c in table.columns
                     if c.startswith(("stress_", "activation_", "run:")) and c != "activation_max"]

@@ -128,10 +128,12 @@ def frame_status(method_status: list, passed: np.ndarray) -> list[str]:
     return out
 
 
-def score(case, run: Run, threshold_Ncm2: float, dofs: tuple[str, ...], tol: Tolerances = TOLERANCES
-          ) -> tuple[dict, pd.DataFrame]:
+def score(case, run: Run, threshold_Ncm2: float, dofs: tuple[str, ...], tol: Tolerances = TOLERANCES,
+          emg=None, muscles: tuple[str, ...] = ()) -> tuple[dict, pd.DataFrame]:
     """Summary row (dict) and per-frame table for one case: every registered metric
-    (:mod:`bench.metrics`) on our certificate's verdict, frame by frame."""
+    (:mod:`bench.metrics`) on our certificate's verdict, frame by frame; ``emg``: the measured
+    activity the problem carries (problems.emg.Emg), scored against; ``muscles``: the names of the
+    problem's muscles where the run does not carry them."""
     cert = certify_run(run, tol)
     statuses = frame_status(run.method_status, cert["passed"])
     frames = pd.DataFrame({"case_id": case.id, "problem": case.problem, "solver": case.solver,
@@ -140,7 +142,8 @@ def score(case, run: Run, threshold_Ncm2: float, dofs: tuple[str, ...], tol: Tol
                            "method_status": [Status(s).value for s in run.method_status]})
     ctx = Scoring(case=case, run=run, dofs=tuple(dofs), threshold_Ncm2=threshold_Ncm2, tol=tol, cert=cert,
                   statuses=statuses, frames=frames, optimum=lambda p: exact_optimum(run, p),
-                  certified_optimum=lambda p: exact_optimum(run, p, tol.bound_Ncm2))
+                  certified_optimum=lambda p: exact_optimum(run, p, tol.bound_Ncm2), emg=emg,
+                  muscles=tuple(run.muscles or muscles))
     ctx.row.update({"case_id": case.id, "problem": case.problem, "solver": case.solver,
                     "backend": case.backend, "mode": case.mode})
     for m in metrics():

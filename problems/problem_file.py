@@ -14,11 +14,13 @@ filter, in one schema::
     actuators = "gait10dof_Reserve_Actuators.xml"    # an OpenSim ForceSet of reserves
     min_control = 0.0                    # default: each muscle's own
     physiology = false                   # default false: bounds from min/max control only
+    emg = "emg.sto"                      # measured activity, one envelope column per channel, and
+    emg_map = "emg_map.toml"             # the muscles each channel stands for (both or neither)
 
 Every key but ``model`` and ``motion`` is optional; a key outside this list is refused naming it.
 A ``model`` ending in ``.json`` is a model of the suite's own data format (like
 ``problems/data/arm30.json``; :mod:`problems.native_problem`): every method and mode runs on it;
-it takes ``name``, ``model``, ``motion``, ``lowpass_hz``, ``start_s`` and ``end_s``.
+it takes ``name``, ``model``, ``motion``, ``lowpass_hz``, ``start_s``, ``end_s``, ``emg`` and ``emg_map``.
 """
 
 from __future__ import annotations
@@ -32,10 +34,10 @@ from problems.shared_data import expand
 
 KEYS = {"name": str, "model": str, "motion": str, "lowpass_hz": (int, float), "start_s": (int, float),
         "end_s": (int, float), "external_loads": str, "actuators": str, "min_control": (int, float),
-        "physiology": bool}
-PATH_KEYS = ("model", "motion", "external_loads", "actuators")
+        "physiology": bool, "emg": str, "emg_map": str}
+PATH_KEYS = ("model", "motion", "external_loads", "actuators", "emg", "emg_map")
 #: A model of the suite's own format (``.json``, problems.native_problem) takes these only.
-NATIVE_KEYS = {"name", "model", "motion", "lowpass_hz", "start_s", "end_s"}
+NATIVE_KEYS = {"name", "model", "motion", "lowpass_hz", "start_s", "end_s", "emg", "emg_map"}
 
 
 def read(path: Path | str, skip_absent: bool = False, reserved=()) -> dict[str, dict]:
@@ -92,11 +94,18 @@ def read(path: Path | str, skip_absent: bool = False, reserved=()) -> dict[str, 
                 raise UsageError(f"{where}: {', '.join(other)} apply to OpenSim models only (this is a .json model)")
             out[name] = NativeSource.make(files["model"], files["motion"], table.get("lowpass_hz"),
                                           table.get("start_s"), table.get("end_s")).as_dict()
-            continue
-        source = OsimSource.make(files["model"], files["motion"], table.get("lowpass_hz"), table.get("start_s"),
-                                 table.get("end_s"), table.get("min_control"), files.get("external_loads"),
-                                 files.get("actuators"), table.get("physiology", False))
-        out[name] = source.as_dict()
+        else:
+            out[name] = OsimSource.make(files["model"], files["motion"], table.get("lowpass_hz"),
+                                        table.get("start_s"), table.get("end_s"), table.get("min_control"),
+                                        files.get("external_loads"), files.get("actuators"),
+                                        table.get("physiology", False)).as_dict()
+        if ("emg" in files) != ("emg_map" in files):
+            raise UsageError(f"{where}: 'emg' and 'emg_map' go together (the map says which muscles each channel "
+                             "stands for)")
+        if "emg" in files:
+            from problems.emg import EmgSource
+
+            out[name]["emg"] = EmgSource.make(files["emg"], files["emg_map"]).as_dict()
     return out
 
 

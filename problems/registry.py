@@ -74,11 +74,12 @@ def get_problem(name: str, dt_s: float | None = None, params: dict | None = None
         from problems.osim_problem import OsimProblem, OsimSource
 
         check_problem_settings(name, params, files, dt_s)
-        if files[name].get("kind") == "native":
+        entry = {k: v for k, v in files[name].items() if k != "emg"}  # EMG: scored against, not part of the frames
+        if entry.get("kind") == "native":
             from problems.native_problem import NativeSource, native_problem
 
-            return native_problem(name, NativeSource(**files[name]))
-        return OsimProblem(name, OsimSource.from_dict(files[name]))
+            return native_problem(name, NativeSource(**entry))
+        return OsimProblem(name, OsimSource.from_dict(entry))
     spec = _check(name)
     motion = spec.motion() if dt_s is None else spec.motion(dt_s=dt_s)
     model = load_model()
@@ -94,10 +95,15 @@ def get_problem(name: str, dt_s: float | None = None, params: dict | None = None
 def build_file_problems(files: dict) -> list[str]:
     """Build (or read from the cache) every problem from files, so that a mistake in them is found
     before anything runs; returns the warnings of what is odd but allowed in them."""
+    from problems.emg import emg_of
+
     lines = []
     for name in files:
         problem = get_problem(name, files=files)
-        problem.frames()
+        fs = problem.frames()
+        emg = emg_of(files, name)
+        if emg is not None:
+            emg.check(fs.muscles, fs.t_s, f"problem '{name}'")
         lines += list(getattr(problem, "warnings", tuple)())
     return lines
 
@@ -165,6 +171,14 @@ def file_problems(args) -> dict:
     source = OsimSource.make(args.osim, args.motion, args.lowpass_hz, args.start, args.end, args.min_control,
                              args.external_loads, args.actuators, args.physiology)
     out[name] = source.as_dict()
+    emg, emg_map = getattr(args, "emg", None), getattr(args, "emg_map", None)
+    if (emg is None) != (emg_map is None):
+        raise UsageError("--emg FILE.sto and --emg-map MAP.toml go together (the map says which muscles each "
+                         "channel stands for)")
+    if emg is not None:
+        from problems.emg import EmgSource
+
+        out[name]["emg"] = EmgSource.make(emg, emg_map).as_dict()
     return out
 
 
@@ -193,3 +207,8 @@ def add_selector(parser, required: bool = False, help_default: str = "every prob
     g.add_argument("--min-control", type=float, metavar="A",
                    help="every muscle's minimum activation (default: the model's; 0 lets pinv run)")
     g.add_argument("--name", help="the problem's name in results (default: the model file's stem)")
+    g.add_argument("--emg", metavar="EMG.sto",
+                   help="measured muscle activity (envelopes, one column per channel): every method scored against "
+                        "it (with --emg-map)")
+    g.add_argument("--emg-map", metavar="MAP.toml", help="which muscles each EMG channel stands for "
+                                                       "(channel = [\"muscle\", ...])")
