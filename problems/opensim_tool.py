@@ -144,7 +144,7 @@ SO_SETUP = """<?xml version="1.0" encoding="UTF-8" ?>
 <OpenSimDocument Version="40000"><AnalyzeTool name="arm30">
 """ + _TOOL_COMMON + """<solve_for_equilibrium_for_auxiliary_states>false</solve_for_equilibrium_for_auxiliary_states>
 <AnalysisSet name="Analyses"><objects><StaticOptimization name="StaticOptimization">
-<on>true</on><start_time>{t0}</start_time><end_time>{t1}</end_time><step_interval>1</step_interval>
+<on>true</on><start_time>{t0}</start_time><end_time>{t1}</end_time><step_interval>{step}</step_interval>
 <in_degrees>true</in_degrees><use_model_force_set>true</use_model_force_set>
 <activation_exponent>2</activation_exponent><use_muscle_physiology>{physiology}</use_muscle_physiology>
 <optimizer_convergence_criterion>{tolerance}</optimizer_convergence_criterion>
@@ -160,7 +160,7 @@ SO_SETUP = """<?xml version="1.0" encoding="UTF-8" ?>
 
 def static_optimization(model_path: Path, motion_path: Path, out_dir: Path, physiology: bool,
                         tolerance: float, t0: float, t1: float, external_loads: Path | None = None,
-                        lowpass_hz: float | None = None, actuators: Path | None = None) -> dict:
+                        lowpass_hz: float | None = None, actuators: Path | None = None, step: int = 1) -> dict:
     """OpenSim's Static Optimization (AnalyzeTool + StaticOptimization, exponent 2; the
     coordinates low-passed at ``lowpass_hz`` or, by default, not filtered) on a model and
     motion (plus the actuators of a ForceSet file, e.g. reserves), from a setup file written to
@@ -182,7 +182,7 @@ def static_optimization(model_path: Path, motion_path: Path, out_dir: Path, phys
                                      physiology="true" if physiology else "false",
                                      tolerance=tolerance, motion=motion_path.resolve(),
                                      external=_external(external_loads),
-                                     lowpass=-1 if lowpass_hz is None else lowpass_hz))
+                                     lowpass=-1 if lowpass_hz is None else lowpass_hz, step=int(step)))
     tool = osim.AnalyzeTool(str(setup))
     start = time.perf_counter()
     tool.run()
@@ -394,6 +394,7 @@ def main(argv: list[str] | None = None) -> int:
     so.add_argument("--tolerance", type=float, default=1e-4)
     so.add_argument("--lowpass-hz", type=float, default=None)
     so.add_argument("--actuators", type=Path, default=None, help="a ForceSet .xml added to the model's forces")
+    so.add_argument("--step", type=int, default=1, help="SO's step_interval: every k-th sample")
     mo = _tool_parser(sub, "moco")
     mo.add_argument("--mesh", type=float, default=0.02)
     mo.add_argument("--tolerance", type=float, default=1e-3)
@@ -409,6 +410,7 @@ def main(argv: list[str] | None = None) -> int:
     fr.add_argument("--lowpass-hz", type=float)
     fr.add_argument("--start", type=float)
     fr.add_argument("--end", type=float)
+    fr.add_argument("--frame-step", type=int, help="frames at every k-th sample of the window")
     fr.add_argument("--external-loads", help="an OpenSim ExternalLoads .xml")
     fr.add_argument("--actuators", help="an OpenSim ForceSet .xml of Coordinate/Point/TorqueActuators")
     fr.add_argument("--out", required=True, help="output .npz")
@@ -438,7 +440,7 @@ def main(argv: list[str] | None = None) -> int:
             res = build(Path(args.model), Path(args.motion) if args.motion else None, args.lowpass_hz,
                         args.start, args.end, dict(np.load(args.states)) if args.states else None,
                         Path(args.external_loads) if args.external_loads else None,
-                        Path(args.actuators) if args.actuators else None)
+                        Path(args.actuators) if args.actuators else None, args.frame_step)
         except InputError as exc:
             print(exc, file=sys.stderr)
             return INPUT_ERROR
@@ -465,7 +467,7 @@ def main(argv: list[str] | None = None) -> int:
     elif args.cmd == "so":
         res = static_optimization(Path(args.model), Path(args.motion), Path(args.out),
                                   bool(args.physiology), args.tolerance, args.t0, args.t1,
-                                  args.external_loads, args.lowpass_hz, args.actuators)
+                                  args.external_loads, args.lowpass_hz, args.actuators, args.step)
         (Path(args.out) / "so_run.json").write_text(json.dumps(res))
     elif args.cmd == "reference":
         res = reference_geometry(Path(args.reference_dir), np.load(args.postures),

@@ -407,11 +407,13 @@ def _unit(act, model) -> str:
 
 def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float | None = None,
           start_s: float | None = None, end_s: float | None = None, states: dict | None = None,
-          external_loads: Path | None = None, actuators_file: Path | None = None) -> dict:
+          external_loads: Path | None = None, actuators_file: Path | None = None,
+          frame_step: int | None = None) -> dict:
     """The frame terms of ``model_path`` along the motion (or at given ``states``: t, q, qd,
     qdd (T, n) over the model's free coordinates, no filter or spline), as arrays for .npz.
     External loads are applied in the bias at each frame's time; the non-path actuators (the
-    model's own and those of ``actuators_file``) give their generalized force per unit control."""
+    model's own and those of ``actuators_file``) give their generalized force per unit control.
+    ``frame_step`` k: frames where SO's step_interval k puts them (the splines still of every sample)."""
     import time
 
     import opensim as osim
@@ -440,7 +442,14 @@ def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float |
                              f"[{t_raw[0]:g}, {t_raw[-1]:g}] s")
         # The padding lies outside the motion; a filter on unevenly spaced times resamples it
         # (as OpenSim does), and the frames are then at the resampled times.
-        keep = (t_all >= lo - 1e-6) & (t_all <= hi + 1e-6)  # times as files print them (8 decimals)
+        keep = np.flatnonzero((t_all >= lo - 1e-6) & (t_all <= hi + 1e-6))  # times as files print them
+        if frame_step and frame_step > 1 and keep.size:
+            # SO's step_interval k: the window's first and last sample, and every sample whose index in
+            # the motion (padding excluded) is a multiple of k
+            first = int(np.flatnonzero(t_all >= t_raw[0] - 1e-6)[0])  # as files print times
+            pick = (keep - first) % frame_step == 0
+            pick[0] = pick[-1] = True
+            keep = keep[pick]
         t_s, q_all, qd_all, qdd_all, qdd_q = t_all[keep], q_all[keep], qd_all[keep], qdd_all[keep], qdd_q[keep]
     else:
         t_s = np.asarray(states["t"], dtype=float)

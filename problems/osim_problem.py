@@ -31,7 +31,7 @@ from problems.cache import cache_dir
 from problems.errors import UsageError
 
 #: Bump when the builder's output changes, so that cached frames are rebuilt.
-BUILDER_VERSION = 5  # 4: coordinate ranges in the terms; 5: coupler constraints, notes
+BUILDER_VERSION = 7  # 4: coordinate ranges in the terms; 5: coupler constraints, notes; 6: frame_step
 MOTION_SUFFIXES = (".mot", ".sto")
 
 
@@ -57,11 +57,13 @@ class OsimSource:
     #: Muscle physiology on: bounds from the muscles' own force-length-velocity curves (the
     #: active fibre force at full activation, rigid tendon), as SO with use_muscle_physiology.
     physiology: bool = False
+    #: Frames at every k-th sample of the window (None: every sample), as SO's step_interval k
+    frame_step: int | None = None
     digest: str = ""
 
     @classmethod
     def make(cls, model, motion, lowpass_hz=None, start_s=None, end_s=None, min_control=None,
-             external_loads=None, actuators=None, physiology=False) -> "OsimSource":
+             external_loads=None, actuators=None, physiology=False, frame_step=None) -> "OsimSource":
         """Check the arguments (files exist and have the right kind; numbers make sense)."""
         model, motion = Path(model).expanduser(), Path(motion).expanduser()
         files = [(model, (".osim",), "model"), (motion, MOTION_SUFFIXES, "motion")]
@@ -85,6 +87,9 @@ class OsimSource:
                 raise UsageError(f"{name} must be a finite time in s, got {v}")
         if min_control is not None and not (np.isfinite(min_control) and 0 <= min_control <= 1):
             raise UsageError(f"--min-control must be in [0, 1], got {min_control}")
+        if frame_step is not None and (isinstance(frame_step, bool) or not isinstance(frame_step, int)
+                                       or frame_step < 1):
+            raise UsageError(f"--frame-step must be a whole number >= 1 (every k-th sample), got {frame_step!r}")
         if start_s is not None and end_s is not None and end_s <= start_s:
             raise UsageError(f"--end ({end_s:g} s) must come after --start ({start_s:g} s)")
         if data is not None:  # OpenSim extrapolates loads outside their data: refuse that instead
@@ -103,7 +108,8 @@ class OsimSource:
                   "external_loads": None if external_loads is None else str(external_loads.resolve()),
                   "external_loads_data": None if data is None else str(data),
                   "actuators": None if actuators is None else str(actuators.resolve()),
-                  "physiology": bool(physiology)}
+                  "physiology": bool(physiology),
+                  "frame_step": None if frame_step in (None, 1) else int(frame_step)}
         contents = {k: _sha256(Path(v)) for k, v in fields.items()
                     if k in ("model", "motion", "external_loads", "external_loads_data", "actuators") and v}
         key = json.dumps({**fields, "sha256": contents, "builder": BUILDER_VERSION}, sort_keys=True)
@@ -124,6 +130,7 @@ class OsimSource:
         floor = "" if self.min_control is None else f", min_control {self.min_control:g}"
         more = "".join(f" + {Path(f).name}" for f in (self.external_loads, self.actuators) if f)
         more += ", physiology on" if self.physiology else ""
+        more += f", every {self.frame_step}th sample" if self.frame_step else ""
         return f"OpenSim files {Path(self.model).name} + {Path(self.motion).name}{more}{filt}{window}{floor}"
 
 
@@ -199,7 +206,7 @@ def build_terms(source: OsimSource, use_cache: bool = True) -> dict[str, np.ndar
     os.close(fd)
     args = ["frames", "--model", source.model, "--motion", source.motion, "--out", tmp]
     for flag, value in (("--lowpass-hz", source.lowpass_hz), ("--start", source.start_s),
-                        ("--end", source.end_s)):
+                        ("--end", source.end_s), ("--frame-step", source.frame_step)):
         if value is not None:
             args.append(f"{flag}={value!r}")  # "=": a time may be negative
     for flag, path in (("--external-loads", source.external_loads), ("--actuators", source.actuators)):

@@ -14,6 +14,7 @@ filter, in one schema::
     actuators = "gait10dof_Reserve_Actuators.xml"    # an OpenSim ForceSet of reserves
     min_control = 0.0                    # default: each muscle's own
     physiology = false                   # default false: bounds from min/max control only
+    frame_step = 10                      # frames at every 10th sample (SO's step_interval); default 1
     emg = "emg.sto"                      # measured activity, one envelope column per channel, and
     emg_map = "emg_map.toml"             # the muscles each channel stands for (both or neither)
 
@@ -34,7 +35,7 @@ from problems.shared_data import expand
 
 KEYS = {"name": str, "model": str, "motion": str, "lowpass_hz": (int, float), "start_s": (int, float),
         "end_s": (int, float), "external_loads": str, "actuators": str, "min_control": (int, float),
-        "physiology": bool, "emg": str, "emg_map": str}
+        "physiology": bool, "emg": str, "emg_map": str, "frame_step": int}
 PATH_KEYS = ("model", "motion", "external_loads", "actuators", "emg", "emg_map")
 #: A model of the suite's own format (``.json``, problems.native_problem) takes these only.
 NATIVE_KEYS = {"name", "model", "motion", "lowpass_hz", "start_s", "end_s", "emg", "emg_map"}
@@ -98,7 +99,7 @@ def read(path: Path | str, skip_absent: bool = False, reserved=()) -> dict[str, 
             out[name] = OsimSource.make(files["model"], files["motion"], table.get("lowpass_hz"),
                                         table.get("start_s"), table.get("end_s"), table.get("min_control"),
                                         files.get("external_loads"), files.get("actuators"),
-                                        table.get("physiology", False)).as_dict()
+                                        table.get("physiology", False), table.get("frame_step")).as_dict()
         if ("emg" in files) != ("emg_map" in files):
             raise UsageError(f"{where}: 'emg' and 'emg_map' go together (the map says which muscles each channel "
                              "stands for)")

@@ -169,7 +169,8 @@ def file_problems(args) -> dict:
     if name in out:
         raise UsageError(f"--osim {args.osim}: problem name '{name}' is already taken (give --name)")
     source = OsimSource.make(args.osim, args.motion, args.lowpass_hz, args.start, args.end, args.min_control,
-                             args.external_loads, args.actuators, args.physiology)
+                             args.external_loads, args.actuators, args.physiology,
+                             getattr(args, "frame_step", None))
     out[name] = source.as_dict()
     emg, emg_map = getattr(args, "emg", None), getattr(args, "emg_map", None)
     if (emg is None) != (emg_map is None):
@@ -206,6 +207,8 @@ def add_selector(parser, required: bool = False, help_default: str = "every prob
                    help="muscle physiology on: bounds from the muscles' force-length-velocity curves (rigid tendon)")
     g.add_argument("--min-control", type=float, metavar="A",
                    help="every muscle's minimum activation (default: the model's; 0 lets pinv run)")
+    g.add_argument("--frame-step", type=int, metavar="K",
+                   help="frames at every K-th sample of the window (SO's step_interval; default 1: every sample)")
     g.add_argument("--name", help="the problem's name in results (default: the model file's stem)")
     g.add_argument("--emg", metavar="EMG.sto",
                    help="measured muscle activity (envelopes, one column per channel): every method scored against "

@@ -81,6 +81,8 @@ class OpenSimSO(OpenSimMethod):
                 f"--t0={float(fs.t_s[0])!r}", f"--t1={float(fs.t_s[-1])!r}"]  # "=": a time may be negative
         if source.lowpass_hz is not None:
             args += ["--lowpass-hz", repr(source.lowpass_hz)]
+        if source.frame_step:
+            args += ["--step", str(source.frame_step)]  # SO's step_interval: the problem's frames
         for flag, path in (("--external-loads", source.external_loads), ("--actuators", source.actuators)):
             if path is not None:
                 args += [flag, path]

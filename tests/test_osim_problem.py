@@ -387,3 +387,22 @@ def test_a_sweep_over_a_problem_file(tmp_path):
     summary = pd.read_csv(out / "summary.csv")
     assert set(summary["problem"]) == {"elbow"} and len(summary) == 3
     assert (summary["status"] == "ok").all()
+
+
+@needs_gait
+def test_frame_step_keeps_the_frames_where_so_step_interval_puts_them(tmp_path):
+    """Every 5th sample (SO's step_interval 5): each frame is the full problem's frame at that
+    time (the splines are of every sample), at SO's own times (the SO row runs and is certified)."""
+    loads = {"external_loads": GAIT / "subject01_walk_grf.xml", "actuators": GAIT / "gait10dof_Reserve_Actuators.xml"}
+    full = build_terms(_gait(**loads))
+    source = _gait(**loads, frame_step=5)
+    step = build_terms(source)
+    idx = np.searchsorted(full["t"], step["t"] - 1e-9)
+    assert np.abs(full["t"][idx] - step["t"]).max() < 1e-12 and step["t"].size == 16
+    for key in ("M", "bias", "R", "qdd", "actuator_gen_force"):
+        assert np.array_equal(full[key][idx], step[key]), key
+    problem = OsimProblem("gait_step", source)
+    settings = default_settings().with_overrides({"opensim.so_tolerance": 1e-8})
+    so = get_method("opensim_so").run(problem, "physiology_off", "open_loop", settings, tmp_path)
+    assert np.abs(so.t_s - step["t"]).max() < 1e-6
+    assert certify_run(so)["passed"].mean() >= 0.8
