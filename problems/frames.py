@@ -108,11 +108,35 @@ def build_frames(model: ArmModel, t_s, q_rad, qd_rad_s, qdd_rad_s2, f_hand_N) ->
                     np.zeros_like(ub), ub, (f_l, f_v, cos_alpha), data.muscle_names, data.coordinates)
 
 
+#: A mass matrix whose smallest eigenvalue is below this share of its largest is singular here.
+SINGULAR_RCOND = 1e-12
+
+
+def check_mass(t_s, mass: np.ndarray, dofs) -> None:
+    """Refuse, in one line, frames whose mass matrix is singular (A = M^-1 R is not defined there),
+    naming the first one's time and the coordinates that move without inertia."""
+    from problems.errors import UsageError
+
+    w = np.linalg.eigvalsh(mass)
+    ratio = w[:, 0] / np.maximum(np.abs(w[:, -1]), np.finfo(float).tiny)
+    bad = np.flatnonzero(~(ratio > SINGULAR_RCOND))
+    if not bad.size:
+        return
+    f = int(bad[0])
+    vec = np.linalg.eigh(mass[f])[1][:, 0]
+    names = [str(d) for d, v in zip(dofs, vec) if abs(v) > 0.3] or [str(dofs[int(np.argmax(np.abs(vec)))])]
+    raise UsageError(f"the mass matrix is singular at t = {float(np.ravel(t_s)[f]):g} s (frame {f}; {bad.size} of "
+                     f"{len(w)} frames; smallest/largest eigenvalue {ratio[f]:.2g}): {', '.join(names)} move without "
+                     "inertia there (e.g. a joint's Euler angles at gimbal lock, or massless bodies), so the frame "
+                     "problem A = M^-1 R is not defined; move the motion away from it or lock those coordinates")
+
+
 def assemble(t_s, q, qd, qdd, f_hand, mass, bias, moment_arms, lengths, ldot, pcsa, lb, ub, capacity,
              muscles, dofs) -> FrameSet:
     """The frame problems from the model terms at each frame (eqs. 5-9), whoever computed the
     terms (our CasADi model, or OpenSim: :mod:`problems.osim_problem`).  ``capacity`` is
     (f_L, f_V, cos_alpha), each (F, m)."""
+    check_mass(t_s, mass, dofs)
     # One batched LU of M per frame for both right-hand sides.
     rhs = np.concatenate([moment_arms * pcsa, bias[:, :, None]], axis=2)
     solved = np.linalg.solve(mass, rhs)

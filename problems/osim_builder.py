@@ -445,9 +445,8 @@ def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float |
         keep = np.flatnonzero((t_all >= lo - 1e-6) & (t_all <= hi + 1e-6))  # times as files print them
         if frame_step and frame_step > 1 and keep.size:
             # SO's step_interval k: the window's first and last sample, and every sample whose index in
-            # the motion (padding excluded) is a multiple of k
-            first = int(np.flatnonzero(t_all >= t_raw[0] - 1e-6)[0])  # as files print times
-            pick = (keep - first) % frame_step == 0
+            # the storage SO steps through (the filter's padding included, as here) is a multiple of k
+            pick = keep % frame_step == 0
             pick[0] = pick[-1] = True
             keep = keep[pick]
         t_s, q_all, qd_all, qdd_all, qdd_q = t_all[keep], q_all[keep], qd_all[keep], qdd_all[keep], qdd_q[keep]

@@ -31,7 +31,7 @@ from problems.cache import cache_dir
 from problems.errors import UsageError
 
 #: Bump when the builder's output changes, so that cached frames are rebuilt.
-BUILDER_VERSION = 7  # 4: coordinate ranges in the terms; 5: coupler constraints, notes; 6: frame_step
+BUILDER_VERSION = 8  # 4: coordinate ranges in the terms; 5: coupler constraints, notes; 6: frame_step
 MOTION_SUFFIXES = (".mot", ".sto")
 
 

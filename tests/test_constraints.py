@@ -202,12 +202,15 @@ def test_walk3d_exact_qp_against_opensim_dynamics_and_static_optimization(walk, 
     assert np.abs(f_qp - f_so)[reached].max() <= 1e-3 * np.abs(f_qp).max()
 
 
-def _mobl_motion(path: Path) -> Path:
+def _mobl_motion(path: Path, thorax_heading: bool = False) -> Path:
     """1 s: shoulder elevation 0.3 -> 1.2 rad and elbow flexion 0.3 -> 1.5 rad (cosine ramps),
-    in degrees; every other coordinate at the model's default (no column)."""
+    in degrees; every other coordinate at the model's default (no column).  ``thorax_heading``:
+    also the thorax's r_y at 0 (the model's default, -90 deg, is the gimbal lock of its free joint)."""
     t = np.linspace(0.0, 1.0, 101)
     ramp = 0.5 - 0.5 * np.cos(np.pi * t)
     cols = {"shoulder_elv": np.degrees(0.3 + 0.9 * ramp), "elbow_flexion": np.degrees(0.3 + 1.2 * ramp)}
+    if thorax_heading:
+        cols["r_y"] = 0.0 * t
     head = (f"reach\nversion=1\nnRows={t.size}\nnColumns={len(cols) + 1}\ninDegrees=yes\nendheader\n"
             + "\t".join(["time", *cols]) + "\n")
     path.write_text(head + "".join("\t".join(f"{v:.8f}" for v in row) + "\n"
@@ -259,3 +262,45 @@ def test_a_constraint_between_bodies_is_refused_by_name(tmp_path, capsys):
     assert code == 2 and len(err.splitlines()) == 1, err
     assert "constraint 'glue' (WeldConstraint) is not handled" in err and "CoordinateCouplerConstraint" in err
     assert not (tmp_path / "o").exists()
+
+
+@needs_opensim
+@needs_mobl
+def test_mobl_arms_at_its_default_thorax_posture_is_refused_as_singular(tmp_path, capsys):
+    """MoBL-ARMS's free thorax joint at its default r_y = -90 deg is at gimbal lock: r_x and r_z turn
+    about one axis, the mass matrix is singular and A = M^-1 R undefined: refused in one line naming
+    them, nothing written."""
+    from bench.cli import main
+
+    motion = _mobl_motion(tmp_path / "reach.mot")
+    code = main(["run", "--osim", str(MOBL), "--motion", str(motion), "--solver", "qp_bounded",
+                 "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1, err
+    assert "mass matrix is singular at t = 0 s" in err and "r_x, r_z" in err
+    assert not (tmp_path / "o").exists()
+
+
+@needs_opensim
+@needs_mobl
+def test_mobl_arms_reach_is_solved_exactly_with_thorax_residuals(tmp_path):
+    """The reach with the thorax turned to r_y = 0 (its free joint away from gimbal lock) and
+    residual actuators on its six coordinates: the exact optimum is certified on every frame."""
+    from bench.scoring import certify_run
+    from bench.settings import default_settings
+    from problems.osim_problem import OsimProblem, OsimSource
+    from solvers.registry import get_method
+
+    acts = "".join(f'<CoordinateActuator name="residual_{c}"><min_control>-Inf</min_control><max_control>Inf'
+                   f'</max_control><coordinate>{c}</coordinate><optimal_force>{f}</optimal_force>'
+                   '</CoordinateActuator>'
+                   for c, f in (("r_x", 100), ("r_y", 100), ("r_z", 100), ("t_x", 1000), ("t_y", 1000), ("t_z", 1000)))
+    reserves = tmp_path / "thorax_residuals.xml"
+    reserves.write_text(f'<?xml version="1.0" encoding="UTF-8" ?>\n<OpenSimDocument Version="40000"><ForceSet '
+                        f'name="residuals"><objects>{acts}</objects></ForceSet></OpenSimDocument>\n')
+    problem = OsimProblem("mobl", OsimSource.make(MOBL, _mobl_motion(tmp_path / "reach.mot", thorax_heading=True),
+                                                  actuators=reserves))
+    fs = problem.frames()
+    assert len(fs.dofs) == 13 and fs.n_muscles == 50
+    qp = get_method("qp_bounded").run(problem, "quadprog", "open_loop", default_settings(), tmp_path)
+    assert certify_run(qp)["passed"].all()

@@ -391,14 +391,15 @@ def test_a_sweep_over_a_problem_file(tmp_path):
 
 @needs_gait
 def test_frame_step_keeps_the_frames_where_so_step_interval_puts_them(tmp_path):
-    """Every 5th sample (SO's step_interval 5): each frame is the full problem's frame at that
-    time (the splines are of every sample), at SO's own times (the SO row runs and is certified)."""
+    """Every 4th sample (SO's step_interval 4; 151 rows padded by 75 for the filter, so SO's steps
+    are not every 4th sample of the file): each frame is the full problem's frame at that time (the
+    splines are of every sample), at SO's own times (the SO row runs and is certified)."""
     loads = {"external_loads": GAIT / "subject01_walk_grf.xml", "actuators": GAIT / "gait10dof_Reserve_Actuators.xml"}
     full = build_terms(_gait(**loads))
-    source = _gait(**loads, frame_step=5)
+    source = _gait(**loads, frame_step=4)
     step = build_terms(source)
     idx = np.searchsorted(full["t"], step["t"] - 1e-9)
-    assert np.abs(full["t"][idx] - step["t"]).max() < 1e-12 and step["t"].size == 16
+    assert np.abs(full["t"][idx] - step["t"]).max() < 1e-12 and 18 <= step["t"].size <= 20
     for key in ("M", "bias", "R", "qdd", "actuator_gen_force"):
         assert np.array_equal(full[key][idx], step[key]), key
     problem = OsimProblem("gait_step", source)

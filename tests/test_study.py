@@ -57,3 +57,47 @@ def test_optional_problem_files_leave_out_opensim_problems_where_opensim_is_abse
     finally:
         monkeypatch.delenv("REDUNDANCY_BENCH_NO_OPENSIM")
         opensim_tool.available.cache_clear()
+
+
+def test_emg_study_reading_is_computed_from_its_committed_results():
+    """results/studies/emg_criterion: each table row of the reading is the summary's row the
+    reading says it uses (for each p the backend with more certified frames), and the criterion
+    it names best is the one with the largest mean r_best."""
+    from bench.study import COMMITTED, _fmt, emg_rows
+
+    folder = COMMITTED / "emg_criterion"
+    summary = pd.read_csv(folder / "summary.csv")
+    reading = (folder / "reading.md").read_text()
+    rows = emg_rows(summary)
+    assert len(rows) >= 7  # six exponents and SO, per problem
+    for _, r in rows.iterrows():
+        same = summary[(summary["problem"] == r["problem"]) & (summary["solver"] == r["solver"])]
+        if r["solver"] == "nlp_p":
+            same = same[same["param_criterion.p"] == r["param_criterion.p"]]
+        assert r["frames_solved"] == same["frames_solved"].max()
+        line = (f"| {r['criterion']} | {r['backend']} | {int(r['frames_solved'])} | {_fmt(r['emg_r_mean'])} | "
+                f"{_fmt(r['emg_r_best_mean'])} | {_fmt(r['emg_lag_ms_mean'])} | {_fmt(r['emg_onoff_mean'])} |")
+        assert line in reading, line
+    for _, g in rows.groupby("problem"):
+        best = g.loc[g["emg_r_best_mean"].idxmax()]
+        assert f"Best overall by r_best: **{best['criterion']}** ({_fmt(best['emg_r_best_mean'])}" in reading
+    for png in (f"emg_{p}.png" for p in rows["problem"].unique()):
+        assert (folder / png).is_file() and f"]({png})" in reading
+
+
+def test_gait_events_are_the_contact_changes_of_the_ground_reactions(tmp_path):
+    """A synthetic loads file: the right foot in contact 0.2-0.9 s, the left 0.6-1.3 s (vertical
+    force above 20 N): heel strikes and toe-offs at those times."""
+    import numpy as np
+
+    from bench.study import gait_events
+
+    t = np.round(np.arange(0.0, 1.5, 0.001), 6)
+    right = np.where((t >= 0.2) & (t < 0.9), 700.0, 0.0)
+    left = np.where((t >= 0.6) & (t < 1.3), 650.0, 5.0)  # 5 N of noise below the threshold
+    rows = "\n".join(f"{a:.6f}\t{b:.3f}\t{c:.3f}" for a, b, c in zip(t, right, left))
+    path = tmp_path / "grf.mot"
+    path.write_text(f"grf\nversion=1\nnRows={t.size}\nnColumns=3\ninDegrees=no\nendheader\n"
+                    f"time\tground_force_r_vy\tground_force_l_vy\n{rows}\n")
+    events = gait_events(path)
+    assert events == {"heel_strike_r": [0.2], "toe_off_r": [0.9], "heel_strike_l": [0.6], "toe_off_l": [1.3]}
