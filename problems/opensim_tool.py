@@ -231,6 +231,105 @@ def moco_inverse(model_path: Path, motion_path: Path, out_dir: Path, mesh_interv
             "solution_file": str(path)}
 
 
+def moco_inverse_on_files(model_path: Path, motion_path: Path, out_dir: Path, t0: float, t1: float,
+                          mesh_interval_s: float, tolerance: float, constraint_tolerance: float,
+                          external_loads: Path | None = None, actuators: Path | None = None,
+                          lowpass_hz: float | None = None, reserves_Nm: float = 0.0, passive: bool = False) -> dict:
+    """MocoInverse on the user's own files: the model with its actuator file's actuators, processed as
+    Moco requires (DeGrooteFregly2016 muscles, tendon compliance off, passive fibre force off unless
+    ``passive``; reserves of ``reserves_Nm`` only when asked), the motion (its consistent copy where the
+    model has coupler constraints) low-passed as the problem is, its external loads.  Writes the
+    processed model (``processed.osim``, without the loads, which the frame builder applies), the
+    solution, and the kinematics Moco prescribed at the solution's times (``kinematics.npz``: the
+    coordinates' own value, speed and acceleration outputs along the solution)."""
+    import time
+
+    import opensim as osim
+
+    from problems.osim_builder import _add_actuators, consistent_motion
+
+    osim.Logger.setLevelString("error")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    model = osim.Model(str(model_path))
+    if actuators is not None:
+        _add_actuators(model, Path(actuators))
+    model.finalizeConnections()
+    processor = osim.ModelProcessor(model)
+    processor.append(osim.ModOpReplaceMusclesWithDeGrooteFregly2016())
+    processor.append(osim.ModOpIgnoreTendonCompliance())
+    if not passive:
+        processor.append(osim.ModOpIgnorePassiveFiberForcesDGF())
+    if reserves_Nm > 0:
+        processor.append(osim.ModOpAddReserves(float(reserves_Nm)))
+    processed = processor.process()
+    processed.initSystem()
+    processed.printToXML(str(out_dir / "processed.osim"))
+    used = osim.ModelProcessor(str(out_dir / "processed.osim"))
+    if external_loads is not None:
+        used.append(osim.ModOpAddExternalLoads(str(Path(external_loads).resolve())))
+    motion = consistent_motion(model_path, motion_path, out_dir / "motion_consistent.sto")
+    store = osim.Storage(str(motion))
+    if store.isInDegrees():  # radians, so that every reader of the table takes it alike
+        model.initSystem()
+        model.getSimbodyEngine().convertDegreesToRadians(store)
+        store.setInDegrees(False)
+        motion = out_dir / "motion_radians.sto"
+        store.printToFile(str(motion), "w")
+    table = osim.TableProcessor(str(motion))
+    if lowpass_hz is not None:
+        table.append(osim.TabOpLowPassFilter(float(lowpass_hz)))
+    table.append(osim.TabOpUseAbsoluteStateNames())
+    probe = osim.Model(str(out_dir / "processed.osim"))
+    probe.initSystem()
+    span = np.array(table.process(probe).getIndependentColumn())
+    # times as files print them: a window edge within 1e-6 s of the data's is the data's
+    t0 = max(t0, float(span[0])) if t0 > span[0] - 1e-6 else t0
+    t1 = min(t1, float(span[-1])) if t1 < span[-1] + 1e-6 else t1
+    inverse = osim.MocoInverse()
+    inverse.setName("moco_inverse")
+    inverse.setModel(used)
+    inverse.setKinematics(table)
+    inverse.set_initial_time(t0)
+    inverse.set_final_time(t1)
+    inverse.set_mesh_interval(mesh_interval_s)
+    inverse.set_convergence_tolerance(tolerance)
+    inverse.set_constraint_tolerance(constraint_tolerance)
+    inverse.set_kinematics_allow_extra_columns(True)
+    start = time.perf_counter()
+    solution = inverse.solve()
+    wall = time.perf_counter() - start
+    sol = solution.getMocoSolution()
+    success = bool(sol.success())
+    if not success:
+        sol.unseal()
+    path = out_dir / "moco_inverse_solution.sto"
+    sol.write(str(path))
+    # Moco's own forces along the solution: each muscle's tendon force, each actuator's actuation
+    study = inverse.initialize()
+    forces = study.analyze(sol, osim.StdVectorString([r".*\|tendon_force", r".*\|actuation"]))
+    osim.STOFileAdapter.write(forces, str(out_dir / "moco_forces.sto"))
+    # the kinematics Moco prescribed, at the solution's times: its coordinates' own outputs
+    kin_model = osim.Model(str(out_dir / "processed.osim"))
+    state = kin_model.initSystem()
+    coords = kin_model.getCoordinateSet()
+    free = [coords.get(i) for i in range(coords.getSize()) if not coords.get(i).isConstrained(state)]
+    names = [c.getName() for c in free]
+    kinematics = study.analyze(sol, osim.StdVectorString([r".*\|value", r".*\|speed", r".*\|acceleration"]))
+    klabels = list(kinematics.getColumnLabels())
+    kdata = kinematics.getMatrix().to_numpy()
+    t_sol = np.array(kinematics.getIndependentColumn(), dtype=float)
+    kin = {key: np.column_stack([kdata[:, klabels.index(f"{c.getAbsolutePathString()}|{output}")] for c in free])
+           for key, output in (("q", "value"), ("qd", "speed"), ("qdd", "acceleration"))}
+    np.savez(out_dir / "kinematics.npz", t=t_sol, dofs=np.array(names), **kin)
+    return {"wall_s": wall, "success": success, "status": sol.getStatus(),
+            "iterations": int(sol.getNumIterations()), "objective": float(sol.getObjective()),
+            "solution_file": str(path), "forces_file": str(out_dir / "moco_forces.sto"),
+            "processed_model": str(out_dir / "processed.osim"),
+            "kinematics_file": str(out_dir / "kinematics.npz")}
+
+
+
+
 CMC_SETUP = """<?xml version="1.0" encoding="UTF-8" ?>
 <OpenSimDocument Version="40000"><CMCTool name="arm30">
 """ + _TOOL_COMMON + """<solve_for_equilibrium_for_auxiliary_states>true</solve_for_equilibrium_for_auxiliary_states>
@@ -398,6 +497,14 @@ def main(argv: list[str] | None = None) -> int:
     mo = _tool_parser(sub, "moco")
     mo.add_argument("--mesh", type=float, default=0.02)
     mo.add_argument("--tolerance", type=float, default=1e-3)
+    mf = _tool_parser(sub, "moco_files")
+    mf.add_argument("--mesh", type=float, required=True)
+    mf.add_argument("--tolerance", type=float, required=True)
+    mf.add_argument("--constraint-tolerance", type=float, required=True)
+    mf.add_argument("--actuators", type=Path, default=None)
+    mf.add_argument("--lowpass-hz", type=float, default=None)
+    mf.add_argument("--reserves-nm", type=float, default=0.0)
+    mf.add_argument("--passive", type=int, default=0)
     cm = _tool_parser(sub, "cmc")
     cm.add_argument("--coordinates", required=True)
     cm.add_argument("--kp", type=float, default=400.0)
@@ -411,6 +518,8 @@ def main(argv: list[str] | None = None) -> int:
     fr.add_argument("--start", type=float)
     fr.add_argument("--end", type=float)
     fr.add_argument("--frame-step", type=int, help="frames at every k-th sample of the window")
+    fr.add_argument("--capacity", choices=("inextensible", "tendon_force"), default="inextensible",
+                    help="a muscle's force at full activation: SO's, or its own tendon force's")
     fr.add_argument("--external-loads", help="an OpenSim ExternalLoads .xml")
     fr.add_argument("--actuators", help="an OpenSim ForceSet .xml of Coordinate/Point/TorqueActuators")
     fr.add_argument("--out", required=True, help="output .npz")
@@ -428,7 +537,7 @@ def main(argv: list[str] | None = None) -> int:
     k.add_argument("--times", required=True, help=".npy of times (s)")
     k.add_argument("--out", required=True, help="output .npz")
     args = parser.parse_args(argv)
-    _log_to(Path(args.out) if args.cmd in ("so", "moco", "cmc", "id") else None)
+    _log_to(Path(args.out) if args.cmd in ("so", "moco", "moco_files", "cmc", "id") else None)
     if args.cmd == "id":
         res = inverse_dynamics(Path(args.model), Path(args.motion), Path(args.out), args.t0, args.t1,
                                args.lowpass_hz, args.external_loads)
@@ -440,7 +549,7 @@ def main(argv: list[str] | None = None) -> int:
             res = build(Path(args.model), Path(args.motion) if args.motion else None, args.lowpass_hz,
                         args.start, args.end, dict(np.load(args.states)) if args.states else None,
                         Path(args.external_loads) if args.external_loads else None,
-                        Path(args.actuators) if args.actuators else None, args.frame_step)
+                        Path(args.actuators) if args.actuators else None, args.frame_step, args.capacity)
         except InputError as exc:
             print(exc, file=sys.stderr)
             return INPUT_ERROR
@@ -460,6 +569,11 @@ def main(argv: list[str] | None = None) -> int:
                                       args.coordinates.split(","), args.kp, args.kv, args.window,
                                       args.t0, args.t1, args.external_loads)
         (Path(args.out) / "cmc_run.json").write_text(json.dumps(res))
+    elif args.cmd == "moco_files":
+        res = moco_inverse_on_files(Path(args.model), Path(args.motion), Path(args.out), args.t0, args.t1,
+                                    args.mesh, args.tolerance, args.constraint_tolerance, args.external_loads,
+                                    args.actuators, args.lowpass_hz, args.reserves_nm, bool(args.passive))
+        (Path(args.out) / "moco_run.json").write_text(json.dumps(res))
     elif args.cmd == "moco":
         res = moco_inverse(Path(args.model), Path(args.motion), Path(args.out), args.mesh, args.t0,
                            args.t1, args.tolerance, args.external_loads)

@@ -392,6 +392,23 @@ def _speed_index(model, state, coords) -> list[int]:
     return out
 
 
+def _tendon_force_capacity(model, state, as_muscle, paths) -> tuple[list[float], list[float]]:
+    """Each muscle's tendon force at activation 1 less that at activation 0, at the current state
+    (what a unit of activation adds, by the muscle model's own equations; a path actuator that is no
+    muscle: its optimal force), and its tendon force at activation 0 (what it exerts whatever its
+    activation: fibre damping, passive force)."""
+    at = {}
+    for a in (1.0, 0.0):
+        for mu in as_muscle:
+            if mu is not None:
+                mu.setActivation(state, a)
+        model.realizeDynamics(state)
+        at[a] = [mu.getTendonForce(state) if mu is not None else 0.0 for mu in as_muscle]
+    gain = [at[1.0][j] - at[0.0][j] if mu is not None else p.getOptimalForce()
+            for j, (mu, p) in enumerate(zip(as_muscle, paths))]
+    return gain, at[0.0]
+
+
 def _unit(act, model) -> str:
     """The unit of an actuator's force: N m for torques (and rotational coordinates), N else."""
     import opensim as osim
@@ -408,12 +425,15 @@ def _unit(act, model) -> str:
 def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float | None = None,
           start_s: float | None = None, end_s: float | None = None, states: dict | None = None,
           external_loads: Path | None = None, actuators_file: Path | None = None,
-          frame_step: int | None = None) -> dict:
+          frame_step: int | None = None, capacity: str = "inextensible") -> dict:
     """The frame terms of ``model_path`` along the motion (or at given ``states``: t, q, qd,
     qdd (T, n) over the model's free coordinates, no filter or spline), as arrays for .npz.
     External loads are applied in the bias at each frame's time; the non-path actuators (the
     model's own and those of ``actuators_file``) give their generalized force per unit control.
-    ``frame_step`` k: frames where SO's step_interval k puts them (the splines still of every sample)."""
+    ``frame_step`` k: frames where SO's step_interval k puts them (the splines still of every sample).
+    ``capacity``: a muscle's force at full activation as SO computes it (``inextensible``: its active
+    fibre force along a rigid tendon), or as the muscle model itself gives it (``tendon_force``: its
+    tendon force at activation 1 less that at 0, e.g. for the DeGrooteFregly2016 muscles Moco uses)."""
     import time
 
     import opensim as osim
@@ -489,7 +509,8 @@ def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float |
         matter.multiplyBySystemJacobianTranspose(state, body, gen)
         return np.array([gen.get(i) + mobility.get(i) for i in range(nu)])
 
-    out = {k: [] for k in ("M", "bias", "R", "L", "Ldot", "actuator_gen_force", "active_force_N", "coupling")}
+    out = {k: [] for k in ("M", "bias", "R", "L", "Ldot", "actuator_gen_force", "active_force_N", "coupling",
+                           "tendon_force_at_zero_N")}
     dep_idx = [pos[c.dependent] for c in chain]
     as_muscle = [osim.Muscle.safeDownCast(p) for p in muscles]
     start = time.perf_counter()
@@ -525,12 +546,19 @@ def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float |
         out["Ldot"].append([mu.getLengtheningSpeed(state) for mu in muscles])
         # SO with physiology on: F = a * this (active fibre force along the path at full
         # activation, rigid tendon); a path actuator that is no muscle: its optimal force
-        out["active_force_N"].append([mu.calcInextensibleTendonActiveFiberForce(state, 1.0) if mu is not None
-                                      else p.getOptimalForce() for mu, p in zip(as_muscle, muscles)])
+        if capacity == "tendon_force":
+            gain, at_zero = _tendon_force_capacity(model, state, as_muscle, muscles)
+            out["active_force_N"].append(gain)
+            out["tendon_force_at_zero_N"].append(at_zero)
+        else:
+            out["active_force_N"].append([mu.calcInextensibleTendonActiveFiberForce(state, 1.0) if mu is not None
+                                          else p.getOptimalForce() for mu, p in zip(as_muscle, muscles)])
     per_frame_s = (time.perf_counter() - start) / max(len(t_s), 1)
     result = {k: np.array(v, dtype=float) for k, v in out.items()}
     result["actuator_gen_force"] = result["actuator_gen_force"].reshape(len(t_s), len(free_idx), len(others))
     result["coupling"] = result["coupling"].reshape(len(t_s), len(chain), len(free_idx))
+    if capacity != "tendon_force":
+        result.pop("tendon_force_at_zero_N")
     result.update(
         t=t_s, q=q_all[:, free_idx], qd=qd_all[:, free_idx], qdd=qdd_all[:, free_idx],
         # the second derivative of the coordinates' own spline: what OpenSim's InverseDynamicsTool uses

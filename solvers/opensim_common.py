@@ -28,13 +28,21 @@ class OpenSimSettings:
     so_tolerance: float = 1e-4
     moco_mesh_interval_s: float = 0.06
     moco_tolerance: float = 1e-3
+    #: On problems from OpenSim files: Moco's constraint tolerance (its own default, 1e-3, cannot meet
+    #: our 1e-6 certificate), and reserves it adds on every coordinate (0: none; then declared actuators)
+    moco_constraint_tolerance: float = 1e-8
+    moco_reserves_Nm: float = 0.0
     cmc_muscles: str = "rigid_muscles"
     cmc_reserve_Nm: float = 1.0
     cmc_duration_s: float = 3.0
     cmc_time_limit_s: float = 1200.0
 
     def __post_init__(self) -> None:
-        for name in ("so_tolerance", "moco_mesh_interval_s", "moco_tolerance", "cmc_duration_s", "cmc_time_limit_s"):
+        reserves = self.moco_reserves_Nm
+        if isinstance(reserves, bool) or not isinstance(reserves, (int, float)) or not reserves >= 0:
+            raise ValueError(f"opensim.moco_reserves_Nm must be a number >= 0, got {reserves!r}")
+        for name in ("so_tolerance", "moco_mesh_interval_s", "moco_tolerance", "moco_constraint_tolerance",
+                     "cmc_duration_s", "cmc_time_limit_s"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
                 raise ValueError(f"opensim.{name} must be a number > 0, got {value!r}")

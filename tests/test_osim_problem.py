@@ -407,3 +407,46 @@ def test_frame_step_keeps_the_frames_where_so_step_interval_puts_them(tmp_path):
     so = get_method("opensim_so").run(problem, "physiology_off", "open_loop", settings, tmp_path)
     assert np.abs(so.t_s - step["t"]).max() < 1e-6
     assert certify_run(so)["passed"].mean() >= 0.8
+
+
+def _moco_on_files(problem, tmp_path):
+    settings = default_settings()
+    run = get_method("moco_inverse").run(problem, "degroote_fregly", "trajectory", settings, tmp_path)
+    work = tmp_path / "opensim" / f"{problem.name}_moco_inverse_degroote_fregly"
+    return run, work
+
+
+@needs_arm26
+def test_moco_inverse_on_files_is_certified_on_the_model_it_used(tmp_path):
+    """MocoInverse on arm26 (its own model, motion and filter): the frames are the processed model's
+    (DeGrooteFregly2016, rigid tendon) at Moco's kinematics; with Moco's own tendon forces every
+    node meets them.  Each muscle's force is affine in its activation as the frames take it:
+    force = a * capacity + force at a = 0 (the capacity the bounds use), to 1e-6 of the peak."""
+    from problems.opensim_io import read_storage
+
+    problem = OsimProblem("arm26", OsimSource.make(ARM26 / "arm26.osim", ARM26 / "arm26_InverseKinematics.mot",
+                                                   lowpass_hz=6.0))
+    run, work = _moco_on_files(problem, tmp_path)
+    assert (work / "processed.osim").is_file() and "DeGrooteFregly2016Muscle" in (work / "processed.osim").read_text()
+    assert run.converged and certify_run(run)["passed"].all()
+    terms = np.load(work / "terms.npz")
+    _, labels, _, solution = read_storage(work / "moco_inverse_solution.sto")
+    _, flabels, _, forces = read_storage(work / "moco_forces.sto")
+    names = [str(m) for m in terms["muscles"]]
+    act = solution[:, [labels.index(f"/forceset/{m}/activation") for m in names]]
+    force = forces[:, [flabels.index(f"/forceset/{m}|tendon_force") for m in names]]
+    model = act * terms["active_force_N"] + terms["tendon_force_at_zero_N"]
+    assert np.abs(model - force).max() <= 1e-6 * np.abs(force).max()
+
+
+@needs_gait
+def test_moco_inverse_on_gait_with_reserves_is_certified_and_reports_them(tmp_path):
+    """gait10dof18musc with its ground reactions and reserve/residual actuators (no reserves of
+    our own): certified on every node, its actuators declared (their forces reported), over the
+    problem's window."""
+    problem = OsimProblem("gait", _gait(external_loads=GAIT / "subject01_walk_grf.xml",
+                                        actuators=GAIT / "gait10dof_Reserve_Actuators.xml"))
+    run, _ = _moco_on_files(problem, tmp_path)
+    assert certify_run(run)["passed"].all()
+    assert len(run.actuators) == 10 and np.isfinite(run.actuator_force).all()
+    assert np.abs(run.t_s[[0, -1]] - problem.frames().t_s[[0, -1]]).max() < 1e-6
