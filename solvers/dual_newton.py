@@ -16,6 +16,12 @@ import numpy as np
 from problems.frames import FrameError
 
 MAX_SLOPE = 1e8  # cap on dsigma/dz for p > 2 near sigma = 0
+#: A frame whose iteration stops making progress (no decrease along the Newton step, or the
+#: iterations run out) is converged when ||A sigma - b||_inf <= this * max(1, |b|): the target is
+#: 1e-12, which rounding does not allow on ill-conditioned frames (reserves 1e4 times smaller in A
+#: than the muscles); the certificate's own tolerance is 1e-6.
+ACCEPT_REL = 1e-9
+NEAR_ITERATIONS = 5  # Newton steps still taken once within ACCEPT_REL (then accepted)
 #: Above this p the problem is solved in scaled stresses from a p = 2 warm start (see _scaled);
 #: up to it the plain iteration converges in ~15 steps and is faster.
 SCALE_ABOVE_P = 4.0
@@ -82,6 +88,7 @@ def dual_newton(A, b, ub, p: float = 2.0, lam0=None, tol_rel: float = 1e-12,
         lam = np.array(lam0, dtype=float)
     tol = tol_rel * np.maximum(1.0, np.abs(b).max(axis=1))
     iterations = np.zeros(frames, dtype=int)
+    near = np.zeros(frames, dtype=int)
     converged = np.zeros(frames, dtype=bool)
     sigma = np.zeros((frames, A.shape[2]))
     active = np.arange(frames)
@@ -92,7 +99,9 @@ def dual_newton(A, b, ub, p: float = 2.0, lam0=None, tol_rel: float = 1e-12,
         val, sig, slope = _psi(ll, a, bb, uu, p, lo)
         grad = np.einsum("fnm,fm->fn", a, sig) - bb
         sigma[active] = sig
-        done = np.abs(grad).max(axis=1) <= tol[active]
+        gmax = np.abs(grad).max(axis=1)
+        near[active] += gmax <= ACCEPT_REL * np.maximum(1.0, np.abs(bb).max(axis=1))
+        done = (gmax <= tol[active]) | (near[active] > NEAR_ITERATIONS)  # rounding stops the last digits
         converged[active[done]] = True
         keep = ~done
         active, a, bb, uu, ll, lo = active[keep], a[keep], bb[keep], uu[keep], ll[keep], lo[keep]
@@ -117,7 +126,19 @@ def dual_newton(A, b, ub, p: float = 2.0, lam0=None, tol_rel: float = 1e-12,
             if not pending.any():
                 break
             t = np.where(pending, 0.5 * t, t)
-        lam[active] = ll + t[:, None] * step
+        stuck = pending & (np.abs(grad).max(axis=1) <= ACCEPT_REL * np.maximum(1.0, np.abs(bb).max(axis=1)))
+        converged[active[stuck]] = True  # no decrease left at rounding: sigma stays that of lam
+        lam[active] = np.where(stuck[:, None], ll, ll + t[:, None] * step)
+        active = active[~stuck]
+        if active.size == 0:
+            break
+    if active.size:  # iterations ran out: converged where the residual is within ACCEPT_REL
+        a, bb = A[active], b[active]
+        z = np.einsum("fnm,fn->fm", a, lam[active])
+        sig, _ = primal_from_dual(z, ub[active], p, lb[active])
+        sigma[active] = sig
+        res = np.abs(np.einsum("fnm,fm->fn", a, sig) - bb).max(axis=1)
+        converged[active] = res <= ACCEPT_REL * np.maximum(1.0, np.abs(bb).max(axis=1))
     return sigma, lam, iterations, converged
 
 
@@ -141,14 +162,68 @@ def _scaled(A, b, ub, p, tol_rel, max_iterations, lb):
     return u * scale[:, None], lam, iters + it2, conv & conv2
 
 
+def polish_p2(A, b, lb, ub, sigma, tol_rel: float = 1e-12, rounds: int = 60) -> tuple[np.ndarray, bool]:
+    """p = 2 on one frame: an active-set iteration from ``sigma``'s active set, each step the
+    minimum-norm solution on the free variables by SVD (the conditioning of A, not of A A^T as in
+    the dual's Newton system).  Free variables that leave their bounds are fixed there; then the
+    fixed one whose multiplier has the most wrong sign is freed.  Returns (sigma, verified): verified when the
+    equations hold to ``tol_rel`` max(1, |b|), every bound holds, and the multipliers have the signs of
+    an optimum (the KKT conditions of min sum sigma^2)."""
+    scale = max(1.0, float(np.abs(b).max()))
+    width = 1e-12 * np.maximum(1.0, np.abs(sigma))
+    at_lb = np.isfinite(lb) & (sigma <= lb + width)
+    at_ub = np.isfinite(ub) & (sigma >= ub - width) & ~at_lb
+    best, best_res = sigma.copy(), np.inf
+    for _ in range(rounds):
+        fixed = at_lb | at_ub
+        s = np.where(at_lb, lb, np.where(at_ub, ub, 0.0))
+        free = ~fixed
+        if not free.any():
+            break
+        r = b - A[:, fixed] @ s[fixed]
+        y, *_ = np.linalg.lstsq(A[:, free], r, rcond=None)  # minimum norm: y = A_F^T lam
+        s[free] = y
+        lam, *_ = np.linalg.lstsq(A[:, free].T, y, rcond=None)
+        z = A.T @ lam  # the unconstrained minimiser of the Lagrangian
+        low = free & (s < lb)
+        high = free & (s > ub)
+        if low.any() or high.any():  # fixed at the bounds they cross, then solved again
+            at_lb |= low
+            at_ub |= high
+            continue
+        # each z_j to its own rounding (|a_j| |lam|: lam is large where some columns are small)
+        bound = np.where(at_lb, lb, np.where(at_ub, ub, 0.0))
+        tol_z = 1e-12 * np.abs(A).sum(axis=0) * np.abs(lam).max() + 1e-9 * np.maximum(1.0, np.abs(bound))
+        wrong = (at_lb & (z > lb + tol_z)) | (at_ub & (z < ub - tol_z))
+        res = float(np.abs(A @ s - b).max())
+        if res < best_res:
+            best, best_res = s.copy(), res
+        if not wrong.any():
+            ok = res <= tol_rel * scale and bool(np.all(s >= lb) and np.all(s <= ub))
+            return (s, True) if ok else (best, False)
+        worst = int(np.argmax(np.where(wrong, np.abs(z - bound) / tol_z, -np.inf)))  # freed one at a time
+        at_lb[worst] = at_ub[worst] = False
+    return best, False
+
+
 def solve_dual(A, b, ub, p: float = 2.0, lb=None, compiled: bool = True):
     """The exact batched solve every caller uses: the compiled kernel
     (:mod:`solvers.dual_newton_compiled`) for p <= SCALE_ABOVE_P, this module's numpy
-    iteration otherwise or when ``compiled`` is False (the independent reference)."""
+    iteration otherwise or when ``compiled`` is False (the independent reference).  At p = 2 a
+    frame the Newton iteration leaves unconverged (an ill-conditioned dual: columns of A whose
+    scales differ by 1e4 and more) gets :func:`polish_p2` from its answer."""
+    ub_full, lb_full = _bounds(ub, lb)
+    A = np.asarray(A, dtype=float)
+    b = np.asarray(b, dtype=float)
     if compiled and p <= SCALE_ABOVE_P:
         from solvers.dual_newton_compiled import dual_newton_compiled
 
-        ub, lb_full = _bounds(ub, lb)
-        return dual_newton_compiled(np.asarray(A, dtype=float), b, ub, p=p, lb=lb_full)
-    return dual_newton(A, b, ub, p=p, lb=lb)
+        sigma, lam, iters, conv = dual_newton_compiled(A, b, ub_full, p=p, lb=lb_full)
+    else:
+        sigma, lam, iters, conv = dual_newton(A, b, ub_full, p=p, lb=lb_full)
+    if p == 2:
+        for f in np.flatnonzero(~conv):
+            if np.isfinite(sigma[f]).all():
+                sigma[f], conv[f] = polish_p2(A[f], b[f], lb_full[f], ub_full[f], sigma[f])
+    return sigma, lam, iters, conv
 

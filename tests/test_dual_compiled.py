@@ -106,3 +106,37 @@ def test_pinv_parallel_chunks_give_the_serial_answer(load_step):
     two = pinv_frames(A, b, ub, *args, threads=2)
     for x, y in zip(one, two):
         np.testing.assert_array_equal(x, y)
+
+
+def test_frames_with_reserves_far_smaller_in_a_converge_and_agree_with_quadprog():
+    """Frames like a gait model's with its reserves (n = 10; 18 bounded muscles with columns of
+    norm ~10-700 and lb > 0; 10 unbounded actuator columns 1e4 times smaller in A, so that the
+    dual's Newton system is conditioned like 1e10): rounding stops the Newton iteration short of
+    its target, and the p = 2 active-set polish (minimum-norm solves by SVD, the KKT signs checked)
+    finishes.  Every frame either path claims is quadprog's optimum (an active-set method on the
+    primal, independent) to 1e-9 of its cost and meets the equations to 1e-12 relative; the
+    compiled path claims all 12 here."""
+    import qpsolvers
+
+    from solvers.dual_newton import solve_dual
+
+    rng = np.random.default_rng(7)
+    frames, n, muscles, acts = 12, 10, 18, 10
+    A = np.concatenate([rng.normal(size=(frames, n, muscles)) * rng.uniform(10, 700, size=(1, 1, muscles)),
+                        rng.normal(size=(frames, n, acts)) * 1e-2], axis=2)
+    ub = np.concatenate([rng.uniform(5, 30, size=(frames, muscles)), np.full((frames, acts), np.inf)], axis=1)
+    lb = np.concatenate([np.full((frames, muscles), 0.3), np.full((frames, acts), -np.inf)], axis=1)
+    x = np.concatenate([rng.uniform(0.3, 30, size=(frames, muscles)), rng.normal(size=(frames, acts)) * 2e3], axis=1)
+    b = np.einsum("fnm,fm->fn", A, x)
+    m = muscles + acts
+    refs = [qpsolvers.solve_qp(np.eye(m), np.zeros(m), A=A[k], b=b[k], lb=np.maximum(lb[k], -1e12),
+                               ub=np.minimum(ub[k], 1e12), solver="quadprog") for k in range(frames)]
+    for compiled in (True, False):
+        sigma, _, _, conv = solve_dual(A, b, ub, 2.0, lb=lb, compiled=compiled)
+        if compiled:
+            assert conv.all()
+        assert conv.sum() >= frames - 2
+        res = np.abs(np.einsum("fnm,fm->fn", A, sigma) - b).max(axis=1) / np.maximum(1, np.abs(b).max(axis=1))
+        assert res[conv].max() <= 1e-12
+        for k in np.flatnonzero(conv):
+            assert abs(np.sum(sigma[k] ** 2) - np.sum(refs[k] ** 2)) <= 1e-9 * np.sum(refs[k] ** 2)
