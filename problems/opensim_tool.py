@@ -191,11 +191,42 @@ def static_optimization(model_path: Path, motion_path: Path, out_dir: Path, phys
             "force_file": str(out_dir / "arm30_StaticOptimization_force.sto")}
 
 
+def _solve_inverse(name: str, processor, table, out_dir: Path, t0: float, t1: float, mesh_interval_s: float,
+                   tolerance: float, constraint_tolerance: float | None = None):
+    """MocoInverse of a processed model and kinematics over [t0, t1]; its solution written (unsealed
+    when it failed).  Returns (the tool, its MocoInverseSolution, wall time s, success, the solution
+    file); the caller keeps the MocoInverseSolution alive while it uses ``getMocoSolution()``."""
+    import time
+
+    import opensim as osim
+
+    inverse = osim.MocoInverse()
+    inverse.setName(name)
+    inverse.setModel(processor)
+    inverse.setKinematics(table)
+    inverse.set_initial_time(t0)
+    inverse.set_final_time(t1)
+    inverse.set_mesh_interval(mesh_interval_s)
+    inverse.set_convergence_tolerance(tolerance)
+    if constraint_tolerance is not None:
+        inverse.set_constraint_tolerance(constraint_tolerance)
+    inverse.set_kinematics_allow_extra_columns(True)
+    start = time.perf_counter()
+    solution = inverse.solve()
+    wall = time.perf_counter() - start
+    sol = solution.getMocoSolution()
+    success = bool(sol.success())
+    if not success:
+        sol.unseal()
+    path = out_dir / "moco_inverse_solution.sto"
+    sol.write(str(path))
+    return inverse, solution, wall, success, path
+
+
 def moco_inverse(model_path: Path, motion_path: Path, out_dir: Path, mesh_interval_s: float,
                  t0: float, t1: float, tolerance: float, external_loads: Path | None = None) -> dict:
     """OpenSim MocoInverse on our model (muscles replaced by DeGrooteFregly2016, rigid tendons,
     no passive fibre force, reserves of 1 N m on each coordinate); writes the solution .sto."""
-    import time
 
     import opensim as osim
 
@@ -208,24 +239,10 @@ def moco_inverse(model_path: Path, motion_path: Path, out_dir: Path, mesh_interv
     processor.append(osim.ModOpIgnoreTendonCompliance())
     processor.append(osim.ModOpIgnorePassiveFiberForcesDGF())
     processor.append(osim.ModOpAddReserves(1.0))
-    inverse = osim.MocoInverse()
-    inverse.setName("arm30_moco_inverse")
-    inverse.setModel(processor)
-    inverse.setKinematics(osim.TableProcessor(str(motion_path)))
-    inverse.set_initial_time(t0)
-    inverse.set_final_time(t1)
-    inverse.set_mesh_interval(mesh_interval_s)
-    inverse.set_convergence_tolerance(tolerance)
-    inverse.set_kinematics_allow_extra_columns(True)
-    start = time.perf_counter()
-    solution = inverse.solve()
-    wall = time.perf_counter() - start
+    inverse, solution, wall, success, path = _solve_inverse("arm30_moco_inverse", processor,
+                                                            osim.TableProcessor(str(motion_path)), out_dir, t0,
+                                                            t1, mesh_interval_s, tolerance)
     sol = solution.getMocoSolution()
-    success = bool(sol.success())
-    if not success:
-        sol.unseal()
-    path = out_dir / "moco_inverse_solution.sto"
-    sol.write(str(path))
     return {"wall_s": wall, "success": success, "status": sol.getStatus(),
             "iterations": int(sol.getNumIterations()), "objective": float(sol.getObjective()),
             "solution_file": str(path)}
@@ -242,7 +259,6 @@ def moco_inverse_on_files(model_path: Path, motion_path: Path, out_dir: Path, t0
     processed model (``processed.osim``, without the loads, which the frame builder applies), the
     solution, and the kinematics Moco prescribed at the solution's times (``kinematics.npz``: the
     coordinates' own value, speed and acceleration outputs along the solution)."""
-    import time
 
     import opensim as osim
 
@@ -285,25 +301,9 @@ def moco_inverse_on_files(model_path: Path, motion_path: Path, out_dir: Path, t0
     # times as files print them: a window edge within 1e-6 s of the data's is the data's
     t0 = max(t0, float(span[0])) if t0 > span[0] - 1e-6 else t0
     t1 = min(t1, float(span[-1])) if t1 < span[-1] + 1e-6 else t1
-    inverse = osim.MocoInverse()
-    inverse.setName("moco_inverse")
-    inverse.setModel(used)
-    inverse.setKinematics(table)
-    inverse.set_initial_time(t0)
-    inverse.set_final_time(t1)
-    inverse.set_mesh_interval(mesh_interval_s)
-    inverse.set_convergence_tolerance(tolerance)
-    inverse.set_constraint_tolerance(constraint_tolerance)
-    inverse.set_kinematics_allow_extra_columns(True)
-    start = time.perf_counter()
-    solution = inverse.solve()
-    wall = time.perf_counter() - start
+    inverse, solution, wall, success, path = _solve_inverse("moco_inverse", used, table, out_dir, t0, t1,
+                                                            mesh_interval_s, tolerance, constraint_tolerance)
     sol = solution.getMocoSolution()
-    success = bool(sol.success())
-    if not success:
-        sol.unseal()
-    path = out_dir / "moco_inverse_solution.sto"
-    sol.write(str(path))
     # Moco's own forces along the solution: each muscle's tendon force, each actuator's actuation
     study = inverse.initialize()
     forces = study.analyze(sol, osim.StdVectorString([r".*\|tendon_force", r".*\|actuation"]))

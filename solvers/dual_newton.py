@@ -16,12 +16,12 @@ import numpy as np
 from problems.frames import FrameError
 
 MAX_SLOPE = 1e8  # cap on dsigma/dz for p > 2 near sigma = 0
-#: A frame whose iteration stops making progress (no decrease along the Newton step, or the
-#: iterations run out) is converged when ||A sigma - b||_inf <= this * max(1, |b|): the target is
-#: 1e-12, which rounding does not allow on ill-conditioned frames (reserves 1e4 times smaller in A
-#: than the muscles); the certificate's own tolerance is 1e-6.
-ACCEPT_REL = 1e-9
-NEAR_ITERATIONS = 5  # Newton steps still taken once within ACCEPT_REL (then accepted)
+#: At p = 2 a frame within NEAR_REL * max(1, |b|) of the equations for NEAR_ITERATIONS Newton steps
+#: (rounding stops the last digits of the 1e-12 target on ill-conditioned frames: reserves 1e4
+#: times smaller in A than the muscles) stops iterating, unconverged, and :func:`solve_dual` hands
+#: it to :func:`polish_p2`.  Other p keep iterating: a frame is converged at the target only.
+NEAR_REL = 1e-9
+NEAR_ITERATIONS = 5
 #: Above this p the problem is solved in scaled stresses from a p = 2 warm start (see _scaled);
 #: up to it the plain iteration converges in ~15 steps and is faster.
 SCALE_ABOVE_P = 4.0
@@ -100,9 +100,11 @@ def dual_newton(A, b, ub, p: float = 2.0, lam0=None, tol_rel: float = 1e-12,
         grad = np.einsum("fnm,fm->fn", a, sig) - bb
         sigma[active] = sig
         gmax = np.abs(grad).max(axis=1)
-        near[active] += gmax <= ACCEPT_REL * np.maximum(1.0, np.abs(bb).max(axis=1))
-        done = (gmax <= tol[active]) | (near[active] > NEAR_ITERATIONS)  # rounding stops the last digits
+        done = gmax <= tol[active]
         converged[active[done]] = True
+        if p == 2:  # near the target for long: the polish finishes (left unconverged here)
+            near[active] += gmax <= NEAR_REL * np.maximum(1.0, np.abs(bb).max(axis=1))
+            done |= near[active] > NEAR_ITERATIONS
         keep = ~done
         active, a, bb, uu, ll, lo = active[keep], a[keep], bb[keep], uu[keep], ll[keep], lo[keep]
         val, grad, slope = val[keep], grad[keep], slope[keep]
@@ -126,19 +128,7 @@ def dual_newton(A, b, ub, p: float = 2.0, lam0=None, tol_rel: float = 1e-12,
             if not pending.any():
                 break
             t = np.where(pending, 0.5 * t, t)
-        stuck = pending & (np.abs(grad).max(axis=1) <= ACCEPT_REL * np.maximum(1.0, np.abs(bb).max(axis=1)))
-        converged[active[stuck]] = True  # no decrease left at rounding: sigma stays that of lam
-        lam[active] = np.where(stuck[:, None], ll, ll + t[:, None] * step)
-        active = active[~stuck]
-        if active.size == 0:
-            break
-    if active.size:  # iterations ran out: converged where the residual is within ACCEPT_REL
-        a, bb = A[active], b[active]
-        z = np.einsum("fnm,fn->fm", a, lam[active])
-        sig, _ = primal_from_dual(z, ub[active], p, lb[active])
-        sigma[active] = sig
-        res = np.abs(np.einsum("fnm,fm->fn", a, sig) - bb).max(axis=1)
-        converged[active] = res <= ACCEPT_REL * np.maximum(1.0, np.abs(bb).max(axis=1))
+        lam[active] = ll + t[:, None] * step
     return sigma, lam, iterations, converged
 
 

@@ -29,12 +29,10 @@ from numba import njit, prange  # noqa: E402
 from solvers.base import writable  # noqa: E402
 
 MAX_SLOPE = 1e8  # as in solvers.dual_newton
-#: As in solvers.dual_newton: an iteration that stops making progress (the line search finds no
-#: decrease, or the Newton system is not positive definite) is converged when ||A sigma - b||_inf is
-#: within this of max(1, |b|) (rounding limits the target 1e-12 on ill-conditioned frames).
-ACCEPT_REL = 1e-9
-#: Newton steps still taken once within ACCEPT_REL (a well-conditioned frame reaches the target in
-#: one or two of them).
+#: As in solvers.dual_newton: at p = 2, a frame within NEAR_REL of its target for NEAR_ITERATIONS
+#: Newton steps (rounding stops the last digits on ill-conditioned frames) is handed to the
+#: active-set polish (solvers.dual_newton.polish_p2) unconverged instead of iterating on.
+NEAR_REL = 1e-9
 NEAR_ITERATIONS = 5
 #: Reassociation and contraction let LLVM vectorise the sums; no "finite-math" flags, since
 #: bounds may be infinite (qp_nonneg's ub).
@@ -207,10 +205,10 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, lam, z, sigma, slope, grad,
             gmax = max(gmax, abs(acc))
         if gmax <= tol:
             return iterations, True
-        if gmax <= ACCEPT_REL * bmax:
+        if p == 2.0 and gmax <= NEAR_REL * bmax:
             near += 1
-            if near > NEAR_ITERATIONS:  # rounding stops the last digits: accepted
-                return iterations, True
+            if near > NEAR_ITERATIONS:  # rounding stops the last digits: the polish finishes
+                return iterations, False
         if it == max_iterations:
             break
         iterations += 1
@@ -220,28 +218,23 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, lam, z, sigma, slope, grad,
             H[i, i] += reg
             trial[i] = -grad[i]
         if not _cholesky_solve(H, trial, step):
-            return iterations, gmax <= ACCEPT_REL * bmax
+            break
         slope_dir = 0.0
         for i in range(n):
             slope_dir += grad[i] * step[i]
         t = 1.0
         new_val = val
-        accepted = False
         for _ in range(40):
             for i in range(n):
                 trial[i] = lam[i] + t * step[i]
             new_val = _psi(A, b, lb, ub, p, trial, z, sigma, slope)
             if new_val <= val + 1e-4 * t * slope_dir + 1e-14 * abs(val):
-                accepted = True
                 break
             t *= 0.5
-        if not accepted and gmax <= ACCEPT_REL * bmax:  # no progress left, at rounding: done
-            _psi(A, b, lb, ub, p, lam, z, sigma, slope)  # sigma of lam, not of the rejected trial
-            return iterations, True
         for i in range(n):
             lam[i] = trial[i]  # the last trial evaluated: z, sigma, slope are its
         val = new_val
-    return iterations, gmax <= ACCEPT_REL * bmax
+    return iterations, False
 
 
 @njit(cache=True)
