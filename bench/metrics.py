@@ -394,7 +394,10 @@ def reserves(ctx: Scoring) -> dict:
     "actuators": "the problem's declared actuators (columns after the muscles')",
     "actuator_max_Nm": "largest torque of a declared torque actuator over certified frames (N m)",
     "actuator_max_N": "largest force of a declared force actuator over certified frames (N)",
-    "frames_using_actuators": f"certified frames where some declared actuator exceeds {RESERVE_USED:g}"})
+    "frames_using_actuators": f"certified frames where some declared actuator exceeds {RESERVE_USED:g}",
+    "muscle_share_mean": "mean over certified frames of the muscles' share of the accelerations produced, "
+                         "|A_m sigma_m| / (|A_m sigma_m| + |A_a x_a|), 2-norms (1: the muscles alone)",
+    "muscle_share_min": "its smallest over certified frames"})
 def actuators(ctx: Scoring) -> dict:
     run = ctx.run
     if not run.actuators:
@@ -411,6 +414,14 @@ def actuators(ctx: Scoring) -> dict:
         out[f"actuator_max_{unit}"] = ctx.worst(f"actuator_max_{unit}")
     total = ctx.on_solved(np.max(np.abs(np.nan_to_num(force)), axis=1))
     out["frames_using_actuators"] = int(np.sum(total > RESERVE_USED))
+    m = run.n_muscles
+    x = np.nan_to_num(np.asarray(run.sigma_Ncm2, dtype=float))
+    by_muscles = np.linalg.norm(np.einsum("fnm,fm->fn", run.A[:, :, :m], x[:, :m]), axis=1)
+    by_actuators = np.linalg.norm(np.einsum("fnm,fm->fn", run.A[:, :, m:], x[:, m:]), axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        share = ctx.on_solved(by_muscles / (by_muscles + by_actuators))
+    out["muscle_share_mean"] = float(np.nanmean(share)) if np.isfinite(share).any() else np.nan
+    out["muscle_share_min"] = float(np.nanmin(share)) if np.isfinite(share).any() else np.nan
     return out
 
 

@@ -1,9 +1,11 @@
-"""``moco_inverse``: OpenSim Moco's MocoInverse on our exported model, as a Method.
+"""``moco_inverse``: OpenSim Moco's MocoInverse, as a Method.
 
-Moco reports activations; stresses are ``a * ub`` with our muscle curves at Moco's states.
-Frames are rebuilt by our model at Moco's mesh times on the kinematics Moco prescribes (the
-quintic GCV spline of the motion); its reserve actuators (1 N m per coordinate) are reported
-as reserves and are not part of the muscle problem it is certified on."""
+On a problem from OpenSim files it runs on the user's model, motion, filter, window, loads and actuators;
+on the built-in arm on our exported model and motion, with 1 N m reserves on every coordinate.  Either
+way the model is processed as Moco requires (DeGrooteFregly2016 muscles, rigid tendon, no passive fibre
+force), Moco's reserves are declared actuators, and the answer is certified on frames built by
+:mod:`problems.osim_builder` from the processed model Moco used, at its mesh points' kinematics, with
+Moco's own tendon forces and actuations (bounds: the processed muscles' own force at full activation)."""
 
 from __future__ import annotations
 
@@ -18,7 +20,7 @@ from problems import opensim_tool
 from problems.opensim_io import read_storage
 from solvers.base import Status
 from solvers.method import IPOPT_COLUMNS, Run
-from solvers.opensim_common import OpenSimMethod, opensim_frames
+from solvers.opensim_common import OpenSimMethod
 
 
 class MocoInverse(OpenSimMethod):
@@ -40,54 +42,45 @@ class MocoInverse(OpenSimMethod):
     def run(self, problem, backend: str, mode: str, settings, workdir: Path) -> Run:
         if getattr(problem, "source", None) is not None:
             return self._run_on_files(problem, backend, settings, workdir)
-        opts = settings.opensim
-        data, motion = problem.model.data, problem.motion
+        # our arm, exported: the same path as a user's files, with 1 N m reserves on every coordinate
+        # declared as actuators, certified on the processed model's frames (its DGF muscle curves)
+        motion = problem.motion
         work, setup_s, extra = self.prepare(self.name, problem, backend, workdir, "muscles")
-        opensim_tool.run("moco", *extra, "--model", str(work / "arm30.osim"), "--motion", str(work / "motion.mot"),
-                         "--out", str(work), "--mesh", str(opts.moco_mesh_interval_s),
-                         "--tolerance", str(opts.moco_tolerance),
-                         "--t0", str(motion.t_s[0]), "--t1", str(motion.t_s[-1]))
-        run = json.loads((work / "moco_run.json").read_text())
-        _, labels, t_mesh, table = read_storage(Path(run["solution_file"]))
-        act = table[:, [labels.index(f"/forceset/{m}/activation") for m in data.muscle_names]]
-        reserve_cols = [i for i, lb in enumerate(labels) if "reserve" in lb and not lb.endswith("/activation")]
-        fs, idx = opensim_frames(problem, work, t_mesh)
-
-        n = t_mesh.size
-        desired = problem.frames()
-        claim = Status.SOLVED if run["success"] else Status.FAILED
-        return Run(t_s=t_mesh, q_rad=fs.q_rad, qd_rad_s=fs.qd_rad_s, qdd_rad_s2=fs.qdd_rad_s2,
-                   f_hand_N=fs.f_hand_N, A=fs.A, b=fs.b, lb=fs.lb, ub=fs.ub, sigma_Ncm2=act * fs.ub,
-                   activation=act, method_status=[claim] * n, iterations=np.full(n, run["iterations"]),
-                   time_frame_s=np.full(n, run["wall_s"] / max(n - 1, 1)), time_setup_s=setup_s,
-                   time_solve_s=run["wall_s"], q_desired_rad=motion.q_rad[idx],
-                   reserves=table[:, reserve_cols] if reserve_cols else None, reserve_unit="Nm",
-                   **Run.desired(problem, desired.t_s[idx]),
-                   converged=bool(run["success"]), message="" if run["success"] else f"Moco: {run['status']}",
-                   extras={"ipopt_status": run["status"], "mesh_intervals": n - 1})
+        loads = extra[1] if extra else None
+        run = self._solve(str(work / "arm30.osim"), str(work / "motion.mot"), float(motion.t_s[0]),
+                          float(motion.t_s[-1]), None, loads, None, 1.0, settings, work)
+        return replace(run, time_setup_s=run.time_setup_s + setup_s)
 
     def _run_on_files(self, problem, backend: str, settings, workdir: Path) -> Run:
-        """MocoInverse on the user's model, motion, filter, window, loads and actuators; certified on
-        frames built from the model Moco used (its processed model: DeGrooteFregly2016 muscles, rigid
-        tendon) at its mesh times on the kinematics it prescribed, with its own activations and controls.
-        Bounds: the processed muscles' active force at full activation (physiology on: Moco's own)."""
+        """MocoInverse on the user's model, motion, filter, window, loads and actuators (reserves only
+        with ``opensim.moco_reserves_Nm``): see :meth:`_solve`."""
+        source, fs = problem.source, problem.frames()
+        work = Path(workdir) / "opensim" / f"{problem.name}_{self.name}_{backend}"
+        return self._solve(source.model, source.motion, float(fs.t_s[0]), float(fs.t_s[-1]), source.lowpass_hz,
+                           source.external_loads, source.actuators, float(settings.opensim.moco_reserves_Nm),
+                           settings, work)
+
+    def _solve(self, model: str, motion: str, t0: float, t1: float, lowpass_hz, external_loads, actuators,
+               reserves_Nm: float, settings, work: Path) -> Run:
+        """MocoInverse on a model and motion; certified on frames built from the model Moco used (its
+        processed model: DeGrooteFregly2016 muscles, rigid tendon; its reserves declared actuators) at
+        its mesh times on the kinematics it prescribed, with its own tendon forces and actuations.
+        Bounds: the processed muscles' own force at full activation."""
         from problems.model_data import load_model_data
         from problems.osim_problem import frames_from_terms
 
-        source, fs = problem.source, problem.frames()
         opts = settings.opensim
-        work = Path(workdir) / "opensim" / f"{problem.name}_{self.name}_{backend}"
         work.mkdir(parents=True, exist_ok=True)
-        args = ["moco_files", "--model", source.model, "--motion", source.motion, "--out", str(work),
-                f"--t0={float(fs.t_s[0])!r}", f"--t1={float(fs.t_s[-1])!r}",
+        args = ["moco_files", "--model", model, "--motion", motion, "--out", str(work),
+                f"--t0={t0!r}", f"--t1={t1!r}",
                 "--mesh", repr(opts.moco_mesh_interval_s), "--tolerance", repr(opts.moco_tolerance),
                 "--constraint-tolerance", repr(opts.moco_constraint_tolerance),
-                "--reserves-nm", repr(float(opts.moco_reserves_Nm))]
-        if source.lowpass_hz is not None:
-            args += ["--lowpass-hz", repr(source.lowpass_hz)]
-        for flag, path in (("--external-loads", source.external_loads), ("--actuators", source.actuators)):
+                "--reserves-nm", repr(float(reserves_Nm))]
+        if lowpass_hz is not None:
+            args += ["--lowpass-hz", repr(lowpass_hz)]
+        for flag, path in (("--external-loads", external_loads), ("--actuators", actuators)):
             if path is not None:
-                args += [flag, path]
+                args += [flag, str(path)]
         opensim_tool.run(*args)
         run = json.loads((work / "moco_run.json").read_text())
         kin = np.load(run["kinematics_file"])
@@ -96,8 +89,8 @@ class MocoInverse(OpenSimMethod):
         np.savez(states, t=kin["t"], q=kin["q"], qd=kin["qd"], qdd=kin["qdd"])
         frame_args = ["frames", "--model", run["processed_model"], "--states", str(states),
                       "--out", str(work / "terms.npz"), "--capacity", "tendon_force"]
-        if source.external_loads is not None:
-            frame_args += ["--external-loads", source.external_loads]
+        if external_loads is not None:
+            frame_args += ["--external-loads", str(external_loads)]
         opensim_tool.run(*frame_args)
         terms = dict(np.load(work / "terms.npz"))
         frames, actuators = frames_from_terms(terms, load_model_data().max_stress_Ncm2, physiology=True)

@@ -1,6 +1,7 @@
 """Our exported .osim against OpenSim 4.6 (run in a child process; see problems/opensim_tool)."""
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from problems import opensim_tool
@@ -116,3 +117,18 @@ def test_moco_inverse_runs_on_a_short_motion(tmp_path, salute):
     run = json.loads((tmp_path / "moco_run.json").read_text())
     assert run["status"] and run["success"], run
     assert (tmp_path / "moco_inverse_solution.sto").exists()
+
+
+def test_moco_inverse_on_the_arm_is_certified_with_its_reserves_declared(tmp_path):
+    """The built-in salute through MocoInverse (a coarse mesh to keep it short): its 1 N m reserves are
+    declared actuators, and its answer is certified on every node of frames built from the model Moco
+    used, with Moco's own forces; the muscles' share of the accelerations is reported."""
+    from bench.cli import main
+
+    out = tmp_path / "o"
+    assert main(["run", "--problem", "salute", "--solver", "moco_inverse", "--set",
+                 "opensim.moco_mesh_interval_s=0.25", "--out", str(out), "--no-plots"]) == 0
+    row = pd.read_csv(out / "summary.csv").iloc[0]
+    assert row["status"] == "ok" and row["frames_solved"] == 2 * 12 + 1  # Hermite-Simpson: mesh points and midpoints
+    assert row["actuators"] == 5 and 0 < row["actuator_max_Nm"] <= 1.0
+    assert 0 < row["muscle_share_min"] <= row["muscle_share_mean"] <= 1
