@@ -117,6 +117,11 @@ def check_mass(t_s, mass: np.ndarray, dofs) -> None:
     naming the first one's time and the coordinates that move without inertia."""
     from problems.errors import UsageError
 
+    finite = np.isfinite(mass).all(axis=(1, 2))
+    if not finite.all():
+        f = int(np.argmin(finite))
+        raise UsageError(f"the mass matrix is not finite at t = {float(np.ravel(t_s)[f]):g} s (frame {f}; "
+                         f"{int((~finite).sum())} of {len(finite)} frames): the states it was built at are not")
     w = np.linalg.eigvalsh(mass)
     ratio = w[:, 0] / np.maximum(np.abs(w[:, -1]), np.finfo(float).tiny)
     bad = np.flatnonzero(~(ratio > SINGULAR_RCOND))

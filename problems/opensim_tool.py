@@ -283,14 +283,8 @@ def moco_inverse_on_files(model_path: Path, motion_path: Path, out_dir: Path, t0
     used = osim.ModelProcessor(str(out_dir / "processed.osim"))
     if external_loads is not None:
         used.append(osim.ModOpAddExternalLoads(str(Path(external_loads).resolve())))
-    motion = consistent_motion(model_path, motion_path, out_dir / "motion_consistent.sto")
-    store = osim.Storage(str(motion))
-    if store.isInDegrees():  # radians, so that every reader of the table takes it alike
-        model.initSystem()
-        model.getSimbodyEngine().convertDegreesToRadians(store)
-        store.setInDegrees(False)
-        motion = out_dir / "motion_radians.sto"
-        store.printToFile(str(motion), "w")
+    # every coordinate, in radians, the dependent ones from their constraints (missing: the default)
+    motion = consistent_motion(model_path, motion_path, out_dir / "motion_consistent.sto", complete=True)
     table = osim.TableProcessor(str(motion))
     if lowpass_hz is not None:
         table.append(osim.TabOpLowPassFilter(float(lowpass_hz)))

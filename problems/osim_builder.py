@@ -580,17 +580,19 @@ def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float |
     return result
 
 
-def consistent_motion(model_path: Path, motion_path: Path, out_path: Path) -> Path:
+def consistent_motion(model_path: Path, motion_path: Path, out_path: Path, complete: bool = False) -> Path:
     """A copy of the motion whose dependent coordinates follow the model's coupler constraints,
     in radians, for OpenSim's own tools (SO, ID), which spline the file's columns as they are:
     on it they solve the problem the user meant.  The motion itself where the model has no
-    coupler (nothing written)."""
+    coupler (nothing written), unless ``complete``: then always a copy, with a column for every
+    coordinate (those the file lacks at the model's default, as the frame builder holds them; Moco's
+    kinematics need every coordinate)."""
     import opensim as osim
 
     osim.Logger.setLevelString("error")
     model, state = _load_model(Path(model_path))
     chain = couplers(model, state, Path(model_path))
-    if not chain:
+    if not chain and not complete:
         return Path(motion_path)
     store = osim.Storage(str(motion_path))
     index = _columns(store, model, Path(motion_path), Path(model_path))
@@ -606,7 +608,7 @@ def consistent_motion(model_path: Path, motion_path: Path, out_path: Path) -> Pa
     free_idx = [pos[n] for n in names if not coords.get(n).isConstrained(state)]
     for r in range(t.size):
         couple(chain, pos, free_idx, q[r], np.zeros(len(names)))
-    kept = [n for n in names if n in index or n in {c.dependent for c in chain}]
+    kept = [n for n in names if complete or n in index or n in {c.dependent for c in chain}]
     out = _make_storage(t, q[:, [pos[n] for n in kept]], kept)
     out.setInDegrees(False)
     out.setName(f"{Path(motion_path).stem}, dependent coordinates from their constraints")

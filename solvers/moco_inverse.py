@@ -84,6 +84,10 @@ class MocoInverse(OpenSimMethod):
         opensim_tool.run(*args)
         run = json.loads((work / "moco_run.json").read_text())
         kin = np.load(run["kinematics_file"])
+        bad = [str(d) for d, ok in zip(kin["dofs"], np.isfinite(kin["qdd"]).all(axis=0)) if not ok]
+        if bad:  # e.g. Invalid_Number_Detected at its first iteration
+            raise RuntimeError(f"MocoInverse: {run['status']}; its kinematics are not finite for "
+                               f"{', '.join(bad[:6])}{' ...' if len(bad) > 6 else ''}")
         t0 = time.perf_counter()
         states = work / "states.npz"
         np.savez(states, t=kin["t"], q=kin["q"], qd=kin["qd"], qdd=kin["qdd"])

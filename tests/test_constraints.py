@@ -304,3 +304,19 @@ def test_mobl_arms_reach_is_solved_exactly_with_thorax_residuals(tmp_path):
     assert len(fs.dofs) == 13 and fs.n_muscles == 50
     qp = get_method("qp_bounded").run(problem, "quadprog", "open_loop", default_settings(), tmp_path)
     assert certify_run(qp)["passed"].all()
+
+
+def test_a_mass_matrix_that_is_not_finite_or_singular_is_named_with_its_frame():
+    from problems.errors import UsageError
+    from problems.frames import check_mass
+
+    t = np.array([0.0, 0.1, 0.2])
+    mass = np.stack([np.eye(3)] * 3)
+    check_mass(t, mass, ("a", "b", "c"))  # well conditioned: nothing said
+    mass[1, 2, 2] = np.nan
+    with pytest.raises(UsageError, match=r"not finite at t = 0.1 s \(frame 1; 1 of 3 frames\)"):
+        check_mass(t, mass, ("a", "b", "c"))
+    mass[1, 2, 2] = 1.0
+    mass[2] = np.diag([1.0, 1e-15, 1.0])
+    with pytest.raises(UsageError, match=r"singular at t = 0.2 s \(frame 2; 1 of 3 frames.*\): b move"):
+        check_mass(t, mass, ("a", "b", "c"))
