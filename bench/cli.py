@@ -530,7 +530,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "--repeats times each; exit 1 when they differ by more than 1.5x")
     pf.add_argument("--frame-build", metavar="PROBLEM_FILE",
                     help="frames of each OpenSim problem of a problem file built afresh, against OpenSim SO's time "
-                         "per frame on the same files; exit 1 above 0.3x")
+                         "per frame on the same files; exit 1 above 0.3x (bench.perf.FRAME_BUILD_GOAL)")
     pf.add_argument("--problem", action="append", help="with --frame-build: this problem of the file alone")
     pf.set_defaults(func=cmd_perf)
     sw = sub.add_parser("sweep", help="a grid of cases from a spec file, on Dask (see bench/sweep.py)")

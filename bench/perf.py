@@ -308,7 +308,7 @@ def frame_build(problem_file: str, names: list[str] | None = None) -> int:
 
     from bench.settings import default_settings
     from problems import problem_file as pf
-    from problems.osim_problem import OsimSource, build_terms
+    from problems.osim_problem import build_terms
     from problems.registry import get_problem, problem_names
     from solvers.registry import get_method
 
@@ -318,12 +318,11 @@ def frame_build(problem_file: str, names: list[str] | None = None) -> int:
     for name in chosen:
         if files[name].get("kind") == "native":
             continue
-        source = OsimSource.from_dict({k: v for k, v in files[name].items() if k != "emg"})
+        problem = get_problem(name, files=files)
         start = time.perf_counter()
-        terms = build_terms(source, use_cache=False)
+        terms = build_terms(problem.source, use_cache=False)
         wall = time.perf_counter() - start
         frames = int(terms["t"].size)
-        problem = get_problem(name, files=files)
         method = get_method("opensim_so")
         reason = method.skip(problem, "physiology_off", "open_loop")
         if reason:

@@ -87,9 +87,12 @@ class Emg:
 
     def at(self, t_s: np.ndarray) -> np.ndarray:
         """Envelopes at the given times (F, C), linear between samples; NaN outside the file."""
-        t_s = np.asarray(t_s, dtype=float)
-        return np.stack([np.interp(t_s, self.t_s, self.values[:, c], left=np.nan, right=np.nan)
-                         for c in range(len(self.channels))], axis=1)
+        return np.stack([self.channel_at(t_s, c) for c in range(len(self.channels))], axis=1)
+
+    def channel_at(self, t_s: np.ndarray, channel: int) -> np.ndarray:
+        """One channel's envelope at the given times (F,), as :meth:`at`."""
+        return np.interp(np.asarray(t_s, dtype=float), self.t_s, self.values[:, channel], left=np.nan,
+                         right=np.nan)
 
 
 def read_map(path: Path) -> dict[str, tuple[str, ...]]:
@@ -151,7 +154,7 @@ def agreement(t_s: np.ndarray, prediction: np.ndarray, emg: Emg, channel: int) -
     ``t_s``, NaN where it is not certified."""
     t_s = np.asarray(t_s, dtype=float)
     pred = np.asarray(prediction, dtype=float)
-    env = emg.at(t_s)[:, channel]
+    env = emg.channel_at(t_s, channel)
     use = np.isfinite(pred) & np.isfinite(env)
     out = {"channel": emg.channels[channel], "muscles": " ".join(emg.muscles[channel]), "frames": int(use.sum()),
            "r": math.nan, "r_best": math.nan, "lag_ms": math.nan, "onoff_agreement": math.nan,
@@ -171,7 +174,7 @@ def agreement(t_s: np.ndarray, prediction: np.ndarray, emg: Emg, channel: int) -
     out["onoff_agreement"] = float(np.mean(pred_on == emg_on))
     best, best_lag = -math.inf, math.nan
     for lag in np.arange(0.0, MAX_LAG_S + LAG_STEP_S / 2, LAG_STEP_S):  # EMG leads: EMG at t - lag
-        shifted = emg.at(t - lag)[:, channel]
+        shifted = emg.channel_at(t - lag, channel)
         if not np.isfinite(shifted).all():
             break  # before the EMG file begins: no longer lags
         r = _pearson(p, shifted)

@@ -303,9 +303,8 @@ def moco_inverse_on_files(model_path: Path, motion_path: Path, out_dir: Path, t0
     forces = study.analyze(sol, osim.StdVectorString([r".*\|tendon_force", r".*\|actuation"]))
     osim.STOFileAdapter.write(forces, str(out_dir / "moco_forces.sto"))
     # the kinematics Moco prescribed, at the solution's times: its coordinates' own outputs
-    kin_model = osim.Model(str(out_dir / "processed.osim"))
-    state = kin_model.initSystem()
-    coords = kin_model.getCoordinateSet()
+    state = probe.initSystem()
+    coords = probe.getCoordinateSet()
     free = [coords.get(i) for i in range(coords.getSize()) if not coords.get(i).isConstrained(state)]
     names = [c.getName() for c in free]
     kinematics = study.analyze(sol, osim.StdVectorString([r".*\|value", r".*\|speed", r".*\|acceleration"]))

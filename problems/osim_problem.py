@@ -130,7 +130,7 @@ class OsimSource:
         floor = "" if self.min_control is None else f", min_control {self.min_control:g}"
         more = "".join(f" + {Path(f).name}" for f in (self.external_loads, self.actuators) if f)
         more += ", physiology on" if self.physiology else ""
-        more += f", every {self.frame_step}th sample" if self.frame_step else ""
+        more += f", frames at every {self.frame_step}-th sample" if self.frame_step else ""
         return f"OpenSim files {Path(self.model).name} + {Path(self.motion).name}{more}{filt}{window}{floor}"
 
 
