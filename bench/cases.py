@@ -13,11 +13,6 @@ from problems.errors import UsageError
 from solvers.method import MODES, Run  # noqa: F401  (MODES re-exported for the CLI)
 from solvers.registry import check_case, get_method
 
-#: One backend per method stands for it in the per-case plots and OpenSim .sto files
-#: (the others give the same stresses to solver precision, as summary.csv shows).
-PRIMARY_BACKENDS = ("numba", "dual_newton", "trapezoidal", "physiology_off", "degroote_fregly")
-
-
 #: Characters a value in a case id stands in for (the id's own separators, and the escape).
 _ESCAPES = (("%", "%25"), ("&", "%26"), ("=", "%3D"))
 
@@ -223,3 +218,30 @@ def run_case(case: Case, settings, problems: dict, workdir: Path) -> tuple[Run |
 
     run = method.run(problem, case.backend, case.mode, settings, workdir)
     return replace(run, rebuildable=plan(run, problem)), None  # what the stored run can leave out
+
+
+def make_solver(name: str, backend: str | None = None, settings=None, **overrides):
+    """A fresh per-frame solver object, as a case of method ``name`` builds it (for benchmarks
+    and tests that call solvers directly): the harness's settings (default: each section's own
+    defaults), with ``overrides`` by their names in the method's own sections (pinv's ``Z``,
+    ``xi_Ncm2``) or at the top (``reserve_weight``)."""
+    from dataclasses import fields, is_dataclass
+
+    from bench.settings import Settings
+    from solvers.method import PerFrameMethod
+    from solvers.registry import UnknownSolverError, check_case, get_method
+
+    method = get_method(name)
+    if not isinstance(method, PerFrameMethod):
+        raise UnknownSolverError(f"{name} is not a per-frame solver (modes: {', '.join(method.modes)})")
+    backend = backend or next(iter(method.backends))
+    check_case(name, backend, method.modes[0])
+    settings = Settings() if settings is None else settings
+    if overrides:
+        owner = {}
+        for section in method.settings_sections:
+            value = getattr(settings, section, None)
+            if is_dataclass(value):
+                owner.update({f.name: section for f in fields(value)})
+        settings = settings.with_overrides({(f"{owner[k]}.{k}" if k in owner else k): v for k, v in overrides.items()})
+    return method.make(backend, settings)

@@ -305,6 +305,10 @@ def cmd_perf(args) -> int:
         from bench.perf import frame_build
 
         return frame_build(args.frame_build, args.problem)
+    if args.problem_file:
+        from bench.perf import exact_on_files
+
+        return exact_on_files(args.problem_file, args.problem, repeats=args.repeats)
 
     status = perf(args.repeats, args.collocation, busy=args.busy)
     if args.backends:
@@ -531,7 +535,12 @@ def build_parser() -> argparse.ArgumentParser:
     pf.add_argument("--frame-build", metavar="PROBLEM_FILE",
                     help="frames of each OpenSim problem of a problem file built afresh, against OpenSim SO's time "
                          "per frame on the same files; exit 1 above 0.3x (bench.perf.FRAME_BUILD_GOAL)")
-    pf.add_argument("--problem", action="append", help="with --frame-build: this problem of the file alone")
+    pf.add_argument("--problem-file", metavar="PROBLEM_FILE",
+                    help="the exact kernels (p = 2 and p = 3) on each problem of a problem file against DAQP called "
+                         "directly, on the frames both certify, and OpenSim SO per frame at its default tolerance "
+                         "and at 1e-8; exit 1 where a goal is missed (bench.perf.EXACT_P2_GOAL, ...)")
+    pf.add_argument("--problem", action="append",
+                    help="with --frame-build or --problem-file: this problem of the file alone")
     pf.set_defaults(func=cmd_perf)
     sw = sub.add_parser("sweep", help="a grid of cases from a spec file, on Dask (see bench/sweep.py)")
     sw.add_argument("spec", help="a .toml spec, or the name of a study in bench/studies/")

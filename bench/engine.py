@@ -26,9 +26,10 @@ WORKER_ENV = {"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_TH
 _STATE: dict = {}
 
 
-def _run_on_worker(case, settings: dict, out: str, write_stresses: bool, dofs, muscles, modules=()):
-    """A task: one case on a Dask worker -> (row, frames, wall_s).  ``modules``: the harness's
-    plugin modules (``--plugin``), registered here too (entry points load by themselves)."""
+def _run_on_worker(job, modules=()):
+    """A task: one :class:`~bench.execute.Job` on a Dask worker -> (Outcome, wall_s).
+    ``modules``: the harness's plugin modules (``--plugin``), registered here too (entry points
+    load by themselves)."""
     from bench.execute import one_case
     from bench.worker import CaseRunner
     from solvers import registry
@@ -46,9 +47,9 @@ def _run_on_worker(case, settings: dict, out: str, write_stresses: bool, dofs, m
     runner = _STATE.setdefault("runner", CaseRunner())
     problems = _STATE.setdefault("problems", {})
     t0 = time.perf_counter()
-    row, frames = one_case(case, settings, Path(out), problems, runner, False, write_stresses, dofs, muscles)
-    row["worker"] = where
-    return row, frames, time.perf_counter() - t0
+    outcome = one_case(job, problems, runner)
+    outcome.row["worker"] = where
+    return outcome, time.perf_counter() - t0
 
 
 class DaskEngine:
@@ -90,13 +91,13 @@ class DaskEngine:
     def workers(self) -> int:
         return len(self.start().scheduler_info()["workers"])
 
-    def run(self, pending, settings: dict, out: Path, write_stresses: bool, dofs, muscles, progress: bool):
-        """``dofs`` and ``muscles``: the names of each problem's model, by problem."""
-        """Yield (case, fingerprint, row, frames, wall_s) as cases finish, in any order."""
+    def run(self, pending, settings, out: Path, write_stresses: bool, dofs, muscles, progress: bool):
+        """Yield (case, fingerprint, Outcome, wall_s) as cases finish, in any order; ``dofs`` and
+        ``muscles``: the names of each problem's model, by problem."""
         from distributed import as_completed
         from tqdm import tqdm
 
-        from bench.execute import key_row
+        from bench.execute import Job, Outcome, key_row
 
         if not pending:
             return
@@ -107,8 +108,9 @@ class DaskEngine:
         modules = tuple(extra_modules())
         futures = {}
         for case, fingerprint in pending:
-            fut = client.submit(_run_on_worker, case, settings, str(out), write_stresses,
-                                tuple(dofs[case.problem]), tuple(muscles[case.problem]), modules,
+            job = Job(case, settings, Path(out), write_stresses, tuple(dofs[case.problem]),
+                      tuple(muscles[case.problem]))
+            fut = client.submit(_run_on_worker, job, modules,
                                 key=f"case-{case.slug}-{fingerprint}", pure=False,
                                 retries=self.retries)
             futures[fut] = (case, fingerprint)
@@ -116,15 +118,15 @@ class DaskEngine:
         for fut in as_completed(futures):
             case, fingerprint = futures.pop(fut)
             try:
-                row, frames, wall_s = fut.result()
+                outcome, wall_s = fut.result()
             except Exception as exc:  # the worker died running it, more than once, or the task failed
-                row = {**key_row(case), "status": "error",
-                       "message": f"on the cluster: {type(exc).__name__}: {exc}"[:500]}
-                frames, wall_s = None, float("nan")
-            row["timing"] = "contended" if contended else "exclusive"
+                outcome = Outcome({**key_row(case), "status": "error",
+                                   "message": f"on the cluster: {type(exc).__name__}: {exc}"[:500]})
+                wall_s = float("nan")
+            outcome.row["timing"] = "contended" if contended else "exclusive"
             bar.update(1)
             bar.set_postfix_str(case.label())
-            yield case, fingerprint, row, frames, wall_s
+            yield case, fingerprint, outcome, wall_s
         bar.close()
 
     def close(self) -> None:

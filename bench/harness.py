@@ -16,12 +16,13 @@ import pandas as pd
 from tqdm import tqdm
 
 from bench import output
-from bench.cases import PRIMARY_BACKENDS, Case
-from bench.execute import key_row, one_case
+from bench.cases import Case
+from bench.execute import Job, Outcome, key_row, one_case
 from bench.metrics import summary_columns
 from bench.settings import Settings
 from bench.store import Store
 from bench.worker import CaseRunner
+from solvers.registry import primary_backend
 
 
 def run_cases(cases: list[Case], out: Path, settings: Settings, resume: bool, write_stresses: bool = True,
@@ -55,6 +56,7 @@ def _run_locked(cases, out: Path, settings: Settings, resume, write_stresses, pr
     man["engine"] = engine.describe() if engine is not None else "serial (one case at a time)"
     ids = [c.id for c in cases]
     if resume:
+        Store(out).check_runs_format()  # before anything is written into it
         man = output.resumed_manifest(out, man)
         ids += [i for i in man.get("cases", []) if i not in set(ids)]
     man["cases"] = ids
@@ -67,13 +69,14 @@ def _run_locked(cases, out: Path, settings: Settings, resume, write_stresses, pr
             (out / name).unlink(missing_ok=True)
     rows = []
 
-    def keep(case, fingerprint, row, frames, wall_s) -> None:
+    def keep(case, fingerprint, outcome: Outcome, wall_s) -> None:
+        row = outcome.row
         for key, value in case.params:  # a sweep's parameters as columns
             row[f"param_{key}"] = value
         row["settings_fingerprint"] = fingerprint
         row["wall_s"] = wall_s
         row.setdefault("timing", "exclusive")
-        store.write(case, row, frames)
+        store.write(case, row, outcome.frames, outcome.run_meta)
         rows.append(row)
 
     _compile_first(cases, progress)
@@ -82,15 +85,15 @@ def _run_locked(cases, out: Path, settings: Settings, resume, write_stresses, pr
         try:
             fingerprint = case.fingerprint(settings)
         except Exception as exc:  # unknown method or setting: a row that says so
-            keep(case, "", {**key_row(case), "status": "error", "message": f"{type(exc).__name__}: {exc}"},
-                 None, 0.0)
+            failed = {**key_row(case), "status": "error", "message": f"{type(exc).__name__}: {exc}"}
+            keep(case, "", Outcome(failed), 0.0)
             continue
         if not (resume and store.done(case, fingerprint)):
             pending.append((case, fingerprint))
     if engine is not None:
-        for case, fingerprint, row, frames, wall_s in engine.run(pending, settings, out, write_stresses, dofs,
-                                                                  muscles, progress):
-            keep(case, fingerprint, row, frames, wall_s)
+        for case, fingerprint, outcome, wall_s in engine.run(pending, settings, out, write_stresses, dofs,
+                                                              muscles, progress):
+            keep(case, fingerprint, outcome, wall_s)
     else:
         problems: dict = {}
         bar = tqdm(pending, desc="cases", disable=not progress, file=sys.stderr)
@@ -98,9 +101,8 @@ def _run_locked(cases, out: Path, settings: Settings, resume, write_stresses, pr
             for case, fingerprint in bar:
                 bar.set_postfix_str(case.label())
                 t0 = time.perf_counter()
-                row, frames = one_case(case, settings, out, problems, runner, in_process, write_stresses,
-                                       dofs[case.problem], muscles[case.problem])
-                keep(case, fingerprint, row, frames, time.perf_counter() - t0)
+                job = Job(case, settings, out, write_stresses, tuple(dofs[case.problem]), tuple(muscles[case.problem]))
+                keep(case, fingerprint, one_case(job, problems, runner, in_process), time.perf_counter() - t0)
     export_tables(store, summary_columns(man["dofs"]), ids, csv)
     output.archive_opensim(out)
     return pd.DataFrame(rows)
@@ -119,7 +121,7 @@ def export_tables(store: Store, columns: list[str], order: list[str] | None, csv
     if csv:
         for case_id in summary["case_id"]:
             case = Case.parse(case_id)
-            if case.backend in PRIMARY_BACKENDS:
+            if case.backend == primary_backend(case.solver):
                 try:
                     frames = store.case_frames(case_id)
                 except KeyError:

@@ -5,7 +5,7 @@ add per-frame columns to ``ctx.frames``); :func:`metric` registers it with its c
 with a description that names its unit (units are also in the names: ``_Ncm2``, ``_deg``, ``_s``).
 The summary's columns, the report's table and the column glossary derive from these
 declarations; a row with a column nobody declared raises, and two declarations of one name
-raise when the second is registered.  Columns a method reports itself (``Run.extras``) are
+raise when the second is registered.  Columns a method reports itself (``Answer.extras``) are
 declared by the method (``extra_columns``), so adding a method stays one file.
 
 Adding a metric: one function here (or in any module imported before scoring), e.g.::
@@ -187,7 +187,7 @@ class Scoring:
     @property
     def sigma(self) -> np.ndarray:
         """Stresses on certified frames, NaN elsewhere (F, m + actuators)."""
-        return np.where(self.solved[:, None], self.run.sigma_Ncm2, np.nan)
+        return np.where(self.solved[:, None], self.run.answer.sigma_Ncm2, np.nan)
 
     def on_solved(self, values: np.ndarray) -> np.ndarray:
         return np.where(self.solved, values, np.nan)
@@ -220,10 +220,10 @@ def status(ctx: Scoring) -> dict:
     run, statuses, n = ctx.run, ctx.statuses, ctx.run.n_frames
     infeasible = sum(s == Status.INFEASIBLE.value for s in statuses)
     st = "ok" if ctx.n_solved == n else "infeasible_frames" if infeasible else "partial" if ctx.n_solved else "failed"
-    if st == "ok" and run.converged is False:
+    if st == "ok" and run.answer.converged is False:
         st = "unconverged"
     return {"status": st, "frames": n, "frames_solved": ctx.n_solved, "frames_infeasible": infeasible,
-            "frames_method_solved": int(sum(Status(s) is Status.SOLVED for s in run.method_status)),
+            "frames_method_solved": int(sum(Status(s) is Status.SOLVED for s in run.answer.method_status)),
             "frames_uncertified": int(sum(s == Status.INACCURATE.value for s in statuses))}
 
 
@@ -285,9 +285,9 @@ def certificate(ctx: Scoring) -> dict:
            "residual_tolerance_rel": ctx.tol.residual_rel, "bound_tolerance_Ncm2": ctx.tol.bound_Ncm2,
            "bound_violation_max_Ncm2": ctx.worst("bound_violation_Ncm2"),
            "bound_violation_uncertified_max_Ncm2": ctx.worst_of(np.where(solved, np.nan, cert["violation"]))}
-    if run.A_desired is not None:
+    if run.desired is not None:
         frames["residual_desired"] = np.where(cert["finite"], residual_inf(
-            run.A_desired, np.nan_to_num(run.sigma_Ncm2), run.b_desired), np.nan)
+            run.desired.A, np.nan_to_num(run.answer.sigma_Ncm2), run.desired.b), np.nan)
         out["residual_desired_max"] = ctx.worst("residual_desired")
     return out
 
@@ -304,7 +304,7 @@ def kkt(ctx: Scoring) -> dict:
         res = np.full(run.n_frames, np.nan)
         if solved.any():
             s_ok = sig0[solved]
-            res[solved] = kkt_residual(run.A[solved], s_ok, run.lb[solved], run.ub[solved],
+            res[solved] = kkt_residual(run.faced.A[solved], s_ok, run.lb[solved], run.ub[solved],
                                        p * np.abs(s_ok) ** (p - 1))
         ctx.frames[f"kkt_p{p}"] = res
         out[f"kkt_p{p}_max"] = ctx.worst(f"kkt_p{p}")
@@ -327,7 +327,7 @@ def tracking_error(ctx: Scoring) -> dict:
     out = {c: np.nan for c in _error_columns(ctx.dofs)}
     for j, d in enumerate(ctx.dofs):
         frames[f"err_{d}_deg"] = err[:, j] if err is not None else np.nan
-        frames[f"q_{d}_rad"] = run.q_rad[:, j] if err is not None else np.nan
+        frames[f"q_{d}_rad"] = run.faced.q_rad[:, j] if err is not None else np.nan
     if err is not None:
         out["rms_error_deg_max"] = float(np.nanmax(np.sqrt(np.nanmean(err**2, axis=0))))
         out["max_error_deg"] = float(np.nanmax(np.abs(err)))
@@ -349,11 +349,12 @@ def recruitment(ctx: Scoring) -> dict:
     m, n = run.n_muscles, run.n_frames
     above = np.nan_to_num(ctx.sigma)[:, :m] - np.nan_to_num(run.lb[:, :m])  # at its minimum: not recruited
     frames["active"] = ctx.on_solved(np.sum(above > ctx.threshold_Ncm2, axis=1))
-    eliminated = run.eliminated if run.eliminated is not None else np.zeros(n)
-    saturated = run.saturated if run.saturated is not None else np.zeros(n)
+    counts = run.answer.per_frame()
+    eliminated = counts.get("eliminated", np.zeros(n))
+    saturated = counts.get("saturated", np.zeros(n))
     frames["eliminated"] = eliminated
     frames["saturated"] = saturated
-    frames["activation_max"] = ctx.on_solved(np.max(np.nan_to_num(run.activation[:, :m], nan=0.0), axis=1))
+    frames["activation_max"] = ctx.on_solved(np.max(np.nan_to_num(run.answer.activation[:, :m], nan=0.0), axis=1))
     return {"active_mean": ctx.mean_solved("active"), "active_max": ctx.worst("active"),
             "eliminated_mean": float(np.mean(eliminated)), "saturated_mean": float(np.mean(saturated)),
             "activation_over_1_frames": int(np.sum(frames["activation_max"] > 1.0 + 1e-9))}
@@ -367,13 +368,13 @@ def recruitment(ctx: Scoring) -> dict:
     "iterations_mean": "mean iterations per frame (the solver's own count)"})
 def work(ctx: Scoring) -> dict:
     run = ctx.run
-    ctx.frames["iterations"] = run.iterations
-    ctx.frames["time_s"] = run.time_frame_s
-    timed = bool(np.isfinite(run.time_frame_s).any())
-    return {"time_setup_s": run.time_setup_s, "time_solve_s": run.time_solve_s,
-            "time_frame_median_s": float(np.nanmedian(run.time_frame_s)) if timed else np.nan,
-            "time_frame_p90_s": float(np.nanpercentile(run.time_frame_s, 90)) if timed else np.nan,
-            "iterations_mean": float(np.mean(run.iterations))}
+    ctx.frames["iterations"] = run.answer.iterations
+    ctx.frames["time_s"] = run.answer.time_frame_s
+    timed = bool(np.isfinite(run.answer.time_frame_s).any())
+    return {"time_setup_s": run.answer.time_setup_s, "time_solve_s": run.answer.time_solve_s,
+            "time_frame_median_s": float(np.nanmedian(run.answer.time_frame_s)) if timed else np.nan,
+            "time_frame_p90_s": float(np.nanpercentile(run.answer.time_frame_s, 90)) if timed else np.nan,
+            "iterations_mean": float(np.mean(run.answer.iterations))}
 
 
 @metric("reserves", columns={
@@ -382,11 +383,13 @@ def work(ctx: Scoring) -> dict:
     "frames_needing_reserves": f"frames where a reserve above {RESERVE_USED:g} was used"})
 def reserves(ctx: Scoring) -> dict:
     run = ctx.run
-    if run.reserves is None:
+    used = run.answer.reserves()
+    if used is None:
         return {}
-    res_max = np.nanmax(np.abs(run.reserves), axis=1) if run.reserves.size else np.zeros(run.n_frames)
-    ctx.frames[f"reserve_max_{run.reserve_unit}"] = res_max
-    return {f"reserve_max_{run.reserve_unit}": float(np.nanmax(res_max)) if res_max.size else 0.0,
+    supplied, unit = used
+    res_max = np.nanmax(np.abs(supplied), axis=1) if supplied.size else np.zeros(run.n_frames)
+    ctx.frames[f"reserve_max_{unit}"] = res_max
+    return {f"reserve_max_{unit}": float(np.nanmax(res_max)) if res_max.size else 0.0,
             "frames_needing_reserves": int(np.sum(res_max > RESERVE_USED))}
 
 
@@ -400,11 +403,12 @@ def reserves(ctx: Scoring) -> dict:
     "muscle_share_min": "its smallest over certified frames"})
 def actuators(ctx: Scoring) -> dict:
     run = ctx.run
-    if not run.actuators:
+    if not run.faced.actuators:
         return {}
     force = run.actuator_force
-    columns = {f"actuator_{name}_{run.units[j]}": ctx.on_solved(force[:, j]) for j, name in enumerate(run.actuators)}
-    out = {"actuators": len(run.actuators)}
+    columns = {f"actuator_{name}_{run.units[j]}": ctx.on_solved(force[:, j])
+               for j, name in enumerate(run.faced.actuators)}
+    out = {"actuators": len(run.faced.actuators)}
     for unit in (u for u in ("Nm", "N") if u in run.units):  # torques and forces apart
         cols = [j for j, u in enumerate(run.units) if u == unit]
         columns[f"actuator_max_{unit}"] = ctx.on_solved(np.max(np.abs(np.nan_to_num(force[:, cols])), axis=1))
@@ -415,9 +419,9 @@ def actuators(ctx: Scoring) -> dict:
     total = ctx.on_solved(np.max(np.abs(np.nan_to_num(force)), axis=1))
     out["frames_using_actuators"] = int(np.sum(total > RESERVE_USED))
     m = run.n_muscles
-    x = np.nan_to_num(np.asarray(run.sigma_Ncm2, dtype=float))
-    by_muscles = np.linalg.norm(np.einsum("fnm,fm->fn", run.A[:, :, :m], x[:, :m]), axis=1)
-    by_actuators = np.linalg.norm(np.einsum("fnm,fm->fn", run.A[:, :, m:], x[:, m:]), axis=1)
+    x = np.nan_to_num(np.asarray(run.answer.sigma_Ncm2, dtype=float))
+    by_muscles = np.linalg.norm(np.einsum("fnm,fm->fn", run.faced.A[:, :, :m], x[:, :m]), axis=1)
+    by_actuators = np.linalg.norm(np.einsum("fnm,fm->fn", run.faced.A[:, :, m:], x[:, m:]), axis=1)
     with np.errstate(divide="ignore", invalid="ignore"):
         share = ctx.on_solved(by_muscles / (by_muscles + by_actuators))
     out["muscle_share_mean"] = float(np.nanmean(share)) if np.isfinite(share).any() else np.nan
@@ -448,14 +452,15 @@ def emg_agreement(ctx: Scoring) -> dict:
         return {}
     # the method's activation (sigma over the deliverable stress of the problem's frames, or its own),
     # on certified frames
-    activation = np.where(ctx.solved[:, None], np.asarray(run.activation, dtype=float)[:, :run.n_muscles], np.nan)
+    own = np.asarray(run.answer.activation, dtype=float)[:, :run.n_muscles]
+    activation = np.where(ctx.solved[:, None], own, np.nan)
     pred = channel_predictions(activation, ctx.muscles, emg)
-    envelope = emg.at(run.t_s)
+    envelope = emg.at(run.faced.t_s)
     columns, per = {}, []
     for c, channel in enumerate(emg.channels):
         columns[f"emg_{channel}"] = envelope[:, c]
         columns[f"emg_pred_{channel}"] = pred[:, c]
-        per.append(agreement(run.t_s, pred[:, c], emg, c))
+        per.append(agreement(run.faced.t_s, pred[:, c], emg, c))
     ctx.frames = pd.concat([ctx.frames, pd.DataFrame(columns, index=ctx.frames.index)], axis=1)
     heard = [a for a in per if not a["silent"]]
 
@@ -486,12 +491,12 @@ def against_desired(ctx: Scoring) -> dict:
     """Scores against the motion that was asked for (rows that carry the desired frames at their
     own times: trajectory and OpenSim rows)."""
     run, frames, solved = ctx.run, ctx.frames, ctx.solved
-    if run.ub_desired is None or run.A_desired is None:
+    if run.desired is None:
         return {}
-    sigma_opt, _, _, conv = solve_dual(run.A_desired, run.b_desired, run.ub_desired, p=2.0, lb=run.lb_desired)
+    sigma_opt, _, _, conv = solve_dual(run.desired.A, run.desired.b, run.desired.ub, p=2.0, lb=run.desired.lb)
     opt = np.where(conv, criterion(sigma_opt, 2.0), np.nan)
     m = run.n_muscles
-    dev = np.where((solved & conv)[:, None], np.abs(run.sigma_Ncm2[:, :m] - sigma_opt[:, :m]), np.nan)
+    dev = np.where((solved & conv)[:, None], np.abs(run.answer.sigma_Ncm2[:, :m] - sigma_opt[:, :m]), np.nan)
     cost = criterion(ctx.sigma, 2.0)
     with np.errstate(invalid="ignore", divide="ignore"):
         gap = 100 * (cost - opt) / opt
@@ -501,12 +506,11 @@ def against_desired(ctx: Scoring) -> dict:
     mean_gap = 100 * (cost[ok].mean() - opt[ok].mean()) / opt[ok].mean() if ok.any() else np.nan
     out = {"gap_desired_p2_pct": float(mean_gap),
            "gap_desired_p2_worst_pct": float(np.nanmax(np.abs(gap))) if ok.any() else np.nan,
-           "gap_desired_p2_worst_t_s": float(run.t_s[np.nanargmax(np.abs(gap))]) if ok.any() else np.nan,
+           "gap_desired_p2_worst_t_s": float(run.faced.t_s[np.nanargmax(np.abs(gap))]) if ok.any() else np.nan,
            "nodes_off_desired": int(np.sum(ok & (np.abs(np.nan_to_num(gap)) > ARTEFACT_GAP_PCT))),
            "stress_desired_dev_max_Ncm2": ctx.worst_of(dev)}
-    if run.qd_desired_rad_s is not None:
-        out["qd_error_max_rad_s"] = float(np.nanmax(np.abs(run.qd_rad_s - run.qd_desired_rad_s)))
-        out["qdd_error_max_rad_s2"] = float(np.nanmax(np.abs(run.qdd_rad_s2 - run.qdd_desired_rad_s2)))
+    out["qd_error_max_rad_s"] = float(np.nanmax(np.abs(run.faced.qd_rad_s - run.desired.qd_rad_s)))
+    out["qdd_error_max_rad_s2"] = float(np.nanmax(np.abs(run.faced.qdd_rad_s2 - run.desired.qdd_rad_s2)))
     n = run.n_frames
     edge = max(1, int(round(0.05 * n)))
     interior = np.zeros(n, dtype=bool)

@@ -14,10 +14,10 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from bench.cases import make_solver
 from bench.regress import median_time
 from problems.frames import motion_frames
 from problems.registry import get_problem
-from solvers.registry import make_solver
 from solvers.tracking import TrackingSettings, track
 
 
@@ -145,7 +145,7 @@ def _opensim_rows(problem, qp_per_frame_s: float) -> list[Row]:
         return [Row(f"OpenSim SO: skipped ({reason})", float("nan"))]
     with tempfile.TemporaryDirectory() as tmp:
         run = method.run(problem, "physiology_off", "open_loop", default_settings(), Path(tmp))
-    so_per_frame = run.time_solve_s / run.n_frames
+    so_per_frame = run.answer.time_solve_s / run.n_frames
     return [Row("OpenSim SO (physiology off), time per frame", so_per_frame, note="its own solve time"),
             Row("OpenSim SO per frame / qp_bounded per frame", so_per_frame / qp_per_frame_s, 5000.0,
                 unit="x", at_least=True)]
@@ -330,7 +330,7 @@ def frame_build(problem_file: str, names: list[str] | None = None) -> int:
             continue
         with tempfile.TemporaryDirectory() as tmp:
             run = method.run(problem, "physiology_off", "open_loop", default_settings(), Path(tmp))
-        so = run.time_solve_s / run.n_frames
+        so = run.answer.time_solve_s / run.n_frames
         build = float(terms["build_s_per_frame"])
         ratio = build / so
         ok = ratio <= FRAME_BUILD_GOAL
@@ -339,6 +339,84 @@ def frame_build(problem_file: str, names: list[str] | None = None) -> int:
               f"frames built in {_fmt(build)}/frame (child process {_fmt(wall / frames)}/frame with model loading "
               f"and splines); OpenSim SO {_fmt(so)}/frame; build / SO = {ratio:.3f}x "
               f"(goal <= {FRAME_BUILD_GOAL}x) {'ok' if ok else 'ABOVE GOAL'}")
+    if not chosen:
+        print(f"{problem_file}: no problem here (its files are absent)")
+    return status
+
+
+#: Goals of ``perf --problem-file`` (issue "Exact on the models people bring"): per frame, over the
+#: frames both certify, the exact p = 2 against DAQP, the exact p = 3 against DAQP's p = 2, and
+#: OpenSim SO (at its default tolerance) against the exact p = 2.
+EXACT_P2_GOAL, EXACT_P3_GOAL, SO_FACTOR_GOAL = 0.3, 1.0, 1000.0
+
+
+def exact_on_files(problem_file: str, names: list[str] | None = None, repeats: int = 5,
+                   opensim: bool = True) -> int:
+    """Per problem of a problem file: the exact kernels (qp_bounded and nlp_p3, backend
+    dual_newton: Newton on the dual, then the interior point for the frames it leaves) against DAQP
+    called directly, each timed on the frames both it and DAQP certify, in this run; and OpenSim
+    SO's solve time per frame on the same files at its default tolerance and at 1e-8.  Prints each
+    ratio against its goal; exit 1 where one is missed."""
+    import tempfile
+    from pathlib import Path
+
+    from bench.settings import default_settings
+    from problems import problem_file as pf
+    from problems.registry import problem_names
+    from solvers.base import TOLERANCES, certify
+    from solvers.registry import get_method
+
+    files = pf.read(Path(problem_file), skip_absent=True, reserved=problem_names())
+    chosen = [n for n in files if not names or n in names]
+    status = 0
+    for name in chosen:
+        problem = get_problem(name, files=files)
+        fs = problem.frames()
+        A, b, lb, ub = fs.A, fs.b, fs.lb, fs.ub
+        p2 = make_solver("qp_bounded", "dual_newton")
+        p3 = make_solver("nlp_p3", "dual_newton")
+        p2.setup(*A.shape[1:])
+        p3.setup(*A.shape[1:])
+
+        def certified(sigma):
+            return certify(A, b, lb, ub, np.nan_to_num(sigma), TOLERANCES)[2] & np.isfinite(sigma).all(axis=1)
+        ok_daqp = certified(daqp_direct(A, b, lb, ub))
+        ok_p2 = certified(p2.solve_frames(A, b, lb, ub).sigma_Ncm2)
+        ok_p3 = certified(p3.solve_frames(A, b, lb, ub).sigma_Ncm2)
+        print(f"{name}: {fs.n_frames} frames, {fs.n_muscles} muscles, {len(fs.actuators)} actuators; certified: "
+              f"DAQP {ok_daqp.sum()}, exact p = 2 {ok_p2.sum()}, exact p = 3 {ok_p3.sum()}")
+        lines = []
+        for what, solver, ok, goal in (("exact p = 2 / DAQP (p = 2)", p2, ok_p2, EXACT_P2_GOAL),
+                                       ("exact p = 3 / DAQP (p = 2)", p3, ok_p3, EXACT_P3_GOAL)):
+            both = np.flatnonzero(ok & ok_daqp)
+            if not both.size:
+                lines.append((what, float("nan"), goal, "no frame both certify"))
+                continue
+            sub = (A[both], b[both], lb[both], ub[both])
+            t = _median(lambda: solver.solve_frames(*sub), repeats) / both.size
+            t_daqp = _median(lambda: daqp_direct(*sub), repeats) / both.size
+            lines.append((what, t / t_daqp, goal, f"{_fmt(t)} against {_fmt(t_daqp)} a frame, {both.size} frames"))
+        if opensim:
+            method = get_method("opensim_so")
+            reason = method.skip(problem, "physiology_off", "open_loop")
+            t2 = _median(lambda: p2.solve_frames(A, b, lb, ub), repeats) / fs.n_frames
+            for tol in (default_settings().opensim.so_tolerance, 1e-8):
+                if reason:
+                    lines.append((f"OpenSim SO (tolerance {tol:g}) / exact p = 2", float("nan"), SO_FACTOR_GOAL,
+                                  f"skipped: {reason}"))
+                    continue
+                settings = default_settings().with_overrides({"opensim.so_tolerance": tol})
+                with tempfile.TemporaryDirectory() as tmp:
+                    run = method.run(problem, "physiology_off", "open_loop", settings, Path(tmp))
+                so = run.answer.time_solve_s / run.n_frames
+                lines.append((f"OpenSim SO (tolerance {tol:g}) / exact p = 2", so / t2, SO_FACTOR_GOAL,
+                              f"{_fmt(so)} against {_fmt(t2)} a frame"))
+        for what, ratio, goal, note in lines:
+            at_least = what.startswith("OpenSim")
+            met = (ratio >= goal) if at_least else (ratio <= goal)
+            flag = "ok" if met else "MISSED"
+            status |= 0 if met or np.isnan(ratio) and "skipped" in note else 1
+            print(f"  {what:44s} {_fmt(ratio, 'x'):>9s}  goal {'>=' if at_least else '<='} {goal:g}x  {flag}  {note}")
     if not chosen:
         print(f"{problem_file}: no problem here (its files are absent)")
     return status

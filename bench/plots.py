@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from bench.cases import PRIMARY_BACKENDS  # noqa: E402
+from solvers.registry import primary_backend  # noqa: E402
 
 #: Backends that solve a different problem from their method's primary one (muscle physiology,
 #: another transcription): plotted beside the primary backends.
@@ -22,10 +22,17 @@ def _case_label(row) -> str:
     return f"{row['solver']}[{row['backend']}] {row['mode']}"
 
 
-def plotted(backend: str, all_backends: bool = False) -> bool:
+def is_primary(solver: str, backend: str) -> bool:
+    """Whether ``backend`` stands for its method (its first backend; a method not registered in
+    this process: every backend does)."""
+    primary = primary_backend(solver)
+    return primary is None or backend == primary
+
+
+def plotted(solver: str, backend: str, all_backends: bool = False) -> bool:
     """Whether a backend gets its own per-case plots (the others give the same stresses to
     solver precision, as summary.csv shows); ``all_backends``: every one."""
-    return all_backends or backend in PRIMARY_BACKENDS or backend in DISTINCT_BACKENDS
+    return all_backends or is_primary(solver, backend) or backend in DISTINCT_BACKENDS
 
 
 #: Text sizes for a journal's figure (pt): nothing below 7 at the printed width.
@@ -74,7 +81,7 @@ def stresses(ax, df: pd.DataFrame, pcsa_cm2: dict | None = None, max_stress_Ncm2
 def tracking_error(ax, frames: pd.DataFrame, dofs: list[str]) -> None:
     """Fig. 3 style: RMS over DOF of the tracking error, per case, over time (the plotted
     backends only: the other backends of a method track to the same curve)."""
-    frames = frames[frames["backend"].map(plotted)]
+    frames = frames[[plotted(s, b) for s, b in zip(frames["solver"], frames["backend"])]]
     for key, g in frames.groupby(["solver", "backend", "mode"], sort=False):
         cols = [f"err_{d}_deg" for d in dofs if f"err_{d}_deg" in g]
         if not cols:
@@ -218,13 +225,13 @@ def _save_all(out, summary, frames, stresses_df, dofs, pcsa, all_backends, model
             written.append(f"tracking_error_{prob}")
         st = stresses_df[(stresses_df["problem"] == prob)]
         for (solver, backend, mode), g in st.groupby(["solver", "backend", "mode"], sort=False):
-            if not plotted(backend, all_backends):
+            if not plotted(solver, backend, all_backends):
                 continue
             fig, ax = plt.subplots(figsize=(DOUBLE_COLUMN_IN, 2.8))
             stresses(ax, g, pcsa, own.get("max_stress_Ncm2"))
             case_rows = rows[(rows["solver"] == solver) & (rows["backend"] == backend) & (rows["mode"] == mode)]
             ax.set_title(failed_title(f"{prob}: {solver}[{backend}] {mode}", case_rows))
-            stem = f"stresses_{prob}_{solver}_{mode}" + ("" if backend in PRIMARY_BACKENDS else f"_{backend}")
+            stem = f"stresses_{prob}_{solver}_{mode}" + ("" if is_primary(solver, backend) else f"_{backend}")
             save(fig, out, stem)
             written.append(stem)
         pin = fr[(fr["solver"] == "pinv") & (fr["mode"] == "tracking")]

@@ -14,10 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.cases import make_solver
 from problems.errors import UsageError
 from problems.frames import motion_frames
 from problems.registry import get_problem
-from solvers.registry import make_solver
 
 
 def _reference_workload() -> None:

@@ -52,6 +52,7 @@ def rescore(out: Path, progress: bool = False) -> Rescored:
     store = Store(out)
     if not store.files():
         raise UsageError(f"{out}: no results store to rescore ({store.dir} has no case files)")
+    store.check_runs_format()
     man = output.read_manifest(out, required=True)
     from bench.settings import Settings
 
@@ -86,15 +87,15 @@ def rescore(out: Path, progress: bool = False) -> Rescored:
                 done.refused[case.id] = str(exc)
                 continue
             tol = get_method(case.solver).tolerances(case.backend, settings)
-            dofs = run.dofs or tuple(man.get("models", {}).get(case.problem, {}).get("dofs") or man.get("dofs") or ())
-            muscles = tuple(man.get("models", {}).get(case.problem, {}).get("muscles") or man.get("muscles") or ())
+            model = man.get("models", {}).get(case.problem, {})
+            dofs = run.faced.dofs or tuple(model.get("dofs") or man.get("dofs") or ())
+            muscles = tuple(model.get("muscles") or man.get("muscles") or ())
             new_row, frames = score(case, run, settings.active_threshold_Ncm2, dofs, tol,
                                     emg_of(settings.problem_files, case.problem), muscles)
             new_row.update({k: row[k] for k in row if k in KEPT or k.startswith("param_")})
             kept = [c for c in table.columns
                     if c.startswith(("stress_", "activation_", "run:")) and c != "activation_max"]
             frames = pd.concat([frames, table[kept]], axis=1)
-            frames.attrs[RUN_KEY.decode()] = meta[RUN_KEY]
-            store.write(case, new_row, frames)
+            store.write(case, new_row, frames, meta[RUN_KEY])
             done.rescored.append(case.id)
     return done

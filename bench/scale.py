@@ -51,13 +51,14 @@ QUICK = Plan(m_sweep=(6, 30), n_sweep=(2, 5), f_sweep=(100, 1000), size_frames=2
 
 
 def per_frame_methods(include_slow: bool = True) -> list[tuple[str, str]]:
-    """(method, backend) of every per-frame method (qp_nonneg shares qp_bounded's code)."""
+    """(method, backend) of every per-frame method but those that run another's solver code
+    (``same_kernel_as``: qp_nonneg runs qp_bounded's)."""
     from solvers.method import PerFrameMethod
     from solvers.registry import methods
 
     out = []
     for name, method in methods().items():
-        if not isinstance(method, PerFrameMethod) or name == "qp_nonneg":
+        if not isinstance(method, PerFrameMethod) or method.same_kernel_as:
             continue
         for backend in method.backends:
             if include_slow or (name, backend) in BATCHED:
@@ -67,9 +68,10 @@ def per_frame_methods(include_slow: bool = True) -> list[tuple[str, str]]:
 
 def _solver(name: str, backend: str):
     """(solver or None for DAQP called directly, the method's certificate tolerances)."""
+    from bench.cases import make_solver
     from bench.settings import default_settings
     from solvers.base import TOLERANCES
-    from solvers.registry import get_method, make_solver
+    from solvers.registry import get_method
 
     if name == "daqp_direct":
         return None, TOLERANCES
@@ -140,6 +142,7 @@ def _sweep(label: str, axis: str, points: list[tuple[int, int, int]], methods: l
 def _real_rows(methods: list[tuple[str, str]], progress) -> list[dict]:
     """Every real problem (its desired frames) at its own size, for every method."""
     from problems.registry import get_problem, problem_names
+    from solvers.registry import get_method
 
     rows = []
     for pname in problem_names():
@@ -148,7 +151,7 @@ def _real_rows(methods: list[tuple[str, str]], progress) -> list[dict]:
         for name, backend in methods:
             progress(f"real: {pname} {name}[{backend}]")
             solver, tol = _solver(name, backend)
-            if name == "pinv" and (fs.lb != 0).any():
+            if getattr(get_method(name), "zero_lower_bounds_only", False) and (fs.lb != 0).any():
                 rows.append({"sweep": "real", "axis": "problem", "method": name, "backend": backend, "n": n,
                              "m": m, "F": frames, "x": pname, "status": "not run", "note": "lb != 0"})
                 continue

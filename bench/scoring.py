@@ -27,7 +27,7 @@ import numpy as np
 import pandas as pd
 
 from bench.metrics import Scoring, check_row, criterion, metrics
-from solvers.base import TOLERANCES, Status, Tolerances, bound_violation, residual_inf
+from solvers.base import TOLERANCES, Status, Tolerances, certify
 from solvers.dual_newton import solve_dual
 from solvers.method import Run
 
@@ -49,14 +49,15 @@ def exact_optimum(run: Run, p: float, relax_Ncm2: float = 0.0) -> np.ndarray:
     """The exact optimum's criterion on the run's frames (its lb, ub, each widened by
     ``relax_Ncm2``: the problem a certificate with that bound tolerance accepts answers of; NaN
     where not computable)."""
-    key = (_content_key(run.A, run.b, run.lb, run.ub), float(p), float(relax_Ncm2))
+    key = (_content_key(run.faced.A, run.faced.b, run.lb, run.ub), float(p), float(relax_Ncm2))
     hit = _OPTIMA.get(key)
     if hit is not None:
         return hit.copy()
-    ok = np.isfinite(run.A).all(axis=(1, 2)) & np.isfinite(run.b).all(axis=1) & ~np.isnan(run.ub).any(axis=1)
+    A, b = run.faced.A, run.faced.b
+    ok = np.isfinite(A).all(axis=(1, 2)) & np.isfinite(b).all(axis=1) & ~np.isnan(run.ub).any(axis=1)
     out = np.full(run.n_frames, np.nan)
     if ok.any():
-        sigma, _, _, conv = solve_dual(run.A[ok], run.b[ok], run.ub[ok] + relax_Ncm2, p=p,
+        sigma, _, _, conv = solve_dual(A[ok], b[ok], run.ub[ok] + relax_Ncm2, p=p,
                                        lb=run.lb[ok] - relax_Ncm2)
         c = criterion(sigma, p)
         c[~conv] = np.nan
@@ -69,16 +70,15 @@ def exact_optimum(run: Run, p: float, relax_Ncm2: float = 0.0) -> np.ndarray:
 
 def certify_run(run: Run, tol: Tolerances = TOLERANCES) -> dict[str, np.ndarray]:
     """Our certificate on every frame of a run: residual (F,), bound violation (F,), passed (F,)."""
-    sigma = np.asarray(run.sigma_Ncm2, dtype=float)
-    finite = (np.isfinite(sigma).all(axis=1) & np.isfinite(run.A).all(axis=(1, 2))
-              & np.isfinite(run.b).all(axis=1))
+    sigma = np.asarray(run.answer.sigma_Ncm2, dtype=float)
+    A, b = run.faced.A, run.faced.b
+    finite = np.isfinite(sigma).all(axis=1) & np.isfinite(A).all(axis=(1, 2)) & np.isfinite(b).all(axis=1)
     sig0 = np.where(finite[:, None], sigma, 0.0)
-    resid = np.where(finite, residual_inf(np.nan_to_num(run.A), sig0, np.nan_to_num(run.b)), np.nan)
-    viol = np.where(finite, bound_violation(sig0, run.lb, np.nan_to_num(run.ub, nan=np.inf)), np.nan)
-    scale = np.maximum(1.0, np.max(np.abs(np.nan_to_num(run.b)), axis=1))
-    with np.errstate(invalid="ignore"):
-        passed = finite & (resid <= tol.residual_rel * scale) & (viol <= tol.bound_Ncm2)
-    return {"residual": resid, "violation": viol, "passed": passed, "finite": finite}
+    with np.errstate(invalid="ignore"):  # the per-frame certificate of every solver (solvers.base.certify)
+        resid, viol, ok = certify(np.nan_to_num(A), np.nan_to_num(b), run.lb, np.nan_to_num(run.ub, nan=np.inf),
+                                  sig0, tol)
+    return {"residual": np.where(finite, resid, np.nan), "violation": np.where(finite, viol, np.nan),
+            "passed": finite & ok, "finite": finite}
 
 
 def certificate_verdict(run: Run, cert: dict, tol: Tolerances) -> str:
@@ -93,22 +93,22 @@ def certificate_verdict(run: Run, cert: dict, tol: Tolerances) -> str:
     if bad_input.any():
         f = int(np.argmax(bad_input))
         parts.append(f"{int(bad_input.sum())} with non-finite stresses or frame arrays (first at frame {f}, "
-                     f"t = {run.t_s[f]:.4g} s)")
-    scale = np.maximum(1.0, np.max(np.abs(np.nan_to_num(run.b)), axis=1))
+                     f"t = {run.faced.t_s[f]:.4g} s)")
+    scale = np.maximum(1.0, np.max(np.abs(np.nan_to_num(run.faced.b)), axis=1))
     with np.errstate(invalid="ignore"):
         over_res = failed & cert["finite"] & (cert["residual"] > tol.residual_rel * scale)
         over_bound = failed & cert["finite"] & (cert["violation"] > tol.bound_Ncm2)
     if over_res.any():
         f = int(np.nanargmax(np.where(over_res, cert["residual"], -np.inf)))
         parts.append(f"{int(over_res.sum())} with residual ||A sigma - b|| above {tol.residual_rel:g} x max(1, |b|) "
-                     f"(worst {cert['residual'][f]:.3g} rad/s² at frame {f}, t = {run.t_s[f]:.4g} s)")
+                     f"(worst {cert['residual'][f]:.3g} rad/s² at frame {f}, t = {run.faced.t_s[f]:.4g} s)")
     if over_bound.any():
         f = int(np.nanargmax(np.where(over_bound, cert["violation"], -np.inf)))
-        sigma, lb = np.asarray(run.sigma_Ncm2[f], dtype=float), run.lb[f]
+        sigma, lb = np.asarray(run.answer.sigma_Ncm2[f], dtype=float), run.lb[f]
         side = "below lb" if np.max(lb - sigma) >= np.max(sigma - np.nan_to_num(run.ub[f], nan=np.inf)) else "above ub"
         parts.append(f"{int(over_bound.sum())} with stresses outside their bounds by more than "
                      f"{tol.bound_Ncm2:g} N/cm² (worst {cert['violation'][f]:.3g} N/cm² {side} at frame {f}, "
-                     f"t = {run.t_s[f]:.4g} s)")
+                     f"t = {run.faced.t_s[f]:.4g} s)")
     return f"certificate rejected {k} of {n} frames: " + "; ".join(parts)
 
 
@@ -135,21 +135,21 @@ def score(case, run: Run, threshold_Ncm2: float, dofs: tuple[str, ...], tol: Tol
     activity the problem carries (problems.emg.Emg), scored against; ``muscles``: the names of the
     problem's muscles where the run does not carry them."""
     cert = certify_run(run, tol)
-    statuses = frame_status(run.method_status, cert["passed"])
+    statuses = frame_status(run.answer.method_status, cert["passed"])
     frames = pd.DataFrame({"case_id": case.id, "problem": case.problem, "solver": case.solver,
                            "backend": case.backend, "mode": case.mode, "frame": np.arange(run.n_frames),
-                           "t_s": run.t_s, "status": statuses,
-                           "method_status": [Status(s).value for s in run.method_status]})
+                           "t_s": run.faced.t_s, "status": statuses,
+                           "method_status": [Status(s).value for s in run.answer.method_status]})
     ctx = Scoring(case=case, run=run, dofs=tuple(dofs), threshold_Ncm2=threshold_Ncm2, tol=tol, cert=cert,
                   statuses=statuses, frames=frames, optimum=lambda p: exact_optimum(run, p),
                   certified_optimum=lambda p: exact_optimum(run, p, tol.bound_Ncm2), emg=emg,
-                  muscles=tuple(run.muscles or muscles))
+                  muscles=tuple(run.faced.muscles or muscles))
     ctx.row.update({"case_id": case.id, "problem": case.problem, "solver": case.solver,
                     "backend": case.backend, "mode": case.mode})
     for m in metrics():
         ctx.row.update(m.fn(ctx))
     verdict = certificate_verdict(run, cert, tol)
-    message = "; ".join(m for m in (verdict, run.message) if m)
-    row = {**ctx.row, "message": message, **run.extras}
+    message = "; ".join(m for m in (verdict, run.answer.message) if m)
+    row = {**ctx.row, "message": message, **run.answer.summary()}
     check_row(row, dofs)
     return row, ctx.frames

@@ -78,8 +78,9 @@ class Store:
                 gone.append(p)
         return gone
 
-    def write(self, case, row: dict, frames: pd.DataFrame | None) -> Path:
-        """Store one case atomically (temporary file, then rename)."""
+    def write(self, case, row: dict, frames: pd.DataFrame | None, run_meta: bytes | None = None) -> Path:
+        """Store one case atomically (temporary file, then rename): its row, its per-frame
+        table and its kept run's metadata (``bench.runs``)."""
         self.dir.mkdir(parents=True, exist_ok=True)
         frames = frames if frames is not None else pd.DataFrame()
         # Activations (sigma / ub, for display) to 7 significant digits; stresses and every
@@ -87,9 +88,6 @@ class Store:
         per_muscle = [c for c in frames.columns if c.startswith("activation_") and c != "activation_max"]
         if per_muscle:
             frames = frames.astype({c: "float32" for c in per_muscle})
-        run_meta = frames.attrs.get(RUN_KEY.decode())
-        frames = frames.copy(deep=False)
-        frames.attrs = {}
         table = pa.Table.from_pandas(frames, preserve_index=False)
         # No pandas metadata in the footer (with ~150 columns it was a quarter of a small case's
         # file, twice: Arrow's schema holds a copy); the columns' own types read back as written.
@@ -159,6 +157,13 @@ class Store:
                 continue
             good.append(p)
         return good
+
+    def check_runs_format(self) -> None:
+        """Refuse (UsageError, one line) a store whose kept runs another layout wrote."""
+        from bench.runs import check_format
+
+        for p in self.files():
+            check_format(file_metadata(p).get(RUN_KEY), str(self.dir.parent))
 
     def rows(self) -> list[dict]:
         return [self.read_row(p) for p in self.files()]

@@ -6,7 +6,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -47,31 +47,23 @@ def check_problem_arrays(A, b, lb, ub, where: str = "frames", finite: bool = Tru
         raise FrameError(f"{where}: ub < lb at frame {f}, muscle {j} ({ub[f, j]} < {lb[f, j]})")
 
 
-@dataclass(frozen=True)
-class FrameSet:
-    """Stacked frame problems and the model terms behind them (F frames, n DOF, m muscles)."""
+@dataclass(frozen=True, kw_only=True)
+class Frames:
+    """Stacked frame problems and the states they were built at (F frames, n DOF, m muscles,
+    k declared actuators): what a method faces and is certified against."""
 
     t_s: np.ndarray  # (F,)
     q_rad: np.ndarray  # (F, n)
     qd_rad_s: np.ndarray  # (F, n)
     qdd_rad_s2: np.ndarray  # (F, n) desired accelerations
     f_hand_N: np.ndarray  # (F, 3)
-    M_kgm2: np.ndarray  # (F, n, n)
-    bias_Nm: np.ndarray  # (F, n)  V + G + E
-    R_m: np.ndarray  # (F, n, m)
-    L_m: np.ndarray  # (F, m)
-    Ldot_m_s: np.ndarray  # (F, m)
-    A: np.ndarray  # (F, n, m)
-    qdd_ge_rad_s2: np.ndarray  # (F, n)
-    b: np.ndarray  # (F, n)
-    lb: np.ndarray  # (F, m)
-    ub: np.ndarray  # (F, m)
-    f_L: np.ndarray  # (F, m)
-    f_V: np.ndarray  # (F, m)
-    cos_alpha: np.ndarray  # (F, m)
-    pcsa_cm2: np.ndarray  # (m,)
-    muscles: tuple[str, ...]
-    dofs: tuple[str, ...]
+    A: np.ndarray  # (F, n, m + k) rad/s^2 per N/cm^2
+    b: np.ndarray  # (F, n) rad/s^2
+    lb: np.ndarray  # (F, m + k) N/cm^2
+    ub: np.ndarray  # (F, m + k) N/cm^2
+    #: Names of the model's coordinates (n) and muscles (m); empty: the built-in arm's.
+    muscles: tuple[str, ...] = ()
+    dofs: tuple[str, ...] = ()
     #: Declared actuators (:mod:`problems.actuators`): their columns follow the muscles'
     #: in A, lb and ub; ``actuator_force_per_unit`` (k,) turns their variable into their force
     #: in ``actuator_units`` ("Nm" for torques, "N" for forces).
@@ -79,13 +71,42 @@ class FrameSet:
     actuator_force_per_unit: np.ndarray | None = None
     actuator_units: tuple[str, ...] = ()
 
+    #: The per-frame arrays, first axis F, in order.
+    ARRAYS = ("t_s", "q_rad", "qd_rad_s", "qdd_rad_s2", "f_hand_N", "A", "b", "lb", "ub")
+
     @property
     def n_frames(self) -> int:
         return self.t_s.shape[0]
 
     @property
     def n_muscles(self) -> int:
-        return len(self.muscles)
+        return int(self.A.shape[2]) - len(self.actuators)
+
+    def problems(self) -> "Frames":
+        """The frame problems alone (the model terms of a :class:`FrameSet` left behind)."""
+        return Frames(**{f.name: getattr(self, f.name) for f in fields(Frames)})
+
+    def take(self, idx) -> "Frames":
+        """The frame problems at the frame indices ``idx``."""
+        kw = {f.name: getattr(self, f.name) for f in fields(Frames)}
+        kw.update({k: kw[k][idx] for k in self.ARRAYS})
+        return Frames(**kw)
+
+
+@dataclass(frozen=True, kw_only=True)
+class FrameSet(Frames):
+    """Frame problems with the model terms behind them (F frames, n DOF, m muscles)."""
+
+    M_kgm2: np.ndarray  # (F, n, n)
+    bias_Nm: np.ndarray  # (F, n)  V + G + E
+    R_m: np.ndarray  # (F, n, m)
+    L_m: np.ndarray  # (F, m)
+    Ldot_m_s: np.ndarray  # (F, m)
+    qdd_ge_rad_s2: np.ndarray  # (F, n)
+    f_L: np.ndarray  # (F, m)
+    f_V: np.ndarray  # (F, m)
+    cos_alpha: np.ndarray  # (F, m)
+    pcsa_cm2: np.ndarray  # (m,)
 
 
 def build_frames(model: ArmModel, t_s, q_rad, qd_rad_s, qdd_rad_s2, f_hand_N) -> FrameSet:

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from solvers.base import Status
-from solvers.method import IPOPT_COLUMNS, BaseMethod, Run
+from solvers.method import IPOPT_COLUMNS, Answer, BaseMethod, Run
 
 
 class CollocationMethod(BaseMethod):
@@ -60,19 +60,20 @@ class CollocationMethod(BaseMethod):
         worst = np.fmax.reduce(np.abs(drift), axis=1)  # NaN (not replayed) where a row has no number
         over = np.flatnonzero(worst > 1.0)
         claim = Status.SOLVED if res.success else Status.FAILED
-        return Run(t_s=res.t_s, q_rad=res.q_rad, qd_rad_s=res.qd_rad_s, qdd_rad_s2=res.qdd_rad_s2,
-                   f_hand_N=fs.f_hand_N, A=fs.A, b=fs.b, lb=fs.lb, ub=fs.ub, sigma_Ncm2=res.sigma_Ncm2,
-                   activation=res.activation, method_status=[claim] * frames,
-                   iterations=np.full(frames, res.iterations),
-                   time_frame_s=np.full(frames, res.time_solve_s / max(frames - 1, 1)),
-                   time_setup_s=res.time_setup_s, time_solve_s=res.time_solve_s,
-                   q_desired_rad=res.q_desired_rad, **Run.desired(problem, res.t_s),
-                   converged=bool(res.success), message="" if res.success else f"IPOPT: {res.status}",
-                   extras={"replay_drift_deg_max": float(np.fmax.reduce(worst)),
-                           "replay_time_to_1deg_s": float(res.t_s[over[0]] - res.t_s[0]) if over.size else np.nan,
-                           "constraint_violation_max": res.max_violation, "ipopt_status": res.status,
-                           "mesh_intervals": opts.intervals, "compile_s": res.info.get("compile_s", 0.0),
-                           "derivatives": res.info.get("derivatives", "")})
+        faced = replace(fs.problems(), t_s=res.t_s, q_rad=res.q_rad, qd_rad_s=res.qd_rad_s,
+                        qdd_rad_s2=res.qdd_rad_s2, muscles=(), dofs=())
+        answer = Answer(sigma_Ncm2=res.sigma_Ncm2, activation=res.activation, method_status=[claim] * frames,
+                        iterations=np.full(frames, res.iterations),
+                        time_frame_s=np.full(frames, res.time_solve_s / max(frames - 1, 1)),
+                        time_setup_s=res.time_setup_s, time_solve_s=res.time_solve_s,
+                        converged=bool(res.success), message="" if res.success else f"IPOPT: {res.status}",
+                        extras={"replay_drift_deg_max": float(np.fmax.reduce(worst)),
+                                "replay_time_to_1deg_s": float(res.t_s[over[0]] - res.t_s[0]) if over.size else np.nan,
+                                "constraint_violation_max": res.max_violation, "ipopt_status": res.status,
+                                "mesh_intervals": opts.intervals, "compile_s": res.info.get("compile_s", 0.0),
+                                "derivatives": res.info.get("derivatives", "")})
+        return Run(faced=faced, answer=answer, desired=Run.desired_at(problem, res.t_s),
+                   q_desired_rad=res.q_desired_rad)
 
 
 METHODS = [CollocationMethod(2.0), CollocationMethod(3.0)]

@@ -21,107 +21,127 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from problems.frames import Frames
 from solvers.base import TOLERANCES, Status, Tolerances
 
 MODES = ("open_loop", "tracking", "trajectory")
 
 
 @dataclass(frozen=True, kw_only=True)
-class Run:
-    """What one case produced (F frames faced, n DOF, m muscles).
+class Answer:
+    """What a method answered on F frames (m muscles and k declared actuators per frame).
 
-    ``A, b, lb, ub`` are the frame problems the method faced and is certified against;
-    ``t_s, q_rad, qd_rad_s, qdd_rad_s2, f_hand_N`` the states and target accelerations they
-    were built from.  ``A_desired``/``b_desired`` (optional): the problem's own desired frames
-    at the same times, for methods that differentiate the motion themselves (OpenSim), so that
-    the residual on our frames is reported beside the certified one.
+    ``extras`` is the one free dict: an entry that is an array whose first axis has F entries
+    is a per-frame quantity (stored with the run, e.g. pinv's ``eliminated``/``saturated``
+    counts, a relaxing option's ``reserves_rad_s2``, CMC's ``reserves_Nm``); any other entry is
+    a summary column the method declares (``extra_columns``).
     """
 
-    t_s: np.ndarray  # (F,)
-    q_rad: np.ndarray  # (F, n) state the frame was built at
-    qd_rad_s: np.ndarray  # (F, n)
-    qdd_rad_s2: np.ndarray  # (F, n) target accelerations
-    f_hand_N: np.ndarray  # (F, 3)
-    A: np.ndarray  # (F, n, m) rad/s^2 per N/cm^2
-    b: np.ndarray  # (F, n) rad/s^2
-    lb: np.ndarray  # (F, m) N/cm^2
-    ub: np.ndarray  # (F, m) N/cm^2
-    sigma_Ncm2: np.ndarray  # (F, m), NaN where the method gave no answer
-    activation: np.ndarray  # (F, m)
+    sigma_Ncm2: np.ndarray  # (F, m + k), NaN where the method gave no answer
+    activation: np.ndarray  # (F, m + k)
     method_status: list  # the method's own claim per frame (Status)
     iterations: np.ndarray  # (F,)
     time_frame_s: np.ndarray  # (F,)
-    time_setup_s: float
-    time_solve_s: float
+    time_setup_s: float = 0.0
+    time_solve_s: float = 0.0
     messages: list = field(default_factory=list)  # per frame, "" where nothing to say
-    q_desired_rad: np.ndarray | None = None  # (F, n) for tracking and trajectory rows
-    eliminated: np.ndarray | None = None  # (F,) pinv's serial eliminations
-    saturated: np.ndarray | None = None  # (F,)
-    reserves: np.ndarray | None = None  # (F, k) what a relaxing option (reserves) supplied
-    reserve_unit: str = ""  # unit of ``reserves`` ("rad_s2", "Nm")
-    A_desired: np.ndarray | None = None
-    b_desired: np.ndarray | None = None
-    #: With A_desired/b_desired: the desired frames' bounds and rates at the same times, so
-    #: that a row is also scored against the motion that was asked for (its static optimum,
-    #: the gap to it, |qd - qd_d|, |qdd - qdd_d|): ``Run.desired`` fills all of them.
-    lb_desired: np.ndarray | None = None
-    ub_desired: np.ndarray | None = None
-    qd_desired_rad_s: np.ndarray | None = None
-    qdd_desired_rad_s2: np.ndarray | None = None
-    #: The problem's declared actuators: the last k columns of A, lb, ub and sigma_Ncm2 are
-    #: theirs (``problems.actuators``); ``actuator_force_per_unit`` (k,) turns them into the
-    #: actuator's force in ``actuator_units`` ("Nm" for torques, "N" for forces).
-    actuators: tuple[str, ...] = ()
-    actuator_force_per_unit: np.ndarray | None = None
-    actuator_units: tuple[str, ...] = ()  # per actuator; empty: all "Nm"
-    #: Names of the coordinates (n) and muscles (m) of the problem's model; empty: the built-in arm's.
-    dofs: tuple[str, ...] = ()
-    muscles: tuple[str, ...] = ()
+    #: Where the method solves the frames with bounds of its own (qp_nonneg: ub = inf), those
+    #: bounds ((F, m + k) each): it is certified and scored on them.  None: the frames' own.
+    bounds: tuple[np.ndarray, np.ndarray] | None = None
     #: Whole-trajectory methods: whether the method's own solve of the whole motion converged
     #: (IPOPT's status).  Each node can meet its own dynamics while the trajectory is not a
     #: solution of the method's problem; such a row is "unconverged", never "ok".
     converged: bool | None = None
     message: str = ""
-    extras: dict = field(default_factory=dict)  # method-specific summary columns
-    #: Set by the harness (``bench.runs.plan``): which arrays the problem rebuilds exactly, so
+    extras: dict = field(default_factory=dict)
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.sigma_Ncm2.shape[0])
+
+    def per_frame(self) -> dict[str, np.ndarray]:
+        """The per-frame entries of ``extras``."""
+        n = self.n_frames
+        return {k: v for k, v in self.extras.items()
+                if isinstance(v, np.ndarray) and v.ndim >= 1 and v.shape[0] == n}
+
+    def summary(self) -> dict:
+        """The summary-column entries of ``extras``."""
+        per = self.per_frame()
+        return {k: v for k, v in self.extras.items() if k not in per}
+
+    def reserves(self) -> tuple[np.ndarray, str] | None:
+        """What a relaxing option or the method's own reserves supplied (F, j) and its unit
+        ("rad_s2", "Nm"), from ``extras['reserves_<unit>']``; None when there is none."""
+        for k, v in self.per_frame().items():
+            if k.startswith("reserves_"):
+                return v, k[len("reserves_"):]
+        return None
+
+
+@dataclass(frozen=True, kw_only=True)
+class Run:
+    """What one case produced: the frame problems it faced and the method's answer on them.
+
+    ``faced`` (:class:`~problems.frames.Frames`): the frames the method is certified
+    against, with the states they were built at.  ``desired`` (optional): the problem's own
+    desired frames at the same times, for rows whose frames are not those (OpenSim rows,
+    collocation), so that a row is also scored against the motion that was asked for (its
+    static optimum, the gap to it, |qd - qd_d|, |qdd - qdd_d|): ``Run.desired_at`` builds it.
+    ``q_desired_rad`` (F, n): the trajectory a tracking or trajectory row followed.
+    """
+
+    faced: Frames
+    answer: Answer
+    desired: Frames | None = None
+    q_desired_rad: np.ndarray | None = None
+    #: Set by the harness (``bench.runs.plan``): which parts the problem rebuilds exactly, so
     #: that the stored run leaves them out.
     rebuildable: dict = field(default_factory=dict)
 
     @property
     def n_frames(self) -> int:
-        return int(self.t_s.shape[0])
-
-    @staticmethod
-    def desired(problem, t_s: np.ndarray) -> dict:
-        """The problem's desired frames at the motion samples nearest to ``t_s`` (as keyword
-        arguments of Run: A_desired, b_desired, lb_desired, ub_desired, qd/qdd_desired)."""
-        fs = problem.frames()
-        idx = np.clip(np.searchsorted(fs.t_s, t_s - 1e-9), 0, fs.n_frames - 1)
-        return {"A_desired": fs.A[idx], "b_desired": fs.b[idx], "lb_desired": fs.lb[idx], "ub_desired": fs.ub[idx],
-                "qd_desired_rad_s": fs.qd_rad_s[idx], "qdd_desired_rad_s2": fs.qdd_rad_s2[idx]}
+        return self.faced.n_frames
 
     @property
     def n_muscles(self) -> int:
-        return int(self.A.shape[2]) - len(self.actuators)
+        return self.faced.n_muscles
+
+    @property
+    def lb(self) -> np.ndarray:
+        """The lower bounds the row is certified on (the method's own where it has them)."""
+        return self.faced.lb if self.answer.bounds is None else self.answer.bounds[0]
+
+    @property
+    def ub(self) -> np.ndarray:
+        """The upper bounds the row is certified on (the method's own where it has them)."""
+        return self.faced.ub if self.answer.bounds is None else self.answer.bounds[1]
+
+    @staticmethod
+    def desired_at(problem, t_s: np.ndarray) -> Frames:
+        """The problem's desired frames at the motion samples nearest to ``t_s``."""
+        fs = problem.frames()
+        idx = np.clip(np.searchsorted(fs.t_s, t_s - 1e-9), 0, fs.n_frames - 1)
+        return fs.take(idx)
 
     @property
     def actuator_force(self) -> np.ndarray | None:
         """Actuator torques (N m) and forces (N) (F, k) (``units``), or None when the problem
         declares none."""
-        if not self.actuators:
+        if not self.faced.actuators:
             return None
-        return self.sigma_Ncm2[:, self.n_muscles:] * self.actuator_force_per_unit
+        return self.answer.sigma_Ncm2[:, self.n_muscles:] * self.faced.actuator_force_per_unit
 
     @property
     def units(self) -> tuple[str, ...]:
-        return self.actuator_units or ("Nm",) * len(self.actuators)
+        return self.faced.actuator_units or ("Nm",) * len(self.faced.actuators)
 
     @property
     def error_deg(self) -> np.ndarray | None:
         """Tracking error (F, n) in degrees where the row has a desired trajectory."""
         if self.q_desired_rad is None:
             return None
-        return np.degrees(self.q_rad - self.q_desired_rad)
+        return np.degrees(self.faced.q_rad - self.q_desired_rad)
 
 
 #: Columns of methods that solve the whole motion with IPOPT (collocation, MocoInverse).
@@ -147,6 +167,9 @@ class Method(Protocol):
 
     def tolerances(self, backend: str, settings) -> Tolerances:
         """The certificate's tolerances for this method (documented where they differ)."""
+
+    def time_limit_s(self, settings) -> float | None:
+        """This method's own time limit per case (s), or None: the harness's ``case_time_limit_s``."""
 
     def check(self, backend: str, mode: str, settings) -> None:
         """Refuse settings this method cannot run with (raise UsageError naming the setting),
@@ -177,6 +200,9 @@ class BaseMethod:
     def tolerances(self, backend: str, settings) -> Tolerances:
         return TOLERANCES
 
+    def time_limit_s(self, settings) -> float | None:
+        return None
+
     def check(self, backend: str, mode: str, settings) -> None:
         return None
 
@@ -187,23 +213,23 @@ class BaseMethod:
         raise NotImplementedError
 
 
-def _counts(info, key: str) -> np.ndarray:
-    return np.array([len(i.get(key, [])) for i in info], dtype=float)
-
-
-def _reserves(info) -> np.ndarray | None:
+def _per_frame_extras(info, n: int) -> dict[str, np.ndarray]:
+    """A per-frame solver's counts and reserves (``Solution.info``) as Answer extras (F entries;
+    frames past ``len(info)`` count 0, reserves NaN)."""
+    info = list(info) + [{} for _ in range(n - len(info))]
+    out = {k: np.array([len(i.get(k, [])) for i in info], dtype=float) for k in ("eliminated", "saturated")}
     rows = [i.get("reserve_rad_s2") for i in info]
-    if not any(r is not None for r in rows):
-        return None
-    width = len(next(r for r in rows if r is not None))
-    return np.array([r if r is not None else [np.nan] * width for r in rows], dtype=float)
+    if any(r is not None for r in rows):
+        width = len(next(r for r in rows if r is not None))
+        out["reserves_rad_s2"] = np.array([r if r is not None else [np.nan] * width for r in rows], dtype=float)
+    return out
 
 
-def solved_bounds(solver, lb: np.ndarray, ub: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The bounds of the problem a per-frame solver solves: the frames' own, unless the
-    solver relaxes them (optional ``problem_bounds(lb, ub)``, e.g. ``qp_nonneg`` drops ub)."""
+def solved_bounds(solver, lb: np.ndarray, ub: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The bounds of the problem a per-frame solver solves where it relaxes the frames' own
+    (optional ``problem_bounds(lb, ub)``, e.g. ``qp_nonneg`` drops ub); None: the frames' own."""
     relax = getattr(solver, "problem_bounds", None)
-    return relax(lb, ub) if relax else (lb, ub)
+    return relax(lb, ub) if relax else None
 
 
 def run_open_loop(solver, frames) -> Run:
@@ -216,19 +242,14 @@ def run_open_loop(solver, frames) -> Run:
     setup_s = time.perf_counter() - t0
     sol = solver.solve_frames(frames.A, frames.b, frames.lb, frames.ub)
     sigma = np.asarray(sol.sigma_Ncm2, dtype=float)
-    lb, ub = solved_bounds(solver, frames.lb, frames.ub)
-    return Run(t_s=frames.t_s, q_rad=frames.q_rad, qd_rad_s=frames.qd_rad_s, qdd_rad_s2=frames.qdd_rad_s2,
-               f_hand_N=frames.f_hand_N, A=frames.A, b=frames.b, lb=lb, ub=ub,
-               sigma_Ncm2=sigma, activation=activation_from_stress(sigma, frames.ub),
-               method_status=list(sol.status), iterations=np.asarray(sol.iterations),
-               time_frame_s=np.asarray(sol.time_frame_s), time_setup_s=setup_s,
-               time_solve_s=sol.time_solve_s, messages=list(sol.messages),
-               eliminated=_counts(sol.info, "eliminated"), saturated=_counts(sol.info, "saturated"),
-               reserves=_reserves(sol.info), reserve_unit="rad_s2",
-               actuators=frames.actuators, actuator_force_per_unit=frames.actuator_force_per_unit,
-               actuator_units=tuple(getattr(frames, "actuator_units", ())),
-               dofs=tuple(getattr(frames, "dofs", ())), muscles=tuple(getattr(frames, "muscles", ())),
-               message="; ".join([m for m in sol.messages if m][:3]))
+    answer = Answer(sigma_Ncm2=sigma, activation=activation_from_stress(sigma, frames.ub),
+                    method_status=list(sol.status), iterations=np.asarray(sol.iterations),
+                    time_frame_s=np.asarray(sol.time_frame_s), time_setup_s=setup_s,
+                    time_solve_s=sol.time_solve_s, messages=list(sol.messages),
+                    bounds=solved_bounds(solver, frames.lb, frames.ub),
+                    message="; ".join([m for m in sol.messages if m][:3]),
+                    extras=_per_frame_extras(sol.info, frames.n_frames))
+    return Run(faced=frames.problems(), answer=answer)
 
 
 def run_tracking(solver, problem, tracking_settings) -> Run:
@@ -244,17 +265,17 @@ def run_tracking(solver, problem, tracking_settings) -> Run:
     status = [s if k < res.frames_done else Status.FAILED for k, s in enumerate(res.status)]
     shown = [m for m in res.messages[: res.frames_done + 1] if m and m != "not reached"]
     reached = res.frames_done
-    info = list(res.info[:reached]) + [{} for _ in range(res.t_s.size - reached)]
     motion = problem.motion
-    lb, ub = solved_bounds(solver, res.lb, res.ub)
-    return Run(t_s=res.t_s, q_rad=res.q_rad, qd_rad_s=res.qd_rad_s, qdd_rad_s2=res.qdd_target_rad_s2,
-               f_hand_N=motion.f_hand_N, A=res.A, b=res.b, lb=lb, ub=ub,
-               sigma_Ncm2=res.sigma_Ncm2, activation=res.activation, method_status=status,
-               iterations=res.iterations, time_frame_s=res.time_frame_s, time_setup_s=setup_s,
-               time_solve_s=res.time_total_s, messages=list(res.messages), q_desired_rad=motion.q_rad,
-               eliminated=_counts(info, "eliminated"), saturated=_counts(info, "saturated"),
-               reserves=_reserves(info[:reached]) if reached else None, reserve_unit="rad_s2",
-               message="; ".join(shown[:3]))
+    faced = Frames(t_s=res.t_s, q_rad=res.q_rad, qd_rad_s=res.qd_rad_s, qdd_rad_s2=res.qdd_target_rad_s2,
+                   f_hand_N=motion.f_hand_N, A=res.A, b=res.b, lb=res.lb, ub=res.ub)
+    extras = _per_frame_extras(res.info[:reached], res.t_s.size)
+    if not reached:
+        extras.pop("reserves_rad_s2", None)
+    answer = Answer(sigma_Ncm2=res.sigma_Ncm2, activation=res.activation, method_status=status,
+                    iterations=res.iterations, time_frame_s=res.time_frame_s, time_setup_s=setup_s,
+                    time_solve_s=res.time_total_s, messages=list(res.messages),
+                    bounds=solved_bounds(solver, res.lb, res.ub), message="; ".join(shown[:3]), extras=extras)
+    return Run(faced=faced, answer=answer, q_desired_rad=motion.q_rad)
 
 
 @dataclass(kw_only=True, eq=False)
@@ -274,6 +295,10 @@ class PerFrameMethod(BaseMethod):
     settings_sections: tuple[str, ...] = ()
     skip_rule: Callable[[Any, str, str], str | None] | None = None
     tolerance_rule: Callable[[str, Any], Tolerances] | None = None
+    #: Another method whose solver code this one runs (with other bounds): speed checks time it once.
+    same_kernel_as: str | None = None
+    #: Only frames whose lower bounds are all 0 (the note's pinv removes negative stresses only).
+    zero_lower_bounds_only: bool = False
 
     @property
     def backends(self) -> Mapping[str, str]:  # type: ignore[override]

@@ -19,7 +19,7 @@ import numpy as np
 from problems import opensim_tool
 from problems.opensim_io import read_storage
 from solvers.base import Status
-from solvers.method import IPOPT_COLUMNS, Run
+from solvers.method import IPOPT_COLUMNS, Answer, Run
 from solvers.opensim_common import OpenSimMethod
 
 
@@ -49,7 +49,7 @@ class MocoInverse(OpenSimMethod):
         loads = extra[1] if extra else None
         run = self._solve(str(work / "arm30.osim"), str(work / "motion.mot"), float(motion.t_s[0]),
                           float(motion.t_s[-1]), None, loads, None, 1.0, settings, work)
-        return replace(run, time_setup_s=run.time_setup_s + setup_s)
+        return replace(run, answer=replace(run.answer, time_setup_s=run.answer.time_setup_s + setup_s))
 
     def _run_on_files(self, problem, backend: str, settings, workdir: Path) -> Run:
         """MocoInverse on the user's model, motion, filter, window, loads and actuators (reserves only
@@ -125,16 +125,14 @@ class MocoInverse(OpenSimMethod):
         n = t_mesh.size
         claim = Status.SOLVED if run["success"] else Status.FAILED
         activation = np.concatenate([act, np.zeros((n, len(actuators)))], axis=1) if actuators else act
-        return Run(t_s=t_mesh, q_rad=frames.q_rad, qd_rad_s=frames.qd_rad_s, qdd_rad_s2=frames.qdd_rad_s2,
-                   f_hand_N=frames.f_hand_N, A=frames.A, b=frames.b, lb=frames.lb, ub=frames.ub, sigma_Ncm2=sigma,
-                   activation=activation, method_status=[claim] * n, iterations=np.full(n, run["iterations"]),
-                   time_frame_s=np.full(n, run["wall_s"] / max(n - 1, 1)), time_setup_s=setup_s,
-                   time_solve_s=run["wall_s"], converged=bool(run["success"]),
-                   actuators=frames.actuators, actuator_force_per_unit=frames.actuator_force_per_unit,
-                   actuator_units=frames.actuator_units, dofs=frames.dofs, muscles=frames.muscles,
-                   message=(f"Moco on the processed model {run['processed_model']}" if run["success"]
-                            else f"Moco: {run['status']}"),
-                   extras={"ipopt_status": run["status"], "mesh_intervals": n - 1})
+        answer = Answer(sigma_Ncm2=sigma, activation=activation, method_status=[claim] * n,
+                        iterations=np.full(n, run["iterations"]),
+                        time_frame_s=np.full(n, run["wall_s"] / max(n - 1, 1)), time_setup_s=setup_s,
+                        time_solve_s=run["wall_s"], converged=bool(run["success"]),
+                        message=(f"Moco on the processed model {run['processed_model']}" if run["success"]
+                                 else f"Moco: {run['status']}"),
+                        extras={"ipopt_status": run["status"], "mesh_intervals": n - 1})
+        return Run(faced=replace(frames.problems(), t_s=t_mesh), answer=answer)
 
 
 METHODS = [MocoInverse()]

@@ -1,25 +1,26 @@
 """``opensim_cmc``: OpenSim Computed Muscle Control tracking the desired motion, as a Method.
 
-CMC runs rigid-tendon DGF muscles without passive force (our muscle assumptions) with 1 N m
-reserves, our correction gains and a fast target.  Its states are resampled on our 5 ms
-frames; the frames are rebuilt by our model at CMC's simulated q and q' with q'' the
-derivative of OpenSim's quintic GCV spline of CMC's speeds (what CMC actually achieved), so
-the certificate asks whether the muscles alone produced CMC's motion.  Reserve torques (N m)
-are reported as reserves."""
+CMC runs rigid-tendon DGF muscles without passive force (our muscle assumptions) with reserves
+on every coordinate (``opensim.cmc_reserve_Nm``), our correction gains and a fast target.  It is
+scored at the instants it recorded its states and forces (its integrator's steps; the desired
+motion interpolated there); the frames are built from the model CMC ran
+(its DGF curves; its reserves declared actuators, reported as ``actuator_*``) at CMC's simulated
+q, q' with q'' what its forces produce there (OpenSim's forward dynamics): CMC's row passes or
+fails on what it did, and the muscles' share of the motion is ``muscle_share_*``."""
 
 from __future__ import annotations
 
 import json
 import re
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from problems import opensim_tool
-from problems.frames import build_frames
-from problems.opensim_io import read_storage, write_storage
+from problems.opensim_io import read_storage
 from solvers.base import Status
-from solvers.method import Run
+from solvers.method import Answer, Run
 from solvers.opensim_common import OpenSimMethod
 
 
@@ -40,6 +41,9 @@ class OpenSimCMC(OpenSimMethod):
     modes = ("tracking",)
     settings_sections = ("opensim", "tracking")
 
+    def time_limit_s(self, settings) -> float | None:
+        return float(settings.opensim.cmc_time_limit_s)  # CMC's own (it is slow by nature)
+
     def run(self, problem, backend: str, mode: str, settings, workdir: Path) -> Run:
         opts, tr = settings.opensim, settings.tracking
         data, motion = problem.model.data, problem.motion
@@ -55,36 +59,59 @@ class OpenSimCMC(OpenSimMethod):
             return self._failed(problem, work, run, setup_s)
         _, s_lab, t_cmc, states = read_storage(Path(run["states_file"]))
         _, f_lab, t_f, force = read_storage(Path(run["force_file"]))
-        keep = (motion.t_s >= t_cmc[0] - 1e-9) & (motion.t_s <= t_cmc[-1] + 1e-9)
-        t = motion.t_s[keep]
+        # CMC's own record: states and forces at the same instants (its integrator's steps)
+        _, unique = np.unique(t_cmc, return_index=True)
+        if t_f.size != t_cmc.size or np.abs(t_f - t_cmc).max() > 1e-12:
+            raise RuntimeError("CMC's states and forces were recorded at different times")
+        t = t_cmc[unique]
 
         def col(labels, suffix):
             return next(i for i, lb in enumerate(labels) if lb.endswith(suffix))
 
-        def interp(tt, y):
-            return np.array([np.interp(t, tt, y[:, j]) for j in range(y.shape[1])]).T
+        q = states[unique][:, [col(s_lab, f"/{c}/value") for c in data.coordinates]]
+        qd = states[unique][:, [col(s_lab, f"/{c}/speed") for c in data.coordinates]]
+        reserves = [f"reserve_{c}" for c in data.coordinates]
+        names = list(data.muscle_names) + reserves
+        force_at = force[unique][:, [f_lab.index(nm) for nm in names]]  # tendon forces (N), torques (N m)
+        q_desired = np.array([np.interp(t, motion.t_s, motion.q_rad[:, j]) for j in range(data.n_dof)]).T
+        return self._certified(work, run, setup_s, t, q, qd, names, force_at, extra, q_desired)
 
-        q = interp(t_cmc, states[:, [col(s_lab, f"/{c}/value") for c in data.coordinates]])
-        speeds = states[:, [col(s_lab, f"/{c}/speed") for c in data.coordinates]]
-        # OpenSim's GCV spline of CMC's own speeds: q' at our frames and q'' = its derivative.
-        _, unique = np.unique(t_cmc, return_index=True)
-        write_storage(work / "cmc_speeds.sto", t_cmc[unique], list(data.coordinates), speeds[unique],
-                      name="speeds", in_degrees=False)
-        np.save(work / "times.npy", t)
-        opensim_tool.run("kinematics", "--model", str(work / "arm30.osim"), "--motion", str(work / "cmc_speeds.sto"),
-                         "--times", str(work / "times.npy"), "--out", str(work / "cmc_kinematics.npz"))
-        kin = np.load(work / "cmc_kinematics.npz")
-        qd, qdd = kin["q"], kin["qd"]
-        sigma = interp(t_f, force[:, [f_lab.index(m) for m in data.muscle_names]]) / data.pcsa_cm2
-        reserves = interp(t_f, force[:, [f_lab.index(f"reserve_{c}") for c in data.coordinates]])
-        fs = build_frames(problem.model, t, q, qd, qdd, motion.f_hand_N[keep])
+    def _certified(self, work: Path, run: dict, setup_s: float, t, q, qd, names, force_at, extra,
+                   q_desired) -> Run:
+        """CMC's answer on frames built from the model it ran (our export: rigid-tendon
+        DeGrooteFregly2016 muscles, its reserves declared actuators) at its own states, with q'' what
+        its forces produce there (OpenSim's forward dynamics): the certificate then asks whether its
+        forces are those of the muscles it simulated (within their bounds at that state) and the
+        reserves' share is reported, not hidden in a residual."""
+        from problems.model_data import load_model_data
+        from problems.osim_problem import frames_from_terms
+
+        model = str(work / "arm30.osim")
+        loads = extra[1] if extra else None
+        np.savez(work / "cmc_forces.npz", t=t, q=q, qd=qd, names=np.array(names), forces=force_at)
+        acc = ["accelerations", "--model", model, "--states", str(work / "cmc_forces.npz"),
+               "--out", str(work / "cmc_qdd.npz")] + (["--external-loads", loads] if loads else [])
+        opensim_tool.run(*acc)
+        qdd = np.load(work / "cmc_qdd.npz")["qdd"]
+        np.savez(work / "cmc_states.npz", t=t, q=q, qd=qd, qdd=qdd)
+        frame_args = ["frames", "--model", model, "--states", str(work / "cmc_states.npz"),
+                      "--out", str(work / "cmc_terms.npz"), "--capacity", "tendon_force"]
+        opensim_tool.run(*(frame_args + (["--external-loads", loads] if loads else [])))
+        terms = dict(np.load(work / "cmc_terms.npz"))
+        frames, actuators = frames_from_terms(terms, load_model_data().max_stress_Ncm2, physiology=True)
+        nm = frames.n_muscles
+        sigma0 = terms["tendon_force_at_zero_N"] / frames.pcsa_cm2  # what the muscles exert at activation 0
+        frames = replace(frames, b=frames.b - np.einsum("fnm,fm->fn", frames.A[:, :, :nm], sigma0))
+        order = [names.index(a) for a in list(frames.muscles) + list(actuators)]
+        scale = np.concatenate([frames.pcsa_cm2, frames.actuator_force_per_unit])
+        sigma = force_at[:, order] / scale
+        sigma[:, :nm] -= sigma0
         n = t.size
-        return Run(t_s=t, q_rad=q, qd_rad_s=qd, qdd_rad_s2=qdd, f_hand_N=fs.f_hand_N, A=fs.A, b=fs.b, lb=fs.lb,
-                   ub=fs.ub, sigma_Ncm2=sigma, activation=sigma / np.maximum(fs.ub, 1e-12),
-                   method_status=[Status.SOLVED] * n, iterations=np.zeros(n),
-                   time_frame_s=np.full(n, run["wall_s"] / n), time_setup_s=setup_s, time_solve_s=run["wall_s"],
-                   q_desired_rad=motion.q_rad[keep], reserves=reserves, reserve_unit="Nm",
-                   message=f"OpenSim files in {work}.tar.xz")
+        answer = Answer(sigma_Ncm2=sigma, activation=sigma / np.maximum(frames.ub, 1e-12),
+                        method_status=[Status.SOLVED] * n, iterations=np.zeros(n),
+                        time_frame_s=np.full(n, run["wall_s"] / n), time_setup_s=setup_s, time_solve_s=run["wall_s"],
+                        message=f"OpenSim files in {work}.tar.xz")
+        return Run(faced=frames.problems(), answer=answer, q_desired_rad=q_desired)
 
     @staticmethod
     def _failed(problem, work: Path, run: dict, setup_s: float) -> Run:
@@ -93,10 +120,12 @@ class OpenSimCMC(OpenSimMethod):
         fs = problem.frames()
         n = motion.t_s.size
         nan = np.full((n, data.n_muscles), np.nan)
-        return Run(t_s=motion.t_s, q_rad=motion.q_rad, qd_rad_s=motion.qd_rad_s, qdd_rad_s2=motion.qdd_rad_s2,
-                   f_hand_N=motion.f_hand_N, A=fs.A, b=fs.b, lb=fs.lb, ub=fs.ub, sigma_Ncm2=nan, activation=nan,
-                   method_status=[Status.FAILED] * n, iterations=np.zeros(n), time_frame_s=np.full(n, np.nan),
-                   time_setup_s=setup_s, time_solve_s=run["wall_s"], message=_failure_reason(work))
+        answer = Answer(sigma_Ncm2=nan, activation=nan, method_status=[Status.FAILED] * n, iterations=np.zeros(n),
+                        time_frame_s=np.full(n, np.nan), time_setup_s=setup_s, time_solve_s=run["wall_s"],
+                        message=_failure_reason(work))
+        faced = replace(fs.problems(), t_s=motion.t_s, q_rad=motion.q_rad, qd_rad_s=motion.qd_rad_s,
+                        qdd_rad_s2=motion.qdd_rad_s2, f_hand_N=motion.f_hand_N, muscles=(), dofs=())
+        return Run(faced=faced, answer=answer)
 
 
 METHODS = [OpenSimCMC()]

@@ -9,6 +9,7 @@ window; the problem's frames follow SO's own recipe, so they are certified direc
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +17,7 @@ import numpy as np
 from problems import opensim_tool
 from problems.opensim_io import read_storage
 from solvers.base import Status
-from solvers.method import Run
+from solvers.method import Answer, Run
 from solvers.opensim_common import NOT_INSTALLED, OpenSimMethod, nearest_frames, opensim_frames
 
 
@@ -60,13 +61,12 @@ class OpenSimSO(OpenSimMethod):
         desired = problem.frames()
         n = t_so.size
         done = np.isfinite(sigma).all(axis=1)
-        return Run(t_s=t_so, q_rad=fs.q_rad, qd_rad_s=fs.qd_rad_s, qdd_rad_s2=fs.qdd_rad_s2, f_hand_N=fs.f_hand_N,
-                   A=fs.A, b=fs.b, lb=fs.lb, ub=fs.ub, sigma_Ncm2=sigma,
-                   activation=sigma / np.maximum(fs.ub, 1e-12),
-                   method_status=[Status.SOLVED if ok else Status.FAILED for ok in done],
-                   iterations=np.zeros(n), time_frame_s=np.full(n, run["wall_s"] / n), time_setup_s=setup_s,
-                   time_solve_s=run["wall_s"], **Run.desired(problem, desired.t_s[idx]),
-                   message=f"OpenSim files in {work}.tar.xz")
+        answer = Answer(sigma_Ncm2=sigma, activation=sigma / np.maximum(fs.ub, 1e-12),
+                        method_status=[Status.SOLVED if ok else Status.FAILED for ok in done],
+                        iterations=np.zeros(n), time_frame_s=np.full(n, run["wall_s"] / n), time_setup_s=setup_s,
+                        time_solve_s=run["wall_s"], message=f"OpenSim files in {work}.tar.xz")
+        faced = replace(fs.problems(), t_s=t_so, muscles=(), dofs=())
+        return Run(faced=faced, answer=answer, desired=Run.desired_at(problem, desired.t_s[idx]))
 
     def _run_on_files(self, problem, backend: str, settings, workdir: Path) -> Run:
         """SO on the user's model and motion (physiology as the problem has it), over its frames."""
@@ -105,14 +105,11 @@ class OpenSimSO(OpenSimMethod):
         n = t_so.size
         done = np.isfinite(sigma).all(axis=1)
         ub = fs.ub[idx]
-        return Run(t_s=t_so, q_rad=fs.q_rad[idx], qd_rad_s=fs.qd_rad_s[idx], qdd_rad_s2=fs.qdd_rad_s2[idx],
-                   f_hand_N=fs.f_hand_N[idx], A=fs.A[idx], b=fs.b[idx], lb=fs.lb[idx], ub=ub, sigma_Ncm2=sigma,
-                   activation=sigma / np.maximum(ub, 1e-12),
-                   method_status=[Status.SOLVED if ok else Status.FAILED for ok in done],
-                   iterations=np.zeros(n), time_frame_s=np.full(n, run["wall_s"] / n), time_setup_s=0.0,
-                   time_solve_s=run["wall_s"], actuators=fs.actuators,
-                   actuator_force_per_unit=fs.actuator_force_per_unit, actuator_units=fs.actuator_units,
-                   dofs=fs.dofs, muscles=fs.muscles, message=f"OpenSim files in {work}.tar.xz")
+        answer = Answer(sigma_Ncm2=sigma, activation=sigma / np.maximum(ub, 1e-12),
+                        method_status=[Status.SOLVED if ok else Status.FAILED for ok in done],
+                        iterations=np.zeros(n), time_frame_s=np.full(n, run["wall_s"] / n), time_setup_s=0.0,
+                        time_solve_s=run["wall_s"], message=f"OpenSim files in {work}.tar.xz")
+        return Run(faced=replace(fs.take(idx), t_s=t_so), answer=answer)
 
 
 METHODS = [OpenSimSO()]

@@ -156,17 +156,10 @@ def check_case(name: str, backend: str, mode: str) -> Method:
     return method
 
 
-def make_solver(name: str, backend: str | None = None, settings=None, **overrides):
-    """A fresh per-frame solver object (for benchmarks and tests that call solvers directly)."""
-    method = get_method(name)
-    if not isinstance(method, PerFrameMethod):
-        raise UnknownSolverError(f"{name} is not a per-frame solver (modes: {', '.join(method.modes)})")
-    backend = backend or next(iter(method.backends))
-    check_case(name, backend, method.modes[0])
-    if settings is None:
-        from bench.settings import Settings  # the harness's defaults (each section's own)
-
-        settings = Settings()
-    if overrides:  # pinv's by its section's names (Z, xi_Ncm2), the others' at the top (reserve_weight)
-        settings = settings.with_overrides({(f"pinv.{k}" if name == "pinv" else k): v for k, v in overrides.items()})
-    return method.make(backend, settings)
+def primary_backend(name: str) -> str | None:
+    """The backend that stands for a method (its first, the default) in per-case plots and
+    OpenSim exports; None for a method not registered here (e.g. a plugin not loaded)."""
+    try:
+        return next(iter(get_method(name).backends), None)
+    except UnknownSolverError:
+        return None

@@ -66,10 +66,10 @@ def _nlp_p(backend: str, settings) -> NLPSolver:
 METHODS = [
     PerFrameMethod(name="pinv", description=PinvSolver.description, factory=_pinv,
                    backend_table=PINV_BACKENDS, settings_sections=("pinv",), skip_rule=_pinv_skip,
-                   tolerance_rule=_pinv_tolerances),
+                   tolerance_rule=_pinv_tolerances, zero_lower_bounds_only=True),
     PerFrameMethod(name="qp_nonneg", factory=_qp(False), backend_table=_qp_backends,
                    description="exact QP: min sum s^2, A s = b, s >= lb (what the note's heuristic approximates)",
-                   settings_sections=("reserve_weight",)),
+                   settings_sections=("reserve_weight",), same_kernel_as="qp_bounded"),
     PerFrameMethod(name="qp_bounded", factory=_qp(True), backend_table=_qp_backends,
                    description="exact QP: min sum s^2, A s = b, lb <= s <= ub (deliverable stress)",
                    settings_sections=("reserve_weight",)),

@@ -6,14 +6,13 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bench.cases import Case
+from bench.cases import Case, make_solver
 from bench.cli import run_cases
 from bench.settings import default_settings
 from bench.store import Store
 from problems.actuators import Actuator, ActuatorError, reserves, with_actuators
 from problems.registry import Problem, get_problem
 from solvers.dual_newton import dual_newton
-from solvers.registry import make_solver
 
 
 @pytest.fixture(scope="module")
@@ -107,10 +106,10 @@ def test_qp_nonneg_is_certified_on_its_own_problem(salute):
     frames = heavy_no_reserves.frames()
     nn = run_open_loop(make_solver("qp_nonneg", "dual_newton"), frames)
     assert np.isinf(nn.ub).all()
-    assert (nn.sigma_Ncm2 > frames.ub + 1e-6).any()
+    assert (nn.answer.sigma_Ncm2 > frames.ub + 1e-6).any()
     assert certify_run(nn)["passed"].all()
     bd = run_open_loop(make_solver("qp_bounded", "dual_newton"), frames)
-    assert (np.array([s.value for s in bd.method_status]) == "infeasible").any()
+    assert (np.array([s.value for s in bd.answer.method_status]) == "infeasible").any()
 
 
 def test_reserves_option_keeps_general_lower_bounds(salute_frames):

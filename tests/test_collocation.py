@@ -160,17 +160,16 @@ def test_prescribed_motion_without_activation_dynamics_is_the_static_qp_at_every
     """q, qd, qdd prescribed and the kinematic defects dropped: each node is the static problem
     of the desired frame, so dc_p2 equals the exact QP there (DAQP-independent: our compiled
     dual Newton on the desired frames), both transcriptions."""
-    from bench.cases import Case, run_case
+    from bench.cases import Case, make_solver, run_case
     from bench.settings import default_settings
-    from solvers.registry import make_solver
 
     case = Case.make("salute", "dc_p2", scheme, "trajectory",
                      {"collocation.intervals": 40, "collocation.tracking": "prescribed",
                       "collocation.activation_dynamics": False, "collocation.derivatives": "vm",
                       "collocation.tol": 1e-10})
     run, skipped = run_case(case, default_settings(), {}, None)
-    assert skipped is None and run.extras["ipopt_status"] == "Solve_Succeeded"
-    exact = make_solver("qp_bounded", "daqp").solve_frames(run.A_desired, run.b_desired, run.lb_desired,
-                                                            run.ub_desired)
+    assert skipped is None and run.answer.extras["ipopt_status"] == "Solve_Succeeded"
+    exact = make_solver("qp_bounded", "daqp").solve_frames(run.desired.A, run.desired.b, run.desired.lb,
+                                                            run.desired.ub)
     assert all(s.value == "solved" for s in exact.status)
-    assert np.abs(run.sigma_Ncm2 - exact.sigma_Ncm2).max() <= 1e-6
+    assert np.abs(run.answer.sigma_Ncm2 - exact.sigma_Ncm2).max() <= 1e-6

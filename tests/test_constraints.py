@@ -162,7 +162,7 @@ def _forward_check(problem, run, tmp_path: Path, every: int = 10) -> float:
     rows = np.arange(0, fs.n_frames, every)
     scale = np.concatenate([fs.pcsa_cm2, fs.actuator_force_per_unit])
     np.savez(tmp_path / "states.npz", t=fs.t_s[rows], q=fs.q_rad[rows], qd=fs.qd_rad_s[rows],
-             names=np.array(list(fs.muscles) + list(fs.actuators)), forces=run.sigma_Ncm2[rows] * scale)
+             names=np.array(list(fs.muscles) + list(fs.actuators)), forces=run.answer.sigma_Ncm2[rows] * scale)
     args = ["accelerations", "--model", source.model, "--states", str(tmp_path / "states.npz"),
             "--out", str(tmp_path / "qdd.npz")]
     for flag, path in (("--external-loads", source.external_loads), ("--actuators", source.actuators)):
@@ -191,14 +191,14 @@ def test_walk3d_exact_qp_against_opensim_dynamics_and_static_optimization(walk, 
     assert certify_run(qp)["passed"].all()
     assert _forward_check(walk, qp, tmp_path) <= 1e-9
     so = get_method("opensim_so").run(walk, "physiology_off", "open_loop", settings, tmp_path)
-    idx = np.searchsorted(qp.t_s, so.t_s - 1e-9)
-    cost_qp, cost_so = (qp.sigma_Ncm2[idx] ** 2).sum(1), (so.sigma_Ncm2 ** 2).sum(1)
+    idx = np.searchsorted(qp.faced.t_s, so.faced.t_s - 1e-9)
+    cost_qp, cost_so = (qp.answer.sigma_Ncm2[idx] ** 2).sum(1), (so.answer.sigma_Ncm2 ** 2).sum(1)
     interior = _interior(len(idx))
     assert (cost_so[interior] >= cost_qp[interior] * (1 - 1e-6)).all()
     reached = interior & (cost_so <= cost_qp * (1 + 1e-6))
     assert reached.sum() >= 0.5 * interior.sum()
     m = fs.n_muscles
-    f_qp, f_so = qp.sigma_Ncm2[idx, :m] * fs.pcsa_cm2, so.sigma_Ncm2[:, :m] * fs.pcsa_cm2
+    f_qp, f_so = qp.answer.sigma_Ncm2[idx, :m] * fs.pcsa_cm2, so.answer.sigma_Ncm2[:, :m] * fs.pcsa_cm2
     assert np.abs(f_qp - f_so)[reached].max() <= 1e-3 * np.abs(f_qp).max()
 
 

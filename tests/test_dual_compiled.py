@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
+from bench.cases import make_solver
 from problems.registry import get_problem
 from solvers.base import certify, kkt_residual
 from solvers.dual_newton import dual_newton
 from solvers.dual_newton_compiled import dual_newton_compiled
-from solvers.registry import make_solver
 
 
 @pytest.fixture(scope="module")

@@ -159,7 +159,7 @@ def _tables(out):
     store = Store(out).frames()
     timing = [c for c in summary.columns if c.startswith("time") or c == "wall_s"]
     return (summary.drop(columns=timing), frames.drop(columns=["time_s"]),
-            store.drop(columns=["time_s", "run:time_frame_s"]))  # the run's own per-frame times
+            store.drop(columns=["time_s", "run:answer.time_frame_s"]))  # the run's own per-frame times
 
 
 @pytest.mark.parametrize("kill_at", [1, 3])

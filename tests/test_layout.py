@@ -15,9 +15,9 @@ HARNESS = {"bench.harness", "bench.execute", "bench.worker", "bench.engine", "be
 #: speed checks built on the harness.
 FRONT_ENDS = {"bench.cli", "bench.__main__", "bench.report", "bench.plots", "bench.paper", "bench.study",
               "bench.sweep", "bench.scale", "bench.perf", "bench.regress"}
-#: Imports against the direction of the data, still to remove (issue "The house (I)", item 3):
-#: ``solvers.registry.make_solver`` builds its default settings from ``bench.settings``.
-KNOWN_UPWARD = {("solvers.registry", "bench.settings")}
+#: Imports against the direction of the data: none (make_solver, which needs the harness's
+#: settings, lives in bench.cases).
+KNOWN_UPWARD: set = set()
 
 
 def _module(path: Path) -> str:

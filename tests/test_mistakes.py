@@ -8,11 +8,11 @@ import sys
 import numpy as np
 import pytest
 
+from bench.cases import make_solver
 from bench.cli import main
 from problems.errors import UsageError
 from problems.frames import FrameError
 from solvers.base import Status
-from solvers.registry import make_solver
 
 MISTAKES = [
     (["run", "--problem", "salut", "--solver", "pinv"], "unknown problem 'salut'"),
@@ -206,12 +206,12 @@ def test_rank_deficient_frames_get_a_status_and_the_rest_solve(few, name, backen
     assert all(status[f] in (Status.RANK_DEFICIENT, Status.INFEASIBLE) for f in (1, 2, 3)), status
     assert all(status[f] is Status.SOLVED for f in (0, 4, 5)), status
 
-    class Frames:  # the frames a Run is built from
-        t_s, q_rad, qd_rad_s, qdd_rad_s2 = np.arange(6.0), np.zeros((6, 5)), np.zeros((6, 5)), np.zeros((6, 5))
-        f_hand_N, actuators, actuator_force_per_unit = np.zeros((6, 3)), (), None
+    from problems.frames import Frames
 
-    Frames.A, Frames.b, Frames.lb, Frames.ub = A, b, lb, ub
-    run = run_open_loop(make_solver(name, backend), Frames)
+    zeros = np.zeros((6, 5))
+    frames = Frames(t_s=np.arange(6.0), q_rad=zeros, qd_rad_s=zeros, qdd_rad_s2=zeros, f_hand_N=np.zeros((6, 3)),
+                    A=A, b=b, lb=lb, ub=ub)
+    run = run_open_loop(make_solver(name, backend), frames)
     opt = exact_optimum(run, 2.0)
     assert np.isfinite(opt[[0, 4, 5]]).all() and np.isnan(opt[[1, 2, 3]]).all()
 

@@ -132,3 +132,29 @@ def test_moco_inverse_on_the_arm_is_certified_with_its_reserves_declared(tmp_pat
     assert row["status"] == "ok" and row["frames_solved"] == 2 * 12 + 1  # Hermite-Simpson: mesh points and midpoints
     assert row["actuators"] == 5 and 0 < row["actuator_max_Nm"] <= 1.0
     assert 0 < row["muscle_share_min"] <= row["muscle_share_mean"] <= 1
+
+
+def test_cmc_row_is_certified_on_the_model_it_ran_with_its_reserves_declared(tmp_path):
+    """The CMC method on 0.3 s of the salute: frames built from the model CMC ran (DGF curves),
+    its reserves declared actuators; every frame certified; the accelerations it is certified at
+    are those CMC's own Kinematics analysis recorded at the same instants (an independent record)."""
+    from bench.cases import Case, run_case
+    from bench.scoring import certify_run
+    from bench.settings import default_settings
+    from problems.opensim_io import read_storage
+
+    settings = default_settings().with_overrides({"opensim.cmc_duration_s": 0.3})
+    run, skipped = run_case(Case("salute", "opensim_cmc", "degroote_fregly", "tracking"), settings, {}, tmp_path)
+    assert skipped is None
+    assert run.faced.actuators == tuple(f"reserve_{c}" for c in run.faced.dofs)
+    cert = certify_run(run)
+    assert cert["passed"].all() and np.nanmax(cert["residual"]) < 1e-8
+    assert np.isfinite(run.actuator_force).all()
+    dudt = next((tmp_path / "opensim").glob("*/arm30_Kinematics_dudt.sto"))
+    header, labels, t, record = read_storage(dudt)
+    at = np.searchsorted(t, run.faced.t_s)
+    recorded = record[at][:, [labels.index(c) for c in run.faced.dofs]]
+    if str(header.get("inDegrees", "")).lower() in ("yes", "y"):  # the Kinematics analysis writes degrees
+        recorded = np.radians(recorded)
+    assert np.abs(t[at] - run.faced.t_s).max() < 1e-12
+    assert np.abs(recorded - run.faced.qdd_rad_s2).max() <= 1e-6 * np.abs(recorded).max()

@@ -84,10 +84,10 @@ def test_arm26_exact_qp_equals_opensim_static_optimization(arm26, tmp_path):
     assert certify_run(qp)["passed"].all()
     # SO meets the dynamics to IPOPT's constraint tolerance (~2e-6 rad/s^2 here), not always our 1e-6
     assert np.nanmax(certify_run(so)["residual"]) < 1e-5
-    idx = np.searchsorted(qp.t_s, so.t_s - 1e-9)
-    assert np.abs(qp.t_s[idx] - so.t_s).max() < 1e-6
+    idx = np.searchsorted(qp.faced.t_s, so.faced.t_s - 1e-9)
+    assert np.abs(qp.faced.t_s[idx] - so.faced.t_s).max() < 1e-6
     pcsa = arm26.frames().pcsa_cm2
-    f_qp, f_so = qp.sigma_Ncm2[idx] * pcsa, so.sigma_Ncm2 * pcsa
+    f_qp, f_so = qp.answer.sigma_Ncm2[idx] * pcsa, so.answer.sigma_Ncm2 * pcsa
     k = len(idx) // 10
     interior = slice(k, len(idx) - k)
     peak = np.abs(f_qp).max()
@@ -261,9 +261,9 @@ def test_gait_exact_qp_against_static_optimization(tmp_path):
     so = get_method("opensim_so").run(problem, "physiology_off", "open_loop", settings, tmp_path)
     qp = get_method("qp_bounded").run(problem, "quadprog", "open_loop", settings, tmp_path)
     assert certify_run(qp)["passed"].all()
-    idx = np.searchsorted(qp.t_s, so.t_s - 1e-9)
+    idx = np.searchsorted(qp.faced.t_s, so.faced.t_s - 1e-9)
     m = fs.n_muscles
-    cost_qp, cost_so = (qp.sigma_Ncm2[idx] ** 2).sum(1), (so.sigma_Ncm2 ** 2).sum(1)
+    cost_qp, cost_so = (qp.answer.sigma_Ncm2[idx] ** 2).sum(1), (so.answer.sigma_Ncm2 ** 2).sum(1)
     # SO meets the dynamics to ~1e-4 relative, so its cost may dip below the optimum by about that
     assert (cost_so >= cost_qp * (1 - 1e-6)).all()
     reached = cost_so <= cost_qp * (1 + 1e-6)
@@ -271,7 +271,7 @@ def test_gait_exact_qp_against_static_optimization(tmp_path):
     interior = np.zeros(len(idx), bool)
     interior[k:len(idx) - k] = True
     assert reached[interior].mean() >= 0.9
-    f_qp, f_so = qp.sigma_Ncm2[idx, :m] * fs.pcsa_cm2, so.sigma_Ncm2[:, :m] * fs.pcsa_cm2
+    f_qp, f_so = qp.answer.sigma_Ncm2[idx, :m] * fs.pcsa_cm2, so.answer.sigma_Ncm2[:, :m] * fs.pcsa_cm2
     use = interior & reached
     assert np.abs(f_qp - f_so)[use].max() <= 1e-3 * np.abs(f_qp).max()
     a_qp, a_so = qp.actuator_force[idx], so.actuator_force
@@ -322,8 +322,8 @@ def test_arm26_physiology_on_bounds_are_opensim_s(tmp_path):
     so = get_method("opensim_so").run(problem, "physiology_on", "open_loop", settings, tmp_path)
     scaled = QPSolver(bounded=True, backend="quadprog").solve_frames(
         fs.A * fs.ub[:, None, :], fs.b, fs.lb / fs.ub, np.ones_like(fs.ub))
-    idx = np.searchsorted(fs.t_s, so.t_s - 1e-9)
-    a_so = so.sigma_Ncm2 / fs.ub[idx]
+    idx = np.searchsorted(fs.t_s, so.faced.t_s - 1e-9)
+    a_so = so.answer.sigma_Ncm2 / fs.ub[idx]
     k = len(idx) // 10
     interior = slice(k, len(idx) - k)
     assert np.abs(scaled.sigma_Ncm2[idx] - a_so)[interior].max() <= 1e-3 * np.abs(a_so).max()
@@ -405,7 +405,7 @@ def test_frame_step_keeps_the_frames_where_so_step_interval_puts_them(tmp_path):
     problem = OsimProblem("gait_step", source)
     settings = default_settings().with_overrides({"opensim.so_tolerance": 1e-8})
     so = get_method("opensim_so").run(problem, "physiology_off", "open_loop", settings, tmp_path)
-    assert np.abs(so.t_s - step["t"]).max() < 1e-6
+    assert np.abs(so.faced.t_s - step["t"]).max() < 1e-6
     assert certify_run(so)["passed"].mean() >= 0.8
 
 
@@ -428,7 +428,7 @@ def test_moco_inverse_on_files_is_certified_on_the_model_it_used(tmp_path):
                                                    lowpass_hz=6.0))
     run, work = _moco_on_files(problem, tmp_path)
     assert (work / "processed.osim").is_file() and "DeGrooteFregly2016Muscle" in (work / "processed.osim").read_text()
-    assert run.converged and certify_run(run)["passed"].all()
+    assert run.answer.converged and certify_run(run)["passed"].all()
     terms = np.load(work / "terms.npz")
     _, labels, _, solution = read_storage(work / "moco_inverse_solution.sto")
     _, flabels, _, forces = read_storage(work / "moco_forces.sto")
@@ -448,5 +448,5 @@ def test_moco_inverse_on_gait_with_reserves_is_certified_and_reports_them(tmp_pa
                                         actuators=GAIT / "gait10dof_Reserve_Actuators.xml"))
     run, _ = _moco_on_files(problem, tmp_path)
     assert certify_run(run)["passed"].all()
-    assert len(run.actuators) == 10 and np.isfinite(run.actuator_force).all()
-    assert np.abs(run.t_s[[0, -1]] - problem.frames().t_s[[0, -1]]).max() < 1e-6
+    assert len(run.faced.actuators) == 10 and np.isfinite(run.actuator_force).all()
+    assert np.abs(run.faced.t_s[[0, -1]] - problem.frames().t_s[[0, -1]]).max() < 1e-6

@@ -3,10 +3,11 @@
 import numpy as np
 import pytest
 
+from bench.cases import make_solver
 from solvers.base import Status, kkt_residual
 from solvers.nlp import NLPSolver, solve_lp
 from solvers.qp import QPSolver, UnknownBackendError, backend_names
-from solvers.registry import UnknownSolverError, make_solver
+from solvers.registry import UnknownSolverError
 
 SUB = slice(0, 601, 25)
 

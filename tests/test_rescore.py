@@ -18,6 +18,8 @@ from bench.store import Store, file_metadata
 from problems.opensim_io import write_motion
 from problems.problem_file import read
 
+DATA = Path(__file__).parent / "data"
+
 TINY = Path(__file__).parent / "data" / "tiny2dof.json"
 VM = {"collocation.intervals": 10, "collocation.derivatives": "vm"}  # no C compiler needed
 
@@ -72,18 +74,22 @@ def test_rescore_gives_back_every_row_and_frame(stored, tmp_path):
 
 def test_the_stored_run_leaves_out_what_the_problem_rebuilds(stored):
     """Open loop: the frames are the problem's; tracking and trajectory: the model at the run's
-    states; a relaxed bound (qp_nonneg's ub = inf) is not the problem's and is stored."""
+    states; a relaxed bound (qp_nonneg's ub = inf) is the answer's, stored with it, while its
+    frames are still the problem's."""
     store = Store(stored[0])
-    plans = {}
+    plans, metas = {}, {}
     for path in store.files():
-        meta = file_metadata(path)
-        plans[store.read_row(path)["case_id"]] = json.loads(meta[b"bench_run"])["rebuild"]
-    assert plans["tiny/pinv[numpy]/open_loop"]["A"] == "desired"
-    assert "ub" not in plans["tiny/qp_nonneg[dual_newton]/open_loop"]
+        meta = json.loads(file_metadata(path)[b"bench_run"])
+        plans[store.read_row(path)["case_id"]] = meta["rebuild"]
+        metas[store.read_row(path)["case_id"]] = meta
+    assert plans["tiny/pinv[numpy]/open_loop"]["faced"] == "desired"
+    nonneg = "tiny/qp_nonneg[dual_newton]/open_loop"
+    assert plans[nonneg]["faced"] == "desired" and "answer.bounds.ub" in metas[nonneg]["shapes"]
     for cid in ("tiny/qp_bounded[dual_newton]/tracking", "salute/qp_bounded[dual_newton]/tracking"):
-        assert plans[cid]["A"] == plans[cid]["ub"] == "states"
+        assert plans[cid]["faced"] == "states"
+        assert "faced.A" not in metas[cid]["shapes"] and "faced.q_rad" in metas[cid]["shapes"]
     dc = next(k for k in plans if k.startswith("tiny/dc_p2"))
-    assert plans[dc]["A"] == "states" and plans[dc]["A_desired"] == "desired_at"
+    assert plans[dc]["faced"] == "states" and plans[dc]["desired"] == "desired_at"
 
 
 @pytest.fixture
@@ -139,3 +145,62 @@ def test_rows_without_a_stored_run_are_kept_and_counted(tmp_path):
     done = rescore(out)
     assert done.without_run == ["tiny/qp_bounded[dual_newton]/open_loop"] and not done.rescored
     pd.testing.assert_frame_equal(_rows(out), before)
+
+
+def _tree(folder):
+    return {p.relative_to(folder): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_a_store_of_the_earlier_layout_is_refused_in_one_line_saying_how_to_rerun(tmp_path, capsys):
+    """tests/data/store_format1 was written by the suite before runs were stored as faced
+    frames and answer (commit 237c4a6): --rescore and --resume refuse it, naming the folder and
+    how to rerun, and change nothing in it."""
+    from bench.cli import main
+
+    old = tmp_path / "old"
+    shutil.copytree(DATA / "store_format1", old)
+    before = _tree(old)
+    for argv in (["report", str(old), "--rescore", "--no-plots"],
+                 ["all", "--quick", "--problem-file", str(DATA / "tiny2dof.toml"), "--resume", "--out", str(old),
+                  "--no-plots"]):
+        capsys.readouterr()
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1, err
+        assert str(old) in err and "earlier version" in err and "--out NEW" in err, err
+        assert _tree(old) == before
+
+
+def test_a_new_per_frame_quantity_round_trips_through_store_resume_and_rescore(tmp_path, monkeypatch):
+    """An Answer's per-frame extra (here a made-up per-frame 'probe' the method reports) is kept by
+    the store, comes back from it, survives --resume and --rescore, with no other file touched."""
+    from dataclasses import replace
+
+    import bench.execute as execute
+    from bench.runs import restore
+    from bench.store import RUN_KEY
+    from problems.registry import get_problem
+
+    real = execute.run_case
+
+    def with_probe(case, settings, problems, workdir):
+        run, skipped = real(case, settings, problems, workdir)
+        probe = np.arange(run.n_frames, dtype=float) ** 2 + 0.5
+        return replace(run, answer=replace(run.answer, extras={**run.answer.extras, "probe": probe})), skipped
+    monkeypatch.setattr(execute, "run_case", with_probe)
+    case = Case("salute", "qp_bounded", "dual_newton", "open_loop")
+    out = tmp_path / "out"
+    run_cases([case], out, default_settings(), resume=False, progress=False, in_process=True)
+    store = Store(out)
+
+    def stored_probe():
+        (path,) = store.files()
+        run = restore(store.read_table(path).to_pandas(), file_metadata(path)[RUN_KEY], get_problem("salute"))
+        return run.answer.extras["probe"]
+    want = np.arange(get_problem("salute").frames().n_frames, dtype=float) ** 2 + 0.5
+    np.testing.assert_array_equal(stored_probe(), want)
+    run_cases([case], out, default_settings(), resume=True, progress=False, in_process=True)
+    np.testing.assert_array_equal(stored_probe(), want)
+    monkeypatch.setattr(execute, "run_case", real)
+    rescore(out)
+    np.testing.assert_array_equal(stored_probe(), want)

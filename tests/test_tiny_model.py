@@ -14,7 +14,7 @@ import pytest
 
 from bench.cases import Case, run_case
 from bench.cli import main
-from bench.scoring import certify_run, score
+from bench.scoring import score
 from bench.settings import default_settings
 from problems.opensim_io import write_motion
 from problems.problem_file import read
@@ -48,6 +48,16 @@ def _cases():
     return out
 
 
+def _meets_the_equations(A, b, lb, ub, sigma, tol) -> bool:
+    """One frame checked from its definition, apart from the scoring code: finite stresses, every
+    equation of A sigma = b to the relative tolerance, every bound to the bound tolerance."""
+    if not (np.isfinite(sigma).all() and np.isfinite(A).all() and np.isfinite(b).all()):
+        return False
+    worst = max(abs(sum(A[i, j] * sigma[j] for j in range(len(sigma))) - b[i]) for i in range(len(b)))
+    outside = max(max(lb[j] - sigma[j], sigma[j] - ub[j], 0.0) for j in range(len(sigma)))
+    return worst <= tol.residual_rel * max(1.0, max(abs(x) for x in b)) and outside <= tol.bound_Ncm2
+
+
 @pytest.mark.parametrize("solver, backend, mode", _cases())
 def test_every_method_backend_and_mode_meets_the_contract(short_files, tmp_path, solver, backend, mode):
     settings = default_settings()
@@ -60,17 +70,20 @@ def test_every_method_backend_and_mode_meets_the_contract(short_files, tmp_path,
         return
     f = run.n_frames
     n, m = 2, 4
-    assert run.A.shape == (f, n, m + len(run.actuators)) and run.b.shape == (f, n)
-    assert run.sigma_Ncm2.shape == (f, m + len(run.actuators)) and run.lb.shape == run.ub.shape == run.sigma_Ncm2.shape
-    assert len(run.method_status) == f and run.iterations.shape == (f,) and run.time_frame_s.shape == (f,)
-    assert run.time_solve_s >= 0 and np.all(run.t_s[1:] > run.t_s[:-1])
-    if run.muscles:
-        assert run.muscles == ("shoulder_flexor", "elbow_flexor", "biarticular_flexor", "biarticular_extensor")
+    assert run.faced.A.shape == (f, n, m + len(run.faced.actuators)) and run.faced.b.shape == (f, n)
+    answer = run.answer
+    assert answer.sigma_Ncm2.shape == (f, m + len(run.faced.actuators))
+    assert run.lb.shape == run.ub.shape == answer.sigma_Ncm2.shape
+    assert len(answer.method_status) == f and answer.iterations.shape == (f,) and answer.time_frame_s.shape == (f,)
+    assert run.answer.time_solve_s >= 0 and np.all(run.faced.t_s[1:] > run.faced.t_s[:-1])
+    if run.faced.muscles:
+        assert run.faced.muscles == ("shoulder_flexor", "elbow_flexor", "biarticular_flexor", "biarticular_extensor")
     method = get_method(solver)
     tol = method.tolerances(backend, settings)
     row, frames = score(case, run, settings.active_threshold_Ncm2, ("shoulder", "elbow"), tol)
     assert len(frames) == f and row["frames"] == f
-    passed = certify_run(run, tol)["passed"]
+    passed = np.array([_meets_the_equations(run.faced.A[k], run.faced.b[k], run.lb[k], run.ub[k],
+                                            run.answer.sigma_Ncm2[k], tol) for k in range(f)])
     assert row["frames_solved"] == int(passed.sum())
     if row["status"] == "ok":
         assert passed.all()
@@ -107,8 +120,10 @@ def test_a_trajectory_whose_own_solve_failed_is_never_ok(short_files, tmp_path):
     case = Case.make("tiny", "qp_bounded", "dual_newton", "open_loop")
     run, _ = run_case(case, settings, {}, tmp_path)
     threshold = settings.active_threshold_Ncm2
-    assert score(case, replace(run, converged=True), threshold, ("shoulder", "elbow"))[0]["status"] == "ok"
-    assert score(case, replace(run, converged=False), threshold, ("shoulder", "elbow"))[0]["status"] == "unconverged"
+    def status(converged):
+        return score(case, replace(run, answer=replace(run.answer, converged=converged)), threshold,
+                     ("shoulder", "elbow"))[0]["status"]
+    assert status(True) == "ok" and status(False) == "unconverged"
 
 
 def test_an_undeclared_summary_column_raises(short_files, tmp_path):
@@ -123,4 +138,5 @@ def test_an_undeclared_summary_column_raises(short_files, tmp_path):
     case = Case.make("tiny", "qp_bounded", "dual_newton", "open_loop")
     run, _ = run_case(case, settings, {}, tmp_path)
     with pytest.raises(UndeclaredColumnError, match="gap_pct_somehow"):
-        score(case, replace(run, extras={"gap_pct_somehow": 1.0}), 0.3139, ("shoulder", "elbow"))
+        score(case, replace(run, answer=replace(run.answer, extras={"gap_pct_somehow": 1.0})), 0.3139,
+              ("shoulder", "elbow"))
