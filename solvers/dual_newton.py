@@ -201,7 +201,9 @@ def solve_dual(A, b, ub, p: float = 2.0, lb=None, compiled: bool = True):
     (:mod:`solvers.dual_newton_compiled`) for p <= SCALE_ABOVE_P, this module's numpy
     iteration otherwise or when ``compiled`` is False (the independent reference).  At p = 2 a
     frame the Newton iteration leaves unconverged (an ill-conditioned dual: columns of A whose
-    scales differ by 1e4 and more) gets :func:`polish_p2` from its answer."""
+    scales differ by 1e4 and more) gets :func:`polish_p2` from its answer; a frame still
+    unconverged then (any p) is solved by the interior point of :mod:`solvers.ipm`, claimed where
+    its KKT conditions hold."""
     ub_full, lb_full = _bounds(ub, lb)
     A = np.asarray(A, dtype=float)
     b = np.asarray(b, dtype=float)
@@ -215,5 +217,14 @@ def solve_dual(A, b, ub, p: float = 2.0, lb=None, compiled: bool = True):
         for f in np.flatnonzero(~conv):
             if np.isfinite(sigma[f]).all():
                 sigma[f], conv[f] = polish_p2(A[f], b[f], lb_full[f], ub_full[f], sigma[f])
+    todo = np.flatnonzero(~conv & np.isfinite(A).all(axis=(1, 2)) & np.isfinite(b).all(axis=1))
+    if todo.size:  # the frames Newton on the dual leaves (p != 2 with unbounded reserves, mostly)
+        from solvers.ipm import solve_ipm
+
+        x, ok, more = solve_ipm(A[todo], b[todo], lb_full[todo], ub_full[todo], p)
+        done = todo[ok]
+        sigma[done], conv[done] = x[ok], True
+        lam[done] = np.nan  # the interior point's multipliers are of its scaled problem
+        iters[todo] = iters[todo] + more
     return sigma, lam, iters, conv
 

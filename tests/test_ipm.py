@@ -1,0 +1,115 @@
+"""The interior point for the p-norm criteria (solvers.ipm), and the exact kernel that hands it the
+frames Newton on the dual leaves (solvers.dual_newton.solve_dual): analytic answers, KKT
+conditions, the certificate, and agreement with CasADi/IPOPT on frames shaped like gait problems
+(unbounded reserves, columns 1e4 apart, lb != 0)."""
+
+import numpy as np
+import pytest
+
+from problems.random_frames import random_frames
+from solvers.base import TOLERANCES, certify, kkt_residual
+from solvers.dual_newton import solve_dual
+from solvers.ipm import solve_ipm
+
+PS = (1.5, 2.0, 3.0, 4.0, 6.0, 10.0)
+
+
+def _grad(x, p, w=1.0):
+    return w * p * np.sign(x) * np.abs(x) ** (p - 1)
+
+
+@pytest.mark.parametrize("p", PS)
+def test_weighted_simplex_has_its_closed_form(p):
+    """min sum w_i x_i^p s.t. sum x_i = 1, x >= 0: x_i proportional to w_i^(-1/(p-1))."""
+    w = np.array([1.0, 2.0, 5.0, 0.5, 3.0])
+    A, b = np.ones((1, 1, 5)), np.ones((1, 1))
+    x, ok, _ = solve_ipm(A, b, np.zeros((1, 5)), np.full((1, 5), np.inf), p, weights=w)
+    want = w ** (-1 / (p - 1))
+    want /= want.sum()
+    assert ok.all()
+    np.testing.assert_allclose(x[0], want, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("p", (1.5, 2.0, 3.0, 4.0, 6.0))  # p = 10 not reliably yet (docs/performance.md)
+def test_free_variables_of_both_signs_and_scales_1e4_apart_have_their_closed_form(p):
+    """min sum |x_i|^p s.t. a.x = b, x free: p |x_i|^(p-1) sign(x_i) = lambda a_i, so
+    x_i = sign(lambda a_i) |lambda a_i / p|^(1/(p-1)) with lambda from the equation."""
+    a = np.array([1.0, -0.5, 1e-2, -1e-3, 1e-4, 2.0])
+    b = 0.7
+    q = p / (p - 1)
+    lam_over_p = (b / np.sum(np.abs(a) ** q)) ** (p - 1)  # b > 0: lambda > 0
+    want = np.sign(a) * np.abs(lam_over_p * a) ** (1 / (p - 1))
+    x, ok, _ = solve_ipm(a[None, None, :], np.array([[b]]), np.full((1, 6), -np.inf), np.full((1, 6), np.inf), p)
+    assert ok.all()
+    np.testing.assert_allclose(x[0], want, rtol=1e-8, atol=1e-12 * np.abs(want).max())
+    assert abs(a @ x[0] - b) <= 1e-13
+
+
+def _gait_like(seed=3, frames=12):
+    """Random feasible frames (6 joints, 24 muscles, lb = 1 % of sigma_max) with six unbounded
+    reserve columns whose scales are 1e-2 to 1e-4 of the muscles'."""
+    r = random_frames(6, 24, frames, seed=seed)
+    scales = (1e-2, 3e-3, 1e-3, 3e-4, 1e-4, 1e-2)
+    cols = np.stack([r.A[:, :, k] * s for k, s in enumerate(scales)], axis=2)
+    A = np.concatenate([r.A, cols], axis=2)
+    lb = np.concatenate([np.full_like(r.lb, 0.3139), np.full((frames, 6), -np.inf)], axis=1)
+    ub = np.concatenate([r.ub, np.full((frames, 6), np.inf)], axis=1)
+    b = r.b + np.einsum("fnm,fm->fn", A[:, :, :24], np.full((frames, 24), 0.3139))
+    return A, b, lb, ub
+
+
+@pytest.mark.parametrize("p", PS)
+def test_what_it_claims_meets_the_certificate_and_the_kkt_conditions(p):
+    A, b, lb, ub = _gait_like()
+    x, ok, _ = solve_ipm(A, b, lb, ub, p)
+    if p <= 2:
+        assert ok.all()
+    assert certify(A[ok], b[ok], lb[ok], ub[ok], x[ok], TOLERANCES)[2].all()
+    assert (kkt_residual(A[ok], x[ok], lb[ok], ub[ok], _grad(x[ok], p)) <= 1e-9).all()
+
+
+def _gait():
+    from problems.problem_file import read
+    from problems.registry import get_problem
+    from problems.shared_data import shared_root
+
+    spec = __import__("pathlib").Path(__file__).parents[1] / "bench/studies/problems/opensim_examples.toml"
+    if not (shared_root() / "opensim-models/gait10dof18musc/subject01.osim").is_file():
+        pytest.skip(f"OpenSim's gait10dof18musc example is not in {shared_root()} (see docs/opensim-data.md)")
+    files = read(str(spec))
+    try:
+        return get_problem("gait10dof18musc", files=files).frames()
+    except Exception as exc:  # no OpenSim and no cached frames
+        pytest.skip(f"gait10dof18musc's frames cannot be built here ({exc})")
+
+
+@pytest.mark.parametrize("p, at_least", [(1.5, 73), (2.0, 73), (2.5, 73), (3.0, 73), (4.0, 60), (6.0, 60)])
+def test_the_exact_kernel_on_gait_with_reserves(p, at_least):
+    """gait10dof18musc (18 muscles, 10 unbounded reserve and residual actuators, columns 1e4 apart):
+    solve_dual (Newton on the dual, then the interior point for the frames it leaves) converges on
+    (nearly) every frame, each claim certified and meeting the KKT conditions, and its cost agrees
+    with CasADi/IPOPT's (an independent solver) where both certify."""
+    from bench.cases import make_solver
+    from bench.settings import default_settings
+
+    fs = _gait()
+    A, b, lb, ub = fs.A, fs.b, fs.lb, fs.ub
+    sigma, _, _, conv = solve_dual(A, b, ub, p=p, lb=lb)
+    assert conv.sum() >= at_least
+    assert certify(A[conv], b[conv], lb[conv], ub[conv], sigma[conv], TOLERANCES)[2].all()
+    assert (kkt_residual(A[conv], sigma[conv], lb[conv], ub[conv], _grad(sigma[conv], p)) <= 1e-9).all()
+    rows = np.flatnonzero(conv)[::6]
+    settings = default_settings().with_overrides({"criterion.p": p})
+    ref = make_solver("nlp_p", "casadi", settings=settings).solve_frames(A[rows], b[rows], lb[rows], ub[rows])
+    both = certify(A[rows], b[rows], lb[rows], ub[rows], np.nan_to_num(ref.sigma_Ncm2), TOLERANCES)[2]
+    assert both.sum() >= len(rows) - 1
+    cost = (np.abs(sigma[rows]) ** p).sum(axis=1)
+    cost_ref = (np.abs(ref.sigma_Ncm2) ** p).sum(axis=1)
+    np.testing.assert_allclose(cost[both], cost_ref[both], rtol=1e-6)
+    assert (cost[both] <= cost_ref[both] * (1 + 1e-7)).all()  # never above IPOPT's but by rounding
+
+
+def test_an_infeasible_frame_is_not_claimed():
+    A = np.array([[[1.0, 1.0]]])
+    x, ok, _ = solve_ipm(A, np.array([[5.0]]), np.zeros((1, 2)), np.ones((1, 2)), 3.0)
+    assert not ok.any()
