@@ -175,6 +175,8 @@ class Scoring:
     emg: object = None
     #: The problem's muscle names (the run's own, else the model's), in column order
     muscles: tuple[str, ...] = ()
+    #: The exact optimum of the activation criterion (sum (sigma/u)^2)^(1/2) for scales u (F, m + k)
+    activation_optimum: Callable[[np.ndarray], np.ndarray] | None = None
 
     @property
     def solved(self) -> np.ndarray:
@@ -261,6 +263,38 @@ def criteria(ctx: Scoring) -> dict:
     out["gap_p2_frames_over_1pct"] = int(np.sum(frames["gap_p2_pct"][used2] > 1.0))
     out["frames_without_optimum_p3"] = int(np.sum(solved & ~np.isfinite(frames["opt_p3"])))
     return out
+
+
+def activation_scale(run) -> np.ndarray | None:
+    """Per variable, the stress that is activation (or control) 1: a muscle's deliverable stress in
+    the frames it faced (its ub there), an actuator's sigma_max (its variable is control x sigma_max);
+    None where a muscle has no finite positive ub (that criterion is not defined there)."""
+    from problems.model_data import load_model_data
+
+    m = run.n_muscles
+    u = np.asarray(run.faced.ub, dtype=float).copy()
+    if not (np.isfinite(u[:, :m]).all() and (u[:, :m] > 0).all()):
+        return None
+    u[:, m:] = load_model_data().max_stress_Ncm2
+    return u
+
+
+@metric("activation", columns={
+    "cost_activation_p2": "mean over certified frames of (sum (sigma/u)^2)^(1/2), u a muscle's deliverable "
+                          "stress in its frames and an actuator's sigma_max: the activation criterion that SO "
+                          "with physiology on and MocoInverse minimise (activations and controls)",
+    "gap_activation_p2_pct": "100 (mean - mean*) / mean* of the activation criterion against its exact optimum on "
+                             "the same frames and bounds, over certified frames with an optimum (%)"})
+def activation(ctx: Scoring) -> dict:
+    u = activation_scale(ctx.run)
+    if u is None or ctx.activation_optimum is None:
+        return {}
+    cost = criterion(ctx.sigma / u, 2.0)
+    opt = ctx.activation_optimum(u)
+    used = ctx.solved & np.isfinite(opt)
+    return {"cost_activation_p2": float(np.nanmean(cost)) if ctx.n_solved else np.nan,
+            "gap_activation_p2_pct": (100 * (cost[used].mean() - opt[used].mean()) / opt[used].mean()
+                                      if used.any() else np.nan)}
 
 
 @metric("certificate", report=("residual_max", "bound_violation_max_Ncm2"), columns={

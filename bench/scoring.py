@@ -68,6 +68,28 @@ def exact_optimum(run: Run, p: float, relax_Ncm2: float = 0.0) -> np.ndarray:
     return out.copy()
 
 
+def activation_optimum(run: Run, u: np.ndarray) -> np.ndarray:
+    """The exact optimum of (sum (sigma/u)^2)^(1/2) on the run's frames and bounds (per frame; NaN
+    where not computable): with y = sigma/u it is the p = 2 problem of A diag(u), lb/u <= y <= ub/u."""
+    key = (_content_key(run.faced.A, run.faced.b, run.lb, run.ub, u), -2.0, 0.0)
+    hit = _OPTIMA.get(key)
+    if hit is not None:
+        return hit.copy()
+    A = run.faced.A * u[:, None, :]
+    b = run.faced.b
+    ok = np.isfinite(A).all(axis=(1, 2)) & np.isfinite(b).all(axis=1) & ~np.isnan(run.ub).any(axis=1)
+    out = np.full(run.n_frames, np.nan)
+    if ok.any():
+        y, _, _, conv = solve_dual(A[ok], b[ok], (run.ub / u)[ok], p=2.0, lb=(run.lb / u)[ok])
+        c = criterion(y, 2.0)
+        c[~conv] = np.nan
+        out[ok] = c
+    if len(_OPTIMA) > 64:
+        _OPTIMA.clear()
+    _OPTIMA[key] = out
+    return out.copy()
+
+
 def certify_run(run: Run, tol: Tolerances = TOLERANCES) -> dict[str, np.ndarray]:
     """Our certificate on every frame of a run: residual (F,), bound violation (F,), passed (F,)."""
     sigma = np.asarray(run.answer.sigma_Ncm2, dtype=float)
@@ -143,6 +165,7 @@ def score(case, run: Run, threshold_Ncm2: float, dofs: tuple[str, ...], tol: Tol
     ctx = Scoring(case=case, run=run, dofs=tuple(dofs), threshold_Ncm2=threshold_Ncm2, tol=tol, cert=cert,
                   statuses=statuses, frames=frames, optimum=lambda p: exact_optimum(run, p),
                   certified_optimum=lambda p: exact_optimum(run, p, tol.bound_Ncm2), emg=emg,
+                  activation_optimum=lambda u: activation_optimum(run, u),
                   muscles=tuple(run.faced.muscles or muscles))
     ctx.row.update({"case_id": case.id, "problem": case.problem, "solver": case.solver,
                     "backend": case.backend, "mode": case.mode})

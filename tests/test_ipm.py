@@ -113,3 +113,24 @@ def test_an_infeasible_frame_is_not_claimed():
     A = np.array([[[1.0, 1.0]]])
     x, ok, _ = solve_ipm(A, np.array([[5.0]]), np.zeros((1, 2)), np.ones((1, 2)), 3.0)
     assert not ok.any()
+
+
+def test_the_activation_criterions_optimum_is_the_weighted_problems_and_never_above_an_answer(salute):
+    """Scoring's exact optimum of (sum (sigma/u)^2)^(1/2) (a p = 2 problem in y = sigma/u) equals the
+    interior point's on the weighted problem (weights 1/u^2, an independent code), and no certified
+    answer of the frames is below it."""
+    from bench.cases import make_solver
+    from bench.metrics import activation_scale
+    from bench.scoring import activation_optimum
+    from solvers.method import run_open_loop
+
+    frames = salute.frames()
+    rows = np.arange(0, frames.n_frames, 25)
+    run = run_open_loop(make_solver("qp_bounded", "dual_newton"), frames.take(rows))
+    u = activation_scale(run)
+    opt = activation_optimum(run, u)
+    x, ok, _ = solve_ipm(run.faced.A, run.faced.b, run.lb, run.ub, 2.0, weights=1.0 / u ** 2)
+    assert ok.all() and np.isfinite(opt).all()
+    np.testing.assert_allclose(opt, np.sqrt(((x / u) ** 2).sum(axis=1)), rtol=1e-8)
+    answer = np.sqrt(((run.answer.sigma_Ncm2 / u) ** 2).sum(axis=1))  # the Σσ² optimum: another feasible answer
+    assert (answer >= opt * (1 - 1e-12)).all() and (answer > opt * (1 + 1e-6)).any()
