@@ -45,49 +45,38 @@ def _content_key(*arrays: np.ndarray) -> str:
     return h.hexdigest()
 
 
-def exact_optimum(run: Run, p: float, relax_Ncm2: float = 0.0) -> np.ndarray:
-    """The exact optimum's criterion on the run's frames (its lb, ub, each widened by
-    ``relax_Ncm2``: the problem a certificate with that bound tolerance accepts answers of; NaN
-    where not computable)."""
-    key = (_content_key(run.faced.A, run.faced.b, run.lb, run.ub), float(p), float(relax_Ncm2))
+def _optimum(key, A, b, lb, ub, p: float) -> np.ndarray:
+    """The exact optimum's criterion C_p per frame of these frame problems (NaN where not
+    computable), cached by ``key`` (the frames' content)."""
     hit = _OPTIMA.get(key)
     if hit is not None:
         return hit.copy()
-    A, b = run.faced.A, run.faced.b
-    ok = np.isfinite(A).all(axis=(1, 2)) & np.isfinite(b).all(axis=1) & ~np.isnan(run.ub).any(axis=1)
-    out = np.full(run.n_frames, np.nan)
+    ok = np.isfinite(A).all(axis=(1, 2)) & np.isfinite(b).all(axis=1) & ~np.isnan(ub).any(axis=1)
+    out = np.full(A.shape[0], np.nan)
     if ok.any():
-        sigma, _, _, conv = solve_dual(A[ok], b[ok], run.ub[ok] + relax_Ncm2, p=p,
-                                       lb=run.lb[ok] - relax_Ncm2)
-        c = criterion(sigma, p)
+        x, _, _, conv = solve_dual(A[ok], b[ok], ub[ok], p=p, lb=lb[ok])
+        c = criterion(x, p)
         c[~conv] = np.nan
         out[ok] = c
     if len(_OPTIMA) > 64:
         _OPTIMA.clear()
     _OPTIMA[key] = out
     return out.copy()
+
+
+def exact_optimum(run: Run, p: float, relax_Ncm2: float = 0.0) -> np.ndarray:
+    """The exact optimum's criterion on the run's frames (its lb, ub, each widened by
+    ``relax_Ncm2``: the problem a certificate with that bound tolerance accepts answers of; NaN
+    where not computable)."""
+    key = (_content_key(run.faced.A, run.faced.b, run.lb, run.ub), float(p), float(relax_Ncm2))
+    return _optimum(key, run.faced.A, run.faced.b, run.lb - relax_Ncm2, run.ub + relax_Ncm2, p)
 
 
 def activation_optimum(run: Run, u: np.ndarray) -> np.ndarray:
     """The exact optimum of (sum (sigma/u)^2)^(1/2) on the run's frames and bounds (per frame; NaN
     where not computable): with y = sigma/u it is the p = 2 problem of A diag(u), lb/u <= y <= ub/u."""
     key = (_content_key(run.faced.A, run.faced.b, run.lb, run.ub, u), -2.0, 0.0)
-    hit = _OPTIMA.get(key)
-    if hit is not None:
-        return hit.copy()
-    A = run.faced.A * u[:, None, :]
-    b = run.faced.b
-    ok = np.isfinite(A).all(axis=(1, 2)) & np.isfinite(b).all(axis=1) & ~np.isnan(run.ub).any(axis=1)
-    out = np.full(run.n_frames, np.nan)
-    if ok.any():
-        y, _, _, conv = solve_dual(A[ok], b[ok], (run.ub / u)[ok], p=2.0, lb=(run.lb / u)[ok])
-        c = criterion(y, 2.0)
-        c[~conv] = np.nan
-        out[ok] = c
-    if len(_OPTIMA) > 64:
-        _OPTIMA.clear()
-    _OPTIMA[key] = out
-    return out.copy()
+    return _optimum(key, run.faced.A * u[:, None, :], run.faced.b, run.lb / u, run.ub / u, 2.0)
 
 
 def certify_run(run: Run, tol: Tolerances = TOLERANCES) -> dict[str, np.ndarray]:
