@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 import pandas as pd
@@ -265,17 +266,23 @@ def criteria(ctx: Scoring) -> dict:
     return out
 
 
+@lru_cache(maxsize=1)
+def _sigma_max_Ncm2() -> float:
+    """The sigma_max that turns an actuator's variable into its control (read once per process)."""
+    from problems.model_data import load_model_data
+
+    return load_model_data().max_stress_Ncm2
+
+
 def activation_scale(run) -> np.ndarray | None:
     """Per variable, the stress that is activation (or control) 1: a muscle's deliverable stress in
     the frames it faced (its ub there), an actuator's sigma_max (its variable is control x sigma_max);
     None where a muscle has no finite positive ub (that criterion is not defined there)."""
-    from problems.model_data import load_model_data
-
     m = run.n_muscles
     u = np.asarray(run.faced.ub, dtype=float).copy()
     if not (np.isfinite(u[:, :m]).all() and (u[:, :m] > 0).all()):
         return None
-    u[:, m:] = load_model_data().max_stress_Ncm2
+    u[:, m:] = _sigma_max_Ncm2()
     return u
 
 

@@ -121,15 +121,11 @@ def _rebuilt(rebuild: dict[str, str]) -> list[tuple[str, str]]:
     return out
 
 
-def _part(run: Run, part: str):
-    return run.q_desired_rad if part == "q_desired_rad" else getattr(run, part)
-
-
 def _checksum(run: Run, pairs) -> np.ndarray:
     """Per frame, sum of |x| over the finite entries of the named arrays."""
     total = np.zeros(run.n_frames)
     for part, k in sorted(pairs):
-        a = np.asarray(getattr(_part(run, part), k), dtype=float).reshape(run.n_frames, -1)
+        a = np.asarray(getattr(getattr(run, part), k), dtype=float).reshape(run.n_frames, -1)
         total += np.sum(np.abs(np.where(np.isfinite(a), a, 0.0)), axis=1)
     return total
 

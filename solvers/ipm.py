@@ -123,8 +123,7 @@ def _solve_ipm(A, b, lb, ub, p, weights, x0):
         dual_scale = np.maximum(1.0, np.abs(g).max(axis=1))
         done = ((np.abs(rp).max(axis=1) <= EQ_TOL) & (np.abs(rd).max(axis=1) <= DUAL_TOL * dual_scale)
                 & (mu <= GAP_TOL))
-        conv[idx[done]] = True
-        active[idx[done]] = False
+        active[idx[done]] = False  # near enough: the polish below finishes it and decides the claim
         keep = ~done
         if not keep.any():
             break
