@@ -8,6 +8,12 @@ flexor (and by an extensor when m >= 2n); PCSA 1-30 cm^2; deliverable stress 31.
 frames of one problem follow a smooth "motion": the mass matrix and moment arms vary by a few
 per cent over time and the target accelerations are produced by stresses of up to 30 % of
 the deliverable ones, so every frame is feasible by construction.
+
+:func:`gait_frames` shapes them like a gait model with reserves (gait10dof18musc: 10
+coordinates, 18 muscles, 10 actuators): the first joints (a pelvis) are crossed by no muscle, every
+joint has an unbounded torque actuator whose column is 1e-4-1e-1 of a median muscle's (optimal torques
+spread log-uniformly), so the columns' scales spread over about 1e4, and the muscles' lower bound is
+1 % of the upper (lb != 0, as with physiology on).
 """
 
 from __future__ import annotations
@@ -71,3 +77,43 @@ def random_frames(n: int, m: int, frames: int, seed: int = 0, start: int = 0) ->
     sigma = ub * level * used[None]
     b = np.einsum("fnm,fm->fn", A, sigma)
     return RandomFrames(A=np.ascontiguousarray(A), b=b, lb=np.zeros_like(ub), ub=ub, sigma_feasible_Ncm2=sigma)
+
+
+def gait_frames(n: int, m: int, frames: int, seed: int = 0, start: int = 0, pelvis: int = 3) -> RandomFrames:
+    """``frames`` frames of ``n`` joints and ``m`` variables: ``m - n`` muscles on joints ``pelvis..n-1``
+    and one unbounded actuator per joint (the last ``n`` columns), shaped like gait10dof18musc."""
+    muscles = m - n
+    pelvis = min(pelvis, n - 1)
+    if muscles < n - pelvis:
+        raise ValueError(f"need at least {n - pelvis} muscles for {n} joints ({pelvis} without muscles), got m={m}")
+    rng = np.random.default_rng(seed)
+    inner = random_frames(n - pelvis, muscles, frames, seed=seed, start=start)
+    mass_seed = rng.uniform(0.5, 2.0, size=n)
+    mass = np.diag(np.geomspace(10.0, 0.005, n) * mass_seed)  # pelvis heavy, joints light
+    for i in range(n - 1):
+        c = 0.2 * np.sqrt(mass[i, i] * mass[i + 1, i + 1]) * rng.uniform(-1, 1)
+        mass[i, i + 1] = mass[i + 1, i] = c
+    t = (start + np.arange(frames)) * 0.005
+    M = mass[None] * (1.0 + 0.03 * np.sin(t)[:, None, None])
+    # muscles act on the joints after the pelvis: the inner problem's torques (M_inner A_inner), re-posed
+    inner_mass = np.diag(np.geomspace(0.1, 0.005, n - pelvis))
+    torque = np.zeros((frames, n, muscles))
+    torque[:, pelvis:, :] = np.einsum("ij,fjm->fim", inner_mass, inner.A)
+    muscle_norm = float(np.median(np.linalg.norm(np.linalg.solve(M, torque)[0], axis=0)))
+    actuator = np.zeros((frames, n, n))
+    optimal = np.exp(rng.uniform(np.log(1e-4), np.log(1e-1), size=n))  # column / a median muscle's
+    for i in range(n):
+        actuator[:, i, i] = 1.0
+    unit = np.linalg.norm(np.linalg.solve(M[0], np.eye(n)), axis=0)
+    actuator = actuator * (optimal * muscle_norm / unit)[None, None, :]
+    A = np.linalg.solve(M, np.concatenate([torque, actuator], axis=2))
+    ub_m = inner.ub
+    lb_m = 0.01 * ub_m
+    sigma_m = np.maximum(inner.sigma_feasible_Ncm2, lb_m)
+    phase = rng.uniform(0, 2 * np.pi, size=n)
+    sigma_a = rng.uniform(0.5, 2.0, size=n)[None] * np.sin(2 * t[:, None] + phase[None])
+    sigma = np.concatenate([sigma_m, sigma_a], axis=1)
+    lb = np.concatenate([lb_m, np.full((frames, n), -np.inf)], axis=1)
+    ub = np.concatenate([ub_m, np.full((frames, n), np.inf)], axis=1)
+    b = np.einsum("fnm,fm->fn", A, sigma)
+    return RandomFrames(A=np.ascontiguousarray(A), b=b, lb=lb, ub=ub, sigma_feasible_Ncm2=sigma)

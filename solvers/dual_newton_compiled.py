@@ -163,8 +163,163 @@ def _weighted_gram(A, w, H):
     return tr
 
 
+
+#: At p = 2 the exact finish (:func:`_exact_p2`) is tried once the dual gradient is within this
+#: fraction of max(1, |b|) of zero and the active set has stayed the same over a Newton step (or
+#: at once from a warm start): the active set is then likely the optimum's.
+EXACT_TRY_REL = 1e-2
+
+
+@njit(cache=True, fastmath=FAST, inline="always")
+def _householder(M, k, n, head, vtv):
+    """QR of the k x n matrix M[:k] (k >= n) in place by Householder reflections: R's diagonal and
+    strict upper triangle in M's, reflection j's vector below the diagonal of column j, with its
+    first entry in head[j] and v^T v in vtv[j].  Returns False where a column is (numerically)
+    dependent on the ones before it."""
+    rmax = 0.0
+    for j in range(n):
+        norm2 = 0.0
+        for q in range(j, k):
+            norm2 += M[q, j] * M[q, j]
+        norm = np.sqrt(norm2)
+        rmax = max(rmax, norm)
+        if not norm > 1e-13 * rmax:
+            return False
+        x0 = M[j, j]
+        alpha = -norm if x0 >= 0.0 else norm
+        v0 = x0 - alpha
+        vv = 2.0 * (norm2 - alpha * x0)
+        head[j] = v0
+        vtv[j] = vv
+        M[j, j] = alpha
+        for c in range(j + 1, n):
+            t = v0 * M[j, c]
+            for q in range(j + 1, k):
+                t += M[q, j] * M[q, c]
+            t *= 2.0 / vv
+            M[j, c] -= t * v0
+            for q in range(j + 1, k):
+                M[q, c] -= t * M[q, j]
+    return True
+
+
+@njit(cache=True, fastmath=FAST, inline="always")
+def _min_norm(M, k, n, head, vtv, r, w, u):
+    """With M = QR from :func:`_householder` (M the k x n matrix A_F^T): the minimum-norm u
+    (length k) of A_F u = r, i.e. R^T w = r, u = Q [w; 0].  Fills w and u."""
+    for i in range(n):
+        t = r[i]
+        for q in range(i):
+            t -= M[q, i] * w[q]
+        w[i] = t / M[i, i]
+    for q in range(k):
+        u[q] = w[q] if q < n else 0.0
+    for j in range(n - 1, -1, -1):
+        v0 = head[j]
+        t = v0 * u[j]
+        for q in range(j + 1, k):
+            t += M[q, j] * u[q]
+        t *= 2.0 / vtv[j]
+        u[j] -= t * v0
+        for q in range(j + 1, k):
+            u[q] -= t * M[q, j]
+
+
 @njit(cache=True, fastmath=FAST)
-def _frame(A, b, lb, ub, p, tol_rel, max_iterations, lam, z, sigma, slope, grad, H, step, trial, ones, warm):
+def _exact_p2(A, b, lb, ub, slope, tol, sigma, lam, z, free, M, head, vtv, r, w, wt, u, x):
+    """The exact p = 2 answer on the active set ``slope`` marks (free where slope > 0, the rest on
+    the bound ``sigma`` holds): the minimum-norm solution of A_F x_F = b - A_fixed sigma_fixed by a
+    Householder QR of A_F^T, then one refinement on its residual.  QR works at the conditioning of
+    A_F, Newton's system A_F A_F^T at its square: reserve columns 1e4 smaller than the muscles'
+    leave Newton's last digits to rounding.  It is the optimum when the equations hold to ``tol``,
+    the free stresses lie in their bounds and the bound multipliers have an optimum's signs (the
+    Lagrangian's minimiser z = A^T lam at or below lb, at or above ub); then ``sigma``, ``lam`` and
+    ``lam`` take it and 2 is returned.  Otherwise ``sigma`` and ``lam`` are unchanged and the return
+    is 1 when the active set's multipliers were found (they are left in ``r``: a semismooth Newton
+    step from the active set, a good start), 0 when A_F has fewer columns than rows or is rank
+    deficient."""
+    n, m = A.shape
+    k = 0
+    for j in range(m):
+        if slope[j] > 0.0:
+            free[k] = j
+            k += 1
+    if k < n:
+        return 0
+    for q in range(k):
+        for i in range(n):
+            M[q, i] = A[i, free[q]]
+    if not _householder(M, k, n, head, vtv):
+        return 0
+    for q in range(k):
+        x[q] = 0.0
+    for i in range(n):
+        wt[i] = 0.0
+    for _ in range(2):  # the solve, then one refinement on its residual
+        for i in range(n):
+            t = b[i]
+            for j in range(m):
+                if not slope[j] > 0.0:
+                    t -= A[i, j] * sigma[j]
+            for q in range(k):
+                t -= A[i, free[q]] * x[q]
+            r[i] = t
+        _min_norm(M, k, n, head, vtv, r, w, u)
+        for q in range(k):
+            x[q] += u[q]
+        for i in range(n):
+            wt[i] += w[i]
+    for i in range(n - 1, -1, -1):  # R lam = wt: x = A_F^T lam
+        t = wt[i]
+        for c in range(i + 1, n):
+            t -= M[i, c] * r[c]
+        r[i] = t / M[i, i]
+    res = 0.0
+    for i in range(n):
+        t = -b[i]
+        for j in range(m):
+            if not slope[j] > 0.0:
+                t += A[i, j] * sigma[j]
+        for q in range(k):
+            t += A[i, free[q]] * x[q]
+        res = max(res, abs(t))
+    if not res <= tol:
+        return 1
+    for q in range(k):
+        j = free[q]
+        edge = 1e-12 * max(1.0, abs(x[q]))
+        if x[q] < lb[j] - edge or x[q] > ub[j] + edge:
+            return 1
+    lmax = 0.0
+    for i in range(n):
+        lmax = max(lmax, abs(r[i]))
+    for j in range(m):
+        if slope[j] > 0.0:
+            continue
+        zj = 0.0
+        col = 0.0
+        for i in range(n):
+            zj += A[i, j] * r[i]
+            col += abs(A[i, j])
+        bound = sigma[j]
+        if lb[j] == ub[j]:  # pinned: either sign
+            continue
+        slack = 1e-12 * col * lmax + 1e-9 * max(1.0, abs(bound))
+        if bound == lb[j] and zj > bound + slack:
+            return 1
+        if bound == ub[j] and zj < bound - slack:
+            return 1
+    for q in range(k):
+        j = free[q]
+        sigma[j] = min(max(x[q], lb[j]), ub[j])
+    for i in range(n):
+        lam[i] = r[i]
+    return 2
+
+
+@njit(cache=True, fastmath=FAST)
+def _frame(A, b, lb, ub, p, tol_rel, max_iterations, lam, z, sigma, slope, grad, H, step, trial, ones, warm,
+           free, M, head, vtv, r, w, wt, u, x, prev):
     """One frame; returns (iterations, converged).  ``sigma`` and ``lam`` hold the answer.
     ``warm``: ``lam`` already holds a start (the previous frame's multipliers)."""
     n, m = A.shape
@@ -193,6 +348,7 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, lam, z, sigma, slope, grad,
     tol = tol_rel * bmax
     iterations = 0
     near = 0  # iterations spent within ACCEPT_REL of the target
+    tried = False  # the exact finish failed on the current active set
     val = _psi(A, b, lb, ub, p, lam, z, sigma, slope)
     for it in range(max_iterations + 1):
         # z, sigma, slope and val belong to lam here (the line search's accepted trial)
@@ -204,7 +360,24 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, lam, z, sigma, slope, grad,
             grad[i] = acc
             gmax = max(gmax, abs(acc))
         if gmax <= tol:
+            if p == 2.0 and not tried:
+                # the gradient test bounds the equations' residual, not the stresses' error, which
+                # grows with the multipliers (large where reserve columns are small: 1.5e-6 N/cm2 on
+                # gait-shaped frames): the QR finish on this active set, kept where it holds
+                _exact_p2(A, b, lb, ub, slope, tol, sigma, lam, z, free, M, head, vtv, r, w, wt, u, x)
             return iterations, True
+        if p == 2.0:
+            same = it > 0
+            for j in range(m):
+                if (slope[j] > 0.0) != (prev[j] > 0.0):
+                    same = False
+                prev[j] = slope[j]
+            if not same:
+                tried = False
+            if (same or (warm and it == 0)) and not tried and gmax <= EXACT_TRY_REL * bmax:
+                if _exact_p2(A, b, lb, ub, slope, tol, sigma, lam, z, free, M, head, vtv, r, w, wt, u, x) == 2:
+                    return iterations, True
+                tried = True  # not again on this active set
         if p == 2.0 and gmax <= NEAR_REL * bmax:
             near += 1
             if near > NEAR_ITERATIONS:  # rounding stops the last digits: the polish finishes
@@ -239,8 +412,9 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, lam, z, sigma, slope, grad,
 
 @njit(cache=True)
 def _chunk(A, b, lb, ub, p, tol_rel, max_iterations, warm, start, stop, sigma, lam, iters, conv):
-    """Frames start..stop-1 in order; with ``warm`` each starts from the previous frame's
-    multipliers when that frame converged (consecutive frames of a motion are close)."""
+    """Frames start..stop-1 in order; with ``warm`` each starts from the previous frame's answer when
+    that frame converged (consecutive frames of a motion are close): at p = 2 its active set, tried
+    by the exact finish before any Newton step; otherwise its multipliers."""
     n, m = A.shape[1], A.shape[2]
     z = np.empty(m)
     slope = np.empty(m)
@@ -249,16 +423,59 @@ def _chunk(A, b, lb, ub, p, tol_rel, max_iterations, warm, start, stop, sigma, l
     H = np.empty((n, n))
     step = np.empty(n)
     trial = np.empty(n)
+    free = np.empty(m, dtype=np.int64)  # the exact finish's scratch (p = 2)
+    M = np.empty((m, n))
+    head = np.empty(n)
+    vtv = np.empty(n)
+    r = np.empty(n)
+    w = np.empty(n)
+    wt = np.empty(n)
+    u = np.empty(m)
+    x = np.empty(m)
+    prev = np.empty(m)
     for f in range(start, stop):
         use = warm and f > start and conv[f - 1]
+        if use and p == 2.0:
+            # p = 2: the previous frame's active set, tried at once by the exact finish (its
+            # multipliers are a poor start where reserve columns are small: they are large and move
+            # a lot between frames, 23-44 Newton steps on gait10dof18musc against ~3 from the
+            # least-squares start)
+            for j in range(m):
+                if sigma[f - 1, j] == lb[f - 1, j]:
+                    slope[j] = 0.0
+                    sigma[f, j] = lb[f, j]
+                elif sigma[f - 1, j] == ub[f - 1, j]:
+                    slope[j] = 0.0
+                    sigma[f, j] = ub[f, j]
+                else:
+                    slope[j] = 1.0
+            bmax = 1.0
+            for i in range(n):
+                bmax = max(bmax, abs(b[f, i]))
+            code = _exact_p2(A[f], b[f], lb[f], ub[f], slope, tol_rel * bmax, sigma[f], lam[f], z, free, M, head,
+                             vtv, r, w, wt, u, x)
+            if code == 2:
+                iters[f] = 0
+                conv[f] = True
+                continue
+            if code == 1:  # Newton from that active set's multipliers
+                for i in range(n):
+                    lam[f, i] = r[i]
+                it, ok = _frame(A[f], b[f], lb[f], ub[f], p, tol_rel, max_iterations, lam[f], z, sigma[f], slope,
+                                grad, H, step, trial, ones, True, free, M, head, vtv, r, w, wt, u, x, prev)
+                if ok:
+                    iters[f] = it
+                    conv[f] = True
+                    continue
+            use = False  # Newton from the least-squares start
         if use:
             for i in range(n):
                 lam[f, i] = lam[f - 1, i]
         it, ok = _frame(A[f], b[f], lb[f], ub[f], p, tol_rel, max_iterations, lam[f], z, sigma[f], slope,
-                        grad, H, step, trial, ones, use)
+                        grad, H, step, trial, ones, use, free, M, head, vtv, r, w, wt, u, x, prev)
         if use and not ok:  # the warm start led astray (rare, p != 2): the numpy path's start
             it2, ok = _frame(A[f], b[f], lb[f], ub[f], p, tol_rel, max_iterations, lam[f], z, sigma[f], slope,
-                             grad, H, step, trial, ones, False)
+                             grad, H, step, trial, ones, False, free, M, head, vtv, r, w, wt, u, x, prev)
             it += it2
         iters[f] = it
         conv[f] = ok

@@ -140,3 +140,32 @@ def test_frames_with_reserves_far_smaller_in_a_converge_and_agree_with_quadprog(
         assert res[conv].max() <= 1e-12
         for k in np.flatnonzero(conv):
             assert abs(np.sum(sigma[k] ** 2) - np.sum(refs[k] ** 2)) <= 1e-9 * np.sum(refs[k] ** 2)
+
+
+@pytest.mark.parametrize("n, m", [(10, 28), (23, 100)])
+def test_p2_exact_finish_on_gait_shaped_frames(n, m):
+    """Gait-shaped frames (unbounded actuators 1e-4-1e-1 of a muscle's column, lb = 1 % of ub): the
+    compiled kernel, with its QR finish on the active set, claims every frame by its own test; each
+    claim meets the KKT conditions to 1e-9 and the equations to 1e-12 relative, equals the cold
+    start's answer (the optimum is unique) and DAQP's, called directly, to DAQP's accuracy."""
+    import daqp
+
+    from problems.random_frames import gait_frames
+
+    r = gait_frames(n, m, 60, seed=11)
+    warm = dual_newton_compiled(r.A, r.b, r.ub, p=2.0, lb=r.lb)
+    cold = dual_newton_compiled(r.A, r.b, r.ub, p=2.0, lb=r.lb, warm=False)
+    assert warm[3].all() and cold[3].all()
+    sigma = warm[0]
+    scale = np.abs(sigma).max()
+    assert np.abs(sigma - cold[0]).max() <= 1e-9 * scale
+    res = np.abs(np.einsum("fnm,fm->fn", r.A, sigma) - r.b).max(axis=1) / np.maximum(1, np.abs(r.b).max(axis=1))
+    assert res.max() <= 1e-12
+    assert kkt_residual(r.A, sigma, r.lb, r.ub, 2 * sigma).max() <= 1e-9
+    assert np.all(sigma >= r.lb) and np.all(sigma <= r.ub)
+    sense = np.concatenate([np.zeros(m), np.full(n, 5)]).astype(np.intc)  # 5: equality
+    for k in range(0, 60, 7):
+        x, _, flag, _ = daqp.solve(np.eye(m), np.zeros(m), r.A[k], np.concatenate([np.minimum(r.ub[k], 1e30), r.b[k]]),
+                                   np.concatenate([np.maximum(r.lb[k], -1e30), r.b[k]]), sense)
+        assert flag == 1
+        assert np.abs(x - sigma[k]).max() <= 1e-6 * max(1.0, np.abs(x).max())
