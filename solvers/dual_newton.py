@@ -197,9 +197,11 @@ def polish_p2(A, b, lb, ub, sigma, tol_rel: float = 1e-12, rounds: int = 60) -> 
 
 
 def solve_dual(A, b, ub, p: float = 2.0, lb=None, compiled: bool = True):
-    """The exact batched solve every caller uses: the compiled kernel
-    (:mod:`solvers.dual_newton_compiled`) for p <= SCALE_ABOVE_P, this module's numpy
-    iteration otherwise or when ``compiled`` is False (the independent reference).  At p = 2 a
+    """The exact batched solve every caller uses: for p > 2 with variables whose interval holds 0
+    inside (reserves), the compiled active-set Newton on the primal (:mod:`solvers.primal_newton`);
+    otherwise the compiled dual Newton (:mod:`solvers.dual_newton_compiled`) for p <= SCALE_ABOVE_P,
+    and this module's numpy iteration above it or when ``compiled`` is False (the independent
+    reference).  At p = 2 a
     frame the Newton iteration leaves unconverged (an ill-conditioned dual: columns of A whose
     scales differ by 1e4 and more) gets :func:`polish_p2` from its answer; a frame still
     unconverged then (any p) is solved by the interior point of :mod:`solvers.ipm`, claimed where
@@ -207,7 +209,13 @@ def solve_dual(A, b, ub, p: float = 2.0, lb=None, compiled: bool = True):
     ub_full, lb_full = _bounds(ub, lb)
     A = np.asarray(A, dtype=float)
     b = np.asarray(b, dtype=float)
-    if compiled and p <= SCALE_ABOVE_P:
+    if compiled and p > 2 and np.any((lb_full < 0) & (ub_full > 0)):
+        # free variables (reserves) cross 0, where the dual Hessian is infinite: the primal Newton
+        from solvers.primal_newton import primal_newton
+
+        sigma, iters, conv = primal_newton(A, b, lb_full, ub_full, p)
+        lam = np.full(b.shape, np.nan)  # the primal Newton's multipliers are not kept
+    elif compiled and p <= SCALE_ABOVE_P:
         from solvers.dual_newton_compiled import dual_newton_compiled
 
         sigma, lam, iters, conv = dual_newton_compiled(A, b, ub_full, p=p, lb=lb_full)

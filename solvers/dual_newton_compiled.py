@@ -27,6 +27,7 @@ import numpy as np  # noqa: E402
 from numba import njit, prange  # noqa: E402
 
 from solvers.base import writable  # noqa: E402
+from solvers.qr_compiled import apply_q, householder, solve_r, solve_rt  # noqa: E402
 
 MAX_SLOPE = 1e8  # as in solvers.dual_newton
 #: As in solvers.dual_newton: at p = 2, a frame within NEAR_REL of its target for NEAR_ITERATIONS
@@ -170,66 +171,11 @@ def _weighted_gram(A, w, H):
 EXACT_TRY_REL = 1e-2
 
 
-@njit(cache=True, fastmath=FAST, inline="always")
-def _householder(M, k, n, head, vtv):
-    """QR of the k x n matrix M[:k] (k >= n) in place by Householder reflections: R's diagonal and
-    strict upper triangle in M's, reflection j's vector below the diagonal of column j, with its
-    first entry in head[j] and v^T v in vtv[j].  Returns False where a column is (numerically)
-    dependent on the ones before it."""
-    rmax = 0.0
-    for j in range(n):
-        norm2 = 0.0
-        for q in range(j, k):
-            norm2 += M[q, j] * M[q, j]
-        norm = np.sqrt(norm2)
-        rmax = max(rmax, norm)
-        if not norm > 1e-13 * rmax:
-            return False
-        x0 = M[j, j]
-        alpha = -norm if x0 >= 0.0 else norm
-        v0 = x0 - alpha
-        vv = 2.0 * (norm2 - alpha * x0)
-        head[j] = v0
-        vtv[j] = vv
-        M[j, j] = alpha
-        for c in range(j + 1, n):
-            t = v0 * M[j, c]
-            for q in range(j + 1, k):
-                t += M[q, j] * M[q, c]
-            t *= 2.0 / vv
-            M[j, c] -= t * v0
-            for q in range(j + 1, k):
-                M[q, c] -= t * M[q, j]
-    return True
-
-
-@njit(cache=True, fastmath=FAST, inline="always")
-def _min_norm(M, k, n, head, vtv, r, w, u):
-    """With M = QR from :func:`_householder` (M the k x n matrix A_F^T): the minimum-norm u
-    (length k) of A_F u = r, i.e. R^T w = r, u = Q [w; 0].  Fills w and u."""
-    for i in range(n):
-        t = r[i]
-        for q in range(i):
-            t -= M[q, i] * w[q]
-        w[i] = t / M[i, i]
-    for q in range(k):
-        u[q] = w[q] if q < n else 0.0
-    for j in range(n - 1, -1, -1):
-        v0 = head[j]
-        t = v0 * u[j]
-        for q in range(j + 1, k):
-            t += M[q, j] * u[q]
-        t *= 2.0 / vtv[j]
-        u[j] -= t * v0
-        for q in range(j + 1, k):
-            u[q] -= t * M[q, j]
-
-
 @njit(cache=True, fastmath=FAST)
 def _exact_p2(A, b, lb, ub, slope, tol, sigma, lam, z, free, M, head, vtv, r, w, wt, u, x):
     """The exact p = 2 answer on the active set ``slope`` marks (free where slope > 0, the rest on
     the bound ``sigma`` holds): the minimum-norm solution of A_F x_F = b - A_fixed sigma_fixed by a
-    Householder QR of A_F^T, then one refinement on its residual.  QR works at the conditioning of
+    Householder QR of A_F^T (:mod:`solvers.qr_compiled`), then one refinement on its residual.  QR works at the conditioning of
     A_F, Newton's system A_F A_F^T at its square: reserve columns 1e4 smaller than the muscles'
     leave Newton's last digits to rounding.  It is the optimum when the equations hold to ``tol``,
     the free stresses lie in their bounds and the bound multipliers have an optimum's signs (the
@@ -246,10 +192,10 @@ def _exact_p2(A, b, lb, ub, slope, tol, sigma, lam, z, free, M, head, vtv, r, w,
             k += 1
     if k < n:
         return 0
-    for q in range(k):
-        for i in range(n):
-            M[q, i] = A[i, free[q]]
-    if not _householder(M, k, n, head, vtv):
+    for i in range(n):
+        for q in range(k):
+            M[i, q] = A[i, free[q]]
+    if not householder(M, k, n, head, vtv):
         return 0
     for q in range(k):
         x[q] = 0.0
@@ -264,16 +210,15 @@ def _exact_p2(A, b, lb, ub, slope, tol, sigma, lam, z, free, M, head, vtv, r, w,
             for q in range(k):
                 t -= A[i, free[q]] * x[q]
             r[i] = t
-        _min_norm(M, k, n, head, vtv, r, w, u)
+        solve_rt(M, n, r, w)  # the minimum-norm u of A_F u = r: R^T w = r, u = Q [w; 0]
+        for q in range(k):
+            u[q] = w[q] if q < n else 0.0
+        apply_q(M, k, n, head, vtv, u)
         for q in range(k):
             x[q] += u[q]
         for i in range(n):
             wt[i] += w[i]
-    for i in range(n - 1, -1, -1):  # R lam = wt: x = A_F^T lam
-        t = wt[i]
-        for c in range(i + 1, n):
-            t -= M[i, c] * r[c]
-        r[i] = t / M[i, i]
+    solve_r(M, n, wt, r)  # R lam = wt: x = A_F^T lam
     res = 0.0
     for i in range(n):
         t = -b[i]
@@ -424,7 +369,7 @@ def _chunk(A, b, lb, ub, p, tol_rel, max_iterations, warm, start, stop, sigma, l
     step = np.empty(n)
     trial = np.empty(n)
     free = np.empty(m, dtype=np.int64)  # the exact finish's scratch (p = 2)
-    M = np.empty((m, n))
+    M = np.empty((n, m))  # A_F^T, stored transposed (solvers.qr_compiled)
     head = np.empty(n)
     vtv = np.empty(n)
     r = np.empty(n)

@@ -8,7 +8,8 @@ from solvers.jit_cache import cache_files
 
 #: The compiled kernels, by module: what a case needs them for.
 KERNELS = {"solvers.pinv_compiled": "pinv[numba]",
-           "solvers.dual_newton_compiled": "the dual Newton (exact QP and p = 3 backends, and scoring's exact optimum)"}
+           "solvers.dual_newton_compiled": "the dual Newton (exact QP and p = 3 backends, and scoring's exact optimum)",
+           "solvers.primal_newton": "the primal Newton (exact p > 2 with reserves)"}
 
 
 def uncompiled() -> list[str]:
@@ -38,6 +39,10 @@ def compile_kernels(needed: tuple[str, ...] = tuple(KERNELS), log=print) -> dict
         t0 = time.perf_counter()
         if name == "solvers.pinv_compiled":
             PinvSolver(backend="numba").setup(2, 4)
+        elif name == "solvers.primal_newton":
+            from solvers.primal_newton import warm_up as warm_up_primal
+
+            warm_up_primal(2, 4, 3.0)
         else:
             for p in (2.0, 3.0):
                 warm_up(2, 4, p)

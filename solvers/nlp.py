@@ -47,6 +47,10 @@ class NLPSolver:
             from solvers.dual_newton_compiled import warm_up
 
             warm_up(n, m, self.p)
+        if self.backend == "dual_newton" and self.p > 2.0:
+            from solvers.primal_newton import warm_up as warm_up_primal
+
+            warm_up_primal(n, m, self.p)
         if self.backend == "casadi":
             self._impl = _CasadiNlp(n, m, self.p)
         elif self.backend == "cvxpy":
