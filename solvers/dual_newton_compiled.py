@@ -176,11 +176,12 @@ def _exact_p2(A, b, lb, ub, slope, tol, sigma, lam, z, free, M, head, vtv, r, w,
     """The exact p = 2 answer on the active set ``slope`` marks (free where slope > 0, the rest on
     the bound ``sigma`` holds): the minimum-norm solution of A_F x_F = b - A_fixed sigma_fixed by a
     Householder QR of A_F^T (:mod:`solvers.qr_compiled`), then one refinement on its residual.  QR
-    works at the conditioning of A_F, Newton's system A_F A_F^T at its square: reserve columns 1e4 smaller than the muscles'
-    leave Newton's last digits to rounding.  It is the optimum when the equations hold to ``tol``,
+    works at the conditioning of A_F, Newton's system A_F A_F^T at its square: reserve columns 1e4
+    smaller than the muscles' leave Newton's last digits to rounding.  It is the optimum when the
+    equations hold to ``tol``,
     the free stresses lie in their bounds and the bound multipliers have an optimum's signs (the
-    Lagrangian's minimiser z = A^T lam at or below lb, at or above ub); then ``sigma``, ``lam`` and
-    ``lam`` take it and 2 is returned.  Otherwise ``sigma`` and ``lam`` are unchanged and the return
+    Lagrangian's minimiser z = A^T lam at or below lb, at or above ub); then ``sigma`` and ``lam``
+    take it and 2 is returned.  Otherwise ``sigma`` and ``lam`` are unchanged and the return
     is 1 when the active set's multipliers were found (they are left in ``r``: a semismooth Newton
     step from the active set, a good start), 0 when A_F has fewer columns than rows or is rank
     deficient."""

@@ -21,7 +21,8 @@ def test_one_equation_free_variables_closed_form(p):
     equation; columns 1e4 apart and of both signs."""
     rng = np.random.default_rng(1)
     frames, m = 8, 9
-    a = rng.uniform(0.5, 2.0, size=(frames, 1, m)) * np.geomspace(1e-2, 1e2, m) * rng.choice([-1, 1], size=(frames, 1, m))
+    a = rng.uniform(0.5, 2.0, size=(frames, 1, m)) * np.geomspace(1e-2, 1e2, m)
+    a *= rng.choice([-1, 1], size=(frames, 1, m))
     b = rng.uniform(-5, 5, size=(frames, 1))
     lb, ub = np.full((frames, m), -np.inf), np.full((frames, m), np.inf)
     x, _, ok = primal_newton(a, b, lb, ub, p)
