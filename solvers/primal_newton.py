@@ -11,8 +11,8 @@ a modified Newton step that the line search keeps honest.
 Each frame starts from the previous frame's answer and active set (frames of a motion are close),
 or from its own p = 2 optimum (feasible: the dual Newton's exact answer) where that fails.  A step
 solves the equality-constrained Newton problem on the free variables in the scaled variables
-``e = H^(1/2) d``: with ``B = A_F H^-1/2`` and ``B^T = QR`` (Householder, :mod:`solvers.qr_compiled`), ``e = -Q [R^-T r; (Q^T c)_tail]`` for ``c = H^-1/2 g`` and the
-equations' residual ``r``, and the multipliers ``nu`` solve ``R nu = (Q^T c)_head``.  The step
+``e = H^(1/2) d``: with ``B = A_F H^-1/2`` and ``B^T = QR`` (Householder, :mod:`solvers.qr_compiled`),
+``e = -Q [R^-T r; (Q^T c)_tail]`` for ``c = H^-1/2 g`` and the equations' residual ``r``, and the multipliers ``nu`` solve ``R nu = (Q^T c)_head``.  The step
 goes to the first bound it meets (that variable joins the active set), backtracking on the cost
 (Armijo) while the equations hold.  Once the free variables are nearly stationary, the bound
 variable whose multiplier has the most wrong sign is freed.
