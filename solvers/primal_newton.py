@@ -12,9 +12,9 @@ Each frame starts from the previous frame's answer and active set (frames of a m
 or from its own p = 2 optimum (feasible: the dual Newton's exact answer) where that fails.  A step
 solves the equality-constrained Newton problem on the free variables in the scaled variables
 ``e = H^(1/2) d``: with ``B = A_F H^-1/2`` and ``B^T = QR`` (Householder, :mod:`solvers.qr_compiled`),
-``e = -Q [R^-T r; (Q^T c)_tail]`` for ``c = H^-1/2 g`` and the equations' residual ``r``, and the multipliers ``nu`` solve ``R nu = (Q^T c)_head``.  The step
-goes to the first bound it meets (that variable joins the active set), backtracking on the cost
-(Armijo) while the equations hold.  Once the free variables are nearly stationary, the bound
+``e = -Q [R^-T r; (Q^T c)_tail]`` for ``c = H^-1/2 g`` and the equations' residual ``r``, and the
+multipliers ``nu`` solve ``R nu = (Q^T c)_head``.  The step goes to the first bound it meets (that
+variable joins the active set), backtracking on the cost (Armijo) while the equations hold.  Once the free variables are nearly stationary, the bound
 variable whose multiplier has the most wrong sign is freed.
 
 A frame is claimed when the equations hold to ``tol_rel`` max(1, |b|), the KKT conditions hold
