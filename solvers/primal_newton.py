@@ -14,8 +14,8 @@ solves the equality-constrained Newton problem on the free variables in the scal
 ``e = H^(1/2) d``: with ``B = A_F H^-1/2`` and ``B^T = QR`` (Householder, :mod:`solvers.qr_compiled`),
 ``e = -Q [R^-T r; (Q^T c)_tail]`` for ``c = H^-1/2 g`` and the equations' residual ``r``, and the
 multipliers ``nu`` solve ``R nu = (Q^T c)_head``.  The step goes to the first bound it meets (that
-variable joins the active set), backtracking on the cost (Armijo) while the equations hold.  Once the free variables are nearly stationary, the bound
-variable whose multiplier has the most wrong sign is freed.
+variable joins the active set), backtracking on the cost (Armijo) while the equations hold.  Once
+the free variables are nearly stationary, the bound variable whose multiplier has the most wrong sign is freed.
 
 A frame is claimed when the equations hold to ``tol_rel`` max(1, |b|), the KKT conditions hold
 to ``STAT_REL`` max(1, |g|) and, since that test passes trivially at large p (the reserves' gradients
