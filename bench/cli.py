@@ -356,13 +356,23 @@ def cmd_scale(args) -> int:
     out = COMMITTED if args.update_committed else output.prepare_out(args.out, resume=False)
     plan = QUICK if args.quick else Plan()
     if args.budget is not None:
-        plan = Plan(plan.m_sweep, plan.n_sweep, plan.f_sweep, plan.size_frames, args.budget)
+        import dataclasses
+
+        plan = dataclasses.replace(plan, budget_s=args.budget)
     if not args.update_committed:
         output.mark_run_folder(out)
     df = scale(out, plan, include_slow=not args.batched_only)
     print(f"results in {out}")
-    from bench.scale import LINEAR_IN_FRAMES, not_linear_in_frames, slopes
+    from bench.scale import GAIT_GOAL_RATIO, GAIT_GOAL_SIZE, LINEAR_IN_FRAMES, gait_ratios, not_linear_in_frames, slopes
 
+    gr = gait_ratios(df)
+    goal = gr[(gr["n"] == GAIT_GOAL_SIZE[0]) & (gr["m"] == GAIT_GOAL_SIZE[1])
+              & (gr["method"] == "qp_bounded") & (gr["backend"] == "dual_newton")] if len(gr) else gr
+    for r in goal.itertuples():
+        verdict = "ok" if r.ratio_to_daqp <= GAIT_GOAL_RATIO else "missed"
+        print(f"scale: gait-shaped {r.n} x {r.m}: qp_bounded[dual_newton] {1e6 * r.time_per_frame_s:.3g} us a frame, "
+              f"{r.ratio_to_daqp:.3g}x DAQP (goal <= {GAIT_GOAL_RATIO:g}x: {verdict}), "
+              f"{100 * r.certified_share:.0f} % certified")
     bad = not_linear_in_frames(slopes(df))
     for r in bad.itertuples():
         print(f"scale: {r.method}[{r.backend}] grows with frames at slope {r.slope:.2f}, outside "

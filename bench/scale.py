@@ -3,7 +3,10 @@
 Three sweeps on random feasible frames built like ours (:mod:`problems.random_frames`):
 muscles ``m`` (n = 5), degrees of freedom ``n`` (m = 120), and frames ``F`` (5 x 30, the
 batched kernels only, up to 10^6 frames generated and solved in chunks so that memory stays
-bounded); plus every real problem the suite has, at its own size.  Each point is one timed
+bounded); a fourth on frames shaped like gait models with reserves (``gait_frames``: unbounded
+actuator columns, column scales spread over 1e4, lb != 0) from gait10dof18musc's 10 x 28 to
+40 x 120, with each method's time per frame against DAQP's at the same size; plus every real
+problem the suite has, at its own size.  Each point is one timed
 call of the method's ``solve_frames`` on all its frames *plus our certificate* on the answer
 (generation and the solver's setup/compilation excluded; a two-frame warm-up runs first).  A
 backend stops at the first size over the time budget, and a point whose time, extrapolated
@@ -22,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from problems.random_frames import random_frames
+from problems.random_frames import gait_frames, random_frames
 from solvers.base import certify
 
 #: Batched kernels: the F sweep goes up to 10^6 frames for these.
@@ -33,6 +36,10 @@ N_SWEEP = (2, 3, 5, 8, 12, 20, 30, 40)
 N_SWEEP_M = 120
 F_SWEEP = (100, 1_000, 10_000, 100_000, 1_000_000)
 SIZE_FRAMES = 200  # frames per point of the m and n sweeps
+#: (n, m) of the gait-shaped sweep: gait10dof18musc's size up to full-body sizes (m counts actuators).
+GAIT_SWEEP = ((10, 28), (15, 50), (23, 100), (30, 110), (40, 120))
+#: The gait sweep's goal: the exact p = 2 kernel's time per frame against DAQP's at this size.
+GAIT_GOAL_SIZE, GAIT_GOAL_RATIO = (23, 100), 0.3
 CHUNK = 100_000  # frames generated and solved at a time
 #: The committed results (``python -m bench scale --update-committed``).
 COMMITTED = Path("results/scale")
@@ -43,11 +50,13 @@ class Plan:
     m_sweep: tuple = M_SWEEP
     n_sweep: tuple = N_SWEEP
     f_sweep: tuple = F_SWEEP
+    gait_sweep: tuple = GAIT_SWEEP
     size_frames: int = SIZE_FRAMES
     budget_s: float = 10.0
 
 
-QUICK = Plan(m_sweep=(6, 30), n_sweep=(2, 5), f_sweep=(100, 1000), size_frames=20, budget_s=5.0)
+QUICK = Plan(m_sweep=(6, 30), n_sweep=(2, 5), f_sweep=(100, 1000), gait_sweep=((10, 28), (23, 100)), size_frames=20,
+             budget_s=5.0)
 
 
 def per_frame_methods(include_slow: bool = True) -> list[tuple[str, str]]:
@@ -78,12 +87,12 @@ def _solver(name: str, backend: str):
     return make_solver(name, backend), get_method(name).tolerances(backend, default_settings())
 
 
-def _time_point(name: str, backend: str, n: int, m: int, frames: int, seed: int) -> dict:
-    """Solve ``frames`` frames of size n x m (in chunks), certificate included; returns a row."""
+def _time_point(name: str, backend: str, n: int, m: int, frames: int, seed: int, make=random_frames) -> dict:
+    """Solve ``frames`` frames of size n x m from ``make`` (in chunks), certificate included; returns a row."""
     from bench.perf import daqp_direct
 
     solver, tol = _solver(name, backend)
-    warm = random_frames(n, m, 2, seed=seed + 1)
+    warm = make(n, m, 2, seed=seed + 1)
     if solver is not None:
         solver.setup(n, m)
         solver.solve_frames(warm.A, warm.b, warm.lb, warm.ub)
@@ -91,7 +100,7 @@ def _time_point(name: str, backend: str, n: int, m: int, frames: int, seed: int)
         daqp_direct(warm.A, warm.b, warm.lb, warm.ub)
     total, certified = 0.0, 0
     for start in range(0, frames, CHUNK):
-        chunk = random_frames(n, m, min(CHUNK, frames - start), seed=seed, start=start)
+        chunk = make(n, m, min(CHUNK, frames - start), seed=seed, start=start)
         t0 = time.perf_counter()
         if solver is not None:
             sigma = solver.solve_frames(chunk.A, chunk.b, chunk.lb, chunk.ub).sigma_Ncm2
@@ -106,7 +115,7 @@ def _time_point(name: str, backend: str, n: int, m: int, frames: int, seed: int)
 
 
 def _sweep(label: str, axis: str, points: list[tuple[int, int, int]], methods: list[tuple[str, str]],
-           budget_s: float, progress) -> list[dict]:
+           budget_s: float, progress, make=random_frames) -> list[dict]:
     rows = []
     for name, backend in methods:
         stopped, last = "", None
@@ -126,7 +135,7 @@ def _sweep(label: str, axis: str, points: list[tuple[int, int, int]], methods: l
                     continue
             progress(f"{label}: {name}[{backend}] n={n} m={m} F={frames}")
             try:
-                result = _time_point(name, backend, n, m, frames, seed=17 + n * 1000 + m)
+                result = _time_point(name, backend, n, m, frames, seed=17 + n * 1000 + m, make=make)
             except Exception as exc:  # a backend that cannot do a size is a row, not a dead run
                 rows.append({**row, "status": "error", "note": f"{type(exc).__name__}: {exc}"[:200]})
                 stopped = "an earlier size failed"
@@ -137,6 +146,25 @@ def _sweep(label: str, axis: str, points: list[tuple[int, int, int]], methods: l
             if result["time_s"] > budget_s:
                 stopped = f"the previous size took {result['time_s']:.3g} s > budget {budget_s:g} s"
     return rows
+
+
+def _zero_lb_only(name: str) -> bool:
+    """A method that needs lb = 0 (pinv) cannot run the gait-shaped frames (lb = 1 % of ub)."""
+    from solvers.registry import get_method
+
+    return name != "daqp_direct" and bool(getattr(get_method(name), "zero_lower_bounds_only", False))
+
+
+def gait_ratios(df: pd.DataFrame) -> pd.DataFrame:
+    """Per gait-shaped size and method: time per frame, certified share and the ratio to DAQP's time
+    per frame at the same size (counted on all frames: DAQP certifies them all here)."""
+    g = df[(df["sweep"] == "gait") & df["time_per_frame_s"].notna()].copy()
+    if g.empty:
+        return g
+    daqp = g[g["method"] == "daqp_direct"].set_index(["n", "m"])["time_per_frame_s"]
+    g["ratio_to_daqp"] = [r.time_per_frame_s / daqp.get((r.n, r.m), np.nan) for r in g.itertuples()]
+    g["certified_share"] = g["frames_certified"] / g["F"]
+    return g[["n", "m", "method", "backend", "time_per_frame_s", "certified_share", "ratio_to_daqp"]]
 
 
 def _real_rows(methods: list[tuple[str, str]], progress) -> list[dict]:
@@ -231,6 +259,9 @@ def scale(out: Path, plan: Plan = Plan(), include_slow: bool = True, verbose: bo
     rows += _sweep("dof", "n", [(n, max(N_SWEEP_M, 2 * n), plan.size_frames) for n in plan.n_sweep], everything,
                    plan.budget_s, log)
     rows += _sweep("frames", "F", [(5, 30, f) for f in plan.f_sweep], batched, plan.budget_s, log)
+    general_lb = [mb for mb in everything if not _zero_lb_only(mb[0])]
+    rows += _sweep("gait", "m", [(n, m, plan.size_frames) for n, m in plan.gait_sweep], general_lb, plan.budget_s,
+                   log, make=gait_frames)
     rows += _real_rows(methods, log)
     df = pd.DataFrame(rows)
     df.to_csv(out / "scale.csv", index=False, float_format="%.6g")
@@ -270,6 +301,17 @@ def _write_summary(out: Path, df: pd.DataFrame, sl: pd.DataFrame, wall_s: float,
         lines += ["", f"Linear in frames (slope in [{lo:g}, {hi:g}]): "
                   + ("every batched method" if bad.empty else "**not** "
                      + ", ".join(f"{r.method}[{r.backend}] ({r.slope:.2f})" for r in bad.itertuples())), ""]
+    gr = gait_ratios(df)
+    if len(gr):
+        n0, m0 = GAIT_GOAL_SIZE
+        lines += ["## Gait-shaped frames (reserves, column scales spread over 1e4, lb != 0)", "",
+                  f"Time per frame, certificate included, and its ratio to DAQP's at the same size (goal for "
+                  f"qp_bounded[dual_newton]: <= {GAIT_GOAL_RATIO:g}x at n = {n0}, m = {m0}).", "",
+                  "| n | m | method | per frame (us) | certified | / DAQP |", "|---|---|---|---|---|---|"]
+        for r in gr.sort_values(["n", "m", "ratio_to_daqp"]).itertuples():
+            lines.append(f"| {r.n} | {r.m} | {r.method}[{r.backend}] | {1e6 * r.time_per_frame_s:.3g} | "
+                         f"{100 * r.certified_share:.0f} % | {r.ratio_to_daqp:.3g}x |")
+        lines.append("")
     stopped = df[df["status"] != "ok"]
     if len(stopped):
         lines += ["## Points not run or not fully certified", "", "| sweep | method | n | m | F | status | note |",

@@ -25,6 +25,11 @@ NEAR_ITERATIONS = 5
 #: Above this p the problem is solved in scaled stresses from a p = 2 warm start (see _scaled);
 #: up to it the plain iteration converges in ~15 steps and is faster.
 SCALE_ABOVE_P = 4.0
+#: Above this p the primal Newton (solvers.primal_newton) goes first even without free variables: on
+#: the salute it is then faster and more exact (at p = 6 it claims 601 of 601 frames in 9 ms, the dual
+#: path 548 in 3 s, one of them 0.048 N/cm2 off the optimum); up to it the dual Newton is about twice
+#: as fast (5.7 against 11.5 us a frame on the salute at p = 3).
+PRIMAL_FIRST_ABOVE_P = 3.0
 
 
 def _bounds(ub, lb) -> tuple[np.ndarray, np.ndarray]:
@@ -196,37 +201,66 @@ def polish_p2(A, b, lb, ub, sigma, tol_rel: float = 1e-12, rounds: int = 60) -> 
     return best, False
 
 
+def _dual(A, b, ub, lb, p, compiled):
+    """The dual Newton: compiled for p <= SCALE_ABOVE_P, this module's numpy iteration otherwise."""
+    if compiled and p <= SCALE_ABOVE_P:
+        from solvers.dual_newton_compiled import dual_newton_compiled
+
+        return dual_newton_compiled(A, b, ub, p=p, lb=lb)
+    return dual_newton(A, b, ub, p=p, lb=lb)
+
+
+def _primal_on(A, b, lb, ub, p, frames, sigma, lam, iters, conv) -> None:
+    """The primal Newton on ``frames`` (indices), its claims written into the batch's arrays."""
+    from solvers.primal_newton import primal_newton
+
+    if not frames.size:
+        return
+    x, more, ok = primal_newton(A[frames], b[frames], lb[frames], ub[frames], p)
+    take = frames[ok]
+    sigma[take], conv[take] = x[ok], True
+    lam[take] = np.nan  # the primal Newton keeps no multipliers
+    iters[frames] = iters[frames] + more
+
+
 def solve_dual(A, b, ub, p: float = 2.0, lb=None, compiled: bool = True):
-    """The exact batched solve every caller uses: for p > 2 with variables whose interval holds 0
-    inside (reserves), the compiled active-set Newton on the primal (:mod:`solvers.primal_newton`);
-    otherwise the compiled dual Newton (:mod:`solvers.dual_newton_compiled`) for p <= SCALE_ABOVE_P,
-    and this module's numpy iteration above it or when ``compiled`` is False (the independent
-    reference).  At p = 2 a
-    frame the Newton iteration leaves unconverged (an ill-conditioned dual: columns of A whose
+    """The exact batched solve every caller uses.  For p > 2 (``compiled``) the compiled active-set
+    Newton on the primal (:mod:`solvers.primal_newton`) goes first where variables cross 0 inside
+    their bounds (reserves: there the dual Hessian is infinite) or p > PRIMAL_FIRST_ABOVE_P (where it
+    is both faster and more exact than the dual), and the dual Newton takes what it leaves; otherwise
+    the compiled dual Newton (:mod:`solvers.dual_newton_compiled`) goes first and the primal Newton
+    takes what it leaves.  p <= 2, and ``compiled`` False (the independent reference): the dual
+    Newton alone, compiled for p <= SCALE_ABOVE_P, this module's numpy iteration above it.  At p = 2
+    a frame the Newton iteration leaves unconverged (an ill-conditioned dual: columns of A whose
     scales differ by 1e4 and more) gets :func:`polish_p2` from its answer; a frame still
     unconverged then (any p) is solved by the interior point of :mod:`solvers.ipm`, claimed where
     its KKT conditions hold."""
     ub_full, lb_full = _bounds(ub, lb)
     A = np.asarray(A, dtype=float)
     b = np.asarray(b, dtype=float)
-    if compiled and p > 2 and np.any((lb_full < 0) & (ub_full > 0)):
-        # free variables (reserves) cross 0, where the dual Hessian is infinite: the primal Newton
-        from solvers.primal_newton import primal_newton
-
-        sigma, iters, conv = primal_newton(A, b, lb_full, ub_full, p)
-        lam = np.full(b.shape, np.nan)  # the primal Newton's multipliers are not kept
-    elif compiled and p <= SCALE_ABOVE_P:
-        from solvers.dual_newton_compiled import dual_newton_compiled
-
-        sigma, lam, iters, conv = dual_newton_compiled(A, b, ub_full, p=p, lb=lb_full)
+    finite = np.isfinite(A).all(axis=(1, 2)) & np.isfinite(b).all(axis=1)
+    crossing = bool(np.any((lb_full < 0) & (ub_full > 0)))
+    if compiled and p > 2 and (crossing or p > PRIMAL_FIRST_ABOVE_P):
+        F, n, m = A.shape
+        sigma, lam = np.full((F, m), np.nan), np.full((F, n), np.nan)
+        iters, conv = np.zeros(F, dtype=np.int64), np.zeros(F, dtype=bool)
+        _primal_on(A, b, lb_full, ub_full, p, np.flatnonzero(finite), sigma, lam, iters, conv)
+        rest = np.flatnonzero(~conv & finite)
+        if rest.size and not crossing:  # the dual Newton only stalls where variables cross 0
+            s2, l2, i2, c2 = _dual(A[rest], b[rest], ub_full[rest], lb_full[rest], p, compiled)
+            take = rest[c2]
+            sigma[take], lam[take], conv[take] = s2[c2], l2[c2], True
+            iters[rest] += i2
     else:
-        sigma, lam, iters, conv = dual_newton(A, b, ub_full, p=p, lb=lb_full)
+        sigma, lam, iters, conv = _dual(A, b, ub_full, lb_full, p, compiled)
+        if compiled and p > 2:
+            _primal_on(A, b, lb_full, ub_full, p, np.flatnonzero(~conv & finite), sigma, lam, iters, conv)
     if p == 2:
         for f in np.flatnonzero(~conv):
             if np.isfinite(sigma[f]).all():
                 sigma[f], conv[f] = polish_p2(A[f], b[f], lb_full[f], ub_full[f], sigma[f])
-    todo = np.flatnonzero(~conv & np.isfinite(A).all(axis=(1, 2)) & np.isfinite(b).all(axis=1))
-    if todo.size:  # the frames Newton on the dual leaves (p != 2 with unbounded reserves, mostly)
+    todo = np.flatnonzero(~conv & finite)
+    if todo.size:  # the frames both Newton methods leave
         from solvers.ipm import solve_ipm
 
         x, ok, more = solve_ipm(A[todo], b[todo], lb_full[todo], ub_full[todo], p)

@@ -66,3 +66,36 @@ def test_plot_takes_a_frame_and_an_axes():
     scale.plot_sweep(ax, pd.DataFrame(rows), "m")
     assert len(ax.lines) == 1
     plt.close(fig)
+
+
+def test_gait_frames_are_feasible_and_shaped_like_a_gait_model():
+    from problems.random_frames import gait_frames
+
+    for n, m in ((10, 28), (23, 100), (40, 120)):
+        r = gait_frames(n, m, 30, seed=6)
+        assert r.A.shape == (30, n, m)
+        np.testing.assert_allclose(np.einsum("fnm,fm->fn", r.A, r.sigma_feasible_Ncm2), r.b,
+                                   atol=1e-9 * np.abs(r.b).max())
+        assert (r.sigma_feasible_Ncm2 >= r.lb).all() and (r.sigma_feasible_Ncm2 <= r.ub).all()
+        actuators = np.isinf(r.ub[0])
+        assert actuators.sum() == n and np.isinf(r.lb[0][actuators]).all()  # unbounded, one per joint
+        assert (r.lb[0][~actuators] > 0).all()  # lb != 0, as with physiology on
+        norms = np.linalg.norm(r.A[0], axis=0)
+        assert norms.max() / norms.min() >= 1e4  # column scales spread over 1e4
+
+
+def test_gait_sweep_rows_and_ratios_to_daqp():
+    methods = [("qp_bounded", "dual_newton"), ("daqp_direct", "C library")]
+    from problems.random_frames import gait_frames
+
+    rows = scale._sweep("gait", "m", [(10, 28, 20), (23, 100, 20)], methods, budget_s=60.0,
+                        progress=lambda msg: None, make=gait_frames)
+    df = pd.DataFrame(rows)
+    assert (df["status"] == "ok").all() and (df["frames_certified"] == 20).all()
+    gr = scale.gait_ratios(df)
+    assert len(gr) == 4 and (gr["certified_share"] == 1.0).all()
+    daqp = gr[gr["method"] == "daqp_direct"]
+    assert np.allclose(daqp["ratio_to_daqp"], 1.0)
+    ours = gr[gr["method"] == "qp_bounded"].set_index(["n", "m"])["ratio_to_daqp"]
+    frames = df.set_index(["method", "n", "m"])["time_per_frame_s"]
+    assert ours[(23, 100)] == pytest.approx(frames[("qp_bounded", 23, 100)] / frames[("daqp_direct", 23, 100)])
