@@ -308,7 +308,7 @@ def cmd_perf(args) -> int:
     if args.problem_file:
         from bench.perf import exact_on_files
 
-        return exact_on_files(args.problem_file, args.problem, repeats=args.repeats)
+        return exact_on_files(args.problem_file, args.problem, repeats=args.repeats, backends=args.backends)
 
     status = perf(args.repeats, args.collocation, busy=args.busy)
     if args.backends:
@@ -537,7 +537,8 @@ def build_parser() -> argparse.ArgumentParser:
     pf.add_argument("--repeats", type=_positive_int, default=5,
                     help="timings per target; the median counts (default 5)")
     pf.add_argument("--collocation", action="store_true", help="also time dc_p2 at 100 and 600 intervals (slow)")
-    pf.add_argument("--backends", action="store_true", help="also every QP backend, warm and cold")
+    pf.add_argument("--backends", action="store_true",
+                    help="also every QP backend, warm and cold (with --problem-file: on each problem's frames)")
     pf.add_argument("--busy", action="store_true", help="measure beside one busy single-threaded process")
     pf.add_argument("--first-call", action="store_true",
                     help="one case's solve time run alone (as bench run) and after other cases (as bench all), "

@@ -217,16 +217,22 @@ def _fmt(value: float, unit: str = "s") -> str:
     return f"{value:.2f} s"
 
 
-def backend_table(frames_step: int = 1) -> list[dict]:
-    """Every bounded-QP backend, warm-started and cold: per-frame median and p90, total, and
-    accuracy (largest relative cost difference to our dual Newton) on the salute's frames."""
-    from solvers.qp import QPSolver, backend_names
+def backend_table(frames_step: int = 1, frames=None) -> list[dict]:
+    """Every bounded-QP backend, warm-started and cold: per-frame median and p90, total, frames our
+    certificate passes, accuracy (largest relative cost difference to our dual Newton, on frames both
+    solve) and, where a backend leaves frames, the first one's message (what it lacks).  ``frames``:
+    (A, b, lb, ub) of any problem; the salute's by default."""
+    from solvers.qp import QPSOLVERS_OPTIONS, QPSolver, backend_names
 
-    p = get_problem("salute")
-    fs = motion_frames(p.model, p.motion)
+    if frames is None:
+        p = get_problem("salute")
+        fs = motion_frames(p.model, p.motion)
+        frames = (fs.A, fs.b, fs.lb, fs.ub)
     sl = slice(0, None, frames_step)
-    A, b, lb, ub = fs.A[sl], fs.b[sl], fs.lb[sl], fs.ub[sl]
-    ref = np.sum(QPSolver(True).solve_frames(A, b, lb, ub).sigma_Ncm2 ** 2, axis=1)
+    A, b, lb, ub = (np.asarray(x)[sl] for x in frames)
+    ref_out = QPSolver(True).solve_frames(A, b, lb, ub)
+    ref_ok = np.array([s.value == "solved" for s in ref_out.status])
+    ref = np.sum(ref_out.sigma_Ncm2 ** 2, axis=1)
     rows = []
     for backend in backend_names():
         for warm in (True, False):
@@ -237,22 +243,27 @@ def backend_table(frames_step: int = 1) -> list[dict]:
             t0 = time.perf_counter()
             out = solver.solve_frames(A, b, lb, ub)
             total = time.perf_counter() - t0
+            ok = np.array([s.value == "solved" for s in out.status])
             cost = np.sum(out.sigma_Ncm2 ** 2, axis=1)
-            rows.append({"backend": backend, "warm": warm, "frames": len(out.status),
-                         "solved": sum(s.value == "solved" for s in out.status),
+            both = ok & ref_ok
+            failed = [f"frame {f}: {out.messages[f]}" for f in np.flatnonzero(~ok)]
+            rows.append({"backend": backend, "warm": warm, "frames": len(out.status), "solved": int(ok.sum()),
                          "median_us": 1e6 * float(np.median(out.time_frame_s)),
                          "p90_us": 1e6 * float(np.percentile(out.time_frame_s, 90)),
                          "total_ms": 1e3 * total,
-                         "max_rel_cost_diff": float(np.nanmax(np.abs(cost - ref) / ref))})
+                         "max_rel_cost_diff": float(np.max(np.abs(cost[both] - ref[both]) / ref[both]))
+                         if both.any() else float("nan"),
+                         "options": QPSOLVERS_OPTIONS.get(backend, "ours"),
+                         "note": failed[0][:160] if failed else ""})
     return rows
 
 
 def print_backend_table(rows: list[dict]) -> None:
     print(f"{'backend':12s} {'warm':>5s} {'solved':>9s} {'median us':>10s} {'p90 us':>9s} {'total ms':>9s} "
-          f"{'max rel cost diff':>18s}")
+          f"{'max rel cost diff':>18s}  first frame not solved")
     for r in rows:
         print(f"{r['backend']:12s} {str(r['warm']):>5s} {r['solved']:>4d}/{r['frames']:<4d} {r['median_us']:10.1f} "
-              f"{r['p90_us']:9.1f} {r['total_ms']:9.1f} {r['max_rel_cost_diff']:18.2e}")
+              f"{r['p90_us']:9.1f} {r['total_ms']:9.1f} {r['max_rel_cost_diff']:18.2e}  {r.get('note', '')}")
 
 
 #: ``perf --first-call``: the largest ratio allowed between a case's solve time run alone (as
@@ -351,7 +362,7 @@ EXACT_P2_GOAL, EXACT_P3_GOAL, SO_FACTOR_GOAL = 0.3, 1.0, 1000.0
 
 
 def exact_on_files(problem_file: str, names: list[str] | None = None, repeats: int = 5,
-                   opensim: bool = True) -> int:
+                   opensim: bool = True, backends: bool = False) -> int:
     """Per problem of a problem file: the exact kernels (qp_bounded and nlp_p3, backend
     dual_newton: Newton on the dual, then the interior point for the frames it leaves) against DAQP
     called directly, each timed on the frames both it and DAQP certify, in this run; and OpenSim
@@ -417,6 +428,9 @@ def exact_on_files(problem_file: str, names: list[str] | None = None, repeats: i
             flag = "ok" if met else "MISSED"
             status |= 0 if met or np.isnan(ratio) and "skipped" in note else 1
             print(f"  {what:44s} {_fmt(ratio, 'x'):>9s}  goal {'>=' if at_least else '<='} {goal:g}x  {flag}  {note}")
+        if backends:  # every QP backend on this problem's frames, with the options it ran with
+            print(f"  every qp_bounded backend on {name}'s frames (options: solvers.qp.QPSOLVERS_OPTIONS):")
+            print_backend_table(backend_table(frames=(A, b, lb, ub)))
     if not chosen:
         print(f"{problem_file}: no problem here (its files are absent)")
     return status

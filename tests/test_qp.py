@@ -166,3 +166,26 @@ def test_negative_lower_bound_p2_analytic():
     sigma, _, _, conv = dual_newton(A, np.array([[2.0]]), np.full((1, 2), np.inf), p=2,
                                     lb=np.full((1, 2), -np.inf))
     assert conv[0] and np.allclose(sigma[0], [1.0, -1.0], atol=1e-12)
+
+
+def test_backend_table_on_any_frames_says_what_each_backend_leaves():
+    """``bench perf --problem-file P --backends``' table on gait-shaped frames: a row per backend
+    (warm and cold), the options it ran with, and for a backend that leaves frames the first one's
+    message; where a backend solves a frame its cost equals our dual Newton's to 1e-6."""
+    from bench.perf import backend_table
+    from problems.random_frames import gait_frames
+    from solvers.qp import backend_names
+
+    r = gait_frames(10, 28, 4, seed=9)
+    rows = backend_table(frames=(r.A, r.b, r.lb, r.ub))
+    assert {row["backend"] for row in rows} == set(backend_names())
+    for row in rows:
+        assert row["frames"] == 4
+        if row["solved"] < 4:
+            assert row["note"].startswith("frame ")
+        else:
+            assert row["note"] == ""
+        if row["solved"]:
+            assert row["max_rel_cost_diff"] <= 1e-6, row
+    ours = [row for row in rows if row["backend"] == "dual_newton"]
+    assert ours[0]["solved"] == 4 and ours[0]["max_rel_cost_diff"] == 0.0
