@@ -148,6 +148,22 @@ def _cholesky_solve(H, rhs, out):
 
 
 @njit(cache=True, fastmath=FAST, inline="always")
+def _cholesky_apply(L, rhs, out):
+    """Solve L L^T out = rhs with the factor :func:`_cholesky_solve` left in L's lower triangle."""
+    n = L.shape[0]
+    for i in range(n):
+        t = rhs[i]
+        for q in range(i):
+            t -= L[i, q] * out[q]
+        out[i] = t / L[i, i]
+    for i in range(n - 1, -1, -1):
+        t = out[i]
+        for q in range(i + 1, n):
+            t -= L[q, i] * out[q]
+        out[i] = t / L[i, i]
+
+
+@njit(cache=True, fastmath=FAST, inline="always")
 def _weighted_gram(A, w, H):
     """H = A diag(w) A^T (full), returns its trace (inner loops over the m columns, which
     are contiguous: they vectorise)."""
@@ -169,16 +185,20 @@ def _weighted_gram(A, w, H):
 #: fraction of max(1, |b|) of zero and the active set has stayed the same over a Newton step (or
 #: at once from a warm start): the active set is then likely the optimum's.
 EXACT_TRY_REL = 1e-2
+#: Refinements of the exact finish's Cholesky solve before it hands the frame to its QR.
+CHOLESKY_REFINEMENTS = 3
 
 
 @njit(cache=True, fastmath=FAST)
-def _exact_p2(A, b, lb, ub, slope, tol, sigma, lam, z, free, M, head, vtv, r, w, wt, u, x):
+def _exact_p2(A, b, lb, ub, slope, tol, sigma, lam, z, free, M, H, head, vtv, r, w, wt, u, x):
     """The exact p = 2 answer on the active set ``slope`` marks (free where slope > 0, the rest on
-    the bound ``sigma`` holds): the minimum-norm solution of A_F x_F = b - A_fixed sigma_fixed by a
-    Householder QR of A_F^T (:mod:`solvers.qr_compiled`), then one refinement on its residual.  QR
-    works at the conditioning of A_F, Newton's system A_F A_F^T at its square: reserve columns 1e4
-    smaller than the muscles' leave Newton's last digits to rounding.  It is the optimum when the
-    equations hold to ``tol``,
+    the bound ``sigma`` holds): the minimum-norm solution of A_F x_F = b - A_fixed sigma_fixed, first
+    by a Cholesky factor of A_F A_F^T with up to CHOLESKY_REFINEMENTS refinements on the residual (a
+    third of the QR's work: n^2 k / 2 against 2 n^2 k), and where that does not meet ``tol`` (a
+    Gram matrix too ill-conditioned for refinement to converge) by a Householder QR of A_F^T
+    (:mod:`solvers.qr_compiled`), then one refinement.  QR works at the conditioning of A_F, the
+    Gram matrix at its square: reserve columns 1e4 smaller than the muscles' leave Newton's last
+    digits to rounding.  It is the optimum when the equations hold to ``tol``,
     the free stresses lie in their bounds and the bound multipliers have an optimum's signs (the
     Lagrangian's minimiser z = A^T lam at or below lb, at or above ub); then ``sigma`` and ``lam``
     take it and 2 is returned.  Otherwise ``sigma`` and ``lam`` are unchanged and the return
@@ -193,33 +213,66 @@ def _exact_p2(A, b, lb, ub, slope, tol, sigma, lam, z, free, M, head, vtv, r, w,
             k += 1
     if k < n:
         return 0
-    for i in range(n):
-        for q in range(k):
-            M[i, q] = A[i, free[q]]
-    if not householder(M, k, n, head, vtv):
-        return 0
-    for q in range(k):
-        x[q] = 0.0
-    for i in range(n):
-        wt[i] = 0.0
-    for _ in range(2):  # the solve, then one refinement on its residual
+    for i in range(n):  # w = b - A_fixed sigma_fixed
+        t = b[i]
+        for j in range(m):
+            if not slope[j] > 0.0:
+                t -= A[i, j] * sigma[j]
+        w[i] = t
+    solved = False
+    _weighted_gram(A, slope, H)
+    if _cholesky_solve(H, w, r):  # lam in r; H's lower triangle holds the factor
+        last = np.inf
+        for _ in range(CHOLESKY_REFINEMENTS + 1):
+            for q in range(k):  # x = A_F^T lam
+                t = 0.0
+                for i in range(n):
+                    t += A[i, free[q]] * r[i]
+                x[q] = t
+            worst = 0.0
+            for i in range(n):  # the residual of A_F x = w
+                t = w[i]
+                for q in range(k):
+                    t -= A[i, free[q]] * x[q]
+                wt[i] = t
+                worst = max(worst, abs(t))
+            if worst <= 0.5 * tol:
+                solved = True
+                break
+            if worst > 0.1 * last:  # refinement not converging (too ill-conditioned): the QR
+                break
+            last = worst
+            _cholesky_apply(H, wt, u)
+            for i in range(n):
+                r[i] += u[i]
+    if not solved:
         for i in range(n):
-            t = b[i]
-            for j in range(m):
-                if not slope[j] > 0.0:
-                    t -= A[i, j] * sigma[j]
             for q in range(k):
-                t -= A[i, free[q]] * x[q]
-            r[i] = t
-        solve_rt(M, n, r, w)  # the minimum-norm u of A_F u = r: R^T w = r, u = Q [w; 0]
+                M[i, q] = A[i, free[q]]
+        if not householder(M, k, n, head, vtv):
+            return 0
         for q in range(k):
-            u[q] = w[q] if q < n else 0.0
-        apply_q(M, k, n, head, vtv, u)
-        for q in range(k):
-            x[q] += u[q]
+            x[q] = 0.0
         for i in range(n):
-            wt[i] += w[i]
-    solve_r(M, n, wt, r)  # R lam = wt: x = A_F^T lam
+            wt[i] = 0.0
+        for _ in range(2):  # the solve, then one refinement on its residual
+            for i in range(n):
+                t = b[i]
+                for j in range(m):
+                    if not slope[j] > 0.0:
+                        t -= A[i, j] * sigma[j]
+                for q in range(k):
+                    t -= A[i, free[q]] * x[q]
+                r[i] = t
+            solve_rt(M, n, r, w)  # the minimum-norm u of A_F u = r: R^T w = r, u = Q [w; 0]
+            for q in range(k):
+                u[q] = w[q] if q < n else 0.0
+            apply_q(M, k, n, head, vtv, u)
+            for q in range(k):
+                x[q] += u[q]
+            for i in range(n):
+                wt[i] += w[i]
+        solve_r(M, n, wt, r)  # R lam = wt: x = A_F^T lam
     res = 0.0
     for i in range(n):
         t = -b[i]
@@ -310,7 +363,7 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, lam, z, sigma, slope, grad,
                 # the gradient test bounds the equations' residual, not the stresses' error, which
                 # grows with the multipliers (large where reserve columns are small: 1.5e-6 N/cm2 on
                 # gait-shaped frames): the QR finish on this active set, kept where it holds
-                _exact_p2(A, b, lb, ub, slope, tol, sigma, lam, z, free, M, head, vtv, r, w, wt, u, x)
+                _exact_p2(A, b, lb, ub, slope, tol, sigma, lam, z, free, M, H, head, vtv, r, w, wt, u, x)
             return iterations, True
         if p == 2.0:
             same = it > 0
@@ -321,7 +374,7 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, lam, z, sigma, slope, grad,
             if not same:
                 tried = False
             if (same or (warm and it == 0)) and not tried and gmax <= EXACT_TRY_REL * bmax:
-                if _exact_p2(A, b, lb, ub, slope, tol, sigma, lam, z, free, M, head, vtv, r, w, wt, u, x) == 2:
+                if _exact_p2(A, b, lb, ub, slope, tol, sigma, lam, z, free, M, H, head, vtv, r, w, wt, u, x) == 2:
                     return iterations, True
                 tried = True  # not again on this active set
         if p == 2.0 and gmax <= NEAR_REL * bmax:
@@ -398,8 +451,8 @@ def _chunk(A, b, lb, ub, p, tol_rel, max_iterations, warm, start, stop, sigma, l
             bmax = 1.0
             for i in range(n):
                 bmax = max(bmax, abs(b[f, i]))
-            code = _exact_p2(A[f], b[f], lb[f], ub[f], slope, tol_rel * bmax, sigma[f], lam[f], z, free, M, head,
-                             vtv, r, w, wt, u, x)
+            code = _exact_p2(A[f], b[f], lb[f], ub[f], slope, tol_rel * bmax, sigma[f], lam[f], z, free, M, H,
+                             head, vtv, r, w, wt, u, x)
             if code == 2:
                 iters[f] = 0
                 conv[f] = True
