@@ -185,12 +185,15 @@ def _weighted_gram(A, w, H):
 #: fraction of max(1, |b|) of zero and the active set has stayed the same over a Newton step (or
 #: at once from a warm start): the active set is then likely the optimum's.
 EXACT_TRY_REL = 1e-2
-#: Refinements of the exact finish's Cholesky solve before it hands the frame to its QR.
+#: Refinements of the exact finish's Cholesky solve before it hands the frame to its QR; after a
+#: frame where that happens, the next CHOLESKY_SKIP calls go to the QR at once (on gait10dof18musc
+#: refinement rarely converges and trying costs 20 %; on gait-shaped frames it does and is 3x faster).
 CHOLESKY_REFINEMENTS = 3
+CHOLESKY_SKIP = 16
 
 
 @njit(cache=True, fastmath=FAST)
-def _exact_p2(A, b, lb, ub, slope, tol, sigma, lam, z, free, M, H, head, vtv, r, w, wt, u, x):
+def _exact_p2(A, b, lb, ub, slope, tol, sigma, lam, z, free, M, H, head, vtv, r, w, wt, u, x, skip):
     """The exact p = 2 answer on the active set ``slope`` marks (free where slope > 0, the rest on
     the bound ``sigma`` holds): the minimum-norm solution of A_F x_F = b - A_fixed sigma_fixed, first
     by a Cholesky factor of A_F A_F^T with up to CHOLESKY_REFINEMENTS refinements on the residual (a
@@ -220,8 +223,12 @@ def _exact_p2(A, b, lb, ub, slope, tol, sigma, lam, z, free, M, H, head, vtv, r,
                 t -= A[i, j] * sigma[j]
         w[i] = t
     solved = False
-    _weighted_gram(A, slope, H)
-    if _cholesky_solve(H, w, r):  # lam in r; H's lower triangle holds the factor
+    chol = skip[0] <= 0
+    if not chol:
+        skip[0] -= 1
+    if chol:
+        _weighted_gram(A, slope, H)
+    if chol and _cholesky_solve(H, w, r):  # lam in r; H's lower triangle holds the factor
         last = np.inf
         for _ in range(CHOLESKY_REFINEMENTS + 1):
             for q in range(k):  # x = A_F^T lam
@@ -246,6 +253,8 @@ def _exact_p2(A, b, lb, ub, slope, tol, sigma, lam, z, free, M, H, head, vtv, r,
             for i in range(n):
                 r[i] += u[i]
     if not solved:
+        if chol:  # refinement did not converge: the next CHOLESKY_SKIP calls go to the QR at once
+            skip[0] = CHOLESKY_SKIP
         for i in range(n):
             for q in range(k):
                 M[i, q] = A[i, free[q]]
@@ -318,7 +327,7 @@ def _exact_p2(A, b, lb, ub, slope, tol, sigma, lam, z, free, M, H, head, vtv, r,
 
 @njit(cache=True, fastmath=FAST)
 def _frame(A, b, lb, ub, p, tol_rel, max_iterations, lam, z, sigma, slope, grad, H, step, trial, ones, warm,
-           free, M, head, vtv, r, w, wt, u, x, prev):
+           free, M, head, vtv, r, w, wt, u, x, prev, skip):
     """One frame; returns (iterations, converged).  ``sigma`` and ``lam`` hold the answer.
     ``warm``: ``lam`` already holds a start (the previous frame's multipliers)."""
     n, m = A.shape
@@ -363,7 +372,7 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, lam, z, sigma, slope, grad,
                 # the gradient test bounds the equations' residual, not the stresses' error, which
                 # grows with the multipliers (large where reserve columns are small: 1.5e-6 N/cm2 on
                 # gait-shaped frames): the QR finish on this active set, kept where it holds
-                _exact_p2(A, b, lb, ub, slope, tol, sigma, lam, z, free, M, H, head, vtv, r, w, wt, u, x)
+                _exact_p2(A, b, lb, ub, slope, tol, sigma, lam, z, free, M, H, head, vtv, r, w, wt, u, x, skip)
             return iterations, True
         if p == 2.0:
             same = it > 0
@@ -374,7 +383,7 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, lam, z, sigma, slope, grad,
             if not same:
                 tried = False
             if (same or (warm and it == 0)) and not tried and gmax <= EXACT_TRY_REL * bmax:
-                if _exact_p2(A, b, lb, ub, slope, tol, sigma, lam, z, free, M, H, head, vtv, r, w, wt, u, x) == 2:
+                if _exact_p2(A, b, lb, ub, slope, tol, sigma, lam, z, free, M, H, head, vtv, r, w, wt, u, x, skip) == 2:
                     return iterations, True
                 tried = True  # not again on this active set
         if p == 2.0 and gmax <= NEAR_REL * bmax:
@@ -432,6 +441,7 @@ def _chunk(A, b, lb, ub, p, tol_rel, max_iterations, warm, start, stop, sigma, l
     u = np.empty(m)
     x = np.empty(m)
     prev = np.empty(m)
+    skip = np.zeros(1, dtype=np.int64)  # calls of the exact finish left that go to its QR at once
     for f in range(start, stop):
         use = warm and f > start and conv[f - 1]
         if use and p == 2.0:
@@ -452,7 +462,7 @@ def _chunk(A, b, lb, ub, p, tol_rel, max_iterations, warm, start, stop, sigma, l
             for i in range(n):
                 bmax = max(bmax, abs(b[f, i]))
             code = _exact_p2(A[f], b[f], lb[f], ub[f], slope, tol_rel * bmax, sigma[f], lam[f], z, free, M, H,
-                             head, vtv, r, w, wt, u, x)
+                             head, vtv, r, w, wt, u, x, skip)
             if code == 2:
                 iters[f] = 0
                 conv[f] = True
@@ -461,7 +471,7 @@ def _chunk(A, b, lb, ub, p, tol_rel, max_iterations, warm, start, stop, sigma, l
                 for i in range(n):
                     lam[f, i] = r[i]
                 it, ok = _frame(A[f], b[f], lb[f], ub[f], p, tol_rel, max_iterations, lam[f], z, sigma[f], slope,
-                                grad, H, step, trial, ones, True, free, M, head, vtv, r, w, wt, u, x, prev)
+                                grad, H, step, trial, ones, True, free, M, head, vtv, r, w, wt, u, x, prev, skip)
                 if ok:
                     iters[f] = it
                     conv[f] = True
@@ -471,10 +481,10 @@ def _chunk(A, b, lb, ub, p, tol_rel, max_iterations, warm, start, stop, sigma, l
             for i in range(n):
                 lam[f, i] = lam[f - 1, i]
         it, ok = _frame(A[f], b[f], lb[f], ub[f], p, tol_rel, max_iterations, lam[f], z, sigma[f], slope,
-                        grad, H, step, trial, ones, use, free, M, head, vtv, r, w, wt, u, x, prev)
+                        grad, H, step, trial, ones, use, free, M, head, vtv, r, w, wt, u, x, prev, skip)
         if use and not ok:  # the warm start led astray (rare, p != 2): the numpy path's start
             it2, ok = _frame(A[f], b[f], lb[f], ub[f], p, tol_rel, max_iterations, lam[f], z, sigma[f], slope,
-                             grad, H, step, trial, ones, False, free, M, head, vtv, r, w, wt, u, x, prev)
+                             grad, H, step, trial, ones, False, free, M, head, vtv, r, w, wt, u, x, prev, skip)
             it += it2
         iters[f] = it
         conv[f] = ok

@@ -252,6 +252,7 @@ def _serial(A, b, lb, ub, p, tol_rel, max_iterations, warm, x, iters, conv):
     u = np.empty(m)
     xs = np.empty(m)
     prev = np.empty(m)
+    skip = np.zeros(1, dtype=np.int64)
     for f in range(frames):
         it = 0
         ok = False
@@ -267,7 +268,7 @@ def _serial(A, b, lb, ub, p, tol_rel, max_iterations, warm, x, iters, conv):
                             head, vtv, y, r, wv, nu, e, d, trial)
         if not ok:
             it2, ok2 = _dual_frame(A[f], b[f], lb[f], ub[f], 2.0, tol_rel, 100, lam, z, x[f], slope, grad, H, step,
-                                   trial_n, ones, False, free, M, head, vtv, r, wv, wt, u, xs, prev)
+                                   trial_n, ones, False, free, M, head, vtv, r, wv, wt, u, xs, prev, skip)
             it += it2
             if ok2:
                 for j in range(m):
