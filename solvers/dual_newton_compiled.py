@@ -117,6 +117,22 @@ def _psi(A, b, lb, ub, p, lam, z, sigma, slope):
 
 
 @njit(cache=True, fastmath=FAST, inline="always")
+def _cholesky_apply(L, rhs, out):
+    """Solve L L^T out = rhs with the factor :func:`_cholesky_solve` left in L's lower triangle."""
+    n = L.shape[0]
+    for i in range(n):
+        t = rhs[i]
+        for q in range(i):
+            t -= L[i, q] * out[q]
+        out[i] = t / L[i, i]
+    for i in range(n - 1, -1, -1):
+        t = out[i]
+        for q in range(i + 1, n):
+            t -= L[q, i] * out[q]
+        out[i] = t / L[i, i]
+
+
+@njit(cache=True, fastmath=FAST, inline="always")
 def _cholesky_solve(H, rhs, out):
     """Solve H out = rhs for symmetric positive definite H (lower triangle of H is
     overwritten by its factor).  Returns False when a pivot is not positive."""
@@ -134,33 +150,8 @@ def _cholesky_solve(H, rhs, out):
             for q in range(k):
                 s -= H[i, q] * H[k, q]
             H[i, k] = s / d
-    for i in range(n):
-        s = rhs[i]
-        for q in range(i):
-            s -= H[i, q] * out[q]
-        out[i] = s / H[i, i]
-    for i in range(n - 1, -1, -1):
-        s = out[i]
-        for q in range(i + 1, n):
-            s -= H[q, i] * out[q]
-        out[i] = s / H[i, i]
+    _cholesky_apply(H, rhs, out)
     return True
-
-
-@njit(cache=True, fastmath=FAST, inline="always")
-def _cholesky_apply(L, rhs, out):
-    """Solve L L^T out = rhs with the factor :func:`_cholesky_solve` left in L's lower triangle."""
-    n = L.shape[0]
-    for i in range(n):
-        t = rhs[i]
-        for q in range(i):
-            t -= L[i, q] * out[q]
-        out[i] = t / L[i, i]
-    for i in range(n - 1, -1, -1):
-        t = out[i]
-        for q in range(i + 1, n):
-            t -= L[q, i] * out[q]
-        out[i] = t / L[i, i]
 
 
 @njit(cache=True, fastmath=FAST, inline="always")

@@ -49,31 +49,30 @@ def householder(Mt, k, n, head, vtv):
 
 
 @njit(cache=True, fastmath=FAST, inline="always")
+def _reflect(Mt, k, j, head, vtv, u):
+    """u = H_j u: reflection j of :func:`householder`."""
+    v0 = head[j]
+    t = v0 * u[j]
+    for q in range(j + 1, k):
+        t += Mt[j, q] * u[q]
+    t *= 2.0 / vtv[j]
+    u[j] -= t * v0
+    for q in range(j + 1, k):
+        u[q] -= t * Mt[j, q]
+
+
+@njit(cache=True, fastmath=FAST, inline="always")
 def apply_qt(Mt, k, n, head, vtv, u):
     """u = Q^T u in place (u of length k)."""
     for j in range(n):
-        v0 = head[j]
-        t = v0 * u[j]
-        for q in range(j + 1, k):
-            t += Mt[j, q] * u[q]
-        t *= 2.0 / vtv[j]
-        u[j] -= t * v0
-        for q in range(j + 1, k):
-            u[q] -= t * Mt[j, q]
+        _reflect(Mt, k, j, head, vtv, u)
 
 
 @njit(cache=True, fastmath=FAST, inline="always")
 def apply_q(Mt, k, n, head, vtv, u):
     """u = Q u in place (the reflections applied last first)."""
     for j in range(n - 1, -1, -1):
-        v0 = head[j]
-        t = v0 * u[j]
-        for q in range(j + 1, k):
-            t += Mt[j, q] * u[q]
-        t *= 2.0 / vtv[j]
-        u[j] -= t * v0
-        for q in range(j + 1, k):
-            u[q] -= t * Mt[j, q]
+        _reflect(Mt, k, j, head, vtv, u)
 
 
 @njit(cache=True, fastmath=FAST, inline="always")
