@@ -99,11 +99,19 @@ def kkt_residual(A, sigma, lb, ub, grad, tol: Tolerances = TOLERANCES) -> np.nda
     residual is the largest of the free muscles' misfit and the sign violations of the
     bound multipliers (``grad - A^T lam`` must be >= 0 at lb and <= 0 at ub), relative to
     ``max(1, ||grad||_inf)``.  Returns (F,).
+
+    Variables that the equations alone fix (:mod:`solvers.presolve`: a gait model's pelvis
+    residuals) take no part: their stationarity always holds (``e_j = A^T v_j``: a multiplier
+    takes any gradient there), and their gradients, orders of magnitude above the muscles' at
+    p >= 3, would otherwise set the scale and let any muscle stresses pass.
     """
+    from solvers.presolve import fixed_by_equations
+
     A, sigma, grad = np.asarray(A), np.asarray(sigma), np.asarray(grad)
-    at_lb = sigma <= lb + tol.active_Ncm2
-    at_ub = (sigma >= ub - tol.active_Ncm2) & ~at_lb
-    free = ~(at_lb | at_ub)
+    fixed = fixed_by_equations(A)[0] if A.shape[0] else np.zeros(sigma.shape, dtype=bool)
+    at_lb = (sigma <= lb + tol.active_Ncm2) & ~fixed
+    at_ub = (sigma >= ub - tol.active_Ncm2) & ~at_lb & ~fixed
+    free = ~(at_lb | at_ub | fixed)
     out = np.empty(A.shape[0])
     for f in range(A.shape[0]):
         af = A[f][:, free[f]]
@@ -114,7 +122,7 @@ def kkt_residual(A, sigma, lb, ub, grad, tol: Tolerances = TOLERANCES) -> np.nda
         reduced = grad[f] - A[f].T @ lam
         worst = np.concatenate([np.abs(reduced[free[f]]), np.maximum(-reduced[at_lb[f]], 0.0),
                                 np.maximum(reduced[at_ub[f]], 0.0), [0.0]])
-        out[f] = worst.max() / max(1.0, np.abs(grad[f]).max())
+        out[f] = worst.max() / max(1.0, np.abs(grad[f, ~fixed[f]]).max(initial=0.0))
     return out
 
 

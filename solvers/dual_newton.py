@@ -234,10 +234,24 @@ def solve_dual(A, b, ub, p: float = 2.0, lb=None, compiled: bool = True):
     a frame the Newton iteration leaves unconverged (an ill-conditioned dual: columns of A whose
     scales differ by 1e4 and more) gets :func:`polish_p2` from its answer; a frame still
     unconverged then (any p) is solved by the interior point of :mod:`solvers.ipm`, claimed where
-    its KKT conditions hold."""
+    its KKT conditions hold.
+
+    For p != 2 all of it runs on the problem with the variables that the equations alone fix taken
+    out (:mod:`solvers.presolve`: a gait model's pelvis residuals), whose cost would otherwise swamp
+    every relative stopping rule at p >= 3; those frames' multipliers are NaN."""
+    from solvers.presolve import solve_presolved
+
     ub_full, lb_full = _bounds(ub, lb)
     A = np.asarray(A, dtype=float)
     b = np.asarray(b, dtype=float)
+    if p == 2:  # its active-set finish is exact whatever the cost's scale (gait10dof18musc: 1.4e-9
+        # N/cm2 from DAQP with the presolve, 2.9e-9 without), and the presolve would cost a third more
+        return _solve_exact(A, b, lb_full, ub_full, p, compiled)
+    return solve_presolved(lambda *frames: _solve_exact(*frames, p, compiled), A, b, lb_full, ub_full)
+
+
+def _solve_exact(A, b, lb_full, ub_full, p, compiled):
+    """:func:`solve_dual` on frames that the presolve has seen (bounds in full)."""
     finite = np.isfinite(A).all(axis=(1, 2)) & np.isfinite(b).all(axis=1)
     crossing = bool(np.any((lb_full < 0) & (ub_full > 0)))
     if compiled and p > 2 and (crossing or p > PRIMAL_FIRST_ABOVE_P):

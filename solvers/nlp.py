@@ -24,7 +24,7 @@ from solvers.qp import UnknownBackendError, _CvxpyDpp, judge
 NLP_BACKENDS = {
     "dual_newton": "our batched dual Newton, exact, any p > 1 (compiled for p <= 4)",
     "dual_newton_numpy": "the same iteration in numpy (the independent reference)",
-    "casadi": "CasADi + IPOPT (exact Hessian, tol 1e-10), built once, warm-started",
+    "casadi": "CasADi + IPOPT (exact Hessian, tol 1e-14, bounds not relaxed), built once, warm-started",
     "cvxpy": "cvxpy DPP problem with a power cone (Clarabel)",
 }
 
@@ -102,6 +102,17 @@ class NLPSolver:
         return Solution(sigma, statuses[0], iters, elapsed, messages[0] or message)
 
 
+#: IPOPT as a referee of the exact kernel: bounds not relaxed (its default relaxes them by 1e-8 of
+#: their size: violations of ~7e-6 N/cm²), its own gradient-based scaling off (the variables and the cost
+#: are scaled here already; on top, it left 4e-4 of the largest stress at p = 10 on gait10dof18musc),
+#: a tolerance at rounding's level and no early "acceptable" stop: at p = 10 the small stresses are set
+#: by stationarity only at the last digits of the cost's gradient (with tol 1e-12: 1.6e-3 of the largest
+#: stress from the dual Newton's answer, whose KKT residual is 1e-13; with these: 3e-5).  IPOPT then
+#: often ends on "search direction becomes too small" at the optimum: the certificate judges the point.
+IPOPT_REFEREE = {"ipopt.tol": 1e-14, "ipopt.acceptable_iter": 0, "ipopt.bound_relax_factor": 0.0,
+                 "ipopt.nlp_scaling_method": "none"}
+
+
 class _CasadiNlp:
     """IPOPT on parameters (A, b, per-variable scales), built once; ``x0`` warm start from the
     previous frame.  An independent referee of the dual Newton, so built to be exact on gait
@@ -119,17 +130,17 @@ class _CasadiNlp:
 
     def __init__(self, n: int, m: int, p: float):
         self.n, self.m, self.p = n, m, p
-        self._solvers: dict[tuple[int, ...], object] = {}
+        self._solvers: dict[tuple, object] = {}
 
-    def _solver(self, free: tuple[int, ...]):
-        """The NLP for this set of two-sided variables (built once: a problem's actuators are the
-        same on every frame).  Only those get a negative part, so that no power is ever evaluated
-        at a fixed 0, where its second derivative is infinite for p < 2."""
-        if free in self._solvers:
-            return self._solvers[free]
+    def _solver(self, n: int, m: int, free: tuple[int, ...]):
+        """The NLP of this size for this set of two-sided variables (built once: a problem's actuators
+        are the same on every frame).  Only those get a negative part, so that no power is ever
+        evaluated at a fixed 0, where its second derivative is infinite for p < 2."""
+        if (n, m, free) in self._solvers:
+            return self._solvers[n, m, free]
         import casadi as ca
 
-        n, m, p, k = self.n, self.m, self.p, len(free)
+        p, k = self.p, len(free)
         u = ca.MX.sym("u", m)  # the variables (their positive parts, where two-sided)
         v = ca.MX.sym("v", k)  # the negative parts of the two-sided ones
         par = ca.MX.sym("par", n * m + n + 2 * m)
@@ -144,14 +155,29 @@ class _CasadiNlp:
         cost = ca.dot(weight, u**p) + (ca.dot(ca.mtimes(scatter.T, weight), v**p) if k else 0)
         sigma_scaled = u - ca.mtimes(scatter, v) if k else u
         nlp = {"x": ca.vertcat(u, v), "p": par, "f": cost, "g": a_mat @ (scale * sigma_scaled) - b}
-        opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.tol": 1e-12, "ipopt.sb": "yes",
-                "ipopt.bound_relax_factor": 0.0, "ipopt.mu_strategy": "adaptive",
-                "ipopt.max_iter": 3000, "ipopt.warm_start_init_point": "yes"}
-        self._solvers[free] = ca.nlpsol("nlp_p", "ipopt", nlp, opts)
-        return self._solvers[free]
+        opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes", "ipopt.max_iter": 3000,
+                "ipopt.warm_start_init_point": "yes", "ipopt.mu_strategy": "adaptive", **IPOPT_REFEREE}
+        self._solvers[n, m, free] = ca.nlpsol("nlp_p", "ipopt", nlp, opts)
+        return self._solvers[n, m, free]
 
     def solve(self, A, b, lb, ub, x0):
-        m, p = self.m, self.p
+        """(sigma, iterations, IPOPT's success, its status) for one frame, on the problem with the
+        variables the equations alone fix taken out (:mod:`solvers.presolve`), as the dual Newton's."""
+        from solvers.presolve import solve_presolved
+
+        said = []
+
+        def one(a, b_, lo, hi, start=None):
+            sigma, iters, ok, status = self._solve(a[0], b_[0], lo[0], hi[0], None if start is None else start[0])
+            said.append(status)
+            return sigma[None], np.full((1, a.shape[1]), np.nan), np.array([iters]), np.array([ok])
+
+        start = None if x0 is None else np.asarray(x0, dtype=float)[None]
+        sigma, _, iters, ok = solve_presolved(one, A[None], b[None], lb[None], ub[None], start=start)
+        return sigma[0], int(iters[0]), bool(ok[0]), said[0] if said else "fixed by the equations alone"
+
+    def _solve(self, A, b, lb, ub, x0):
+        m, p = A.shape[1], self.p
         x_min_norm = A.T @ np.linalg.solve(A @ A.T, b)
         size = max(float(np.abs(x_min_norm).max()), 1e-9)
         bounded = np.isfinite(ub) & (ub > 0)
@@ -162,7 +188,7 @@ class _CasadiNlp:
         par = np.concatenate([A.reshape(-1, order="F"), b, scale, weight])
         lo, hi = lb / scale, ub / scale
         free = tuple(int(j) for j in np.flatnonzero(lo < 0))
-        solver = self._solver(free)
+        solver = self._solver(A.shape[0], m, free)
         lbx = np.concatenate([np.maximum(lo, 0.0), np.zeros(len(free))])
         ubx = np.concatenate([np.maximum(hi, 0.0), -lo[list(free)]])
         start = np.clip((x_min_norm if x0 is None else x0) / scale, lo, hi)

@@ -18,10 +18,10 @@ variable joins the active set), backtracking on the cost (Armijo) while the equa
 the free variables are nearly stationary, the bound variable whose multiplier has the most wrong sign is freed.
 
 A frame is claimed when the equations hold to ``tol_rel`` max(1, |b|), the KKT conditions hold
-to ``STAT_REL`` max(1, |g|) and, since that test passes trivially at large p (the reserves' gradients
-dwarf the muscles': the p = 2 optimum passes it at p = 10 on gait10dof18musc), every free
-variable's Newton step is within ``STEP_REL`` of the largest variable.  Frames not claimed go on to the
-interior point (:mod:`solvers.ipm`).
+to ``STAT_REL`` max(1, |g|) and, since that test is weak at large p (the largest gradients dwarf the
+small variables'), every free variable's Newton step is within ``STEP_REL`` of the largest variable,
+or within ``RELEASE_REL`` once ``STALL_STEPS`` steps in a row have not halved it (rounding's floor).
+Frames not claimed go on to the interior point (:mod:`solvers.ipm`).
 """
 
 from __future__ import annotations
@@ -39,8 +39,13 @@ from solvers.qr_compiled import FAST, apply_q, apply_qt, householder, solve_r, s
 #: the KKT test, solvers.base.kkt_residual).
 STEP_REL = 1e-8
 STAT_REL = 1e-10
-#: Newton steps (relative, as STEP_REL) below which the bound multipliers are trusted to free a variable.
+#: Newton steps (relative, as STEP_REL) below which the bound multipliers are trusted to free a variable,
+#: and below which a frame is also claimed once STALL_STEPS steps in a row have not halved the smallest
+#: step on its active set: rounding's floor.  At p = 10 on gait10dof18musc the stationarity of a small
+#: free variable is (A^T nu)_j, computed from multipliers at the largest gradients' scale, 1e14 times
+#: its own; the steps then wander at 1e-7-5e-6 of the largest variable, never below STEP_REL.
 RELEASE_REL = 1e-5
+STALL_STEPS = 5
 #: Floor of the Hessian's diagonal, relative to its largest entry (free variables near 0, p > 2).
 HESS_FLOOR = 1e-12
 MAX_ITERATIONS = 200
@@ -67,6 +72,8 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, x, at, g, h, dinv, free, M,
     for i in range(n):
         bmax = max(bmax, abs(b[i]))
     tol = tol_rel * bmax
+    best = np.inf  # the smallest step so far on this active set, and the steps since it halved
+    stalled = 0
     for it in range(max_iterations + 1):
         hmax = 0.0
         xmax = 0.0
@@ -143,6 +150,11 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, x, at, g, h, dinv, free, M,
         gmax = 1.0
         for j in range(m):
             gmax = max(gmax, abs(g[j]))
+        if far < 0.5 * best:
+            best = far
+            stalled = 0
+        else:
+            stalled += 1
         if far <= RELEASE_REL:
             # bound multipliers mu_j = g_j - a_j^T nu: >= 0 at lb, <= 0 at ub; the worst is freed
             pick = -1
@@ -159,8 +171,10 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, x, at, g, h, dinv, free, M,
                     pick = j
             if pick >= 0:
                 at[pick] = 0
+                best = np.inf
+                stalled = 0
                 continue
-            if far <= STEP_REL and res <= tol:
+            if (far <= STEP_REL or stalled >= STALL_STEPS) and res <= tol:
                 worst = 0.0
                 for q in range(k):
                     j = free[q]
@@ -206,6 +220,8 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, x, at, g, h, dinv, free, M,
         for j in range(m):
             x[j] += alpha * d[j]
         if block >= 0:
+            best = np.inf
+            stalled = 0
             if d[block] < 0.0:
                 x[block] = lb[block]
                 at[block] = -1

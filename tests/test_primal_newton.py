@@ -87,8 +87,11 @@ def test_solve_dual_takes_the_primal_path_with_reserves_and_leaves_no_frame():
     r = gait_frames(10, 28, 12, seed=3)
     sigma, lam, _, conv = solve_dual(r.A, r.b, r.ub, p=3.0, lb=r.lb)
     assert conv.all() and np.isnan(lam).all()  # the primal path keeps no multipliers
-    x, _, _ = primal_newton(r.A, r.b, r.lb, r.ub, 3.0)
-    np.testing.assert_array_equal(sigma, x)
+    # the same answer as the primal Newton on the whole problem, which solve_dual gives it presolved
+    # (the pelvis actuators fixed by the equations taken out): the same optimum to rounding
+    x, _, ok = primal_newton(r.A, r.b, r.lb, r.ub, 3.0)
+    assert ok.all()
+    assert np.abs(sigma - x).max() <= 1e-9 * np.abs(x).max()
 
 
 def test_an_infeasible_frame_is_not_claimed():

@@ -1,0 +1,144 @@
+"""The presolve (variables the equations alone fix) and what it is for: exact answers at large p on
+gait-shaped problems, where those variables' cost swamps every relative test."""
+
+import numpy as np
+import pytest
+
+from problems.random_frames import gait_frames, random_frames
+from solvers.base import kkt_residual
+from solvers.dual_newton import solve_dual
+from solvers.presolve import fixed_by_equations
+
+
+def grad(x, p):
+    return p * np.sign(x) * np.abs(x) ** (p - 1)
+
+
+def pelvis_frames(frames: int, seed: int, residual: float = 300.0):
+    """Gait-shaped frames whose first three equations hold the pelvis actuators alone, in exact zeros
+    (as generalised forces are written; gait_frames' accelerations M^-1 G mix the rows, which leaves
+    those actuators fixed only to rounding, 1e-16, which at 1e22 in the cost's gradient moves the
+    rounded problem's exact optimum: no referee for the physical one), and large pelvis residuals."""
+    r = gait_frames(10, 28, frames, seed=seed)
+    A = r.A.copy()
+    A[:, :3, :] = 0.0
+    for i in range(3):
+        A[:, i, 18 + i] = 0.01 * (i + 1)
+    sigma = r.sigma_feasible_Ncm2.copy()
+    sigma[:, 18:21] *= residual
+    return A, np.einsum("fnm,fm->fn", A, sigma), r.lb, r.ub
+
+
+def test_a_variable_alone_in_an_equation_is_fixed_and_the_rest_solved_analytically():
+    # x0 = 5 alone; x1 + x2 = 2 with min x1^p + x2^p: x1 = x2 = 1 for every p
+    A = np.array([[[1.0, 0.0, 0.0], [0.0, 1.0, 1.0]]])
+    b = np.array([[5.0, 2.0]])
+    fixed, value, _ = fixed_by_equations(A, b)
+    assert fixed.tolist() == [[True, False, False]]
+    assert value[0, 0] == pytest.approx(5.0, rel=1e-14)
+    for p in (1.5, 3.0, 6.0, 10.0):
+        sigma, _, _, conv = solve_dual(A, b, np.full((1, 3), np.inf), p=p, lb=np.zeros((1, 3)))
+        assert conv[0]
+        np.testing.assert_allclose(sigma[0], [5.0, 1.0, 1.0], rtol=1e-12)
+
+
+def test_fixed_variables_do_not_depend_on_how_the_rows_are_written():
+    # the row space, not the rows: mixing the equations (any invertible M) fixes the same variables
+    A = np.array([[[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 1.0, 2.0], [0.0, 0.0, 1.0, -1.0]]])
+    M = np.array([[2.0, 1.0, 0.5], [-1.0, 3.0, 1.0], [0.3, 0.2, 1.0]])
+    b = np.array([[4.0, 1.0, 0.5]])
+    f1, v1, _ = fixed_by_equations(A, b)
+    f2, v2, _ = fixed_by_equations(M @ A, (M @ b[0])[None])
+    assert f1.tolist() == f2.tolist() == [[True, False, False, False]]
+    assert v2[0, 0] == pytest.approx(4.0, rel=1e-13)
+
+
+def test_on_gait_shaped_frames_the_pelvis_actuators_are_fixed_at_every_feasible_point():
+    r = gait_frames(10, 28, 20, seed=1, pelvis=3)
+    fixed, value, _ = fixed_by_equations(r.A, r.b)
+    expected = np.zeros(28, dtype=bool)
+    expected[18:21] = True  # the three pelvis actuators: the pelvis rows have no muscle
+    assert (fixed == expected).all()
+    # every feasible point has these values: the generator's own feasible stresses too
+    truth = r.sigma_feasible_Ncm2[:, 18:21]
+    assert np.abs(value[:, 18:21] - truth).max() <= 1e-9 * np.abs(truth).max()
+
+
+def test_a_problem_without_such_variables_fixes_none():
+    r = random_frames(5, 30, 10, seed=2)
+    assert not fixed_by_equations(r.A, r.b)[0].any()
+
+
+def test_the_kkt_test_is_not_passed_by_a_point_that_is_not_the_optimum():
+    """Before the presolve the KKT scale was the fixed actuators' gradients: the p = 2 optimum passed
+    the p = 10 test on gait10dof18musc.  Now it fails it, and the p = 10 answer passes."""
+    A, b, lb, ub = pelvis_frames(10, seed=5)
+    x2, _, _, ok2 = solve_dual(A, b, ub, p=2.0, lb=lb)
+    x10, _, _, ok10 = solve_dual(A, b, ub, p=10.0, lb=lb)
+    assert ok2.all() and ok10.all()
+    assert (kkt_residual(A, x2, lb, ub, grad(x2, 10.0)) > 1e-4).all()
+    assert (kkt_residual(A, x10, lb, ub, grad(x10, 10.0)) <= 1e-9).all()
+
+
+@pytest.mark.parametrize("p", [3.0, 6.0, 10.0])
+def test_exact_on_gait_shaped_frames_against_an_extended_precision_newton(p):
+    """Our answer against Newton's method on the KKT equations of its own active set at 40 digits
+    (mpmath), with the bound multipliers' signs checked there: no rounding limits that referee."""
+    mpmath = pytest.importorskip("mpmath", reason="mpmath (the test extra) is not installed")
+    mp = mpmath.mp
+    mp.dps = 40
+    frames = pelvis_frames(4, seed=7)
+    x, _, _, conv = solve_dual(frames[0], frames[1], frames[3], p=p, lb=frames[2])
+    assert conv.all()
+    for f in range(len(x)):
+        A, b, lb, ub = (v[f] for v in frames)
+        n, m = A.shape
+        on_lb = np.isfinite(lb) & (x[f] <= lb + 1e-9)
+        on_ub = np.isfinite(ub) & (x[f] >= ub - 1e-9)
+        free = np.flatnonzero(~on_lb & ~on_ub)
+        xs = [mp.mpf(float(v)) for v in x[f]]
+        lam = [mp.mpf(0)] * n
+        Am = mp.matrix(A.tolist())
+        for _ in range(60):  # Newton on [p|x|^(p-1) sign(x) - A_F^T lam; A x - b] over (x_F, lam)
+            k = len(free)
+            J = mp.zeros(k + n, k + n)
+            F = mp.zeros(k + n, 1)
+            for q, j in enumerate(free):
+                J[q, q] = p * (p - 1) * abs(xs[j]) ** (p - 2)
+                F[q] = p * abs(xs[j]) ** (p - 1) * mp.sign(xs[j]) - sum(Am[i, j] * lam[i] for i in range(n))
+                for i in range(n):
+                    J[q, k + i] = -Am[i, j]
+                    J[k + i, q] = Am[i, j]
+            for i in range(n):
+                F[k + i] = sum(Am[i, j] * xs[j] for j in range(m)) - b[i]
+            step = mp.lu_solve(J, -F)
+            for q, j in enumerate(free):
+                xs[j] += step[q]
+            lam = [lam[i] + step[k + i] for i in range(n)]
+            if mp.norm(step) < mp.mpf(10) ** -30:
+                break
+        exact = np.array([float(v) for v in xs])
+        # the active set is right: free variables inside, bound multipliers of the right sign
+        assert (exact[free] > lb[free]).all() and (exact[free] < ub[free]).all()
+        for j in np.flatnonzero(on_lb | on_ub):
+            mu = p * abs(xs[j]) ** (p - 1) * mp.sign(xs[j]) - sum(Am[i, j] * lam[i] for i in range(n))
+            assert (mu >= 0) if on_lb[j] else (mu <= 0)
+        assert np.abs(x[f] - exact).max() <= 1e-6 * np.abs(exact[:18]).max()
+
+
+def test_casadi_agrees_on_gait_shaped_frames_at_large_p():
+    pytest.importorskip("casadi", reason="casadi is not installed")
+    from solvers.nlp import NLPSolver
+
+    A, b, lb, ub = pelvis_frames(8, seed=9)
+    for p in (6.0, 10.0):
+        ours, _, _, conv = solve_dual(A, b, ub, p=p, lb=lb)
+        ref = NLPSolver(p=p, backend="casadi")
+        ref.setup(10, 28)
+        theirs = ref.solve_frames(A, b, lb, ub)
+        solved = np.array([s.value == "solved" for s in theirs.status])
+        assert conv.all() and solved.all()
+        muscles = np.abs(ours[:, :18]).max()
+        assert np.abs(ours - theirs.sigma_Ncm2)[:, :18].max() <= 1e-4 * muscles
+        cost = (np.abs(ours) ** p).sum(axis=1)
+        assert np.abs((np.abs(theirs.sigma_Ncm2) ** p).sum(axis=1) / cost - 1).max() <= 1e-6
