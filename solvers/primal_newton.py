@@ -46,8 +46,10 @@ STAT_REL = 1e-10
 #: its own; the steps then wander at 1e-7-5e-6 of the largest variable, never below STEP_REL.
 RELEASE_REL = 1e-5
 STALL_STEPS = 5
-#: Floor of the Hessian's diagonal, relative to its largest entry (free variables near 0, p > 2).
-HESS_FLOOR = 1e-12
+#: Floor of the Hessian's diagonal, relative to its largest entry (free variables near 0, p > 2).  At
+#: p = 10 on the salute a floor of 1e-12 (the first one) made the steps of small free stresses a
+#: gradient method's, a few per cent closer a step: 592 of 601 frames claimed, 598 with this floor.
+HESS_FLOOR = 1e-20
 MAX_ITERATIONS = 200
 #: Newton steps a warm start (the previous frame's answer) gets before the frame's own start.
 WARM_ITERATIONS = 30
