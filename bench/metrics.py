@@ -333,23 +333,59 @@ def certificate(ctx: Scoring) -> dict:
     return out
 
 
+def own_criterion_p(case) -> float:
+    """The exponent p of the criterion the row's method minimises exactly on the problem's own bounds
+    (qp_bounded 2, nlp_p3 3, nlp_p its criterion.p), NaN for the others."""
+    solver = getattr(case, "solver", None)
+    if solver == "qp_bounded":
+        return 2.0
+    if solver == "nlp_p3":
+        return 3.0
+    if solver == "nlp_p":
+        from solvers.static_methods import CriterionSettings
+
+        return float(dict(case.params).get("criterion.p", CriterionSettings().p))
+    return float("nan")
+
+
+def _kkt_at(ctx: Scoring, p: float) -> np.ndarray:
+    run, solved = ctx.run, ctx.solved
+    res = np.full(run.n_frames, np.nan)
+    if solved.any():
+        s_ok = np.nan_to_num(ctx.sigma)[solved]
+        res[solved] = kkt_residual(run.faced.A[solved], s_ok, run.lb[solved], run.ub[solved],
+                                   p * np.sign(s_ok) * np.abs(s_ok) ** (p - 1))
+    return res
+
+
 @metric("kkt", columns={
     "kkt_p2_max": "largest stationarity residual of the bounded p = 2 problem at the row's stresses, over "
                   "certified frames (0 at its optimum)",
-    "kkt_p3_max": "as kkt_p2_max for p = 3"})
+    "kkt_p3_max": "as kkt_p2_max for p = 3",
+    "kkt_p": "the exponent of the criterion the row's method minimises (qp_bounded 2, nlp_p3 3, nlp_p its "
+             "criterion.p; empty for the others)",
+    "kkt_p_max": "as kkt_p2_max for the row's own criterion kkt_p: at most 1e-9 where the answer is its exact "
+                 "optimum (stationarity and the bound multipliers' signs, relative to max(1, |grad f|) over the "
+                 "variables the equations do not fix)",
+    "kkt_p_frames_over_1e-9": "certified frames whose kkt_p residual exceeds 1e-9"})
 def kkt(ctx: Scoring) -> dict:
-    run, solved = ctx.run, ctx.solved
-    sig0 = np.nan_to_num(ctx.sigma)
     out = {}
     for p in CRITERIA:
-        res = np.full(run.n_frames, np.nan)
-        if solved.any():
-            s_ok = sig0[solved]
-            res[solved] = kkt_residual(run.faced.A[solved], s_ok, run.lb[solved], run.ub[solved],
-                                       p * np.abs(s_ok) ** (p - 1))
-        ctx.frames[f"kkt_p{p}"] = res
+        ctx.frames[f"kkt_p{p}"] = _kkt_at(ctx, p)
         out[f"kkt_p{p}_max"] = ctx.worst(f"kkt_p{p}")
+    own = own_criterion_p(ctx.case)
+    out["kkt_p"] = own
+    if np.isfinite(own):
+        ctx.frames["kkt_p"] = ctx.frames[f"kkt_p{int(own)}"] if own in CRITERIA else _kkt_at(ctx, own)
+        out["kkt_p_max"] = ctx.worst("kkt_p")
+        out["kkt_p_frames_over_1e-9"] = int(np.sum(ctx.frames["kkt_p"] > KKT_OPTIMAL))
+    else:
+        out["kkt_p_max"], out["kkt_p_frames_over_1e-9"] = np.nan, np.nan
     return out
+
+
+#: The KKT residual at or below which an answer counts as its criterion's exact optimum (issue 25).
+KKT_OPTIMAL = 1e-9
 
 
 def _error_columns(dofs) -> dict[str, str]:
