@@ -97,16 +97,18 @@ def _best_per_p(g: pd.DataFrame) -> pd.DataFrame:
     return order.groupby("p", sort=True).head(1).drop(columns="_rank")
 
 
-def _agreement(out: Path, g: pd.DataFrame, p: float) -> float | None:
-    """Largest |sigma difference| (N/cm^2) between the backends at this p, on frames all certified."""
+def _agreement(out: Path, g: pd.DataFrame, p: float) -> tuple[float | None, float | None]:
+    """Largest |sigma difference| (N/cm^2) between the backends at this p, on frames all certified,
+    and that difference over the largest stress on those frames."""
     rows = g[(g["p"] == p) & g["status"].isin(["ok", "partial"])]
     if len(rows) < 2:
-        return None
+        return None, None
     runs = [(_stresses(out, cid), _active_sets(out, cid, 0.0)[2]) for cid in rows["case_id"]]
     both = np.logical_and.reduce([ok for _, ok in runs])
     if not both.any():
-        return None
-    return float(max(np.abs(s[both] - runs[0][0][both]).max() for s, _ in runs[1:]))
+        return None, None
+    diff = float(max(np.abs(s[both] - runs[0][0][both]).max() for s, _ in runs[1:]))
+    return diff, diff / max(float(np.abs(runs[0][0][both]).max()), 1e-300)
 
 
 def _max_stress_Ncm2() -> float:
@@ -124,12 +126,15 @@ def read_p(out: Path, summary: pd.DataFrame, threshold: float) -> list[str]:
              f"model's σ_max). Every exponent solved exactly by "
              f"nlp_p with each backend ({backends}); per problem and p the table reads the backend with the "
              "most certified frames, and only on certified frames. *Backends agree*: the largest stress "
-             "difference between the backends on the frames both certified. *C_p*: eq. (1), (Σ|σ|^p)^(1/p), "
-             "over the muscles, mean over certified frames.", "",
+             "difference between the backends on the frames both certified, in N/cm² and over the largest "
+             "stress there (the goal: 1e-4). *KKT*: the largest KKT residual at the row's p per backend "
+             "(`kkt_p_max`; 1e-9 and below: the exact optimum), and its frames above 1e-9. *C_p*: eq. (1), "
+             "(Σ|σ|^p)^(1/p), over the muscles, mean over certified frames.", "",
              "| problem | p | backend | status | certified frames (per backend) | backends agree (N/cm²) "
+             "| / largest stress | KKT (per backend: max, frames > 1e-9) "
              "| C_p (mean, N/cm²) | active (mean) | muscles that differ from p = 2, per frame (mean) "
              "| frames with a different active set | muscles most often added or dropped |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     headline = []
     for prob, g in rows.groupby("problem", sort=False):
         best = _best_per_p(g)
@@ -146,10 +151,13 @@ def read_p(out: Path, summary: pd.DataFrame, threshold: float) -> list[str]:
             top = ", ".join(f"{names[j]} ({int(counts[j])})" for j in np.argsort(-counts)[:3] if counts[j] > 0)
             per_backend = ", ".join(f"{b.backend} {int(b.frames_solved) if b.frames_solved == b.frames_solved else 0}"
                                     for b in g[g["p"] == r.p].itertuples())
+            kkt = "; ".join(f"{b['backend']} {_fmt(b.get('kkt_p_max'), 2)}, {_fmt(b.get('kkt_p_frames_over_1e-9'))}"
+                            for b in g[g["p"] == r.p].to_dict("records"))
             stress = _stresses(out, r.case_id)[solved]  # its own criterion, eq. (1), on certified frames
             c_p = float(np.mean(np.sum(np.abs(stress) ** r.p, axis=1) ** (1.0 / r.p))) if len(stress) else None
+            agree, agree_rel = _agreement(out, g, r.p)
             lines.append(f"| {prob} | {r.p:g} | {r.backend} | {r.status} | {int(r.frames_solved)}/{int(r.frames)} "
-                         f"({per_backend}) | {_fmt(_agreement(out, g, r.p), 2)} | {_fmt(c_p)} | "
+                         f"({per_backend}) | {_fmt(agree, 2)} | {_fmt(agree_rel, 2)} | {kkt} | {_fmt(c_p)} | "
                          f"{_fmt(r.active_mean)} | {_fmt(diff.sum(axis=1).mean())} | "
                          f"{int(changed.sum())} / {int(ok.sum())} | {top or '-'} |")
             if prob == "salute":

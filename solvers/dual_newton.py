@@ -223,8 +223,11 @@ def _primal_on(A, b, lb, ub, p, frames, sigma, lam, iters, conv) -> None:
     iters[frames] = iters[frames] + more
 
 
-def solve_dual(A, b, ub, p: float = 2.0, lb=None, compiled: bool = True):
-    """The exact batched solve every caller uses.  For p > 2 (``compiled``) the compiled active-set
+def solve_dual(A, b, ub, p: float = 2.0, lb=None, compiled: bool = True, weights=None):
+    """The exact batched solve every caller uses: min sum_j w_j |sigma_j|^p (``weights`` w > 0, (m,) or
+    (F, m); None: 1, the stress criteria) s.t. A sigma = b, lb <= sigma <= ub.  Weights are a change of
+    variables, ``y = w^(1/p) sigma`` (columns of A divided, bounds multiplied by w^(1/p)): exact, so
+    every kernel below takes them (w = 1/ub^p: the activation criterion of SO with physiology on).  For p > 2 (``compiled``) the compiled active-set
     Newton on the primal (:mod:`solvers.primal_newton`) goes first where variables cross 0 inside
     their bounds (reserves: there the dual Hessian is infinite) or p > PRIMAL_FIRST_ABOVE_P (where it
     is both faster and more exact than the dual), and the dual Newton takes what it leaves; otherwise
@@ -244,6 +247,13 @@ def solve_dual(A, b, ub, p: float = 2.0, lb=None, compiled: bool = True):
     ub_full, lb_full = _bounds(ub, lb)
     A = np.asarray(A, dtype=float)
     b = np.asarray(b, dtype=float)
+    if weights is not None:
+        w = np.broadcast_to(np.asarray(weights, dtype=float), ub_full.shape)
+        if not (np.isfinite(w).all() and (w > 0).all()):
+            raise ValueError("solve_dual: weights must be finite and > 0")
+        s = w ** (1.0 / p)
+        y, lam, iters, conv = solve_dual(A / s[:, None, :], b, ub_full * s, p, lb_full * s, compiled)
+        return y / s, lam, iters, conv
     if p == 2:  # its active-set finish is exact whatever the cost's scale (gait10dof18musc: 1.4e-9
         # N/cm2 from DAQP with the presolve, 2.9e-9 without), and the presolve would cost a third more
         return _solve_exact(A, b, lb_full, ub_full, p, compiled)

@@ -191,3 +191,18 @@ def test_cli_collocation_options_reach_the_solver(tmp_path):
     assert s["status"] == "ok" and s["frames"] == 13 and s["mesh_intervals"] == 12
     assert s["derivatives"] == "vm"
     assert s["rms_error_deg_max"] < 1e-9
+
+
+def test_kkt_p_is_the_rows_own_criterion_and_holds_at_the_exact_optimum(tmp_path):
+    cases = [Case.make("salute", "nlp_p", "dual_newton", "open_loop", {"criterion.p": 4.0}),
+             Case("salute", "qp_bounded", "dual_newton", "open_loop"),
+             Case("salute", "pinv", "numba", "open_loop")]
+    run_cases(cases, tmp_path, default_settings(), resume=False, write_stresses=False, progress=False)
+    s = pd.read_csv(tmp_path / "summary.csv").set_index("solver")
+    assert s.loc["nlp_p", "kkt_p"] == 4.0 and s.loc["qp_bounded", "kkt_p"] == 2.0
+    for exact in ("nlp_p", "qp_bounded"):
+        assert s.loc[exact, "kkt_p_max"] <= 1e-9 and s.loc[exact, "kkt_p_frames_over_1e-9"] == 0
+    assert s.loc["qp_bounded", "kkt_p_max"] == s.loc["qp_bounded", "kkt_p2_max"]
+    # the p = 4 optimum is not the p = 2 one: the test at p = 2 tells them apart
+    assert s.loc["nlp_p", "kkt_p2_max"] > 1e-6
+    assert np.isnan(s.loc["pinv", "kkt_p"])  # the note's method minimises no criterion on these bounds

@@ -142,3 +142,28 @@ def test_casadi_agrees_on_gait_shaped_frames_at_large_p():
         assert np.abs(ours - theirs.sigma_Ncm2)[:, :18].max() <= 1e-4 * muscles
         cost = (np.abs(ours) ** p).sum(axis=1)
         assert np.abs((np.abs(theirs.sigma_Ncm2) ** p).sum(axis=1) / cost - 1).max() <= 1e-6
+
+
+@pytest.mark.parametrize("p", [1.5, 2.0, 3.0, 6.0])
+def test_weights_are_exact_analytically_and_agree_with_the_interior_point(p):
+    # x1 + x2 = 1, min w1 x1^p + w2 x2^p: w1 x1^(p-1) = w2 x2^(p-1), x1 = 1 / (1 + (w1/w2)^(1/(p-1)))
+    A, b = np.array([[[1.0, 1.0]]]), np.array([[1.0]])
+    w = np.array([4.0, 1.0])
+    x, _, _, conv = solve_dual(A, b, np.full((1, 2), np.inf), p=p, lb=np.zeros((1, 2)), weights=w)
+    x1 = 1.0 / (1.0 + 4.0 ** (1.0 / (p - 1.0)))
+    assert conv[0]
+    np.testing.assert_allclose(x[0], [x1, 1.0 - x1], rtol=1e-12)
+    # gait-shaped frames, the activation criterion's weights 1/ub^p on the muscles, 1 on the actuators
+    from solvers.ipm import solve_ipm
+
+    A, b, lb, ub = pelvis_frames(6, seed=11, residual=1.0)
+    weights = np.where(np.isfinite(ub), 1.0 / np.where(np.isfinite(ub), ub, 1.0) ** p, 1.0)
+    ours, _, _, conv = solve_dual(A, b, ub, p=p, lb=lb, weights=weights)
+    assert conv.all()
+    if p <= 3:  # where the interior point converges on these weights (1/ub^6 ~ 1e-9 beside 1: it does not)
+        ref, ok, _ = solve_ipm(A, b, lb, ub, p, weights=weights)
+        both = conv & ok
+        assert both.sum() >= 4
+        assert np.abs(ours - ref)[both][:, :18].max() <= 1e-6 * np.abs(ours[:, :18]).max()
+    g = weights * p * np.sign(ours) * np.abs(ours) ** (p - 1)
+    assert (kkt_residual(A, ours, lb, ub, g) <= 1e-9).all()
