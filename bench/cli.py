@@ -368,16 +368,18 @@ def cmd_scale(args) -> int:
     gr = gait_ratios(df)
     goal = gr[(gr["n"] == GAIT_GOAL_SIZE[0]) & (gr["m"] == GAIT_GOAL_SIZE[1])
               & (gr["method"] == "qp_bounded") & (gr["backend"] == "dual_newton")] if len(gr) else gr
+    missed = 0
     for r in goal.itertuples():
-        verdict = "ok" if r.ratio_to_daqp <= GAIT_GOAL_RATIO else "missed"
+        met = r.ratio_to_daqp <= GAIT_GOAL_RATIO and r.certified_share == 1.0
+        missed += not met
         print(f"scale: gait-shaped {r.n} x {r.m}: qp_bounded[dual_newton] {1e6 * r.time_per_frame_s:.3g} us a frame, "
-              f"{r.ratio_to_daqp:.3g}x DAQP (goal <= {GAIT_GOAL_RATIO:g}x: {verdict}), "
-              f"{100 * r.certified_share:.0f} % certified")
+              f"{r.ratio_to_daqp:.3g}x DAQP, {100 * r.certified_share:.0f} % certified (goal <= {GAIT_GOAL_RATIO:g}x "
+              f"and 100 %: {'ok' if met else 'MISSED'})", file=sys.stdout if met else sys.stderr)
     bad = not_linear_in_frames(slopes(df))
     for r in bad.itertuples():
         print(f"scale: {r.method}[{r.backend}] grows with frames at slope {r.slope:.2f}, outside "
               f"{LINEAR_IN_FRAMES} (a busy machine, or a kernel that stopped being linear)", file=sys.stderr)
-    return 1 if len(bad) else 0
+    return 1 if len(bad) or missed else 0
 
 
 def cmd_sweep(args) -> int:
