@@ -227,17 +227,18 @@ def solve_dual(A, b, ub, p: float = 2.0, lb=None, compiled: bool = True, weights
     """The exact batched solve every caller uses: min sum_j w_j |sigma_j|^p (``weights`` w > 0, (m,) or
     (F, m); None: 1, the stress criteria) s.t. A sigma = b, lb <= sigma <= ub.  Weights are a change of
     variables, ``y = w^(1/p) sigma`` (columns of A divided, bounds multiplied by w^(1/p)): exact, so
-    every kernel below takes them (w = 1/ub^p: the activation criterion of SO with physiology on).  For p > 2 (``compiled``) the compiled active-set
-    Newton on the primal (:mod:`solvers.primal_newton`) goes first where variables cross 0 inside
-    their bounds (reserves: there the dual Hessian is infinite) or p > PRIMAL_FIRST_ABOVE_P (where it
-    is both faster and more exact than the dual), and the dual Newton takes what it leaves; otherwise
-    the compiled dual Newton (:mod:`solvers.dual_newton_compiled`) goes first and the primal Newton
-    takes what it leaves.  p <= 2, and ``compiled`` False (the independent reference): the dual
-    Newton alone, compiled for p <= SCALE_ABOVE_P, this module's numpy iteration above it.  At p = 2
-    a frame the Newton iteration leaves unconverged (an ill-conditioned dual: columns of A whose
-    scales differ by 1e4 and more) gets :func:`polish_p2` from its answer; a frame still
-    unconverged then (any p) is solved by the interior point of :mod:`solvers.ipm`, claimed where
-    its KKT conditions hold.
+    every kernel below takes them (w = 1/ub^p: the activation criterion of SO with physiology on).
+
+    For p > 2 (``compiled``) the compiled active-set Newton on the primal (:mod:`solvers.primal_newton`)
+    goes first where variables cross 0 inside their bounds (reserves: there the dual Hessian is
+    infinite) or p > PRIMAL_FIRST_ABOVE_P (where it is both faster and more exact than the dual), and
+    the dual Newton takes what it leaves; otherwise the compiled dual Newton
+    (:mod:`solvers.dual_newton_compiled`) goes first and the primal Newton takes what it leaves. p <= 2,
+    and ``compiled`` False (the independent reference): the dual Newton alone, compiled for p <=
+    SCALE_ABOVE_P, this module's numpy iteration above it. At p = 2 a frame the Newton iteration leaves
+    unconverged (an ill-conditioned dual: columns of A whose scales differ by 1e4 and more) gets
+    :func:`polish_p2` from its answer; a frame still unconverged then (any p) is solved by the interior
+    point of :mod:`solvers.ipm`, claimed where its KKT conditions hold.
 
     For p != 2 all of it runs on the problem with the variables that the equations alone fix taken
     out (:mod:`solvers.presolve`: a gait model's pelvis residuals), whose cost would otherwise swamp

@@ -46,6 +46,10 @@ STAT_REL = 1e-10
 #: its own; the steps then wander at 1e-7-5e-6 of the largest variable, never below STEP_REL.
 RELEASE_REL = 1e-5
 STALL_STEPS = 5
+#: A bound variable is also freed where its own stationary point is this far inside its bound (relative
+#: to the largest variable), unless its multiplier is within NOISE_REL of the largest gradient (rounding).
+RELEASE_X_REL = 1e-6
+NOISE_REL = 1e-13
 #: Floor of the Hessian's diagonal, relative to its largest entry (free variables near 0, p > 2).  At
 #: p = 10 on the salute a floor of 1e-12 (the first one) made the steps of small free stresses a
 #: gradient method's, a few per cent closer a step: 592 of 601 frames claimed, 598 with this floor.
@@ -171,6 +175,27 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, x, at, g, h, dinv, free, M,
                 if bad > most:
                     most = bad
                     pick = j
+            if pick < 0:
+                # at large p a multiplier far below the gradients' scale still moves a variable far:
+                # its own stationary point x = sign(t) (|t|/p)^(1/(p-1)), t = a_j^T nu, lies
+                # RELEASE_X_REL of the largest variable inside its bound (salute, p = 10: a stress of
+                # 0.3 N/cm2 beside 5 held at 0 with a multiplier 1e-11 of the largest gradient)
+                most = RELEASE_X_REL * max(1.0, xmax)
+                for j in range(m):
+                    if at[j] == 0 or lb[j] == ub[j]:
+                        continue
+                    t = 0.0
+                    for i in range(n):
+                        t += A[i, j] * nu[i]
+                    s = g[j] - t
+                    if (s >= 0.0 if at[j] < 0 else s <= 0.0) or abs(s) <= NOISE_REL * gmax:
+                        continue  # the right sign, or within rounding of a_j^T nu
+                    root = (abs(t) / p) ** (1.0 / (p - 1.0))
+                    root = root if t > 0.0 else -root
+                    excess = root - lb[j] if at[j] < 0 else ub[j] - root
+                    if excess > most:
+                        most = excess
+                        pick = j
             if pick >= 0:
                 at[pick] = 0
                 best = np.inf

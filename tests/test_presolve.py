@@ -80,50 +80,75 @@ def test_the_kkt_test_is_not_passed_by_a_point_that_is_not_the_optimum():
     assert (kkt_residual(A, x10, lb, ub, grad(x10, 10.0)) <= 1e-9).all()
 
 
-@pytest.mark.parametrize("p", [3.0, 6.0, 10.0])
-def test_exact_on_gait_shaped_frames_against_an_extended_precision_newton(p):
-    """Our answer against Newton's method on the KKT equations of its own active set at 40 digits
-    (mpmath), with the bound multipliers' signs checked there: no rounding limits that referee."""
+def kkt_point_at_50_digits(A, b, lb, ub, x, p):
+    """Newton's method on the KKT equations of the active set of ``x`` (on a bound within 1e-9) at 50
+    digits (mpmath): (that KKT point, whether it is the optimum: free variables inside their bounds,
+    bound multipliers of the right sign).  No rounding limits this referee."""
     mpmath = pytest.importorskip("mpmath", reason="mpmath (the test extra) is not installed")
     mp = mpmath.mp
-    mp.dps = 40
+    mp.dps = 50
+    n, m = A.shape
+    on_lb = np.isfinite(lb) & (x <= lb + 1e-9)
+    on_ub = np.isfinite(ub) & (x >= ub - 1e-9)
+    free = np.flatnonzero(~on_lb & ~on_ub)
+    xs = [mp.mpf(float(v)) for v in x]
+    lam = [mp.mpf(0)] * n
+    Am = mp.matrix(A.tolist())
+
+    def mu(j):  # the gradient less A^T lam: 0 on free variables at the KKT point
+        return p * abs(xs[j]) ** (p - 1) * mp.sign(xs[j]) - sum(Am[i, j] * lam[i] for i in range(n))
+
+    for _ in range(60):  # Newton on [mu_F; A x - b] over (x_F, lam)
+        k = len(free)
+        J = mp.zeros(k + n, k + n)
+        F = mp.zeros(k + n, 1)
+        for q, j in enumerate(free):
+            J[q, q] = p * (p - 1) * abs(xs[j]) ** (p - 2)
+            F[q] = mu(j)
+            for i in range(n):
+                J[q, k + i] = -Am[i, j]
+                J[k + i, q] = Am[i, j]
+        for i in range(n):
+            F[k + i] = sum(Am[i, j] * xs[j] for j in range(m)) - b[i]
+        step = mp.lu_solve(J, -F)
+        for q, j in enumerate(free):
+            xs[j] += step[q]
+        lam = [lam[i] + step[k + i] for i in range(n)]
+        if mp.norm(step) < mp.mpf(10) ** -35:
+            break
+    exact = np.array([float(v) for v in xs])
+    optimal = bool((exact[free] > lb[free]).all() and (exact[free] < ub[free]).all()
+                   and all((mu(j) >= 0) if on_lb[j] else (mu(j) <= 0) for j in np.flatnonzero(on_lb | on_ub)))
+    return exact, optimal
+
+
+@pytest.mark.parametrize("p", [3.0, 6.0, 10.0])
+def test_exact_on_gait_shaped_frames_against_an_extended_precision_newton(p):
     frames = pelvis_frames(4, seed=7)
     x, _, _, conv = solve_dual(frames[0], frames[1], frames[3], p=p, lb=frames[2])
     assert conv.all()
     for f in range(len(x)):
-        A, b, lb, ub = (v[f] for v in frames)
-        n, m = A.shape
-        on_lb = np.isfinite(lb) & (x[f] <= lb + 1e-9)
-        on_ub = np.isfinite(ub) & (x[f] >= ub - 1e-9)
-        free = np.flatnonzero(~on_lb & ~on_ub)
-        xs = [mp.mpf(float(v)) for v in x[f]]
-        lam = [mp.mpf(0)] * n
-        Am = mp.matrix(A.tolist())
-        for _ in range(60):  # Newton on [p|x|^(p-1) sign(x) - A_F^T lam; A x - b] over (x_F, lam)
-            k = len(free)
-            J = mp.zeros(k + n, k + n)
-            F = mp.zeros(k + n, 1)
-            for q, j in enumerate(free):
-                J[q, q] = p * (p - 1) * abs(xs[j]) ** (p - 2)
-                F[q] = p * abs(xs[j]) ** (p - 1) * mp.sign(xs[j]) - sum(Am[i, j] * lam[i] for i in range(n))
-                for i in range(n):
-                    J[q, k + i] = -Am[i, j]
-                    J[k + i, q] = Am[i, j]
-            for i in range(n):
-                F[k + i] = sum(Am[i, j] * xs[j] for j in range(m)) - b[i]
-            step = mp.lu_solve(J, -F)
-            for q, j in enumerate(free):
-                xs[j] += step[q]
-            lam = [lam[i] + step[k + i] for i in range(n)]
-            if mp.norm(step) < mp.mpf(10) ** -30:
-                break
-        exact = np.array([float(v) for v in xs])
-        # the active set is right: free variables inside, bound multipliers of the right sign
-        assert (exact[free] > lb[free]).all() and (exact[free] < ub[free]).all()
-        for j in np.flatnonzero(on_lb | on_ub):
-            mu = p * abs(xs[j]) ** (p - 1) * mp.sign(xs[j]) - sum(Am[i, j] * lam[i] for i in range(n))
-            assert (mu >= 0) if on_lb[j] else (mu <= 0)
+        exact, optimal = kkt_point_at_50_digits(*(v[f] for v in frames), x[f], p)
+        assert optimal
         assert np.abs(x[f] - exact).max() <= 1e-6 * np.abs(exact[:18]).max()
+
+
+def test_exact_on_the_salute_at_p_6_where_ipopt_is_not():
+    """salute_loaded at p = 6: frames where IPOPT's answer is 2.7e-3 of the largest stress from the
+    50-digit KKT point of its own active set, which is not the optimum there (a bound multiplier of the
+    wrong sign); ours is the optimum to 1e-7.  A muscle held at 0 by a multiplier 1e-11 of the largest
+    gradient is freed by where its own stationary point lies (solvers/primal_newton.py)."""
+    from problems.registry import get_problem
+
+    fs = get_problem("salute_loaded").frames()
+    pick = [64, 195, 536]
+    A, b, lb, ub = fs.A[pick], fs.b[pick], fs.lb[pick], fs.ub[pick]
+    x, _, _, conv = solve_dual(A, b, ub, p=6.0, lb=lb)
+    assert conv.all()
+    for f in range(len(pick)):
+        exact, optimal = kkt_point_at_50_digits(A[f], b[f], lb[f], ub[f], x[f], 6.0)
+        assert optimal
+        assert np.abs(x[f] - exact).max() <= 1e-7 * np.abs(exact).max()
 
 
 def test_casadi_agrees_on_gait_shaped_frames_at_large_p():
