@@ -99,6 +99,8 @@ def _reduce(A, b, fixed_idx, keep_idx, value, v, Ar, br):
     vtv = np.empty(k)
     T = np.empty((r, n))  # T^T, rows contiguous
     u = np.empty(n)
+    kept = keep_idx.shape[0]
+    Ak = np.empty((n, kept))
     for f in range(F):
         for c in range(k):
             for i in range(n):
@@ -113,17 +115,20 @@ def _reduce(A, b, fixed_idx, keep_idx, value, v, Ar, br):
             for c in range(k):
                 t -= A[f, i, fixed_idx[c]] * value[f, fixed_idx[c]]
             u[i] = t
+        for q in range(n):  # the kept columns, gathered once into contiguous rows
+            for c in range(kept):
+                Ak[q, c] = A[f, q, keep_idx[c]]
         for i in range(r):
             t = 0.0
             for q in range(n):
                 t += T[i, q] * u[q]
             br[f, i] = t
-            for c in range(keep_idx.shape[0]):
-                Ar[f, i, c] = 0.0
+            row = Ar[f, i]
+            row[:] = 0.0
             for q in range(n):
                 tq = T[i, q]
-                for c in range(keep_idx.shape[0]):
-                    Ar[f, i, c] += tq * A[f, q, keep_idx[c]]
+                for c in range(kept):
+                    row[c] += tq * Ak[q, c]
 
 
 def fixed_by_equations(A: np.ndarray, b: np.ndarray | None = None):
