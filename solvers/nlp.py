@@ -51,6 +51,10 @@ class NLPSolver:
             from solvers.primal_newton import warm_up as warm_up_primal
 
             warm_up_primal(n, m, self.p)
+        if self.p != 2.0 and self.backend in ("dual_newton", "dual_newton_numpy") or self.backend == "casadi":
+            from solvers.presolve import warm_up as warm_up_presolve
+
+            warm_up_presolve()
         if self.backend == "casadi":
             self._impl = _CasadiNlp(n, m, self.p)
         elif self.backend == "cvxpy":

@@ -206,3 +206,21 @@ def solve_presolved(solve, A, b, lb, ub, start=None):
         out[:, keep_idx] = s
         sigma[frames], iters[frames], conv[frames] = out, i_, c_ & inside
     return sigma, lam, iters, conv
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) both kernels, on a frame that fixes a variable, so that
+    this counts as a solver's setup, not as its solve time."""
+    import sys
+
+    from solvers.jit_cache import healed
+
+    A = np.array([[[1.0, 0.0, 0.0], [0.0, 1.0, 1.0]]])
+    b = np.array([[5.0, 2.0]])
+
+    def solve(a, b_, lo, hi):  # any answer of the reduced frames' shapes: only the kernels matter here
+        frames, rows, cols = a.shape
+        return np.zeros((frames, cols)), np.zeros((frames, rows)), np.zeros(frames, dtype=np.int64), np.ones(
+            frames, dtype=bool)
+
+    healed(sys.modules[__name__], lambda: solve_presolved(solve, A, b, np.zeros((1, 3)), np.full((1, 3), np.inf)))
