@@ -192,3 +192,18 @@ def test_weights_are_exact_analytically_and_agree_with_the_interior_point(p):
         assert np.abs(ours - ref)[both][:, :18].max() <= 1e-6 * np.abs(ours[:, :18]).max()
     g = weights * p * np.sign(ours) * np.abs(ours) ** (p - 1)
     assert (kkt_residual(A, ours, lb, ub, g) <= 1e-9).all()
+
+
+def test_setup_compiles_the_presolve_for_the_types_a_solve_uses():
+    """Compilation is setup (time_setup_s), never the solve: after NLPSolver.setup a solve of
+    gait-shaped frames adds no signature to the presolve's kernels."""
+    from solvers import presolve
+    from solvers.nlp import NLPSolver
+
+    solver = NLPSolver(p=3.0, backend="dual_newton")
+    solver.setup(10, 28)
+    before = {k: list(getattr(presolve, k).signatures) for k in ("_fixed", "_reduce")}
+    assert all(before.values())
+    A, b, lb, ub = pelvis_frames(3, seed=2)
+    solver.solve_frames(A, b, lb, ub)
+    assert {k: list(getattr(presolve, k).signatures) for k in ("_fixed", "_reduce")} == before
