@@ -3,7 +3,7 @@
 On a gait model with residual actuators the pelvis's residual forces and a reserve on a joint no
 muscle crosses (gait10dof18musc: FX, FY, MZ and the lumbar reserve) are fixed by ``A x = b`` alone:
 every feasible ``x`` has the same value there.  They stay in the cost, and at p >= 3 they dominate it
-(a lumbar reserve of 1100 N m against muscle stresses of 10 N/cm²: 1100^6 against 10^6), so that
+(a lumbar reserve variable of 1100 against muscle stresses of 10 N/cm²: 1100^6 against 10^6), so that
 every relative test - a solver's own stopping rule, the KKT certificate's max(1, |grad f|) - is then
 a test on the fixed variables only, and the muscles, which are what a study reads, go unresolved
 (on gait10dof18musc at p = 6 two exact backends that both passed the old test differed by 9 N/cm²).
