@@ -12,6 +12,7 @@ from enum import Enum
 import numpy as np
 
 from problems.errors import UsageError
+from solvers.arrays import writable  # noqa: F401  (re-exported: the kernels' callers import it from here)
 
 
 class UnknownBackendError(UsageError):
@@ -133,11 +134,3 @@ def certify(A, b, lb, ub, sigma, tol: Tolerances = TOLERANCES):
     scale = np.maximum(1.0, np.max(np.abs(b), axis=1))
     ok = np.isfinite(res) & (res <= tol.residual_rel * scale) & (viol <= tol.bound_Ncm2)
     return res, viol, ok
-
-
-def writable(x) -> np.ndarray:
-    """``x`` as a C-contiguous float64 array that is writable: numba compiles a read-only array (a
-    problem's cached frames) as another type, so every mix of read-only inputs would be compiled
-    again on a new machine; a copy of a read-only input costs microseconds."""
-    x = np.ascontiguousarray(x, dtype=float)
-    return x if x.flags.writeable else x.copy()

@@ -30,7 +30,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from solvers.base import writable
+from solvers.arrays import writable
 from solvers.qr_compiled import FAST, apply_q, householder, solve_r
 
 #: A variable is fixed by the equations where 1 - h_j is at most this (h_j its leverage; exactly 1
