@@ -54,6 +54,7 @@ NOISE_REL = 1e-13
 #: p = 10 on the salute a floor of 1e-12 (the first one) made the steps of small free stresses a
 #: gradient method's, a few per cent closer a step: 592 of 601 frames claimed, 598 with this floor.
 HESS_FLOOR = 1e-20
+EPS = np.finfo(np.float64).eps
 MAX_ITERATIONS = 200
 #: Newton steps a warm start (the previous frame's answer) gets before the frame's own start.
 WARM_ITERATIONS = 30
@@ -151,8 +152,15 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, x, at, g, h, dinv, free, M,
             j = free[q]
             step_opt = dinv[q] * e[q]
             d[j] = step_opt + dinv[q] * trial[q]
-            far = max(far, abs(step_opt))
-        far /= max(1.0, xmax)
+            # the step that rounding alone makes: the error bound of g_j - a_j^T nu, (n + 2) eps
+            # sum |terms|, over the Hessian.  At large p a small free variable's Hessian is so small
+            # that this is its whole step (salute, p = 10: 1e-4-1e-3 of the largest stress)
+            s = abs(g[j])
+            for i in range(n):
+                s += abs(A[i, j] * nu[i])
+            noise = (n + 2.0) * EPS * s * dinv[q] * dinv[q]
+            far = max(far, abs(step_opt) - noise)
+        far = max(far, 0.0) / max(1.0, xmax)
         gmax = 1.0
         for j in range(m):
             gmax = max(gmax, abs(g[j]))

@@ -80,17 +80,14 @@ def test_the_kkt_test_is_not_passed_by_a_point_that_is_not_the_optimum():
     assert (kkt_residual(A, x10, lb, ub, grad(x10, 10.0)) <= 1e-9).all()
 
 
-def kkt_point_at_50_digits(A, b, lb, ub, x, p):
-    """Newton's method on the KKT equations of the active set of ``x`` (on a bound within 1e-9) at 50
-    digits (mpmath): (that KKT point, whether it is the optimum: free variables inside their bounds,
-    bound multipliers of the right sign).  No rounding limits this referee."""
+def _kkt_at_50_digits(A, b, x, free, p):
+    """Newton's method on the KKT equations with the variables ``free`` free and the rest held where
+    ``x`` has them, at 50 digits (mpmath): (that KKT point, the bound multipliers ``grad - A^T lam``
+    at it, both rounded to double).  No rounding limits this referee."""
     mpmath = pytest.importorskip("mpmath", reason="mpmath (the test extra) is not installed")
     mp = mpmath.mp
     mp.dps = 50
     n, m = A.shape
-    on_lb = np.isfinite(lb) & (x <= lb + 1e-9)
-    on_ub = np.isfinite(ub) & (x >= ub - 1e-9)
-    free = np.flatnonzero(~on_lb & ~on_ub)
     xs = [mp.mpf(float(v)) for v in x]
     lam = [mp.mpf(0)] * n
     Am = mp.matrix(A.tolist())
@@ -98,8 +95,8 @@ def kkt_point_at_50_digits(A, b, lb, ub, x, p):
     def mu(j):  # the gradient less A^T lam: 0 on free variables at the KKT point
         return p * abs(xs[j]) ** (p - 1) * mp.sign(xs[j]) - sum(Am[i, j] * lam[i] for i in range(n))
 
-    for _ in range(60):  # Newton on [mu_F; A x - b] over (x_F, lam)
-        k = len(free)
+    k = len(free)
+    for _ in range(400):  # Newton on [mu_F; A x - b] over (x_F, lam); linear where x_j -> 0 at p > 2
         J = mp.zeros(k + n, k + n)
         F = mp.zeros(k + n, 1)
         for q, j in enumerate(free):
@@ -116,10 +113,54 @@ def kkt_point_at_50_digits(A, b, lb, ub, x, p):
         lam = [lam[i] + step[k + i] for i in range(n)]
         if mp.norm(step) < mp.mpf(10) ** -35:
             break
-    exact = np.array([float(v) for v in xs])
+    return np.array([float(v) for v in xs]), np.array([float(mu(j)) for j in range(m)])
+
+
+def kkt_point_at_50_digits(A, b, lb, ub, x, p):
+    """The KKT point of the active set of ``x`` (on a bound within 1e-9) at 50 digits: (that point,
+    whether it is the optimum: free variables inside their bounds, bound multipliers of the right
+    sign, both decided at 50 digits)."""
+    on_lb = np.isfinite(lb) & (x <= lb + 1e-9)
+    on_ub = np.isfinite(ub) & (x >= ub - 1e-9)
+    free = np.flatnonzero(~on_lb & ~on_ub)
+    exact, mu = _kkt_at_50_digits(A, b, x, free, p)
     optimal = bool((exact[free] > lb[free]).all() and (exact[free] < ub[free]).all()
-                   and all((mu(j) >= 0) if on_lb[j] else (mu(j) <= 0) for j in np.flatnonzero(on_lb | on_ub)))
+                   and (mu[on_lb] >= 0).all() and (mu[on_ub] <= 0).all())
     return exact, optimal
+
+
+def optimum_at_50_digits(A, b, lb, ub, x, p, changes: int = 60):
+    """The optimum itself at 50 digits, by a primal active-set method from the feasible point ``x``
+    and its active set: the KKT point of the active set (:func:`_kkt_at_50_digits`); if a free
+    variable lies past a bound there, the step toward it stops at the first bound (that variable
+    joins the active set: convexity, the cost falls); else the bound variable whose multiplier has the
+    most wrong sign is freed; until every sign is right (strictly convex: then it is the optimum)."""
+    point = np.clip(np.asarray(x, float), lb, ub)
+    on_lb = np.isfinite(lb) & (point <= lb + 1e-9)
+    on_ub = np.isfinite(ub) & (point >= ub - 1e-9) & ~on_lb
+    point[on_lb], point[on_ub] = lb[on_lb], ub[on_ub]
+    for _ in range(changes):
+        free = np.flatnonzero(~on_lb & ~on_ub)
+        exact, mu = _kkt_at_50_digits(A, b, point, free, p)
+        d = exact - point
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.where(d < 0, (lb - point) / d, np.where(d > 0, (ub - point) / d, np.inf))
+        ratio[~(~on_lb & ~on_ub)] = np.inf
+        j = int(np.argmin(ratio))
+        if ratio[j] < 1.0:
+            point = point + max(ratio[j], 0.0) * d
+            if d[j] < 0:
+                on_lb[j], point[j] = True, lb[j]
+            else:
+                on_ub[j], point[j] = True, ub[j]
+            continue
+        point = exact
+        wrong = np.where(on_lb, -mu, np.where(on_ub, mu, -np.inf))
+        j = int(np.argmax(wrong))
+        if wrong[j] <= 0:
+            return exact
+        on_lb[j] = on_ub[j] = False
+    raise AssertionError(f"no optimum within {changes} active-set changes")
 
 
 @pytest.mark.parametrize("p", [3.0, 6.0, 10.0])
@@ -207,3 +248,44 @@ def test_setup_compiles_the_presolve_for_the_types_a_solve_uses():
     A, b, lb, ub = pelvis_frames(3, seed=2)
     solver.solve_frames(A, b, lb, ub)
     assert {k: list(getattr(presolve, k).signatures) for k in ("_fixed", "_reduce")} == before
+
+
+def test_salute_at_p_10_every_frame_is_claimed_and_a_kkt_point():
+    """Frames 413-415 of the salute at p = 10 were never claimed: small free stresses whose Hessian is
+    ~1e-16 of the largest, so that the Newton steps rounding alone makes (1e-4-1e-3 of the largest
+    stress) kept them from the step test.  The claim now discounts that step (solvers/primal_newton.py)."""
+    from problems.registry import get_problem
+    from solvers.base import kkt_residual
+
+    fs = get_problem("salute").frames()
+    x, _, _, conv = solve_dual(fs.A, fs.b, fs.ub, p=10.0, lb=fs.lb)
+    assert conv.all()
+    kkt = kkt_residual(fs.A, x, fs.lb, fs.ub, grad(x, 10.0))
+    assert kkt.max() <= 1e-9
+    assert np.abs(np.einsum("fij,fj->fi", fs.A, x) - fs.b).max() <= 1e-9 * max(1.0, np.abs(fs.b).max())
+
+
+def test_at_p_10_the_optimum_itself_moves_a_hundredth_when_a_moves_one_ulp():
+    """Why no method can agree to 1e-4 of the largest stress at p = 10 on the held salute: the exact
+    (50-digit) optimum of A moves by more than 1e-3 of the largest stress when each entry of A moves by
+    one unit in the last place (a stress near 0 is (a_j^T lam / p)^(1/9): a relative change of 1e-16
+    there is 1e-16^(1/9) ~ 2e-2).  At p = 6 on a frame of the salute_loaded the same perturbation moves it
+    by less than 1e-12, and ours is that optimum to 1e-12."""
+    from problems.registry import get_problem
+
+    eps = np.finfo(float).eps
+    rng = np.random.default_rng(1)
+    for name, f, p, moves in (("salute", 240, 10.0, True), ("salute_loaded", 300, 6.0, False)):
+        fs = get_problem(name).frames()
+        A, b, lb, ub = fs.A[f], fs.b[f], fs.lb[f], fs.ub[f]
+        x = solve_dual(A[None], b[None], ub[None], p=p, lb=lb[None])[0][0]
+        exact = optimum_at_50_digits(A, b, lb, ub, x, p)
+        top = np.abs(exact).max()
+        Ap = A * (1.0 + eps * rng.choice([-1.0, 1.0], A.shape))
+        moved = optimum_at_50_digits(Ap, b, lb, ub, exact, p)
+        shift = np.abs(moved - exact).max() / top
+        if moves:
+            assert shift > 1e-3
+        else:
+            assert shift < 1e-12
+            assert np.abs(x - exact).max() <= 1e-12 * top
