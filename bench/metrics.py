@@ -348,13 +348,13 @@ def own_criterion_p(case) -> float:
     return float("nan")
 
 
-def _kkt_at(ctx: Scoring, p: float) -> np.ndarray:
+def _kkt_at(ctx: Scoring, p: float, fixed) -> np.ndarray:
     run, solved = ctx.run, ctx.solved
     res = np.full(run.n_frames, np.nan)
     if solved.any():
         s_ok = np.nan_to_num(ctx.sigma)[solved]
         res[solved] = kkt_residual(run.faced.A[solved], s_ok, run.lb[solved], run.ub[solved],
-                                   p * np.sign(s_ok) * np.abs(s_ok) ** (p - 1))
+                                   p * np.sign(s_ok) * np.abs(s_ok) ** (p - 1), fixed=fixed)
     return res
 
 
@@ -369,14 +369,18 @@ def _kkt_at(ctx: Scoring, p: float) -> np.ndarray:
                  "variables the equations do not fix)",
     "kkt_p_frames_over_1e-9": "certified frames whose kkt_p residual exceeds 1e-9"})
 def kkt(ctx: Scoring) -> dict:
+    from solvers.presolve import fixed_by_equations
+
     out = {}
+    solved = ctx.solved
+    fixed = fixed_by_equations(ctx.run.faced.A[solved])[0] if solved.any() else None  # once, for every p
     for p in CRITERIA:
-        ctx.frames[f"kkt_p{p}"] = _kkt_at(ctx, p)
+        ctx.frames[f"kkt_p{p}"] = _kkt_at(ctx, p, fixed)
         out[f"kkt_p{p}_max"] = ctx.worst(f"kkt_p{p}")
     own = own_criterion_p(ctx.case)
     out["kkt_p"] = own
     if np.isfinite(own):
-        ctx.frames["kkt_p"] = ctx.frames[f"kkt_p{int(own)}"] if own in CRITERIA else _kkt_at(ctx, own)
+        ctx.frames["kkt_p"] = ctx.frames[f"kkt_p{int(own)}"] if own in CRITERIA else _kkt_at(ctx, own, fixed)
         out["kkt_p_max"] = ctx.worst("kkt_p")
         out["kkt_p_frames_over_1e-9"] = int(np.sum(ctx.frames["kkt_p"] > KKT_OPTIMAL))
     else:

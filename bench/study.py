@@ -97,18 +97,24 @@ def _best_per_p(g: pd.DataFrame) -> pd.DataFrame:
     return order.groupby("p", sort=True).head(1).drop(columns="_rank")
 
 
-def _agreement(out: Path, g: pd.DataFrame, p: float) -> tuple[float | None, float | None]:
+def _agreement(out: Path, g: pd.DataFrame, p: float) -> tuple[float | None, float | None, float | None]:
     """Largest |sigma difference| (N/cm^2) between the backends at this p, on frames all certified,
-    and that difference over the largest stress on those frames."""
+    that difference over the largest stress on those frames, and the largest relative difference of
+    their costs sum |sigma|^p there (per frame, over the larger of the two)."""
     rows = g[(g["p"] == p) & g["status"].isin(["ok", "partial"])]
     if len(rows) < 2:
-        return None, None
+        return None, None, None
     runs = [(_stresses(out, cid), _active_sets(out, cid, 0.0)[2]) for cid in rows["case_id"]]
     both = np.logical_and.reduce([ok for _, ok in runs])
     if not both.any():
-        return None, None
-    diff = float(max(np.abs(s[both] - runs[0][0][both]).max() for s, _ in runs[1:]))
-    return diff, diff / max(float(np.abs(runs[0][0][both]).max()), 1e-300)
+        return None, None, None
+    ref = runs[0][0][both]
+    diff = float(max(np.abs(s[both] - ref).max() for s, _ in runs[1:]))
+    cost = np.sum(np.abs(ref) ** p, axis=1)
+    cost_rel = float(max((np.abs(np.sum(np.abs(s[both]) ** p, axis=1) - cost)
+                          / np.maximum(np.maximum(cost, np.sum(np.abs(s[both]) ** p, axis=1)), 1e-300)).max()
+                         for s, _ in runs[1:]))
+    return diff, diff / max(float(np.abs(ref).max()), 1e-300), cost_rel
 
 
 def _max_stress_Ncm2() -> float:
@@ -127,14 +133,15 @@ def read_p(out: Path, summary: pd.DataFrame, threshold: float) -> list[str]:
              f"nlp_p with each backend ({backends}); per problem and p the table reads the backend with the "
              "most certified frames, and only on certified frames. *Backends agree*: the largest stress "
              "difference between the backends on the frames both certified, in N/cm² and over the largest "
-             "stress there (the goal: 1e-4). *KKT*: the largest KKT residual at the row's p per backend "
+             "stress there (the goal: 1e-4), and the largest relative difference of their costs Σ|σ|^p "
+             "(the goal: 1e-6). *KKT*: the largest KKT residual at the row's p per backend "
              "(`kkt_p_max`; 1e-9 and below: the exact optimum), and its frames above 1e-9. *C_p*: eq. (1), "
              "(Σ|σ|^p)^(1/p), over the muscles, mean over certified frames.", "",
              "| problem | p | backend | status | certified frames (per backend) | backends agree (N/cm²) "
-             "| / largest stress | KKT (per backend: max, frames > 1e-9) "
+             "| / largest stress | costs agree (relative) | KKT (per backend: max, frames > 1e-9) "
              "| C_p (mean, N/cm²) | active (mean) | muscles that differ from p = 2, per frame (mean) "
              "| frames with a different active set | muscles most often added or dropped |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     headline = []
     for prob, g in rows.groupby("problem", sort=False):
         best = _best_per_p(g)
@@ -155,9 +162,10 @@ def read_p(out: Path, summary: pd.DataFrame, threshold: float) -> list[str]:
                             for b in g[g["p"] == r.p].to_dict("records"))
             stress = _stresses(out, r.case_id)[solved]  # its own criterion, eq. (1), on certified frames
             c_p = float(np.mean(np.sum(np.abs(stress) ** r.p, axis=1) ** (1.0 / r.p))) if len(stress) else None
-            agree, agree_rel = _agreement(out, g, r.p)
+            agree, agree_rel, cost_rel = _agreement(out, g, r.p)
             lines.append(f"| {prob} | {r.p:g} | {r.backend} | {r.status} | {int(r.frames_solved)}/{int(r.frames)} "
-                         f"({per_backend}) | {_fmt(agree, 2)} | {_fmt(agree_rel, 2)} | {kkt} | {_fmt(c_p)} | "
+                         f"({per_backend}) | {_fmt(agree, 2)} | {_fmt(agree_rel, 2)} | {_fmt(cost_rel, 2)} | {kkt} "
+                         f"| {_fmt(c_p)} | "
                          f"{_fmt(r.active_mean)} | {_fmt(diff.sum(axis=1).mean())} | "
                          f"{int(changed.sum())} / {int(ok.sum())} | {top or '-'} |")
             if prob == "salute":

@@ -92,7 +92,7 @@ def bound_violation(sigma: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> np.nda
     return np.max(np.maximum(np.maximum(lb - sigma, sigma - ub), 0.0), axis=1)
 
 
-def kkt_residual(A, sigma, lb, ub, grad, tol: Tolerances = TOLERANCES) -> np.ndarray:
+def kkt_residual(A, sigma, lb, ub, grad, tol: Tolerances = TOLERANCES, fixed=None) -> np.ndarray:
     """Stationarity residual of ``min f(sigma) s.t. A sigma = b, lb <= sigma <= ub``.
 
     ``grad`` (F, m) is the cost gradient at ``sigma``.  The multiplier ``lam`` (F, n) is the
@@ -104,12 +104,14 @@ def kkt_residual(A, sigma, lb, ub, grad, tol: Tolerances = TOLERANCES) -> np.nda
     Variables that the equations alone fix (:mod:`solvers.presolve`: a gait model's pelvis
     residuals) take no part: their stationarity always holds (``e_j = A^T v_j``: a multiplier
     takes any gradient there), and their gradients, orders of magnitude above the muscles' at
-    p >= 3, would otherwise set the scale and let any muscle stresses pass.
+    p >= 3, would otherwise set the scale and let any muscle stresses pass.  ``fixed`` (F, m): those
+    variables, where the caller has them already (:func:`solvers.presolve.fixed_by_equations`).
     """
     from solvers.presolve import fixed_by_equations
 
     A, sigma, grad = np.asarray(A), np.asarray(sigma), np.asarray(grad)
-    fixed = fixed_by_equations(A)[0] if A.shape[0] else np.zeros(sigma.shape, dtype=bool)
+    if fixed is None:
+        fixed = fixed_by_equations(A)[0] if A.shape[0] else np.zeros(sigma.shape, dtype=bool)
     at_lb = (sigma <= lb + tol.active_Ncm2) & ~fixed
     at_ub = (sigma >= ub - tol.active_Ncm2) & ~at_lb & ~fixed
     free = ~(at_lb | at_ub | fixed)

@@ -167,26 +167,20 @@ def solve_presolved(solve, A, b, lb, ub, start=None):
     frames with the variables the equations fix taken out (grouped by which are fixed), the answers
     put back together: those variables at their values, their frames' multipliers NaN (they are
     the reduced problem's).  Frames that fix none go to ``solve`` as they are.  ``start`` (F, m): a
-    point to start from, passed on (its kept columns) as ``solve``'s fifth argument."""
-    if start is not None:
-        inner = solve
+    point to start from; ``solve`` then gets its frames' kept columns as a fifth argument."""
+    def call(a, b_, lo, hi, frames, cols):
+        return solve(a, b_, lo, hi) if start is None else solve(a, b_, lo, hi, start[frames][:, cols])
 
-        def solve(a, b_, lo, hi, cols=slice(None), frames=slice(None)):
-            return inner(a, b_, lo, hi, start[frames][:, cols])
     F, n, m = A.shape
     fixed, value, v = fixed_by_equations(A, b)
     if not F or not fixed.any():
-        return solve(A, b, lb, ub)
+        return call(A, b, lb, ub, slice(None), slice(None))
     sigma, lam = np.full((F, m), np.nan), np.full((F, n), np.nan)
     iters, conv = np.zeros(F, dtype=np.int64), np.zeros(F, dtype=bool)
-
-    def where(frames, cols=slice(None)):  # which part of ``start`` a call gets
-        return {} if start is None else {"frames": frames, "cols": cols}
-
     for pattern, frames in _groups(fixed):
         a_g, b_g, lb_g, ub_g = A[frames], b[frames], lb[frames], ub[frames]
         if not pattern.any():
-            sigma[frames], lam[frames], iters[frames], conv[frames] = solve(a_g, b_g, lb_g, ub_g, **where(frames))
+            sigma[frames], lam[frames], iters[frames], conv[frames] = call(a_g, b_g, lb_g, ub_g, frames, slice(None))
             continue
         fixed_idx, keep_idx = np.flatnonzero(pattern), np.flatnonzero(~pattern)
         k, count = fixed_idx.size, a_g.shape[0]
@@ -202,7 +196,7 @@ def solve_presolved(solve, A, b, lb, ub, start=None):
         Ar, br = np.empty((count, n - k, keep_idx.size)), np.empty((count, n - k))
         _reduce(writable(a_g), writable(b_g), fixed_idx, keep_idx, writable(value[frames]), writable(v[frames]),
                 Ar, br)
-        s, _, i_, c_ = solve(Ar, br, lb_g[:, keep_idx], ub_g[:, keep_idx], **where(frames, keep_idx))
+        s, _, i_, c_ = call(Ar, br, lb_g[:, keep_idx], ub_g[:, keep_idx], frames, keep_idx)
         out[:, keep_idx] = s
         sigma[frames], iters[frames], conv[frames] = out, i_, c_ & inside
     return sigma, lam, iters, conv

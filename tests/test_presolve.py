@@ -159,6 +159,9 @@ def optimum_at_50_digits(A, b, lb, ub, x, p, changes: int = 60):
         j = int(np.argmax(wrong))
         if wrong[j] <= 0:
             return exact
+        # freed a little inside its bound (on it, at 0, its Hessian at p > 2 is 0)
+        inward = 1e-6 * max(1.0, np.abs(point).max())
+        point[j] = point[j] + inward if on_lb[j] else point[j] - inward
         on_lb[j] = on_ub[j] = False
     raise AssertionError(f"no optimum within {changes} active-set changes")
 
@@ -266,11 +269,11 @@ def test_salute_at_p_10_every_frame_is_claimed_and_a_kkt_point():
 
 
 def test_at_p_10_the_optimum_itself_moves_a_hundredth_when_a_moves_one_ulp():
-    """Why no method can agree to 1e-4 of the largest stress at p = 10 on the held salute: the exact
-    (50-digit) optimum of A moves by more than 1e-3 of the largest stress when each entry of A moves by
-    one unit in the last place (a stress near 0 is (a_j^T lam / p)^(1/9): a relative change of 1e-16
-    there is 1e-16^(1/9) ~ 2e-2).  At p = 6 on a frame of the salute_loaded the same perturbation moves it
-    by less than 1e-12, and ours is that optimum to 1e-12."""
+    """On the held salute (frame 240) at p = 10 the exact (50-digit) optimum of A moves by more than
+    1e-3 of the largest stress when each entry of A moves by one unit in the last place (a stress near
+    0 is (a_j^T lam / p)^(1/9): a relative change of 1e-16 there can be 1e-16^(1/9) ~ 2e-2): there no
+    answer computed from a rounded A can be held to 1e-4.  At p = 6 on a frame of the salute_loaded the
+    same perturbation moves it by less than 1e-12, and ours is that optimum to 1e-12."""
     from problems.registry import get_problem
 
     eps = np.finfo(float).eps
@@ -289,3 +292,19 @@ def test_at_p_10_the_optimum_itself_moves_a_hundredth_when_a_moves_one_ulp():
         else:
             assert shift < 1e-12
             assert np.abs(x - exact).max() <= 1e-12 * top
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="known defect (issue 25): at p = 10 the primal Newton holds at 0 a stress "
+                   "of ~3 % of the largest whose multiplier, ~2e-14 of the largest gradient, is below its "
+                   "release threshold; its answer is a KKT point to 1e-13 but 3.2e-2 of the largest stress "
+                   "from the 50-digit optimum, which IPOPT finds to 1e-5 on this frame")
+def test_at_p_10_ours_is_the_50_digit_optimum_where_the_optimum_is_well_determined():
+    from problems.registry import get_problem
+
+    fs = get_problem("salute").frames()
+    f, p = 364, 10.0
+    A, b, lb, ub = fs.A[f], fs.b[f], fs.lb[f], fs.ub[f]
+    x = solve_dual(fs.A[f - 20:f + 1], fs.b[f - 20:f + 1], fs.ub[f - 20:f + 1], p=p, lb=fs.lb[f - 20:f + 1])[0][-1]
+    exact = optimum_at_50_digits(A, b, lb, ub, x, p)
+    assert np.abs(x - exact).max() <= 1e-4 * np.abs(exact).max()

@@ -21,6 +21,7 @@ def test_p_study_reading_is_computed_from_its_results(tmp_path):
     # two exact backends agree where both certified (the column is computed from their stresses)
     line = next(x for x in reading.splitlines() if x.startswith("| salute | 3 |"))
     assert float(line.split("|")[6]) < 1e-3
+    assert float(line.split("|")[8]) < 1e-6  # and their costs, relative
     assert "studies" in (tmp_path / "README.md").read_text().lower()
 
 
