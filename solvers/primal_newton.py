@@ -19,9 +19,15 @@ the free variables are nearly stationary, the bound variable whose multiplier ha
 
 A frame is claimed when the equations hold to ``tol_rel`` max(1, |b|), the KKT conditions hold
 to ``STAT_REL`` max(1, |g|) and, since that test is weak at large p (the largest gradients dwarf the
-small variables'), every free variable's Newton step is within ``STEP_REL`` of the largest variable,
-or within ``RELEASE_REL`` once ``STALL_STEPS`` steps in a row have not halved it (rounding's floor).
-Frames not claimed go on to the interior point (:mod:`solvers.ipm`).
+small variables'), every free variable's Newton step, less the step that rounding alone makes (the
+error bound of ``g_j - a_j^T nu`` over its Hessian, at most ``NOISE_CAP_REL`` of the largest
+variable), is within ``STEP_REL`` of the largest variable, or within ``RELEASE_REL`` once
+``STALL_STEPS`` steps in a row have not halved it (rounding's floor); and every free variable lies
+within ``RELEASE_REL`` of its own stationary point ``sign(t) (|t|/p)^(1/(p-1))``, ``t = a_j^T nu``,
+beyond the band that rounding of ``t`` spans.  Rounding's error bound also decides which bound
+multipliers are noise.  Frames not claimed go on to the dual Newton and the interior point
+(:mod:`solvers.ipm`).  How close the claims are to the optimum itself, at 50 digits:
+``scripts/referee_50_digits.py``.
 """
 
 from __future__ import annotations
@@ -47,14 +53,22 @@ STAT_REL = 1e-10
 RELEASE_REL = 1e-5
 STALL_STEPS = 5
 #: A bound variable is also freed where its own stationary point is this far inside its bound (relative
-#: to the largest variable), unless its multiplier is within NOISE_REL of the largest gradient (rounding).
+#: to the largest variable), unless its multiplier is within the rounding error bound of g_j - a_j^T nu,
+#: (n + 2) eps sum |terms|.  (A fixed 1e-13 of the largest gradient, the first rule, held stresses of
+#: 3 % of the largest at 0 on the salute at p = 10: their multipliers are (0.03)^9 ~ 2e-14 of it.)
 RELEASE_X_REL = 1e-6
-NOISE_REL = 1e-13
+#: How often one variable may be freed by its stationary point in a frame: a variable whose multiplier
+#: is barely above the rounding bound can go back to its bound at once (salute, p = 10, frame 414: a cycle).
+MAX_ROOT_RELEASES = 4
 #: Floor of the Hessian's diagonal, relative to its largest entry (free variables near 0, p > 2).  At
 #: p = 10 on the salute a floor of 1e-12 (the first one) made the steps of small free stresses a
 #: gradient method's, a few per cent closer a step: 592 of 601 frames claimed, 598 with this floor.
 HESS_FLOOR = 1e-20
 EPS = np.finfo(np.float64).eps
+#: The step discounted as rounding's (the claim, above) is never more than this of the largest variable:
+#: the error bound is a worst case, and a step of 6e-3 of the largest stress discounted whole
+#: (salute_loaded, p = 10) ended 2e-2 from the 50-digit optimum.
+NOISE_CAP_REL = 1e-3
 MAX_ITERATIONS = 200
 #: Newton steps a warm start (the previous frame's answer) gets before the frame's own start.
 WARM_ITERATIONS = 30
@@ -81,6 +95,7 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, x, at, g, h, dinv, free, M,
     tol = tol_rel * bmax
     best = np.inf  # the smallest step so far on this active set, and the steps since it halved
     stalled = 0
+    freed = np.zeros(m, dtype=np.int64)  # times each variable was freed by its stationary point
     for it in range(max_iterations + 1):
         hmax = 0.0
         xmax = 0.0
@@ -158,7 +173,7 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, x, at, g, h, dinv, free, M,
             s = abs(g[j])
             for i in range(n):
                 s += abs(A[i, j] * nu[i])
-            noise = (n + 2.0) * EPS * s * dinv[q] * dinv[q]
+            noise = min((n + 2.0) * EPS * s * dinv[q] * dinv[q], NOISE_CAP_REL * max(1.0, xmax))
             far = max(far, abs(step_opt) - noise)
         far = max(far, 0.0) / max(1.0, xmax)
         gmax = 1.0
@@ -190,20 +205,27 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, x, at, g, h, dinv, free, M,
                 # 0.3 N/cm2 beside 5 held at 0 with a multiplier 1e-11 of the largest gradient)
                 most = RELEASE_X_REL * max(1.0, xmax)
                 for j in range(m):
-                    if at[j] == 0 or lb[j] == ub[j]:
+                    if at[j] == 0 or lb[j] == ub[j] or freed[j] >= MAX_ROOT_RELEASES:
                         continue
                     t = 0.0
+                    size = abs(g[j])
                     for i in range(n):
                         t += A[i, j] * nu[i]
+                        size += abs(A[i, j] * nu[i])
                     s = g[j] - t
-                    if (s >= 0.0 if at[j] < 0 else s <= 0.0) or abs(s) <= NOISE_REL * gmax:
-                        continue  # the right sign, or within rounding of a_j^T nu
+                    if (s >= 0.0 if at[j] < 0 else s <= 0.0) or abs(s) <= (n + 2.0) * EPS * size:
+                        continue  # the right sign, or within the rounding error bound of g_j - a_j^T nu
                     root = (abs(t) / p) ** (1.0 / (p - 1.0))
                     root = root if t > 0.0 else -root
                     excess = root - lb[j] if at[j] < 0 else ub[j] - root
                     if excess > most:
                         most = excess
                         pick = j
+                        start = root
+                if pick >= 0:  # from its own stationary point: from its bound, where its Hessian is 0,
+                    # Newton's steps on |x|^p close in on it only by the factor (p - 2)/(p - 1) each
+                    x[pick] = min(max(start, lb[pick]), ub[pick])
+                    freed[pick] += 1
             if pick >= 0:
                 at[pick] = 0
                 best = np.inf
@@ -211,17 +233,36 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, x, at, g, h, dinv, free, M,
                 continue
             if (far <= STEP_REL or stalled >= STALL_STEPS) and res <= tol:
                 worst = 0.0
+                off = 0.0  # how far a free variable is from its own stationary point, beyond rounding's band
                 for q in range(k):
                     j = free[q]
-                    t = g[j]
+                    t = 0.0
+                    size = abs(g[j])
                     for i in range(n):
-                        t -= A[i, j] * nu[i]
-                    worst = max(worst, abs(t))
-                if worst <= STAT_REL * gmax:
-                    # the last step too (its error is the square of this one's, Newton's rate)
+                        t += A[i, j] * nu[i]
+                        size += abs(A[i, j] * nu[i])
+                    worst = max(worst, abs(g[j] - t))
+                    band = (n + 2.0) * EPS * size
+                    root = (abs(t) / p) ** (1.0 / (p - 1.0))
+                    high = ((abs(t) + band) / p) ** (1.0 / (p - 1.0))
+                    low = (max(abs(t) - band, 0.0) / p) ** (1.0 / (p - 1.0))
+                    root = root if t > 0.0 else -root
+                    off = max(off, abs(x[j] - root) - (high - low))
+                if worst <= STAT_REL * gmax and off <= RELEASE_REL * max(1.0, xmax):
+                    # the last step too (its error is the square of this one's, Newton's rate), as far
+                    # as the bounds let it: clipped, it would break the equations (a step discounted as
+                    # rounding's may reach a bound)
+                    alpha = 1.0
                     for q in range(k):
                         j = free[q]
-                        x[j] = min(max(x[j] + d[j], lb[j]), ub[j])
+                        if x[j] + d[j] < lb[j]:
+                            alpha = min(alpha, (lb[j] - x[j]) / d[j])
+                        elif x[j] + d[j] > ub[j]:
+                            alpha = min(alpha, (ub[j] - x[j]) / d[j])
+                    alpha = max(alpha, 0.0)
+                    for q in range(k):
+                        j = free[q]
+                        x[j] = min(max(x[j] + alpha * d[j], lb[j]), ub[j])
                     return it, True
         if it == max_iterations:
             break

@@ -17,34 +17,49 @@ def _kkt_at_50_digits(A, b, x, free, p):
     mp.dps = 50
     n, m = A.shape
     xs = [mp.mpf(float(v)) for v in x]
-    lam = [mp.mpf(0)] * n
     Am = mp.matrix(A.tolist())
+    k = len(free)
+    g0 = p * np.abs(x) ** (p - 1) * np.sign(x)  # the start's multipliers: A_F^T lam = grad_F, fitted
+    fit = np.linalg.lstsq(A[:, free].T, g0[free], rcond=None)[0] if k else np.zeros(n)
+    lam = [mp.mpf(float(v)) for v in fit]
 
-    def mu(j):  # the gradient less A^T lam: 0 on free variables at the KKT point
+    def mu(j, xs=xs, lam=lam):  # the gradient less A^T lam: 0 on free variables at the KKT point
         return p * abs(xs[j]) ** (p - 1) * mp.sign(xs[j]) - sum(Am[i, j] * lam[i] for i in range(n))
 
-    k = len(free)
+    def residual(xs, lam):
+        F = mp.zeros(k + n, 1)
+        for q, j in enumerate(free):
+            F[q] = mu(j, xs, lam)
+        for i in range(n):
+            F[k + i] = sum(Am[i, j] * xs[j] for j in range(m)) - b[i]
+        return F
+
+    F = residual(xs, lam)
     for _ in range(400):  # Newton on [mu_F; A x - b] over (x_F, lam); linear where x_j -> 0 at p > 2
         J = mp.zeros(k + n, k + n)
-        F = mp.zeros(k + n, 1)
         # the Hessian floored at 1e-40 of its largest entry (a free variable at 0 at p > 2: 0 there);
         # a modified Newton step, 10 digits inside the working precision
         hmax = max([p * (p - 1) * abs(xs[j]) ** (p - 2) for j in free] + [mp.mpf(1)])
         for q, j in enumerate(free):
             J[q, q] = max(p * (p - 1) * abs(xs[j]) ** (p - 2), hmax * mp.mpf(10) ** -40)
-            F[q] = mu(j)
             for i in range(n):
                 J[q, k + i] = -Am[i, j]
                 J[k + i, q] = Am[i, j]
-        for i in range(n):
-            F[k + i] = sum(Am[i, j] * xs[j] for j in range(m)) - b[i]
         step = mp.lu_solve(J, -F)
-        for q, j in enumerate(free):
-            xs[j] += step[q]
-        lam = [lam[i] + step[k + i] for i in range(n)]
-        if mp.norm(step) < mp.mpf(10) ** -35:
+        alpha, size = mp.mpf(1), mp.norm(F)
+        for _ in range(60):  # backtracking on |F|: a full step from far away overshoots at large p
+            x_new = list(xs)
+            for q, j in enumerate(free):
+                x_new[j] = xs[j] + alpha * step[q]
+            lam_new = [lam[i] + alpha * step[k + i] for i in range(n)]
+            F_new = residual(x_new, lam_new)
+            if mp.norm(F_new) < (1 - alpha / 10 ** 4) * size or alpha < mp.mpf(10) ** -12:
+                break
+            alpha /= 2
+        xs, lam, F = x_new, lam_new, F_new
+        if alpha * mp.norm(step) < mp.mpf(10) ** -35 or mp.norm(F) == 0:
             break
-    return np.array([float(v) for v in xs]), np.array([float(mu(j)) for j in range(m)])
+    return np.array([float(v) for v in xs]), np.array([float(mu(j, xs, lam)) for j in range(m)])
 
 
 def kkt_point_at_50_digits(A, b, lb, ub, x, p):

@@ -209,16 +209,16 @@ def test_at_p_10_the_optimum_itself_moves_a_hundredth_when_a_moves_one_ulp():
             assert np.abs(x - exact).max() <= 1e-12 * top
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="known defect (issue 25): at p = 10 the primal Newton holds at 0 a stress "
-                   "of ~3 % of the largest whose multiplier, ~2e-14 of the largest gradient, is below its "
-                   "release threshold; its answer is a KKT point to 1e-13 but 3.2e-2 of the largest stress "
-                   "from the 50-digit optimum, which IPOPT finds to 1e-5 on this frame")
-def test_at_p_10_ours_is_the_50_digit_optimum_where_the_optimum_is_well_determined():
+@pytest.mark.parametrize("f", [364, 422])
+def test_at_p_10_ours_is_the_50_digit_optimum_where_the_optimum_is_well_determined(f):
+    """Salute frames whose optimum a 1-ulp change of A moves by less than 2e-5 of the largest stress.
+    The primal Newton had held at 0 a stress of ~3 % of the largest there (3.2e-2 from this optimum, a
+    KKT point to 1e-13 all the same): its multiplier, ~2e-14 of the largest gradient, was below a fixed
+    1e-13 release threshold; it is freed now where it exceeds the rounding error bound of g_j - a_j^T nu."""
     from problems.registry import get_problem
 
     fs = get_problem("salute").frames()
-    f, p = 364, 10.0
+    p = 10.0
     A, b, lb, ub = fs.A[f], fs.b[f], fs.lb[f], fs.ub[f]
     x = solve_dual(fs.A[f - 20:f + 1], fs.b[f - 20:f + 1], fs.ub[f - 20:f + 1], p=p, lb=fs.lb[f - 20:f + 1])[0][-1]
     exact = optimum_at_50_digits(A, b, lb, ub, x, p)
