@@ -65,9 +65,6 @@ class Case:
                 params[key] = text
         return cls.make(problem, solver, backend, mode, params)
 
-    def label(self) -> str:
-        return self.id
-
     @property
     def slug(self) -> str:
         """A file name for the case: readable head, hash of the whole id."""
@@ -195,7 +192,7 @@ def run_case(case: Case, settings, problems: dict, workdir: Path) -> tuple[Run |
     method = check_case(case.solver, case.backend, case.mode)
     settings = case.settings(settings)
     problem = case_problem(case, settings, problems)
-    honoured = getattr(method, "frame_modes", ())
+    honoured = getattr(method, "frame_modes", ())  # a registered object need not subclass BaseMethod
     on_files = getattr(method, "file_modes", honoured)  # modes that work on problems from OpenSim files
     if problem.model is None and case.mode not in on_files:
         reason = (f"problem {case.problem} comes from OpenSim files: {case.solver} in mode {case.mode} needs "

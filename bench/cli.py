@@ -8,6 +8,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -19,6 +20,9 @@ from bench.metrics import summary_columns
 from bench.settings import default_settings
 from bench.store import Store
 from problems.errors import UsageError
+
+if TYPE_CHECKING:  # for the hints: the modules import the settings where they use them
+    from bench.settings import Settings
 
 
 def _status_text(row) -> str:
@@ -77,7 +81,7 @@ def _unexpected(df: pd.DataFrame) -> pd.DataFrame:
     return df[df["status"].isin(["error", "timeout"])] if len(df) else df
 
 
-def _harness_settings(args) -> dict:
+def _harness_settings(args) -> Settings:
     """The default settings with the harness options of the command line (not part of any
     case id: they change how cases run, not their answers)."""
     settings = default_settings()

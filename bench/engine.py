@@ -125,7 +125,7 @@ class DaskEngine:
                 wall_s = float("nan")
             outcome.row["timing"] = "contended" if contended else "exclusive"
             bar.update(1)
-            bar.set_postfix_str(case.label())
+            bar.set_postfix_str(case.id)
             yield case, fingerprint, outcome, wall_s
         bar.close()
 

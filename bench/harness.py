@@ -99,7 +99,7 @@ def _run_locked(cases, out: Path, settings: Settings, resume, write_stresses, pr
         bar = tqdm(pending, desc="cases", disable=not progress, file=sys.stderr)
         with CaseRunner() as runner:
             for case, fingerprint in bar:
-                bar.set_postfix_str(case.label())
+                bar.set_postfix_str(case.id)
                 t0 = time.perf_counter()
                 job = Job(case, settings, out, write_stresses, tuple(dofs[case.problem]), tuple(muscles[case.problem]))
                 keep(case, fingerprint, one_case(job, problems, runner, in_process), time.perf_counter() - t0)

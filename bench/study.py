@@ -18,16 +18,21 @@ from __future__ import annotations
 import functools
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
+
+if TYPE_CHECKING:  # for the hints: the modules import the settings where they use them
+    from bench.settings import Settings
 
 STUDIES = ("p_criterion", "pinv_departure", "z_and_xi", "emg_criterion")
 #: The committed results (``python -m bench studies --update-committed``).
 COMMITTED = Path("results/studies")
 
 
-def run_study(name: str, out: Path, engine, settings: dict, problems: list[str] | None = None) -> pd.DataFrame:
+def run_study(name: str, out: Path, engine, settings: Settings,
+              problems: list[str] | None = None) -> pd.DataFrame:
     from bench.harness import run_cases
     from bench.report import read_summary
     from bench.sweep import expand, load_spec, spec_path, spec_problem_files, write_plots

@@ -40,9 +40,13 @@ import itertools
 import sys
 import tomllib
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from bench.cases import HARNESS_KEYS, Case, validate_case
 from problems.errors import UsageError
+
+if TYPE_CHECKING:  # for the hints: the modules import the settings where they use them
+    from bench.settings import Settings
 
 STUDIES = Path(__file__).resolve().parent / "studies"
 _TOP = {"sweep", "methods", "grid", "points"}
@@ -191,7 +195,7 @@ def _combinations(spec: dict) -> list[dict]:
     return combos or [{}]
 
 
-def expand(spec: dict, base_settings: dict, problems: list[str] | None = None) -> list[Case]:
+def expand(spec: dict, base_settings: Settings, problems: list[str] | None = None) -> list[Case]:
     """The cases of a spec, in order, without repeats; every one validated."""
     from problems.registry import select
     from solvers.registry import get_method

@@ -19,6 +19,10 @@ import sys
 import time
 import traceback
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # for the hints: the modules import the settings where they use them
+    from bench.settings import Settings
 
 
 class CaseTimeout(Exception):
@@ -119,7 +123,7 @@ class CaseRunner:
             self._proc = self._conn = None
             raise WorkerDied(f"the case worker failed to start ({_signal_name(code)})") from None
 
-    def run(self, case, settings: dict, workdir: Path, limit_s: float):
+    def run(self, case, settings: Settings, workdir: Path, limit_s: float):
         """(Run | None, skip reason) as :func:`bench.cases.run_case` returns it; raises
         :class:`CaseTimeout`, :class:`WorkerDied` or :class:`CaseFailed`."""
         if not (limit_s > 0):

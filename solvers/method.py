@@ -161,6 +161,9 @@ class Method(Protocol):
     #: they honour what a problem declares at the frame level (actuators, strength_scale); the
     #: harness skips the other modes, with the reason, on problems that declare such things.
     frame_modes: tuple[str, ...]
+    #: Modes that run on problems from OpenSim files (no model of ours to simulate): the frame
+    #: modes (:class:`BaseMethod`'s default), or a method's own (OpenSim's tools: their modes).
+    file_modes: tuple[str, ...]
 
     def skip(self, problem, backend: str, mode: str) -> str | None:
         """Why this (problem, backend, mode) cannot run, or None."""
@@ -191,6 +194,12 @@ class BaseMethod:
     modes: tuple[str, ...] = ()
     frame_modes: tuple[str, ...] = ()
     settings_sections: tuple[str, ...] = ()  # sections of the settings this method reads
+
+    @property
+    def file_modes(self) -> tuple[str, ...]:
+        """The frame modes, unless a method names its own (a class attribute)."""
+        return self.frame_modes
+
     #: Summary columns this method reports itself (``Run.extras``): name -> description with unit
     extra_columns: Mapping[str, str] = {}
 

@@ -17,7 +17,7 @@ pytestmark = [
 
 @pytest.fixture(scope="module")
 def comparison():
-    from problems.model_card import compare_with_reference
+    from tools.model_card import compare_with_reference
 
     return compare_with_reference(REFERENCE, every=20)
 

@@ -6,7 +6,7 @@ shoulder girdle at the posture named below, and writes our own model description
 joint axes, inertias and 30 muscles with fixed path points, each quantity with a note on
 where it came from.  Users never need to run it; it needs ``opensim`` and ``../shared``.
 
-    python -m problems.build_model --reference ../shared/reference-models --out problems/data/arm30.json
+    python -m tools.build_model --reference ../shared/reference-models --out problems/data/arm30.json
 """
 
 from __future__ import annotations
@@ -201,7 +201,7 @@ def build(reference_dir: Path) -> dict:
                            "source": f"{pp.getName()} ({pp.getConcreteClassName()} on {frame})"})
         if len(points) == 2:
             # A straight line cannot follow a wrap: add one via point, on the first point's
-            # body, at the segment's midpoint at the freeze posture (problems.fit_paths moves it).
+            # body, at the segment's midpoint at the freeze posture (tools.fit_paths moves it).
             ends = []
             for p in points:
                 rot, pos = (np.eye(3), np.zeros(3)) if p["body"] == "thorax" else in_thorax(p["body"])

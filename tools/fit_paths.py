@@ -8,9 +8,9 @@ are moved, within ``BOUND_M`` of their start in their own body frame, to minimis
 
 over salute postures and perturbations around them (the reference is evaluated by OpenSim
 in a child process; see ``problems.opensim_tool.reference_geometry``).  Maintainers run it
-after ``problems.build_model``; it rewrites the model file in place:
+after ``tools.build_model``; it rewrites the model file in place:
 
-    python -m problems.fit_paths --reference ../shared/reference-models
+    python -m tools.fit_paths --reference ../shared/reference-models
 """
 
 from __future__ import annotations
@@ -119,7 +119,7 @@ def main() -> None:
         inner = range(1, len(entry["points"]) - 1)
         for k, loc in zip(inner, fitted):
             pt = entry["points"][k]
-            pt["source"] = (f"{pt['source'].split(';')[0]}; via point fitted by problems/fit_paths.py "
+            pt["source"] = (f"{pt['source'].split(';')[0]}; via point fitted by tools/fit_paths.py "
                             f"to the wrapped reference's moment arms (was {pt['location_m']})")
             pt["location_m"] = np.round(loc, 6).tolist()
         entry["fit_rms_moment_arm_mm"] = {"before": round(before * 1e3, 3), "after": round(after * 1e3, 3)}
