@@ -13,16 +13,17 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pandas as pd
 
-from bench import output, report
-from bench.cases import Case, all_cases, validate_case
-from bench.harness import run_cases  # noqa: F401  (the harness's entry point, as imported from here before)
-from bench.metrics import summary_columns
-from bench.settings import default_settings
-from bench.store import Store
+from bench import report
+from bench.harness import output
+from bench.harness.cases import Case, all_cases, validate_case
+from bench.harness.metrics import summary_columns
+from bench.harness.run import run_cases  # noqa: F401  (the harness's entry point, as imported from here before)
+from bench.harness.settings import default_settings
+from bench.harness.store import Store
 from problems.errors import UsageError
 
 if TYPE_CHECKING:  # for the hints: the modules import the settings where they use them
-    from bench.settings import Settings
+    from bench.harness.settings import Settings
 
 
 def _status_text(row) -> str:
@@ -111,7 +112,7 @@ def cmd_all(args) -> int:
     for c in cases:
         validate_case(c, settings)
     if args.jobs > 1 or args.scheduler:  # the sweep engine; timings then say "contended"
-        from bench.engine import DaskEngine
+        from bench.harness.engine import DaskEngine
 
         with DaskEngine(jobs=args.jobs, scheduler=args.scheduler) as engine:
             if args.scheduler:
@@ -207,8 +208,8 @@ def cmd_list(args) -> int:
     from solvers.registry import methods
 
     if args.columns:
-        from bench.metrics import glossary
-        from problems.model_data import load_model_data
+        from bench.harness.metrics import glossary
+        from problems.arm.model_data import load_model_data
 
         print("summary.csv columns (per-DOF columns shown for the built-in arm; other models use their "
               "own coordinate names):")
@@ -240,7 +241,7 @@ def cmd_report(args) -> int:
             output.check_writable(folder, "report writes report.md and summary.csv into the run folder "
                                           "(copy it somewhere writable first)")
     if args.rescore:
-        from bench.rescore import rescore
+        from bench.harness.rescore import rescore
 
         done = rescore(Path(args.dir), progress=True)
         print(done.describe())
@@ -283,7 +284,7 @@ def cmd_export(args) -> int:
         export_frames(problem, Path(args.frames))
         print(f"wrote {args.frames}")
     if args.model_out:
-        from problems.osim_export import write_osim
+        from problems.arm.osim_export import write_osim
 
         write_osim(problem.model.data, Path(args.model_out))
         print(f"wrote {args.model_out}")
@@ -291,8 +292,8 @@ def cmd_export(args) -> int:
 
 
 def cmd_regress(args) -> int:
-    from bench.perf import busy_loop
-    from bench.regress import regress
+    from bench.studies.perf import busy_loop
+    from bench.studies.regress import regress
 
     if args.busy and args.update:
         raise UsageError("regress: a baseline is written on an idle machine (drop --busy or --update)")
@@ -301,16 +302,16 @@ def cmd_regress(args) -> int:
 
 
 def cmd_perf(args) -> int:
-    from bench.perf import backend_table, first_call, perf, print_backend_table
+    from bench.studies.perf import backend_table, first_call, perf, print_backend_table
 
     if args.first_call:
         return first_call(repeats=args.repeats)
     if args.frame_build:
-        from bench.perf import frame_build
+        from bench.studies.perf import frame_build
 
         return frame_build(args.frame_build, args.problem)
     if args.problem_file:
-        from bench.perf import exact_on_files
+        from bench.studies.perf import exact_on_files
 
         return exact_on_files(args.problem_file, args.problem, repeats=args.repeats, backends=args.backends)
 
@@ -322,7 +323,7 @@ def cmd_perf(args) -> int:
 
 
 def cmd_paper(args) -> int:
-    from bench.paper import COMMITTED, paper
+    from bench.studies.paper import COMMITTED, paper
 
     if args.update_committed and args.out:
         raise UsageError("paper: give --out DIR or --update-committed, not both")
@@ -335,7 +336,7 @@ def cmd_paper(args) -> int:
 
 
 def cmd_studies(args) -> int:
-    from bench.study import COMMITTED, STUDIES, studies
+    from bench.studies.study import COMMITTED, STUDIES, studies
 
     if args.update_committed and args.out:
         raise UsageError("studies: give --out DIR or --update-committed, not both")
@@ -353,7 +354,7 @@ def cmd_studies(args) -> int:
 
 
 def cmd_scale(args) -> int:
-    from bench.scale import COMMITTED, QUICK, Plan, scale
+    from bench.studies.scale import COMMITTED, QUICK, Plan, scale
 
     if args.update_committed and args.out:
         raise UsageError("scale: give --out DIR or --update-committed, not both")
@@ -367,7 +368,14 @@ def cmd_scale(args) -> int:
         output.mark_run_folder(out)
     df = scale(out, plan, include_slow=not args.batched_only)
     print(f"results in {out}")
-    from bench.scale import GAIT_GOAL_RATIO, GAIT_GOAL_SIZE, LINEAR_IN_FRAMES, gait_ratios, not_linear_in_frames, slopes
+    from bench.studies.scale import (
+        GAIT_GOAL_RATIO,
+        GAIT_GOAL_SIZE,
+        LINEAR_IN_FRAMES,
+        gait_ratios,
+        not_linear_in_frames,
+        slopes,
+    )
 
     gr = gait_ratios(df)
     goal = gr[(gr["n"] == GAIT_GOAL_SIZE[0]) & (gr["m"] == GAIT_GOAL_SIZE[1])
@@ -387,8 +395,8 @@ def cmd_scale(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    from bench.engine import DaskEngine
-    from bench.sweep import check_plots, expand, load_spec, spec_path, spec_problem_files, write_plots
+    from bench.harness.engine import DaskEngine
+    from bench.studies.sweep import check_plots, expand, load_spec, spec_path, spec_problem_files, write_plots
 
     path = spec_path(args.spec)
     spec = load_spec(path)
@@ -445,8 +453,8 @@ _number = _argument(float, lambda v: v == v, "a number, not NaN")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from bench.cases import MODES
-    from bench.regress import DEFAULT_FACTOR
+    from bench.harness.cases import MODES
+    from bench.studies.regress import DEFAULT_FACTOR
     from problems.registry import add_selector
 
     p = _Parser(prog="python -m bench", description=(
@@ -551,15 +559,15 @@ def build_parser() -> argparse.ArgumentParser:
                          "--repeats times each; exit 1 when they differ by more than 1.5x")
     pf.add_argument("--frame-build", metavar="PROBLEM_FILE",
                     help="frames of each OpenSim problem of a problem file built afresh, against OpenSim SO's time "
-                         "per frame on the same files; exit 1 above 0.3x (bench.perf.FRAME_BUILD_GOAL)")
+                         "per frame on the same files; exit 1 above 0.3x (bench.studies.perf.FRAME_BUILD_GOAL)")
     pf.add_argument("--problem-file", metavar="PROBLEM_FILE",
                     help="the exact kernels (p = 2 and p = 3) on each problem of a problem file against DAQP called "
                          "directly, on the frames both certify, and OpenSim SO per frame at its default tolerance "
-                         "and at 1e-8; exit 1 where a goal is missed (bench.perf.EXACT_P2_GOAL, ...)")
+                         "and at 1e-8; exit 1 where a goal is missed (bench.studies.perf.EXACT_P2_GOAL, ...)")
     pf.add_argument("--problem", action="append",
                     help="with --frame-build or --problem-file: this problem of the file alone")
     pf.set_defaults(func=cmd_perf)
-    sw = sub.add_parser("sweep", help="a grid of cases from a spec file, on Dask (see bench/sweep.py)")
+    sw = sub.add_parser("sweep", help="a grid of cases from a spec file, on Dask (see bench/studies/sweep.py)")
     sw.add_argument("spec", help="a .toml spec, or the name of a study in bench/studies/")
     sw.add_argument("--jobs", type=_positive_int, default=max(1, len(os.sched_getaffinity(0))),
                     help="worker processes of the embedded LocalCluster (default: the cores here)")

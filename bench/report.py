@@ -9,10 +9,10 @@ from pathlib import Path
 import pandas as pd
 
 from bench import plots
-from bench.harness import emg_table, export_tables  # noqa: F401  (export_tables here before; the harness writes the tables)
-from bench.metrics import glossary, report_columns, summary_columns
-from bench.output import read_manifest
-from bench.store import Store, stresses_long, warn
+from bench.harness.metrics import glossary, report_columns, summary_columns
+from bench.harness.output import read_manifest
+from bench.harness.run import emg_table, export_tables  # noqa: F401  (export_tables here before; the harness writes the tables)
+from bench.harness.store import Store, stresses_long, warn
 from problems.errors import UsageError
 
 

@@ -1,11 +1,15 @@
-"""Models, motions and frame problems.
+"""Models, motions and frame problems.  Here at the top: what every problem shares (the frame problems,
+:mod:`problems.frames`; declared actuators; EMG; the registry and problem files; errors, caches) and
+problems on a model of our own format from files (:mod:`problems.native_problem`); below,
+``problems.arm`` (our model format and the built-in arm) and ``problems.opensim`` (problems from a
+user's OpenSim files, OpenSim in a process of its own).  It imports neither ``solvers`` nor ``bench``.
 
 Importing the suite (any of ``problems``, ``solvers``, ``bench``) first caps the thread pools
 of BLAS and OpenMP (IPOPT's MUMPS, OpenBLAS) at one thread unless the user set them: the
 suite's linear algebra is many small solves, where extra threads buy nothing idle (600-interval
 collocation 7.7 s either way) and, beside one busy process, make a 100-interval collocation
 2.4-3.8x slower (1.0x with one thread).  numba's own kernels choose their threads themselves
-(``solvers.dual_newton_compiled``).
+(``solvers.kernels.dual_newton_compiled``).
 """
 
 import os as _os

@@ -46,7 +46,7 @@ class EmgSource:
 
     @classmethod
     def make(cls, file, map_file) -> "EmgSource":
-        from problems.osim_problem import MOTION_SUFFIXES
+        from problems.opensim.problem import MOTION_SUFFIXES
 
         file, map_file = Path(file).expanduser(), Path(map_file).expanduser()
         for path, suffixes, what in ((file, MOTION_SUFFIXES, "EMG"), (map_file, (".toml",), "EMG channel map")):
@@ -118,7 +118,7 @@ def read_map(path: Path) -> dict[str, tuple[str, ...]]:
 @functools.lru_cache(maxsize=8)
 def load(file: str, map_file: str) -> Emg:
     """The EMG of a file and a channel map, every mistake refused in one line naming it."""
-    from problems.opensim_io import read_storage
+    from problems.opensim.io import read_storage
 
     mapping = read_map(Path(map_file))
     try:

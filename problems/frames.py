@@ -10,9 +10,9 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from problems.equations import ArmModel, evaluate_batched
+from problems.arm.equations import ArmModel, evaluate_batched
+from problems.arm.motions import Motion
 from problems.errors import UsageError
-from problems.motions import Motion
 
 
 class FrameError(UsageError):
@@ -160,7 +160,7 @@ def check_mass(t_s, mass: np.ndarray, dofs) -> None:
 def assemble(t_s, q, qd, qdd, f_hand, mass, bias, moment_arms, lengths, ldot, pcsa, lb, ub, capacity,
              muscles, dofs) -> FrameSet:
     """The frame problems from the model terms at each frame (eqs. 5-9), whoever computed the
-    terms (our CasADi model, or OpenSim: :mod:`problems.osim_problem`).  ``capacity`` is
+    terms (our CasADi model, or OpenSim: :mod:`problems.opensim.problem`).  ``capacity`` is
     (f_L, f_V, cos_alpha), each (F, m)."""
     check_mass(t_s, mass, dofs)
     # One batched LU of M per frame for both right-hand sides.

@@ -6,7 +6,7 @@ so every method runs on it, tracking and collocation included.  Declared in a pr
 The motion (``.mot``/``.sto``, degrees or radians as its header says) gives q; speeds and
 accelerations are the derivatives of a quintic interpolating spline of q (scipy), after an
 optional zero-lag 4th-order Butterworth low-pass (``lowpass_hz``), the same treatment as the
-built-in motions' noise setting (``problems.variants``).  No hand load.
+built-in motions' noise setting (``problems.arm.variants``).  No hand load.
 """
 
 from __future__ import annotations
@@ -33,8 +33,8 @@ class NativeSource:
 
     @classmethod
     def make(cls, model, motion, lowpass_hz=None, start_s=None, end_s=None) -> "NativeSource":
-        from problems.model_data import ModelDataError, load_model_data
-        from problems.osim_problem import MOTION_SUFFIXES
+        from problems.arm.model_data import ModelDataError, load_model_data
+        from problems.opensim.problem import MOTION_SUFFIXES
 
         model, motion = Path(model), Path(motion)
         for path, what in ((model, "model"), (motion, "motion")):
@@ -69,13 +69,13 @@ class NativeSource:
         return f"model {Path(self.model).name} + motion {Path(self.motion).name}{filt}"
 
     def motion_data(self):
-        """The desired motion (problems.motions.Motion) on the model's coordinates."""
+        """The desired motion (problems.arm.motions.Motion) on the model's coordinates."""
         from scipy.interpolate import make_interp_spline
         from scipy.signal import butter, filtfilt
 
-        from problems.model_data import load_model_data
-        from problems.motions import Motion
-        from problems.opensim_io import in_degrees, read_storage
+        from problems.arm.model_data import load_model_data
+        from problems.arm.motions import Motion
+        from problems.opensim.io import in_degrees, read_storage
 
         data = load_model_data(self.model)
         try:
@@ -142,7 +142,7 @@ def check_window(where, start_s, end_s) -> None:
 
 def native_problem(name: str, source: NativeSource):
     """The registry's Problem on this model and motion (every method and mode can run on it)."""
-    from problems.equations import load_model
-    from problems.problem import Problem
+    from problems.arm.equations import load_model
+    from problems.arm.problem import Problem
 
     return Problem(name, load_model(source.model), source.motion_data(), (), source.describe())

@@ -48,7 +48,7 @@ def read(path: Path | str, skip_absent: bool = False, reserved=()) -> dict[str, 
     ``reserved``: names a file problem may not take (the registry's built-in problems)."""
     import sys
 
-    from problems.osim_problem import OsimSource
+    from problems.opensim.problem import OsimSource
 
     path = Path(path)
     if not path.is_file():

@@ -13,11 +13,11 @@ from functools import partial
 import numpy as np
 
 from problems.actuators import Actuator, reserves
-from problems.equations import load_model
+from problems.arm.equations import load_model
+from problems.arm.motions import MOTIONS, Motion, salute_loaded
+from problems.arm.problem import Problem  # noqa: F401  (re-exported: it was defined here)
+from problems.arm.variants import DEFAULTS, vary_motion
 from problems.errors import UsageError
-from problems.motions import MOTIONS, Motion, salute_loaded
-from problems.problem import Problem  # noqa: F401  (re-exported: it was defined here)
-from problems.variants import DEFAULTS, vary_motion
 
 
 class UnknownProblemError(UsageError, KeyError):
@@ -67,11 +67,11 @@ def check_problem_settings(name: str, params: dict | None, files: dict | None, d
 
 def get_problem(name: str, dt_s: float | None = None, params: dict | None = None, files: dict | None = None):
     """The named problem on the built-in arm model, with problem settings applied
-    (:mod:`problems.variants`: load, speed, noise, strength); unknown names list the valid ones.
+    (:mod:`problems.arm.variants`: load, speed, noise, strength); unknown names list the valid ones.
     ``files`` maps the names of problems from OpenSim files to their source
-    (:class:`problems.osim_problem.OsimSource` as a dict; ``Settings.problem_files``)."""
+    (:class:`problems.opensim.problem.OsimSource` as a dict; ``Settings.problem_files``)."""
     if files and name in files:
-        from problems.osim_problem import OsimProblem, OsimSource
+        from problems.opensim.problem import OsimProblem, OsimSource
 
         check_problem_settings(name, params, files, dt_s)
         entry = {k: v for k, v in files[name].items() if k != "emg"}  # EMG: scored against, not part of the frames
@@ -162,7 +162,7 @@ def file_problems(args) -> dict:
         return out
     if not args.motion:
         raise UsageError("--osim needs --motion ik.mot (coordinates from inverse kinematics)")
-    from problems.osim_problem import OsimSource
+    from problems.opensim.problem import OsimSource
 
     name = args.name or Path(args.osim).stem
     problem_file.check_name(name, f"--osim {args.osim} (--name)", tuple(PROBLEMS))

@@ -5,8 +5,8 @@
 For every ``--every``-th frame of each built-in problem: the 50-digit optimum of min sum |x|^p
 s.t. A x = b, lb <= x <= ub (``tests/extended_precision.py``), then, over the largest stress:
 
-* ``dual_newton`` (``solvers.dual_newton.solve_dual`` on the whole motion, as ``bench`` runs it) and
-  ``casadi`` (IPOPT, ``solvers.nlp``, warm-started frame to frame on the frames refereed) from it;
+* ``dual_newton`` (``solvers.kernels.dual_newton.solve_dual`` on the whole motion, as ``bench`` runs it) and
+  ``casadi`` (IPOPT, ``solvers.kernels.nlp``, warm-started frame to frame on the frames refereed) from it;
 * how far the optimum itself moves when every entry of A moves by one unit in the last place (a
   random sign each): what an answer computed from a rounded A can be held to at that frame.
 
@@ -29,8 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from extended_precision import optimum_at_50_digits  # noqa: E402
 
 from problems.registry import get_problem  # noqa: E402
-from solvers.dual_newton import solve_dual  # noqa: E402
-from solvers.nlp import NLPSolver  # noqa: E402
+from solvers.kernels.dual_newton import solve_dual  # noqa: E402
+from solvers.kernels.nlp import NLPSolver  # noqa: E402
 
 WELL_DETERMINED = 1e-5
 GOAL = 1e-4

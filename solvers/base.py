@@ -101,13 +101,13 @@ def kkt_residual(A, sigma, lb, ub, grad, tol: Tolerances = TOLERANCES, fixed=Non
     bound multipliers (``grad - A^T lam`` must be >= 0 at lb and <= 0 at ub), relative to
     ``max(1, ||grad||_inf)``.  Returns (F,).
 
-    Variables that the equations alone fix (:mod:`solvers.presolve`: a gait model's pelvis
+    Variables that the equations alone fix (:mod:`solvers.kernels.presolve`: a gait model's pelvis
     residuals) take no part: their stationarity always holds (``e_j = A^T v_j``: a multiplier
     takes any gradient there), and their gradients, orders of magnitude above the muscles' at
     p >= 3, would otherwise set the scale and let any muscle stresses pass.  ``fixed`` (F, m): those
-    variables, where the caller has them already (:func:`solvers.presolve.fixed_by_equations`).
+    variables, where the caller has them already (:func:`solvers.kernels.presolve.fixed_by_equations`).
     """
-    from solvers.presolve import fixed_by_equations
+    from solvers.kernels.presolve import fixed_by_equations
 
     A, sigma, grad = np.asarray(A), np.asarray(sigma), np.asarray(grad)
     if fixed is None:

@@ -1,6 +1,6 @@
 """Numba's on-disk cache of the compiled kernels, healed when damaged: a cache entry that cannot
 be loaded (cut short, overwritten, from another numba) is deleted, named in one warning, and the
-kernel compiled again, as the C library of ``solvers.compiled`` is rebuilt."""
+kernel compiled again, as the C library of ``solvers.trajectory.compiled`` is rebuilt."""
 
 from __future__ import annotations
 

@@ -4,7 +4,7 @@ A *method* (``pinv``, ``qp_bounded``, ``dc_p2``, ``opensim_so``, ...) has backen
 and turns a problem into a :class:`Run`: the frames it faced (enough to rebuild them), its
 stresses, its own per-frame claim, iterations and times.  Whether a frame is *solved* is not
 the method's to say: the harness certifies every frame of every Run in one place
-(``bench.scoring``), against the frames in the Run, with the method's :class:`Tolerances`.
+(``bench.harness.scoring``), against the frames in the Run, with the method's :class:`Tolerances`.
 
 A per-frame solver (``setup``, ``solve_frame``, ``solve_frames``; :mod:`solvers.base`) becomes
 a method through :class:`PerFrameMethod`, whose two adapters run it open loop (batched, on
@@ -95,7 +95,7 @@ class Run:
     answer: Answer
     desired: Frames | None = None
     q_desired_rad: np.ndarray | None = None
-    #: Set by the harness (``bench.runs.plan``): which parts the problem rebuilds exactly, so
+    #: Set by the harness (``bench.harness.runs.plan``): which parts the problem rebuilds exactly, so
     #: that the stored run leaves them out.
     rebuildable: dict = field(default_factory=dict)
 
@@ -244,7 +244,7 @@ def solved_bounds(solver, lb: np.ndarray, ub: np.ndarray) -> tuple[np.ndarray, n
 def run_open_loop(solver, frames) -> Run:
     """Adapter 1: a per-frame solver on a problem's desired frames (batched), declared
     actuators included (columns after the muscles')."""
-    from problems.muscles import activation_from_stress
+    from problems.arm.muscles import activation_from_stress
 
     t0 = time.perf_counter()
     solver.setup(*frames.A.shape[1:])
@@ -263,8 +263,8 @@ def run_open_loop(solver, frames) -> Run:
 
 def run_tracking(solver, problem, tracking_settings) -> Run:
     """Adapter 2: a per-frame solver driving the forward simulation (frames at the simulated
-    state; see :mod:`solvers.tracking`)."""
-    from solvers.tracking import track
+    state; see :mod:`solvers.trajectory.tracking`)."""
+    from solvers.trajectory.tracking import track
 
     data = problem.model.data
     t0 = time.perf_counter()

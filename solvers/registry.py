@@ -7,16 +7,16 @@ from __future__ import annotations
 import importlib
 
 from problems.errors import UsageError
+from solvers.kernels.qp import UnknownBackendError
 from solvers.method import Method, PerFrameMethod
-from solvers.qp import UnknownBackendError
 
 #: Modules whose ``METHODS`` are registered on first use, in this order.
 BUILTIN = [
     "solvers.static_methods",
-    "solvers.opensim_so",
-    "solvers.moco_inverse",
-    "solvers.opensim_cmc",
-    "solvers.collocation_method",
+    "solvers.opensim.so",
+    "solvers.opensim.moco_inverse",
+    "solvers.opensim.cmc",
+    "solvers.trajectory.collocation_method",
 ]
 
 _METHODS: dict[str, Method] = {}

@@ -14,11 +14,11 @@ import numpy as np
 
 from problems.errors import UsageError
 from solvers.base import TOLERANCES, Tolerances
+from solvers.kernels.nlp import NLP_BACKENDS, NLPSolver
+from solvers.kernels.pinv import BACKENDS as PINV_BACKENDS
+from solvers.kernels.pinv import PinvSolver
+from solvers.kernels.qp import OWN_BACKENDS, QPSolver, backend_names
 from solvers.method import PerFrameMethod
-from solvers.nlp import NLP_BACKENDS, NLPSolver
-from solvers.pinv import BACKENDS as PINV_BACKENDS
-from solvers.pinv import PinvSolver
-from solvers.qp import OWN_BACKENDS, QPSolver, backend_names
 
 
 def _pinv(backend: str, settings) -> PinvSolver:

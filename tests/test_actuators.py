@@ -6,13 +6,13 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bench.cases import Case, make_solver
 from bench.cli import run_cases
-from bench.settings import default_settings
-from bench.store import Store
+from bench.harness.cases import Case, make_solver
+from bench.harness.settings import default_settings
+from bench.harness.store import Store
 from problems.actuators import Actuator, ActuatorError, reserves, with_actuators
 from problems.registry import Problem, get_problem
-from solvers.dual_newton import dual_newton
+from solvers.kernels.dual_newton import dual_newton
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +62,7 @@ def test_heavy_load_needs_the_reserves(heavy):
     # what the muscles leave over, as generalized forces, is the reserve torque
     shortfall = f.b - np.einsum("fnm,fm->fn", f.A[:, :, :m], sigma[:, :m])
     torque = np.einsum("fnk,fk->fn", f.M_kgm2, shortfall)
-    coords = [f.dofs.index(a.coordinate) for a in heavy.actuators]
+    coords = [f.dofs.index(a.coordinate) for a in heavy.declared_actuators]
     np.testing.assert_allclose(torque[:, coords], sigma[:, m:] * f.actuator_force_per_unit, atol=1e-8)
 
 
@@ -88,7 +88,7 @@ def test_declared_actuators_through_the_harness(tmp_path, heavy):
                        (dc, "does not honour declared actuators")):
         assert row["status"] == "skipped" and words in row["message"]
     frames = Store(tmp_path).case_frames(cases[0].id)
-    cols = [f"actuator_{a.name}_Nm" for a in heavy.actuators]
+    cols = [f"actuator_{name}_Nm" for name in heavy.actuators]
     assert set(cols) <= set(frames.columns)
     assert "stress_reserve_elbow_flexion_Ncm2" not in frames.columns  # muscles' columns only
     assert (tmp_path / "sto" / "salute_heavy_reserves_qp_bounded_dual_newton_open_loop_actuator_force.sto").exists()
@@ -98,8 +98,8 @@ def test_qp_nonneg_is_certified_on_its_own_problem(salute):
     """qp_nonneg drops the upper bound: a stress above the deliverable one is its answer
     (activation over 1), not a failed certificate; qp_bounded on the same frames is honest
     about the frames that the bounds make infeasible."""
-    from bench.scoring import certify_run
-    from problems.motions import salute_loaded
+    from bench.harness.scoring import certify_run
+    from problems.arm.motions import salute_loaded
     from solvers.method import run_open_loop
 
     heavy_no_reserves = Problem("h", salute.model, salute_loaded(load_kg=10.0, dt_s=0.05))
@@ -124,3 +124,23 @@ def test_reserve_helper_names_each_coordinate(salute):
     acts = reserves(salute.model.data.coordinates, optimal_force_Nm=2.0)
     assert [a.coordinate for a in acts] == list(salute.model.data.coordinates)
     assert all(a.min_control == -a.max_control for a in acts)
+
+
+def test_every_kind_of_problem_meets_the_problem_protocol(heavy):
+    """One contract for every problem (problems.protocol.Problem), with one type for its actuators:
+    their names, in the order of their columns, on the built-in arm, on a model of our format from
+    files, and (by its class: building it needs OpenSim) on a problem from OpenSim files."""
+    from pathlib import Path
+
+    from problems.opensim.problem import OsimProblem
+    from problems.problem_file import read
+    from problems.protocol import Problem as ProblemProtocol
+
+    assert isinstance(heavy, ProblemProtocol)
+    assert heavy.actuators == heavy.frames().actuators and all(isinstance(a, str) for a in heavy.actuators)
+    assert heavy.actuators == tuple(a.name for a in heavy.declared_actuators) and len(heavy.actuators) == 5
+    files = read(Path(__file__).parent / "data" / "tiny2dof.toml")
+    tiny = get_problem("tiny2dof_reach", files=files)
+    assert isinstance(tiny, ProblemProtocol) and tiny.actuators == ()
+    members = [m for m in vars(ProblemProtocol) if not m.startswith("_")] + ["name"]
+    assert all(hasattr(OsimProblem, m) or m in OsimProblem.__dataclass_fields__ for m in members), members

@@ -8,11 +8,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bench.cases import BENCH_ALL, Case, all_cases
 from bench.cli import main, run_cases
+from bench.harness.cases import BENCH_ALL, Case, all_cases
+from bench.harness.settings import default_settings
+from bench.harness.store import Store
 from bench.report import build
-from bench.settings import default_settings
-from bench.store import Store
 from solvers import registry
 
 

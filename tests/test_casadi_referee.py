@@ -11,7 +11,7 @@ import pytest
 from problems.random_frames import random_frames
 from problems.shared_data import WHERE, shared_root
 from solvers.base import TOLERANCES, certify, kkt_residual
-from solvers.nlp import NLPSolver
+from solvers.kernels.nlp import NLPSolver
 
 
 def _gait_like(frames: int = 12, seed: int = 3):
@@ -65,8 +65,8 @@ GAIT = shared_root() / "opensim-models" / "gait10dof18musc"
 @pytest.mark.skipif(not (GAIT / "subject01.osim").is_file(), reason=f"no gait10dof18musc at {GAIT} " + WHERE)
 @pytest.mark.parametrize("p", [1.5, 3.0])
 def test_casadi_certifies_every_gait10dof18musc_frame(p):
-    from problems import opensim_tool
-    from problems.osim_problem import OsimProblem, OsimSource
+    from problems.opensim import tool as opensim_tool
+    from problems.opensim.problem import OsimProblem, OsimSource
 
     if not opensim_tool.available():
         pytest.skip("OpenSim is not installed (its frames are built by OpenSim)")

@@ -4,9 +4,15 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from solvers.collocation import CollocationSettings, forward_replay, nodes_frame_problems, solve_collocation, transcribe
-from solvers.compiled import compiler
-from solvers.dual_newton import dual_newton
+from solvers.kernels.dual_newton import dual_newton
+from solvers.trajectory.collocation import (
+    CollocationSettings,
+    forward_replay,
+    nodes_frame_problems,
+    solve_collocation,
+    transcribe,
+)
+from solvers.trajectory.compiled import compiler
 
 # The formulation tests run the per-point blocks in CasADi's VM (the same functions the C
 # compiler gets); test_compiled_equals_vm_and_generic_ad checks the compiled path once.
@@ -137,10 +143,10 @@ def test_trajectory_rows_are_scored_against_the_desired_motion(tmp_path):
     exact: flagged as a transcription artefact); the row still matches its own-state optimum."""
     import pandas as pd
 
-    from bench.cases import Case
     from bench.cli import run_cases
-    from bench.settings import default_settings
-    from bench.store import Store
+    from bench.harness.cases import Case
+    from bench.harness.settings import default_settings
+    from bench.harness.store import Store
 
     params = {"collocation.intervals": 40, "collocation.tracking": "hard",
               "collocation.activation_dynamics": False, "collocation.derivatives": "vm"}
@@ -160,8 +166,8 @@ def test_prescribed_motion_without_activation_dynamics_is_the_static_qp_at_every
     """q, qd, qdd prescribed and the kinematic defects dropped: each node is the static problem
     of the desired frame, so dc_p2 equals the exact QP there (DAQP-independent: our compiled
     dual Newton on the desired frames), both transcriptions."""
-    from bench.cases import Case, make_solver, run_case
-    from bench.settings import default_settings
+    from bench.harness.cases import Case, make_solver, run_case
+    from bench.harness.settings import default_settings
 
     case = Case.make("salute", "dc_p2", scheme, "trajectory",
                      {"collocation.intervals": 40, "collocation.tracking": "prescribed",

@@ -4,7 +4,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from solvers.compiled import compile_functions
+from solvers.trajectory.compiled import compile_functions
 
 
 def _functions():

@@ -1,5 +1,5 @@
 """Models with kinematic constraints (coupler constraints): the dependent coordinates from their
-constraints, the dynamics posed on the independent ones (problems.osim_builder).
+constraints, the dynamics posed on the independent ones (problems.opensim.builder).
 
 Truths: the chain rule of the coupling against finite differences (no OpenSim needed); on OpenSim's
 3-D walking example (walk3d, two couplers) and MoBL-ARMS (13 couplers), OpenSim's own
@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from problems import opensim_tool
-from problems.osim_builder import Coupler, couple
+from problems.opensim import tool as opensim_tool
+from problems.opensim.builder import Coupler, couple
 from problems.shared_data import WHERE, shared_root
 
 WALK = shared_root() / "opensim-models" / "walk3d"
@@ -92,7 +92,7 @@ def test_coupling_is_the_chain_rule_of_the_constraints():
 
 
 def _walk(**extra):
-    from problems.osim_problem import OsimSource
+    from problems.opensim.problem import OsimSource
 
     return OsimSource.make(WALK / "subject_walk_scaled.osim", WALK / "coordinates.sto", lowpass_hz=6.0, start_s=0.7,
                            end_s=1.0, external_loads=WALK / "grf_walk.xml", **extra)
@@ -100,7 +100,7 @@ def _walk(**extra):
 
 @pytest.fixture(scope="module")
 def walk():
-    from problems.osim_problem import OsimProblem
+    from problems.opensim.problem import OsimProblem
 
     return OsimProblem("walk3d", _walk(actuators=WALK / "walk3d_reserves.xml"))
 
@@ -133,8 +133,8 @@ def test_walk3d_generalized_forces_equal_inverse_dynamics_projected(tmp_path):
     the coordinates' own spline, as the tool differentiates) equal OpenSim's InverseDynamicsTool on
     the copy of the motion whose dependent columns follow the constraints, projected as G^T tau:
     a knee's is its own plus its patella coordinate's."""
-    from problems.opensim_io import read_storage
-    from problems.osim_problem import build_terms
+    from problems.opensim.io import read_storage
+    from problems.opensim.problem import build_terms
 
     source = _walk()
     terms = build_terms(source)
@@ -181,8 +181,8 @@ def test_walk3d_exact_qp_against_opensim_dynamics_and_static_optimization(walk, 
     forces gives back the frames' accelerations; OpenSim SO (physiology off, 1e-8, on the motion's
     consistent copy) is never cheaper on an interior frame (beyond its own 1e-6 slack), reaches our
     cost on at least half of them, and there its muscle forces agree to 1e-3 of the peak force."""
-    from bench.scoring import certify_run
-    from bench.settings import default_settings
+    from bench.harness.scoring import certify_run
+    from bench.harness.settings import default_settings
     from solvers.registry import get_method
 
     fs = walk.frames()
@@ -224,8 +224,8 @@ def test_mobl_arms_frames_and_inverse_dynamics(tmp_path):
     """MoBL-ARMS 4.1 (13 spline couplers on the shoulder girdle and wrist) with a reach of our own,
     unfiltered: the frames are built on its 13 independent coordinates and their generalized forces
     equal OpenSim's InverseDynamicsTool projected as G^T tau to 1e-4 of their largest."""
-    from problems.opensim_io import read_storage
-    from problems.osim_problem import OsimSource, build_terms
+    from problems.opensim.io import read_storage
+    from problems.opensim.problem import OsimSource, build_terms
 
     motion = _mobl_motion(tmp_path / "reach.mot")
     source = OsimSource.make(MOBL, motion)
@@ -286,9 +286,9 @@ def test_mobl_arms_at_its_default_thorax_posture_is_refused_as_singular(tmp_path
 def test_mobl_arms_reach_is_solved_exactly_with_thorax_residuals(tmp_path):
     """The reach with the thorax turned to r_y = 0 (its free joint away from gimbal lock) and
     residual actuators on its six coordinates: the exact optimum is certified on every frame."""
-    from bench.scoring import certify_run
-    from bench.settings import default_settings
-    from problems.osim_problem import OsimProblem, OsimSource
+    from bench.harness.scoring import certify_run
+    from bench.harness.settings import default_settings
+    from problems.opensim.problem import OsimProblem, OsimSource
     from solvers.registry import get_method
 
     acts = "".join(f'<CoordinateActuator name="residual_{c}"><min_control>-Inf</min_control><max_control>Inf'

@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from bench.cases import make_solver
+from bench.harness.cases import make_solver
 from problems.registry import get_problem
 from solvers.base import certify, kkt_residual
-from solvers.dual_newton import dual_newton
-from solvers.dual_newton_compiled import dual_newton_compiled
+from solvers.kernels.dual_newton import dual_newton
+from solvers.kernels.dual_newton_compiled import dual_newton_compiled
 
 
 @pytest.fixture(scope="module")
@@ -95,8 +95,8 @@ def test_backends_compiled_and_numpy_agree_through_the_solvers(load_step):
 
 
 def test_pinv_parallel_chunks_give_the_serial_answer(load_step):
-    from solvers.pinv import PinvSettings
-    from solvers.pinv_compiled import pinv_frames
+    from solvers.kernels.pinv import PinvSettings
+    from solvers.kernels.pinv_compiled import pinv_frames
 
     f = load_step
     A, b, ub = (np.ascontiguousarray(np.concatenate([x] * 40)) for x in (f.A, f.b, f.ub))
@@ -118,7 +118,7 @@ def test_frames_with_reserves_far_smaller_in_a_converge_and_agree_with_quadprog(
     compiled path claims all 12 here."""
     import qpsolvers
 
-    from solvers.dual_newton import solve_dual
+    from solvers.kernels.dual_newton import solve_dual
 
     rng = np.random.default_rng(7)
     frames, n, muscles, acts = 12, 10, 18, 10

@@ -12,7 +12,7 @@ import pandas as pd
 import pytest
 
 from bench.cli import main
-from bench.store import Store
+from bench.harness.store import Store
 from problems.emg import Emg, agreement
 
 DATA = Path(__file__).parent / "data"

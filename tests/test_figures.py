@@ -12,10 +12,10 @@ import pytest  # noqa: E402
 from matplotlib.text import Text  # noqa: E402
 
 from bench import plots  # noqa: E402
-from bench.cases import Case  # noqa: E402
 from bench.cli import run_cases  # noqa: E402
+from bench.harness.cases import Case  # noqa: E402
+from bench.harness.settings import default_settings  # noqa: E402
 from bench.report import build  # noqa: E402
-from bench.settings import default_settings  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +60,7 @@ def test_every_figure_is_legible_at_its_printed_width(small_run, captured):
 
 
 def test_pinv_gap_draws_one_line_per_backend_and_mode_in_time_order(small_run):
-    from bench.store import Store
+    from bench.harness.store import Store
 
     out, _ = small_run
     frames = Store(out).frames()
@@ -99,7 +99,7 @@ def test_a_failed_case_plot_says_failed(small_run, captured):
 
 
 def test_stress_plot_names_the_muscles_that_matter_and_greys_the_rest(small_run):
-    from bench.store import Store, stresses_long
+    from bench.harness.store import Store, stresses_long
 
     out, cases = small_run
     frames = Store(out).frames()
@@ -114,8 +114,8 @@ def test_stress_plot_names_the_muscles_that_matter_and_greys_the_rest(small_run)
 
 
 def test_sweep_plot_axes_carry_units_and_the_band_is_named():
-    from bench.metrics import glossary
-    from bench.sweep import axis_label, metric_label, plot_metric
+    from bench.harness.metrics import glossary
+    from bench.studies.sweep import axis_label, metric_label, plot_metric
 
     assert axis_label("pinv.xi_Ncm2") == "pinv.xi (N/cm²)" and axis_label("problem.load_kg") == "problem.load (kg)"
     assert axis_label("pinv.Z") == "pinv.Z"

@@ -13,10 +13,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bench.cases import Case
 from bench.cli import run_cases
-from bench.settings import default_settings
-from bench.store import Store
+from bench.harness.cases import Case
+from bench.harness.settings import default_settings
+from bench.harness.store import Store
 from solvers import registry
 
 MISBEHAVING = '''
@@ -123,9 +123,9 @@ import os, signal, sys
 from pathlib import Path
 import pyarrow.parquet as pq
 
-from bench.cases import Case
+from bench.harness.cases import Case
 from bench.cli import run_cases
-from bench.settings import default_settings
+from bench.harness.settings import default_settings
 
 out, kill_at = Path(sys.argv[1]), int(sys.argv[2])
 calls = []
@@ -249,8 +249,8 @@ def test_damaged_manifest_is_named_and_the_report_goes_on(tmp_path, capsys):
 # --- one output folder, one run; resume keeps the history -------------------------------------
 
 def test_second_run_on_a_locked_folder_refuses_in_one_line(tmp_path, capsys):
-    from bench import output
     from bench.cli import main
+    from bench.harness import output
 
     out = tmp_path / "out"
     out.mkdir()
@@ -279,15 +279,15 @@ def test_concurrent_processes_on_one_out(tmp_path):
 
 
 def test_new_folders_never_collide(tmp_path):
-    from bench.output import default_out_dir
+    from bench.harness.output import default_out_dir
 
     made = {default_out_dir(tmp_path) for _ in range(3)}
     assert len(made) == 3
 
 
 def test_resume_without_out_takes_the_latest_run_or_refuses(tmp_path, monkeypatch, capsys):
-    from bench import output
     from bench.cli import main
+    from bench.harness import output
 
     monkeypatch.chdir(tmp_path)
     assert main(["all", "--resume", "--problem", "salute", "--quick", "--no-plots"]) == 2
@@ -321,7 +321,7 @@ def _tiny_build():
 
 @pytest.fixture
 def cache(tmp_path, monkeypatch):
-    from solvers import compiled
+    from solvers.trajectory import compiled
 
     if compiled.compiler() is None:
         pytest.skip("no C compiler on this machine")
@@ -331,7 +331,7 @@ def cache(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("damage", ["truncate", "garbage", "empty", "no_checksum"])
 def test_damaged_cached_library_is_rebuilt(cache, damage, capsys):
-    from solvers.compiled import compile_functions
+    from solvers.trajectory.compiled import compile_functions
 
     first, reason = compile_functions(_tiny_build, ["tiny_f"], b"tiny", "tiny")
     assert first is not None and not first.from_cache, reason
@@ -356,7 +356,7 @@ def test_damaged_cached_library_is_rebuilt(cache, damage, capsys):
 
 
 def test_unwritable_cache_falls_back_with_the_reason(cache, monkeypatch):
-    from solvers.compiled import compile_functions
+    from solvers.trajectory.compiled import compile_functions
 
     cache.mkdir()
     cache.chmod(0o500)

@@ -1,5 +1,5 @@
-"""The interior point for the p-norm criteria (solvers.ipm), and the exact kernel that hands it the
-frames Newton on the dual leaves (solvers.dual_newton.solve_dual): analytic answers, KKT
+"""The interior point for the p-norm criteria (solvers.kernels.ipm), and the exact kernel that hands it the
+frames Newton on the dual leaves (solvers.kernels.dual_newton.solve_dual): analytic answers, KKT
 conditions, the certificate, and agreement with CasADi/IPOPT on frames shaped like gait problems
 (unbounded reserves, columns 1e4 apart, lb != 0)."""
 
@@ -8,8 +8,8 @@ import pytest
 
 from problems.random_frames import random_frames
 from solvers.base import TOLERANCES, certify, kkt_residual
-from solvers.dual_newton import solve_dual
-from solvers.ipm import solve_ipm
+from solvers.kernels.dual_newton import solve_dual
+from solvers.kernels.ipm import solve_ipm
 
 PS = (1.5, 2.0, 3.0, 4.0, 6.0, 10.0)
 
@@ -89,8 +89,8 @@ def test_the_exact_kernel_on_gait_with_reserves(p, at_least):
     solve_dual (Newton on the dual, then the interior point for the frames it leaves) converges on
     (nearly) every frame, each claim certified and meeting the KKT conditions, and its cost agrees
     with CasADi/IPOPT's (an independent solver) where both certify."""
-    from bench.cases import make_solver
-    from bench.settings import default_settings
+    from bench.harness.cases import make_solver
+    from bench.harness.settings import default_settings
 
     fs = _gait()
     A, b, lb, ub = fs.A, fs.b, fs.lb, fs.ub
@@ -119,9 +119,9 @@ def test_the_activation_criterions_optimum_is_the_weighted_problems_and_never_ab
     """Scoring's exact optimum of (sum (sigma/u)^2)^(1/2) (a p = 2 problem in y = sigma/u) equals the
     interior point's on the weighted problem (weights 1/u^2, an independent code), and no certified
     answer of the frames is below it."""
-    from bench.cases import make_solver
-    from bench.metrics import activation_scale
-    from bench.scoring import activation_optimum
+    from bench.harness.cases import make_solver
+    from bench.harness.metrics import activation_scale
+    from bench.harness.scoring import activation_optimum
     from solvers.method import run_open_loop
 
     frames = salute.frames()

@@ -1,23 +1,34 @@
 """The architecture as the imports show it (every import counted, those inside functions too):
-data flows problems -> solvers -> bench, and the harness never imports a front end."""
+data flows problems -> solvers -> bench; inside each package the sub-packages keep their direction
+(bench: the harness never imports a front end or a study; solvers: the per-frame kernels never import
+a whole-motion or OpenSim method; problems: the arm never imports the OpenSim side); nothing imports
+the maintainer tools, which are not installed, and every sub-package is installed and says what it is."""
 
 import ast
+import sys
+import tomllib
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("bench", "solvers", "problems")
-#: The harness proper: running, storing and scoring cases.
-HARNESS = {"bench.harness", "bench.execute", "bench.worker", "bench.engine", "bench.store", "bench.scoring",
-           "bench.metrics", "bench.runs", "bench.cases", "bench.settings", "bench.output", "bench.rescore"}
-#: What the harness may not import: the front ends (commands, report, plots) and the studies and
-#: speed checks built on the harness.
-FRONT_ENDS = {"bench.cli", "bench.__main__", "bench.report", "bench.plots", "bench.paper", "bench.study",
-              "bench.sweep", "bench.scale", "bench.perf", "bench.regress"}
+#: bench's front ends: the command line, the report and the plots; the rest is the harness proper
+#: (bench.harness) or the studies and speed checks built on it (bench.studies).
+FRONT = {"bench", "bench.__main__", "bench.cli", "bench.report", "bench.plots"}
 #: Imports against the direction of the data: none (make_solver, which needs the harness's
-#: settings, lives in bench.cases).
+#: settings, lives in bench.harness.cases).
 KNOWN_UPWARD: set = set()
+#: (importer's sub-package, sub-package it must never import)
+FORBIDDEN = [("bench.harness", "bench.studies"), ("bench.harness", "bench.cli"), ("bench.harness", "bench.report"),
+             ("bench.harness", "bench.plots"), ("bench.studies", "bench.cli"), ("bench.studies", "bench.__main__"),
+             ("solvers.kernels", "solvers.trajectory"), ("solvers.kernels", "solvers.opensim"),
+             ("solvers.trajectory", "solvers.opensim"), ("solvers.opensim", "solvers.trajectory"),
+             ("problems.arm", "problems.opensim")]
+
+
+def _inside(module: str, package: str) -> bool:
+    return module == package or module.startswith(package + ".")
 
 
 def _module(path: Path) -> str:
@@ -49,12 +60,52 @@ def test_problems_and_solvers_never_import_bench():
     assert set(bad) == KNOWN_UPWARD, sorted(set(bad) - KNOWN_UPWARD) or f"fixed: {KNOWN_UPWARD - set(bad)}"
 
 
-def test_the_harness_never_imports_a_front_end():
-    graph = _graph()
-    assert HARNESS | FRONT_ENDS | {"bench", "bench.__main__"} >= {m for m in graph if m.startswith("bench")}, \
-        "a new module in bench/: say whether it is harness or front end"
-    bad = [(m, d) for m in HARNESS for d in graph.get(m, ()) if d in FRONT_ENDS]
-    assert not bad, bad
+def test_every_bench_module_has_a_place():
+    placed = {m for m in _graph() if m.startswith("bench")
+              if m in FRONT or _inside(m, "bench.harness") or _inside(m, "bench.studies")}
+    assert placed == {m for m in _graph() if m.startswith("bench")}, \
+        "a new module in bench/: put it in bench/harness/, bench/studies/ or among the front ends"
+
+
+@pytest.mark.parametrize("importer, imported", FORBIDDEN)
+def test_sub_packages_keep_their_direction(importer, imported):
+    bad = [(m, d) for m, deps in _graph().items() if _inside(m, importer) for d in deps if _inside(d, imported)]
+    assert not bad, f"{importer} imports {imported}: {bad}"
+
+
+def test_the_rules_see_an_import_inside_a_function(tmp_path, monkeypatch):
+    """Not vacuous: a harness module importing the report inside a function is caught."""
+    for pkg in PACKAGES:
+        (tmp_path / pkg).mkdir()
+        (tmp_path / pkg / "__init__.py").write_text("")
+    (tmp_path / "bench" / "harness").mkdir()
+    (tmp_path / "bench" / "harness" / "__init__.py").write_text("")
+    (tmp_path / "bench" / "report.py").write_text("def write():\n    pass\n")
+    (tmp_path / "bench" / "harness" / "store.py").write_text("def f():\n    from bench.report import write\n")
+    monkeypatch.setattr(sys.modules[__name__], "ROOT", tmp_path)
+    assert "bench.report" in _graph()["bench.harness.store"]
+    with pytest.raises(AssertionError, match="bench.harness imports bench.report"):
+        test_sub_packages_keep_their_direction("bench.harness", "bench.report")
+
+
+def test_every_package_is_installed_and_says_what_it_is():
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {_module(p.parent / "__init__.py") for pkg in PACKAGES for p in (ROOT / pkg).rglob("__init__.py")}
+    assert found <= listed, f"packages not listed in pyproject.toml (not installed): {sorted(found - listed)}"
+    for name in found - {"problems.data"}:
+        doc = ast.get_docstring(ast.parse((ROOT / name.replace(".", "/") / "__init__.py").read_text()))
+        assert doc and len(doc) > 80, f"{name}/__init__.py: say what lives there and what it may import"
+
+
+def test_the_maintainer_tools_are_imported_by_nothing_and_not_installed():
+    for pkg in PACKAGES:
+        for path in (ROOT / pkg).rglob("*.py"):
+            for node in ast.walk(ast.parse(path.read_text())):
+                names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                         else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+                assert not [n for n in names if _inside(n, "tools")], f"{path} imports the maintainer tools"
+    listed = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
+    assert not [p for p in listed if _inside(p, "tools")]
 
 
 def _cycles(graph):

@@ -8,8 +8,8 @@ import sys
 import numpy as np
 import pytest
 
-from bench.cases import make_solver
 from bench.cli import main
+from bench.harness.cases import make_solver
 from problems.errors import UsageError
 from problems.frames import FrameError
 from solvers.base import Status
@@ -98,7 +98,7 @@ def test_run_prints_where_it_wrote(tmp_path, capsys):
     ("{broken", "not valid JSON"),
 ])
 def test_malformed_baseline_is_named(tmp_path, content, words):
-    from bench.regress import regress
+    from bench.studies.regress import regress
 
     path = tmp_path / "baseline.json"
     path.write_text(content)
@@ -108,7 +108,7 @@ def test_malformed_baseline_is_named(tmp_path, content, words):
 
 
 def test_regress_fails_on_a_baseline_solver_not_measured(tmp_path, monkeypatch):
-    from bench import regress as module
+    from bench.studies import regress as module
 
     fake = {"reference_s": 1.0, "solvers": {"x": {"median_s": 1.0, "ratio": 1.0}}}
     monkeypatch.setattr(module, "measure", lambda repeats: fake)
@@ -125,7 +125,7 @@ def test_factor_has_one_default():
     import inspect
 
     from bench.cli import build_parser
-    from bench.regress import DEFAULT_FACTOR, regress
+    from bench.studies.regress import DEFAULT_FACTOR, regress
 
     assert inspect.signature(regress).parameters["factor"].default == DEFAULT_FACTOR == 3.0
     args = build_parser().parse_args(["regress"])
@@ -133,7 +133,7 @@ def test_factor_has_one_default():
 
 
 def test_perf_exits_1_when_a_target_is_missed(monkeypatch, capsys):
-    from bench import perf as module
+    from bench.studies import perf as module
 
     Row = module.Row
     monkeypatch.setattr(module, "measure", lambda repeats, collocation: [Row("a", 2.0, 1.0), Row("b", 0.5, 1.0)])
@@ -193,7 +193,7 @@ def test_rank_deficient_frames_get_a_status_and_the_rest_solve(few, name, backen
     """A zero row of A, a repeated row with another target, and A = 0: those frames get a
     status (no LinAlgError for the batch); the other frames are solved; scoring's exact
     optimum copes too."""
-    from bench.scoring import exact_optimum
+    from bench.harness.scoring import exact_optimum
     from solvers.method import run_open_loop
 
     A, b, lb, ub = (x.copy() for x in few)

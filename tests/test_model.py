@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from problems.equations import evaluate_batched
+from problems.arm.equations import evaluate_batched
+from problems.arm.motions import MotionError, salute
 from problems.frames import FrameError, build_frames
-from problems.motions import MotionError, salute
 from problems.registry import UnknownProblemError, get_problem
-from solvers.tracking import simulate
+from solvers.trajectory.tracking import simulate
 
 
 def test_mass_matrix_symmetric_positive_definite_along_motion(salute_frames):

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from problems import motions
+from problems.arm import motions
 from problems.registry import get_problem
-from solvers.feasibility import min_residual
+from solvers.kernels.feasibility import min_residual
 
 
 def test_salute_kinematics_derivatives_are_consistent():

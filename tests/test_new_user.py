@@ -59,15 +59,15 @@ def test_pinv_gap_is_never_below_the_optimum_of_the_problem_it_was_certified_on(
 
 
 def test_a_finished_run_leaves_no_lock_file_and_osqp_says_nothing(tmp_path):
-    from bench.cases import Case
     from bench.cli import run_cases
-    from bench.settings import default_settings
+    from bench.harness.cases import Case
+    from bench.harness.settings import default_settings
 
     with warnings.catch_warnings():
         warnings.simplefilter("error", PendingDeprecationWarning)
         run_cases([Case("salute", "qp_bounded", "osqp_warm", "open_loop")], tmp_path, default_settings(),
                   resume=False, write_stresses=False, progress=False, in_process=True)
-        from solvers.qp import QPSolver
+        from solvers.kernels.qp import QPSolver
 
         fs = __import__("problems.registry", fromlist=["get_problem"]).get_problem("salute").frames()
         solver = QPSolver(bounded=True, backend="osqp")

@@ -4,9 +4,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from problems import opensim_tool
-from problems.equations import evaluate_batched
-from problems.osim_export import write_osim
+from problems.arm.equations import evaluate_batched
+from problems.arm.osim_export import write_osim
+from problems.opensim import tool as opensim_tool
 
 pytestmark = pytest.mark.skipif(not opensim_tool.available(),
                                 reason="OpenSim is not installed (pip install opensim)")
@@ -50,9 +50,9 @@ def test_static_optimization_agrees_with_our_exact_qp(tmp_path, name, frames):
     differ from our analytic ones by ~1e-3 rad/s^2 inside the motion and more at the ends;
     with IPOPT at 1e-8 the interior stresses agree to 0.02 N/cm^2 (0.06 % of 31.39)."""
     from problems.frames import motion_frames
-    from problems.opensim_io import read_storage, write_external_loads, write_motion
+    from problems.opensim.io import read_storage, write_external_loads, write_motion
     from problems.registry import get_problem
-    from solvers.qp import QPSolver
+    from solvers.kernels.qp import QPSolver
 
     problem = get_problem(name)
     model, motion = problem.model, problem.motion
@@ -82,7 +82,7 @@ def test_static_optimization_agrees_with_our_exact_qp(tmp_path, name, frames):
 
 
 def _write_short(tmp_path, salute, frames, actuators, reserves=0.0):
-    from problems.opensim_io import write_motion
+    from problems.opensim.io import write_motion
 
     write_osim(salute.model.data, tmp_path / "arm30.osim", actuators, reserves)
     write_motion(tmp_path / "m.mot", salute.motion.t_s[:frames], salute.motion.q_rad[:frames],
@@ -92,7 +92,7 @@ def _write_short(tmp_path, salute, frames, actuators, reserves=0.0):
 def test_cmc_runs_on_a_short_motion_and_tracks(tmp_path, salute):
     import json
 
-    from problems.opensim_io import read_storage
+    from problems.opensim.io import read_storage
 
     _write_short(tmp_path, salute, 31, "rigid_muscles", reserves=1.0)
     opensim_tool.run("cmc", "--model", str(tmp_path / "arm30.osim"), "--motion", str(tmp_path / "m.mot"),
@@ -103,7 +103,7 @@ def test_cmc_runs_on_a_short_motion_and_tracks(tmp_path, salute):
     _, labels, t, states = read_storage(tmp_path / "arm30_states.sto")
     q = states[:, [next(i for i, lb in enumerate(labels) if lb.endswith(f"/{c}/value"))
                    for c in salute.model.data.coordinates]]
-    from problems.motions import salute_kinematics
+    from problems.arm.motions import salute_kinematics
 
     assert np.degrees(np.abs(q - salute_kinematics(t)[0])).max() < 1.0
 
@@ -138,10 +138,10 @@ def test_cmc_row_is_certified_on_the_model_it_ran_with_its_reserves_declared(tmp
     """The CMC method on 0.3 s of the salute: frames built from the model CMC ran (DGF curves),
     its reserves declared actuators; every frame certified; the accelerations it is certified at
     are those CMC's own Kinematics analysis recorded at the same instants (an independent record)."""
-    from bench.cases import Case, run_case
-    from bench.scoring import certify_run
-    from bench.settings import default_settings
-    from problems.opensim_io import read_storage
+    from bench.harness.cases import Case, run_case
+    from bench.harness.scoring import certify_run
+    from bench.harness.settings import default_settings
+    from problems.opensim.io import read_storage
 
     settings = default_settings().with_overrides({"opensim.cmc_duration_s": 0.3})
     run, skipped = run_case(Case("salute", "opensim_cmc", "degroote_fregly", "tracking"), settings, {}, tmp_path)

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from problems.opensim_io import read_motion, read_storage, write_motion, write_storage
+from problems.opensim.io import read_motion, read_storage, write_motion, write_storage
 
 
 def test_motion_round_trip(tmp_path, salute):
@@ -26,7 +26,7 @@ def test_storage_round_trip_and_errors(tmp_path):
 
 
 def test_external_loads_file_carries_the_hand_force_and_point(tmp_path):
-    from problems.opensim_io import write_external_loads
+    from problems.opensim.io import write_external_loads
 
     t = np.linspace(0.0, 0.1, 21)
     f = np.zeros((21, 3))

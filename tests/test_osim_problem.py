@@ -1,4 +1,4 @@
-"""Problems from OpenSim files (problems.osim_problem): built by OpenSim, checked on our own arm
+"""Problems from OpenSim files (problems.opensim.problem): built by OpenSim, checked on our own arm
 against the native frames, and on OpenSim's arm26 against OpenSim's own Static Optimization.
 
 arm26 is reference data in ../shared/opensim-models/ (never copied into the project): the tests
@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 
 from bench.cli import main
-from bench.scoring import certify_run
-from bench.settings import default_settings
-from problems import opensim_tool
+from bench.harness.scoring import certify_run
+from bench.harness.settings import default_settings
+from problems.arm.osim_export import write_osim
 from problems.errors import UsageError
-from problems.osim_export import write_osim
-from problems.osim_problem import OsimProblem, OsimSource, build_terms, frames_from_terms, terms_at_states
+from problems.opensim import tool as opensim_tool
+from problems.opensim.problem import OsimProblem, OsimSource, build_terms, frames_from_terms, terms_at_states
 from problems.shared_data import WHERE, shared_root
 from solvers.registry import get_method
 
@@ -228,7 +228,7 @@ def test_gait_bias_equals_opensim_inverse_dynamics(tmp_path):
     """With muscles excluded, the generalized forces the motion needs (M qdd - bias, qdd from the
     coordinates' own spline as the tool uses) equal OpenSim's InverseDynamicsTool on the same
     files and filter; without the ground reactions they would be hundreds of newtons off."""
-    from problems.opensim_io import read_storage
+    from problems.opensim.io import read_storage
 
     source = _gait(external_loads=GAIT / "subject01_walk_grf.xml")
     terms = build_terms(source)
@@ -308,7 +308,7 @@ def test_arm26_physiology_on_bounds_are_opensim_s(tmp_path):
     """Physiology on: SO minimises sum a^2 with F = a F_active(l, v) from the muscles' own curves.
     With our physiology-on bounds ub = F_active / pcsa, that is min sum y^2 over y = sigma / ub on
     the frames A diag(ub): our exact QP there gives SO's activations (to 1e-3 of the largest)."""
-    from solvers.qp import QPSolver
+    from solvers.kernels.qp import QPSolver
 
     source = OsimSource.make(ARM26 / "arm26.osim", ARM26 / "arm26_InverseKinematics.mot", lowpass_hz=6.0,
                              physiology=True)
@@ -422,7 +422,7 @@ def test_moco_inverse_on_files_is_certified_on_the_model_it_used(tmp_path):
     (DeGrooteFregly2016, rigid tendon) at Moco's kinematics; with Moco's own tendon forces every
     node meets them.  Each muscle's force is affine in its activation as the frames take it:
     force = a * capacity + force at a = 0 (the capacity the bounds use), to 1e-6 of the peak."""
-    from problems.opensim_io import read_storage
+    from problems.opensim.io import read_storage
 
     problem = OsimProblem("arm26", OsimSource.make(ARM26 / "arm26.osim", ARM26 / "arm26_InverseKinematics.mot",
                                                    lowpass_hz=6.0))

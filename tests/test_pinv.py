@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from solvers.base import Status
-from solvers.pinv import PinvSolver
+from solvers.kernels.pinv import PinvSolver
 
 
 def solve(A, b, ub=None, **kw):
@@ -62,7 +62,7 @@ def test_z_to_infinity_approaches_hard_removal(salute_frames):
 
 
 def test_solution_satisfies_equations_and_costs_no_less_than_qp(salute_frames):
-    from solvers.qp import QPSolver
+    from solvers.kernels.qp import QPSolver
 
     fs = salute_frames
     sol = PinvSolver().solve_frames(fs.A, fs.b, fs.lb, fs.ub)

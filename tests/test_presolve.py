@@ -7,8 +7,8 @@ from extended_precision import kkt_point_at_50_digits, optimum_at_50_digits
 
 from problems.random_frames import gait_frames, random_frames
 from solvers.base import kkt_residual
-from solvers.dual_newton import solve_dual
-from solvers.presolve import fixed_by_equations
+from solvers.kernels.dual_newton import solve_dual
+from solvers.kernels.presolve import fixed_by_equations
 
 
 def grad(x, p):
@@ -96,7 +96,7 @@ def test_exact_on_the_salute_at_p_6_where_ipopt_is_not():
     """salute_loaded at p = 6: frames where IPOPT's answer is 2.7e-3 of the largest stress from the
     50-digit KKT point of its own active set, which is not the optimum there (a bound multiplier of the
     wrong sign); ours is the optimum to 1e-7.  A muscle held at 0 by a multiplier 1e-11 of the largest
-    gradient is freed by where its own stationary point lies (solvers/primal_newton.py)."""
+    gradient is freed by where its own stationary point lies (solvers/kernels/primal_newton.py)."""
     from problems.registry import get_problem
 
     fs = get_problem("salute_loaded").frames()
@@ -112,7 +112,7 @@ def test_exact_on_the_salute_at_p_6_where_ipopt_is_not():
 
 def test_casadi_agrees_on_gait_shaped_frames_at_large_p():
     pytest.importorskip("casadi", reason="casadi is not installed")
-    from solvers.nlp import NLPSolver
+    from solvers.kernels.nlp import NLPSolver
 
     A, b, lb, ub = pelvis_frames(8, seed=9)
     for p in (6.0, 10.0):
@@ -138,7 +138,7 @@ def test_weights_are_exact_analytically_and_agree_with_the_interior_point(p):
     assert conv[0]
     np.testing.assert_allclose(x[0], [x1, 1.0 - x1], rtol=1e-12)
     # gait-shaped frames, the activation criterion's weights 1/ub^p on the muscles, 1 on the actuators
-    from solvers.ipm import solve_ipm
+    from solvers.kernels.ipm import solve_ipm
 
     A, b, lb, ub = pelvis_frames(6, seed=11, residual=1.0)
     weights = np.where(np.isfinite(ub), 1.0 / np.where(np.isfinite(ub), ub, 1.0) ** p, 1.0)
@@ -156,8 +156,8 @@ def test_weights_are_exact_analytically_and_agree_with_the_interior_point(p):
 def test_setup_compiles_the_presolve_for_the_types_a_solve_uses():
     """Compilation is setup (time_setup_s), never the solve: after NLPSolver.setup a solve of
     gait-shaped frames adds no signature to the presolve's kernels."""
-    from solvers import presolve
-    from solvers.nlp import NLPSolver
+    from solvers.kernels import presolve
+    from solvers.kernels.nlp import NLPSolver
 
     solver = NLPSolver(p=3.0, backend="dual_newton")
     solver.setup(10, 28)
@@ -171,7 +171,7 @@ def test_setup_compiles_the_presolve_for_the_types_a_solve_uses():
 def test_salute_at_p_10_every_frame_is_claimed_and_a_kkt_point():
     """Frames 413-415 of the salute at p = 10 were never claimed: small free stresses whose Hessian is
     ~1e-16 of the largest, so that the Newton steps rounding alone makes (1e-4-1e-3 of the largest
-    stress) kept them from the step test.  The claim now discounts that step (solvers/primal_newton.py)."""
+    stress) kept them from the step test.  The claim now discounts that step (solvers/kernels/primal_newton.py)."""
     from problems.registry import get_problem
     from solvers.base import kkt_residual
 

@@ -6,9 +6,9 @@ import pytest
 
 from problems.random_frames import gait_frames
 from solvers.base import certify, kkt_residual
-from solvers.dual_newton import solve_dual
-from solvers.nlp import NLPSolver
-from solvers.primal_newton import primal_newton
+from solvers.kernels.dual_newton import solve_dual
+from solvers.kernels.nlp import NLPSolver
+from solvers.kernels.primal_newton import primal_newton
 
 
 def _grad(x, p):
@@ -74,7 +74,7 @@ def test_warm_and_cold_starts_give_the_same_optimum():
 
 def test_agrees_with_the_interior_point_where_both_claim():
     r = gait_frames(10, 28, 30, seed=8)
-    from solvers.ipm import solve_ipm
+    from solvers.kernels.ipm import solve_ipm
 
     x, _, ok = primal_newton(r.A, r.b, r.lb, r.ub, 2.5)
     xi, oki, _ = solve_ipm(r.A, r.b, r.lb, r.ub, 2.5)

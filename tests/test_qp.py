@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from bench.cases import make_solver
+from bench.harness.cases import make_solver
 from solvers.base import Status, kkt_residual
-from solvers.nlp import NLPSolver, solve_lp
-from solvers.qp import QPSolver, UnknownBackendError, backend_names
+from solvers.kernels.nlp import NLPSolver, solve_lp
+from solvers.kernels.qp import QPSolver, UnknownBackendError, backend_names
 from solvers.registry import UnknownSolverError
 
 SUB = slice(0, 601, 25)
@@ -160,7 +160,7 @@ def test_general_lower_bounds_dual_newton_kkt_p2_and_p3(frames):
 
 def test_negative_lower_bound_p2_analytic():
     """One DOF, two equal muscles, lb = -inf: min s1^2 + s2^2 s.t. s1 - s2 = 2 -> (1, -1)."""
-    from solvers.dual_newton import dual_newton
+    from solvers.kernels.dual_newton import dual_newton
 
     A = np.array([[[1.0, -1.0]]])
     sigma, _, _, conv = dual_newton(A, np.array([[2.0]]), np.full((1, 2), np.inf), p=2,
@@ -172,9 +172,9 @@ def test_backend_table_on_any_frames_says_what_each_backend_leaves():
     """``bench perf --problem-file P --backends``' table on gait-shaped frames: a row per backend
     (warm and cold), the options it ran with, and for a backend that leaves frames the first one's
     message; where a backend solves a frame its cost equals our dual Newton's to 1e-6."""
-    from bench.perf import backend_table
+    from bench.studies.perf import backend_table
     from problems.random_frames import gait_frames
-    from solvers.qp import backend_names
+    from solvers.kernels.qp import backend_names
 
     r = gait_frames(10, 28, 4, seed=9)
     rows = backend_table(frames=(r.A, r.b, r.lb, r.ub))

@@ -4,7 +4,7 @@
 import numpy as np
 import pytest
 
-from problems import opensim_tool
+from problems.opensim import tool as opensim_tool
 from problems.shared_data import WHERE, shared_root
 
 REFERENCE = shared_root() / "reference-models"

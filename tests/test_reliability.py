@@ -10,10 +10,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bench.cases import Case
 from bench.cli import main, run_cases
-from bench.settings import default_settings
-from bench.store import Store
+from bench.harness.cases import Case
+from bench.harness.settings import default_settings
+from bench.harness.store import Store
 
 DATA = Path(__file__).parent / "data"
 
@@ -396,7 +396,7 @@ def test_damaged_numba_cache_is_deleted_and_the_kernel_compiled_again(tmp_path):
 # --- S2, S3, S4, S7, C2: OpenSim files (need OpenSim) -------------------------------------------
 
 def _opensim_available() -> bool:
-    from problems import opensim_tool
+    from problems.opensim import tool as opensim_tool
 
     return opensim_tool.available()
 
@@ -408,7 +408,7 @@ needs_opensim = pytest.mark.skipif(not _opensim_available(), reason="OpenSim is 
 def arm_files(tmp_path_factory, salute):
     """Our arm as an .osim, and the salute (every 5th sample) as motions: in degrees with
     inDegrees=yes, and the same numbers without the inDegrees line."""
-    from problems.osim_export import write_osim
+    from problems.arm.osim_export import write_osim
 
     folder = tmp_path_factory.mktemp("arm_files")
     write_osim(salute.model.data, folder / "arm30.osim")
@@ -472,7 +472,7 @@ def test_external_loads_that_do_not_cover_the_window_are_refused(arm_files, tmp_
               "--external-loads", str(xml), "--solver", "qp_bounded", "--out", str(out)], capsys,
              "l.mot", "0-0.475 s", out=out)
     # inside the loads' times, the same files are taken
-    from problems.osim_problem import OsimSource
+    from problems.opensim.problem import OsimSource
 
     source = OsimSource.make(arm_files / "arm30.osim", arm_files / "ok.mot", start_s=0.1, end_s=0.4,
                              external_loads=xml)
@@ -496,7 +496,7 @@ def test_motion_in_degrees_without_the_header_warns_once_naming_the_coordinates(
 @needs_opensim
 @pytest.mark.parametrize("damage", [b"PK\x03\x04cut", "wrong keys"])
 def test_damaged_frame_cache_is_rebuilt(arm_files, tmp_path, monkeypatch, capsys, damage):
-    from problems.osim_problem import OsimSource, build_terms
+    from problems.opensim.problem import OsimSource, build_terms
 
     monkeypatch.setenv("REDUNDANCY_BENCH_CACHE", str(tmp_path / "cache"))
     source = OsimSource.make(arm_files / "arm30.osim", arm_files / "ok.mot", end_s=0.5)
@@ -530,7 +530,7 @@ class Sleeper(BaseMethod):
     name, description, backends, modes = "sleeper", "sleeps", {"default": "sleeps"}, ("open_loop",)
 
     def run(self, problem, backend, mode, settings, workdir):
-        # as the OpenSim tools are started (problems.opensim_tool.run)
+        # as the OpenSim tools are started (problems.opensim.tool.run)
         child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"], preexec_fn=preexec)
         (workdir / "grandchild.pid").write_text(str(child.pid))
         time.sleep(120)
@@ -544,9 +544,9 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, sys.argv[1])
-from bench.cases import Case
+from bench.harness.cases import Case
 from bench.cli import run_cases
-from bench.settings import default_settings
+from bench.harness.settings import default_settings
 from solvers import registry
 
 registry.register_module("sleeper_methods")
@@ -703,7 +703,7 @@ def test_sweep_on_a_cluster_of_dask_worker_processes_survives_a_killed_worker(tm
 PLUGIN = '''
 import numpy as np
 
-from solvers.qp import QPSolver
+from solvers.kernels.qp import QPSolver
 from solvers.registry import per_frame
 
 

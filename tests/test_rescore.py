@@ -9,13 +9,13 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bench import metrics
-from bench.cases import Case
 from bench.cli import main, run_cases
-from bench.rescore import rescore
-from bench.settings import default_settings
-from bench.store import Store, file_metadata
-from problems.opensim_io import write_motion
+from bench.harness import metrics
+from bench.harness.cases import Case
+from bench.harness.rescore import rescore
+from bench.harness.settings import default_settings
+from bench.harness.store import Store, file_metadata
+from problems.opensim.io import write_motion
 from problems.problem_file import read
 
 DATA = Path(__file__).parent / "data"
@@ -176,9 +176,9 @@ def test_a_new_per_frame_quantity_round_trips_through_store_resume_and_rescore(t
     the store, comes back from it, survives --resume and --rescore, with no other file touched."""
     from dataclasses import replace
 
-    import bench.execute as execute
-    from bench.runs import restore
-    from bench.store import RUN_KEY
+    import bench.harness.execute as execute
+    from bench.harness.runs import restore
+    from bench.harness.store import RUN_KEY
     from problems.registry import get_problem
 
     real = execute.run_case

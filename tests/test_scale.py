@@ -5,9 +5,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bench import scale
+from bench.studies import scale
 from problems.random_frames import random_frames
-from solvers.dual_newton_compiled import dual_newton_compiled
+from solvers.kernels.dual_newton_compiled import dual_newton_compiled
 
 
 def test_random_frames_are_feasible_and_shaped_like_ours():

@@ -6,7 +6,7 @@ import pytest
 
 def test_p_study_reading_is_computed_from_its_results(tmp_path):
     pytest.importorskip("distributed")
-    from bench.study import studies
+    from bench.studies.study import studies
 
     studies(tmp_path, ("p_criterion",), jobs=2, problems=["salute"])
     folder = tmp_path / "p_criterion"
@@ -32,8 +32,8 @@ def test_optional_problem_files_leave_out_opensim_problems_where_opensim_is_abse
     import shutil
     from pathlib import Path
 
-    from bench.sweep import spec_problem_files
-    from problems import opensim_tool
+    from bench.studies.sweep import spec_problem_files
+    from problems.opensim import tool as opensim_tool
 
     data = Path(__file__).parent / "data"
     for name in ("tiny2dof.json", "tiny2dof_reach.mot"):
@@ -64,7 +64,7 @@ def test_emg_study_reading_is_computed_from_its_committed_results():
     """results/studies/emg_criterion: each table row of the reading is the summary's row the
     reading says it uses (for each p the backend with more certified frames), and the criterion
     it names best is the one with the largest mean r_best."""
-    from bench.study import COMMITTED, _fmt, emg_rows
+    from bench.studies.study import COMMITTED, _fmt, emg_rows
 
     folder = COMMITTED / "emg_criterion"
     summary = pd.read_csv(folder / "summary.csv")
@@ -91,7 +91,7 @@ def test_gait_events_are_the_contact_changes_of_the_ground_reactions(tmp_path):
     force above 20 N): heel strikes and toe-offs at those times."""
     import numpy as np
 
-    from bench.study import gait_events
+    from bench.studies.study import gait_events
 
     t = np.round(np.arange(0.0, 1.5, 0.001), 6)
     right = np.where((t >= 0.2) & (t < 0.9), 700.0, 0.0)

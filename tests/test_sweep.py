@@ -8,9 +8,9 @@ import pandas as pd
 import pytest
 
 from bench.cli import run_cases
-from bench.settings import default_settings
-from bench.store import Store
-from bench.sweep import expand, load_spec, spec_path
+from bench.harness.settings import default_settings
+from bench.harness.store import Store
+from bench.studies.sweep import expand, load_spec, spec_path
 from problems.errors import UsageError
 
 SPEC = """
@@ -79,7 +79,7 @@ def _table(out):
 @pytest.fixture(scope="module")
 def engine():
     pytest.importorskip("distributed")
-    from bench.engine import DaskEngine
+    from bench.harness.engine import DaskEngine
 
     with DaskEngine(jobs=2) as eng:
         eng.start()

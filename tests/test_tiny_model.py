@@ -12,11 +12,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bench.cases import Case, run_case
 from bench.cli import main
-from bench.scoring import score
-from bench.settings import default_settings
-from problems.opensim_io import write_motion
+from bench.harness.cases import Case, run_case
+from bench.harness.scoring import score
+from bench.harness.settings import default_settings
+from problems.opensim.io import write_motion
 from problems.problem_file import read
 from solvers.registry import get_method, methods
 
@@ -127,11 +127,11 @@ def test_a_trajectory_whose_own_solve_failed_is_never_ok(short_files, tmp_path):
 
 
 def test_an_undeclared_summary_column_raises(short_files, tmp_path):
-    """Every summary column is declared once (bench.metrics); a method's extra
+    """Every summary column is declared once (bench.harness.metrics); a method's extra
     column that is not is an error naming it, not a silently new meaning."""
     from dataclasses import replace
 
-    from bench.metrics import UndeclaredColumnError
+    from bench.harness.metrics import UndeclaredColumnError
 
     settings = default_settings()
     settings = settings.with_overrides({"problem_files": short_files})

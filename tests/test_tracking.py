@@ -3,9 +3,9 @@
 import numpy as np
 
 from problems.frames import build_frames
-from solvers.pinv import PinvSolver
-from solvers.qp import QPSolver
-from solvers.tracking import TrackingSettings, _interval_terms, track
+from solvers.kernels.pinv import PinvSolver
+from solvers.kernels.qp import QPSolver
+from solvers.trajectory.tracking import TrackingSettings, _interval_terms, track
 
 
 def test_tracking_with_correction_stays_within_one_degree(salute):

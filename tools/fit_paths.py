@@ -7,7 +7,7 @@ are moved, within ``BOUND_M`` of their start in their own body frame, to minimis
     sum_postures sum_dof (r - r_ref)^2  +  W_L sum_postures (L - L_ref)^2  +  W_P |dp|^2
 
 over salute postures and perturbations around them (the reference is evaluated by OpenSim
-in a child process; see ``problems.opensim_tool.reference_geometry``).  Maintainers run it
+in a child process; see ``problems.opensim.tool.reference_geometry``).  Maintainers run it
 after ``tools.build_model``; it rewrites the model file in place:
 
     python -m tools.fit_paths --reference ../shared/reference-models
@@ -23,10 +23,10 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from problems import opensim_tool
-from problems.equations import ArmModel
-from problems.model_data import DEFAULT_MODEL_FILE, load_model_data
-from problems.motions import salute_kinematics
+from problems.arm.equations import ArmModel
+from problems.arm.model_data import DEFAULT_MODEL_FILE, load_model_data
+from problems.arm.motions import salute_kinematics
+from problems.opensim import tool as opensim_tool
 
 BOUND_M = 0.04
 W_LENGTH = 0.1

@@ -18,10 +18,10 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy.optimize import linprog  # noqa: E402
 
-from problems import opensim_tool  # noqa: E402
-from problems.equations import evaluate_batched  # noqa: E402
+from problems.arm.equations import evaluate_batched  # noqa: E402
+from problems.arm.motions import MOTIONS  # noqa: E402
 from problems.frames import motion_frames  # noqa: E402
-from problems.motions import MOTIONS  # noqa: E402
+from problems.opensim import tool as opensim_tool  # noqa: E402
 from problems.registry import get_problem  # noqa: E402
 
 SIGN_THRESHOLD_M = 0.005

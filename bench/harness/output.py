@@ -1,0 +1,271 @@
+"""The run's manifest, its output folder, and OpenSim-readable result files per case."""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import platform
+import subprocess
+import sys
+from contextlib import contextmanager
+from datetime import datetime, timezone
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+from problems.errors import UsageError
+
+PACKAGES = ("numpy", "scipy", "pandas", "casadi", "cvxpy", "osqp", "qpsolvers", "daqp", "quadprog",
+            "proxsuite", "clarabel", "highspy", "piqp", "matplotlib", "opensim")
+
+
+def _cpu() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _git_commit() -> str:
+    try:
+        root = Path(__file__).resolve().parents[2]
+        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True,
+                              text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def manifest(settings: dict, command: list[str]) -> dict:
+    versions = {}
+    for name in PACKAGES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = None
+    return {
+        "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "git_commit": _git_commit(), "command": command,
+        "python": sys.version.split()[0], "platform": platform.platform(), "cpu": _cpu(),
+        "cpu_count": os.cpu_count(), "packages": versions,
+        "settings": settings,
+    }
+
+
+def write_manifest(out: Path, data: dict) -> None:
+    path = out / "manifest.json"
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=1, default=str) + "\n")
+    os.replace(tmp, path)
+
+
+def read_manifest(out: Path, required: bool = False) -> dict:
+    """The run's manifest; a missing one is {} (or an error when ``required``), a damaged one
+    is an error naming the file."""
+    path = Path(out) / "manifest.json"
+    if not path.exists():
+        if required:
+            raise UsageError(f"{path}: not found")
+        return {}
+    return read_json_object(path, f"{path} is damaged", "delete it or rerun without --resume")
+
+
+def read_json_object(path: Path, what: str, hint: str = "") -> dict:
+    """A JSON object from ``path``; anything else is a UsageError starting with ``what``."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise UsageError(f"{what}: not valid JSON ({exc}){'; ' + hint if hint else ''}") from None
+    if not isinstance(data, dict):
+        raise UsageError(f"{what}: expected a JSON object, got {type(data).__name__}")
+    return data
+
+
+def resumed_manifest(out: Path, new: dict) -> dict:
+    """On ``--resume``: the original run's date, command and commit stay; this run is
+    appended to ``history``."""
+    old = read_manifest(out)
+    if not old:
+        return new
+    entry = {k: new.get(k) for k in ("date", "command", "git_commit")}
+    history = list(old.get("history") or [{k: old.get(k) for k in ("date", "command", "git_commit")}])
+    merged = {**new, **{k: old[k] for k in ("date", "command", "git_commit") if k in old}}
+    merged["history"] = history + [{**entry, "resumed": True}]
+    return merged
+
+
+RESULTS_ROOT = Path("results")
+
+
+def default_out_dir(root: Path = RESULTS_ROOT) -> Path:
+    """A new folder ``results/<date-time>`` (``-2``, ``-3``, ... if that name is taken), created
+    here so that two runs started in the same second do not share it."""
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    root.mkdir(parents=True, exist_ok=True)
+    for k in range(1, 1000):
+        path = root / (stamp if k == 1 else f"{stamp}-{k}")
+        try:
+            path.mkdir()
+            return path
+        except FileExistsError:
+            continue
+    raise UsageError(f"{root}: cannot find a free folder name for {stamp}")
+
+
+def latest_out_dir(root: Path = RESULTS_ROOT) -> Path:
+    """The newest run folder under ``root`` (what ``--resume`` without ``--out`` resumes)."""
+    runs = sorted((p for p in root.glob("2*") if (p / "manifest.json").exists()),
+                  key=lambda p: (p / "manifest.json").stat().st_mtime) if root.exists() else []
+    if not runs:
+        raise UsageError(f"--resume without --out: no earlier run under {root}/ to resume; "
+                         "give --out DIR")
+    return runs[-1]
+
+
+def prepare_out(out: str | Path | None, resume: bool) -> Path:
+    """The output folder for a run: ``--out`` (created if needed; a file or an unwritable
+    place is an error naming it), the latest run (``--resume`` alone) or a new one."""
+    if out is None:
+        if resume:
+            path = latest_out_dir()
+            print(f"resuming {path}", file=sys.stderr)
+            return path
+        return default_out_dir()
+    if not str(out).strip():
+        raise UsageError("--out '': give a folder name (the current folder is never used as a run folder)")
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"--out {path}: is a file, not a folder")
+    if resume and not is_run_folder(path):
+        raise UsageError(f"--resume --out {path}: nothing to resume there "
+                         f"({'no such folder' if not path.exists() else 'no manifest.json: not a run of this suite'}); "
+                         "drop --resume to start a run there")
+    if path.is_dir() and not is_run_folder(path) and any(p.name != ".lock" for p in path.iterdir()):
+        raise UsageError(f"--out {path}: holds files and is not a run folder of this suite (no manifest.json); "
+                         "give a new or empty folder (nothing in it is deleted or overwritten)")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"--out {path}: cannot create it ({exc.strerror or exc})") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise UsageError(f"--out {path}: not writable")
+    return path
+
+
+def check_writable(folder: Path, what: str) -> None:
+    """A UsageError naming ``folder`` unless a file can be made in it (permissions, a read-only
+    or immutable folder), before a command writes anything there."""
+    probe = Path(folder) / f".write-test-{os.getpid()}"
+    try:
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise UsageError(f"{folder}: cannot write there ({exc.strerror or exc}); {what}") from None
+
+
+def is_run_folder(path: Path) -> bool:
+    """Whether ``path`` is a folder this suite wrote (it holds the manifest a run writes first)."""
+    return (Path(path) / "manifest.json").is_file()
+
+
+def mark_run_folder(out: Path, settings: dict | None = None) -> None:
+    """Write a manifest into a folder a command other than a case run fills (paper, studies,
+    scale), so that a later ``--out`` on it is known to be this suite's."""
+    if not is_run_folder(out):
+        write_manifest(out, manifest(settings or {}, sys.argv))
+
+
+@contextmanager
+def locked(out: Path):
+    """Hold ``OUT/.lock`` for a run: a second run on the same folder refuses in one line."""
+    path = Path(out) / ".lock"
+    try:
+        fh = open(path, "a+")
+    except OSError as exc:
+        raise UsageError(f"{path}: cannot open the lock file ({exc.strerror or exc})") from None
+    held = False
+    try:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            fh.seek(0)
+            holder = fh.read().strip() or "another process"
+            raise UsageError(f"{out} is in use by another run ({holder}); wait for it to finish "
+                             "or choose another --out") from None
+        try:  # the file may have been removed by the run that held it just before: then it is not the lock
+            same = os.fstat(fh.fileno()).st_ino == os.stat(path).st_ino
+        except FileNotFoundError:
+            same = False
+        if not same:
+            raise UsageError(f"{out} was in use by another run that just finished; run again")
+        held = True
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"pid {os.getpid()}")
+        fh.flush()
+        yield
+    finally:
+        if held:  # a finished run leaves no lock file behind (removed while still holding it)
+            path.unlink(missing_ok=True)
+        fh.close()
+
+
+def write_sto(out: Path, case, frames) -> list[Path]:
+    """A case's stresses, activations and actuator forces (.sto) and, where it has a trajectory,
+    its coordinates (.mot, degrees) under ``out/sto/``, from its per-frame table in the store,
+    so that the OpenSim GUI can show a result beside the exported model
+    (``python -m bench export --model-out``)."""
+    from problems.opensim.io import write_motion, write_storage
+
+    folder = out / "sto"
+    folder.mkdir(exist_ok=True)
+    stem = "_".join((case.problem, case.solver, case.backend, case.mode))
+    if case.params:
+        stem += "_" + case.slug.rsplit("__", 1)[-1]
+    t = frames["t_s"].to_numpy()
+    muscles = [c[len("stress_"):-len("_Ncm2")] for c in frames.columns
+               if c.startswith("stress_") and c.endswith("_Ncm2")]
+    actuators = [c for c in frames.columns if c.startswith("actuator_") and not c.startswith("actuator_max_")]
+    tables = [("stress_Ncm2", muscles, [f"stress_{m}_Ncm2" for m in muscles]),
+              ("activation", muscles, [f"activation_{m}" for m in muscles])]
+    if actuators:
+        tables.append(("actuator_force", [c[len("actuator_"):] for c in actuators], actuators))
+    written = []
+    for name, labels, cols in tables:
+        if not labels:
+            continue
+        path = folder / f"{stem}_{name}.sto"
+        data = np.nan_to_num(frames[cols].to_numpy(dtype=float), nan=0.0)
+        write_storage(path, t, labels, data, name=f"{stem} {name}")
+        written.append(path)
+    dofs = [c[len("q_"):-len("_rad")] for c in frames.columns if c.startswith("q_") and c.endswith("_rad")]
+    q = frames[[f"q_{d}_rad" for d in dofs]].to_numpy(dtype=float)
+    if dofs and np.isfinite(q).any():
+        path = folder / f"{stem}_coordinates.mot"
+        write_motion(path, t, np.nan_to_num(q), dofs)
+        written.append(path)
+    return written
+
+
+def archive_opensim(out: Path) -> list[Path]:
+    """Each OpenSim work folder under ``out/opensim/`` (setup files, the model and motion given
+    to OpenSim, and everything OpenSim wrote) packed into ``<folder>.tar.xz`` and the folder
+    removed: the same files at a tenth of the size."""
+    import shutil
+    import tarfile
+
+    root = Path(out) / "opensim"
+    packed = []
+    for folder in sorted(p for p in root.glob("*") if p.is_dir()) if root.is_dir() else []:
+        target = folder.with_name(folder.name + ".tar.xz")
+        tmp = target.with_name(f".{target.name}.tmp-{os.getpid()}")
+        with tarfile.open(tmp, "w:xz") as tar:
+            tar.add(folder, arcname=folder.name)
+        os.replace(tmp, target)
+        shutil.rmtree(folder)
+        packed.append(target)
+    return packed

@@ -1,0 +1,158 @@
+"""The harness: runs cases into a results store, one after another or on a Dask engine.
+
+:func:`run_cases` locks the output folder, writes the manifest, compiles the numba kernels where
+this machine has none yet (announced), runs each pending case (its method in a worker process
+the time limit kills, or on the engine), stores each whole case as it finishes, and derives
+``summary.csv`` from the store.  The command line (``bench.cli``), the studies and the tests call
+it; it imports no front end (CLI, report's plots)."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+from tqdm import tqdm
+
+from bench.harness import output
+from bench.harness.cases import Case
+from bench.harness.execute import Job, Outcome, key_row, one_case
+from bench.harness.metrics import summary_columns
+from bench.harness.settings import Settings
+from bench.harness.store import Store
+from bench.harness.worker import CaseRunner
+from solvers.registry import primary_backend
+
+
+def run_cases(cases: list[Case], out: Path, settings: Settings, resume: bool, write_stresses: bool = True,
+              progress: bool = True, in_process: bool = False, engine=None, csv: bool = False) -> pd.DataFrame:
+    """Run cases, each method's own work in a worker process that is killed when the case's
+    time limit passes (``bench.harness.worker``; ``in_process`` runs it here instead), one after
+    another, or on ``engine`` (``bench.harness.engine.DaskEngine``: cases in parallel on a cluster).
+    The output folder is locked for the run; this process alone writes the store, one whole
+    case at a time (``bench.harness.store``); ``summary.csv`` (and with ``csv``, ``frames.csv`` and the
+    OpenSim ``.sto`` files) are derived from it."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    with output.locked(out):
+        return _run_locked(cases, out, settings, resume, write_stresses, progress, in_process, engine, csv)
+
+
+def _run_locked(cases, out: Path, settings: Settings, resume, write_stresses, progress, in_process, engine,
+                csv: bool = False) -> pd.DataFrame:
+    from problems.registry import model_names
+
+    files = settings.problem_files
+    models = {p: model_names(p, files) for p in dict.fromkeys(c.problem for c in cases)}
+    dofs = {p: m["dofs"] for p, m in models.items()}
+    muscles = {p: m["muscles"] for p, m in models.items()}
+    man = output.manifest(settings.to_dict(), sys.argv)
+    man["models"] = models  # each problem's coordinates, muscles and PCSA
+    # every problem's names together (the columns of summary.csv and the plots' labels)
+    man["dofs"] = list(dict.fromkeys(d for m in models.values() for d in m["dofs"]))
+    man["muscles"] = list(dict.fromkeys(mu for m in models.values() for mu in m["muscles"]))
+    man["pcsa_cm2"] = {k: v for m in models.values() for k, v in m["pcsa_cm2"].items()}
+    man["engine"] = engine.describe() if engine is not None else "serial (one case at a time)"
+    ids = [c.id for c in cases]
+    if resume:
+        Store(out).check_runs_format()  # before anything is written into it
+        man = output.resumed_manifest(out, man)
+        ids += [i for i in man.get("cases", []) if i not in set(ids)]
+    man["cases"] = ids
+    output.write_manifest(out, man)
+    store = Store(out)
+    store.remove_temporaries()
+    if not resume:
+        store.clear()
+        for name in ("summary.csv", "frames.csv", "stresses.csv"):
+            (out / name).unlink(missing_ok=True)
+    rows = []
+
+    def keep(case, fingerprint, outcome: Outcome, wall_s) -> None:
+        row = outcome.row
+        for key, value in case.params:  # a sweep's parameters as columns
+            row[f"param_{key}"] = value
+        row["settings_fingerprint"] = fingerprint
+        row["wall_s"] = wall_s
+        row.setdefault("timing", "exclusive")
+        store.write(case, row, outcome.frames, outcome.run_meta)
+        rows.append(row)
+
+    _compile_first(cases, progress)
+    pending = []
+    for case in cases:
+        try:
+            fingerprint = case.fingerprint(settings)
+        except Exception as exc:  # unknown method or setting: a row that says so
+            failed = {**key_row(case), "status": "error", "message": f"{type(exc).__name__}: {exc}"}
+            keep(case, "", Outcome(failed), 0.0)
+            continue
+        if not (resume and store.done(case, fingerprint)):
+            pending.append((case, fingerprint))
+    if engine is not None:
+        for case, fingerprint, outcome, wall_s in engine.run(pending, settings, out, write_stresses, dofs,
+                                                              muscles, progress):
+            keep(case, fingerprint, outcome, wall_s)
+    else:
+        problems: dict = {}
+        bar = tqdm(pending, desc="cases", disable=not progress, file=sys.stderr)
+        with CaseRunner() as runner:
+            for case, fingerprint in bar:
+                bar.set_postfix_str(case.id)
+                t0 = time.perf_counter()
+                job = Job(case, settings, out, write_stresses, tuple(dofs[case.problem]), tuple(muscles[case.problem]))
+                keep(case, fingerprint, one_case(job, problems, runner, in_process), time.perf_counter() - t0)
+    export_tables(store, summary_columns(man["dofs"]), ids, csv)
+    output.archive_opensim(out)
+    return pd.DataFrame(rows)
+
+
+def export_tables(store: Store, columns: list[str], order: list[str] | None, csv: bool) -> pd.DataFrame:
+    """``summary.csv`` from the store; with ``csv`` also ``frames.csv`` and, for the cases of the
+    backends that stand for their method, OpenSim ``.sto``/``.mot`` files (``out/sto/``)."""
+    summary = store.export(columns, order=order, csv=csv)
+    emg = emg_table(summary)
+    path = store.out / "emg.csv"
+    if len(emg):
+        emg.to_csv(path, index=False)
+    elif path.is_file() and output.is_run_folder(store.out):
+        path.unlink()  # an earlier run's: no row carries EMG now
+    if csv:
+        for case_id in summary["case_id"]:
+            case = Case.parse(case_id)
+            if case.backend == primary_backend(case.solver):
+                try:
+                    frames = store.case_frames(case_id)
+                except KeyError:
+                    continue
+                if len(frames) and "t_s" in frames:
+                    output.write_sto(store.out, case, frames)
+    return summary
+
+
+def emg_table(summary: pd.DataFrame) -> pd.DataFrame:
+    """One row per case and EMG channel (``emg.csv``), from the summary's ``emg_by_channel``."""
+    import json
+
+    rows = []
+    if "emg_by_channel" in summary:
+        for _, row in summary.iterrows():
+            text = row["emg_by_channel"]
+            if not isinstance(text, str) or not text:
+                continue
+            for channel, values in json.loads(text).items():
+                rows.append({k: row[k] for k in ("case_id", "problem", "solver", "backend", "mode")}
+                            | {"channel": channel} | values)
+    return pd.DataFrame(rows)
+
+
+def _compile_first(cases, progress: bool) -> None:
+    """On a new machine, compile the numba kernels here, announced and timed, before any case
+    (and its progress bar's estimate) starts; the case processes then load them from the cache."""
+    from solvers.kernels.precompile import compile_kernels
+
+    needed = ["solvers.kernels.dual_newton_compiled"]  # scoring's exact optimum, for every case
+    if any(c.solver == "pinv" and c.backend == "numba" for c in cases):
+        needed.append("solvers.kernels.pinv_compiled")
+    compile_kernels(tuple(needed), log=lambda msg: print(msg, file=sys.stderr, flush=True))

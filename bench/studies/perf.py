@@ -1,0 +1,436 @@
+"""``python -m bench perf``: the issues' speed targets, measured in one run.
+
+Each figure is a median over repeats after a warm-up run (JIT compilation, CasADi function
+construction and imports are excluded), on the salute's 601 frames unless stated.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from bench.harness.cases import make_solver
+from bench.studies.regress import median_time
+from problems.frames import motion_frames
+from problems.registry import get_problem
+from solvers.trajectory.tracking import TrackingSettings, track
+
+
+def _median(fn, repeats: int) -> float:
+    fn()  # warm-up: JIT, CasADi maps, imports
+    return median_time(fn, repeats)
+
+
+def _per_frame(solver, fs) -> float:
+    solver.setup(5, 30)
+    solver.solve_frame(fs.A[0], fs.b[0], fs.lb[0], fs.ub[0])
+    times = []
+    for k in range(fs.n_frames):
+        t0 = time.perf_counter()
+        solver.solve_frame(fs.A[k], fs.b[k], fs.lb[k], fs.ub[k])
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+@contextmanager
+def busy_loop(enabled: bool = True):
+    """One single-threaded busy process (a Python ``while True``) beside the measurement, as
+    on a shared CI machine; stopped afterwards."""
+    if not enabled:
+        yield
+        return
+    proc = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        time.sleep(0.5)  # let it take its core
+        yield
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+@dataclass(frozen=True)
+class Row:
+    """One measurement: ``value`` in seconds (or a ratio when ``unit == "x"``) against its
+    target (an upper bound, or a lower bound when ``at_least``)."""
+
+    what: str
+    value: float
+    target: float = float("nan")
+    note: str = ""
+    unit: str = "s"
+    at_least: bool = False
+
+    @property
+    def flag(self) -> str:
+        if np.isnan(self.target):
+            return ""
+        if np.isnan(self.value):
+            return "MISSED"
+        met = self.value >= self.target if self.at_least else self.value <= self.target
+        return "ok" if met else "MISSED"
+
+
+def daqp_direct(A, b, lb, ub):
+    """DAQP's C library through its own binding, frame by frame (no qpsolvers, no checks):
+    min 1/2 s's, lb <= s <= ub, A s = b.  The reference the exact methods are timed against."""
+    import daqp
+
+    frames, n, m = A.shape
+    H, f = np.eye(m), np.zeros(m)
+    sense = np.concatenate([np.zeros(m), np.full(n, 5)]).astype(np.intc)  # 5: equality rows
+    upper = np.ascontiguousarray(np.concatenate([ub, b], axis=1))
+    lower = np.ascontiguousarray(np.concatenate([lb, b], axis=1))
+    out = np.empty((frames, m))
+    for k in range(frames):
+        out[k] = daqp.solve(H, f, A[k], upper[k], lower[k], sense)[0]
+    return out
+
+
+def measure(repeats: int = 5, collocation: bool = False, opensim: bool = True) -> list[Row]:
+    """The speed targets, every ratio measured in this same run."""
+    p = get_problem("salute")
+    fs = motion_frames(p.model, p.motion)
+    args = (fs.A, fs.b, fs.lb, fs.ub)
+    n, m = fs.A.shape[1:]
+    rows = []
+    pinv = make_solver("pinv")
+    rows.append(Row("pinv, one 5x30 frame (median over 601)", _per_frame(pinv, fs), 20e-6, "per frame"))
+    t_pinv = _median(lambda: pinv.solve_frames(*args), repeats)
+    rows.append(Row("pinv, 601 frames batched", t_pinv, 5e-3))
+    qp = make_solver("qp_bounded", "dual_newton")
+    qp.setup(n, m)
+    t_qp = _median(lambda: qp.solve_frames(*args), repeats)
+    rows.append(Row("qp_bounded dual Newton (compiled), 601 frames", t_qp, 10e-3))
+    qp_np = make_solver("qp_bounded", "dual_newton_numpy")
+    rows.append(Row("qp_bounded dual Newton (numpy), 601 frames", _median(lambda: qp_np.solve_frames(*args), repeats)))
+    p3 = make_solver("nlp_p3", "dual_newton")
+    p3.setup(n, m)
+    t_p3 = _median(lambda: p3.solve_frames(*args), repeats)
+    rows.append(Row("nlp_p3 dual Newton (compiled), 601 frames", t_p3, 50e-3))
+    try:
+        t_daqp = _median(lambda: daqp_direct(*args), repeats)
+    except ImportError:
+        t_daqp = float("nan")
+    rows.append(Row("DAQP called directly (C library, per frame), 601 frames", t_daqp, note="reference"))
+    for what, t, target in (("qp_bounded", t_qp, 0.15), ("pinv", t_pinv, 0.3), ("nlp_p3", t_p3, 1.2)):
+        rows.append(Row(f"{what} / DAQP direct (same frames, same run)", t / t_daqp, target, unit="x"))
+    if opensim:
+        rows += _opensim_rows(p, t_qp / fs.n_frames)
+    for mode, target in (("instantaneous", 1.0), ("interval", 3.0)):
+        settings = TrackingSettings(accelerations=mode)
+        t = _median(lambda: track(p.model, p.motion, make_solver("pinv"), settings), max(1, repeats // 2))
+        rows.append(Row(f"tracking loop, pinv, {mode} accelerations, 3 s", t, target))
+    if collocation:
+        rows += _collocation_rows(max(1, repeats // 2))
+    return rows
+
+
+def _opensim_rows(problem, qp_per_frame_s: float) -> list[Row]:
+    """OpenSim's Static Optimization on the same model and motion (its own child process;
+    its solve time per frame), against the exact QP per frame."""
+    import tempfile
+    from pathlib import Path
+
+    from bench.harness.settings import default_settings
+    from solvers.registry import get_method
+
+    method = get_method("opensim_so")
+    reason = method.skip(problem, "physiology_off", "open_loop")
+    if reason:
+        return [Row(f"OpenSim SO: skipped ({reason})", float("nan"))]
+    with tempfile.TemporaryDirectory() as tmp:
+        run = method.run(problem, "physiology_off", "open_loop", default_settings(), Path(tmp))
+    so_per_frame = run.answer.time_solve_s / run.n_frames
+    return [Row("OpenSim SO (physiology off), time per frame", so_per_frame, note="its own solve time"),
+            Row("OpenSim SO per frame / qp_bounded per frame", so_per_frame / qp_per_frame_s, 5000.0,
+                unit="x", at_least=True)]
+
+
+def _collocation_rows(repeats: int) -> list[Row]:
+    """dc_p2 with activation dynamics on the salute and the load step, 100 and 600 intervals.
+
+    The first call compiles the per-point C code (once per machine, then cached on disk); it
+    is its own row, and the timed runs are whole calls of ``solve_collocation`` (setup, which
+    loads the cached library and builds the NLP, plus IPOPT's solve)."""
+    from solvers.trajectory.collocation import CollocationSettings, solve_collocation
+
+    settings = CollocationSettings()  # the harness default: 100 intervals, activation dynamics
+    first = solve_collocation(get_problem("salute").model, get_problem("salute").motion,
+                              replace(settings, intervals=2))
+    compiled_now = first.info["compile_s"] > 0
+    rows = [Row("dc: compile the per-point C code (once; cached)" if compiled_now
+                else "dc: per-point C code from the cache (compiled earlier)",
+                first.info["compile_s"] if compiled_now else float("nan"),
+                note=f"{first.info['derivatives']} {first.info.get('library', '')}")]
+    for intervals, target in ((100, 5.0), (600, 30.0)):
+        for name in ("salute", "salute_load_step"):
+            prob = get_problem(name)
+            results = []
+
+            def run():
+                results.append(solve_collocation(prob.model, prob.motion, replace(settings, intervals=intervals)))
+
+            t = median_time(run, repeats if intervals <= 100 else 1)
+            res = results[-1]
+            rows.append(Row(f"dc_p2 + activation dynamics, {name}, {intervals} intervals", t, target,
+                            f"{res.status}, {res.iterations} it, IPOPT+MUMPS {_ipopt_share(res):.0%}"))
+    return rows
+
+
+def _ipopt_share(res) -> float:
+    """Share of the solve spent in IPOPT and MUMPS (not in our function evaluations)."""
+    t = res.info.get("timings_s", {})
+    evals = sum(v for k, v in t.items() if k.startswith("nlp_"))
+    return max(0.0, 1.0 - evals / max(res.time_solve_s, 1e-12))
+
+
+def perf(repeats: int = 5, collocation: bool = False, busy: bool = False) -> int:
+    with busy_loop(busy):
+        rows = measure(repeats, collocation)
+    if busy:
+        print("(measured beside one busy single-threaded process)")
+    print(f"{'measurement':66s} {'measured':>12s} {'target':>12s}  ")
+    for r in rows:
+        target = ("" if np.isnan(r.target) else (">= " if r.at_least else "<= ") + _fmt(r.target, r.unit))
+        print(f"{r.what:66s} {_fmt(r.value, r.unit):>12s} {target:>12s}  {r.flag} {r.note}")
+    missed = [r.what for r in rows if r.flag == "MISSED"]
+    if missed:
+        print(f"{len(missed)} target(s) missed: {'; '.join(missed)}")
+        return 1
+    return 0
+
+
+def _fmt(value: float, unit: str = "s") -> str:
+    if np.isnan(value):
+        return "-"
+    if unit == "x":
+        return f"{value:.3g}x"
+    if value < 1e-3:
+        return f"{value * 1e6:.1f} us"
+    if value < 1:
+        return f"{value * 1e3:.2f} ms"
+    return f"{value:.2f} s"
+
+
+def backend_table(frames_step: int = 1, frames=None) -> list[dict]:
+    """Every bounded-QP backend, warm-started and cold: per-frame median and p90, total, frames our
+    certificate passes, accuracy (largest relative cost difference to our dual Newton, on frames both
+    solve) and, where a backend leaves frames, the first one's message (what it lacks).  ``frames``:
+    (A, b, lb, ub) of any problem; the salute's by default."""
+    from solvers.kernels.qp import QPSOLVERS_OPTIONS, QPSolver, backend_names
+
+    if frames is None:
+        p = get_problem("salute")
+        fs = motion_frames(p.model, p.motion)
+        frames = (fs.A, fs.b, fs.lb, fs.ub)
+    sl = slice(0, None, frames_step)
+    A, b, lb, ub = (np.asarray(x)[sl] for x in frames)
+    ref_out = QPSolver(True).solve_frames(A, b, lb, ub)
+    ref_ok = np.array([s.value == "solved" for s in ref_out.status])
+    ref = np.sum(ref_out.sigma_Ncm2 ** 2, axis=1)
+    rows = []
+    for backend in backend_names():
+        for warm in (True, False):
+            if backend in ("dual_newton", "cvxpy") and not warm:
+                continue  # no warm start to switch off
+            solver = QPSolver(True, backend, warm=warm)
+            solver.setup(A.shape[1], A.shape[2])
+            t0 = time.perf_counter()
+            out = solver.solve_frames(A, b, lb, ub)
+            total = time.perf_counter() - t0
+            ok = np.array([s.value == "solved" for s in out.status])
+            cost = np.sum(out.sigma_Ncm2 ** 2, axis=1)
+            both = ok & ref_ok
+            failed = [f"frame {f}: {out.messages[f]}" for f in np.flatnonzero(~ok)]
+            rows.append({"backend": backend, "warm": warm, "frames": len(out.status), "solved": int(ok.sum()),
+                         "median_us": 1e6 * float(np.median(out.time_frame_s)),
+                         "p90_us": 1e6 * float(np.percentile(out.time_frame_s, 90)),
+                         "total_ms": 1e3 * total,
+                         "max_rel_cost_diff": float(np.max(np.abs(cost[both] - ref[both]) / ref[both]))
+                         if both.any() else float("nan"),
+                         "options": QPSOLVERS_OPTIONS.get(backend, "ours"),
+                         "note": failed[0][:160] if failed else ""})
+    return rows
+
+
+def print_backend_table(rows: list[dict]) -> None:
+    print(f"{'backend':12s} {'warm':>5s} {'solved':>9s} {'median us':>10s} {'p90 us':>9s} {'total ms':>9s} "
+          f"{'max rel cost diff':>18s}  first frame not solved")
+    for r in rows:
+        print(f"{r['backend']:12s} {str(r['warm']):>5s} {r['solved']:>4d}/{r['frames']:<4d} {r['median_us']:10.1f} "
+              f"{r['p90_us']:9.1f} {r['total_ms']:9.1f} {r['max_rel_cost_diff']:18.2e}  {r.get('note', '')}")
+
+
+#: ``perf --first-call``: the largest ratio allowed between a case's solve time run alone (as
+#: ``bench run`` runs it: a fresh worker process) and run after other cases (as ``bench all``).
+FIRST_CALL_FACTOR = 1.5
+
+
+def first_call(repeats: int = 3, case_id: str = "salute/qp_bounded[dual_newton]/open_loop") -> int:
+    """One per-frame case run the way ``bench run`` runs it (alone, in a fresh case worker: its
+    first call in a process) and the way ``bench all`` runs it (in a worker that has run other
+    cases first), ``repeats`` times each, in this one invocation; prints both ``time_solve_s``
+    medians and their ratio, and returns 1 when it exceeds :data:`FIRST_CALL_FACTOR` (one-time
+    costs, compile, cache loading, thread pools, landing in the solve time), else 0."""
+    import tempfile
+    from pathlib import Path
+
+    from bench.harness.cases import Case
+    from bench.harness.run import run_cases
+    from bench.harness.settings import default_settings
+
+    case = Case.parse(case_id)
+    before = [Case(case.problem, "pinv", "numpy", "open_loop"), Case(case.problem, "qp_nonneg", "dual_newton",
+                                                                     "open_loop")]
+    alone, after = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for k in range(repeats):
+            df = run_cases([case], Path(tmp) / f"alone{k}", default_settings(), resume=False, write_stresses=False,
+                           progress=False)
+            alone.append(float(df["time_solve_s"].iloc[-1]))
+            df = run_cases(before + [case], Path(tmp) / f"after{k}", default_settings(), resume=False,
+                           write_stresses=False, progress=False)
+            after.append(float(df[df["case_id"] == case.id]["time_solve_s"].iloc[0]))
+    a, b = float(np.median(alone)), float(np.median(after))
+    ratio = a / b
+    print(f"{case.id}: time_solve_s alone (as bench run) {a * 1e3:.3f} ms, after other cases (as bench all) "
+          f"{b * 1e3:.3f} ms; ratio {ratio:.2f} (limit {FIRST_CALL_FACTOR:g}); every run: alone "
+          + ", ".join(f"{x * 1e3:.3f}" for x in alone) + " ms; after " + ", ".join(f"{x * 1e3:.3f}" for x in after)
+          + " ms")
+    return 1 if ratio > FIRST_CALL_FACTOR or 1 / ratio > FIRST_CALL_FACTOR else 0
+
+
+#: Frame building against OpenSim SO's own time per frame on the same model: the goal.
+FRAME_BUILD_GOAL = 0.3
+
+
+def frame_build(problem_file: str, names: list[str] | None = None) -> int:
+    """Per OpenSim problem of a problem file: the frames built afresh (no cache; the builder's own
+    time per frame, OpenSim's evaluations only, and the child process's wall time per frame) and
+    OpenSim SO's solve time per frame on the same files; exit 1 where building takes more than
+    ``FRAME_BUILD_GOAL`` of SO's time (both measured here, in this run)."""
+    import tempfile
+    from pathlib import Path
+
+    from bench.harness.settings import default_settings
+    from problems import problem_file as pf
+    from problems.opensim.problem import build_terms
+    from problems.registry import get_problem, problem_names
+    from solvers.registry import get_method
+
+    files = pf.read(Path(problem_file), skip_absent=True, reserved=problem_names())
+    chosen = [n for n in files if not names or n in names]
+    status = 0
+    for name in chosen:
+        if files[name].get("kind") == "native":
+            continue
+        problem = get_problem(name, files=files)
+        start = time.perf_counter()
+        terms = build_terms(problem.source, use_cache=False)
+        wall = time.perf_counter() - start
+        frames = int(terms["t"].size)
+        method = get_method("opensim_so")
+        reason = method.skip(problem, "physiology_off", "open_loop")
+        if reason:
+            print(f"{name}: SO skipped ({reason})")
+            continue
+        with tempfile.TemporaryDirectory() as tmp:
+            run = method.run(problem, "physiology_off", "open_loop", default_settings(), Path(tmp))
+        so = run.answer.time_solve_s / run.n_frames
+        build = float(terms["build_s_per_frame"])
+        ratio = build / so
+        ok = ratio <= FRAME_BUILD_GOAL
+        status |= 0 if ok else 1
+        print(f"{name}: {frames} frames, {terms['muscles'].size} muscles, {terms['dofs'].size} coordinates; "
+              f"frames built in {_fmt(build)}/frame (child process {_fmt(wall / frames)}/frame with model loading "
+              f"and splines); OpenSim SO {_fmt(so)}/frame; build / SO = {ratio:.3f}x "
+              f"(goal <= {FRAME_BUILD_GOAL}x) {'ok' if ok else 'ABOVE GOAL'}")
+    if not chosen:
+        print(f"{problem_file}: no problem here (its files are absent)")
+    return status
+
+
+#: Goals of ``perf --problem-file`` (issue "Exact on the models people bring"): per frame, over the
+#: frames both certify, the exact p = 2 against DAQP, the exact p = 3 against DAQP's p = 2, and
+#: OpenSim SO (at its default tolerance) against the exact p = 2.
+EXACT_P2_GOAL, EXACT_P3_GOAL, SO_FACTOR_GOAL = 0.3, 1.0, 1000.0
+
+
+def exact_on_files(problem_file: str, names: list[str] | None = None, repeats: int = 5,
+                   opensim: bool = True, backends: bool = False) -> int:
+    """Per problem of a problem file: the exact kernels (qp_bounded and nlp_p3, backend
+    dual_newton: Newton on the dual, then the interior point for the frames it leaves) against DAQP
+    called directly, each timed on the frames both it and DAQP certify, in this run; and OpenSim
+    SO's solve time per frame on the same files at its default tolerance and at 1e-8.  Prints each
+    ratio against its goal; exit 1 where one is missed."""
+    import tempfile
+    from pathlib import Path
+
+    from bench.harness.settings import default_settings
+    from problems import problem_file as pf
+    from problems.registry import problem_names
+    from solvers.base import TOLERANCES, certify
+    from solvers.registry import get_method
+
+    files = pf.read(Path(problem_file), skip_absent=True, reserved=problem_names())
+    chosen = [n for n in files if not names or n in names]
+    status = 0
+    for name in chosen:
+        problem = get_problem(name, files=files)
+        fs = problem.frames()
+        A, b, lb, ub = fs.A, fs.b, fs.lb, fs.ub
+        p2 = make_solver("qp_bounded", "dual_newton")
+        p3 = make_solver("nlp_p3", "dual_newton")
+        p2.setup(*A.shape[1:])
+        p3.setup(*A.shape[1:])
+
+        def certified(sigma):
+            return certify(A, b, lb, ub, np.nan_to_num(sigma), TOLERANCES)[2] & np.isfinite(sigma).all(axis=1)
+        ok_daqp = certified(daqp_direct(A, b, lb, ub))
+        ok_p2 = certified(p2.solve_frames(A, b, lb, ub).sigma_Ncm2)
+        ok_p3 = certified(p3.solve_frames(A, b, lb, ub).sigma_Ncm2)
+        print(f"{name}: {fs.n_frames} frames, {fs.n_muscles} muscles, {len(fs.actuators)} actuators; certified: "
+              f"DAQP {ok_daqp.sum()}, exact p = 2 {ok_p2.sum()}, exact p = 3 {ok_p3.sum()}")
+        lines = []
+        for what, solver, ok, goal in (("exact p = 2 / DAQP (p = 2)", p2, ok_p2, EXACT_P2_GOAL),
+                                       ("exact p = 3 / DAQP (p = 2)", p3, ok_p3, EXACT_P3_GOAL)):
+            both = np.flatnonzero(ok & ok_daqp)
+            if not both.size:
+                lines.append((what, float("nan"), goal, "no frame both certify"))
+                continue
+            sub = (A[both], b[both], lb[both], ub[both])
+            t = _median(lambda: solver.solve_frames(*sub), repeats) / both.size
+            t_daqp = _median(lambda: daqp_direct(*sub), repeats) / both.size
+            lines.append((what, t / t_daqp, goal, f"{_fmt(t)} against {_fmt(t_daqp)} a frame, {both.size} frames"))
+        if opensim:
+            method = get_method("opensim_so")
+            reason = method.skip(problem, "physiology_off", "open_loop")
+            t2 = _median(lambda: p2.solve_frames(A, b, lb, ub), repeats) / fs.n_frames
+            for tol in (default_settings().opensim.so_tolerance, 1e-8):
+                if reason:
+                    lines.append((f"OpenSim SO (tolerance {tol:g}) / exact p = 2", float("nan"), SO_FACTOR_GOAL,
+                                  f"skipped: {reason}"))
+                    continue
+                settings = default_settings().with_overrides({"opensim.so_tolerance": tol})
+                with tempfile.TemporaryDirectory() as tmp:
+                    run = method.run(problem, "physiology_off", "open_loop", settings, Path(tmp))
+                so = run.answer.time_solve_s / run.n_frames
+                lines.append((f"OpenSim SO (tolerance {tol:g}) / exact p = 2", so / t2, SO_FACTOR_GOAL,
+                              f"{_fmt(so)} against {_fmt(t2)} a frame"))
+        for what, ratio, goal, note in lines:
+            at_least = what.startswith("OpenSim")
+            met = (ratio >= goal) if at_least else (ratio <= goal)
+            flag = "ok" if met else "MISSED"
+            status |= 0 if met or np.isnan(ratio) and "skipped" in note else 1
+            print(f"  {what:44s} {_fmt(ratio, 'x'):>9s}  goal {'>=' if at_least else '<='} {goal:g}x  {flag}  {note}")
+        if backends:  # every QP backend on this problem's frames, with the options it ran with
+            print(f"  every qp_bounded backend on {name}'s frames (options: solvers.kernels.qp.QPSOLVERS_OPTIONS):")
+            print_backend_table(backend_table(frames=(A, b, lb, ub)))
+    if not chosen:
+        print(f"{problem_file}: no problem here (its files are absent)")
+    return status

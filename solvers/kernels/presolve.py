@@ -1,0 +1,220 @@
+"""Presolve: the variables that the equations alone fix, taken out of the problem.
+
+On a gait model with residual actuators the pelvis's residual forces and a reserve on a joint no
+muscle crosses (gait10dof18musc: FX, FY, MZ and the lumbar reserve) are fixed by ``A x = b`` alone:
+every feasible ``x`` has the same value there.  They stay in the cost, and at p >= 3 they dominate it
+(a lumbar reserve variable of 1100 against muscle stresses of 10 N/cm²: 1100^6 against 10^6), so that
+every relative test - a solver's own stopping rule, the KKT certificate's max(1, |grad f|) - is then
+a test on the fixed variables only, and the muscles, which are what a study reads, go unresolved
+(on gait10dof18musc at p = 6 two exact backends that both passed the old test differed by 9 N/cm²).
+
+Such a variable is fixed by the physics (its generalised force stands alone in a row of the
+equations of motion), but the accelerations ``A = M^-1 G`` mix the rows in floating point, which
+leaves it fixed only to rounding (1e-16).  The exact optimum of that rounded problem trades 1e-16 of
+a 1e22 gradient against the muscles: on gait-shaped frames at p = 6 the first step of a 40-digit
+Newton solve of it moved a muscle by 147 N/cm².  Taking these variables out is what makes the
+answer the physical one.
+
+Variable j is fixed by the equations exactly when ``e_j`` lies in the row space of A, i.e. when its
+leverage ``h_j = ||Q_j||^2`` (Q an orthonormal basis of range(A^T), columns of A normalised first)
+is 1.  Then ``A^T v_j = e_j`` for some ``v_j`` and ``x_j = v_j^T b``.  The remaining variables
+solve ``A_K x_K = b - A_D x_D``, of rank n - k; its rows are rotated onto an orthonormal basis of
+range(A_K), the complement of span(v_j) (``A_K^T v_j = 0``), so the reduced system has full row
+rank and the same singular values.  The cost of the fixed variables is a constant: the reduced
+problem has the same minimisers.  Compiled (numba) with the Householder QR of
+:mod:`solvers.kernels.qr_compiled`; a few microseconds a frame.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from solvers.arrays import writable
+from solvers.kernels.qr_compiled import FAST, apply_q, householder, solve_r
+
+#: A variable is fixed by the equations where 1 - h_j is at most this (h_j its leverage; exactly 1
+#: in exact arithmetic, rounding leaves ~1e-16 cond(A) on gait10dof18musc's fixed ones and the
+#: others are 0.2-0.8 below 1 there).
+FIXED_LEVERAGE_GAP = 1e-10
+
+
+@njit(cache=True, fastmath=FAST)
+def _fixed(A, b, gap, fixed, value, v):
+    """Per frame: which variables the equations fix (``fixed``), their values and the vectors
+    ``v_j`` with ``A^T v_j = e_j`` (``v[f, j]``).  A frame whose rows are dependent fixes none."""
+    F, n, m = A.shape
+    Mt = np.empty((n, m))
+    head = np.empty(n)
+    vtv = np.empty(n)
+    rinv = np.empty(n)
+    w = np.empty(n)
+    vj = np.empty(n)
+    norms = np.empty(m)
+    inv = np.empty(m)
+    for f in range(F):
+        norms[:] = 0.0
+        for i in range(n):  # rows outer: contiguous
+            for j in range(m):
+                norms[j] += A[f, i, j] * A[f, i, j]
+        for j in range(m):
+            norms[j] = np.sqrt(norms[j])
+            inv[j] = 1.0 / norms[j] if norms[j] > 0.0 else 0.0
+        for i in range(n):
+            for j in range(m):
+                Mt[i, j] = A[f, i, j] * inv[j]
+        if n > m or not householder(Mt, m, n, head, vtv):
+            continue
+        for i in range(n):
+            rinv[i] = 1.0 / Mt[i, i]
+        for j in range(m):
+            if not norms[j] > 0.0:
+                continue
+            h = 0.0
+            for i in range(n):  # w = Q_n[j, :] from R^T w = a_j (forward substitution), h = |w|^2
+                t = A[f, i, j] * inv[j]
+                for q in range(i):
+                    t -= Mt[i, q] * w[q]
+                w[i] = t * rinv[i]
+                h += w[i] * w[i]
+            if 1.0 - h <= gap:
+                solve_r(Mt, n, w, vj)  # R v = w: A_hat^T v = e_j
+                t = 0.0
+                for i in range(n):
+                    v[f, j, i] = vj[i] / norms[j]  # for A itself: A^T v = e_j
+                    t += vj[i] * b[f, i]
+                fixed[f, j] = True
+                value[f, j] = t / norms[j]
+
+
+@njit(cache=True, fastmath=FAST)
+def _reduce(A, b, fixed_idx, keep_idx, value, v, Ar, br):
+    """The reduced frames: ``Ar = T^T A_K``, ``br = T^T (b - A_D x_D)`` with T (n x (n - k)) the
+    orthonormal complement of span(v_j): the last n - k columns of the Householder Q of [v_j]."""
+    F, n, m = A.shape
+    k = fixed_idx.shape[0]
+    r = n - k
+    Vt = np.empty((k, n))
+    head = np.empty(k)
+    vtv = np.empty(k)
+    T = np.empty((r, n))  # T^T, rows contiguous
+    u = np.empty(n)
+    kept = keep_idx.shape[0]
+    Ak = np.empty((n, kept))
+    for f in range(F):
+        for c in range(k):
+            for i in range(n):
+                Vt[c, i] = v[f, fixed_idx[c], i]
+        householder(Vt, n, k, head, vtv)
+        for i in range(r):
+            T[i, :] = 0.0
+            T[i, k + i] = 1.0
+            apply_q(Vt, n, k, head, vtv, T[i])
+        for i in range(n):
+            t = b[f, i]
+            for c in range(k):
+                t -= A[f, i, fixed_idx[c]] * value[f, fixed_idx[c]]
+            u[i] = t
+        for q in range(n):  # the kept columns, gathered once into contiguous rows
+            for c in range(kept):
+                Ak[q, c] = A[f, q, keep_idx[c]]
+        for i in range(r):
+            t = 0.0
+            for q in range(n):
+                t += T[i, q] * u[q]
+            br[f, i] = t
+            row = Ar[f, i]
+            row[:] = 0.0
+            for q in range(n):
+                tq = T[i, q]
+                for c in range(kept):
+                    row[c] += tq * Ak[q, c]
+
+
+def fixed_by_equations(A: np.ndarray, b: np.ndarray | None = None):
+    """(fixed (F, m) bool, value (F, m): the fixed variables' values, NaN elsewhere, v (F, m, n))
+    for frames A (F, n, m) and b (F, n) (b None: values NaN)."""
+    A = writable(A)
+    F, n, m = A.shape
+    bb = np.zeros((F, n)) if b is None else writable(b)
+    fixed = np.zeros((F, m), dtype=np.bool_)
+    value = np.full((F, m), np.nan)
+    v = np.zeros((F, m, n))
+    if F and np.isfinite(A).all():
+        _fixed(A, bb, FIXED_LEVERAGE_GAP, fixed, value, v)
+    elif F:
+        ok = np.isfinite(A).all(axis=(1, 2))
+        sub = [writable(x) for x in (A[ok], bb[ok])]
+        fo, vo, wo = np.zeros((ok.sum(), m), dtype=np.bool_), np.full((ok.sum(), m), np.nan), np.zeros((ok.sum(), m, n))
+        _fixed(sub[0], sub[1], FIXED_LEVERAGE_GAP, fo, vo, wo)
+        fixed[ok], value[ok], v[ok] = fo, vo, wo
+    if b is None:
+        value[:] = np.nan
+    return fixed, value, v
+
+
+def _groups(fixed: np.ndarray):
+    """(pattern, frames) per distinct row of ``fixed`` (one group, without sorting, on a motion
+    whose actuators are the same on every frame)."""
+    if (fixed == fixed[0]).all():
+        return [(fixed[0], slice(None))]
+    patterns, group = np.unique(fixed, axis=0, return_inverse=True)
+    return [(pattern, np.flatnonzero(group.ravel() == g)) for g, pattern in enumerate(patterns)]
+
+
+def solve_presolved(solve, A, b, lb, ub, start=None):
+    """``solve(A, b, lb, ub) -> (sigma (F, m), lam (F, n), iterations (F,), converged (F,))`` on the
+    frames with the variables the equations fix taken out (grouped by which are fixed), the answers
+    put back together: those variables at their values, their frames' multipliers NaN (they are
+    the reduced problem's).  Frames that fix none go to ``solve`` as they are.  ``start`` (F, m): a
+    point to start from; ``solve`` then gets its frames' kept columns as a fifth argument."""
+    def call(a, b_, lo, hi, frames, cols):
+        return solve(a, b_, lo, hi) if start is None else solve(a, b_, lo, hi, start[frames][:, cols])
+
+    F, n, m = A.shape
+    fixed, value, v = fixed_by_equations(A, b)
+    if not F or not fixed.any():
+        return call(A, b, lb, ub, slice(None), slice(None))
+    sigma, lam = np.full((F, m), np.nan), np.full((F, n), np.nan)
+    iters, conv = np.zeros(F, dtype=np.int64), np.zeros(F, dtype=bool)
+    for pattern, frames in _groups(fixed):
+        a_g, b_g, lb_g, ub_g = A[frames], b[frames], lb[frames], ub[frames]
+        if not pattern.any():
+            sigma[frames], lam[frames], iters[frames], conv[frames] = call(a_g, b_g, lb_g, ub_g, frames, slice(None))
+            continue
+        fixed_idx, keep_idx = np.flatnonzero(pattern), np.flatnonzero(~pattern)
+        k, count = fixed_idx.size, a_g.shape[0]
+        held = value[frames][:, fixed_idx]
+        # a fixed value outside its bounds: the frame is infeasible, never claimed
+        inside = np.all((held >= lb_g[:, fixed_idx]) & (held <= ub_g[:, fixed_idx]), axis=1)
+        out = np.empty((count, m))
+        out[:, fixed_idx] = held
+        if k == n:  # the equations fix these alone: the others go to their bound nearest 0
+            out[:, keep_idx] = np.clip(0.0, lb_g[:, keep_idx], ub_g[:, keep_idx])
+            sigma[frames], conv[frames] = out, inside
+            continue
+        Ar, br = np.empty((count, n - k, keep_idx.size)), np.empty((count, n - k))
+        _reduce(writable(a_g), writable(b_g), fixed_idx, keep_idx, writable(value[frames]), writable(v[frames]),
+                Ar, br)
+        s, _, i_, c_ = call(Ar, br, lb_g[:, keep_idx], ub_g[:, keep_idx], frames, keep_idx)
+        out[:, keep_idx] = s
+        sigma[frames], iters[frames], conv[frames] = out, i_, c_ & inside
+    return sigma, lam, iters, conv
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) both kernels, on a frame that fixes a variable, so that
+    this counts as a solver's setup, not as its solve time."""
+    import sys
+
+    from solvers.jit_cache import healed
+
+    A = np.array([[[1.0, 0.0, 0.0], [0.0, 1.0, 1.0]]])
+    b = np.array([[5.0, 2.0]])
+
+    def solve(a, b_, lo, hi):  # any answer of the reduced frames' shapes: only the kernels matter here
+        frames, rows, cols = a.shape
+        return np.zeros((frames, cols)), np.zeros((frames, rows)), np.zeros(frames, dtype=np.int64), np.ones(
+            frames, dtype=bool)
+
+    healed(sys.modules[__name__], lambda: solve_presolved(solve, A, b, np.zeros((1, 3)), np.full((1, 3), np.inf)))

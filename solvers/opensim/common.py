@@ -1,0 +1,102 @@
+"""What the OpenSim methods share: writing our model, motion and hand load for OpenSim's
+tools (which run in a child process, :mod:`problems.opensim.tool`), reading OpenSim's own
+kinematics back, and rebuilding our frames there so that the harness certifies OpenSim's
+answer on the motion OpenSim itself differentiated."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from problems.arm.osim_export import write_osim
+from problems.frames import build_frames
+from problems.opensim import tool as opensim_tool
+from problems.opensim.io import write_external_loads, write_motion
+from solvers.method import BaseMethod
+
+
+@dataclass(frozen=True)
+class OpenSimSettings:
+    """The harness's ``opensim`` section.  SO's tolerance is OpenSim's own default, so that the
+    timing is what a user of SO gets.  CMC with Thelen muscles (compliant tendons, passive force)
+    takes ~5 min per simulated second and fails at 0.56 s; with rigid-tendon DeGroote-Fregly
+    muscles and no passive force (our muscle model) it tracks the whole salute in ~40 s."""
+
+    so_tolerance: float = 1e-4
+    moco_mesh_interval_s: float = 0.06
+    moco_tolerance: float = 1e-3
+    #: On problems from OpenSim files: Moco's constraint tolerance (its own default, 1e-3, cannot meet
+    #: our 1e-6 certificate), and reserves it adds on every coordinate (0: none; then declared actuators)
+    moco_constraint_tolerance: float = 1e-8
+    moco_reserves_Nm: float = 0.0
+    cmc_muscles: str = "rigid_muscles"
+    cmc_reserve_Nm: float = 1.0
+    cmc_duration_s: float = 3.0
+    cmc_time_limit_s: float = 1200.0
+
+    def __post_init__(self) -> None:
+        reserves = self.moco_reserves_Nm
+        if isinstance(reserves, bool) or not isinstance(reserves, (int, float)) or not reserves >= 0:
+            raise ValueError(f"opensim.moco_reserves_Nm must be a number >= 0, got {reserves!r}")
+        for name in ("so_tolerance", "moco_mesh_interval_s", "moco_tolerance", "moco_constraint_tolerance",
+                     "cmc_duration_s", "cmc_time_limit_s"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+                raise ValueError(f"opensim.{name} must be a number > 0, got {value!r}")
+
+
+#: The skip reason of every OpenSim method where OpenSim is absent (its one channel: ``skip``).
+NOT_INSTALLED = "OpenSim is not installed (pip install opensim, or the project's [opensim] extra)"
+
+
+class OpenSimMethod(BaseMethod):
+    """Base of the OpenSim methods: skipped (with the reason) where OpenSim is not installed."""
+
+    settings_sections = ("opensim",)
+
+    def skip(self, problem, backend: str, mode: str) -> str | None:
+        if not opensim_tool.available():
+            return NOT_INSTALLED
+        if problem.has_lower_bounds:
+            return f"{self.name}: our export gives every muscle min_control 0 (this problem has lb != 0)"
+        return None
+
+    @staticmethod
+    def prepare(name: str, problem, backend: str, workdir: Path, actuators: str, reserves_Nm: float = 0.0
+                ) -> tuple[Path, float, list[str]]:
+        """Write the model, the desired motion and (for a loaded problem) the hand load as
+        ExternalLoads; returns (work dir, seconds taken, extra tool arguments)."""
+        if not opensim_tool.available():  # skip() says so first: reaching here is a bug
+            raise RuntimeError(NOT_INSTALLED)
+        work = Path(workdir) / "opensim" / f"{problem.name}_{name}_{backend}"
+        work.mkdir(parents=True, exist_ok=True)
+        t0 = time.perf_counter()
+        data, motion = problem.model.data, problem.motion
+        write_osim(data, work / "arm30.osim", actuators, reserves_Nm)
+        write_motion(work / "motion.mot", motion.t_s, motion.q_rad, list(data.coordinates))
+        extra = []
+        if np.any(motion.f_hand_N != 0):
+            write_external_loads(work / "hand_load.xml", motion.t_s, motion.f_hand_N, data.hand_point.body,
+                                 data.hand_point.location_m)
+            extra = ["--external-loads", str(work / "hand_load.xml")]
+        return work, time.perf_counter() - t0, extra
+
+
+def opensim_frames(problem, work: Path, t_s: np.ndarray):
+    """Our frame problems at OpenSim's own kinematics (the quintic GCV spline of the motion
+    file it was given: q, q', q'' at ``t_s``), with the hand load at those times."""
+    np.save(work / "times.npy", np.asarray(t_s, dtype=float))
+    opensim_tool.run("kinematics", "--model", str(work / "arm30.osim"), "--motion", str(work / "motion.mot"),
+                     "--times", str(work / "times.npy"), "--out", str(work / "kinematics.npz"))
+    kin = np.load(work / "kinematics.npz")
+    motion = problem.motion
+    idx = nearest_frames(motion.t_s, t_s)
+    return build_frames(problem.model, t_s, kin["q"], kin["qd"], kin["qdd"], motion.f_hand_N[idx]), idx
+
+
+def nearest_frames(t_frames: np.ndarray, t_s: np.ndarray) -> np.ndarray:
+    """Index of the frame at (or just after, within 1e-9 s) each time."""
+    return np.clip(np.searchsorted(t_frames, np.asarray(t_s) - 1e-9), 0, t_frames.size - 1)

@@ -1,0 +1,138 @@
+"""``moco_inverse``: OpenSim Moco's MocoInverse, as a Method.
+
+On a problem from OpenSim files it runs on the user's model, motion, filter, window, loads and actuators;
+on the built-in arm on our exported model and motion, with 1 N m reserves on every coordinate.  Either
+way the model is processed as Moco requires (DeGrooteFregly2016 muscles, rigid tendon, no passive fibre
+force), Moco's reserves are declared actuators, and the answer is certified on frames built by
+:mod:`problems.opensim.builder` from the processed model Moco used, at its mesh points' kinematics, with
+Moco's own tendon forces and actuations (bounds: the processed muscles' own force at full activation)."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from problems.opensim import tool as opensim_tool
+from problems.opensim.io import read_storage
+from solvers.base import Status
+from solvers.method import IPOPT_COLUMNS, Answer, Run
+from solvers.opensim.common import OpenSimMethod
+
+
+class MocoInverse(OpenSimMethod):
+    name = "moco_inverse"
+    description = "OpenSim Moco MocoInverse (DeGrooteFregly2016 muscles, finite differences; optional extra)"
+    backends = {"degroote_fregly": "rigid tendon, no passive fibre force, 1 N m reserves, mesh from the settings"}
+    modes = ("trajectory",)
+    file_modes = ("trajectory",)  # runs on problems from OpenSim files too
+    extra_columns = IPOPT_COLUMNS
+
+    def skip(self, problem, backend: str, mode: str) -> str | None:
+        if getattr(problem, "source", None) is None or not opensim_tool.available():
+            return super().skip(problem, backend, mode)
+        if problem.source.min_control is not None:
+            return (f"{self.name}: the problem replaces the model's min_control (--min-control); MocoInverse runs "
+                    "on the model as it is")
+        return None
+
+    def run(self, problem, backend: str, mode: str, settings, workdir: Path) -> Run:
+        if getattr(problem, "source", None) is not None:
+            return self._run_on_files(problem, backend, settings, workdir)
+        # our arm, exported: the same path as a user's files, with 1 N m reserves on every coordinate
+        # declared as actuators, certified on the processed model's frames (its DGF muscle curves)
+        motion = problem.motion
+        work, setup_s, extra = self.prepare(self.name, problem, backend, workdir, "muscles")
+        loads = extra[1] if extra else None
+        run = self._solve(str(work / "arm30.osim"), str(work / "motion.mot"), float(motion.t_s[0]),
+                          float(motion.t_s[-1]), None, loads, None, 1.0, settings, work)
+        return replace(run, answer=replace(run.answer, time_setup_s=run.answer.time_setup_s + setup_s))
+
+    def _run_on_files(self, problem, backend: str, settings, workdir: Path) -> Run:
+        """MocoInverse on the user's model, motion, filter, window, loads and actuators (reserves only
+        with ``opensim.moco_reserves_Nm``): see :meth:`_solve`."""
+        source, fs = problem.source, problem.frames()
+        work = Path(workdir) / "opensim" / f"{problem.name}_{self.name}_{backend}"
+        return self._solve(source.model, source.motion, float(fs.t_s[0]), float(fs.t_s[-1]), source.lowpass_hz,
+                           source.external_loads, source.actuators, float(settings.opensim.moco_reserves_Nm),
+                           settings, work)
+
+    def _solve(self, model: str, motion: str, t0: float, t1: float, lowpass_hz, external_loads, actuators,
+               reserves_Nm: float, settings, work: Path) -> Run:
+        """MocoInverse on a model and motion; certified on frames built from the model Moco used (its
+        processed model: DeGrooteFregly2016 muscles, rigid tendon; its reserves declared actuators) at
+        its mesh times on the kinematics it prescribed, with its own tendon forces and actuations.
+        Bounds: the processed muscles' own force at full activation."""
+        from problems.arm.model_data import load_model_data
+        from problems.opensim.problem import frames_from_terms
+
+        opts = settings.opensim
+        work.mkdir(parents=True, exist_ok=True)
+        args = ["moco_files", "--model", model, "--motion", motion, "--out", str(work),
+                f"--t0={t0!r}", f"--t1={t1!r}",
+                "--mesh", repr(opts.moco_mesh_interval_s), "--tolerance", repr(opts.moco_tolerance),
+                "--constraint-tolerance", repr(opts.moco_constraint_tolerance),
+                "--reserves-nm", repr(float(reserves_Nm))]
+        if lowpass_hz is not None:
+            args += ["--lowpass-hz", repr(lowpass_hz)]
+        for flag, path in (("--external-loads", external_loads), ("--actuators", actuators)):
+            if path is not None:
+                args += [flag, str(path)]
+        opensim_tool.run(*args)
+        run = json.loads((work / "moco_run.json").read_text())
+        kin = np.load(run["kinematics_file"])
+        bad = [str(d) for d, ok in zip(kin["dofs"], np.isfinite(kin["qdd"]).all(axis=0)) if not ok]
+        if bad:  # e.g. Invalid_Number_Detected at its first iteration
+            raise RuntimeError(f"MocoInverse: {run['status']}; its kinematics are not finite for "
+                               f"{', '.join(bad[:6])}{' ...' if len(bad) > 6 else ''}")
+        t0 = time.perf_counter()
+        states = work / "states.npz"
+        np.savez(states, t=kin["t"], q=kin["q"], qd=kin["qd"], qdd=kin["qdd"])
+        frame_args = ["frames", "--model", run["processed_model"], "--states", str(states),
+                      "--out", str(work / "terms.npz"), "--capacity", "tendon_force"]
+        if external_loads is not None:
+            frame_args += ["--external-loads", str(external_loads)]
+        opensim_tool.run(*frame_args)
+        terms = dict(np.load(work / "terms.npz"))
+        frames, actuators = frames_from_terms(terms, load_model_data().max_stress_Ncm2, physiology=True)
+        # what the muscles exert whatever their activation (fibre damping) belongs to the frame's b: the
+        # variables are the activation-driven stresses, bounded by [min, max] activation times the capacity
+        nm = frames.n_muscles
+        sigma0 = terms["tendon_force_at_zero_N"] / frames.pcsa_cm2
+        frames = replace(frames, b=frames.b - np.einsum("fnm,fm->fn", frames.A[:, :, :nm], sigma0))
+        setup_s = time.perf_counter() - t0
+        _, labels, t_mesh, table = read_storage(Path(run["solution_file"]))
+        if t_mesh.size != frames.n_frames or np.abs(t_mesh - frames.t_s).max() > 1e-9:
+            raise RuntimeError(f"Moco's solution times differ from its kinematics' ({t_mesh.size} against "
+                               f"{frames.n_frames})")
+        _, flabels, t_forces, forces = read_storage(Path(run["forces_file"]))
+        wanted = ([f"/forceset/{mu}|tendon_force" for mu in frames.muscles]
+                  + [f"/forceset/{a}|actuation" for a in actuators])
+        missing = [w for w in wanted if w not in flabels]
+        missing += [f"/forceset/{mu}/activation" for mu in frames.muscles if f"/forceset/{mu}/activation" not in labels]
+        if missing:
+            raise RuntimeError(f"Moco's solution has no column {', '.join(missing[:3])} ({run['forces_file']})")
+        if t_forces.size != t_mesh.size or np.abs(t_forces - t_mesh).max() > 1e-9:
+            raise RuntimeError("Moco's forces and solution have different times")
+        act = table[:, [labels.index(f"/forceset/{mu}/activation") for mu in frames.muscles]]
+        force = forces[:, [flabels.index(w) for w in wanted]]  # Moco's own tendon forces and actuations
+        scale = np.concatenate([frames.pcsa_cm2, frames.actuator_force_per_unit if actuators else np.zeros(0)])
+        sigma = force / scale
+        sigma[:, :nm] -= sigma0  # the activation-driven part of Moco's own tendon forces
+        n = t_mesh.size
+        claim = Status.SOLVED if run["success"] else Status.FAILED
+        activation = np.concatenate([act, np.zeros((n, len(actuators)))], axis=1) if actuators else act
+        answer = Answer(sigma_Ncm2=sigma, activation=activation, method_status=[claim] * n,
+                        iterations=np.full(n, run["iterations"]),
+                        time_frame_s=np.full(n, run["wall_s"] / max(n - 1, 1)), time_setup_s=setup_s,
+                        time_solve_s=run["wall_s"], converged=bool(run["success"]),
+                        message=(f"Moco on the processed model {run['processed_model']}" if run["success"]
+                                 else f"Moco: {run['status']}"),
+                        extras={"ipopt_status": run["status"], "mesh_intervals": n - 1})
+        return Run(faced=replace(frames.problems(), t_s=t_mesh), answer=answer)
+
+
+METHODS = [MocoInverse()]

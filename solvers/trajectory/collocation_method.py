@@ -1,0 +1,79 @@
+"""``dc_p2``, ``dc_p3``: direct collocation over the whole motion as Methods (mode
+``trajectory``), certified at the mesh nodes against the frames at its own node states."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from solvers.base import Status
+from solvers.method import IPOPT_COLUMNS, Answer, BaseMethod, Run
+
+
+class CollocationMethod(BaseMethod):
+    modes = ("trajectory",)
+    settings_sections = ("collocation",)
+    extra_columns = {**IPOPT_COLUMNS,
+                     "replay_drift_deg_max": "largest angle drift when the stresses are replayed forward (deg)",
+                     "replay_time_to_1deg_s": "time until the forward replay drifts 1 deg (s)",
+                     "constraint_violation_max": "IPOPT's largest constraint violation at its solution",
+                     "compile_s": "time to generate and compile the derivatives (s; 0 when cached)",
+                     "derivatives": "how derivatives were evaluated: compiled C or CasADi's VM"}
+
+    def __init__(self, p: float):
+        self.p = float(p)
+        self.name = f"dc_p{p:g}"
+        self.description = (f"direct collocation, whole motion: min integral sum s^{p:g} + tracking "
+                            "(CasADi + IPOPT)")
+
+    @property
+    def backends(self) -> dict:
+        from solvers.trajectory.collocation import SCHEMES
+
+        return {s: f"{s} transcription" for s in SCHEMES}
+
+    def skip(self, problem, backend: str, mode: str) -> str | None:
+        if problem.has_lower_bounds:
+            return f"{self.name} bounds stresses below by 0 only (this problem has lb != 0)"
+        return None
+
+    def options(self, backend: str, settings):
+        """The harness's ``collocation`` section with this method's p and the backend's scheme."""
+        return replace(settings.collocation, p=self.p, scheme=backend)
+
+    def check(self, backend: str, mode: str, settings) -> None:
+        self.options(backend, settings)
+
+    def parameters(self, backend: str, mode: str, settings) -> dict:
+        return {"collocation": settings.section("collocation", without=("p", "scheme"))}
+
+    def run(self, problem, backend: str, mode: str, settings, workdir: Path) -> Run:
+        from solvers.trajectory.collocation import forward_replay, nodes_frame_problems, solve_collocation
+
+        opts = self.options(backend, settings)
+        res = solve_collocation(problem.model, problem.motion, opts)
+        fs = nodes_frame_problems(problem.model, res)
+        frames = res.t_s.size
+        drift = forward_replay(problem.model, res) if res.success else np.full_like(res.q_rad, np.nan)
+        worst = np.fmax.reduce(np.abs(drift), axis=1)  # NaN (not replayed) where a row has no number
+        over = np.flatnonzero(worst > 1.0)
+        claim = Status.SOLVED if res.success else Status.FAILED
+        faced = replace(fs.problems(), t_s=res.t_s, q_rad=res.q_rad, qd_rad_s=res.qd_rad_s,
+                        qdd_rad_s2=res.qdd_rad_s2, muscles=(), dofs=())
+        answer = Answer(sigma_Ncm2=res.sigma_Ncm2, activation=res.activation, method_status=[claim] * frames,
+                        iterations=np.full(frames, res.iterations),
+                        time_frame_s=np.full(frames, res.time_solve_s / max(frames - 1, 1)),
+                        time_setup_s=res.time_setup_s, time_solve_s=res.time_solve_s,
+                        converged=bool(res.success), message="" if res.success else f"IPOPT: {res.status}",
+                        extras={"replay_drift_deg_max": float(np.fmax.reduce(worst)),
+                                "replay_time_to_1deg_s": float(res.t_s[over[0]] - res.t_s[0]) if over.size else np.nan,
+                                "constraint_violation_max": res.max_violation, "ipopt_status": res.status,
+                                "mesh_intervals": opts.intervals, "compile_s": res.info.get("compile_s", 0.0),
+                                "derivatives": res.info.get("derivatives", "")})
+        return Run(faced=faced, answer=answer, desired=Run.desired_at(problem, res.t_s),
+                   q_desired_rad=res.q_desired_rad)
+
+
+METHODS = [CollocationMethod(2.0), CollocationMethod(3.0)]
