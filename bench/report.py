@@ -10,7 +10,7 @@ import pandas as pd
 
 from bench import plots
 from bench.harness.metrics import glossary, report_columns, summary_columns
-from bench.harness.output import read_manifest
+from bench.harness.output import RefusedSettings, read_manifest
 from bench.harness.run import emg_table, export_tables  # noqa: F401  (export_tables here before; the harness writes the tables)
 from bench.harness.store import Store, stresses_long, warn
 from problems.errors import UsageError
@@ -81,6 +81,8 @@ def _readable(path: Path) -> str | None:
 def _manifest(out: Path) -> dict:
     try:
         return read_manifest(out)
+    except RefusedSettings:
+        raise
     except UsageError as exc:
         warn(f"{exc}; the report goes on without it")
         return {}

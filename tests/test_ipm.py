@@ -30,7 +30,7 @@ def test_weighted_simplex_has_its_closed_form(p):
     np.testing.assert_allclose(x[0], want, rtol=1e-9, atol=1e-12)
 
 
-@pytest.mark.parametrize("p", (1.5, 2.0, 3.0, 4.0, 6.0))  # p = 10 not reliably yet (docs/performance.md)
+@pytest.mark.parametrize("p", PS)
 def test_free_variables_of_both_signs_and_scales_1e4_apart_have_their_closed_form(p):
     """min sum |x_i|^p s.t. a.x = b, x free: p |x_i|^(p-1) sign(x_i) = lambda a_i, so
     x_i = sign(lambda a_i) |lambda a_i / p|^(1/(p-1)) with lambda from the equation."""
@@ -43,6 +43,45 @@ def test_free_variables_of_both_signs_and_scales_1e4_apart_have_their_closed_for
     assert ok.all()
     np.testing.assert_allclose(x[0], want, rtol=1e-8, atol=1e-12 * np.abs(want).max())
     assert abs(a @ x[0] - b) <= 1e-13
+
+
+@pytest.mark.parametrize("p", PS)
+def test_the_closed_form_holds_whatever_the_last_bits_of_a_and_b(p):
+    """The problem above with a and b moved by up to 4 units in the last place, 40 times: what the
+    vector width, the BLAS kernel or an FMA may change.  Every one is claimed and equals its closed
+    form.  (Mehrotra's second-order correction after a blocked predictor step had thrown the iterates
+    out at p = 6: 114 of 300 such changes stopped after 200 iterations, uncertified, one stress of the
+    wrong sign; on an AVX-512 machine the unchanged problem did.)"""
+    eps = np.finfo(float).eps
+    rng = np.random.default_rng(7)
+    a0, b0 = np.array([1.0, -0.5, 1e-2, -1e-3, 1e-4, 2.0]), 0.7
+    q = p / (p - 1)
+    for _ in range(40):
+        a = a0 * (1.0 + eps * rng.integers(-4, 5, a0.shape))
+        b = b0 * (1.0 + eps * rng.integers(-4, 5))
+        want = np.sign(a) * np.abs((b / np.sum(np.abs(a) ** q)) ** (p - 1) * a) ** (1 / (p - 1))
+        x, ok, _ = solve_ipm(a[None, None, :], np.array([[b]]), np.full((1, 6), -np.inf), np.full((1, 6), np.inf), p)
+        assert ok.all()
+        np.testing.assert_allclose(x[0], want, rtol=1e-8, atol=1e-12 * np.abs(want).max())
+
+
+@pytest.mark.parametrize("name", ["salute", "salute_loaded"])
+@pytest.mark.parametrize("p", [6.0, 10.0])
+def test_alone_it_claims_every_frame_of_the_salute_at_large_p(name, p):
+    """The interior point is the exact kernel's last resort, so it must hold where the Newton methods may
+    not on another CPU: on every sixth frame of the salute problems at p = 6 and 10 it claims every
+    frame, each certified and a KKT point.  (Scaled by the minimum-norm answer and the bounds, it claimed
+    none of them at p = 10: the scaled gradients of the small stresses were below its tolerances, and
+    its polish's Newton step dropped the equations with the Hessian's small singular values.)"""
+    from problems.registry import get_problem
+
+    fs = get_problem(name).frames()
+    rows = np.arange(0, fs.n_frames, 6)
+    A, b, lb, ub = fs.A[rows], fs.b[rows], fs.lb[rows], fs.ub[rows]
+    x, ok, _ = solve_ipm(A, b, lb, ub, p)
+    assert ok.all()
+    assert certify(A, b, lb, ub, x, TOLERANCES)[2].all()
+    assert (kkt_residual(A, x, lb, ub, _grad(x, p)) <= 1e-9).all()
 
 
 def _gait_like(seed=3, frames=12):

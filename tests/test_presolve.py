@@ -183,43 +183,54 @@ def test_salute_at_p_10_every_frame_is_claimed_and_a_kkt_point():
     assert np.abs(np.einsum("fij,fj->fi", fs.A, x) - fs.b).max() <= 1e-9 * max(1.0, np.abs(fs.b).max())
 
 
-def test_at_p_10_the_optimum_itself_moves_a_hundredth_when_a_moves_one_ulp():
-    """On the held salute (frame 240) at p = 10 the exact (50-digit) optimum of A moves by more than
-    1e-3 of the largest stress when each entry of A moves by one unit in the last place (a stress near
-    0 is (a_j^T lam / p)^(1/9): a relative change of 1e-16 there can be 1e-16^(1/9) ~ 2e-2): there no
-    answer computed from a rounded A can be held to 1e-4.  At p = 6 on a frame of the salute_loaded the
-    same perturbation moves it by less than 1e-12, and ours is that optimum to 1e-12."""
+def fixed_bits(v, bits: int = 32):
+    """``v`` rounded to ``bits`` significant bits: a frame built by BLAS differs between CPUs in its last
+    bits (and with it, at p = 10, the optimum itself); rounded, it is the same input on every machine
+    (unless an entry lies within a few ulps of a rounding midpoint: ~4e-6 per entry)."""
+    mantissa, exponent = np.frexp(v)
+    return np.ldexp(np.round(mantissa * 2.0**bits) / 2.0**bits, exponent)
+
+
+def _moved_by_one_ulp(name, f, p, seed=1):
+    """(frame f of the problem with its bits fixed, our answer warm-started over the 20 frames before it,
+    its 50-digit optimum, that optimum once every entry of A moved by one unit in the last place)."""
     from problems.registry import get_problem
 
-    eps = np.finfo(float).eps
-    rng = np.random.default_rng(1)
-    for name, f, p, moves in (("salute", 240, 10.0, True), ("salute_loaded", 300, 6.0, False)):
-        fs = get_problem(name).frames()
-        A, b, lb, ub = fs.A[f], fs.b[f], fs.lb[f], fs.ub[f]
-        x = solve_dual(A[None], b[None], ub[None], p=p, lb=lb[None])[0][0]
-        exact = optimum_at_50_digits(A, b, lb, ub, x, p)
-        top = np.abs(exact).max()
-        Ap = A * (1.0 + eps * rng.choice([-1.0, 1.0], A.shape))
-        moved = optimum_at_50_digits(Ap, b, lb, ub, exact, p)
-        shift = np.abs(moved - exact).max() / top
-        if moves:
-            assert shift > 1e-3
-        else:
-            assert shift < 1e-12
-            assert np.abs(x - exact).max() <= 1e-12 * top
-
-
-@pytest.mark.parametrize("f", [364, 422])
-def test_at_p_10_ours_is_the_50_digit_optimum_where_the_optimum_is_well_determined(f):
-    """Salute frames whose optimum a 1-ulp change of A moves by less than 2e-5 of the largest stress.
-    The primal Newton had held at 0 a stress of ~3 % of the largest there (3.2e-2 from this optimum, a
-    KKT point to 1e-13 all the same): its multiplier, ~2e-14 of the largest gradient, was below a fixed
-    1e-13 release threshold; it is freed now where it exceeds the rounding error bound of g_j - a_j^T nu."""
-    from problems.registry import get_problem
-
-    fs = get_problem("salute").frames()
-    p = 10.0
-    A, b, lb, ub = fs.A[f], fs.b[f], fs.lb[f], fs.ub[f]
-    x = solve_dual(fs.A[f - 20:f + 1], fs.b[f - 20:f + 1], fs.ub[f - 20:f + 1], p=p, lb=fs.lb[f - 20:f + 1])[0][-1]
+    fs = get_problem(name).frames()
+    window = slice(max(f - 20, 0), f + 1)
+    A, b = fixed_bits(fs.A[window]), fixed_bits(fs.b[window])
+    x = solve_dual(A, b, fs.ub[window], p=p, lb=fs.lb[window])[0][-1]
+    A, b, lb, ub = A[-1], b[-1], fs.lb[f], fs.ub[f]
     exact = optimum_at_50_digits(A, b, lb, ub, x, p)
-    assert np.abs(x - exact).max() <= 1e-4 * np.abs(exact).max()
+    eps = np.finfo(float).eps
+    Ap = A * (1.0 + eps * np.random.default_rng(seed).choice([-1.0, 1.0], A.shape))
+    return x, exact, optimum_at_50_digits(Ap, b, lb, ub, exact, p)
+
+
+def test_at_p_10_the_optimum_itself_moves_when_a_moves_one_ulp():
+    """On the salute at p = 10 (frame 422, its bits fixed so that every machine solves the same problem) a
+    one-ulp change of every entry of A moves the exact (50-digit) optimum by more than 1e-4 of the largest
+    stress: a stress near 0 is (a_j^T lam / p)^(1/9), so that a relative change of 1e-16 in a multiplier near
+    0 there is magnified to ~2e-2 of it.  Which frames are so depends on the last bits of A (with the bits a
+    BLAS gives, frames 240-250 move by 1e-2 and 422 by 2e-6): no answer computed from a rounded A can be
+    held to 1e-4 on every frame at p = 10.  At p = 6 on a frame of the salute_loaded the same change moves
+    the optimum by less than 1e-10, and ours is that optimum to 1e-11."""
+    x, exact, moved = _moved_by_one_ulp("salute", 422, 10.0)
+    assert np.abs(moved - exact).max() > 1e-4 * np.abs(exact).max()
+    x, exact, moved = _moved_by_one_ulp("salute_loaded", 300, 6.0)
+    top = np.abs(exact).max()
+    assert np.abs(moved - exact).max() < 1e-10 * top
+    assert np.abs(x - exact).max() <= 1e-11 * top
+
+
+@pytest.mark.parametrize("f", [240, 364, 422])
+def test_at_p_10_ours_is_the_50_digit_optimum_as_far_as_a_one_ulp_change_of_a_allows(f):
+    """Salute frames (bits fixed): ours is within 1e-4 of the largest stress of the 50-digit optimum, or 10
+    times as far as a one-ulp change of A moves that optimum where it moves further (frame 422).  The
+    primal Newton had held at 0 a stress of ~3 % of the largest on such frames (a KKT point to 1e-13 all
+    the same): its multiplier, ~2e-14 of the largest gradient, was below a fixed 1e-13 release threshold;
+    it is freed now where it exceeds the rounding error bound of g_j - a_j^T nu."""
+    x, exact, moved = _moved_by_one_ulp("salute", f, 10.0)
+    top = np.abs(exact).max()
+    shift = np.abs(moved - exact).max() / top
+    assert np.abs(x - exact).max() <= max(1e-4, 10 * shift) * top

@@ -31,6 +31,84 @@ def _refused(argv, capsys, *words, out: Path | None = None):
     return err
 
 
+# --- D5, D6: settings are data, never code ------------------------------------------------------
+
+HOSTILE_OPTIONS = [
+    ('{jit = true, compiler = "shell", jit_options = {compiler = "sh -c \\"echo owned > PWNED\\" #"}}', "'jit'"),
+    ('{"ipopt.output_file" = "VICTIM"}', "ipopt.output_file"),
+    ('{"ipopt.option_file_name" = "VICTIM"}', "ipopt.option_file_name"),
+    ('{"ipopt.hsllib" = "VICTIM"}', "ipopt.hsllib"),
+    ('{ipopt = {output_file = "VICTIM"}}', "'ipopt'"),
+    ('{"ipopt.linear_solver" = "ma27"}', "ipopt.linear_solver"),
+    ('{"ipopt.print_level" = 99}', "ipopt.print_level"),
+    ('{"ipopt.tol" = "small"}', "ipopt.tol"),
+    ('{"ipopt.max_iter" = 2.5}', "ipopt.max_iter"),
+    ('{"ipopt.foo" = 1}', "ipopt.foo"),
+]
+
+
+@pytest.mark.parametrize("options, key", HOSTILE_OPTIONS)
+def test_a_sweep_specs_casadi_options_are_checked_as_data_before_anything_runs(tmp_path, capsys, options, key):
+    """D5, D6: options that would run a shell command (CasADi's jit with the shell compiler) or empty a
+    file (IPOPT's output_file) while the spec was only being checked are refused by a schema, in one
+    line naming the key; nothing is made, written or run."""
+    victim = tmp_path / "victim.txt"
+    victim.write_text("my thesis, 3 years of work")
+    options = options.replace("PWNED", str(tmp_path / "pwned")).replace("VICTIM", str(victim))
+    spec = tmp_path / "s.toml"
+    spec.write_text(f'[[methods]]\nmethod = "dc_p2"\nmodes = ["trajectory"]\n[grid]\n'
+                    f'"collocation.casadi_options" = [{options}]\n')
+    out = tmp_path / "out"
+    _refused(["sweep", str(spec), "--jobs", "1", "--out", str(out)], capsys, "casadi_options", key, out=out)
+    assert victim.read_text() == "my thesis, 3 years of work"
+    assert not (tmp_path / "pwned").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.toml", "victim.txt"]
+
+
+def test_options_the_schema_allows_reach_ipopt(tmp_path):
+    """The allow-list is what IPOPT itself accepts: a collocation with a few of them solves."""
+    from solvers.trajectory.ipopt_options import IPOPT
+
+    assert {"tol", "max_iter", "mu_strategy", "print_level", "linear_solver"} <= set(IPOPT)
+    out = tmp_path / "c"
+    options = ('{"ipopt.mu_strategy": "monotone", "ipopt.max_iter": 400, "ipopt.acceptable_tol": 1e-6, '
+               '"print_time": false}')
+    assert main(["run", "--problem", "salute", "--solver", "dc_p2", "--mode", "trajectory", "--set",
+                 "collocation.intervals=10", "--set", f"collocation.casadi_options={options}", "--out", str(out),
+                 "--no-plots"]) == 0
+    assert pd.read_csv(out / "summary.csv")["status"][0] == "ok"
+
+
+@pytest.mark.parametrize("command", [["report", "--rescore", "--no-plots"], ["report", "--no-plots"]])
+def test_a_received_run_folders_manifest_is_checked_before_it_is_read(tmp_path, capsys, command):
+    """D6: a run folder someone sends you is untrusted input: a manifest whose settings would run a
+    command is refused by `report` and `report --rescore` in one line naming the key, and nothing runs
+    (the store held only a pinv case, which needs no CasADi)."""
+    out = tmp_path / "run"
+    assert main(["run", "--problem", "salute", "--solver", "pinv", "--out", str(out), "--no-plots"]) == 0
+    before = (out / "summary.csv").read_text()
+    man = json.loads((out / "manifest.json").read_text())
+    pwned = tmp_path / "pwned"
+    man["settings"]["collocation"]["casadi_options"] = {
+        "jit": True, "compiler": "shell", "jit_options": {"compiler": f'sh -c "echo owned > {pwned}" #'}}
+    (out / "manifest.json").write_text(json.dumps(man))
+    _refused([command[0], str(out), *command[1:]], capsys, "manifest.json", "casadi_options", "'jit'")
+    assert not pwned.exists()
+    assert (out / "summary.csv").read_text() == before
+
+
+def test_resume_into_a_folder_whose_manifest_is_refused_runs_nothing(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["run", "--problem", "salute", "--solver", "pinv", "--out", str(out), "--no-plots"]) == 0
+    man = json.loads((out / "manifest.json").read_text())
+    man["settings"]["collocation"]["casadi_options"] = {"ipopt.output_file": str(tmp_path / "victim")}
+    (out / "manifest.json").write_text(json.dumps(man))
+    _refused(["all", "--quick", "--out", str(out), "--resume", "--no-plots"], capsys, "manifest.json",
+             "ipopt.output_file")
+    assert not (tmp_path / "victim").exists()
+    assert [p.name for p in (out / "cases").iterdir() if "qp_bounded" in p.name] == []
+
+
 # --- D1: --out never deletes what the suite did not write ---------------------------------------
 
 def test_out_on_a_folder_of_the_users_is_refused_and_left_alone(tmp_path, capsys):

@@ -71,7 +71,30 @@ def read_manifest(out: Path, required: bool = False) -> dict:
         if required:
             raise UsageError(f"{path}: not found")
         return {}
-    return read_json_object(path, f"{path} is damaged", "delete it or rerun without --resume")
+    data = read_json_object(path, f"{path} is damaged", "delete it or rerun without --resume")
+    check_manifest_settings(path, data)
+    return data
+
+
+class RefusedSettings(UsageError):
+    """A run folder's manifest holds settings that this suite refuses (never only a warning)."""
+
+
+def check_manifest_settings(path: Path, data: dict) -> None:
+    """A run folder may come from someone else: its settings are checked as ``--set`` checks a value
+    (bench.harness.settings, the one schema) before anything reads them; a refused or unknown one is
+    a UsageError naming the file and the key.  Nothing is built or opened by the check."""
+    settings = data.get("settings")
+    if settings is None:
+        return
+    if not isinstance(settings, dict):
+        raise RefusedSettings(f"{path}: 'settings' is {type(settings).__name__}, expected a table of settings")
+    from bench.harness.settings import Settings
+
+    try:
+        Settings.from_dict(settings)
+    except UsageError as exc:
+        raise RefusedSettings(f"{path}: its settings are refused ({exc})") from None
 
 
 def read_json_object(path: Path, what: str, hint: str = "") -> dict:

@@ -59,10 +59,7 @@ def rescore(out: Path, progress: bool = False) -> Rescored:
     if not isinstance(man.get("settings"), dict):
         raise UsageError(f"{out / 'manifest.json'} has no settings: the runs cannot be rescored with the "
                          "settings they were made with")
-    try:
-        base = Settings.from_dict(man["settings"])
-    except UsageError as exc:
-        raise UsageError(f"{out / 'manifest.json'}: its settings are not this version's ({exc})") from None
+    base = Settings.from_dict(man["settings"])  # read_manifest has checked them
     for path in store.files():  # the manifest's settings and each case's own, checked as `--set` checks them
         try:
             validate_case(Case.parse(store.read_row(path)["case_id"]), base)

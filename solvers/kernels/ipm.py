@@ -8,11 +8,14 @@ differ by 1e4 and more.  It is the exact kernel for the frames the dual Newton l
 Newton's method on the dual: for p > 2 the dual Hessian blows up where a variable crosses 0, for
 p < 2 it vanishes there.  Here no variable crosses 0: every variable whose interval holds 0 is
 split, x = x+ - x- with x+, x- >= 0 (exact at the optimum, where one of them is 0), so that each
-part lives on one side of 0, where |x|^p is smooth; each part is scaled by its own size (its
-bound, or ||b|| / ||A_j|| where it has none), and the cost by its largest weight.
+part lives on one side of 0, where |x|^p is smooth; each part is scaled by its size in an estimate
+of the p-norm optimum without bounds (:func:`estimate_sizes`), at most its bound, so that the scaled
+optimum is O(1) at every p (scaled by its bound instead, a stress of 0.2 of it has a gradient 2e-7 of
+its bound's at p = 10, below every tolerance), and the cost by its largest weight.
 
-Mehrotra's predictor-corrector on the batch (each frame its own step lengths), the normal
-equations A D^-1 A^T (n x n per frame) by Cholesky.  A frame is converged when, in the
+Mehrotra's predictor-corrector on the batch (each frame its own step lengths; the second-order term
+only after a predictor step of at least ``AFF_MIN``: after a blocked one it throws the iterates out),
+the normal equations A D^-1 A^T (n x n per frame) by Cholesky.  A frame is converged when, in the
 scaled problem, the equations hold to ``EQ_TOL`` relative, stationarity to ``DUAL_TOL`` and the
 complementarity gap is below ``GAP_TOL``; its answer is then projected back onto A x = b over
 its variables strictly inside their bounds.  The certificate judges it as every answer.
@@ -27,6 +30,7 @@ EQ_TOL, DUAL_TOL, GAP_TOL = 1e-10, 1e-8, 1e-14
 MAX_ITER = 200
 #: Fraction of the way to the boundary a step may go.
 TO_BOUNDARY = 0.995
+AFF_MIN = 0.1
 
 
 def _split(lb: np.ndarray, ub: np.ndarray):
@@ -36,6 +40,31 @@ def _split(lb: np.ndarray, ub: np.ndarray):
     lo, hi = np.concatenate([lo_p, lo_n], axis=1), np.concatenate([hi_p, hi_n], axis=1)
     used = hi > lo  # an empty interval (a part on the wrong side of 0, or a fixed variable) is unused
     return lo, hi, used
+
+
+def estimate_sizes(A, b, w, p):
+    """|x| (F, m) of an estimate of min sum w |x|^p s.t. A x = b without bounds, for scaling.
+
+    Its stationarity gives x_j = sign(a_j^T lam) |a_j^T lam / (p w_j)|^(1/(p-1)): a column's size
+    goes as its scale to the power 1/(p-1), not 1 as in the minimum-norm answer A+ b (at p = 6 a
+    column 1e-4 of the others has an optimum 0.16 of theirs, not 1e-4; scaled by A+ b such a part
+    sat 100 times its scale with a cost weight 1e-18 of the others, and the iteration stalled on
+    rounding).  The direction of lam is the p = 2 one, (A W^-1 A^T) lam = b, and its length is the
+    one whose x best fits A x = b; where that fit fails (b . A x <= 0) the minimum-norm answer."""
+    F, n, m = A.shape
+    out = np.zeros((F, m))
+    e = 1.0 / (p - 1.0)
+    for f in range(F):
+        Af, bf, wf = A[f], b[f], w[f]
+        out[f] = np.nan_to_num(np.abs(_lstsq(Af, bf)), nan=1.0)
+        lam = _lstsq((Af / wf) @ Af.T, bf)
+        c = Af.T @ lam
+        x1 = np.sign(c) * np.abs(c / (p * wf)) ** e
+        fit = bf @ (Af @ x1)
+        if np.isfinite(fit) and fit > 0 and np.isfinite(x1).all():
+            # x(t lam) = t^e x1; t^e = |b|^2 / (b . A x1) is the least-squares fit of A x = b
+            out[f] = np.abs(x1) * (bf @ bf) / fit
+    return out
 
 
 def solve_ipm(A, b, lb, ub, p: float, weights=None, x0=None):
@@ -59,13 +88,14 @@ def _solve_ipm(A, b, lb, ub, p, weights, x0):
     used &= ~np.concatenate([fixed, fixed], axis=1)
     AA = np.concatenate([A, -A], axis=2) * used[:, None, :]
     ww = np.concatenate([w, w], axis=1)
-    # scales: a part's bound where finite, else its size in the minimum-norm answer x = A+ b (the
-    # p = 2 optimum without bounds), at least 1e-3 of that answer's largest entry
+    # scales: a part's bound where finite, else its size in the p-norm optimum without bounds
+    # (estimate_sizes), at least 1e-3 of that answer's largest entry
     bnorm = np.maximum(np.abs(b_eff).max(axis=1, keepdims=True), 1.0)
-    x_mn = np.stack([np.linalg.lstsq(A[f], b_eff[f], rcond=None)[0] for f in range(F)]) if F else np.zeros((0, m))
-    x_mn = np.abs(np.concatenate([x_mn, x_mn], axis=1))
-    floor = 1e-3 * np.maximum(x_mn.max(axis=1, keepdims=True), 1e-300)
-    size = np.where(np.isfinite(hi), np.maximum(hi, np.abs(lo)), np.maximum(x_mn, floor))
+    x_est = estimate_sizes(A, b_eff, w, p)
+    x_est = np.concatenate([x_est, x_est], axis=1)
+    floor = 1e-3 * np.maximum(x_est.max(axis=1, keepdims=True), 1e-300)
+    size = np.maximum(x_est, floor)
+    size = np.where(np.isfinite(hi), np.minimum(np.maximum(hi, np.abs(lo)), size), size)
     size = np.where(used & (size > 0), size, 1.0)
     At = AA * size[:, None, :]
     lo_s, hi_s = lo / size, hi / size
@@ -123,6 +153,9 @@ def _solve_ipm(A, b, lb, ub, p, weights, x0):
         dual_scale = np.maximum(1.0, np.abs(g).max(axis=1))
         done = ((np.abs(rp).max(axis=1) <= EQ_TOL) & (np.abs(rd).max(axis=1) <= DUAL_TOL * dual_scale)
                 & (mu <= GAP_TOL))
+        # a frame run into overflow stops here (the polish and the KKT check do not claim it)
+        done |= ~(np.isfinite(rd).all(axis=1) & np.isfinite(rp).all(axis=1) & np.isfinite(h).all(axis=1)
+                  & np.isfinite(mu))
         active[idx[done]] = False  # near enough: the polish below finishes it and decides the claim
         keep = ~done
         if not keep.any():
@@ -146,7 +179,7 @@ def _solve_ipm(A, b, lb, ub, p, weights, x0):
                 tmp = np.linalg.solve(chol, rhs[:, :, None])
                 dy = np.linalg.solve(np.swapaxes(chol, 1, 2), tmp)[:, :, 0]
             else:
-                dy = np.stack([np.linalg.lstsq(M[k], rhs[k], rcond=None)[0] for k in range(M.shape[0])])
+                dy = np.stack([_lstsq(M[k], rhs[k]) for k in range(M.shape[0])])
             dx = (r + np.einsum("fnm,fn->fm", Af, dy)) / sigma_mat
             dzl = (rcl - zlf * dx) / sl
             dzu = np.where(hu, (rcu + zuf * dx) / su, 0.0)
@@ -171,8 +204,9 @@ def _solve_ipm(A, b, lb, ub, p, weights, x0):
         sig = np.clip((mu_aff / np.maximum(mu, 1e-300)) ** 3, 0.0, 1.0)
         target = (sig * mu)[:, None]
         # corrector
-        rcl = target - sl * zlf - dx_a * dzl_a
-        rcu = np.where(hu, target - su * zuf + dx_a * dzu_a, 0.0)
+        second = (a_aff >= AFF_MIN)[:, None]  # Mehrotra's second-order term only after a real predictor step
+        rcl = target - sl * zlf - np.where(second, dx_a * dzl_a, 0.0)
+        rcu = np.where(hu, target - su * zuf + np.where(second, dx_a * dzu_a, 0.0), 0.0)
         dx, dy, dzl, dzu = solve(rcl, rcu)
         a = np.minimum(1.0, TO_BOUNDARY * step_to_boundary(dx, dzl, dzu))
         x[idx] = xf + a[:, None] * dx
@@ -247,9 +281,16 @@ def _polish(A, b, w, p, lo, hi, used, x, s_lo, s_hi, zl, zu, y, size):
             last = np.inf
             continue
         k = xw.size
-        kkt = np.block([[np.diag(h), -Aw.T], [Aw, np.zeros((Aw.shape[0], Aw.shape[0]))]])
-        step = np.linalg.lstsq(kkt, -np.concatenate([rd, rp]), rcond=None)[0]
-        dx, dy = step[:k], step[k:]
+        if not (np.isfinite(h).all() and np.isfinite(rd).all() and np.isfinite(rp).all()):
+            return x, False
+        if p > 2:
+            dx, dy = _newton_step(Aw, h, rd, rp)
+        else:  # the Hessian grows near 0: the whole KKT matrix is the better conditioned
+            kkt = np.block([[np.diag(h), -Aw.T], [Aw, np.zeros((Aw.shape[0], Aw.shape[0]))]])
+            step = _lstsq(kkt, -np.concatenate([rd, rp]))
+            dx, dy = step[:k], step[k:]
+        if not (np.isfinite(dx).all() and np.isfinite(dy).all()):
+            return x, False
         with np.errstate(divide="ignore", invalid="ignore"):
             down = np.where(dx < 0, (lo[free] - xw) / dx, np.inf)
             up = np.where(dx > 0, (hi[free] - xw) / dx, np.inf)
@@ -265,3 +306,35 @@ def _polish(A, b, w, p, lo, hi, used, x, s_lo, s_hi, zl, zu, y, size):
         y = y + alpha * dy
         x[at_lo], x[at_hi] = lo[at_lo], hi[at_hi]
     return x, False
+
+
+#: Floor of the polish's Hessian diagonal, relative to its largest entry (as the primal Newton's).
+POLISH_HESS_FLOOR = 1e-20
+
+
+def _newton_step(Aw, h, rd, rp):
+    """The Newton step (dx, dy) of the equality-constrained problem: H dx - Aw^T dy = -rd, Aw dx = -rp,
+    in the scaled step e = H^(1/2) dx with B = Aw H^(-1/2).  At large p the Hessian's diagonal spans 1e20
+    and more (90 x^8 at p = 10), and a least-squares solve of the whole KKT matrix drops its small
+    singular values, so that the step breaks the equations (salute, p = 10: 2e-3 a step); here the
+    equations are met by a least-squares solve of B, whose conditioning is that of the scaled columns."""
+    hf = np.maximum(h, POLISH_HESS_FLOOR * max(h.max(initial=0.0), 1e-300))
+    dinv = 1.0 / np.sqrt(hf)
+    B = Aw * dinv
+    c = dinv * rd
+    # min 1/2 |e|^2 + c.e s.t. B e = -rp: e = -c + B^+ (B c - rp)
+    e = -c + _lstsq(B, B @ c - rp)
+    # stationarity of the new point: B^T dy = c + e
+    dy = _lstsq(B.T, c + e)
+    return dinv * e, dy
+
+
+def _lstsq(M, rhs):
+    """np.linalg.lstsq's answer, or NaN where M or rhs is not finite or LAPACK's SVD does not converge
+    (a frame run into overflow: not claimed, the batch goes on)."""
+    if np.isfinite(M).all() and np.isfinite(rhs).all():
+        try:
+            return np.linalg.lstsq(M, rhs, rcond=None)[0]
+        except np.linalg.LinAlgError:
+            pass
+    return np.full(M.shape[1], np.nan)

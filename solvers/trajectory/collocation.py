@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import hashlib
 import pickle
-import re
 import time
 from dataclasses import dataclass, field
 
@@ -43,6 +42,7 @@ from problems.arm.motions import Motion
 from problems.frames import build_frames
 from solvers.kernels.dual_newton import dual_newton
 from solvers.trajectory.compiled import compile_functions, source_digest
+from solvers.trajectory.ipopt_options import check_casadi_options
 
 
 class Trapezoidal:
@@ -134,23 +134,7 @@ class CollocationSettings:
         for name in ("tol", "tracking_weight", "tau_activation_s", "tau_deactivation_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
-        if self.casadi_options:
-            check_casadi_options(self.casadi_options)
-
-
-def check_casadi_options(options: dict) -> None:
-    """Options for CasADi's IPOPT interface as IPOPT itself checks them, on a one-variable
-    problem (an unknown option or a wrong type is a ValueError naming it, before any case runs)."""
-    if not isinstance(options, dict) or not all(isinstance(k, str) for k in options):
-        raise ValueError(f"casadi_options must be a table of option names, got {options!r}")
-    x = ca.SX.sym("x")
-    try:
-        ca.nlpsol("check", "ipopt", {"x": x, "f": x**2},
-                  {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes", **options})
-    except RuntimeError as exc:
-        last = [line for line in str(exc).splitlines() if line.strip()][-1]
-        reason = re.sub(r"^.*?\.(cpp|hpp):\d+:\s*", "", last).strip()
-        raise ValueError(f"casadi_options {options!r}: {reason}") from None
+        check_casadi_options(self.casadi_options)  # data against a schema: nothing is built or opened
 
 
 @dataclass
