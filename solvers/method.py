@@ -182,7 +182,9 @@ class Method(Protocol):
         """The settings that change this method's answer (part of the case's identity)."""
 
     def run(self, problem, backend: str, mode: str, settings, workdir: Path) -> Run:
-        """Solve; failures of single frames are values in the Run, not exceptions."""
+        """Solve; failures of single frames are values in the Run, not exceptions.  ``workdir``: this
+        case's own folder for any files the method writes (``<out>/opensim/<case slug>``, not yet made;
+        the harness packs it into ``<workdir>.tar.xz`` after the run); nothing is written elsewhere."""
 
 
 class BaseMethod:

@@ -411,8 +411,8 @@ def test_frame_step_keeps_the_frames_where_so_step_interval_puts_them(tmp_path):
 
 def _moco_on_files(problem, tmp_path):
     settings = default_settings()
-    run = get_method("moco_inverse").run(problem, "degroote_fregly", "trajectory", settings, tmp_path)
     work = tmp_path / "opensim" / f"{problem.name}_moco_inverse_degroote_fregly"
+    run = get_method("moco_inverse").run(problem, "degroote_fregly", "trajectory", settings, work)
     return run, work
 
 

@@ -109,6 +109,91 @@ def test_resume_into_a_folder_whose_manifest_is_refused_runs_nothing(tmp_path, c
     assert [p.name for p in (out / "cases").iterdir() if "qp_bounded" in p.name] == []
 
 
+# --- D7, D8, D9: nothing outside --out is written, moved or deleted --------------------------------
+
+def test_a_linked_opensim_folder_is_left_alone_by_every_run(tmp_path, capsys):
+    """D9: <out>/opensim a link to a big disk of the user's: a run into the folder packs and deletes
+    nothing behind it (it had packed each folder there into a .tar.xz and deleted it); an OpenSim case,
+    which would write there, is an error row saying so."""
+    out, disk = tmp_path / "run", tmp_path / "bigdisk"
+    assert main(["run", "--problem", "salute", "--solver", "pinv", "--out", str(out), "--no-plots"]) == 0
+    (disk / "subject01").mkdir(parents=True)
+    (disk / "subject01" / "trial1.trc").write_text("marker data")
+    (out / "opensim").symlink_to(disk)
+    before = sorted(str(p.relative_to(disk)) for p in disk.rglob("*"))
+    assert main(["run", "--problem", "salute", "--solver", "pinv", "--out", str(out), "--no-plots"]) == 0
+    assert main(["run", "--problem", "salute", "--solver", "opensim_so", "--out", str(out), "--no-plots"]) in (0, 1)
+    assert sorted(str(p.relative_to(disk)) for p in disk.rglob("*")) == before
+    assert (disk / "subject01" / "trial1.trc").read_text() == "marker data"
+    row = pd.read_csv(out / "summary.csv").set_index("solver").loc["opensim_so"]
+    from problems.opensim import tool
+
+    if tool.available():
+        assert row["status"] == "error" and "is a link" in row["message"]
+    else:
+        assert row["status"] == "skipped"
+
+
+def test_cases_that_differ_only_in_a_setting_have_work_folders_of_their_own(tmp_path):
+    """D7: a sweep over opensim.so_tolerance gave both cases one work folder and one archive (the first
+    case's files lost; on two workers both wrote the same files at once)."""
+    from bench.harness.output import case_workdir
+
+    a = Case.make("salute", "opensim_so", "physiology_off", "open_loop", {"opensim.so_tolerance": 1e-4})
+    b = Case.make("salute", "opensim_so", "physiology_off", "open_loop", {"opensim.so_tolerance": 1e-8})
+    plain = Case("salute", "opensim_so", "physiology_off", "open_loop")
+    folders = {case_workdir(tmp_path, c) for c in (a, b, plain)}
+    assert len(folders) == 3 and all(f.parent == tmp_path / "opensim" for f in folders)
+    from problems.opensim import tool
+
+    if not tool.available():
+        pytest.skip("OpenSim is not installed: the two SO runs themselves are not made here")
+    out = tmp_path / "sweep"
+    run_cases([a, b], out, default_settings(), resume=False, write_stresses=False, progress=False)
+    archives = sorted((out / "opensim").glob("*.tar.xz"))
+    assert [p.name for p in archives] == sorted(case_workdir(out, c).name + ".tar.xz" for c in (a, b))
+    import tarfile
+
+    for case, archive in ((a, case_workdir(out, a)), (b, case_workdir(out, b))):
+        with tarfile.open(f"{archive}.tar.xz") as tar:
+            setup = next(m for m in tar.getmembers() if m.name.endswith(".xml") and "setup" in m.name.lower())
+            text = tar.extractfile(setup).read().decode()
+        tolerance = dict(case.params)["opensim.so_tolerance"]
+        assert f"<optimizer_convergence_criterion>{tolerance:g}" in text.replace("1e-08", "1e-8") or \
+            f"<optimizer_convergence_criterion>{tolerance!r}" in text, text[:400]
+
+
+def test_a_relative_out_is_made_absolute_before_anything_is_sent(tmp_path, monkeypatch):
+    """D8: a Dask worker started in another folder wrote the OpenSim cases' files relative to its own
+    folder; the harness now sends the run folder as an absolute path."""
+    class Recorder:
+        def describe(self):
+            return "recorder"
+
+        def run(self, pending, settings, out, *rest):
+            self.out = out
+            yield from ()
+
+    monkeypatch.chdir(tmp_path)
+    engine = Recorder()
+    run_cases([Case("salute", "pinv", "numba", "open_loop")], Path("rel"), default_settings(), resume=False,
+              write_stresses=False, progress=False, engine=engine)
+    assert engine.out.is_absolute() and engine.out == tmp_path / "rel"
+
+
+def test_a_worker_that_cannot_see_the_run_folder_refuses_its_case_in_a_row(tmp_path):
+    """D8: the run folder must be shared with every worker; one that cannot see it writes nothing and
+    says so (the row had said "OpenSim files in <out>/opensim/..." of files that were elsewhere)."""
+    from bench.harness.execute import Job, one_case
+
+    missing = tmp_path / "not-here"
+    outcome = one_case(Job(Case("salute", "opensim_so", "physiology_off", "open_loop"), default_settings(), missing),
+                       {}, runner=None)
+    assert outcome.row["status"] == "error"
+    assert "cannot see the run folder" in outcome.row["message"] and str(missing) in outcome.row["message"]
+    assert not missing.exists()
+
+
 # --- D1: --out never deletes what the suite did not write ---------------------------------------
 
 def test_out_on_a_folder_of_the_users_is_refused_and_left_alone(tmp_path, capsys):

@@ -9,7 +9,9 @@ harness) does.
 
 from __future__ import annotations
 
+import os
 import signal
+import socket
 import sys
 import threading
 import traceback
@@ -19,6 +21,7 @@ from pathlib import Path
 import pandas as pd
 
 from bench.harness.cases import run_case
+from bench.harness.output import case_workdir, is_run_folder
 from bench.harness.runs import columns
 from bench.harness.scoring import score
 from bench.harness.worker import CaseFailed, CaseTimeout, WorkerDied
@@ -107,11 +110,17 @@ def one_case(job: Job, problems: dict, runner, in_process: bool = False) -> Outc
     the CaseRunner whose child runs the method, unless ``in_process``); every failure is a row."""
     case, settings, out = job.case, job.settings, job.out
     limit = _time_limit(case, settings)
+    if not is_run_folder(out):  # a worker on another machine, or in another folder: say so, write nothing
+        return Outcome({**key_row(case), "status": "error",
+                        "message": f"this worker ({socket.gethostname()}, in {os.getcwd()}) cannot see the run folder "
+                                   f"{out}: the folder must be shared with every worker at that path "
+                                   f"(docs/sweeps-and-studies.md)"})
+    workdir = case_workdir(out, case)  # the case's own folder for the files its method writes
     try:
         if in_process or not importable(case.solver):
-            run, skipped = _run_in_process(case, settings, problems, out, limit)
+            run, skipped = _run_in_process(case, settings, problems, workdir, limit)
         else:
-            run, skipped = runner.run(case, settings, out, limit)
+            run, skipped = runner.run(case, settings, workdir, limit)
         if skipped:
             return Outcome({**key_row(case), "status": "skipped", "message": skipped})
         method = get_method(case.solver)

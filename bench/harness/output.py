@@ -274,16 +274,42 @@ def write_sto(out: Path, case, frames) -> list[Path]:
     return written
 
 
-def archive_opensim(out: Path) -> list[Path]:
-    """Each OpenSim work folder under ``out/opensim/`` (setup files, the model and motion given
-    to OpenSim, and everything OpenSim wrote) packed into ``<folder>.tar.xz`` and the folder
-    removed: the same files at a tenth of the size."""
+def case_workdir(out: Path, case) -> Path:
+    """A case's own folder for the files its method writes (OpenSim's setup files, model, motion and
+    results): ``out/opensim/<slug>``, keyed like its case file, so that two cases never share one
+    (two cases that differ only in a setting had, and on two workers wrote the same files at once)."""
+    return Path(out) / "opensim" / case.slug
+
+
+def inside_out(out: Path, path: Path) -> bool:
+    """Whether ``path`` is in the run folder ``out`` with no link on the way (a link may point anywhere:
+    the suite writes, moves and deletes nothing outside ``--out``)."""
+    out, path = Path(out), Path(path)
+    try:
+        rel = path.relative_to(out)
+    except ValueError:
+        return False
+    here = out
+    for part in rel.parts:
+        here = here / part
+        if here.is_symlink():
+            return False
+    return True
+
+
+def archive_opensim(out: Path, cases) -> list[Path]:
+    """The OpenSim work folder of each of ``cases`` (this run's: setup files, the model and motion given
+    to OpenSim, and everything OpenSim wrote) packed into ``<folder>.tar.xz`` and the folder removed: the
+    same files at a tenth of the size.  Nothing else is touched: not another run's folder, nor a folder
+    behind a link (``out/opensim`` a link to a big disk: what is there is the user's)."""
     import shutil
     import tarfile
 
-    root = Path(out) / "opensim"
     packed = []
-    for folder in sorted(p for p in root.glob("*") if p.is_dir()) if root.is_dir() else []:
+    for case in cases:
+        folder = case_workdir(out, case)
+        if not folder.is_dir() or not inside_out(out, folder):
+            continue
         target = folder.with_name(folder.name + ".tar.xz")
         tmp = target.with_name(f".{target.name}.tmp-{os.getpid()}")
         with tarfile.open(tmp, "w:xz") as tar:

@@ -33,7 +33,8 @@ def run_cases(cases: list[Case], out: Path, settings: Settings, resume: bool, wr
     The output folder is locked for the run; this process alone writes the store, one whole
     case at a time (``bench.harness.store``); ``summary.csv`` (and with ``csv``, ``frames.csv`` and the
     OpenSim ``.sto`` files) are derived from it."""
-    out = Path(out)
+    # absolute before anything is sent: a Dask worker runs in a folder of its own, maybe on another machine
+    out = Path(out).absolute()
     out.mkdir(parents=True, exist_ok=True)
     with output.locked(out):
         return _run_locked(cases, out, settings, resume, write_stresses, progress, in_process, engine, csv)
@@ -104,7 +105,7 @@ def _run_locked(cases, out: Path, settings: Settings, resume, write_stresses, pr
                 job = Job(case, settings, out, write_stresses, tuple(dofs[case.problem]), tuple(muscles[case.problem]))
                 keep(case, fingerprint, one_case(job, problems, runner, in_process), time.perf_counter() - t0)
     export_tables(store, summary_columns(man["dofs"]), ids, csv)
-    output.archive_opensim(out)
+    output.archive_opensim(out, [case for case, _ in pending])
     return pd.DataFrame(rows)
 
 

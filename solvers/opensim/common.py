@@ -5,6 +5,7 @@ answer on the motion OpenSim itself differentiated."""
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -65,14 +66,26 @@ class OpenSimMethod(BaseMethod):
         return None
 
     @staticmethod
-    def prepare(name: str, problem, backend: str, workdir: Path, actuators: str, reserves_Nm: float = 0.0
+    def work_folder(workdir: Path) -> Path:
+        """The case's own folder (``workdir``: the harness gives each case one, keyed like its case
+        file), made here; a folder reached through a link is refused (the suite writes nothing outside
+        the run folder, and what is behind a link is the user's)."""
+        work = Path(workdir)
+        for place in (work.parent, work):
+            if place.is_symlink():
+                raise RuntimeError(f"{place} is a link (to {os.path.realpath(place)}): the suite writes nothing "
+                                   f"outside the run folder; remove the link, or run into another --out")
+        work.mkdir(parents=True, exist_ok=True)
+        return work
+
+    @classmethod
+    def prepare(cls, name: str, problem, backend: str, workdir: Path, actuators: str, reserves_Nm: float = 0.0
                 ) -> tuple[Path, float, list[str]]:
         """Write the model, the desired motion and (for a loaded problem) the hand load as
         ExternalLoads; returns (work dir, seconds taken, extra tool arguments)."""
         if not opensim_tool.available():  # skip() says so first: reaching here is a bug
             raise RuntimeError(NOT_INSTALLED)
-        work = Path(workdir) / "opensim" / f"{problem.name}_{name}_{backend}"
-        work.mkdir(parents=True, exist_ok=True)
+        work = cls.work_folder(workdir)
         t0 = time.perf_counter()
         data, motion = problem.model.data, problem.motion
         write_osim(data, work / "arm30.osim", actuators, reserves_Nm)

@@ -55,7 +55,7 @@ class MocoInverse(OpenSimMethod):
         """MocoInverse on the user's model, motion, filter, window, loads and actuators (reserves only
         with ``opensim.moco_reserves_Nm``): see :meth:`_solve`."""
         source, fs = problem.source, problem.frames()
-        work = Path(workdir) / "opensim" / f"{problem.name}_{self.name}_{backend}"
+        work = self.work_folder(workdir)
         return self._solve(source.model, source.motion, float(fs.t_s[0]), float(fs.t_s[-1]), source.lowpass_hz,
                            source.external_loads, source.actuators, float(settings.opensim.moco_reserves_Nm),
                            settings, work)

@@ -73,8 +73,7 @@ class OpenSimSO(OpenSimMethod):
         if not opensim_tool.available():  # skip() says so first: reaching here is a bug
             raise RuntimeError(NOT_INSTALLED)
         source, fs = problem.source, problem.frames()
-        work = Path(workdir) / "opensim" / f"{problem.name}_{self.name}_{backend}"
-        work.mkdir(parents=True, exist_ok=True)
+        work = self.work_folder(workdir)
         args = ["so", "--model", source.model, "--motion", source.motion, "--out", str(work),
                 "--physiology", str(int(source.physiology)),
                 "--tolerance", str(settings.opensim.so_tolerance),
