@@ -92,6 +92,29 @@ def get_problem(name: str, dt_s: float | None = None, params: dict | None = None
     return Problem(name, model, motion, actuators, description, tuple(sorted(used.items())))
 
 
+def changed_since(name: str, entry: dict) -> str | None:
+    """Why the files of a problem from files are not the ones a stored run was made from (None: they
+    are): its source made again from the files as they are now gives another content digest (a model
+    whose muscles were reordered or signs flipped in place, at the same path), or cannot be made."""
+    fields = {k: v for k, v in entry.items() if k not in ("emg", "kind", "digest", "external_loads_data")}
+    try:
+        if entry.get("kind") == "native":
+            from problems.native_problem import NativeSource
+
+            now = NativeSource.make(**fields)
+        else:
+            from problems.opensim.problem import OsimSource
+
+            now = OsimSource.make(**fields)
+    except (UsageError, TypeError) as exc:
+        return f"its files cannot be read as they were ({exc})"
+    if now.digest != entry.get("digest"):
+        files = ", ".join(str(v) for k, v in fields.items() if k in ("model", "motion", "external_loads", "actuators")
+                          and v)
+        return f"its files changed since the run ({files})"
+    return None
+
+
 def build_file_problems(files: dict) -> list[str]:
     """Build (or read from the cache) every problem from files, so that a mistake in them is found
     before anything runs; returns the warnings of what is odd but allowed in them."""

@@ -223,6 +223,35 @@ def test_damaged_case_file_is_named_and_rerun_by_resume(tmp_path, capsys):
     assert list(pd.read_csv(tmp_path / "summary.csv")["case_id"]) == [c.id for c in cases]
 
 
+@pytest.mark.parametrize("field", [b'"gap_p2_pct": ', b'"status": "', b"stress_"])
+def test_one_changed_byte_in_a_case_files_footer_is_seen_and_rerun(tmp_path, capsys, field):
+    """C7: a digit of the summary row in a case file's footer (no page checksum covers it) changed: it had
+    shown in summary.csv as valid (gap_p2_pct 0.0654 -> 7.0654) and --resume kept it.  The footer's digest
+    (row, kept run, column names and types) names the file, leaves it out and --resume reruns its case;
+    summary.csv then says what the rerun found."""
+    from bench.report import build
+
+    cases = _two_cases()
+    run_cases(cases, tmp_path, default_settings(), resume=False, write_stresses=True, progress=False)
+    whole = pd.read_csv(tmp_path / "summary.csv")
+    victim = Store(tmp_path).path(cases[1])
+    data = bytearray(victim.read_bytes())
+    k = data.rindex(field) + len(field)  # the footer's copy (the last one)
+    while not chr(data[k]).isalnum():
+        k += 1
+    data[k] = ord("7") if data[k] != ord("7") else ord("8")
+    victim.write_bytes(bytes(data))
+    capsys.readouterr()
+    build(tmp_path, with_plots=False)
+    err = capsys.readouterr().err
+    assert str(victim) in err and "digest" in err
+    ran = run_cases(cases, tmp_path, default_settings(), resume=True, write_stresses=True, progress=False)
+    assert list(ran["case_id"]) == [cases[1].id]
+    again = pd.read_csv(tmp_path / "summary.csv")
+    pd.testing.assert_series_equal(again["gap_p2_pct"], whole["gap_p2_pct"])
+    assert list(again["status"]) == list(whole["status"])
+
+
 def test_damaged_summary_without_a_store_is_an_error_naming_it(tmp_path):
     from bench.report import build
     from problems.errors import UsageError

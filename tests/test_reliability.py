@@ -413,6 +413,22 @@ def test_bad_motion_rows_times_and_windows_are_refused(tmp_path, capsys, edit, e
              out=out)
 
 
+def test_a_coordinates_column_given_twice_is_refused_naming_it(tmp_path, capsys):
+    """S10: a motion with a coordinate's column twice (other values) had been accepted; OpenSim's path took
+    the last copy and the .json path the first.  Refused, naming the column and the file."""
+    def edit(text):
+        end = next(i for i, line in enumerate(text) if line.strip().lower() == "endheader")
+        text[end + 1] += "\telbow"
+        for i in range(end + 2, len(text)):
+            if text[i].strip():
+                text[i] += "\t" + repr(float(text[i].split("\t")[2]) + 30.0)
+        return [line.replace("nColumns=3", "nColumns=4") for line in text]
+
+    problem = _motion_problem(tmp_path, edit)
+    _refused(["run", "--problem-file", str(problem), "--solver", "pinv", "--out", str(tmp_path / "o")], capsys,
+             "m.mot", "'elbow' appears twice")
+
+
 def test_indegrees_that_opensim_would_misread_is_refused(tmp_path, capsys):
     def edit(text):
         return [line.replace("inDegrees=no", "inDegrees=true").replace("inDegrees=yes", "inDegrees=true")

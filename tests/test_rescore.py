@@ -120,7 +120,11 @@ def test_a_duplicate_column_is_refused_when_declared():
     assert "test_again" not in {m.name for m in metrics.metrics()}
 
 
-def test_a_run_whose_model_changed_is_refused_and_keeps_its_row(tmp_path, capsys):
+@pytest.mark.parametrize("edit", ["strength", "reordered"])
+def test_a_run_whose_model_changed_is_refused_and_keeps_its_row(tmp_path, capsys, edit):
+    """The model file edited in place after the run (same path): a muscle made stronger, or (S9) the
+    muscles reordered, which the per-frame checksum, a sum of absolute values, cannot see (an ok row had
+    become `failed 0/101`, blamed on the method).  The files' content digest refuses it."""
     model = tmp_path / "tiny.json"
     data = json.loads(TINY.read_text())
     model.write_text(json.dumps(data))
@@ -128,11 +132,15 @@ def test_a_run_whose_model_changed_is_refused_and_keeps_its_row(tmp_path, capsys
     out = tmp_path / "out"
     _run(out, files, [Case.make("tiny", "qp_bounded", "dual_newton", "tracking")])
     before = _rows(out)
-    data["muscles"][0]["pcsa_cm2"] *= 1.5  # the model changed after the run
+    if edit == "strength":
+        data["muscles"][0]["pcsa_cm2"] *= 1.5
+    else:
+        data["muscles"] = data["muscles"][::-1]
     model.write_text(json.dumps(data))
     done = rescore(out)
     assert list(done.refused) == ["tiny/qp_bounded[dual_newton]/tracking"] and not done.rescored
-    assert "differ from the run's" in done.refused["tiny/qp_bounded[dual_newton]/tracking"]
+    assert "changed since the run" in done.refused["tiny/qp_bounded[dual_newton]/tracking"]
+    assert str(model) in done.refused["tiny/qp_bounded[dual_newton]/tracking"]
     assert "not rescored" in capsys.readouterr().err
     pd.testing.assert_frame_equal(_rows(out), before)
 

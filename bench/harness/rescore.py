@@ -24,6 +24,7 @@ from bench.harness.scoring import score
 from bench.harness.store import DAMAGE, RUN_KEY, Store, file_metadata, warn
 from problems.emg import emg_of
 from problems.errors import UsageError
+from problems.registry import changed_since
 from solvers.registry import get_method
 
 #: Row entries that are not metrics: kept from the stored row.
@@ -67,6 +68,7 @@ def rescore(out: Path, progress: bool = False) -> Rescored:
             raise UsageError(f"{out / 'manifest.json'}: {exc}; nothing rescored") from None
     done = Rescored()
     problems: dict = {}
+    changed: dict = {}  # per problem from files: why its files are not the run's (None: they are)
     with output.locked(out):
         for path in tqdm(store.files(), desc="rescoring", unit="case", disable=not progress, file=sys.stderr):
             row = store.read_row(path)
@@ -76,6 +78,14 @@ def rescore(out: Path, progress: bool = False) -> Rescored:
                 continue
             case = Case.parse(row["case_id"])
             settings = case.settings(base)
+            entry = settings.problem_files.get(case.problem)
+            if entry is not None and case.problem not in changed:
+                changed[case.problem] = changed_since(case.problem, entry)
+            if entry is not None and changed[case.problem]:
+                reason = f"problem '{case.problem}': {changed[case.problem]}; rerun it instead"
+                warn(f"{case.id}: not rescored ({reason}); its row is kept")
+                done.refused[case.id] = reason
+                continue
             try:
                 table = store.read_table(path).to_pandas()
                 run = restore(table, meta[RUN_KEY], case_problem(case, settings, problems))

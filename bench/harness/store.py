@@ -23,6 +23,9 @@ import pyarrow.parquet as pq
 ROW_KEY = b"bench_row"
 #: The run kept for rescoring (``bench.harness.runs``), beside the row.
 RUN_KEY = b"bench_run"
+#: A digest of everything a table is built from that the pages' checksums do not cover: the summary row,
+#: the kept run, and the columns' names and types and the number of rows (all in the file's footer).
+DIGEST_KEY = b"bench_digest"
 #: What reading a damaged case file can raise.
 DAMAGE = (OSError, ValueError, pa.ArrowException)
 #: A case file's name (``bench.harness.cases.Case.slug``: ``problem__solver__backend__mode__<sha1 of the id>``) or
@@ -95,6 +98,7 @@ class Store:
         meta[ROW_KEY] = json.dumps({k: _jsonable(v) for k, v in row.items()}, default=str).encode()
         if run_meta is not None:
             meta[RUN_KEY] = run_meta
+        meta[DIGEST_KEY] = footer_digest(meta, table.schema, table.num_rows).encode()
         table = table.replace_schema_metadata(meta)
         final = self.path(case)
         tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}")
@@ -135,10 +139,14 @@ class Store:
 
     def _problem(self, path: Path) -> str | None:
         try:
+            meta = file_metadata(path)
             row = self.read_row(path)
-            self.read_table(path)
+            table = self.read_table(path)
         except DAMAGE as exc:
             return f"is damaged ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})"
+        stored = meta.get(DIGEST_KEY)  # a file of an earlier version has none: its pages' checksums alone
+        if stored is not None and stored.decode(errors="replace") != footer_digest(meta, table.schema, table.num_rows):
+            return "is damaged (its summary row, kept run or columns do not match their digest)"
         case_id = row.get("case_id")
         if not isinstance(case_id, str) or not path.name.endswith(f"__{slug_digest(case_id)}.parquet"):
             return f"holds case '{case_id}', not the case its file name stands for (copied or renamed?)"
@@ -238,6 +246,17 @@ class Store:
 def slug_digest(case_id: str) -> str:
     """The hash that ends a case file's name (``bench.harness.cases.Case.slug``)."""
     return hashlib.sha1(case_id.encode()).hexdigest()[:12]
+
+
+def footer_digest(meta: dict, schema: pa.Schema, rows: int) -> str:
+    """SHA-256 of a case file's row, kept run, column names and types and row count."""
+    h = hashlib.sha256()
+    for key in (ROW_KEY, RUN_KEY):
+        value = meta.get(key, b"")
+        h.update(len(value).to_bytes(8, "little") + value)
+    columns = json.dumps([[f.name, str(f.type)] for f in schema] + [rows]).encode()
+    h.update(columns)
+    return h.hexdigest()
 
 
 def file_metadata(path: Path) -> dict:

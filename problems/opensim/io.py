@@ -48,6 +48,12 @@ def read_storage(path: Path, increasing: bool = False) -> tuple[dict, list[str],
         first += 1
     if not labels or labels[0].lower() != "time":
         raise ValueError(f"{path}: first column must be 'time', got {labels[:1]}")
+    seen: dict[str, int] = {}
+    for k, label in enumerate(labels):
+        if label in seen:  # which copy a reader takes is its own choice (OpenSim the last, a dict the first)
+            raise ValueError(f"{path}: column '{label}' appears twice (columns {seen[label] + 1} and {k + 1}); "
+                             "keep one")
+        seen[label] = k
     rows, numbers = [], []
     for lineno, line in enumerate(text[first:], start=first + 1):
         if not line.strip():
