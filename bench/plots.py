@@ -179,9 +179,12 @@ def failed_title(title: str, summary_rows: pd.DataFrame) -> str:
 
 
 def save(fig, out: Path, name: str) -> None:
+    from bench.harness.output import record_derived
+
     for ext in ("png", "pdf"):
         fig.savefig(out / f"{name}.{ext}", dpi=110, bbox_inches="tight")
     plt.close(fig)
+    record_derived(out, [out / f"{name}.{ext}" for ext in ("png", "pdf")])
 
 
 def save_all(out: Path, summary: pd.DataFrame, frames: pd.DataFrame, stresses_df: pd.DataFrame,

@@ -134,6 +134,26 @@ def test_a_linked_opensim_folder_is_left_alone_by_every_run(tmp_path, capsys):
         assert row["status"] == "skipped"
 
 
+def test_a_new_run_into_a_run_folder_leaves_no_derived_file_of_the_old_one(tmp_path, capsys):
+    """S11: a new run into a run folder had kept the old run's sto/*.sto and plots beside its new
+    summary.csv (a .sto of a method this run never ran).  The derived files this suite wrote are recorded
+    and deleted with the case files that made them; a file of the user's in the folder stays."""
+    out = tmp_path / "x"
+    assert main(["run", "--problem", "salute", "--solver", "qp_bounded", "--csv", "--out", str(out)]) == 0
+    old = sorted(p.name for p in (out / "sto").iterdir())
+    assert old and all("qp_bounded" in n for n in old)
+    plots = sorted(p.name for p in out.glob("*.png"))
+    assert plots
+    (out / "sto" / "my_notes.sto").write_text("mine")
+    (out / "my_figure.png").write_bytes(b"mine")
+    assert main(["run", "--problem", "salute", "--solver", "pinv", "--csv", "--out", str(out), "--no-plots"]) == 0
+    assert list(pd.read_csv(out / "summary.csv")["solver"]) == ["pinv"]
+    left = sorted(p.name for p in (out / "sto").iterdir())
+    assert "my_notes.sto" in left and not [n for n in left if "qp_bounded" in n]
+    assert [n for n in left if n != "my_notes.sto"] and all("pinv" in n for n in left if n != "my_notes.sto")
+    assert sorted(p.name for p in out.glob("*.png")) == ["my_figure.png"]
+
+
 def test_cases_that_differ_only_in_a_setting_have_work_folders_of_their_own(tmp_path):
     """D7: a sweep over opensim.so_tolerance gave both cases one work folder and one archive (the first
     case's files lost; on two workers both wrote the same files at once)."""

@@ -271,6 +271,7 @@ def write_sto(out: Path, case, frames) -> list[Path]:
         path = folder / f"{stem}_coordinates.mot"
         write_motion(path, t, np.nan_to_num(q), dofs)
         written.append(path)
+    record_derived(out, written)
     return written
 
 
@@ -297,6 +298,51 @@ def inside_out(out: Path, path: Path) -> bool:
     return True
 
 
+#: The derived files this suite wrote into a run folder (sto/, emg.csv, opensim/*.tar.xz, plots, report),
+#: relative to it: a new run into the folder deletes them with the case files that made them.
+DERIVED_RECORD = ".derived-files.json"
+
+
+def record_derived(out: Path, paths) -> None:
+    """Add ``paths`` (files this suite just wrote in ``out``) to the folder's record of derived files."""
+    out = Path(out)
+    record = out / DERIVED_RECORD
+    known = _derived(out)
+    for p in paths:
+        try:
+            rel = Path(p).absolute().relative_to(out.absolute()).as_posix()
+        except ValueError:
+            continue
+        if rel not in known:
+            known.append(rel)
+    tmp = record.with_name(f".{record.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(known, indent=0) + "\n")
+    os.replace(tmp, record)
+
+
+def _derived(out: Path) -> list[str]:
+    try:
+        data = json.loads((Path(out) / DERIVED_RECORD).read_text())
+    except (OSError, ValueError):
+        return []
+    return [p for p in data if isinstance(p, str)] if isinstance(data, list) else []
+
+
+def clear_derived(out: Path) -> list[Path]:
+    """Delete the derived files an earlier run wrote here (only regular files in ``out`` reached without
+    a link: a name in the record that is now a folder, a link or the user's is left alone); returns them."""
+    out = Path(out)
+    gone = []
+    for rel in _derived(out):
+        path = out / rel
+        if ".." in Path(rel).parts or not inside_out(out, path) or not path.is_file():
+            continue
+        path.unlink()
+        gone.append(path)
+    (out / DERIVED_RECORD).unlink(missing_ok=True)
+    return gone
+
+
 def archive_opensim(out: Path, cases) -> list[Path]:
     """The OpenSim work folder of each of ``cases`` (this run's: setup files, the model and motion given
     to OpenSim, and everything OpenSim wrote) packed into ``<folder>.tar.xz`` and the folder removed: the
@@ -317,4 +363,6 @@ def archive_opensim(out: Path, cases) -> list[Path]:
         os.replace(tmp, target)
         shutil.rmtree(folder)
         packed.append(target)
+    if packed:
+        record_derived(out, packed)
     return packed

@@ -68,6 +68,7 @@ def _run_locked(cases, out: Path, settings: Settings, resume, write_stresses, pr
         store.clear()
         for name in ("summary.csv", "frames.csv", "stresses.csv"):
             (out / name).unlink(missing_ok=True)
+        output.clear_derived(out)  # an earlier run's sto/, emg.csv, archives and plots: not this run's
     rows = []
 
     def keep(case, fingerprint, outcome: Outcome, wall_s) -> None:
@@ -117,6 +118,7 @@ def export_tables(store: Store, columns: list[str], order: list[str] | None, csv
     path = store.out / "emg.csv"
     if len(emg):
         emg.to_csv(path, index=False)
+        output.record_derived(store.out, [path])
     elif path.is_file() and output.is_run_folder(store.out):
         path.unlink()  # an earlier run's: no row carries EMG now
     if csv:
