@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import os
 import sys
@@ -20,6 +21,7 @@ from bench.harness.metrics import summary_columns
 from bench.harness.run import run_cases  # noqa: F401  (the harness's entry point, as imported from here before)
 from bench.harness.settings import default_settings
 from bench.harness.store import Store
+from bench.studies.sweep import MAX_CASES
 from problems.errors import UsageError
 
 if TYPE_CHECKING:  # for the hints: the modules import the settings where they use them
@@ -236,6 +238,13 @@ def cmd_report(args) -> int:
     refused = False
     if not Path(args.dir).is_dir():
         raise UsageError(f"{args.dir}: no such folder")
+    output.check_run_folder(Path(args.dir))  # entries of the wrong kind: one line, before anything is read
+    try:  # a manifest of the wrong shape or with refused settings: refused too (a damaged one: a warning later)
+        output.read_manifest(Path(args.dir))
+    except output.RefusedSettings:
+        raise
+    except UsageError:
+        pass
     for folder in (Path(args.dir), Path(args.dir) / "cases") if args.rescore else (Path(args.dir),):
         if folder.is_dir():
             output.check_writable(folder, "report writes report.md and summary.csv into the run folder "
@@ -402,7 +411,7 @@ def cmd_sweep(args) -> int:
     spec = load_spec(path)
     settings = _harness_settings(args)
     settings = settings.with_overrides({"problem_files": spec_problem_files(spec, path, args.problem)})
-    cases = expand(spec, settings, args.problem)
+    cases = expand(spec, settings, args.problem, max_cases=args.max_cases)
     check_plots(path, spec, cases, settings)
     if args.scheduler is None and args.jobs < 1:
         raise UsageError(f"--jobs must be >= 1, got {args.jobs}")
@@ -573,6 +582,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="worker processes of the embedded LocalCluster (default: the cores here)")
     sw.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://host:8786")
     sw.add_argument("--resume", action="store_true", help="skip cases already stored (without --out: the latest run)")
+    sw.add_argument("--max-cases", type=_positive_int, default=MAX_CASES, metavar="N",
+                    help=f"refuse a spec that would make more cases than this (default {MAX_CASES:,})")
     sw.add_argument("--stresses", action="store_true", help="also store every muscle's stress per frame")
     harness_options(sw)
     add_selector(sw, help_default="the spec's", with_files=False)
@@ -621,6 +632,28 @@ def main(argv: list[str] | None = None) -> int:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return 0
+    except KeyboardInterrupt:  # Ctrl-C: a normal way to stop; every case stored so far is whole
+        print(f"\ninterrupted: every case finished so far is kept in its run folder; "
+              f"{_again(argv)} goes on from there", file=sys.stderr)
+        return 130
+    except OSError as exc:
+        if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        print(f"error: no space left on the device writing {exc.filename or 'the run folder'}: every case "
+              f"finished before is kept; free some space, then {_again(argv)} goes on", file=sys.stderr)
+        return 1
+
+
+def _again(argv: list[str] | None) -> str:
+    """The command as it was given, with --resume: what goes on after an interruption."""
+    import shlex
+
+    words = list(sys.argv[1:] if argv is None else argv)
+    if words and words[0] in ("all", "sweep"):
+        if "--resume" not in words:
+            words.append("--resume")
+        return f"`python -m bench {shlex.join(words)}`"
+    return "the same command"
 
 
 if __name__ == "__main__":

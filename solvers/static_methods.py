@@ -8,11 +8,12 @@ bound tolerance is ``max(1e-6, -ξ)`` N/cm².
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from problems.errors import UsageError
+from problems.schema import within
 from solvers.base import TOLERANCES, Tolerances
 from solvers.kernels.nlp import NLP_BACKENDS, NLPSolver
 from solvers.kernels.pinv import BACKENDS as PINV_BACKENDS
@@ -51,7 +52,8 @@ def _qp(bounded: bool):
 class CriterionSettings:
     """The harness's ``criterion`` section: the exponent of ``nlp_p`` (sweeps vary it)."""
 
-    p: float = 3.0
+    p: float = field(default=3.0, metadata=within(1.0, 100.0, low_open=True,
+                                                  why="|x|^p overflows double precision beyond"))
 
     def __post_init__(self) -> None:
         p = self.p

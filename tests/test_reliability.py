@@ -384,11 +384,156 @@ def test_a_setting_holding_the_ids_separators_round_trips():
      ["casadi_options", "foo"]),
     (["--solver", "qp_bounded", "--set", "problem.load_kg=5"], ["load_kg", "built-in motions only"]),
     (["--solver", "qp_bounded", "--set", 'reserve_weight="abc"'], ["reserve_weight", "abc"]),
+    # U12, U15, U16, U20: values that passed the type check and crashed later (a traceback, an error row)
+    (["--solver", "pinv", "--set", "problem_files=5"], ["problem_files", "expected a table"]),
+    (["--solver", "pinv", "--set", "problem_files=true"], ["problem_files", "expected a table"]),
+    (["--solver", "qp_bounded", "--time-limit", "1e10"], ["case_time_limit_s", "<= 1e+07"]),
+    (["--solver", "pinv", "--mode", "tracking", "--set", "tracking.omega_rad_s=1e300"], ["omega_rad_s", "<= 10000"]),
+    (["--solver", "dc_p2", "--mode", "trajectory", "--set", "collocation.print_level=-5"], ["print_level", ">= 0"]),
+    (["--solver", "dc_p2", "--mode", "trajectory", "--intervals", "10000000"], ["intervals", "<= 40000", "GB"]),
 ])
 def test_bad_setting_values_are_refused_before_any_worker(tmp_path, capsys, argv, words):
     out = tmp_path / "x"
     _refused(["run", "--problem-file", str(DATA / "tiny2dof.toml"), *argv, "--out", str(out)], capsys,
              *words, out=out)
+
+
+def test_a_noise_seed_numpy_cannot_take_is_refused_before_any_worker(tmp_path, capsys):
+    """U16 (the built-in arm: problem settings apply to its motions)."""
+    out = tmp_path / "x"
+    _refused(["run", "--problem", "salute", "--solver", "qp_bounded", "--set", "problem.noise_deg=0.5", "--set",
+              "problem.noise_seed=-1", "--out", str(out)], capsys, "noise_seed", ">= 0", out=out)
+
+
+def test_a_sweep_grid_is_counted_before_it_is_enumerated(tmp_path, capsys):
+    """U13: a grid of 10^8 points had been enumerated in memory (MemoryError); it is counted first and
+    refused past --max-cases with the number, at once."""
+    import time
+
+    grid = {"pinv.Z": [10.0 * i + 2 for i in range(10)], "pinv.xi_Ncm2": [-0.01 * i - 0.001 for i in range(10)],
+            "problem.load_kg": [float(i) for i in range(10)], "problem.noise_seed": list(range(10)),
+            "problem.noise_deg": [0.1 * i for i in range(10)], "problem.duration_s": [1.0 + 0.1 * i for i in range(10)],
+            "active_threshold_Ncm2": [0.1 * i for i in range(10)],
+            "case_time_limit_s": [10.0 * i + 10 for i in range(10)]}
+    spec = tmp_path / "big.toml"
+    spec.write_text('[[methods]]\nmethod = "pinv"\n[grid]\n' + "".join(f'"{k}" = {v}\n' for k, v in grid.items()))
+    out = tmp_path / "o"
+    t0 = time.perf_counter()
+    _refused(["sweep", str(spec), "--jobs", "1", "--out", str(out)], capsys, "100,000,000 cases", "--max-cases",
+             out=out)
+    assert time.perf_counter() - t0 < 30
+    small = tmp_path / "small.toml"
+    small.write_text('[[methods]]\nmethod = "pinv"\n[grid]\n"pinv.Z" = [10.0, 100.0, 1000.0]\n')
+    _refused(["sweep", str(small), "--jobs", "1", "--max-cases", "2", "--out", str(out)], capsys, "up to 3 cases",
+             out=out)
+
+
+@pytest.mark.parametrize("edit, words", [
+    ('m["cases"] = 5', ["'cases' is int"]),
+    ('m["dofs"] = 5', ["'dofs' is int"]),
+    ('m["models"] = [1]', ["'models' is list"]),
+    ('m["settings"]["problem_files"] = 5', ["problem_files", "expected a table"]),
+    ('m = "[" * 100000', ["nested too deep"]),
+])
+@pytest.mark.parametrize("rescore", [False, True])
+def test_a_manifest_of_the_wrong_shape_is_one_line(tmp_path, capsys, edit, words, rescore):
+    """U21: valid JSON of the wrong shape (or nested 10^5 deep) had given TypeError, AttributeError and
+    RecursionError tracebacks.  (A manifest that is not JSON at all is a warning for the report, which
+    goes on without it: there it is refused by --rescore only.)"""
+    if edit.startswith("m = ") and not rescore:
+        out = tmp_path / "run"
+        assert main(["run", "--problem", "salute", "--solver", "pinv", "--out", str(out), "--no-plots"]) == 0
+        (out / "manifest.json").write_text("[" * 100000)
+        capsys.readouterr()
+        assert main(["report", str(out), "--no-plots"]) == 0
+        err = capsys.readouterr().err
+        assert "nested too deep" in err and "Traceback" not in err
+        return
+    out = tmp_path / "run"
+    assert main(["run", "--problem", "salute", "--solver", "pinv", "--out", str(out), "--no-plots"]) == 0
+    path = out / "manifest.json"
+    m = json.loads(path.read_text())
+    scope = {"m": m}
+    exec(edit, scope)  # the test's own edit of its own file (no input from outside)
+    m = scope["m"]
+    path.write_text(m if isinstance(m, str) else json.dumps(m))
+    _refused(["report", str(out), "--no-plots", *(["--rescore"] if rescore else [])], capsys, "manifest.json", *words)
+
+
+@pytest.mark.parametrize("entry, kind, command", [
+    ("summary.csv", "folder", "report"), ("report.md", "folder", "report"), ("cases", "file", "run"),
+    ("cases", "file", "report"), ("manifest.json", "folder", "report")])
+def test_a_run_folder_entry_of_the_wrong_kind_is_named_before_anything_runs(tmp_path, capsys, entry, kind, command):
+    """U22: summary.csv or report.md a folder, cases/ a file: IsADirectoryError / FileExistsError
+    tracebacks, the latter only after the case ran (its result lost)."""
+    out = tmp_path / "run"
+    assert main(["run", "--problem", "salute", "--solver", "pinv", "--out", str(out), "--no-plots"]) == 0
+    path = out / entry
+    shutil.rmtree(path) if path.is_dir() else path.unlink()
+    path.mkdir() if kind == "folder" else path.write_text("x")
+    argv = (["report", str(out), "--no-plots"] if command == "report" else
+            ["run", "--problem", "salute", "--solver", "qp_bounded", "--out", str(out), "--no-plots"])
+    err = _refused(argv, capsys, str(path), f"found a {kind}")
+    assert "Traceback" not in err
+
+
+def test_ctrl_c_during_a_sweep_is_one_line_and_resume_goes_on(tmp_path):
+    """U17: Ctrl-C (SIGINT) had printed a 24-line KeyboardInterrupt traceback; now one line saying the
+    finished cases are kept, with the command that goes on, exit 130; that command completes the sweep."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    spec = tmp_path / "s.toml"
+    spec.write_text('[sweep]\nmodes = ["tracking"]\n[[methods]]\nmethod = "pinv"\n[grid]\n'
+                    '"pinv.Z" = [2.0, 3.0, 5.0, 7.0, 10.0, 15.0, 20.0, 30.0]\n')
+    out = tmp_path / "o"
+    argv = [sys.executable, "-m", "bench", "sweep", str(spec), "--jobs", "1", "--out", str(out)]
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 240
+    while time.time() < deadline and not list((out / "cases").glob("*.parquet")):
+        if proc.poll() is not None:
+            break
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    err = proc.communicate(timeout=120)[1]
+    lines = [line for line in err.replace("\r", "\n").splitlines() if line.strip() and not line.startswith("cases")]
+    if proc.returncode == 0:
+        pytest.skip("the sweep finished before the signal reached it (a fast machine)")
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and len(lines) == 1, lines
+    assert "interrupted" in lines[0] and "--resume" in lines[0]
+    stored = len(list((out / "cases").glob("*.parquet")))
+    assert subprocess.run([*argv, "--resume"], capture_output=True).returncode == 0
+    assert len(pd.read_csv(out / "summary.csv")) == 8 and stored >= 1
+
+
+def test_a_full_disk_is_one_line_and_resume_goes_on(tmp_path):
+    """U18: a full disk had printed a 30-line OSError traceback; the data was safe.  Needs root (a 400 kB
+    tmpfs is mounted for the run folder)."""
+    import subprocess
+    import sys
+
+    small = tmp_path / "small"
+    small.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=400k", "tmpfs", str(small)],
+                      capture_output=True).returncode != 0:
+        pytest.skip("cannot mount a small tmpfs here (not root, or no mount): the full disk is not made")
+    try:
+        spec = tmp_path / "s.toml"
+        spec.write_text('[sweep]\nmodes = ["tracking"]\n[[methods]]\nmethod = "pinv"\n[grid]\n'
+                        '"pinv.Z" = [2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0, 1000.0, 2000.0]\n')
+        proc = subprocess.run([sys.executable, "-m", "bench", "sweep", str(spec), "--jobs", "1", "--out",
+                               str(small / "o")], capture_output=True, text=True)
+        lines = [line for line in proc.stderr.replace("\r", "\n").splitlines()
+                 if line.strip() and not line.startswith("cases")]
+        if proc.returncode == 0:
+            pytest.skip("the sweep fitted in 400 kB")
+        assert "Traceback" not in proc.stderr and len(lines) == 1, lines
+        assert "no space left" in lines[0] and "--resume" in lines[0]
+    finally:
+        subprocess.run(["umount", str(small)], capture_output=True)
 
 
 # --- U4, U5, U11: motions and problem files with bad rows, times, windows and types --------------

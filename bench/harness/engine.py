@@ -82,8 +82,10 @@ class DaskEngine:
         if self.scheduler:
             self.client = connect(self.scheduler)
         else:
+            # ":0": a free port (with None the scheduler's HTTP server still takes 8787 and warns where
+            # another cluster holds it, e.g. two runs at once)
             self.cluster = LocalCluster(n_workers=self.jobs, threads_per_worker=1, processes=True,
-                                        dashboard_address=None, silence_logs=40)
+                                        dashboard_address=":0", silence_logs=40)
             self.client = Client(self.cluster)
         self.client.run(_prepare_worker, list(sys.path))
         return self.client

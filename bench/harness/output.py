@@ -72,8 +72,51 @@ def read_manifest(out: Path, required: bool = False) -> dict:
             raise UsageError(f"{path}: not found")
         return {}
     data = read_json_object(path, f"{path} is damaged", "delete it or rerun without --resume")
+    check_manifest_shape(path, data)
     check_manifest_settings(path, data)
     return data
+
+
+#: The manifest's entries that readers use, and the JSON type each must have.
+MANIFEST_SHAPE = {"cases": list, "dofs": list, "muscles": list, "models": dict, "pcsa_cm2": dict,
+                  "settings": dict, "history": list, "packages": dict}
+
+
+def check_manifest_shape(path: Path, data: dict) -> None:
+    """Each entry a reader uses has its type (a list of names, a table of a problem's names, ...);
+    anything else is a UsageError naming the file and the entry (a manifest is input like any file)."""
+    for key, kind in MANIFEST_SHAPE.items():
+        if key in data and not isinstance(data[key], kind):
+            raise RefusedSettings(f"{path}: entry '{key}' is {type(data[key]).__name__}, expected "
+                                  f"{'a list' if kind is list else 'a table'} (damaged or not of this suite?)")
+    for key in ("cases", "dofs", "muscles"):
+        if key in data and not all(isinstance(v, str) for v in data[key]):
+            raise RefusedSettings(f"{path}: entry '{key}' holds something other than names")
+    for name, model in (data.get("models") or {}).items():
+        if not isinstance(model, dict) or not all(isinstance(model.get(k, []), list) for k in ("dofs", "muscles")):
+            raise RefusedSettings(f"{path}: entry 'models' / '{name}' is not a table of its dofs and muscles")
+    pcsa = data.get("pcsa_cm2") or {}
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in pcsa.values()):
+        raise RefusedSettings(f"{path}: entry 'pcsa_cm2' holds something other than numbers")
+
+
+#: What each entry of a run folder must be, where it exists.
+RUN_FOLDER_ENTRIES = {"manifest.json": "file", "summary.csv": "file", "frames.csv": "file", "report.md": "file",
+                      "emg.csv": "file", "cases": "folder", "sto": "folder", "opensim": "folder"}
+
+
+def check_run_folder(out: Path) -> None:
+    """Refuse, in one line naming the entry, a run folder whose entries are of the wrong kind (summary.csv
+    a folder, cases a file): found before anything runs, so that no case's result is lost at the end."""
+    out = Path(out)
+    for name, kind in RUN_FOLDER_ENTRIES.items():
+        path = out / name
+        if not (path.exists() or path.is_symlink()):
+            continue
+        if (kind == "file" and not path.is_file()) or (kind == "folder" and not path.is_dir()):
+            found = "a broken link" if not path.exists() else ("a folder" if path.is_dir() else "a file")
+            raise UsageError(f"{path}: expected a {kind}, found {found}; move it away (a run folder's entries "
+                             "are the suite's)")
 
 
 class RefusedSettings(UsageError):
@@ -103,6 +146,10 @@ def read_json_object(path: Path, what: str, hint: str = "") -> dict:
         data = json.loads(Path(path).read_text())
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise UsageError(f"{what}: not valid JSON ({exc}){'; ' + hint if hint else ''}") from None
+    except RecursionError:
+        raise UsageError(f"{what}: nested too deep to be a file of this suite{'; ' + hint if hint else ''}") from None
+    except IsADirectoryError:
+        raise UsageError(f"{what}: a folder, not a file{'; ' + hint if hint else ''}") from None
     if not isinstance(data, dict):
         raise UsageError(f"{what}: expected a JSON object, got {type(data).__name__}")
     return data

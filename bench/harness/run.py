@@ -35,6 +35,7 @@ def run_cases(cases: list[Case], out: Path, settings: Settings, resume: bool, wr
     OpenSim ``.sto`` files) are derived from it."""
     # absolute before anything is sent: a Dask worker runs in a folder of its own, maybe on another machine
     out = Path(out).absolute()
+    output.check_run_folder(out)  # cases/ a file, summary.csv a folder: said now, not after the cases ran
     out.mkdir(parents=True, exist_ok=True)
     with output.locked(out):
         return _run_locked(cases, out, settings, resume, write_stresses, progress, in_process, engine, csv)

@@ -19,6 +19,7 @@ from typing import get_type_hints
 from problems.arm.model_data import load_model_data
 from problems.arm.variants import ProblemSettings
 from problems.errors import UsageError
+from problems.schema import range_of, within
 from solvers.kernels.pinv import PinvSettings
 from solvers.opensim.common import OpenSimSettings
 from solvers.static_methods import CriterionSettings
@@ -65,6 +66,35 @@ def check_type(key: str, value, annotation):
     raise SettingError(f"setting '{key}' = {value!r}: expected {wanted}")
 
 
+def _field(cls, name: str):
+    return next(f for f in fields(cls) if f.name == name)
+
+
+def check_range(key: str, value, f) -> None:
+    """The range the field declares (problems.schema), as a SettingError naming the key."""
+    rng = range_of(f)
+    if rng is not None:
+        try:
+            rng.check(key, value)
+        except ValueError as exc:
+            raise SettingError(str(exc)) from None
+
+
+def check_problem_files(value) -> None:
+    """``problem_files``: problem name -> the table of its source (what --osim/--motion and problem files
+    make; a manifest holds the same); anything else is a SettingError."""
+    if not isinstance(value, Mapping):
+        raise SettingError(f"setting 'problem_files' = {value!r}: expected a table of problem name -> its files "
+                           "(set by --osim/--motion or --problem-file, not by --set)")
+    for name, entry in value.items():
+        if not isinstance(name, str) or not isinstance(entry, Mapping) or not all(isinstance(k, str) for k in entry):
+            raise SettingError(f"setting 'problem_files': entry {name!r} = {entry!r}: expected a table of its "
+                               "source's fields")
+        for k in ("model", "motion"):
+            if not isinstance(entry.get(k), str):
+                raise SettingError(f"setting 'problem_files': problem {name!r} has no {k} path (got {entry.get(k)!r})")
+
+
 @dataclass(frozen=True)
 class Settings:
     tracking: TrackingSettings = field(default_factory=TrackingSettings)
@@ -75,10 +105,11 @@ class Settings:
     collocation: CollocationSettings = field(default_factory=CollocationSettings)
     opensim: OpenSimSettings = field(default_factory=OpenSimSettings)
     #: a muscle is active when its stress is this far above its lower bound (N/cm²)
-    active_threshold_Ncm2: float = field(default_factory=_default_threshold)
+    active_threshold_Ncm2: float = field(default_factory=_default_threshold, metadata=within(0.0, 1e4))
     #: acceleration reserves for the QP solvers (cost w r^2; relaxes the problem); None: none
-    reserve_weight: float | None = None
-    case_time_limit_s: float = 300.0
+    reserve_weight: float | None = field(default=None, metadata=within(0.0, 1e15, low_open=True))
+    case_time_limit_s: float = field(default=300.0, metadata=within(
+        0.0, 1e7, low_open=True, why="a case's timer; 1e7 s is 116 days"))
     #: problems from OpenSim (or our) files, by name (problems.opensim.problem.OsimSource as dicts):
     #: set by --osim/--motion and problem files; a case's fingerprint covers the files' content
     problem_files: Mapping[str, dict] = field(default_factory=dict)
@@ -118,8 +149,11 @@ class Settings:
             if not rest:
                 if is_dataclass(current):
                     raise SettingError(f"'{key}' is a section; set one of its entries ({head}.<name>)")
-                if head != "problem_files":
+                if head == "problem_files":
+                    check_problem_files(value)
+                else:
                     value = check_type(key, value, get_type_hints(Settings)[head])
+                    check_range(key, value, _field(Settings, head))
                 out = replace(out, **{head: value})
                 continue
             if not is_dataclass(current):
@@ -130,6 +164,7 @@ class Settings:
             if rest not in entries:
                 raise SettingError(f"unknown setting '{key}' (valid here: {', '.join(entries)})")
             value = check_type(key, value, get_type_hints(type(current))[rest])
+            check_range(key, value, _field(type(current), rest))
             try:
                 out = replace(out, **{head: replace(current, **{rest: value})})
             except (TypeError, ValueError) as exc:

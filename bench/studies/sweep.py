@@ -189,6 +189,20 @@ def spec_problem_files(spec: dict, path: Path, only: list[str] | None = None) ->
     return out
 
 
+#: The most cases a sweep may make unless ``--max-cases`` says otherwise: counted before any is made.
+MAX_CASES = 100_000
+
+
+def count_combinations(spec: dict) -> int:
+    """How many settings combinations a spec's grid and points make (the grid's product), without
+    enumerating them."""
+    grid = spec.get("grid", {})
+    total = 1
+    for values in grid.values():
+        total *= len(values)
+    return (total if grid else 0) + len(spec.get("points", [])) or 1
+
+
 def _combinations(spec: dict) -> list[dict]:
     grid = spec.get("grid", {})
     combos = [dict(zip(grid, values)) for values in itertools.product(*grid.values())] if grid else []
@@ -196,8 +210,11 @@ def _combinations(spec: dict) -> list[dict]:
     return combos or [{}]
 
 
-def expand(spec: dict, base_settings: Settings, problems: list[str] | None = None) -> list[Case]:
-    """The cases of a spec, in order, without repeats; every one validated."""
+def expand(spec: dict, base_settings: Settings, problems: list[str] | None = None,
+           max_cases: int = MAX_CASES) -> list[Case]:
+    """The cases of a spec, in order, without repeats; every one validated.  More than ``max_cases``
+    (counted before any is made: a grid of 10^8 points had been enumerated until memory ran out) is a
+    UsageError with the number."""
     from problems.registry import select
     from solvers.registry import get_method
 
@@ -207,6 +224,16 @@ def expand(spec: dict, base_settings: Settings, problems: list[str] | None = Non
     chosen = select(named, default=["salute"], files=files) if named or not files else list(files)
     if problems:  # named on the command line: those alone
         chosen = [p for p in chosen if p in problems]
+    variants = 0
+    for entry in spec["methods"]:
+        method = get_method(entry["method"])
+        modes = entry.get("modes") or sweep.get("modes") or ["open_loop"]
+        variants += len(entry.get("backends") or [None]) * len([m for m in modes if m in method.modes])
+    upper = len(chosen) * variants * count_combinations(spec)
+    if upper > max_cases:
+        raise UsageError(f"sweep: up to {upper:,} cases ({len(chosen)} problem(s) x {variants} method variant(s) x "
+                         f"{count_combinations(spec):,} settings combinations), more than --max-cases {max_cases:,}; "
+                         "narrow the grid or raise --max-cases")
     cases, seen, read_by_some = [], set(), set()
     for prob in chosen:
         for entry in spec["methods"]:

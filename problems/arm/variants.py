@@ -16,24 +16,25 @@ part of the case id, like any other); the defaults leave a problem as it is.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 
 from problems.arm.motions import GRAVITY_M_S2, Motion
 from problems.errors import UsageError
+from problems.schema import within
 
 
 @dataclass(frozen=True)
 class ProblemSettings:
     """The harness's ``problem`` section (each a setting ``problem.<name>``)."""
 
-    load_kg: float | None = None
-    duration_s: float | None = None
-    noise_deg: float = 0.0
-    noise_seed: int = 0
-    lowpass_hz: float = 6.0
-    strength_scale: float = 1.0
+    load_kg: float | None = field(default=None, metadata=within(0.0, 1000.0))
+    duration_s: float | None = field(default=None, metadata=within(0.0, 3600.0, low_open=True))
+    noise_deg: float = field(default=0.0, metadata=within(0.0, 90.0))
+    noise_seed: int = field(default=0, metadata=within(0, 2**32 - 1, why="numpy's seeds"))
+    lowpass_hz: float = field(default=6.0, metadata=within(0.0, 1e4, low_open=True))
+    strength_scale: float = field(default=1.0, metadata=within(0.0, 1e3, low_open=True))
 
     def __post_init__(self) -> None:
         check(asdict(self))

@@ -22,12 +22,13 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from problems.errors import UsageError
 from problems.frames import FrameError, check_problem_arrays
+from problems.schema import within
 from solvers.base import BatchSolution, Solution, Status, UnknownBackendError, per_frame_times, writable
 
 #: A A^T counts as singular when a (squared) Cholesky pivot falls below this times its
@@ -63,11 +64,11 @@ XI_MIN_NCM2 = -1.0
 
 @dataclass(frozen=True)
 class PinvSettings:
-    xi_Ncm2: float = -0.01
-    Z: float = 1000.0
+    xi_Ncm2: float = field(default=-0.01, metadata=within(XI_MIN_NCM2, 0.0))
+    Z: float = field(default=1000.0, metadata=within(1.0, low_open=True))
     saturation: bool = True
-    saturation_tol_Ncm2: float = 1e-7
-    max_iterations: int = 200
+    saturation_tol_Ncm2: float = field(default=1e-7, metadata=within(0.0, 1e3))
+    max_iterations: int = field(default=200, metadata=within(1, 1_000_000))
 
 
 class _FrameInfo(Sequence):

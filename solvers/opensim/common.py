@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +16,7 @@ from problems.arm.osim_export import write_osim
 from problems.frames import build_frames
 from problems.opensim import tool as opensim_tool
 from problems.opensim.io import write_external_loads, write_motion
+from problems.schema import within
 from solvers.method import BaseMethod
 
 
@@ -26,17 +27,17 @@ class OpenSimSettings:
     takes ~5 min per simulated second and fails at 0.56 s; with rigid-tendon DeGroote-Fregly
     muscles and no passive force (our muscle model) it tracks the whole salute in ~40 s."""
 
-    so_tolerance: float = 1e-4
-    moco_mesh_interval_s: float = 0.06
-    moco_tolerance: float = 1e-3
+    so_tolerance: float = field(default=1e-4, metadata=within(0.0, 1.0, low_open=True))
+    moco_mesh_interval_s: float = field(default=0.06, metadata=within(1e-4, 10.0))
+    moco_tolerance: float = field(default=1e-3, metadata=within(0.0, 1.0, low_open=True))
     #: On problems from OpenSim files: Moco's constraint tolerance (its own default, 1e-3, cannot meet
     #: our 1e-6 certificate), and reserves it adds on every coordinate (0: none; then declared actuators)
-    moco_constraint_tolerance: float = 1e-8
-    moco_reserves_Nm: float = 0.0
+    moco_constraint_tolerance: float = field(default=1e-8, metadata=within(0.0, 1.0, low_open=True))
+    moco_reserves_Nm: float = field(default=0.0, metadata=within(0.0, 1e6))
     cmc_muscles: str = "rigid_muscles"
-    cmc_reserve_Nm: float = 1.0
-    cmc_duration_s: float = 3.0
-    cmc_time_limit_s: float = 1200.0
+    cmc_reserve_Nm: float = field(default=1.0, metadata=within(0.0, 1e6))
+    cmc_duration_s: float = field(default=3.0, metadata=within(0.0, 3600.0, low_open=True))
+    cmc_time_limit_s: float = field(default=1200.0, metadata=within(0.0, 1e7, low_open=True))
 
     def __post_init__(self) -> None:
         reserves = self.moco_reserves_Nm

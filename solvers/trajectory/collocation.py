@@ -40,6 +40,7 @@ import numpy as np
 from problems.arm.equations import ArmModel
 from problems.arm.motions import Motion
 from problems.frames import build_frames
+from problems.schema import within
 from solvers.kernels.dual_newton import dual_newton
 from solvers.trajectory.compiled import compile_functions, source_digest
 from solvers.trajectory.ipopt_options import check_casadi_options
@@ -96,24 +97,32 @@ IPOPT_LINEAR_OPTIONS = {"mumps_pivot_order": 5, "mumps_permuting_scaling": 0, "m
 
 
 TRACKING = ("weighted", "hard", "prescribed")
+#: The most mesh intervals a case may ask for.  Peak memory of dc_p2 on the salute grew by 0.24 MB an
+#: interval (163 MB at 100, 387 MB at 1000, 868 MB at 3000 intervals; IPOPT with MUMPS, 2026-12-22), so
+#: that this many need ~10 GB, most of what a 2-core, 24 GB machine can give (10^7 had allocated until
+#: std::bad_alloc).
+MB_PER_INTERVAL = 0.24
+MAX_INTERVALS = 40_000
+INTERVALS_WHY = (f"~{MB_PER_INTERVAL:g} MB of memory an interval; {MAX_INTERVALS} need "
+                 f"~{MAX_INTERVALS * MB_PER_INTERVAL / 1e3:.0f} GB")
 
 
 @dataclass(frozen=True)
 class CollocationSettings:
     p: float = 2.0
     scheme: str = "trapezoidal"
-    intervals: int = 100
+    intervals: int = field(default=100, metadata=within(1, MAX_INTERVALS, why=INTERVALS_WHY))
     # "weighted": w |q - q_d|^2 in the cost; "hard": q = q_d at the nodes; "prescribed": q, qd
     # and qdd all equal the desired motion at every point and the kinematic defects are dropped
     # (as MocoInverse does): what is left is the muscles' (and activations') problem alone.
     tracking: str = "weighted"
-    tracking_weight: float = 1e6  # per rad^2, in the cost units per second
+    tracking_weight: float = field(default=1e6, metadata=within(0.0, 1e15, low_open=True))  # per rad^2, per s
     activation_dynamics: bool = True
-    tau_activation_s: float = 0.015
-    tau_deactivation_s: float = 0.060
-    tol: float = 1e-8
-    max_iter: int = 500
-    print_level: int = 0
+    tau_activation_s: float = field(default=0.015, metadata=within(0.0, 10.0, low_open=True))
+    tau_deactivation_s: float = field(default=0.060, metadata=within(0.0, 10.0, low_open=True))
+    tol: float = field(default=1e-8, metadata=within(0.0, 1.0, low_open=True))
+    max_iter: int = field(default=500, metadata=within(1, 1_000_000))
+    print_level: int = field(default=0, metadata=within(0, 12, why="IPOPT's print levels"))
     # "compiled": per-point derivative blocks compiled to C once (cached) and assembled;
     # "vm": the same blocks in CasADi's virtual machine; "casadi": CasADi's generic AD of
     # the whole NLP graph (an independent path, for checks).

@@ -30,6 +30,7 @@ from problems.arm.equations import ArmModel, evaluate_batched
 from problems.arm.motions import Motion
 from problems.arm.muscles import activation_from_stress
 from problems.frames import build_frames
+from problems.schema import within
 from solvers.base import Status
 
 MODES = ("instantaneous", "interval")
@@ -38,9 +39,10 @@ MODES = ("instantaneous", "interval")
 @dataclass(frozen=True)
 class TrackingSettings:
     correction: bool = True
-    omega_rad_s: float = 20.0  # K_p = omega^2, K_v = 2 omega
+    omega_rad_s: float = field(default=20.0, metadata=within(  # K_p = omega^2, K_v = 2 omega
+        0.0, 1e4, why="K_p = omega^2 beyond 1e8 s^-2 makes the corrected accelerations meaningless"))
     accelerations: str = "instantaneous"
-    substeps: int = 1
+    substeps: int = field(default=1, metadata=within(1, 1000))
 
     def __post_init__(self) -> None:
         if self.accelerations not in MODES:
