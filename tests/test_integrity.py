@@ -34,6 +34,7 @@ class Sleeper(BaseMethod):
 
     def run(self, problem, backend, mode, settings, workdir):
         child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
+        workdir.mkdir(parents=True, exist_ok=True)  # the case's own folder (bench.harness.output.case_workdir)
         (workdir / "grandchild.pid").write_text(str(child.pid))
         time.sleep(120)
 
@@ -91,7 +92,10 @@ def test_time_limit_below_a_second_stops_the_method_and_what_it_started(tmp_path
     assert crasher["status"] == "error" and "SIGBUS" in crasher["message"]
     assert raiser["status"] == "error" and "RuntimeError: a bug in the method" in raiser["message"]
     assert qp["status"] == "ok"  # the run goes on, in a fresh worker
-    pid = int((out / "grandchild.pid").read_text())
+    import tarfile
+
+    with tarfile.open(next(out.glob("opensim/salute__sleeper__*.tar.xz"))) as tar:  # its folder, packed after the run
+        pid = int(tar.extractfile(next(m for m in tar.getmembers() if m.name.endswith("grandchild.pid"))).read())
     deadline = time.monotonic() + 5
     while _alive(pid) and time.monotonic() < deadline:
         time.sleep(0.05)

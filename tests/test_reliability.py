@@ -876,6 +876,7 @@ class Sleeper(BaseMethod):
     def run(self, problem, backend, mode, settings, workdir):
         # as the OpenSim tools are started (problems.opensim.tool.run)
         child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"], preexec_fn=preexec)
+        workdir.mkdir(parents=True, exist_ok=True)  # the case's own folder (bench.harness.output.case_workdir)
         (workdir / "grandchild.pid").write_text(str(child.pid))
         time.sleep(120)
 
@@ -938,10 +939,13 @@ def test_case_worker_and_its_children_die_with_the_harness(tmp_path, sig):
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 300
-        pid_file = out / "grandchild.pid"
-        while not pid_file.exists() and time.monotonic() < deadline and harness.poll() is None:
+        def pid_file():
+            return next(out.glob("opensim/*/grandchild.pid"), out / "grandchild.pid")
+
+        while not pid_file().exists() and time.monotonic() < deadline and harness.poll() is None:
             time.sleep(0.2)
-        assert pid_file.exists(), "the case never started"
+        assert pid_file().exists(), "the case never started"
+        pid_file = pid_file()
         grandchild = int(pid_file.read_text())
         workers = [p for p in _children(harness.pid) if _alive(p)]
         assert workers and all(_alive(p) for p in workers + [grandchild])
@@ -954,7 +958,7 @@ def test_case_worker_and_its_children_die_with_the_harness(tmp_path, sig):
     finally:
         if harness.poll() is None:
             harness.kill()
-        path = out / "grandchild.pid"
+        path = next(out.glob("opensim/*/grandchild.pid"), out / "grandchild.pid")
         if path.exists():
             try:
                 os.kill(int(path.read_text()), signal.SIGKILL)
