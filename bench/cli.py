@@ -616,7 +616,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        from problems.environment import check_environment
         from solvers.registry import load_plugin
+
+        check_environment()  # every variable the suite reads, like an option
 
         for module in getattr(args, "plugin", None) or []:
             load_plugin(module)

@@ -10,6 +10,18 @@ if _MISSING:  # e.g. pytest run outside the project's environment
                 returncode=4)
 
 
+try:  # the fuzz tests' profiles (tests/test_fuzz.py): "ci" by default, "long" with --hypothesis-profile=long
+    from hypothesis import HealthCheck
+    from hypothesis import settings as _hypothesis_settings
+
+    for _name, _seeded in (("ci", True), ("long", False)):
+        _hypothesis_settings.register_profile(
+            _name, derandomize=_seeded, deadline=None, print_blob=True,
+            suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.filter_too_much])
+    _hypothesis_settings.load_profile("ci")
+except ImportError:
+    pass
+
 from problems.frames import motion_frames  # noqa: E402
 from problems.registry import get_problem  # noqa: E402
 

@@ -223,3 +223,19 @@ def test_qpsolvers_backend_names_the_frame_it_judged(few):
     sol = make_solver("qp_bounded", "daqp").solve_frames(A, b, lb, ub)
     assert Status(sol.status[4]) is Status.INFEASIBLE
     assert sol.messages[4].startswith("frame 4:")
+
+
+@pytest.mark.parametrize("name, value, words", [
+    ("BENCH_THREADS", "abc", ["BENCH_THREADS", "1 to 256"]),
+    ("BENCH_THREADS", "0", ["BENCH_THREADS", "1 to 256"]),
+    ("REDUNDANCY_BENCH_CACHE", "", ["REDUNDANCY_BENCH_CACHE", "empty"]),
+    ("REDUNDANCY_BENCH_NO_OPENSIM", "maybe", ["REDUNDANCY_BENCH_NO_OPENSIM", "1 or 0"]),
+])
+def test_an_environment_variable_is_checked_like_an_option(monkeypatch, capsys, name, value, words):
+    """Every environment variable the suite reads (problems/environment.py): a bad value is one line and
+    exit 2 at the start of any command (BENCH_THREADS=abc had been a ValueError traceback mid-run)."""
+    monkeypatch.setenv(name, value)
+    capsys.readouterr()
+    assert main(["list"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and all(w in err for w in words), err

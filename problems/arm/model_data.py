@@ -95,6 +95,11 @@ def rotation_xyz(angles_rad) -> np.ndarray:
     return rx @ ry @ rz
 
 
+#: The largest magnitude any vector entry of a model may have (m, kg, kg m^2, rad, m/s^2): beyond it the
+#: equations overflow (a location of 1e308 m gave frames of NaN) and no body is that large anyway.
+MAGNITUDE = 1e6
+
+
 def _vector(entry: dict, key: str, where: str, size: int = 3) -> np.ndarray:
     try:
         value = np.asarray(entry[key], dtype=float)
@@ -104,6 +109,9 @@ def _vector(entry: dict, key: str, where: str, size: int = 3) -> np.ndarray:
         raise ModelDataError(f"{where}: '{key}' must be {size} finite numbers, got {entry[key]!r}") from None
     if value.shape != (size,) or not np.all(np.isfinite(value)):
         raise ModelDataError(f"{where}: '{key}' must be {size} finite numbers, got {entry[key]!r}")
+    if np.abs(value).max() > MAGNITUDE:
+        raise ModelDataError(f"{where}: '{key}' = {entry[key]!r} is beyond {MAGNITUDE:g} in magnitude "
+                             "(SI units: no body, length, mass or inertia of a model is that large)")
     return value
 
 
@@ -197,13 +205,18 @@ def _model_data(path: Path, raw: dict) -> ModelData:
             rots.append(Rotation(r["coordinate"], axis / np.linalg.norm(axis)))
         angles = _vector(b, "orientation_in_parent_xyz_rad", at)
         inertia = _inertia(_vector(b, "inertia_kgm2", at, 6))
-        mass = _number(b, "mass_kg", at, 0.0, lo_open=True, wanted="a finite mass > 0 kg")
+        mass = _number(b, "mass_kg", at, 0.0, MAGNITUDE, lo_open=True, wanted=f"a mass > 0 and <= {MAGNITUDE:g} kg")
         if np.any(np.linalg.eigvalsh(inertia) <= 0):
             raise ModelDataError(f"{at}: inertia must be positive definite")
         bodies.append(Body(b["name"], b["parent"], _vector(b, "location_in_parent_m", at),
                            rotation_xyz(angles), angles, tuple(rots), mass,
                            _vector(b, "com_m", at), inertia))
         known_bodies.add(b["name"])
+    used = [r.coordinate for body in bodies for r in body.rotations]
+    for c in coords:  # each coordinate turns exactly one joint (the equations take q_i from its rotation)
+        if used.count(c) != 1:
+            raise ModelDataError(f"{where}: coordinate '{c}' is the rotation of {used.count(c)} bodies' joints "
+                                 "(each coordinate must turn exactly one)")
     muscles = []
     _unique_names(_entries(raw, "muscles", where, 1), "muscle", where)
     for m in raw["muscles"]:
@@ -216,9 +229,9 @@ def _model_data(path: Path, raw: dict) -> ModelData:
         if len(points) < 2:
             raise ModelDataError(f"{at}: needs >= 2 path points, got {len(points)}")
         muscles.append(Muscle(
-            m["name"], _number(m, "pcsa_cm2", at, 0.0, lo_open=True, wanted="a finite PCSA > 0 cm²"),
-            _number(m, "optimal_fiber_length_m", at, 0.0, lo_open=True, wanted="a finite length > 0 m"),
-            _number(m, "tendon_slack_length_m", at, 0.0, wanted="a finite length >= 0 m"),
+            m["name"], _number(m, "pcsa_cm2", at, 0.0, 1e5, lo_open=True, wanted="a PCSA > 0 and <= 1e5 cm²"),
+            _number(m, "optimal_fiber_length_m", at, 0.0, 100.0, lo_open=True, wanted="a length > 0 and <= 100 m"),
+            _number(m, "tendon_slack_length_m", at, 0.0, 100.0, wanted="a length >= 0 and <= 100 m"),
             _number(m, "pennation_rad", at, 0.0, np.pi / 2, hi_open=True, wanted="an angle in [0, pi/2) rad"),
             tuple(points)))
     hp = raw["hand_point"]
@@ -227,8 +240,8 @@ def _model_data(path: Path, raw: dict) -> ModelData:
     return ModelData(
         name=str(raw["name"]), coordinates=coords, ranges_rad=ranges, bodies=tuple(bodies),
         muscles=tuple(muscles), gravity_m_s2=_vector(raw, "gravity_m_s2", where),
-        max_stress_Ncm2=_number(raw, "max_isometric_stress_Ncm2", where, 0.0, lo_open=True,
-                                wanted="a finite stress > 0 N/cm²"),
+        max_stress_Ncm2=_number(raw, "max_isometric_stress_Ncm2", where, 0.0, 1e4, lo_open=True,
+                                wanted="a stress > 0 and <= 1e4 N/cm²"),
         hand_point=PathPoint(hp["body"], _vector(hp, "location_m", f"{where}: hand_point")),
         raw=raw,
     )

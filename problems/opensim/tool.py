@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -25,7 +24,9 @@ import numpy as np
 @functools.cache
 def available() -> bool:
     """Whether ``import opensim`` works in a fresh interpreter (asked once per process)."""
-    if os.environ.get("REDUNDANCY_BENCH_NO_OPENSIM"):  # the test suite as a machine without OpenSim sees it
+    from problems.environment import no_opensim
+
+    if no_opensim():  # the test suite as a machine without OpenSim sees it
         return False
     proc = subprocess.run([sys.executable, "-c", "import opensim"], capture_output=True)
     return proc.returncode == 0

@@ -502,9 +502,11 @@ def _parallel(A, b, lb, ub, p, tol_rel, max_iterations, warm, sigma, lam, iters,
 def threads_for(frames: int) -> int:
     """Threads for a batch: one below PARALLEL_FROM_FRAMES, else the cores this process may
     use (``$BENCH_THREADS`` overrides)."""
-    forced = os.environ.get("BENCH_THREADS")
+    from problems.environment import bench_threads
+
+    forced = bench_threads()
     if forced:
-        return max(1, int(forced))
+        return forced
     if frames < PARALLEL_FROM_FRAMES:
         return 1
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
