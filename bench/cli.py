@@ -22,7 +22,7 @@ from bench.harness.run import run_cases  # noqa: F401  (the harness's entry poin
 from bench.harness.settings import default_settings
 from bench.harness.store import Store
 from bench.studies.sweep import MAX_CASES
-from problems.errors import UsageError
+from problems.errors import UsageError, one_line
 
 if TYPE_CHECKING:  # for the hints: the modules import the settings where they use them
     from bench.harness.settings import Settings
@@ -625,7 +625,7 @@ def main(argv: list[str] | None = None) -> int:
             load_plugin(module)
         return int(args.func(args) or 0)
     except UsageError as exc:  # the user's mistake, named where it was found; bugs keep their traceback
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {one_line(exc)}", file=sys.stderr)
         return 2
     except PermissionError as exc:  # e.g. a read-only run folder: what could not be written, in one line
         print(f"error: {exc.filename or ''}: {exc.strerror or exc} (a read-only folder? copy it somewhere "

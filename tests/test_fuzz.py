@@ -92,11 +92,13 @@ def mutated(data: bytes) -> st.SearchStrategy[bytes]:
 
 def one_line_or_ok(call):
     """``call()`` works, or raises a UsageError of one line (what the command line prints, exit 2)."""
+    from problems.errors import one_line
+
     try:
         return call()
     except UsageError as exc:
-        text = str(exc)
-        assert text and "\n" not in text.strip(), text
+        text = one_line(exc)  # as the command line prints it
+        assert text and "\n" not in text, text
         assert "Traceback" not in text
         return None
 
@@ -273,7 +275,9 @@ def test_any_value_of_any_setting_is_taken_or_refused_in_one_line(key):
         try:
             s = Settings().with_overrides({key: value})
         except UsageError as exc:
-            text = str(exc)
+            from problems.errors import one_line
+
+            text = one_line(exc)
             assert "\n" not in text and key.split(".")[-1] in text, text
             return
         assert Settings.from_dict(s.to_dict()) == s
@@ -298,6 +302,49 @@ def test_casadi_options_are_taken_only_as_data_of_the_schema(options):
         assert "\n" not in str(exc)
         return
     assert not set(options) & set(REFUSED)
+
+
+OPTIONS = [("pinv", "open_loop", "--Z"), ("pinv", "open_loop", "--xi"), ("pinv", "open_loop", "--time-limit"),
+           ("qp_bounded", "open_loop", "--reserves"), ("dc_p2", "trajectory", "--intervals"),
+           ("dc_p2", "trajectory", "--max-iter"), ("pinv", "tracking", "--set")]
+
+
+@pytest.mark.parametrize("solver, mode, option", OPTIONS)
+def test_any_value_of_a_run_option_is_taken_or_refused_in_one_line(solver, mode, option, capsys):
+    """``bench run`` options with any text: argparse's one-line refusal (exit 2), the settings' own (a
+    UsageError), or a case that validates -- everything ``bench run`` checks before it makes a folder."""
+    from bench.cli import _harness_settings, build_parser, case_params
+    from bench.harness.cases import Case, validate_case
+
+    words = st.one_of(st.floats(allow_nan=True, allow_infinity=True).map(repr), st.integers(-10**12, 10**12).map(str),
+                      st.text(max_size=12), st.sampled_from(["1e10", "1e400", "-0", "nan", "inf", "0x10", "1_000"]))
+    if option == "--set":
+        keys = st.sampled_from(_setting_keys())
+        words = st.tuples(keys, words).map(lambda kv: f"{kv[0]}={kv[1]}")
+
+    @settings(max_examples=budget(0.5))
+    @given(value=words)
+    def check(value):
+        argv = ["run", "--problem", "salute", "--solver", solver, "--mode", mode, f"{option}={value}"]
+        if option == "--set":
+            argv = argv[:-1] + ["--set", value]
+        try:
+            args = build_parser().parse_args(argv)
+        except SystemExit as exc:
+            assert exc.code == 2
+            err = capsys.readouterr().err.strip().splitlines()
+            assert err and "Traceback" not in "\n".join(err)
+            return
+
+        def validate():
+            case = Case.make("salute", solver, args.backend or next(iter(__import__("solvers.registry").registry
+                                                                              .get_method(solver).backends)),
+                             mode, case_params(args))
+            validate_case(case, _harness_settings(args))
+
+        one_line_or_ok(validate)
+
+    check()
 
 
 @pytest.mark.parametrize("name", ["BENCH_THREADS", "REDUNDANCY_BENCH_CACHE", "REDUNDANCY_BENCH_SHARED",

@@ -40,3 +40,23 @@ def test_external_loads_file_carries_the_hand_force_and_point(tmp_path):
     assert "<applied_to_body>radius</applied_to_body>" in xml and str(data_file.resolve()) in xml
     with pytest.raises(ValueError, match="finite"):
         write_external_loads(tmp_path / "bad.xml", t, np.full((21, 3), np.nan), "radius", np.zeros(3))
+
+
+def test_opensim_dying_on_a_file_is_one_line_naming_it(monkeypatch):
+    """OpenSim's own parser can abort on a hostile .osim or .xml: it runs in a child process, and a child
+    killed by a signal is one line naming the files (not a RuntimeError with OpenSim's output)."""
+    import subprocess
+
+    import pytest
+
+    from problems.errors import UsageError
+    from problems.opensim import tool
+
+    def died(*args, **kwargs):
+        return subprocess.CompletedProcess(args, -6, "", "terminate called after throwing ...\n")
+
+    monkeypatch.setattr(tool.subprocess, "run", died)
+    with pytest.raises(UsageError) as caught:
+        tool.run("frames", "--model", "/x/hostile.osim", "--states", "/x/s.npz")
+    text = str(caught.value)
+    assert "\n" not in text and "SIGABRT" in text and "/x/hostile.osim" in text

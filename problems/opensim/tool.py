@@ -47,6 +47,18 @@ def run(*args: str) -> None:
         from problems.errors import UsageError
 
         raise UsageError(proc.stderr.strip().splitlines()[-1])
+    if proc.returncode < 0:  # OpenSim itself died (its parser or model building can abort on a hostile file)
+        import signal
+
+        from problems.errors import UsageError
+
+        try:
+            name = signal.Signals(-proc.returncode).name
+        except ValueError:
+            name = f"signal {-proc.returncode}"
+        files = [a for a in args if isinstance(a, str) and a.lower().endswith((".osim", ".xml", ".mot", ".sto"))]
+        raise UsageError(f"OpenSim crashed ({name}) in '{args[0]}' on {', '.join(files) or 'its input'}: "
+                         "a file OpenSim cannot read (damaged, or not an OpenSim file)")
     if proc.returncode != 0:
         raise RuntimeError(f"opensim_tool {' '.join(args)} failed:\n{proc.stderr[-2000:]}")
 
