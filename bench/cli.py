@@ -173,15 +173,14 @@ def case_params(args) -> dict:
 
 
 def cmd_run(args) -> int:
-    from solvers.registry import backends_for
 
     if not (args.problem or args.osim or args.motion or args.problem_file):
         raise UsageError("run: give --problem NAME, --osim M.osim --motion ik.mot, or --problem-file P.toml")
-    backend = args.backend or backends_for(args.solver)[0]
     mode = args.mode or _default_mode(args.solver)
     params = case_params(args)
     names, files = _problems(args)
-    cases = [Case.make(p, args.solver, backend, mode, params) for p in names]
+    cases = [Case.make(p, args.solver, args.backend or _default_backend(args.solver, files.get(p)), mode, params)
+             for p in names]
     settings = _harness_settings(args)
     settings = settings.with_overrides({"problem_files": files})
     for c in cases:
@@ -193,6 +192,17 @@ def cmd_run(args) -> int:
     _print_summary(report.read_summary(out))
     print(f"results in {out} ({path.name})")
     return 1 if len(_unexpected(df)) else 0
+
+
+def _default_backend(solver: str, source: dict | None) -> str:
+    """``bench run`` without ``--backend``: the method's first, unless the method names one for the
+    problem's source (``Method.default_backend``: OpenSim SO's physiology_on where the problem has its
+    muscles' physiology on, as --physiology asks)."""
+    from solvers.registry import backends_for, get_method
+
+    chooser = getattr(get_method(solver), "default_backend", None)
+    chosen = chooser(source) if chooser is not None and source is not None else None
+    return chosen or backends_for(solver)[0]
 
 
 def _default_mode(solver: str) -> str:

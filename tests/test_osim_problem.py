@@ -450,3 +450,18 @@ def test_moco_inverse_on_gait_with_reserves_is_certified_and_reports_them(tmp_pa
     assert certify_run(run)["passed"].all()
     assert len(run.faced.actuators) == 10 and np.isfinite(run.actuator_force).all()
     assert np.abs(run.faced.t_s[[0, -1]] - problem.frames().t_s[[0, -1]]).max() < 1e-6
+
+
+@needs_arm26
+def test_physiology_on_gives_the_physiology_on_so_row_without_naming_the_backend(tmp_path, capsys):
+    """issue 44: `--physiology --solver opensim_so` had given a skipped row until `--backend physiology_on`
+    was added; the default backend follows the problem."""
+    import pandas as pd
+
+    from bench.cli import main
+
+    out = tmp_path / "so"
+    code = main(["run", "--osim", str(ARM26 / "arm26.osim"), "--motion", str(ARM26 / "arm26_InverseKinematics.mot"),
+                 "--physiology", "--solver", "opensim_so", "--out", str(out), "--no-plots"])
+    row = pd.read_csv(out / "summary.csv").iloc[0]
+    assert code in (0, 1) and row["backend"] == "physiology_on" and row["status"] != "skipped", row["message"]

@@ -824,13 +824,14 @@ def test_external_loads_that_do_not_cover_the_window_are_refused(arm_files, tmp_
 
 
 @needs_opensim
-def test_motion_in_degrees_without_the_header_warns_once_naming_the_coordinates(arm_files, tmp_path, capsys):
+def test_motion_in_degrees_without_the_header_is_refused_naming_the_cause(arm_files, tmp_path, capsys):
+    """S7, issue 44: a degrees file without inDegrees=yes had run (a warning), then `ok`, exit 0, with
+    meaningless forces.  Most coordinates leave their range and would fit in degrees: refused in one line
+    naming the likely cause; nothing is solved."""
     out = tmp_path / "d"
-    capsys.readouterr()
-    main(["run", "--osim", str(arm_files / "arm30.osim"), "--motion", str(arm_files / "nohdr.mot"),
-          "--solver", "qp_bounded", "--out", str(out)])
-    warnings = [line for line in capsys.readouterr().err.splitlines() if "leave their range" in line]
-    assert len(warnings) == 1 and "nohdr.mot" in warnings[0] and "shoulder_elv" in warnings[0]
+    _refused(["run", "--osim", str(arm_files / "arm30.osim"), "--motion", str(arm_files / "nohdr.mot"),
+              "--solver", "qp_bounded", "--out", str(out)], capsys, "nohdr.mot", "5 of 5 moving angles",
+             "inDegrees=yes", out=out)
     capsys.readouterr()
     main(["run", "--osim", str(arm_files / "arm30.osim"), "--motion", str(arm_files / "ok.mot"),
           "--solver", "qp_bounded", "--out", str(tmp_path / "ok")])

@@ -566,6 +566,7 @@ def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float |
         dofs=np.array(free), muscles=np.array([mu.getName() for mu in muscles]),
         range_min=np.array([coords[k].getRangeMin() for k in free_idx], dtype=float),
         range_max=np.array([coords[k].getRangeMax() for k in free_idx], dtype=float),
+        rotational=np.array([_is_rotational(coords[k]) for k in free_idx], dtype=bool),
         max_isometric_force_N=np.array([_force_per_unit_control(mu) for mu in muscles]),
         min_control=np.array([mu.getMinControl() for mu in muscles]),
         max_control=np.array([mu.getMaxControl() for mu in muscles]),
@@ -578,6 +579,13 @@ def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float |
         notes=np.array(notes, dtype=str),
         build_s_per_frame=np.array(per_frame_s))
     return result
+
+
+def _is_rotational(coordinate) -> bool:
+    """Whether a coordinate is an angle (what a file's inDegrees converts)."""
+    import opensim as osim
+
+    return coordinate.getMotionType() == osim.Coordinate.Rotational
 
 
 def consistent_motion(model_path: Path, motion_path: Path, out_path: Path, complete: bool = False) -> Path:

@@ -31,7 +31,7 @@ from problems.cache import cache_dir
 from problems.errors import UsageError
 
 #: Bump when the builder's output changes, so that cached frames are rebuilt.
-BUILDER_VERSION = 8  # 4: coordinate ranges in the terms; 5: coupler constraints, notes; 6: frame_step
+BUILDER_VERSION = 9  # 4: coordinate ranges in the terms; 5: coupler constraints, notes; 6: frame_step; 9: rotational
 MOTION_SUFFIXES = (".mot", ".sto")
 
 
@@ -260,6 +260,41 @@ def frames_from_terms(terms: dict, max_stress_Ncm2: float, min_control: float | 
     return frames, tuple(names)
 
 
+def check_fits(motion: str, terms: dict) -> None:
+    """Refuse (UsageError, one line) a motion whose moving angles leave the model's range by more than a tenth
+    of it: more than a third of them, most of which would fit in degrees (the file holds degrees and is read
+    as radians), or more than half (a motion of another model).  Every row made from such a motion would be
+    meaningless: a degrees file without inDegrees=yes had run and reported ok with 16 coordinates out of range
+    by up to 7x.  Translations and coordinates that do not move are no evidence either way."""
+    lo, hi, q = terms["range_min"], terms["range_max"], terms["q"]
+    dofs = list(terms["dofs"])
+    angles = np.asarray(terms["rotational"], dtype=bool) if "rotational" in terms else np.ones(len(dofs), bool)
+    moving = angles & (np.ptp(q, axis=0) > 0 if len(q) else angles)  # translations and locked ones: no evidence
+    considered = [name for k, name in enumerate(dofs) if moving[k]]
+    outside, fit = [], []
+    for k, name in enumerate(dofs):
+        if not moving[k]:
+            continue
+        span = max(hi[k] - lo[k], 1e-9)
+        qmin, qmax = float(q[:, k].min()), float(q[:, k].max())
+        if qmin < lo[k] - 0.1 * span or qmax > hi[k] + 0.1 * span:
+            outside.append(name)
+            qmin_d, qmax_d = np.radians(qmin), np.radians(qmax)
+            if qmin_d >= lo[k] - 0.1 * span and qmax_d <= hi[k] + 0.1 * span:
+                fit.append(name)
+    if len(outside) < 2 or len(outside) <= len(considered) / 3:
+        return
+    if len(fit) >= 0.8 * len(outside):
+        raise UsageError(f"{motion}: {len(outside)} of {len(considered)} moving angles leave their range in the model "
+                         f"({', '.join(outside[:4])}{', ...' if len(outside) > 4 else ''}) and {len(fit)} would fit "
+                         "in degrees: the file holds degrees but is read as radians (add inDegrees=yes to its header)")
+    if len(outside) <= len(considered) / 2:
+        return
+    raise UsageError(f"{motion}: {len(outside)} of {len(considered)} moving angles leave their range in the model "
+                     f"({', '.join(outside[:4])}{', ...' if len(outside) > 4 else ''}): a motion of another model, or "
+                     "other sign conventions (nothing is solved on it)")
+
+
 def out_of_range(motion: str, terms: dict) -> list[str]:
     """One warning line naming the coordinates whose motion leaves the model's range by more
     than a tenth of the range (e.g. degrees read as radians; OpenSim reads them as the header says),
@@ -300,6 +335,7 @@ class OsimProblem:
         terms = build_terms(self.source)
         frames, actuators = frames_from_terms(terms, load_model_data().max_stress_Ncm2, self.source.min_control,
                                               self.source.physiology)
+        check_fits(self.source.motion, terms)
         notes = tuple(str(x) for x in terms["notes"]) + tuple(out_of_range(self.source.motion, terms))
         return frames, actuators, float(terms["build_s_per_frame"]), notes
 

@@ -29,6 +29,11 @@ class OpenSimSO(OpenSimMethod):
     modes = ("open_loop",)
     file_modes = ("open_loop",)  # runs on problems from OpenSim files too
 
+    @staticmethod
+    def default_backend(source: dict) -> str | None:
+        """The backend for a problem from files: physiology_on where its muscles' physiology is on."""
+        return "physiology_on" if source.get("physiology") else None
+
     def skip(self, problem, backend: str, mode: str) -> str | None:
         if getattr(problem, "source", None) is None or not opensim_tool.available():
             return super().skip(problem, backend, mode)
@@ -36,7 +41,7 @@ class OpenSimSO(OpenSimMethod):
             return (f"{self.name}: the problem replaces the model's min_control (--min-control); SO runs on the "
                     "model as it is (OpenSim's Thelen muscles refuse a min_control below 0.01)")
         physiology = problem.source.physiology
-        if (backend == "physiology_on") != physiology:
+        if (backend == "physiology_on") != physiology:  # (bench run picks the right one: default_backend)
             wanted = "physiology_on" if physiology else "physiology_off"
             return (f"{self.name}[{backend}]: problem {problem.name} has muscle physiology "
                     f"{'on' if physiology else 'off'} (its bounds); the {wanted} backend runs on it")
