@@ -174,6 +174,10 @@ class Method(Protocol):
     def time_limit_s(self, settings) -> float | None:
         """This method's own time limit per case (s), or None: the harness's ``case_time_limit_s``."""
 
+    def headline_criterion(self, backend: str) -> str:
+        """The criterion its rows' headline gap (``gap_headline_pct``) is taken in: "p2" (C_2, the default)
+        or "activation_p2" (the activation criterion, for a method that minimises activations)."""
+
     def check(self, backend: str, mode: str, settings) -> None:
         """Refuse settings this method cannot run with (raise UsageError naming the setting),
         before anything runs."""
@@ -213,6 +217,9 @@ class BaseMethod:
 
     def time_limit_s(self, settings) -> float | None:
         return None
+
+    def headline_criterion(self, backend: str) -> str:
+        return "p2"
 
     def check(self, backend: str, mode: str, settings) -> None:
         return None

@@ -144,3 +144,34 @@ def test_every_kind_of_problem_meets_the_problem_protocol(heavy):
     assert isinstance(tiny, ProblemProtocol) and tiny.actuators == ()
     members = [m for m in vars(ProblemProtocol) if not m.startswith("_")] + ["name"]
     assert all(hasattr(OsimProblem, m) or m in OsimProblem.__dataclass_fields__ for m in members), members
+
+
+def test_the_headline_gap_is_relative_to_the_optimums_muscles(tmp_path, heavy):
+    """issue 44 §2: on a problem with actuators the gap relative to the whole optimum is diluted by the
+    actuators' part (on the knee patient 20x: 0.064 % against 1.44 % over the muscles).  gap_p2_muscles_pct
+    has the same numerator over the optimum's muscle part alone: gap_p2_muscles_pct = gap_p2_pct x mean C_2* /
+    mean C_2*(muscles), with that optimum computed here independently; on the arm (no actuators) they are
+    equal; the headline is it, never below 0 but for rounding."""
+    from bench.harness.metrics import criterion
+    from solvers.kernels.dual_newton import solve_dual
+
+    cases = [Case("salute_heavy_reserves", "qp_bounded", "quadprog", "open_loop"),
+             Case("salute", "pinv", "numba", "open_loop"),
+             Case.make("salute", "pinv", "numba", "open_loop", {"pinv.xi_Ncm2": -1.0})]
+    run_cases(cases, tmp_path, default_settings(), resume=False, write_stresses=False, progress=False)
+    rows = pd.read_csv(tmp_path / "summary.csv").set_index("case_id")
+    f = heavy.frames()
+    x, _, _, conv = solve_dual(f.A, f.b, f.ub, lb=f.lb)
+    assert conv.all()
+    whole, muscles = criterion(x, 2.0).mean(), criterion(x[:, :f.n_muscles], 2.0).mean()
+    assert muscles < whole  # the reserves carry part of the 10 kg
+    qp = rows.loc[cases[0].id]
+    assert qp["status"] == "ok"
+    assert qp["gap_p2_muscles_pct"] == pytest.approx(qp["gap_p2_pct"] * whole / muscles, rel=1e-6, abs=1e-9)
+    assert abs(qp["gap_headline_pct"]) < 1e-5 and qp["headline_criterion"] == "p2"
+    arm, relaxed = rows.loc[cases[1].id], rows.loc[cases[2].id]
+    assert arm["gap_p2_muscles_pct"] == pytest.approx(arm["gap_p2_pct"], rel=1e-12)
+    assert arm["gap_headline_pct"] == pytest.approx(arm["gap_p2_pct"], rel=1e-12) and arm["gap_headline_pct"] > 0
+    # xi = -1: below the posed optimum (negative stresses); judged against the widened problem's optimum
+    assert relaxed["gap_p2_pct"] < 0 and relaxed["gap_headline_pct"] == pytest.approx(relaxed["gap_p2_certified_pct"])
+    assert relaxed["gap_headline_pct"] > 0

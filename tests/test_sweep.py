@@ -55,7 +55,7 @@ def test_shipped_studies_expand():
     ("[[methods]]\nmethod = 'pinv'\nbackend = 'numba'\n", "takes only"),
     ("[[methods]]\nmethod = 'pinv'\n[grid]\n'pinv.Z' = []\n", "non-empty list"),
     ("[[methods]]\nmethod = 'pinv'\n[grid]\n'pinv.Zed' = [1.0]\n", "unknown setting 'pinv.Zed'"),
-    ("[[methods]]\nmethod = 'pinv'\n[grid]\n'problem.load_kg' = [-1.0]\n", "load_kg must be >= 0"),
+    ("[[methods]]\nmethod = 'pinv'\n[grid]\n'problem.load_kg' = [-1.0]\n", "'problem.load_kg' = -1.0: must be >= 0"),
     ("[[methods]]\nmethod = 'nope'\n", "unknown solver 'nope'"),
     ("not toml [", "not valid TOML"),
 ])

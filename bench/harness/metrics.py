@@ -179,6 +179,11 @@ class Scoring:
     muscles: tuple[str, ...] = ()
     #: The exact optimum of the activation criterion (sum (sigma/u)^2)^(1/2) for scales u (F, m + k)
     activation_optimum: Callable[[np.ndarray], np.ndarray] | None = None
+    #: (p, relax_Ncm2) -> (F, 2): the exact optimum's criterion, whole and of its muscles alone, on the
+    #: row's frames with the bounds widened by relax_Ncm2
+    optimum_parts: Callable[[float, float], np.ndarray] | None = None
+    #: the criterion the row's headline gap is taken in ("p2", or "activation_p2": Method.headline_criterion)
+    headline: str = "p2"
 
     @property
     def solved(self) -> np.ndarray:
@@ -303,6 +308,57 @@ def activation(ctx: Scoring) -> dict:
     return {"cost_activation_p2": float(np.nanmean(cost)) if ctx.n_solved else np.nan,
             "gap_activation_p2_pct": (100 * (cost[used].mean() - opt[used].mean()) / opt[used].mean()
                                       if used.any() else np.nan)}
+
+
+@metric("headline", report=("gap_headline_pct",), columns={
+    "gap_headline_pct": "the row's headline gap, one rule for every row: in its method's own criterion (the "
+                        "activation criterion's gap_activation_p2_pct for SO with physiology on and MocoInverse), "
+                        "else gap_p2_muscles_pct, the excess over the exact optimum relative to the optimum's "
+                        "muscle part (not diluted by residual actuators); where that is below 0 (a row certified on "
+                        "widened bounds, e.g. pinv with xi < 0 as a relaxation) the same against the optimum of "
+                        "the widened problem; never below 0 but for solver precision (%)",
+    "headline_criterion": "the criterion gap_headline_pct is taken in: p2 or activation_p2",
+    "gap_p2_muscles_pct": "100 (mean C_2 - mean C_2*) / mean C_2*(muscles): the excess over the optimum of the "
+                          "problem as posed relative to the optimum's muscle part (on the arm, no actuators: "
+                          "gap_p2_pct) (%)",
+    "cost_p2_muscles": "mean over certified frames of C_2 of the muscles alone (N/cm²); below the optimum's "
+                       "where a row shifts load to actuators",
+    "gap_p2_muscles_only_pct": "100 (mean C_2(muscles) - mean C_2*(muscles)) / mean C_2*(muscles): the muscles "
+                               "against the optimum's muscles; negative where a row shifts load to actuators (%)"})
+def headline(ctx: Scoring) -> dict:
+    if ctx.optimum_parts is None:
+        return {}
+    m, solved = ctx.run.n_muscles, ctx.solved
+    c2 = criterion(ctx.sigma, 2.0)
+    c2_mus = criterion(ctx.sigma[:, :m], 2.0)
+    out = {"cost_p2_muscles": float(np.nanmean(c2_mus)) if ctx.n_solved else np.nan}
+
+    def excess(parts, cost):
+        used = solved & np.isfinite(parts).all(axis=1)
+        if not used.any() or not parts[used, 1].mean() > 0:
+            return np.nan
+        return 100 * (cost[used].mean() - parts[used, 0].mean()) / parts[used, 1].mean()
+
+    posed = ctx.optimum_parts(2.0, 0.0)
+    out["gap_p2_muscles_pct"] = excess(posed, c2)
+    used = solved & np.isfinite(posed).all(axis=1)
+    out["gap_p2_muscles_only_pct"] = (100 * (c2_mus[used].mean() - posed[used, 1].mean()) / posed[used, 1].mean()
+                                      if used.any() and posed[used, 1].mean() > 0 else np.nan)
+    if ctx.headline == "activation_p2":
+        out["headline_criterion"] = "activation_p2"
+        out["gap_headline_pct"] = ctx.row.get("gap_activation_p2_pct", np.nan)
+    else:
+        out["headline_criterion"] = "p2"
+        gap = out["gap_p2_muscles_pct"]
+        if gap < -BELOW_OPTIMUM_PCT:  # below the posed optimum: it used the widened bounds it was certified on
+            gap = excess(ctx.optimum_parts(2.0, ctx.tol.bound_Ncm2), c2)
+        out["gap_headline_pct"] = gap
+    return out
+
+
+#: A gap further below 0 than this (%) is no rounding: the row left the posed problem's bounds (certified on
+#: widened ones, e.g. pinv with xi = -1 N/cm2), and its headline is then taken against the widened optimum.
+BELOW_OPTIMUM_PCT = 1e-6
 
 
 @metric("certificate", report=("residual_max", "bound_violation_max_Ncm2"), columns={

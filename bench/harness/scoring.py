@@ -45,23 +45,25 @@ def _content_key(*arrays: np.ndarray) -> str:
     return h.hexdigest()
 
 
-def _optimum(key, A, b, lb, ub, p: float) -> np.ndarray:
+def _optimum(key, A, b, lb, ub, p: float, muscles: int | None = None) -> np.ndarray:
     """The exact optimum's criterion C_p per frame of these frame problems (NaN where not
-    computable), cached by ``key`` (the frames' content)."""
+    computable), cached by ``key`` (the frames' content); with ``muscles`` (the first that many
+    variables), (F, 2): C_p of the whole optimum and of its muscles' part alone."""
     hit = _OPTIMA.get(key)
-    if hit is not None:
-        return hit.copy()
-    ok = np.isfinite(A).all(axis=(1, 2)) & np.isfinite(b).all(axis=1) & ~np.isnan(ub).any(axis=1)
-    out = np.full(A.shape[0], np.nan)
-    if ok.any():
-        x, _, _, conv = solve_dual(A[ok], b[ok], ub[ok], p=p, lb=lb[ok])
-        c = criterion(x, p)
-        c[~conv] = np.nan
-        out[ok] = c
-    if len(_OPTIMA) > 64:
-        _OPTIMA.clear()
-    _OPTIMA[key] = out
-    return out.copy()
+    if hit is None:
+        ok = np.isfinite(A).all(axis=(1, 2)) & np.isfinite(b).all(axis=1) & ~np.isnan(ub).any(axis=1)
+        hit = np.full((A.shape[0], A.shape[2] + 1), np.nan)  # the optimum itself, then its C_p
+        if ok.any():
+            x, _, _, conv = solve_dual(A[ok], b[ok], ub[ok], p=p, lb=lb[ok])
+            x[~conv] = np.nan
+            hit[ok, :-1] = x
+            hit[ok, -1] = np.where(conv, criterion(x, p), np.nan)
+        if len(_OPTIMA) > 64:
+            _OPTIMA.clear()
+        _OPTIMA[key] = hit
+    if muscles is None:
+        return hit[:, -1].copy()
+    return np.stack([hit[:, -1], criterion(hit[:, :muscles], p)], axis=1)
 
 
 def exact_optimum(run: Run, p: float, relax_Ncm2: float = 0.0) -> np.ndarray:
@@ -70,6 +72,14 @@ def exact_optimum(run: Run, p: float, relax_Ncm2: float = 0.0) -> np.ndarray:
     where not computable)."""
     key = (_content_key(run.faced.A, run.faced.b, run.lb, run.ub), float(p), float(relax_Ncm2))
     return _optimum(key, run.faced.A, run.faced.b, run.lb - relax_Ncm2, run.ub + relax_Ncm2, p)
+
+
+def exact_optimum_parts(run: Run, p: float, relax_Ncm2: float = 0.0) -> np.ndarray:
+    """(F, 2): :func:`exact_optimum` and the criterion of that optimum's muscles alone (its actuators' part
+    left out: on a gait model the pelvis residuals can be most of the whole)."""
+    key = (_content_key(run.faced.A, run.faced.b, run.lb, run.ub), float(p), float(relax_Ncm2))
+    return _optimum(key, run.faced.A, run.faced.b, run.lb - relax_Ncm2, run.ub + relax_Ncm2, p,
+                    muscles=run.n_muscles)
 
 
 def activation_optimum(run: Run, u: np.ndarray) -> np.ndarray:
@@ -139,6 +149,18 @@ def frame_status(method_status: list, passed: np.ndarray) -> list[str]:
     return out
 
 
+def _headline_of(case) -> str:
+    """The criterion a row's headline gap is taken in: what its method says it minimises for this backend
+    (``Method.headline_criterion``: SO with physiology on and MocoInverse the activation criterion), else C_2."""
+    from solvers.registry import UnknownSolverError, get_method
+
+    try:
+        declared = getattr(get_method(case.solver), "headline_criterion", None)
+    except UnknownSolverError:
+        return "p2"
+    return declared(case.backend) if declared is not None else "p2"
+
+
 def score(case, run: Run, threshold_Ncm2: float, dofs: tuple[str, ...], tol: Tolerances = TOLERANCES,
           emg=None, muscles: tuple[str, ...] = ()) -> tuple[dict, pd.DataFrame]:
     """Summary row (dict) and per-frame table for one case: every registered metric
@@ -155,6 +177,8 @@ def score(case, run: Run, threshold_Ncm2: float, dofs: tuple[str, ...], tol: Tol
                   statuses=statuses, frames=frames, optimum=lambda p: exact_optimum(run, p),
                   certified_optimum=lambda p: exact_optimum(run, p, tol.bound_Ncm2), emg=emg,
                   activation_optimum=lambda u: activation_optimum(run, u),
+                  optimum_parts=lambda p, relax: exact_optimum_parts(run, p, relax),
+                  headline=_headline_of(case),
                   muscles=tuple(run.faced.muscles or muscles))
     ctx.row.update({"case_id": case.id, "problem": case.problem, "solver": case.solver,
                     "backend": case.backend, "mode": case.mode})

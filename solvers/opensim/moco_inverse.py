@@ -39,6 +39,11 @@ class MocoInverse(OpenSimMethod):
                     "on the model as it is")
         return None
 
+    @staticmethod
+    def headline_criterion(backend: str) -> str:
+        """MocoInverse minimises squared activations (and controls): its headline gap is taken in that."""
+        return "activation_p2"
+
     def run(self, problem, backend: str, mode: str, settings, workdir: Path) -> Run:
         if getattr(problem, "source", None) is not None:
             return self._run_on_files(problem, backend, settings, workdir)

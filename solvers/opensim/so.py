@@ -30,6 +30,11 @@ class OpenSimSO(OpenSimMethod):
     file_modes = ("open_loop",)  # runs on problems from OpenSim files too
 
     @staticmethod
+    def headline_criterion(backend: str) -> str:
+        """What SO minimises, and so what its headline gap is taken in: activations with physiology on."""
+        return "activation_p2" if backend == "physiology_on" else "p2"
+
+    @staticmethod
     def default_backend(source: dict) -> str | None:
         """The backend for a problem from files: physiology_on where its muscles' physiology is on."""
         return "physiology_on" if source.get("physiology") else None
