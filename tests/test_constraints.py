@@ -122,8 +122,12 @@ def test_walk3d_frames_take_the_dependent_coordinates_from_their_constraints(wal
     assert "mtp_angle_r" in fs.dofs and fs.n_muscles == 80
     notes = walk.warnings()
     assert any("no column for free coordinate(s) mtp_angle_r, mtp_angle_l" in n for n in notes)
-    beta = [n for n in notes if "column 'knee_angle_r_beta' disagrees with constraint" in n]
-    assert len(beta) == 1 and "in degrees" in beta[0]
+    beta = [n for n in notes if "column 'knee_angle_r_beta' (a coupled coordinate) holds degrees" in n]
+    assert len(beta) == 1 and "reads unconverted" in beta[0] and "motion_consistent.sto" in beta[0]
+    import re
+
+    agree = re.search(r"agrees with constraint '[^']+' to ([0-9.e+-]+) deg", beta[0])
+    assert agree and float(agree.group(1)) < 1e-2  # compared in one unit, the column is the constraint's value
 
 
 @needs_opensim

@@ -339,12 +339,22 @@ def _kinematics(model, motion_path: Path, model_path: Path, lowpass_hz: float | 
             k = pos[c.dependent]
             column, value = data[inside, index[c.dependent]], q_all[inside, k]
             off = np.abs(column - value)
-            if off.max() > 1e-6:
-                hint = (" (it holds the constraint's value in degrees)"
-                        if np.allclose(column, np.degrees(value), rtol=1e-3, atol=1e-3) else "")
-                notes.append(f"{motion_path}: column '{c.dependent}' disagrees with constraint '{c.name}' by up "
-                             f"to {off.max():.4g} at {t_all[inside][int(np.argmax(off))]:g} s{hint}; the coordinate "
-                             "is taken from the constraint, as OpenSim's tools do when they assemble each frame")
+            if off.max() <= 1e-6:
+                continue
+            at = t_all[inside][int(np.argmax(off))]
+            in_degrees = np.abs(column - np.degrees(value))
+            if in_degrees.max() <= 1e-3 * max(1.0, float(np.abs(column).max())):
+                # a Coupled coordinate's column of a degrees file: OpenSim 4.6 converts only Rotational ones
+                notes.append(f"{motion_path}: column '{c.dependent}' (a coupled coordinate) holds degrees, which "
+                             f"OpenSim 4.6 reads unconverted (its own tools would get its values and speeds 57x too "
+                             f"large); in one unit it agrees with constraint '{c.name}' to {in_degrees.max():.3g} deg. "
+                             "The suite takes it from the constraint, and OpenSim's tools get a consistent copy "
+                             "(motion_consistent.sto, in radians, in each case's OpenSim files)")
+            else:
+                notes.append(f"{motion_path}: column '{c.dependent}' disagrees with constraint '{c.name}' by up to "
+                             f"{off.max():.4g} rad at {at:g} s; the coordinate is taken from the constraint, as "
+                             "OpenSim's tools do when they assemble each frame (they get a consistent copy, "
+                             "motion_consistent.sto)")
     return t_raw, t_all, q_all, qd, qdd, qdd_of_q, notes
 
 

@@ -31,7 +31,7 @@ from problems.cache import cache_dir
 from problems.errors import UsageError
 
 #: Bump when the builder's output changes, so that cached frames are rebuilt.
-BUILDER_VERSION = 9  # 4: coordinate ranges in the terms; 5: coupler constraints, notes; 6: frame_step; 9: rotational
+BUILDER_VERSION = 10  # 4: ranges; 5: coupler constraints, notes; 6: frame_step; 9: rotational; 10: notes in one unit
 MOTION_SUFFIXES = (".mot", ".sto")
 
 
