@@ -465,3 +465,76 @@ def test_physiology_on_gives_the_physiology_on_so_row_without_naming_the_backend
                  "--physiology", "--solver", "opensim_so", "--out", str(out), "--no-plots"])
     row = pd.read_csv(out / "summary.csv").iloc[0]
     assert code in (0, 1) and row["backend"] == "physiology_on" and row["status"] != "skipped", row["message"]
+
+
+JOINT_REACTION = r"""
+import sys
+import opensim as osim
+model_path, motion, forces, out, t0, t1 = sys.argv[1:7]
+osim.Logger.setLevelString("error")
+analysis = ("<JointReaction name='JointReaction'><on>true</on>"
+            f"<start_time>{t0}</start_time><end_time>{t1}</end_time><step_interval>1</step_interval>"
+            f"<in_degrees>true</in_degrees><forces_file>{forces}</forces_file><joint_names>r_elbow</joint_names>"
+            "<apply_on_bodies>child</apply_on_bodies><express_in_frame>ground</express_in_frame></JointReaction>")
+setup = ("<?xml version='1.0' encoding='UTF-8' ?><OpenSimDocument Version='40000'><AnalyzeTool name='jr'>"
+         f"<model_file>{model_path}</model_file><results_directory>{out}</results_directory>"
+         f"<initial_time>{t0}</initial_time><final_time>{t1}</final_time>"
+         f"<AnalysisSet name='Analyses'><objects>{analysis}</objects></AnalysisSet>"
+         f"<coordinates_file>{motion}</coordinates_file>"
+         "<lowpass_cutoff_frequency_for_coordinates>6</lowpass_cutoff_frequency_for_coordinates>"
+         "</AnalyzeTool></OpenSimDocument>")
+path = out + "_setup.xml"
+open(path, "w").write(setup)
+osim.AnalyzeTool(path).run()
+"""
+
+
+def _elbow_reaction(tmp_path, forces: Path, name: str, t0: float, t1: float):
+    import subprocess
+    import sys
+
+    from problems.opensim.io import read_storage
+
+    out = tmp_path / f"jr_{name}"
+    subprocess.run([sys.executable, "-c", JOINT_REACTION, str(ARM26 / "arm26.osim"),
+                    str(ARM26 / "arm26_InverseKinematics.mot"), str(forces), str(out), repr(t0), repr(t1)],
+                   check=True, capture_output=True)
+    _, labels, t, data = read_storage(next(out.glob("*JointReaction_ReactionLoads.sto")))
+    cols = [labels.index(f"r_elbow_on_r_ulna_radius_hand_in_ground_f{a}") for a in "xyz"]
+    return t, data[:, cols]
+
+
+@needs_arm26
+def test_every_rows_force_file_is_read_by_opensims_joint_reaction(tmp_path):
+    """issue 44 §3 (and #40's joint loads): `--csv` writes every row's forces in OpenSim's
+    StaticOptimization_force.sto layout (muscle forces in N under the model's own names); OpenSim's
+    JointReaction analysis reads ours, and the elbow's reaction from our exact p = 2 forces equals the one from
+    OpenSim SO's own force file (physiology off, converged to 1e-8: the same optimum) to 1 % of its peak."""
+    import tarfile
+
+    import pandas as pd
+
+    from bench.cli import main
+
+    out = tmp_path / "run"
+    problem = _arm26_toml(tmp_path / "p.toml")
+    for solver in ("qp_bounded", "opensim_so"):
+        assert main(["run", "--problem-file", str(problem), "--solver", solver, "--csv", "--out", str(out / solver),
+                     "--no-plots", "--set", "opensim.so_tolerance=1e-8"] if solver == "opensim_so" else
+                    ["run", "--problem-file", str(problem), "--solver", solver, "--csv", "--out", str(out / solver),
+                     "--no-plots"]) in (0, 1)
+    ours = next((out / "qp_bounded" / "sto").glob("*_force.sto"))
+    assert next((out / "opensim_so" / "sto").glob("*_force.sto"))  # the SO row has one too
+    archive = next((out / "opensim_so" / "opensim").glob("*.tar.xz"))
+    with tarfile.open(archive) as tar:
+        member = next(m for m in tar.getmembers() if m.name.endswith("StaticOptimization_force.sto"))
+        (tmp_path / "so_force.sto").write_bytes(tar.extractfile(member).read())
+    rows = pd.read_csv(out / "qp_bounded" / "summary.csv")
+    assert rows["status"][0] == "ok"
+    t0, t1 = 0.1, 0.9
+    t_ours, f_ours = _elbow_reaction(tmp_path, ours, "ours", t0, t1)
+    t_so, f_so = _elbow_reaction(tmp_path, tmp_path / "so_force.sto", "so", t0, t1)
+    assert len(t_ours) > 10 and np.allclose(t_ours, t_so)
+    peak = np.abs(f_so).max()
+    assert peak > 10  # N: the elbow carries the forearm and the muscles
+    assert np.abs(f_ours - f_so).max() <= 0.01 * peak

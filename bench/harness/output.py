@@ -284,11 +284,28 @@ def locked(out: Path):
         fh.close()
 
 
-def write_sto(out: Path, case, frames) -> list[Path]:
+def write_forces(path: Path, frames, muscles: list[str], pcsa_cm2: dict, actuators: list[str], name: str) -> None:
+    """Muscle forces (N) and actuator values (N m, N) per certified frame, as OpenSim's Static Optimization
+    writes them: a ``time`` column, then one column per actuator of the model under its own name (the
+    frames' ``actuator_<name>_<unit>`` columns without the unit)."""
+    from problems.opensim.io import write_storage
+
+    forces = np.column_stack([frames[f"stress_{m}_Ncm2"].to_numpy(dtype=float) * float(pcsa_cm2[m]) for m in muscles]
+                             + [frames[c].to_numpy(dtype=float) for c in actuators]) if muscles else None
+    names = list(muscles) + [c[len("actuator_"):].rsplit("_", 1)[0] for c in actuators]
+    keep = np.isfinite(forces).all(axis=1)
+    t = frames["t_s"].to_numpy(dtype=float)[keep]
+    write_storage(path, t, names, forces[keep], name=name)
+
+
+def write_sto(out: Path, case, frames, pcsa_cm2: dict | None = None) -> list[Path]:
     """A case's stresses, activations and actuator forces (.sto) and, where it has a trajectory,
     its coordinates (.mot, degrees) under ``out/sto/``, from its per-frame table in the store,
     so that the OpenSim GUI can show a result beside the exported model
-    (``python -m bench export --model-out``)."""
+    (``python -m bench export --model-out``); with ``pcsa_cm2`` (each muscle's, the manifest's) also
+    ``<stem>_force.sto``: OpenSim's ``StaticOptimization_force.sto`` layout, every muscle's force in N
+    (stress x PCSA) and every actuator's value (N m or N) under the model's own names, over the
+    certified frames, for OpenSim's JointReaction analysis (its ``forces_file``) or the GUI."""
     from problems.opensim.io import write_motion, write_storage
 
     folder = out / "sto"
@@ -311,6 +328,10 @@ def write_sto(out: Path, case, frames) -> list[Path]:
         path = folder / f"{stem}_{name}.sto"
         data = np.nan_to_num(frames[cols].to_numpy(dtype=float), nan=0.0)
         write_storage(path, t, labels, data, name=f"{stem} {name}")
+        written.append(path)
+    if pcsa_cm2 is not None and muscles and all(m in pcsa_cm2 for m in muscles):
+        path = folder / f"{stem}_force.sto"
+        write_forces(path, frames, muscles, pcsa_cm2, actuators, f"{stem}: Static Optimization forces layout")
         written.append(path)
     dofs = [c[len("q_"):-len("_rad")] for c in frames.columns if c.startswith("q_") and c.endswith("_rad")]
     q = frames[[f"q_{d}_rad" for d in dofs]].to_numpy(dtype=float)

@@ -22,7 +22,7 @@ from bench.harness.metrics import summary_columns
 from bench.harness.settings import Settings
 from bench.harness.store import Store
 from bench.harness.worker import CaseRunner
-from solvers.registry import primary_backend
+from problems.errors import UsageError
 
 
 def run_cases(cases: list[Case], out: Path, settings: Settings, resume: bool, write_stresses: bool = True,
@@ -122,16 +122,19 @@ def export_tables(store: Store, columns: list[str], order: list[str] | None, csv
         output.record_derived(store.out, [path])
     elif path.is_file() and output.is_run_folder(store.out):
         path.unlink()  # an earlier run's: no row carries EMG now
-    if csv:
+    if csv:  # every row (every method and backend), with its forces in OpenSim's layout
+        try:
+            pcsa = output.read_manifest(store.out).get("pcsa_cm2") or None
+        except UsageError:
+            pcsa = None
         for case_id in summary["case_id"]:
             case = Case.parse(case_id)
-            if case.backend == primary_backend(case.solver):
-                try:
-                    frames = store.case_frames(case_id)
-                except KeyError:
-                    continue
-                if len(frames) and "t_s" in frames:
-                    output.write_sto(store.out, case, frames)
+            try:
+                frames = store.case_frames(case_id)
+            except KeyError:
+                continue
+            if len(frames) and "t_s" in frames:
+                output.write_sto(store.out, case, frames, pcsa)
     return summary
 
 
