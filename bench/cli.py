@@ -646,8 +646,12 @@ def main(argv: list[str] | None = None) -> int:
         os.dup2(devnull, sys.stdout.fileno())
         return 0
     except KeyboardInterrupt:  # Ctrl-C: a normal way to stop; every case stored so far is whole
-        print(f"\ninterrupted: every case finished so far is kept in its run folder; "
-              f"{_again(argv)} goes on from there", file=sys.stderr)
+        words = list(sys.argv[1:] if argv is None else argv)
+        if words and words[0] in ("all", "sweep"):
+            print(f"\ninterrupted: every case finished so far is kept in its run folder; "
+                  f"{_again(argv)} goes on from there", file=sys.stderr)
+        else:
+            print("\ninterrupted", file=sys.stderr)
         return 130
     except OSError as exc:
         if exc.errno not in (errno.ENOSPC, errno.EDQUOT):

@@ -42,7 +42,10 @@ def _folder(name: str) -> None:
         return
     if not value.strip():
         raise UsageError(f"environment variable {name} is set but empty: unset it or name {VARIABLES[name]}")
-    path = Path(value).expanduser()
+    try:
+        path = Path(value).expanduser()
+    except RuntimeError:  # ~user of no such user
+        raise UsageError(f"environment variable {name}={value!r}: its ~user is not a user here") from None
     if path.exists() and not path.is_dir():
         raise UsageError(f"environment variable {name}={value!r}: not a folder ({VARIABLES[name]})")
 

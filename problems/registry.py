@@ -95,7 +95,9 @@ def get_problem(name: str, dt_s: float | None = None, params: dict | None = None
 def changed_since(name: str, entry: dict) -> str | None:
     """Why the files of a problem from files are not the ones a stored run was made from (None: they
     are): its source made again from the files as they are now gives another content digest (a model
-    whose muscles were reordered or signs flipped in place, at the same path), or cannot be made."""
+    whose muscles were reordered or signs flipped in place, at the same path), under this frame builder's
+    version or any earlier one (a run stored before the builder changed is of the same files), or cannot
+    be made."""
     fields = {k: v for k, v in entry.items() if k not in ("emg", "kind", "digest", "external_loads_data")}
     try:
         if entry.get("kind") == "native":
@@ -108,7 +110,13 @@ def changed_since(name: str, entry: dict) -> str | None:
             now = OsimSource.make(**fields)
     except (UsageError, TypeError) as exc:
         return f"its files cannot be read as they were ({exc})"
-    if now.digest != entry.get("digest"):
+    same = now.digest == entry.get("digest")
+    if not same and entry.get("kind") != "native":  # made by an earlier frame builder: same files, other version
+        from problems.opensim.problem import BUILDER_VERSION
+
+        fields_now = {k: v for k, v in now.__dict__.items() if k != "digest"}
+        same = any(type(now).digest_of(fields_now, v) == entry.get("digest") for v in range(1, BUILDER_VERSION))
+    if not same:
         files = ", ".join(str(v) for k, v in fields.items() if k in ("model", "motion", "external_loads", "actuators")
                           and v)
         return f"its files changed since the run ({files})"

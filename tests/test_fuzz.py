@@ -9,7 +9,6 @@ and ``--hypothesis-show-statistics`` prints how many each test tried."""
 
 from __future__ import annotations
 
-import json
 import math
 import shutil
 import tempfile
@@ -96,10 +95,9 @@ def one_line_or_ok(call):
 
     try:
         return call()
-    except UsageError as exc:
+    except UsageError as exc:  # anything else (a bug) fails the test with its traceback
         text = one_line(exc)  # as the command line prints it
-        assert text and "\n" not in text, text
-        assert "Traceback" not in text
+        assert text.strip() and "Traceback" not in text, repr(exc)
         return None
 
 
@@ -258,7 +256,7 @@ def _setting_keys() -> list[str]:
 
 JSONISH = st.recursive(
     st.one_of(st.none(), st.booleans(), st.integers(-10**30, 10**30), st.floats(allow_nan=True, allow_infinity=True),
-              st.text(max_size=20)),
+              st.text(max_size=20), st.sampled_from([10**400, -10**400, 2**64, -(2**63) - 1])),
     lambda inner: st.one_of(st.lists(inner, max_size=4), st.dictionaries(st.text(max_size=8), inner, max_size=4)),
     max_leaves=8)
 
@@ -405,5 +403,4 @@ def test_a_mutated_osim_model_is_read_or_refused_in_one_line():
 def test_the_budgets_are_what_the_docs_say():
     """The ci profile's budget (inputs per reader and per setting) as docs/commands.md states it."""
     text = (Path(__file__).parents[1] / "docs" / "commands.md").read_text()
-    assert f"{BUDGET['ci']} inputs" in text and f"{BUDGET['long']}" in text
-    assert json.dumps(BUDGET)  # plain data
+    assert f"{BUDGET['ci']} inputs" in text and f"{BUDGET['long']} inputs" in text

@@ -230,6 +230,7 @@ def test_qpsolvers_backend_names_the_frame_it_judged(few):
     ("BENCH_THREADS", "0", ["BENCH_THREADS", "1 to 256"]),
     ("REDUNDANCY_BENCH_CACHE", "", ["REDUNDANCY_BENCH_CACHE", "empty"]),
     ("REDUNDANCY_BENCH_NO_OPENSIM", "maybe", ["REDUNDANCY_BENCH_NO_OPENSIM", "1 or 0"]),
+    ("REDUNDANCY_BENCH_CACHE", "~nosuchuser_here/x", ["REDUNDANCY_BENCH_CACHE", "not a user"]),
 ])
 def test_an_environment_variable_is_checked_like_an_option(monkeypatch, capsys, name, value, words):
     """Every environment variable the suite reads (problems/environment.py): a bad value is one line and

@@ -538,3 +538,23 @@ def test_every_rows_force_file_is_read_by_opensims_joint_reaction(tmp_path):
     peak = np.abs(f_so).max()
     assert peak > 10  # N: the elbow carries the forearm and the muscles
     assert np.abs(f_ours - f_so).max() <= 0.01 * peak
+
+
+@needs_arm26
+def test_a_run_made_by_an_earlier_frame_builder_is_of_the_same_files(tmp_path):
+    """review: the problem's digest also covers the frame builder's version, which moves; --rescore had
+    called every earlier run on OpenSim files 'changed'.  A digest made under an earlier version of the
+    same files is the same files; a changed file is still seen."""
+    from problems.opensim.problem import BUILDER_VERSION
+    from problems.registry import changed_since
+
+    model = tmp_path / "arm26.osim"
+    model.write_bytes((ARM26 / "arm26.osim").read_bytes())
+    source = OsimSource.make(model, ARM26 / "arm26_InverseKinematics.mot", lowpass_hz=6.0)
+    entry = source.as_dict()
+    fields = {k: v for k, v in entry.items() if k != "digest"}
+    assert changed_since("arm26", entry) is None
+    older = {**entry, "digest": OsimSource.digest_of(fields, BUILDER_VERSION - 1)}
+    assert older["digest"] != entry["digest"] and changed_since("arm26", older) is None
+    model.write_bytes(model.read_bytes().replace(b"<max_isometric_force>", b"<max_isometric_force>1", 1))
+    assert "changed since the run" in changed_since("arm26", older)

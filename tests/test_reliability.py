@@ -132,6 +132,17 @@ def test_a_linked_opensim_folder_is_left_alone_by_every_run(tmp_path, capsys):
         assert row["status"] == "error" and "is a link" in row["message"]
     else:
         assert row["status"] == "skipped"
+    # a link inside a case's own (earlier) work folder is not written through: the folder is made anew
+    (out / "opensim").unlink()
+    from bench.harness.output import case_workdir
+
+    work = case_workdir(out, Case("salute", "opensim_so", "physiology_off", "open_loop"))
+    work.mkdir(parents=True)
+    victim = tmp_path / "victim.osim"
+    victim.write_text("mine")
+    (work / "arm30.osim").symlink_to(victim)
+    main(["run", "--problem", "salute", "--solver", "opensim_so", "--out", str(out), "--no-plots"])
+    assert victim.read_text() == "mine"
 
 
 def test_a_new_run_into_a_run_folder_leaves_no_derived_file_of_the_old_one(tmp_path, capsys):
@@ -152,6 +163,40 @@ def test_a_new_run_into_a_run_folder_leaves_no_derived_file_of_the_old_one(tmp_p
     assert "my_notes.sto" in left and not [n for n in left if "qp_bounded" in n]
     assert [n for n in left if n != "my_notes.sto"] and all("pinv" in n for n in left if n != "my_notes.sto")
     assert sorted(p.name for p in out.glob("*.png")) == ["my_figure.png"]
+
+
+def test_a_link_inside_a_run_folder_is_refused_before_anything_is_written(tmp_path, capsys):
+    """review: `report.md -> a file of the user's` passed the entry check (is_file follows links) and the
+    report was written through it; a link among a run folder's entries, in cases/ or in sto/ (or at a
+    temporary's name) is refused in one line, and the file behind it is left as it was."""
+    out = tmp_path / "run"
+    assert main(["run", "--problem", "salute", "--solver", "pinv", "--out", str(out), "--no-plots"]) == 0
+    victim = tmp_path / "victim.txt"
+    for place in (out / "report.md", out / "cases" / ".x.parquet.tmp-1", out / ".derived-files.json.tmp-7"):
+        victim.write_text("mine")
+        if place.exists():
+            place.unlink()
+        place.symlink_to(victim)
+        for argv in (["report", str(out), "--no-plots"],
+                     ["run", "--problem", "salute", "--solver", "pinv", "--out", str(out), "--no-plots"]):
+            _refused(argv, capsys, str(place), "link")
+            assert victim.read_text() == "mine"
+        place.unlink()
+
+
+def test_a_received_record_of_derived_files_deletes_only_derived_names(tmp_path):
+    """review: the record of derived files comes with a folder someone sent; it may list the manifest or a
+    file of the user's: only names of the shapes a run derives (sto/, emg.csv, opensim/*.tar.xz, plots) go."""
+    from bench.harness.output import DERIVED_RECORD
+
+    out = tmp_path / "run"
+    assert main(["run", "--problem", "salute", "--solver", "pinv", "--out", str(out), "--no-plots"]) == 0
+    (out / "notes.txt").write_text("mine")
+    (out / "old.png").write_bytes(b"png")
+    (out / DERIVED_RECORD).write_text(json.dumps(["manifest.json", "notes.txt", "old.png", "../x", "cases"]))
+    assert main(["run", "--problem", "salute", "--solver", "pinv", "--out", str(out), "--no-plots"]) == 0
+    assert (out / "notes.txt").read_text() == "mine" and (out / "manifest.json").is_file()
+    assert not (out / "old.png").exists()
 
 
 def test_cases_that_differ_only_in_a_setting_have_work_folders_of_their_own(tmp_path):
@@ -391,6 +436,9 @@ def test_a_setting_holding_the_ids_separators_round_trips():
     (["--solver", "pinv", "--mode", "tracking", "--set", "tracking.omega_rad_s=1e300"], ["omega_rad_s", "<= 10000"]),
     (["--solver", "dc_p2", "--mode", "trajectory", "--set", "collocation.print_level=-5"], ["print_level", ">= 0"]),
     (["--solver", "dc_p2", "--mode", "trajectory", "--intervals", "10000000"], ["intervals", "<= 40000", "GB"]),
+    (["--solver", "pinv", "--set", "pinv.Z=1" + "0" * 400], ["pinv.Z", "beyond any finite number"]),
+    (["--solver", "dc_p2", "--mode", "trajectory", "--set",
+      'collocation.casadi_options={"ipopt.tol": 1' + "0" * 400 + "}"], ["ipopt.tol", "finite"]),
 ])
 def test_bad_setting_values_are_refused_before_any_worker(tmp_path, capsys, argv, words):
     out = tmp_path / "x"

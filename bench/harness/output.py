@@ -109,10 +109,18 @@ def check_run_folder(out: Path) -> None:
     """Refuse, in one line naming the entry, a run folder whose entries are of the wrong kind (summary.csv
     a folder, cases a file): found before anything runs, so that no case's result is lost at the end."""
     out = Path(out)
+    for folder in (out, out / "cases", out / "sto"):  # a run folder holds no links: nothing is written through one
+        if folder.is_dir() and not folder.is_symlink():
+            for entry in folder.iterdir():
+                if entry.is_symlink() and entry != out / "opensim":  # opensim/: cases refuse it themselves
+                    raise UsageError(f"{entry}: a link (to {os.path.realpath(entry)}) in a run folder; the suite "
+                                     "writes nothing through one: remove it, or give another --out")
     for name, kind in RUN_FOLDER_ENTRIES.items():
         path = out / name
         if not (path.exists() or path.is_symlink()):
             continue
+        if path.is_symlink() and name != "opensim":
+            raise UsageError(f"{path}: a link in a run folder; the suite writes nothing through one")
         if (kind == "file" and not path.is_file()) or (kind == "folder" and not path.is_dir()):
             found = "a broken link" if not path.exists() else ("a folder" if path.is_dir() else "a file")
             raise UsageError(f"{path}: expected a {kind}, found {found}; move it away (a run folder's entries "
@@ -396,6 +404,17 @@ def _derived(out: Path) -> list[str]:
     return [p for p in data if isinstance(p, str)] if isinstance(data, list) else []
 
 
+def _derived_name(rel: str) -> bool:
+    """Whether a path (relative to a run folder) has the shape of a file a run derives: sto/*.sto or .mot,
+    emg.csv, opensim/*.tar.xz, a plot (*.png, *.pdf) at the top; never a run's own entries."""
+    parts = Path(rel).parts
+    if len(parts) == 1:
+        return parts[0] == "emg.csv" or parts[0].endswith((".png", ".pdf"))
+    if len(parts) == 2 and parts[0] == "sto":
+        return parts[1].endswith((".sto", ".mot"))
+    return len(parts) == 2 and parts[0] == "opensim" and parts[1].endswith(".tar.xz")
+
+
 def clear_derived(out: Path) -> list[Path]:
     """Delete the derived files an earlier run wrote here (only regular files in ``out`` reached without
     a link: a name in the record that is now a folder, a link or the user's is left alone); returns them."""
@@ -403,8 +422,8 @@ def clear_derived(out: Path) -> list[Path]:
     gone = []
     for rel in _derived(out):
         path = out / rel
-        if ".." in Path(rel).parts or not inside_out(out, path) or not path.is_file():
-            continue
+        if (".." in Path(rel).parts or not _derived_name(rel) or not inside_out(out, path) or not path.is_file()):
+            continue  # the record may come with a folder someone sent: only names a run derives are deleted
         path.unlink()
         gone.append(path)
     (out / DERIVED_RECORD).unlink(missing_ok=True)

@@ -54,8 +54,11 @@ def check_type(key: str, value, annotation):
         return None
     for kind in options:
         if kind is float and isinstance(value, (int, float)) and not isinstance(value, bool):
-            if math.isfinite(value):
-                return float(value)
+            try:
+                if math.isfinite(value):
+                    return float(value)
+            except OverflowError:  # an integer beyond any float (10**400 parses as one in JSON and TOML)
+                raise SettingError(f"setting '{key}' = {str(value)[:20]}...: beyond any finite number") from None
         elif kind is int and isinstance(value, int) and not isinstance(value, bool):
             return value
         elif kind in (bool, str, dict) and isinstance(value, kind):

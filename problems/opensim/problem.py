@@ -110,10 +110,16 @@ class OsimSource:
                   "actuators": None if actuators is None else str(actuators.resolve()),
                   "physiology": bool(physiology),
                   "frame_step": None if frame_step in (None, 1) else int(frame_step)}
+        return cls(**fields, digest=cls.digest_of(fields))
+
+    @staticmethod
+    def digest_of(fields: dict, builder: int = BUILDER_VERSION) -> str:
+        """The digest of a source's fields, its files' content as they are now, and the frame builder's
+        version (``builder``: a stored run's may be older; the content is what says a file changed)."""
         contents = {k: _sha256(Path(v)) for k, v in fields.items()
                     if k in ("model", "motion", "external_loads", "external_loads_data", "actuators") and v}
-        key = json.dumps({**fields, "sha256": contents, "builder": BUILDER_VERSION}, sort_keys=True)
-        return cls(**fields, digest=hashlib.sha256(key.encode()).hexdigest()[:20])
+        key = json.dumps({**fields, "sha256": contents, "builder": builder}, sort_keys=True)
+        return hashlib.sha256(key.encode()).hexdigest()[:20]
 
     @classmethod
     def from_dict(cls, d: dict) -> "OsimSource":

@@ -71,12 +71,16 @@ class OpenSimMethod(BaseMethod):
         """The case's own folder (``workdir``: the harness gives each case one, keyed like its case
         file), made here; a folder reached through a link is refused (the suite writes nothing outside
         the run folder, and what is behind a link is the user's)."""
+        import shutil
+
         work = Path(workdir)
         for place in (work.parent, work):
             if place.is_symlink():
                 raise RuntimeError(f"{place} is a link (to {os.path.realpath(place)}): the suite writes nothing "
                                    f"outside the run folder; remove the link, or run into another --out")
-        work.mkdir(parents=True, exist_ok=True)
+        if work.exists():  # an earlier run's, or one left by a crash: made anew, so that nothing in it (a link
+            shutil.rmtree(work)  # to a file elsewhere) is written through; rmtree unlinks links, never follows them
+        work.mkdir(parents=True)
         return work
 
     @classmethod

@@ -46,7 +46,7 @@ IPOPT = {
     # scaling, bounds, initialisation
     "nlp_scaling_method": ("none", "user-scaling", "gradient-based", "equilibration-based"),
     "nlp_scaling_max_gradient": ("float", 0.0, INF, False),
-    "obj_scaling_factor": ("float", -INF, INF, False),
+    "obj_scaling_factor": ("float", 0.0, INF, False),  # > 0: a negative factor would make IPOPT maximise
     "bound_relax_factor": ("float", 0.0, INF, True),
     "honor_original_bounds": ("yes", "no"),
     "bound_push": ("float", 0.0, INF, False),
@@ -73,7 +73,7 @@ IPOPT = {
     "linear_solver": ("mumps",),
     "mumps_pivtol": ("float", 0.0, 1.0, True),
     "mumps_pivtolmax": ("float", 0.0, 1.0, True),
-    "mumps_mem_percent": ("int", 0, 100_000, True),
+    "mumps_mem_percent": ("int", 0, 5000, True),  # IPOPT's default is 1000
     "mumps_pivot_order": ("int", 0, 7, True),
     "mumps_permuting_scaling": ("int", 0, 7, True),
     "mumps_scaling": ("int", -2, 77, True),
@@ -122,15 +122,17 @@ def _check_value(key: str, value, rule) -> None:
         wanted = "an integer" if kind == "int" else "a number"
         if isinstance(value, bool) or not isinstance(value, int if kind == "int" else (int, float)):
             raise ValueError(f"casadi_options '{key}' = {value!r}: expected {wanted}")
-        if not math.isfinite(value):
-            raise ValueError(f"casadi_options '{key}' = {value!r}: expected a finite number")
+        try:
+            finite = math.isfinite(value)
+        except OverflowError:
+            finite = False
+        if not finite:
+            raise ValueError(f"casadi_options '{key}' = {str(value)[:20]}: expected a finite number")
         above = value >= low if low_inclusive else value > low
         if not (above and value <= high):
             low_sign = ">=" if low_inclusive else ">"
             span = f"{low_sign} {low:g}" + (f" and <= {high:g}" if high < INF else "")
             raise ValueError(f"casadi_options '{key}' = {value!r}: must be {span}")
-        if key == "ipopt.obj_scaling_factor" and value == 0:
-            raise ValueError(f"casadi_options '{key}' = 0: must not be 0")
         return
     if not isinstance(value, str) or value not in rule:
         raise ValueError(f"casadi_options '{key}' = {value!r}: expected one of {', '.join(rule)}")
