@@ -121,31 +121,19 @@ def _build(toml: Path):
 
 # --- the readers -------------------------------------------------------------------------------------
 
-@settings(max_examples=budget())
-@given(data=mutated((DATA / "tiny2dof.toml").read_bytes()))
-def test_a_mutated_problem_file_is_read_or_refused_in_one_line(data):
-    with tempfile.TemporaryDirectory() as tmp:
-        folder = _tiny_folder(Path(tmp))
-        (folder / "tiny2dof.toml").write_bytes(data)
-        one_line_or_ok(lambda: _build(folder / "tiny2dof.toml"))
+@pytest.mark.parametrize("name", ["tiny2dof.toml", "tiny2dof.json", "tiny2dof_reach.mot"],
+                         ids=["problem_file", "model_json", "motion"])
+def test_a_mutated_problem_model_or_motion_is_read_or_refused_in_one_line(name):
+    """The problem file, its .json model and its motion, each mutated (the others as shipped), built to frames."""
+    @settings(max_examples=budget())
+    @given(data=mutated((DATA / name).read_bytes()))
+    def check(data):
+        with tempfile.TemporaryDirectory() as tmp:
+            folder = _tiny_folder(Path(tmp))
+            (folder / name).write_bytes(data)
+            one_line_or_ok(lambda: _build(folder / "tiny2dof.toml"))
 
-
-@settings(max_examples=budget())
-@given(data=mutated((DATA / "tiny2dof.json").read_bytes()))
-def test_a_mutated_model_json_is_read_or_refused_in_one_line(data):
-    with tempfile.TemporaryDirectory() as tmp:
-        folder = _tiny_folder(Path(tmp))
-        (folder / "tiny2dof.json").write_bytes(data)
-        one_line_or_ok(lambda: _build(folder / "tiny2dof.toml"))
-
-
-@settings(max_examples=budget())
-@given(data=mutated((DATA / "tiny2dof_reach.mot").read_bytes()))
-def test_a_mutated_motion_is_read_or_refused_in_one_line(data):
-    with tempfile.TemporaryDirectory() as tmp:
-        folder = _tiny_folder(Path(tmp))
-        (folder / "tiny2dof_reach.mot").write_bytes(data)
-        one_line_or_ok(lambda: _build(folder / "tiny2dof.toml"))
+    check()
 
 
 SPEC = b'''[sweep]
