@@ -295,3 +295,18 @@ def _solve_exact(A, b, lb_full, ub_full, p, compiled):
         iters[todo] = iters[todo] + more
     return sigma, lam, iters, conv
 
+
+
+def warm_frames(n: int, m: int):
+    """(A, b, lb, ub) of a few random feasible frames of this size with some muscles at their bounds, for a
+    solver's setup to solve once: every kernel and module a real batch may reach (the active-set finish,
+    the presolve, the certificate, the Python around them) is then loaded in the setup, not in the first
+    solve (``bench perf --first-call``: a fresh process had paid 5-15 ms of it, 6.5 ms alone against 1.4 ms
+    after other cases); None where the size has no such frames."""
+    from problems.random_frames import random_frames
+
+    if n < 1 or m < n:
+        return None
+    r = random_frames(n, m, 16, seed=1)
+    ub = np.minimum(r.ub, np.maximum(r.sigma_feasible_Ncm2 * 1.02, 1e-3))  # some bounds active
+    return r.A, r.b, r.lb, ub

@@ -55,6 +55,12 @@ class NLPSolver:
             from solvers.kernels.presolve import warm_up as warm_up_presolve
 
             warm_up_presolve()
+        if self.backend in ("dual_newton", "dual_newton_numpy"):
+            from solvers.kernels.dual_newton import warm_frames
+
+            frames = warm_frames(n, m)
+            if frames is not None:  # the whole path a batch takes, loaded here: set-up, not solve time
+                self.solve_frames(*frames)
         if self.backend == "casadi":
             self._impl = _CasadiNlp(n, m, self.p)
         elif self.backend == "cvxpy":

@@ -121,6 +121,13 @@ class QPSolver:
         elif self.backend == "cvxpy":
             self._impl = _CvxpyDpp(n, m, bounded=self.bounded, p=2)
         self._last = None
+        if self.backend in ("dual_newton", "dual_newton_numpy"):
+            from solvers.kernels.dual_newton import warm_frames
+
+            frames = warm_frames(n, m)
+            if frames is not None:  # the whole path a batch takes, loaded here: set-up, not solve time
+                self.solve_frames(*frames)
+            self._last = None  # nothing of the warm frames carries into the case's
 
     def _bounds(self, ub: np.ndarray) -> np.ndarray:
         return ub if self.bounded else np.full_like(ub, np.inf)
