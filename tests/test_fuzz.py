@@ -388,6 +388,37 @@ def test_a_mutated_osim_model_is_read_or_refused_in_one_line():
     check()
 
 
+@pytest.mark.opensim_fuzz
+def test_mutated_external_loads_are_read_or_refused_in_one_line(tmp_path, monkeypatch):
+    """OpenSim's external-loads .xml (gait10dof18musc's ground reactions), mutated, for a short window of
+    the gait (7 frames, about 1.5 s an input: budgeted apart, as the .osim models)."""
+    from problems.opensim import tool
+    from problems.shared_data import shared_root
+
+    if not tool.available():
+        pytest.skip("OpenSim is not installed: its external-loads reader is not fuzzed here")
+    gait = shared_root() / "opensim-models" / "gait10dof18musc"
+    if not (gait / "subject01_walk_grf.xml").is_file():
+        pytest.skip(f"OpenSim's gait10dof18musc example is not in {shared_root()} (see docs/opensim-data.md)")
+    monkeypatch.setenv("REDUNDANCY_BENCH_CACHE", str(tmp_path / "cache"))  # every input built, none cached
+    original = (gait / "subject01_walk_grf.xml").read_bytes()
+
+    @settings(max_examples=budget(0.03))
+    @given(data=mutated(original))
+    def check(data):
+        from problems.opensim.problem import OsimProblem, OsimSource
+
+        with tempfile.TemporaryDirectory() as tmp:
+            shutil.copy(gait / "subject01_walk_grf.mot", tmp)
+            loads = Path(tmp) / "loads.xml"
+            loads.write_bytes(data)
+            one_line_or_ok(lambda: OsimProblem("fuzzed", OsimSource.make(
+                gait / "subject01.osim", gait / "subject01_walk_IK.mot", lowpass_hz=6.0, start_s=0.6, end_s=0.7,
+                external_loads=loads, actuators=gait / "gait10dof_Reserve_Actuators.xml")).frames())
+
+    check()
+
+
 def test_the_budgets_are_what_the_docs_say():
     """The ci profile's budget (inputs per reader and per setting) as docs/commands.md states it."""
     text = (Path(__file__).parents[1] / "docs" / "commands.md").read_text()
