@@ -147,8 +147,8 @@ def _external_loads_data(xml: Path) -> Path:
 
     try:
         root = ET.parse(xml).getroot()
-    except ET.ParseError as exc:
-        raise UsageError(f"{xml}: not an XML file ({exc})") from None
+    except (ET.ParseError, LookupError, UnicodeError, ValueError, RecursionError) as exc:  # LookupError: an
+        raise UsageError(f"{xml}: not an XML file ({exc})") from None  # unknown encoding in its declaration
     node = root.find(".//ExternalLoads/datafile")
     if node is None or not (node.text or "").strip():
         raise UsageError(f"{xml}: no ExternalLoads with a <datafile>")
