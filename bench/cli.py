@@ -649,7 +649,7 @@ def main(argv: list[str] | None = None) -> int:
         words = list(sys.argv[1:] if argv is None else argv)
         if words and words[0] in ("all", "sweep"):
             print(f"\ninterrupted: every case finished so far is kept in its run folder; "
-                  f"{_again(argv)} goes on from there", file=sys.stderr)
+                  f"{_again(words)} goes on from there", file=sys.stderr)
         else:
             print("\ninterrupted", file=sys.stderr)
         return 130
@@ -662,15 +662,14 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _again(argv: list[str] | None) -> str:
-    """The command as it was given, with --resume: what goes on after an interruption."""
+    """The command as it was given, with --resume for ``all`` and ``sweep``: what goes on after an
+    interruption (``run`` starts afresh: the same command)."""
     import shlex
 
     words = list(sys.argv[1:] if argv is None else argv)
-    if words and words[0] in ("all", "sweep"):
-        if "--resume" not in words:
-            words.append("--resume")
-        return f"`python -m bench {shlex.join(words)}`"
-    return "the same command"
+    if not (words and words[0] in ("all", "sweep")):
+        return "the same command"
+    return f"`python -m bench {shlex.join(words if '--resume' in words else [*words, '--resume'])}`"
 
 
 if __name__ == "__main__":

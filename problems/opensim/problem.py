@@ -266,6 +266,12 @@ def frames_from_terms(terms: dict, max_stress_Ncm2: float, min_control: float | 
     return frames, tuple(names)
 
 
+def _leaves_range(values: np.ndarray, lo: float, hi: float) -> bool:
+    """Whether a coordinate's values leave its range by more than a tenth of the range."""
+    span = max(hi - lo, 1e-9)
+    return bool(values.size) and (float(values.min()) < lo - 0.1 * span or float(values.max()) > hi + 0.1 * span)
+
+
 def check_fits(motion: str, terms: dict) -> None:
     """Refuse (UsageError, one line) a motion whose moving angles leave the model's range by more than a tenth
     of it: more than a third of them, most of which would fit in degrees (the file holds degrees and is read
@@ -277,17 +283,9 @@ def check_fits(motion: str, terms: dict) -> None:
     angles = np.asarray(terms["rotational"], dtype=bool) if "rotational" in terms else np.ones(len(dofs), bool)
     moving = angles & (np.ptp(q, axis=0) > 0 if len(q) else angles)  # translations and locked ones: no evidence
     considered = [name for k, name in enumerate(dofs) if moving[k]]
-    outside, fit = [], []
-    for k, name in enumerate(dofs):
-        if not moving[k]:
-            continue
-        span = max(hi[k] - lo[k], 1e-9)
-        qmin, qmax = float(q[:, k].min()), float(q[:, k].max())
-        if qmin < lo[k] - 0.1 * span or qmax > hi[k] + 0.1 * span:
-            outside.append(name)
-            qmin_d, qmax_d = np.radians(qmin), np.radians(qmax)
-            if qmin_d >= lo[k] - 0.1 * span and qmax_d <= hi[k] + 0.1 * span:
-                fit.append(name)
+    outside = [name for k, name in enumerate(dofs) if moving[k] and _leaves_range(q[:, k], lo[k], hi[k])]
+    fit = [name for k, name in enumerate(dofs)  # would fit if the file's numbers were degrees
+           if name in outside and not _leaves_range(np.radians(q[:, k]), lo[k], hi[k])]
     if len(outside) < 2 or len(outside) <= len(considered) / 3:
         return
     if len(fit) >= 0.8 * len(outside):
@@ -305,13 +303,9 @@ def out_of_range(motion: str, terms: dict) -> list[str]:
     """One warning line naming the coordinates whose motion leaves the model's range by more
     than a tenth of the range (e.g. degrees read as radians; OpenSim reads them as the header says),
     or none."""
-    outside = []
     lo, hi, q = terms["range_min"], terms["range_max"], terms["q"]
-    for k, name in enumerate(terms["dofs"]):
-        span = max(hi[k] - lo[k], 1e-9)
-        qmin, qmax = float(q[:, k].min()), float(q[:, k].max())
-        if qmin < lo[k] - 0.1 * span or qmax > hi[k] + 0.1 * span:
-            outside.append(f"{name} {qmin:.4g} to {qmax:.4g} (range {lo[k]:.4g} to {hi[k]:.4g})")
+    outside = [f"{name} {q[:, k].min():.4g} to {q[:, k].max():.4g} (range {lo[k]:.4g} to {hi[k]:.4g})"
+               for k, name in enumerate(terms["dofs"]) if _leaves_range(q[:, k], lo[k], hi[k])]
     if not outside:
         return []
     return [f"{motion}: {len(outside)} coordinate(s) leave their range in the model: {'; '.join(outside)} "
