@@ -453,10 +453,9 @@ def test_a_noise_seed_numpy_cannot_take_is_refused_before_any_worker(tmp_path, c
               "problem.noise_seed=-1", "--out", str(out)], capsys, "noise_seed", ">= 0", out=out)
 
 
-def test_a_sweep_grid_is_counted_before_it_is_enumerated(tmp_path, capsys):
+def test_a_sweep_grid_is_counted_before_it_is_enumerated(tmp_path, capsys, monkeypatch):
     """U13: a grid of 10^8 points had been enumerated in memory (MemoryError); it is counted first and
     refused past --max-cases with the number, at once."""
-    import time
 
     grid = {"pinv.Z": [10.0 * i + 2 for i in range(10)], "pinv.xi_Ncm2": [-0.01 * i - 0.001 for i in range(10)],
             "problem.load_kg": [float(i) for i in range(10)], "problem.noise_seed": list(range(10)),
@@ -466,10 +465,15 @@ def test_a_sweep_grid_is_counted_before_it_is_enumerated(tmp_path, capsys):
     spec = tmp_path / "big.toml"
     spec.write_text('[[methods]]\nmethod = "pinv"\n[grid]\n' + "".join(f'"{k}" = {v}\n' for k, v in grid.items()))
     out = tmp_path / "o"
-    t0 = time.perf_counter()
+    from bench.studies import sweep
+
+    def enumerated(spec):  # the grid must be refused from its count alone, never enumerated
+        raise AssertionError("the grid was enumerated before it was counted")
+
+    monkeypatch.setattr(sweep, "_combinations", enumerated)
     _refused(["sweep", str(spec), "--jobs", "1", "--out", str(out)], capsys, "100,000,000 cases", "--max-cases",
              out=out)
-    assert time.perf_counter() - t0 < 30
+    monkeypatch.undo()
     small = tmp_path / "small.toml"
     small.write_text('[[methods]]\nmethod = "pinv"\n[grid]\n"pinv.Z" = [10.0, 100.0, 1000.0]\n')
     _refused(["sweep", str(small), "--jobs", "1", "--max-cases", "2", "--out", str(out)], capsys, "up to 3 cases",
