@@ -107,6 +107,7 @@ def _problems(args, default: list[str] | None = None) -> tuple[list[str], dict]:
 
 
 def cmd_all(args) -> int:
+    started = time.perf_counter()
     problems, files = _problems(args, default=["salute"] if args.quick else None)
     cases = all_cases(problems, quick=args.quick)
     settings = _harness_settings(args)
@@ -130,8 +131,10 @@ def cmd_all(args) -> int:
                        in_process=args.in_process)
     path = report.build(out, with_plots=not args.no_plots)
     summary = report.read_summary(out)
+    output.record_command(out, time.perf_counter() - started)
     _print_summary(summary)
-    print(f"\n{len(df)} cases run in {time.perf_counter() - t0:.1f} s; results in {out} ({path.name})")
+    print(f"\n{len(df)} cases run in {time.perf_counter() - t0:.1f} s, {time.perf_counter() - started:.1f} s with "
+          f"set-up and report; results in {out} ({path.name})")
     bad = _unexpected(summary)
     if len(bad):
         print(f"{len(bad)} case(s) failed unexpectedly:", file=sys.stderr)

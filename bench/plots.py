@@ -78,20 +78,40 @@ def stresses(ax, df: pd.DataFrame, pcsa_cm2: dict | None = None, max_stress_Ncm2
               frameon=False)
 
 
+#: Line styles and markers taken in turn, so that series that coincide stay visible (one over another).
+LINE_STYLES = ("-", "--", ":", "-.")
+MARKERS = ("o", "s", "^", "v", "D", "x", "+", "*")
+
+
+def distinct(i: int, n_points: int) -> dict:
+    """Matplotlib keywords for the i-th series: its own colour, line style and marker (every so often,
+    offset per series so that markers of coinciding lines do not cover one another)."""
+    every = max(n_points // 12, 1)
+    return {"color": f"C{i % 10}", "ls": LINE_STYLES[i % len(LINE_STYLES)], "marker": MARKERS[i % len(MARKERS)],
+            "markevery": (min(i * max(every // 4, 1), every - 1) if every > 1 else 0, every), "markersize": 3,
+            "markerfacecolor": "none"}
+
+
+def legend_beside(ax, **kw) -> None:
+    """The legend to the right of the axes: never over the data."""
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, frameon=False, **kw)
+
+
 def tracking_error(ax, frames: pd.DataFrame, dofs: list[str]) -> None:
     """Fig. 3 style: RMS over DOF of the tracking error, per case, over time (the plotted
     backends only: the other backends of a method track to the same curve)."""
     frames = frames[[plotted(s, b) for s, b in zip(frames["solver"], frames["backend"])]]
-    for key, g in frames.groupby(["solver", "backend", "mode"], sort=False):
+    for i, (key, g) in enumerate(frames.groupby(["solver", "backend", "mode"], sort=False)):
         cols = [f"err_{d}_deg" for d in dofs if f"err_{d}_deg" in g]
         if not cols:
             continue
         rms = np.sqrt(np.nanmean(g[cols].to_numpy() ** 2, axis=1))
-        ax.plot(g["t_s"], rms, label=f"{key[0]}[{key[1]}]")
+        ax.plot(g["t_s"], rms, label=f"{key[0]} [{key[1]}]", lw=0.9, **distinct(i, len(g)))
     ax.set_yscale("log")
     ax.set_xlabel("time (s)")
-    ax.set_ylabel("RMS error over DOF (deg)")
-    ax.legend()
+    ax.set_ylabel("tracking error, RMS over coordinates (deg)")
+    legend_beside(ax)
 
 
 def trajectories(ax, t_s, q_desired_deg, q_sim_deg, dofs) -> None:
@@ -101,7 +121,7 @@ def trajectories(ax, t_s, q_desired_deg, q_sim_deg, dofs) -> None:
         ax.plot(t_s, q_desired_deg[:, j], ls="--", color=line.get_color(), lw=0.8)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("angle (deg); dashed = desired")
-    ax.legend()
+    legend_beside(ax)
 
 
 #: Marker of each mode in the cost-vs-runtime figure.
@@ -112,18 +132,19 @@ ANSWERED = ("ok", "partial", "unconverged", "infeasible_frames")
 
 def cost_vs_runtime(axes, summary: pd.DataFrame) -> None:
     """Two panels, one row per case of one problem (``solver[backend] mode``, slowest first): its
-    solve time for the whole motion (left, log scale) and its gap to the exact optimum of the
-    p = 2 criterion (right, %).  The marker gives the mode (circle open loop, square tracking,
-    triangle trajectory); a case that failed is a grey cross at its time, labelled with its status,
-    and has no gap; cases without a time (skipped) are left out."""
+    solve time for the whole motion (left, log scale) and its headline gap to the exact optimum
+    (right, %: ``gap_headline_pct``, the rule of ``bench.harness.metrics``).  The marker gives the
+    mode (circle open loop, square tracking, triangle trajectory); a case that failed is a grey cross at
+    its time, labelled with its status, and has no gap; cases without a time (skipped) are left out."""
     ax_t, ax_g = axes
     s = summary[summary["time_solve_s"].notna()].sort_values("time_solve_s", ascending=False)
+    gap = "gap_headline_pct" if "gap_headline_pct" in s else "gap_p2_pct"
     y = np.arange(len(s))
     answered = s["status"].isin(ANSWERED).to_numpy()
     for mode, marker in MODE_MARKERS.items():
         pick = (s["mode"] == mode).to_numpy() & answered
         ax_t.scatter(s["time_solve_s"][pick], y[pick], marker=marker, s=12, color="C0")
-        ax_g.scatter(s["gap_p2_pct"][pick], y[pick], marker=marker, s=12, color="C0")
+        ax_g.scatter(s[gap][pick], y[pick], marker=marker, s=12, color="C0")
     ax_t.scatter(s["time_solve_s"][~answered], y[~answered], marker="x", s=14, color="0.45")
     labels = [_case_label(r) + ("" if r["status"] == "ok" else f" ({r['status']})") for _, r in s.iterrows()]
     ax_t.set_yticks(y, labels)
@@ -134,7 +155,8 @@ def cost_vs_runtime(axes, summary: pd.DataFrame) -> None:
     ax_t.set_xlabel("solve time, whole motion (s)")
     ax_g.set_xscale("symlog", linthresh=1e-3)
     ax_g.axvline(0.0, color="0.6", lw=0.6)
-    ax_g.set_xlabel("gap to the exact optimum, p = 2 (%)")
+    ax_g.set_xlabel("above the exact optimum (%), headline rule" if gap == "gap_headline_pct"
+                    else "above the exact Σσ² optimum (%)")
     for ax in axes:
         ax.grid(True, axis="x", lw=0.3, alpha=0.5)
         ax.set_ylim(-0.8, len(s) - 0.2)
@@ -149,26 +171,25 @@ def cost_vs_runtime(axes, summary: pd.DataFrame) -> None:
 def active_counts(ax, frames: pd.DataFrame) -> None:
     """Active muscles per frame, one line per solver (open loop, first backend)."""
     sub = frames[frames["mode"] == "open_loop"]
-    for solver, g in sub.groupby("solver", sort=False):
+    for i, (solver, g) in enumerate(sub.groupby("solver", sort=False)):
         first = g[g["backend"] == g["backend"].iloc[0]]
-        ax.plot(first["t_s"], first["active"], label=solver, lw=1)
+        ax.plot(first["t_s"], first["active"], label=solver, lw=0.9, **distinct(i, len(first)))
     ax.set_xlabel("time (s)")
-    ax.set_ylabel("active muscles")
-    if ax.get_legend_handles_labels()[0]:
-        ax.legend()
+    ax.set_ylabel("active muscles (count)")
+    legend_beside(ax)
 
 
 def pinv_gap(ax, frames: pd.DataFrame) -> None:
     """Per-frame gap of pinv to the exact bounded optimum (p = 2): one line per backend and mode,
     each over its own frames in time order."""
     pinv = frames[frames["solver"] == "pinv"]
-    for (backend, mode), g in pinv.groupby(["backend", "mode"], sort=False):
+    for i, ((backend, mode), g) in enumerate(pinv.groupby(["backend", "mode"], sort=False)):
         g = g.sort_values("t_s")
-        ax.plot(g["t_s"], g["gap_p2_pct"], label=f"{backend}, {mode.replace('_', ' ')}", lw=1)
+        ax.plot(g["t_s"], g["gap_p2_pct"], label=f"{backend}, {mode.replace('_', ' ')}", lw=0.9,
+                **distinct(i, len(g)))
     ax.set_xlabel("time (s)")
-    ax.set_ylabel("pinv gap to exact optimum, p = 2 (%)")
-    if ax.get_legend_handles_labels()[0]:
-        ax.legend()
+    ax.set_ylabel("pinv above the exact Σσ² optimum (%)")
+    legend_beside(ax)
 
 
 def failed_title(title: str, summary_rows: pd.DataFrame) -> str:

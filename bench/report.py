@@ -6,9 +6,11 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from bench import plots
+from bench.harness.estimate import duration
 from bench.harness.metrics import glossary, report_columns, summary_columns
 from bench.harness.output import RefusedSettings, read_manifest
 from bench.harness.run import emg_table, export_tables  # noqa: F401  (export_tables here before; the harness writes the tables)
@@ -120,39 +122,59 @@ def _say(progress: bool, message: str) -> None:
         print(message, file=sys.stderr, flush=True)
 
 
+def _header(man: dict, summary: pd.DataFrame) -> list[str]:
+    """Where and when the run ran, and what came of it, in a few lines."""
+    if not man:
+        return []
+    counts = summary["status"].value_counts()
+    tally = ", ".join(f"{n} {st}" for st, n in counts.items())
+    took, ran = man.get("wall_time_s"), man.get("cases_run")
+    if isinstance(took, (int, float)):
+        took = (f" in {duration(took)}" if ran == len(summary)
+                else f"; its last command ran {ran} of them in {duration(took)}")
+    else:
+        took = ""
+    pk = man.get("packages", {})
+    commit = str(man.get("git_commit"))[:12]
+    return [f"- {len(summary)} cases ({tally}){took}, {man.get('date')}, git commit `{commit}`",
+            f"- machine: {man.get('cpu')} ({man.get('cpu_count')} CPUs), Python {man.get('python')}; "
+            f"engine: {man.get('engine', 'serial')}",
+            "- packages: " + ", ".join(f"{k} {v}" for k, v in pk.items() if v), ""]
+
+
 def build(out: Path, with_plots: bool = True, all_backends: bool = False, progress: bool = False) -> Path:
-    """Write ``report.md`` (and plots) for the run in ``out``; returns the report path.
-    ``all_backends``: per-case plots for every backend, not only the plotted ones; ``progress``:
-    each stage named on stderr with its time (``bench report``)."""
+    """Write ``report.md`` (one short page: per problem the cases that ran, in the columns that mean
+    something there, skipped cases one line per reason, the few figures that answer the suite's
+    questions) and ``details.md`` (every report column of every case, EMG per channel, every figure),
+    with the plots; returns the report path.  ``all_backends``: per-case plots for every backend, not
+    only the plotted ones; ``progress``: each stage named on stderr with its time (``bench report``)."""
     t0 = time.perf_counter()
     out = Path(out)
     summary = read_summary(out)  # a mistake here is one line: progress starts after it
     man = _manifest(out)
-    lines = ["# Benchmark report", ""]
+    head = _header(man, summary)
+    detail = ["# Benchmark details", "", *head, "The short page: [report.md](report.md).", ""]
     if man:
-        pk = man.get("packages", {})
-        lines += [f"- date: {man.get('date')}; git commit: `{man.get('git_commit')}`",
-                  f"- machine: {man.get('cpu')} ({man.get('cpu_count')} CPUs), Python {man.get('python')}",
-                  "- packages: " + ", ".join(f"{k} {v}" for k, v in pk.items() if v),
-                  f"- active-muscle threshold: {man.get('settings', {}).get('active_threshold_Ncm2')} N/cm²",
-                  f"- tracking: {man.get('settings', {}).get('tracking')}", ""]
+        detail += [f"- active-muscle threshold: {man.get('settings', {}).get('active_threshold_Ncm2')} N/cm²",
+                   f"- tracking: {man.get('settings', {}).get('tracking')}", ""]
     cols = [c for c in report_columns() if c in summary]
     params = [c for c in summary.columns if c.startswith("param_")]  # a sweep's rows differ by these
     cols = cols[:4] + params + cols[4:]
     for prob, g in summary.groupby("problem", sort=False):
         shown = [c for c in cols if not (c.startswith("emg_") and g[c].isna().all())]  # EMG: problems with it
-        lines += [f"## {prob}", "", _table(g[shown]), ""]
+        detail += [f"## {prob}", "", _table(g[shown]), ""]
     emg = emg_table(summary)
     if len(emg):
         keep = ["problem", "solver", "backend", "mode", "channel", "muscles", "r", "r_best", "lag_ms",
                 "onoff_agreement", "emg_peak_t_s", "pred_peak_t_s", "silent"]
-        lines += ["## Measured activity (EMG), per channel", "",
-                  "EMG is normalised per channel: r and on/off compare shape and timing, not magnitude; `lag_ms` is "
-                  "the lag (EMG leading) of the best r, `r_best` (also in emg.csv).", "", _table(emg[keep]), ""]
+        detail += ["## Measured activity (EMG), per channel", "",
+                   "EMG is normalised per channel: r and on/off compare shape and timing, not magnitude; `lag_ms` is "
+                   "the lag (EMG leading) of the best r, `r_best` (also in emg.csv).", "", _table(emg[keep]), ""]
     failed = summary[summary["status"] != "ok"]
     if len(failed):
-        lines += ["## Cases not fully solved", "", _table(failed[["problem", "solver", "backend",
-                                                                    "mode", "status", "message"]]), ""]
+        detail += ["## Cases not fully solved", "", _table(failed[["problem", "solver", "backend",
+                                                                     "mode", "status", "message"]]), ""]
+    written: list[str] = []
     if with_plots:
         _say(progress, f"report: reading {len(summary)} cases' per-frame tables ({time.perf_counter() - t0:.0f} s) ...")
     frames, stresses = _frames(out, man.get("muscles") or []) if with_plots else (None, None)
@@ -162,15 +184,118 @@ def build(out: Path, with_plots: bool = True, all_backends: bool = False, progre
         written = plots.save_all(out, summary, frames, stresses, dofs, man.get("pcsa_cm2", {}), all_backends,
                                  models=man.get("models"))
         _say(progress, f"report: {len(written)} plots drawn ({time.perf_counter() - t0:.0f} s)")
-        lines += ["## Plots", ""] + [f"![{w}]({w}.png)" for w in written] + [""]
+        detail += ["## Plots", ""] + [f"![{w}]({w}.png)" for w in written] + [""]
     elif with_plots:
-        lines += ["(no per-frame results to plot)", ""]
+        detail += ["(no per-frame results to plot)", ""]
     words = glossary(man.get("dofs") or [])
-    lines += ["## Columns", "", *[f"- `{c}`: {words[c]}" for c in cols if c in words],
-              "- every column of summary.csv: `python -m bench list --columns`", ""]
+    detail += ["## Columns", "", *[f"- `{c}`: {words[c]}" for c in cols if c in words],
+               "- every column of summary.csv: `python -m bench list --columns`", ""]
+    (out / "details.md").write_text("\n".join(detail))
     path = out / "report.md"
-    path.write_text("\n".join(lines))
+    path.write_text("\n".join(short_report(summary, man, head, written, words)))
     return path
+
+
+#: report.md's per-problem table: (summary column, heading), each shown where a row of the problem has a value.
+SHORT_COLUMNS = [("gap_headline_pct", "gap to optimum (%)"), ("gap_p2_pct", "gap Σσ² (%)"),
+                 ("gap_p3_pct", "gap Σσ³ (%)"), ("gap_p2_muscles_only_pct", "muscles only, Σσ² (%)"),
+                 ("rms_error_deg_max", "tracking RMS, worst DOF (deg)"), ("active_mean", "active muscles"),
+                 ("emg_r_mean", "EMG r"), ("time_solve_s", "solve time (s)")]
+#: The figures of report.md, per problem (the others are in details.md).
+SHORT_FIGURES = ("cost_vs_runtime", "pinv_gap")
+
+
+def short_report(summary: pd.DataFrame, man: dict, head: list[str], written: list[str], words: dict) -> list[str]:
+    """report.md's lines: per problem, one row per method and backend that stands for it (the others, which
+    solve the same problem, in one line with their statuses), the columns with a value there, skipped cases
+    one line per reason, the figures of :data:`SHORT_FIGURES`."""
+    lines = ["# Benchmark report", "", *head,
+             "Every column of every case, EMG per channel and every figure: [details.md](details.md); "
+             "the numbers: `summary.csv` (`python -m bench list --columns` says what each column is).", ""]
+    used: set[str] = set()
+    for prob, g in summary.groupby("problem", sort=False):
+        ran = g[g["status"] != "skipped"]
+        models = (man.get("models") or {}).get(prob, {})
+        size = ", ".join(f"{len(models[k])} {w}" for k, w in (("muscles", "muscles"), ("dofs", "coordinates"))
+                         if models.get(k))
+        lines += [f"## {prob}" + (f" ({size})" if size else ""), ""]
+        shown = np.array([plots.plotted(s, b) for s, b in zip(ran["solver"], ran["backend"])], dtype=bool)
+        for _, idx in ran.groupby(["solver", "mode"], sort=False).indices.items():
+            if not shown[idx].any():  # the backend standing for the method did not run here: those that did
+                shown[idx] = True
+        primary = ran[shown]
+        if len(primary):
+            cols = []
+            for c, h in SHORT_COLUMNS:  # those with a value here, each unless it repeats one already shown
+                if c in primary and primary[c].notna().any() and not any(
+                        _same(primary[c], primary[k]) for k, _ in cols):
+                    cols.append((c, h))
+            used.update(c for c, _ in cols)
+            params = [c for c in primary.columns if c.startswith("param_") and primary[c].notna().any()]
+            table = pd.DataFrame({
+                "method": [f"{s} [{b}]" for s, b in zip(primary["solver"], primary["backend"])],
+                "mode": primary["mode"].to_numpy(),
+                **{c[len("param_"):]: primary[c].to_numpy() for c in params},  # a sweep's rows differ by these
+                "status (certified / frames)": [_status(r) for _, r in primary.iterrows()],
+                **{h: primary[c].to_numpy() for c, h in cols}})
+            lines += [_table(table), ""]
+        others = ran[~shown]
+        for (solver, mode), o in others.groupby(["solver", "mode"], sort=False):
+            statuses = ", ".join(f"{n} {st}" for st, n in o["status"].value_counts().items())
+            lines.append(f"- {solver} {mode}: {len(o)} other backend{'s' * (len(o) > 1)} "
+                         f"({', '.join(o['backend'])}), {statuses}{_agreement(o, primary, solver, mode)}")
+        skipped = g[g["status"] == "skipped"]
+        for reason, s in skipped.groupby(_reasons(skipped), sort=False):
+            names = ", ".join(f"{solver} {mode}" + (f" ({len(r)} backends)" if len(r) > 1
+                                                    else f" [{r['backend'].iloc[0]}]")
+                              for (solver, mode), r in s.groupby(["solver", "mode"], sort=False))
+            lines.append(f"- not run ({len(s)} case{'s' * (len(s) > 1)}): {names}: {reason}")
+        if len(others) or len(skipped):
+            lines.append("")
+        for stem in SHORT_FIGURES:
+            if f"{stem}_{prob}" in written:
+                lines += [f"![{stem} {prob}]({stem}_{prob}.png)", ""]
+    lines += ["## Columns", "", *[f"- {h} (`{c}`): {words[c]}" for c, h in SHORT_COLUMNS if c in used and c in words],
+              ""]
+    return lines
+
+
+def _reasons(skipped: pd.DataFrame) -> pd.Series:
+    """Each skipped row's reason with its own method's name taken out, so that methods skipped for one
+    reason share one line ("needs our CasADi model", "cannot honour lower bounds other than 0")."""
+    out = []
+    for _, r in skipped.iterrows():
+        text = str(r.get("message") or "")
+        for name in (f"{r['solver']}[{r['backend']}]", str(r["solver"])):
+            text = text.replace(f"{name}: ", "").replace(name, "the method")
+        out.append(text)
+    return pd.Series(out, index=skipped.index)
+
+
+def _same(a: pd.Series, b: pd.Series) -> bool:
+    """Whether two columns hold the same values on every row (to 1e-9 relative; empty cells alike)."""
+    x, y = a.to_numpy(dtype=float), b.to_numpy(dtype=float)
+    both = np.isnan(x) & np.isnan(y)
+    return bool(np.all(both | (np.abs(x - y) <= 1e-9 * np.maximum(1.0, np.abs(y)))))
+
+
+def _agreement(others: pd.DataFrame, primary: pd.DataFrame, solver: str, mode: str) -> str:
+    """How far the other backends' headline gaps are from the backend standing for the method."""
+    if "gap_headline_pct" not in others:
+        return ""
+    ref = primary[(primary["solver"] == solver) & (primary["mode"] == mode)]
+    if ref.empty or not np.isfinite(ref["gap_headline_pct"].iloc[0]):
+        return ""
+    apart = (others["gap_headline_pct"] - ref["gap_headline_pct"].iloc[0]).abs().max()
+    return (f"; their gap within {apart:.2g} percentage points of [{ref['backend'].iloc[0]}]'s"
+            if np.isfinite(apart) else "")
+
+
+def _status(row) -> str:
+    solved, frames = row.get("frames_solved"), row.get("frames")
+    if frames == frames and frames is not None and solved == solved and solved is not None:
+        return f"{row['status']} ({int(solved)}/{int(frames)})"
+    return str(row["status"])
 
 
 #: The rows of the README's "Results at a glance": (problem, method, backend, mode).

@@ -116,3 +116,38 @@ def test_the_results_table_is_computed_from_the_reference_run():
 
     summary = pd.read_csv(ROOT / "results" / "reference" / "summary.csv")
     assert glance_table(summary) in (ROOT / "README.md").read_text()
+
+
+def _run_figures():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("run_figures", ROOT / "scripts" / "run_figures.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_every_run_figure_in_the_pages_is_what_the_reference_runs_records_give():
+    """A number from a run (its time, its size, where SO's frames fail, CMC's instants, ...) is written by
+    scripts/run_figures.py from results/reference/'s records; a page that says otherwise is named."""
+    figures = _run_figures()
+    assert figures.disagreements() == []
+
+
+def test_every_run_figure_is_used_and_every_marked_span_is_a_figure():
+    figures = _run_figures()
+    used = {name for page in PAGES for name, _ in figures.spans(page.read_text())}
+    assert used == set(figures.FIGURES), (sorted(used - set(figures.FIGURES)), sorted(set(figures.FIGURES) - used))
+
+
+def test_a_page_that_disagrees_with_the_records_is_named(tmp_path, monkeypatch):
+    figures = _run_figures()
+    page = tmp_path / "page.md"
+    page.write_text("took <!-- run:reference_run -->a week<!-- /run -->\n")
+    monkeypatch.setattr(figures, "PAGES", [page])
+    monkeypatch.setattr(figures, "ROOT", tmp_path)
+    records = figures.Records()
+    (bad,) = figures.disagreements(records)
+    assert "page.md: run:reference_run says 'a week'" in bad and figures.reference_run(records) in bad
+    page.write_text(figures.rewrite(page.read_text(), records))
+    assert figures.disagreements(records) == []

@@ -96,7 +96,8 @@ def test_a_run_on_a_problem_with_emg_scores_every_row_against_it(tmp_path):
     assert main(["report", str(out), "--rescore", "--no-plots"]) == 0
     again = pd.read_csv(out / "summary.csv").iloc[0]
     assert json.loads(again["emg_by_channel"]) == per
-    assert "Measured activity (EMG), per channel" in (out / "report.md").read_text()
+    assert "Measured activity (EMG), per channel" in (out / "details.md").read_text()
+    assert "| EMG r |" in (out / "report.md").read_text()  # the short page: each row's mean r
 
 
 def _problem(tmp_path: Path, emg_text: str | None = None, map_text: str | None = None, extra: str = "") -> Path:

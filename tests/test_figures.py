@@ -134,5 +134,51 @@ def test_sweep_report_table_shows_the_parameters(tmp_path):
     cases = [Case.make("salute", "pinv", "numpy", "open_loop", {"pinv.Z": z}) for z in (10.0, 1000.0)]
     run_cases(cases, tmp_path, default_settings(), resume=False, write_stresses=False, progress=False)
     text = build(tmp_path, with_plots=False).read_text()
-    header = next(line for line in text.splitlines() if line.startswith("| problem"))
-    assert "param_pinv.Z" in header
+    header = next(line for line in text.splitlines() if line.startswith("| method"))
+    assert "pinv.Z" in header
+    rows = [line for line in text.splitlines() if line.startswith("| pinv [numpy]")]
+    assert len(rows) == 2 and {rows[0].split(" | ")[2], rows[1].split(" | ")[2]} == {"10", "1000"}
+    details = (tmp_path / "details.md").read_text()
+    assert "param_pinv.Z" in next(line for line in details.splitlines() if line.startswith("| problem"))
+
+
+def test_report_md_is_one_short_page_and_details_md_holds_every_column(tmp_path):
+    """report.md: per problem the backends standing for their methods in a table of the columns with a value
+    there (an all-empty column, as tracking error on open-loop rows, is left out), the other backends in one
+    line each saying how far their gap is from the first backend's, skipped cases one line per reason (the
+    method's own name taken out, so that methods skipped for one reason share it); details.md: every report
+    column of every case."""
+    import pandas as pd
+
+    cases = [Case("salute", "pinv", "numba", "open_loop"), Case("salute", "pinv", "numpy", "open_loop"),
+             Case("salute", "qp_bounded", "dual_newton", "open_loop"),
+             Case("salute", "qp_bounded", "daqp", "open_loop"), Case("salute", "qp_nonneg", "dual_newton", "open_loop")]
+    out = tmp_path / "o"
+    run_cases(cases, out, default_settings(), resume=False, write_stresses=False, progress=False)
+    summary = pd.read_csv(out / "summary.csv")
+    # two skipped rows for one reason (their messages name their own methods), as OpenSim-file problems give
+    for solver in ("dc_p2", "dc_p3"):
+        summary.loc[len(summary)] = {**summary.iloc[0].to_dict(), "solver": solver,
+                                     "case_id": f"salute/{solver}[trapezoidal]/trajectory", "backend": "trapezoidal",
+                                     "mode": "trajectory",
+                                     "status": "skipped", "message": f"{solver} in mode trajectory needs our model"}
+    summary.to_csv(out / "summary.csv", index=False)
+    from bench.harness.store import Store
+
+    for path in Store(out).files():  # the summary alone, so that the report reads the rows above
+        path.unlink()
+    text = build(out, with_plots=False).read_text()
+    table = [line for line in text.splitlines() if line.startswith("| ")]
+    header = table[0]
+    assert "tracking RMS" not in header  # open loop only: no value, no column
+    assert [line.split(" | ")[0] for line in table[1:]] == ["| pinv [numba]", "| qp_bounded [dual_newton]",
+                                                              "| qp_nonneg [dual_newton]"]
+    assert "gap to optimum (%)" in header and "gap Σσ² (%)" not in header  # the same numbers here: shown once
+    agree = [line for line in text.splitlines() if line.startswith("- qp_bounded open_loop: 1 other backend (daqp)")]
+    assert len(agree) == 1 and "percentage points of [dual_newton]'s" in agree[0]
+    skipped = [line for line in text.splitlines() if line.startswith("- not run")]
+    assert skipped == ["- not run (2 cases): dc_p2 trajectory [trapezoidal], dc_p3 trajectory [trapezoidal]: "
+                       "the method in mode trajectory needs our model"]
+    details = (out / "details.md").read_text()
+    assert "| problem | solver | backend | mode | status |" in details
+    assert sum(line.startswith("| salute |") for line in details.splitlines()) >= len(summary) - 2

@@ -66,7 +66,7 @@ def test_static_optimization_agrees_with_our_exact_qp(tmp_path, name, frames):
         extra = ["--external-loads", str(tmp_path / "hand_load.xml")]
     opensim_tool.run("so", *extra, "--model", str(tmp_path / "arm30.osim"), "--motion", str(tmp_path / "m.mot"),
                      "--out", str(tmp_path), "--tolerance", "1e-8", "--t0", str(t0), "--t1", str(t1))
-    _, labels, t, force = read_storage(tmp_path / "arm30_StaticOptimization_force.sto")
+    _, labels, t, force = read_storage(tmp_path / "model_StaticOptimization_force.sto")  # --name: model
     assert np.allclose(t, motion.t_s[frames])
     sigma_so = force[:, [labels.index(m) for m in model.data.muscle_names]] / model.data.pcsa_cm2
     fs = motion_frames(model, motion)
@@ -100,7 +100,7 @@ def test_cmc_runs_on_a_short_motion_and_tracks(tmp_path, salute):
                      "--t0", "0", "--t1", "0.12")
     run = json.loads((tmp_path / "cmc_run.json").read_text())
     assert run["success"]
-    _, labels, t, states = read_storage(tmp_path / "arm30_states.sto")
+    _, labels, t, states = read_storage(tmp_path / "model_states.sto")  # the tool named by --name (model)
     q = states[:, [next(i for i, lb in enumerate(labels) if lb.endswith(f"/{c}/value"))
                    for c in salute.model.data.coordinates]]
     from problems.arm.motions import salute_kinematics
@@ -150,7 +150,7 @@ def test_cmc_row_is_certified_on_the_model_it_ran_with_its_reserves_declared(tmp
     cert = certify_run(run)
     assert cert["passed"].all() and np.nanmax(cert["residual"]) < 1e-8
     assert np.isfinite(run.actuator_force).all()
-    dudt = next(tmp_path.glob("**/arm30_Kinematics_dudt.sto"))
+    dudt = next(tmp_path.glob("**/salute_Kinematics_dudt.sto"))  # CMC named after the problem
     header, labels, t, record = read_storage(dudt)
     at = np.searchsorted(t, run.faced.t_s)
     recorded = record[at][:, [labels.index(c) for c in run.faced.dofs]]

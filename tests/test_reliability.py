@@ -550,7 +550,8 @@ def test_ctrl_c_during_a_sweep_is_one_line_and_resume_goes_on(tmp_path):
         time.sleep(0.2)
     proc.send_signal(signal.SIGINT)
     err = proc.communicate(timeout=120)[1]
-    lines = [line for line in err.replace("\r", "\n").splitlines() if line.strip() and not line.startswith("cases")]
+    lines = [line for line in err.replace("\r", "\n").splitlines()
+             if line.strip() and not line.startswith(("cases", "estimate:"))]  # the bar and the run's estimate
     if proc.returncode == 0:
         pytest.skip("the sweep finished before the signal reached it (a fast machine)")
     assert proc.returncode == 130, err
@@ -579,7 +580,7 @@ def test_a_full_disk_is_one_line_and_resume_goes_on(tmp_path):
         proc = subprocess.run([sys.executable, "-m", "bench", "sweep", str(spec), "--jobs", "1", "--out",
                                str(small / "o")], capture_output=True, text=True)
         lines = [line for line in proc.stderr.replace("\r", "\n").splitlines()
-                 if line.strip() and not line.startswith("cases")]
+                 if line.strip() and not line.startswith(("cases", "estimate:"))]
         if proc.returncode == 0:
             pytest.skip("the sweep fitted in 400 kB")
         assert "Traceback" not in proc.stderr and len(lines) == 1, lines

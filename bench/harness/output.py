@@ -63,6 +63,21 @@ def write_manifest(out: Path, data: dict) -> None:
     os.replace(tmp, path)
 
 
+def record_command(out: Path, wall_s: float) -> None:
+    """The finished command's wall time (cases, compiles, report and plots: what a user waits) and the size of
+    what the run folder holds, into its manifest: the records the docs' run figures are generated from."""
+    out = Path(out)
+    man = read_manifest(out)
+    sizes = {"cases": 0, "opensim": 0, "other": 0}
+    for path in out.rglob("*"):
+        if path.is_file() and not path.is_symlink():
+            top = path.relative_to(out).parts[0]
+            sizes[top if top in ("cases", "opensim") else "other"] += path.stat().st_size
+    man["command_wall_s"] = round(float(wall_s), 1)
+    man["output_bytes"] = {**sizes, "total": sum(sizes.values())}
+    write_manifest(out, man)
+
+
 def read_manifest(out: Path, required: bool = False) -> dict:
     """The run's manifest; a missing one is {} (or an error when ``required``), a damaged one
     is an error naming the file."""
@@ -79,7 +94,7 @@ def read_manifest(out: Path, required: bool = False) -> dict:
 
 #: The manifest's entries that readers use, and the JSON type each must have.
 MANIFEST_SHAPE = {"cases": list, "dofs": list, "muscles": list, "models": dict, "pcsa_cm2": dict,
-                  "settings": dict, "history": list, "packages": dict}
+                  "settings": dict, "history": list, "packages": dict, "compile_s": dict, "output_bytes": dict}
 
 
 def check_manifest_shape(path: Path, data: dict) -> None:
@@ -102,7 +117,7 @@ def check_manifest_shape(path: Path, data: dict) -> None:
 
 #: What each entry of a run folder must be, where it exists.
 RUN_FOLDER_ENTRIES = {"manifest.json": "file", "summary.csv": "file", "frames.csv": "file", "report.md": "file",
-                      "emg.csv": "file", "cases": "folder", "sto": "folder", "opensim": "folder"}
+                      "details.md": "file", "emg.csv": "file", "cases": "folder", "sto": "folder", "opensim": "folder"}
 
 
 def check_run_folder(out: Path) -> None:

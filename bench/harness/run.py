@@ -15,7 +15,7 @@ from pathlib import Path
 import pandas as pd
 from tqdm import tqdm
 
-from bench.harness import output
+from bench.harness import estimate, output
 from bench.harness.cases import Case
 from bench.harness.execute import Job, Outcome, key_row, one_case
 from bench.harness.metrics import summary_columns
@@ -45,6 +45,7 @@ def _run_locked(cases, out: Path, settings: Settings, resume, write_stresses, pr
                 csv: bool = False) -> pd.DataFrame:
     from problems.registry import model_names
 
+    started = time.perf_counter()
     files = settings.problem_files
     models = {p: model_names(p, files) for p in dict.fromkeys(c.problem for c in cases)}
     dofs = {p: m["dofs"] for p, m in models.items()}
@@ -82,7 +83,6 @@ def _run_locked(cases, out: Path, settings: Settings, resume, write_stresses, pr
         store.write(case, row, outcome.frames, outcome.run_meta)
         rows.append(row)
 
-    _compile_first(cases, progress)
     pending = []
     for case in cases:
         try:
@@ -93,21 +93,61 @@ def _run_locked(cases, out: Path, settings: Settings, resume, write_stresses, pr
             continue
         if not (resume and store.done(case, fingerprint)):
             pending.append((case, fingerprint))
-    if engine is not None:
-        for case, fingerprint, outcome, wall_s in engine.run(pending, settings, out, write_stresses, dofs,
-                                                              muscles, progress):
-            keep(case, fingerprint, outcome, wall_s)
-    else:
-        problems: dict = {}
-        bar = tqdm(pending, desc="cases", disable=not progress, file=sys.stderr)
-        with CaseRunner() as runner:
-            for case, fingerprint in bar:
-                bar.set_postfix_str(case.id)
-                t0 = time.perf_counter()
-                job = Job(case, settings, out, write_stresses, tuple(dofs[case.problem]), tuple(muscles[case.problem]))
-                keep(case, fingerprint, one_case(job, problems, runner, in_process), time.perf_counter() - t0)
+    needed = _kernels_needed(cases)
+    guess = estimate.estimate([(c.id, f) for c, f in pending]) if pending else None
+    if guess is not None:
+        compiles_s = estimate.compile_estimate(needed, [c.id for c, _ in pending])
+        man["estimate_s"] = round(guess.total_s + compiles_s, 1)  # kept: the estimate against what it took
+        if progress:
+            print(guess.describe(compiles_s), file=sys.stderr, flush=True)
+    man["compile_s"] = _compile_first(needed, progress)
+    timed: dict[str, dict] = {}
+
+    def learn(case, row, wall_s) -> None:
+        kept = estimate.case_time({**row, "wall_s": wall_s})
+        if kept is not None:
+            timed[estimate.key(case.id, row.get("settings_fingerprint", ""))] = kept
+        if guess is not None:
+            guess.finished(case.id, wall_s)
+
+    def running(case) -> str:
+        """The bar's postfix: the time left by the estimate as learnt so far, and the case running."""
+        return case.id if guess is None else f"~{estimate.duration(guess.remaining_s())} left; {case.id}"
+
+    try:
+        if engine is not None:
+            bar = _bar(len(pending), progress)
+            for case, fingerprint, outcome, wall_s in engine.run(pending, settings, out, write_stresses, dofs,
+                                                                  muscles, False):  # the bar is ours
+                keep(case, fingerprint, outcome, wall_s)
+                learn(case, outcome.row, wall_s)
+                bar.set_postfix_str(running(case) + " done", refresh=False)  # in parallel: the last to finish
+                bar.update(1)
+            bar.close()
+        else:
+            problems: dict = {}
+            bar = _bar(len(pending), progress)
+            with CaseRunner(log=lambda line: bar.write(line, file=sys.stderr)) as runner:
+                for case, fingerprint in pending:
+                    bar.set_postfix_str(running(case))
+                    t0 = time.perf_counter()
+                    job = Job(case, settings, out, write_stresses, tuple(dofs[case.problem]),
+                              tuple(muscles[case.problem]))
+                    outcome = one_case(job, problems, runner, in_process)
+                    wall_s = time.perf_counter() - t0
+                    keep(case, fingerprint, outcome, wall_s)
+                    learn(case, outcome.row, wall_s)
+                    bar.update(1)
+            bar.close()
+    finally:  # what was timed is kept, an interrupted run's too
+        estimate.record(timed | {f"compile:{k}": {"wall_s": 0.0, "compile_s": round(v, 1)}
+                                 for k, v in man["compile_s"].items()})
     export_tables(store, summary_columns(man["dofs"]), ids, csv)
     output.archive_opensim(out, [case for case, _ in pending])
+    # how long this command took, set-up (compiles) and archives included: what report.md and the docs quote
+    man["wall_time_s"] = round(time.perf_counter() - started, 1)
+    man["cases_run"] = len(pending)
+    output.write_manifest(out, man)
     return pd.DataFrame(rows)
 
 
@@ -154,12 +194,28 @@ def emg_table(summary: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def _compile_first(cases, progress: bool) -> None:
-    """On a new machine, compile the numba kernels here, announced and timed, before any case
-    (and its progress bar's estimate) starts; the case processes then load them from the cache."""
-    from solvers.kernels.precompile import compile_kernels
-
+def _kernels_needed(cases) -> tuple[str, ...]:
     needed = ["solvers.kernels.dual_newton_compiled"]  # scoring's exact optimum, for every case
     if any(c.solver == "pinv" and c.backend == "numba" for c in cases):
         needed.append("solvers.kernels.pinv_compiled")
-    compile_kernels(tuple(needed), log=lambda msg: print(msg, file=sys.stderr, flush=True))
+    return tuple(needed)
+
+
+def _compile_first(needed: tuple[str, ...], progress: bool) -> dict[str, float]:
+    """On a new machine, compile the numba kernels here, announced and timed, before any case
+    (and its progress bar's estimate) starts; the case processes then load them from the cache.
+    Returns each compile's time (s)."""
+    from solvers.kernels.precompile import compile_kernels
+
+    def say(msg: str) -> None:
+        if progress:
+            print(msg, file=sys.stderr, flush=True)
+
+    return compile_kernels(needed, log=say)
+
+
+def _bar(total: int, progress: bool):
+    """The cases' progress bar: cases done, time so far and, in its postfix, the estimate of the time left
+    (``bench.harness.estimate``) and the case running."""
+    return tqdm(total=total, desc="cases", disable=not progress, file=sys.stderr, dynamic_ncols=True,
+                bar_format="{desc}: {percentage:3.0f}%|{bar}| {n_fmt}/{total_fmt} [{elapsed}]{postfix}")

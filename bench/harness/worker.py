@@ -61,6 +61,7 @@ def _serve(conn, path: list[str], modules: list[str]) -> None:
     for name in modules:
         registry.register_module(name)
     conn.send(("ready",))
+    sys.stderr = lines = _Lines(conn, sys.stderr)
     problems: dict = {}
     while True:
         job = conn.recv()
@@ -70,9 +71,52 @@ def _serve(conn, path: list[str], modules: list[str]) -> None:
         try:
             result = run_case(case, settings, problems, Path(workdir))
         except Exception as exc:  # sent back whole; the harness writes the row
-            conn.send(("error", type(exc).__name__, str(exc), traceback.format_exc()))
+            lines.flush()
+            lines.send(("error", type(exc).__name__, str(exc), traceback.format_exc()))
         else:
-            conn.send(("ok", result))
+            lines.flush()
+            lines.send(("ok", result))
+
+
+class _Lines:
+    """The worker's ``sys.stderr``: each whole line sent to the harness as ("log", line), so that it is
+    written above the progress bar, not through it (the original stream where the pipe is gone)."""
+
+    def __init__(self, conn, fallback):
+        import threading
+
+        self.conn, self.fallback, self.buffer = conn, fallback, ""
+        self.lock = threading.RLock()  # a thread's warning never lands inside a reply being sent
+
+    def send(self, message) -> None:
+        with self.lock:
+            self.conn.send(message)
+
+    def write(self, text: str) -> int:
+        with self.lock:
+            self.buffer += text
+            *lines, self.buffer = self.buffer.split("\n")
+            for line in lines:
+                self._send(line)
+        return len(text)
+
+    def _send(self, line: str) -> None:
+        try:
+            self.send(("log", line))
+        except (OSError, ValueError):
+            self.fallback.write(line + "\n")
+
+    def flush(self) -> None:
+        with self.lock:
+            if self.buffer:
+                self._send(self.buffer)
+                self.buffer = ""
+
+    def isatty(self) -> bool:
+        return False
+
+    def fileno(self) -> int:
+        return self.fallback.fileno()
 
 
 def _signal_name(code: int | None) -> str:
@@ -87,11 +131,14 @@ def _signal_name(code: int | None) -> str:
 
 
 class CaseRunner:
-    """One worker process, reused across cases until a case times out or kills it."""
+    """One worker process, reused across cases until a case times out or kills it.  What the worker
+    writes to ``sys.stderr`` (a compile's announcement, a warning) comes back line by line and is given to
+    ``log`` (the harness writes it above its progress bar); default: this process's stderr."""
 
-    def __init__(self):
+    def __init__(self, log=None):
         self._proc = None
         self._conn = None
+        self.log = log or (lambda line: print(line, file=sys.stderr, flush=True))
 
     def _start(self) -> None:
         from solvers.registry import extra_modules
@@ -132,16 +179,20 @@ class CaseRunner:
             self._start()
         t_end = time.monotonic() + limit_s
         self._conn.send((case, settings, str(workdir)))
-        if not self._conn.poll(max(0.0, t_end - time.monotonic())):
-            self.stop(kill=True)
-            raise CaseTimeout()
-        try:
-            reply = self._conn.recv()
-        except (EOFError, ConnectionError):
-            self._proc.join(5)
-            code = self._proc.exitcode
-            self.stop(kill=True)
-            raise WorkerDied(f"the case's worker process died ({_signal_name(code)})") from None
+        while True:
+            if not self._conn.poll(max(0.0, t_end - time.monotonic())):
+                self.stop(kill=True)
+                raise CaseTimeout()
+            try:
+                reply = self._conn.recv()
+            except (EOFError, ConnectionError):
+                self._proc.join(5)
+                code = self._proc.exitcode
+                self.stop(kill=True)
+                raise WorkerDied(f"the case's worker process died ({_signal_name(code)})") from None
+            if reply[0] != "log":
+                break
+            self.log(reply[1])
         kind = reply[0]
         if kind == "ok":
             return reply[1]

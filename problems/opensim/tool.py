@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -154,7 +155,7 @@ _TOOL_COMMON = """<model_file>{model}</model_file><replace_force_set>false</repl
 """
 
 SO_SETUP = """<?xml version="1.0" encoding="UTF-8" ?>
-<OpenSimDocument Version="40000"><AnalyzeTool name="arm30">
+<OpenSimDocument Version="40000"><AnalyzeTool name="{name}">
 """ + _TOOL_COMMON + """<solve_for_equilibrium_for_auxiliary_states>false</solve_for_equilibrium_for_auxiliary_states>
 <AnalysisSet name="Analyses"><objects><StaticOptimization name="StaticOptimization">
 <on>true</on><start_time>{t0}</start_time><end_time>{t1}</end_time><step_interval>{step}</step_interval>
@@ -173,7 +174,8 @@ SO_SETUP = """<?xml version="1.0" encoding="UTF-8" ?>
 
 def static_optimization(model_path: Path, motion_path: Path, out_dir: Path, physiology: bool,
                         tolerance: float, t0: float, t1: float, external_loads: Path | None = None,
-                        lowpass_hz: float | None = None, actuators: Path | None = None, step: int = 1) -> dict:
+                        lowpass_hz: float | None = None, actuators: Path | None = None, step: int = 1,
+                        name: str = "model") -> dict:
     """OpenSim's Static Optimization (AnalyzeTool + StaticOptimization, exponent 2; the
     coordinates low-passed at ``lowpass_hz`` or, by default, not filtered) on a model and
     motion (plus the actuators of a ForceSet file, e.g. reserves), from a setup file written to
@@ -190,7 +192,8 @@ def static_optimization(model_path: Path, motion_path: Path, out_dir: Path, phys
     # a model with coupler constraints: SO on a copy whose dependent columns follow them
     motion_path = consistent_motion(model_path, motion_path, out_dir / "motion_consistent.sto")
     setup = out_dir / "so_setup.xml"
-    setup.write_text(SO_SETUP.format(model=model_path.resolve(), out=out_dir.resolve(), t0=t0, t1=t1,
+    name = file_stem(name)
+    setup.write_text(SO_SETUP.format(name=name, model=model_path.resolve(), out=out_dir.resolve(), t0=t0, t1=t1,
                                      force_set=_force_set(actuators),
                                      physiology="true" if physiology else "false",
                                      tolerance=tolerance, motion=motion_path.resolve(),
@@ -200,8 +203,8 @@ def static_optimization(model_path: Path, motion_path: Path, out_dir: Path, phys
     start = time.perf_counter()
     tool.run()
     return {"wall_s": time.perf_counter() - start, "setup_file": str(setup), "motion_file": str(motion_path),
-            "activation_file": str(out_dir / "arm30_StaticOptimization_activation.sto"),
-            "force_file": str(out_dir / "arm30_StaticOptimization_force.sto")}
+            "activation_file": str(out_dir / f"{name}_StaticOptimization_activation.sto"),
+            "force_file": str(out_dir / f"{name}_StaticOptimization_force.sto")}
 
 
 def _solve_inverse(name: str, processor, table, out_dir: Path, t0: float, t1: float, mesh_interval_s: float,
@@ -237,7 +240,8 @@ def _solve_inverse(name: str, processor, table, out_dir: Path, t0: float, t1: fl
 
 
 def moco_inverse(model_path: Path, motion_path: Path, out_dir: Path, mesh_interval_s: float,
-                 t0: float, t1: float, tolerance: float, external_loads: Path | None = None) -> dict:
+                 t0: float, t1: float, tolerance: float, external_loads: Path | None = None,
+                 name: str = "model") -> dict:
     """OpenSim MocoInverse on our model (muscles replaced by DeGrooteFregly2016, rigid tendons,
     no passive fibre force, reserves of 1 N m on each coordinate); writes the solution .sto."""
 
@@ -252,7 +256,7 @@ def moco_inverse(model_path: Path, motion_path: Path, out_dir: Path, mesh_interv
     processor.append(osim.ModOpIgnoreTendonCompliance())
     processor.append(osim.ModOpIgnorePassiveFiberForcesDGF())
     processor.append(osim.ModOpAddReserves(1.0))
-    inverse, solution, wall, success, path = _solve_inverse("arm30_moco_inverse", processor,
+    inverse, solution, wall, success, path = _solve_inverse(f"{file_stem(name)}_moco_inverse", processor,
                                                             osim.TableProcessor(str(motion_path)), out_dir, t0,
                                                             t1, mesh_interval_s, tolerance)
     sol = solution.getMocoSolution()
@@ -261,10 +265,72 @@ def moco_inverse(model_path: Path, motion_path: Path, out_dir: Path, mesh_interv
             "solution_file": str(path)}
 
 
+def weld_locked(model) -> list[str]:
+    """Each joint whose coordinates are all locked replaced by a WeldJoint holding its child where the lock
+    holds it (in the default state: the locked values), as Moco's own message suggests (Moco does not support
+    locked coordinates); returns the welded joints' coordinates.  A joint with a locked coordinate beside a
+    free one cannot be welded: an InputError naming it.  The poses are taken from ground transforms, so the
+    weld is exact whatever the joint's kind (a CustomJoint's translations as functions of its angle too)."""
+    from problems.opensim.builder import InputError
+
+    state = model.initSystem()
+    model.realizePosition(state)
+    coords = model.getCoordinateSet()
+    by_joint: dict[str, list[str]] = {}
+    for i in range(coords.getSize()):
+        c = coords.get(i)
+        if c.get_locked():
+            by_joint.setdefault(c.getJoint().getName(), []).append(c.getName())
+    plan = []
+    for name, locked in by_joint.items():
+        joint = model.getJointSet().get(name)
+        if joint.numCoordinates() != len(locked):
+            free = [joint.get_coordinates(k).getName() for k in range(joint.numCoordinates())
+                    if joint.get_coordinates(k).getName() not in locked]
+            raise InputError(f"MocoInverse: joint '{name}' has the locked coordinate(s) {', '.join(locked)} beside "
+                             f"the free {', '.join(free)}; Moco supports no locked coordinate and only a joint "
+                             "whose coordinates are all locked can be welded: unlock it, or make it a joint of its own")
+        child = joint.getChildFrame()
+        parent_body, child_body = joint.getParentFrame().findBaseFrame(), child.findBaseFrame()
+        at = _pose(child.getTransformInGround(state))
+        in_parent = _relative(_pose(parent_body.getTransformInGround(state)), at)
+        in_child = _relative(_pose(child_body.getTransformInGround(state)), at)
+        plan.append((name, parent_body.getAbsolutePathString(), in_parent,
+                     child_body.getAbsolutePathString(), in_child))
+    import opensim as osim
+
+    for name, parent_path, (p_loc, p_xyz), child_path, (c_loc, c_xyz) in plan:
+        model.updJointSet().remove(model.getJointSet().getIndex(name))
+        parent = osim.PhysicalFrame.safeDownCast(model.getComponent(parent_path))
+        child = osim.PhysicalFrame.safeDownCast(model.getComponent(child_path))
+        model.addJoint(osim.WeldJoint(name, parent, osim.Vec3(*p_loc), osim.Vec3(*p_xyz), child, osim.Vec3(*c_loc),
+                                      osim.Vec3(*c_xyz)))
+    if plan:
+        model.finalizeConnections()
+    return [c for name, _, _, _, _ in plan for c in by_joint[name]]
+
+
+def _pose(transform) -> tuple[np.ndarray, np.ndarray]:
+    """(R, p) of a SimTK Transform, as numpy."""
+    rot, pos = transform.R(), transform.p()
+    return (np.array([[rot.get(i, k) for k in range(3)] for i in range(3)]), np.array([pos.get(i) for i in range(3)]))
+
+
+def _relative(base, frame) -> tuple[list[float], list[float]]:
+    """``frame`` in ``base`` (both in ground): its location and body-fixed X-Y-Z angles, as a joint's offset
+    frame is given."""
+    (rb, pb), (rf, pf) = base, frame
+    rot, loc = rb.T @ rf, rb.T @ (pf - pb)
+    xyz = [np.arctan2(-rot[1, 2], rot[2, 2]), np.arcsin(np.clip(rot[0, 2], -1.0, 1.0)),
+           np.arctan2(-rot[0, 1], rot[0, 0])]
+    return [float(v) for v in loc], [float(v) for v in xyz]
+
+
 def moco_inverse_on_files(model_path: Path, motion_path: Path, out_dir: Path, t0: float, t1: float,
                           mesh_interval_s: float, tolerance: float, constraint_tolerance: float,
                           external_loads: Path | None = None, actuators: Path | None = None,
-                          lowpass_hz: float | None = None, reserves_Nm: float = 0.0, passive: bool = False) -> dict:
+                          lowpass_hz: float | None = None, reserves_Nm: float = 0.0, passive: bool = False,
+                          name: str = "model") -> dict:
     """MocoInverse on the user's own files: the model with its actuator file's actuators, processed as
     Moco requires (DeGrooteFregly2016 muscles, tendon compliance off, passive fibre force off unless
     ``passive``; reserves of ``reserves_Nm`` only when asked), the motion (its consistent copy where the
@@ -283,6 +349,7 @@ def moco_inverse_on_files(model_path: Path, motion_path: Path, out_dir: Path, t0
     if actuators is not None:
         _add_actuators(model, Path(actuators))
     model.finalizeConnections()
+    welded = weld_locked(model)  # Moco supports no locked coordinate
     processor = osim.ModelProcessor(model)
     processor.append(osim.ModOpReplaceMusclesWithDeGrooteFregly2016())
     processor.append(osim.ModOpIgnoreTendonCompliance())
@@ -308,7 +375,7 @@ def moco_inverse_on_files(model_path: Path, motion_path: Path, out_dir: Path, t0
     # times as files print them: a window edge within 1e-6 s of the data's is the data's
     t0 = max(t0, float(span[0])) if t0 > span[0] - 1e-6 else t0
     t1 = min(t1, float(span[-1])) if t1 < span[-1] + 1e-6 else t1
-    inverse, solution, wall, success, path = _solve_inverse("moco_inverse", used, table, out_dir, t0, t1,
+    inverse, solution, wall, success, path = _solve_inverse(f"{file_stem(name)}_moco_inverse", used, table, out_dir, t0, t1,
                                                             mesh_interval_s, tolerance, constraint_tolerance)
     sol = solution.getMocoSolution()
     # Moco's own forces along the solution: each muscle's tendon force, each actuator's actuation
@@ -331,13 +398,13 @@ def moco_inverse_on_files(model_path: Path, motion_path: Path, out_dir: Path, t0
             "iterations": int(sol.getNumIterations()), "objective": float(sol.getObjective()),
             "solution_file": str(path), "forces_file": str(out_dir / "moco_forces.sto"),
             "processed_model": str(out_dir / "processed.osim"),
-            "kinematics_file": str(out_dir / "kinematics.npz")}
+            "kinematics_file": str(out_dir / "kinematics.npz"), "welded": welded}
 
 
 
 
 CMC_SETUP = """<?xml version="1.0" encoding="UTF-8" ?>
-<OpenSimDocument Version="40000"><CMCTool name="arm30">
+<OpenSimDocument Version="40000"><CMCTool name="{name}">
 """ + _TOOL_COMMON + """<solve_for_equilibrium_for_auxiliary_states>true</solve_for_equilibrium_for_auxiliary_states>
 <maximum_number_of_integrator_steps>30000</maximum_number_of_integrator_steps>
 <maximum_integrator_step_size>1</maximum_integrator_step_size>
@@ -362,7 +429,7 @@ CMC_TASK = ("<CMC_Joint name=\"{c}\"><on>true</on><wrt_body>-1</wrt_body><expres
 
 def computed_muscle_control(model_path: Path, motion_path: Path, out_dir: Path, coordinates: list[str],
                             kp: float, kv: float, window_s: float, t0: float, t1: float,
-                            external_loads: Path | None = None) -> dict:
+                            external_loads: Path | None = None, name: str = "model") -> dict:
     """OpenSim CMC on our exported model (its muscles as ``settings.opensim.cmc_muscles``
     chose them: rigid-tendon DeGrooteFregly2016 by default) tracking the motion: joint tasks with
     gains ``kp``, ``kv`` (the same law as our tracking loop), fast target, IPOPT."""
@@ -378,7 +445,8 @@ def computed_muscle_control(model_path: Path, motion_path: Path, out_dir: Path, 
                      + "".join(CMC_TASK.format(c=c, kp=kp, kv=kv) for c in coordinates)
                      + "</objects><groups /></CMC_TaskSet></OpenSimDocument>\n")
     setup = out_dir / "cmc_setup.xml"
-    setup.write_text(CMC_SETUP.format(model=model_path.resolve(), out=out_dir.resolve(), t0=t0, t1=t1,
+    name = file_stem(name)
+    setup.write_text(CMC_SETUP.format(name=name, model=model_path.resolve(), out=out_dir.resolve(), t0=t0, t1=t1,
                                       force_set=_force_set(None),
                                       motion=motion_path.resolve(), tasks=tasks.resolve(), window=window_s,
                                       external=_external(external_loads)))
@@ -386,8 +454,8 @@ def computed_muscle_control(model_path: Path, motion_path: Path, out_dir: Path, 
     start = time.perf_counter()
     ok = bool(tool.run())
     return {"wall_s": time.perf_counter() - start, "success": ok,
-            "states_file": str(out_dir / "arm30_states.sto"),
-            "force_file": str(out_dir / "arm30_Actuation_force.sto")}
+            "states_file": str(out_dir / f"{name}_states.sto"),
+            "force_file": str(out_dir / f"{name}_Actuation_force.sto")}
 
 
 def spline_kinematics(model_path: Path, motion_path: Path, times: np.ndarray) -> dict[str, np.ndarray]:
@@ -479,7 +547,13 @@ def _tool_parser(sub, name: str):
     p.add_argument("--t0", type=float, required=True)
     p.add_argument("--t1", type=float, required=True)
     p.add_argument("--external-loads", type=Path, default=None, help="ExternalLoads .xml (the hand load)")
+    p.add_argument("--name", default="model", help="the tool's name: its result files are <name>_*.sto")
     return p
+
+
+def file_stem(name: str) -> str:
+    """A problem's name as the start of OpenSim's result file names (letters, digits, _ . - only)."""
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", str(name)) or "model"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -573,21 +647,28 @@ def main(argv: list[str] | None = None) -> int:
     elif args.cmd == "cmc":
         res = computed_muscle_control(Path(args.model), Path(args.motion), Path(args.out),
                                       args.coordinates.split(","), args.kp, args.kv, args.window,
-                                      args.t0, args.t1, args.external_loads)
+                                      args.t0, args.t1, args.external_loads, name=args.name)
         (Path(args.out) / "cmc_run.json").write_text(json.dumps(res))
     elif args.cmd == "moco_files":
-        res = moco_inverse_on_files(Path(args.model), Path(args.motion), Path(args.out), args.t0, args.t1,
-                                    args.mesh, args.tolerance, args.constraint_tolerance, args.external_loads,
-                                    args.actuators, args.lowpass_hz, args.reserves_nm, bool(args.passive))
+        from problems.opensim.builder import InputError
+
+        try:
+            res = moco_inverse_on_files(Path(args.model), Path(args.motion), Path(args.out), args.t0, args.t1,
+                                        args.mesh, args.tolerance, args.constraint_tolerance, args.external_loads,
+                                        args.actuators, args.lowpass_hz, args.reserves_nm, bool(args.passive),
+                                        name=args.name)
+        except InputError as exc:
+            print(exc, file=sys.stderr)
+            return INPUT_ERROR
         (Path(args.out) / "moco_run.json").write_text(json.dumps(res))
     elif args.cmd == "moco":
         res = moco_inverse(Path(args.model), Path(args.motion), Path(args.out), args.mesh, args.t0,
-                           args.t1, args.tolerance, args.external_loads)
+                           args.t1, args.tolerance, args.external_loads, name=args.name)
         (Path(args.out) / "moco_run.json").write_text(json.dumps(res))
     elif args.cmd == "so":
         res = static_optimization(Path(args.model), Path(args.motion), Path(args.out),
                                   bool(args.physiology), args.tolerance, args.t0, args.t1,
-                                  args.external_loads, args.lowpass_hz, args.actuators, args.step)
+                                  args.external_loads, args.lowpass_hz, args.actuators, args.step, name=args.name)
         (Path(args.out) / "so_run.json").write_text(json.dumps(res))
     elif args.cmd == "reference":
         res = reference_geometry(Path(args.reference_dir), np.load(args.postures),

@@ -53,7 +53,7 @@ class OpenSimCMC(OpenSimMethod):
         opensim_tool.run("cmc", *extra, "--model", str(work / "arm30.osim"), "--motion", str(work / "motion.mot"),
                          "--out", str(work), "--coordinates", ",".join(data.coordinates),
                          "--kp", str(tr.omega_rad_s ** 2), "--kv", str(2 * tr.omega_rad_s),
-                         "--t0", str(motion.t_s[0]), "--t1", str(t_end))
+                         "--t0", str(motion.t_s[0]), "--t1", str(t_end), "--name", problem.name)
         run = json.loads((work / "cmc_run.json").read_text())
         if not (run["success"] and Path(run["force_file"]).exists()):
             return self._failed(problem, work, run, setup_s)

@@ -53,7 +53,7 @@ class MocoInverse(OpenSimMethod):
         work, setup_s, extra = self.prepare(self.name, problem, backend, workdir, "muscles")
         loads = extra[1] if extra else None
         run = self._solve(str(work / "arm30.osim"), str(work / "motion.mot"), float(motion.t_s[0]),
-                          float(motion.t_s[-1]), None, loads, None, 1.0, settings, work)
+                          float(motion.t_s[-1]), None, loads, None, 1.0, settings, work, problem.name)
         return replace(run, answer=replace(run.answer, time_setup_s=run.answer.time_setup_s + setup_s))
 
     def _run_on_files(self, problem, backend: str, settings, workdir: Path) -> Run:
@@ -63,10 +63,10 @@ class MocoInverse(OpenSimMethod):
         work = self.work_folder(workdir)
         return self._solve(source.model, source.motion, float(fs.t_s[0]), float(fs.t_s[-1]), source.lowpass_hz,
                            source.external_loads, source.actuators, float(settings.opensim.moco_reserves_Nm),
-                           settings, work)
+                           settings, work, problem.name)
 
     def _solve(self, model: str, motion: str, t0: float, t1: float, lowpass_hz, external_loads, actuators,
-               reserves_Nm: float, settings, work: Path) -> Run:
+               reserves_Nm: float, settings, work: Path, name: str = "model") -> Run:
         """MocoInverse on a model and motion; certified on frames built from the model Moco used (its
         processed model: DeGrooteFregly2016 muscles, rigid tendon; its reserves declared actuators) at
         its mesh times on the kinematics it prescribed, with its own tendon forces and actuations.
@@ -80,7 +80,7 @@ class MocoInverse(OpenSimMethod):
                 f"--t0={t0!r}", f"--t1={t1!r}",
                 "--mesh", repr(opts.moco_mesh_interval_s), "--tolerance", repr(opts.moco_tolerance),
                 "--constraint-tolerance", repr(opts.moco_constraint_tolerance),
-                "--reserves-nm", repr(float(reserves_Nm))]
+                "--reserves-nm", repr(float(reserves_Nm)), "--name", name]
         if lowpass_hz is not None:
             args += ["--lowpass-hz", repr(lowpass_hz)]
         for flag, path in (("--external-loads", external_loads), ("--actuators", actuators)):
@@ -135,9 +135,17 @@ class MocoInverse(OpenSimMethod):
                         time_frame_s=np.full(n, run["wall_s"] / max(n - 1, 1)), time_setup_s=setup_s,
                         time_solve_s=run["wall_s"], converged=bool(run["success"]),
                         message=(f"Moco on the processed model {run['processed_model']}" if run["success"]
-                                 else f"Moco: {run['status']}"),
+                                 else f"Moco: {run['status']}") + _welded(run.get("welded") or []),
                         extras={"ipopt_status": run["status"], "mesh_intervals": n - 1})
         return Run(faced=replace(frames.problems(), t_s=t_mesh), answer=answer)
+
+
+def _welded(coordinates: list[str]) -> str:
+    """What the row says about the joints welded for Moco (their coordinates were locked)."""
+    if not coordinates:
+        return ""
+    return (f"; the locked coordinates {', '.join(coordinates)} held by welds (Moco supports no locked coordinate; "
+            "their joints are WeldJoints at the locked values in its model)")
 
 
 METHODS = [MocoInverse()]

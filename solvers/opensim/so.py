@@ -61,7 +61,7 @@ class OpenSimSO(OpenSimMethod):
         work, setup_s, extra = self.prepare(self.name, problem, backend, workdir,
                                             "muscles" if physiology else "path_actuators")
         opensim_tool.run("so", *extra, "--model", str(work / "arm30.osim"), "--motion", str(work / "motion.mot"),
-                         "--out", str(work), "--physiology", str(int(physiology)),
+                         "--out", str(work), "--name", problem.name, "--physiology", str(int(physiology)),
                          "--tolerance", str(opts.so_tolerance),
                          "--t0", str(motion.t_s[0]), "--t1", str(motion.t_s[-1]))
         run = json.loads((work / "so_run.json").read_text())
@@ -84,7 +84,7 @@ class OpenSimSO(OpenSimMethod):
             raise RuntimeError(NOT_INSTALLED)
         source, fs = problem.source, problem.frames()
         work = self.work_folder(workdir)
-        args = ["so", "--model", source.model, "--motion", source.motion, "--out", str(work),
+        args = ["so", "--model", source.model, "--motion", source.motion, "--out", str(work), "--name", problem.name,
                 "--physiology", str(int(source.physiology)),
                 "--tolerance", str(settings.opensim.so_tolerance),
                 f"--t0={float(fs.t_s[0])!r}", f"--t1={float(fs.t_s[-1])!r}"]  # "=": a time may be negative

@@ -1,0 +1,201 @@
+"""How long a run will take, said before it starts, and an ETA that moves only by what it learns.
+
+Every case's wall time is recorded on this machine (``case-times.json`` in the suite's cache folder,
+``problems.cache.cache_dir``), without the compile time a collocation row reports (``compile_s``), which
+is kept apart.  A case is estimated from this machine's record of it; one never timed here from the
+committed reference run (``results/reference/summary.csv``, with the machine it ran on); one in neither
+from the median of its method's known cases (else of all known cases).  The ETA is the remaining cases'
+estimates times what the run has learned: the ratio of the finished cases' times to their estimates
+(started at 1 with the weight of :data:`PRIOR_WEIGHT_S` of estimate, so one slow case moves it a little)."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+#: The estimate's own weight (s) when the learned ratio is formed: a ratio from 30 s of cases moves it halfway.
+PRIOR_WEIGHT_S = 30.0
+#: The committed reference run, the estimate for cases this machine has not timed.
+REFERENCE = Path(__file__).resolve().parents[2] / "results" / "reference"
+
+
+def history_path() -> Path:
+    from problems.cache import cache_dir
+
+    return cache_dir() / "case-times.json"
+
+
+def read_history(path: Path | None = None) -> dict:
+    """``{case id: {"wall_s": ..., "compile_s": ...}}`` recorded on this machine ({} when there is none or it
+    cannot be read: an estimate is never worth an error)."""
+    path = path or history_path()
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    if not isinstance(data, dict):
+        return {}
+    return {k: v for k, v in data.items() if isinstance(v, dict) and _number(v.get("wall_s")) is not None}
+
+
+def _number(v) -> float | None:
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v >= 0 else None
+
+
+def record(times: dict[str, dict], path: Path | None = None) -> None:
+    """Add the cases just timed to this machine's record (written whole, atomically; a cache folder that
+    cannot be written leaves the record as it was)."""
+    if not times:
+        return
+    path = path or history_path()
+    data = read_history(path)
+    data.update(times)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+        tmp.write_text(json.dumps(data, indent=0, sort_keys=True))
+        os.replace(tmp, path)
+    except OSError:
+        pass
+
+
+def case_time(row: dict) -> dict | None:
+    """What the record keeps of a finished case's row: its wall time without compiles, and the compile time."""
+    wall = _number(row.get("wall_s"))
+    if wall is None or row.get("status") in ("error", "timeout"):
+        return None
+    compiled = _number(row.get("compile_s")) or 0.0
+    return {"wall_s": round(max(wall - compiled, 0.0), 3), "compile_s": round(compiled, 3)}
+
+
+def reference_times(folder: Path = REFERENCE) -> tuple[dict, str]:
+    """The reference run's case wall times (compiles taken out) and the machine it ran on."""
+    import pandas as pd
+
+    try:
+        summary = pd.read_csv(folder / "summary.csv", usecols=lambda c: c in ("case_id", "wall_s", "compile_s"))
+        man = json.loads((folder / "manifest.json").read_text())
+    except (OSError, ValueError, KeyError):
+        return {}, ""
+    times = {}
+    for row in summary.to_dict("records"):
+        kept = case_time({**row, "status": "ok"})
+        if kept is not None:
+            times[str(row["case_id"])] = kept
+    return times, f"{man.get('cpu', '?')}, {man.get('cpu_count', '?')} CPUs"
+
+
+@dataclass
+class Estimate:
+    """Each pending case's estimated seconds and where the estimate came from."""
+
+    seconds: dict[str, float]
+    source: dict[str, str]
+    machine: str = ""
+    done_s: float = 0.0  # finished cases' estimates
+    took_s: float = 0.0  # and what they took
+    left: dict[str, float] = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.left = dict(self.seconds)
+
+    @property
+    def total_s(self) -> float:
+        return float(sum(self.seconds.values()))
+
+    def ratio(self) -> float:
+        """Time taken over time estimated, learned from the finished cases."""
+        return (self.took_s + PRIOR_WEIGHT_S) / (self.done_s + PRIOR_WEIGHT_S)
+
+    def finished(self, case_id: str, wall_s: float) -> None:
+        est = self.left.pop(case_id, None)
+        if est is not None and np.isfinite(wall_s):
+            self.done_s += est
+            self.took_s += wall_s
+
+    def remaining_s(self) -> float:
+        return float(sum(self.left.values())) * self.ratio()
+
+    def describe(self, compile_s: float = 0.0) -> str:
+        counts = {k: list(self.source.values()).count(k) for k in ("here", "reference", "method")}
+        parts = [f"{counts['here']} timed on this machine"] if counts["here"] else []
+        if counts["reference"]:
+            parts.append(f"{counts['reference']} from the reference run ({self.machine})")
+        if counts["method"]:
+            parts.append(f"{counts['method']} from their method's other cases")
+        extra = f", compiles {duration(compile_s)}" if compile_s > 0 else ""
+        return (f"estimate: {duration(self.total_s + compile_s)} for {len(self.seconds)} cases{extra} "
+                f"({'; '.join(parts)})")
+
+
+def key(case_id: str, fingerprint: str) -> str:
+    """A case's entry in the record: its id and its settings' fingerprint (the same case with other
+    settings, --quick's shorter mesh, takes another time)."""
+    return f"{case_id}@{fingerprint}"
+
+
+def estimate(cases: list[tuple[str, str]], history: dict | None = None, reference: tuple[dict, str] | None = None
+             ) -> Estimate | None:
+    """The estimate of ``cases``, (``Case.id``, settings fingerprint) pairs, or None when no case of any
+    method is known.  A case is known here with these settings, else (the last time it ran) with others."""
+    history = read_history() if history is None else history
+    ref, machine = reference_times() if reference is None else reference
+    by_id = {k.split("@")[0]: v for k, v in history.items() if "@" in k}  # the last entry of each id wins
+    seconds, source = {}, {}
+    for cid, fingerprint in cases:
+        hit = history.get(key(cid, fingerprint)) or by_id.get(cid)
+        if hit is not None:
+            seconds[cid], source[cid] = float(hit["wall_s"]), "here"
+        elif cid in ref:
+            seconds[cid], source[cid] = float(ref[cid]["wall_s"]), "reference"
+    known = {**{k: v["wall_s"] for k, v in ref.items()}, **{k: v["wall_s"] for k, v in by_id.items()}}
+    if not known:
+        return None
+    for cid, _ in cases:
+        if cid in seconds:
+            continue
+        solver = _solver(cid)
+        same = [v for k, v in known.items() if _solver(k) == solver]
+        seconds[cid], source[cid] = float(np.median(same or list(known.values()))), "method"
+    return Estimate(seconds, source, machine)
+
+
+def compile_estimate(kernels: tuple[str, ...], case_ids: list[str], history: dict | None = None) -> float:
+    """The compiles this run will do, estimated (s): each numba kernel of ``kernels`` not yet cached here
+    (its last compile time here, else the reference run's), and, where this machine holds no compiled
+    collocation derivatives yet, the compile times recorded with the collocation cases."""
+    from solvers.kernels.precompile import uncompiled
+
+    history = read_history() if history is None else history
+    ref, _ = reference_times()
+    try:
+        ref_compiles = json.loads((REFERENCE / "manifest.json").read_text()).get("compile_s") or {}
+    except (OSError, ValueError):
+        ref_compiles = {}
+    total = 0.0
+    for name in set(uncompiled()) & set(kernels):
+        took = history.get(f"compile:{name}", {}).get("compile_s", ref_compiles.get(name))
+        total += _number(took) or 0.0
+    from problems.cache import cache_dir
+
+    if not any(cache_dir().glob("collocation_point_*.so")):
+        by_id = {k.split("@")[0]: v for k, v in history.items() if "@" in k}
+        for cid in case_ids:
+            total += _number((by_id.get(cid) or ref.get(cid) or {}).get("compile_s")) or 0.0
+    return total
+
+
+def _solver(case_id: str) -> str:
+    parts = case_id.split("/")
+    return parts[1].split("[")[0] if len(parts) > 2 else case_id
+
+
+def duration(seconds: float) -> str:
+    seconds = float(seconds)
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    return f"{int(seconds // 60)} min {seconds % 60:02.0f} s"

@@ -1,0 +1,242 @@
+"""The numbers in README.md and docs/ that come from a run, generated from that run's records.
+
+    python scripts/run_figures.py --reference DIR   # DIR: a finished `python -m bench all --out DIR`
+    python scripts/run_figures.py --write           # the pages' marked spans rewritten from the records
+    python scripts/run_figures.py --check           # exit 1, naming each span, where a page disagrees
+
+A page marks each such number as ``<!-- run:NAME -->text<!-- /run -->`` (the comment is invisible on
+GitHub); :data:`FIGURES` gives, for each NAME, the function that computes the text from the committed
+records of the reference run (``results/reference/``: ``summary.csv``, ``manifest.json`` with the machine,
+the date, the command's wall time and the size of what it wrote, and ``uncertified_spans.csv``).
+``--reference DIR`` makes DIR the reference run: its records and figures copied into
+``results/reference/``, then ``--write``.  ``tests/test_docs.py`` runs the check, so a page cannot say
+what the records do not.  A maintainer's tool: not installed with the suite.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+ROOT = Path(__file__).resolve().parents[1]
+REFERENCE = ROOT / "results" / "reference"
+PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+SPAN = re.compile(r"<!-- run:([a-z0-9_]+) -->(.*?)<!-- /run -->", re.S)
+#: The reference run's files kept in results/reference (the store itself is not: tens of MB).
+KEPT = ("summary.csv", "manifest.json", "report.md", "details.md")
+
+
+def _duration(seconds: float) -> str:
+    seconds = float(seconds)
+    return f"{seconds:.0f} s" if seconds < 90 else f"{int(seconds // 60)} min {seconds % 60:02.0f} s"
+
+
+class Records:
+    """The reference run's records, read once."""
+
+    def __init__(self, folder: Path = REFERENCE):
+        self.folder = folder
+        self.summary = pd.read_csv(folder / "summary.csv", keep_default_na=False, na_values=[""])
+        self.manifest = json.loads((folder / "manifest.json").read_text())
+        spans = folder / "uncertified_spans.csv"
+        self.spans = pd.read_csv(spans) if spans.exists() else pd.DataFrame(
+            columns=["case_id", "t_start_s", "t_end_s", "frames", "residual_max"])
+
+    def rows(self, solver: str, backend: str | None = None, mode: str | None = None) -> pd.DataFrame:
+        s = self.summary
+        pick = s["solver"] == solver
+        if backend is not None:
+            pick &= s["backend"] == backend
+        if mode is not None:
+            pick &= s["mode"] == mode
+        return s[pick & ~s["case_id"].str.contains("?", regex=False)]
+
+
+def reference_run(r: Records) -> str:
+    m = r.manifest
+    took = m.get("command_wall_s")
+    return (f"{str(m.get('date'))[:10]}, {len(r.summary)} cases in {_duration(took) if took else '(not recorded)'} "
+            f"on {m.get('cpu')} ({m.get('cpu_count')} CPUs)")
+
+
+def bench_all_output(r: Records) -> str:
+    sizes = r.manifest.get("output_bytes") or {}
+    mb = {k: v / 1e6 for k, v in sizes.items()}
+    nan = float("nan")
+    return (f"{mb.get('total', nan):.1f} MB in all: the `cases/` store {mb.get('cases', nan):.1f} MB, "
+            f"OpenSim's files packed {mb.get('opensim', nan):.1f} MB, plots and tables {mb.get('other', nan):.1f} MB")
+
+
+def bench_all_time(r: Records) -> str:
+    m = r.manifest
+    compiled = sum((m.get("compile_s") or {}).values())
+    return (f"{_duration(m['command_wall_s'])} ({m['command_wall_s']:.0f} s with the report and plots, "
+            f"{m['wall_time_s']:.0f} s of it running the {len(r.summary)} cases, "
+            f"{str(m.get('date'))[:10]}, {m.get('cpu')}, {m.get('cpu_count')} CPUs; numba compiles in it: "
+            f"{compiled:.0f} s)")
+
+
+def so_uncertified(r: Records) -> str:
+    """Where OpenSim SO's uncertified salute frames lie, and their largest residual."""
+    case = "salute/opensim_so[physiology_off]/open_loop"
+    row = r.rows("opensim_so", "physiology_off", "open_loop")
+    row = row[row["problem"] == "salute"].iloc[0]
+    spans = r.spans[r.spans["case_id"] == case]
+    where = ", ".join(f"{a:g}–{b:g}" if b > a else f"{a:g}" for a, b in zip(spans["t_start_s"], spans["t_end_s"]))
+    failed = int(row["frames"]) - int(row["frames_solved"])
+    return (f"{int(row['frames_solved'])} of {int(row['frames'])} salute frames pass; the {failed} that fail lie "
+            f"in {len(spans)} spans, t = {where} s, with residuals up to {spans['residual_max'].max():.2g} rad/s²")
+
+
+def cmc_instants(r: Records) -> str:
+    rows = r.rows("opensim_cmc", "degroote_fregly", "tracking")
+    passed = (rows["frames_solved"] == rows["frames"]).all()
+    return (f"{int(rows['frames'].min())}–{int(rows['frames'].max())} per problem"
+            + ("; every frame passes" if passed else f"; {int((rows['frames'] - rows['frames_solved']).sum())} "
+               "frames do not pass"))
+
+
+def moco_nodes(r: Records) -> str:
+    rows = r.rows("moco_inverse", "degroote_fregly", "trajectory")
+    counts = sorted({f"{int(a)} of {int(b)}" for a, b in zip(rows["frames_solved"], rows["frames"])})
+    return f"{' / '.join(counts)} nodes on each salute problem"
+
+
+def _range(column: str, solver: str, backend: str, mode: str, digits: int = 2, unit: str = " %"):
+    """A figure: the range of a summary column over the salute problems' rows of one method and backend."""
+    def figure(r: Records) -> str:
+        values = r.rows(solver, backend, mode)[column].dropna().to_numpy(dtype=float)
+        lo, hi = (f"{v:.{digits}g}" for v in (values.min(), values.max()))
+        return f"{lo}{unit}" if lo == hi else f"{lo}–{hi}{unit}"
+    return figure
+
+
+def _salute(column: str, solver: str, backend: str, mode: str, digits: int = 2, unit: str = " %"):
+    """A figure: one summary column of one method's row on the salute."""
+    def figure(r: Records) -> str:
+        rows = r.rows(solver, backend, mode)
+        return f"{float(rows.loc[rows['problem'] == 'salute', column].iloc[0]):.{digits}g}{unit}"
+    return figure
+
+
+#: Each marked span's name and the function that computes its text from the records.
+FIGURES = {"reference_run": reference_run, "bench_all_time": bench_all_time, "bench_all_output": bench_all_output,
+           "so_uncertified": so_uncertified, "cmc_instants": cmc_instants, "moco_nodes": moco_nodes,
+           "so_gap_p2": _salute("gap_p2_pct", "opensim_so", "physiology_off", "open_loop"),
+           "so_on_gap_p2": _salute("gap_p2_pct", "opensim_so", "physiology_on", "open_loop"),
+           "so_on_active": _salute("active_mean", "opensim_so", "physiology_on", "open_loop", unit=""),
+           "qp_active": _salute("active_mean", "qp_bounded", "dual_newton", "open_loop", unit=""),
+           "moco_gap_p2": _range("gap_p2_pct", "moco_inverse", "degroote_fregly", "trajectory"),
+           "moco_gap_activation": _range("gap_activation_p2_pct", "moco_inverse", "degroote_fregly", "trajectory"),
+           "moco_share": _range("muscle_share_mean", "moco_inverse", "degroote_fregly", "trajectory", unit=""),
+           "cmc_gap_p2": _range("gap_p2_pct", "opensim_cmc", "degroote_fregly", "tracking", digits=3),
+           "cmc_share": _range("muscle_share_mean", "opensim_cmc", "degroote_fregly", "tracking", unit="")}
+
+
+def spans(text: str) -> list[tuple[str, str]]:
+    return SPAN.findall(text)
+
+
+def rewrite(text: str, records: Records) -> str:
+    def one(match):
+        name = match.group(1)
+        if name not in FIGURES:
+            raise KeyError(f"run:{name}: no such figure (scripts/run_figures.py FIGURES)")
+        return f"<!-- run:{name} -->{FIGURES[name](records)}<!-- /run -->"
+
+    return SPAN.sub(one, text)
+
+
+def disagreements(records: Records | None = None) -> list[str]:
+    """Each marked span whose text is not what the records give, as 'page: run:NAME says X, records Y'."""
+    records = records or Records()
+    out = []
+    for page in PAGES:
+        for name, text in spans(page.read_text()):
+            want = FIGURES[name](records) if name in FIGURES else "(no such figure)"
+            if text != want:
+                out.append(f"{page.relative_to(ROOT)}: run:{name} says {text!r}; the records give {want!r}")
+    return out
+
+
+def uncertified_spans(out: Path) -> pd.DataFrame:
+    """For every case of the run in ``out``, its uncertified frames as spans of consecutive frames."""
+    sys.path.insert(0, str(ROOT))
+    from bench.harness.store import Store
+
+    store = Store(out)
+    rows = []
+    summary = pd.read_csv(out / "summary.csv")
+    for case_id in summary.loc[summary["status"] == "partial", "case_id"]:
+        frames = store.case_frames(case_id)
+        bad = frames[frames["status"] != "solved"].sort_values("frame")
+        if bad.empty:
+            continue
+        breaks = np.flatnonzero(np.diff(bad["frame"].to_numpy()) > 1)
+        for part in np.split(np.arange(len(bad)), breaks + 1):
+            b = bad.iloc[part]
+            rows.append({"case_id": case_id, "t_start_s": round(float(b["t_s"].iloc[0]), 6),
+                         "t_end_s": round(float(b["t_s"].iloc[-1]), 6), "frames": len(b),
+                         "residual_max": float(b["residual_any"].max())})
+    return pd.DataFrame(rows, columns=["case_id", "t_start_s", "t_end_s", "frames", "residual_max"])
+
+
+def take_reference(out: Path) -> None:
+    """Make the finished run in ``out`` the reference: its records and figures into results/reference/."""
+    out = Path(out)
+    missing = [n for n in KEPT if not (out / n).exists()]
+    if missing:
+        raise SystemExit(f"{out}: no {', '.join(missing)} (a finished `python -m bench all --out {out}`?)")
+    man = json.loads((out / "manifest.json").read_text())
+    if "command_wall_s" not in man or "output_bytes" not in man:
+        raise SystemExit(f"{out}/manifest.json has no wall_time_s/output_bytes: made by an older version")
+    for old in REFERENCE.glob("*"):
+        if old.is_file():
+            old.unlink()
+    REFERENCE.mkdir(parents=True, exist_ok=True)
+    for name in KEPT:
+        shutil.copy2(out / name, REFERENCE / name)
+    for png in out.glob("*.png"):
+        shutil.copy2(png, REFERENCE / png.name)
+    uncertified_spans(out).to_csv(REFERENCE / "uncertified_spans.csv", index=False)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    what = ap.add_mutually_exclusive_group(required=True)
+    what.add_argument("--reference", metavar="DIR", help="make this finished run the reference, then --write")
+    what.add_argument("--write", action="store_true", help="rewrite the pages' marked spans from the records")
+    what.add_argument("--check", action="store_true", help="exit 1 where a page disagrees with the records")
+    args = ap.parse_args(argv)
+    if args.reference:
+        take_reference(Path(args.reference))
+    if args.check:
+        bad = disagreements()
+        print("\n".join(bad) or "every run figure in the pages is what the records give")
+        return 1 if bad else 0
+    records = Records()
+    for page in PAGES:
+        text = page.read_text()
+        new = rewrite(text, records)
+        if new != text:
+            page.write_text(new)
+            print(f"rewrote {page.relative_to(ROOT)}")
+    sys.path.insert(0, str(ROOT))
+    from bench.report import glance_table
+
+    readme = (ROOT / "README.md").read_text()
+    start = readme.index("| problem | method | mode | status")
+    end = readme.index("\n\n", start)
+    (ROOT / "README.md").write_text(readme[:start] + glance_table(records.summary) + readme[end:])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

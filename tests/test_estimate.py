@@ -1,0 +1,140 @@
+"""The run's estimate, said before it starts, and an ETA that moves only by what it learns
+(bench.harness.estimate); a worker's stderr comes back above the progress bar, not through it."""
+
+import json
+import math
+
+import pytest
+
+from bench.harness import estimate
+from bench.harness.cases import Case
+from bench.harness.run import run_cases
+from bench.harness.settings import default_settings
+
+ONE = ("salute/pinv[numba]/open_loop", "f1")
+TWO = ("salute/qp_bounded[daqp]/open_loop", "f2")
+THREE = ("salute/qp_bounded[osqp]/open_loop", "f3")
+
+
+def test_a_case_is_estimated_from_this_machine_then_the_reference_then_its_method():
+    history = {estimate.key(*ONE): {"wall_s": 2.0, "compile_s": 0.0}}
+    reference = ({"salute/qp_bounded[daqp]/open_loop": {"wall_s": 5.0, "compile_s": 0.0}}, "CPU X, 2 CPUs")
+    guess = estimate.estimate([ONE, TWO, THREE], history, reference)
+    assert guess.seconds == {ONE[0]: 2.0, TWO[0]: 5.0, THREE[0]: 5.0}  # THREE: qp_bounded's known case
+    assert guess.source == {ONE[0]: "here", TWO[0]: "reference", THREE[0]: "method"}
+    assert guess.total_s == 12.0
+    text = guess.describe(30.0)
+    assert text.startswith("estimate: 42 s for 3 cases, compiles 30 s")
+    assert "1 timed on this machine" in text and "1 from the reference run (CPU X, 2 CPUs)" in text
+
+
+def test_the_same_case_with_other_settings_is_estimated_from_its_last_time_here():
+    history = {estimate.key(ONE[0], "other"): {"wall_s": 4.0, "compile_s": 0.0}}
+    guess = estimate.estimate([ONE], history, ({}, ""))
+    assert guess.seconds == {ONE[0]: 4.0} and guess.source[ONE[0]] == "here"
+
+
+def test_nothing_known_gives_no_estimate_rather_than_a_made_up_one():
+    assert estimate.estimate([ONE], {}, ({}, "")) is None
+
+
+def test_the_eta_moves_only_by_what_the_finished_cases_teach():
+    history = {estimate.key(*c): {"wall_s": 10.0, "compile_s": 0.0} for c in (ONE, TWO, THREE)}
+    guess = estimate.estimate([ONE, TWO, THREE], history, ({}, ""))
+    assert guess.remaining_s() == 30.0  # nothing learnt yet: the estimate itself
+    guess.finished(ONE[0], 10.0)  # as estimated: the ETA is the rest, unchanged in rate
+    assert guess.remaining_s() == pytest.approx(20.0)
+    guess.finished(TWO[0], 40.0)  # 4x slower than estimated: the ratio moves, damped by the prior weight
+    ratio = (50.0 + estimate.PRIOR_WEIGHT_S) / (20.0 + estimate.PRIOR_WEIGHT_S)
+    assert guess.ratio() == pytest.approx(ratio) and guess.remaining_s() == pytest.approx(10.0 * ratio)
+    guess.finished(THREE[0], math.nan)  # a case without a time teaches nothing
+    assert guess.remaining_s() == 0.0 and guess.ratio() == pytest.approx(ratio)
+
+
+def test_a_damaged_or_foreign_record_is_no_estimate_and_no_error(tmp_path):
+    path = tmp_path / "case-times.json"
+    for text in ("{not json", "[1, 2]", json.dumps({"a": {"wall_s": "fast"}, "b": {"wall_s": -1}, "c": 3})):
+        path.write_text(text)
+        assert estimate.read_history(path) == {}
+    estimate.record({"x@f": {"wall_s": 1.5, "compile_s": 0.0}}, path)  # written whole over the damaged one
+    assert estimate.read_history(path) == {"x@f": {"wall_s": 1.5, "compile_s": 0.0}}
+
+
+def test_a_finished_row_keeps_its_time_without_its_compile():
+    assert estimate.case_time({"wall_s": 50.0, "compile_s": 45.0, "status": "ok"}) == {"wall_s": 5.0,
+                                                                                       "compile_s": 45.0}
+    assert estimate.case_time({"wall_s": 3.0, "status": "timeout"}) is None  # killed: not its time
+
+
+def test_a_run_records_its_cases_times_and_prints_its_estimate(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("REDUNDANCY_BENCH_CACHE", str(tmp_path / "cache"))
+    cases = [Case("salute", "pinv", "numpy", "open_loop")]
+    run_cases(cases, tmp_path / "a", default_settings(), resume=False, write_stresses=False, progress=True)
+    recorded = estimate.read_history(tmp_path / "cache" / "case-times.json")
+    (entry,) = [v for k, v in recorded.items() if k.startswith("salute/pinv[numpy]/open_loop@")]
+    assert entry["wall_s"] > 0
+    capsys.readouterr()
+    run_cases(cases, tmp_path / "b", default_settings(), resume=False, write_stresses=False, progress=True)
+    err = capsys.readouterr().err
+    assert "estimate: " in err and "1 timed on this machine" in err
+    man = json.loads((tmp_path / "b" / "manifest.json").read_text())
+    assert man["wall_time_s"] > 0 and man["cases_run"] == 1
+
+
+TALKER = """
+import sys
+
+from solvers.method import BaseMethod
+
+
+class Talker(BaseMethod):
+    name, description, backends, modes = "talker", "talks on stderr", {"default": "talks"}, ("open_loop",)
+
+    def run(self, problem, backend, mode, settings, workdir):
+        print("compiling talker.so with gcc (once)", file=sys.stderr)
+        sys.stderr.write("half a line, ")
+        sys.stderr.write("then its end\\n")
+        raise RuntimeError("done talking")
+
+
+METHODS = [Talker()]
+"""
+
+
+def test_what_a_case_worker_writes_to_stderr_comes_back_line_by_line_to_the_log(tmp_path, monkeypatch):
+    import sys
+
+    from bench.harness.worker import CaseFailed, CaseRunner
+    from solvers import registry
+
+    (tmp_path / "talker_methods.py").write_text(TALKER)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(registry, "_METHODS", dict(registry.methods()))
+    registry.register_module("talker_methods")
+    lines = []
+    try:
+        with CaseRunner(log=lines.append) as runner, pytest.raises(CaseFailed, match="done talking"):
+            runner.run(Case("salute", "talker", "default", "open_loop"), default_settings(), tmp_path / "w", 120)
+    finally:
+        sys.modules.pop("talker_methods", None)
+    assert lines == ["compiling talker.so with gcc (once)", "half a line, then its end"]
+
+
+def test_a_worker_line_is_written_above_the_bar_not_through_it(tmp_path):
+    """A method's stderr (the collocation compiler's announcement) reaches the harness's log as whole lines,
+    in order, before the case's reply."""
+    import multiprocessing as mp
+
+    from bench.harness.worker import _Lines
+
+    parent, child = mp.Pipe()
+    stream = _Lines(child, open(tmp_path / "fallback", "w"))
+    stream.write("compiling collocation_point_x.so with gcc ")
+    stream.write("(about 45 s)\nsecond line\npartial")
+    stream.flush()
+    stream.send(("ok", None))
+    got = []
+    while parent.poll(1):
+        got.append(parent.recv())
+    assert got == [("log", "compiling collocation_point_x.so with gcc (about 45 s)"), ("log", "second line"),
+                   ("log", "partial"), ("ok", None)]
