@@ -375,8 +375,8 @@ def moco_inverse_on_files(model_path: Path, motion_path: Path, out_dir: Path, t0
     # times as files print them: a window edge within 1e-6 s of the data's is the data's
     t0 = max(t0, float(span[0])) if t0 > span[0] - 1e-6 else t0
     t1 = min(t1, float(span[-1])) if t1 < span[-1] + 1e-6 else t1
-    inverse, solution, wall, success, path = _solve_inverse(f"{file_stem(name)}_moco_inverse", used, table, out_dir, t0, t1,
-                                                            mesh_interval_s, tolerance, constraint_tolerance)
+    inverse, solution, wall, success, path = _solve_inverse(f"{file_stem(name)}_moco_inverse", used, table, out_dir,
+                                                            t0, t1, mesh_interval_s, tolerance, constraint_tolerance)
     sol = solution.getMocoSolution()
     # Moco's own forces along the solution: each muscle's tendon force, each actuator's actuation
     study = inverse.initialize()
