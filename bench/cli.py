@@ -275,7 +275,8 @@ def cmd_report(args) -> int:
         out = Path(args.dir)
         summary = report.read_summary(out)
         report.export_tables(Store(out), list(summary.columns), list(summary["case_id"]), csv=True)
-    path = report.build(Path(args.dir), with_plots=not args.no_plots, all_backends=args.all_backends, progress=True)
+    path = report.build(Path(args.dir), with_plots=not args.no_plots, all_backends=args.all_backends, progress=True,
+                        pdf="all" if args.pdf else "report")
     print(f"wrote {path}")
     return 1 if refused else 0  # a rescore that had to keep an old row says so in its exit code
 
@@ -554,6 +555,8 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--all-backends", action="store_true",
                      help="per-case plots for every backend (default: each method's primary one, physiology_on, "
                           "hermite_simpson)")
+    rep.add_argument("--pdf", action="store_true",
+                     help="every figure as PDF too (default: PNG, and PDF for report.md's figures)")
     plugin_option(rep)
     rep.set_defaults(func=cmd_report)
     e = sub.add_parser("export", help="write a problem's frames (.npz) and/or the built-in model (.osim)")

@@ -199,26 +199,40 @@ def failed_title(title: str, summary_rows: pd.DataFrame) -> str:
     return title + (f" [{', '.join(bad)}]" if bad else "")
 
 
-def save(fig, out: Path, name: str) -> None:
+#: The figures drawn as PDF too by default (report.md's: the ones a paper takes); ``pdf="all"`` draws every one.
+PDF_FIGURES = ("cost_vs_runtime", "pinv_gap")
+
+
+def save(fig, out: Path, name: str, pdf: str = "report") -> None:
+    """``name``.png, and .pdf for the figures of :data:`PDF_FIGURES` (``pdf="all"``: every figure; "none":
+    none).  A PDF of an earlier run's figure that is not drawn as PDF now is removed (it would not match)."""
     from bench.harness.output import record_derived
 
-    for ext in ("png", "pdf"):
+    exts = ["png"]
+    if pdf == "all" or (pdf == "report" and name.startswith(PDF_FIGURES)):
+        exts.append("pdf")
+    else:
+        stale = out / f"{name}.pdf"
+        if stale.is_file() and not stale.is_symlink():
+            stale.unlink()
+    for ext in exts:
         fig.savefig(out / f"{name}.{ext}", dpi=110, bbox_inches="tight")
     plt.close(fig)
-    record_derived(out, [out / f"{name}.{ext}" for ext in ("png", "pdf")])
+    record_derived(out, [out / f"{name}.{ext}" for ext in exts])
 
 
 def save_all(out: Path, summary: pd.DataFrame, frames: pd.DataFrame, stresses_df: pd.DataFrame,
-             dofs: list[str], pcsa: dict, all_backends: bool = False, models: dict | None = None) -> list[str]:
+             dofs: list[str], pcsa: dict, all_backends: bool = False, models: dict | None = None,
+             pdf: str = "report") -> list[str]:
     """All standard plots, per problem, at a journal's printed widths and text sizes
     (:data:`PAPER_STYLE`); returns the file stems written.  Per-case plots are made for the
     plotted backends (:func:`plotted`), or with ``all_backends`` for every one.  ``models``: each
     problem's own coordinates and PCSA (the manifest's), where problems differ."""
     with plt.rc_context(PAPER_STYLE):
-        return _save_all(out, summary, frames, stresses_df, dofs, pcsa, all_backends, models)
+        return _save_all(out, summary, frames, stresses_df, dofs, pcsa, all_backends, models, pdf)
 
 
-def _save_all(out, summary, frames, stresses_df, dofs, pcsa, all_backends, models) -> list[str]:
+def _save_all(out, summary, frames, stresses_df, dofs, pcsa, all_backends, models, pdf) -> list[str]:
     written = []
     all_dofs, all_pcsa = dofs, pcsa
     for prob, fr in frames.groupby("problem", sort=False):
@@ -230,7 +244,7 @@ def _save_all(out, summary, frames, stresses_df, dofs, pcsa, all_backends, model
         cost_vs_runtime(axes, rows)
         axes[0].set_title(f"{prob}: time and cost of every case", loc="left")
         fig.tight_layout()
-        save(fig, out, f"cost_vs_runtime_{prob}")
+        save(fig, out, f"cost_vs_runtime_{prob}", pdf)
         written.append(f"cost_vs_runtime_{prob}")
         for name, fn in (("active_counts", active_counts), ("pinv_gap", pinv_gap)):
             if name == "pinv_gap" and not fr["gap_p2_pct"][fr["solver"] == "pinv"].notna().any():
@@ -238,14 +252,14 @@ def _save_all(out, summary, frames, stresses_df, dofs, pcsa, all_backends, model
             fig, ax = plt.subplots(figsize=(SINGLE_COLUMN_IN, 2.4))
             fn(ax, fr)
             ax.set_title(prob)
-            save(fig, out, f"{name}_{prob}")
+            save(fig, out, f"{name}_{prob}", pdf)
             written.append(f"{name}_{prob}")
         tr = fr[fr["mode"] == "tracking"]
         if len(tr):
             fig, ax = plt.subplots(figsize=(SINGLE_COLUMN_IN, 2.4))
             tracking_error(ax, tr, dofs)
             ax.set_title(f"{prob}: tracking error")
-            save(fig, out, f"tracking_error_{prob}")
+            save(fig, out, f"tracking_error_{prob}", pdf)
             written.append(f"tracking_error_{prob}")
         st = stresses_df[(stresses_df["problem"] == prob)]
         for (solver, backend, mode), g in st.groupby(["solver", "backend", "mode"], sort=False):
@@ -256,7 +270,7 @@ def _save_all(out, summary, frames, stresses_df, dofs, pcsa, all_backends, model
             case_rows = rows[(rows["solver"] == solver) & (rows["backend"] == backend) & (rows["mode"] == mode)]
             ax.set_title(failed_title(f"{prob}: {solver}[{backend}] {mode}", case_rows))
             stem = f"stresses_{prob}_{solver}_{mode}" + ("" if is_primary(solver, backend) else f"_{backend}")
-            save(fig, out, stem)
+            save(fig, out, stem, pdf)
             written.append(stem)
         pin = fr[(fr["solver"] == "pinv") & (fr["mode"] == "tracking")]
         pin = pin[pin["backend"] == pin["backend"].iloc[0]] if len(pin) else pin  # one backend's run
@@ -267,6 +281,6 @@ def _save_all(out, summary, frames, stresses_df, dofs, pcsa, all_backends, model
             fig, ax = plt.subplots(figsize=(SINGLE_COLUMN_IN, 2.6))
             trajectories(ax, t, qd, qs, dofs)
             ax.set_title(f"{prob}: pinv[{pin['backend'].iloc[0]}] tracking")
-            save(fig, out, f"trajectories_{prob}")
+            save(fig, out, f"trajectories_{prob}", pdf)
             written.append(f"trajectories_{prob}")
     return written

@@ -142,12 +142,14 @@ def _header(man: dict, summary: pd.DataFrame) -> list[str]:
             "- packages: " + ", ".join(f"{k} {v}" for k, v in pk.items() if v), ""]
 
 
-def build(out: Path, with_plots: bool = True, all_backends: bool = False, progress: bool = False) -> Path:
+def build(out: Path, with_plots: bool = True, all_backends: bool = False, progress: bool = False,
+          pdf: str = "report") -> Path:
     """Write ``report.md`` (one short page: per problem the cases that ran, in the columns that mean
     something there, skipped cases one line per reason, the few figures that answer the suite's
     questions) and ``details.md`` (every report column of every case, EMG per channel, every figure),
     with the plots; returns the report path.  ``all_backends``: per-case plots for every backend, not
-    only the plotted ones; ``progress``: each stage named on stderr with its time (``bench report``)."""
+    only the plotted ones; ``progress``: each stage named on stderr with its time (``bench report``); ``pdf``:
+    which figures are drawn as PDF too (report.md's, "all", "none": ``bench.plots.save``)."""
     t0 = time.perf_counter()
     out = Path(out)
     summary = read_summary(out)  # a mistake here is one line: progress starts after it
@@ -182,7 +184,7 @@ def build(out: Path, with_plots: bool = True, all_backends: bool = False, progre
         dofs = man.get("dofs") or [c[4:-4] for c in frames.columns if c.startswith("err_")]
         _say(progress, f"report: drawing the plots ({time.perf_counter() - t0:.0f} s) ...")
         written = plots.save_all(out, summary, frames, stresses, dofs, man.get("pcsa_cm2", {}), all_backends,
-                                 models=man.get("models"))
+                                 models=man.get("models"), pdf=pdf)
         _say(progress, f"report: {len(written)} plots drawn ({time.perf_counter() - t0:.0f} s)")
         detail += ["## Plots", ""] + [f"![{w}]({w}.png)" for w in written] + [""]
     elif with_plots:

@@ -138,3 +138,11 @@ def test_a_worker_line_is_written_above_the_bar_not_through_it(tmp_path):
         got.append(parent.recv())
     assert got == [("log", "compiling collocation_point_x.so with gcc (about 45 s)"), ("log", "second line"),
                    ("log", "partial"), ("ok", None)]
+
+
+def test_cases_run_two_at_a_time_take_half_the_estimate():
+    history = {estimate.key(*c): {"wall_s": 10.0, "compile_s": 0.0} for c in (ONE, TWO)}
+    guess = estimate.estimate([ONE, TWO], history, ({}, ""))
+    guess.lanes = 2
+    assert guess.total_s == 10.0 and guess.remaining_s() == 10.0
+    assert "2 cases, 2 at a time" in guess.describe()

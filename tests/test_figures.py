@@ -182,3 +182,17 @@ def test_report_md_is_one_short_page_and_details_md_holds_every_column(tmp_path)
     details = (out / "details.md").read_text()
     assert "| problem | solver | backend | mode | status |" in details
     assert sum(line.startswith("| salute |") for line in details.splitlines()) >= len(summary) - 2
+
+
+def test_report_figures_are_drawn_as_pdf_too_and_every_figure_with_pdf_all(tmp_path):
+    out = tmp_path / "o"
+    run_cases([Case("salute", "pinv", "numba", "open_loop")], out, default_settings(), resume=False,
+              write_stresses=True, progress=False)
+    build(out)
+    pdfs = {p.stem for p in out.glob("*.pdf")}
+    assert pdfs == {"cost_vs_runtime_salute", "pinv_gap_salute"}  # report.md's figures
+    assert {p.stem for p in out.glob("*.png")} > pdfs  # every figure as PNG
+    build(out, pdf="all")
+    assert {p.stem for p in out.glob("*.pdf")} == {p.stem for p in out.glob("*.png")}
+    build(out)  # back to the default: the other PDFs, which would not match a later run, are gone
+    assert {p.stem for p in out.glob("*.pdf")} == pdfs

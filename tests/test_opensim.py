@@ -150,7 +150,7 @@ def test_cmc_row_is_certified_on_the_model_it_ran_with_its_reserves_declared(tmp
     cert = certify_run(run)
     assert cert["passed"].all() and np.nanmax(cert["residual"]) < 1e-8
     assert np.isfinite(run.actuator_force).all()
-    dudt = next(tmp_path.glob("**/salute_Kinematics_dudt.sto"))  # CMC named after the problem
+    dudt = next(tmp_path.glob("**/arm30_Kinematics_dudt.sto"))  # CMC runs on the arm only: named after it
     header, labels, t, record = read_storage(dudt)
     at = np.searchsorted(t, run.faced.t_s)
     recorded = record[at][:, [labels.index(c) for c in run.faced.dofs]]

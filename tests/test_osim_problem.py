@@ -558,3 +558,53 @@ def test_a_run_made_by_an_earlier_frame_builder_is_of_the_same_files(tmp_path):
     assert older["digest"] != entry["digest"] and changed_since("arm26", older) is None
     model.write_bytes(model.read_bytes().replace(b"<max_isometric_force>", b"<max_isometric_force>1", 1))
     assert "changed since the run" in changed_since("arm26", older)
+
+
+def _judged(salute_frames, scale_b: np.ndarray):
+    from dataclasses import replace
+    from types import SimpleNamespace
+
+    from problems.opensim.problem import judge_start
+
+    head = salute_frames.take(np.arange(12))
+    frames = replace(head, b=head.b * scale_b[:, None])
+    q = frames.q_rad
+    terms = {"dofs": np.array(frames.dofs), "q": q, "range_min": q.min(axis=0) - 1, "range_max": q.max(axis=0) + 1,
+             "rotational": np.ones(len(frames.dofs), bool)}
+    return judge_start("m.mot", frames, SimpleNamespace(external_loads=None), terms)
+
+
+def test_a_motion_infeasible_from_its_first_frames_is_refused_before_any_method_runs(salute_frames):
+    """The first frames are judged (bounded least squares) before anything solves them all: every one of them
+    beyond what the bounds reach is a UsageError naming the coordinates, what they need and the likely causes
+    (gait2392's motion on the Rajagopal model had run 2 min 48 s before infeasible_frames (0/211)); some of
+    them, one warning line; none, nothing."""
+    assert _judged(salute_frames, np.ones(12)) == []
+    (warning,) = _judged(salute_frames, np.where(np.arange(12) < 3, 50.0, 1.0))
+    assert "3 of the first 10 frames are infeasible before any method runs" in warning and "\n" not in warning
+    with pytest.raises(UsageError, match=r"the first 10 frames \(t = 0 to .*\) are all infeasible, judged before any "
+                                         r"method runs.*needs .* rad/s².*beyond reach.*likely: .*too fast") as err:
+        _judged(salute_frames, np.full(12, 50.0))
+    assert "\n" not in str(err.value) and "external loads" not in str(err.value)  # an arm: no floating base
+
+
+@needs_arm26
+def test_arm26_twenty_times_too_fast_is_refused_in_seconds(tmp_path, capsys):
+    """arm26's motion with its time compressed 20-fold (accelerations 400 times larger): one line, exit 2,
+    before any case runs."""
+    lines, body = (ARM26 / "arm26_InverseKinematics.mot").read_text().splitlines(), 0
+    out = []
+    for line in lines:
+        if body == 2 and line.strip():
+            parts = line.split()
+            line = "\t".join([repr(float(parts[0]) / 20), *parts[1:]])
+        body = 2 if body == 1 else (1 if line.strip().lower() == "endheader" else body)
+        out.append(line)
+    fast = tmp_path / "fast.mot"
+    fast.write_text("\n".join(out) + "\n")
+    code = main(["run", "--osim", str(ARM26 / "arm26.osim"), "--motion", str(fast), "--solver", "qp_bounded",
+                 "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "are all infeasible, judged before any method runs" in err[0]
+    assert "r_shoulder_elev" in err[0] or "r_elbow_flex" in err[0]
+    assert not (tmp_path / "o" / "cases").exists()

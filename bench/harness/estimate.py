@@ -96,6 +96,7 @@ class Estimate:
     seconds: dict[str, float]
     source: dict[str, str]
     machine: str = ""
+    lanes: int = 1  # cases run at a time (a Dask engine's workers)
     done_s: float = 0.0  # finished cases' estimates
     took_s: float = 0.0  # and what they took
     left: dict[str, float] = field(default_factory=dict)
@@ -105,7 +106,8 @@ class Estimate:
 
     @property
     def total_s(self) -> float:
-        return float(sum(self.seconds.values()))
+        """The cases' estimated wall time, shared among the lanes."""
+        return float(sum(self.seconds.values())) / max(self.lanes, 1)
 
     def ratio(self) -> float:
         """Time taken over time estimated, learned from the finished cases."""
@@ -118,7 +120,7 @@ class Estimate:
             self.took_s += wall_s
 
     def remaining_s(self) -> float:
-        return float(sum(self.left.values())) * self.ratio()
+        return float(sum(self.left.values())) * self.ratio() / max(self.lanes, 1)
 
     def describe(self, compile_s: float = 0.0) -> str:
         counts = {k: list(self.source.values()).count(k) for k in ("here", "reference", "method")}
@@ -128,7 +130,8 @@ class Estimate:
         if counts["method"]:
             parts.append(f"{counts['method']} from their method's other cases")
         extra = f", compiles {duration(compile_s)}" if compile_s > 0 else ""
-        return (f"estimate: {duration(self.total_s + compile_s)} for {len(self.seconds)} cases{extra} "
+        lanes = f", {self.lanes} at a time" if self.lanes > 1 else ""
+        return (f"estimate: {duration(self.total_s + compile_s)} for {len(self.seconds)} cases{lanes}{extra} "
                 f"({'; '.join(parts)})")
 
 

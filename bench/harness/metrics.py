@@ -60,7 +60,8 @@ IDENTITY = {"case_id": "the case's id: problem/method[backend]/mode?overrides",
 #: Columns the harness adds to a row (timing and provenance; not metrics).
 HARNESS = {"settings_fingerprint": "hash of the settings that change this case's answer",
            "wall_s": "wall time of the whole case, the method's process included (s)",
-           "timing": "exclusive (one case at a time) or contended (parallel workers)",
+           "timing": "exclusive (one case at a time), two_lanes (one case of ours at a time, beside at most one "
+                     "external tool's process on the other CPU) or contended (parallel workers)",
            "worker": "the Dask worker that ran the case",
            "message": "the method's own message, or why the case was skipped or failed"}
 

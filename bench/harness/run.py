@@ -95,6 +95,10 @@ def _run_locked(cases, out: Path, settings: Settings, resume, write_stresses, pr
             pending.append((case, fingerprint))
     needed = _kernels_needed(cases)
     guess = estimate.estimate([(c.id, f) for c, f in pending]) if pending else None
+    if guess is not None and engine is not None:
+        guess.lanes = int(getattr(engine, "jobs", 1) or 1) if getattr(engine, "scheduler", None) is None else 1
+    elif guess is not None and lanes(pending, in_process) == 2:
+        guess.lanes = 2
     if guess is not None:
         compiles_s = estimate.compile_estimate(needed, [c.id for c, _ in pending])
         man["estimate_s"] = round(guess.total_s + compiles_s, 1)  # kept: the estimate against what it took
@@ -123,6 +127,13 @@ def _run_locked(cases, out: Path, settings: Settings, resume, write_stresses, pr
                 learn(case, outcome.row, wall_s)
                 bar.set_postfix_str(running(case) + " done", refresh=False)  # in parallel: the last to finish
                 bar.update(1)
+            bar.close()
+        elif lanes(pending, in_process) == 2:
+            bar = _bar(len(pending), progress)
+            _two_lanes(pending, settings, out, write_stresses, dofs, muscles, bar, running,
+                       lambda case, fingerprint, outcome, wall_s: (keep(case, fingerprint, outcome, wall_s),
+                                                                    learn(case, outcome.row, wall_s)),
+                       cost=(lambda case: guess.seconds.get(case.id, 0.0)) if guess is not None else None)
             bar.close()
         else:
             problems: dict = {}
@@ -192,6 +203,102 @@ def emg_table(summary: pd.DataFrame) -> pd.DataFrame:
                 rows.append({k: row[k] for k in ("case_id", "problem", "solver", "backend", "mode")}
                             | {"channel": channel} | values)
     return pd.DataFrame(rows)
+
+
+def external_tool(case) -> bool:
+    """Whether a case's method runs an external program of its own (OpenSim's SO, CMC, Moco: the method
+    says so, ``external_tool``); an unknown method does not."""
+    from solvers.registry import get_method
+
+    try:
+        return bool(getattr(get_method(case.solver), "external_tool", False))
+    except Exception:  # an unknown method: its row says so
+        return False
+
+
+def lanes(pending, in_process: bool) -> int:
+    """2 where this machine has two CPUs or more, cases of external tools and others are both pending, and
+    the cases run in worker processes (``REDUNDANCY_BENCH_LANES=1``: one case at a time); else 1."""
+    import os
+
+    if in_process or (os.cpu_count() or 1) < 2 or os.environ.get("REDUNDANCY_BENCH_LANES", "2") == "1":
+        return 1
+    tools = sum(external_tool(case) for case, _ in pending)
+    return 2 if 0 < tools < len(pending) else 1
+
+
+#: The ``timing`` of every row of a two-lane run.
+TWO_LANES = "two_lanes"
+
+
+def _two_lanes(pending, settings, out: Path, write_stresses: bool, dofs, muscles, bar, running, done,
+               cost=None) -> None:
+    """Two lanes, each with a worker process of its own: our cases one at a time in this thread, the external
+    tools' cases (OpenSim's, single-threaded programs whose time is their own) in another, on the other
+    CPU; when ours are done this lane takes the tools' cases from the end of theirs.  So one case of ours
+    runs at a time, beside at most one external program (measured: the exact QP's solve time on the salute,
+    1.41-1.51 ms beside CMC against 1.57-1.65 ms alone).  ``done(case, fingerprint, outcome, wall_s)`` is
+    called under a lock (the store has one writer at a time); an interruption stops both lanes, and a case
+    cut short is not kept.  ``cost(case)``: its estimated time; the tools' longest go first (and the shortest
+    are left for this lane to take), so the lanes end together."""
+    import threading
+    from collections import deque
+
+    ours = deque(p for p in pending if not external_tool(p[0]))
+    tools = [p for p in pending if external_tool(p[0])]
+    if cost is not None:
+        tools.sort(key=lambda p: -cost(p[0]))
+    tools = deque(tools)
+    lock, stop = threading.Lock(), threading.Event()
+    runners = {kind: CaseRunner(log=lambda line: bar.write(line, file=sys.stderr)) for kind in ("ours", "tools")}
+    failure: list[BaseException] = []
+
+    def take(kind: str):
+        with lock:
+            if kind == "ours" and ours:
+                return ours.popleft()
+            if tools:
+                return tools.popleft() if kind == "tools" else tools.pop()
+            return None
+
+    def lane(kind: str) -> None:
+        problems: dict = {}
+        while not stop.is_set():
+            item = take(kind)
+            if item is None:
+                return
+            case, fingerprint = item
+            if kind == "ours":
+                bar.set_postfix_str(running(case))
+            t0 = time.perf_counter()
+            job = Job(case, settings, out, write_stresses, tuple(dofs[case.problem]), tuple(muscles[case.problem]))
+            outcome = one_case(job, problems, runners[kind])
+            wall_s = time.perf_counter() - t0
+            if stop.is_set():  # cut short by an interruption: not this case's answer
+                return
+            outcome.row["timing"] = TWO_LANES
+            with lock:
+                done(case, fingerprint, outcome, wall_s)
+                bar.update(1)
+
+    def tool_lane() -> None:
+        try:
+            lane("tools")
+        except BaseException as exc:  # kept for the main thread, which raises it
+            failure.append(exc)
+
+    thread = threading.Thread(target=tool_lane, name="bench-tool-lane", daemon=True)
+    thread.start()
+    try:
+        lane("ours")
+        thread.join()
+    finally:
+        stop.set()
+        for runner in runners.values():
+            runner.stop(kill=thread.is_alive())
+        thread.join(30)
+    if failure:
+        raise failure[0]
 
 
 def _kernels_needed(cases) -> tuple[str, ...]:

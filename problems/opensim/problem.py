@@ -312,6 +312,63 @@ def out_of_range(motion: str, terms: dict) -> list[str]:
             "(read as OpenSim reads the file: in degrees only with inDegrees=yes)"]
 
 
+#: The frames judged before any method runs: the motion's first ones.
+JUDGED_FRAMES = 10
+
+
+def reachable(frames) -> tuple[np.ndarray, np.ndarray]:
+    """Per frame and coordinate, the accelerations the box lb <= x <= ub can reach at most and at least
+    (row by row: a coordinate whose b lies outside its interval proves the frame infeasible, whatever the
+    others do).  Unbounded actuators reach everything their columns touch."""
+    A, lb, ub = frames.A, frames.lb[:, None, :], frames.ub[:, None, :]
+    with np.errstate(invalid="ignore"):
+        at_lb, at_ub = np.where(A == 0, 0.0, A * lb), np.where(A == 0, 0.0, A * ub)
+    return np.minimum(at_lb, at_ub).sum(axis=2), np.maximum(at_lb, at_ub).sum(axis=2)
+
+
+def judge_start(motion: str, frames, source, terms: dict) -> list[str]:
+    """Judge the motion's first frames before any method solves all of them: the smallest ||A x - b||_inf
+    within the bounds (bounded least squares, scipy's lsq_linear, on :data:`JUDGED_FRAMES` frames).  When
+    every one of them is infeasible, refuse in one line naming the coordinates, what they need and what the
+    bounds let them reach, and the likely causes; when some are, one warning line.  Returns the warnings."""
+    from scipy.optimize import lsq_linear
+
+    k = min(JUDGED_FRAMES, frames.n_frames)
+    if k == 0:
+        return []
+    head = frames.take(np.arange(k))
+    lo, hi = reachable(head)
+    tol = 1e-6 * np.maximum(1.0, np.abs(head.b).max(axis=1))
+    miss = np.zeros((k, head.b.shape[1]))
+    for f in range(k):
+        scale = np.maximum(np.abs(head.A[f]).max(axis=0), 1e-300)  # columns scaled: actuators 1e4 apart
+        fit = lsq_linear(head.A[f] / scale, head.b[f], bounds=(head.lb[f] * scale, head.ub[f] * scale),
+                         method="bvls" if np.isfinite(head.ub[f]).all() else "trf", tol=1e-12)
+        miss[f] = head.A[f] @ (fit.x / scale) - head.b[f]
+    bad = np.abs(miss).max(axis=1) > 100 * tol  # well beyond what a certificate forgives
+    if not bad.any():
+        return []
+    dofs = list(head.dofs)
+    f = int(np.flatnonzero(bad)[0])
+    worst = [int(j) for j in np.argsort(-np.abs(miss[f]))[:2] if abs(miss[f, j]) > 100 * tol[f]]
+    needs = "; ".join(f"{dofs[j]} needs {head.b[f, j]:.4g} rad/s², {abs(miss[f, j]):.3g} beyond reach (one by one "
+                      f"it could get {lo[f, j]:.4g} to {hi[f, j]:.4g})" for j in worst)
+    needs = f"at t = {head.t_s[f]:.4g} s: {needs}"
+    if not bad.all():
+        return [f"{motion}: {int(bad.sum())} of the first {k} frames are infeasible before any method runs ({needs})"]
+    causes = []
+    translations = [d for d, rot in zip(terms.get("dofs", []), terms.get("rotational", [])) if not rot]
+    if source.external_loads is None and len(translations) >= 3:  # a floating base, e.g. a gait model's pelvis
+        causes.append("no external loads were given (--external-loads: the ground reactions that hold the model up)")
+    if out_of_range(motion, terms):
+        causes.append("coordinates leave their range (see the warning above)")
+    causes.append("a motion too fast for the model, of another model or with other sign conventions, or too few "
+                  "actuators (--actuators: reserves, residuals)")
+    raise UsageError(f"{motion}: the first {k} frames (t = {head.t_s[0]:.4g} to {head.t_s[-1]:.4g} s) are all "
+                     f"infeasible, judged before any method runs: no forces within the muscles' and actuators' bounds "
+                     f"give the motion's accelerations ({needs}); likely: {'; or '.join(causes)}")
+
+
 @dataclass(frozen=True, eq=False)
 class OsimProblem:
     """A problem whose frames OpenSim built from the user's files.  It has no CasADi model of
@@ -336,7 +393,8 @@ class OsimProblem:
         frames, actuators = frames_from_terms(terms, load_model_data().max_stress_Ncm2, self.source.min_control,
                                               self.source.physiology)
         check_fits(self.source.motion, terms)
-        notes = tuple(str(x) for x in terms["notes"]) + tuple(out_of_range(self.source.motion, terms))
+        judged = judge_start(self.source.motion, frames, self.source, terms)  # before any method solves them all
+        notes = tuple(str(x) for x in terms["notes"]) + tuple(out_of_range(self.source.motion, terms)) + tuple(judged)
         return frames, actuators, float(terms["build_s_per_frame"]), notes
 
     def frames(self):

@@ -53,7 +53,9 @@ class OpenSimCMC(OpenSimMethod):
         opensim_tool.run("cmc", *extra, "--model", str(work / "arm30.osim"), "--motion", str(work / "motion.mot"),
                          "--out", str(work), "--coordinates", ",".join(data.coordinates),
                          "--kp", str(tr.omega_rad_s ** 2), "--kv", str(2 * tr.omega_rad_s),
-                         "--t0", str(motion.t_s[0]), "--t1", str(t_end), "--name", problem.name)
+                         "--t0", str(motion.t_s[0]), "--t1", str(t_end), "--name", "arm30")  # see below
+        # CMC runs on the built-in arm only (arm30.osim): its files keep the arm's name.  Named after a loaded
+        # problem (salute_loaded), CMC 4.6 wrote its states file twice over itself (a second header inside it)
         run = json.loads((work / "cmc_run.json").read_text())
         if not (run["success"] and Path(run["force_file"]).exists()):
             return self._failed(problem, work, run, setup_s)

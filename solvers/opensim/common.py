@@ -58,6 +58,9 @@ class OpenSimMethod(BaseMethod):
     """Base of the OpenSim methods: skipped (with the reason) where OpenSim is not installed."""
 
     settings_sections = ("opensim",)
+    #: its work is an external program's (OpenSim's tool, single-threaded, in a process of its own): the harness
+    #: runs such cases in a lane beside ours (bench.harness.run.lanes)
+    external_tool = True
 
     def skip(self, problem, backend: str, mode: str) -> str | None:
         if not opensim_tool.available():
