@@ -327,6 +327,7 @@ def cmd_regress(args) -> int:
 def cmd_perf(args) -> int:
     from bench.studies.perf import backend_table, first_call, perf, print_backend_table
 
+    print(output.machine_line())  # the ratios below depend on the CPU: named beside them
     if args.first_call:
         return first_call(repeats=args.repeats)
     if args.frame_build:
@@ -381,6 +382,7 @@ def cmd_scale(args) -> int:
 
     if args.update_committed and args.out:
         raise UsageError("scale: give --out DIR or --update-committed, not both")
+    print(output.machine_line())  # the ratios below depend on the CPU: named beside them
     out = COMMITTED if args.update_committed else output.prepare_out(args.out, resume=False)
     plan = QUICK if args.quick else Plan()
     if args.budget is not None:

@@ -242,7 +242,7 @@ def _save_all(out, summary, frames, stresses_df, dofs, pcsa, all_backends, model
         shown = int(rows["time_solve_s"].notna().sum())
         fig, axes = plt.subplots(1, 2, figsize=(DOUBLE_COLUMN_IN, 0.9 + 0.14 * max(shown, 8)), sharey=True)
         cost_vs_runtime(axes, rows)
-        axes[0].set_title(f"{prob}: time and cost of every case", loc="left")
+        axes[0].set_title(prob, loc="left")  # short: the legend sits above the right panel
         fig.tight_layout()
         save(fig, out, f"cost_vs_runtime_{prob}", pdf)
         written.append(f"cost_vs_runtime_{prob}")

@@ -137,7 +137,7 @@ def _header(man: dict, summary: pd.DataFrame) -> list[str]:
     pk = man.get("packages", {})
     commit = str(man.get("git_commit"))[:12]
     return [f"- {len(summary)} cases ({tally}){took}, {man.get('date')}, git commit `{commit}`",
-            f"- machine: {man.get('cpu')} ({man.get('cpu_count')} CPUs), Python {man.get('python')}; "
+            f"- machine: {man.get('cpu')} ({man.get('cpu_count')} CPUs{_vectors(man)}), Python {man.get('python')}; "
             f"engine: {man.get('engine', 'serial')}",
             "- packages: " + ", ".join(f"{k} {v}" for k, v in pk.items() if v), ""]
 
@@ -260,6 +260,13 @@ def short_report(summary: pd.DataFrame, man: dict, head: list[str], written: lis
     lines += ["## Columns", "", *[f"- {h} (`{c}`): {words[c]}" for c, h in SHORT_COLUMNS if c in used and c in words],
               ""]
     return lines
+
+
+def _vectors(man: dict) -> str:
+    feats = man.get("cpu_features")
+    if not isinstance(feats, dict) or not isinstance(feats.get("vector_extensions"), list):
+        return ""
+    return "; " + (", ".join(str(v) for v in feats["vector_extensions"]) or "no vector extensions found")
 
 
 def _reasons(skipped: pd.DataFrame) -> pd.Series:

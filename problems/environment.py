@@ -17,6 +17,8 @@ VARIABLES = {
     "REDUNDANCY_BENCH_SHARED": "the reference-data folder (OpenSim's example models)",
     "REDUNDANCY_BENCH_NO_OPENSIM": "any value but empty or 0: behave as if OpenSim were not installed",
     "BENCH_THREADS": "threads for a large batch of the compiled kernels, an integer from 1 to 256",
+    "REDUNDANCY_BENCH_LANES": "1: one case at a time; 2 (the default on two CPUs or more): OpenSim's tools in a lane "
+                              "beside ours",
 }
 
 MAX_THREADS = 256
@@ -58,6 +60,17 @@ def check_environment() -> None:
     if flag is not None and flag.strip().lower() not in ("", "0", "1", "yes", "no", "true", "false"):
         raise UsageError(f"environment variable REDUNDANCY_BENCH_NO_OPENSIM={flag!r}: expected 1 or 0")
     bench_threads()
+    lanes_wanted()
+
+
+def lanes_wanted() -> int:
+    """``$REDUNDANCY_BENCH_LANES`` (1 or 2; 2 where it is not set)."""
+    value = os.environ.get("REDUNDANCY_BENCH_LANES", "").strip()
+    if value in ("", "2"):
+        return 2
+    if value == "1":
+        return 1
+    raise UsageError(f"environment variable REDUNDANCY_BENCH_LANES={value!r}: expected 1 (one case at a time) or 2")
 
 
 def no_opensim() -> bool:

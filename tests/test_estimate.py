@@ -146,3 +146,17 @@ def test_cases_run_two_at_a_time_take_half_the_estimate():
     guess.lanes = 2
     assert guess.total_s == 10.0 and guess.remaining_s() == 10.0
     assert "2 cases, 2 at a time" in guess.describe()
+
+
+def test_the_machine_line_names_the_cpu_and_its_vector_extensions(monkeypatch):
+    from bench.harness.output import VECTOR_FLAGS, cpu_features, machine_line
+
+    monkeypatch.setenv("NUMBA_CPU_NAME", "generic")
+    feats = cpu_features()
+    assert set(feats["vector_extensions"]) <= set(VECTOR_FLAGS) and feats["numba_target"] == "generic"
+    line = machine_line()
+    assert line.startswith(f"machine: {feats['cpu']} ({feats['cpu_count']} CPUs); vector extensions: ")
+    assert "numba target generic" in line
+    flags = open("/proc/cpuinfo").read() if __import__("os").path.exists("/proc/cpuinfo") else ""
+    if " avx2 " in flags:
+        assert "avx2" in feats["vector_extensions"]

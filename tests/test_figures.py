@@ -34,13 +34,13 @@ def captured(monkeypatch):
     seen = {}
     real = plots.save
 
-    def keep(fig, out, name):
+    def keep(fig, out, name, pdf="report"):
         seen[name] = fig
         fig.canvas.draw()  # lay out the text as it is printed
         seen[name + ":texts"] = [(t.get_text(), t.get_fontsize()) for t in fig.findobj(Text)
                                  if t.get_visible() and t.get_text().strip()]
         seen[name + ":width"] = fig.get_size_inches()[0]
-        real(fig, out, name)
+        real(fig, out, name, pdf)
 
     monkeypatch.setattr(plots, "save", keep)
     return seen

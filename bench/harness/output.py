@@ -31,6 +31,41 @@ def _cpu() -> str:
     return platform.processor() or platform.machine()
 
 
+#: The vector extensions that decide how fast (and in what order) the kernels' arithmetic runs.
+VECTOR_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512dq", "avx512bw", "avx512vl", "avx512_vnni",
+                "amx_tile")
+
+
+def cpu_features() -> dict:
+    """This machine's CPU as the kernels meet it: its model, CPU count, vector extensions (of
+    :data:`VECTOR_FLAGS`), the target numba compiles for (``NUMBA_CPU_NAME`` or the host's) and OpenBLAS's
+    core type where the environment forces one."""
+    flags: set[str] = set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                flags = set(line.split(":", 1)[1].split())
+                break
+    except OSError:
+        pass
+    try:
+        import llvmlite.binding as llvm
+
+        numba_target = os.environ.get("NUMBA_CPU_NAME") or llvm.get_host_cpu_name()
+    except Exception:  # llvmlite absent or not answering: say so rather than guess
+        numba_target = "unknown"
+    return {"cpu": _cpu(), "cpu_count": os.cpu_count(), "vector_extensions": [f for f in VECTOR_FLAGS if f in flags],
+            "numba_target": numba_target, "openblas_coretype": os.environ.get("OPENBLAS_CORETYPE", "(its own choice)")}
+
+
+def machine_line() -> str:
+    """One line naming the CPU and its vector extensions, printed beside every speed ratio."""
+    f = cpu_features()
+    return (f"machine: {f['cpu']} ({f['cpu_count']} CPUs); vector extensions: "
+            f"{', '.join(f['vector_extensions']) or 'none found'}; numba target {f['numba_target']}; "
+            f"OPENBLAS_CORETYPE {f['openblas_coretype']}")
+
+
 def _git_commit() -> str:
     try:
         root = Path(__file__).resolve().parents[2]
@@ -51,6 +86,7 @@ def manifest(settings: dict, command: list[str]) -> dict:
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "git_commit": _git_commit(), "command": command,
         "python": sys.version.split()[0], "platform": platform.platform(), "cpu": _cpu(),
+        "cpu_features": cpu_features(),
         "cpu_count": os.cpu_count(), "packages": versions,
         "settings": settings,
     }

@@ -97,8 +97,11 @@ def _run_locked(cases, out: Path, settings: Settings, resume, write_stresses, pr
     guess = estimate.estimate([(c.id, f) for c, f in pending]) if pending else None
     if guess is not None and engine is not None:
         guess.lanes = int(getattr(engine, "jobs", 1) or 1) if getattr(engine, "scheduler", None) is None else 1
-    elif guess is not None and lanes(pending, in_process) == 2:
-        guess.lanes = 2
+    elif lanes(pending, in_process) == 2:
+        man["engine"] = ("two lanes: our cases one at a time, OpenSim's tools beside them on the other CPU "
+                         "(REDUNDANCY_BENCH_LANES=1: one case at a time)")
+        if guess is not None:
+            guess.lanes = 2
     if guess is not None:
         compiles_s = estimate.compile_estimate(needed, [c.id for c, _ in pending])
         man["estimate_s"] = round(guess.total_s + compiles_s, 1)  # kept: the estimate against what it took
@@ -221,7 +224,9 @@ def lanes(pending, in_process: bool) -> int:
     the cases run in worker processes (``REDUNDANCY_BENCH_LANES=1``: one case at a time); else 1."""
     import os
 
-    if in_process or (os.cpu_count() or 1) < 2 or os.environ.get("REDUNDANCY_BENCH_LANES", "2") == "1":
+    from problems.environment import lanes_wanted
+
+    if in_process or (os.cpu_count() or 1) < 2 or lanes_wanted() == 1:
         return 1
     tools = sum(external_tool(case) for case, _ in pending)
     return 2 if 0 < tools < len(pending) else 1

@@ -25,6 +25,27 @@ def uncompiled() -> list[str]:
     return out
 
 
+def _every_entry() -> None:
+    """The dual Newton reached the ways the cases reach it (a batch and one frame, by the QP and p = 3
+    methods and by scoring's exact optimum, with and without lower bounds): numba compiles a kernel once
+    per call site's argument types (a literal flag passed from another kernel is a type of its own), and a
+    fresh machine had compiled three more of them inside its first tracking case (45 s, unannounced)."""
+    from solvers.kernels.dual_newton import solve_dual, warm_frames
+    from solvers.kernels.qp import QPSolver
+
+    A, b, lb, ub = warm_frames(5, 30)
+    for p in (2.0, 3.0):
+        for k in (len(A), 1):
+            solve_dual(A[:k], b[:k], ub[:k], p=p, lb=lb[:k])
+            solve_dual(A[:k], b[:k], ub[:k], p=p)
+    from solvers.kernels.nlp import NLPSolver
+
+    for solver in (QPSolver(bounded=True), QPSolver(bounded=False), NLPSolver(p=3.0)):
+        solver.setup(5, 30)
+        solver.solve_frame(A[0], b[0], lb[0], ub[0])
+        solver.solve_frames(A, b, lb, ub)
+
+
 def compile_kernels(needed: tuple[str, ...] = tuple(KERNELS), log=print) -> dict[str, float]:
     """Compile (into numba's cache) each ``needed`` kernel that has none yet, saying what and how
     long: once per machine; later processes load them in well under a second."""
@@ -47,6 +68,7 @@ def compile_kernels(needed: tuple[str, ...] = tuple(KERNELS), log=print) -> dict
         else:
             for p in (2.0, 3.0):
                 warm_up(2, 4, p)
+            _every_entry()
         took[name] = time.perf_counter() - t0
         log(f"  compiled in {took[name]:.0f} s (cached; not counted in any case's time)")
     return took

@@ -1,0 +1,86 @@
+"""Two lanes (bench.harness.run): our cases one at a time, the external tools' cases (methods that declare
+``external_tool``, OpenSim's) beside them in a worker of their own; every case's row kept, each once."""
+
+import os
+import sys
+import time
+
+import pandas as pd
+import pytest
+
+from bench.harness.cases import Case
+from bench.harness.run import TWO_LANES, lanes, run_cases
+from bench.harness.settings import default_settings
+from problems.errors import UsageError
+from solvers import registry
+
+TOOLS = '''
+import time
+
+from solvers.method import BaseMethod
+from solvers.registry import get_method
+
+
+class SlowTool(BaseMethod):
+    """An external program's stand-in: it waits (a process of its own), then answers as the exact QP does."""
+
+    name, description, backends, modes = "slow_tool", "waits, then the exact QP", {"default": "waits"}, ("open_loop",)
+    external_tool = True
+
+    def run(self, problem, backend, mode, settings, workdir):
+        time.sleep(1.5)
+        return get_method("qp_bounded").run(problem, "dual_newton_numpy", mode, settings, workdir)
+
+
+METHODS = [SlowTool()]
+'''
+
+
+@pytest.fixture
+def slow_tool(tmp_path, monkeypatch):
+    (tmp_path / "slow_tool_methods.py").write_text(TOOLS)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(registry, "_METHODS", dict(registry.methods()))
+    registry.register_module("slow_tool_methods")
+    yield
+    sys.modules.pop("slow_tool_methods", None)
+
+
+CASES = [Case("salute", "slow_tool", "default", "open_loop"), Case("salute", "pinv", "numba", "open_loop"),
+         Case("salute", "qp_bounded", "dual_newton", "open_loop"), Case("salute_loaded", "slow_tool", "default",
+                                                                     "open_loop")]
+two_cpus = pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="one CPU: the harness runs one lane")
+
+
+@two_cpus
+def test_the_tools_lane_runs_beside_ours_and_every_row_is_kept_once(tmp_path, slow_tool, monkeypatch):
+    monkeypatch.setenv("REDUNDANCY_BENCH_CACHE", str(tmp_path / "cache"))
+    assert lanes([(c, "") for c in CASES], in_process=False) == 2
+    t0 = time.perf_counter()
+    df = run_cases(CASES, tmp_path / "o", default_settings(), resume=False, write_stresses=False, progress=False)
+    took = time.perf_counter() - t0
+    summary = pd.read_csv(tmp_path / "o" / "summary.csv")
+    assert sorted(summary["case_id"]) == sorted(c.id for c in CASES) and len(df) == len(CASES)
+    assert (summary["status"] == "ok").all() and (summary["timing"] == TWO_LANES).all()
+    tools = summary[summary["solver"] == "slow_tool"]
+    # the second tool case was taken by our lane once ours were done: both waits overlapped, not in a row
+    assert took < tools["wall_s"].sum() + summary.loc[summary["solver"] != "slow_tool", "wall_s"].sum()
+
+
+def test_one_lane_when_asked_in_process_or_with_nothing_to_put_beside(monkeypatch, slow_tool):
+    pending = [(c, "") for c in CASES]
+    assert lanes(pending, in_process=True) == 1
+    assert lanes([p for p in pending if p[0].solver != "slow_tool"], in_process=False) == 1
+    assert lanes([p for p in pending if p[0].solver == "slow_tool"], in_process=False) == 1
+    monkeypatch.setenv("REDUNDANCY_BENCH_LANES", "1")
+    assert lanes(pending, in_process=False) == 1
+    monkeypatch.setenv("REDUNDANCY_BENCH_LANES", "3")
+    with pytest.raises(UsageError, match="REDUNDANCY_BENCH_LANES='3': expected 1"):
+        lanes(pending, in_process=False)
+
+
+def test_one_lane_runs_one_case_at_a_time(tmp_path, slow_tool, monkeypatch):
+    monkeypatch.setenv("REDUNDANCY_BENCH_LANES", "1")
+    monkeypatch.setenv("REDUNDANCY_BENCH_CACHE", str(tmp_path / "cache"))
+    run_cases(CASES[:2], tmp_path / "o", default_settings(), resume=False, write_stresses=False, progress=False)
+    assert (pd.read_csv(tmp_path / "o" / "summary.csv")["timing"] == "exclusive").all()
