@@ -68,7 +68,7 @@ def stresses(ax, df: pd.DataFrame, pcsa_cm2: dict | None = None, max_stress_Ncm2
     for i, muscle in enumerate(top):
         g = df[df["muscle"] == muscle]
         label = f"{muscle} ({pcsa_cm2[muscle]:.1f})" if pcsa_cm2 and muscle in pcsa_cm2 else muscle
-        ax.plot(g["t_s"], scale * g["stress_Ncm2"], lw=1.0, color=f"C{i % 10}", label=label, zorder=2)
+        ax.plot(g["t_s"], scale * g["stress_Ncm2"], lw=1.0, label=label, zorder=2, **distinct(i, len(g)))
     if rest:
         ax.plot([], [], lw=0.5, color="0.75", label=f"{len(rest)} others")
     ax.set_xlabel("time (s)")
@@ -93,9 +93,13 @@ def distinct(i: int, n_points: int) -> dict:
 
 
 def legend_beside(ax, **kw) -> None:
-    """The legend to the right of the axes: never over the data."""
-    if ax.get_legend_handles_labels()[0]:
-        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, frameon=False, **kw)
+    """The legend to the right of the axes: never over the data; the axes narrowed so that axes and legend
+    fit the figure's printed width (a saved figure is cropped to what it draws, and a legend beyond the
+    figure would widen it past the column, its text then printed below 7 pt)."""
+    if not ax.get_legend_handles_labels()[0]:
+        return
+    legend = ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, frameon=False, **kw)
+    legend.set_in_layout(True)  # the figure's layout (bench.plots.save: tight) makes room for it
 
 
 def tracking_error(ax, frames: pd.DataFrame, dofs: list[str]) -> None:
@@ -215,6 +219,7 @@ def save(fig, out: Path, name: str, pdf: str = "report") -> None:
         stale = out / f"{name}.pdf"
         if stale.is_file() and not stale.is_symlink():
             stale.unlink()
+    fig.tight_layout(pad=0.3)  # labels and a legend beside the axes inside the printed width
     for ext in exts:
         fig.savefig(out / f"{name}.{ext}", dpi=110, bbox_inches="tight")
     plt.close(fig)

@@ -17,6 +17,8 @@ VARIABLES = {
     "REDUNDANCY_BENCH_SHARED": "the reference-data folder (OpenSim's example models)",
     "REDUNDANCY_BENCH_NO_OPENSIM": "any value but empty or 0: behave as if OpenSim were not installed",
     "BENCH_THREADS": "threads for a large batch of the compiled kernels, an integer from 1 to 256",
+    "REDUNDANCY_BENCH_CASE_TIMES": "the file of this machine's case times, the run estimates' record (default: "
+                                   "case-times.json in the cache folder)",
     "REDUNDANCY_BENCH_LANES": "1: one case at a time; 2 (the default on two CPUs or more): OpenSim's tools in a lane "
                               "beside ours",
 }
@@ -61,6 +63,10 @@ def check_environment() -> None:
         raise UsageError(f"environment variable REDUNDANCY_BENCH_NO_OPENSIM={flag!r}: expected 1 or 0")
     bench_threads()
     lanes_wanted()
+    record = os.environ.get("REDUNDANCY_BENCH_CASE_TIMES", "").strip()
+    if record and Path(record).expanduser().is_dir():
+        raise UsageError(f"environment variable REDUNDANCY_BENCH_CASE_TIMES={record!r}: a folder, not a file "
+                         f"({VARIABLES['REDUNDANCY_BENCH_CASE_TIMES']})")
 
 
 def lanes_wanted() -> int:

@@ -1,6 +1,7 @@
 """The numbers in README.md and docs/ that come from a run, generated from that run's records.
 
-    python scripts/run_figures.py --reference DIR   # DIR: a finished `python -m bench all --out DIR`
+    python scripts/run_figures.py --reference DIR [--warm DIR2]   # DIR: a finished `python -m bench all --out DIR`
+                                                                  # on a fresh cache; DIR2: the same again, warm
     python scripts/run_figures.py --write           # the pages' marked spans rewritten from the records
     python scripts/run_figures.py --check           # exit 1, naming each span, where a page disagrees
 
@@ -45,6 +46,8 @@ class Records:
         self.folder = folder
         self.summary = pd.read_csv(folder / "summary.csv", keep_default_na=False, na_values=[""])
         self.manifest = json.loads((folder / "manifest.json").read_text())
+        warm = folder / "warm_manifest.json"
+        self.warm = json.loads(warm.read_text()) if warm.exists() else {}
         spans = folder / "uncertified_spans.csv"
         self.spans = pd.read_csv(spans) if spans.exists() else pd.DataFrame(
             columns=["case_id", "t_start_s", "t_end_s", "frames", "residual_max"])
@@ -64,6 +67,30 @@ def reference_run(r: Records) -> str:
     took = m.get("command_wall_s")
     return (f"{str(m.get('date'))[:10]}, {len(r.summary)} cases in {_duration(took) if took else '(not recorded)'} "
             f"on {m.get('cpu')} ({m.get('cpu_count')} CPUs)")
+
+
+def bench_all_warm_time(r: Records) -> str:
+    """The same command again with the caches it filled (the compiles done): its wall time."""
+    m = r.warm
+    if "command_wall_s" not in m:
+        return "(no warm run recorded)"
+    return (f"{_duration(m['command_wall_s'])} ({m['command_wall_s']:.0f} s; estimated before it started: "
+            f"{m.get('estimate_s', float('nan')):.0f} s)")
+
+
+#: The main job's time goals (s): from a fresh cache, and again with warm caches (issue 44).
+GOALS_S = {"fresh": 360.0, "warm": 240.0}
+
+
+def bench_all_goals(r: Records) -> str:
+    parts = []
+    for kind, m in (("fresh", r.manifest), ("warm", r.warm)):
+        took = m.get("command_wall_s")
+        if took is None:
+            continue
+        verdict = "met" if took <= GOALS_S[kind] else "missed"
+        parts.append(f"{kind}, {_duration(took)} against {_duration(GOALS_S[kind])}: {verdict}")
+    return "; ".join(parts) or "(no run recorded)"
 
 
 def bench_all_output(r: Records) -> str:
@@ -128,6 +155,7 @@ def _salute(column: str, solver: str, backend: str, mode: str, digits: int = 2, 
 
 #: Each marked span's name and the function that computes its text from the records.
 FIGURES = {"reference_run": reference_run, "bench_all_time": bench_all_time, "bench_all_output": bench_all_output,
+           "bench_all_warm_time": bench_all_warm_time, "bench_all_goals": bench_all_goals,
            "so_uncertified": so_uncertified, "cmc_instants": cmc_instants, "moco_nodes": moco_nodes,
            "so_gap_p2": _salute("gap_p2_pct", "opensim_so", "physiology_off", "open_loop"),
            "so_on_gap_p2": _salute("gap_p2_pct", "opensim_so", "physiology_on", "open_loop"),
@@ -188,15 +216,16 @@ def uncertified_spans(out: Path) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=["case_id", "t_start_s", "t_end_s", "frames", "residual_max"])
 
 
-def take_reference(out: Path) -> None:
-    """Make the finished run in ``out`` the reference: its records and figures into results/reference/."""
+def take_reference(out: Path, warm: Path | None = None) -> None:
+    """Make the finished run in ``out`` the reference: its records and figures into results/reference/;
+    ``warm``: the same command run again after it (caches warm), whose manifest is kept beside."""
     out = Path(out)
     missing = [n for n in KEPT if not (out / n).exists()]
     if missing:
         raise SystemExit(f"{out}: no {', '.join(missing)} (a finished `python -m bench all --out {out}`?)")
     man = json.loads((out / "manifest.json").read_text())
     if "command_wall_s" not in man or "output_bytes" not in man:
-        raise SystemExit(f"{out}/manifest.json has no wall_time_s/output_bytes: made by an older version")
+        raise SystemExit(f"{out}/manifest.json has no command_wall_s/output_bytes: made by an older version")
     for old in REFERENCE.glob("*"):
         if old.is_file():
             old.unlink()
@@ -206,6 +235,8 @@ def take_reference(out: Path) -> None:
     for png in out.glob("*.png"):
         shutil.copy2(png, REFERENCE / png.name)
     uncertified_spans(out).to_csv(REFERENCE / "uncertified_spans.csv", index=False)
+    if warm is not None:
+        shutil.copy2(Path(warm) / "manifest.json", REFERENCE / "warm_manifest.json")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -213,10 +244,13 @@ def main(argv: list[str] | None = None) -> int:
     what = ap.add_mutually_exclusive_group(required=True)
     what.add_argument("--reference", metavar="DIR", help="make this finished run the reference, then --write")
     what.add_argument("--write", action="store_true", help="rewrite the pages' marked spans from the records")
+    ap.add_argument("--warm", metavar="DIR2", help="with --reference: the same run again, caches warm")
     what.add_argument("--check", action="store_true", help="exit 1 where a page disagrees with the records")
     args = ap.parse_args(argv)
+    if args.warm and not args.reference:
+        ap.error("--warm goes with --reference")
     if args.reference:
-        take_reference(Path(args.reference))
+        take_reference(Path(args.reference), Path(args.warm) if args.warm else None)
     if args.check:
         bad = disagreements()
         print("\n".join(bad) or "every run figure in the pages is what the records give")

@@ -22,6 +22,14 @@ try:  # the fuzz tests' profiles (tests/test_fuzz.py): "ci" by default, "long" w
 except ImportError:
     pass
 
+import os  # noqa: E402
+import tempfile  # noqa: E402
+
+# The tests' case times are kept apart from this machine's record (the run estimates' one: a test's timings,
+# beside other tests, would skew a user's estimate); set here, so that the CLI run in a subprocess sees it too
+os.environ.setdefault("REDUNDANCY_BENCH_CASE_TIMES",
+                      os.path.join(tempfile.mkdtemp(prefix="bench-test-times-"), "case-times.json"))
+
 from problems.frames import motion_frames  # noqa: E402
 from problems.registry import get_problem  # noqa: E402
 

@@ -61,13 +61,14 @@ def test_a_damaged_or_foreign_record_is_no_estimate_and_no_error(tmp_path):
 
 
 def test_a_finished_row_keeps_its_time_without_its_compile():
-    assert estimate.case_time({"wall_s": 50.0, "compile_s": 45.0, "status": "ok"}) == {"wall_s": 5.0,
-                                                                                       "compile_s": 45.0}
+    kept = estimate.case_time({"wall_s": 50.0, "compile_s": 45.0, "status": "ok"})
+    assert kept["wall_s"] == 5.0 and kept["compile_s"] == 45.0
     assert estimate.case_time({"wall_s": 3.0, "status": "timeout"}) is None  # killed: not its time
 
 
 def test_a_run_records_its_cases_times_and_prints_its_estimate(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("REDUNDANCY_BENCH_CACHE", str(tmp_path / "cache"))
+    monkeypatch.delenv("REDUNDANCY_BENCH_CASE_TIMES")  # the cache folder's record, as a user has it
     cases = [Case("salute", "pinv", "numpy", "open_loop")]
     run_cases(cases, tmp_path / "a", default_settings(), resume=False, write_stresses=False, progress=True)
     recorded = estimate.read_history(tmp_path / "cache" / "case-times.json")
@@ -146,6 +147,24 @@ def test_cases_run_two_at_a_time_take_half_the_estimate():
     guess.lanes = 2
     assert guess.total_s == 10.0 and guess.remaining_s() == 10.0
     assert "2 cases, 2 at a time" in guess.describe()
+
+
+def test_with_two_lanes_our_cases_take_at_least_their_own_time():
+    """Ours run one at a time (the tools' beside them): 30 s of ours and 10 s of a tool's take 30 s, not 20."""
+    history = {estimate.key(*ONE): {"wall_s": 30.0, "compile_s": 0.0},
+               estimate.key(*TWO): {"wall_s": 10.0, "compile_s": 0.0}}
+    guess = estimate.estimate([ONE, TWO], history, ({}, ""))
+    guess.tools = {TWO[0]}
+    assert guess.total_s == 30.0
+    guess.tools = {ONE[0]}  # a long tool case: the two share the time
+    assert guess.total_s == 20.0 and "OpenSim's tools beside ours" in guess.describe()
+
+
+def test_the_newest_entry_of_a_case_wins_whatever_its_settings():
+    history = {estimate.key(ONE[0], "zzz"): {"wall_s": 9.0, "at": 100},
+               estimate.key(ONE[0], "aaa"): {"wall_s": 3.0, "at": 200}}
+    guess = estimate.estimate([(ONE[0], "other")], history, ({}, ""))
+    assert guess.seconds[ONE[0]] == 3.0
 
 
 def test_the_machine_line_names_the_cpu_and_its_vector_extensions(monkeypatch):

@@ -52,9 +52,14 @@ def test_every_figure_is_legible_at_its_printed_width(small_run, captured):
     names = [k for k in captured if ":" not in k]
     assert {"cost_vs_runtime_salute", "pinv_gap_salute", "active_counts_salute", "tracking_error_salute",
             "trajectories_salute", "stresses_salute_pinv_open_loop"} <= set(names)
+    import matplotlib.image as mpimg
+
     for name in names:
         width = captured[name + ":width"]
         assert width <= plots.DOUBLE_COLUMN_IN + 1e-9, (name, width)
+        # as saved (cropped to what it draws, 0.1 in padding each side): no legend beyond the printed width
+        saved_in = mpimg.imread(out / f"{name}.png").shape[1] / 110
+        assert saved_in <= width + 0.25, (name, saved_in, width)
         small = [(text, size) for text, size in captured[name + ":texts"] if size < 7]
         assert not small, (name, small[:5])
 

@@ -1,9 +1,9 @@
 """Two lanes (bench.harness.run): our cases one at a time, the external tools' cases (methods that declare
 ``external_tool``, OpenSim's) beside them in a worker of their own; every case's row kept, each once."""
 
+import json
 import os
 import sys
-import time
 
 import pandas as pd
 import pytest
@@ -15,7 +15,10 @@ from problems.errors import UsageError
 from solvers import registry
 
 TOOLS = '''
+import json
+import os
 import time
+from pathlib import Path
 
 from solvers.method import BaseMethod
 from solvers.registry import get_method
@@ -28,7 +31,9 @@ class SlowTool(BaseMethod):
     external_tool = True
 
     def run(self, problem, backend, mode, settings, workdir):
+        start = time.time()
         time.sleep(1.5)
+        Path(os.environ["SLOW_TOOL_LOG"], problem.name + ".json").write_text(json.dumps([start, time.time()]))
         return get_method("qp_bounded").run(problem, "dual_newton_numpy", mode, settings, workdir)
 
 
@@ -54,19 +59,18 @@ two_cpus = pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="one CPU: the ha
 
 @two_cpus
 def test_the_tools_lane_runs_beside_ours_and_every_row_is_kept_once(tmp_path, slow_tool, monkeypatch):
-    monkeypatch.setenv("REDUNDANCY_BENCH_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("SLOW_TOOL_LOG", str(tmp_path))
     assert lanes([(c, "") for c in CASES], in_process=False) == 2
-    t0 = time.perf_counter()
     df = run_cases(CASES, tmp_path / "o", default_settings(), resume=False, write_stresses=False, progress=False)
-    took = time.perf_counter() - t0
     summary = pd.read_csv(tmp_path / "o" / "summary.csv")
     assert sorted(summary["case_id"]) == sorted(c.id for c in CASES) and len(df) == len(CASES)
     assert (summary["status"] == "ok").all() and (summary["timing"] == TWO_LANES).all()
-    tools = summary[summary["solver"] == "slow_tool"]
-    # the second tool case was taken by our lane once ours were done: both waits overlapped, not in a row
-    assert took < tools["wall_s"].sum() + summary.loc[summary["solver"] != "slow_tool", "wall_s"].sum()
+    # the second tool case was taken by our lane once ours were done: the two waits overlapped in time
+    (a0, a1), (b0, b1) = (json.loads((tmp_path / f"{p}.json").read_text()) for p in ("salute", "salute_loaded"))
+    assert max(a0, b0) < min(a1, b1)
 
 
+@two_cpus
 def test_one_lane_when_asked_in_process_or_with_nothing_to_put_beside(monkeypatch, slow_tool):
     pending = [(c, "") for c in CASES]
     assert lanes(pending, in_process=True) == 1
@@ -81,6 +85,6 @@ def test_one_lane_when_asked_in_process_or_with_nothing_to_put_beside(monkeypatc
 
 def test_one_lane_runs_one_case_at_a_time(tmp_path, slow_tool, monkeypatch):
     monkeypatch.setenv("REDUNDANCY_BENCH_LANES", "1")
-    monkeypatch.setenv("REDUNDANCY_BENCH_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("SLOW_TOOL_LOG", str(tmp_path))
     run_cases(CASES[:2], tmp_path / "o", default_settings(), resume=False, write_stresses=False, progress=False)
     assert (pd.read_csv(tmp_path / "o" / "summary.csv")["timing"] == "exclusive").all()

@@ -68,7 +68,7 @@ print(json.dumps({"welded": welded, "gap": gap, "coordinates": [count, m.getCoor
 
 def _weld(edits: dict | None = None, free: dict | None = None) -> dict:
     proc = subprocess.run([sys.executable, "-c", SCRIPT, str(MODEL), json.dumps(edits or {}), json.dumps(free or {})],
-                          capture_output=True, text=True)
+                          capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     return json.loads(proc.stdout.strip().splitlines()[-1])
 

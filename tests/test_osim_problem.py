@@ -566,7 +566,7 @@ def _judged(salute_frames, scale_b: np.ndarray):
 
     from problems.opensim.problem import judge_start
 
-    head = salute_frames.take(np.arange(12))
+    head = salute_frames.take(np.arange(len(scale_b)))
     frames = replace(head, b=head.b * scale_b[:, None])
     q = frames.q_rad
     terms = {"dofs": np.array(frames.dofs), "q": q, "range_min": q.min(axis=0) - 1, "range_max": q.max(axis=0) + 1,
@@ -579,12 +579,13 @@ def test_a_motion_infeasible_from_its_first_frames_is_refused_before_any_method_
     beyond what the bounds reach is a UsageError naming the coordinates, what they need and the likely causes
     (gait2392's motion on the Rajagopal model had run 2 min 48 s before infeasible_frames (0/211)); some of
     them, one warning line; none, nothing."""
-    assert _judged(salute_frames, np.ones(12)) == []
-    (warning,) = _judged(salute_frames, np.where(np.arange(12) < 3, 50.0, 1.0))
-    assert "3 of the first 10 frames are infeasible before any method runs" in warning and "\n" not in warning
-    with pytest.raises(UsageError, match=r"the first 10 frames \(t = 0 to .*\) are all infeasible, judged before any "
-                                         r"method runs.*needs .* rad/s².*beyond reach.*likely: .*too fast") as err:
-        _judged(salute_frames, np.full(12, 50.0))
+    assert _judged(salute_frames, np.ones(40)) == []
+    (warning,) = _judged(salute_frames, np.where(np.arange(40) < 3, 50.0, 1.0))
+    assert "3 of 17 frames judged (its first and some spread over it) are infeasible before any method runs" \
+        in warning and "\n" not in warning
+    with pytest.raises(UsageError, match=r"17 of 17 frames judged \(t = 0 to .*\) are infeasible, before any "
+                                         r"method runs.*needs .*beyond reach.*likely: .*too fast") as err:
+        _judged(salute_frames, np.full(40, 50.0))
     assert "\n" not in str(err.value) and "external loads" not in str(err.value)  # an arm: no floating base
 
 
@@ -605,6 +606,6 @@ def test_arm26_twenty_times_too_fast_is_refused_in_seconds(tmp_path, capsys):
     code = main(["run", "--osim", str(ARM26 / "arm26.osim"), "--motion", str(fast), "--solver", "qp_bounded",
                  "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err.strip().splitlines()
-    assert code == 2 and len(err) == 1 and "are all infeasible, judged before any method runs" in err[0]
+    assert code == 2 and len(err) == 1 and "are infeasible, before any method runs" in err[0]
     assert "r_shoulder_elev" in err[0] or "r_elbow_flex" in err[0]
     assert not (tmp_path / "o" / "cases").exists()

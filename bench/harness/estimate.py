@@ -24,9 +24,14 @@ REFERENCE = Path(__file__).resolve().parents[2] / "results" / "reference"
 
 
 def history_path() -> Path:
+    """This machine's record: ``$REDUNDANCY_BENCH_CASE_TIMES`` (the tests keep theirs apart), else
+    ``case-times.json`` in the cache folder."""
+    import os
+
     from problems.cache import cache_dir
 
-    return cache_dir() / "case-times.json"
+    own = os.environ.get("REDUNDANCY_BENCH_CASE_TIMES", "").strip()
+    return Path(own).expanduser() if own else cache_dir() / "case-times.json"
 
 
 def read_history(path: Path | None = None) -> dict:
@@ -69,7 +74,9 @@ def case_time(row: dict) -> dict | None:
     if wall is None or row.get("status") in ("error", "timeout"):
         return None
     compiled = _number(row.get("compile_s")) or 0.0
-    return {"wall_s": round(max(wall - compiled, 0.0), 3), "compile_s": round(compiled, 3)}
+    import time
+
+    return {"wall_s": round(max(wall - compiled, 0.0), 3), "compile_s": round(compiled, 3), "at": round(time.time())}
 
 
 def reference_times(folder: Path = REFERENCE) -> tuple[dict, str]:
@@ -96,7 +103,8 @@ class Estimate:
     seconds: dict[str, float]
     source: dict[str, str]
     machine: str = ""
-    lanes: int = 1  # cases run at a time (a Dask engine's workers)
+    lanes: int = 1  # cases run at a time, any case on any (a Dask engine's workers)
+    tools: set | None = None  # two lanes: these cases (external tools') beside the others, which run one at a time
     done_s: float = 0.0  # finished cases' estimates
     took_s: float = 0.0  # and what they took
     left: dict[str, float] = field(default_factory=dict)
@@ -104,10 +112,19 @@ class Estimate:
     def __post_init__(self):
         self.left = dict(self.seconds)
 
+    def _span(self, seconds: dict[str, float]) -> float:
+        """The wall time of these cases: shared among the lanes; with two lanes (ours one at a time, the tools'
+        beside them, ours taking the tools' once done) at least our cases' own time."""
+        total = float(sum(seconds.values()))
+        if self.tools is not None:
+            ours = sum(v for k, v in seconds.items() if k not in self.tools)
+            return max(ours, total / 2)
+        return total / max(self.lanes, 1)
+
     @property
     def total_s(self) -> float:
-        """The cases' estimated wall time, shared among the lanes."""
-        return float(sum(self.seconds.values())) / max(self.lanes, 1)
+        """The cases' estimated wall time."""
+        return self._span(self.seconds)
 
     def ratio(self) -> float:
         """Time taken over time estimated, learned from the finished cases."""
@@ -120,7 +137,7 @@ class Estimate:
             self.took_s += wall_s
 
     def remaining_s(self) -> float:
-        return float(sum(self.left.values())) * self.ratio() / max(self.lanes, 1)
+        return self._span(dict(self.left)) * self.ratio()
 
     def describe(self, compile_s: float = 0.0) -> str:
         counts = {k: list(self.source.values()).count(k) for k in ("here", "reference", "method")}
@@ -130,7 +147,8 @@ class Estimate:
         if counts["method"]:
             parts.append(f"{counts['method']} from their method's other cases")
         extra = f", compiles {duration(compile_s)}" if compile_s > 0 else ""
-        lanes = f", {self.lanes} at a time" if self.lanes > 1 else ""
+        lanes = (", OpenSim's tools beside ours" if self.tools is not None
+                 else f", {self.lanes} at a time" if self.lanes > 1 else "")
         return (f"estimate: {duration(self.total_s + compile_s)} for {len(self.seconds)} cases{lanes}{extra} "
                 f"({'; '.join(parts)})")
 
@@ -147,7 +165,7 @@ def estimate(cases: list[tuple[str, str]], history: dict | None = None, referenc
     method is known.  A case is known here with these settings, else (the last time it ran) with others."""
     history = read_history() if history is None else history
     ref, machine = reference_times() if reference is None else reference
-    by_id = {k.split("@")[0]: v for k, v in history.items() if "@" in k}  # the last entry of each id wins
+    by_id = _newest(history)
     seconds, source = {}, {}
     for cid, fingerprint in cases:
         hit = history.get(key(cid, fingerprint)) or by_id.get(cid)
@@ -186,10 +204,21 @@ def compile_estimate(kernels: tuple[str, ...], case_ids: list[str], history: dic
     from problems.cache import cache_dir
 
     if not any(cache_dir().glob("collocation_point_*.so")):
-        by_id = {k.split("@")[0]: v for k, v in history.items() if "@" in k}
+        by_id = _newest(history)
         for cid in case_ids:
             total += _number((by_id.get(cid) or ref.get(cid) or {}).get("compile_s")) or 0.0
     return total
+
+
+def _newest(history: dict) -> dict:
+    """Each case id's newest entry, whatever its settings (entries keyed id@fingerprint, stamped ``at``)."""
+    out: dict = {}
+    for k, v in history.items():
+        if "@" in k:
+            cid = k.rsplit("@", 1)[0]
+            if cid not in out or (_number(v.get("at")) or 0) >= (_number(out[cid].get("at")) or 0):
+                out[cid] = v
+    return out
 
 
 def _solver(case_id: str) -> str:

@@ -97,11 +97,11 @@ def _run_locked(cases, out: Path, settings: Settings, resume, write_stresses, pr
     guess = estimate.estimate([(c.id, f) for c, f in pending]) if pending else None
     if guess is not None and engine is not None:
         guess.lanes = int(getattr(engine, "jobs", 1) or 1) if getattr(engine, "scheduler", None) is None else 1
-    elif lanes(pending, in_process) == 2:
+    elif engine is None and lanes(pending, in_process) == 2:
         man["engine"] = ("two lanes: our cases one at a time, OpenSim's tools beside them on the other CPU "
                          "(REDUNDANCY_BENCH_LANES=1: one case at a time)")
         if guess is not None:
-            guess.lanes = 2
+            guess.tools = {c.id for c, _ in pending if external_tool(c)}
     if guess is not None:
         compiles_s = estimate.compile_estimate(needed, [c.id for c, _ in pending])
         man["estimate_s"] = round(guess.total_s + compiles_s, 1)  # kept: the estimate against what it took
@@ -131,7 +131,7 @@ def _run_locked(cases, out: Path, settings: Settings, resume, write_stresses, pr
                 bar.set_postfix_str(running(case) + " done", refresh=False)  # in parallel: the last to finish
                 bar.update(1)
             bar.close()
-        elif lanes(pending, in_process) == 2:
+        elif engine is None and lanes(pending, in_process) == 2:
             bar = _bar(len(pending), progress)
             _two_lanes(pending, settings, out, write_stresses, dofs, muscles, bar, running,
                        lambda case, fingerprint, outcome, wall_s: (keep(case, fingerprint, outcome, wall_s),
@@ -226,7 +226,9 @@ def lanes(pending, in_process: bool) -> int:
 
     from problems.environment import lanes_wanted
 
-    if in_process or (os.cpu_count() or 1) < 2 or lanes_wanted() == 1:
+    wanted = lanes_wanted()  # a bad value is refused on every machine
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if in_process or cpus < 2 or wanted == 1:
         return 1
     tools = sum(external_tool(case) for case, _ in pending)
     return 2 if 0 < tools < len(pending) else 1
@@ -234,6 +236,9 @@ def lanes(pending, in_process: bool) -> int:
 
 #: The ``timing`` of every row of a two-lane run.
 TWO_LANES = "two_lanes"
+#: The environment of both lanes' workers: OpenSim Moco's CasADi solver on one thread (by default it takes
+#: every CPU, the one our lane's case is timed on too).
+TOOL_LANE_ENV = {"OPENSIM_MOCO_PARALLEL": "0"}
 
 
 def _two_lanes(pending, settings, out: Path, write_stresses: bool, dofs, muscles, bar, running, done,
@@ -255,7 +260,9 @@ def _two_lanes(pending, settings, out: Path, write_stresses: bool, dofs, muscles
         tools.sort(key=lambda p: -cost(p[0]))
     tools = deque(tools)
     lock, stop = threading.Lock(), threading.Event()
-    runners = {kind: CaseRunner(log=lambda line: bar.write(line, file=sys.stderr)) for kind in ("ours", "tools")}
+    # Moco's solver takes every CPU by default: in a lane it gets one, so that ours keeps the other
+    runners = {kind: CaseRunner(log=lambda line: bar.write(line, file=sys.stderr), env=TOOL_LANE_ENV)
+               for kind in ("ours", "tools")}
     failure: list[BaseException] = []
 
     def take(kind: str):
@@ -289,18 +296,24 @@ def _two_lanes(pending, settings, out: Path, write_stresses: bool, dofs, muscles
     def tool_lane() -> None:
         try:
             lane("tools")
-        except BaseException as exc:  # kept for the main thread, which raises it
+        except BaseException as exc:  # kept for the main thread, which raises it; this lane's cases stop
             failure.append(exc)
+            stop.set()
+        finally:
+            runners["tools"].stop()
 
     thread = threading.Thread(target=tool_lane, name="bench-tool-lane", daemon=True)
     thread.start()
+    interrupted = True
     try:
         lane("ours")
         thread.join()
+        interrupted = False
     finally:
         stop.set()
-        for runner in runners.values():
-            runner.stop(kill=thread.is_alive())
+        if interrupted:  # Ctrl-C or an error here: both workers killed at once, the tool lane cleans up its own
+            runners["tools"].kill_now()
+        runners["ours"].stop(kill=interrupted)
         thread.join(30)
     if failure:
         raise failure[0]

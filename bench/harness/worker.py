@@ -45,12 +45,13 @@ class CaseFailed(RuntimeError):
 STARTUP_LIMIT_S = 300.0
 
 
-def _serve(conn, path: list[str], modules: list[str]) -> None:
+def _serve(conn, path: list[str], modules: list[str], env: dict | None = None) -> None:
     """The worker's loop: receive (case, settings, workdir), send ("ok", result) or ("error", kind,
     message, traceback); stop on None (a skip is a result: run_case returns its reason)."""
     from problems.lifeline import die_with_parent
 
     die_with_parent()  # a killed harness (or Dask worker) leaves no orphan behind
+    os.environ.update(env or {})  # e.g. OpenSim Moco on one thread in a lane beside ours
     os.setpgrp()  # its own process group: the harness can kill it with what it started
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the harness's to handle
     sys.path[:] = path
@@ -135,17 +136,18 @@ class CaseRunner:
     writes to ``sys.stderr`` (a compile's announcement, a warning) comes back line by line and is given to
     ``log`` (the harness writes it above its progress bar); default: this process's stderr."""
 
-    def __init__(self, log=None):
+    def __init__(self, log=None, env: dict | None = None):
         self._proc = None
         self._conn = None
         self.log = log or (lambda line: print(line, file=sys.stderr, flush=True))
+        self.env = dict(env or {})
 
     def _start(self) -> None:
         from solvers.registry import extra_modules
 
         ctx = mp.get_context("spawn")
         parent, child = ctx.Pipe()
-        proc = ctx.Process(target=_serve, args=(child, list(sys.path), extra_modules()),
+        proc = ctx.Process(target=_serve, args=(child, list(sys.path), extra_modules(), self.env),
                            name="bench-case-worker", daemon=True)
         me = mp.current_process()
         daemonic = me._config.get("daemon", False)
@@ -178,18 +180,20 @@ class CaseRunner:
         if self._proc is None or not self._proc.is_alive():
             self._start()
         t_end = time.monotonic() + limit_s
-        self._conn.send((case, settings, str(workdir)))
+        proc, conn = self._proc, self._conn  # kept: another thread may stop this runner (an interruption)
+        conn.send((case, settings, str(workdir)))
         while True:
-            if not self._conn.poll(max(0.0, t_end - time.monotonic())):
-                self.stop(kill=True)
-                raise CaseTimeout()
             try:
-                reply = self._conn.recv()
-            except (EOFError, ConnectionError):
-                self._proc.join(5)
-                code = self._proc.exitcode
+                ready = conn.poll(max(0.0, t_end - time.monotonic()))
+                reply = conn.recv() if ready else None
+            except (EOFError, OSError, ValueError):  # the worker died, or its pipe was closed under us
+                proc.join(5)
+                code = proc.exitcode
                 self.stop(kill=True)
                 raise WorkerDied(f"the case's worker process died ({_signal_name(code)})") from None
+            if not ready:
+                self.stop(kill=True)
+                raise CaseTimeout()
             if reply[0] != "log":
                 break
             self.log(reply[1])
@@ -197,6 +201,16 @@ class CaseRunner:
         if kind == "ok":
             return reply[1]
         raise CaseFailed(reply[1], reply[2], reply[3])
+
+    def kill_now(self) -> None:
+        """Kill the worker's process group at once, from any thread (the thread using the runner then gets
+        WorkerDied and cleans up): how an interruption stops a lane."""
+        proc = self._proc
+        if proc is not None and proc.pid is not None:
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass
 
     def stop(self, kill: bool = False) -> None:
         """End the worker: politely, or (``kill``) its whole process group at once."""

@@ -312,8 +312,12 @@ def out_of_range(motion: str, terms: dict) -> list[str]:
             "(read as OpenSim reads the file: in degrees only with inDegrees=yes)"]
 
 
-#: The frames judged before any method runs: the motion's first ones.
+#: The frames judged before any method runs: the motion's first ones, and as many spread over it.
 JUDGED_FRAMES = 10
+#: The share of judged frames beyond reach at which the motion is refused (below it: a warning).  A motion
+#: that does not fit its model has nearly none within reach (gait2392's IK on the Rajagopal model: 0 of 211);
+#: a fitting one with end effects of its filter a few at its first frames.
+REFUSED_SHARE = 0.9
 
 
 def reachable(frames) -> tuple[np.ndarray, np.ndarray]:
@@ -326,36 +330,57 @@ def reachable(frames) -> tuple[np.ndarray, np.ndarray]:
     return np.minimum(at_lb, at_ub).sum(axis=2), np.maximum(at_lb, at_ub).sum(axis=2)
 
 
-def judge_start(motion: str, frames, source, terms: dict) -> list[str]:
-    """Judge the motion's first frames before any method solves all of them: the smallest ||A x - b||_inf
-    within the bounds (bounded least squares, scipy's lsq_linear, on :data:`JUDGED_FRAMES` frames).  When
-    every one of them is infeasible, refuse in one line naming the coordinates, what they need and what the
-    bounds let them reach, and the likely causes; when some are, one warning line.  Returns the warnings."""
+def _fit_miss(A: np.ndarray, b: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> np.ndarray | None:
+    """A x - b at the smallest ||A x - b||_2 with lb <= x <= ub (scipy's lsq_linear on columns scaled to
+    1, fixed variables moved into b), or None where the fit did not converge (no judgement then)."""
     from scipy.optimize import lsq_linear
 
-    k = min(JUDGED_FRAMES, frames.n_frames)
-    if k == 0:
+    fixed = ub <= lb
+    b = b - A[:, fixed] @ lb[fixed]
+    A, lb, ub = A[:, ~fixed], lb[~fixed], ub[~fixed]
+    if A.shape[1] == 0:
+        return -b
+    scale = np.maximum(np.abs(A).max(axis=0), 1e-300)  # columns scaled: actuators 1e4 apart
+    bounded = np.isfinite(lb).all() and np.isfinite(ub).all()
+    fit = lsq_linear(A / scale, b, bounds=(lb * scale, ub * scale), method="bvls" if bounded else "trf",
+                     tol=1e-12, max_iter=2000)
+    if fit.status <= 0:
+        return None
+    return (A / scale) @ fit.x - b
+
+
+def judge_start(motion: str, frames, source, terms: dict) -> list[str]:
+    """Judge the motion before any method solves all of it, on :data:`JUDGED_FRAMES` frames at its start and
+    as many spread over the rest: the smallest ||A x - b|| within the bounds (bounded least squares).  When
+    :data:`REFUSED_SHARE` of the judged frames are beyond reach, refuse in one line naming the coordinates, what
+    they need and how far beyond reach, and the likely causes; when some are, one warning line.  Returns the
+    warnings."""
+    n = frames.n_frames
+    if n == 0:
         return []
-    head = frames.take(np.arange(k))
+    picks = np.unique(np.concatenate([np.arange(min(JUDGED_FRAMES, n)),
+                                      np.linspace(0, n - 1, min(JUDGED_FRAMES, n)).round().astype(int)]))
+    head = frames.take(picks)
     lo, hi = reachable(head)
     tol = 1e-6 * np.maximum(1.0, np.abs(head.b).max(axis=1))
-    miss = np.zeros((k, head.b.shape[1]))
-    for f in range(k):
-        scale = np.maximum(np.abs(head.A[f]).max(axis=0), 1e-300)  # columns scaled: actuators 1e4 apart
-        fit = lsq_linear(head.A[f] / scale, head.b[f], bounds=(head.lb[f] * scale, head.ub[f] * scale),
-                         method="bvls" if np.isfinite(head.ub[f]).all() else "trf", tol=1e-12)
-        miss[f] = head.A[f] @ (fit.x / scale) - head.b[f]
-    bad = np.abs(miss).max(axis=1) > 100 * tol  # well beyond what a certificate forgives
+    miss = np.zeros_like(head.b)
+    judged = np.zeros(len(picks), dtype=bool)
+    for f in range(len(picks)):
+        m = _fit_miss(head.A[f], head.b[f], head.lb[f], head.ub[f])
+        if m is not None:
+            miss[f], judged[f] = m, True
+    bad = judged & (np.abs(miss).max(axis=1) > 100 * tol)  # well beyond what a certificate forgives
     if not bad.any():
         return []
     dofs = list(head.dofs)
     f = int(np.flatnonzero(bad)[0])
     worst = [int(j) for j in np.argsort(-np.abs(miss[f]))[:2] if abs(miss[f, j]) > 100 * tol[f]]
-    needs = "; ".join(f"{dofs[j]} needs {head.b[f, j]:.4g} rad/s², {abs(miss[f, j]):.3g} beyond reach (one by one "
-                      f"it could get {lo[f, j]:.4g} to {hi[f, j]:.4g})" for j in worst)
+    needs = "; ".join(f"{dofs[j]} needs {head.b[f, j]:.4g}, {abs(miss[f, j]):.3g} beyond reach (one by one it could "
+                      f"get {lo[f, j]:.4g} to {hi[f, j]:.4g}; rad/s² or m/s²)" for j in worst)
     needs = f"at t = {head.t_s[f]:.4g} s: {needs}"
-    if not bad.all():
-        return [f"{motion}: {int(bad.sum())} of the first {k} frames are infeasible before any method runs ({needs})"]
+    if bad.sum() < REFUSED_SHARE * len(picks):  # enough within reach (a motion's ends can be off): a warning
+        return [f"{motion}: {int(bad.sum())} of {len(picks)} frames judged (its first and some spread over it) are "
+                f"infeasible before any method runs ({needs})"]
     causes = []
     translations = [d for d, rot in zip(terms.get("dofs", []), terms.get("rotational", [])) if not rot]
     if source.external_loads is None and len(translations) >= 3:  # a floating base, e.g. a gait model's pelvis
@@ -364,9 +389,11 @@ def judge_start(motion: str, frames, source, terms: dict) -> list[str]:
         causes.append("coordinates leave their range (see the warning above)")
     causes.append("a motion too fast for the model, of another model or with other sign conventions, or too few "
                   "actuators (--actuators: reserves, residuals)")
-    raise UsageError(f"{motion}: the first {k} frames (t = {head.t_s[0]:.4g} to {head.t_s[-1]:.4g} s) are all "
-                     f"infeasible, judged before any method runs: no forces within the muscles' and actuators' bounds "
-                     f"give the motion's accelerations ({needs}); likely: {'; or '.join(causes)}")
+    raise UsageError(f"{motion}: {int(bad.sum())} of {len(picks)} frames judged (t = {head.t_s[0]:.4g} to "
+                     f"{head.t_s[-1]:.4g} s, its "
+                     f"first and some spread over it) are infeasible, before any method runs: no forces within the "
+                     f"muscles' and actuators' bounds give the motion's accelerations ({needs}); likely: "
+                     f"{'; or '.join(causes)}")
 
 
 @dataclass(frozen=True, eq=False)

@@ -305,9 +305,17 @@ def weld_locked(model) -> list[str]:
         child = osim.PhysicalFrame.safeDownCast(model.getComponent(child_path))
         model.addJoint(osim.WeldJoint(name, parent, osim.Vec3(*p_loc), osim.Vec3(*p_xyz), child, osim.Vec3(*c_loc),
                                       osim.Vec3(*c_xyz)))
+    welded = [c for name, _, _, _, _ in plan for c in by_joint[name]]
     if plan:
-        model.finalizeConnections()
-    return [c for name, _, _, _, _ in plan for c in by_joint[name]]
+        try:
+            model.finalizeConnections()
+            model.initSystem()
+        except Exception as exc:  # e.g. an actuator or a constraint on a welded coordinate
+            raise InputError(f"MocoInverse: welding the joints of the locked coordinates {', '.join(welded)} leaves "
+                             f"the model broken ({str(exc).strip().splitlines()[0][:200]}): something refers to "
+                             "them (an actuator, a constraint, a path point); unlock them or remove what refers to "
+                             "them") from None
+    return welded
 
 
 def _pose(transform) -> tuple[np.ndarray, np.ndarray]:
@@ -321,8 +329,8 @@ def _relative(base, frame) -> tuple[list[float], list[float]]:
     frame is given."""
     (rb, pb), (rf, pf) = base, frame
     rot, loc = rb.T @ rf, rb.T @ (pf - pb)
-    xyz = [np.arctan2(-rot[1, 2], rot[2, 2]), np.arcsin(np.clip(rot[0, 2], -1.0, 1.0)),
-           np.arctan2(-rot[0, 1], rot[0, 0])]
+    xyz = [np.arctan2(-rot[1, 2], rot[2, 2]), np.arctan2(rot[0, 2], np.hypot(rot[0, 0], rot[0, 1])),
+           np.arctan2(-rot[0, 1], rot[0, 0])]  # atan2 for the middle angle too: exact near +-90 deg
     return [float(v) for v in loc], [float(v) for v in xyz]
 
 

@@ -71,4 +71,12 @@ def compile_kernels(needed: tuple[str, ...] = tuple(KERNELS), log=print) -> dict
             _every_entry()
         took[name] = time.perf_counter() - t0
         log(f"  compiled in {took[name]:.0f} s (cached; not counted in any case's time)")
+    name = "solvers.kernels.dual_newton_compiled"
+    if name in needed and name not in todo:  # cached, maybe not every entry (an earlier version, the tests)
+        t0 = time.perf_counter()
+        _every_entry()  # loaded from the cache in about a second; what is missing is compiled, here
+        if time.perf_counter() - t0 > 5.0:
+            took[f"{name}:entries"] = time.perf_counter() - t0
+            log(f"compiled the dual Newton's other entries for this machine in {took[f'{name}:entries']:.0f} s "
+                "(cached; not counted in any case's time)")
     return took
