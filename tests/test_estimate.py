@@ -130,6 +130,7 @@ def test_a_worker_line_is_written_above_the_bar_not_through_it(tmp_path):
 
     parent, child = mp.Pipe()
     stream = _Lines(child, open(tmp_path / "fallback", "w"))
+    assert stream.encoding == "utf-8" and stream.writable() and not stream.isatty()  # asked of a stderr
     stream.write("compiling collocation_point_x.so with gcc ")
     stream.write("(about 45 s)\nsecond line\npartial")
     stream.flush()

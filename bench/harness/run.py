@@ -332,9 +332,8 @@ def _compile_first(needed: tuple[str, ...], progress: bool) -> dict[str, float]:
     Returns each compile's time (s)."""
     from solvers.kernels.precompile import compile_kernels
 
-    def say(msg: str) -> None:
-        if progress:
-            print(msg, file=sys.stderr, flush=True)
+    def say(msg: str) -> None:  # always: a minute's compile is announced, progress bar or not
+        print(msg, file=sys.stderr, flush=True)
 
     return compile_kernels(needed, log=say)
 

@@ -113,6 +113,11 @@ class _Lines:
                 self._send(self.buffer)
                 self.buffer = ""
 
+    encoding, errors, closed = "utf-8", "replace", False  # what code that writes to stderr may ask of it
+
+    def writable(self) -> bool:
+        return True
+
     def isatty(self) -> bool:
         return False
 
