@@ -32,7 +32,7 @@ class SlowTool(BaseMethod):
 
     def run(self, problem, backend, mode, settings, workdir):
         start = time.time()
-        time.sleep(1.5)
+        time.sleep(4.0)
         Path(os.environ["SLOW_TOOL_LOG"], problem.name + ".json").write_text(json.dumps([start, time.time()]))
         return get_method("qp_bounded").run(problem, "dual_newton_numpy", mode, settings, workdir)
 
@@ -52,8 +52,8 @@ def slow_tool(tmp_path, monkeypatch):
 
 
 CASES = [Case("salute", "slow_tool", "default", "open_loop"), Case("salute", "pinv", "numba", "open_loop"),
-         Case("salute", "qp_bounded", "dual_newton", "open_loop"), Case("salute_loaded", "slow_tool", "default",
-                                                                     "open_loop")]
+         Case("salute_loaded", "slow_tool", "default", "open_loop"),
+         Case("salute_load_step", "slow_tool", "default", "open_loop")]
 two_cpus = pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="one CPU: the harness runs one lane")
 
 
@@ -65,16 +65,18 @@ def test_the_tools_lane_runs_beside_ours_and_every_row_is_kept_once(tmp_path, sl
     summary = pd.read_csv(tmp_path / "o" / "summary.csv")
     assert sorted(summary["case_id"]) == sorted(c.id for c in CASES) and len(df) == len(CASES)
     assert (summary["status"] == "ok").all() and (summary["timing"] == TWO_LANES).all()
-    # the second tool case was taken by our lane once ours were done: the two waits overlapped in time
-    (a0, a1), (b0, b1) = (json.loads((tmp_path / f"{p}.json").read_text()) for p in ("salute", "salute_loaded"))
-    assert max(a0, b0) < min(a1, b1)
+    # 12 s of the tools' waits: our lane, done with its one case well before, took one of them, so that two
+    # waits overlapped in time (one lane alone would have run them one after another)
+    spans = sorted(json.loads((tmp_path / f"{p}.json").read_text())
+                   for p in ("salute", "salute_loaded", "salute_load_step"))
+    assert any(later[0] < earlier[1] for earlier, later in zip(spans, spans[1:])), spans
 
 
 @two_cpus
 def test_one_lane_when_asked_in_process_or_with_nothing_to_put_beside(monkeypatch, slow_tool):
     pending = [(c, "") for c in CASES]
     assert lanes(pending, in_process=True) == 1
-    assert lanes([p for p in pending if p[0].solver != "slow_tool"], in_process=False) == 1
+    assert lanes([p for p in pending if p[0].solver != "slow_tool"], in_process=False) == 1  # ours alone
     assert lanes([p for p in pending if p[0].solver == "slow_tool"], in_process=False) == 1
     monkeypatch.setenv("REDUNDANCY_BENCH_LANES", "1")
     assert lanes(pending, in_process=False) == 1
