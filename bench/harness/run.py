@@ -236,17 +236,15 @@ def lanes(pending, in_process: bool) -> int:
 
 #: The ``timing`` of every row of a two-lane run.
 TWO_LANES = "two_lanes"
-#: The environment of both lanes' workers: OpenSim Moco's CasADi solver on one thread (by default it takes
-#: every CPU, the one our lane's case is timed on too).
-TOOL_LANE_ENV = {"OPENSIM_MOCO_PARALLEL": "0"}
+
 
 
 def _two_lanes(pending, settings, out: Path, write_stresses: bool, dofs, muscles, bar, running, done,
                cost=None) -> None:
     """Two lanes, each with a worker process of its own: our cases one at a time in this thread, the external
-    tools' cases (OpenSim's, single-threaded programs whose time is their own) in another, on the other
-    CPU; when ours are done this lane takes the tools' cases from the end of theirs.  So one case of ours
-    runs at a time, beside at most one external program (measured: the exact QP's solve time on the salute,
+    tools' cases (OpenSim's SO and CMC, single-threaded programs whose time is their own; MocoInverse, which
+    takes every CPU, declares itself not one and runs in our lane) in another, on the other CPU; when ours
+    are done this lane takes the tools' cases from the end of theirs.  So one case of ours runs at a time, beside at most one external program (measured: the exact QP's solve time on the salute,
     1.41-1.51 ms beside CMC against 1.57-1.65 ms alone).  ``done(case, fingerprint, outcome, wall_s)`` is
     called under a lock (the store has one writer at a time); an interruption stops both lanes, and a case
     cut short is not kept.  ``cost(case)``: its estimated time; the tools' longest go first (and the shortest
@@ -260,9 +258,7 @@ def _two_lanes(pending, settings, out: Path, write_stresses: bool, dofs, muscles
         tools.sort(key=lambda p: -cost(p[0]))
     tools = deque(tools)
     lock, stop = threading.Lock(), threading.Event()
-    # Moco's solver takes every CPU by default: in a lane it gets one, so that ours keeps the other
-    runners = {kind: CaseRunner(log=lambda line: bar.write(line, file=sys.stderr), env=TOOL_LANE_ENV)
-               for kind in ("ours", "tools")}
+    runners = {kind: CaseRunner(log=lambda line: bar.write(line, file=sys.stderr)) for kind in ("ours", "tools")}
     failure: list[BaseException] = []
 
     def take(kind: str):

@@ -30,6 +30,8 @@ class MocoInverse(OpenSimMethod):
     modes = ("trajectory",)
     file_modes = ("trajectory",)  # runs on problems from OpenSim files too
     extra_columns = IPOPT_COLUMNS
+    #: Moco's CasADi solver takes every CPU: it runs in our lane, one case at a time, not beside our cases
+    external_tool = False
 
     def skip(self, problem, backend: str, mode: str) -> str | None:
         if getattr(problem, "source", None) is None or not opensim_tool.available():
