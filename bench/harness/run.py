@@ -244,8 +244,9 @@ def _two_lanes(pending, settings, out: Path, write_stresses: bool, dofs, muscles
     """Two lanes, each with a worker process of its own: our cases one at a time in this thread, the external
     tools' cases (OpenSim's SO and CMC, single-threaded programs whose time is their own; MocoInverse, which
     takes every CPU, declares itself not one and runs in our lane) in another, on the other CPU; when ours
-    are done this lane takes the tools' cases from the end of theirs.  So one case of ours runs at a time, beside at most one external program (measured: the exact QP's solve time on the salute,
-    1.41-1.51 ms beside CMC against 1.57-1.65 ms alone).  ``done(case, fingerprint, outcome, wall_s)`` is
+    are done this lane takes the tools' cases from the end of theirs.  So one case of ours runs at a time,
+    beside at most one external program (measured: the exact QP's solve time on the salute, 1.41-1.51 ms
+    beside CMC against 1.57-1.65 ms alone).  ``done(case, fingerprint, outcome, wall_s)`` is
     called under a lock (the store has one writer at a time); an interruption stops both lanes, and a case
     cut short is not kept.  ``cost(case)``: its estimated time; the tools' longest go first (and the shortest
     are left for this lane to take), so the lanes end together."""
