@@ -194,7 +194,10 @@ def build(out: Path, with_plots: bool = True, all_backends: bool = False, progre
                "- every column of summary.csv: `python -m bench list --columns`", ""]
     (out / "details.md").write_text("\n".join(detail))
     path = out / "report.md"
-    path.write_text("\n".join(short_report(summary, man, head, written, words)))
+    page = short_report(summary, man, head, written, words)
+    if with_plots and not written:  # said on the short page too: no figure is missing by mistake
+        page[page.index("## Columns"):page.index("## Columns")] = ["(no per-frame results to plot)", ""]
+    path.write_text("\n".join(page))
     return path
 
 

@@ -121,26 +121,22 @@ def _run_locked(cases, out: Path, settings: Settings, resume, write_stresses, pr
         """The bar's postfix: the time left by the estimate as learnt so far, and the case running."""
         return case.id if guess is None else f"~{estimate.duration(guess.remaining_s())} left; {case.id}"
 
+    bar = _bar(len(pending), progress)
     try:
         if engine is not None:
-            bar = _bar(len(pending), progress)
             for case, fingerprint, outcome, wall_s in engine.run(pending, settings, out, write_stresses, dofs,
                                                                   muscles, False):  # the bar is ours
                 keep(case, fingerprint, outcome, wall_s)
                 learn(case, outcome.row, wall_s)
                 bar.set_postfix_str(running(case) + " done", refresh=False)  # in parallel: the last to finish
                 bar.update(1)
-            bar.close()
         elif engine is None and lanes(pending, in_process) == 2:
-            bar = _bar(len(pending), progress)
             _two_lanes(pending, settings, out, write_stresses, dofs, muscles, bar, running,
                        lambda case, fingerprint, outcome, wall_s: (keep(case, fingerprint, outcome, wall_s),
                                                                     learn(case, outcome.row, wall_s)),
                        cost=(lambda case: guess.seconds.get(case.id, 0.0)) if guess is not None else None)
-            bar.close()
         else:
             problems: dict = {}
-            bar = _bar(len(pending), progress)
             with CaseRunner(log=lambda line: bar.write(line, file=sys.stderr)) as runner:
                 for case, fingerprint in pending:
                     bar.set_postfix_str(running(case))
@@ -152,8 +148,8 @@ def _run_locked(cases, out: Path, settings: Settings, resume, write_stresses, pr
                     keep(case, fingerprint, outcome, wall_s)
                     learn(case, outcome.row, wall_s)
                     bar.update(1)
-            bar.close()
-    finally:  # what was timed is kept, an interrupted run's too
+    finally:  # what was timed is kept, an interrupted run's too; the bar ends its line (a message follows)
+        bar.close()
         estimate.record(timed | {f"compile:{k}": {"wall_s": 0.0, "compile_s": round(v, 1)}
                                  for k, v in man["compile_s"].items()})
     export_tables(store, summary_columns(man["dofs"]), ids, csv)

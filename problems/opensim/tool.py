@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import os
 import re
 import subprocess
 import sys
@@ -37,12 +38,15 @@ def available() -> bool:
 INPUT_ERROR = 3
 
 
-def run(*args: str) -> None:
-    """Run this tool in a child process; a mistake in the user's files raises UsageError with
-    its one-line message, anything else RuntimeError with OpenSim's output."""
+def run(*args: str, cwd: Path | None = None) -> None:
+    """Run this tool in a child process (in ``cwd``: Moco writes its stop file, and leaves it when killed, in
+    its working folder: the case's own, never the user's); a mistake in the user's files raises UsageError
+    with its one-line message, anything else RuntimeError with OpenSim's output."""
     from problems.lifeline import preexec
 
-    proc = subprocess.run([sys.executable, "-m", "problems.opensim.tool", *args],
+    here = str(Path(__file__).resolve().parents[2])  # the suite's root: importable from any working folder
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (here, os.environ.get("PYTHONPATH", "")) if p)}
+    proc = subprocess.run([sys.executable, "-m", "problems.opensim.tool", *args], cwd=cwd, env=env,
                           capture_output=True, text=True, preexec_fn=preexec)  # ends with its parent
     if proc.returncode == INPUT_ERROR:
         from problems.errors import UsageError

@@ -38,13 +38,16 @@ class OpenSimSettings:
     cmc_reserve_Nm: float = field(default=1.0, metadata=within(0.0, 1e6))
     cmc_duration_s: float = field(default=3.0, metadata=within(0.0, 3600.0, low_open=True))
     cmc_time_limit_s: float = field(default=1200.0, metadata=within(0.0, 1e7, low_open=True))
+    #: MocoInverse's own limit: a gait cycle of an 80-muscle model takes minutes (the knee patient's: 196 s
+    #: alone on 2 CPUs, past the harness's default 300 s on a busy machine)
+    moco_time_limit_s: float = field(default=1200.0, metadata=within(0.0, 1e7, low_open=True))
 
     def __post_init__(self) -> None:
         reserves = self.moco_reserves_Nm
         if isinstance(reserves, bool) or not isinstance(reserves, (int, float)) or not reserves >= 0:
             raise ValueError(f"opensim.moco_reserves_Nm must be a number >= 0, got {reserves!r}")
         for name in ("so_tolerance", "moco_mesh_interval_s", "moco_tolerance", "moco_constraint_tolerance",
-                     "cmc_duration_s", "cmc_time_limit_s"):
+                     "cmc_duration_s", "cmc_time_limit_s", "moco_time_limit_s"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
                 raise ValueError(f"opensim.{name} must be a number > 0, got {value!r}")

@@ -33,6 +33,9 @@ class MocoInverse(OpenSimMethod):
     #: Moco's CasADi solver takes every CPU: it runs in our lane, one case at a time, not beside our cases
     external_tool = False
 
+    def time_limit_s(self, settings) -> float | None:
+        return float(settings.opensim.moco_time_limit_s)  # Moco's own (minutes on a gait model)
+
     def skip(self, problem, backend: str, mode: str) -> str | None:
         if getattr(problem, "source", None) is None or not opensim_tool.available():
             return super().skip(problem, backend, mode)
@@ -88,7 +91,7 @@ class MocoInverse(OpenSimMethod):
         for flag, path in (("--external-loads", external_loads), ("--actuators", actuators)):
             if path is not None:
                 args += [flag, str(path)]
-        opensim_tool.run(*args)
+        opensim_tool.run(*args, cwd=work)  # its stop file (delete_this_to_stop_optimization_*) lands there
         run = json.loads((work / "moco_run.json").read_text())
         kin = np.load(run["kinematics_file"])
         bad = [str(d) for d, ok in zip(kin["dofs"], np.isfinite(kin["qdd"]).all(axis=0)) if not ok]
