@@ -43,3 +43,25 @@ def salute():
 def salute_frames(salute):
     return motion_frames(salute.model, salute.motion)
 
+
+
+@pytest.fixture
+def plugin(tmp_path, monkeypatch):
+    """``plugin(name, source)``: a module of methods written to ``tmp_path`` and registered for this test only
+    (the registry and ``sys.modules`` as they were afterwards), as a user's ``--plugin`` module is."""
+    import sys
+
+    from solvers import registry
+
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(registry, "_METHODS", dict(registry.methods()))
+    names = []
+
+    def register(name: str, source: str) -> None:
+        (tmp_path / f"{name}.py").write_text(source)
+        names.append(name)
+        registry.register_module(name)
+
+    yield register
+    for name in names:
+        sys.modules.pop(name, None)

@@ -102,22 +102,13 @@ METHODS = [Talker()]
 """
 
 
-def test_what_a_case_worker_writes_to_stderr_comes_back_line_by_line_to_the_log(tmp_path, monkeypatch):
-    import sys
-
+def test_what_a_case_worker_writes_to_stderr_comes_back_line_by_line_to_the_log(tmp_path, plugin):
     from bench.harness.worker import CaseFailed, CaseRunner
-    from solvers import registry
 
-    (tmp_path / "talker_methods.py").write_text(TALKER)
-    monkeypatch.syspath_prepend(str(tmp_path))
-    monkeypatch.setattr(registry, "_METHODS", dict(registry.methods()))
-    registry.register_module("talker_methods")
+    plugin("talker_methods", TALKER)
     lines = []
-    try:
-        with CaseRunner(log=lines.append) as runner, pytest.raises(CaseFailed, match="done talking"):
-            runner.run(Case("salute", "talker", "default", "open_loop"), default_settings(), tmp_path / "w", 120)
-    finally:
-        sys.modules.pop("talker_methods", None)
+    with CaseRunner(log=lines.append) as runner, pytest.raises(CaseFailed, match="done talking"):
+        runner.run(Case("salute", "talker", "default", "open_loop"), default_settings(), tmp_path / "w", 120)
     assert lines == ["compiling talker.so with gcc (once)", "half a line, then its end"]
 
 

@@ -17,7 +17,6 @@ from bench.cli import run_cases
 from bench.harness.cases import Case
 from bench.harness.settings import default_settings
 from bench.harness.store import Store
-from solvers import registry
 
 MISBEHAVING = '''
 import os
@@ -58,13 +57,8 @@ METHODS = [Sleeper(), Crasher(), Raiser()]
 
 
 @pytest.fixture
-def misbehaving(tmp_path, monkeypatch):
-    (tmp_path / "misbehaving_methods.py").write_text(MISBEHAVING)
-    monkeypatch.syspath_prepend(str(tmp_path))
-    monkeypatch.setattr(registry, "_METHODS", dict(registry.methods()))
-    registry.register_module("misbehaving_methods")
-    yield
-    sys.modules.pop("misbehaving_methods", None)
+def misbehaving(plugin):
+    plugin("misbehaving_methods", MISBEHAVING)
 
 
 def _alive(pid: int) -> bool:

@@ -3,7 +3,6 @@
 
 import json
 import os
-import sys
 
 import pandas as pd
 import pytest
@@ -12,7 +11,6 @@ from bench.harness.cases import Case
 from bench.harness.run import TWO_LANES, lanes, run_cases
 from bench.harness.settings import default_settings
 from problems.errors import UsageError
-from solvers import registry
 
 TOOLS = '''
 import json
@@ -42,13 +40,8 @@ METHODS = [SlowTool()]
 
 
 @pytest.fixture
-def slow_tool(tmp_path, monkeypatch):
-    (tmp_path / "slow_tool_methods.py").write_text(TOOLS)
-    monkeypatch.syspath_prepend(str(tmp_path))
-    monkeypatch.setattr(registry, "_METHODS", dict(registry.methods()))
-    registry.register_module("slow_tool_methods")
-    yield
-    sys.modules.pop("slow_tool_methods", None)
+def slow_tool(plugin):
+    plugin("slow_tool_methods", TOOLS)
 
 
 CASES = [Case("salute", "slow_tool", "default", "open_loop"), Case("salute", "pinv", "numba", "open_loop"),
