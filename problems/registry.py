@@ -169,7 +169,8 @@ def model_names(name: str, files: dict | None = None) -> dict:
         data = (problem.model if problem is not None else load_model()).data
         dofs, muscles, pcsa = data.coordinates, data.muscle_names, data.pcsa_cm2
         max_stress = data.max_stress_Ncm2
-    return {"dofs": list(dofs), "muscles": list(muscles), "pcsa_cm2": dict(zip(muscles, np.round(pcsa, 3).tolist())),
+    return {"dofs": list(dofs), "muscles": list(muscles),
+            "pcsa_cm2": dict(zip(muscles, np.asarray(pcsa, dtype=float).tolist())),  # in full: force files use it
             "max_stress_Ncm2": float(max_stress)}
 
 

@@ -34,7 +34,9 @@ class Answer:
     ``extras`` is the one free dict: an entry that is an array whose first axis has F entries
     is a per-frame quantity (stored with the run, e.g. pinv's ``eliminated``/``saturated``
     counts, a relaxing option's ``reserves_rad_s2``, CMC's ``reserves_Nm``); any other entry is
-    a summary column the method declares (``extra_columns``).
+    a summary column the method declares (``extra_columns``).  ``extras['passive_Ncm2']`` (F, m): what
+    the muscles exert whatever their activation (a tendon force at activation 0, left out of sigma and of
+    b): their force is (sigma + it) x pcsa (the joint loads use it).
     """
 
     sigma_Ncm2: np.ndarray  # (F, m + k), NaN where the method gave no answer

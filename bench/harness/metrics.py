@@ -185,6 +185,8 @@ class Scoring:
     optimum_parts: Callable[[float, float], np.ndarray] | None = None
     #: the criterion the row's headline gap is taken in ("p2", or "activation_p2": Method.headline_criterion)
     headline: str = "p2"
+    #: The joint loads the problem gives its rows (problems.opensim.reactions.JointLoads), or None
+    loads: object = None
 
     @property
     def solved(self) -> np.ndarray:
@@ -612,6 +614,88 @@ def emg_agreement(ctx: Scoring) -> dict:
             "emg_silent_channels": int(sum(a["silent"] for a in per)),
             "emg_by_channel": json.dumps({a["channel"]: {k: v for k, v in a.items() if k != "channel"} for a in per},
                                          allow_nan=True)}
+
+
+#: g (m/s²): body weight (BW) is the body mass times this.
+GRAVITY_M_S2 = 9.81
+
+
+def row_forces(ctx: Scoring, names: tuple[str, ...], force_per_unit_control: np.ndarray) -> np.ndarray | None:
+    """The forces the row's actuators exert (F, k) in the order of ``names`` (N along a muscle's path: its
+    stress, with what it exerts whatever its activation (``extras['passive_Ncm2']``), times F_max / sigma_max;
+    N or N m for another actuator), or None when the row's actuators are not those names."""
+    run = ctx.run
+    m = run.n_muscles
+    own = list(ctx.muscles[:m]) + list(run.faced.actuators)
+    if sorted(own) != sorted(names) or len(own) != len(names):
+        return None
+    sigma = np.asarray(run.answer.sigma_Ncm2, dtype=float)
+    muscle = sigma[:, :m].copy()
+    passive = run.answer.extras.get("passive_Ncm2")
+    if passive is not None:
+        muscle = muscle + np.asarray(passive, dtype=float)
+    where = {n: j for j, n in enumerate(names)}
+    forces = np.empty((run.n_frames, len(names)))
+    for j, name in enumerate(own[:m]):
+        forces[:, where[name]] = muscle[:, j] * force_per_unit_control[where[name]] / _sigma_max_Ncm2()
+    if run.faced.actuators:
+        for j, name in enumerate(run.faced.actuators):
+            forces[:, where[name]] = run.actuator_force[:, j]
+    return forces
+
+
+@metric("joint_loads", columns={
+    "joint_loads": "per joint, as JSON: its child body, the peak and mean over certified frames of the resultant "
+                   "reaction force on the child (N and BW) and the peak's time (s); the per-frame components are "
+                   "jr_<joint>_<fx..mz>_<N|Nm> (on the child, in the child's frame, at the child frame's origin "
+                   "jr_<joint>_<px..pz>_m: OpenSim JointReaction's 'on child, in child'), beside the row's "
+                   "equation residual (residual_any): OpenSim's forward dynamics with the row's forces",
+    "joint_load_peak_BW": "the largest peak resultant joint reaction force over the joints (BW)",
+    "joint_load_peak_joint": "the joint where it is",
+    "body_mass_kg": "the body mass BW is of (the model's total mass unless the problem names one)",
+    "joint_loads_note": "why a row of a problem from OpenSim files carries no joint loads"})
+def joint_loads(ctx: Scoring) -> dict:
+    """Joint reactions of every row on problems from OpenSim files, from the row's own forces at its own
+    states (:mod:`problems.opensim.reactions`)."""
+    import json
+
+    from problems.errors import UsageError
+
+    loads, run = ctx.loads, ctx.run
+    if loads is None or ctx.n_solved == 0:
+        return {}
+    try:
+        rmap = loads.at(run.faced.t_s, run.faced.q_rad, run.faced.qd_rad_s, ctx.dofs)
+    except UsageError as exc:
+        return {"joint_loads_note": str(exc)}
+    forces = row_forces(ctx, rmap.actuators, rmap.force_per_unit_control)
+    if forces is None:
+        return {"joint_loads_note": "the row's muscles and actuators are not the model's ("
+                                    f"{len(rmap.actuators)} in the model): no joint loads"}
+    finite = np.isfinite(forces).all(axis=1)
+    reaction = rmap.loads(np.where(finite[:, None], forces, 0.0))
+    reaction[~finite] = np.nan
+    mass = float(loads.body_mass_kg or rmap.mass_kg)
+    bw = mass * GRAVITY_M_S2
+    columns, per = {}, {}
+    for i, (joint, body) in enumerate(zip(rmap.joints, rmap.bodies)):
+        for c, comp in enumerate(("fx", "fy", "fz", "mx", "my", "mz")):
+            columns[f"jr_{joint}_{comp}_{'N' if c < 3 else 'Nm'}"] = reaction[:, i, c]
+        for c, comp in enumerate(("px", "py", "pz")):
+            columns[f"jr_{joint}_{comp}_m"] = rmap.point[:, i, c]
+        resultant = ctx.on_solved(np.linalg.norm(reaction[:, i, :3], axis=1))
+        columns[f"jr_{joint}_F_N"] = resultant
+        ok = np.isfinite(resultant)
+        peak = int(np.nanargmax(np.where(ok, resultant, -np.inf))) if ok.any() else None
+        per[joint] = {"body": body, "peak_N": float(resultant[peak]) if peak is not None else np.nan,
+                      "peak_BW": float(resultant[peak] / bw) if peak is not None else np.nan,
+                      "peak_t_s": float(run.faced.t_s[peak]) if peak is not None else np.nan,
+                      "mean_N": float(np.nanmean(resultant)) if ok.any() else np.nan,
+                      "mean_BW": float(np.nanmean(resultant) / bw) if ok.any() else np.nan}
+    ctx.frames = pd.concat([ctx.frames, pd.DataFrame(columns, index=ctx.frames.index)], axis=1)
+    worst = max(per, key=lambda j: np.nan_to_num(per[j]["peak_BW"], nan=-np.inf))
+    return {"joint_loads": json.dumps(per, allow_nan=True), "joint_load_peak_BW": per[worst]["peak_BW"],
+            "joint_load_peak_joint": worst, "body_mass_kg": mass}
 
 
 @metric("against_desired", columns={

@@ -357,14 +357,40 @@ def write_forces(path: Path, frames, muscles: list[str], pcsa_cm2: dict, actuato
     write_storage(path, t, names, forces[keep], name=name)
 
 
-def write_sto(out: Path, case, frames, pcsa_cm2: dict | None = None) -> list[Path]:
+def write_reaction_loads(path: Path, frames, bodies: dict, name: str) -> bool:
+    """A row's joint reactions in the layout of OpenSim's ``_JointReaction_ReactionLoads.sto`` (on the child, in
+    the child: per joint ``<joint>_on_<body>_in_<body>_`` fx fy fz mx my mz px py pz), over its frames with
+    reactions; ``bodies``: each joint's child body (the row's ``joint_loads``).  False when it has none."""
+    from problems.opensim.io import write_storage
+
+    labels, cols = [], []
+    for joint, body in bodies.items():
+        for comp, unit in (("fx", "N"), ("fy", "N"), ("fz", "N"), ("mx", "Nm"), ("my", "Nm"), ("mz", "Nm"),
+                           ("px", "m"), ("py", "m"), ("pz", "m")):
+            col = f"jr_{joint}_{comp}_{unit}"
+            if col not in frames:
+                return False
+            labels.append(f"{joint}_on_{body}_in_{body}_{comp}")
+            cols.append(col)
+    if not cols:
+        return False
+    data = frames[cols].to_numpy(dtype=float)
+    keep = np.isfinite(data).all(axis=1)
+    if not keep.any():
+        return False
+    write_storage(path, frames["t_s"].to_numpy(dtype=float)[keep], labels, data[keep], name=name)
+    return True
+
+
+def write_sto(out: Path, case, frames, pcsa_cm2: dict | None = None, bodies: dict | None = None) -> list[Path]:
     """A case's stresses, activations and actuator forces (.sto) and, where it has a trajectory,
     its coordinates (.mot, degrees) under ``out/sto/``, from its per-frame table in the store,
     so that the OpenSim GUI can show a result beside the exported model
     (``python -m bench export --model-out``); with ``pcsa_cm2`` (each muscle's, the manifest's) also
     ``<stem>_force.sto``: OpenSim's ``StaticOptimization_force.sto`` layout, every muscle's force in N
     (stress x PCSA) and every actuator's value (N m or N) under the model's own names, over the
-    certified frames, for OpenSim's JointReaction analysis (its ``forces_file``) or the GUI."""
+    certified frames, for OpenSim's JointReaction analysis (its ``forces_file``) or the GUI; with ``bodies``
+    (each joint's child body) and the row's joint loads, ``<stem>_JointReaction_ReactionLoads.sto``."""
     from problems.opensim.io import write_motion, write_storage
 
     folder = out / "sto"
@@ -391,6 +417,9 @@ def write_sto(out: Path, case, frames, pcsa_cm2: dict | None = None) -> list[Pat
     if pcsa_cm2 is not None and muscles and all(m in pcsa_cm2 for m in muscles):
         path = folder / f"{stem}_force.sto"
         write_forces(path, frames, muscles, pcsa_cm2, actuators, f"{stem}: Static Optimization forces layout")
+        written.append(path)
+    path = folder / f"{stem}_JointReaction_ReactionLoads.sto"
+    if bodies and write_reaction_loads(path, frames, bodies, f"{stem}: Joint Reaction Loads (on child, in child)"):
         written.append(path)
     dofs = [c[len("q_"):-len("_rad")] for c in frames.columns if c.startswith("q_") and c.endswith("_rad")]
     q = frames[[f"q_{d}_rad" for d in dofs]].to_numpy(dtype=float)

@@ -24,6 +24,7 @@ from bench.harness.scoring import score
 from bench.harness.store import DAMAGE, RUN_KEY, Store, file_metadata, warn
 from problems.emg import emg_of
 from problems.errors import UsageError
+from problems.opensim.reactions import loads_of
 from problems.registry import changed_since
 from solvers.registry import get_method
 
@@ -98,7 +99,8 @@ def rescore(out: Path, progress: bool = False) -> Rescored:
             dofs = run.faced.dofs or tuple(model.get("dofs") or man.get("dofs") or ())
             muscles = tuple(model.get("muscles") or man.get("muscles") or ())
             new_row, frames = score(case, run, settings.active_threshold_Ncm2, dofs, tol,
-                                    emg_of(settings.problem_files, case.problem), muscles)
+                                    emg_of(settings.problem_files, case.problem), muscles,
+                                    loads_of(settings.problem_files, case.problem))
             new_row.update({k: row[k] for k in row if k in KEPT or k.startswith("param_")})
             kept = [c for c in table.columns
                     if c.startswith(("stress_", "activation_", "run:")) and c != "activation_max"]

@@ -8,6 +8,7 @@ it; it imports no front end (CLI, report's plots)."""
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from pathlib import Path
@@ -174,17 +175,23 @@ def export_tables(store: Store, columns: list[str], order: list[str] | None, csv
         path.unlink()  # an earlier run's: no row carries EMG now
     if csv:  # every row (every method and backend), with its forces in OpenSim's layout
         try:
-            pcsa = output.read_manifest(store.out).get("pcsa_cm2") or None
+            man = output.read_manifest(store.out)
         except UsageError:
-            pcsa = None
-        for case_id in summary["case_id"]:
+            man = {}
+        models = man.get("models") or {}
+        loads = summary["joint_loads"] if "joint_loads" in summary else pd.Series([None] * len(summary))
+        for case_id, per_joint in zip(summary["case_id"], loads):
             case = Case.parse(case_id)
             try:
                 frames = store.case_frames(case_id)
             except KeyError:
                 continue
+            bodies = ({j: v["body"] for j, v in json.loads(per_joint).items()} if isinstance(per_joint, str)
+                      else None)
+            # the force file with the problem's own PCSA in full (two models may name a muscle alike)
+            pcsa = (models.get(case.problem) or {}).get("pcsa_cm2") or man.get("pcsa_cm2") or None
             if len(frames) and "t_s" in frames:
-                output.write_sto(store.out, case, frames, pcsa)
+                output.write_sto(store.out, case, frames, pcsa, bodies)
     return summary
 
 

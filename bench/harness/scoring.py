@@ -162,11 +162,12 @@ def _headline_of(case) -> str:
 
 
 def score(case, run: Run, threshold_Ncm2: float, dofs: tuple[str, ...], tol: Tolerances = TOLERANCES,
-          emg=None, muscles: tuple[str, ...] = ()) -> tuple[dict, pd.DataFrame]:
+          emg=None, muscles: tuple[str, ...] = (), loads=None) -> tuple[dict, pd.DataFrame]:
     """Summary row (dict) and per-frame table for one case: every registered metric
     (:mod:`bench.harness.metrics`) on our certificate's verdict, frame by frame; ``emg``: the measured
     activity the problem carries (problems.emg.Emg), scored against; ``muscles``: the names of the
-    problem's muscles where the run does not carry them."""
+    problem's muscles where the run does not carry them; ``loads``: the joint loads the problem gives its rows
+    (problems.opensim.reactions.JointLoads)."""
     cert = certify_run(run, tol)
     statuses = frame_status(run.answer.method_status, cert["passed"])
     frames = pd.DataFrame({"case_id": case.id, "problem": case.problem, "solver": case.solver,
@@ -178,7 +179,7 @@ def score(case, run: Run, threshold_Ncm2: float, dofs: tuple[str, ...], tol: Tol
                   certified_optimum=lambda p: exact_optimum(run, p, tol.bound_Ncm2), emg=emg,
                   activation_optimum=lambda u: activation_optimum(run, u),
                   optimum_parts=lambda p, relax: exact_optimum_parts(run, p, relax),
-                  headline=_headline_of(case),
+                  headline=_headline_of(case), loads=loads,
                   muscles=tuple(run.faced.muscles or muscles))
     ctx.row.update({"case_id": case.id, "problem": case.problem, "solver": case.solver,
                     "backend": case.backend, "mode": case.mode})

@@ -621,6 +621,21 @@ def main(argv: list[str] | None = None) -> int:
     fa.add_argument("--external-loads")
     fa.add_argument("--actuators")
     fa.add_argument("--out", required=True, help="output .npz (qdd)")
+    rx = sub.add_parser("reactions", help="the joint reactions' affine map at given states")
+    rx.add_argument("--model", required=True)
+    rx.add_argument("--states", required=True, help=".npz of t, q, qd over the free coordinates, dofs (their names)")
+    rx.add_argument("--joints", help="comma-separated joint names (default: every joint)")
+    rx.add_argument("--external-loads")
+    rx.add_argument("--actuators")
+    rx.add_argument("--out", required=True, help="output .npz")
+    jr = sub.add_parser("joint_reaction", help="OpenSim's AnalyzeTool + JointReaction on a states and a forces file")
+    jr.add_argument("--model", required=True)
+    jr.add_argument("--states", required=True, help=".npz of t, q, qd over the free coordinates, dofs")
+    jr.add_argument("--forces", required=True, help="a forces .sto (StaticOptimization_force.sto layout)")
+    jr.add_argument("--joints")
+    jr.add_argument("--external-loads")
+    jr.add_argument("--actuators")
+    jr.add_argument("--out", required=True, help="output folder")
     idt = _tool_parser(sub, "id")
     idt.add_argument("--lowpass-hz", type=float, default=None)
     k = sub.add_parser("kinematics")
@@ -646,6 +661,28 @@ def main(argv: list[str] | None = None) -> int:
             print(exc, file=sys.stderr)
             return INPUT_ERROR
         np.savez(args.out, **res)
+    elif args.cmd in ("reactions", "joint_reaction"):
+        from problems.opensim.builder import InputError
+        from problems.opensim.reactions import joint_reaction_analysis, reaction_terms, write_states
+
+        d = np.load(args.states)
+        joints = args.joints.split(",") if args.joints else None
+        loads = Path(args.external_loads) if args.external_loads else None
+        acts = Path(args.actuators) if args.actuators else None
+        dofs = [str(n) for n in d["dofs"]] if "dofs" in d else None
+        try:
+            if args.cmd == "reactions":
+                terms = reaction_terms(Path(args.model), d["t"], d["q"], d["qd"], joints, loads, acts, dofs)
+                np.savez(args.out, **terms)
+            else:
+                out = Path(args.out)
+                out.mkdir(parents=True, exist_ok=True)
+                states = write_states(out / "states.sto", Path(args.model), d["t"], d["q"], d["qd"], dofs)
+                joint_reaction_analysis(Path(args.model), states, Path(args.forces), out, float(d["t"][0]),
+                                        float(d["t"][-1]), joints, loads, acts)
+        except InputError as exc:
+            print(exc, file=sys.stderr)
+            return INPUT_ERROR
     elif args.cmd == "accelerations":
         from problems.opensim.builder import forward_accelerations
 

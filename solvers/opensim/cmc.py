@@ -112,7 +112,7 @@ class OpenSimCMC(OpenSimMethod):
         answer = Answer(sigma_Ncm2=sigma, activation=sigma / np.maximum(frames.ub, 1e-12),
                         method_status=[Status.SOLVED] * n, iterations=np.zeros(n),
                         time_frame_s=np.full(n, run["wall_s"] / n), time_setup_s=setup_s, time_solve_s=run["wall_s"],
-                        message=f"OpenSim files in {work}.tar.xz")
+                        message=f"OpenSim files in {work}.tar.xz", extras={"passive_Ncm2": sigma0})
         return Run(faced=frames.problems(), answer=answer, q_desired_rad=q_desired)
 
     @staticmethod

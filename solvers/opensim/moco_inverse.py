@@ -141,7 +141,8 @@ class MocoInverse(OpenSimMethod):
                         time_solve_s=run["wall_s"], converged=bool(run["success"]),
                         message=(f"Moco on the processed model {run['processed_model']}" if run["success"]
                                  else f"Moco: {run['status']}") + _welded(run.get("welded") or []),
-                        extras={"ipopt_status": run["status"], "mesh_intervals": n - 1})
+                        extras={"ipopt_status": run["status"], "mesh_intervals": n - 1,
+                                "passive_Ncm2": sigma0})  # the muscles' force is (sigma + this) x pcsa
         return Run(faced=replace(frames.problems(), t_s=t_mesh), answer=answer)
 
 

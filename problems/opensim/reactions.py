@@ -1,0 +1,371 @@
+"""Joint reaction loads of an OpenSim model as an affine map of the actuators' forces (child-process side).
+
+OpenSim's JointReaction analysis, at a state (q, u) and with every actuator's force overridden to a
+given value, realizes the accelerations (forward dynamics: u' from the applied forces, constraint forces
+included) and reads each joint's reaction on its child, ``Joint::calcReactionOnChildExpressedInGround``:
+the moment and force at the joint's child frame's origin.  With ``express_in_frame = child`` it
+re-expresses both in the child's base frame (the body) and gives the point as the child frame's origin in
+that body.  At fixed (q, u) every step is linear in the forces, so the reactions are ``C @ F + d``: ``d``
+with every actuator overridden to zero (gravity, velocity terms, external loads, passive forces),
+column j of ``C`` the change when actuator j alone carries 1 (N along a muscle's path, or the actuator's
+own unit).  The actuators are the frames' columns in their order: the muscles (and other path actuators)
+that apply force, then the Coordinate/Point/Torque actuators.
+
+:func:`reaction_terms` builds the map (runs under :mod:`problems.opensim.tool`, never beside casadi);
+:func:`joint_reaction_analysis` runs OpenSim's own AnalyzeTool + JointReaction on a states file and a
+forces file: the independent implementation the map is checked against.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import sys
+import tempfile
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+#: A reaction's components in OpenSim's order: force then moment (the point is kept apart).
+COMPONENTS = ("fx", "fy", "fz", "mx", "my", "mz")
+#: Bump when the map's content changes, so that cached maps are rebuilt.
+REACTIONS_VERSION = 1
+MAP_KEYS = ("C", "d", "point", "t", "joints", "bodies", "actuators", "force_per_unit_control", "mass_kg")
+
+
+def _joints(model, names: list[str] | None, model_path: Path) -> list:
+    from problems.opensim.builder import InputError
+
+    js = model.getJointSet()
+    every = [js.get(i) for i in range(js.getSize())]
+    if not names:
+        return every
+    by_name = {j.getName(): j for j in every}
+    unknown = [n for n in names if n not in by_name]
+    if unknown:
+        raise InputError(f"{model_path}: no joint named {', '.join(unknown)} (the model's joints: "
+                         f"{', '.join(by_name)})")
+    return [by_name[n] for n in names]
+
+
+def _rotation(transform) -> np.ndarray:
+    rot = transform.R()
+    return np.array([[rot.get(i, j) for j in range(3)] for i in range(3)])
+
+
+def _vec(v) -> np.ndarray:
+    return np.array([v.get(i) for i in range(3)])
+
+
+def reaction_terms(model_path: Path, t: np.ndarray, q: np.ndarray, qd: np.ndarray,
+                   joints: list[str] | None = None, external_loads: Path | None = None,
+                   actuators_file: Path | None = None, dofs: list[str] | None = None) -> dict:
+    """The map of the named joints' reactions (default: every joint) at each state (t, q, qd over the
+    model's free coordinates, in the model's order or that of ``dofs``; the dependent ones from their
+    constraints; a locked one at its default): ``C`` (T, J, 6, k),
+    ``d`` (T, J, 6) in :data:`COMPONENTS` order, on the child, in the child's body frame, at the child
+    frame's origin; ``point`` (T, J, 3) that origin in the body; the joints', bodies' and actuators' names."""
+    import time
+
+    import opensim as osim
+
+    from problems.opensim.builder import (
+        ACTUATOR_KINDS,
+        InputError,
+        _check_model,
+        _force_per_unit_control,
+        _load_model,
+        _paths,
+        couple,
+        couplers,
+    )
+
+    osim.Logger.setLevelString("error")
+    model_path = Path(model_path)
+    model, state = _load_model(model_path, external_loads, actuators_file)
+    _check_model(model, state, model_path)
+    chain = couplers(model, state, model_path)
+    cs = model.getCoordinateSet()
+    coords = [cs.get(i) for i in range(cs.getSize())]
+    pos = {c.getName(): k for k, c in enumerate(coords)}
+    free_idx = [pos[c.getName()] for c in coords if not c.isConstrained(state)]
+    q, qd, t = np.atleast_2d(q), np.atleast_2d(qd), np.atleast_1d(np.asarray(t, dtype=float))
+    if dofs is not None:  # the states' columns by name (e.g. a model Moco welded: the same free coordinates)
+        free_names = [coords[k].getName() for k in free_idx]
+        if sorted(dofs) != sorted(free_names):
+            raise InputError(f"{model_path}: states over coordinates {', '.join(sorted(set(dofs) ^ set(free_names)))} "
+                             "that are not (or not all) the model's free ones")
+        order = [list(dofs).index(n) for n in free_names]
+        q, qd = q[:, order], qd[:, order]
+    if q.shape != qd.shape or q.shape != (t.size, len(free_idx)):
+        raise ValueError(f"states of shape q {q.shape}, qd {qd.shape} for {t.size} times and "
+                         f"{len(free_idx)} free coordinates")
+    chosen = _joints(model, joints, model_path)
+    acts = [model.getActuators().get(i) for i in range(model.getActuators().getSize())]
+    columns = [osim.ScalarActuator.safeDownCast(p) for p in _paths(model)]
+    columns += [osim.ScalarActuator.safeDownCast(a) for a in acts
+                if a.get_appliesForce() and a.getConcreteClassName() in ACTUATOR_KINDS]
+    ground = model.getGround()
+    bodies = [j.getChildFrame().findBaseFrame() for j in chosen]
+    k = len(columns)
+    C = np.empty((t.size, len(chosen), 6, k))
+    d = np.empty((t.size, len(chosen), 6))
+    point = np.empty((t.size, len(chosen), 3))
+    for act in columns:
+        act.overrideActuation(state, True)
+        act.setOverrideActuation(state, 0.0)
+    start = time.perf_counter()
+    for r in range(t.size):
+        q_all = np.array([c.getDefaultValue() for c in coords])
+        qd_all = np.zeros(len(coords))
+        q_all[free_idx], qd_all[free_idx] = q[r], qd[r]
+        couple(chain, pos, free_idx, q_all, qd_all)
+        state.setTime(float(t[r]))
+        for c, v, w in zip(coords, q_all, qd_all):
+            c.setValue(state, float(v), False)
+            c.setSpeedValue(state, float(w))
+        model.realizeVelocity(state)
+        # ground -> body rotations (position stage: the same for every column)
+        to_body = [_rotation(b.getTransformInGround(state)).T for b in bodies]
+        for i, (j, b) in enumerate(zip(chosen, bodies)):
+            origin = j.getChildFrame().getTransformInGround(state).p()
+            point[r, i] = _vec(ground.findStationLocationInAnotherFrame(state, origin, b))
+
+        def reactions() -> np.ndarray:
+            model.realizeAcceleration(state)
+            out = np.empty((len(chosen), 6))
+            for i, j in enumerate(chosen):
+                sv = j.calcReactionOnChildExpressedInGround(state)
+                out[i, :3] = to_body[i] @ _vec(sv.get(1))
+                out[i, 3:] = to_body[i] @ _vec(sv.get(0))
+            return out
+
+        d[r] = reactions()
+        for c, act in enumerate(columns):
+            act.setOverrideActuation(state, 1.0)
+            C[r, :, :, c] = reactions() - d[r]
+            act.setOverrideActuation(state, 0.0)
+    per_frame_s = (time.perf_counter() - start) / max(t.size, 1)
+    per_unit = [_force_per_unit_control(p) for p in _paths(model)]
+    per_unit += [a.getOptimalForce() for a in columns[len(per_unit):]]
+    return {"C": C, "d": d, "point": point, "t": t, "force_per_unit_control": np.array(per_unit, dtype=float),
+            "mass_kg": np.array(model.getTotalMass(state)),
+            "joints": np.array([j.getName() for j in chosen], dtype=str),
+            "bodies": np.array([b.getName() for b in bodies], dtype=str),
+            "actuators": np.array([a.getName() for a in columns], dtype=str),
+            "s_per_frame": np.array(per_frame_s)}
+
+
+def write_states(path: Path, model_path: Path, t: np.ndarray, q: np.ndarray, qd: np.ndarray,
+                 dofs: list[str] | None = None) -> Path:
+    """A states file of the model (every coordinate's value and speed under its state path, the dependent
+    coordinates from their constraints) at exactly these times: what an AnalyzeTool reads without splining."""
+    import opensim as osim
+
+    from problems.opensim.builder import _load_model, _make_storage, couple, couplers
+
+    model, state = _load_model(Path(model_path))
+    chain = couplers(model, state, Path(model_path))
+    cs = model.getCoordinateSet()
+    coords = [cs.get(i) for i in range(cs.getSize())]
+    pos = {c.getName(): k for k, c in enumerate(coords)}
+    free_idx = [pos[c.getName()] for c in coords if not c.isConstrained(state)]
+    if dofs is not None:
+        free_idx = [pos[n] for n in dofs]
+    rows = []
+    for r in range(len(t)):
+        q_all = np.array([c.getDefaultValue() for c in coords])
+        qd_all = np.zeros(len(coords))
+        q_all[free_idx], qd_all[free_idx] = q[r], qd[r]
+        couple(chain, pos, free_idx, q_all, qd_all)
+        rows.append(np.concatenate([q_all, qd_all]))
+    labels = [c.getAbsolutePathString() + "/value" for c in coords] + \
+             [c.getAbsolutePathString() + "/speed" for c in coords]
+    store = _make_storage(np.asarray(t, dtype=float), np.array(rows), labels)
+    store.setInDegrees(False)
+    store.setName("states")
+    store.printToFile(str(path), "w")
+    del osim
+    return Path(path)
+
+
+def joint_reaction_analysis(model_path: Path, states_path: Path, forces_path: Path, out_dir: Path,
+                            t0: float, t1: float, joints: list[str] | None = None,
+                            external_loads: Path | None = None, actuators_file: Path | None = None,
+                            name: str = "model") -> Path:
+    """OpenSim's own AnalyzeTool with a JointReaction analysis (on child, in child) fed a states file and a
+    forces file (StaticOptimization_force.sto layout); returns its ``_JointReaction_ReactionLoads.sto``."""
+    import opensim as osim
+
+    from problems.opensim.builder import _load_model
+
+    osim.Logger.setLevelString("error")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    model, _ = _load_model(Path(model_path), external_loads, actuators_file)
+    jr = osim.JointReaction()
+    jr.setName("JointReaction")
+    jr.setForcesFileName(str(forces_path))
+    names = osim.ArrayStr()
+    for n in (joints or ["ALL"]):
+        names.append(n)
+    jr.setJointNames(names)
+    on, frame = osim.ArrayStr(), osim.ArrayStr()
+    on.append("child")
+    frame.append("child")
+    jr.setOnBody(on)
+    jr.setInFrame(frame)
+    jr.setStartTime(float(t0))
+    jr.setEndTime(float(t1))
+    model.addAnalysis(jr)
+    tool = osim.AnalyzeTool(model)
+    tool.setName(name)
+    tool.setModel(model)
+    tool.setStatesFileName(str(states_path))
+    tool.setLoadModelAndInput(True)  # read the states file in run()
+    tool.setInitialTime(float(t0))
+    tool.setFinalTime(float(t1))
+    tool.setResultsDir(str(out_dir))
+    tool.run()
+    return out_dir / f"{name}_JointReaction_ReactionLoads.sto"
+
+
+# ---------------------------------------------------------------------------------------------
+# Parent side: the map of a problem from OpenSim files at a row's states, cached by content.
+
+
+@dataclass(frozen=True, eq=False)
+class ReactionMap:
+    """Joint reactions ``C @ F + d`` at T states (see the module's docstring): on each joint's child, in the
+    child's body frame, at the child frame's origin (``point``, m, in the body); F (T, k) the forces of
+    ``actuators`` in their order (N along a muscle's path; N or N m for the other actuators)."""
+
+    t_s: np.ndarray  # (T,)
+    C: np.ndarray  # (T, J, 6, k)
+    d: np.ndarray  # (T, J, 6)
+    point: np.ndarray  # (T, J, 3)
+    joints: tuple[str, ...]
+    bodies: tuple[str, ...]
+    actuators: tuple[str, ...]
+    #: a muscle's F_max, another actuator's optimal force (N, N m): what its control 1 is
+    force_per_unit_control: np.ndarray
+    mass_kg: float  # the model's total mass
+
+    @classmethod
+    def from_terms(cls, d: dict) -> "ReactionMap":
+        return cls(t_s=np.asarray(d["t"], dtype=float), C=d["C"], d=d["d"], point=d["point"],
+                   joints=tuple(str(x) for x in d["joints"]), bodies=tuple(str(x) for x in d["bodies"]),
+                   actuators=tuple(str(x) for x in d["actuators"]),
+                   force_per_unit_control=np.asarray(d["force_per_unit_control"], dtype=float),
+                   mass_kg=float(d["mass_kg"]))
+
+    def loads(self, forces: np.ndarray) -> np.ndarray:
+        """Reactions (T, J, 6) of forces (T, k): force (N) then moment (N m), :data:`COMPONENTS` order."""
+        forces = np.asarray(forces, dtype=float)
+        if forces.shape != (self.t_s.size, len(self.actuators)):
+            raise ValueError(f"forces of shape {forces.shape} for a map of {self.t_s.size} states and "
+                             f"{len(self.actuators)} actuators")
+        return np.einsum("tjck,tk->tjc", self.C, forces) + self.d
+
+
+def _states_key(source_digest: str, t, q, qd, dofs, joints) -> str:
+    h = hashlib.sha256()
+    h.update(f"{source_digest}|{REACTIONS_VERSION}|{','.join(dofs)}|{','.join(joints or ())}".encode())
+    for a in (t, q, qd):
+        h.update(np.ascontiguousarray(np.asarray(a, dtype=float)).tobytes())
+    return h.hexdigest()[:24]
+
+
+def reaction_map(source, t, q, qd, dofs, joints: list[str] | None = None, use_cache: bool = True) -> ReactionMap:
+    """The reaction map of a problem from OpenSim files (:class:`~problems.opensim.problem.OsimSource`)
+    at given states (t (T,), q, qd (T, n) over ``dofs``), built by OpenSim in a child process, cached by the
+    source's digest and the states' bytes (``cache_dir()/osim_reactions``)."""
+    from problems.cache import cache_dir
+    from problems.errors import UsageError
+    from problems.opensim import tool as opensim_tool
+
+    key = _states_key(source.digest, t, q, qd, dofs, joints)
+    cached = cache_dir() / "osim_reactions" / f"{key}.npz"
+    if use_cache and cached.is_file():
+        try:
+            with np.load(cached) as d:
+                terms = dict(d)
+            missing = [k for k in MAP_KEYS if k not in terms]
+            if missing:
+                raise KeyError(f"missing {', '.join(missing)}")
+            return ReactionMap.from_terms(terms)
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+            print(f"warning: {cached}: damaged reaction-map cache ({type(exc).__name__}); rebuilding it",
+                  file=sys.stderr)
+            cached.unlink(missing_ok=True)
+    if not opensim_tool.available():
+        raise UsageError(f"{source.model}: joint loads need OpenSim (pip install opensim)")
+    cached.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".npz", dir=cached.parent)
+    os.close(fd)
+    states = Path(tmp).with_name(Path(tmp).stem + "_states.npz")
+    try:
+        np.savez(states, t=np.asarray(t, dtype=float), q=np.asarray(q, dtype=float), qd=np.asarray(qd, dtype=float),
+                 dofs=np.array(list(dofs), dtype=str))
+        args = ["reactions", "--model", source.model, "--states", str(states), "--out", tmp]
+        if joints:
+            args += ["--joints", ",".join(joints)]
+        for flag, path in (("--external-loads", source.external_loads), ("--actuators", source.actuators)):
+            if path is not None:
+                args += [flag, path]
+        opensim_tool.run(*args)
+        os.replace(tmp, cached)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+        states.unlink(missing_ok=True)
+    with np.load(cached) as d:
+        return ReactionMap.from_terms(dict(d))
+
+
+class JointLoads:
+    """The joint loads a problem from OpenSim files gives its rows: the reaction map at a row's own states
+    (``at``), the problem's frames' map reused where the row's frames are the problem's (its times within
+    :data:`SAME_TIME_S`, the same q and q'), and the body mass that BW is of."""
+
+    def __init__(self, source, joints: list[str] | None = None, body_mass_kg: float | None = None):
+        self.source = source
+        self.joints = list(joints) if joints else None
+        self.body_mass_kg = body_mass_kg
+
+    def _frames_states(self):
+        from problems.opensim.problem import build_terms
+
+        terms = build_terms(self.source)
+        return terms["t"], terms["q"], terms["qd"], [str(x) for x in terms["dofs"]]
+
+    def at(self, t_s, q, qd, dofs) -> ReactionMap:
+        t_s = np.asarray(t_s, dtype=float)
+        ft, fq, fqd, fdofs = self._frames_states()
+        if list(dofs) == fdofs and t_s.size:
+            idx = np.clip(np.searchsorted(ft, t_s - SAME_TIME_S), 0, ft.size - 1)
+            if (np.abs(ft[idx] - t_s).max() <= SAME_TIME_S and np.array_equal(fq[idx], q)
+                    and np.array_equal(fqd[idx], qd)):
+                whole = reaction_map(self.source, ft, fq, fqd, fdofs, self.joints)
+                return ReactionMap(t_s=ft[idx], C=whole.C[idx], d=whole.d[idx], point=whole.point[idx],
+                                   joints=whole.joints, bodies=whole.bodies, actuators=whole.actuators,
+                                   force_per_unit_control=whole.force_per_unit_control, mass_kg=whole.mass_kg)
+        return reaction_map(self.source, t_s, q, qd, list(dofs), self.joints)
+
+
+#: A row's frame at most this far (s) from a problem frame, with its q and q', is that frame (a tool's file
+#: prints times to 1e-8 s or so).
+SAME_TIME_S = 1e-7
+
+
+def loads_of(files: dict | None, problem: str) -> JointLoads | None:
+    """The joint loads of a problem from OpenSim files (``Settings.problem_files``' entry), or None (the
+    built-in problems, a native problem file)."""
+    entry = (files or {}).get(problem)
+    if entry is None or entry.get("kind") == "native":
+        return None
+    from problems.opensim.problem import OsimSource
+
+    fields = {k: v for k, v in entry.items() if k not in ("emg", "kind", "joints", "contact", "body_mass_kg")}
+    return JointLoads(OsimSource.from_dict(fields), entry.get("joints"), entry.get("body_mass_kg"))
