@@ -17,6 +17,15 @@ filter, in one schema::
     frame_step = 10                      # frames at every 10th sample (SO's step_interval); default 1
     emg = "emg.sto"                      # measured activity, one envelope column per channel, and
     emg_map = "emg_map.toml"             # the muscles each channel stands for (both or neither)
+    joints = ["walker_knee_l"]           # the joints every row reports loads at (default: every joint)
+    body_mass_kg = 75.0                  # BW = this x 9.81 N (default: the model's total mass)
+    contact_force = "eTibia.csv"         # a measured joint contact force (.csv with a header row, or .sto)
+    contact_joint = "walker_knee_l"      # the joint whose reaction (on its child) it is compared with
+    contact_column = "F_total_N"         # the file's column of it (N)
+    contact_quantity = "resultant"       # or fx, fy, fz: one component in the child's frame
+    contact_time = "percent"             # the time column: s on the motion's clock (default) or percent of
+    contact_time_column = "pct"          # the motion's time range; default column: the file's first
+    foot_off_s = 0.716                   # the stance foot's foot-off (figures: stance | swing)
 
 Every key but ``model`` and ``motion`` is optional; a key outside this list is refused naming it.
 A ``model`` ending in ``.json`` is a model of the suite's own data format (like
@@ -35,8 +44,10 @@ from problems.shared_data import expand
 
 KEYS = {"name": str, "model": str, "motion": str, "lowpass_hz": (int, float), "start_s": (int, float),
         "end_s": (int, float), "external_loads": str, "actuators": str, "min_control": (int, float),
-        "physiology": bool, "emg": str, "emg_map": str, "frame_step": int}
-PATH_KEYS = ("model", "motion", "external_loads", "actuators", "emg", "emg_map")
+        "physiology": bool, "emg": str, "emg_map": str, "frame_step": int, "joints": list,
+        "body_mass_kg": (int, float), "contact_force": str, "contact_joint": str, "contact_column": str,
+        "contact_quantity": str, "contact_time": str, "contact_time_column": str, "foot_off_s": (int, float)}
+PATH_KEYS = ("model", "motion", "external_loads", "actuators", "emg", "emg_map", "contact_force")
 #: A model of the suite's own format (``.json``, problems.native_problem) takes these only.
 NATIVE_KEYS = {"name", "model", "motion", "lowpass_hz", "start_s", "end_s", "emg", "emg_map"}
 
@@ -107,6 +118,13 @@ def read(path: Path | str, skip_absent: bool = False, reserved=()) -> dict[str, 
             from problems.emg import EmgSource
 
             out[name]["emg"] = EmgSource.make(files["emg"], files["emg_map"]).as_dict()
+        if "kind" not in out[name]:  # joint loads and a measured contact force: problems from OpenSim files
+            from problems.opensim.contact import add_joint_data
+
+            add_joint_data(out[name], where, table.get("joints"), table.get("body_mass_kg"),
+                           files.get("contact_force"), table.get("contact_joint"), table.get("contact_column"),
+                           table.get("contact_quantity", "resultant"), table.get("contact_time", "s"),
+                           table.get("contact_time_column"), table.get("foot_off_s"))
     return out
 
 

@@ -74,7 +74,9 @@ def get_problem(name: str, dt_s: float | None = None, params: dict | None = None
         from problems.opensim.problem import OsimProblem, OsimSource
 
         check_problem_settings(name, params, files, dt_s)
-        entry = {k: v for k, v in files[name].items() if k != "emg"}  # EMG: scored against, not part of the frames
+        from problems.opensim.contact import DATA_KEYS
+
+        entry = {k: v for k, v in files[name].items() if k not in DATA_KEYS}  # scored against, not in the frames
         if entry.get("kind") == "native":
             from problems.native_problem import NativeSource, native_problem
 
@@ -98,7 +100,9 @@ def changed_since(name: str, entry: dict) -> str | None:
     whose muscles were reordered or signs flipped in place, at the same path), under this frame builder's
     version or any earlier one (a run stored before the builder changed is of the same files), or cannot
     be made."""
-    fields = {k: v for k, v in entry.items() if k not in ("emg", "kind", "digest", "external_loads_data")}
+    from problems.opensim.contact import DATA_KEYS
+
+    fields = {k: v for k, v in entry.items() if k not in (*DATA_KEYS, "kind", "digest", "external_loads_data")}
     try:
         if entry.get("kind") == "native":
             from problems.native_problem import NativeSource
@@ -212,6 +216,14 @@ def file_problems(args) -> dict:
         from problems.emg import EmgSource
 
         out[name]["emg"] = EmgSource.make(emg, emg_map).as_dict()
+    from problems.opensim.contact import add_joint_data
+
+    joints = getattr(args, "joints", None)
+    add_joint_data(out[name], f"--osim {args.osim}", joints.split(",") if joints else None,
+                   getattr(args, "body_mass", None), getattr(args, "contact_force", None),
+                   getattr(args, "contact_joint", None), getattr(args, "contact_column", None),
+                   getattr(args, "contact_quantity", None) or "resultant", getattr(args, "contact_time", None) or "s",
+                   None, getattr(args, "foot_off", None))
     return out
 
 
@@ -247,3 +259,17 @@ def add_selector(parser, required: bool = False, help_default: str = "every prob
                         "it (with --emg-map)")
     g.add_argument("--emg-map", metavar="MAP.toml", help="which muscles each EMG channel stands for "
                                                        "(channel = [\"muscle\", ...])")
+    g.add_argument("--joints", metavar="J1,J2", help="the joints whose reaction loads every row reports "
+                                                     "(default: every joint of the model)")
+    g.add_argument("--body-mass", type=float, metavar="KG", help="the body mass BW is of (default: the model's total)")
+    g.add_argument("--contact-force", metavar="FORCE.csv",
+                   help="a measured joint contact force (.csv with a header row, or .sto): every row scored "
+                        "against it (with --contact-joint and --contact-column)")
+    g.add_argument("--contact-joint", metavar="JOINT", help="the joint whose reaction on its child it is")
+    g.add_argument("--contact-column", metavar="COLUMN", help="the file's column of that force (N)")
+    g.add_argument("--contact-quantity", choices=("resultant", "fx", "fy", "fz"),
+                   help="resultant (default) or one component in the child's frame")
+    g.add_argument("--contact-time", choices=("s", "percent"),
+                   help="the file's first column: s on the motion's clock (default) or percent of the motion's "
+                        "time range")
+    g.add_argument("--foot-off", type=float, metavar="S", help="the stance foot's foot-off time, s (figures)")

@@ -19,7 +19,7 @@ from solvers.kernels.nlp import NLP_BACKENDS, NLPSolver
 from solvers.kernels.pinv import BACKENDS as PINV_BACKENDS
 from solvers.kernels.pinv import PinvSolver
 from solvers.kernels.qp import OWN_BACKENDS, QPSolver, backend_names
-from solvers.method import PerFrameMethod
+from solvers.method import Answer, BaseMethod, PerFrameMethod, Run
 
 
 def _pinv(backend: str, settings) -> PinvSolver:
@@ -65,6 +65,68 @@ def _nlp_p(backend: str, settings) -> NLPSolver:
     return NLPSolver(p=float(settings.criterion.p), backend=backend)
 
 
+class SOCriterion(BaseMethod):
+    """OpenSim Static Optimization's own criterion, solved exactly: min sum a^2 over every actuator, a a
+    muscle's stress over its deliverable stress in the frame (its ub: with physiology on F / (F_max f_L f_V
+    cos alpha), rigid tendon, as ``calcInextensibleTendonActiveFiberForce``; off, F / F_max) and another
+    actuator's control (F / optimal force: its variable over sigma_max), subject to A sigma = b and the
+    frame's bounds (SO's, activation floor included).  The exact dual Newton with per-column weights
+    w = 1/u^2 (a change of variables, :func:`solvers.kernels.dual_newton.solve_dual`)."""
+
+    name = "so_criterion"
+    description = ("exact min sum a^2 (SO's criterion: a = sigma / deliverable stress, an actuator's control), "
+                   "A s = b, lb <= s <= ub")
+    backends = {"dual_newton": "the compiled dual Newton with per-column weights 1/u^2"}
+    modes = ("open_loop",)
+    frame_modes = ("open_loop",)
+
+    def headline_criterion(self, backend: str) -> str:
+        return "activation_p2"
+
+    @staticmethod
+    def scale(frames) -> np.ndarray:
+        """u (F, m + k): a muscle's deliverable stress in the frame, an actuator's sigma_max."""
+        from problems.arm.model_data import load_model_data
+
+        m = frames.n_muscles
+        u = np.asarray(frames.ub, dtype=float).copy()
+        u[:, m:] = load_model_data().max_stress_Ncm2
+        return u
+
+    def skip(self, problem, backend: str, mode: str) -> str | None:
+        fs = problem.frames()
+        ub = np.asarray(fs.ub[:, :fs.n_muscles], dtype=float)
+        if not (np.isfinite(ub).all() and (ub > 0).all()):
+            return "SO's criterion needs every muscle's deliverable stress finite and > 0 (its activation's scale)"
+        return None
+
+    def run(self, problem, backend: str, mode: str, settings, workdir) -> Run:
+        import time
+
+        from problems.arm.muscles import activation_from_stress
+        from solvers.base import Status
+        from solvers.kernels.dual_newton import solve_dual
+        from solvers.kernels.dual_newton_compiled import warm_up
+
+        frames = problem.frames()
+        t0 = time.perf_counter()
+        warm_up(frames.A.shape[1], frames.A.shape[2], 2.0)
+        u = self.scale(frames)
+        setup_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        sigma, _, iters, conv = solve_dual(frames.A, frames.b, frames.ub, p=2.0, lb=frames.lb, weights=1.0 / u ** 2)
+        solve_s = time.perf_counter() - t0
+        n = frames.n_frames
+        sigma = np.where(conv[:, None], sigma, np.nan)
+        activation = activation_from_stress(sigma, frames.ub)
+        activation[:, frames.n_muscles:] = sigma[:, frames.n_muscles:] / u[:, frames.n_muscles:]
+        answer = Answer(sigma_Ncm2=sigma, activation=activation,
+                        method_status=[Status.SOLVED if c else Status.FAILED for c in conv],
+                        iterations=np.asarray(iters), time_frame_s=np.full(n, solve_s / max(n, 1)),
+                        time_setup_s=setup_s, time_solve_s=solve_s)
+        return Run(faced=frames.problems(), answer=answer)
+
+
 METHODS = [
     PerFrameMethod(name="pinv", description=PinvSolver.description, factory=_pinv,
                    backend_table=PINV_BACKENDS, settings_sections=("pinv",), skip_rule=_pinv_skip,
@@ -80,4 +142,5 @@ METHODS = [
                    description="exact min sum s^3, A s = b, lb <= s <= ub (Crowninshield-Brand p = 3)"),
     PerFrameMethod(name="nlp_p", factory=_nlp_p, backend_table=NLP_BACKENDS, settings_sections=("criterion",),
                    description="exact min sum |s|^p, A s = b, lb <= s <= ub, p = criterion.p (default 3; sweeps)"),
+    SOCriterion(),
 ]

@@ -114,6 +114,7 @@ BENCH_ALL: list[Entry] = [
     Entry("nlp_p3", "dual_newton", TR, TR),
     Entry("nlp_p3", "casadi", TR),
     Entry("nlp_p3", "cvxpy", OL),
+    Entry("so_criterion", "dual_newton", OL),
     Entry("opensim_so", "physiology_off", OL, OL),
     Entry("opensim_so", "physiology_on", OL),
     Entry("moco_inverse", "degroote_fregly", TJ),

@@ -26,6 +26,7 @@ from functools import lru_cache
 import numpy as np
 import pandas as pd
 
+from problems.opensim.contact import GRAVITY_M_S2
 from solvers.base import Status, Tolerances, kkt_residual, residual_inf
 from solvers.kernels.dual_newton import solve_dual
 
@@ -187,6 +188,8 @@ class Scoring:
     headline: str = "p2"
     #: The joint loads the problem gives its rows (problems.opensim.reactions.JointLoads), or None
     loads: object = None
+    #: Body weight (N) of the row's joint loads, once the joint-loads metric has run
+    body_weight_N: float | None = None
 
     @property
     def solved(self) -> np.ndarray:
@@ -616,10 +619,6 @@ def emg_agreement(ctx: Scoring) -> dict:
                                          allow_nan=True)}
 
 
-#: g (m/s²): body weight (BW) is the body mass times this.
-GRAVITY_M_S2 = 9.81
-
-
 def row_forces(ctx: Scoring, names: tuple[str, ...], force_per_unit_control: np.ndarray) -> np.ndarray | None:
     """The forces the row's actuators exert (F, k) in the order of ``names`` (N along a muscle's path: its
     stress, with what it exerts whatever its activation (``extras['passive_Ncm2']``), times F_max / sigma_max;
@@ -677,6 +676,7 @@ def joint_loads(ctx: Scoring) -> dict:
     reaction[~finite] = np.nan
     mass = float(loads.body_mass_kg or rmap.mass_kg)
     bw = mass * GRAVITY_M_S2
+    ctx.body_weight_N = bw
     columns, per = {}, {}
     for i, (joint, body) in enumerate(zip(rmap.joints, rmap.bodies)):
         for c, comp in enumerate(("fx", "fy", "fz", "mx", "my", "mz")):
@@ -696,6 +696,49 @@ def joint_loads(ctx: Scoring) -> dict:
     worst = max(per, key=lambda j: np.nan_to_num(per[j]["peak_BW"], nan=-np.inf))
     return {"joint_loads": json.dumps(per, allow_nan=True), "joint_load_peak_BW": per[worst]["peak_BW"],
             "joint_load_peak_joint": worst, "body_mass_kg": mass}
+
+
+@metric("contact", columns={
+    "contact_joint": "the joint whose reaction on its child is compared with the problem's measured contact force",
+    "contact_samples": "measured samples compared (those within the row's certified frames)",
+    "contact_rmse_BW": "RMSE of the predicted against the measured contact force (BW): each predicted component "
+                       "resampled linearly to the measured times, then the resultant (or the component compared)",
+    "contact_rmse_N": "the same RMSE in N",
+    "contact_r": "Pearson's r between predicted and measured contact force",
+    "contact_r2": "R² = 1 - SS_res/SS_tot of the prediction against the measurement (negative: worse than its mean)",
+    "contact_peak_BW": "the predicted peak over the compared samples (BW)",
+    "contact_peak_measured_BW": "the measured peak over the same samples (BW)",
+    "contact_peak_error_BW": "predicted less measured peak (BW)",
+    "contact_peak_dt_s": "time of the predicted peak less that of the measured one (s)"},
+    report=("contact_rmse_BW", "contact_r2"))
+def contact(ctx: Scoring) -> dict:
+    """A row against the problem's measured joint contact force (problems.opensim.contact)."""
+    from problems.opensim.contact import scores
+
+    loads = ctx.loads
+    measured = getattr(loads, "contact", None)
+    if measured is None or ctx.body_weight_N is None:
+        return {}
+    cols = [f"jr_{measured.joint}_{c}_N" for c in ("fx", "fy", "fz")]
+    if not all(c in ctx.frames for c in cols):
+        return {}
+    force = np.where(ctx.solved[:, None], ctx.frames[cols].to_numpy(dtype=float), np.nan)
+    t = np.asarray(ctx.run.faced.t_s, dtype=float)
+    which, pred = measured.predicted(t, force)
+    ctx.frames = pd.concat([ctx.frames, pd.DataFrame({
+        "contact_measured_N": measured.at(t),
+        "contact_pred_N": (np.linalg.norm(force, axis=1) if measured.quantity == "resultant"
+                           else force[:, "xyz".index(measured.quantity[1])])}, index=ctx.frames.index)], axis=1)
+    out = {"contact_joint": measured.joint, "contact_samples": int(which.size)}
+    if which.size < 2:
+        return out
+    bw = ctx.body_weight_N
+    got = scores(measured.force_N[which] / bw, pred / bw, measured.t_s[which])
+    out.update({"contact_rmse_BW": got["rmse_BW"], "contact_rmse_N": got["rmse_BW"] * bw, "contact_r": got["r"],
+                "contact_r2": got["r2"], "contact_peak_BW": got["peak_BW"],
+                "contact_peak_measured_BW": got["peak_measured_BW"], "contact_peak_error_BW": got["peak_error_BW"],
+                "contact_peak_dt_s": got["peak_dt_s"]})
+    return out
 
 
 @metric("against_desired", columns={

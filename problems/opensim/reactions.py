@@ -329,10 +329,11 @@ class JointLoads:
     (``at``), the problem's frames' map reused where the row's frames are the problem's (its times within
     :data:`SAME_TIME_S`, the same q and q'), and the body mass that BW is of."""
 
-    def __init__(self, source, joints: list[str] | None = None, body_mass_kg: float | None = None):
+    def __init__(self, source, joints: list[str] | None = None, body_mass_kg: float | None = None, contact=None):
         self.source = source
         self.joints = list(joints) if joints else None
         self.body_mass_kg = body_mass_kg
+        self.contact = contact  # problems.opensim.contact.Contact, or None
 
     def _frames_states(self):
         from problems.opensim.problem import build_terms
@@ -365,7 +366,8 @@ def loads_of(files: dict | None, problem: str) -> JointLoads | None:
     entry = (files or {}).get(problem)
     if entry is None or entry.get("kind") == "native":
         return None
+    from problems.opensim.contact import DATA_KEYS, contact_of
     from problems.opensim.problem import OsimSource
 
-    fields = {k: v for k, v in entry.items() if k not in ("emg", "kind", "joints", "contact", "body_mass_kg")}
-    return JointLoads(OsimSource.from_dict(fields), entry.get("joints"), entry.get("body_mass_kg"))
+    fields = {k: v for k, v in entry.items() if k not in (*DATA_KEYS, "kind")}
+    return JointLoads(OsimSource.from_dict(fields), entry.get("joints"), entry.get("body_mass_kg"), contact_of(entry))
