@@ -196,6 +196,34 @@ def pinv_gap(ax, frames: pd.DataFrame) -> None:
     legend_beside(ax)
 
 
+def contact_force(ax, frames: pd.DataFrame, rows: pd.DataFrame, label=None) -> bool:
+    """Each row's predicted joint contact force against the measured one (BW, over the motion's time), stance
+    and swing of the measured side marked where the problem gives its foot-off; ``label(row)``: a row's name
+    in the legend (default: method [backend]).  False where no row has a contact force."""
+    rows = rows[rows["contact_rmse_BW"].notna()] if "contact_rmse_BW" in rows else rows.iloc[:0]
+    if rows.empty or "contact_pred_N" not in frames:
+        return False
+    drawn = False
+    for i, (_, r) in enumerate(rows.iterrows()):
+        g = frames[frames["case_id"] == r["case_id"]].sort_values("t_s")
+        bw = float(r["body_mass_kg"]) * 9.81
+        if not drawn:
+            ax.plot(g["t_s"], g["contact_measured_N"] / bw, color="k", lw=1.6, label="measured (implant)")
+            drawn = True
+        name = label(r) if label else f"{r['solver']} [{r['backend']}]"
+        ax.plot(g["t_s"], g["contact_pred_N"] / bw, lw=0.9, label=f"{name}: RMSE {r['contact_rmse_BW']:.2f}",
+                **distinct(i, len(g)))
+    foot_off = rows["contact_foot_off_s"].dropna() if "contact_foot_off_s" in rows else pd.Series([], dtype=float)
+    if len(foot_off):
+        ax.axvline(float(foot_off.iloc[0]), color="0.5", lw=0.7, ls=":")
+        ax.text(float(foot_off.iloc[0]), ax.get_ylim()[1], " swing", va="top", ha="left", color="0.4")
+        ax.text(float(foot_off.iloc[0]), ax.get_ylim()[1], "stance ", va="top", ha="right", color="0.4")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel(f"{rows['contact_joint'].iloc[0]} contact force (BW)")
+    legend_beside(ax)
+    return True
+
+
 def failed_title(title: str, summary_rows: pd.DataFrame) -> str:
     """A plot's title, with "failed" (or the status) when its case did not pass the certificate."""
     statuses = set(summary_rows["status"]) if len(summary_rows) else {"ok"}
@@ -204,7 +232,7 @@ def failed_title(title: str, summary_rows: pd.DataFrame) -> str:
 
 
 #: The figures drawn as PDF too by default (report.md's: the ones a paper takes); ``pdf="all"`` draws every one.
-PDF_FIGURES = ("cost_vs_runtime", "pinv_gap")
+PDF_FIGURES = ("cost_vs_runtime", "pinv_gap", "contact_force")
 
 
 def save(fig, out: Path, name: str, pdf: str = "report") -> None:
@@ -259,6 +287,14 @@ def _save_all(out, summary, frames, stresses_df, dofs, pcsa, all_backends, model
             ax.set_title(prob)
             save(fig, out, f"{name}_{prob}", pdf)
             written.append(f"{name}_{prob}")
+        shown_rows = rows[[plotted(s, b, all_backends) for s, b in zip(rows["solver"], rows["backend"])]]
+        fig, ax = plt.subplots(figsize=(DOUBLE_COLUMN_IN, 2.6))
+        if contact_force(ax, fr, shown_rows):
+            ax.set_title(f"{prob}: joint contact force, predicted and measured")
+            save(fig, out, f"contact_force_{prob}", pdf)
+            written.append(f"contact_force_{prob}")
+        else:
+            plt.close(fig)
         tr = fr[fr["mode"] == "tracking"]
         if len(tr):
             fig, ax = plt.subplots(figsize=(SINGLE_COLUMN_IN, 2.4))

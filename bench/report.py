@@ -205,9 +205,11 @@ def build(out: Path, with_plots: bool = True, all_backends: bool = False, progre
 SHORT_COLUMNS = [("gap_headline_pct", "gap to optimum (%)"), ("gap_p2_pct", "gap Σσ² (%)"),
                  ("gap_p3_pct", "gap Σσ³ (%)"), ("gap_p2_muscles_only_pct", "muscles only, Σσ² (%)"),
                  ("rms_error_deg_max", "tracking RMS, worst DOF (deg)"), ("active_mean", "active muscles"),
-                 ("emg_r_mean", "EMG r"), ("time_solve_s", "solve time (s)")]
+                 ("emg_r_mean", "EMG r"), ("contact_rmse_BW", "contact force RMSE (BW)"), ("contact_r", "contact r"),
+                 ("contact_r2", "contact R²"), ("contact_peak_error_BW", "contact peak error (BW)"),
+                 ("joint_load_peak_BW", "largest joint load (BW)"), ("time_solve_s", "solve time (s)")]
 #: The figures of report.md, per problem (the others are in details.md).
-SHORT_FIGURES = ("cost_vs_runtime", "pinv_gap")
+SHORT_FIGURES = ("cost_vs_runtime", "contact_force", "pinv_gap")
 
 
 def short_report(summary: pd.DataFrame, man: dict, head: list[str], written: list[str], words: dict) -> list[str]:

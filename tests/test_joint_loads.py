@@ -120,3 +120,32 @@ actuators = "{WALK3D / 'walk3d_reserves.xml'}"
                              actuators=WALK3D / "walk3d_reserves.xml")
     off, _ = _against_joint_reaction(out, source, tmp_path)
     assert len(off) >= 10 and max(off.values()) < 1e-6, off
+
+
+GC5_FILE = __import__("pathlib").Path(__file__).parents[1] / "bench" / "studies" / "problems" / "gc5.toml"
+
+
+@needs_gc5
+def test_sos_knee_force_on_the_whole_gc5_trial_is_opensims_and_the_exact_so_criterion_gives_it_too(tmp_path):
+    """OpenSim SO (physiology on) with the suite's joint reaction on the whole trial of GC5 against the implant:
+    OpenSim 4.6 SO + JointReaction on the consistent copy gives RMSE 0.360 BW, r 0.912, R² 0.781 (run by the
+    data's curators, ../shared/opensim-models/SOURCES.md): the same to 0.005 BW.  The suite's so_criterion (SO's
+    criterion solved exactly) gives the same knee force as SO to 1 % of the peak on every frame."""
+    from bench.harness.store import Store
+
+    rows, knees = {}, {}
+    for solver, extra in (("opensim_so", ["--backend", "physiology_on"]), ("so_criterion", [])):
+        out = tmp_path / solver
+        assert main(["run", "--problem-file", str(GC5_FILE), "--solver", solver, *extra, "--out", str(out),
+                     "--no-plots"]) == 0
+        rows[solver] = pd.read_csv(out / "summary.csv").iloc[0]
+        assert rows[solver]["status"] == "ok", rows[solver]["message"]
+        knees[solver] = Store(out).case_frames(rows[solver]["case_id"])["jr_walker_knee_l_F_N"].to_numpy()
+    so = rows["opensim_so"]
+    assert so["contact_samples"] == 101
+    assert so["contact_rmse_BW"] == pytest.approx(0.360, abs=0.005)
+    assert so["contact_r"] == pytest.approx(0.912, abs=0.005)
+    assert so["contact_r2"] == pytest.approx(0.781, abs=0.01)
+    assert so["body_mass_kg"] == 75.0
+    assert np.abs(knees["opensim_so"] - knees["so_criterion"]).max() < 0.01 * knees["opensim_so"].max()
+    assert rows["so_criterion"]["gap_activation_p2_pct"] == pytest.approx(0.0, abs=1e-6)

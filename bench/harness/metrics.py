@@ -709,7 +709,8 @@ def joint_loads(ctx: Scoring) -> dict:
     "contact_peak_BW": "the predicted peak over the compared samples (BW)",
     "contact_peak_measured_BW": "the measured peak over the same samples (BW)",
     "contact_peak_error_BW": "predicted less measured peak (BW)",
-    "contact_peak_dt_s": "time of the predicted peak less that of the measured one (s)"},
+    "contact_peak_dt_s": "time of the predicted peak less that of the measured one (s)",
+    "contact_foot_off_s": "the measured side's foot-off (s), where the problem gives it (figures: stance | swing)"},
     report=("contact_rmse_BW", "contact_r2"))
 def contact(ctx: Scoring) -> dict:
     """A row against the problem's measured joint contact force (problems.opensim.contact)."""
@@ -729,7 +730,8 @@ def contact(ctx: Scoring) -> dict:
         "contact_measured_N": measured.at(t),
         "contact_pred_N": (np.linalg.norm(force, axis=1) if measured.quantity == "resultant"
                            else force[:, "xyz".index(measured.quantity[1])])}, index=ctx.frames.index)], axis=1)
-    out = {"contact_joint": measured.joint, "contact_samples": int(which.size)}
+    out = {"contact_joint": measured.joint, "contact_samples": int(which.size),
+           "contact_foot_off_s": np.nan if measured.foot_off_s is None else float(measured.foot_off_s)}
     if which.size < 2:
         return out
     bw = ctx.body_weight_N
