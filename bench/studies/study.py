@@ -7,6 +7,7 @@
   noise, strength), and on which frames?
 * ``z_and_xi``: how the answer depends on Z and xi, with the conditioning of A_s A_s^T.
 * ``emg_criterion``: which criterion (p, physiology, SO) agrees best with measured EMG on walk3d?
+* ``knee_contact``: which criterion predicts the in-vivo knee contact force best (Grand Challenge patient 5)?
 * performance profiles (Dolan-More) of time and cost over the departure study's cases.
 
 Each study writes ``OUT/<study>/`` (the sweep's results store, ``summary.csv``, plots) and
@@ -26,7 +27,7 @@ import pandas as pd
 if TYPE_CHECKING:  # for the hints: the modules import the settings where they use them
     from bench.harness.settings import Settings
 
-STUDIES = ("p_criterion", "pinv_departure", "z_and_xi", "emg_criterion")
+STUDIES = ("p_criterion", "pinv_departure", "z_and_xi", "emg_criterion", "knee_contact")
 #: The committed results (``python -m bench studies --update-committed``).
 COMMITTED = Path("results/studies")
 
@@ -546,6 +547,128 @@ def _emg_figure(out: Path, summary: pd.DataFrame, rows: pd.DataFrame, problem: s
     return name
 
 
+#: Published results on a contact-force file, for the reading to compare with (not computed here): the file's
+#: name -> (what, RMSE BW, r, R²).  From ../shared/opensim-models/SOURCES.md (gc5).
+PUBLISHED = {"PS_ngait_og_ss1_eTibia.csv": [
+    ("Modenese et al. 2021, OpenSim 3.3 SO + JointReaction", 0.311, 0.920, 0.837),
+    ("OpenSim 4.6 SO + JointReaction on a consistent copy", 0.360, 0.912, 0.781)]}
+
+
+def knee_rows(summary: pd.DataFrame) -> pd.DataFrame:
+    """The rows with a contact-force score, each named by its criterion, in the spec's order."""
+    ran = summary[summary["status"].isin(["ok", "partial", "unconverged"])].copy()
+    if "contact_rmse_BW" not in ran:
+        return ran.iloc[:0]
+    ran = ran[ran["contact_rmse_BW"].notna()]
+    ran["criterion"] = [_criterion(r) for _, r in ran.iterrows()]
+    return ran
+
+
+def read_knee(out: Path, summary: pd.DataFrame) -> list[str]:
+    """The knee_contact study's reading: every number computed from its results (the published ones named)."""
+    from bench.harness.output import read_manifest
+
+    lines = ["# Which criterion predicts the in-vivo knee force? (`knee_contact`)", "",
+             "Grand Challenge patient 5 (instrumented left knee), one gait cycle (heel strike to heel strike), "
+             "against the implant's measured force. The predicted force is the walker knee's reaction on the tibia "
+             "(OpenSim JointReaction's 'on child, in child'), from each row's own muscle and actuator forces at its "
+             "own states; each component resampled linearly to the implant's 101 samples, then the resultant, in "
+             "body weight (75 kg), as the paper scores it. The implant's medial and lateral forces are not components "
+             "of that reaction (that needs a contact model): only the resultant is compared. Rows: every exponent p "
+             "of Σσ^p solved exactly, SO's own criterion solved exactly (`so_criterion`), OpenSim SO and MocoInverse; "
+             "each problem a variant of the trial (physiology on, off, and on with a 0 activation floor).", ""]
+    rows = knee_rows(summary)
+    if rows.empty:
+        return lines + ["No case with a contact force ran (the gc5 data is absent here, or OpenSim is).", ""]
+    files = read_manifest(out).get("settings", {}).get("problem_files", {})
+    for problem, g in rows.groupby("problem", sort=False):
+        lines += [f"## {problem}", "", "| criterion | certified frames | knee RMSE (BW) | r | R² | peak error (BW) "
+                  "| peak time error (s) | largest knee force (BW) | EMG r |", "|---|---|---|---|---|---|---|---|---|"]
+        for _, r in g.iterrows():
+            emg = r["emg_r_mean"] if "emg_r_mean" in r else np.nan
+            lines.append(f"| {r['criterion']} | {int(r['frames_solved'])}/{int(r['frames'])} | "
+                         f"{_fmt(r['contact_rmse_BW'])} | {_fmt(r['contact_r'])} | {_fmt(r['contact_r2'])} | "
+                         f"{_fmt(r['contact_peak_error_BW'])} | {_fmt(r['contact_peak_dt_s'])} | "
+                         f"{_fmt(r['contact_peak_BW'])} | {_fmt(emg)} |")
+        best = g.loc[g["contact_rmse_BW"].idxmin()]
+        best_r2 = g.loc[g["contact_r2"].idxmax()]
+        lines += ["", f"Best by RMSE: **{best['criterion']}** ({_fmt(best['contact_rmse_BW'])} BW, R² "
+                      f"{_fmt(best['contact_r2'])}); by R²: **{best_r2['criterion']}** "
+                      f"({_fmt(best_r2['contact_r2'])}).", ""]
+        contact = (files.get(problem) or {}).get("contact") or {}
+        for what, rmse, r_pub, r2 in PUBLISHED.get(Path(contact.get("file", "")).name, []):
+            lines.append(f"- {what} (published, not run here): RMSE {rmse:g} BW, r {r_pub:g}, R² {r2:g}; the best "
+                         f"row here is {_fmt(abs(best['contact_rmse_BW'] - rmse), 2)} BW "
+                         f"{'above' if best['contact_rmse_BW'] > rmse else 'below'} it.")
+        so = g[g["solver"] == "opensim_so"]
+        exact = g[g["solver"] == "so_criterion"]
+        if len(so) and len(exact):
+            lines.append("- OpenSim SO and SO's criterion solved exactly: knee RMSE "
+                         f"{_fmt(so['contact_rmse_BW'].iloc[0])} and {_fmt(exact['contact_rmse_BW'].iloc[0])} BW.")
+        heard = g[g["emg_r_mean"].notna()] if "emg_r_mean" in g else g.iloc[:0]
+        if len(heard) >= 3:
+            rank = heard[["contact_rmse_BW", "emg_r_mean"]].rank()
+            rho = float(np.corrcoef(rank["contact_rmse_BW"], -rank["emg_r_mean"])[0, 1])
+            lines.append(f"- Knee force and EMG rank the criteria alike to Spearman's rho {_fmt(rho)} (1: the same "
+                         "order; lower knee RMSE against higher EMG r).")
+        else:
+            lines.append("- No EMG scored on this problem: knee force and EMG cannot be ranked against each other "
+                         "here (the trial's EMG is in its c3d file, which the suite does not yet read).")
+        lines.append("")
+        figure = _knee_figure(out, summary, g, problem)
+        if figure:
+            lines += [f"![{problem}]({figure})", ""]
+    on = rows[(rows["problem"] == "gc5_ss1") & (rows["solver"] == "so_criterion")]
+    zero = rows[(rows["problem"] == "gc5_ss1_floor0") & (rows["solver"] == "so_criterion")]
+    if len(on) and len(zero):
+        lines += [f"The model's 0.01 activation floor: SO's criterion solved exactly gives knee RMSE "
+                  f"{_fmt(on['contact_rmse_BW'].iloc[0])} BW with it and {_fmt(zero['contact_rmse_BW'].iloc[0])} BW "
+                  f"without (peak {_fmt(on['contact_peak_BW'].iloc[0])} against {_fmt(zero['contact_peak_BW'].iloc[0])}"
+                  " BW).", ""]
+    trials = rows.assign(_trial=[Path(((files.get(p) or {}).get("contact") or {}).get("file", p)).name
+                                 for p in rows["problem"]])
+    if trials["_trial"].nunique() > 1:
+        agg = trials.groupby("criterion", sort=False)[["contact_rmse_BW", "contact_r2"]].agg(["mean", "std"])
+        lines += ["## Over the trials (mean ± SD)", "", "| criterion | RMSE (BW) | R² |", "|---|---|---|"]
+        for crit, v in agg.iterrows():
+            lines.append(f"| {crit} | {_fmt(v[('contact_rmse_BW', 'mean')])} ± {_fmt(v[('contact_rmse_BW', 'std')])} "
+                         f"| {_fmt(v[('contact_r2', 'mean')])} ± {_fmt(v[('contact_r2', 'std')])} |")
+        lines.append("")
+    else:
+        lines += ["One trial: no mean ± SD over trials (add trials to the problem file: one [[problem]] each).", ""]
+    skipped = summary[summary["status"] == "skipped"].drop_duplicates(["solver", "backend"])
+    if len(skipped):
+        lines += ["Not run: " + "; ".join(f"{r['problem']} {r['solver']}[{r['backend']}]: {r['message']}"
+                                          for _, r in skipped.iterrows()), ""]
+    return lines
+
+
+def _knee_figure(out: Path, summary: pd.DataFrame, rows: pd.DataFrame, problem: str) -> str | None:
+    """The problem's measured contact force and every criterion's prediction (bench.plots.contact_force)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from bench.harness.store import Store
+    from bench.plots import DOUBLE_COLUMN_IN, PAPER_STYLE, contact_force
+
+    store = Store(out)
+    frames = pd.concat([store.case_frames(cid)[["case_id", "t_s", "contact_pred_N", "contact_measured_N"]]
+                        for cid in rows["case_id"]], ignore_index=True)
+    with plt.rc_context(PAPER_STYLE):
+        fig, ax = plt.subplots(figsize=(DOUBLE_COLUMN_IN, 3.0))
+        if not contact_force(ax, frames, rows, label=lambda r: r["criterion"]):
+            plt.close(fig)
+            return None
+        ax.set_title(f"{problem}: knee contact force, each criterion against the implant")
+        fig.tight_layout(pad=0.3)
+        name = f"knee_{problem}.png"
+        fig.savefig(out / name, dpi=130, bbox_inches="tight")
+        plt.close(fig)
+    return name
+
+
 def studies(out: Path, names: tuple[str, ...] = STUDIES, jobs: int = 2, scheduler: str | None = None,
             problems: list[str] | None = None) -> Path:
     """Run and read the studies (``problems``: only these of each study's problems)."""
@@ -573,6 +696,8 @@ def studies(out: Path, names: tuple[str, ...] = STUDIES, jobs: int = 2, schedule
                                                      [c for c in params if c.startswith("param_problem.")])
             elif name == "emg_criterion":
                 lines = read_emg(folder, summary)
+            elif name == "knee_contact":
+                lines = read_knee(folder, summary)
             else:  # one method at many settings: no profile across methods to draw
                 lines = read_z(folder, summary)
             (folder / "reading.md").write_text("\n".join(lines) + "\n")

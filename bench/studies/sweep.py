@@ -16,6 +16,7 @@ The spec (TOML)::
     method = "pinv"
     backends = ["numba"]                 # default: the method's first backend
     modes = ["open_loop", "tracking"]    # optional: overrides [sweep].modes for this method
+    problems = ["salute"]                # optional: this method on these of the sweep's problems only
 
     [grid]                               # every combination of these (dotted setting keys)
     "pinv.Z" = [10.0, 1000.0, 1e6]
@@ -51,7 +52,7 @@ if TYPE_CHECKING:  # for the hints: the modules import the settings where they u
 STUDIES = Path(__file__).resolve().parent
 _TOP = {"sweep", "methods", "grid", "points"}
 _SWEEP_KEYS = {"name", "description", "problems", "problem_files", "problem_files_if_present", "modes", "plots"}
-_METHOD_KEYS = {"method", "backends", "modes"}
+_METHOD_KEYS = {"method", "backends", "modes", "problems"}
 
 
 def spec_path(name_or_path: str) -> Path:
@@ -93,7 +94,7 @@ def load_spec(path: Path) -> dict:
         if "method" not in entry or set(entry) - _METHOD_KEYS:
             raise UsageError(f"{path}: [[methods]] entry {k + 1} needs 'method' and takes only "
                              f"{', '.join(sorted(_METHOD_KEYS))}")
-        for key in ("backends", "modes"):
+        for key in ("backends", "modes", "problems"):
             if key in entry and not (isinstance(entry[key], list) and all(isinstance(v, str) for v in entry[key])):
                 raise UsageError(f"{path}: [[methods]] entry {k + 1}: '{key}' must be a list of strings")
     grid = spec.get("grid", {})
@@ -237,6 +238,8 @@ def expand(spec: dict, base_settings: Settings, problems: list[str] | None = Non
     cases, seen, read_by_some = [], set(), set()
     for prob in chosen:
         for entry in spec["methods"]:
+            if "problems" in entry and prob not in entry["problems"]:
+                continue
             method = get_method(entry["method"])
             backends = entry.get("backends") or [next(iter(method.backends))]
             modes = entry.get("modes") or sweep.get("modes") or ["open_loop"]
