@@ -20,9 +20,9 @@ def _motion(t) -> str:
     return f"m\nversion=1\nnRows={len(t)}\nnColumns=2\ninDegrees=no\nendheader\ntime\tknee_angle_l\n{rows}\n"
 
 
-def _files(tmp_path, contact_text: str, table: str = "", motion_t=np.linspace(0.2, 1.2, 11)):
+def _files(tmp_path, contact_text: str, table: str = ""):
     (tmp_path / "m.osim").write_text(MODEL)
-    (tmp_path / "ik.mot").write_text(_motion(motion_t))
+    (tmp_path / "ik.mot").write_text(_motion(np.linspace(0.2, 1.2, 11)))
     (tmp_path / "knee.csv").write_text(contact_text)
     spec = tmp_path / "p.toml"
     spec.write_text('[[problem]]\nname = "gait"\nmodel = "m.osim"\nmotion = "ik.mot"\n' + table)
