@@ -17,6 +17,9 @@ filter, in one schema::
     frame_step = 10                      # frames at every 10th sample (SO's step_interval); default 1
     emg = "emg.sto"                      # measured activity, one envelope column per channel, and
     emg_map = "emg_map.toml"             # the muscles each channel stands for (both or neither)
+    emg_c3d_frame_at_t0 = 618            # raw EMG in a .c3d (emg = "trial.c3d"): the c3d frame at the motion's
+    emg_bandpass_hz = [20.0, 400.0]      # t = 0, and the envelope's filters (band-pass, rectification, low-pass;
+    emg_lowpass_hz = 6.0                 # these are the defaults; problems/emg.py)
     joints = ["walker_knee_l"]           # the joints every row reports loads at (default: every joint)
     body_mass_kg = 75.0                  # BW = this x 9.81 N (default: the model's total mass)
     contact_force = "eTibia.csv"         # a measured joint contact force (.csv with a header row, or .sto)
@@ -46,10 +49,12 @@ KEYS = {"name": str, "model": str, "motion": str, "lowpass_hz": (int, float), "s
         "end_s": (int, float), "external_loads": str, "actuators": str, "min_control": (int, float),
         "physiology": bool, "emg": str, "emg_map": str, "frame_step": int, "joints": list,
         "body_mass_kg": (int, float), "contact_force": str, "contact_joint": str, "contact_column": str,
-        "contact_quantity": str, "contact_time": str, "contact_time_column": str, "foot_off_s": (int, float)}
+        "contact_quantity": str, "contact_time": str, "contact_time_column": str, "foot_off_s": (int, float),
+        "emg_c3d_frame_at_t0": int, "emg_bandpass_hz": list, "emg_lowpass_hz": (int, float)}
 PATH_KEYS = ("model", "motion", "external_loads", "actuators", "emg", "emg_map", "contact_force")
 #: A model of the suite's own format (``.json``, problems.native_problem) takes these only.
-NATIVE_KEYS = {"name", "model", "motion", "lowpass_hz", "start_s", "end_s", "emg", "emg_map"}
+NATIVE_KEYS = {"name", "model", "motion", "lowpass_hz", "start_s", "end_s", "emg", "emg_map", "emg_c3d_frame_at_t0",
+               "emg_bandpass_hz", "emg_lowpass_hz"}
 
 
 def read(path: Path | str, skip_absent: bool = False, reserved=()) -> dict[str, dict]:
@@ -117,7 +122,11 @@ def read(path: Path | str, skip_absent: bool = False, reserved=()) -> dict[str, 
         if "emg" in files:
             from problems.emg import EmgSource
 
-            out[name]["emg"] = EmgSource.make(files["emg"], files["emg_map"]).as_dict()
+            try:
+                out[name]["emg"] = EmgSource.make(files["emg"], files["emg_map"], table.get("emg_c3d_frame_at_t0"),
+                                                  table.get("emg_bandpass_hz"), table.get("emg_lowpass_hz")).as_dict()
+            except UsageError as exc:
+                raise UsageError(f"{where}: {exc}") from None
         if "kind" not in out[name]:  # joint loads and a measured contact force: problems from OpenSim files
             from problems.opensim.contact import add_joint_data
 

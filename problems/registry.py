@@ -215,7 +215,7 @@ def file_problems(args) -> dict:
     if emg is not None:
         from problems.emg import EmgSource
 
-        out[name]["emg"] = EmgSource.make(emg, emg_map).as_dict()
+        out[name]["emg"] = EmgSource.make(emg, emg_map, getattr(args, "emg_c3d_frame_at_t0", None)).as_dict()
     from problems.opensim.contact import add_joint_data
 
     joints = getattr(args, "joints", None)
@@ -259,6 +259,8 @@ def add_selector(parser, required: bool = False, help_default: str = "every prob
                         "it (with --emg-map)")
     g.add_argument("--emg-map", metavar="MAP.toml", help="which muscles each EMG channel stands for "
                                                        "(channel = [\"muscle\", ...])")
+    g.add_argument("--emg-c3d-frame-at-t0", type=int, metavar="FRAME",
+                   help="raw EMG in a .c3d (--emg trial.c3d): the c3d frame at the motion's t = 0")
     g.add_argument("--joints", metavar="J1,J2", help="the joints whose reaction loads every row reports "
                                                      "(default: every joint of the model)")
     g.add_argument("--body-mass", type=float, metavar="KG", help="the body mass BW is of (default: the model's total)")
