@@ -207,7 +207,8 @@ SHORT_COLUMNS = [("gap_headline_pct", "gap to optimum (%)"), ("gap_p2_pct", "gap
                  ("rms_error_deg_max", "tracking RMS, worst DOF (deg)"), ("active_mean", "active muscles"),
                  ("emg_r_mean", "EMG r"), ("contact_rmse_BW", "contact force RMSE (BW)"), ("contact_r", "contact r"),
                  ("contact_r2", "contact R²"), ("contact_peak_error_BW", "contact peak error (BW)"),
-                 ("joint_load_peak_BW", "largest joint load (BW)"), ("time_solve_s", "solve time (s)")]
+                 ("joint_load_peak_BW", "largest joint load (BW)"),
+                 ("reserve_share_max", "largest reserve / its joint moment"), ("time_solve_s", "solve time (s)")]
 #: The figures of report.md, per problem (the others are in details.md).
 SHORT_FIGURES = ("cost_vs_runtime", "contact_force", "pinv_gap")
 
@@ -257,7 +258,10 @@ def short_report(summary: pd.DataFrame, man: dict, head: list[str], written: lis
                                                     else f" [{r['backend'].iloc[0]}]")
                               for (solver, mode), r in s.groupby(["solver", "mode"], sort=False))
             lines.append(f"- not run ({len(s)} case{'s' * (len(s) > 1)}): {names}: {reason}")
-        if len(others) or len(skipped):
+        residual_line = _residuals_line(ran)
+        if residual_line:
+            lines.append(residual_line)
+        if len(others) or len(skipped) or residual_line:
             lines.append("")
         for stem in SHORT_FIGURES:
             if f"{stem}_{prob}" in written:
@@ -265,6 +269,21 @@ def short_report(summary: pd.DataFrame, man: dict, head: list[str], written: lis
     lines += ["## Columns", "", *[f"- {h} (`{c}`): {words[c]}" for c, h in SHORT_COLUMNS if c in used and c in words],
               ""]
     return lines
+
+
+def _residuals_line(ran: pd.DataFrame) -> str:
+    """One line on a problem's rows whose residual actuators exceed Hicks et al. (2015)'s limits, or ""."""
+    if "residuals_within_limits" not in ran:
+        return ""
+    over = ran[ran["residuals_within_limits"].map(lambda v: v is False or v == "False" or v == 0)]
+    if over.empty or over["residual_force_max_N"].isna().all():
+        return ""
+    worst = over.loc[over["residual_force_max_N"].astype(float).idxmax()]
+    return (f"- residual actuators beyond Hicks et al. (2015)'s limits in {len(over)} of {len(ran)} rows "
+            f"(`residuals_within_limits`): up to {worst['residual_force_max_N']:.4g} N against "
+            f"{worst['residual_force_limit_N']:.4g} N and {worst['residual_moment_max_Nm']:.4g} N m against "
+            f"{worst['residual_moment_limit_Nm']:.4g} N m ({worst['solver']} [{worst['backend']}]): the external "
+            "loads do not balance the motion (a foot without a force plate?)")
 
 
 def _vectors(man: dict) -> str:

@@ -95,6 +95,19 @@ def test_every_joint_of_the_knee_patient_equals_opensim_joint_reaction_fed_the_r
     knee = json.loads(row["joint_loads"])["walker_knee_l"]
     assert knee["body"] == "tibia_l" and 1.0 < knee["peak_BW"] < 6.0  # mid-stance: a few times body weight
     assert row["body_mass_kg"] == pytest.approx(knee["peak_N"] / knee["peak_BW"] / 9.81)
+    # the residual thresholds: the pelvis translations' actuators are the residual forces; the external force is
+    # the left plate's alone (GRF2 and GRF3 are applied to ground), read here from the data file itself
+    from problems.opensim.io import read_storage
+
+    frames = pd.read_csv(out / "frames.csv")
+    residual = frames[[c for c in frames.columns if c.startswith("actuator_pelvis_t") and c.endswith("_N")]]
+    assert residual.shape[1] == 3 and row["residual_force_max_N"] == pytest.approx(residual.abs().to_numpy().max())
+    _, labels, t_grf, grf = read_storage(GC5 / "PS_ngait_og_ss1_kinetics.mot")
+    plate = np.column_stack([np.interp(frames["t_s"], t_grf, grf[:, labels.index(f"1_ground_force_v{c}")])
+                             for c in "xyz"])
+    assert row["external_force_peak_N"] == pytest.approx(np.linalg.norm(plate, axis=1).max(), rel=5e-3)
+    assert row["residual_force_limit_N"] == pytest.approx(0.05 * row["external_force_peak_N"])
+    assert not row["residuals_within_limits"]  # no plate under the right foot: the pelvis residuals carry it
 
 
 @needs_walk3d

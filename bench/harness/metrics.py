@@ -188,8 +188,11 @@ class Scoring:
     headline: str = "p2"
     #: The joint loads the problem gives its rows (problems.opensim.reactions.JointLoads), or None
     loads: object = None
-    #: Body weight (N) of the row's joint loads, once the joint-loads metric has run
+    #: Body weight (N) of the row's joint loads, the reaction map (problems.opensim.reactions.ReactionMap) and the
+    #: row's forces in its column order, once the joint-loads metric has run
     body_weight_N: float | None = None
+    reaction_map: object = None
+    row_forces: np.ndarray | None = None
 
     @property
     def solved(self) -> np.ndarray:
@@ -677,6 +680,7 @@ def joint_loads(ctx: Scoring) -> dict:
     mass = float(loads.body_mass_kg or rmap.mass_kg)
     bw = mass * GRAVITY_M_S2
     ctx.body_weight_N = bw
+    ctx.reaction_map, ctx.row_forces = rmap, forces
     columns, per = {}, {}
     for i, (joint, body) in enumerate(zip(rmap.joints, rmap.bodies)):
         for c, comp in enumerate(("fx", "fy", "fz", "mx", "my", "mz")):
@@ -696,6 +700,71 @@ def joint_loads(ctx: Scoring) -> dict:
     worst = max(per, key=lambda j: np.nan_to_num(per[j]["peak_BW"], nan=-np.inf))
     return {"joint_loads": json.dumps(per, allow_nan=True), "joint_load_peak_BW": per[worst]["peak_BW"],
             "joint_load_peak_joint": worst, "body_mass_kg": mass}
+
+
+#: Hicks et al. (2015): residual forces at most this share of the peak external force ...
+RESIDUAL_FORCE_SHARE = 0.05
+#: ... and residual moments at most this share of COM height times the peak external force;
+RESIDUAL_MOMENT_SHARE = 0.01
+#: a reserve's peak at most this share of the peak joint moment at its coordinate (../shared/FIELD.md).
+RESERVE_SHARE = 0.10
+
+
+@metric("residual_thresholds", columns={
+    "external_force_peak_N": "peak over the row's frames of the resultant external force on the model (N)",
+    "com_height_m": "mean height of the model's centre of mass over the row's frames (m, along -gravity)",
+    "residual_force_max_N": "largest residual force (actuators on the coordinates of a joint to ground) over "
+                            "certified frames (N)",
+    "residual_force_limit_N": f"Hicks et al. 2015: {RESIDUAL_FORCE_SHARE:.0%} of the peak external force (N)",
+    "residual_moment_max_Nm": "largest residual moment over certified frames (N m)",
+    "residual_moment_limit_Nm": f"Hicks et al. 2015: {RESIDUAL_MOMENT_SHARE:.0%} of COM height times the peak "
+                                "external force (N m)",
+    "residuals_within_limits": "both residual maxima within their limits",
+    "reserve_share_max": "largest over the reserves (actuators on other coordinates) of the reserve's peak over "
+                         "the peak generalized force the motion needs at its coordinate",
+    "reserve_share_actuator": "the reserve where it is",
+    "reserves_within_limit": f"every reserve's peak within {RESERVE_SHARE:.0%} of its coordinate's peak moment"})
+def residual_thresholds(ctx: Scoring) -> dict:
+    """A row's residual and reserve actuators against published thresholds (every row of a problem from OpenSim
+    files that has them; a gait model without a force plate under one foot fails them, and says so)."""
+    rmap, forces = ctx.reaction_map, ctx.row_forces
+    if rmap is None or forces is None or not rmap.actuator_coordinate:
+        return {}
+    run = ctx.run
+    solved = ctx.solved & np.isfinite(forces).all(axis=1)
+    out: dict = {}
+    ext = np.linalg.norm(rmap.external_force_N, axis=1)
+    peak_ext = float(ext.max()) if ext.size else 0.0
+    height = float(np.mean(rmap.com_m @ rmap.up)) if rmap.com_m is not None and len(rmap.com_m) else np.nan
+    units = dict(zip(run.faced.actuators, run.units))
+    residual = [j for j, (name, c) in enumerate(zip(rmap.actuators, rmap.actuator_coordinate))
+                if c and c in rmap.root_coordinates]
+    reserve = [j for j, c in enumerate(rmap.actuator_coordinate) if c and c not in rmap.root_coordinates]
+    if peak_ext > 0 and residual and solved.any():
+        out.update(external_force_peak_N=peak_ext, com_height_m=height)
+        for unit, key, limit in (("N", "force", RESIDUAL_FORCE_SHARE * peak_ext),
+                                 ("Nm", "moment", RESIDUAL_MOMENT_SHARE * height * peak_ext)):
+            cols = [j for j in residual if units.get(rmap.actuators[j]) == unit]
+            if cols:
+                out[f"residual_{key}_max_{unit}"] = float(np.abs(forces[solved][:, cols]).max())
+                out[f"residual_{key}_limit_{unit}"] = float(limit)
+        out["residuals_within_limits"] = bool(all(out[f"residual_{k}_max_{u}"] <= out[f"residual_{k}_limit_{u}"]
+                                                  for k, u in (("force", "N"), ("moment", "Nm"))
+                                                  if f"residual_{k}_max_{u}" in out))
+    if reserve and solved.any():
+        dofs, tau = ctx.loads.joint_moments()
+        shares = {}
+        for j in reserve:
+            c = rmap.actuator_coordinate[j]
+            if c in dofs:
+                peak = float(np.abs(tau[:, dofs.index(c)]).max())
+                used = float(np.abs(forces[solved, j]).max())
+                shares[rmap.actuators[j]] = used / peak if peak > 0 else (np.inf if used > 0 else 0.0)
+        if shares:
+            worst = max(shares, key=shares.get)
+            out.update(reserve_share_max=float(shares[worst]), reserve_share_actuator=worst,
+                       reserves_within_limit=bool(shares[worst] <= RESERVE_SHARE))
+    return out
 
 
 @metric("contact", columns={

@@ -31,8 +31,9 @@ import numpy as np
 #: A reaction's components in OpenSim's order: force then moment (the point is kept apart).
 COMPONENTS = ("fx", "fy", "fz", "mx", "my", "mz")
 #: Bump when the map's content changes, so that cached maps are rebuilt.
-REACTIONS_VERSION = 1
-MAP_KEYS = ("C", "d", "point", "t", "joints", "bodies", "actuators", "force_per_unit_control", "mass_kg")
+REACTIONS_VERSION = 3  # 2: the residuals' coordinates, COM and external force for the residual thresholds
+MAP_KEYS = ("C", "d", "point", "t", "joints", "bodies", "actuators", "force_per_unit_control", "mass_kg",
+            "actuator_coordinate", "root_coordinates", "com_m", "up", "external_force_N")
 
 
 def _joints(model, names: list[str] | None, model_path: Path) -> list:
@@ -116,6 +117,24 @@ def reaction_terms(model_path: Path, t: np.ndarray, q: np.ndarray, qd: np.ndarra
     for act in columns:
         act.overrideActuation(state, True)
         act.setOverrideActuation(state, 0.0)
+    # what the residual thresholds need: each column's coordinate (a CoordinateActuator's), the coordinates of
+    # the joints to ground (a floating base: the residuals' own), the COM and the external force per state
+    acts_coordinate = [osim.CoordinateActuator.safeDownCast(a) for a in columns]
+    actuator_coordinate = [a.get_coordinate() if a is not None else "" for a in acts_coordinate]
+    js = model.getJointSet()
+    root = []
+    for i in range(js.getSize()):
+        joint = js.get(i)
+        if joint.getParentFrame().findBaseFrame().getAbsolutePathString() == ground.getAbsolutePathString():
+            root += [joint.get_coordinates(k).getName() for k in range(joint.numCoordinates())]
+    external = [osim.ExternalForce.safeDownCast(c) for c in model.getComponentsList()]
+    # those applied to ground act on nothing of the model (GC5's right-foot plates): left out
+    external = [e for e in external if e is not None and e.get_applied_to_body() != "ground"]
+    g = model.getGravity()
+    gravity = np.array([g.get(i) for i in range(3)])
+    up = -gravity / np.linalg.norm(gravity) if np.linalg.norm(gravity) > 0 else np.array([0.0, 1.0, 0.0])
+    com = np.empty((t.size, 3))
+    ext = np.zeros((t.size, 3))
     start = time.perf_counter()
     for r in range(t.size):
         q_all = np.array([c.getDefaultValue() for c in coords])
@@ -127,6 +146,13 @@ def reaction_terms(model_path: Path, t: np.ndarray, q: np.ndarray, qd: np.ndarra
             c.setValue(state, float(v), False)
             c.setSpeedValue(state, float(w))
         model.realizeVelocity(state)
+        com[r] = _vec(model.calcMassCenterPosition(state))
+        for e in external:
+            force = _vec(e.getForceAtTime(float(t[r])))
+            where = e.get_force_expressed_in_body()
+            if where and where != "ground":
+                force = _rotation(model.getBodySet().get(where).getTransformInGround(state)) @ force
+            ext[r] += force
         # ground -> body rotations (position stage: the same for every column)
         to_body = [_rotation(b.getTransformInGround(state)).T for b in bodies]
         for i, (j, b) in enumerate(zip(chosen, bodies)):
@@ -152,6 +178,9 @@ def reaction_terms(model_path: Path, t: np.ndarray, q: np.ndarray, qd: np.ndarra
     per_unit += [a.getOptimalForce() for a in columns[len(per_unit):]]
     return {"C": C, "d": d, "point": point, "t": t, "force_per_unit_control": np.array(per_unit, dtype=float),
             "mass_kg": np.array(model.getTotalMass(state)),
+            "actuator_coordinate": np.array(actuator_coordinate, dtype=str),
+            "root_coordinates": np.array(root, dtype=str),
+            "com_m": com, "up": up, "external_force_N": ext,
             "joints": np.array([j.getName() for j in chosen], dtype=str),
             "bodies": np.array([b.getName() for b in bodies], dtype=str),
             "actuators": np.array([a.getName() for a in columns], dtype=str),
@@ -252,6 +281,14 @@ class ReactionMap:
     #: a muscle's F_max, another actuator's optimal force (N, N m): what its control 1 is
     force_per_unit_control: np.ndarray
     mass_kg: float  # the model's total mass
+    #: each column's coordinate (a CoordinateActuator's; "" for the others), the coordinates of the joints to
+    #: ground (a floating base's: residual actuators act on them), the COM (T, 3) m, the up direction (against
+    #: gravity) and the sum of the external forces (T, 3) N, in ground
+    actuator_coordinate: tuple[str, ...] = ()
+    root_coordinates: tuple[str, ...] = ()
+    com_m: np.ndarray | None = None
+    up: np.ndarray | None = None
+    external_force_N: np.ndarray | None = None
 
     @classmethod
     def from_terms(cls, d: dict) -> "ReactionMap":
@@ -259,7 +296,16 @@ class ReactionMap:
                    joints=tuple(str(x) for x in d["joints"]), bodies=tuple(str(x) for x in d["bodies"]),
                    actuators=tuple(str(x) for x in d["actuators"]),
                    force_per_unit_control=np.asarray(d["force_per_unit_control"], dtype=float),
-                   mass_kg=float(d["mass_kg"]))
+                   mass_kg=float(d["mass_kg"]), actuator_coordinate=tuple(str(x) for x in d["actuator_coordinate"]),
+                   root_coordinates=tuple(str(x) for x in d["root_coordinates"]), com_m=d["com_m"], up=d["up"],
+                   external_force_N=d["external_force_N"])
+
+    def take(self, idx) -> "ReactionMap":
+        """The map at some of its states."""
+        from dataclasses import replace
+
+        return replace(self, t_s=self.t_s[idx], C=self.C[idx], d=self.d[idx], point=self.point[idx],
+                       com_m=self.com_m[idx], external_force_N=self.external_force_N[idx])
 
     def loads(self, forces: np.ndarray) -> np.ndarray:
         """Reactions (T, J, 6) of forces (T, k): force (N) then moment (N m), :data:`COMPONENTS` order."""
@@ -335,6 +381,15 @@ class JointLoads:
         self.body_mass_kg = body_mass_kg
         self.contact = contact  # problems.opensim.contact.Contact, or None
 
+    def joint_moments(self) -> tuple[list[str], np.ndarray]:
+        """(the free coordinates, the generalized forces the problem's motion needs at its frames (F, f):
+        M q'' - bias, what muscles and actuators together produce; for the reserve rule)."""
+        from problems.opensim.problem import build_terms
+
+        terms = build_terms(self.source)
+        tau = np.einsum("fij,fj->fi", terms["M"], terms["qdd"]) - terms["bias"]
+        return [str(x) for x in terms["dofs"]], tau
+
     def _frames_states(self):
         from problems.opensim.problem import build_terms
 
@@ -348,10 +403,7 @@ class JointLoads:
             idx = np.clip(np.searchsorted(ft, t_s - SAME_TIME_S), 0, ft.size - 1)
             if (np.abs(ft[idx] - t_s).max() <= SAME_TIME_S and np.array_equal(fq[idx], q)
                     and np.array_equal(fqd[idx], qd)):
-                whole = reaction_map(self.source, ft, fq, fqd, fdofs, self.joints)
-                return ReactionMap(t_s=ft[idx], C=whole.C[idx], d=whole.d[idx], point=whole.point[idx],
-                                   joints=whole.joints, bodies=whole.bodies, actuators=whole.actuators,
-                                   force_per_unit_control=whole.force_per_unit_control, mass_kg=whole.mass_kg)
+                return reaction_map(self.source, ft, fq, fqd, fdofs, self.joints).take(idx)
         return reaction_map(self.source, t_s, q, qd, list(dofs), self.joints)
 
 
