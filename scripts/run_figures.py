@@ -153,6 +153,34 @@ def _salute(column: str, solver: str, backend: str, mode: str, digits: int = 2, 
     return figure
 
 
+KNEE = ROOT / "results" / "studies" / "knee_contact" / "summary.csv"
+#: The knee_contact study's rows the README's table shows: (problem, solver, criterion.p or None, label).
+KNEE_ROWS = [("gc5_ss1", "nlp_p", 1.5, "Σσ^1.5, exact"), ("gc5_ss1", "nlp_p", 2.0, "Σσ², exact"),
+             ("gc5_ss1", "nlp_p", 3.0, "Σσ³, exact"),
+             ("gc5_ss1", "so_criterion", None, "SO's Σa², exact (`so_criterion`)"),
+             ("gc5_ss1", "opensim_so", None, "OpenSim SO (physiology on)"),
+             ("gc5_ss1", "moco_inverse", None, "MocoInverse"),
+             ("gc5_ss1_floor0", "so_criterion", None, "SO's Σa², exact, activation floor 0")]
+
+
+def knee_table(r: Records) -> str:
+    """The committed knee_contact study's headline rows (GC5 trial ss1 against the implant), a Markdown table."""
+    s = pd.read_csv(KNEE)
+    lines = ["", "| criterion | knee RMSE (BW) | r | R² | peak error (BW) | EMG r | solve time (s) |",
+             "|---|---|---|---|---|---|---|"]
+    for problem, solver, p, label in KNEE_ROWS:
+        rows = s[(s["problem"] == problem) & (s["solver"] == solver) & s["contact_rmse_BW"].notna()]
+        if p is not None:
+            rows = rows[rows["param_criterion.p"].astype(float) == p]
+        if rows.empty:
+            continue
+        row = rows.iloc[0]
+        emg = f"{row['emg_r_mean']:.2f}" if "emg_r_mean" in row and row["emg_r_mean"] == row["emg_r_mean"] else ""
+        lines.append(f"| {label} | {row['contact_rmse_BW']:.3f} | {row['contact_r']:.3f} | {row['contact_r2']:.3f} "
+                     f"| {row['contact_peak_error_BW']:+.2f} | {emg} | {row['time_solve_s']:.3g} |")
+    return "\n".join(lines) + "\n"
+
+
 #: Each marked span's name and the function that computes its text from the records.
 FIGURES = {"reference_run": reference_run, "bench_all_time": bench_all_time, "bench_all_output": bench_all_output,
            "bench_all_warm_time": bench_all_warm_time, "bench_all_goals": bench_all_goals,
@@ -171,7 +199,8 @@ FIGURES = {"reference_run": reference_run, "bench_all_time": bench_all_time, "be
            "moco_gap_activation": _range("gap_activation_p2_pct", "moco_inverse", "degroote_fregly", "trajectory"),
            "moco_share": _range("muscle_share_mean", "moco_inverse", "degroote_fregly", "trajectory", unit=""),
            "cmc_gap_p2": _range("gap_p2_pct", "opensim_cmc", "degroote_fregly", "tracking", digits=3),
-           "cmc_share": _range("muscle_share_mean", "opensim_cmc", "degroote_fregly", "tracking", unit="")}
+           "cmc_share": _range("muscle_share_mean", "opensim_cmc", "degroote_fregly", "tracking", unit=""),
+           "knee_table": knee_table}
 
 
 def spans(text: str) -> list[tuple[str, str]]:

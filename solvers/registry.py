@@ -17,6 +17,7 @@ BUILTIN = [
     "solvers.opensim.moco_inverse",
     "solvers.opensim.cmc",
     "solvers.trajectory.collocation_method",
+    "solvers.joint_load",
 ]
 
 _METHODS: dict[str, Method] = {}

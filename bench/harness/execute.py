@@ -26,7 +26,7 @@ from bench.harness.runs import columns
 from bench.harness.scoring import score
 from bench.harness.worker import CaseFailed, CaseTimeout, WorkerDied
 from problems.emg import emg_of
-from problems.opensim.reactions import loads_of
+from problems.opensim.loads import loads_of
 from solvers.registry import get_method, importable
 
 

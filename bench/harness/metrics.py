@@ -186,9 +186,9 @@ class Scoring:
     optimum_parts: Callable[[float, float], np.ndarray] | None = None
     #: the criterion the row's headline gap is taken in ("p2", or "activation_p2": Method.headline_criterion)
     headline: str = "p2"
-    #: The joint loads the problem gives its rows (problems.opensim.reactions.JointLoads), or None
+    #: The joint loads the problem gives its rows (problems.opensim.loads.JointLoads), or None
     loads: object = None
-    #: Body weight (N) of the row's joint loads, the reaction map (problems.opensim.reactions.ReactionMap) and the
+    #: Body weight (N) of the row's joint loads, the reaction map (problems.opensim.loads.ReactionMap) and the
     #: row's forces in its column order, once the joint-loads metric has run
     body_weight_N: float | None = None
     reaction_map: object = None
@@ -658,7 +658,7 @@ def row_forces(ctx: Scoring, names: tuple[str, ...], force_per_unit_control: np.
     "joint_loads_note": "why a row of a problem from OpenSim files carries no joint loads"})
 def joint_loads(ctx: Scoring) -> dict:
     """Joint reactions of every row on problems from OpenSim files, from the row's own forces at its own
-    states (:mod:`problems.opensim.reactions`)."""
+    states (:mod:`problems.opensim.loads`, :mod:`problems.opensim.reactions`)."""
     import json
 
     from problems.errors import UsageError

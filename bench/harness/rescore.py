@@ -24,7 +24,7 @@ from bench.harness.scoring import score
 from bench.harness.store import DAMAGE, RUN_KEY, Store, file_metadata, warn
 from problems.emg import emg_of
 from problems.errors import UsageError
-from problems.opensim.reactions import loads_of
+from problems.opensim.loads import loads_of
 from problems.registry import changed_since
 from solvers.registry import get_method
 

@@ -167,7 +167,7 @@ def score(case, run: Run, threshold_Ncm2: float, dofs: tuple[str, ...], tol: Tol
     (:mod:`bench.harness.metrics`) on our certificate's verdict, frame by frame; ``emg``: the measured
     activity the problem carries (problems.emg.Emg), scored against; ``muscles``: the names of the
     problem's muscles where the run does not carry them; ``loads``: the joint loads the problem gives its rows
-    (problems.opensim.reactions.JointLoads)."""
+    (problems.opensim.loads.JointLoads)."""
     cert = certify_run(run, tol)
     statuses = frame_status(run.answer.method_status, cert["passed"])
     frames = pd.DataFrame({"case_id": case.id, "problem": case.problem, "solver": case.solver,

@@ -2,6 +2,7 @@
 stated once, in the section's own class (``solvers.trajectory.tracking.TrackingSettings``,
 ``solvers.kernels.pinv.PinvSettings``, ``solvers.trajectory.collocation.CollocationSettings``,
 ``solvers.opensim.common.OpenSimSettings``, ``solvers.static_methods.CriterionSettings``,
+``solvers.joint_load.JointLoadSettings``,
 ``problems.arm.variants.ProblemSettings``).
 
 A case may override any entry by a dotted key (``pinv.Z``, ``collocation.intervals``,
@@ -20,6 +21,7 @@ from problems.arm.model_data import load_model_data
 from problems.arm.variants import ProblemSettings
 from problems.errors import UsageError
 from problems.schema import range_of, within
+from solvers.joint_load import JointLoadSettings
 from solvers.kernels.pinv import PinvSettings
 from solvers.opensim.common import OpenSimSettings
 from solvers.static_methods import CriterionSettings
@@ -107,6 +109,7 @@ class Settings:
     problem: ProblemSettings = field(default_factory=ProblemSettings)
     collocation: CollocationSettings = field(default_factory=CollocationSettings)
     opensim: OpenSimSettings = field(default_factory=OpenSimSettings)
+    joint_load: JointLoadSettings = field(default_factory=JointLoadSettings)  # qp_joint_load's term
     #: a muscle is active when its stress is this far above its lower bound (N/cm²)
     active_threshold_Ncm2: float = field(default_factory=_default_threshold, metadata=within(0.0, 1e4))
     #: acceleration reserves for the QP solvers (cost w r^2; relaxes the problem); None: none

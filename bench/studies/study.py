@@ -403,6 +403,9 @@ def gait_events(loads_data: Path) -> dict[str, list[float]]:
 def _criterion(row) -> str:
     if row["solver"] == "nlp_p":
         return f"p = {float(row['param_criterion.p']):g}"
+    if row["solver"] == "qp_joint_load":
+        w = row.get("param_joint_load.weight")
+        return f"p = 2 + {float(w) if w == w and w is not None else 0.0:g} |F/BW|²"
     return f"{row['solver']}[{row['backend']}]"
 
 
@@ -615,9 +618,11 @@ def read_knee(out: Path, summary: pd.DataFrame) -> list[str]:
             lines.append("- No EMG scored on this problem: knee force and EMG cannot be ranked against each other "
                          "here (the trial's EMG is in its c3d file, which the suite does not yet read).")
         lines.append("")
-        figure = _knee_figure(out, summary, g, problem)
+        anchors = g[g["solver"] != "qp_joint_load"]
+        figure = _knee_figure(out, summary, anchors, problem)
         if figure:
             lines += [f"![{problem}]({figure})", ""]
+        lines += _joint_load_term(out, summary, g, problem)
     on = rows[(rows["problem"] == "gc5_ss1") & (rows["solver"] == "so_criterion")]
     zero = rows[(rows["problem"] == "gc5_ss1_floor0") & (rows["solver"] == "so_criterion")]
     if len(on) and len(zero):
@@ -641,6 +646,45 @@ def read_knee(out: Path, summary: pd.DataFrame) -> list[str]:
         lines += ["Not run: " + "; ".join(f"{r['problem']} {r['solver']}[{r['backend']}]: {r['message']}"
                                           for _, r in skipped.iterrows()), ""]
     return lines
+
+
+def _joint_load_term(out: Path, summary: pd.DataFrame, g: pd.DataFrame, problem: str) -> list[str]:
+    """The w sweep of qp_joint_load on a problem: how much knee load the muscles shed, at what cost in stress."""
+    import json
+
+    rows = g[g["solver"] == "qp_joint_load"].copy()
+    if rows.empty:
+        return []
+    rows["w"] = rows["param_joint_load.weight"].astype(float).fillna(0.0) if "param_joint_load.weight" in rows \
+        else 0.0
+    rows = rows.sort_values("w")
+    base = rows.iloc[0]
+    joint = base["joint_load_joint"]
+    lines = [f"### The knee-load term (`qp_joint_load`, {joint})", "",
+             "min Σσ² + w |F/BW|², F the knee's reaction force on the tibia as an affine map of the forces (the "
+             "same map the scores use), certified like every row; w = 0 is the exact p = 2 optimum.", "",
+             "| w | mean knee force (BW) | peak knee force (BW) | knee RMSE (BW) | R² | Σσ² above w = 0, muscles (%) "
+             "| EMG r | KKT |", "|---|---|---|---|---|---|---|---|"]
+    base_cost = None
+    for _, r in rows.iterrows():
+        knee = json.loads(r["joint_loads"]).get(joint, {}) if isinstance(r.get("joint_loads"), str) else {}
+        cost = _muscle_cost(out, r["case_id"])
+        base_cost = cost if base_cost is None else base_cost
+        above = 100 * (cost - base_cost) / base_cost if base_cost else np.nan
+        emg = r["emg_r_mean"] if "emg_r_mean" in r else np.nan
+        lines.append(f"| {r['w']:g} | {_fmt(knee.get('mean_BW'))} | {_fmt(knee.get('peak_BW'))} | "
+                     f"{_fmt(r['contact_rmse_BW'])} | {_fmt(r['contact_r2'])} | {_fmt(above)} | {_fmt(emg)} | "
+                     f"{_fmt(r.get('kkt_joint_load_max'), 2)} |")
+    best = rows.loc[rows["contact_rmse_BW"].idxmin()]
+    lines += ["", f"The knee RMSE is least at w = {best['w']:g} ({_fmt(best['contact_rmse_BW'])} BW; w = 0: "
+                  f"{_fmt(base['contact_rmse_BW'])} BW).", ""]
+    return lines
+
+
+def _muscle_cost(out: Path, case_id: str) -> float:
+    """Mean over certified frames of the muscles' Σσ² (from the store)."""
+    names, stress, solved, _ = _case_stresses(out, case_id)
+    return float(np.mean(np.sum(stress[solved] ** 2, axis=1))) if solved.any() else np.nan
 
 
 def _knee_figure(out: Path, summary: pd.DataFrame, rows: pd.DataFrame, problem: str) -> str | None:

@@ -259,6 +259,12 @@ def expand(spec: dict, base_settings: Settings, problems: list[str] | None = Non
                         cases.append(case)
     if not cases:
         raise UsageError("the sweep has no cases (no method has the modes asked for)")
+    for entry in spec["methods"]:  # a method kept to some problems reads its settings on them
+        method = get_method(entry["method"])
+        for backend in entry.get("backends") or [next(iter(method.backends))]:
+            for mode in entry.get("modes") or sweep.get("modes") or ["open_loop"]:
+                if mode in method.modes:
+                    read_by_some.update(method.parameters(backend, mode, base_settings))
     keys = set(spec.get("grid", {})) | {k for p in spec.get("points", []) for k in p}
     unread = sorted(k for k in keys if k.split(".")[0] not in read_by_some)
     if unread:

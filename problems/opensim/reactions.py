@@ -11,19 +11,14 @@ column j of ``C`` the change when actuator j alone carries 1 (N along a muscle's
 own unit).  The actuators are the frames' columns in their order: the muscles (and other path actuators)
 that apply force, then the Coordinate/Point/Torque actuators.
 
-:func:`reaction_terms` builds the map (runs under :mod:`problems.opensim.tool`, never beside casadi);
+:func:`reaction_terms` builds the map (runs under :mod:`problems.opensim.tool`, never beside casadi; the
+parent side, which runs it and caches the map, is :mod:`problems.opensim.loads`);
 :func:`joint_reaction_analysis` runs OpenSim's own AnalyzeTool + JointReaction on a states file and a
 forces file: the independent implementation the map is checked against.
 """
 
 from __future__ import annotations
 
-import hashlib
-import os
-import sys
-import tempfile
-import zipfile
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -259,167 +254,3 @@ def joint_reaction_analysis(model_path: Path, states_path: Path, forces_path: Pa
     tool.setResultsDir(str(out_dir))
     tool.run()
     return out_dir / f"{name}_JointReaction_ReactionLoads.sto"
-
-
-# ---------------------------------------------------------------------------------------------
-# Parent side: the map of a problem from OpenSim files at a row's states, cached by content.
-
-
-@dataclass(frozen=True, eq=False)
-class ReactionMap:
-    """Joint reactions ``C @ F + d`` at T states (see the module's docstring): on each joint's child, in the
-    child's body frame, at the child frame's origin (``point``, m, in the body); F (T, k) the forces of
-    ``actuators`` in their order (N along a muscle's path; N or N m for the other actuators)."""
-
-    t_s: np.ndarray  # (T,)
-    C: np.ndarray  # (T, J, 6, k)
-    d: np.ndarray  # (T, J, 6)
-    point: np.ndarray  # (T, J, 3)
-    joints: tuple[str, ...]
-    bodies: tuple[str, ...]
-    actuators: tuple[str, ...]
-    #: a muscle's F_max, another actuator's optimal force (N, N m): what its control 1 is
-    force_per_unit_control: np.ndarray
-    mass_kg: float  # the model's total mass
-    #: each column's coordinate (a CoordinateActuator's; "" for the others), the coordinates of the joints to
-    #: ground (a floating base's: residual actuators act on them), the COM (T, 3) m, the up direction (against
-    #: gravity) and the sum of the external forces (T, 3) N, in ground
-    actuator_coordinate: tuple[str, ...] = ()
-    root_coordinates: tuple[str, ...] = ()
-    com_m: np.ndarray | None = None
-    up: np.ndarray | None = None
-    external_force_N: np.ndarray | None = None
-
-    @classmethod
-    def from_terms(cls, d: dict) -> "ReactionMap":
-        return cls(t_s=np.asarray(d["t"], dtype=float), C=d["C"], d=d["d"], point=d["point"],
-                   joints=tuple(str(x) for x in d["joints"]), bodies=tuple(str(x) for x in d["bodies"]),
-                   actuators=tuple(str(x) for x in d["actuators"]),
-                   force_per_unit_control=np.asarray(d["force_per_unit_control"], dtype=float),
-                   mass_kg=float(d["mass_kg"]), actuator_coordinate=tuple(str(x) for x in d["actuator_coordinate"]),
-                   root_coordinates=tuple(str(x) for x in d["root_coordinates"]), com_m=d["com_m"], up=d["up"],
-                   external_force_N=d["external_force_N"])
-
-    def take(self, idx) -> "ReactionMap":
-        """The map at some of its states."""
-        from dataclasses import replace
-
-        return replace(self, t_s=self.t_s[idx], C=self.C[idx], d=self.d[idx], point=self.point[idx],
-                       com_m=self.com_m[idx], external_force_N=self.external_force_N[idx])
-
-    def loads(self, forces: np.ndarray) -> np.ndarray:
-        """Reactions (T, J, 6) of forces (T, k): force (N) then moment (N m), :data:`COMPONENTS` order."""
-        forces = np.asarray(forces, dtype=float)
-        if forces.shape != (self.t_s.size, len(self.actuators)):
-            raise ValueError(f"forces of shape {forces.shape} for a map of {self.t_s.size} states and "
-                             f"{len(self.actuators)} actuators")
-        return np.einsum("tjck,tk->tjc", self.C, forces) + self.d
-
-
-def _states_key(source_digest: str, t, q, qd, dofs, joints) -> str:
-    h = hashlib.sha256()
-    h.update(f"{source_digest}|{REACTIONS_VERSION}|{','.join(dofs)}|{','.join(joints or ())}".encode())
-    for a in (t, q, qd):
-        h.update(np.ascontiguousarray(np.asarray(a, dtype=float)).tobytes())
-    return h.hexdigest()[:24]
-
-
-def reaction_map(source, t, q, qd, dofs, joints: list[str] | None = None, use_cache: bool = True) -> ReactionMap:
-    """The reaction map of a problem from OpenSim files (:class:`~problems.opensim.problem.OsimSource`)
-    at given states (t (T,), q, qd (T, n) over ``dofs``), built by OpenSim in a child process, cached by the
-    source's digest and the states' bytes (``cache_dir()/osim_reactions``)."""
-    from problems.cache import cache_dir
-    from problems.errors import UsageError
-    from problems.opensim import tool as opensim_tool
-
-    key = _states_key(source.digest, t, q, qd, dofs, joints)
-    cached = cache_dir() / "osim_reactions" / f"{key}.npz"
-    if use_cache and cached.is_file():
-        try:
-            with np.load(cached) as d:
-                terms = dict(d)
-            missing = [k for k in MAP_KEYS if k not in terms]
-            if missing:
-                raise KeyError(f"missing {', '.join(missing)}")
-            return ReactionMap.from_terms(terms)
-        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
-            print(f"warning: {cached}: damaged reaction-map cache ({type(exc).__name__}); rebuilding it",
-                  file=sys.stderr)
-            cached.unlink(missing_ok=True)
-    if not opensim_tool.available():
-        raise UsageError(f"{source.model}: joint loads need OpenSim (pip install opensim)")
-    cached.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".npz", dir=cached.parent)
-    os.close(fd)
-    states = Path(tmp).with_name(Path(tmp).stem + "_states.npz")
-    try:
-        np.savez(states, t=np.asarray(t, dtype=float), q=np.asarray(q, dtype=float), qd=np.asarray(qd, dtype=float),
-                 dofs=np.array(list(dofs), dtype=str))
-        args = ["reactions", "--model", source.model, "--states", str(states), "--out", tmp]
-        if joints:
-            args += ["--joints", ",".join(joints)]
-        for flag, path in (("--external-loads", source.external_loads), ("--actuators", source.actuators)):
-            if path is not None:
-                args += [flag, path]
-        opensim_tool.run(*args)
-        os.replace(tmp, cached)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
-        states.unlink(missing_ok=True)
-    with np.load(cached) as d:
-        return ReactionMap.from_terms(dict(d))
-
-
-class JointLoads:
-    """The joint loads a problem from OpenSim files gives its rows: the reaction map at a row's own states
-    (``at``), the problem's frames' map reused where the row's frames are the problem's (its times within
-    :data:`SAME_TIME_S`, the same q and q'), and the body mass that BW is of."""
-
-    def __init__(self, source, joints: list[str] | None = None, body_mass_kg: float | None = None, contact=None):
-        self.source = source
-        self.joints = list(joints) if joints else None
-        self.body_mass_kg = body_mass_kg
-        self.contact = contact  # problems.opensim.contact.Contact, or None
-
-    def joint_moments(self) -> tuple[list[str], np.ndarray]:
-        """(the free coordinates, the generalized forces the problem's motion needs at its frames (F, f):
-        M q'' - bias, what muscles and actuators together produce; for the reserve rule)."""
-        from problems.opensim.problem import build_terms
-
-        terms = build_terms(self.source)
-        tau = np.einsum("fij,fj->fi", terms["M"], terms["qdd"]) - terms["bias"]
-        return [str(x) for x in terms["dofs"]], tau
-
-    def _frames_states(self):
-        from problems.opensim.problem import build_terms
-
-        terms = build_terms(self.source)
-        return terms["t"], terms["q"], terms["qd"], [str(x) for x in terms["dofs"]]
-
-    def at(self, t_s, q, qd, dofs) -> ReactionMap:
-        t_s = np.asarray(t_s, dtype=float)
-        ft, fq, fqd, fdofs = self._frames_states()
-        if list(dofs) == fdofs and t_s.size:
-            idx = np.clip(np.searchsorted(ft, t_s - SAME_TIME_S), 0, ft.size - 1)
-            if (np.abs(ft[idx] - t_s).max() <= SAME_TIME_S and np.array_equal(fq[idx], q)
-                    and np.array_equal(fqd[idx], qd)):
-                return reaction_map(self.source, ft, fq, fqd, fdofs, self.joints).take(idx)
-        return reaction_map(self.source, t_s, q, qd, list(dofs), self.joints)
-
-
-#: A row's frame at most this far (s) from a problem frame, with its q and q', is that frame (a tool's file
-#: prints times to 1e-8 s or so).
-SAME_TIME_S = 1e-7
-
-
-def loads_of(files: dict | None, problem: str) -> JointLoads | None:
-    """The joint loads of a problem from OpenSim files (``Settings.problem_files``' entry), or None (the
-    built-in problems, a native problem file)."""
-    entry = (files or {}).get(problem)
-    if entry is None or entry.get("kind") == "native":
-        return None
-    from problems.opensim.contact import DATA_KEYS, contact_of
-    from problems.opensim.problem import OsimSource
-
-    fields = {k: v for k, v in entry.items() if k not in (*DATA_KEYS, "kind")}
-    return JointLoads(OsimSource.from_dict(fields), entry.get("joints"), entry.get("body_mass_kg"), contact_of(entry))
