@@ -279,11 +279,12 @@ def _residuals_line(ran: pd.DataFrame) -> str:
     if over.empty or over["residual_force_max_N"].isna().all():
         return ""
     worst = over.loc[over["residual_force_max_N"].astype(float).idxmax()]
+    parts = [f"{worst[f'residual_{k}_max_{u}']:.4g} {w} against {worst[f'residual_{k}_limit_{u}']:.4g} {w}"
+             for k, u, w in (("force", "N", "N"), ("moment", "Nm", "N m"))
+             if f"residual_{k}_max_{u}" in worst and worst[f"residual_{k}_max_{u}"] == worst[f"residual_{k}_max_{u}"]]
     return (f"- residual actuators beyond Hicks et al. (2015)'s limits in {len(over)} of {len(ran)} rows "
-            f"(`residuals_within_limits`): up to {worst['residual_force_max_N']:.4g} N against "
-            f"{worst['residual_force_limit_N']:.4g} N and {worst['residual_moment_max_Nm']:.4g} N m against "
-            f"{worst['residual_moment_limit_Nm']:.4g} N m ({worst['solver']} [{worst['backend']}]): the external "
-            "loads do not balance the motion (a foot without a force plate?)")
+            f"(`residuals_within_limits`): up to {' and '.join(parts)} ({worst['solver']} [{worst['backend']}]): "
+            "the external loads do not balance the motion (a foot without a force plate?)")
 
 
 def _vectors(man: dict) -> str:

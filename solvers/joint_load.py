@@ -51,8 +51,12 @@ class JointLoadQP(BaseMethod):
                                            "frames (relative to max(1, |grad|); 0 at its optimum)"}
 
     def skip(self, problem, backend: str, mode: str) -> str | None:
+        from problems.opensim import tool as opensim_tool
+
         if getattr(problem, "source", None) is None:
             return f"{self.name}: needs a problem from OpenSim files (the reaction map of its joints)"
+        if not opensim_tool.available():
+            return f"{self.name}: needs OpenSim to build the reaction map (pip install opensim)"
         return None
 
     def run(self, problem, backend: str, mode: str, settings, workdir) -> Run:
@@ -75,6 +79,9 @@ class JointLoadQP(BaseMethod):
                              f"({', '.join(rmap.joints)})")
         m = frames.n_muscles
         names = list(frames.muscles) + list(frames.actuators)
+        missing = [n for n in names if n not in rmap.actuators]
+        if missing:
+            raise UsageError(f"{self.name}: the frames' actuators {', '.join(missing[:4])} are not the model's")
         order = [rmap.actuators.index(n) for n in names]
         scale = np.concatenate([rmap.force_per_unit_control[order[:m]] / load_model_data().max_stress_Ncm2,
                                 np.asarray(frames.actuator_force_per_unit if frames.actuators else [], dtype=float)])

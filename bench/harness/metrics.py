@@ -622,6 +622,10 @@ def emg_agreement(ctx: Scoring) -> dict:
                                          allow_nan=True)}
 
 
+#: Methods whose stresses leave out what the muscles exert whatever their activation (``extras['passive_Ncm2']``).
+PASSIVE_METHODS = ("moco_inverse", "opensim_cmc")
+
+
 def row_forces(ctx: Scoring, names: tuple[str, ...], force_per_unit_control: np.ndarray) -> np.ndarray | None:
     """The forces the row's actuators exert (F, k) in the order of ``names`` (N along a muscle's path: its
     stress, with what it exerts whatever its activation (``extras['passive_Ncm2']``), times F_max / sigma_max;
@@ -666,10 +670,16 @@ def joint_loads(ctx: Scoring) -> dict:
     loads, run = ctx.loads, ctx.run
     if loads is None or ctx.n_solved == 0:
         return {}
+    if getattr(ctx.case, "solver", None) in PASSIVE_METHODS and "passive_Ncm2" not in run.answer.extras:
+        return {"joint_loads_note": f"a {ctx.case.solver} run stored before its muscles' passive force was kept "
+                                    "(extras['passive_Ncm2']): its joint loads would leave that force out; rerun it"}
     try:
         rmap = loads.at(run.faced.t_s, run.faced.q_rad, run.faced.qd_rad_s, ctx.dofs)
     except UsageError as exc:
         return {"joint_loads_note": str(exc)}
+    except Exception as exc:  # OpenSim's own failure: a note, never the row lost
+        return {"joint_loads_note": f"the reaction map could not be built ({type(exc).__name__}: "
+                                    f"{str(exc).strip().splitlines()[-1][:200] if str(exc).strip() else ''})"}
     forces = row_forces(ctx, rmap.actuators, rmap.force_per_unit_control)
     if forces is None:
         return {"joint_loads_note": "the row's muscles and actuators are not the model's ("
@@ -682,9 +692,15 @@ def joint_loads(ctx: Scoring) -> dict:
     ctx.body_weight_N = bw
     ctx.reaction_map, ctx.row_forces = rmap, forces
     columns, per = {}, {}
+    passive = run.answer.extras.get("passive_Ncm2")
+    if passive is not None:  # the muscles' force beyond sigma x PCSA, for the force file (bench.harness.output)
+        where = {n: j for j, n in enumerate(rmap.actuators)}
+        for j, mu in enumerate(ctx.muscles[:run.n_muscles]):
+            columns[f"passive_force_{mu}_N"] = (np.asarray(passive, dtype=float)[:, j]
+                                                * rmap.force_per_unit_control[where[mu]] / _sigma_max_Ncm2())
     for i, (joint, body) in enumerate(zip(rmap.joints, rmap.bodies)):
         for c, comp in enumerate(("fx", "fy", "fz", "mx", "my", "mz")):
-            columns[f"jr_{joint}_{comp}_{'N' if c < 3 else 'Nm'}"] = reaction[:, i, c]
+            columns[f"jr_{joint}_{comp}_{'N' if c < 3 else 'Nm'}"] = ctx.on_solved(reaction[:, i, c])
         for c, comp in enumerate(("px", "py", "pz")):
             columns[f"jr_{joint}_{comp}_m"] = rmap.point[:, i, c]
         resultant = ctx.on_solved(np.linalg.norm(reaction[:, i, :3], axis=1))
@@ -779,7 +795,8 @@ def residual_thresholds(ctx: Scoring) -> dict:
     "contact_peak_measured_BW": "the measured peak over the same samples (BW)",
     "contact_peak_error_BW": "predicted less measured peak (BW)",
     "contact_peak_dt_s": "time of the predicted peak less that of the measured one (s)",
-    "contact_foot_off_s": "the measured side's foot-off (s), where the problem gives it (figures: stance | swing)"},
+    "contact_foot_off_s": "the measured side's foot-off (s), where the problem gives it (figures: stance | swing)",
+    "contact_note": "why a problem's measured contact force could not be scored (e.g. its file is gone)"},
     report=("contact_rmse_BW", "contact_r2"))
 def contact(ctx: Scoring) -> dict:
     """A row against the problem's measured joint contact force (problems.opensim.contact)."""
@@ -787,6 +804,8 @@ def contact(ctx: Scoring) -> dict:
 
     loads = ctx.loads
     measured = getattr(loads, "contact", None)
+    if getattr(loads, "note", ""):
+        return {"contact_note": loads.note}
     if measured is None or ctx.body_weight_N is None:
         return {}
     cols = [f"jr_{measured.joint}_{c}_N" for c in ("fx", "fy", "fz")]

@@ -349,7 +349,12 @@ def write_forces(path: Path, frames, muscles: list[str], pcsa_cm2: dict, actuato
     frames' ``actuator_<name>_<unit>`` columns without the unit)."""
     from problems.opensim.io import write_storage
 
-    forces = np.column_stack([frames[f"stress_{m}_Ncm2"].to_numpy(dtype=float) * float(pcsa_cm2[m]) for m in muscles]
+    def muscle_force(m: str) -> np.ndarray:  # a MocoInverse or CMC row's passive part too (its joint loads have it)
+        force = frames[f"stress_{m}_Ncm2"].to_numpy(dtype=float) * float(pcsa_cm2[m])
+        passive = f"passive_force_{m}_N"
+        return force + frames[passive].to_numpy(dtype=float) if passive in frames else force
+
+    forces = np.column_stack([muscle_force(m) for m in muscles]
                              + [frames[c].to_numpy(dtype=float) for c in actuators]) if muscles else None
     names = list(muscles) + [c[len("actuator_"):].rsplit("_", 1)[0] for c in actuators]
     keep = np.isfinite(forces).all(axis=1)

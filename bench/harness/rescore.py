@@ -98,9 +98,14 @@ def rescore(out: Path, progress: bool = False) -> Rescored:
             model = man.get("models", {}).get(case.problem, {})
             dofs = run.faced.dofs or tuple(model.get("dofs") or man.get("dofs") or ())
             muscles = tuple(model.get("muscles") or man.get("muscles") or ())
-            new_row, frames = score(case, run, settings.active_threshold_Ncm2, dofs, tol,
-                                    emg_of(settings.problem_files, case.problem), muscles,
-                                    loads_of(settings.problem_files, case.problem))
+            try:
+                emg, loads = emg_of(settings.problem_files, case.problem), loads_of(settings.problem_files,
+                                                                                     case.problem)
+            except UsageError as exc:  # e.g. its EMG file moved since the run
+                warn(f"{case.id}: not rescored ({exc}); its row is kept")
+                done.refused[case.id] = str(exc)
+                continue
+            new_row, frames = score(case, run, settings.active_threshold_Ncm2, dofs, tol, emg, muscles, loads)
             new_row.update({k: row[k] for k in row if k in KEPT or k.startswith("param_")})
             kept = [c for c in table.columns
                     if c.startswith(("stress_", "activation_", "run:")) and c != "activation_max"]

@@ -550,10 +550,10 @@ def _emg_figure(out: Path, summary: pd.DataFrame, rows: pd.DataFrame, problem: s
     return name
 
 
-#: Published results on a contact-force file, for the reading to compare with (not computed here): the file's
-#: name -> (what, RMSE BW, r, R²).  From ../shared/opensim-models/SOURCES.md (gc5).
+#: Reference results on a contact-force file, for the reading to compare with (not computed here): the file's
+#: name -> (what, RMSE BW, r, R²).  The data's curators' numbers in ../shared/opensim-models/SOURCES.md (gc5).
 PUBLISHED = {"PS_ngait_og_ss1_eTibia.csv": [
-    ("Modenese et al. 2021, OpenSim 3.3 SO + JointReaction", 0.311, 0.920, 0.837),
+    ("the paper's OpenSim 3.3 SO + JointReaction outputs (Modenese et al. 2021)", 0.311, 0.920, 0.837),
     ("OpenSim 4.6 SO + JointReaction on a consistent copy", 0.360, 0.912, 0.781)]}
 
 
@@ -584,7 +584,9 @@ def read_knee(out: Path, summary: pd.DataFrame) -> list[str]:
     if rows.empty:
         return lines + ["No case with a contact force ran (the gc5 data is absent here, or OpenSim is).", ""]
     files = read_manifest(out).get("settings", {}).get("problem_files", {})
-    for problem, g in rows.groupby("problem", sort=False):
+    for problem, g_all in rows.groupby("problem", sort=False):
+        g = g_all[g_all["solver"] != "qp_joint_load"]  # the anchors; the knee-load term has its own table
+        fewer = g[g["contact_samples"] < g["contact_samples"].max()]
         lines += [f"## {problem}", "", "| criterion | certified frames | knee RMSE (BW) | r | R² | peak error (BW) "
                   "| peak time error (s) | largest knee force (BW) | EMG r |", "|---|---|---|---|---|---|---|---|---|"]
         for _, r in g.iterrows():
@@ -593,6 +595,11 @@ def read_knee(out: Path, summary: pd.DataFrame) -> list[str]:
                          f"{_fmt(r['contact_rmse_BW'])} | {_fmt(r['contact_r'])} | {_fmt(r['contact_r2'])} | "
                          f"{_fmt(r['contact_peak_error_BW'])} | {_fmt(r['contact_peak_dt_s'])} | "
                          f"{_fmt(r['contact_peak_BW'])} | {_fmt(emg)} |")
+        if len(fewer):
+            lines += ["", "Scored on fewer implant samples (uncertified frames leave gaps that are not interpolated "
+                          "across): " + ", ".join(f"{r['criterion']} ({int(r['contact_samples'])} of "
+                                                  f"{int(g['contact_samples'].max())})" for _, r in fewer.iterrows())
+                      + "."]
         best = g.loc[g["contact_rmse_BW"].idxmin()]
         best_r2 = g.loc[g["contact_r2"].idxmax()]
         lines += ["", f"Best by RMSE: **{best['criterion']}** ({_fmt(best['contact_rmse_BW'])} BW, R² "
@@ -600,7 +607,8 @@ def read_knee(out: Path, summary: pd.DataFrame) -> list[str]:
                       f"({_fmt(best_r2['contact_r2'])}).", ""]
         contact = (files.get(problem) or {}).get("contact") or {}
         for what, rmse, r_pub, r2 in PUBLISHED.get(Path(contact.get("file", "")).name, []):
-            lines.append(f"- {what} (published, not run here): RMSE {rmse:g} BW, r {r_pub:g}, R² {r2:g}; the best "
+            lines.append(f"- {what} (reference values from SOURCES.md, not run here): RMSE {rmse:g} BW, r {r_pub:g}, "
+                         f"R² {r2:g}; the best "
                          f"row here is {_fmt(abs(best['contact_rmse_BW'] - rmse), 2)} BW "
                          f"{'above' if best['contact_rmse_BW'] > rmse else 'below'} it.")
         so = g[g["solver"] == "opensim_so"]
@@ -612,17 +620,18 @@ def read_knee(out: Path, summary: pd.DataFrame) -> list[str]:
         if len(heard) >= 3:
             rank = heard[["contact_rmse_BW", "emg_r_mean"]].rank()
             rho = float(np.corrcoef(rank["contact_rmse_BW"], -rank["emg_r_mean"])[0, 1])
-            lines.append(f"- Knee force and EMG rank the criteria alike to Spearman's rho {_fmt(rho)} (1: the same "
-                         "order; lower knee RMSE against higher EMG r).")
+            verdict = ("alike" if rho >= 0.5 else "in opposite orders" if rho <= -0.5 else "neither alike nor "
+                       "opposite")
+            lines.append(f"- Knee force and EMG rank these {len(heard)} criteria {verdict}: Spearman's ρ "
+                         f"{_fmt(rho)} between the order by knee RMSE (lowest first) and by EMG r (highest first).")
         else:
             lines.append("- No EMG scored on this problem: knee force and EMG cannot be ranked against each other "
                          "here (the trial's EMG is in its c3d file, which the suite does not yet read).")
         lines.append("")
-        anchors = g[g["solver"] != "qp_joint_load"]
-        figure = _knee_figure(out, summary, anchors, problem)
+        figure = _knee_figure(out, summary, g, problem)
         if figure:
             lines += [f"![{problem}]({figure})", ""]
-        lines += _joint_load_term(out, summary, g, problem)
+        lines += _joint_load_term(g_all)
     on = rows[(rows["problem"] == "gc5_ss1") & (rows["solver"] == "so_criterion")]
     zero = rows[(rows["problem"] == "gc5_ss1_floor0") & (rows["solver"] == "so_criterion")]
     if len(on) and len(zero):
@@ -648,7 +657,7 @@ def read_knee(out: Path, summary: pd.DataFrame) -> list[str]:
     return lines
 
 
-def _joint_load_term(out: Path, summary: pd.DataFrame, g: pd.DataFrame, problem: str) -> list[str]:
+def _joint_load_term(g: pd.DataFrame) -> list[str]:
     """The w sweep of qp_joint_load on a problem: how much knee load the muscles shed, at what cost in stress."""
     import json
 
@@ -663,28 +672,20 @@ def _joint_load_term(out: Path, summary: pd.DataFrame, g: pd.DataFrame, problem:
     lines = [f"### The knee-load term (`qp_joint_load`, {joint})", "",
              "min Σσ² + w |F/BW|², F the knee's reaction force on the tibia as an affine map of the forces (the "
              "same map the scores use), certified like every row; w = 0 is the exact p = 2 optimum.", "",
-             "| w | mean knee force (BW) | peak knee force (BW) | knee RMSE (BW) | R² | Σσ² above w = 0, muscles (%) "
-             "| EMG r | KKT |", "|---|---|---|---|---|---|---|---|"]
-    base_cost = None
+             "| w | mean knee force (BW) | peak knee force (BW) | knee RMSE (BW) | R² | muscles' C₂ above the p = 2 "
+             "optimum's (%) | EMG r | KKT |", "|---|---|---|---|---|---|---|---|"]
     for _, r in rows.iterrows():
         knee = json.loads(r["joint_loads"]).get(joint, {}) if isinstance(r.get("joint_loads"), str) else {}
-        cost = _muscle_cost(out, r["case_id"])
-        base_cost = cost if base_cost is None else base_cost
-        above = 100 * (cost - base_cost) / base_cost if base_cost else np.nan
         emg = r["emg_r_mean"] if "emg_r_mean" in r else np.nan
         lines.append(f"| {r['w']:g} | {_fmt(knee.get('mean_BW'))} | {_fmt(knee.get('peak_BW'))} | "
-                     f"{_fmt(r['contact_rmse_BW'])} | {_fmt(r['contact_r2'])} | {_fmt(above)} | {_fmt(emg)} | "
+                     f"{_fmt(r['contact_rmse_BW'])} | {_fmt(r['contact_r2'])} | "
+                     f"{_fmt(r.get('gap_p2_muscles_only_pct'))} | {_fmt(emg)} | "
                      f"{_fmt(r.get('kkt_joint_load_max'), 2)} |")
     best = rows.loc[rows["contact_rmse_BW"].idxmin()]
     lines += ["", f"The knee RMSE is least at w = {best['w']:g} ({_fmt(best['contact_rmse_BW'])} BW; w = 0: "
-                  f"{_fmt(base['contact_rmse_BW'])} BW).", ""]
+                  f"{_fmt(base['contact_rmse_BW'])} BW). That w is chosen on the same implant data it is scored on: "
+                  "a fit, not a prediction.", ""]
     return lines
-
-
-def _muscle_cost(out: Path, case_id: str) -> float:
-    """Mean over certified frames of the muscles' Σσ² (from the store)."""
-    names, stress, solved, _ = _case_stresses(out, case_id)
-    return float(np.mean(np.sum(stress[solved] ** 2, axis=1))) if solved.any() else np.nan
 
 
 def _knee_figure(out: Path, summary: pd.DataFrame, rows: pd.DataFrame, problem: str) -> str | None:

@@ -168,11 +168,21 @@ class Contact:
         """The row's quantity at the measured times within its frames with a force (``force_xyz_N`` (F, 3) on
         the joint's child, NaN where the row has none): each component resampled linearly to those times,
         then the resultant (or the component).  Returns (indices of the measured samples, predicted N)."""
+        t_s = np.asarray(t_s, dtype=float)
         ok = np.isfinite(force_xyz_N).all(axis=1)
         if ok.sum() < 2:
             return np.zeros(0, dtype=int), np.zeros(0)
-        t_ok = np.asarray(t_s, dtype=float)[ok]
-        inside = np.flatnonzero((self.t_s >= t_ok[0] - EDGE_S) & (self.t_s <= t_ok[-1] + EDGE_S))
+        # a measured time is compared where both frames around it have a force (never across a gap of
+        # uncertified frames), or within EDGE_S of a first or last frame that has one
+        inside = (self.t_s >= t_s[0] - EDGE_S) & (self.t_s <= t_s[-1] + EDGE_S)
+        right = np.clip(np.searchsorted(t_s, self.t_s, side="left"), 0, t_s.size - 1)
+        left = np.clip(right - 1, 0, t_s.size - 1)
+        exact = np.abs(t_s[right] - self.t_s) <= EDGE_S
+        both = ok[left] & ok[right]
+        near = exact & ok[right]
+        first_last = ((np.abs(self.t_s - t_s[0]) <= EDGE_S) & ok[0]) | ((np.abs(self.t_s - t_s[-1]) <= EDGE_S) & ok[-1])
+        inside = np.flatnonzero(inside & (both | near | first_last))
+        t_ok = t_s[ok]
         comps = np.column_stack([np.interp(self.t_s[inside], t_ok, force_xyz_N[ok, c]) for c in range(3)])
         if self.quantity == "resultant":
             return inside, np.linalg.norm(comps, axis=1)

@@ -68,6 +68,16 @@ class ReactionMap:
         return np.einsum("tjck,tk->tjc", self.C, forces) + self.d
 
 
+def _files_digest(source) -> str:
+    """The content of what the map depends on besides the states: the model, external loads (and their data)
+    and actuator files (not the bounds' settings: physiology, min_control, window, filter)."""
+    h = hashlib.sha256()
+    for key in ("model", "external_loads", "external_loads_data", "actuators"):
+        path = getattr(source, key, None)
+        h.update(f"{key}:".encode() + (hashlib.sha256(Path(path).read_bytes()).digest() if path else b"-"))
+    return h.hexdigest()
+
+
 def _states_key(source_digest: str, t, q, qd, dofs, joints) -> str:
     h = hashlib.sha256()
     h.update(f"{source_digest}|{REACTIONS_VERSION}|{','.join(dofs)}|{','.join(joints or ())}".encode())
@@ -84,7 +94,7 @@ def reaction_map(source, t, q, qd, dofs, joints: list[str] | None = None, use_ca
     from problems.errors import UsageError
     from problems.opensim import tool as opensim_tool
 
-    key = _states_key(source.digest, t, q, qd, dofs, joints)
+    key = _states_key(_files_digest(source), t, q, qd, dofs, joints)
     cached = cache_dir() / "osim_reactions" / f"{key}.npz"
     if use_cache and cached.is_file():
         try:
@@ -127,11 +137,13 @@ class JointLoads:
     (``at``), the problem's frames' map reused where the row's frames are the problem's (its times within
     :data:`SAME_TIME_S`, the same q and q'), and the body mass that BW is of."""
 
-    def __init__(self, source, joints: list[str] | None = None, body_mass_kg: float | None = None, contact=None):
+    def __init__(self, source, joints: list[str] | None = None, body_mass_kg: float | None = None, contact=None,
+                 note: str = ""):
         self.source = source
         self.joints = list(joints) if joints else None
         self.body_mass_kg = body_mass_kg
         self.contact = contact  # problems.opensim.contact.Contact, or None
+        self.note = note  # why the problem's measured contact force cannot be read now ("": it can, or has none)
 
     def joint_moments(self) -> tuple[list[str], np.ndarray]:
         """(the free coordinates, the generalized forces the problem's motion needs at its frames (F, f):
@@ -170,8 +182,13 @@ def loads_of(files: dict | None, problem: str) -> JointLoads | None:
     entry = (files or {}).get(problem)
     if entry is None or entry.get("kind") == "native":
         return None
+    from problems.errors import UsageError
     from problems.opensim.contact import DATA_KEYS, contact_of
     from problems.opensim.problem import OsimSource
 
     fields = {k: v for k, v in entry.items() if k not in (*DATA_KEYS, "kind")}
-    return JointLoads(OsimSource.from_dict(fields), entry.get("joints"), entry.get("body_mass_kg"), contact_of(entry))
+    try:
+        contact, note = contact_of(entry), ""
+    except UsageError as exc:  # e.g. a stored run's contact file moved since: the row keeps its other scores
+        contact, note = None, str(exc)
+    return JointLoads(OsimSource.from_dict(fields), entry.get("joints"), entry.get("body_mass_kg"), contact, note)
