@@ -107,9 +107,41 @@ def test_moco_inverse_on_the_knee_patient_is_certified_and_says_which_joints_it_
     out = tmp_path / "o"
     code = main(["run", "--osim", str(MODEL), "--motion", str(GC5 / "PS_ngait_og_ss1_kinematics.mot"),
                  "--external-loads", str(GC5 / "PS_ngait_og_ss1_External_Forces.xml"), "--lowpass-hz", "6",
-                 "--start", "0.3", "--end", "0.4", "--solver", "moco_inverse", "--out", str(out)])
+                 "--start", "0.3", "--end", "0.4", "--solver", "moco_inverse", "--out", str(out), "--csv"])
     assert code == 0
     row = pd.read_csv(out / "summary.csv").iloc[0]
     assert row["status"] == "ok" and row["frames_solved"] == row["frames"] >= 4
     assert "subtalar_angle_l" in row["message"] and "WeldJoint" in row["message"] and "\n" not in row["message"]
     assert "Traceback" not in capsys.readouterr().err
+    # its joint loads, at Moco's own states with Moco's own tendon forces (their passive part included), equal
+    # OpenSim's JointReaction on the model with its locks (a weld holds the same joint) fed the row's force file
+    _moco_against_joint_reaction(out, tmp_path)
+
+
+def _moco_against_joint_reaction(out, tmp_path):
+    import tarfile
+
+    import numpy as np
+
+    from problems.opensim.io import read_storage
+
+    with tarfile.open(next((out / "opensim").glob("*.tar.xz"))) as tar:
+        tar.extractall(tmp_path / "moco", filter="data")
+    states_file = next((tmp_path / "moco").rglob("states.npz"))
+    terms = dict(np.load(states_file.with_name("terms.npz")))
+    states = dict(np.load(states_file))
+    np.savez(tmp_path / "moco_states.npz", t=states["t"], q=states["q"], qd=states["qd"], dofs=terms["dofs"])
+    forces = next(p for p in (out / "sto").glob("*_force.sto") if not p.name.endswith("_actuator_force.sto"))
+    opensim_tool.run("joint_reaction", "--model", str(MODEL), "--states", str(tmp_path / "moco_states.npz"),
+                     "--forces", str(forces), "--out", str(tmp_path / "jr"), "--external-loads",
+                     str(GC5 / "PS_ngait_og_ss1_External_Forces.xml"))
+    _, labels, t_jr, theirs = read_storage(tmp_path / "jr" / "model_JointReaction_ReactionLoads.sto")
+    frames = pd.read_csv(out / "frames.csv")
+    at = [int(np.argmin(np.abs(frames["t_s"].to_numpy() - t))) for t in t_jr]
+    cols = [c for c in ("fx", "fy", "fz", "mx", "my", "mz")]
+    ours = frames[[f"jr_walker_knee_l_{c}_{'N' if c[0] == 'f' else 'Nm'}" for c in cols]].to_numpy()[at]
+    mine = theirs[:, [labels.index(f"walker_knee_l_on_tibia_l_in_tibia_l_{c}") for c in cols]]
+    assert len(t_jr) >= len(frames) - 1
+    assert np.abs(ours - mine).max() < 1e-6 * max(np.abs(theirs).max(), 1.0)
+    passive = [c for c in frames.columns if c.startswith("passive_force_")]
+    assert len(passive) == 80  # the passive part is in the force file: without it the loads would differ
