@@ -28,7 +28,8 @@ filter, in one schema::
     contact_quantity = "resultant"       # or fx, fy, fz: one component in the child's frame
     contact_time = "percent"             # the time column: s on the motion's clock (default) or percent of
     contact_time_column = "pct"          # the motion's time range; default column: the file's first
-    foot_off_s = 0.716                   # the stance foot's foot-off (figures: stance | swing)
+    foot_off_s = 0.716                   # the stance foot's foot-off (figures: stance | swing); default: where
+                                         # the measured side's plate falls below 20 N
 
 Every key but ``model`` and ``motion`` is optional; a key outside this list is refused naming it.
 A ``model`` ending in ``.json`` is a model of the suite's own data format (like

@@ -95,3 +95,20 @@ def test_contact_mistakes_are_refused_in_one_line_naming_what_and_where(tmp_path
 def test_the_contact_joint_joins_the_joints_a_problem_names(tmp_path):
     entry = problem_file.read(_files(tmp_path, CSV, KEYS + 'contact_time = "percent"\njoints = ["hip_l"]\n'))["gait"]
     assert entry["joints"] == ["hip_l", "walker_knee_l"]
+
+
+GC5 = __import__("problems.shared_data", fromlist=["shared_root"]).shared_root() / "opensim-models" / "gc5"
+
+
+@pytest.mark.skipif(not (GC5 / "PS_ngait_og_ss1_External_Forces.xml").is_file(), reason="the gc5 data is absent "
+                    "(reference data in ../shared/opensim-models/; docs/opensim-data.md)")
+def test_without_a_foot_off_key_it_comes_from_the_measured_sides_ground_reaction():
+    """GC5: the left plate (GRF1 on calcn_l; GRF2 and GRF3 act on ground) falls below 20 N within 1.5 c3d frames
+    of the left foot-off that SOURCES.md gives from the c3d's events: frame 704, (704 - 618) / 120 Hz."""
+    from problems.opensim.contact import foot_off_from_loads
+
+    t = foot_off_from_loads(GC5 / "PS_ngait_og_ss1_External_Forces.xml", GC5 / "PS_ngait_og_ss1_kinetics.mot",
+                            "walker_knee_l", (0.0, 1.0917))
+    assert t is not None and abs(t - (704 - 618) / 120) <= 1.5 / 120
+    assert foot_off_from_loads(GC5 / "PS_ngait_og_ss1_External_Forces.xml", GC5 / "PS_ngait_og_ss1_kinetics.mot",
+                               "walker_knee_r", (0.0, 1.0917)) is None  # no plate under the right foot

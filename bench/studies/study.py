@@ -378,8 +378,8 @@ def performance_profiles(out: Path, summary: pd.DataFrame, study: str, params: l
     return lines + ["", "![profiles](performance_profiles.png)", ""]
 
 
-#: Contact in the ground reactions: vertical force above this (N).
-CONTACT_N = 20.0
+#: Contact in the ground reactions: vertical force above this (N), the same as the contact force's foot-off.
+from problems.opensim.contact import CONTACT_N  # noqa: E402
 
 
 def gait_events(loads_data: Path) -> dict[str, list[float]]:

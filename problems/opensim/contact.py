@@ -91,7 +91,8 @@ class ContactSource:
     quantity: str = "resultant"
     time_base: str = "s"
     time_column: str | None = None  # default: the file's first column
-    foot_off_s: float | None = None  # stance | swing, for the figure (on the motion's clock)
+    foot_off_s: float | None = None  # stance | swing, for the figure (on the motion's clock; without the key:
+    # from the measured side's ground reaction, foot_off_from_loads)
 
     @classmethod
     def make(cls, file, joint, column, model, trial_s: tuple[float, float], window_s: tuple[float, float],
@@ -249,6 +250,9 @@ def add_joint_data(entry: dict, where: str, joints=None, body_mass_kg=None, cont
     if joints is not None and contact_joint not in joints:
         entry["joints"] = [*entry["joints"], contact_joint]
     trial, window = trial_range(entry)
+    if foot_off_s is None and entry.get("external_loads") and entry.get("external_loads_data"):
+        foot_off_s = foot_off_from_loads(Path(entry["external_loads"]), Path(entry["external_loads_data"]),
+                                         contact_joint, window)  # None where the loads do not tell
     try:
         source = ContactSource.make(contact_force, contact_joint, contact_column, entry["model"], trial, window,
                                     contact_quantity, contact_time, contact_time_column, foot_off_s)
@@ -256,6 +260,44 @@ def add_joint_data(entry: dict, where: str, joints=None, body_mass_kg=None, cont
         raise UsageError(f"{where}: {exc}") from None
     entry["contact"] = source.as_dict()
     return entry
+
+
+#: A foot is on the ground while its vertical ground reaction is above this (N).
+CONTACT_N = 20.0
+
+
+def foot_off_from_loads(external_loads: Path, data: Path, joint: str, window_s: tuple[float, float]) -> float | None:
+    """The measured side's foot-off from its ground reaction: the ExternalForce applied to a body (the one whose
+    body's side suffix, ``_l``/``_r``, is the joint's; for a joint without a side, the only one), its vertical
+    force (``<id>y``) falling
+    below :data:`CONTACT_N` for the first time within the window; None where that cannot be told."""
+    import xml.etree.ElementTree as ET
+
+    from problems.opensim.io import read_storage
+
+    try:
+        root = ET.parse(external_loads).getroot()
+    except (ET.ParseError, OSError, ValueError):
+        return None
+    forces = [(f.findtext("applied_to_body", "").strip(), f.findtext("force_identifier", "").strip(),
+               f.findtext("force_expressed_in_body", "ground").strip()) for f in root.iter("ExternalForce")]
+    forces = [f for f in forces if f[0] and f[0] != "ground" and f[1] and f[2] == "ground"]
+    side = joint.rsplit("_", 1)[-1] if "_" in joint else ""
+    if side in ("l", "r"):  # a sided joint: its own side's plate only
+        forces = [f for f in forces if f[0].endswith(f"_{side}")]
+    if len(forces) != 1:
+        return None
+    try:
+        _, labels, t, values = read_storage(Path(data))
+    except (ValueError, OSError):
+        return None
+    column = f"{forces[0][1]}y"
+    if column not in labels:
+        return None
+    inside = (t >= window_s[0] - EDGE_S) & (t <= window_s[1] + EDGE_S)
+    t, on = t[inside], values[inside, labels.index(column)] > CONTACT_N
+    off = np.flatnonzero(on[:-1] & ~on[1:])
+    return float(t[off[0] + 1]) if off.size else None
 
 
 def contact_of(entry: dict) -> Contact | None:
