@@ -113,3 +113,24 @@ def test_an_unknown_joint_is_refused_naming_the_problems_joints(monkeypatch):
     settings = Settings().with_overrides({"joint_load.weight": 1.0, "joint_load.joint": "ankle"})
     with pytest.raises(UsageError, match="joint 'ankle' is not among the problem's joints \\(hip, knee\\)"):
         JointLoadQP().run(_Problem("p", fs), "daqp", "open_loop", settings, None)
+
+
+def test_so_criterion_is_a_kkt_point_of_sos_weighted_problem_on_the_salute():
+    """so_criterion (SO's sum a^2, a = sigma / u: u a muscle's deliverable stress, an actuator's sigma_max) on the
+    salute: every frame certified and stationary for that weighted criterion (grad 2 sigma / u^2; KKT residual
+    below 1e-9 with the bound multipliers' signs), and no frame cheaper under it than the answer."""
+    from problems.registry import get_problem
+    from solvers.base import certify, kkt_residual
+    from solvers.static_methods import SOCriterion
+
+    problem = get_problem("salute")
+    fs = problem.frames()
+    run = SOCriterion().run(problem, "dual_newton", "open_loop", Settings(), None)
+    sigma = run.answer.sigma_Ncm2
+    _, _, ok = certify(fs.A, fs.b, fs.lb, fs.ub, sigma)
+    assert ok.all()
+    u = SOCriterion.scale(fs)
+    assert kkt_residual(fs.A, sigma, fs.lb, fs.ub, 2 * sigma / u ** 2).max() < 1e-9
+    # against the plain p = 2 optimum (feasible for the same constraints): never cheaper under SO's criterion
+    plain, *_ = solve_dual(fs.A, fs.b, fs.ub, p=2.0, lb=fs.lb)
+    assert (np.sum((sigma / u) ** 2, axis=1) <= np.sum((plain / u) ** 2, axis=1) * (1 + 1e-9) + 1e-12).all()
