@@ -634,6 +634,25 @@ def consistent_motion(model_path: Path, motion_path: Path, out_path: Path, compl
     return Path(out_path)
 
 
+def full_state(coords, chain, pos, free_idx, q_free, qd_free) -> tuple[np.ndarray, np.ndarray]:
+    """Every coordinate's value and speed from the free ones' (the others at their defaults, the dependent ones
+    from their constraints)."""
+    q_all = np.array([c.getDefaultValue() for c in coords])
+    qd_all = np.zeros(len(coords))
+    q_all[free_idx], qd_all[free_idx] = q_free, qd_free
+    couple(chain, pos, free_idx, q_all, qd_all)
+    return q_all, qd_all
+
+
+def set_state(state, coords, chain, pos, free_idx, t, q_free, qd_free) -> None:
+    """An OpenSim state at time t with the free coordinates' values and speeds (:func:`full_state`)."""
+    q_all, qd_all = full_state(coords, chain, pos, free_idx, q_free, qd_free)
+    state.setTime(float(t))
+    for c, v, w in zip(coords, q_all, qd_all):
+        c.setValue(state, float(v), False)
+        c.setSpeedValue(state, float(w))
+
+
 def forward_accelerations(model_path: Path, t: np.ndarray, q: np.ndarray, qd: np.ndarray, names: list[str],
                           forces: np.ndarray, external_loads: Path | None = None,
                           actuators_file: Path | None = None) -> np.ndarray:
@@ -662,14 +681,7 @@ def forward_accelerations(model_path: Path, t: np.ndarray, q: np.ndarray, qd: np
             act.setAppliesForce(state, False)
     out = np.empty((len(t), len(free_idx)))
     for r in range(len(t)):
-        q_all = np.array([c.getDefaultValue() for c in coords])
-        qd_all = np.zeros(len(coords))
-        q_all[free_idx], qd_all[free_idx] = q[r], qd[r]
-        couple(chain, pos, free_idx, q_all, qd_all)
-        state.setTime(float(t[r]))
-        for c, v, w in zip(coords, q_all, qd_all):
-            c.setValue(state, float(v), False)
-            c.setSpeedValue(state, float(w))
+        set_state(state, coords, chain, pos, free_idx, t[r], q[r], qd[r])
         for name, force in zip(names, forces[r]):
             acts[name].overrideActuation(state, True)
             acts[name].setOverrideActuation(state, float(force))

@@ -74,8 +74,8 @@ def reaction_terms(model_path: Path, t: np.ndarray, q: np.ndarray, qd: np.ndarra
         _force_per_unit_control,
         _load_model,
         _paths,
-        couple,
         couplers,
+        set_state,
     )
 
     osim.Logger.setLevelString("error")
@@ -132,14 +132,7 @@ def reaction_terms(model_path: Path, t: np.ndarray, q: np.ndarray, qd: np.ndarra
     ext = np.zeros((t.size, 3))
     start = time.perf_counter()
     for r in range(t.size):
-        q_all = np.array([c.getDefaultValue() for c in coords])
-        qd_all = np.zeros(len(coords))
-        q_all[free_idx], qd_all[free_idx] = q[r], qd[r]
-        couple(chain, pos, free_idx, q_all, qd_all)
-        state.setTime(float(t[r]))
-        for c, v, w in zip(coords, q_all, qd_all):
-            c.setValue(state, float(v), False)
-            c.setSpeedValue(state, float(w))
+        set_state(state, coords, chain, pos, free_idx, t[r], q[r], qd[r])
         model.realizeVelocity(state)
         com[r] = _vec(model.calcMassCenterPosition(state))
         for e in external:
@@ -188,7 +181,7 @@ def write_states(path: Path, model_path: Path, t: np.ndarray, q: np.ndarray, qd:
     coordinates from their constraints) at exactly these times: what an AnalyzeTool reads without splining."""
     import opensim as osim
 
-    from problems.opensim.builder import _load_model, _make_storage, couple, couplers
+    from problems.opensim.builder import _load_model, _make_storage, couplers, full_state
 
     model, state = _load_model(Path(model_path))
     chain = couplers(model, state, Path(model_path))
@@ -200,11 +193,7 @@ def write_states(path: Path, model_path: Path, t: np.ndarray, q: np.ndarray, qd:
         free_idx = [pos[n] for n in dofs]
     rows = []
     for r in range(len(t)):
-        q_all = np.array([c.getDefaultValue() for c in coords])
-        qd_all = np.zeros(len(coords))
-        q_all[free_idx], qd_all[free_idx] = q[r], qd[r]
-        couple(chain, pos, free_idx, q_all, qd_all)
-        rows.append(np.concatenate([q_all, qd_all]))
+        rows.append(np.concatenate(full_state(coords, chain, pos, free_idx, q[r], qd[r])))
     labels = [c.getAbsolutePathString() + "/value" for c in coords] + \
              [c.getAbsolutePathString() + "/speed" for c in coords]
     store = _make_storage(np.asarray(t, dtype=float), np.array(rows), labels)
