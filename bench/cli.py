@@ -330,6 +330,10 @@ def cmd_perf(args) -> int:
     print(output.machine_line())  # the ratios below depend on the CPU: named beside them
     if args.first_call:
         return first_call(repeats=args.repeats)
+    if args.harness:
+        from bench.studies.perf import harness_against_daqp
+
+        return harness_against_daqp(repeats=args.repeats)
     if args.frame_build:
         from bench.studies.perf import frame_build
 
@@ -584,6 +588,10 @@ def build_parser() -> argparse.ArgumentParser:
     pf.add_argument("--first-call", action="store_true",
                     help="one case's solve time run alone (as bench run) and after other cases (as bench all), "
                          "--repeats times each; exit 1 when they differ by more than 1.5x")
+    pf.add_argument("--harness", action="store_true",
+                    help="qp_bounded, pinv and nlp_p3 on the salute run alone through the harness (as bench run), "
+                         "their time_solve_s against DAQP called directly on the same frames and against their own "
+                         "kernel, in the same run; exit 1 where a goal is missed (bench.studies.perf.HARNESS_GOALS)")
     pf.add_argument("--frame-build", metavar="PROBLEM_FILE",
                     help="frames of each OpenSim problem of a problem file built afresh, against OpenSim SO's time "
                          "per frame on the same files; exit 1 above 0.3x (bench.studies.perf.FRAME_BUILD_GOAL)")

@@ -62,7 +62,10 @@ def _readable(path: Path) -> str | None:
     try:
         df = pd.read_csv(path, keep_default_na=False, na_values=[""])
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
-        return f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1]}"
+        why = str(exc).strip().splitlines()[-1]
+        # a row cut inside a quoted field (a per-joint JSON column): the file ends mid-string
+        hint = " (cut short?)" if "EOF inside string" in why or "EOF following" in why else ""
+        return f"{type(exc).__name__}: {why}{hint}"
     missing = [c for c in ("case_id", "status") if c not in df.columns]
     if missing:
         return f"no column {', '.join(missing)}"
@@ -207,7 +210,7 @@ SHORT_COLUMNS = [("gap_headline_pct", "gap to optimum (%)"), ("gap_p2_pct", "gap
                  ("rms_error_deg_max", "tracking RMS, worst DOF (deg)"), ("active_mean", "active muscles"),
                  ("emg_r_mean", "EMG r"), ("contact_rmse_BW", "contact force RMSE (BW)"), ("contact_r", "contact r"),
                  ("contact_r2", "contact R²"), ("contact_peak_error_BW", "contact peak error (BW)"),
-                 ("joint_load_peak_BW", "largest joint load (BW)"),
+                 ("joint_load_peak_N", "largest joint load (N)"), ("joint_load_peak_BW", "largest joint load (BW)"),
                  ("reserve_share_max", "largest reserve / its joint moment"), ("time_solve_s", "solve time (s)")]
 #: The figures of report.md, per problem (the others are in details.md).
 SHORT_FIGURES = ("cost_vs_runtime", "contact_force", "pinv_gap")

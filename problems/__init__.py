@@ -1,5 +1,6 @@
 """Models, motions and frame problems.  Here at the top: what every problem shares (the frame problems,
-:mod:`problems.frames`; declared actuators; EMG; the registry and problem files; errors, caches) and
+:mod:`problems.frames`; declared actuators; EMG; a joint-reaction map, :mod:`problems.joint_loads`; the
+registry and problem files; errors, caches) and
 problems on a model of our own format from files (:mod:`problems.native_problem`); below,
 ``problems.arm`` (our model format and the built-in arm) and ``problems.opensim`` (problems from a
 user's OpenSim files, OpenSim in a process of its own).  It imports neither ``solvers`` nor ``bench``.

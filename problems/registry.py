@@ -94,6 +94,26 @@ def get_problem(name: str, dt_s: float | None = None, params: dict | None = None
     return Problem(name, model, motion, actuators, description, tuple(sorted(used.items())))
 
 
+def joint_loads_of(name: str, params: dict | None = None, files: dict | None = None):
+    """The joint loads a problem gives its rows' metric: for a problem from OpenSim files OpenSim's reaction map
+    (:class:`problems.opensim.loads.JointLoads`), for one on a model of our format our own equations'
+    (:class:`problems.arm.loads.ArmJointLoads`, with the problem's declared actuators and strength); None for a
+    name that is no problem."""
+    entry = (files or {}).get(name)
+    if entry is not None and entry.get("kind") != "native":
+        from problems.opensim.loads import loads_of
+
+        return loads_of(files, name)
+    from problems.arm.loads import ArmJointLoads
+
+    if entry is None and name not in PROBLEMS:
+        return None
+    problem = get_problem(name, params=params if entry is None else None, files=files)
+    return ArmJointLoads(problem.model, problem.declared_actuators,
+                         dict(problem.params).get("strength_scale", 1.0),
+                         (entry or {}).get("joints"), (entry or {}).get("body_mass_kg"))
+
+
 def changed_since(name: str, entry: dict) -> str | None:
     """Why the files of a problem from files are not the ones a stored run was made from (None: they
     are): its source made again from the files as they are now gives another content digest (a model

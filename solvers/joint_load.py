@@ -1,9 +1,9 @@
 """A criterion with a joint-load term: min sum sigma^2 + w |F_joint / BW|^2, A sigma = b, lb <= sigma <= ub.
 
 ``F_joint`` is the reaction force of one joint on its child (the problem's contact joint unless
-``joint_load.joint`` names another), affine in the row's forces at the frame's state: the reaction map of
-:mod:`problems.opensim.reactions` (F = C' sigma + d, C' the map's force rows times each column's force per unit
-of sigma), in body weights.  At p = 2 it is a QP with a dense Hessian 2 (I + w/BW² C'^T C'): solved per frame
+``joint_load.joint`` names another), affine in the row's forces at the frame's state: the problem's reaction map
+(:mod:`problems.joint_loads`, built by OpenSim: F = C' sigma + d, C' the map's force rows times each column's force
+per unit of sigma), in body weights.  At p = 2 it is a QP with a dense Hessian 2 (I + w/BW² C'^T C'): solved per frame
 through qpsolvers (DAQP, Clarabel) at tight tolerances, certified by the harness like every row, its KKT
 residual reported (``kkt_joint_load_max``).  With w = 0 it is ``qp_bounded``.  How much knee load the muscles
 can shed, and at what cost in stress, is the ``knee_contact`` study's sweep over w.
@@ -53,8 +53,9 @@ class JointLoadQP(BaseMethod):
     def skip(self, problem, backend: str, mode: str) -> str | None:
         from problems.opensim import tool as opensim_tool
 
-        if getattr(problem, "source", None) is None:
-            return f"{self.name}: needs a problem from OpenSim files (the reaction map of its joints)"
+        if getattr(problem, "source", None) is None:  # a joint to penalise comes from a measured contact force
+            return (f"{self.name}: needs a problem from OpenSim files (the joint of its measured contact force, "
+                    "or joint_load.joint)")
         if not opensim_tool.available():
             return f"{self.name}: needs OpenSim to build the reaction map (pip install opensim)"
         return None
@@ -64,16 +65,16 @@ class JointLoadQP(BaseMethod):
 
         from problems.arm.model_data import load_model_data
         from problems.opensim.contact import GRAVITY_M_S2
-        from problems.opensim.loads import loads_of
+        from problems.registry import joint_loads_of
         from solvers.kernels.qp import QPSOLVERS_OPTIONS
 
         t0 = time.perf_counter()
         frames = problem.frames()
-        loads = loads_of(settings.problem_files, problem.name)
+        loads = joint_loads_of(problem.name, settings.section("problem"), settings.problem_files)
         joint = settings.joint_load.joint or (loads.contact.joint if loads is not None and loads.contact else "")
         if loads is None or not joint:
             raise UsageError(f"{self.name}: give joint_load.joint (problem {problem.name} names no contact joint)")
-        rmap = loads.at(frames.t_s, frames.q_rad, frames.qd_rad_s, frames.dofs)
+        rmap = loads.at(frames, frames.dofs)
         if joint not in rmap.joints:
             raise UsageError(f"{self.name}: joint '{joint}' is not among the problem's joints "
                              f"({', '.join(rmap.joints)})")

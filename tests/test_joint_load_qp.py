@@ -10,7 +10,7 @@ import pytest
 
 from bench.harness.settings import Settings
 from problems.frames import Frames
-from problems.opensim.loads import ReactionMap
+from problems.joint_loads import ReactionMap
 from problems.random_frames import MAX_STRESS_NCM2, random_frames
 from solvers.joint_load import JointLoadQP
 from solvers.kernels.dual_newton import solve_dual
@@ -24,7 +24,7 @@ class _Loads:
     body_mass_kg: float = MASS_KG
     contact: object = None
 
-    def at(self, t_s, q, qd, dofs):
+    def at(self, frames, dofs):
         return self.rmap
 
 
@@ -57,9 +57,9 @@ def _case(seed: int = 3):
 
 
 def _run(monkeypatch, fs, rmap, backend: str, weight: float):
-    import problems.opensim.loads as reactions
+    import problems.registry as registry
 
-    monkeypatch.setattr(reactions, "loads_of", lambda files, name: _Loads(rmap))
+    monkeypatch.setattr(registry, "joint_loads_of", lambda name, params, files: _Loads(rmap))
     settings = Settings().with_overrides({"joint_load.weight": weight, "joint_load.joint": "knee"})
     return JointLoadQP().run(_Problem("p", fs), backend, "open_loop", settings, None)
 
@@ -105,11 +105,11 @@ def test_the_knee_load_falls_and_the_stresses_rise_as_the_weight_grows(monkeypat
 
 
 def test_an_unknown_joint_is_refused_naming_the_problems_joints(monkeypatch):
-    import problems.opensim.loads as reactions
+    import problems.registry as registry
     from problems.errors import UsageError
 
     fs, rmap, _, _ = _case()
-    monkeypatch.setattr(reactions, "loads_of", lambda files, name: _Loads(rmap))
+    monkeypatch.setattr(registry, "joint_loads_of", lambda name, params, files: _Loads(rmap))
     settings = Settings().with_overrides({"joint_load.weight": 1.0, "joint_load.joint": "ankle"})
     with pytest.raises(UsageError, match="joint 'ankle' is not among the problem's joints \\(hip, knee\\)"):
         JointLoadQP().run(_Problem("p", fs), "daqp", "open_loop", settings, None)

@@ -102,3 +102,48 @@ def test_gait_events_are_the_contact_changes_of_the_ground_reactions(tmp_path):
                     f"time\tground_force_r_vy\tground_force_l_vy\n{rows}\n")
     events = gait_events(path)
     assert events == {"heel_strike_r": [0.2], "toe_off_r": [0.9], "heel_strike_l": [0.6], "toe_off_l": [1.3]}
+
+
+def test_the_knee_reading_averages_each_variant_and_criterion_over_the_trials(tmp_path, monkeypatch):
+    """A problem file with several trials (each its own contact file) and variants of each (physiology on/off):
+    the reading gives, per variant and criterion, the mean and sample SD over the trials, never mixing a trial's
+    variants as if they were trials; one trial gives no such table."""
+    import json
+    import re
+
+    import numpy as np
+
+    import bench.studies.study as study
+
+    monkeypatch.setattr(study, "_knee_figure", lambda *a, **k: None)
+    rng = np.random.default_rng(4)
+    files, rows = {}, []
+    for trial in ("ss1", "ss2", "ss3"):
+        for physiology in (True, False):
+            name = f"gc5_{trial}" + ("" if physiology else "_off")
+            files[name] = {"model": "/data/gc5.osim", "motion": f"/data/{trial}.mot", "physiology": physiology,
+                           "min_control": None,
+                           "contact": {"file": f"/data/{trial}_eTibia.csv"}}
+            for solver, backend in (("so_criterion", "dual_newton"), ("opensim_so", "opensim")):
+                rows.append({"case_id": f"{name}/{solver}", "problem": name, "solver": solver, "backend": backend,
+                             "status": "ok", "frames": 10, "frames_solved": 10, "contact_samples": 101,
+                             "contact_rmse_BW": rng.uniform(0.2, 0.6), "contact_r": 0.9,
+                             "contact_r2": rng.uniform(0.5, 0.9), "contact_peak_error_BW": 0.1,
+                             "contact_peak_dt_s": 0.0, "contact_peak_BW": 3.0, "emg_r_mean": np.nan})
+    summary = pd.DataFrame(rows)
+    (tmp_path / "manifest.json").write_text(json.dumps({"settings": {"problem_files": files}}))
+    text = "\n".join(study.read_knee(tmp_path, summary))
+    assert "## Over the 3 trials (mean ± SD)" in text
+    for physiology in (True, False):
+        for solver, backend in (("so_criterion", "dual_newton"), ("opensim_so", "opensim")):
+            sel = summary[(summary["solver"] == solver)
+                          & (summary["problem"].str.endswith("_off") != physiology)]
+            assert len(sel) == 3
+            rmse, r2 = sel["contact_rmse_BW"], sel["contact_r2"]
+            line = next(ln for ln in text.splitlines()
+                        if ln.startswith(f"| physiology {'on' if physiology else 'off'} | {solver}[{backend}] |"))
+            got = [float(x) for x in re.findall(r"-?\d+\.\d+", line.split("|", 4)[4])]
+            assert line.split("|")[3].strip() == "3"
+            assert got == pytest.approx([rmse.mean(), rmse.std(ddof=1), r2.mean(), r2.std(ddof=1)], rel=6e-3)  # 3 digits
+    one = summary[summary["problem"].str.startswith("gc5_ss1")]
+    assert "One trial: no mean ± SD" in "\n".join(study.read_knee(tmp_path, one))

@@ -26,7 +26,7 @@ from bench.harness.runs import columns
 from bench.harness.scoring import score
 from bench.harness.worker import CaseFailed, CaseTimeout, WorkerDied
 from problems.emg import emg_of
-from problems.opensim.loads import loads_of
+from problems.registry import joint_loads_of
 from solvers.registry import get_method, importable
 
 
@@ -129,7 +129,7 @@ def one_case(job: Job, problems: dict, runner, in_process: bool = False) -> Outc
         own = case.settings(settings)  # the case's overrides (e.g. its active threshold) apply to its score too
         tol = method.tolerances(case.backend, own)
         row, frames = score(case, run, own.active_threshold_Ncm2, dofs, tol, emg_of(own.problem_files, case.problem),
-                            muscles, loads_of(own.problem_files, case.problem))
+                            muscles, joint_loads_of(case.problem, own.section("problem"), own.problem_files))
         if job.write_stresses:  # the stresses, and the run kept for `bench report --rescore`
             frames, meta = keep_run(frames, run, muscles)
             return Outcome(row, frames, meta)

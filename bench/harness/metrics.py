@@ -655,14 +655,17 @@ def row_forces(ctx: Scoring, names: tuple[str, ...], force_per_unit_control: np.
                    "reaction force on the child (N and BW) and the peak's time (s); the per-frame components are "
                    "jr_<joint>_<fx..mz>_<N|Nm> (on the child, in the child's frame, at the child frame's origin "
                    "jr_<joint>_<px..pz>_m: OpenSim JointReaction's 'on child, in child'), beside the row's "
-                   "equation residual (residual_any): OpenSim's forward dynamics with the row's forces",
-    "joint_load_peak_BW": "the largest peak resultant joint reaction force over the joints (BW)",
+                   "equation residual (residual_any): forward dynamics with the row's forces",
+    "joint_load_peak_N": "the largest peak resultant joint reaction force over the joints (N)",
+    "joint_load_peak_BW": "the same in body weights (where a body mass is known)",
     "joint_load_peak_joint": "the joint where it is",
-    "body_mass_kg": "the body mass BW is of (the model's total mass unless the problem names one)",
-    "joint_loads_note": "why a row of a problem from OpenSim files carries no joint loads"})
+    "body_mass_kg": "the body mass BW is of: the problem's (key body_mass_kg), else a whole-body OpenSim model's "
+                    "total mass; none on the built-in arm, a limb (its loads in N only)",
+    "joint_loads_note": "why a row carries no joint loads"})
 def joint_loads(ctx: Scoring) -> dict:
-    """Joint reactions of every row on problems from OpenSim files, from the row's own forces at its own
-    states (:mod:`problems.opensim.loads`, :mod:`problems.opensim.reactions`)."""
+    """Joint reactions of every row, from the row's own forces at its own states: OpenSim's map on problems from
+    OpenSim files (:mod:`problems.opensim.loads`, :mod:`problems.opensim.reactions`), our equations' on the arm
+    and our own model files (:mod:`problems.arm.loads`)."""
     import json
 
     from problems.errors import UsageError
@@ -674,7 +677,7 @@ def joint_loads(ctx: Scoring) -> dict:
         return {"joint_loads_note": f"a {ctx.case.solver} run stored before its muscles' passive force was kept "
                                     "(extras['passive_Ncm2']): its joint loads would leave that force out; rerun it"}
     try:
-        rmap = loads.at(run.faced.t_s, run.faced.q_rad, run.faced.qd_rad_s, ctx.dofs)
+        rmap = loads.at(run.faced, ctx.dofs)
     except UsageError as exc:
         return {"joint_loads_note": str(exc)}
     except Exception as exc:  # OpenSim's own failure: a note, never the row lost
@@ -687,9 +690,10 @@ def joint_loads(ctx: Scoring) -> dict:
     finite = np.isfinite(forces).all(axis=1)
     reaction = rmap.loads(np.where(finite[:, None], forces, 0.0))
     reaction[~finite] = np.nan
-    mass = float(loads.body_mass_kg or rmap.mass_kg)
+    # BW where a body mass is known: the problem's, or a whole-body model's own (not a limb's, as the arm's)
+    mass = float(loads.body_mass_kg or (rmap.mass_kg if loads.model_is_whole_body else np.nan))
     bw = mass * GRAVITY_M_S2
-    ctx.body_weight_N = bw
+    ctx.body_weight_N = bw if np.isfinite(bw) else None
     ctx.reaction_map, ctx.row_forces = rmap, forces
     columns, per = {}, {}
     passive = run.answer.extras.get("passive_Ncm2")
@@ -713,9 +717,9 @@ def joint_loads(ctx: Scoring) -> dict:
                       "mean_N": float(np.nanmean(resultant)) if ok.any() else np.nan,
                       "mean_BW": float(np.nanmean(resultant) / bw) if ok.any() else np.nan}
     ctx.frames = pd.concat([ctx.frames, pd.DataFrame(columns, index=ctx.frames.index)], axis=1)
-    worst = max(per, key=lambda j: np.nan_to_num(per[j]["peak_BW"], nan=-np.inf))
-    return {"joint_loads": json.dumps(per, allow_nan=True), "joint_load_peak_BW": per[worst]["peak_BW"],
-            "joint_load_peak_joint": worst, "body_mass_kg": mass}
+    worst = max(per, key=lambda j: np.nan_to_num(per[j]["peak_N"], nan=-np.inf))
+    return {"joint_loads": json.dumps(per, allow_nan=True), "joint_load_peak_N": per[worst]["peak_N"],
+            "joint_load_peak_BW": per[worst]["peak_BW"], "joint_load_peak_joint": worst, "body_mass_kg": mass}
 
 
 #: Hicks et al. (2015): residual forces at most this share of the peak external force ...
@@ -768,7 +772,7 @@ def residual_thresholds(ctx: Scoring) -> dict:
                                                   for k, u in (("force", "N"), ("moment", "Nm"))
                                                   if f"residual_{k}_max_{u}" in out))
     if reserve and solved.any():
-        dofs, tau = ctx.loads.joint_moments()
+        dofs, tau = ctx.loads.joint_moments(run.faced)
         shares = {}
         for j in reserve:
             c = rmap.actuator_coordinate[j]

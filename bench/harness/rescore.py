@@ -24,8 +24,7 @@ from bench.harness.scoring import score
 from bench.harness.store import DAMAGE, RUN_KEY, Store, file_metadata, warn
 from problems.emg import emg_of
 from problems.errors import UsageError
-from problems.opensim.loads import loads_of
-from problems.registry import changed_since
+from problems.registry import changed_since, joint_loads_of
 from solvers.registry import get_method
 
 #: Row entries that are not metrics: kept from the stored row.
@@ -99,8 +98,9 @@ def rescore(out: Path, progress: bool = False) -> Rescored:
             dofs = run.faced.dofs or tuple(model.get("dofs") or man.get("dofs") or ())
             muscles = tuple(model.get("muscles") or man.get("muscles") or ())
             try:
-                emg, loads = emg_of(settings.problem_files, case.problem), loads_of(settings.problem_files,
-                                                                                     case.problem)
+                emg = emg_of(settings.problem_files, case.problem)
+                loads = joint_loads_of(case.problem, case.settings(settings).section("problem"),
+                                       settings.problem_files)
             except UsageError as exc:  # e.g. its EMG file moved since the run
                 warn(f"{case.id}: not rescored ({exc}); its row is kept")
                 done.refused[case.id] = str(exc)

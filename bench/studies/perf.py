@@ -305,6 +305,67 @@ def first_call(repeats: int = 3, case_id: str = "salute/qp_bounded[dual_newton]/
     return 1 if ratio > FIRST_CALL_FACTOR or 1 / ratio > FIRST_CALL_FACTOR else 0
 
 
+#: ``perf --harness``: each per-frame case's ``time_solve_s`` run alone through the harness (as ``bench run``), at
+#: most this multiple of DAQP called directly on the same frames in the same invocation (issue 41).
+HARNESS_GOALS = {"salute/qp_bounded[dual_newton]/open_loop": 0.15, "salute/pinv[numba]/open_loop": 0.3,
+                 "salute/nlp_p3[dual_newton]/open_loop": 1.2}
+
+
+def harness_solve_s(case, repeats: int) -> list[float]:
+    """``time_solve_s`` of ``case`` run alone through the harness ``repeats`` times, each as ``bench run`` runs it
+    (a fresh run folder, a fresh case worker: its first call in a process)."""
+    import tempfile
+    from pathlib import Path
+
+    from bench.harness.run import run_cases
+    from bench.harness.settings import default_settings
+
+    out = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for k in range(repeats):
+            df = run_cases([case], Path(tmp) / f"alone{k}", default_settings(), resume=False, write_stresses=False,
+                           progress=False)
+            row = df[df["case_id"] == case.id].iloc[0]
+            if row["status"] != "ok":
+                raise RuntimeError(f"{case.id}: {row['status']} ({row.get('message', '')})")
+            out.append(float(row["time_solve_s"]))
+    return out
+
+
+def harness_against_daqp(repeats: int = 5) -> int:
+    """What a user sees: each case of :data:`HARNESS_GOALS` run alone through the harness, its ``time_solve_s``
+    (median of ``repeats`` runs) against DAQP called directly on the same frames and against the method's own
+    kernel timed directly, all in this one invocation; exit 1 where a ratio to DAQP misses its goal."""
+    from bench.harness.cases import Case
+
+    p = get_problem("salute")
+    fs = motion_frames(p.model, p.motion)
+    args = (fs.A, fs.b, fs.lb, fs.ub)
+    n, m = fs.A.shape[1:]
+    t_daqp = _median(lambda: daqp_direct(*args), repeats)
+    print(f"DAQP called directly on the salute's {fs.n_frames} frames: {_fmt(t_daqp)} (median of {repeats})")
+    print(f"{'case, run alone through the harness':44s} {'time_solve_s':>13s} {'kernel':>10s} {'harness/kernel':>15s} "
+          f"{'/ DAQP':>8s} {'goal':>7s}")
+    missed = []
+    for case_id, goal in HARNESS_GOALS.items():
+        case = Case.parse(case_id)
+        kernel = make_solver(case.solver, case.backend)
+        kernel.setup(n, m)
+        t_kernel = _median(lambda kernel=kernel: kernel.solve_frames(*args), repeats)
+        runs = harness_solve_s(case, repeats)
+        t = float(np.median(runs))
+        ratio = t / t_daqp
+        flag = "ok" if ratio <= goal else "MISSED"
+        if flag == "MISSED":
+            missed.append(case_id)
+        print(f"{case_id:44s} {_fmt(t):>13s} {_fmt(t_kernel):>10s} {t / t_kernel:14.2f}x {ratio:7.3f}x "
+              f"{goal:6.2f}x  {flag}  (every run: {', '.join(_fmt(x) for x in runs)})")
+    if missed:
+        print(f"{len(missed)} goal(s) missed: {', '.join(missed)}")
+        return 1
+    return 0
+
+
 #: Frame building against OpenSim SO's own time per frame on the same model: the goal.
 FRAME_BUILD_GOAL = 0.3
 

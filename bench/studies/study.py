@@ -567,6 +567,25 @@ def knee_rows(summary: pd.DataFrame) -> pd.DataFrame:
     return ran
 
 
+def knee_trials(rows: pd.DataFrame, files: dict) -> pd.DataFrame:
+    """The knee rows with their trial (``_trial``: the measured contact force's file, one per trial) and their
+    variant of the problem (``_physiology`` on/off, ``_floor``: the muscles' min_control as set, "" for the
+    model's own; ``_variant`` both in words), from each problem's entry in the run's problem files."""
+    def entry(p):
+        return files.get(p) or {}
+
+    def floor(p):
+        v = entry(p).get("min_control")
+        return "" if v is None else f"{float(v):g}"
+
+    return rows.assign(
+        _trial=[Path((entry(p).get("contact") or {}).get("file", p)).name for p in rows["problem"]],
+        _physiology=["on" if entry(p).get("physiology") else "off" for p in rows["problem"]],
+        _floor=[floor(p) for p in rows["problem"]],
+        _variant=[f"physiology {'on' if entry(p).get('physiology') else 'off'}"
+                  + (f", min_control {floor(p)}" if floor(p) else "") for p in rows["problem"]])
+
+
 def read_knee(out: Path, summary: pd.DataFrame) -> list[str]:
     """The knee_contact study's reading: every number computed from its results (the published ones named)."""
     from bench.harness.output import read_manifest
@@ -575,8 +594,8 @@ def read_knee(out: Path, summary: pd.DataFrame) -> list[str]:
              "Grand Challenge patient 5 (instrumented left knee), one gait cycle (heel strike to heel strike), "
              "against the implant's measured force. The predicted force is the walker knee's reaction on the tibia "
              "(OpenSim JointReaction's 'on child, in child'), from each row's own muscle and actuator forces at its "
-             "own states; each component resampled linearly to the implant's 101 samples, then the resultant, in "
-             "body weight (75 kg), as the paper scores it. The implant's medial and lateral forces are not components "
+             "own states; each component resampled linearly to the implant's samples, then the resultant, in "
+             "body weights (the problems' body mass), as the paper scores it. The implant's medial and lateral forces are not components "
              "of that reaction (that needs a contact model): only the resultant is compared. Rows: every exponent p "
              "of Σσ^p solved exactly, SO's own criterion solved exactly (`so_criterion`), OpenSim SO and MocoInverse; "
              "each problem a variant of the trial (physiology on, off, and on with a 0 activation floor).", ""]
@@ -632,21 +651,23 @@ def read_knee(out: Path, summary: pd.DataFrame) -> list[str]:
         if figure:
             lines += [f"![{problem}]({figure})", ""]
         lines += _joint_load_term(g_all)
-    on = rows[(rows["problem"] == "gc5_ss1") & (rows["solver"] == "so_criterion")]
-    zero = rows[(rows["problem"] == "gc5_ss1_floor0") & (rows["solver"] == "so_criterion")]
-    if len(on) and len(zero):
-        lines += [f"The model's 0.01 activation floor: SO's criterion solved exactly gives knee RMSE "
-                  f"{_fmt(on['contact_rmse_BW'].iloc[0])} BW with it and {_fmt(zero['contact_rmse_BW'].iloc[0])} BW "
-                  f"without (peak {_fmt(on['contact_peak_BW'].iloc[0])} against {_fmt(zero['contact_peak_BW'].iloc[0])}"
-                  " BW).", ""]
-    trials = rows.assign(_trial=[Path(((files.get(p) or {}).get("contact") or {}).get("file", p)).name
-                                 for p in rows["problem"]])
+    trials = knee_trials(rows, files)
+    for (trial, _), g in trials[trials["solver"] == "so_criterion"].groupby(["_trial", "_physiology"], sort=False):
+        on, zero = g[g["_floor"] != "0"], g[g["_floor"] == "0"]
+        if len(on) and len(zero) and g["_physiology"].iloc[0] == "on":
+            lines += [f"The model's 0.01 activation floor ({trial}): SO's criterion solved exactly gives knee RMSE "
+                      f"{_fmt(on['contact_rmse_BW'].iloc[0])} BW with it and {_fmt(zero['contact_rmse_BW'].iloc[0])} "
+                      f"BW without (peak {_fmt(on['contact_peak_BW'].iloc[0])} against "
+                      f"{_fmt(zero['contact_peak_BW'].iloc[0])} BW).", ""]
     if trials["_trial"].nunique() > 1:
-        agg = trials.groupby("criterion", sort=False)[["contact_rmse_BW", "contact_r2"]].agg(["mean", "std"])
-        lines += ["## Over the trials (mean ± SD)", "", "| criterion | RMSE (BW) | R² |", "|---|---|---|"]
-        for crit, v in agg.iterrows():
-            lines.append(f"| {crit} | {_fmt(v[('contact_rmse_BW', 'mean')])} ± {_fmt(v[('contact_rmse_BW', 'std')])} "
-                         f"| {_fmt(v[('contact_r2', 'mean')])} ± {_fmt(v[('contact_r2', 'std')])} |")
+        lines += [f"## Over the {trials['_trial'].nunique()} trials (mean ± SD)", "",
+                  "Per variant of the problems (muscle physiology, activation floor) and criterion, over the trials "
+                  "that ran it (n); the SD is the sample SD (n − 1).", "",
+                  "| variant | criterion | n | RMSE (BW) | R² |", "|---|---|---|---|---|"]
+        for (variant, crit), g in trials.groupby(["_variant", "criterion"], sort=False):
+            rmse, r2 = g["contact_rmse_BW"].astype(float), g["contact_r2"].astype(float)
+            lines.append(f"| {variant} | {crit} | {g['_trial'].nunique()} | {_fmt(rmse.mean())} ± {_fmt(rmse.std())} "
+                         f"| {_fmt(r2.mean())} ± {_fmt(r2.std())} |")
         lines.append("")
     else:
         lines += ["One trial: no mean ± SD over trials (add trials to the problem file: one [[problem]] each).", ""]

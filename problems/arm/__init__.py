@@ -2,9 +2,10 @@
 ``problems/data/arm30.json``), its equations and muscles written once as CasADi expressions
 (:mod:`~problems.arm.equations`, :mod:`~problems.arm.muscles`), the desired motions
 (:mod:`~problems.arm.motions`) and their variants (:mod:`~problems.arm.variants`), a problem on such a model
-(:mod:`~problems.arm.problem`; on a model of this format from files: :mod:`problems.native_problem`) and
-its export as an OpenSim model (:mod:`~problems.arm.osim_export`, plain XML).
+(:mod:`~problems.arm.problem`; on a model of this format from files: :mod:`problems.native_problem`), its
+joint loads (:mod:`~problems.arm.loads`) and its export as an OpenSim model (:mod:`~problems.arm.osim_export`,
+plain XML).
 
-They may import ``problems``' top (frames, actuators, errors, cache); never ``problems.opensim``,
-``solvers`` or ``bench``.
+They may import ``problems``' top (frames, actuators, joint-reaction maps, errors, cache); never
+``problems.opensim``, ``solvers`` or ``bench``.
 """

@@ -65,13 +65,25 @@ class ArmModel:
         return poses
 
     def _inverse_dynamics_expr(self, q, qd, qdd) -> ca.SX:
-        """Recursive Newton-Euler: ``M(q) qdd - V(q, qd) - G(q)`` (n,), in O(n) operations.
+        """Recursive Newton-Euler: ``M(q) qdd - V(q, qd) - G(q)`` (n,), in O(n) operations."""
+        return self._newton_euler(q, qd, qdd)[0]
+
+    def _newton_euler(self, q, qd, qdd, wrenches: dict | None = None) -> tuple[ca.SX, dict]:
+        """Recursive Newton-Euler with external wrenches: ``(tau (n,), {body: (force, moment)})``.
+
+        ``wrenches`` maps a body to the external force (3,) N and its moment (3,) N m about the body's
+        origin, both in the body's frame.  ``tau`` is the generalized force each joint must supply for
+        the motion ``qdd`` (``M qdd - V - G`` less the wrenches' generalized force); per body, the force and
+        moment its joint exerts on it (in the body's frame, at its origin): what the parent transmits,
+        applied mobility forces included, as Simbody reports a mobilizer's reaction.
 
         Every rotation is a joint of its own (a body with several rotations is reached through
-        massless intermediate links); quantities are in each link's frame.  Gravity enters as
-        an upward acceleration of the thorax.  Same bodies and axes as :meth:`_kinematics`;
-        tests check it against the Lagrangian M, V and G.
+        massless intermediate links, which transmit their child's wrench unchanged); quantities are in
+        each link's frame.  Gravity enters as an upward acceleration of the thorax.  Same bodies and
+        axes as :meth:`_kinematics`; tests check it against the Lagrangian M, V and G, and the
+        reactions against a Newton-Euler sum over each body's subtree.
         """
+        wrenches = wrenches or {}
         index = {c: i for i, c in enumerate(self.data.coordinates)}
         links = []  # (parent link index or -1, R_parent_link, p_in_parent, axis, coord, mass, com, inertia)
         last_link = {"thorax": -1}
@@ -102,6 +114,9 @@ class ArmModel:
             rots.append(r)
         force = [ca.SX.zeros(3) for _ in links]
         moment = [ca.SX.zeros(3) for _ in links]
+        for name, (f_ext, m_ext) in wrenches.items():
+            force[last_link[name]] -= f_ext
+            moment[last_link[name]] -= m_ext
         tau = [None] * len(links)
         for i in reversed(range(len(links))):
             parent, _, p_loc, axis, j, mass, com, inertia = links[i]
@@ -119,7 +134,9 @@ class ArmModel:
         out = [None] * self.data.n_dof
         for value, j in tau:
             out[j] = value
-        return ca.vertcat(*out)
+        reactions = {b.name: (force[last_link[b.name]], moment[last_link[b.name]])
+                     for b in self.data.bodies if b.rotations}
+        return ca.vertcat(*out), reactions
 
     def _point(self, point: PathPoint) -> ca.SX:
         pose = self._poses[point.body]
@@ -190,6 +207,14 @@ class ArmModel:
                            ["q_rad", "qd_rad_s"], ["L_m", "Ldot_m_s", "R_m"])
 
     @cached_property
+    def center_of_mass(self) -> ca.Function:
+        """Centre of mass (3,) m of the moving bodies, in the thorax frame."""
+        total = sum(b.mass_kg for b in self.data.bodies)
+        com = sum(b.mass_kg * (self._poses[b.name].origin_m + self._poses[b.name].rotation @ ca.DM(b.com_m))
+                  for b in self.data.bodies)
+        return ca.Function("center_of_mass", [self._q], [com / total], ["q_rad"], ["com_m"])
+
+    @cached_property
     def hand_position(self) -> ca.Function:
         """Hand point (3,) m in the thorax frame."""
         return ca.Function("hand_position", [self._q], [self._point(self.data.hand_point)])
@@ -241,6 +266,60 @@ class ArmModel:
         residual = self._inverse_dynamics_expr(q, qd, qdd) - torque - self._external_expr()
         return ca.Function("dynamics_residual", [q, qd, qdd, sigma, f], [residual],
                            ["q_rad", "qd_rad_s", "qdd_rad_s2", "sigma_Ncm2", "f_hand_N"], ["residual_Nm"])
+
+    @property
+    def joints(self) -> tuple[str, ...]:
+        """The joints whose reactions :attr:`joint_reactions` gives: ``<child body>_joint`` for every body
+        that has a joint (the names the OpenSim export gives the joint into that body)."""
+        return tuple(f"{b.name}_joint" for b in self.data.bodies if b.rotations)
+
+    @cached_property
+    def joint_reactions(self) -> ca.Function:
+        """Joint reactions, affine in the forces: ``(q, qd, f_hand) -> (C_F, C_tau, d)``.
+
+        For muscle forces ``F`` (m,) N along their paths and generalized forces ``tau`` (n,) N m of
+        actuators on the coordinates, the reactions are ``C_F F + C_tau tau + d`` (6 J,): per joint of
+        :attr:`joints`, the force (N) then the moment (N m) the joint exerts on its child, in the child's
+        frame, at the child's origin (OpenSim JointReaction's "on child, in child"), with ``qdd`` from
+        forward dynamics under those forces (for forces that satisfy eq. (2), the prescribed motion).
+        The muscles act as their path's straight segments pull on the bodies; the hand force at the
+        hand point; the actuators' torques pass through their joints, so they are in the reaction.
+        """
+        bad = [b.name for b in self.data.bodies if not b.rotations]
+        if bad:
+            raise ValueError(f"joint reactions need every body to have a joint (welded: {', '.join(bad)})")
+        q, qd, f_hand = self._q, self._qd, self._f_hand
+        n, m = self.data.n_dof, self.data.n_muscles
+        force = ca.SX.sym("F_N", m)
+        tau = ca.SX.sym("tau_Nm", n)
+        torque = -ca.jtimes(self._muscle_lengths_expr(), q, force, True)
+        bias = -self._inverse_dynamics_expr(q, qd, ca.SX.zeros(n)) + self._external_expr()
+        qdd = ca.solve(self.mass_matrix(q), torque + tau + bias)
+        wrenches: dict[str, list] = {b.name: [ca.SX.zeros(3), ca.SX.zeros(3)] for b in self.data.bodies}
+
+        def push(point: PathPoint, f_thorax):
+            if point.body not in wrenches:  # the thorax (ground) takes its pull itself
+                return
+            rot = self._poses[point.body].rotation
+            f_body = rot.T @ f_thorax
+            wrenches[point.body][0] += f_body
+            wrenches[point.body][1] += ca.cross(ca.DM(point.location_m), f_body)
+
+        for k, muscle in enumerate(self.data.muscles):
+            for a, b in zip(muscle.points[:-1], muscle.points[1:]):
+                if a.body == b.body:  # a segment within one body pulls it both ways: nothing
+                    continue
+                pa, pb = self._point(a), self._point(b)
+                pull = force[k] * (pb - pa) / ca.norm_2(pb - pa)
+                push(a, pull)
+                push(b, -pull)
+        push(self.data.hand_point, f_hand)
+        _, reactions = self._newton_euler(q, qd, qdd, {k: tuple(v) for k, v in wrenches.items()})
+        out = ca.vertcat(*[ca.vertcat(f, mo) for f, mo in reactions.values()])
+        c_f, c_tau = ca.jacobian(out, force), ca.jacobian(out, tau)
+        d = ca.substitute(out, ca.vertcat(force, tau), ca.SX.zeros(m + n))
+        return ca.Function("joint_reactions", [q, qd, f_hand], [c_f, c_tau, d],
+                           ["q_rad", "qd_rad_s", "f_hand_N"], ["C_F", "C_tau", "d"])
 
     @cached_property
     def deliverable_stress(self) -> ca.Function:

@@ -9,63 +9,12 @@ import os
 import sys
 import tempfile
 import zipfile
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from problems.joint_loads import ReactionMap
 from problems.opensim.reactions import MAP_KEYS, REACTIONS_VERSION
-
-
-@dataclass(frozen=True, eq=False)
-class ReactionMap:
-    """Joint reactions ``C @ F + d`` at T states (see the module's docstring): on each joint's child, in the
-    child's body frame, at the child frame's origin (``point``, m, in the body); F (T, k) the forces of
-    ``actuators`` in their order (N along a muscle's path; N or N m for the other actuators)."""
-
-    t_s: np.ndarray  # (T,)
-    C: np.ndarray  # (T, J, 6, k)
-    d: np.ndarray  # (T, J, 6)
-    point: np.ndarray  # (T, J, 3)
-    joints: tuple[str, ...]
-    bodies: tuple[str, ...]
-    actuators: tuple[str, ...]
-    #: a muscle's F_max, another actuator's optimal force (N, N m): what its control 1 is
-    force_per_unit_control: np.ndarray
-    mass_kg: float  # the model's total mass
-    #: each column's coordinate (a CoordinateActuator's; "" for the others), the coordinates of the joints to
-    #: ground (a floating base's: residual actuators act on them), the COM (T, 3) m, the up direction (against
-    #: gravity) and the sum of the external forces (T, 3) N, in ground
-    actuator_coordinate: tuple[str, ...] = ()
-    root_coordinates: tuple[str, ...] = ()
-    com_m: np.ndarray | None = None
-    up: np.ndarray | None = None
-    external_force_N: np.ndarray | None = None
-
-    @classmethod
-    def from_terms(cls, d: dict) -> "ReactionMap":
-        return cls(t_s=np.asarray(d["t"], dtype=float), C=d["C"], d=d["d"], point=d["point"],
-                   joints=tuple(str(x) for x in d["joints"]), bodies=tuple(str(x) for x in d["bodies"]),
-                   actuators=tuple(str(x) for x in d["actuators"]),
-                   force_per_unit_control=np.asarray(d["force_per_unit_control"], dtype=float),
-                   mass_kg=float(d["mass_kg"]), actuator_coordinate=tuple(str(x) for x in d["actuator_coordinate"]),
-                   root_coordinates=tuple(str(x) for x in d["root_coordinates"]), com_m=d["com_m"], up=d["up"],
-                   external_force_N=d["external_force_N"])
-
-    def take(self, idx) -> "ReactionMap":
-        """The map at some of its states."""
-        from dataclasses import replace
-
-        return replace(self, t_s=self.t_s[idx], C=self.C[idx], d=self.d[idx], point=self.point[idx],
-                       com_m=self.com_m[idx], external_force_N=self.external_force_N[idx])
-
-    def loads(self, forces: np.ndarray) -> np.ndarray:
-        """Reactions (T, J, 6) of forces (T, k): force (N) then moment (N m), :data:`COMPONENTS` order."""
-        forces = np.asarray(forces, dtype=float)
-        if forces.shape != (self.t_s.size, len(self.actuators)):
-            raise ValueError(f"forces of shape {forces.shape} for a map of {self.t_s.size} states and "
-                             f"{len(self.actuators)} actuators")
-        return np.einsum("tjck,tk->tjc", self.C, forces) + self.d
 
 
 def _files_digest(source) -> str:
@@ -137,6 +86,9 @@ class JointLoads:
     (``at``), the problem's frames' map reused where the row's frames are the problem's (its times within
     :data:`SAME_TIME_S`, the same q and q'), and the body mass that BW is of."""
 
+    #: BW defaults to the model's total mass (OpenSim gait models are whole bodies)
+    model_is_whole_body = True
+
     def __init__(self, source, joints: list[str] | None = None, body_mass_kg: float | None = None, contact=None,
                  note: str = ""):
         self.source = source
@@ -145,9 +97,10 @@ class JointLoads:
         self.contact = contact  # problems.opensim.contact.Contact, or None
         self.note = note  # why the problem's measured contact force cannot be read now ("": it can, or has none)
 
-    def joint_moments(self) -> tuple[list[str], np.ndarray]:
+    def joint_moments(self, frames=None) -> tuple[list[str], np.ndarray]:
         """(the free coordinates, the generalized forces the problem's motion needs at its frames (F, f):
-        M q'' - bias, what muscles and actuators together produce; for the reserve rule)."""
+        M q'' - bias, what muscles and actuators together produce; for the reserve rule).  ``frames``, a
+        row's, is not needed: the problem's own frames are the motion."""
         from problems.opensim.problem import build_terms
 
         terms = build_terms(self.source)
@@ -160,8 +113,10 @@ class JointLoads:
         terms = build_terms(self.source)
         return terms["t"], terms["q"], terms["qd"], [str(x) for x in terms["dofs"]]
 
-    def at(self, t_s, q, qd, dofs) -> ReactionMap:
-        t_s = np.asarray(t_s, dtype=float)
+    def at(self, frames, dofs) -> ReactionMap:
+        """The map at a row's states (``frames``: :class:`problems.frames.Frames`, its t, q and q'; ``dofs``
+        their coordinates); the external loads are the problem's files'."""
+        t_s, q, qd = np.asarray(frames.t_s, dtype=float), frames.q_rad, frames.qd_rad_s
         ft, fq, fqd, fdofs = self._frames_states()
         if list(dofs) == fdofs and t_s.size:
             idx = np.clip(np.searchsorted(ft, t_s - SAME_TIME_S), 0, ft.size - 1)
