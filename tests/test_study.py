@@ -144,6 +144,7 @@ def test_the_knee_reading_averages_each_variant_and_criterion_over_the_trials(tm
                         if ln.startswith(f"| physiology {'on' if physiology else 'off'} | {solver}[{backend}] |"))
             got = [float(x) for x in re.findall(r"-?\d+\.\d+", line.split("|", 4)[4])]
             assert line.split("|")[3].strip() == "3"
-            assert got == pytest.approx([rmse.mean(), rmse.std(ddof=1), r2.mean(), r2.std(ddof=1)], rel=6e-3)  # 3 digits
+            want = [rmse.mean(), rmse.std(ddof=1), r2.mean(), r2.std(ddof=1)]
+            assert got == pytest.approx(want, rel=6e-3)  # printed to 3 digits
     one = summary[summary["problem"].str.startswith("gc5_ss1")]
     assert "One trial: no mean ± SD" in "\n".join(study.read_knee(tmp_path, one))
