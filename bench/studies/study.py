@@ -596,8 +596,8 @@ def read_knee(out: Path, summary: pd.DataFrame) -> list[str]:
              "(OpenSim JointReaction's 'on child, in child'), from each row's own muscle and actuator forces at its "
              "own states; each component resampled linearly to the implant's samples, then the resultant, in "
              "body weights (the problems' body mass), as the paper scores it. The implant's medial and lateral "
-             "forces are not components of that reaction (that needs a contact model): only the resultant is compared. Rows: every exponent p "
-             "of Σσ^p solved exactly, SO's own criterion solved exactly (`so_criterion`), OpenSim SO and MocoInverse; "
+             "forces are not components of that reaction (that needs a contact model): only the resultant is "
+             "compared. Rows: every exponent p of Σσ^p solved exactly, SO's own criterion solved exactly (`so_criterion`), OpenSim SO and MocoInverse; "
              "each problem a variant of the trial (physiology on, off, and on with a 0 activation floor).", ""]
     rows = knee_rows(summary)
     if rows.empty:
