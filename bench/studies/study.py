@@ -592,13 +592,14 @@ def read_knee(out: Path, summary: pd.DataFrame) -> list[str]:
 
     lines = ["# Which criterion predicts the in-vivo knee force? (`knee_contact`)", "",
              "Grand Challenge patient 5 (instrumented left knee), one gait cycle (heel strike to heel strike), "
-             "against the implant's measured force. The predicted force is the walker knee's reaction on the tibia "
-             "(OpenSim JointReaction's 'on child, in child'), from each row's own muscle and actuator forces at its "
-             "own states; each component resampled linearly to the implant's samples, then the resultant, in "
+             "against the implant's measured force. The predicted force is the walker knee's reaction on the tibia"
+             " (OpenSim JointReaction's 'on child, in child'), from each row's own muscle and actuator forces at "
+             "its own states; each component resampled linearly to the implant's samples, then the resultant, in "
              "body weights (the problems' body mass), as the paper scores it. The implant's medial and lateral "
              "forces are not components of that reaction (that needs a contact model): only the resultant is "
-             "compared. Rows: every exponent p of Σσ^p solved exactly, SO's own criterion solved exactly (`so_criterion`), OpenSim SO and MocoInverse; "
-             "each problem a variant of the trial (physiology on, off, and on with a 0 activation floor).", ""]
+             "compared. Rows: every exponent p of Σσ^p solved exactly, SO's own criterion solved exactly "
+             "(`so_criterion`), OpenSim SO and MocoInverse; each problem a variant of the trial (physiology on, "
+             "off, and on with a 0 activation floor).", ""]
     rows = knee_rows(summary)
     if rows.empty:
         return lines + ["No case with a contact force ran (the gc5 data is absent here, or OpenSim is).", ""]
