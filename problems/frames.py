@@ -166,7 +166,9 @@ def assemble(t_s, q, qd, qdd, f_hand, mass, bias, moment_arms, lengths, ldot, pc
     # One batched LU of M per frame for both right-hand sides.
     rhs = np.concatenate([moment_arms * pcsa, bias[:, :, None]], axis=2)
     solved = np.linalg.solve(mass, rhs)
-    a_mat, qdd_ge = solved[:, :, :-1], solved[:, :, -1]
+    # C-contiguous, as every kernel reads them (a strided view would be copied on every solve, into fresh
+    # memory on a case's first call)
+    a_mat, qdd_ge = np.ascontiguousarray(solved[:, :, :-1]), np.ascontiguousarray(solved[:, :, -1])
     f_l, f_v, cos_alpha = capacity
     return FrameSet(
         t_s=np.asarray(t_s, dtype=float).reshape(-1), q_rad=q, qd_rad_s=qd, qdd_rad_s2=qdd,

@@ -122,6 +122,25 @@ def test_regress_fails_on_a_baseline_solver_not_measured(tmp_path, monkeypatch):
     assert module.regress(path) == 0
 
 
+def test_regress_catches_a_first_call_cost_in_the_harness_solve_time(tmp_path, monkeypatch):
+    """The harness entries are a case's time_solve_s over its kernel's time in the same job: a one-time cost
+    that lands in the solve time (here 4x the kernel) fails against a baseline where it was 1.2x."""
+    from bench.studies import regress as module
+
+    kernels = {k: {"median_s": 1e-3, "ratio": 0.5} for k in module.HARNESS_CASES.values()}
+    monkeypatch.setattr(module, "harness_solve_s", lambda case, repeats: [4e-3, 4e-3, 9e-3])
+    entries = module.harness_entries(kernels, 3)
+    assert set(entries) == {f"harness/{c}" for c in module.HARNESS_CASES}
+    assert all(e["ratio"] == pytest.approx(4.0) for e in entries.values())
+    now = {"reference_s": 1.0, "solvers": {**kernels, **entries}}
+    monkeypatch.setattr(module, "measure", lambda repeats: now)
+    path = tmp_path / "b.json"
+    path.write_text(json.dumps({"reference_s": 1.0, "solvers": {**kernels, **{k: {"ratio": 1.2} for k in entries}}}))
+    assert module.regress(path) == 1
+    path.write_text(json.dumps({"reference_s": 1.0, "solvers": {**kernels, **{k: {"ratio": 3.0} for k in entries}}}))
+    assert module.regress(path) == 0
+
+
 def test_factor_has_one_default():
     import inspect
 

@@ -154,3 +154,34 @@ def test_pinv_skips_problems_with_lower_bounds(salute):
     assert reason and "lower bounds" in reason
     assert get_method("pinv").skip(salute, "numba", "open_loop") is None
     assert get_method("qp_bounded").skip(WithBounds(), "dual_newton", "open_loop") is None
+
+
+@pytest.mark.parametrize("z", [10.0, 1000.0, 1e6, np.inf])
+@pytest.mark.parametrize("seed", [11, 12])
+def test_the_compiled_updates_decide_as_a_fresh_factorisation_on_every_pass(z, seed):
+    """Between factorisations the compiled kernel follows G = A_s A_s^T by Sherman-Morrison updates of its
+    inverse, only while they provably keep the singularity test's verdict.  On random frames, some DOFs
+    served by one muscle only (eliminating it leaves G nearly singular), Z from mild to hard removal: the same
+    statuses, eliminations, iterations and stresses, bit for bit, as the kernel factoring G afresh on every pass
+    (the algorithm before the updates), and the numpy backend's answer where both solve."""
+    from solvers.kernels.pinv_compiled import pinv_frames
+
+    rng = np.random.default_rng(seed)
+    frames, n, m = 80, 3, 8
+    A = rng.normal(0.0, 1.0, (frames, n, m))
+    A[: frames // 2, 2, 1:] = 0.0  # DOF 2 of the first half: muscle 0 alone
+    b = rng.normal(0.0, 3.0, (frames, n))
+    lb, ub = np.zeros((frames, m)), np.full((frames, m), 4.0)
+    s = PinvSolver(Z=z).settings
+    args = (A, b, ub, s.xi_Ncm2, s.Z, s.saturation, s.saturation_tol_Ncm2, s.max_iterations)
+    updated, fresh = pinv_frames(*args), pinv_frames(*args, min_ratio=np.inf)
+    for x, y in zip(updated, fresh):
+        np.testing.assert_array_equal(x, y)
+    status, counts = updated[1], updated[5]
+    assert (status == 0).sum() > frames // 3 and (status != 0).any()  # solved frames and singular ones
+    assert (counts[:, 1] > 0).any()  # saturation too
+    ref = PinvSolver(backend="numpy", Z=z).solve_frames(A, b, lb, ub)
+    both = (status == 0) & np.array([r is Status.SOLVED for r in ref.status])
+    scale = np.maximum(1.0, np.abs(ref.sigma_Ncm2[both]).max(axis=1, keepdims=True))
+    if z <= 1000.0:  # well enough conditioned for both backends' rounding to agree closely
+        assert (np.abs(updated[0][both] - ref.sigma_Ncm2[both]) <= 1e-8 * scale).all()

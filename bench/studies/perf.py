@@ -15,7 +15,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from bench.harness.cases import make_solver
-from bench.studies.regress import median_time
+from bench.studies.regress import harness_solve_s, median_time
 from problems.frames import motion_frames
 from problems.registry import get_problem
 from solvers.trajectory.tracking import TrackingSettings, track
@@ -311,55 +311,41 @@ HARNESS_GOALS = {"salute/qp_bounded[dual_newton]/open_loop": 0.15, "salute/pinv[
                  "salute/nlp_p3[dual_newton]/open_loop": 1.2}
 
 
-def harness_solve_s(case, repeats: int) -> list[float]:
-    """``time_solve_s`` of ``case`` run alone through the harness ``repeats`` times, each as ``bench run`` runs it
-    (a fresh run folder, a fresh case worker: its first call in a process)."""
-    import tempfile
-    from pathlib import Path
-
-    from bench.harness.run import run_cases
-    from bench.harness.settings import default_settings
-
-    out = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for k in range(repeats):
-            df = run_cases([case], Path(tmp) / f"alone{k}", default_settings(), resume=False, write_stresses=False,
-                           progress=False)
-            row = df[df["case_id"] == case.id].iloc[0]
-            if row["status"] != "ok":
-                raise RuntimeError(f"{case.id}: {row['status']} ({row.get('message', '')})")
-            out.append(float(row["time_solve_s"]))
-    return out
-
-
 def harness_against_daqp(repeats: int = 5) -> int:
     """What a user sees: each case of :data:`HARNESS_GOALS` run alone through the harness, its ``time_solve_s``
-    (median of ``repeats`` runs) against DAQP called directly on the same frames and against the method's own
-    kernel timed directly, all in this one invocation; exit 1 where a ratio to DAQP misses its goal."""
+    against DAQP called directly on the same frames and against the method's own kernel timed directly, all in
+    this one invocation; exit 1 where a ratio to DAQP misses its goal.  The three are timed in turn, round after
+    round (``repeats`` rounds; medians), so that a machine whose speed drifts (a shared VM) drifts under all
+    three alike."""
     from bench.harness.cases import Case
 
     p = get_problem("salute")
     fs = motion_frames(p.model, p.motion)
     args = (fs.A, fs.b, fs.lb, fs.ub)
     n, m = fs.A.shape[1:]
-    t_daqp = _median(lambda: daqp_direct(*args), repeats)
-    print(f"DAQP called directly on the salute's {fs.n_frames} frames: {_fmt(t_daqp)} (median of {repeats})")
-    print(f"{'case, run alone through the harness':44s} {'time_solve_s':>13s} {'kernel':>10s} {'harness/kernel':>15s} "
-          f"{'/ DAQP':>8s} {'goal':>7s}")
+    daqp_direct(*args)  # warm-up
+    print(f"on the salute's {fs.n_frames} frames, {repeats} rounds of DAQP called directly, the kernel, the case")
+    print(f"{'case, run alone through the harness':44s} {'time_solve_s':>13s} {'kernel':>10s} {'DAQP':>10s} "
+          f"{'harness/kernel':>15s} {'/ DAQP':>8s} {'goal':>7s}")
     missed = []
     for case_id, goal in HARNESS_GOALS.items():
         case = Case.parse(case_id)
         kernel = make_solver(case.solver, case.backend)
         kernel.setup(n, m)
-        t_kernel = _median(lambda kernel=kernel: kernel.solve_frames(*args), repeats)
-        runs = harness_solve_s(case, repeats)
-        t = float(np.median(runs))
+        kernel.solve_frames(*args)  # warm-up
+        daqp, kern, runs = [], [], []
+        for _ in range(repeats):
+            daqp.append(median_time(lambda: daqp_direct(*args), 1))
+            kern.append(median_time(lambda kernel=kernel: kernel.solve_frames(*args), 1))
+            runs += harness_solve_s(case, 1)
+        t, t_kernel, t_daqp = (float(np.median(x)) for x in (runs, kern, daqp))
         ratio = t / t_daqp
         flag = "ok" if ratio <= goal else "MISSED"
         if flag == "MISSED":
             missed.append(case_id)
-        print(f"{case_id:44s} {_fmt(t):>13s} {_fmt(t_kernel):>10s} {t / t_kernel:14.2f}x {ratio:7.3f}x "
-              f"{goal:6.2f}x  {flag}  (every run: {', '.join(_fmt(x) for x in runs)})")
+        print(f"{case_id:44s} {_fmt(t):>13s} {_fmt(t_kernel):>10s} {_fmt(t_daqp):>10s} {t / t_kernel:14.2f}x "
+              f"{ratio:7.3f}x {goal:6.2f}x  {flag}  (kernel / DAQP {t_kernel / t_daqp:.3f}x; every run: "
+              f"{', '.join(_fmt(x) for x in runs)})")
     if missed:
         print(f"{len(missed)} goal(s) missed: {', '.join(missed)}")
         return 1

@@ -3,7 +3,9 @@
 Each timing is divided by a reference computation timed in the same run (a fixed numpy
 workload: batched 5x5 solves and matrix products shaped like the frame problems), so the
 ratios carry across machines; a solver fails when its ratio exceeds the baseline's by more
-than ``factor``.  Medians over ``repeats``.
+than ``factor``.  Medians over ``repeats``.  The ``harness/<case>`` entries are what a user sees:
+the case's ``time_solve_s`` run alone through the harness, as a ratio to its kernel's time in the
+same job (``of``), so that one-time costs landing in the solve time are caught.
 """
 
 from __future__ import annotations
@@ -38,6 +40,27 @@ def median_time(fn, repeats: int) -> float:
     return float(np.median(times))
 
 
+def harness_solve_s(case, repeats: int) -> list[float]:
+    """``time_solve_s`` of ``case`` run alone through the harness ``repeats`` times, each as ``bench run`` runs it
+    (a fresh run folder, a fresh case worker: its first call in a process)."""
+    import tempfile
+    from pathlib import Path
+
+    from bench.harness.run import run_cases
+    from bench.harness.settings import default_settings
+
+    out = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for k in range(repeats):
+            df = run_cases([case], Path(tmp) / f"alone{k}", default_settings(), resume=False, write_stresses=False,
+                           progress=False)
+            row = df[df["case_id"] == case.id].iloc[0]
+            if row["status"] != "ok":
+                raise RuntimeError(f"{case.id}: {row['status']} ({row.get('message', '')})")
+            out.append(float(row["time_solve_s"]))
+    return out
+
+
 def measure(repeats: int = 7) -> dict:
     """Per-solver median seconds and their ratio to the reference workload."""
     p = get_problem("salute")
@@ -63,7 +86,27 @@ def measure(repeats: int = 7) -> dict:
         run()  # warm-up (imports, caches, compiled code)
         t = median_time(run, repeats)
         out["solvers"][name] = {"median_s": t, "ratio": t / ref}
+    out["solvers"].update(harness_entries(out["solvers"], repeats))
     return out
+
+
+def harness_entries(kernels: dict, repeats: int) -> dict:
+    """What a user sees: each case of :data:`HARNESS_CASES` run alone through the harness (as ``bench run``), its
+    ``time_solve_s`` over its kernel's median time on the same frames in this job (``kernels``: the entries
+    measured above), so that a first-call cost creeping back into the solve time is caught whatever the
+    machine's speed."""
+    from bench.harness.cases import Case
+
+    out = {}
+    for case_id, kernel in HARNESS_CASES.items():
+        t = float(np.median(harness_solve_s(Case.parse(case_id), repeats)))
+        out[f"harness/{case_id}"] = {"median_s": t, "ratio": t / kernels[kernel]["median_s"], "of": kernel}
+    return out
+
+
+#: Cases whose harness ``time_solve_s`` (run alone) is guarded, each as a ratio to its kernel's entry above.
+HARNESS_CASES = {"salute/qp_bounded[dual_newton]/open_loop": "qp_bounded/dual_newton/601",
+                 "salute/pinv[numba]/open_loop": "pinv/numba/601"}
 
 
 def _collocation_job(problem):
@@ -122,16 +165,18 @@ def regress(baseline: Path, update: bool = False, factor: float = DEFAULT_FACTOR
     failed = []
     print(f"reference workload: {now['reference_s'] * 1e3:.2f} ms (baseline "
           f"{base['reference_s'] * 1e3:.2f} ms)")
-    print(f"{'solver':32s} {'median ms':>10s} {'ratio':>8s} {'baseline':>9s} {'x slower':>9s}")
+    w = max(32, *(len(n) for n in now["solvers"]))
+    print(f"{'solver':{w}s} {'median ms':>10s} {'ratio':>8s} {'baseline':>9s} {'x slower':>9s}")
     for name, cur in now["solvers"].items():
         old = base["solvers"].get(name)
+        of = f"  (ratio to {cur['of']})" if "of" in cur else ""
         if old is None:
-            print(f"{name:32s} {cur['median_s'] * 1e3:10.3f} {cur['ratio']:8.3f}   (new)")
+            print(f"{name:{w}s} {cur['median_s'] * 1e3:10.3f} {cur['ratio']:8.3f}   (new){of}")
             continue
         slow = cur["ratio"] / old["ratio"]
         flag = "  FAIL" if slow > factor else ""
-        print(f"{name:32s} {cur['median_s'] * 1e3:10.3f} {cur['ratio']:8.3f} {old['ratio']:9.3f} "
-              f"{slow:9.2f}{flag}")
+        print(f"{name:{w}s} {cur['median_s'] * 1e3:10.3f} {cur['ratio']:8.3f} {old['ratio']:9.3f} "
+              f"{slow:9.2f}{flag}{of}")
         if slow > factor:
             failed.append(name)
     missing = [n for n in base["solvers"] if n not in now["solvers"]]
