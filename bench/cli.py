@@ -334,6 +334,10 @@ def cmd_perf(args) -> int:
         from bench.studies.perf import harness_against_daqp
 
         return harness_against_daqp(repeats=args.repeats)
+    if args.phases:
+        from bench.studies.perf import phases
+
+        return phases(repeats=args.repeats)
     if args.frame_build:
         from bench.studies.perf import frame_build
 
@@ -398,6 +402,8 @@ def cmd_scale(args) -> int:
     df = scale(out, plan, include_slow=not args.batched_only)
     print(f"results in {out}")
     from bench.studies.scale import (
+        ACTUATOR_GOAL_SIZE,
+        ACTUATOR_GOALS,
         GAIT_GOAL_RATIO,
         GAIT_GOAL_SIZE,
         LINEAR_IN_FRAMES,
@@ -416,6 +422,16 @@ def cmd_scale(args) -> int:
         print(f"scale: gait-shaped {r.n} x {r.m}: qp_bounded[dual_newton] {1e6 * r.time_per_frame_s:.3g} us a frame, "
               f"{r.ratio_to_daqp:.3g}x DAQP, {100 * r.certified_share:.0f} % certified (goal <= {GAIT_GOAL_RATIO:g}x "
               f"and 100 %: {'ok' if met else 'MISSED'})", file=sys.stdout if met else sys.stderr)
+    ar = gait_ratios(df, "actuators")
+    for method, limit in ACTUATOR_GOALS.items():
+        for r in (ar[(ar["n"] == ACTUATOR_GOAL_SIZE[0]) & (ar["m"] == ACTUATOR_GOAL_SIZE[1]) & (ar["method"] == method)
+                     & (ar["backend"] == "dual_newton")].itertuples() if len(ar) else ()):
+            met = r.ratio_to_daqp <= limit and r.certified_share == 1.0
+            missed += not met
+            print(f"scale: actuator-heavy {r.n} x {r.m}: {method}[dual_newton] {1e6 * r.time_per_frame_s:.3g} us a "
+                  f"frame, {r.ratio_to_daqp:.3g}x DAQP's p = 2, {100 * r.certified_share:.0f} % certified (goal <= "
+                  f"{limit:g}x and 100 %: {'ok' if met else 'MISSED'}; where the time goes: bench perf --phases)",
+                  file=sys.stdout if met else sys.stderr)
     bad = not_linear_in_frames(slopes(df))
     for r in bad.itertuples():
         print(f"scale: {r.method}[{r.backend}] grows with frames at slope {r.slope:.2f}, outside "
@@ -592,6 +608,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="qp_bounded, pinv and nlp_p3 on the salute run alone through the harness (as bench run), "
                          "their time_solve_s against DAQP called directly on the same frames and against their own "
                          "kernel, in the same run; exit 1 where a goal is missed (bench.studies.perf.HARNESS_GOALS)")
+    pf.add_argument("--phases", action="store_true",
+                    help="where the exact kernel's time goes (dual Newton, primal Newton, polish, presolve, interior "
+                         "point) at p = 2 and 3 on bench scale's actuator-heavy and gait-shaped frames, against DAQP")
     pf.add_argument("--frame-build", metavar="PROBLEM_FILE",
                     help="frames of each OpenSim problem of a problem file built afresh, against OpenSim SO's time "
                          "per frame on the same files; exit 1 above 0.3x (bench.studies.perf.FRAME_BUILD_GOAL)")

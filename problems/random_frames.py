@@ -117,3 +117,48 @@ def gait_frames(n: int, m: int, frames: int, seed: int = 0, start: int = 0, pelv
     ub = np.concatenate([ub_m, np.full((frames, n), np.inf)], axis=1)
     b = np.einsum("fnm,fm->fn", A, sigma)
     return RandomFrames(A=np.ascontiguousarray(A), b=b, lb=lb, ub=ub, sigma_feasible_Ncm2=sigma)
+
+
+def actuator_frames(n: int, m: int, frames: int, seed: int = 0, start: int = 0, pelvis: int = 6) -> RandomFrames:
+    """Frames shaped like a running model with residuals and reserves (the 3-D running model: 23 coordinates,
+    92 muscles, 29 actuators): ``m - n - pelvis`` muscles on joints ``pelvis..n-1``, an unbounded residual on
+    each of the first ``pelvis`` joints (a column 1e-2-1 of a median muscle's) and an unbounded reserve on every
+    joint (1e-4-1e-2 of it: columns 1e2-1e4 apart), muscles driven near their capacity (40-95 % of it where
+    used) so that the optimum needs its reserves, which cross zero over the motion."""
+    pelvis = min(pelvis, n - 1)
+    muscles = m - n - pelvis
+    if muscles < n - pelvis:
+        raise ValueError(f"need at least {n - pelvis} muscles for {n} joints and {pelvis} residuals, got m={m}")
+    rng = np.random.default_rng(seed)
+    inner = random_frames(n - pelvis, muscles, frames, seed=seed, start=start)
+    mass = np.diag(np.geomspace(10.0, 0.005, n) * rng.uniform(0.5, 2.0, size=n))
+    for i in range(n - 1):
+        c = 0.2 * np.sqrt(mass[i, i] * mass[i + 1, i + 1]) * rng.uniform(-1, 1)
+        mass[i, i + 1] = mass[i + 1, i] = c
+    t = (start + np.arange(frames)) * 0.005
+    M = mass[None] * (1.0 + 0.03 * np.sin(t)[:, None, None])
+    inner_mass = np.diag(np.geomspace(0.1, 0.005, n - pelvis))
+    torque = np.zeros((frames, n, muscles))
+    torque[:, pelvis:, :] = np.einsum("ij,fjm->fim", inner_mass, inner.A)
+    muscle_norm = float(np.median(np.linalg.norm(np.linalg.solve(M, torque)[0], axis=0)))
+    unit = np.linalg.norm(np.linalg.solve(M[0], np.eye(n)), axis=0)
+    residual = np.zeros((frames, n, pelvis))
+    for i in range(pelvis):
+        residual[:, i, i] = np.exp(rng.uniform(np.log(1e-2), 0.0)) * muscle_norm / unit[i]
+    reserve = np.zeros((frames, n, n))
+    for i in range(n):
+        reserve[:, i, i] = np.exp(rng.uniform(np.log(1e-4), np.log(1e-2))) * muscle_norm / unit[i]
+    A = np.linalg.solve(M, np.concatenate([torque, residual, reserve], axis=2))
+    ub_m = inner.ub
+    lb_m = 0.01 * ub_m
+    used = rng.random(muscles) < 0.7
+    level = rng.uniform(0.4, 0.95, size=muscles) * (1.0 + 0.05 * np.sin(3 * t[:, None]))
+    sigma_m = np.clip(np.where(used[None], level * ub_m, lb_m), lb_m, ub_m)
+    k = pelvis + n
+    phase = rng.uniform(0, 2 * np.pi, size=k)
+    sigma_a = rng.uniform(0.5, 3.0, size=k)[None] * np.sin(8 * t[:, None] + phase[None])  # a stride a 0.8 s
+    sigma = np.concatenate([sigma_m, sigma_a], axis=1)
+    lb = np.concatenate([lb_m, np.full((frames, k), -np.inf)], axis=1)
+    ub = np.concatenate([ub_m, np.full((frames, k), np.inf)], axis=1)
+    b = np.einsum("fnm,fm->fn", A, sigma)
+    return RandomFrames(A=np.ascontiguousarray(A), b=b, lb=lb, ub=ub, sigma_feasible_Ncm2=sigma)

@@ -99,3 +99,40 @@ def test_gait_sweep_rows_and_ratios_to_daqp():
     ours = gr[gr["method"] == "qp_bounded"].set_index(["n", "m"])["ratio_to_daqp"]
     frames = df.set_index(["method", "n", "m"])["time_per_frame_s"]
     assert ours[(23, 100)] == pytest.approx(frames[("qp_bounded", 23, 100)] / frames[("daqp_direct", 23, 100)])
+
+
+def test_actuator_frames_are_feasible_and_shaped_like_a_running_model_with_reserves():
+    """23 joints, 92 muscles, 6 residuals and 23 reserves (the 3-D running model's sizes): feasible by
+    construction, residuals and reserves unbounded with columns 1e2-1e4 times below a median muscle's, muscles
+    with lb = 1 % of ub, and at the exact optimum the reserves carry load and cross zero over the motion."""
+    from problems.random_frames import actuator_frames
+    from solvers.kernels.dual_newton import solve_dual
+
+    n, m, frames = 23, 121, 120
+    r = actuator_frames(n, m, frames, seed=5)
+    assert r.A.shape == (frames, n, m)
+    np.testing.assert_allclose(np.einsum("fnm,fm->fn", r.A, r.sigma_feasible_Ncm2), r.b, atol=1e-9 * np.abs(r.b).max())
+    assert (r.sigma_feasible_Ncm2 >= r.lb).all() and (r.sigma_feasible_Ncm2 <= r.ub).all()
+    free = np.isinf(r.ub[0])
+    assert free.sum() == 6 + n and np.isinf(r.lb[0][free]).all() and (r.lb[0][~free] > 0).all()
+    norms = np.linalg.norm(r.A[0], axis=0)
+    ratio = np.median(norms[~free]) / norms[free]
+    assert ratio.min() >= 0.5 and ratio.max() >= 1e3
+    sigma, _, _, conv = solve_dual(r.A, r.b, r.ub, 2.0, r.lb)
+    assert conv.all()
+    reserves = sigma[:, -n:]
+    assert (np.abs(reserves) > 1e-3).mean() > 0.5  # the optimum needs them
+    assert (np.sign(reserves[1:]) != np.sign(reserves[:-1])).any()  # and they cross zero
+
+
+def test_actuator_sweep_rows_and_ratios_to_daqp():
+    from problems.random_frames import actuator_frames
+
+    methods = [("qp_bounded", "dual_newton"), ("nlp_p3", "dual_newton"), ("daqp_direct", "C library")]
+    rows = scale._sweep("actuators", "m", [(23, 121, 20)], methods, budget_s=60.0, progress=lambda msg: None,
+                        make=actuator_frames)
+    df = pd.DataFrame(rows)
+    assert (df["status"] == "ok").all() and (df["frames_certified"] == 20).all()
+    ar = scale.gait_ratios(df, "actuators")
+    assert len(ar) == 3 and np.allclose(ar[ar["method"] == "daqp_direct"]["ratio_to_daqp"], 1.0)
+    assert (ar["ratio_to_daqp"] > 0).all()

@@ -5,7 +5,8 @@ muscles ``m`` (n = 5), degrees of freedom ``n`` (m = 120), and frames ``F`` (5 x
 batched kernels only, up to 10^6 frames generated and solved in chunks so that memory stays
 bounded); a fourth on frames shaped like gait models with reserves (``gait_frames``: unbounded
 actuator columns, column scales spread over 1e4, lb != 0) from gait10dof18musc's 10 x 28 to
-40 x 120, with each method's time per frame against DAQP's at the same size; plus every real
+40 x 120, with each method's time per frame against DAQP's at the same size; a fifth on actuator-heavy
+frames (``actuator_frames``: residuals and reserves shaped like the 3-D running model's); plus every real
 problem the suite has, at its own size.  Each point is one timed
 call of the method's ``solve_frames`` on all its frames *plus our certificate* on the answer
 (generation and the solver's setup/compilation excluded; a two-frame warm-up runs first).  A
@@ -25,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from problems.random_frames import gait_frames, random_frames
+from problems.random_frames import actuator_frames, gait_frames, random_frames
 from solvers.base import certify
 
 #: Batched kernels: the F sweep goes up to 10^6 frames for these.
@@ -40,6 +41,12 @@ SIZE_FRAMES = 200  # frames per point of the m and n sweeps
 GAIT_SWEEP = ((10, 28), (15, 50), (23, 100), (30, 110), (40, 120))
 #: The gait sweep's goal: the exact p = 2 kernel's time per frame against DAQP's at this size.
 GAIT_GOAL_SIZE, GAIT_GOAL_RATIO = (23, 100), 0.3
+#: (n, m) of the actuator-heavy sweep (``actuator_frames``: residuals and a reserve on every joint, columns
+#: 1e2-1e4 apart, unbounded, crossing zero, muscles near capacity); 23 x 121 is the 3-D running model's size.
+ACTUATOR_SWEEP = ((10, 44), (23, 121))
+#: Its goals at that size (issue 41): exact p = 2 and exact p = 3 against DAQP's p = 2, every frame certified.
+ACTUATOR_GOAL_SIZE = (23, 121)
+ACTUATOR_GOALS = {"qp_bounded": 0.3, "nlp_p3": 1.0}
 CHUNK = 100_000  # frames generated and solved at a time
 #: The committed results (``python -m bench scale --update-committed``).
 COMMITTED = Path("results/scale")
@@ -51,12 +58,13 @@ class Plan:
     n_sweep: tuple = N_SWEEP
     f_sweep: tuple = F_SWEEP
     gait_sweep: tuple = GAIT_SWEEP
+    actuator_sweep: tuple = ACTUATOR_SWEEP
     size_frames: int = SIZE_FRAMES
     budget_s: float = 10.0
 
 
-QUICK = Plan(m_sweep=(6, 30), n_sweep=(2, 5), f_sweep=(100, 1000), gait_sweep=((10, 28), (23, 100)), size_frames=20,
-             budget_s=5.0)
+QUICK = Plan(m_sweep=(6, 30), n_sweep=(2, 5), f_sweep=(100, 1000), gait_sweep=((10, 28), (23, 100)),
+             actuator_sweep=((23, 121),), size_frames=20, budget_s=5.0)
 
 
 def per_frame_methods(include_slow: bool = True) -> list[tuple[str, str]]:
@@ -155,10 +163,10 @@ def _zero_lb_only(name: str) -> bool:
     return name != "daqp_direct" and bool(getattr(get_method(name), "zero_lower_bounds_only", False))
 
 
-def gait_ratios(df: pd.DataFrame) -> pd.DataFrame:
-    """Per gait-shaped size and method: time per frame, certified share and the ratio to DAQP's time
-    per frame at the same size (counted on all frames: DAQP certifies them all here)."""
-    g = df[(df["sweep"] == "gait") & df["time_per_frame_s"].notna()].copy()
+def gait_ratios(df: pd.DataFrame, sweep: str = "gait") -> pd.DataFrame:
+    """Per gait-shaped (or ``sweep``'s) size and method: time per frame, certified share and the ratio to DAQP's
+    time per frame at the same size (counted on all frames: DAQP certifies them all here)."""
+    g = df[(df["sweep"] == sweep) & df["time_per_frame_s"].notna()].copy()
     if g.empty:
         return g
     daqp = g[g["method"] == "daqp_direct"].set_index(["n", "m"])["time_per_frame_s"]
@@ -262,6 +270,8 @@ def scale(out: Path, plan: Plan = Plan(), include_slow: bool = True, verbose: bo
     general_lb = [mb for mb in everything if not _zero_lb_only(mb[0])]
     rows += _sweep("gait", "m", [(n, m, plan.size_frames) for n, m in plan.gait_sweep], general_lb, plan.budget_s,
                    log, make=gait_frames)
+    rows += _sweep("actuators", "m", [(n, m, plan.size_frames) for n, m in plan.actuator_sweep], general_lb,
+                   plan.budget_s, log, make=actuator_frames)
     rows += _real_rows(methods, log)
     df = pd.DataFrame(rows)
     df.to_csv(out / "scale.csv", index=False, float_format="%.6g")
@@ -309,6 +319,18 @@ def _write_summary(out: Path, df: pd.DataFrame, sl: pd.DataFrame, wall_s: float,
                   f"qp_bounded[dual_newton]: <= {GAIT_GOAL_RATIO:g}x at n = {n0}, m = {m0}).", "",
                   "| n | m | method | per frame (us) | certified | / DAQP |", "|---|---|---|---|---|---|"]
         for r in gr.sort_values(["n", "m", "ratio_to_daqp"]).itertuples():
+            lines.append(f"| {r.n} | {r.m} | {r.method}[{r.backend}] | {1e6 * r.time_per_frame_s:.3g} | "
+                         f"{100 * r.certified_share:.0f} % | {r.ratio_to_daqp:.3g}x |")
+        lines.append("")
+    ar = gait_ratios(df, "actuators")
+    if len(ar):
+        n0, m0 = ACTUATOR_GOAL_SIZE
+        goals = ", ".join(f"{k} <= {v:g}x" for k, v in ACTUATOR_GOALS.items())
+        lines += ["## Actuator-heavy frames (residuals and reserves, columns 1e2-1e4 apart, crossing zero)", "",
+                  f"Time per frame, certificate included, and its ratio to DAQP's p = 2 at the same size (goals at "
+                  f"n = {n0}, m = {m0}: {goals}).", "",
+                  "| n | m | method | per frame (us) | certified | / DAQP |", "|---|---|---|---|---|---|"]
+        for r in ar.sort_values(["n", "m", "ratio_to_daqp"]).itertuples():
             lines.append(f"| {r.n} | {r.m} | {r.method}[{r.backend}] | {1e6 * r.time_per_frame_s:.3g} | "
                          f"{100 * r.certified_share:.0f} % | {r.ratio_to_daqp:.3g}x |")
         lines.append("")
