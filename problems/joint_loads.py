@@ -36,6 +36,9 @@ class ReactionMap:
     com_m: np.ndarray | None = None
     up: np.ndarray | None = None
     external_force_N: np.ndarray | None = None
+    #: the stress (N/cm^2) of a muscle at control 1: its force is sigma / sigma_max x force_per_unit_control
+    #: (None: the suite's, 31.39, as on OpenSim models; a model of our format carries its own)
+    sigma_max_Ncm2: float | None = None
 
     @classmethod
     def from_terms(cls, d: dict) -> "ReactionMap":

@@ -109,9 +109,8 @@ def joint_loads_of(name: str, params: dict | None = None, files: dict | None = N
     if entry is None and name not in PROBLEMS:
         return None
     problem = get_problem(name, params=params if entry is None else None, files=files)
-    return ArmJointLoads(problem.model, problem.declared_actuators,
-                         dict(problem.params).get("strength_scale", 1.0),
-                         (entry or {}).get("joints"), (entry or {}).get("body_mass_kg"))
+    return ArmJointLoads(problem.model, problem.motion, problem.declared_actuators,
+                         dict(problem.params).get("strength_scale", 1.0))
 
 
 def changed_since(name: str, entry: dict) -> str | None:

@@ -20,11 +20,11 @@ def _rodrigues(axis, angle):
     return np.eye(3) + np.sin(angle) * kx + (1 - np.cos(angle)) * kx @ kx
 
 
-def _poses(q):
+def _poses(q, data=DATA):
     """{body: (R body -> thorax, origin in the thorax)}."""
-    index = {c: i for i, c in enumerate(DATA.coordinates)}
+    index = {c: i for i, c in enumerate(data.coordinates)}
     poses = {"thorax": (np.eye(3), np.zeros(3))}
-    for body in DATA.bodies:
+    for body in data.bodies:
         r_p, o_p = poses[body.parent]
         rot = r_p @ body.orientation_in_parent
         for r in body.rotations:
@@ -33,21 +33,23 @@ def _poses(q):
     return poses
 
 
-def _subtree(name):
+def _subtree(name, data=DATA):
     out, grew = {name}, True
     while grew:
         grew = False
-        for b in DATA.bodies:
+        for b in data.bodies:
             if b.parent in out and b.name not in out:
                 out.add(b.name)
                 grew = True
     return out
 
 
-def _newton_euler_sum(q, qd, qdd, force_N, f_hand_N, h=1e-5):
+def _newton_euler_sum(q, qd, qdd, force_N, f_hand_N, h=1e-5, data=DATA):
     """Per body with a joint: (force, moment) its joint exerts on it, in its frame, at its origin."""
+    DATA = data  # noqa: N806  (the model this sum is of)
+
     def at(t):
-        return _poses(q + qd * t + 0.5 * qdd * t * t)
+        return _poses(q + qd * t + 0.5 * qdd * t * t, data)
 
     def omega(t):  # angular velocity in the thorax, from R' R^T
         w = {}
@@ -73,7 +75,7 @@ def _newton_euler_sum(q, qd, qdd, force_N, f_hand_N, h=1e-5):
     for body in DATA.bodies:
         if not body.rotations:
             continue
-        sub = _subtree(body.name)
+        sub = _subtree(body.name, data)
         origin = p0[body.name][1]
         f_total, m_total = np.zeros(3), np.zeros(3)
         for b in DATA.bodies:
@@ -226,3 +228,49 @@ def test_the_arms_reactions_equal_opensim_joint_reaction_on_the_exported_model(t
         peak = max(peak, float(np.abs(theirs[:, cols]).max()))
     print(f"largest difference {worst:.3g} N or N m of a {peak:.4g} peak ({worst / peak:.2g})")
     assert peak > 100.0 and worst < 1e-6 * peak, (worst, peak)
+
+
+def test_a_native_models_joint_loads_use_its_own_max_stress(tmp_path):
+    """A model of our format from files whose max isometric stress is not the arm's (the tiny 2-DOF model at
+    62.78 N/cm^2): its rows' muscle forces are sigma x PCSA (its force file) and their joint loads the
+    Newton-Euler sum of those forces, not twice them."""
+    import json
+    from pathlib import Path
+
+    import pandas as pd
+
+    from bench.cli import main
+    from problems.arm.model_data import load_model_data
+    from problems.native_problem import NativeSource, native_problem
+    from problems.opensim.io import read_storage
+
+    here = Path(__file__).parent / "data"
+    raw = json.loads((here / "tiny2dof.json").read_text())
+    raw["max_isometric_stress_Ncm2"] = 62.78
+    (tmp_path / "strong.json").write_text(json.dumps(raw))
+    (tmp_path / "p.toml").write_text(f'[[problem]]\nname = "strong"\nmodel = "{tmp_path / "strong.json"}"\n'
+                                     f'motion = "{here / "tiny2dof_reach.mot"}"\n')
+    out = tmp_path / "run"
+    assert main(["run", "--problem-file", str(tmp_path / "p.toml"), "--solver", "qp_bounded", "--csv",
+                 "--out", str(out)]) == 0
+    row = pd.read_csv(out / "summary.csv").iloc[0]
+    assert row["status"] == "ok", row["message"]
+    frames = pd.read_csv(out / "frames.csv")
+    data = load_model_data(tmp_path / "strong.json")
+    assert data.max_stress_Ncm2 == 62.78
+    motion = native_problem("strong", NativeSource.make(str(tmp_path / "strong.json"),
+                                                        str(here / "tiny2dof_reach.mot"))).motion
+    _, names, t_force, force_N = read_storage(next((out / "sto").glob("*_force.sto")))
+    _, snames, _, stress = read_storage(next((out / "sto").glob("*_stress_Ncm2.sto")))
+    np.testing.assert_allclose(force_N, stress[:, [snames.index(n) for n in names]] * data.pcsa_cm2, rtol=1e-9)
+    joints = [f"{b.name}_joint" for b in data.bodies if b.rotations]
+    peak = float(row["joint_load_peak_N"])
+    assert peak > 1.0
+    for f in np.linspace(0, len(frames) - 1, 5).astype(int):
+        k = int(np.argmin(np.abs(motion.t_s - frames["t_s"][f])))
+        theirs = _newton_euler_sum(motion.q_rad[k], motion.qd_rad_s[k], motion.qdd_rad_s2[k], force_N[f],
+                                   motion.f_hand_N[k], data=data)
+        for joint in joints:
+            ours = frames.loc[f, [f"jr_{joint}_{c}_N" for c in ("fx", "fy", "fz")]
+                              + [f"jr_{joint}_{c}_Nm" for c in ("mx", "my", "mz")]].to_numpy(dtype=float)
+            np.testing.assert_allclose(ours, np.concatenate(theirs[joint]), rtol=0, atol=1e-5 * peak)

@@ -175,11 +175,15 @@ def test_the_compiled_updates_decide_as_a_fresh_factorisation_on_every_pass(z, s
     s = PinvSolver(Z=z).settings
     args = (A, b, ub, s.xi_Ncm2, s.Z, s.saturation, s.saturation_tol_Ncm2, s.max_iterations)
     updated, fresh = pinv_frames(*args), pinv_frames(*args, min_ratio=np.inf)
-    for x, y in zip(updated, fresh):
+    for x, y in zip(updated[:5], fresh[:5]):
         np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(updated[5][:, :2], fresh[5][:, :2])
     status, counts = updated[1], updated[5]
     assert (status == 0).sum() > frames // 3 and (status != 0).any()  # solved frames and singular ones
     assert (counts[:, 1] > 0).any()  # saturation too
+    if np.isfinite(z):  # the updates ran: fewer factorisations than passes (each pass one, factoring afresh)
+        assert counts[:, 2].sum() < 0.8 * fresh[5][:, 2].sum()
+        assert np.array_equal(fresh[5][:, 2], fresh[2] + 1)  # afresh: one a pass, and the final one
     ref = PinvSolver(backend="numpy", Z=z).solve_frames(A, b, lb, ub)
     both = (status == 0) & np.array([r is Status.SOLVED for r in ref.status])
     scale = np.maximum(1.0, np.abs(ref.sigma_Ncm2[both]).max(axis=1, keepdims=True))

@@ -626,10 +626,12 @@ def emg_agreement(ctx: Scoring) -> dict:
 PASSIVE_METHODS = ("moco_inverse", "opensim_cmc")
 
 
-def row_forces(ctx: Scoring, names: tuple[str, ...], force_per_unit_control: np.ndarray) -> np.ndarray | None:
+def row_forces(ctx: Scoring, names: tuple[str, ...], force_per_unit_control: np.ndarray,
+               sigma_max_Ncm2: float | None = None) -> np.ndarray | None:
     """The forces the row's actuators exert (F, k) in the order of ``names`` (N along a muscle's path: its
-    stress, with what it exerts whatever its activation (``extras['passive_Ncm2']``), times F_max / sigma_max;
-    N or N m for another actuator), or None when the row's actuators are not those names."""
+    stress, with what it exerts whatever its activation (``extras['passive_Ncm2']``), times F_max / sigma_max,
+    sigma_max the model's (None: the suite's); N or N m for another actuator), or None when the row's actuators
+    are not those names."""
     run = ctx.run
     m = run.n_muscles
     own = list(ctx.muscles[:m]) + list(run.faced.actuators)
@@ -642,8 +644,9 @@ def row_forces(ctx: Scoring, names: tuple[str, ...], force_per_unit_control: np.
         muscle = muscle + np.asarray(passive, dtype=float)
     where = {n: j for j, n in enumerate(names)}
     forces = np.empty((run.n_frames, len(names)))
+    sigma_max = sigma_max_Ncm2 or _sigma_max_Ncm2()
     for j, name in enumerate(own[:m]):
-        forces[:, where[name]] = muscle[:, j] * force_per_unit_control[where[name]] / _sigma_max_Ncm2()
+        forces[:, where[name]] = muscle[:, j] * force_per_unit_control[where[name]] / sigma_max
     if run.faced.actuators:
         for j, name in enumerate(run.faced.actuators):
             forces[:, where[name]] = run.actuator_force[:, j]
@@ -683,7 +686,7 @@ def joint_loads(ctx: Scoring) -> dict:
     except Exception as exc:  # OpenSim's own failure: a note, never the row lost
         return {"joint_loads_note": f"the reaction map could not be built ({type(exc).__name__}: "
                                     f"{str(exc).strip().splitlines()[-1][:200] if str(exc).strip() else ''})"}
-    forces = row_forces(ctx, rmap.actuators, rmap.force_per_unit_control)
+    forces = row_forces(ctx, rmap.actuators, rmap.force_per_unit_control, rmap.sigma_max_Ncm2)
     if forces is None:
         return {"joint_loads_note": "the row's muscles and actuators are not the model's ("
                                     f"{len(rmap.actuators)} in the model): no joint loads"}
@@ -701,7 +704,8 @@ def joint_loads(ctx: Scoring) -> dict:
         where = {n: j for j, n in enumerate(rmap.actuators)}
         for j, mu in enumerate(ctx.muscles[:run.n_muscles]):
             columns[f"passive_force_{mu}_N"] = (np.asarray(passive, dtype=float)[:, j]
-                                                * rmap.force_per_unit_control[where[mu]] / _sigma_max_Ncm2())
+                                                * rmap.force_per_unit_control[where[mu]]
+                                                / (rmap.sigma_max_Ncm2 or _sigma_max_Ncm2()))
     for i, (joint, body) in enumerate(zip(rmap.joints, rmap.bodies)):
         for c, comp in enumerate(("fx", "fy", "fz", "mx", "my", "mz")):
             columns[f"jr_{joint}_{comp}_{'N' if c < 3 else 'Nm'}"] = ctx.on_solved(reaction[:, i, c])

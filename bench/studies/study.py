@@ -579,7 +579,7 @@ def knee_trials(rows: pd.DataFrame, files: dict) -> pd.DataFrame:
         return "" if v is None else f"{float(v):g}"
 
     return rows.assign(
-        _trial=[Path((entry(p).get("contact") or {}).get("file", p)).name for p in rows["problem"]],
+        _trial=[str((entry(p).get("contact") or {}).get("file", p)) for p in rows["problem"]],
         _physiology=["on" if entry(p).get("physiology") else "off" for p in rows["problem"]],
         _floor=[floor(p) for p in rows["problem"]],
         _variant=[f"physiology {'on' if entry(p).get('physiology') else 'off'}"
@@ -653,10 +653,12 @@ def read_knee(out: Path, summary: pd.DataFrame) -> list[str]:
             lines += [f"![{problem}]({figure})", ""]
         lines += _joint_load_term(g_all)
     trials = knee_trials(rows, files)
-    for (trial, _), g in trials[trials["solver"] == "so_criterion"].groupby(["_trial", "_physiology"], sort=False):
+    for (trial_file, _), g in trials[trials["solver"] == "so_criterion"].groupby(["_trial", "_physiology"],
+                                                                                  sort=False):
+        trial = Path(trial_file).name
         on, zero = g[g["_floor"] != "0"], g[g["_floor"] == "0"]
         if len(on) and len(zero) and g["_physiology"].iloc[0] == "on":
-            lines += [f"The model's 0.01 activation floor ({trial}): SO's criterion solved exactly gives knee RMSE "
+            lines += [f"The model's own activation floor ({trial}): SO's criterion solved exactly gives knee RMSE "
                       f"{_fmt(on['contact_rmse_BW'].iloc[0])} BW with it and {_fmt(zero['contact_rmse_BW'].iloc[0])} "
                       f"BW without (peak {_fmt(on['contact_peak_BW'].iloc[0])} against "
                       f"{_fmt(zero['contact_peak_BW'].iloc[0])} BW).", ""]
@@ -667,8 +669,10 @@ def read_knee(out: Path, summary: pd.DataFrame) -> list[str]:
                   "| variant | criterion | n | RMSE (BW) | R² |", "|---|---|---|---|---|"]
         for (variant, crit), g in trials.groupby(["_variant", "criterion"], sort=False):
             rmse, r2 = g["contact_rmse_BW"].astype(float), g["contact_r2"].astype(float)
-            lines.append(f"| {variant} | {crit} | {g['_trial'].nunique()} | {_fmt(rmse.mean())} ± {_fmt(rmse.std())} "
-                         f"| {_fmt(r2.mean())} ± {_fmt(r2.std())} |")
+            sd = len(g) > 1  # one trial of this variant: no SD
+            lines.append(f"| {variant} | {crit} | {g['_trial'].nunique()} | {_fmt(rmse.mean())}"
+                         + (f" ± {_fmt(rmse.std())}" if sd else "") + f" | {_fmt(r2.mean())}"
+                         + (f" ± {_fmt(r2.std())}" if sd else "") + " |")
         lines.append("")
     else:
         lines += ["One trial: no mean ± SD over trials (add trials to the problem file: one [[problem]] each).", ""]

@@ -161,7 +161,8 @@ def _solve_one(A, b, ub, xi, z, saturation, sat_tol, max_iter, min_ratio, sigma,
         for j in range(m):
             if not np.isfinite(A[i, j]):
                 return INVALID_INPUT, 0, 0, 0
-    scale, fixed, weight, full, gram, inv, rhs, y, rinv, u, e = work
+    scale, fixed, weight, full, gram, inv, rhs, y, rinv, u, e, tally = work
+    tally[0] = 0  # factorisations of G in this frame
     for j in range(m):
         scale[j] = 1.0
         fixed[j] = False
@@ -179,6 +180,7 @@ def _solve_one(A, b, ub, xi, z, saturation, sat_tol, max_iter, min_ratio, sigma,
             rebuild = False
         if refactor:
             pivot_ratio = _factor(full, gram, rinv)
+            tally[0] += 1
             if pivot_ratio == 0.0:
                 return (INFEASIBLE if n_sat > 0 else RANK_DEFICIENT), it - 1, n_elim, n_sat  # solves completed
             _cholesky_solve(gram, rinv, rhs, y)
@@ -230,6 +232,7 @@ def _solve_one(A, b, ub, xi, z, saturation, sat_tol, max_iter, min_ratio, sigma,
             # Final answer from an exact Gram matrix and a fresh factorisation: the updates' rounding stays
             # out of it.
             _gram(A, scale, fixed, full, weight)
+            tally[0] += 1
             if _factor(full, gram, rinv) == 0.0:  # the exact Gram matrix is singular (very large Z): no answer
                 return (INFEASIBLE if n_sat > 0 else RANK_DEFICIENT), it, n_elim, n_sat
             _cholesky_solve(gram, rinv, rhs, y)
@@ -240,9 +243,10 @@ def _solve_one(A, b, ub, xi, z, saturation, sat_tol, max_iter, min_ratio, sigma,
 
 @njit(cache=True)
 def _workspace(n, m):
-    """scale, fixed, weight (m,); full, gram, inv (n, n); rhs, y, rinv, u, e (n,)."""
+    """scale, fixed, weight (m,); full, gram, inv (n, n); rhs, y, rinv, u, e (n,); tally (1,): factorisations."""
     return (np.ones(m), np.zeros(m, dtype=np.bool_), np.zeros(m), np.zeros((n, n)), np.empty((n, n)),
-            np.empty((n, n)), np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n))
+            np.empty((n, n)), np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n),
+            np.zeros(1, dtype=np.int64))
 
 
 @njit(cache=True)
@@ -256,6 +260,7 @@ def _range(A, b, ub, xi, z, saturation, sat_tol, max_iter, min_ratio, start, sto
         iterations[f] = it
         counts[f, 0] = ne
         counts[f, 1] = ns
+        counts[f, 2] = work[11][0]
         if st != SOLVED:
             sigma[f, :] = np.nan
 
@@ -283,8 +288,8 @@ def pinv_frames(A, b, ub, xi, z, saturation, sat_tol, max_iter, threads: int | N
                 min_ratio: float = SM_MIN_RATIO):
     """All frames: A (F, n, m), b (F, n), ub (F, m) -> sigma (F, m), status (F,), iterations
     (F,), eliminated (F, max_iter) and saturated (F, m) muscle indices in order (-1 padded),
-    and their counts (F, 2).  One thread for small batches, chunks in parallel for large ones
-    (:func:`solvers.kernels.dual_newton_compiled.run_batched`)."""
+    and their counts with the factorisations of ``A_s A_s^T`` made (F, 3).  One thread for small batches,
+    chunks in parallel for large ones (:func:`solvers.kernels.dual_newton_compiled.run_batched`)."""
     from solvers.kernels.dual_newton_compiled import run_batched
 
     frames, _, m = A.shape
@@ -296,7 +301,7 @@ def pinv_frames(A, b, ub, xi, z, saturation, sat_tol, max_iter, threads: int | N
     index = np.int16 if m < 2**15 else np.int64
     eliminated = np.full((frames, max_iter), -1, dtype=index)
     saturated = np.full((frames, m), -1, dtype=index)
-    counts = np.zeros((frames, 2), dtype=np.int64)
+    counts = np.zeros((frames, 3), dtype=np.int64)
     args = (A, b, ub, xi, z, saturation, sat_tol, max_iter, float(min_ratio), sigma, status, iterations, eliminated,
             saturated, counts)
     run_batched(_serial, _parallel, args, frames, threads)
