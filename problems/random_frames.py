@@ -79,17 +79,12 @@ def random_frames(n: int, m: int, frames: int, seed: int = 0, start: int = 0) ->
     return RandomFrames(A=np.ascontiguousarray(A), b=b, lb=np.zeros_like(ub), ub=ub, sigma_feasible_Ncm2=sigma)
 
 
-def gait_frames(n: int, m: int, frames: int, seed: int = 0, start: int = 0, pelvis: int = 3) -> RandomFrames:
-    """``frames`` frames of ``n`` joints and ``m`` variables: ``m - n`` muscles on joints ``pelvis..n-1``
-    and one unbounded actuator per joint (the last ``n`` columns), shaped like gait10dof18musc."""
-    muscles = m - n
-    pelvis = min(pelvis, n - 1)
-    if muscles < n - pelvis:
-        raise ValueError(f"need at least {n - pelvis} muscles for {n} joints ({pelvis} without muscles), got m={m}")
-    rng = np.random.default_rng(seed)
+def _body_chain(n: int, muscles: int, frames: int, seed: int, start: int, pelvis: int, rng):
+    """What the gait-like shapes share: the inner problem on the joints after the pelvis, the times, a mass
+    matrix heavy at the pelvis and light at the joints (F, n, n), the muscles' generalised forces on the whole
+    chain (F, n, muscles) and a median muscle column's norm in A."""
     inner = random_frames(n - pelvis, muscles, frames, seed=seed, start=start)
-    mass_seed = rng.uniform(0.5, 2.0, size=n)
-    mass = np.diag(np.geomspace(10.0, 0.005, n) * mass_seed)  # pelvis heavy, joints light
+    mass = np.diag(np.geomspace(10.0, 0.005, n) * rng.uniform(0.5, 2.0, size=n))  # pelvis heavy, joints light
     for i in range(n - 1):
         c = 0.2 * np.sqrt(mass[i, i] * mass[i + 1, i + 1]) * rng.uniform(-1, 1)
         mass[i, i + 1] = mass[i + 1, i] = c
@@ -100,6 +95,18 @@ def gait_frames(n: int, m: int, frames: int, seed: int = 0, start: int = 0, pelv
     torque = np.zeros((frames, n, muscles))
     torque[:, pelvis:, :] = np.einsum("ij,fjm->fim", inner_mass, inner.A)
     muscle_norm = float(np.median(np.linalg.norm(np.linalg.solve(M, torque)[0], axis=0)))
+    return inner, t, M, torque, muscle_norm
+
+
+def gait_frames(n: int, m: int, frames: int, seed: int = 0, start: int = 0, pelvis: int = 3) -> RandomFrames:
+    """``frames`` frames of ``n`` joints and ``m`` variables: ``m - n`` muscles on joints ``pelvis..n-1``
+    and one unbounded actuator per joint (the last ``n`` columns), shaped like gait10dof18musc."""
+    muscles = m - n
+    pelvis = min(pelvis, n - 1)
+    if muscles < n - pelvis:
+        raise ValueError(f"need at least {n - pelvis} muscles for {n} joints ({pelvis} without muscles), got m={m}")
+    rng = np.random.default_rng(seed)
+    inner, t, M, torque, muscle_norm = _body_chain(n, muscles, frames, seed, start, pelvis, rng)
     actuator = np.zeros((frames, n, n))
     optimal = np.exp(rng.uniform(np.log(1e-4), np.log(1e-1), size=n))  # column / a median muscle's
     for i in range(n):
@@ -130,17 +137,7 @@ def actuator_frames(n: int, m: int, frames: int, seed: int = 0, start: int = 0, 
     if muscles < n - pelvis:
         raise ValueError(f"need at least {n - pelvis} muscles for {n} joints and {pelvis} residuals, got m={m}")
     rng = np.random.default_rng(seed)
-    inner = random_frames(n - pelvis, muscles, frames, seed=seed, start=start)
-    mass = np.diag(np.geomspace(10.0, 0.005, n) * rng.uniform(0.5, 2.0, size=n))
-    for i in range(n - 1):
-        c = 0.2 * np.sqrt(mass[i, i] * mass[i + 1, i + 1]) * rng.uniform(-1, 1)
-        mass[i, i + 1] = mass[i + 1, i] = c
-    t = (start + np.arange(frames)) * 0.005
-    M = mass[None] * (1.0 + 0.03 * np.sin(t)[:, None, None])
-    inner_mass = np.diag(np.geomspace(0.1, 0.005, n - pelvis))
-    torque = np.zeros((frames, n, muscles))
-    torque[:, pelvis:, :] = np.einsum("ij,fjm->fim", inner_mass, inner.A)
-    muscle_norm = float(np.median(np.linalg.norm(np.linalg.solve(M, torque)[0], axis=0)))
+    inner, t, M, torque, muscle_norm = _body_chain(n, muscles, frames, seed, start, pelvis, rng)
     unit = np.linalg.norm(np.linalg.solve(M[0], np.eye(n)), axis=0)
     residual = np.zeros((frames, n, pelvis))
     for i in range(pelvis):

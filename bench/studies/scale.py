@@ -288,6 +288,17 @@ def scale(out: Path, plan: Plan = Plan(), include_slow: bool = True, verbose: bo
     return df
 
 
+def _ratio_table(heading: str, intro: str, ratios: pd.DataFrame) -> list[str]:
+    """summary.md's lines for one sweep's :func:`gait_ratios`: per size and method, time per frame, certified
+    share and ratio to DAQP."""
+    lines = [heading, "", intro, "", "| n | m | method | per frame (us) | certified | / DAQP |",
+             "|---|---|---|---|---|---|"]
+    for r in ratios.sort_values(["n", "m", "ratio_to_daqp"]).itertuples():
+        lines.append(f"| {r.n} | {r.m} | {r.method}[{r.backend}] | {1e6 * r.time_per_frame_s:.3g} | "
+                     f"{100 * r.certified_share:.0f} % | {r.ratio_to_daqp:.3g}x |")
+    return lines + [""]
+
+
 def _write_summary(out: Path, df: pd.DataFrame, sl: pd.DataFrame, wall_s: float, peak_mb: float) -> None:
     lines = ["# How each method's cost grows (`python -m bench scale`)", "",
              f"Whole run {wall_s:.0f} s; peak resident memory of the process {peak_mb:.0f} MB "
@@ -314,26 +325,16 @@ def _write_summary(out: Path, df: pd.DataFrame, sl: pd.DataFrame, wall_s: float,
     gr = gait_ratios(df)
     if len(gr):
         n0, m0 = GAIT_GOAL_SIZE
-        lines += ["## Gait-shaped frames (reserves, column scales spread over 1e4, lb != 0)", "",
-                  f"Time per frame, certificate included, and its ratio to DAQP's at the same size (goal for "
-                  f"qp_bounded[dual_newton]: <= {GAIT_GOAL_RATIO:g}x at n = {n0}, m = {m0}).", "",
-                  "| n | m | method | per frame (us) | certified | / DAQP |", "|---|---|---|---|---|---|"]
-        for r in gr.sort_values(["n", "m", "ratio_to_daqp"]).itertuples():
-            lines.append(f"| {r.n} | {r.m} | {r.method}[{r.backend}] | {1e6 * r.time_per_frame_s:.3g} | "
-                         f"{100 * r.certified_share:.0f} % | {r.ratio_to_daqp:.3g}x |")
-        lines.append("")
+        lines += _ratio_table("## Gait-shaped frames (reserves, column scales spread over 1e4, lb != 0)",
+                              f"Time per frame, certificate included, and its ratio to DAQP's at the same size (goal "
+                              f"for qp_bounded[dual_newton]: <= {GAIT_GOAL_RATIO:g}x at n = {n0}, m = {m0}).", gr)
     ar = gait_ratios(df, "actuators")
     if len(ar):
         n0, m0 = ACTUATOR_GOAL_SIZE
         goals = ", ".join(f"{k} <= {v:g}x" for k, v in ACTUATOR_GOALS.items())
-        lines += ["## Actuator-heavy frames (residuals and reserves, columns 1e2-1e4 apart, crossing zero)", "",
-                  f"Time per frame, certificate included, and its ratio to DAQP's p = 2 at the same size (goals at "
-                  f"n = {n0}, m = {m0}: {goals}).", "",
-                  "| n | m | method | per frame (us) | certified | / DAQP |", "|---|---|---|---|---|---|"]
-        for r in ar.sort_values(["n", "m", "ratio_to_daqp"]).itertuples():
-            lines.append(f"| {r.n} | {r.m} | {r.method}[{r.backend}] | {1e6 * r.time_per_frame_s:.3g} | "
-                         f"{100 * r.certified_share:.0f} % | {r.ratio_to_daqp:.3g}x |")
-        lines.append("")
+        lines += _ratio_table("## Actuator-heavy frames (residuals and reserves, columns 1e2-1e4 apart, crossing "
+                              "zero)", f"Time per frame, certificate included, and its ratio to DAQP's p = 2 at the "
+                              f"same size (goals at n = {n0}, m = {m0}: {goals}).", ar)
     stopped = df[df["status"] != "ok"]
     if len(stopped):
         lines += ["## Points not run or not fully certified", "", "| sweep | method | n | m | F | status | note |",
