@@ -123,6 +123,42 @@ def test_compiled_equals_vm_and_generic_ad(salute, short):
         assert np.abs(sols[d].sigma_Ncm2 - sols["compiled"].sigma_Ncm2).max() < 1e-6
 
 
+@pytest.mark.skipif(compiler() is None, reason="no C compiler: collocation runs its blocks in the VM")
+def test_every_p_shares_one_compiled_library_and_equals_the_vm(salute, short):
+    """p is an input of the compiled point functions: dc_p2 and dc_p3 load one library (one C
+    compile per model and dynamics, not one per criterion), and at p = 3 it gives the VM's answer."""
+    base = {"intervals": 8, "activation_dynamics": True}
+    two = solve_collocation(salute.model, short, CollocationSettings(p=2.0, **base))
+    three = solve_collocation(salute.model, short, CollocationSettings(p=3.0, **base))
+    vm = solve_collocation(salute.model, short, CollocationSettings(p=3.0, derivatives="vm", **base))
+    assert two.success and three.success and vm.success, (two.status, three.status, vm.status)
+    assert three.info["library"] == two.info["library"]
+    assert three.info["compile_s"] == 0.0
+    assert abs(three.cost - vm.cost) <= 1e-9 * vm.cost
+    assert np.abs(three.sigma_Ncm2 - vm.sigma_Ncm2).max() < 1e-6
+
+
+def test_the_point_effort_is_the_sum_of_abs_sigma_to_the_p(salute):
+    """effort = sum |sigma|^p for any p, p an input: sigma^2 for p = 2 on either sign."""
+    from solvers.trajectory.collocation import _point_functions
+
+    funcs, _ = _point_functions(salute.model, CollocationSettings(activation_dynamics=False, **VM))
+    point = funcs["colloc_point"]
+    n, m = salute.model.data.n_dof, salute.model.data.n_muscles
+    rng = np.random.default_rng(3)
+    sigma = rng.uniform(-5.0, 40.0, m)
+    w = np.concatenate([0.1 * rng.standard_normal(3 * n), sigma])
+    for p in (2.0, 3.0, 2.5):
+        out = point(w, np.zeros(3), np.zeros(n), p)
+        assert np.asarray(out[4]).ravel() == pytest.approx(sigma)
+        assert float(out[2]) == pytest.approx(np.sum(np.abs(sigma) ** p), rel=1e-12)
+
+
+def test_p_below_one_is_refused_naming_it():
+    with pytest.raises(ValueError, match="p must be >= 1"):
+        CollocationSettings(p=0.5)
+
+
 def test_failing_compiler_falls_back_to_the_vm(salute, short, tmp_path, monkeypatch):
     monkeypatch.setenv("REDUNDANCY_BENCH_CACHE", str(tmp_path))
     monkeypatch.setenv("CC", "false")  # a "compiler" that always fails

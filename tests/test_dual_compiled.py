@@ -169,3 +169,31 @@ def test_p2_exact_finish_on_gait_shaped_frames(n, m):
                                    np.concatenate([np.maximum(r.lb[k], -1e30), r.b[k]]), sense)
         assert flag == 1
         assert np.abs(x - sigma[k]).max() <= 1e-6 * max(1.0, np.abs(x).max())
+
+
+def test_every_kernel_function_is_compiled_for_one_signature_only():
+    """The precompile reaches the kernels every way the cases do; numba compiles a function once per
+    call site's argument types, and a constant passed from another kernel (``True``, ``100``) is a
+    literal type of its own: each was a whole extra compile of the frame kernel (88 s on a fresh
+    machine against 55 s with variables passed).  Each compiled function has one signature, none literal."""
+    import numba
+
+    import solvers.kernels.dual_newton_compiled as dual
+    import solvers.kernels.primal_newton as primal
+    from solvers.kernels.precompile import _every_entry
+
+    _every_entry()
+    primal.primal_newton(*[x[:3] for x in _warm_frames()], p=3.0)
+    for module in (dual, primal):
+        for name in dir(module):
+            fn = getattr(module, name)
+            if isinstance(fn, numba.core.registry.CPUDispatcher) and fn.__module__ == module.__name__:
+                sigs = [str(s) for s in fn.signatures]
+                assert len(sigs) <= 1, f"{module.__name__}.{name} compiled {len(sigs)} times: {sigs}"
+                assert not any("Literal" in s for s in sigs), f"{module.__name__}.{name}: {sigs}"
+
+
+def _warm_frames():
+    from solvers.kernels.dual_newton import warm_frames
+
+    return warm_frames(5, 30)

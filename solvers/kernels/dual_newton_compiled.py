@@ -462,7 +462,7 @@ def _chunk(A, b, lb, ub, p, tol_rel, max_iterations, warm, start, stop, sigma, l
                 for i in range(n):
                     lam[f, i] = r[i]
                 it, ok = _frame(A[f], b[f], lb[f], ub[f], p, tol_rel, max_iterations, lam[f], z, sigma[f], slope,
-                                grad, H, step, trial, ones, True, free, M, head, vtv, r, w, wt, u, x, prev, skip)
+                                grad, H, step, trial, ones, use, free, M, head, vtv, r, w, wt, u, x, prev, skip)
                 if ok:
                     iters[f] = it
                     conv[f] = True
@@ -475,7 +475,7 @@ def _chunk(A, b, lb, ub, p, tol_rel, max_iterations, warm, start, stop, sigma, l
                         grad, H, step, trial, ones, use, free, M, head, vtv, r, w, wt, u, x, prev, skip)
         if use and not ok:  # the warm start led astray (rare, p != 2): the numpy path's start
             it2, ok = _frame(A[f], b[f], lb[f], ub[f], p, tol_rel, max_iterations, lam[f], z, sigma[f], slope,
-                             grad, H, step, trial, ones, False, free, M, head, vtv, r, w, wt, u, x, prev, skip)
+                             grad, H, step, trial, ones, not use, free, M, head, vtv, r, w, wt, u, x, prev, skip)
             it += it2
         iters[f] = it
         conv[f] = ok

@@ -345,6 +345,8 @@ def _serial(A, b, lb, ub, p, tol_rel, max_iterations, warm, x, iters, conv):
     xs = np.empty(m)
     prev = np.empty(m)
     skip = np.zeros(1, dtype=np.int64)
+    two, dual_iterations, cold = np.float64(2.0), np.int64(100), frames < 0
+    warm_iterations = np.int64(WARM_ITERATIONS)
     for f in range(frames):
         it = 0
         ok = False
@@ -356,11 +358,14 @@ def _serial(A, b, lb, ub, p, tol_rel, max_iterations, warm, x, iters, conv):
                     x[f, j] = ub[f, j]
                 else:
                     x[f, j] = min(max(x[f - 1, j], lb[f, j]), ub[f, j])
-            it, ok = _frame(A[f], b[f], lb[f], ub[f], p, tol_rel, WARM_ITERATIONS, x[f], at, g, h, dinv, free, M,
+            it, ok = _frame(A[f], b[f], lb[f], ub[f], p, tol_rel, warm_iterations, x[f], at, g, h, dinv, free, M,
                             head, vtv, y, r, wv, nu, e, d, trial)
         if not ok:
-            it2, ok2 = _dual_frame(A[f], b[f], lb[f], ub[f], 2.0, tol_rel, 100, lam, z, x[f], slope, grad, H, step,
-                                   trial_n, ones, False, free, M, head, vtv, r, wv, wt, u, xs, prev, skip)
+            # (the p = 2 start: arguments as variables, so numba compiles the dual's frame once for
+            # every caller rather than once more for these constants' literal types)
+            it2, ok2 = _dual_frame(A[f], b[f], lb[f], ub[f], two, tol_rel, dual_iterations, lam, z, x[f], slope,
+                                   grad, H, step, trial_n, ones, cold, free, M, head, vtv, r, wv, wt, u, xs, prev,
+                                   skip)
             it += it2
             if ok2:
                 for j in range(m):

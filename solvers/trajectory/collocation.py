@@ -109,7 +109,9 @@ INTERVALS_WHY = (f"~{MB_PER_INTERVAL:g} MB of memory an interval; {MAX_INTERVALS
 
 @dataclass(frozen=True)
 class CollocationSettings:
-    p: float = 2.0
+    # the criterion's exponent, >= 1 (an input of the compiled point functions, so that every p
+    # shares one compiled library: one C compile per model and dynamics, not one per criterion)
+    p: float = field(default=2.0, metadata=within(1.0, why="sum |sigma|^p is convex from p = 1"))
     scheme: str = "trapezoidal"
     intervals: int = field(default=100, metadata=within(1, MAX_INTERVALS, why=INTERVALS_WHY))
     # "weighted": w |q - q_d|^2 in the cost; "hard": q = q_d at the nodes; "prescribed": q, qd
@@ -140,6 +142,8 @@ class CollocationSettings:
             raise ValueError(f"intervals must be >= 1, got {self.intervals}")
         if self.max_iter < 1:
             raise ValueError(f"max_iter must be >= 1, got {self.max_iter}")
+        if not self.p >= 1.0:
+            raise ValueError(f"p must be >= 1 (sum |sigma|^p is convex from there), got {self.p!r}")
         for name in ("tol", "tracking_weight", "tau_activation_s", "tau_deactivation_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
@@ -199,7 +203,9 @@ def _point_functions_sx(model: ArmModel, settings: CollocationSettings) -> list[
     the ones that contain the arm's geometry: the dynamics residual and, without activation
     dynamics, ``u - ub(q, qd) <= 0``.  Its ``rates`` are the state derivatives the defects
     use, ``[qd; qdd (; da/dt)]``, so that every defect is linear in ``w`` and ``rates``.
-    ``effort = sum sigma^p``, ``track = |q - q_d|^2``.  The point's Lagrangian
+    ``effort = sum |sigma|^p`` with ``p`` an input (the same function for every criterion; for
+    p = 2 it is sum sigma^2 everywhere, and sigma >= 0 inside the bounds), ``track = |q - q_d|^2``.
+    The point's Lagrangian
     ``s effort + s_q track + lam . c + mu . rates`` has its Hessian formed here, once: the
     NLP-wide derivatives are then a block-diagonal assembly of these blocks.
     """
@@ -221,19 +227,20 @@ def _point_functions_sx(model: ArmModel, settings: CollocationSettings) -> list[
     f_hand, q_des = ca.SX.sym("f_hand_N", 3), ca.SX.sym("q_desired_rad", n)
     residual = model.dynamics_residual(q, qd, qdd, sigma, f_hand)
     local = residual if act else ca.vertcat(residual, u - ub)
-    p = settings.p
-    effort = ca.sum1(sigma ** p) if float(p).is_integer() else ca.sum1(ca.fmax(sigma, 0) ** p)
+    p = ca.SX.sym("p")
+    effort = ca.sum1(ca.fabs(sigma) ** p)
     track = ca.sumsqr(q - q_des)
     s, s_q = ca.SX.sym("s"), ca.SX.sym("s_q")
     lam, mu = ca.SX.sym("lam", local.numel()), ca.SX.sym("mu", rates.numel())
     lagrangian = s * effort + s_q * track + ca.dot(lam, local) + ca.dot(mu, rates)
     hess = ca.triu(ca.hessian(lagrangian, w)[0])
     return [
-        ca.Function(_POINT_NAMES[0], [w, f_hand, q_des], [local, rates, effort, track, sigma, ub],
-                    ["w", "f_hand_N", "q_desired_rad"], ["local", "rates", "effort", "track", "sigma_Ncm2", "ub_Ncm2"]),
-        ca.Function(_POINT_NAMES[1], [w, q_des], [ca.gradient(effort, w), ca.gradient(track, w)]),
+        ca.Function(_POINT_NAMES[0], [w, f_hand, q_des, p], [local, rates, effort, track, sigma, ub],
+                    ["w", "f_hand_N", "q_desired_rad", "p"],
+                    ["local", "rates", "effort", "track", "sigma_Ncm2", "ub_Ncm2"]),
+        ca.Function(_POINT_NAMES[1], [w, q_des, p], [ca.gradient(effort, w), ca.gradient(track, w)]),
         ca.Function(_POINT_NAMES[2], [w, f_hand], [ca.jacobian(local, w), ca.jacobian(rates, w)]),
-        ca.Function(_POINT_NAMES[3], [w, f_hand, s, s_q, lam, mu], [hess]),
+        ca.Function(_POINT_NAMES[3], [w, f_hand, s, s_q, lam, mu, p], [hess]),
     ]
 
 
@@ -243,7 +250,7 @@ _POINT_CACHE: dict[tuple, tuple[dict[str, ca.Function], dict]] = {}
 def _point_functions(model: ArmModel, settings: CollocationSettings) -> tuple[dict[str, ca.Function], dict]:
     """The per-point functions by name, compiled (cached on disk) or in the VM, and a note
     of which ones ran and what compiling cost."""
-    shape = (float(settings.p), settings.activation_dynamics, settings.tau_activation_s, settings.tau_deactivation_s)
+    shape = (settings.activation_dynamics, settings.tau_activation_s, settings.tau_deactivation_s)  # not p: an input
     # by the model's content (an object's id can be reused by another model once it is freed)
     key = (hashlib.sha1(pickle.dumps(model.data, protocol=4)).hexdigest(), shape, settings.derivatives)
     if key in _POINT_CACHE:
@@ -318,6 +325,7 @@ class Transcription:
     f_hand_N: np.ndarray
     tracking_weight: float
     point: ca.Function
+    p: float  # the criterion's exponent, the point function's last input
     d_w: ca.DM
     d_r: ca.DM
     info: dict
@@ -328,7 +336,8 @@ class Transcription:
         and the defects (flat)."""
         w = np.asarray(x, dtype=float).reshape(self.points, -1).T
         names = ("local", "rates", "effort", "track", "sigma_Ncm2", "ub_Ncm2")
-        vals = self.point.map(self.points)(w, ca.DM(self.f_hand_N.T), ca.DM(self.q_desired_rad.T))
+        vals = self.point.map(self.points)(w, ca.DM(self.f_hand_N.T), ca.DM(self.q_desired_rad.T),
+                                            ca.DM.ones(1, self.points) * self.p)
         out = {name: np.asarray(v) for name, v in zip(names, vals)}
         out["defects"] = np.asarray(ca.mtimes(self.d_w, ca.DM(x)) + ca.mtimes(
             self.d_r, ca.DM(out["rates"].ravel(order="F")))).ravel()
@@ -369,13 +378,14 @@ def transcribe(model: ArmModel, motion: Motion, settings: CollocationSettings) -
     lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", nc * k + d_w.size1())
     w_mx = ca.reshape(x, nw, k)
     f_hand_dm, q_des_dm, weights_row = ca.DM(f_hand.T), ca.DM(q_des.T), ca.DM(weights).T
-    local, rates, effort, track, _, _ = point.map(k, *par)(w_mx, f_hand_dm, q_des_dm)
+    p_row = ca.DM.ones(1, k) * float(settings.p)  # the criterion's exponent at every point
+    local, rates, effort, track, _, _ = point.map(k, *par)(w_mx, f_hand_dm, q_des_dm, p_row)
     f_expr = (effort + tracking_weight * track) @ weights_row.T
     g_expr = ca.vertcat(ca.vec(local), ca.mtimes(d_w, x) + ca.mtimes(d_r, ca.vec(rates)))
     nlp = {"x": x, "f": f_expr, "g": g_expr}
     custom = {}
     if settings.derivatives != "casadi":
-        grad_effort, grad_track = point_grad.map(k, *par)(w_mx, q_des_dm)
+        grad_effort, grad_track = point_grad.map(k, *par)(w_mx, q_des_dm, p_row)
         grad = ca.vec((grad_effort + tracking_weight * grad_track) * ca.repmat(weights_row, nw, 1))
         jac_local, jac_rates = point_jac.map(k, *par)(w_mx, f_hand_dm)
         jac_local = ca.sparsity_cast(jac_local, _block_diagonal(point_jac.sparsity_out(0), k))
@@ -384,7 +394,7 @@ def transcribe(model: ArmModel, motion: Motion, settings: CollocationSettings) -
         mu = ca.reshape(ca.mtimes(d_r.T, lam_g[nc * k:]), nr, k)
         s_row = lam_f * weights_row
         hess_blocks = point_hess.map(k, *par)(w_mx, f_hand_dm, s_row, tracking_weight * s_row,
-                                              ca.reshape(lam_g[: nc * k], nc, k), mu)
+                                              ca.reshape(lam_g[: nc * k], nc, k), mu, p_row)
         hess = ca.sparsity_cast(hess_blocks, _block_diagonal(point_hess.sparsity_out(0), k))
         custom = {
             "grad_f": ca.Function("nlp_grad_f", [x, p_nlp], [f_expr, grad], ["x", "p"], ["f", "grad_f_x"]),
@@ -426,7 +436,8 @@ def transcribe(model: ArmModel, motion: Motion, settings: CollocationSettings) -
     w0 = np.vstack([q_des.T, qd_des.T, qdd_des.T] + ([act0.T, act0.T] if act else [sig0.T]))
     w0 = np.clip(w0, lbw, ubw)
     return Transcription(nlp, custom, lbw.ravel(order="F"), ubw.ravel(order="F"), lbg, ubg, w0.ravel(order="F"),
-                         k, rows, t_pts, nodes, weights, q_des, f_hand, tracking_weight, point, d_w, d_r,
+                         k, rows, t_pts, nodes, weights, q_des, f_hand, tracking_weight, point, float(settings.p),
+                         d_w, d_r,
                          deriv_info, kept)
 
 
