@@ -202,6 +202,10 @@ class BaseMethod:
     modes: tuple[str, ...] = ()
     frame_modes: tuple[str, ...] = ()
     settings_sections: tuple[str, ...] = ()  # sections of the settings this method reads
+    #: its case is one single-threaded program whose time is its own (OpenSim's SO and CMC, our collocation's
+    #: IPOPT): on a machine with two CPUs the harness runs such cases in a lane beside ours
+    #: (bench.harness.run.lanes), not one at a time with the per-frame methods
+    runs_beside = False
 
     @property
     def file_modes(self) -> tuple[str, ...]:

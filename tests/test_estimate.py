@@ -149,7 +149,13 @@ def test_with_two_lanes_our_cases_take_at_least_their_own_time():
     guess.tools = {TWO[0]}
     assert guess.total_s == 30.0
     guess.tools = {ONE[0]}  # a long tool case: the two share the time
-    assert guess.total_s == 20.0 and "OpenSim's tools beside ours" in guess.describe()
+    assert guess.total_s == 20.0 and "1 of them in a lane beside ours" in guess.describe()
+    # compiles run in our lane while the other lane's first case runs: 30 s of them beside its 30 s
+    assert guess.with_compiles_s(30.0) == 40.0  # our 10 s after them, the other lane's 30 s done by then
+    guess.tools = {TWO[0]}
+    assert guess.with_compiles_s(30.0) == 60.0  # our 30 s after the compiles
+    guess.tools = None
+    assert guess.with_compiles_s(30.0) == 70.0  # one lane: all in a row
 
 
 def test_the_newest_entry_of_a_case_wins_whatever_its_settings():

@@ -1,5 +1,5 @@
 """Two lanes (bench.harness.run): our cases one at a time, the external tools' cases (methods that declare
-``external_tool``, OpenSim's) beside them in a worker of their own; every case's row kept, each once."""
+``runs_beside``: OpenSim's tools, our collocation) beside them in a worker of their own; every case's row kept, each once."""
 
 import json
 import os
@@ -26,7 +26,7 @@ class SlowTool(BaseMethod):
     """An external program's stand-in: it waits (a process of its own), then answers as the exact QP does."""
 
     name, description, backends, modes = "slow_tool", "waits, then the exact QP", {"default": "waits"}, ("open_loop",)
-    external_tool = True
+    runs_beside = True
 
     def run(self, problem, backend, mode, settings, workdir):
         start = time.time()
@@ -83,3 +83,29 @@ def test_one_lane_runs_one_case_at_a_time(tmp_path, slow_tool, monkeypatch):
     monkeypatch.setenv("SLOW_TOOL_LOG", str(tmp_path))
     run_cases(CASES[:2], tmp_path / "o", default_settings(), resume=False, write_stresses=False, progress=False)
     assert (pd.read_csv(tmp_path / "o" / "summary.csv")["timing"] == "exclusive").all()
+
+
+@two_cpus
+def test_the_compiles_run_in_our_lane_while_the_other_lanes_first_case_runs(tmp_path, slow_tool, monkeypatch):
+    """On a fresh machine the numba compiles take a minute; with two lanes they run in ours, beside the other
+    lane's first case (which needs them only when it is scored), not before every case."""
+    import time
+
+    import bench.harness.run as run
+
+    monkeypatch.setenv("SLOW_TOOL_LOG", str(tmp_path))
+    spans = {}
+
+    def compiling(needed, progress, log=None):
+        spans["compile"] = [time.time()]
+        time.sleep(3.0)
+        spans["compile"].append(time.time())
+        return {"a kernel": 3.0}
+
+    monkeypatch.setattr(run, "_compile_first", compiling)
+    run_cases(CASES, tmp_path / "o", default_settings(), resume=False, write_stresses=False, progress=False)
+    waits = [json.loads((tmp_path / f"{p}.json").read_text()) for p in ("salute", "salute_loaded", "salute_load_step")]
+    first_start = min(w[0] for w in waits)
+    assert first_start < spans["compile"][1], (spans, waits)  # a tool's case ran while the compiles did
+    manifest = json.loads((tmp_path / "o" / "manifest.json").read_text())
+    assert manifest["compile_s"] == {"a kernel": 3.0}

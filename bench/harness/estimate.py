@@ -104,7 +104,7 @@ class Estimate:
     source: dict[str, str]
     machine: str = ""
     lanes: int = 1  # cases run at a time, any case on any (a Dask engine's workers)
-    tools: set | None = None  # two lanes: these cases (external tools') beside the others, which run one at a time
+    tools: set | None = None  # two lanes: these cases (methods that run beside ours) beside the others, one at a time
     done_s: float = 0.0  # finished cases' estimates
     took_s: float = 0.0  # and what they took
     left: dict[str, float] = field(default_factory=dict)
@@ -112,14 +112,19 @@ class Estimate:
     def __post_init__(self):
         self.left = dict(self.seconds)
 
-    def _span(self, seconds: dict[str, float]) -> float:
-        """The wall time of these cases: shared among the lanes; with two lanes (ours one at a time, the tools'
-        beside them, ours taking the tools' once done) at least our cases' own time."""
+    def _span(self, seconds: dict[str, float], ours_first_s: float = 0.0) -> float:
+        """The wall time of these cases: shared among the lanes; with two lanes (ours one at a time, the other
+        lane's beside them, ours taking the other's once done) at least our cases' own time.
+        ``ours_first_s``: work our lane does before its cases (the compiles), beside the other lane's."""
         total = float(sum(seconds.values()))
         if self.tools is not None:
             ours = sum(v for k, v in seconds.items() if k not in self.tools)
-            return max(ours, total / 2)
-        return total / max(self.lanes, 1)
+            return max(ours + ours_first_s, (total + ours_first_s) / 2)
+        return total / max(self.lanes, 1) + ours_first_s
+
+    def with_compiles_s(self, compile_s: float) -> float:
+        """The estimated wall time with ``compile_s`` of compiles first (in our lane, with two lanes)."""
+        return self._span(self.seconds, compile_s)
 
     @property
     def total_s(self) -> float:
@@ -147,9 +152,9 @@ class Estimate:
         if counts["method"]:
             parts.append(f"{counts['method']} from their method's other cases")
         extra = f", compiles {duration(compile_s)}" if compile_s > 0 else ""
-        lanes = (", OpenSim's tools beside ours" if self.tools is not None
+        lanes = (f", {len(self.tools)} of them in a lane beside ours" if self.tools is not None
                  else f", {self.lanes} at a time" if self.lanes > 1 else "")
-        return (f"estimate: {duration(self.total_s + compile_s)} for {len(self.seconds)} cases{lanes}{extra} "
+        return (f"estimate: {duration(self.with_compiles_s(compile_s))} for {len(self.seconds)} cases{lanes}{extra} "
                 f"({'; '.join(parts)})")
 
 

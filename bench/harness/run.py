@@ -102,13 +102,16 @@ def _run_locked(cases, out: Path, settings: Settings, resume, write_stresses, pr
         man["engine"] = ("two lanes: our cases one at a time, OpenSim's tools beside them on the other CPU "
                          "(REDUNDANCY_BENCH_LANES=1: one case at a time)")
         if guess is not None:
-            guess.tools = {c.id for c, _ in pending if external_tool(c)}
+            guess.tools = {c.id for c, _ in pending if runs_beside(c)}
     if guess is not None:
         compiles_s = estimate.compile_estimate(needed, [c.id for c, _ in pending])
-        man["estimate_s"] = round(guess.total_s + compiles_s, 1)  # kept: the estimate against what it took
+        man["estimate_s"] = round(guess.with_compiles_s(compiles_s), 1)  # kept: the estimate against what it took
         if progress:
             print(guess.describe(compiles_s), file=sys.stderr, flush=True)
-    man["compile_s"] = _compile_first(needed, progress)
+    two = engine is None and lanes(pending, in_process) == 2
+    man["compile_s"] = {}
+    if not two:
+        man["compile_s"] = _compile_first(needed, progress)
     timed: dict[str, dict] = {}
 
     def learn(case, row, wall_s) -> None:
@@ -131,11 +134,13 @@ def _run_locked(cases, out: Path, settings: Settings, resume, write_stresses, pr
                 learn(case, outcome.row, wall_s)
                 bar.set_postfix_str(running(case) + " done", refresh=False)  # in parallel: the last to finish
                 bar.update(1)
-        elif engine is None and lanes(pending, in_process) == 2:
+        elif two:  # the compiles in our lane, while the other lane's first case runs beside them
             _two_lanes(pending, settings, out, write_stresses, dofs, muscles, bar, running,
                        lambda case, fingerprint, outcome, wall_s: (keep(case, fingerprint, outcome, wall_s),
                                                                     learn(case, outcome.row, wall_s)),
-                       cost=(lambda case: guess.seconds.get(case.id, 0.0)) if guess is not None else None)
+                       cost=(lambda case: guess.seconds.get(case.id, 0.0)) if guess is not None else None,
+                       first=lambda: man["compile_s"].update(_compile_first(
+                           needed, progress, log=lambda line: bar.write(line, file=sys.stderr))))
         else:
             problems: dict = {}
             with CaseRunner(log=lambda line: bar.write(line, file=sys.stderr)) as runner:
@@ -211,19 +216,20 @@ def emg_table(summary: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def external_tool(case) -> bool:
-    """Whether a case's method runs an external program of its own (OpenSim's SO, CMC, Moco: the method
-    says so, ``external_tool``); an unknown method does not."""
+def runs_beside(case) -> bool:
+    """Whether a case's method runs beside ours in a lane of its own: its case is one single-threaded
+    program whose time is its own (OpenSim's SO and CMC, our collocation's IPOPT: the method says so,
+    ``runs_beside``); an unknown method does not."""
     from solvers.registry import get_method
 
     try:
-        return bool(getattr(get_method(case.solver), "external_tool", False))
+        return bool(getattr(get_method(case.solver), "runs_beside", False))
     except Exception:  # an unknown method: its row says so
         return False
 
 
 def lanes(pending, in_process: bool) -> int:
-    """2 where this machine has two CPUs or more, cases of external tools and others are both pending, and
+    """2 where this machine has two CPUs or more, cases that run beside ours and others are both pending, and
     the cases run in worker processes (``REDUNDANCY_BENCH_LANES=1``: one case at a time); else 1."""
     import os
 
@@ -233,7 +239,7 @@ def lanes(pending, in_process: bool) -> int:
     cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     if in_process or cpus < 2 or wanted == 1:
         return 1
-    tools = sum(external_tool(case) for case, _ in pending)
+    tools = sum(runs_beside(case) for case, _ in pending)
     return 2 if 0 < tools < len(pending) else 1
 
 
@@ -243,21 +249,25 @@ TWO_LANES = "two_lanes"
 
 
 def _two_lanes(pending, settings, out: Path, write_stresses: bool, dofs, muscles, bar, running, done,
-               cost=None) -> None:
-    """Two lanes, each with a worker process of its own: our cases one at a time in this thread, the external
-    tools' cases (OpenSim's SO and CMC, single-threaded programs whose time is their own; MocoInverse, which
-    takes every CPU, declares itself not one and runs in our lane) in another, on the other CPU; when ours
-    are done this lane takes the tools' cases from the end of theirs.  So one case of ours runs at a time,
-    beside at most one external program (measured: the exact QP's solve time on the salute, 1.41-1.51 ms
-    beside CMC against 1.57-1.65 ms alone).  ``done(case, fingerprint, outcome, wall_s)`` is
-    called under a lock (the store has one writer at a time); an interruption stops both lanes, and a case
-    cut short is not kept.  ``cost(case)``: its estimated time; the tools' longest go first (and the shortest
-    are left for this lane to take), so the lanes end together."""
+               cost=None, first=None) -> None:
+    """Two lanes, each with a worker process of its own: our cases one at a time in this thread, the cases
+    of methods that run beside them (``runs_beside``: OpenSim's SO and CMC and our collocation, each one
+    single-threaded program whose time is its own; MocoInverse, which takes every CPU, does not, and runs
+    in our lane) in another, on the other CPU; when ours are done this lane takes the other lane's cases
+    from the end of its queue.  So one per-frame case of ours runs at a time, beside at most one such
+    program (measured: the exact QP's solve time on the salute, 1.41-1.51 ms beside CMC against
+    1.57-1.65 ms alone).  ``first()``, if given, runs in this lane before its cases, once the other lane
+    has started (the numba compiles: the other lane's cases do not need them until they are scored, and
+    numba's compiler lock makes a scoring that comes first wait for them).
+    ``done(case, fingerprint, outcome, wall_s)`` is called under a lock (the store has one writer at a
+    time); an interruption stops both lanes, and a case cut short is not kept.  ``cost(case)``: its
+    estimated time; the other lane's longest go first (and the shortest are left for this lane to take),
+    so the lanes end together."""
     import threading
     from collections import deque
 
-    ours = deque(p for p in pending if not external_tool(p[0]))
-    tools = [p for p in pending if external_tool(p[0])]
+    ours = deque(p for p in pending if not runs_beside(p[0]))
+    tools = [p for p in pending if runs_beside(p[0])]
     if cost is not None:
         tools.sort(key=lambda p: -cost(p[0]))
     tools = deque(tools)
@@ -306,6 +316,8 @@ def _two_lanes(pending, settings, out: Path, write_stresses: bool, dofs, muscles
     thread.start()
     interrupted = True
     try:
+        if first is not None:
+            first()
         lane("ours")
         thread.join()
         interrupted = False
@@ -326,16 +338,16 @@ def _kernels_needed(cases) -> tuple[str, ...]:
     return tuple(needed)
 
 
-def _compile_first(needed: tuple[str, ...], progress: bool) -> dict[str, float]:
-    """On a new machine, compile the numba kernels here, announced and timed, before any case
-    (and its progress bar's estimate) starts; the case processes then load them from the cache.
-    Returns each compile's time (s)."""
+def _compile_first(needed: tuple[str, ...], progress: bool, log=None) -> dict[str, float]:
+    """On a new machine, compile the numba kernels here, announced and timed, before any case of our
+    lane starts; the case processes then load them from the cache.  Returns each compile's time (s).
+    ``log``: where the announcements go (above a running progress bar); standard error by default."""
     from solvers.kernels.precompile import compile_kernels
 
     def say(msg: str) -> None:  # always: a minute's compile is announced, progress bar or not
         print(msg, file=sys.stderr, flush=True)
 
-    return compile_kernels(needed, log=say)
+    return compile_kernels(needed, log=log or say)
 
 
 def _bar(total: int, progress: bool):

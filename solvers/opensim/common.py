@@ -63,7 +63,7 @@ class OpenSimMethod(BaseMethod):
     settings_sections = ("opensim",)
     #: its work is an external program's (OpenSim's tool, single-threaded, in a process of its own): the harness
     #: runs such cases in a lane beside ours (bench.harness.run.lanes)
-    external_tool = True
+    runs_beside = True
 
     def skip(self, problem, backend: str, mode: str) -> str | None:
         if not opensim_tool.available():

@@ -31,7 +31,7 @@ class MocoInverse(OpenSimMethod):
     file_modes = ("trajectory",)  # runs on problems from OpenSim files too
     extra_columns = IPOPT_COLUMNS
     #: Moco's CasADi solver takes every CPU: it runs in our lane, one case at a time, not beside our cases
-    external_tool = False
+    runs_beside = False
 
     def time_limit_s(self, settings) -> float | None:
         return float(settings.opensim.moco_time_limit_s)  # Moco's own (minutes on a gait model)

@@ -15,6 +15,9 @@ from solvers.method import IPOPT_COLUMNS, Answer, BaseMethod, Run
 class CollocationMethod(BaseMethod):
     modes = ("trajectory",)
     settings_sections = ("collocation",)
+    #: IPOPT with sequential MUMPS and one BLAS thread (problems/__init__.py): one single-threaded program a
+    #: case, whose solve time is its own; the harness runs it beside the per-frame methods' cases
+    runs_beside = True
     extra_columns = {**IPOPT_COLUMNS,
                      "replay_drift_deg_max": "largest angle drift when the stresses are replayed forward (deg)",
                      "replay_time_to_1deg_s": "time until the forward replay drifts 1 deg (s)",
