@@ -1,5 +1,5 @@
-"""Two lanes (bench.harness.run): our cases one at a time, the external tools' cases (methods that declare
-``runs_beside``: OpenSim's tools, our collocation) beside them in a worker of their own; every case's row kept, each once."""
+"""Two lanes (bench.harness.run): our cases one at a time, the cases of methods that declare ``runs_beside``
+(OpenSim's tools, our collocation) beside them in a worker of their own; every case's row kept, each once."""
 
 import json
 import os
