@@ -345,9 +345,10 @@ def cmd_perf(args) -> int:
     if args.problem_file:
         from bench.studies.perf import exact_on_files
 
-        return exact_on_files(args.problem_file, args.problem, repeats=args.repeats, backends=args.backends)
+        return exact_on_files(args.problem_file, args.problem, repeats=args.repeats, backends=args.backends,
+                              record=args.record)
 
-    status = perf(args.repeats, args.collocation, busy=args.busy)
+    status = perf(args.repeats, args.collocation, busy=args.busy, record=args.record)
     if args.backends:
         print()
         print_backend_table(backend_table())
@@ -620,6 +621,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "and at 1e-8; exit 1 where a goal is missed (bench.studies.perf.EXACT_P2_GOAL, ...)")
     pf.add_argument("--problem", action="append",
                     help="with --frame-build or --problem-file: this problem of the file alone")
+    pf.add_argument("--record", metavar="FILE.json",
+                    help="also write the measurements, the machine and the date to FILE.json (the default mode "
+                         "and --problem-file; results/perf/ holds the records docs/performance.md quotes)")
     pf.set_defaults(func=cmd_perf)
     sw = sub.add_parser("sweep", help="a grid of cases from a spec file, on Dask (see bench/studies/sweep.py)")
     sw.add_argument("spec", help="a .toml spec, or the name of a study in bench/studies/")

@@ -181,6 +181,70 @@ def knee_table(r: Records) -> str:
     return "\n".join(lines) + "\n"
 
 
+PERF = ROOT / "results" / "perf"
+
+
+def _perf_value(row: dict) -> str:
+    v, unit = row.get("value"), row.get("unit", "s")
+    if v is None:
+        return "—"
+    if unit == "x":
+        return f"{v:.3g}×"
+    return f"{v * 1e6:.1f} µs" if v < 1e-3 else f"{v * 1e3:.2f} ms" if v < 1 else f"{v:.2f} s"
+
+
+def _perf_target(row: dict) -> str:
+    t = row.get("target")
+    if t is None:
+        return row.get("note") or "—"
+    shown = _perf_value({"value": t, "unit": row.get("unit", "s")})
+    return f"{'≥' if row.get('at_least') else '≤'} {shown}" + (" (missed)" if row.get("flag") == "MISSED" else "")
+
+
+def perf_table(r: Records) -> str:
+    """``bench perf``'s measurements, idle and beside a busy process, from the committed records
+    (``python -m bench perf --record results/perf/idle.json`` and ``--busy --record results/perf/busy.json``)."""
+    idle = json.loads((PERF / "idle.json").read_text())
+    busy_path = PERF / "busy.json"
+    busy = json.loads(busy_path.read_text()) if busy_path.exists() else {"rows": []}
+    beside = {row["what"]: row for row in busy["rows"]}
+    m = idle["machine"]
+    lines = ["", f"Measured {str(idle['date'])[:10]} on {m['cpu']} ({m['cpu_count']} CPUs; "
+                 f"{', '.join(m['vector_extensions']) or 'no vector extensions found'}; numba target "
+                 f"{m['numba_target']}), commit {str(idle['git_commit'])[:7]}, medians of {idle['repeats']} timings:",
+             "", "| measurement | idle | beside a busy process | target |", "|---|---|---|---|"]
+    for row in idle["rows"]:
+        other = beside.get(row["what"])
+        lines.append(f"| {row['what']} | {_perf_value(row)} | {_perf_value(other) if other else '—'} "
+                     f"| {_perf_target(row)} |")
+    return "\n".join(lines) + "\n"
+
+
+SCALE = ROOT / "results" / "scale"
+
+
+def _machine(m: dict) -> str:
+    return f"{m.get('cpu')}, {m.get('cpu_count')} CPUs"
+
+
+def scale_million(r: Records) -> str:
+    """The frames sweep's largest batch (``results/scale/scale.csv``), with the machine it ran on."""
+    s = pd.read_csv(SCALE / "scale.csv")
+    big = s[(s["sweep"] == "frames") & (s["F"] == s.loc[s["sweep"] == "frames", "F"].max()) & (s["status"] == "ok")]
+
+    def took(method: str, backend: str) -> str:
+        row = big[(big["method"] == method) & (big["backend"] == backend)]
+        return f"{float(row['time_s'].iloc[0]):.3g} s" if len(row) else "(not run)"
+
+    man_path = SCALE / "manifest.json"
+    man = json.loads(man_path.read_text()) if man_path.exists() else {}
+    where = (f"{str(man.get('date'))[:10]}, {_machine(man['machine'])}" if "machine" in man
+             else "machine not recorded")
+    return (f"{int(big['F'].iloc[0]):,} frames of 5 × 30 in {took('qp_bounded', 'dual_newton')} "
+            f"(`qp_bounded`, compiled dual Newton; DAQP called directly {took('daqp_direct', 'C library')}, "
+            f"the note's `pinv` {took('pinv', 'numba')}; {where})")
+
+
 #: Each marked span's name and the function that computes its text from the records.
 FIGURES = {"reference_run": reference_run, "bench_all_time": bench_all_time, "bench_all_output": bench_all_output,
            "bench_all_warm_time": bench_all_warm_time, "bench_all_goals": bench_all_goals,
@@ -200,7 +264,7 @@ FIGURES = {"reference_run": reference_run, "bench_all_time": bench_all_time, "be
            "moco_share": _range("muscle_share_mean", "moco_inverse", "degroote_fregly", "trajectory", unit=""),
            "cmc_gap_p2": _range("gap_p2_pct", "opensim_cmc", "degroote_fregly", "tracking", digits=3),
            "cmc_share": _range("muscle_share_mean", "opensim_cmc", "degroote_fregly", "tracking", unit=""),
-           "knee_table": knee_table}
+           "knee_table": knee_table, "perf_table": perf_table, "scale_million": scale_million}
 
 
 def spans(text: str) -> list[tuple[str, str]]:

@@ -206,13 +206,26 @@ def compile_estimate(kernels: tuple[str, ...], case_ids: list[str], history: dic
     for name in set(uncompiled()) & set(kernels):
         took = history.get(f"compile:{name}", {}).get("compile_s", ref_compiles.get(name))
         total += _number(took) or 0.0
+    return total + sum(case_compiles(case_ids, history, ref).values())
+
+
+def case_compiles(case_ids: list[str], history: dict | None = None, ref: dict | None = None) -> dict[str, float]:
+    """Where this machine holds no compiled collocation derivatives yet: the compile time recorded with each
+    case that compiled them (here, else in the reference run), by case id; {} otherwise.  The harness runs
+    such a case first in its lane, so that the compile is not left to the end of the run."""
     from problems.cache import cache_dir
 
-    if not any(cache_dir().glob("collocation_point_*.so")):
-        by_id = _newest(history)
-        for cid in case_ids:
-            total += _number((by_id.get(cid) or ref.get(cid) or {}).get("compile_s")) or 0.0
-    return total
+    if any(cache_dir().glob("collocation_point_*.so")):
+        return {}
+    history = read_history() if history is None else history
+    ref = reference_times()[0] if ref is None else ref
+    by_id = _newest(history)
+    out = {}
+    for cid in case_ids:
+        took = _number((by_id.get(cid) or ref.get(cid) or {}).get("compile_s")) or 0.0
+        if took > 0:
+            out[cid] = took
+    return out
 
 
 def _newest(history: dict) -> dict:

@@ -109,6 +109,7 @@ def _run_locked(cases, out: Path, settings: Settings, resume, write_stresses, pr
         if progress:
             print(guess.describe(compiles_s), file=sys.stderr, flush=True)
     two = engine is None and lanes(pending, in_process) == 2
+    compiles = estimate.case_compiles([c.id for c, _ in pending]) if two and guess is not None else {}
     man["compile_s"] = {}
     if not two:
         man["compile_s"] = _compile_first(needed, progress)
@@ -138,7 +139,8 @@ def _run_locked(cases, out: Path, settings: Settings, resume, write_stresses, pr
             _two_lanes(pending, settings, out, write_stresses, dofs, muscles, bar, running,
                        lambda case, fingerprint, outcome, wall_s: (keep(case, fingerprint, outcome, wall_s),
                                                                     learn(case, outcome.row, wall_s)),
-                       cost=(lambda case: guess.seconds.get(case.id, 0.0)) if guess is not None else None,
+                       cost=(lambda case: guess.seconds.get(case.id, 0.0) + compiles.get(case.id, 0.0))
+                       if guess is not None else None,
                        first=lambda: man["compile_s"].update(_compile_first(
                            needed, progress, log=lambda line: bar.write(line, file=sys.stderr))))
         else:

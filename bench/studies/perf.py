@@ -189,9 +189,11 @@ def _ipopt_share(res) -> float:
     return max(0.0, 1.0 - evals / max(res.time_solve_s, 1e-12))
 
 
-def perf(repeats: int = 5, collocation: bool = False, busy: bool = False) -> int:
+def perf(repeats: int = 5, collocation: bool = False, busy: bool = False, record: str | None = None) -> int:
     with busy_loop(busy):
         rows = measure(repeats, collocation)
+    if record:
+        write_record(record, rows, busy, repeats)
     if busy:
         print("(measured beside one busy single-threaded process)")
     print(f"{'measurement':66s} {'measured':>12s} {'target':>12s}  ")
@@ -203,6 +205,44 @@ def perf(repeats: int = 5, collocation: bool = False, busy: bool = False) -> int
         print(f"{len(missed)} target(s) missed: {'; '.join(missed)}")
         return 1
     return 0
+
+
+def _clean(v):
+    """A JSON value: NaN as null, numpy scalars as Python's."""
+    if isinstance(v, (np.floating, float)):
+        return None if np.isnan(v) else float(v)
+    if isinstance(v, (np.integer, np.bool_)):
+        return v.item()
+    return v
+
+
+def write_record(path: str, rows: list[Row], busy: bool, repeats: int, **more) -> None:
+    """The measurements as JSON (``bench perf --record``), with the machine, the date and the commit, so
+    that a page quoting them is generated from the record (``scripts/run_figures.py``), not typed."""
+    from dataclasses import asdict
+
+    write_json(path, {"busy": busy, "repeats": repeats,
+                      "rows": [{k: _clean(v) for k, v in asdict(r).items()} | {"flag": r.flag} for r in rows],
+                      **more})
+
+
+def write_json(path: str, body: dict) -> None:
+    """``body`` with the date, the commit and the machine, written whole (a temporary file, then renamed)."""
+    import json
+    import os
+    from datetime import datetime, timezone
+    from pathlib import Path
+
+    from bench.harness.output import _git_commit, cpu_features
+
+    record = {"date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "git_commit": _git_commit(),
+              "machine": cpu_features(), "bench_threads": os.environ.get("BENCH_THREADS", ""), **body}
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(record, indent=1) + "\n")
+    os.replace(tmp, out)
+    print(f"recorded in {out}")
 
 
 def _fmt(value: float, unit: str = "s") -> str:
@@ -493,7 +533,7 @@ EXACT_P2_GOAL, EXACT_P3_GOAL, SO_FACTOR_GOAL = 0.3, 1.0, 1000.0
 
 
 def exact_on_files(problem_file: str, names: list[str] | None = None, repeats: int = 5,
-                   opensim: bool = True, backends: bool = False) -> int:
+                   opensim: bool = True, backends: bool = False, record: str | None = None) -> int:
     """Per problem of a problem file: the exact kernels (qp_bounded and nlp_p3, backend
     dual_newton: Newton on the dual, then the interior point for the frames it leaves) against DAQP
     called directly, each timed on the frames both it and DAQP certify, in this run; and OpenSim
@@ -511,6 +551,7 @@ def exact_on_files(problem_file: str, names: list[str] | None = None, repeats: i
     files = pf.read(Path(problem_file), skip_absent=True, reserved=problem_names())
     chosen = [n for n in files if not names or n in names]
     status = 0
+    kept = []
     for name in chosen:
         problem = get_problem(name, files=files)
         fs = problem.frames()
@@ -553,15 +594,23 @@ def exact_on_files(problem_file: str, names: list[str] | None = None, repeats: i
                 so = run.answer.time_solve_s / run.n_frames
                 lines.append((f"OpenSim SO (tolerance {tol:g}) / exact p = 2", so / t2, SO_FACTOR_GOAL,
                               f"{_fmt(so)} against {_fmt(t2)} a frame"))
+        entry = {"problem": name, "frames": fs.n_frames, "muscles": fs.n_muscles, "actuators": len(fs.actuators),
+                 "certified": {"daqp": int(ok_daqp.sum()), "exact_p2": int(ok_p2.sum()), "exact_p3": int(ok_p3.sum())},
+                 "ratios": []}
         for what, ratio, goal, note in lines:
             at_least = what.startswith("OpenSim")
             met = (ratio >= goal) if at_least else (ratio <= goal)
             flag = "ok" if met else "MISSED"
             status |= 0 if met or np.isnan(ratio) and "skipped" in note else 1
             print(f"  {what:44s} {_fmt(ratio, 'x'):>9s}  goal {'>=' if at_least else '<='} {goal:g}x  {flag}  {note}")
+            entry["ratios"].append({"what": what, "ratio": _clean(ratio), "goal": goal, "at_least": at_least,
+                                    "flag": flag, "note": note})
+        kept.append(entry)
         if backends:  # every QP backend on this problem's frames, with the options it ran with
             print(f"  every qp_bounded backend on {name}'s frames (options: solvers.kernels.qp.QPSOLVERS_OPTIONS):")
             print_backend_table(backend_table(frames=(A, b, lb, ub)))
     if not chosen:
         print(f"{problem_file}: no problem here (its files are absent)")
+    if record:
+        write_json(record, {"problem_file": str(problem_file), "repeats": repeats, "problems": kept})
     return status
