@@ -325,7 +325,7 @@ def cmd_regress(args) -> int:
 
 
 def cmd_perf(args) -> int:
-    from bench.studies.perf import backend_table, first_call, perf, print_backend_table
+    from bench.studies.perf import first_call, perf
 
     print(output.machine_line())  # the ratios below depend on the CPU: named beside them
     if args.first_call:
@@ -348,11 +348,7 @@ def cmd_perf(args) -> int:
         return exact_on_files(args.problem_file, args.problem, repeats=args.repeats, backends=args.backends,
                               record=args.record)
 
-    status = perf(args.repeats, args.collocation, busy=args.busy, record=args.record)
-    if args.backends:
-        print()
-        print_backend_table(backend_table())
-    return status
+    return perf(args.repeats, args.collocation, busy=args.busy, record=args.record, backends=args.backends)
 
 
 def cmd_paper(args) -> int:

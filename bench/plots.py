@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import matplotlib
@@ -235,9 +236,11 @@ def failed_title(title: str, summary_rows: pd.DataFrame) -> str:
 PDF_FIGURES = ("cost_vs_runtime", "pinv_gap", "contact_force")
 
 
-def save(fig, out: Path, name: str, pdf: str = "report") -> None:
+def save(fig, out: Path, name: str, pdf: str = "report", record: bool = True) -> list[Path]:
     """``name``.png, and .pdf for the figures of :data:`PDF_FIGURES` (``pdf="all"``: every figure; "none":
-    none).  A PDF of an earlier run's figure that is not drawn as PDF now is removed (it would not match)."""
+    none).  A PDF of an earlier run's figure that is not drawn as PDF now is removed (it would not match).
+    Returns the files written; ``record``: also list them as the run's derived files (a worker process
+    drawing for :func:`save_all` leaves that to its parent)."""
     from bench.harness.output import record_derived
 
     exts = ["png"]
@@ -251,77 +254,145 @@ def save(fig, out: Path, name: str, pdf: str = "report") -> None:
     for ext in exts:
         fig.savefig(out / f"{name}.{ext}", dpi=110, bbox_inches="tight")
     plt.close(fig)
-    record_derived(out, [out / f"{name}.{ext}" for ext in exts])
+    paths = [out / f"{name}.{ext}" for ext in exts]
+    if record:
+        record_derived(out, paths)
+    return paths
+
+
+#: From this many figures on, :func:`save_all` draws them in worker processes, one per CPU (matplotlib is
+#: single-threaded; the main job's ~60 figures took ~34 s on one CPU of a 2-core machine).
+PARALLEL_FROM_FIGURES = 16
 
 
 def save_all(out: Path, summary: pd.DataFrame, frames: pd.DataFrame, stresses_df: pd.DataFrame,
              dofs: list[str], pcsa: dict, all_backends: bool = False, models: dict | None = None,
-             pdf: str = "report") -> list[str]:
+             pdf: str = "report", workers: int | None = None) -> list[str]:
     """All standard plots, per problem, at a journal's printed widths and text sizes
     (:data:`PAPER_STYLE`); returns the file stems written.  Per-case plots are made for the
     plotted backends (:func:`plotted`), or with ``all_backends`` for every one.  ``models``: each
-    problem's own coordinates and PCSA (the manifest's), where problems differ."""
-    with plt.rc_context(PAPER_STYLE):
-        return _save_all(out, summary, frames, stresses_df, dofs, pcsa, all_backends, models, pdf)
+    problem's own coordinates and PCSA (the manifest's), where problems differ.  ``workers``: processes
+    that draw (default: one per CPU from :data:`PARALLEL_FROM_FIGURES` figures on, else this one); the
+    files are the same either way."""
+    from bench.harness.output import record_derived
 
+    data = {"out": out, "summary": summary, "frames": frames, "stresses_df": stresses_df, "dofs": dofs,
+            "pcsa": pcsa, "all_backends": all_backends, "models": models or {}, "pdf": pdf}
+    tasks = _figure_tasks(data)
+    if workers is None:
+        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        workers = min(cpus, 4) if len(tasks) >= PARALLEL_FROM_FIGURES else 1
+    import multiprocessing as mp
 
-def _save_all(out, summary, frames, stresses_df, dofs, pcsa, all_backends, models, pdf) -> list[str]:
+    if workers > 1 and len(tasks) > 1 and "fork" in mp.get_all_start_methods():
+        from concurrent.futures import ProcessPoolExecutor
+
+        # forked, so that the workers share the run's tables instead of each unpickling a copy (spawned
+        # workers took longer than drawing on one CPU); they draw with matplotlib's Agg and nothing else
+        _DRAWER.clear()
+        _DRAWER.update(data)
+        try:
+            with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=mp.get_context("fork")) as pool:
+                drawn = list(pool.map(_draw_task, tasks, chunksize=1))
+        finally:
+            _DRAWER.clear()
+    else:
+        with plt.rc_context(PAPER_STYLE):
+            drawn = [_draw(task, data, record=False) for task in tasks]
     written = []
-    all_dofs, all_pcsa = dofs, pcsa
-    for prob, fr in frames.groupby("problem", sort=False):
-        own = (models or {}).get(prob, {})
-        dofs, pcsa = own.get("dofs", all_dofs), own.get("pcsa_cm2", all_pcsa)
-        rows = summary[summary["problem"] == prob]
+    for task, paths in zip(tasks, drawn):
+        if paths:
+            record_derived(out, paths)
+            written.append(task[0])
+    return written
+
+
+_DRAWER: dict = {}
+
+
+def _draw_task(task: tuple) -> list[Path]:
+    with plt.rc_context(PAPER_STYLE):
+        return _draw(task, _DRAWER, record=False)
+
+
+def _problem_view(data: dict, prob: str):
+    """One problem's frames, summary rows, stresses, coordinates, PCSA and model entry (cut once per process)."""
+    views = data.setdefault("_views", {})
+    if prob not in views:
+        own = data["models"].get(prob, {})
+        st = data["stresses_df"]
+        views[prob] = (data["frames"][data["frames"]["problem"] == prob],
+                       data["summary"][data["summary"]["problem"] == prob], own.get("dofs", data["dofs"]),
+                       own.get("pcsa_cm2", data["pcsa"]), own, st[st["problem"] == prob] if len(st) else st)
+    return views[prob]
+
+
+def _figure_tasks(data: dict) -> list[tuple]:
+    """Every figure to draw, as (file stem, kind, problem, ...): what :func:`_draw` draws."""
+    tasks = []
+    all_backends = data["all_backends"]
+    for prob, fr in data["frames"].groupby("problem", sort=False):
+        tasks.append((f"cost_vs_runtime_{prob}", "cost_vs_runtime", prob))
+        tasks.append((f"active_counts_{prob}", "active_counts", prob))
+        if fr["gap_p2_pct"][fr["solver"] == "pinv"].notna().any():  # no pinv frames: no empty plot
+            tasks.append((f"pinv_gap_{prob}", "pinv_gap", prob))
+        tasks.append((f"contact_force_{prob}", "contact_force", prob))  # drawn only where there is one
+        if (fr["mode"] == "tracking").any():
+            tasks.append((f"tracking_error_{prob}", "tracking_error", prob))
+        st = data["stresses_df"][data["stresses_df"]["problem"] == prob]
+        for (solver, backend, mode), _ in st.groupby(["solver", "backend", "mode"], sort=False):
+            if plotted(solver, backend, all_backends):
+                stem = f"stresses_{prob}_{solver}_{mode}" + ("" if is_primary(solver, backend) else f"_{backend}")
+                tasks.append((stem, "stresses", prob, solver, backend, mode))
+        pin = fr[(fr["solver"] == "pinv") & (fr["mode"] == "tracking")]
+        own = data["models"].get(prob, {})
+        dofs = own.get("dofs", data["dofs"])
+        if len(pin) and f"q_{dofs[0]}_rad" in pin:
+            tasks.append((f"trajectories_{prob}", "trajectories", prob))
+    return tasks
+
+
+def _draw(task: tuple, data: dict, record: bool = True) -> list[Path]:
+    """Draw and save one figure of :func:`_figure_tasks`; the files written ([] where there is nothing)."""
+    stem, kind, prob = task[:3]
+    out, pdf = data["out"], data["pdf"]
+    fr, rows, dofs, pcsa, own, st = _problem_view(data, prob)
+    if kind == "cost_vs_runtime":
         shown = int(rows["time_solve_s"].notna().sum())
         fig, axes = plt.subplots(1, 2, figsize=(DOUBLE_COLUMN_IN, 0.9 + 0.14 * max(shown, 8)), sharey=True)
         cost_vs_runtime(axes, rows)
         axes[0].set_title(prob, loc="left")  # short: the legend sits above the right panel
         fig.tight_layout()
-        save(fig, out, f"cost_vs_runtime_{prob}", pdf)
-        written.append(f"cost_vs_runtime_{prob}")
-        for name, fn in (("active_counts", active_counts), ("pinv_gap", pinv_gap)):
-            if name == "pinv_gap" and not fr["gap_p2_pct"][fr["solver"] == "pinv"].notna().any():
-                continue  # no pinv frames here (skipped where lb != 0): no empty plot
-            fig, ax = plt.subplots(figsize=(SINGLE_COLUMN_IN, 2.4))
-            fn(ax, fr)
-            ax.set_title(prob)
-            save(fig, out, f"{name}_{prob}", pdf)
-            written.append(f"{name}_{prob}")
-        shown_rows = rows[[plotted(s, b, all_backends) for s, b in zip(rows["solver"], rows["backend"])]]
+    elif kind in ("active_counts", "pinv_gap"):
+        fig, ax = plt.subplots(figsize=(SINGLE_COLUMN_IN, 2.4))
+        (active_counts if kind == "active_counts" else pinv_gap)(ax, fr)
+        ax.set_title(prob)
+    elif kind == "contact_force":
+        shown_rows = rows[[plotted(s, b, data["all_backends"]) for s, b in zip(rows["solver"], rows["backend"])]]
         fig, ax = plt.subplots(figsize=(DOUBLE_COLUMN_IN, 2.6))
-        if contact_force(ax, fr, shown_rows):
-            ax.set_title(f"{prob}: joint contact force, predicted and measured")
-            save(fig, out, f"contact_force_{prob}", pdf)
-            written.append(f"contact_force_{prob}")
-        else:
+        if not contact_force(ax, fr, shown_rows):
             plt.close(fig)
-        tr = fr[fr["mode"] == "tracking"]
-        if len(tr):
-            fig, ax = plt.subplots(figsize=(SINGLE_COLUMN_IN, 2.4))
-            tracking_error(ax, tr, dofs)
-            ax.set_title(f"{prob}: tracking error")
-            save(fig, out, f"tracking_error_{prob}", pdf)
-            written.append(f"tracking_error_{prob}")
-        st = stresses_df[(stresses_df["problem"] == prob)]
-        for (solver, backend, mode), g in st.groupby(["solver", "backend", "mode"], sort=False):
-            if not plotted(solver, backend, all_backends):
-                continue
-            fig, ax = plt.subplots(figsize=(DOUBLE_COLUMN_IN, 2.8))
-            stresses(ax, g, pcsa, own.get("max_stress_Ncm2"))
-            case_rows = rows[(rows["solver"] == solver) & (rows["backend"] == backend) & (rows["mode"] == mode)]
-            ax.set_title(failed_title(f"{prob}: {solver}[{backend}] {mode}", case_rows))
-            stem = f"stresses_{prob}_{solver}_{mode}" + ("" if is_primary(solver, backend) else f"_{backend}")
-            save(fig, out, stem, pdf)
-            written.append(stem)
+            return []
+        ax.set_title(f"{prob}: joint contact force, predicted and measured")
+    elif kind == "tracking_error":
+        fig, ax = plt.subplots(figsize=(SINGLE_COLUMN_IN, 2.4))
+        tracking_error(ax, fr[fr["mode"] == "tracking"], dofs)
+        ax.set_title(f"{prob}: tracking error")
+    elif kind == "stresses":
+        solver, backend, mode = task[3:]
+        g = st[(st["solver"] == solver) & (st["backend"] == backend) & (st["mode"] == mode)]
+        fig, ax = plt.subplots(figsize=(DOUBLE_COLUMN_IN, 2.8))
+        stresses(ax, g, pcsa, own.get("max_stress_Ncm2"))
+        case_rows = rows[(rows["solver"] == solver) & (rows["backend"] == backend) & (rows["mode"] == mode)]
+        ax.set_title(failed_title(f"{prob}: {solver}[{backend}] {mode}", case_rows))
+    elif kind == "trajectories":
         pin = fr[(fr["solver"] == "pinv") & (fr["mode"] == "tracking")]
-        pin = pin[pin["backend"] == pin["backend"].iloc[0]] if len(pin) else pin  # one backend's run
-        if len(pin) and f"q_{dofs[0]}_rad" in pin:
-            qs = np.degrees(pin[[f"q_{d}_rad" for d in dofs]].to_numpy())
-            qd = qs - pin[[f"err_{d}_deg" for d in dofs]].to_numpy()
-            t = pin["t_s"].to_numpy()
-            fig, ax = plt.subplots(figsize=(SINGLE_COLUMN_IN, 2.6))
-            trajectories(ax, t, qd, qs, dofs)
-            ax.set_title(f"{prob}: pinv[{pin['backend'].iloc[0]}] tracking")
-            save(fig, out, f"trajectories_{prob}", pdf)
-            written.append(f"trajectories_{prob}")
-    return written
+        pin = pin[pin["backend"] == pin["backend"].iloc[0]]  # one backend's run
+        qs = np.degrees(pin[[f"q_{d}_rad" for d in dofs]].to_numpy())
+        qd = qs - pin[[f"err_{d}_deg" for d in dofs]].to_numpy()
+        fig, ax = plt.subplots(figsize=(SINGLE_COLUMN_IN, 2.6))
+        trajectories(ax, pin["t_s"].to_numpy(), qd, qs, dofs)
+        ax.set_title(f"{prob}: pinv[{pin['backend'].iloc[0]}] tracking")
+    else:
+        raise ValueError(f"unknown figure kind {kind!r}")
+    return save(fig, out, stem, pdf, record=record)

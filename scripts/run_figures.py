@@ -220,6 +220,172 @@ def perf_table(r: Records) -> str:
     return "\n".join(lines) + "\n"
 
 
+def perf_backends(r: Records) -> str:
+    """Every bounded-QP backend on the salute's frames (``bench perf --backends --record``), a Markdown table."""
+    idle = json.loads((PERF / "idle.json").read_text())
+    lines = ["", "| backend | warm-started | frames solved | per-frame median | p90 | total | largest relative cost "
+                 "difference to the dual Newton |", "|---|---|---|---|---|---|---|"]
+    for row in sorted(idle.get("backends") or [], key=lambda x: x["median_us"]):
+        diff = row.get("max_rel_cost_diff")
+        lines.append(f"| {row['backend']} | {'yes' if row['warm'] else 'no'} | {row['solved']}/{row['frames']} "
+                     f"| {row['median_us']:.1f} µs | {row['p90_us']:.1f} µs | {row['total_ms']:.1f} ms "
+                     f"| {'—' if diff is None else f'{diff:.1g}'} |")
+    return "\n".join(lines) + "\n"
+
+
+def perf_files_table(r: Records) -> str:
+    """``bench perf --problem-file F --record results/perf/<F's stem>.json`` for the shipped problem files."""
+    lines = ["", "| problem | frames, muscles, actuators | certified (DAQP / exact p = 2 / p = 3) "
+                 "| exact p = 2 / DAQP | exact p = 3 / DAQP's p = 2 | OpenSim SO (1e-4) / exact p = 2 "
+                 "| SO (1e-8) / exact p = 2 | measured |",
+             "|---|---|---|---|---|---|---|---|"]
+    for path in sorted(PERF.glob("files_*.json")):
+        rec = json.loads(path.read_text())
+        for prob in rec["problems"]:
+            c = prob["certified"]
+            ratios = {x["what"].split(" /")[0]: x for x in prob["ratios"]}
+
+            def shown(key: str) -> str:
+                x = next((v for k, v in ratios.items() if k.startswith(key)), None)
+                if x is None or x["ratio"] is None:
+                    return "—"
+                miss = "" if x["flag"] == "ok" else " (goal missed)"
+                return f"{x['ratio']:.2g}×{miss}"
+            lines.append(f"| {prob['problem']} | {prob['frames']}, {prob['muscles']}, {prob['actuators']} "
+                         f"| {c['daqp']} / {c['exact_p2']} / {c['exact_p3']} | {shown('exact p = 2')} "
+                         f"| {shown('exact p = 3')} | {shown('OpenSim SO (tolerance 0.0001')} "
+                         f"| {shown('OpenSim SO (tolerance 1e-08')} | {str(rec['date'])[:10]}, "
+                         f"{_machine(rec['machine'])} |")
+    return "\n".join(lines) + "\n"
+
+
+def perf_files_brief(r: Records) -> str:
+    """One line per shipped problem file's problem: the exact kernels against DAQP, and OpenSim SO against
+    the exact p = 2, from ``results/perf/files_*.json``."""
+    parts = []
+    for path in sorted(PERF.glob("files_*.json")):
+        rec = json.loads(path.read_text())
+        for prob in rec["problems"]:
+            got = {x["what"]: x["ratio"] for x in prob["ratios"]}
+
+            def one(prefix: str) -> str:
+                v = next((v for k, v in got.items() if k.startswith(prefix)), None)
+                return "—" if v is None else f"{v:.2g}×"
+            parts.append(f"{prob['problem']} exact p = 2 {one('exact p = 2')} and p = 3 {one('exact p = 3')} DAQP's "
+                         f"p = 2 time, SO {one('OpenSim SO (tolerance 0.0001')} (1e-4) and "
+                         f"{one('OpenSim SO (tolerance 1e-08')} (1e-8) the exact p = 2")
+        machine = f"{str(rec['date'])[:10]}, {_machine(rec['machine'])}"
+    return "; ".join(parts) + (f" ({machine})" if parts else "(no record)")
+
+
+def dc_own_gap(r: Records) -> str:
+    """dc_p2's gap at its own node states over the salute problems' trapezoidal rows (the reference run)."""
+    v = r.rows("dc_p2", "trapezoidal", "trajectory")["gap_p2_pct"].to_numpy(dtype=float)
+    return f"{v.min():.1g}–{v.max():.1g} %" if f"{v.min():.1g}" != f"{v.max():.1g}" else f"{v.max():.1g} %"
+
+
+def dc_desired_gap(r: Records) -> str:
+    """dc_p2 against the desired motion's frames: mean gap and worst node over the trapezoidal rows."""
+    rows = r.rows("dc_p2", "trapezoidal", "trajectory")
+    mean = rows["gap_desired_p2_pct"].to_numpy(dtype=float)
+    worst = rows["gap_desired_p2_worst_pct"].to_numpy(dtype=float)
+    when = rows["gap_desired_p2_worst_t_s"].to_numpy(dtype=float)
+    return (f"{mean.min():.2g} to {mean.max():.2g} % on average, with the worst node {worst.min():.2g}–"
+            f"{worst.max():.2g} % off (at t = {', '.join(sorted({f'{t:g}' for t in when}))} s)")
+
+
+def tools_times(r: Records) -> str:
+    """OpenSim's tools on the salute problems in the reference run: SO per frame, MocoInverse and CMC whole."""
+    so = r.rows("opensim_so", "physiology_off", "open_loop")
+    per_frame = (so["time_solve_s"] / so["frames"]).to_numpy(dtype=float)
+    moco = r.rows("moco_inverse", "degroote_fregly", "trajectory")["time_solve_s"].to_numpy(dtype=float)
+    cmc = r.rows("opensim_cmc", "degroote_fregly", "tracking")["time_solve_s"].to_numpy(dtype=float)
+
+    def span(v, scale=1.0, unit=" s", digits=2):
+        lo, hi = (f"{x * scale:.{digits}g}" for x in (v.min(), v.max()))
+        return f"{lo}{unit}" if lo == hi else f"{lo}–{hi}{unit}"
+    return (f"OpenSim SO {span(per_frame, 1e3, ' ms')} a frame (physiology off), MocoInverse {span(moco)}, "
+            f"CMC {span(cmc)} for the 3 s salute problems ({r.manifest.get('cpu')}, "
+            f"{str(r.manifest.get('date'))[:10]})")
+
+
+def scale_slopes(r: Records) -> str:
+    """The log–log slopes of ``results/scale/slopes.csv``: frames, muscles and DOF, per batched method."""
+    s = pd.read_csv(SCALE / "slopes.csv")
+
+    def slope(sweep: str, method: str, backend: str) -> str:
+        row = s[(s["sweep"] == sweep) & (s["method"] == method) & (s["backend"] == backend)]
+        return f"{float(row['slope'].iloc[0]):.2f}" if len(row) else "—"
+    frames = s[s["sweep"] == "frames"]["slope"]
+    return (f"with frames F every batched kernel's slope lies in {frames.min():.2f}–{frames.max():.2f}; with muscles "
+            f"m the compiled dual Newton {slope('muscles', 'qp_bounded', 'dual_newton')}, pinv "
+            f"{slope('muscles', 'pinv', 'numba')}, DAQP {slope('muscles', 'qp_bounded', 'daqp')}, quadprog "
+            f"{slope('muscles', 'qp_bounded', 'quadprog')}; with DOF n the compiled dual Newton "
+            f"{slope('dof', 'qp_bounded', 'dual_newton')}, pinv {slope('dof', 'pinv', 'numba')}, DAQP "
+            f"{slope('dof', 'qp_bounded', 'daqp')}")
+
+
+PAPER = ROOT / "results" / "paper"
+#: The note's own figures (its text), beside ours in docs/paper.md's table.
+NOTE = {"rms": "< 0.25°", "open": "about 5° at 3 s", "eliminated": "about m/3", "saturated": "none",
+        "runtime": "3.5 h CPU (IRIS 4D/35)"}
+
+
+def paper_table(r: Records) -> str:
+    """``bench paper``'s table (``results/paper/table.csv``) beside the note's figures, a Markdown table."""
+    t = pd.read_csv(PAPER / "table.csv")
+    dofs = [c[len("rms_"):-len("_deg")] for c in t.columns if c.startswith("rms_") and c.endswith("_deg")]
+
+    def row(mode: str, correction: bool) -> pd.Series:
+        pick = t[(t["accelerations"] == mode) & (t["correction"].astype(str) == str(correction))]
+        return pick.iloc[0]
+
+    def rms(x: pd.Series, with_max: bool) -> str:
+        values = {d: float(x[f"rms_{d}_deg"]) for d in dofs}
+        worst = max(values, key=values.get)
+        peak = max(float(x[f"max_{d}_deg"]) for d in dofs)
+        return (f"{min(values.values()):.2g}–{max(values.values()):.2g}° ({worst} worst"
+                + (f"; max {peak:.2g}°)" if with_max else ")"))
+
+    def open_loop(x: pd.Series) -> str:
+        return f"RMS over the motion {rms(x, False)}; at 3 s {float(x['final_rms_error_deg']):.2g}° RMS over the DOF"
+
+    def eliminated(x: pd.Series) -> str:
+        f = float(x["eliminated_fraction_mean"])
+        return f"{f:.2f}·m ({f * 30:.0f} of 30)"
+
+    def saturated(x: pd.Series) -> str:
+        return "none with correction" if int(x["saturated_max"]) == 0 else f"up to {int(x['saturated_max'])}"
+
+    ic, ii = row("interval", True), row("instantaneous", True)
+    io, iio = row("interval", False), row("instantaneous", False)
+    lines = ["", "| | the note | ours, interval accelerations (the note's way) | ours, instantaneous |",
+             "|---|---|---|---|",
+             f"| RMS error per DOF with on-line correction | {NOTE['rms']} | {rms(ic, True)} | {rms(ii, True)} |",
+             f"| error without correction | {NOTE['open']} | {open_loop(io)} | {open_loop(iio)} |",
+             f"| muscles eliminated per frame | {NOTE['eliminated']} | {eliminated(ic)} | {eliminated(ii)} |",
+             f"| saturated muscles | {NOTE['saturated']} | {saturated(ic)} | {saturated(ii)} |",
+             f"| runtime (one run, set-up included) | {NOTE['runtime']} | {float(ic['runtime_s']):.2g} s "
+             f"| {float(ii['runtime_s']):.2g} s |"]
+    man_path = PAPER / "manifest.json"
+    if man_path.exists():
+        man = json.loads(man_path.read_text())
+        lines += ["", f"(`results/paper/`, {str(man['date'])[:10]}, {_machine(man['machine'])})"]
+    return "\n".join(lines) + "\n"
+
+
+def z_sweep_facts(r: Records) -> str:
+    """From ``results/paper/z_sweep.csv``: how close Z = 1000 comes to hard removal, and what hard removal does."""
+    z = pd.read_csv(PAPER / "z_sweep.csv")
+    z["Z"] = z["Z"].astype(float)
+    at = z[z["Z"] == 1000.0].iloc[0]
+    hard = z[np.isinf(z["Z"])].iloc[0]
+    frames = int(z["frames_claimed"].max())
+    return (f"max difference to hard removal {float(at['max_diff_to_hard_removal_Ncm2']):.1g} N/cm² at Z = 1000) "
+            f"while hard removal itself (Z = ∞) makes A Aᵀ singular on {int(hard['frames_rank_deficient'])} of "
+            f"{frames} frames")
+
+
 SCALE = ROOT / "results" / "scale"
 
 
@@ -264,7 +430,10 @@ FIGURES = {"reference_run": reference_run, "bench_all_time": bench_all_time, "be
            "moco_share": _range("muscle_share_mean", "moco_inverse", "degroote_fregly", "trajectory", unit=""),
            "cmc_gap_p2": _range("gap_p2_pct", "opensim_cmc", "degroote_fregly", "tracking", digits=3),
            "cmc_share": _range("muscle_share_mean", "opensim_cmc", "degroote_fregly", "tracking", unit=""),
-           "knee_table": knee_table, "perf_table": perf_table, "scale_million": scale_million}
+           "knee_table": knee_table, "perf_table": perf_table, "scale_million": scale_million,
+           "perf_backends": perf_backends, "perf_files_table": perf_files_table, "tools_times": tools_times,
+           "perf_files_brief": perf_files_brief, "dc_own_gap": dc_own_gap, "dc_desired_gap": dc_desired_gap,
+           "scale_slopes": scale_slopes, "paper_table": paper_table, "z_sweep_facts": z_sweep_facts}
 
 
 def spans(text: str) -> list[tuple[str, str]]:

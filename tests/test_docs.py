@@ -151,3 +151,36 @@ def test_a_page_that_disagrees_with_the_records_is_named(tmp_path, monkeypatch):
     assert "page.md: run:reference_run says 'a week'" in bad and figures.reference_run(records) in bad
     page.write_text(figures.rewrite(page.read_text(), records))
     assert figures.disagreements(records) == []
+
+
+#: Pages whose timings must all come from records: a time or a ratio outside a marked span is a goal or a size.
+TIMED_PAGES = ("docs/performance.md", "docs/paper.md")
+_TIMED = re.compile(r"(?<![\w.])(\d+(?:\.\d+)?(?:e[-+]?\d+)?)\s?(µs|ms|min|s|×)(?!\w)")
+#: What may precede a typed time or ratio: a goal's comparison, a threshold, a size (n × m), a setting.
+_ALLOWED_BEFORE = re.compile(r"(≤|≥|more than|held over|frames at|\d\s×)\s*$")
+
+
+def _typed_timings(text: str) -> list[str]:
+    text = re.sub(r"<!-- run:[a-z0-9_]+ -->.*?<!-- /run -->", "", text, flags=re.S)
+    text = re.sub(r"`[^`]*`", "", text)
+    found = []
+    for m in _TIMED.finditer(text):
+        before = text[max(0, m.start() - 12):m.start()]
+        after = text[m.end():m.end() + 3]
+        if _ALLOWED_BEFORE.search(before) or after.lstrip().startswith(("1", "2", "3", "4", "5", "6", "7", "8", "9")):
+            continue
+        found.append(f"line {text[:m.start()].count(chr(10)) + 1}: ...{before}{m.group(0)}")
+    return found
+
+
+@pytest.mark.parametrize("page", TIMED_PAGES)
+def test_a_timing_on_a_timed_page_comes_from_a_record(page):
+    """docs/performance.md and docs/paper.md quote no timing typed by hand: each is a run figure
+    (scripts/run_figures.py, from results/perf/, results/scale/, results/reference/, results/paper/),
+    a goal or a size."""
+    assert _typed_timings((ROOT / page).read_text()) == []
+
+
+def test_the_typed_timing_check_finds_one():
+    assert _typed_timings("the kernel takes 1.25 µs a frame") == ["line 1: ...ernel takes 1.25 µs"]
+    assert _typed_timings("goal ≤ 0.3× DAQP; 23 × 121 frames; <!-- run:x -->4.2 ms<!-- /run -->") == []

@@ -34,13 +34,13 @@ def captured(monkeypatch):
     seen = {}
     real = plots.save
 
-    def keep(fig, out, name, pdf="report"):
+    def keep(fig, out, name, pdf="report", **kw):
         seen[name] = fig
         fig.canvas.draw()  # lay out the text as it is printed
         seen[name + ":texts"] = [(t.get_text(), t.get_fontsize()) for t in fig.findobj(Text)
                                  if t.get_visible() and t.get_text().strip()]
         seen[name + ":width"] = fig.get_size_inches()[0]
-        real(fig, out, name, pdf)
+        return real(fig, out, name, pdf, **kw)
 
     monkeypatch.setattr(plots, "save", keep)
     return seen
@@ -201,3 +201,29 @@ def test_report_figures_are_drawn_as_pdf_too_and_every_figure_with_pdf_all(tmp_p
     assert {p.stem for p in out.glob("*.pdf")} == {p.stem for p in out.glob("*.png")}
     build(out)  # back to the default: the other PDFs, which would not match a later run, are gone
     assert {p.stem for p in out.glob("*.pdf")} == pdfs
+
+
+def test_figures_drawn_by_worker_processes_are_the_figures_drawn_here(small_run, tmp_path, monkeypatch):
+    """save_all draws the main job's ~60 figures in forked workers; the files (names, sizes in pixels) and
+    the stems it returns are those of drawing them one after another in this process."""
+    import json
+    import shutil
+
+    import matplotlib.image as mpimg
+
+    from bench.report import _frames
+
+    out, _ = small_run
+    man = json.loads((out / "manifest.json").read_text())
+    summary = pd.read_csv(out / "summary.csv")
+    frames, stresses = _frames(out, man["muscles"])
+    drawn = {}
+    for workers in (1, 2):
+        folder = tmp_path / f"w{workers}"
+        shutil.copytree(out, folder)
+        for png in folder.glob("*.png"):
+            png.unlink()
+        stems = plots.save_all(folder, summary, frames, stresses, man["dofs"], man["pcsa_cm2"], workers=workers)
+        drawn[workers] = (stems, {p.name: mpimg.imread(p).shape for p in sorted(folder.glob("*.png"))})
+    assert drawn[1][0] == drawn[2][0] and len(drawn[1][0]) >= 6
+    assert drawn[1][1] == drawn[2][1]

@@ -66,6 +66,21 @@ def machine_line() -> str:
             f"OPENBLAS_CORETYPE {f['openblas_coretype']}")
 
 
+def write_record_json(path, body: dict, say: bool = True) -> None:
+    """A measurement's record (``bench perf --record``, ``bench scale``'s and ``bench paper``'s
+    ``manifest.json``): ``body`` with the date, the commit and the machine, written whole (a temporary file,
+    then renamed), so that a page quoting it is generated from it (``scripts/run_figures.py``), not typed."""
+    record = {"date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "git_commit": _git_commit(),
+              "machine": cpu_features(), "bench_threads": os.environ.get("BENCH_THREADS", ""), **body}
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(record, indent=1, default=str) + "\n")
+    os.replace(tmp, out)
+    if say:
+        print(f"recorded in {out}")
+
+
 def _git_commit() -> str:
     try:
         root = Path(__file__).resolve().parents[2]
@@ -530,7 +545,9 @@ def archive_opensim(out: Path, cases) -> list[Path]:
             continue
         target = folder.with_name(folder.name + ".tar.xz")
         tmp = target.with_name(f".{target.name}.tmp-{os.getpid()}")
-        with tarfile.open(tmp, "w:xz") as tar:
+        # xz's preset 1: a fifth larger than its default 6 and five times faster (a CMC case's files:
+        # 1.1 s against 5.5 s), at the end of every run that ran OpenSim
+        with tarfile.open(tmp, "w:xz", preset=1) as tar:
             tar.add(folder, arcname=folder.name)
         os.replace(tmp, target)
         shutil.rmtree(folder)

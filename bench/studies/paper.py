@@ -61,6 +61,9 @@ def paper(out: Path) -> pd.DataFrame:
 
     with plt.rc_context(plots.PAPER_STYLE):  # a journal's text sizes at its column widths
         _figures(out, prob, motion, runs, dofs)
+    from bench.harness.output import write_record_json
+
+    write_record_json(out / "manifest.json", {"study": "paper"}, say=False)  # the machine docs/paper.md names
     print(_markdown(table))
     return table
 

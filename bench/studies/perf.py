@@ -189,17 +189,22 @@ def _ipopt_share(res) -> float:
     return max(0.0, 1.0 - evals / max(res.time_solve_s, 1e-12))
 
 
-def perf(repeats: int = 5, collocation: bool = False, busy: bool = False, record: str | None = None) -> int:
+def perf(repeats: int = 5, collocation: bool = False, busy: bool = False, record: str | None = None,
+         backends: bool = False) -> int:
     with busy_loop(busy):
         rows = measure(repeats, collocation)
+        table = backend_table() if backends else []
     if record:
-        write_record(record, rows, busy, repeats)
+        write_record(record, rows, busy, repeats, backends=[{k: _clean(v) for k, v in r.items()} for r in table])
     if busy:
         print("(measured beside one busy single-threaded process)")
     print(f"{'measurement':66s} {'measured':>12s} {'target':>12s}  ")
     for r in rows:
         target = ("" if np.isnan(r.target) else (">= " if r.at_least else "<= ") + _fmt(r.target, r.unit))
         print(f"{r.what:66s} {_fmt(r.value, r.unit):>12s} {target:>12s}  {r.flag} {r.note}")
+    if table:
+        print()
+        print_backend_table(table)
     missed = [r.what for r in rows if r.flag == "MISSED"]
     if missed:
         print(f"{len(missed)} target(s) missed: {'; '.join(missed)}")
@@ -221,28 +226,11 @@ def write_record(path: str, rows: list[Row], busy: bool, repeats: int, **more) -
     that a page quoting them is generated from the record (``scripts/run_figures.py``), not typed."""
     from dataclasses import asdict
 
-    write_json(path, {"busy": busy, "repeats": repeats,
+    from bench.harness.output import write_record_json
+
+    write_record_json(path, {"busy": busy, "repeats": repeats,
                       "rows": [{k: _clean(v) for k, v in asdict(r).items()} | {"flag": r.flag} for r in rows],
                       **more})
-
-
-def write_json(path: str, body: dict) -> None:
-    """``body`` with the date, the commit and the machine, written whole (a temporary file, then renamed)."""
-    import json
-    import os
-    from datetime import datetime, timezone
-    from pathlib import Path
-
-    from bench.harness.output import _git_commit, cpu_features
-
-    record = {"date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "git_commit": _git_commit(),
-              "machine": cpu_features(), "bench_threads": os.environ.get("BENCH_THREADS", ""), **body}
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps(record, indent=1) + "\n")
-    os.replace(tmp, out)
-    print(f"recorded in {out}")
 
 
 def _fmt(value: float, unit: str = "s") -> str:
@@ -612,5 +600,7 @@ def exact_on_files(problem_file: str, names: list[str] | None = None, repeats: i
     if not chosen:
         print(f"{problem_file}: no problem here (its files are absent)")
     if record:
-        write_json(record, {"problem_file": str(problem_file), "repeats": repeats, "problems": kept})
+        from bench.harness.output import write_record_json
+
+        write_record_json(record, {"problem_file": str(problem_file), "repeats": repeats, "problems": kept})
     return status

@@ -291,16 +291,12 @@ def scale(out: Path, plan: Plan = Plan(), include_slow: bool = True, verbose: bo
 
 def _write_manifest(out: Path, wall_s: float, peak_mb: float, plan) -> None:
     """``manifest.json``: where, when and from which commit the sweep ran (a page quoting it says so)."""
-    import json
-    from dataclasses import asdict
-    from datetime import datetime, timezone
+    from dataclasses import asdict, is_dataclass
 
-    from bench.harness.output import _git_commit, cpu_features
+    from bench.harness.output import write_record_json
 
-    record = {"date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "git_commit": _git_commit(),
-              "machine": cpu_features(), "wall_s": round(wall_s, 1), "peak_rss_mb": round(peak_mb),
-              "plan": asdict(plan) if hasattr(plan, "__dataclass_fields__") else repr(plan)}
-    (out / "manifest.json").write_text(json.dumps(record, indent=1, default=str) + "\n")
+    write_record_json(out / "manifest.json", {"wall_s": round(wall_s, 1), "peak_rss_mb": round(peak_mb),
+                                              "plan": asdict(plan) if is_dataclass(plan) else repr(plan)}, say=False)
 
 
 def _ratio_table(heading: str, intro: str, ratios: pd.DataFrame) -> list[str]:
