@@ -212,8 +212,11 @@ def perf_table(r: Records) -> str:
     lines = ["", f"Measured {str(idle['date'])[:10]} on {m['cpu']} ({m['cpu_count']} CPUs; "
                  f"{', '.join(m['vector_extensions']) or 'no vector extensions found'}; numba target "
                  f"{m['numba_target']}), commit {str(idle['git_commit'])[:7]}, medians of {idle['repeats']} timings:",
-             "", "| measurement | idle | beside a busy process | target |", "|---|---|---|---|"]
+             "", "| measurement | idle | beside a busy process | target (missed: by the idle run) |",
+             "|---|---|---|---|"]
     for row in idle["rows"]:
+        if row.get("value") is None:  # nothing measured (the collocation's C code already compiled)
+            continue
         other = beside.get(row["what"])
         lines.append(f"| {row['what']} | {_perf_value(row)} | {_perf_value(other) if other else '—'} "
                      f"| {_perf_target(row)} |")

@@ -99,8 +99,9 @@ def _run_locked(cases, out: Path, settings: Settings, resume, write_stresses, pr
     if guess is not None and engine is not None:
         guess.lanes = int(getattr(engine, "jobs", 1) or 1) if getattr(engine, "scheduler", None) is None else 1
     elif engine is None and lanes(pending, in_process) == 2:
-        man["engine"] = ("two lanes: our cases one at a time, OpenSim's tools beside them on the other CPU "
-                         "(REDUNDANCY_BENCH_LANES=1: one case at a time)")
+        beside = sorted({c.solver for c, _ in pending if runs_beside(c)})
+        man["engine"] = (f"two lanes: our cases one at a time, the single-threaded programs of {', '.join(beside)} "
+                         "beside them on the other CPU (REDUNDANCY_BENCH_LANES=1: one case at a time)")
         if guess is not None:
             guess.tools = {c.id for c, _ in pending if runs_beside(c)}
     if guess is not None:

@@ -73,7 +73,7 @@ def _figures(out: Path, prob, motion, runs: dict, dofs) -> None:
     fig, ax = plt.subplots(figsize=(plots.SINGLE_COLUMN_IN, 2.6))
     plots.trajectories(ax, motion.t_s, np.degrees(motion.q_rad), np.degrees(best.q_rad), dofs)
     ax.set_title("Fig. 2 analogue: salute, pinv (interval, corrected)")
-    plots.save(fig, out, "fig2_trajectories")
+    plots.save(fig, out, "fig2_trajectories", pdf="all")  # a paper takes PDFs
 
     fig, ax = plt.subplots(figsize=(plots.SINGLE_COLUMN_IN, 2.6))
     for (mode, corr), res in runs.items():
@@ -85,7 +85,7 @@ def _figures(out: Path, prob, motion, runs: dict, dofs) -> None:
     ax.set_ylabel("RMS error over the 5 DOF (deg)")
     ax.legend()
     ax.set_title("Fig. 3 analogue")
-    plots.save(fig, out, "fig3_rms_error")
+    plots.save(fig, out, "fig3_rms_error", pdf="all")
 
     data = prob.model.data
     long = pd.DataFrame({"t_s": np.repeat(motion.t_s, data.n_muscles),
@@ -94,7 +94,7 @@ def _figures(out: Path, prob, motion, runs: dict, dofs) -> None:
     fig, ax = plt.subplots(figsize=(plots.DOUBLE_COLUMN_IN, 3.0))
     plots.stresses(ax, long, dict(zip(data.muscle_names, data.pcsa_cm2)), data.max_stress_Ncm2)
     ax.set_title("Fig. 4 analogue: pinv stresses (interval, with correction)")
-    plots.save(fig, out, "fig4_stresses")
+    plots.save(fig, out, "fig4_stresses", pdf="all")
 
 
 def z_sweep(prob, values=(10.0, 100.0, 1e3, 1e4, 1e6, np.inf)) -> pd.DataFrame:
