@@ -162,3 +162,14 @@ def test_sos_knee_force_on_the_whole_gc5_trial_is_opensims_and_the_exact_so_crit
     assert so["body_mass_kg"] == 75.0
     assert np.abs(knees["opensim_so"] - knees["so_criterion"]).max() < 0.01 * knees["opensim_so"].max()
     assert rows["so_criterion"]["gap_activation_p2_pct"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_bw_is_of_the_models_mass_only_where_the_body_stands_on_ground_reactions():
+    """A gait model's joint loads are in body weights of its total mass; a limb model without external loads
+    (arm26: 3.4 kg) reports N only, or it would say "11 BW" (a declared body_mass_kg counts either way)."""
+    from types import SimpleNamespace
+
+    from problems.opensim.loads import JointLoads
+
+    assert JointLoads(SimpleNamespace(external_loads="grf.xml")).model_is_whole_body
+    assert not JointLoads(SimpleNamespace(external_loads=None)).model_is_whole_body

@@ -86,8 +86,12 @@ class JointLoads:
     (``at``), the problem's frames' map reused where the row's frames are the problem's (its times within
     :data:`SAME_TIME_S`, the same q and q'), and the body mass that BW is of."""
 
-    #: BW defaults to the model's total mass (OpenSim gait models are whole bodies)
-    model_is_whole_body = True
+    @property
+    def model_is_whole_body(self) -> bool:
+        """Whether BW defaults to the model's total mass: where the body stands on ground reactions (the problem
+        has external loads: a gait model, a whole body).  A limb model without them (arm26) reports N only
+        (its few kilograms would make a joint load "11 BW"), unless the problem declares ``body_mass_kg``."""
+        return getattr(self.source, "external_loads", None) is not None
 
     def __init__(self, source, joints: list[str] | None = None, body_mass_kg: float | None = None, contact=None,
                  note: str = ""):
