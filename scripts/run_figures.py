@@ -215,8 +215,8 @@ def perf_table(r: Records) -> str:
              "", "| measurement | idle | beside a busy process | target (missed: by the idle run) |",
              "|---|---|---|---|"]
     for row in idle["rows"]:
-        if row.get("value") is None:  # nothing measured (the collocation's C code already compiled)
-            continue
+        if row.get("value") is None and row.get("target") is None:  # nothing measured and no goal (the
+            continue                                                 # collocation's C code already compiled)
         other = beside.get(row["what"])
         lines.append(f"| {row['what']} | {_perf_value(row)} | {_perf_value(other) if other else '—'} "
                      f"| {_perf_target(row)} |")
@@ -322,10 +322,11 @@ def scale_slopes(r: Records) -> str:
     frames = s[s["sweep"] == "frames"]["slope"]
     return (f"with frames F every batched kernel's slope lies in {frames.min():.2f}–{frames.max():.2f}; with muscles "
             f"m the compiled dual Newton {slope('muscles', 'qp_bounded', 'dual_newton')}, pinv "
-            f"{slope('muscles', 'pinv', 'numba')}, DAQP {slope('muscles', 'qp_bounded', 'daqp')}, quadprog "
+            f"{slope('muscles', 'pinv', 'numba')}, DAQP called directly "
+            f"{slope('muscles', 'daqp_direct', 'C library')}, quadprog "
             f"{slope('muscles', 'qp_bounded', 'quadprog')}; with DOF n the compiled dual Newton "
-            f"{slope('dof', 'qp_bounded', 'dual_newton')}, pinv {slope('dof', 'pinv', 'numba')}, DAQP "
-            f"{slope('dof', 'qp_bounded', 'daqp')}")
+            f"{slope('dof', 'qp_bounded', 'dual_newton')}, pinv {slope('dof', 'pinv', 'numba')}, DAQP called directly "
+            f"{slope('dof', 'daqp_direct', 'C library')}")
 
 
 PAPER = ROOT / "results" / "paper"

@@ -206,6 +206,8 @@ class BaseMethod:
     #: IPOPT): on a machine with two CPUs the harness runs such cases in a lane beside ours
     #: (bench.harness.run.lanes), not one at a time with the per-frame methods
     runs_beside = False
+    #: its solver takes every CPU (MocoInverse's): with two lanes its case runs alone, the other lane paused
+    takes_every_cpu = False
 
     @property
     def file_modes(self) -> tuple[str, ...]:

@@ -152,11 +152,21 @@ def test_the_point_effort_is_the_sum_of_abs_sigma_to_the_p(salute):
         out = point(w, np.zeros(3), np.zeros(n), p)
         assert np.asarray(out[4]).ravel() == pytest.approx(sigma)
         assert float(out[2]) == pytest.approx(np.sum(np.abs(sigma) ** p), rel=1e-12)
+    # its Hessian at sigma = 0 exactly: 2 at p = 2 (sigma^2's), 0 at p = 3 (6 |sigma|), never NaN
+    import casadi as ca
+
+    ws = ca.SX.sym("w", w.size)
+    for p, want in ((2.0, 2.0), (3.0, 0.0)):
+        effort = point(ws, np.zeros(3), np.zeros(n), p)[2]
+        at_zero = np.concatenate([w[: 3 * n], np.zeros(sigma.size)])
+        h = np.asarray(ca.Function("h", [ws], [ca.hessian(effort, ws)[0]])(at_zero))[3 * n:, 3 * n:]
+        assert np.isfinite(h).all() and np.allclose(np.diag(h), want) and np.allclose(h - np.diag(np.diag(h)), 0)
 
 
-def test_p_below_one_is_refused_naming_it():
-    with pytest.raises(ValueError, match="p must be >= 1"):
-        CollocationSettings(p=0.5)
+def test_p_below_two_or_infinite_is_refused_naming_it():
+    for p in (0.5, 1.5, float("inf")):
+        with pytest.raises(ValueError, match="p must be finite and >= 2"):
+            CollocationSettings(p=p)
 
 
 def test_failing_compiler_falls_back_to_the_vm(salute, short, tmp_path, monkeypatch):

@@ -30,12 +30,27 @@ class SlowTool(BaseMethod):
 
     def run(self, problem, backend, mode, settings, workdir):
         start = time.time()
+        Path(os.environ["SLOW_TOOL_LOG"], problem.name + ".started").touch()
         time.sleep(4.0)
         Path(os.environ["SLOW_TOOL_LOG"], problem.name + ".json").write_text(json.dumps([start, time.time()]))
         return get_method("qp_bounded").run(problem, "dual_newton_numpy", mode, settings, workdir)
 
 
-METHODS = [SlowTool()]
+class EveryCpu(BaseMethod):
+    """A solver that takes every CPU (MocoInverse's stand-in): it waits, then answers as the exact QP does."""
+
+    name, description, backends, modes = "every_cpu", "waits alone", {"default": "waits"}, ("open_loop",)
+    takes_every_cpu = True
+
+    def run(self, problem, backend, mode, settings, workdir):
+        start = time.time()
+        time.sleep(2.0)
+        Path(os.environ["SLOW_TOOL_LOG"], "alone_" + problem.name + ".json").write_text(
+            json.dumps([start, time.time()]))
+        return get_method("qp_bounded").run(problem, "dual_newton_numpy", mode, settings, workdir)
+
+
+METHODS = [SlowTool(), EveryCpu()]
 '''
 
 
@@ -98,7 +113,9 @@ def test_the_compiles_run_in_our_lane_while_the_other_lanes_first_case_runs(tmp_
 
     def compiling(needed, progress, log=None):
         spans["compile"] = [time.time()]
-        time.sleep(3.0)
+        # "compiles" until the other lane's first case has started (a minute at most: then the test fails)
+        while not list(tmp_path.glob("*.started")) and time.time() - spans["compile"][0] < 60:
+            time.sleep(0.05)
         spans["compile"].append(time.time())
         return {"a kernel": 3.0}
 
@@ -109,3 +126,19 @@ def test_the_compiles_run_in_our_lane_while_the_other_lanes_first_case_runs(tmp_
     assert first_start < spans["compile"][1], (spans, waits)  # a tool's case ran while the compiles did
     manifest = json.loads((tmp_path / "o" / "manifest.json").read_text())
     assert manifest["compile_s"] == {"a kernel": 3.0}
+
+
+@two_cpus
+def test_a_case_that_takes_every_cpu_runs_alone(tmp_path, slow_tool, monkeypatch):
+    """MocoInverse takes every CPU: with two lanes its case waits for the other lane's running case and the other
+    lane starts none until it is done, so no case runs beside it."""
+    monkeypatch.setenv("SLOW_TOOL_LOG", str(tmp_path))
+    cases = [Case("salute", "slow_tool", "default", "open_loop"), Case("salute", "pinv", "numba", "open_loop"),
+             Case("salute", "every_cpu", "default", "open_loop"),
+             Case("salute_loaded", "slow_tool", "default", "open_loop")]
+    run_cases(cases, tmp_path / "o", default_settings(), resume=False, write_stresses=False, progress=False)
+    assert (pd.read_csv(tmp_path / "o" / "summary.csv")["status"] == "ok").all()
+    alone = json.loads((tmp_path / "alone_salute.json").read_text())
+    for name in ("salute", "salute_loaded"):
+        start, end = json.loads((tmp_path / f"{name}.json").read_text())
+        assert end <= alone[0] or start >= alone[1], (name, (start, end), alone)

@@ -122,6 +122,13 @@ class Estimate:
             return max(ours + ours_first_s, (total + ours_first_s) / 2)
         return total / max(self.lanes, 1) + ours_first_s
 
+    def add_seconds(self, extra: dict[str, float]) -> None:
+        """Add time to cases (a collocation case's compile of its C code, in whichever lane it runs)."""
+        for cid, s in extra.items():
+            if cid in self.seconds:
+                self.seconds[cid] += s
+                self.left[cid] = self.left.get(cid, 0.0) + s
+
     def with_compiles_s(self, compile_s: float) -> float:
         """The estimated wall time with ``compile_s`` of compiles first (in our lane, with two lanes)."""
         return self._span(self.seconds, compile_s)
@@ -190,10 +197,12 @@ def estimate(cases: list[tuple[str, str]], history: dict | None = None, referenc
     return Estimate(seconds, source, machine)
 
 
-def compile_estimate(kernels: tuple[str, ...], case_ids: list[str], history: dict | None = None) -> float:
+def compile_estimate(kernels: tuple[str, ...], case_ids: list[str], history: dict | None = None,
+                     collocation: bool = True) -> float:
     """The compiles this run will do, estimated (s): each numba kernel of ``kernels`` not yet cached here
-    (its last compile time here, else the reference run's), and, where this machine holds no compiled
-    collocation derivatives yet, the compile times recorded with the collocation cases."""
+    (its last compile time here, else the reference run's), and (``collocation``), where this machine holds
+    no compiled collocation derivatives for the current code yet, the compile times recorded with the
+    collocation cases (:func:`case_compiles`; the harness adds those to their cases instead)."""
     from solvers.kernels.precompile import uncompiled
 
     history = read_history() if history is None else history
@@ -206,16 +215,14 @@ def compile_estimate(kernels: tuple[str, ...], case_ids: list[str], history: dic
     for name in set(uncompiled()) & set(kernels):
         took = history.get(f"compile:{name}", {}).get("compile_s", ref_compiles.get(name))
         total += _number(took) or 0.0
-    return total + sum(case_compiles(case_ids, history, ref).values())
+    return total + (sum(case_compiles(case_ids, history, ref).values()) if collocation else 0.0)
 
 
 def case_compiles(case_ids: list[str], history: dict | None = None, ref: dict | None = None) -> dict[str, float]:
     """Where this machine holds no compiled collocation derivatives yet: the compile time recorded with each
     case that compiled them (here, else in the reference run), by case id; {} otherwise.  The harness runs
     such a case first in its lane, so that the compile is not left to the end of the run."""
-    from problems.cache import cache_dir
-
-    if any(cache_dir().glob("collocation_point_*.so")):
+    if collocation_compiled():
         return {}
     history = read_history() if history is None else history
     ref = reference_times()[0] if ref is None else ref
@@ -226,6 +233,26 @@ def case_compiles(case_ids: list[str], history: dict | None = None, ref: dict | 
         if took > 0:
             out[cid] = took
     return out
+
+
+def collocation_compiled() -> bool:
+    """Whether this machine holds a collocation library compiled from the current code: one newer than the
+    code its name hashes (a library from before an update or a pull is stale: its name is another)."""
+    import inspect
+
+    from problems.cache import cache_dir
+
+    libraries = list(cache_dir().glob("collocation_point_*.so"))
+    if not libraries:
+        return False
+    import problems.arm.equations
+    import problems.arm.muscles
+    import solvers.trajectory.collocation
+
+    sources = [Path(inspect.getfile(m)) for m in (problems.arm.equations, problems.arm.muscles,
+                                                   solvers.trajectory.collocation)]
+    newest_source = max(p.stat().st_mtime for p in sources)
+    return any(lib.stat().st_mtime >= newest_source for lib in libraries)
 
 
 def _newest(history: dict) -> dict:

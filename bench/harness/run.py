@@ -104,13 +104,14 @@ def _run_locked(cases, out: Path, settings: Settings, resume, write_stresses, pr
                          "beside them on the other CPU (REDUNDANCY_BENCH_LANES=1: one case at a time)")
         if guess is not None:
             guess.tools = {c.id for c, _ in pending if runs_beside(c)}
+    compiles = estimate.case_compiles([c.id for c, _ in pending]) if guess is not None else {}
     if guess is not None:
-        compiles_s = estimate.compile_estimate(needed, [c.id for c, _ in pending])
+        guess.add_seconds(compiles)  # the collocation's C compile: in its case's lane, not before every case
+        compiles_s = estimate.compile_estimate(needed, [c.id for c, _ in pending], collocation=False)
         man["estimate_s"] = round(guess.with_compiles_s(compiles_s), 1)  # kept: the estimate against what it took
         if progress:
             print(guess.describe(compiles_s), file=sys.stderr, flush=True)
     two = engine is None and lanes(pending, in_process) == 2
-    compiles = estimate.case_compiles([c.id for c, _ in pending]) if two and guess is not None else {}
     man["compile_s"] = {}
     if not two:
         man["compile_s"] = _compile_first(needed, progress)
@@ -140,8 +141,8 @@ def _run_locked(cases, out: Path, settings: Settings, resume, write_stresses, pr
             _two_lanes(pending, settings, out, write_stresses, dofs, muscles, bar, running,
                        lambda case, fingerprint, outcome, wall_s: (keep(case, fingerprint, outcome, wall_s),
                                                                     learn(case, outcome.row, wall_s)),
-                       cost=(lambda case: guess.seconds.get(case.id, 0.0) + compiles.get(case.id, 0.0))
-                       if guess is not None else None,
+                       cost=(lambda case: guess.seconds.get(case.id, 0.0)) if guess is not None else None,
+                       first_in_lane=set(compiles),
                        first=lambda: man["compile_s"].update(_compile_first(
                            needed, progress, log=lambda line: bar.write(line, file=sys.stderr))))
         else:
@@ -231,6 +232,17 @@ def runs_beside(case) -> bool:
         return False
 
 
+def takes_every_cpu(case) -> bool:
+    """Whether a case's method takes every CPU (MocoInverse's solver: ``takes_every_cpu``): with two lanes it
+    runs alone."""
+    from solvers.registry import get_method
+
+    try:
+        return bool(getattr(get_method(case.solver), "takes_every_cpu", False))
+    except Exception:  # an unknown method: its row says so
+        return False
+
+
 def lanes(pending, in_process: bool) -> int:
     """2 where this machine has two CPUs or more, cases that run beside ours and others are both pending, and
     the cases run in worker processes (``REDUNDANCY_BENCH_LANES=1``: one case at a time); else 1."""
@@ -252,7 +264,7 @@ TWO_LANES = "two_lanes"
 
 
 def _two_lanes(pending, settings, out: Path, write_stresses: bool, dofs, muscles, bar, running, done,
-               cost=None, first=None) -> None:
+               cost=None, first=None, first_in_lane=frozenset()) -> None:
     """Two lanes, each with a worker process of its own: our cases one at a time in this thread, the cases
     of methods that run beside them (``runs_beside``: OpenSim's SO and CMC and our collocation, each one
     single-threaded program whose time is its own; MocoInverse, which takes every CPU, does not, and runs
@@ -265,25 +277,35 @@ def _two_lanes(pending, settings, out: Path, write_stresses: bool, dofs, muscles
     ``done(case, fingerprint, outcome, wall_s)`` is called under a lock (the store has one writer at a
     time); an interruption stops both lanes, and a case cut short is not kept.  ``cost(case)``: its
     estimated time; the other lane's longest go first (and the shortest are left for this lane to take),
-    so the lanes end together."""
+    so the lanes end together, but for ``first_in_lane`` (the cases that will compile the collocation's C
+    code), which go before them."""
     import threading
     from collections import deque
 
     ours = deque(p for p in pending if not runs_beside(p[0]))
     tools = [p for p in pending if runs_beside(p[0])]
-    if cost is not None:
-        tools.sort(key=lambda p: -cost(p[0]))
+    # a case that compiles the collocation's C code first (its lane's other collocation cases then load the
+    # library, and this lane never takes one while it compiles), then the longest
+    tools.sort(key=lambda p: (p[0].id not in first_in_lane, -cost(p[0]) if cost is not None else 0.0))
     tools = deque(tools)
     lock, stop = threading.Lock(), threading.Event()
+    cond = threading.Condition(lock)
+    # a case of a method that takes every CPU (MocoInverse) runs alone: the other lane finishes its case and
+    # starts none until it is done, so that neither its time nor theirs is another's
+    state = {"tools_busy": False, "alone": False}
     runners = {kind: CaseRunner(log=lambda line: bar.write(line, file=sys.stderr)) for kind in ("ours", "tools")}
     failure: list[BaseException] = []
 
     def take(kind: str):
-        with lock:
+        with cond:
             if kind == "ours" and ours:
                 return ours.popleft()
-            if tools:
-                return tools.popleft() if kind == "tools" else tools.pop()
+            while kind == "tools" and state["alone"] and not stop.is_set():
+                cond.wait(0.2)
+            if tools and not stop.is_set():
+                item = tools.popleft() if kind == "tools" else tools.pop()
+                state["tools_busy"] |= kind == "tools"
+                return item
             return None
 
     def lane(kind: str) -> None:
@@ -293,11 +315,25 @@ def _two_lanes(pending, settings, out: Path, write_stresses: bool, dofs, muscles
             if item is None:
                 return
             case, fingerprint = item
+            alone = kind == "ours" and takes_every_cpu(case)
+            if alone:
+                with cond:
+                    state["alone"] = True
+                    while state["tools_busy"] and not stop.is_set():
+                        cond.wait(0.2)
             if kind == "ours":
                 bar.set_postfix_str(running(case))
             t0 = time.perf_counter()
             job = Job(case, settings, out, write_stresses, tuple(dofs[case.problem]), tuple(muscles[case.problem]))
-            outcome = one_case(job, problems, runners[kind])
+            try:
+                outcome = one_case(job, problems, runners[kind])
+            finally:
+                with cond:
+                    if alone:
+                        state["alone"] = False
+                    if kind == "tools":
+                        state["tools_busy"] = False
+                    cond.notify_all()
             wall_s = time.perf_counter() - t0
             if stop.is_set():  # cut short by an interruption: not this case's answer
                 return

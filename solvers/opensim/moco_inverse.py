@@ -30,8 +30,9 @@ class MocoInverse(OpenSimMethod):
     modes = ("trajectory",)
     file_modes = ("trajectory",)  # runs on problems from OpenSim files too
     extra_columns = IPOPT_COLUMNS
-    #: Moco's CasADi solver takes every CPU: it runs in our lane, one case at a time, not beside our cases
+    #: Moco's CasADi solver takes every CPU: it runs in our lane, and alone (the other lane paused meanwhile)
     runs_beside = False
+    takes_every_cpu = True
 
     def time_limit_s(self, settings) -> float | None:
         return float(settings.opensim.moco_time_limit_s)  # Moco's own (minutes on a gait model)

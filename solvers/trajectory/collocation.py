@@ -111,7 +111,7 @@ INTERVALS_WHY = (f"~{MB_PER_INTERVAL:g} MB of memory an interval; {MAX_INTERVALS
 class CollocationSettings:
     # the criterion's exponent, >= 1 (an input of the compiled point functions, so that every p
     # shares one compiled library: one C compile per model and dynamics, not one per criterion)
-    p: float = field(default=2.0, metadata=within(1.0, why="sum |sigma|^p is convex from p = 1"))
+    p: float = field(default=2.0, metadata=within(2.0, 1e3, why="sum |sigma|^p twice differentiable from p = 2"))
     scheme: str = "trapezoidal"
     intervals: int = field(default=100, metadata=within(1, MAX_INTERVALS, why=INTERVALS_WHY))
     # "weighted": w |q - q_d|^2 in the cost; "hard": q = q_d at the nodes; "prescribed": q, qd
@@ -142,8 +142,9 @@ class CollocationSettings:
             raise ValueError(f"intervals must be >= 1, got {self.intervals}")
         if self.max_iter < 1:
             raise ValueError(f"max_iter must be >= 1, got {self.max_iter}")
-        if not self.p >= 1.0:
-            raise ValueError(f"p must be >= 1 (sum |sigma|^p is convex from there), got {self.p!r}")
+        if not (np.isfinite(self.p) and self.p >= 2.0):
+            raise ValueError(f"p must be finite and >= 2 (sum |sigma|^p is twice differentiable there, as IPOPT "
+                             f"needs), got {self.p!r}")
         for name in ("tol", "tracking_weight", "tau_activation_s", "tau_deactivation_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
@@ -203,8 +204,8 @@ def _point_functions_sx(model: ArmModel, settings: CollocationSettings) -> list[
     the ones that contain the arm's geometry: the dynamics residual and, without activation
     dynamics, ``u - ub(q, qd) <= 0``.  Its ``rates`` are the state derivatives the defects
     use, ``[qd; qdd (; da/dt)]``, so that every defect is linear in ``w`` and ``rates``.
-    ``effort = sum |sigma|^p`` with ``p`` an input (the same function for every criterion; for
-    p = 2 it is sum sigma^2 everywhere, and sigma >= 0 inside the bounds), ``track = |q - q_d|^2``.
+    ``effort = sum |sigma|^p`` with ``p`` (>= 2) an input (the same function for every criterion; at
+    p = 2 it is sum sigma^2, derivatives included), ``track = |q - q_d|^2``.
     The point's Lagrangian
     ``s effort + s_q track + lam . c + mu . rates`` has its Hessian formed here, once: the
     NLP-wide derivatives are then a block-diagonal assembly of these blocks.
@@ -228,7 +229,9 @@ def _point_functions_sx(model: ArmModel, settings: CollocationSettings) -> list[
     residual = model.dynamics_residual(q, qd, qdd, sigma, f_hand)
     local = residual if act else ca.vertcat(residual, u - ub)
     p = ca.SX.sym("p")
-    effort = ca.sum1(ca.fabs(sigma) ** p)
+    # sigma^2 itself at p = 2 (|sigma|^p's derivatives pass through sign(sigma), 0 at sigma = 0, where the
+    # Hessian of sigma^2 is 2); CasADi's if_else evaluates the branch taken, so the other cannot poison it
+    effort = ca.sum1(ca.if_else(p == 2, sigma ** 2, ca.fabs(sigma) ** p))
     track = ca.sumsqr(q - q_des)
     s, s_q = ca.SX.sym("s"), ca.SX.sym("s_q")
     lam, mu = ca.SX.sym("lam", local.numel()), ca.SX.sym("mu", rates.numel())
