@@ -328,6 +328,10 @@ def cmd_perf(args) -> int:
     from bench.studies.perf import first_call, perf
 
     print(output.machine_line())  # the ratios below depend on the CPU: named beside them
+    other = [flag for flag, on in (("--first-call", args.first_call), ("--harness", args.harness),
+                                   ("--phases", args.phases), ("--frame-build", args.frame_build)) if on]
+    if args.record and other:
+        raise UsageError(f"--record keeps the default mode's and --problem-file's measurements, not {other[0]}'s")
     if args.first_call:
         return first_call(repeats=args.repeats)
     if args.harness:

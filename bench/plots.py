@@ -260,7 +260,7 @@ def save(fig, out: Path, name: str, pdf: str = "report", record: bool = True) ->
     return paths
 
 
-#: From this many figures on, :func:`save_all` draws them in worker processes, one per CPU (matplotlib is
+#: From this many figures on, :func:`save_all` draws them in worker processes, one per CPU up to 4 (matplotlib is
 #: single-threaded; the main job's ~60 figures took ~34 s on one CPU of a 2-core machine).
 PARALLEL_FROM_FIGURES = 16
 
@@ -272,7 +272,7 @@ def save_all(out: Path, summary: pd.DataFrame, frames: pd.DataFrame, stresses_df
     (:data:`PAPER_STYLE`); returns the file stems written.  Per-case plots are made for the
     plotted backends (:func:`plotted`), or with ``all_backends`` for every one.  ``models``: each
     problem's own coordinates and PCSA (the manifest's), where problems differ.  ``workers``: processes
-    that draw (default: one per CPU from :data:`PARALLEL_FROM_FIGURES` figures on, else this one); the
+    that draw (default: one per CPU up to 4 from :data:`PARALLEL_FROM_FIGURES` figures on, else this one); the
     files are the same either way."""
     from bench.harness.output import record_derived
 

@@ -371,7 +371,7 @@ def paper_table(r: Records) -> str:
              f"| saturated muscles | {NOTE['saturated']} | {saturated(ic)} | {saturated(ii)} |",
              f"| runtime (one run, set-up included) | {NOTE['runtime']} | {float(ic['runtime_s']):.2g} s "
              f"| {float(ii['runtime_s']):.2g} s |"]
-    man_path = PAPER / "manifest.json"
+    man_path = PAPER / "record.json"
     if man_path.exists():
         man = json.loads(man_path.read_text())
         lines += ["", f"(`results/paper/`, {str(man['date'])[:10]}, {_machine(man['machine'])})"]
@@ -406,7 +406,7 @@ def scale_million(r: Records) -> str:
         row = big[(big["method"] == method) & (big["backend"] == backend)]
         return f"{float(row['time_s'].iloc[0]):.3g} s" if len(row) else "(not run)"
 
-    man_path = SCALE / "manifest.json"
+    man_path = SCALE / "record.json"
     man = json.loads(man_path.read_text()) if man_path.exists() else {}
     where = (f"{str(man.get('date'))[:10]}, {_machine(man['machine'])}" if "machine" in man
              else "machine not recorded")

@@ -70,8 +70,15 @@ def write_record_json(path, body: dict, say: bool = True) -> None:
     """A measurement's record (``bench perf --record``, ``bench scale``'s and ``bench paper``'s
     ``manifest.json``): ``body`` with the date, the commit and the machine, written whole (a temporary file,
     then renamed), so that a page quoting it is generated from it (``scripts/run_figures.py``), not typed."""
+    versions = {}
+    for name in PACKAGES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = None
     record = {"date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "git_commit": _git_commit(),
-              "machine": cpu_features(), "bench_threads": os.environ.get("BENCH_THREADS", ""), **body}
+              "git_dirty": _git_dirty(), "python": sys.version.split()[0], "machine": cpu_features(),
+              "packages": versions, "bench_threads": os.environ.get("BENCH_THREADS", ""), **body}
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")
@@ -79,6 +86,17 @@ def write_record_json(path, body: dict, say: bool = True) -> None:
     os.replace(tmp, out)
     if say:
         print(f"recorded in {out}")
+
+
+def _git_dirty() -> bool | None:
+    """Whether the working tree differs from its commit (a record made from uncommitted code says so)."""
+    try:
+        root = Path(__file__).resolve().parents[2]
+        out = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                             capture_output=True, text=True, check=True).stdout
+        return bool(out.strip())
+    except (OSError, subprocess.CalledProcessError):
+        return None
 
 
 def _git_commit() -> str:

@@ -63,7 +63,7 @@ def paper(out: Path) -> pd.DataFrame:
         _figures(out, prob, motion, runs, dofs)
     from bench.harness.output import write_record_json
 
-    write_record_json(out / "manifest.json", {"study": "paper"}, say=False)  # the machine docs/paper.md names
+    write_record_json(out / "record.json", {"study": "paper"}, say=False)  # the machine docs/paper.md names
     print(_markdown(table))
     return table
 

@@ -193,7 +193,7 @@ def perf(repeats: int = 5, collocation: bool = False, busy: bool = False, record
          backends: bool = False) -> int:
     with busy_loop(busy):
         rows = measure(repeats, collocation)
-        table = backend_table() if backends else []
+    table = backend_table() if backends else []  # after the busy process, as before --record
     if record:
         write_record(record, rows, busy, repeats, backends=[{k: _clean(v) for k, v in r.items()} for r in table])
     if busy:

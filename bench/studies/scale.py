@@ -285,17 +285,18 @@ def scale(out: Path, plan: Plan = Plan(), include_slow: bool = True, verbose: bo
         plt.close(fig)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     _write_summary(out, df, sl, time.perf_counter() - t0, peak_mb)
-    _write_manifest(out, time.perf_counter() - t0, peak_mb, plan)
+    _write_record(out, time.perf_counter() - t0, peak_mb, plan)
     return df
 
 
-def _write_manifest(out: Path, wall_s: float, peak_mb: float, plan) -> None:
-    """``manifest.json``: where, when and from which commit the sweep ran (a page quoting it says so)."""
+def _write_record(out: Path, wall_s: float, peak_mb: float, plan) -> None:
+    """``record.json``: where, when and from which commit the sweep ran (a page quoting it says so; the run
+    folder's own manifest.json is the harness's)."""
     from dataclasses import asdict, is_dataclass
 
     from bench.harness.output import write_record_json
 
-    write_record_json(out / "manifest.json", {"wall_s": round(wall_s, 1), "peak_rss_mb": round(peak_mb),
+    write_record_json(out / "record.json", {"wall_s": round(wall_s, 1), "peak_rss_mb": round(peak_mb),
                                               "plan": asdict(plan) if is_dataclass(plan) else repr(plan)}, say=False)
 
 
