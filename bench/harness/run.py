@@ -290,37 +290,50 @@ def _two_lanes(pending, settings, out: Path, write_stresses: bool, dofs, muscles
     tools = deque(tools)
     lock, stop = threading.Lock(), threading.Event()
     cond = threading.Condition(lock)
-    # a case of a method that takes every CPU (MocoInverse) runs alone: the other lane finishes its case and
-    # starts none until it is done, so that neither its time nor theirs is another's
-    state = {"tools_busy": False, "alone": False}
+    # a case of a method that takes every CPU (MocoInverse) runs alone: once one is due, the other lane starts
+    # no new case, ours runs its other cases until the other lane's running one is done, then that case, so
+    # that neither its time nor another's is shared (and neither lane waits idle while the other has work)
+    every_cpu = {case.id for case, _ in pending if takes_every_cpu(case)}
+    state = {"tools_busy": False, "want_alone": False}
     runners = {kind: CaseRunner(log=lambda line: bar.write(line, file=sys.stderr)) for kind in ("ours", "tools")}
     failure: list[BaseException] = []
 
     def take(kind: str):
+        """(case, fingerprint) and whether it runs alone; (None, False) when this lane is done."""
         with cond:
-            if kind == "ours" and ours:
-                return ours.popleft()
-            while kind == "tools" and state["alone"] and not stop.is_set():
-                cond.wait(0.2)
-            if tools and not stop.is_set():
-                item = tools.popleft() if kind == "tools" else tools.pop()
-                state["tools_busy"] |= kind == "tools"
-                return item
-            return None
+            if kind == "tools":
+                while state["want_alone"] and not stop.is_set():
+                    cond.wait(0.2)
+                if tools and not stop.is_set():
+                    state["tools_busy"] = True
+                    return tools.popleft(), False
+                return None, False
+            while not stop.is_set():
+                alone = next((i for i, p in enumerate(ours) if p[0].id in every_cpu), None)
+                if alone is None:
+                    if ours:
+                        return ours.popleft(), False
+                    return (tools.pop(), False) if tools else (None, False)
+                state["want_alone"] = True  # the other lane starts nothing new
+                if not state["tools_busy"]:
+                    item = ours[alone]
+                    del ours[alone]
+                    return item, True
+                other = next((i for i, p in enumerate(ours) if p[0].id not in every_cpu), None)
+                if other is not None:
+                    item = ours[other]
+                    del ours[other]
+                    return item, False
+                cond.wait(0.2)  # only cases that take every CPU left: the other lane's case finishes first
+            return None, False
 
     def lane(kind: str) -> None:
         problems: dict = {}
         while not stop.is_set():
-            item = take(kind)
+            item, alone = take(kind)
             if item is None:
                 return
             case, fingerprint = item
-            alone = kind == "ours" and takes_every_cpu(case)
-            if alone:
-                with cond:
-                    state["alone"] = True
-                    while state["tools_busy"] and not stop.is_set():
-                        cond.wait(0.2)
             if kind == "ours":
                 bar.set_postfix_str(running(case))
             t0 = time.perf_counter()
@@ -330,7 +343,7 @@ def _two_lanes(pending, settings, out: Path, write_stresses: bool, dofs, muscles
             finally:
                 with cond:
                     if alone:
-                        state["alone"] = False
+                        state["want_alone"] = False
                     if kind == "tools":
                         state["tools_busy"] = False
                     cond.notify_all()
