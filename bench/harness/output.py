@@ -68,14 +68,9 @@ def machine_line() -> str:
 
 def write_record_json(path, body: dict, say: bool = True) -> None:
     """A measurement's record (``bench perf --record``, ``bench scale``'s and ``bench paper``'s
-    ``manifest.json``): ``body`` with the date, the commit and the machine, written whole (a temporary file,
+    ``record.json``): ``body`` with the date, the commit and the machine, written whole (a temporary file,
     then renamed), so that a page quoting it is generated from it (``scripts/run_figures.py``), not typed."""
-    versions = {}
-    for name in PACKAGES:
-        try:
-            versions[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            versions[name] = None
+    versions = package_versions()
     record = {"date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "git_commit": _git_commit(),
               "git_dirty": _git_dirty(), "python": sys.version.split()[0], "machine": cpu_features(),
               "packages": versions, "bench_threads": os.environ.get("BENCH_THREADS", ""), **body}
@@ -108,13 +103,19 @@ def _git_commit() -> str:
         return "unknown"
 
 
-def manifest(settings: dict, command: list[str]) -> dict:
+def package_versions() -> dict:
+    """The installed version of each package of :data:`PACKAGES` (None where absent)."""
     versions = {}
     for name in PACKAGES:
         try:
             versions[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
             versions[name] = None
+    return versions
+
+
+def manifest(settings: dict, command: list[str]) -> dict:
+    versions = package_versions()
     return {
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "git_commit": _git_commit(), "command": command,
