@@ -1,0 +1,151 @@
+"""Direct collocation on a problem's own frames, the motion prescribed (dc_p2 / dc_p3 on problems from
+OpenSim files): without activation dynamics every node is that frame's exact static optimum; with them the
+answer meets its own equations (checked here in numpy, not through the transcription), never costs less than
+the static optimum, and approaches it as the time constants shrink."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from problems.frames import Frames
+from problems.random_frames import gait_frames
+from solvers.kernels.dual_newton import solve_dual
+from solvers.trajectory.collocation import CollocationSettings
+from solvers.trajectory.frames_collocation import check_frames, node_frames, node_weights, solve_on_frames
+
+
+def _frames(n: int = 6, m: int = 24, count: int = 25, seed: int = 3, dt_s: float = 0.01) -> Frames:
+    """Gait-shaped frames (muscles with a 1 % floor, one unbounded actuator per joint) at ``dt_s`` apart."""
+    rf = gait_frames(n, m, count, seed=seed)
+    zeros = np.zeros((count, n))
+    return Frames(t_s=dt_s * np.arange(count), q_rad=zeros, qd_rad_s=zeros, qdd_rad_s2=zeros,
+                  f_hand_N=np.zeros((count, 3)), A=rf.A, b=rf.b, lb=rf.lb, ub=rf.ub,
+                  muscles=tuple(f"m{i}" for i in range(m - n)), dofs=tuple(f"q{i}" for i in range(n)),
+                  actuators=tuple(f"r{i}" for i in range(n)), actuator_force_per_unit=np.ones(n),
+                  actuator_units=("Nm",) * n)
+
+
+def _rate(e, a, tau_act, tau_deact):
+    """De Groote et al. (2016)'s smooth activation dynamics, written out again (not the module's)."""
+    f = 0.5 * np.tanh(10.0 * (e - a))
+    scale = 0.5 + 1.5 * a
+    return ((f + 0.5) / (tau_act * scale) + (0.5 - f) * scale / tau_deact) * (e - a)
+
+
+def _static_cost(fs: Frames, p: float) -> float:
+    sigma, _, _, conv = solve_dual(fs.A, fs.b, fs.ub, p=p, lb=fs.lb, compiled=False)
+    assert conv.all()
+    return float(node_weights(fs.t_s) @ (np.abs(sigma) ** p).sum(axis=1))
+
+
+@pytest.mark.parametrize("p", [2.0, 3.0])
+def test_without_activation_dynamics_every_node_is_its_frames_exact_optimum(p):
+    fs = _frames()
+    res = solve_on_frames(fs, CollocationSettings(p=p, activation_dynamics=False, tol=1e-10))
+    assert res.success, res.status
+    exact, _, _, conv = solve_dual(fs.A, fs.b, fs.ub, p=p, lb=fs.lb, compiled=False)
+    assert conv.all()
+    peak = np.abs(exact).max()
+    assert np.abs(res.sigma_Ncm2 - exact).max() <= 1e-6 * peak
+    if p == 2.0:  # and an independent QP solver says the same, frame by frame
+        qpsolvers = pytest.importorskip("qpsolvers")
+        for j in (0, fs.n_frames // 2, fs.n_frames - 1):
+            m = fs.A.shape[2]
+            x = qpsolvers.solve_qp(np.eye(m), np.zeros(m), A=fs.A[j], b=fs.b[j], lb=fs.lb[j], ub=fs.ub[j],
+                                   solver="daqp")
+            assert np.abs(res.sigma_Ncm2[j] - x).max() <= 1e-6 * peak
+
+
+@pytest.mark.parametrize("p", [2.0, 3.0])
+def test_with_activation_dynamics_the_answer_meets_its_own_equations(p):
+    fs = _frames()
+    settings = CollocationSettings(p=p)
+    res = solve_on_frames(fs, settings)
+    assert res.success, res.status
+    m = fs.n_muscles
+    sigma, a, e = res.sigma_Ncm2, res.activation[:, :m], res.excitation
+    scale = np.maximum(1.0, np.abs(fs.b).max(axis=1))
+    assert (np.abs(np.einsum("fnm,fm->fn", fs.A, sigma) - fs.b).max(axis=1) <= 1e-8 * scale).all()
+    assert np.allclose(sigma[:, :m], a * fs.ub[:, :m], rtol=0, atol=1e-12 * fs.ub[:, :m].max())
+    rate = _rate(e, a, settings.tau_activation_s, settings.tau_deactivation_s)
+    h = np.diff(fs.t_s)[:, None]
+    assert np.abs(a[1:] - a[:-1] - h / 2 * (rate[1:] + rate[:-1])).max() <= 1e-8
+    floor = fs.lb[:, :m] / fs.ub[:, :m]  # the muscles' 1 % floor holds for activation and excitation
+    for v in (a, e):
+        assert (v >= floor - 1e-7).all() and (v <= 1 + 1e-7).all()
+    assert res.max_violation <= 1e-8 * scale.max()
+    # the static optimum is a relaxation (no coupling): never above the dynamic one
+    static = _static_cost(fs, p)
+    assert res.cost >= static * (1 - 1e-7)
+    assert res.cost == pytest.approx(float(node_weights(fs.t_s) @ (np.abs(sigma) ** p).sum(axis=1)), rel=1e-12)
+
+
+def test_activation_dynamics_bind_when_the_frames_change_faster_than_the_time_constants():
+    """Frames 1 ms apart of a random (not smooth) sequence: slow activation must cost more than the static
+    optimum, and shrinking the time constants a hundredfold brings it back within 1e-4 of it."""
+    fs = _frames(count=12, dt_s=0.001)
+    rng = np.random.default_rng(0)
+    fs = fs.take(rng.permutation(fs.n_frames))  # the motion's order shuffled: activations must jump
+    fs = Frames(**{**{k: getattr(fs, k) for k in Frames.__dataclass_fields__}, "t_s": 0.001 * np.arange(12)})
+    static = _static_cost(fs, 2.0)
+    slow = solve_on_frames(fs, CollocationSettings(tau_activation_s=0.05, tau_deactivation_s=0.2))
+    fast = solve_on_frames(fs, CollocationSettings(tau_activation_s=1e-5, tau_deactivation_s=4e-5))
+    assert slow.success and fast.success
+    assert slow.cost > static * (1 + 1e-3)
+    assert fast.cost == pytest.approx(static, rel=1e-4)
+
+
+def test_node_weights_and_node_frames():
+    t = np.array([0.0, 0.1, 0.15, 0.4, 0.41])
+    w = node_weights(t)
+    assert w.sum() == pytest.approx(t[-1] - t[0])
+    assert w @ (2 * t + 1) == pytest.approx((t[-1] ** 2 + t[-1]) - (t[0] ** 2 + t[0]))  # linear: exact
+    assert list(node_frames(5, 10)) == [0, 1, 2, 3, 4]
+    idx = node_frames(301, 100)
+    assert idx.size == 101 and idx[0] == 0 and idx[-1] == 300 and np.all(np.diff(idx) == 3)
+
+
+def test_frames_it_cannot_transcribe_say_why():
+    fs = _frames(count=4)
+    assert check_frames(fs.take([0]), True) == "direct collocation needs 2 frames or more, the problem has 1"
+    lb = fs.lb.copy()
+    lb[:, 0] = -1.0
+    signed = Frames(**{**{k: getattr(fs, k) for k in Frames.__dataclass_fields__}, "lb": lb})
+    assert "below 0" in check_frames(signed, True) and check_frames(signed, False) is None
+    ub = fs.ub.copy()
+    ub[:, 0] = np.inf
+    unbounded = Frames(**{**{k: getattr(fs, k) for k in Frames.__dataclass_fields__}, "ub": ub})
+    assert "no finite upper bound" in check_frames(unbounded, True)
+    with pytest.raises(ValueError, match="no finite upper bound"):
+        solve_on_frames(unbounded)
+
+
+def test_on_a_problem_from_opensim_files_the_rows_are_certified_on_every_node(tmp_path):
+    """dc_p2 on OpenSim's arm26 through the harness (the frames from OpenSim in a child process): certified
+    on every frame; without activation dynamics its gap to the exact static optimum is nil."""
+    from problems.opensim import tool as opensim_tool
+    from problems.shared_data import WHERE, shared_root
+
+    if not opensim_tool.available():
+        pytest.skip("OpenSim is not installed (pip install opensim): the frames come from OpenSim")
+    arm26 = shared_root() / "opensim-models" / "arm26"
+    if not (arm26 / "arm26.osim").is_file():
+        pytest.skip(f"OpenSim's arm26 example is not at {arm26} " + WHERE)
+    import pandas as pd
+
+    from bench.cli import main
+
+    base = ["run", "--osim", str(arm26 / "arm26.osim"), "--motion", str(arm26 / "arm26_InverseKinematics.mot"),
+            "--lowpass-hz", "6", "--no-plots"]
+    assert main(base + ["--solver", "dc_p2", "--out", str(tmp_path / "a")]) == 0
+    assert main(base + ["--solver", "dc_p2", "--no-activation-dynamics", "--out", str(tmp_path / "b")]) == 0
+    assert main(base + ["--solver", "dc_p2", "--backend", "hermite_simpson", "--out", str(tmp_path / "c")]) == 0
+    dynamic, static = (pd.read_csv(tmp_path / d / "summary.csv").iloc[0] for d in ("a", "b"))
+    for row in (dynamic, static):
+        assert row["status"] == "ok", row["message"]
+        assert row["frames_solved"] == row["frames"] == row["mesh_intervals"] + 1 > 2
+    assert abs(static["gap_p2_pct"]) <= 1e-4  # each node its frame's own optimum
+    assert dynamic["gap_p2_pct"] >= -1e-6  # activation dynamics can only cost more
+    skipped = pd.read_csv(tmp_path / "c" / "summary.csv").iloc[0]
+    assert skipped["status"] == "skipped" and "trapezoidal" in skipped["message"]
