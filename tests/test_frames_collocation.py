@@ -15,12 +15,15 @@ from solvers.trajectory.collocation import CollocationSettings
 from solvers.trajectory.frames_collocation import check_frames, node_frames, node_weights, solve_on_frames
 
 
-def _frames(n: int = 6, m: int = 24, count: int = 25, seed: int = 3, dt_s: float = 0.01) -> Frames:
-    """Gait-shaped frames (muscles with a 1 % floor, one unbounded actuator per joint) at ``dt_s`` apart."""
+def _frames(n: int = 6, m: int = 24, count: int = 25, seed: int = 3, dt_s: float = 0.01,
+            t_s: np.ndarray | None = None, lb: np.ndarray | None = None, ub: np.ndarray | None = None) -> Frames:
+    """Gait-shaped frames (muscles with a 1 % floor, one unbounded actuator per joint) at ``dt_s`` apart
+    (or at ``t_s``; bounds ``lb``, ``ub`` in place of theirs)."""
     rf = gait_frames(n, m, count, seed=seed)
     zeros = np.zeros((count, n))
-    return Frames(t_s=dt_s * np.arange(count), q_rad=zeros, qd_rad_s=zeros, qdd_rad_s2=zeros,
-                  f_hand_N=np.zeros((count, 3)), A=rf.A, b=rf.b, lb=rf.lb, ub=rf.ub,
+    return Frames(t_s=dt_s * np.arange(count) if t_s is None else t_s, q_rad=zeros, qd_rad_s=zeros,
+                  qdd_rad_s2=zeros, f_hand_N=np.zeros((count, 3)), A=rf.A, b=rf.b,
+                  lb=rf.lb if lb is None else lb, ub=rf.ub if ub is None else ub,
                   muscles=tuple(f"m{i}" for i in range(m - n)), dofs=tuple(f"q{i}" for i in range(n)),
                   actuators=tuple(f"r{i}" for i in range(n)), actuator_force_per_unit=np.ones(n),
                   actuator_units=("Nm",) * n)
@@ -57,9 +60,25 @@ def test_without_activation_dynamics_every_node_is_its_frames_exact_optimum(p):
             assert np.abs(res.sigma_Ncm2[j] - x).max() <= 1e-6 * peak
 
 
+def _bounded_actuators(count: int = 25) -> Frames:
+    """Uneven frame times, and the actuators of the joints that muscles also cross bounded at half of what
+    they carry at the static optimum (so the bounds bind), one of them at 1e3 times that (a bound of ~1e3)."""
+    base = _frames(count=count)
+    t_s = np.cumsum(np.r_[0.0, np.random.default_rng(5).uniform(0.004, 0.016, count - 1)])
+    exact, _, _, conv = solve_dual(base.A, base.b, base.ub, p=2.0, lb=base.lb, compiled=False)
+    assert conv.all()
+    m, lb, ub = base.n_muscles, base.lb.copy(), base.ub.copy()
+    for col in range(m + 3, base.A.shape[2]):  # gait_frames: joints 0-2 have no muscle
+        limit = 0.5 * np.abs(exact[:, col]).max()
+        lb[:, col], ub[:, col] = -limit, limit
+    col = m + 3
+    lb[:, col], ub[:, col] = lb[:, col] - 1e3, ub[:, col] + 1e3  # a large bound: kept exactly too
+    return _frames(count=count, t_s=t_s, lb=lb, ub=ub)
+
+
 @pytest.mark.parametrize("p", [2.0, 3.0])
 def test_with_activation_dynamics_the_answer_meets_its_own_equations(p):
-    fs = _frames()
+    fs = _bounded_actuators()
     settings = CollocationSettings(p=p)
     res = solve_on_frames(fs, settings)
     assert res.success, res.status
@@ -73,12 +92,16 @@ def test_with_activation_dynamics_the_answer_meets_its_own_equations(p):
     assert np.abs(a[1:] - a[:-1] - h / 2 * (rate[1:] + rate[:-1])).max() <= 1e-8
     floor = fs.lb[:, :m] / fs.ub[:, :m]  # the muscles' 1 % floor holds for activation and excitation
     for v in (a, e):
-        assert (v >= floor - 1e-7).all() and (v <= 1 + 1e-7).all()
+        assert (v >= floor).all() and (v <= 1).all()  # exactly: IPOPT's bounds are not relaxed
+    acts = sigma[:, m:]
+    assert (acts >= fs.lb[:, m:]).all() and (acts <= fs.ub[:, m:]).all()
+    binding = np.isclose(acts, fs.ub[:, m:], rtol=1e-6) | np.isclose(acts, fs.lb[:, m:], rtol=1e-6)
+    assert binding[:, 4:].any()  # the halved bounds do bind
     assert res.max_violation <= 1e-8 * scale.max()
     # the static optimum is a relaxation (no coupling): never above the dynamic one
     static = _static_cost(fs, p)
     assert res.cost >= static * (1 - 1e-7)
-    assert res.cost == pytest.approx(float(node_weights(fs.t_s) @ (np.abs(sigma) ** p).sum(axis=1)), rel=1e-12)
+    assert res.cost == pytest.approx(float(np.trapezoid((np.abs(sigma) ** p).sum(axis=1), fs.t_s)), rel=1e-12)
 
 
 def test_activation_dynamics_bind_when_the_frames_change_faster_than_the_time_constants():
@@ -141,10 +164,12 @@ def test_on_a_problem_from_opensim_files_the_rows_are_certified_on_every_node(tm
     assert main(base + ["--solver", "dc_p2", "--out", str(tmp_path / "a")]) == 0
     assert main(base + ["--solver", "dc_p2", "--no-activation-dynamics", "--out", str(tmp_path / "b")]) == 0
     assert main(base + ["--solver", "dc_p2", "--backend", "hermite_simpson", "--out", str(tmp_path / "c")]) == 0
-    dynamic, static = (pd.read_csv(tmp_path / d / "summary.csv").iloc[0] for d in ("a", "b"))
+    assert main(base + ["--solver", "qp_bounded", "--out", str(tmp_path / "d")]) == 0
+    dynamic, static, qp = (pd.read_csv(tmp_path / d / "summary.csv").iloc[0] for d in ("a", "b", "d"))
     for row in (dynamic, static):
         assert row["status"] == "ok", row["message"]
-        assert row["frames_solved"] == row["frames"] == row["mesh_intervals"] + 1 > 2
+        # every node certified; the nodes are the problem's frames, at most the default 100 intervals' 101
+        assert row["frames_solved"] == row["frames"] == min(qp["frames"], 101)
     assert abs(static["gap_p2_pct"]) <= 1e-4  # each node its frame's own optimum
     assert dynamic["gap_p2_pct"] >= -1e-6  # activation dynamics can only cost more
     skipped = pd.read_csv(tmp_path / "c" / "summary.csv").iloc[0]

@@ -29,8 +29,8 @@ class CollocationMethod(BaseMethod):
                      "constraint_violation_max": "IPOPT's largest constraint violation at its solution",
                      "compile_s": "time to generate and compile the derivatives (s; 0 when cached)",
                      "derivatives": "how derivatives were evaluated: compiled C or CasADi's VM",
-                     "ipopt_own_share": "share of the solve time IPOPT spent outside the NLP's function "
-                                        "evaluations (its linear algebra: MUMPS)"}
+                     "ipopt_own_share": "share of the solve time spent outside the NLP's function evaluations "
+                                        "(IPOPT's own work, most of it its linear algebra, MUMPS)"}
 
     def __init__(self, p: float):
         self.p = float(p)
@@ -51,7 +51,8 @@ class CollocationMethod(BaseMethod):
                         "OpenSim files the nodes are its frames (backend trapezoidal)")
             from solvers.trajectory.frames_collocation import check_frames
 
-            why = check_frames(problem.frames(), activation_dynamics=True)
+            # what holds with activation dynamics or without (the run refuses the rest, in one line)
+            why = check_frames(problem.frames(), activation_dynamics=False)
             return None if why is None else f"{self.name} on the problem's frames: {why}"
         if problem.has_lower_bounds:
             return f"{self.name} bounds stresses below by 0 only (this problem has lb != 0)"
@@ -99,9 +100,7 @@ class CollocationMethod(BaseMethod):
     def _run_on_frames(self, problem, opts) -> Run:
         """The prescribed-motion transcription on the problem's own frames, certified on them: every frame a
         node, or ``collocation.intervals`` + 1 of them evenly spread where the problem has more."""
-        from solvers.trajectory.frames_collocation import solve_on_frames
-
-        from solvers.trajectory.frames_collocation import node_frames
+        from solvers.trajectory.frames_collocation import node_frames, solve_on_frames
 
         every = problem.frames().problems()
         fs = every.take(node_frames(every.n_frames, opts.intervals))
@@ -110,12 +109,13 @@ class CollocationMethod(BaseMethod):
         claim = Status.SOLVED if res.success else Status.FAILED
         answer = Answer(sigma_Ncm2=res.sigma_Ncm2, activation=res.activation, method_status=[claim] * frames,
                         iterations=np.full(frames, res.iterations),
-                        time_frame_s=np.full(frames, res.time_solve_s / frames),
+                        time_frame_s=np.full(frames, res.time_solve_s / max(frames - 1, 1)),
                         time_setup_s=res.time_setup_s, time_solve_s=res.time_solve_s,
                         converged=bool(res.success), message="" if res.success else f"IPOPT: {res.status}",
                         extras={"constraint_violation_max": res.max_violation, "ipopt_status": res.status,
                                 "mesh_intervals": frames - 1, "compile_s": 0.0,
-                                "derivatives": "vm (prescribed motion, nodes at the problem's frames)",
+                                "derivatives": "casadi (CasADi's AD of the whole NLP: linear dynamics, "
+                                               "elementwise rates; the nodes are the problem's frames)",
                                 "ipopt_own_share": ipopt_own_share(res.info["timings_s"], res.time_solve_s)})
         return Run(faced=fs, answer=answer)
 

@@ -100,9 +100,9 @@ def _block_rows(fs: Frames, act: bool, nv: int) -> ca.DM:
     ``A_j[:, i]``; without them the columns of ``A_j`` on ``sigma_j``."""
     big_f, n, width = fs.A.shape
     m = fs.n_muscles
-    values = fs.A * fs.ub[:, None, :] if act else fs.A.copy()
+    values = fs.A.copy()
     if act:
-        values[:, :, m:] = fs.A[:, :, m:]
+        values[:, :, :m] *= fs.ub[:, None, :m]  # the muscles' variables are activations
         cols = np.concatenate([np.arange(m), 2 * m + np.arange(width - m)])  # a, then s, within a node
     else:
         cols = np.arange(width)
@@ -183,9 +183,11 @@ def solve_on_frames(fs: Frames, settings: CollocationSettings | None = None,
         w0 = sigma0.T
     w0 = np.clip(w0, lbw, ubw)
 
+    # bounds kept exactly (IPOPT relaxes them by 1e-8 of their size by default: a bound of 100 would then
+    # be crossed by more than the certificate's 1e-6)
     ipopt_opts = {"print_level": settings.print_level, "tol": settings.tol, "max_iter": settings.max_iter,
                   "linear_solver": "mumps", "hessian_approximation": "exact", "mu_strategy": "adaptive",
-                  **IPOPT_LINEAR_OPTIONS}
+                  "bound_relax_factor": 0.0, **IPOPT_LINEAR_OPTIONS}
     solver = ca.nlpsol("frames_collocation", "ipopt", nlp,
                        {**{"ipopt." + key: val for key, val in ipopt_opts.items()}, "print_time": False,
                         "ipopt.sb": "yes", **settings.casadi_options})
