@@ -12,7 +12,8 @@ from problems.frames import Frames
 from problems.random_frames import gait_frames
 from solvers.kernels.dual_newton import solve_dual
 from solvers.trajectory.collocation import CollocationSettings
-from solvers.trajectory.frames_collocation import check_frames, node_frames, node_weights, solve_on_frames
+from solvers.trajectory.frames_collocation import (check_frames, hermite_simpson_points, node_frames, node_weights,
+                                                    solve_on_frames)
 
 
 def _frames(n: int = 6, m: int = 24, count: int = 25, seed: int = 3, dt_s: float = 0.01,
@@ -172,5 +173,81 @@ def test_on_a_problem_from_opensim_files_the_rows_are_certified_on_every_node(tm
         assert row["frames_solved"] == row["frames"] == min(qp["frames"], 101)
     assert abs(static["gap_p2_pct"]) <= 1e-4  # each node its frame's own optimum
     assert dynamic["gap_p2_pct"] >= -1e-6  # activation dynamics can only cost more
-    skipped = pd.read_csv(tmp_path / "c" / "summary.csv").iloc[0]
-    assert skipped["status"] == "skipped" and "trapezoidal" in skipped["message"]
+    hs = pd.read_csv(tmp_path / "c" / "summary.csv").iloc[0]  # mesh points and midpoints: frames
+    assert hs["status"] == "ok", hs["message"]
+    assert hs["frames_solved"] == hs["frames"] == 2 * hs["mesh_intervals"] + 1
+
+
+def test_hermite_simpson_meets_its_own_defects_and_points_are_mesh_and_midpoints():
+    fs = _frames(count=25)
+    idx = hermite_simpson_points(fs.t_s, 100)
+    assert list(idx) == list(range(25))  # 12 intervals, every frame a point
+    assert list(hermite_simpson_points(fs.t_s, 5)) == list(range(0, 25, 3))  # 5 intervals do not fit 24: 4 do
+    settings = CollocationSettings(scheme="hermite_simpson")
+    res = solve_on_frames(fs, settings)
+    assert res.success, res.status
+    m = fs.n_muscles
+    a, e = res.activation[:, :m], res.excitation
+    r = _rate(e, a, settings.tau_activation_s, settings.tau_deactivation_s)
+    big_h = (fs.t_s[2::2] - fs.t_s[:-2:2])[:, None]
+    assert np.abs(a[2::2] - a[:-2:2] - big_h / 6 * (r[:-2:2] + 4 * r[1::2] + r[2::2])).max() <= 1e-8
+    assert np.abs(a[1::2] - 0.5 * (a[:-2:2] + a[2::2]) - big_h / 8 * (r[:-2:2] - r[2::2])).max() <= 1e-8
+    # Simpson's weights integrate a cubic exactly; the static limit is each frame's optimum again
+    w = node_weights(fs.t_s, "hermite_simpson")
+    assert w @ fs.t_s ** 3 == pytest.approx((fs.t_s[-1] ** 4 - fs.t_s[0] ** 4) / 4, rel=1e-12)
+    static = solve_on_frames(fs, CollocationSettings(scheme="hermite_simpson", activation_dynamics=False, tol=1e-10))
+    exact, _, _, _ = solve_dual(fs.A, fs.b, fs.ub, p=2.0, lb=fs.lb, compiled=False)
+    assert np.abs(static.sigma_Ncm2 - exact).max() <= 1e-6 * np.abs(exact).max()
+    uneven = _frames(count=5, t_s=np.array([0.0, 0.01, 0.02, 0.03, 0.05]))
+    assert "halfway" in hermite_simpson_points(uneven.t_s, 2)
+
+
+def test_mocos_excitation_objective():
+    """MocoInverse's objective: without activation dynamics it is the activation criterion sum (sigma/ub)^2 +
+    sum control^2 (the suite's SO criterion with physiology: solve_dual with weights 1/ub^2); with them the
+    initial activation equals the initial excitation and the objective is what the numpy quadrature of the
+    answer's excitations and controls gives."""
+    from problems.arm.model_data import load_model_data
+
+    fs = _bounded_actuators()
+    m, sigma_max = fs.n_muscles, load_model_data().max_stress_Ncm2
+    weights = np.concatenate([1.0 / fs.ub[:, :m] ** 2, np.full((fs.n_frames, fs.A.shape[2] - m), sigma_max ** -2.0)],
+                             axis=1)
+    exact, _, _, conv = solve_dual(fs.A, fs.b, fs.ub, p=2.0, lb=fs.lb, compiled=False, weights=weights)
+    assert conv.all()
+    static = solve_on_frames(fs, CollocationSettings(objective="excitation", activation_dynamics=False, tol=1e-10))
+    assert static.success
+
+    def cost(sigma):
+        return (weights * sigma ** 2).sum(axis=1)
+
+    assert (cost(static.sigma_Ncm2) - cost(exact) <= 1e-8 * cost(exact).max()).all()  # each frame's optimum
+    # (stresses to 1e-4 of the peak: an interior point stays ~1e-4 inside a bound of width 6e-4 that binds)
+    assert np.abs(static.sigma_Ncm2 - exact).max() <= 1e-4 * np.abs(exact).max()
+    res = solve_on_frames(fs, CollocationSettings(objective="excitation", activation_smoothing=0.1))
+    assert res.success, res.status
+    a, e, controls = res.activation[:, :m], res.excitation, res.sigma_Ncm2[:, m:] / sigma_max
+    assert np.abs(a[0] - e[0]).max() <= 1e-9
+    integrand = (e ** 2).sum(axis=1) + (controls ** 2).sum(axis=1)
+    assert res.info["objective"] == pytest.approx(float(np.trapezoid(integrand, fs.t_s)), rel=1e-10)
+    with pytest.raises(ValueError, match="unknown objective"):
+        CollocationSettings(objective="energy")
+
+
+def test_the_switch_smoothing_is_the_settings():
+    """b = 0.1 (OpenSim's DeGrooteFregly2016Muscle default) gives another rate than b = 10: the defects hold
+    with the rate written out with that b, and not with the other."""
+    fs = _frames(count=12, dt_s=0.002)
+    settings = CollocationSettings(activation_smoothing=0.1, tau_activation_s=0.03, tau_deactivation_s=0.1)
+    res = solve_on_frames(fs, settings)
+    assert res.success
+    m, h = fs.n_muscles, np.diff(fs.t_s)[:, None]
+    a, e = res.activation[:, :m], res.excitation
+
+    def defect(b):
+        f = 0.5 * np.tanh(b * (e - a))
+        z = 0.5 + 1.5 * a
+        r = ((f + 0.5) / (0.03 * z) + (0.5 - f) * z / 0.1) * (e - a)
+        return np.abs(a[1:] - a[:-1] - h / 2 * (r[1:] + r[:-1])).max()
+
+    assert defect(0.1) <= 1e-8 < defect(10.0)

@@ -97,6 +97,7 @@ IPOPT_LINEAR_OPTIONS = {"mumps_pivot_order": 5, "mumps_permuting_scaling": 0, "m
 
 
 TRACKING = ("weighted", "hard", "prescribed")
+OBJECTIVES = ("stress", "excitation")
 #: The most mesh intervals a case may ask for.  Peak memory of dc_p2 on the salute grew by 0.24 MB an
 #: interval (163 MB at 100, 387 MB at 1000, 868 MB at 3000 intervals; IPOPT with MUMPS, 2026-12-22), so
 #: that this many need ~10 GB, most of what a 2-core, 24 GB machine can give (10^7 had allocated until
@@ -122,6 +123,13 @@ class CollocationSettings:
     activation_dynamics: bool = True
     tau_activation_s: float = field(default=0.015, metadata=within(0.0, 10.0, low_open=True))
     tau_deactivation_s: float = field(default=0.060, metadata=within(0.0, 10.0, low_open=True))
+    #: b of the smooth switch 0.5 tanh(b (e - a)) between activation and deactivation: 10 here (close to the
+    #: time constants), 0.1 in OpenSim's DeGrooteFregly2016Muscle by default (its original publication's)
+    activation_smoothing: float = field(default=10.0, metadata=within(0.0, 1e4, low_open=True))
+    #: on problems from OpenSim files: "stress", the static criterion's integral sum |sigma|^p dt; or
+    #: "excitation", MocoInverse's: integral (sum_muscles e^p + sum_actuators |control|^p) dt with the initial
+    #: activation equal to the initial excitation (its MocoControlGoal and MocoInitialActivationGoal)
+    objective: str = "stress"
     tol: float = field(default=1e-8, metadata=within(0.0, 1.0, low_open=True))
     max_iter: int = field(default=500, metadata=within(1, 1_000_000))
     print_level: int = field(default=0, metadata=within(0, 12, why="IPOPT's print levels"))
@@ -145,7 +153,9 @@ class CollocationSettings:
         if not (np.isfinite(self.p) and self.p >= 2.0):
             raise ValueError(f"p must be finite and >= 2 (sum |sigma|^p is twice differentiable there, as IPOPT "
                              f"needs), got {self.p!r}")
-        for name in ("tol", "tracking_weight", "tau_activation_s", "tau_deactivation_s"):
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"unknown objective '{self.objective}' (valid: {', '.join(OBJECTIVES)})")
+        for name in ("tol", "tracking_weight", "tau_activation_s", "tau_deactivation_s", "activation_smoothing"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
         check_casadi_options(self.casadi_options)  # data against a schema: nothing is built or opened
@@ -187,7 +197,7 @@ def _hermite_interp(t_s, q, qd, t_new):
 
 
 def _activation_rate(e, a, settings: CollocationSettings):
-    f = 0.5 * ca.tanh(10.0 * (e - a))
+    f = 0.5 * ca.tanh(settings.activation_smoothing * (e - a))
     scale = 0.5 + 1.5 * a
     rate_act = 1.0 / (settings.tau_activation_s * scale)
     rate_deact = scale / settings.tau_deactivation_s
@@ -253,7 +263,8 @@ _POINT_CACHE: dict[tuple, tuple[dict[str, ca.Function], dict]] = {}
 def _point_functions(model: ArmModel, settings: CollocationSettings) -> tuple[dict[str, ca.Function], dict]:
     """The per-point functions by name, compiled (cached on disk) or in the VM, and a note
     of which ones ran and what compiling cost."""
-    shape = (settings.activation_dynamics, settings.tau_activation_s, settings.tau_deactivation_s)  # not p: an input
+    shape = (settings.activation_dynamics, settings.tau_activation_s, settings.tau_deactivation_s,
+             settings.activation_smoothing)  # not p: an input
     # by the model's content (an object's id can be reused by another model once it is freed)
     key = (hashlib.sha1(pickle.dumps(model.data, protocol=4)).hexdigest(), shape, settings.derivatives)
     if key in _POINT_CACHE:

@@ -29,6 +29,8 @@ class CollocationMethod(BaseMethod):
                      "constraint_violation_max": "IPOPT's largest constraint violation at its solution",
                      "compile_s": "time to generate and compile the derivatives (s; 0 when cached)",
                      "derivatives": "how derivatives were evaluated: compiled C or CasADi's VM",
+                     "objective_value": "the transcription's own objective at its answer (collocation.objective: "
+                                        "the stress criterion's or MocoInverse's excitation effort; OpenSim files)",
                      "ipopt_own_share": "share of the solve time spent outside the NLP's function evaluations "
                                         "(IPOPT's own work, most of it its linear algebra, MUMPS)"}
 
@@ -46,9 +48,6 @@ class CollocationMethod(BaseMethod):
 
     def skip(self, problem, backend: str, mode: str) -> str | None:
         if problem.model is None:  # from OpenSim files: the nodes are the problem's frames
-            if backend != "trapezoidal":
-                return (f"{self.name}[{backend}] needs the dynamics at the mesh's midpoints; on a problem from "
-                        "OpenSim files the nodes are its frames (backend trapezoidal)")
             from solvers.trajectory.frames_collocation import check_frames
 
             # what holds with activation dynamics or without (the run refuses the rest, in one line)
@@ -74,6 +73,9 @@ class CollocationMethod(BaseMethod):
         opts = self.options(backend, settings)
         if problem.model is None:
             return self._run_on_frames(problem, opts)
+        if opts.objective != "stress":
+            raise ValueError(f"collocation.objective = {opts.objective!r} is for problems from OpenSim files; on our "
+                             "own model the objective is the stress criterion's")
         res = solve_collocation(problem.model, problem.motion, opts)
         fs = nodes_frame_problems(problem.model, res)
         frames = res.t_s.size
@@ -100,20 +102,28 @@ class CollocationMethod(BaseMethod):
     def _run_on_frames(self, problem, opts) -> Run:
         """The prescribed-motion transcription on the problem's own frames, certified on them: every frame a
         node, or ``collocation.intervals`` + 1 of them evenly spread where the problem has more."""
-        from solvers.trajectory.frames_collocation import node_frames, solve_on_frames
+        from solvers.trajectory.frames_collocation import hermite_simpson_points, node_frames, solve_on_frames
 
         every = problem.frames().problems()
-        fs = every.take(node_frames(every.n_frames, opts.intervals))
+        if opts.scheme == "hermite_simpson":
+            points = hermite_simpson_points(every.t_s, opts.intervals)
+            if isinstance(points, str):
+                raise ValueError(points)
+        else:
+            points = node_frames(every.n_frames, opts.intervals)
+        fs = every.take(points)
         res = solve_on_frames(fs, opts)
         frames = fs.n_frames
+        intervals = (frames - 1) // 2 if opts.scheme == "hermite_simpson" else frames - 1
         claim = Status.SOLVED if res.success else Status.FAILED
         answer = Answer(sigma_Ncm2=res.sigma_Ncm2, activation=res.activation, method_status=[claim] * frames,
                         iterations=np.full(frames, res.iterations),
-                        time_frame_s=np.full(frames, res.time_solve_s / max(frames - 1, 1)),
+                        time_frame_s=np.full(frames, res.time_solve_s / max(intervals, 1)),
                         time_setup_s=res.time_setup_s, time_solve_s=res.time_solve_s,
                         converged=bool(res.success), message="" if res.success else f"IPOPT: {res.status}",
                         extras={"constraint_violation_max": res.max_violation, "ipopt_status": res.status,
-                                "mesh_intervals": frames - 1, "compile_s": 0.0,
+                                "mesh_intervals": intervals, "compile_s": 0.0,
+                                "objective_value": res.info["objective"],
                                 "derivatives": "casadi (CasADi's AD of the whole NLP: linear dynamics, "
                                                "elementwise rates; the nodes are the problem's frames)",
                                 "ipopt_own_share": ipopt_own_share(res.info["timings_s"], res.time_solve_s)})

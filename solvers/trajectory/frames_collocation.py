@@ -3,23 +3,27 @@ user's OpenSim model, where the suite has no CasADi copy of the skeleton.
 
 With the motion prescribed the frame builder already gives, at every frame ``j``, the dynamics as
 ``A_j sigma_j = b_j`` and the bounds ``lb_j <= sigma_j <= ub_j`` from OpenSim itself (muscles first, then
-the declared actuators).  What couples the instants is the muscles' activation dynamics.  The nodes are
-the frames (their own times, spacing need not be uniform), trapezoidal:
+the declared actuators).  What couples the instants is the muscles' activation dynamics.  The points are
+frames (their own times; spacing need not be uniform): every frame, or ``collocation.intervals`` + 1 of
+them evenly spread (:func:`node_frames`), trapezoidal; or, ``hermite_simpson``, mesh points and the
+midpoints between them, all frames (:func:`hermite_simpson_points`), separated Hermite-Simpson as
+MocoInverse transcribes:
 
-* variables per node: each muscle's activation ``a`` and excitation ``e``, each actuator's value ``s``
+* variables per point: each muscle's activation ``a`` and excitation ``e``, each actuator's value ``s``
   (signed and unbounded where its bounds say so); a muscle's stress is ``sigma = a ub_j`` (``ub_j``: what
   it can deliver at the frame at full activation), so ``a`` lies in ``[lb_j / ub_j, 1]`` (a model's 0.01
   activation floor is its ``lb``) and so does ``e``;
-* at every node exactly ``A_j sigma_j = b_j``;
-* ``a_{j+1} - a_j = h_j / 2 (da/dt_j + da/dt_{j+1})`` with the activation dynamics of the arm's
-  collocation (De Groote et al. 2016's smooth switch, time constants the settings');
-* cost ``sum_j w_j sum_i |sigma_ij|^p`` (trapezoidal weights ``w``), the static criterion's.
+* at every point exactly ``A_j sigma_j = b_j``;
+* the activation dynamics of the arm's collocation (De Groote et al. 2016's smooth switch; time
+  constants and the switch's ``b`` the settings', OpenSim's DeGrooteFregly2016Muscle having b = 0.1) as
+  trapezoidal or Hermite-Simpson defects;
+* cost (``collocation.objective``): ``"stress"``, the static criterion ``sum_j w_j sum_i |sigma_ij|^p``
+  (quadrature weights ``w`` of the scheme); or ``"excitation"``, MocoInverse's: ``sum_j w_j (sum_muscles
+  e^p + sum_actuators |control|^p)`` with the initial activation equal to the initial excitation.
 
-The nodes are every frame, or as many as ``collocation.intervals`` asks, evenly spread over the frames
-(:func:`node_frames`).
-
-Without activation dynamics the variables are ``sigma`` itself within the frames' bounds, the nodes no
-longer couple, and the optimum is each frame's exact static optimum (a test says so).
+Without activation dynamics the variables are ``sigma`` itself within the frames' bounds, the points no
+longer couple, and the optimum is each frame's exact static optimum (of the stress criterion, or of the
+activation criterion ``sum (sigma / ub)^p`` with the excitation objective: tests say so).
 
 The dynamics are linear in the variables and the activation rate and the effort are elementwise, so the
 NLP is a sparse matrix, a mapped scalar function and a sum: its exact derivatives cost little to form and
@@ -54,13 +58,35 @@ class FramesCollocationResult:
     info: dict = field(default_factory=dict)
 
 
-def node_weights(t_s: np.ndarray) -> np.ndarray:
-    """Trapezoidal quadrature weights at (possibly non-uniform) node times."""
-    h = np.diff(t_s)
+def node_weights(t_s: np.ndarray, scheme: str = "trapezoidal") -> np.ndarray:
+    """Quadrature weights at (possibly non-uniform) point times: the trapezoidal rule, or Simpson's over
+    each mesh interval (``hermite_simpson``: even points the mesh, odd ones its midpoints)."""
     w = np.zeros(t_s.size)
+    if scheme == "hermite_simpson":
+        big_h = t_s[2::2] - t_s[:-2:2]
+        w[:-2:2] += big_h / 6
+        w[1::2] += 4 * big_h / 6
+        w[2::2] += big_h / 6
+        return w
+    h = np.diff(t_s)
     w[:-1] += h / 2
     w[1:] += h / 2
     return w
+
+
+def hermite_simpson_points(t_s: np.ndarray, intervals: int) -> np.ndarray | str:
+    """The frames that are the points of a Hermite-Simpson mesh (mesh points and their midpoints, in order):
+    the most mesh intervals up to ``intervals`` whose points are frames with every midpoint halfway between
+    its mesh points (to 1e-9 of the motion's duration); or why there is none."""
+    frames = t_s.size
+    tol = 1e-9 * max(t_s[-1] - t_s[0], 1e-12)
+    for n in range(min(intervals, (frames - 1) // 2), 0, -1):
+        if (frames - 1) % (2 * n) == 0:
+            idx = np.arange(0, frames, (frames - 1) // (2 * n))
+            if np.abs(t_s[idx[1::2]] - 0.5 * (t_s[idx[:-1:2]] + t_s[idx[2::2]])).max() <= tol:
+                return idx
+    return (f"hermite_simpson needs frames at the mesh points and halfway between them: none of 1-{intervals} "
+            f"mesh intervals fits the problem's {frames} frames (use the trapezoidal backend)")
 
 
 def node_frames(frames: int, intervals: int) -> np.ndarray:
@@ -94,18 +120,31 @@ def _rate_function(settings: CollocationSettings) -> ca.Function:
     return ca.Function("activation_rate", [e, a], [_activation_rate(e, a, settings)])
 
 
-def _block_rows(fs: Frames, act: bool, nv: int) -> ca.DM:
-    """The dynamics of every node as one sparse matrix over ``x``: ``J x = vec(b)``.  With activation
-    dynamics a muscle's column is ``A_j[:, i] ub_ij`` (its variable is the activation), an actuator's
-    ``A_j[:, i]``; without them the columns of ``A_j`` on ``sigma_j``."""
+def _max_stress_Ncm2() -> float:
+    """sigma_max, the unit of an actuator's variable (``control x sigma_max``: problems.actuators)."""
+    from problems.arm.model_data import load_model_data
+
+    return float(load_model_data().max_stress_Ncm2)
+
+
+def _defects(a_mx, rates, t_s: np.ndarray, hs: bool, m: int):
+    """The activation defects (m, intervals (x 2 for Hermite-Simpson)) over the points' activations and rates."""
+    if not hs:
+        h = ca.repmat(ca.DM(np.diff(t_s)).T / 2, m, 1)
+        return a_mx[:, 1:] - a_mx[:, :-1] - h * (rates[:, :-1] + rates[:, 1:])
+    big_h = ca.repmat(ca.DM(t_s[2::2] - t_s[:-2:2]).T, m, 1)
+    ak, am, ak1 = a_mx[:, 0:-1:2], a_mx[:, 1::2], a_mx[:, 2::2]
+    rk, rm, rk1 = rates[:, 0:-1:2], rates[:, 1::2], rates[:, 2::2]
+    simpson = ak1 - ak - big_h / 6 * (rk + 4 * rm + rk1)
+    hermite = am - 0.5 * (ak + ak1) - big_h / 8 * (rk - rk1)
+    return ca.horzcat(simpson, hermite)
+
+
+def _block_rows(fs: Frames, unit: np.ndarray, cols: np.ndarray, nv: int) -> ca.DM:
+    """The dynamics of every point as one sparse matrix over ``x``: ``J x = vec(b)``, each column of ``A_j``
+    times its variable's unit (``sigma = variable x unit``) at position ``cols`` within a point's ``nv``."""
     big_f, n, width = fs.A.shape
-    m = fs.n_muscles
-    values = fs.A.copy()
-    if act:
-        values[:, :, :m] *= fs.ub[:, None, :m]  # the muscles' variables are activations
-        cols = np.concatenate([np.arange(m), 2 * m + np.arange(width - m)])  # a, then s, within a node
-    else:
-        cols = np.arange(width)
+    values = fs.A * unit[:, None, :]
     rows = (np.arange(big_f)[:, None, None] * n + np.arange(n)[None, :, None]) * np.ones((1, 1, width), int)
     columns = (np.arange(big_f)[:, None, None] * nv + cols[None, None, :]) * np.ones((1, n, 1), int)
     sparsity = ca.Sparsity.triplet(big_f * n, big_f * nv, rows.ravel().tolist(), columns.ravel().tolist())
@@ -119,15 +158,19 @@ def solve_on_frames(fs: Frames, settings: CollocationSettings | None = None,
     """Solve the prescribed-motion problem on the frames ``fs`` (see the module docstring).  ``sigma0``
     (F, m + k): the initial guess (default: each frame's exact static optimum at p = 2).
 
-    The dynamics are linear in the variables (one constant sparse matrix, :func:`_block_rows`), the defects
-    linear in the activations and the rates, the rates and the effort elementwise: CasADi's derivatives of
-    that graph are cheap and exact, with no per-frame data in an expression graph."""
+    Each column's variable is its stress over a unit: a muscle's activation (unit ``ub``) with activation
+    dynamics or the excitation objective, an actuator's control (unit sigma_max) with the excitation
+    objective, else the stress itself; so the objective's terms are the variables themselves.  The dynamics
+    are linear in the variables (one constant sparse matrix, :func:`_block_rows`), the defects linear in the
+    activations and the rates, the rates and the effort elementwise: CasADi's derivatives of that graph are
+    cheap and exact, with no per-frame data in an expression graph."""
     settings = settings or CollocationSettings()
     why = check_frames(fs, settings.activation_dynamics)
     if why is not None:
         raise ValueError(why)
     t_setup = time.perf_counter()
     act = settings.activation_dynamics
+    excitation = settings.objective == "excitation"
     big_f, n = fs.b.shape
     m, width = fs.n_muscles, fs.A.shape[2]
     k = width - m
@@ -136,37 +179,53 @@ def solve_on_frames(fs: Frames, settings: CollocationSettings | None = None,
     with np.errstate(divide="ignore", invalid="ignore"):
         a_lo = np.where(ub_mus > 0, fs.lb[:, :m] / np.where(ub_mus > 0, ub_mus, 1.0), 0.0)
     p = float(settings.p)
-    weights = node_weights(fs.t_s)
+    hs = settings.scheme == "hermite_simpson"
+    if hs and (big_f % 2 == 0 or big_f < 3):
+        raise ValueError(f"hermite_simpson needs an odd number of points (mesh points and midpoints), got {big_f}")
+    weights = node_weights(fs.t_s, settings.scheme)
+
+    activations = act or excitation  # the muscles' variables are activations
+    unit = np.ones((big_f, width))
+    if activations:
+        unit[:, :m] = ub_mus
+    if excitation:
+        unit[:, m:] = _max_stress_Ncm2()  # an actuator's variable is control x sigma_max (problems.actuators)
+    # where within a point each column's variable sits: with dynamics [a, e, s], else [sigma]
+    cols = np.concatenate([np.arange(m), 2 * m + np.arange(k)]) if act else np.arange(width)
 
     x = ca.MX.sym("x", nv * big_f)
-    w_mx = ca.reshape(x, nv, big_f)  # a node a column
-    dynamics = _block_rows(fs, act, nv)
-    local = ca.mtimes(dynamics, x) - ca.DM(fs.b.ravel())
+    w_mx = ca.reshape(x, nv, big_f)  # a point a column
+    local = ca.mtimes(_block_rows(fs, unit, cols, nv), x) - ca.DM(fs.b.ravel())
     if act:
         a_mx, e_mx, s_mx = w_mx[:m, :], w_mx[m:2 * m, :], w_mx[2 * m:, :]
-        sigma_mus = a_mx * ca.DM(ub_mus.T)
+        v_mx = ca.vertcat(a_mx, s_mx)
         rate = _rate_function(settings).map(m * big_f)
         rates = ca.reshape(rate(ca.reshape(e_mx, 1, -1), ca.reshape(a_mx, 1, -1)), m, big_f)
-        h = ca.repmat(ca.DM(np.diff(fs.t_s)).T / 2, m, 1)
-        defects = a_mx[:, 1:] - a_mx[:, :-1] - h * (rates[:, :-1] + rates[:, 1:])
-        sigma = ca.vertcat(sigma_mus, s_mx)
-        g_expr = ca.vertcat(local, ca.vec(defects))
+        parts = [local, ca.vec(_defects(a_mx, rates, fs.t_s, hs, m))]
+        if excitation:  # Moco's initial activation goal: the initial activation is the initial excitation
+            parts.append(a_mx[:, 0] - e_mx[:, 0])
+        g_expr = ca.vertcat(*parts)
+        terms = ca.vertcat(e_mx, s_mx) if excitation else v_mx * ca.DM(unit.T)
     else:
-        sigma = w_mx
+        v_mx = w_mx
         g_expr = local
-    per = ca.DM(np.repeat(weights[None, :], width, axis=0))  # the quadrature weight of every stress
-    effort = sigma ** 2 if p == 2 else ca.fabs(sigma) ** p  # sigma^2 itself at p = 2 (its Hessian at 0 is 2)
+        terms = v_mx if excitation else v_mx * ca.DM(unit.T)  # activations and controls, or stresses
+    sigma = v_mx * ca.DM(unit.T)
+    per = ca.DM(np.repeat(weights[None, :], width, axis=0))  # the quadrature weight of every term
+    effort = terms ** 2 if p == 2 else ca.fabs(terms) ** p  # x^2 itself at p = 2 (its Hessian at 0 is 2)
     f_expr = ca.sum1(ca.sum2(per * effort))
     nlp = {"x": x, "f": f_expr, "g": g_expr}
-    outputs = ca.Function("frames_collocation_values", [x], [local, g_expr[local.size1():], sigma])
+    outputs = ca.Function("frames_collocation_values", [x], [local, g_expr[local.size1():], sigma, f_expr])
 
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v_lo = np.where(unit > 0, fs.lb / np.where(unit > 0, unit, 1.0), 0.0)
+        v_hi = np.where(unit > 0, fs.ub / np.where(unit > 0, unit, 1.0), 1.0)
+    if activations:
+        v_lo[:, :m], v_hi[:, :m] = a_lo, 1.0
     lbw, ubw = np.empty((nv, big_f)), np.empty((nv, big_f))
+    lbw[cols], ubw[cols] = v_lo.T, v_hi.T
     if act:
-        lbw[:m], ubw[:m] = a_lo.T, 1.0
         lbw[m:2 * m], ubw[m:2 * m] = a_lo.T, 1.0
-        lbw[2 * m:], ubw[2 * m:] = fs.lb[:, m:].T, fs.ub[:, m:].T
-    else:
-        lbw[:], ubw[:] = fs.lb.T, fs.ub.T
     n_g = g_expr.size1()
 
     if sigma0 is None:
@@ -175,12 +234,12 @@ def solve_on_frames(fs: Frames, settings: CollocationSettings | None = None,
         sigma0, _, _, _ = solve_dual(fs.A, fs.b, fs.ub, p=2.0, lb=fs.lb, compiled=False)
         sigma0 = np.where(np.isfinite(sigma0), sigma0, 0.0)
     sigma0 = np.clip(sigma0, fs.lb, fs.ub)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v0 = np.where(unit > 0, sigma0 / np.where(unit > 0, unit, 1.0), 0.0)
+    w0 = np.zeros((nv, big_f))
+    w0[cols] = v0.T
     if act:
-        with np.errstate(divide="ignore", invalid="ignore"):
-            a0 = np.where(ub_mus > 0, sigma0[:, :m] / np.where(ub_mus > 0, ub_mus, 1.0), 0.0)
-        w0 = np.vstack([a0.T, a0.T, sigma0[:, m:].T])
-    else:
-        w0 = sigma0.T
+        w0[m:2 * m] = v0[:, :m].T  # excitations start at the activations
     w0 = np.clip(w0, lbw, ubw)
 
     # bounds kept exactly (IPOPT relaxes them by 1e-8 of their size by default: a bound of 100 would then
@@ -188,6 +247,11 @@ def solve_on_frames(fs: Frames, settings: CollocationSettings | None = None,
     ipopt_opts = {"print_level": settings.print_level, "tol": settings.tol, "max_iter": settings.max_iter,
                   "linear_solver": "mumps", "hessian_approximation": "exact", "mu_strategy": "adaptive",
                   "bound_relax_factor": 0.0, **IPOPT_LINEAR_OPTIONS}
+    # IPOPT's tolerances are absolute: an objective far below 1 at the start (the excitation effort of a short
+    # motion: 0.04 in a test) is scaled up to 1, or IPOPT stops 1e-3 of the peak stress away from its optimum
+    f0 = float(ca.Function("f0", [x], [f_expr])(w0.ravel(order="F")))
+    if 0.0 < f0 < 1.0:
+        ipopt_opts["obj_scaling_factor"] = min(1.0 / f0, 1e8)
     solver = ca.nlpsol("frames_collocation", "ipopt", nlp,
                        {**{"ipopt." + key: val for key, val in ipopt_opts.items()}, "print_time": False,
                         "ipopt.sb": "yes", **settings.casadi_options})
@@ -206,22 +270,22 @@ def solve_on_frames(fs: Frames, settings: CollocationSettings | None = None,
 
     # The answer's stresses, and its own largest violation measured against the frames themselves
     w_opt = x_opt.reshape(big_f, nv).T
-    _, defects_v, sigma_v = (np.asarray(v) for v in outputs(x_opt))
+    _, defects_v, sigma_v, objective_v = (np.asarray(v) for v in outputs(x_opt))
     sigma = sigma_v.T
     residual = np.einsum("fnm,fm->fn", fs.A, sigma) - fs.b
     violation = max(float(np.abs(residual).max()), float(np.abs(defects_v).max()) if defects_v.size else 0.0)
     from problems.arm.muscles import activation_from_stress
 
     activation = activation_from_stress(sigma, fs.ub)
-    if act:
-        activation[:, :m] = w_opt[:m].T
+    if activations:
+        activation[:, :m] = w_opt[:m].T  # the activation variables themselves (where ub = 0 too)
     status = str(stats.get("return_status", "")) or note
     timings = {key[len("t_wall_"):]: float(sec) for key, sec in stats.items() if key.startswith("t_wall_")}
-    cost = float(weights @ (sigma ** 2 if p == 2 else np.abs(sigma) ** p).sum(axis=1))
+    cost = float(weights @ (sigma ** 2 if p == 2 else np.abs(sigma) ** p).sum(axis=1))  # the static criterion's
     return FramesCollocationResult(
         success=bool(stats.get("success", False)) and not note, status=status,
         iterations=int(stats.get("iter_count", 0)), time_setup_s=setup_s, time_solve_s=solve_s,
         cost=cost, max_violation=violation,
         sigma_Ncm2=sigma, activation=activation, excitation=w_opt[m:2 * m].T.copy() if act else None,
         info={"variables": int(x.numel()), "constraints": int(n_g), "timings_s": timings, "note": note,
-              "nodes": int(big_f)})
+              "nodes": int(big_f), "objective": float(objective_v.item()), "objective_kind": settings.objective})
