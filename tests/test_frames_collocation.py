@@ -251,3 +251,49 @@ def test_the_switch_smoothing_is_the_settings():
         return np.abs(a[1:] - a[:-1] - h / 2 * (r[1:] + r[:-1])).max()
 
     assert defect(0.1) <= 1e-8 < defect(10.0)
+
+
+def test_beside_mocoinverse_on_its_own_problem_our_collocation_gives_its_objective(tmp_path):
+    """MocoInverse on OpenSim's arm26 (converged to 1e-6) and our Hermite-Simpson collocation with Moco's
+    objective on the frames Moco faced (its processed model at its mesh points and midpoints, its muscles'
+    activation dynamics): the objectives agree to 1e-4 relative and the muscle forces to 1e-3 of the peak."""
+    from problems.opensim import tool as opensim_tool
+    from problems.shared_data import WHERE, shared_root
+
+    if not opensim_tool.available():
+        pytest.skip("OpenSim is not installed (pip install opensim): MocoInverse is OpenSim's")
+    arm26 = shared_root() / "opensim-models" / "arm26"
+    if not (arm26 / "arm26.osim").is_file():
+        pytest.skip(f"OpenSim's arm26 example is not at {arm26} " + WHERE)
+    import pandas as pd
+
+    from bench.cli import main
+
+    assert main(["run", "--osim", str(arm26 / "arm26.osim"), "--motion", str(arm26 / "arm26_InverseKinematics.mot"),
+                 "--lowpass-hz", "6", "--no-plots", "--solver", "moco_inverse", "--set", "opensim.moco_tolerance=1e-6",
+                 "--out", str(tmp_path / "m")]) == 0
+    row = pd.read_csv(tmp_path / "m" / "summary.csv").iloc[0]
+    assert row["status"] == "ok", row["message"]
+    assert row["dc_same_status"] == "Solve_Succeeded"
+    assert abs(row["dc_same_objective_rel"]) <= 1e-4
+    assert row["dc_same_force_diff_of_peak"] <= 1e-3
+    assert 0 < row["dc_same_time_ratio"]
+
+
+def test_the_comparison_with_moco_says_why_it_did_not_run():
+    from solvers.opensim.moco_inverse import same_problem_collocation
+
+    fs = _frames(count=5)
+    sigma = np.zeros((5, fs.A.shape[2]))
+    pcsa = np.ones(fs.n_muscles)
+    run = {"objective": 1.0, "wall_s": 1.0, "reserves_weight": 1.0,
+           "activation_dynamics": {"tau_activation_s": [0.015, 0.02], "tau_deactivation_s": [0.06],
+                                   "smoothing": [0.1], "ignored": False}}
+    assert "activation dynamics differ" in same_problem_collocation(fs, sigma, pcsa, run)["dc_same_status"]
+    run["activation_dynamics"]["tau_activation_s"] = [0.015]
+    assert "weighs its reserves" in same_problem_collocation(fs, sigma, pcsa, {**run, "reserves_weight": 10.0}
+                                                             )["dc_same_status"]
+    assert "not a Hermite-Simpson mesh" in same_problem_collocation(fs.take([0, 1, 2, 3]), sigma[:4], pcsa, run
+                                                                    )["dc_same_status"]
+    done = same_problem_collocation(fs, sigma, pcsa, run)
+    assert done["dc_same_status"] == "Solve_Succeeded" and np.isfinite(done["dc_same_objective_rel"])

@@ -19,11 +19,12 @@ FRONT = {"bench", "bench.__main__", "bench.cli", "bench.report", "bench.plots"}
 #: Imports against the direction of the data: none (make_solver, which needs the harness's
 #: settings, lives in bench.harness.cases).
 KNOWN_UPWARD: set = set()
-#: (importer's sub-package, sub-package it must never import)
+#: (importer's sub-package, sub-package it must never import).  solvers.opensim may use our trajectory
+#: solvers (MocoInverse's row solves its own problem with our collocation beside it), never the reverse.
 FORBIDDEN = [("bench.harness", "bench.studies"), ("bench.harness", "bench.cli"), ("bench.harness", "bench.report"),
              ("bench.harness", "bench.plots"), ("bench.studies", "bench.cli"), ("bench.studies", "bench.__main__"),
              ("solvers.kernels", "solvers.trajectory"), ("solvers.kernels", "solvers.opensim"),
-             ("solvers.trajectory", "solvers.opensim"), ("solvers.opensim", "solvers.trajectory"),
+             ("solvers.trajectory", "solvers.opensim"),
              ("problems.arm", "problems.opensim")]
 
 

@@ -338,6 +338,24 @@ def _relative(base, frame) -> tuple[list[float], list[float]]:
     return [float(v) for v in loc], [float(v) for v in xyz]
 
 
+def _dgf_activation(model) -> dict:
+    """The activation dynamics of a processed model's DeGrooteFregly2016 muscles: each parameter's distinct
+    values (``tau_activation_s``, ``tau_deactivation_s``, ``smoothing``) and whether any muscle ignores them."""
+    import opensim as osim
+
+    muscles = model.getMuscles()
+    found = {"tau_activation_s": set(), "tau_deactivation_s": set(), "smoothing": set(), "ignored": False}
+    for i in range(muscles.getSize()):
+        dgf = osim.DeGrooteFregly2016Muscle.safeDownCast(muscles.get(i))
+        if dgf is None:
+            continue
+        found["tau_activation_s"].add(float(dgf.get_activation_time_constant()))
+        found["tau_deactivation_s"].add(float(dgf.get_deactivation_time_constant()))
+        found["smoothing"].add(float(dgf.get_activation_dynamics_smoothing()))
+        found["ignored"] |= bool(dgf.get_ignore_activation_dynamics())
+    return {key: sorted(v) if isinstance(v, set) else v for key, v in found.items()}
+
+
 def moco_inverse_on_files(model_path: Path, motion_path: Path, out_dir: Path, t0: float, t1: float,
                           mesh_interval_s: float, tolerance: float, constraint_tolerance: float,
                           external_loads: Path | None = None, actuators: Path | None = None,
@@ -408,6 +426,7 @@ def moco_inverse_on_files(model_path: Path, motion_path: Path, out_dir: Path, t0
     np.savez(out_dir / "kinematics.npz", t=t_sol, dofs=np.array(names), **kin)
     return {"wall_s": wall, "success": success, "status": sol.getStatus(),
             "iterations": int(sol.getNumIterations()), "objective": float(sol.getObjective()),
+            "activation_dynamics": _dgf_activation(probe), "reserves_weight": float(inverse.get_reserves_weight()),
             "solution_file": str(path), "forces_file": str(out_dir / "moco_forces.sto"),
             "processed_model": str(out_dir / "processed.osim"),
             "kinematics_file": str(out_dir / "kinematics.npz"), "welded": welded}

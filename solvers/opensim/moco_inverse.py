@@ -23,13 +23,61 @@ from solvers.method import IPOPT_COLUMNS, Answer, Run
 from solvers.opensim.common import OpenSimMethod
 
 
+#: The row's comparison with our collocation on the problem MocoInverse solved (same_problem_collocation)
+SAME_PROBLEM_COLUMNS = {
+    "dc_same_objective_rel": "our Hermite-Simpson collocation with MocoInverse's objective on the frames Moco "
+                             "faced (its processed model, its mesh and midpoints, its activation dynamics): "
+                             "(our objective - Moco's) / Moco's",
+    "dc_same_force_diff_of_peak": "largest |our muscle force - Moco's| over Moco's peak muscle force, same problem",
+    "dc_same_time_ratio": "our collocation's solve time over MocoInverse's, same problem, same case",
+    "dc_same_status": "IPOPT's status of our collocation on MocoInverse's problem (or why it was not run)"}
+
+
+def same_problem_collocation(faced, sigma_moco: np.ndarray, pcsa_cm2: np.ndarray, run: dict) -> dict:
+    """Our collocation (:mod:`solvers.trajectory.frames_collocation`) on the problem MocoInverse solved: the
+    frames it faced (mesh points and midpoints), Hermite-Simpson, its objective (every control squared,
+    weight 1; the initial activation its initial excitation) and its muscles' activation dynamics; the
+    objectives, the muscle forces and the times compared (SAME_PROBLEM_COLUMNS)."""
+    from solvers.trajectory.collocation import CollocationSettings
+    from solvers.trajectory.frames_collocation import solve_on_frames
+
+    dyn = run.get("activation_dynamics") or {}
+    values = {key: dyn.get(key) or [] for key in ("tau_activation_s", "tau_deactivation_s", "smoothing")}
+    why = ""
+    if any(len(v) != 1 for v in values.values()) or dyn.get("ignored"):
+        why = f"the muscles' activation dynamics differ or are ignored ({values})"
+    elif float(run.get("reserves_weight", 1.0)) != 1.0:
+        why = f"Moco weighs its reserves by {run['reserves_weight']:g}"
+    elif faced.n_frames % 2 == 0 or faced.n_frames < 3:
+        why = f"{faced.n_frames} points are not a Hermite-Simpson mesh"
+    elif not (np.isfinite(run.get("objective", np.nan)) and run.get("wall_s", 0) > 0):
+        why = "Moco gave no objective"
+    if why:
+        return {"dc_same_status": f"not run: {why}"}
+    settings = CollocationSettings(scheme="hermite_simpson", objective="excitation",
+                                   tau_activation_s=values["tau_activation_s"][0],
+                                   tau_deactivation_s=values["tau_deactivation_s"][0],
+                                   activation_smoothing=values["smoothing"][0])
+    try:
+        res = solve_on_frames(faced, settings)
+    except ValueError as exc:
+        return {"dc_same_status": f"not run: {exc}"}
+    m = faced.n_muscles
+    pcsa = np.asarray(pcsa_cm2, dtype=float)
+    ours, theirs = res.sigma_Ncm2[:, :m] * pcsa, np.asarray(sigma_moco)[:, :m] * pcsa
+    peak = float(np.abs(theirs).max()) or 1.0
+    return {"dc_same_objective_rel": (res.info["objective"] - run["objective"]) / abs(run["objective"]),
+            "dc_same_force_diff_of_peak": float(np.abs(ours - theirs).max() / peak),
+            "dc_same_time_ratio": res.time_solve_s / float(run["wall_s"]), "dc_same_status": res.status}
+
+
 class MocoInverse(OpenSimMethod):
     name = "moco_inverse"
     description = "OpenSim Moco MocoInverse (DeGrooteFregly2016 muscles, finite differences; optional extra)"
     backends = {"degroote_fregly": "rigid tendon, no passive fibre force, 1 N m reserves, mesh from the settings"}
     modes = ("trajectory",)
     file_modes = ("trajectory",)  # runs on problems from OpenSim files too
-    extra_columns = IPOPT_COLUMNS
+    extra_columns = {**IPOPT_COLUMNS, **SAME_PROBLEM_COLUMNS}
     #: Moco's CasADi solver takes every CPU: it runs in our lane, and alone (the other lane paused meanwhile)
     runs_beside = False
     takes_every_cpu = True
@@ -143,7 +191,9 @@ class MocoInverse(OpenSimMethod):
                         message=(f"Moco on the processed model {run['processed_model']}" if run["success"]
                                  else f"Moco: {run['status']}") + _welded(run.get("welded") or []),
                         extras={"ipopt_status": run["status"], "mesh_intervals": n - 1,
-                                "passive_Ncm2": sigma0})  # the muscles' force is (sigma + this) x pcsa
+                                "passive_Ncm2": sigma0,  # the muscles' force is (sigma + this) x pcsa
+                                **same_problem_collocation(replace(frames.problems(), t_s=t_mesh), sigma,
+                                                           frames.pcsa_cm2, run)})
         return Run(faced=replace(frames.problems(), t_s=t_mesh), answer=answer)
 
 
