@@ -143,6 +143,8 @@ def test_frames_it_cannot_transcribe_say_why():
     assert "no finite upper bound" in check_frames(unbounded, True)
     with pytest.raises(ValueError, match="no finite upper bound"):
         solve_on_frames(unbounded)
+    with pytest.raises(ValueError, match="no finite upper bound"):  # the excitation objective needs ub too
+        solve_on_frames(unbounded, CollocationSettings(activation_dynamics=False, objective="excitation"))
 
 
 def test_on_a_problem_from_opensim_files_the_rows_are_certified_on_every_node(tmp_path):
@@ -200,6 +202,8 @@ def test_hermite_simpson_meets_its_own_defects_and_points_are_mesh_and_midpoints
     assert np.abs(static.sigma_Ncm2 - exact).max() <= 1e-6 * np.abs(exact).max()
     uneven = _frames(count=5, t_s=np.array([0.0, 0.01, 0.02, 0.03, 0.05]))
     assert "halfway" in hermite_simpson_points(uneven.t_s, 2)
+    printed = np.round(np.arange(121) / 120.0, 8)  # 120 Hz times as a file prints them (8 decimals)
+    assert hermite_simpson_points(printed, 100).size == 121
 
 
 def test_mocos_excitation_objective():
@@ -254,9 +258,10 @@ def test_the_switch_smoothing_is_the_settings():
 
 
 def test_beside_mocoinverse_on_its_own_problem_our_collocation_gives_its_objective(tmp_path):
-    """MocoInverse on OpenSim's arm26 (converged to 1e-6) and our Hermite-Simpson collocation with Moco's
-    objective on the frames Moco faced (its processed model at its mesh points and midpoints, its muscles'
-    activation dynamics): the objectives agree to 1e-4 relative and the muscle forces to 1e-3 of the peak."""
+    """MocoInverse on OpenSim's arm26 (converged to 1e-6, 1 N m reserves whose controls are in its objective)
+    and our Hermite-Simpson collocation with Moco's objective on the frames Moco faced (its processed model
+    at its mesh points and midpoints, its muscles' activation dynamics): the objectives agree to 1e-4
+    relative and the muscle forces to 1e-3 of the peak."""
     from problems.opensim import tool as opensim_tool
     from problems.shared_data import WHERE, shared_root
 
@@ -271,13 +276,13 @@ def test_beside_mocoinverse_on_its_own_problem_our_collocation_gives_its_objecti
 
     assert main(["run", "--osim", str(arm26 / "arm26.osim"), "--motion", str(arm26 / "arm26_InverseKinematics.mot"),
                  "--lowpass-hz", "6", "--no-plots", "--solver", "moco_inverse", "--set", "opensim.moco_tolerance=1e-6",
-                 "--out", str(tmp_path / "m")]) == 0
+                 "--set", "opensim.moco_reserves_Nm=1", "--out", str(tmp_path / "m")]) == 0
     row = pd.read_csv(tmp_path / "m" / "summary.csv").iloc[0]
     assert row["status"] == "ok", row["message"]
     assert row["dc_same_status"] == "Solve_Succeeded"
     assert abs(row["dc_same_objective_rel"]) <= 1e-4
     assert row["dc_same_force_diff_of_peak"] <= 1e-3
-    assert 0 < row["dc_same_time_ratio"]
+    assert np.isfinite(row["dc_same_time_ratio"]) and row["dc_same_time_ratio"] > 0
 
 
 def test_the_comparison_with_moco_says_why_it_did_not_run():
@@ -295,5 +300,9 @@ def test_the_comparison_with_moco_says_why_it_did_not_run():
                                                              )["dc_same_status"]
     assert "not a Hermite-Simpson mesh" in same_problem_collocation(fs.take([0, 1, 2, 3]), sigma[:4], pcsa, run
                                                                     )["dc_same_status"]
-    done = same_problem_collocation(fs, sigma, pcsa, run)
+    assert "max_control" in same_problem_collocation(fs, sigma, pcsa, run, np.full(fs.n_muscles, 0.9)
+                                                     )["dc_same_status"]
+    done = same_problem_collocation(fs, sigma, pcsa, {**run, "success": True})
     assert done["dc_same_status"] == "Solve_Succeeded" and np.isfinite(done["dc_same_objective_rel"])
+    unconverged = same_problem_collocation(fs, sigma, pcsa, {**run, "success": False})["dc_same_status"]
+    assert unconverged.startswith("Solve_Succeeded") and "Moco did not converge" in unconverged

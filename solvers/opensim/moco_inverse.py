@@ -28,12 +28,15 @@ SAME_PROBLEM_COLUMNS = {
     "dc_same_objective_rel": "our Hermite-Simpson collocation with MocoInverse's objective on the frames Moco "
                              "faced (its processed model, its mesh and midpoints, its activation dynamics): "
                              "(our objective - Moco's) / Moco's",
-    "dc_same_force_diff_of_peak": "largest |our muscle force - Moco's| over Moco's peak muscle force, same problem",
-    "dc_same_time_ratio": "our collocation's solve time over MocoInverse's, same problem, same case",
+    "dc_same_force_diff_of_peak": "largest |our activation-driven muscle force - Moco's| over Moco's peak, "
+                                  "same problem",
+    "dc_same_time_ratio": "our collocation's set-up and solve time over MocoInverse's solve (its set-up "
+                          "included), same problem, same case",
     "dc_same_status": "IPOPT's status of our collocation on MocoInverse's problem (or why it was not run)"}
 
 
-def same_problem_collocation(faced, sigma_moco: np.ndarray, pcsa_cm2: np.ndarray, run: dict) -> dict:
+def same_problem_collocation(faced, sigma_moco: np.ndarray, pcsa_cm2: np.ndarray, run: dict,
+                             max_control: np.ndarray | None = None) -> dict:
     """Our collocation (:mod:`solvers.trajectory.frames_collocation`) on the problem MocoInverse solved: the
     frames it faced (mesh points and midpoints), Hermite-Simpson, its objective (every control squared,
     weight 1; the initial activation its initial excitation) and its muscles' activation dynamics; the
@@ -50,8 +53,10 @@ def same_problem_collocation(faced, sigma_moco: np.ndarray, pcsa_cm2: np.ndarray
         why = f"Moco weighs its reserves by {run['reserves_weight']:g}"
     elif faced.n_frames % 2 == 0 or faced.n_frames < 3:
         why = f"{faced.n_frames} points are not a Hermite-Simpson mesh"
-    elif not (np.isfinite(run.get("objective", np.nan)) and run.get("wall_s", 0) > 0):
+    elif not (np.isfinite(run.get("objective", np.nan)) and run.get("objective") != 0 and run.get("wall_s", 0) > 0):
         why = "Moco gave no objective"
+    elif max_control is not None and np.any(np.asarray(max_control) != 1.0):
+        why = "a muscle's max_control is not 1 (our activation would be Moco's over it)"
     if why:
         return {"dc_same_status": f"not run: {why}"}
     settings = CollocationSettings(scheme="hermite_simpson", objective="excitation",
@@ -60,15 +65,18 @@ def same_problem_collocation(faced, sigma_moco: np.ndarray, pcsa_cm2: np.ndarray
                                    activation_smoothing=values["smoothing"][0])
     try:
         res = solve_on_frames(faced, settings)
-    except ValueError as exc:
-        return {"dc_same_status": f"not run: {exc}"}
+    except Exception as exc:  # the comparison never costs MocoInverse's own row
+        return {"dc_same_status": f"not run: {type(exc).__name__}: {str(exc).strip().splitlines()[0][:200]}"}
     m = faced.n_muscles
     pcsa = np.asarray(pcsa_cm2, dtype=float)
     ours, theirs = res.sigma_Ncm2[:, :m] * pcsa, np.asarray(sigma_moco)[:, :m] * pcsa
     peak = float(np.abs(theirs).max()) or 1.0
     return {"dc_same_objective_rel": (res.info["objective"] - run["objective"]) / abs(run["objective"]),
             "dc_same_force_diff_of_peak": float(np.abs(ours - theirs).max() / peak),
-            "dc_same_time_ratio": res.time_solve_s / float(run["wall_s"]), "dc_same_status": res.status}
+            # both whole: our set-up (the NLP, the initial guess) and solve; Moco's solve() with its own set-up
+            "dc_same_time_ratio": (res.time_setup_s + res.time_solve_s) / float(run["wall_s"]),
+            "dc_same_status": res.status + ("" if run.get("success") else " (Moco did not converge: its objective "
+                                                                          "is not its optimum)")}
 
 
 class MocoInverse(OpenSimMethod):
@@ -193,7 +201,7 @@ class MocoInverse(OpenSimMethod):
                         extras={"ipopt_status": run["status"], "mesh_intervals": n - 1,
                                 "passive_Ncm2": sigma0,  # the muscles' force is (sigma + this) x pcsa
                                 **same_problem_collocation(replace(frames.problems(), t_s=t_mesh), sigma,
-                                                           frames.pcsa_cm2, run)})
+                                                           frames.pcsa_cm2, run, terms.get("max_control"))})
         return Run(faced=replace(frames.problems(), t_s=t_mesh), answer=answer)
 
 

@@ -77,13 +77,14 @@ def node_weights(t_s: np.ndarray, scheme: str = "trapezoidal") -> np.ndarray:
 def hermite_simpson_points(t_s: np.ndarray, intervals: int) -> np.ndarray | str:
     """The frames that are the points of a Hermite-Simpson mesh (mesh points and their midpoints, in order):
     the most mesh intervals up to ``intervals`` whose points are frames with every midpoint halfway between
-    its mesh points (to 1e-9 of the motion's duration); or why there is none."""
+    its mesh points (to 1e-6 of its interval); or why there is none."""
     frames = t_s.size
-    tol = 1e-9 * max(t_s[-1] - t_s[0], 1e-12)
     for n in range(min(intervals, (frames - 1) // 2), 0, -1):
         if (frames - 1) % (2 * n) == 0:
             idx = np.arange(0, frames, (frames - 1) // (2 * n))
-            if np.abs(t_s[idx[1::2]] - 0.5 * (t_s[idx[:-1:2]] + t_s[idx[2::2]])).max() <= tol:
+            big_h = t_s[idx[2::2]] - t_s[idx[:-1:2]]
+            # halfway to 1e-6 of the mesh interval (files print times to a few decimals: arm26's .mot to 8)
+            if (np.abs(t_s[idx[1::2]] - 0.5 * (t_s[idx[:-1:2]] + t_s[idx[2::2]])) <= 1e-6 * big_h).all():
                 return idx
     return (f"hermite_simpson needs frames at the mesh points and halfway between them: none of 1-{intervals} "
             f"mesh intervals fits the problem's {frames} frames (use the trapezoidal backend)")
@@ -165,7 +166,8 @@ def solve_on_frames(fs: Frames, settings: CollocationSettings | None = None,
     activations and the rates, the rates and the effort elementwise: CasADi's derivatives of that graph are
     cheap and exact, with no per-frame data in an expression graph."""
     settings = settings or CollocationSettings()
-    why = check_frames(fs, settings.activation_dynamics)
+    # the muscles' variables are activations with activation dynamics or the excitation objective
+    why = check_frames(fs, settings.activation_dynamics or settings.objective == "excitation")
     if why is not None:
         raise ValueError(why)
     t_setup = time.perf_counter()
