@@ -12,8 +12,13 @@ from problems.frames import Frames
 from problems.random_frames import gait_frames
 from solvers.kernels.dual_newton import solve_dual
 from solvers.trajectory.collocation import CollocationSettings
-from solvers.trajectory.frames_collocation import (check_frames, hermite_simpson_points, node_frames, node_weights,
-                                                    solve_on_frames)
+from solvers.trajectory.frames_collocation import (
+    check_frames,
+    hermite_simpson_points,
+    node_frames,
+    node_weights,
+    solve_on_frames,
+)
 
 
 def _frames(n: int = 6, m: int = 24, count: int = 25, seed: int = 3, dt_s: float = 0.01,

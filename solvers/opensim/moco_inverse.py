@@ -22,7 +22,6 @@ from solvers.base import Status
 from solvers.method import IPOPT_COLUMNS, Answer, Run
 from solvers.opensim.common import OpenSimMethod
 
-
 #: The row's comparison with our collocation on the problem MocoInverse solved (same_problem_collocation)
 SAME_PROBLEM_COLUMNS = {
     "dc_same_objective_rel": "our Hermite-Simpson collocation with MocoInverse's objective on the frames Moco "
