@@ -148,7 +148,9 @@ class Run:
 
 #: Columns of methods that solve the whole motion with IPOPT (collocation, MocoInverse).
 IPOPT_COLUMNS = {"ipopt_status": "IPOPT's return status of the whole-motion solve",
-                 "mesh_intervals": "mesh intervals of the transcription"}
+                 "mesh_intervals": "mesh intervals of the transcription",
+                 "tendon": "the muscles' tendons as the row solved them: rigid, or compliant (DeGrooteFregly2016 "
+                           "muscles in Moco's implicit form, certified at the row's own fibre states)"}
 
 
 @runtime_checkable

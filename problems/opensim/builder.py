@@ -402,16 +402,25 @@ def _speed_index(model, state, coords) -> list[int]:
     return out
 
 
-def _tendon_force_capacity(model, state, as_muscle, paths) -> tuple[list[float], list[float]]:
+def _tendon_force_capacity(model, state, as_muscle, paths, compliant=()) -> tuple[list[float], list[float]]:
     """Each muscle's tendon force at activation 1 less that at activation 0, at the current state
     (what a unit of activation adds, by the muscle model's own equations; a path actuator that is no
     muscle: its optimal force), and its tendon force at activation 0 (what it exerts whatever its
-    activation: fibre damping, passive force)."""
+    activation: fibre damping, passive force).  A muscle of ``compliant`` (DeGrooteFregly2016 keeping its
+    tendon compliance) is put in fibre-tendon equilibrium at each activation first, the tendon's length
+    steady (as OpenSim's ``computeInitialFiberEquilibrium``: the whole lengthening speed in the fibre)."""
     at = {}
     for a in (1.0, 0.0):
         for mu in as_muscle:
             if mu is not None:
                 mu.setActivation(state, a)
+        if compliant:  # its tendon force is a state: the equilibrium's, the tendon's length steady
+            from problems.opensim.dgf import equilibrium_tendon_force
+
+            model.realizeVelocity(state)
+            for mu in compliant:
+                mu.setNormalizedTendonForce(state, equilibrium_tendon_force(
+                    mu, mu.getLength(state), mu.getLengtheningSpeed(state), a))
         model.realizeDynamics(state)
         at[a] = [mu.getTendonForce(state) if mu is not None else 0.0 for mu in as_muscle]
     gain = [at[1.0][j] - at[0.0][j] if mu is not None else p.getOptimalForce()
@@ -523,6 +532,8 @@ def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float |
                            "tendon_force_at_zero_N")}
     dep_idx = [pos[c.dependent] for c in chain]
     as_muscle = [osim.Muscle.safeDownCast(p) for p in muscles]
+    dgf = [osim.DeGrooteFregly2016Muscle.safeDownCast(p) for p in muscles]
+    compliant = [mu for mu in dgf if mu is not None and not mu.get_ignore_tendon_compliance()]
     start = time.perf_counter()
     for t, q, qd in zip(t_s, q_all, qd_all):
         G, h = couple(chain, pos, free_idx, q.copy(), qd.copy())  # q, qd are consistent already
@@ -557,7 +568,7 @@ def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float |
         # SO with physiology on: F = a * this (active fibre force along the path at full
         # activation, rigid tendon); a path actuator that is no muscle: its optimal force
         if capacity == "tendon_force":
-            gain, at_zero = _tendon_force_capacity(model, state, as_muscle, muscles)
+            gain, at_zero = _tendon_force_capacity(model, state, as_muscle, muscles, compliant)
             out["active_force_N"].append(gain)
             out["tendon_force_at_zero_N"].append(at_zero)
         else:
@@ -569,6 +580,12 @@ def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float |
     result["coupling"] = result["coupling"].reshape(len(t_s), len(chain), len(free_idx))
     if capacity != "tendon_force":
         result.pop("tendon_force_at_zero_N")
+    if all(mu is not None for mu in dgf):  # the muscles' own curves, for collocation with tendon compliance
+        from problems.opensim.dgf import read_parameters
+
+        params = read_parameters(muscles)
+        if params is not None:
+            result.update({f"dgf_{key}": value for key, value in params.items()})
     result.update(
         t=t_s, q=q_all[:, free_idx], qd=qd_all[:, free_idx], qdd=qdd_all[:, free_idx],
         # the second derivative of the coordinates' own spline: what OpenSim's InverseDynamicsTool uses

@@ -360,10 +360,11 @@ def moco_inverse_on_files(model_path: Path, motion_path: Path, out_dir: Path, t0
                           mesh_interval_s: float, tolerance: float, constraint_tolerance: float,
                           external_loads: Path | None = None, actuators: Path | None = None,
                           lowpass_hz: float | None = None, reserves_Nm: float = 0.0, passive: bool = False,
-                          name: str = "model") -> dict:
+                          name: str = "model", tendon: str = "rigid") -> dict:
     """MocoInverse on the user's own files: the model with its actuator file's actuators, processed as
-    Moco requires (DeGrooteFregly2016 muscles, tendon compliance off, passive fibre force off unless
-    ``passive``; reserves of ``reserves_Nm`` only when asked), the motion (its consistent copy where the
+    Moco requires (DeGrooteFregly2016 muscles, rigid tendons, or with ``tendon`` "compliant" their tendons
+    compliant in Moco's implicit form; passive fibre force off unless ``passive``; reserves of ``reserves_Nm``
+    only when asked), the motion (its consistent copy where the
     model has coupler constraints) low-passed as the problem is, its external loads.  Writes the
     processed model (``processed.osim``, without the loads, which the frame builder applies), the
     solution, and the kinematics Moco prescribed at the solution's times (``kinematics.npz``: the
@@ -372,6 +373,7 @@ def moco_inverse_on_files(model_path: Path, motion_path: Path, out_dir: Path, t0
     import opensim as osim
 
     from problems.opensim.builder import _add_actuators, consistent_motion
+    from problems.opensim.dgf import processor as dgf_processor
 
     osim.Logger.setLevelString("error")
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -380,14 +382,7 @@ def moco_inverse_on_files(model_path: Path, motion_path: Path, out_dir: Path, t0
         _add_actuators(model, Path(actuators))
     model.finalizeConnections()
     welded = weld_locked(model)  # Moco supports no locked coordinate
-    processor = osim.ModelProcessor(model)
-    processor.append(osim.ModOpReplaceMusclesWithDeGrooteFregly2016())
-    processor.append(osim.ModOpIgnoreTendonCompliance())
-    if not passive:
-        processor.append(osim.ModOpIgnorePassiveFiberForcesDGF())
-    if reserves_Nm > 0:
-        processor.append(osim.ModOpAddReserves(float(reserves_Nm)))
-    processed = processor.process()
+    processed = dgf_processor(model, tendon == "compliant", passive, reserves_Nm).process()
     processed.initSystem()
     processed.printToXML(str(out_dir / "processed.osim"))
     used = osim.ModelProcessor(str(out_dir / "processed.osim"))
@@ -427,6 +422,7 @@ def moco_inverse_on_files(model_path: Path, motion_path: Path, out_dir: Path, t0
     return {"wall_s": wall, "success": success, "status": sol.getStatus(),
             "iterations": int(sol.getNumIterations()), "objective": float(sol.getObjective()),
             "activation_dynamics": _dgf_activation(probe), "reserves_weight": float(inverse.get_reserves_weight()),
+            "tendon": tendon,
             "solution_file": str(path), "forces_file": str(out_dir / "moco_forces.sto"),
             "processed_model": str(out_dir / "processed.osim"),
             "kinematics_file": str(out_dir / "kinematics.npz"), "welded": welded}
@@ -616,6 +612,7 @@ def main(argv: list[str] | None = None) -> int:
     mf.add_argument("--lowpass-hz", type=float, default=None)
     mf.add_argument("--reserves-nm", type=float, default=0.0)
     mf.add_argument("--passive", type=int, default=0)
+    mf.add_argument("--tendon", choices=("rigid", "compliant"), default="rigid")
     cm = _tool_parser(sub, "cmc")
     cm.add_argument("--coordinates", required=True)
     cm.add_argument("--kp", type=float, default=400.0)
@@ -634,6 +631,15 @@ def main(argv: list[str] | None = None) -> int:
     fr.add_argument("--external-loads", help="an OpenSim ExternalLoads .xml")
     fr.add_argument("--actuators", help="an OpenSim ForceSet .xml of Coordinate/Point/TorqueActuators")
     fr.add_argument("--out", required=True, help="output .npz")
+    dm = sub.add_parser("dgf_model", help="a model with its muscles DeGrooteFregly2016 as Moco processes them")
+    dm.add_argument("--model", required=True)
+    dm.add_argument("--tendon", choices=("rigid", "compliant"), default="rigid")
+    dm.add_argument("--passive", type=int, default=0)
+    dm.add_argument("--out", required=True, help="output .osim")
+    dg = sub.add_parser("dgf_residual", help="OpenSim's DeGrooteFregly2016 equilibrium residual at given states")
+    dg.add_argument("--model", required=True)
+    dg.add_argument("--states", required=True, help=".npz of lmt, vmt, a, ft, dft, each (samples, muscles)")
+    dg.add_argument("--out", required=True, help="output .npz")
     fa = sub.add_parser("accelerations", help="OpenSim's forward dynamics at given states and actuator forces")
     fa.add_argument("--model", required=True)
     fa.add_argument("--states", required=True, help=".npz of t, q, qd (free coordinates), names, forces")
@@ -702,6 +708,20 @@ def main(argv: list[str] | None = None) -> int:
         except InputError as exc:
             print(exc, file=sys.stderr)
             return INPUT_ERROR
+    elif args.cmd == "dgf_model":
+        import opensim as osim
+
+        from problems.opensim.dgf import processor as dgf_processor
+
+        osim.Logger.setLevelString("error")
+        processed = dgf_processor(osim.Model(args.model), args.tendon == "compliant", bool(args.passive)).process()
+        processed.initSystem()
+        processed.printToXML(args.out)
+    elif args.cmd == "dgf_residual":
+        from problems.opensim.dgf import opensim_residuals
+
+        d = np.load(args.states)
+        np.savez(args.out, **opensim_residuals(Path(args.model), d["lmt"], d["vmt"], d["a"], d["ft"], d["dft"]))
     elif args.cmd == "accelerations":
         from problems.opensim.builder import forward_accelerations
 
@@ -724,7 +744,7 @@ def main(argv: list[str] | None = None) -> int:
             res = moco_inverse_on_files(Path(args.model), Path(args.motion), Path(args.out), args.t0, args.t1,
                                         args.mesh, args.tolerance, args.constraint_tolerance, args.external_loads,
                                         args.actuators, args.lowpass_hz, args.reserves_nm, bool(args.passive),
-                                        name=args.name)
+                                        name=args.name, tendon=args.tendon)
         except InputError as exc:
             print(exc, file=sys.stderr)
             return INPUT_ERROR

@@ -34,6 +34,9 @@ class OpenSimSettings:
     #: our 1e-6 certificate), and reserves it adds on every coordinate (0: none; then declared actuators)
     moco_constraint_tolerance: float = field(default=1e-8, metadata=within(0.0, 1.0, low_open=True))
     moco_reserves_Nm: float = field(default=0.0, metadata=within(0.0, 1e6))
+    #: On problems from OpenSim files: MocoInverse's tendons, "rigid" or "compliant" (its implicit form, the
+    #: tendon force's derivative minimised with weight 0.01), compared with solvers.trajectory.tendon_collocation
+    moco_tendon: str = "rigid"
     cmc_muscles: str = "rigid_muscles"
     cmc_reserve_Nm: float = field(default=1.0, metadata=within(0.0, 1e6))
     cmc_duration_s: float = field(default=3.0, metadata=within(0.0, 3600.0, low_open=True))
@@ -46,6 +49,8 @@ class OpenSimSettings:
         reserves = self.moco_reserves_Nm
         if isinstance(reserves, bool) or not isinstance(reserves, (int, float)) or not reserves >= 0:
             raise ValueError(f"opensim.moco_reserves_Nm must be a number >= 0, got {reserves!r}")
+        if self.moco_tendon not in ("rigid", "compliant"):
+            raise ValueError(f"opensim.moco_tendon must be 'rigid' or 'compliant', got {self.moco_tendon!r}")
         for name in ("so_tolerance", "moco_mesh_interval_s", "moco_tolerance", "moco_constraint_tolerance",
                      "cmc_duration_s", "cmc_time_limit_s", "moco_time_limit_s"):
             value = getattr(self, name)

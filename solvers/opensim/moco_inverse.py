@@ -34,14 +34,31 @@ SAME_PROBLEM_COLUMNS = {
     "dc_same_status": "IPOPT's status of our collocation on MocoInverse's problem (or why it was not run)"}
 
 
+def muscle_tendon(terms: dict):
+    """The tendon-compliant muscles' data of a processed model's frame terms (its DeGrooteFregly2016 curves,
+    muscle-tendon lengths and speeds, activation bounds), or a RuntimeError where the terms have none."""
+    from problems.opensim.dgf import PARAMETERS
+    from solvers.trajectory.tendon_collocation import MuscleTendon
+
+    if "dgf_compliant" not in terms or not np.asarray(terms["dgf_compliant"]).all():
+        raise RuntimeError("the processed model's muscles are not all DeGrooteFregly2016 with compliant tendons")
+    return MuscleTendon({key: terms[f"dgf_{key}"] for key in PARAMETERS}, terms["L"], terms["Ldot"],
+                        terms["min_control"], terms["max_control"])
+
+
 def same_problem_collocation(faced, sigma_moco: np.ndarray, pcsa_cm2: np.ndarray, run: dict,
-                             max_control: np.ndarray | None = None) -> dict:
+                             max_control: np.ndarray | None = None, tendon: tuple | None = None) -> dict:
     """Our collocation (:mod:`solvers.trajectory.frames_collocation`) on the problem MocoInverse solved: the
     frames it faced (mesh points and midpoints), Hermite-Simpson, its objective (every control squared,
     weight 1; the initial activation its initial excitation) and its muscles' activation dynamics; the
-    objectives, the muscle forces and the times compared (SAME_PROBLEM_COLUMNS)."""
+    objectives, the muscle forces and the times compared (SAME_PROBLEM_COLUMNS).  With compliant tendons
+    (``tendon``: the frames' passive stresses at the static equilibrium and the MuscleTendon data) the
+    frames are the static ones and the comparison is :mod:`solvers.trajectory.tendon_collocation`'s, its
+    objective with Moco's term for the tendon force's derivative (weight 0.01), the forces whole tendon
+    forces (``sigma_moco`` then Moco's tendon force / pcsa less ``tendon[0]``)."""
     from solvers.trajectory.collocation import CollocationSettings
     from solvers.trajectory.frames_collocation import solve_on_frames
+    from solvers.trajectory.tendon_collocation import solve_compliant
 
     dyn = run.get("activation_dynamics") or {}
     values = {key: dyn.get(key) or [] for key in ("tau_activation_s", "tau_deactivation_s", "smoothing")}
@@ -62,13 +79,18 @@ def same_problem_collocation(faced, sigma_moco: np.ndarray, pcsa_cm2: np.ndarray
                                    tau_activation_s=values["tau_activation_s"][0],
                                    tau_deactivation_s=values["tau_deactivation_s"][0],
                                    activation_smoothing=values["smoothing"][0])
+    m = faced.n_muscles
     try:
-        res = solve_on_frames(faced, settings)
+        if tendon is None:
+            res = solve_on_frames(faced, settings)
+            ours_sigma = res.sigma_Ncm2[:, :m]
+        else:
+            res = solve_compliant(faced, tendon[0], tendon[1], pcsa_cm2, replace(settings, tendon="compliant"))
+            ours_sigma = res.sigma_Ncm2[:, :m] + res.info["passive_Ncm2"] - tendon[0]
     except Exception as exc:  # the comparison never costs MocoInverse's own row
         return {"dc_same_status": f"not run: {type(exc).__name__}: {str(exc).strip().splitlines()[0][:200]}"}
-    m = faced.n_muscles
     pcsa = np.asarray(pcsa_cm2, dtype=float)
-    ours, theirs = res.sigma_Ncm2[:, :m] * pcsa, np.asarray(sigma_moco)[:, :m] * pcsa
+    ours, theirs = ours_sigma * pcsa, np.asarray(sigma_moco)[:, :m] * pcsa
     peak = float(np.abs(theirs).max()) or 1.0
     return {"dc_same_objective_rel": (res.info["objective"] - run["objective"]) / abs(run["objective"]),
             "dc_same_force_diff_of_peak": float(np.abs(ours - theirs).max() / peak),
@@ -141,7 +163,7 @@ class MocoInverse(OpenSimMethod):
                 f"--t0={t0!r}", f"--t1={t1!r}",
                 "--mesh", repr(opts.moco_mesh_interval_s), "--tolerance", repr(opts.moco_tolerance),
                 "--constraint-tolerance", repr(opts.moco_constraint_tolerance),
-                "--reserves-nm", repr(float(reserves_Nm)), "--name", name]
+                "--reserves-nm", repr(float(reserves_Nm)), "--name", name, "--tendon", opts.moco_tendon]
         if lowpass_hz is not None:
             args += ["--lowpass-hz", repr(lowpass_hz)]
         for flag, path in (("--external-loads", external_loads), ("--actuators", actuators)):
@@ -163,12 +185,13 @@ class MocoInverse(OpenSimMethod):
             frame_args += ["--external-loads", str(external_loads)]
         opensim_tool.run(*frame_args)
         terms = dict(np.load(work / "terms.npz"))
-        frames, actuators = frames_from_terms(terms, load_model_data().max_stress_Ncm2, physiology=True)
+        raw, actuators = frames_from_terms(terms, load_model_data().max_stress_Ncm2, physiology=True)
         # what the muscles exert whatever their activation (fibre damping) belongs to the frame's b: the
         # variables are the activation-driven stresses, bounded by [min, max] activation times the capacity
-        nm = frames.n_muscles
-        sigma0 = terms["tendon_force_at_zero_N"] / frames.pcsa_cm2
-        frames = replace(frames, b=frames.b - np.einsum("fnm,fm->fn", frames.A[:, :, :nm], sigma0))
+        nm = raw.n_muscles
+        sigma0 = terms["tendon_force_at_zero_N"] / raw.pcsa_cm2
+        frames = replace(raw, b=raw.b - np.einsum("fnm,fm->fn", raw.A[:, :, :nm], sigma0))
+        tendon = muscle_tendon(terms) if run.get("tendon") == "compliant" else None
         setup_s = time.perf_counter() - t0
         _, labels, t_mesh, table = read_storage(Path(run["solution_file"]))
         if t_mesh.size != frames.n_frames or np.abs(t_mesh - frames.t_s).max() > 1e-9:
@@ -187,6 +210,19 @@ class MocoInverse(OpenSimMethod):
         force = forces[:, [flabels.index(w) for w in wanted]]  # Moco's own tendon forces and actuations
         scale = np.concatenate([frames.pcsa_cm2, frames.actuator_force_per_unit if actuators else np.zeros(0)])
         sigma = force / scale
+        faced = replace(frames.problems(), t_s=t_mesh)
+        static = (faced, sigma0)
+        if tendon is not None:  # certified at Moco's own fibre states (solvers.trajectory.tendon_collocation)
+            from solvers.trajectory.tendon_collocation import faced_frames
+
+            states = [f"/forceset/{mu}/{kind}normalized_tendon_force" for kind in ("", "implicitderiv_")
+                      for mu in frames.muscles]
+            absent = [c for c in states if c not in labels]
+            if absent:
+                raise RuntimeError(f"Moco's solution has no column {', '.join(absent[:3])} ({run['solution_file']})")
+            ft_dft = table[:, [labels.index(c) for c in states]]
+            faced, sigma0 = faced_frames(replace(raw.problems(), t_s=t_mesh), tendon, raw.pcsa_cm2,
+                                         ft_dft[:, :nm], ft_dft[:, nm:])
         sigma[:, :nm] -= sigma0  # the activation-driven part of Moco's own tendon forces
         n = t_mesh.size
         claim = Status.SOLVED if run["success"] else Status.FAILED
@@ -199,9 +235,11 @@ class MocoInverse(OpenSimMethod):
                                  else f"Moco: {run['status']}") + _welded(run.get("welded") or []),
                         extras={"ipopt_status": run["status"], "mesh_intervals": n - 1,
                                 "passive_Ncm2": sigma0,  # the muscles' force is (sigma + this) x pcsa
-                                **same_problem_collocation(replace(frames.problems(), t_s=t_mesh), sigma,
-                                                           frames.pcsa_cm2, run, terms.get("max_control"))})
-        return Run(faced=replace(frames.problems(), t_s=t_mesh), answer=answer)
+                                "tendon": "compliant" if tendon is not None else "rigid",
+                                **same_problem_collocation(static[0], force[:, :nm] / raw.pcsa_cm2 - static[1],
+                                                           frames.pcsa_cm2, run, terms.get("max_control"),
+                                                           None if tendon is None else (static[1], tendon))})
+        return Run(faced=faced, answer=answer)
 
 
 def _welded(coordinates: list[str]) -> str:

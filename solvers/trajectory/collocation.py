@@ -97,6 +97,7 @@ IPOPT_LINEAR_OPTIONS = {"mumps_pivot_order": 5, "mumps_permuting_scaling": 0, "m
 
 
 TRACKING = ("weighted", "hard", "prescribed")
+TENDONS = ("rigid", "compliant")
 OBJECTIVES = ("stress", "excitation")
 #: The most mesh intervals a case may ask for.  Peak memory of dc_p2 on the salute grew by 0.24 MB an
 #: interval (163 MB at 100, 387 MB at 1000, 868 MB at 3000 intervals; IPOPT with MUMPS, 2026-12-22), so
@@ -130,6 +131,11 @@ class CollocationSettings:
     #: "excitation", MocoInverse's: integral (sum_muscles e^p + sum_actuators |control|^p) dt with the initial
     #: activation equal to the initial excitation (its MocoControlGoal and MocoInitialActivationGoal)
     objective: str = "stress"
+    #: on problems from OpenSim files: "rigid" tendons, or "compliant" ones (DeGrooteFregly2016 muscles with a
+    #: normalised tendon-force state in Moco's implicit form: solvers.trajectory.tendon_collocation)
+    tendon: str = "rigid"
+    #: w of Moco's term for the implicit form's derivatives, w int sum (dF~t/dt)^2 dt (MocoInverse: 0.01)
+    tendon_force_rate_weight: float = field(default=0.01, metadata=within(0.0, 1e6))
     tol: float = field(default=1e-8, metadata=within(0.0, 1.0, low_open=True))
     max_iter: int = field(default=500, metadata=within(1, 1_000_000))
     print_level: int = field(default=0, metadata=within(0, 12, why="IPOPT's print levels"))
@@ -155,6 +161,8 @@ class CollocationSettings:
                              f"needs), got {self.p!r}")
         if self.objective not in OBJECTIVES:
             raise ValueError(f"unknown objective '{self.objective}' (valid: {', '.join(OBJECTIVES)})")
+        if self.tendon not in TENDONS:
+            raise ValueError(f"unknown tendon '{self.tendon}' (valid: {', '.join(TENDONS)})")
         for name in ("tol", "tracking_weight", "tau_activation_s", "tau_deactivation_s", "activation_smoothing"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")

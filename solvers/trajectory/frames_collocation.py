@@ -154,6 +154,37 @@ def _block_rows(fs: Frames, unit: np.ndarray, cols: np.ndarray, nv: int) -> ca.D
     return ca.DM(sparsity, values.ravel()[order])
 
 
+def solve_nlp(x, f_expr, g_expr, w0: np.ndarray, lbw: np.ndarray, ubw: np.ndarray, settings: CollocationSettings):
+    """IPOPT on ``min f(x) s.t. g(x) = 0, lbw <= x <= ubw`` from ``w0`` (points a column): (x at the end, IPOPT's
+    stats, a note where an evaluation failed, the solver's set-up time s, its solve time s).  Bounds are kept
+    exactly (IPOPT relaxes them by 1e-8 of their size by default: a bound of 100 would then be crossed by more
+    than the certificate's 1e-6);
+    an objective far below 1 at the start (the excitation effort of a short motion: 0.04 in a test) is scaled
+    up to 1, or IPOPT, whose tolerances are absolute, stops 1e-3 of the peak stress away from its optimum."""
+    t_build = time.perf_counter()
+    ipopt_opts = {"print_level": settings.print_level, "tol": settings.tol, "max_iter": settings.max_iter,
+                  "linear_solver": "mumps", "hessian_approximation": "exact", "mu_strategy": "adaptive",
+                  "bound_relax_factor": 0.0, **IPOPT_LINEAR_OPTIONS}
+    f0 = float(ca.Function("f0", [x], [f_expr])(w0.ravel(order="F")))
+    if 0.0 < f0 < 1.0:
+        ipopt_opts["obj_scaling_factor"] = min(1.0 / f0, 1e8)
+    solver = ca.nlpsol("frames_collocation", "ipopt", {"x": x, "f": f_expr, "g": g_expr},
+                       {**{"ipopt." + key: val for key, val in ipopt_opts.items()}, "print_time": False,
+                        "ipopt.sb": "yes", **settings.casadi_options})
+    n_g = g_expr.size1()
+    t_solve = time.perf_counter()
+    build_s = t_solve - t_build
+    note = ""
+    try:
+        sol = solver(x0=w0.ravel(order="F"), lbx=lbw.ravel(order="F"), ubx=ubw.ravel(order="F"),
+                     lbg=np.zeros(n_g), ubg=np.zeros(n_g))
+        x_opt = np.asarray(sol["x"]).ravel()
+    except RuntimeError as exc:  # an evaluation error inside IPOPT's callbacks
+        note = str(exc).strip().splitlines()[-1]
+        x_opt = w0.ravel(order="F")
+    return x_opt, solver.stats(), note, build_s, time.perf_counter() - t_solve
+
+
 def solve_on_frames(fs: Frames, settings: CollocationSettings | None = None,
                     sigma0: np.ndarray | None = None) -> FramesCollocationResult:
     """Solve the prescribed-motion problem on the frames ``fs`` (see the module docstring).  ``sigma0``
@@ -216,7 +247,6 @@ def solve_on_frames(fs: Frames, settings: CollocationSettings | None = None,
     per = ca.DM(np.repeat(weights[None, :], width, axis=0))  # the quadrature weight of every term
     effort = terms ** 2 if p == 2 else ca.fabs(terms) ** p  # x^2 itself at p = 2 (its Hessian at 0 is 2)
     f_expr = ca.sum1(ca.sum2(per * effort))
-    nlp = {"x": x, "f": f_expr, "g": g_expr}
     outputs = ca.Function("frames_collocation_values", [x], [local, g_expr[local.size1():], sigma, f_expr])
 
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -244,31 +274,8 @@ def solve_on_frames(fs: Frames, settings: CollocationSettings | None = None,
         w0[m:2 * m] = v0[:, :m].T  # excitations start at the activations
     w0 = np.clip(w0, lbw, ubw)
 
-    # bounds kept exactly (IPOPT relaxes them by 1e-8 of their size by default: a bound of 100 would then
-    # be crossed by more than the certificate's 1e-6)
-    ipopt_opts = {"print_level": settings.print_level, "tol": settings.tol, "max_iter": settings.max_iter,
-                  "linear_solver": "mumps", "hessian_approximation": "exact", "mu_strategy": "adaptive",
-                  "bound_relax_factor": 0.0, **IPOPT_LINEAR_OPTIONS}
-    # IPOPT's tolerances are absolute: an objective far below 1 at the start (the excitation effort of a short
-    # motion: 0.04 in a test) is scaled up to 1, or IPOPT stops 1e-3 of the peak stress away from its optimum
-    f0 = float(ca.Function("f0", [x], [f_expr])(w0.ravel(order="F")))
-    if 0.0 < f0 < 1.0:
-        ipopt_opts["obj_scaling_factor"] = min(1.0 / f0, 1e8)
-    solver = ca.nlpsol("frames_collocation", "ipopt", nlp,
-                       {**{"ipopt." + key: val for key, val in ipopt_opts.items()}, "print_time": False,
-                        "ipopt.sb": "yes", **settings.casadi_options})
-    setup_s = time.perf_counter() - t_setup
-    t_solve = time.perf_counter()
-    note = ""
-    try:
-        sol = solver(x0=w0.ravel(order="F"), lbx=lbw.ravel(order="F"), ubx=ubw.ravel(order="F"),
-                     lbg=np.zeros(n_g), ubg=np.zeros(n_g))
-        x_opt = np.asarray(sol["x"]).ravel()
-    except RuntimeError as exc:  # an evaluation error inside IPOPT's callbacks
-        note = str(exc).strip().splitlines()[-1]
-        x_opt = w0.ravel(order="F")
-    solve_s = time.perf_counter() - t_solve
-    stats = solver.stats()
+    x_opt, stats, note, build_s, solve_s = solve_nlp(x, f_expr, g_expr, w0, lbw, ubw, settings)
+    setup_s = time.perf_counter() - t_setup - solve_s
 
     # The answer's stresses, and its own largest violation measured against the frames themselves
     w_opt = x_opt.reshape(big_f, nv).T

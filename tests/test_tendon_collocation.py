@@ -1,0 +1,137 @@
+"""Compliant tendons: OpenSim's DeGrooteFregly2016 equations in problems.opensim.dgf against closed forms and
+against OpenSim's own residual, the static capacity at equilibrium, and MocoInverse with implicit tendon
+compliance beside our collocation on the same problem (solvers.trajectory.tendon_collocation)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from problems.opensim import dgf
+
+
+def _params(m: int = 1, **over) -> dict:
+    base = {"max_isometric_force_N": 1000.0, "optimal_fiber_length_m": 0.1, "tendon_slack_length_m": 0.2,
+            "pennation_angle_at_optimal_rad": 0.3, "max_contraction_velocity_per_s": 10.0,
+            "tendon_strain_at_one_norm_force": 0.049, "passive_fiber_strain_at_one_norm_force": 0.6,
+            "active_force_width_scale": 1.0, "fiber_damping": 0.0, "ignore_passive_fiber_force": 0.0}
+    base.update(over)
+    return {k: np.full(m, float(v)) for k, v in base.items()}
+
+
+def test_at_slack_tendon_and_optimal_fibre_the_residual_is_its_closed_form():
+    """Tendon at its slack length (F~t = 0: the curve passes through 0 at zero strain), the fibre at its
+    optimal length and still: f_L = f_V = 1, cos(alpha) = cos(alpha_opt), so the residual is
+    -(a + f_PE(1)) cos(alpha_opt) with f_PE(1) = (1 - offset) / (e^4 - offset), offset = e^(4 (0.2 - 1) / 0.6)."""
+    par = _params()
+    alpha = 0.3
+    lmt = np.array([[0.2 + 0.1 * np.cos(alpha)]])
+    zero = np.zeros((1, 1))
+    offset = np.exp(4.0 * (0.2 - 1.0) / 0.6)
+    f_pe = (1.0 - offset) / (np.exp(4.0) - offset)
+    for a in (0.0, 0.37, 1.0):
+        r = dgf.equilibrium_residual(par, lmt, zero, np.full((1, 1), a), zero, zero)
+        assert r[0, 0] == pytest.approx(-(a + f_pe) * np.cos(alpha), abs=1e-12)
+    terms = dgf.fibre_terms(par, lmt, zero, zero, zero)
+    assert terms["norm_fiber_length"][0, 0] == pytest.approx(1.0, abs=1e-12)
+    assert terms["gain_N"][0, 0] == pytest.approx(1000.0 * np.cos(alpha), rel=1e-12)
+    no_passive = dgf.fibre_terms(_params(ignore_passive_fiber_force=1.0), lmt, zero, zero, zero)
+    assert no_passive["passive_N"][0, 0] == 0.0
+
+
+def test_the_force_velocity_curve_passes_through_its_anchors():
+    """A straight fibre (no pennation) shortening at its maximum speed produces no active force (f_V(-1) = 0);
+    the tendon at F~t = 1 is 1 + strain long (the tendon curve's definition of the strain parameter)."""
+    par = _params(pennation_angle_at_optimal_rad=0.0)
+    lmt = np.array([[0.2 + 0.1]])
+    zero = np.zeros((1, 1))
+    fast = dgf.fibre_terms(par, lmt, np.array([[-1.0]]), zero, zero)  # v_max l_opt = 1 m/s
+    assert fast["norm_fiber_velocity"][0, 0] == pytest.approx(-1.0, abs=1e-12)
+    assert fast["gain_N"][0, 0] == pytest.approx(0.0, abs=1e-9)
+    one = np.ones((1, 1))
+    stretched = dgf.fibre_terms(par, np.array([[0.2 * 1.049 + 0.1]]), zero, one, zero)
+    assert stretched["norm_fiber_length"][0, 0] == pytest.approx(1.0, abs=1e-12)  # the tendon took 0.2 x 0.049
+
+
+def _arm26():
+    from problems.opensim import tool as opensim_tool
+    from problems.shared_data import WHERE, shared_root
+
+    if not opensim_tool.available():
+        pytest.skip("OpenSim is not installed (pip install opensim): the residual to compare with is OpenSim's")
+    arm26 = shared_root() / "opensim-models" / "arm26"
+    if not (arm26 / "arm26.osim").is_file():
+        pytest.skip(f"OpenSim's arm26 example is not at {arm26} " + WHERE)
+    return opensim_tool, arm26
+
+
+@pytest.mark.parametrize("passive", [0, 1])
+def test_our_equilibrium_residual_is_opensims(tmp_path, passive):
+    """At random states of arm26's muscles as DeGrooteFregly2016 with compliant tendons (passive fibre force
+    off and on), our residual equals OpenSim's calcEquilibriumResidual to 1e-12."""
+    tool, arm26 = _arm26()
+    model = tmp_path / "dgf.osim"
+    tool.run("dgf_model", "--model", str(arm26 / "arm26.osim"), "--tendon", "compliant", "--passive", str(passive),
+             "--out", str(model))
+    probe = tmp_path / "probe.npz"
+    one = np.full((1, 6), 0.5)
+    np.savez(tmp_path / "s.npz", lmt=one, vmt=0 * one, a=one, ft=one, dft=0 * one)
+    tool.run("dgf_residual", "--model", str(model), "--states", str(tmp_path / "s.npz"), "--out", str(probe))
+    par = dict(np.load(probe))
+    rng = np.random.default_rng(7)
+    shape = (50, 6)
+    lopt, lts = par["optimal_fiber_length_m"], par["tendon_slack_length_m"]
+    states = {"lmt": lts * (1 + rng.uniform(0, 0.04, shape)) + lopt * rng.uniform(0.6, 1.5, shape),
+              "vmt": rng.uniform(-3, 3, shape) * lopt, "a": rng.uniform(0, 1, shape),
+              "ft": rng.uniform(0.01, 1.5, shape), "dft": rng.uniform(-3, 3, shape)}
+    np.savez(tmp_path / "s.npz", **states)
+    tool.run("dgf_residual", "--model", str(model), "--states", str(tmp_path / "s.npz"), "--out", str(probe))
+    theirs = dict(np.load(probe))
+    assert bool(theirs["ignore_passive_fiber_force"].all()) is (passive == 0)
+    ours = dgf.equilibrium_residual(theirs, **states)
+    assert np.abs(theirs["residual"]).max() > 0.1  # states off equilibrium: the comparison means something
+    assert np.abs(ours - theirs["residual"]).max() <= 1e-12
+
+
+def test_the_static_capacity_with_compliant_tendons_is_the_equilibrium_at_full_activation(tmp_path):
+    """The frame builder's capacity on a compliant model: the tendon force at equilibrium with the tendon
+    steady at activation 1 and at 0 (OpenSim's residual solved in the child); our residual there is 0."""
+    tool, arm26 = _arm26()
+    model = tmp_path / "dgf.osim"
+    tool.run("dgf_model", "--model", str(arm26 / "arm26.osim"), "--tendon", "compliant", "--passive", "1",
+             "--out", str(model))
+    tool.run("frames", "--model", str(model), "--motion", str(arm26 / "arm26_InverseKinematics.mot"),
+             "--lowpass-hz", "6", "--capacity", "tendon_force", "--out", str(tmp_path / "terms.npz"))
+    terms = dict(np.load(tmp_path / "terms.npz"))
+    par = {k: terms[f"dgf_{k}"] for k in dgf.PARAMETERS}
+    f_max = par["max_isometric_force_N"]
+    at_zero = terms["tendon_force_at_zero_N"] / f_max
+    at_one = (terms["active_force_N"] + terms["tendon_force_at_zero_N"]) / f_max
+    zero = np.zeros_like(at_one)
+    for a, ft in ((1.0, at_one), (0.0, at_zero)):
+        r = dgf.equilibrium_residual(par, terms["L"], terms["Ldot"], np.full_like(ft, a), ft, zero)
+        assert np.abs(r[ft > 0]).max() <= 1e-9
+    assert (terms["active_force_N"] > 0).all()
+
+
+def test_beside_mocoinverse_with_compliant_tendons(tmp_path):
+    """MocoInverse on arm26 with implicit tendon compliance (converged to 1e-6, 1 N m reserves) is certified
+    at its own fibre states, and our Hermite-Simpson collocation on its problem (its mesh and midpoints, its
+    objective with the tendon force's derivative term, its activation dynamics) gives its objective to 1e-3
+    relative and its tendon forces to 1e-2 of the peak."""
+    _arm26()
+    _, arm26 = _arm26()
+    import pandas as pd
+
+    from bench.cli import main
+
+    assert main(["run", "--osim", str(arm26 / "arm26.osim"), "--motion", str(arm26 / "arm26_InverseKinematics.mot"),
+                 "--lowpass-hz", "6", "--no-plots", "--solver", "moco_inverse", "--set", "opensim.moco_tolerance=1e-6",
+                 "--set", "opensim.moco_reserves_Nm=1", "--set", "opensim.moco_tendon=compliant",
+                 "--out", str(tmp_path / "m")]) == 0
+    row = pd.read_csv(tmp_path / "m" / "summary.csv").iloc[0]
+    assert row["status"] == "ok", row["message"]
+    assert row["tendon"] == "compliant"
+    assert row["dc_same_status"] == "Solve_Succeeded"
+    assert abs(row["dc_same_objective_rel"]) <= 1e-3
+    assert row["dc_same_force_diff_of_peak"] <= 1e-2
