@@ -135,3 +135,34 @@ def test_beside_mocoinverse_with_compliant_tendons(tmp_path):
     assert row["dc_same_status"] == "Solve_Succeeded"
     assert abs(row["dc_same_objective_rel"]) <= 1e-3
     assert row["dc_same_force_diff_of_peak"] <= 1e-2
+
+
+def test_dc_rows_with_compliant_tendons_on_a_users_model(tmp_path):
+    """``collocation.tendon = compliant`` on arm26's files: dc_p2's row is certified on the frames it faced (its
+    own fibre states), says its tendons, and at no point asks more of a muscle than its capacity there."""
+    _, arm26 = _arm26()
+    import pandas as pd
+
+    from bench.cli import main
+
+    assert main(["run", "--osim", str(arm26 / "arm26.osim"), "--motion", str(arm26 / "arm26_InverseKinematics.mot"),
+                 "--lowpass-hz", "6", "--no-plots", "--solver", "dc_p2", "--set", "collocation.tendon=compliant",
+                 "--out", str(tmp_path / "c")]) == 0
+    row = pd.read_csv(tmp_path / "c" / "summary.csv").iloc[0]
+    assert row["status"] == "ok", row["message"]
+    assert row["tendon"] == "compliant"
+    assert row["constraint_violation_max"] <= 1e-8
+    # the tendon's own dynamics cost something over the static optimum on the same frames, never less
+    assert row["gap_p2_pct"] >= -1e-6
+
+
+def test_compliant_tendons_are_refused_on_our_own_model():
+    """The arm's collocation has the skeleton in its NLP and rigid tendons: compliant ones are refused, naming
+    the setting."""
+    from bench.harness.settings import Settings
+    from problems.registry import get_problem
+    from solvers.registry import get_method
+
+    settings = Settings().with_overrides({"collocation.tendon": "compliant"})
+    with pytest.raises(ValueError, match="collocation.tendon"):
+        get_method("dc_p2").run(get_problem("salute"), "trapezoidal", "trajectory", settings, None)

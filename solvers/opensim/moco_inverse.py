@@ -21,6 +21,7 @@ from problems.opensim.io import read_storage
 from solvers.base import Status
 from solvers.method import IPOPT_COLUMNS, Answer, Run
 from solvers.opensim.common import OpenSimMethod
+from solvers.trajectory.tendon_collocation import MuscleTendon
 
 #: The row's comparison with our collocation on the problem MocoInverse solved (same_problem_collocation)
 SAME_PROBLEM_COLUMNS = {
@@ -32,18 +33,6 @@ SAME_PROBLEM_COLUMNS = {
     "dc_same_time_ratio": "our collocation's set-up and solve time over MocoInverse's solve (its set-up "
                           "included), same problem, same case",
     "dc_same_status": "IPOPT's status of our collocation on MocoInverse's problem (or why it was not run)"}
-
-
-def muscle_tendon(terms: dict):
-    """The tendon-compliant muscles' data of a processed model's frame terms (its DeGrooteFregly2016 curves,
-    muscle-tendon lengths and speeds, activation bounds), or a RuntimeError where the terms have none."""
-    from problems.opensim.dgf import PARAMETERS
-    from solvers.trajectory.tendon_collocation import MuscleTendon
-
-    if "dgf_compliant" not in terms or not np.asarray(terms["dgf_compliant"]).all():
-        raise RuntimeError("the processed model's muscles are not all DeGrooteFregly2016 with compliant tendons")
-    return MuscleTendon({key: terms[f"dgf_{key}"] for key in PARAMETERS}, terms["L"], terms["Ldot"],
-                        terms["min_control"], terms["max_control"])
 
 
 def same_problem_collocation(faced, sigma_moco: np.ndarray, pcsa_cm2: np.ndarray, run: dict,
@@ -191,7 +180,7 @@ class MocoInverse(OpenSimMethod):
         nm = raw.n_muscles
         sigma0 = terms["tendon_force_at_zero_N"] / raw.pcsa_cm2
         frames = replace(raw, b=raw.b - np.einsum("fnm,fm->fn", raw.A[:, :, :nm], sigma0))
-        tendon = muscle_tendon(terms) if run.get("tendon") == "compliant" else None
+        tendon = MuscleTendon.from_terms(terms) if run.get("tendon") == "compliant" else None
         setup_s = time.perf_counter() - t0
         _, labels, t_mesh, table = read_storage(Path(run["solution_file"]))
         if t_mesh.size != frames.n_frames or np.abs(t_mesh - frames.t_s).max() > 1e-9:

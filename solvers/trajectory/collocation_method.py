@@ -6,6 +6,7 @@ problem's frames and the row is certified on those very frames (:mod:`solvers.tr
 
 from __future__ import annotations
 
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -72,10 +73,13 @@ class CollocationMethod(BaseMethod):
 
         opts = self.options(backend, settings)
         if problem.model is None:
+            if opts.tendon == "compliant":
+                return self._run_compliant(problem, opts, workdir)
             return self._run_on_frames(problem, opts)
-        if opts.objective != "stress":
-            raise ValueError(f"collocation.objective = {opts.objective!r} is for problems from OpenSim files; on our "
-                             "own model the objective is the stress criterion's")
+        for key, value in (("objective", "stress"), ("tendon", "rigid")):
+            if getattr(opts, key) != value:
+                raise ValueError(f"collocation.{key} = {getattr(opts, key)!r} is for problems from OpenSim files; on "
+                                 f"our own model it is {value!r}")
         res = solve_collocation(problem.model, problem.motion, opts)
         fs = nodes_frame_problems(problem.model, res)
         frames = res.t_s.size
@@ -99,20 +103,75 @@ class CollocationMethod(BaseMethod):
         return Run(faced=faced, answer=answer, desired=Run.desired_at(problem, res.t_s),
                    q_desired_rad=res.q_desired_rad)
 
+    @staticmethod
+    def _points(t_s: np.ndarray, opts) -> np.ndarray:
+        """The frames that are the transcription's points: every frame, or ``collocation.intervals`` + 1
+        of them evenly spread (trapezoidal); mesh points and midpoints that are frames (Hermite-Simpson)."""
+        from solvers.trajectory.frames_collocation import hermite_simpson_points, node_frames
+
+        if opts.scheme == "hermite_simpson":
+            points = hermite_simpson_points(t_s, opts.intervals)
+            if isinstance(points, str):
+                raise ValueError(points)
+            return points
+        return node_frames(t_s.size, opts.intervals)
+
     def _run_on_frames(self, problem, opts) -> Run:
         """The prescribed-motion transcription on the problem's own frames, certified on them: every frame a
         node, or ``collocation.intervals`` + 1 of them evenly spread where the problem has more."""
-        from solvers.trajectory.frames_collocation import hermite_simpson_points, node_frames, solve_on_frames
+        from solvers.trajectory.frames_collocation import solve_on_frames
 
         every = problem.frames().problems()
-        if opts.scheme == "hermite_simpson":
-            points = hermite_simpson_points(every.t_s, opts.intervals)
-            if isinstance(points, str):
-                raise ValueError(points)
-        else:
-            points = node_frames(every.n_frames, opts.intervals)
-        fs = every.take(points)
+        fs = every.take(self._points(every.t_s, opts))
         res = solve_on_frames(fs, opts)
+        return self._answer(fs, res, opts)
+
+    def _run_compliant(self, problem, opts, workdir: Path) -> Run:
+        """With compliant tendons: the user's model with its muscles DeGrooteFregly2016 in Moco's implicit form
+        (processed by OpenSim in the child process, passive fibre force off as MocoInverse's), its frames at
+        the problem's own kinematics (static capacity: equilibrium at full activation, the tendon steady), and
+        :func:`~solvers.trajectory.tendon_collocation.solve_compliant` on them; certified on the frames the
+        answer faced (its own fibre states)."""
+        from problems.arm.model_data import load_model_data
+        from problems.opensim import tool as opensim_tool
+        from problems.opensim.problem import frames_from_terms
+        from solvers.trajectory.tendon_collocation import MuscleTendon, solve_compliant
+
+        source = getattr(problem, "source", None)
+        if source is None or not opensim_tool.available():
+            raise ValueError("collocation.tendon = 'compliant' needs a problem from OpenSim files and OpenSim "
+                             "installed (the muscles become DeGrooteFregly2016 in OpenSim)")
+        if source.min_control is not None:
+            raise ValueError("collocation.tendon = 'compliant' runs on the model's own min_control (no --min-control)")
+        every = problem.frames()
+        work = Path(workdir) / "compliant_tendons"
+        work.mkdir(parents=True, exist_ok=True)
+        t0 = time.perf_counter()
+        opensim_tool.run("dgf_model", "--model", str(source.model), "--tendon", "compliant", "--passive", "0",
+                         "--out", str(work / "processed.osim"))
+        np.savez(work / "states.npz", t=every.t_s, q=every.q_rad, qd=every.qd_rad_s, qdd=every.qdd_rad_s2)
+        args = ["frames", "--model", str(work / "processed.osim"), "--states", str(work / "states.npz"),
+                "--capacity", "tendon_force", "--out", str(work / "terms.npz")]
+        for flag, path in (("--external-loads", source.external_loads), ("--actuators", source.actuators)):
+            if path is not None:
+                args += [flag, str(path)]
+        opensim_tool.run(*args)
+        terms = dict(np.load(work / "terms.npz"))
+        raw, _ = frames_from_terms(terms, load_model_data().max_stress_Ncm2, physiology=True)
+        m = raw.n_muscles
+        passive0 = terms["tendon_force_at_zero_N"] / raw.pcsa_cm2
+        static = replace(raw.problems(), b=raw.b - np.einsum("fnm,fm->fn", raw.A[:, :, :m], passive0))
+        idx = self._points(static.t_s, opts)
+        build_s = time.perf_counter() - t0
+        res = solve_compliant(static.take(idx), passive0[idx], MuscleTendon.from_terms(terms).take(idx),
+                              raw.pcsa_cm2, opts)
+        res = replace(res, time_setup_s=res.time_setup_s + build_s)
+        return self._answer(res.info["faced"], res, opts, {"tendon": "compliant",
+                                                           "passive_Ncm2": res.info["passive_Ncm2"]})
+
+    @staticmethod
+    def _answer(fs, res, opts, more: dict | None = None) -> Run:
+        """The row of a transcription on frames ``fs`` (the points), certified on them."""
         frames = fs.n_frames
         intervals = (frames - 1) // 2 if opts.scheme == "hermite_simpson" else frames - 1
         claim = Status.SOLVED if res.success else Status.FAILED
@@ -126,7 +185,8 @@ class CollocationMethod(BaseMethod):
                                 "objective_value": res.info["objective"],
                                 "derivatives": "casadi (CasADi's AD of the whole NLP: linear dynamics, "
                                                "elementwise rates; the nodes are the problem's frames)",
-                                "ipopt_own_share": ipopt_own_share(res.info["timings_s"], res.time_solve_s)})
+                                "ipopt_own_share": ipopt_own_share(res.info["timings_s"], res.time_solve_s),
+                                "tendon": opts.tendon, **(more or {})})
         return Run(faced=fs, answer=answer)
 
 

@@ -55,6 +55,19 @@ class MuscleTendon:
     min_control: np.ndarray  # (m,) the activation's floor
     max_control: np.ndarray  # (m,)
 
+    @classmethod
+    def from_terms(cls, terms: dict) -> "MuscleTendon":
+        """From a processed model's frame terms (problems.opensim.builder: its DeGrooteFregly2016 curves, the
+        muscle-tendon lengths and speeds, the activation bounds); RuntimeError where the terms have none."""
+        if "dgf_compliant" not in terms or not np.asarray(terms["dgf_compliant"]).all():
+            raise RuntimeError("the model's muscles are not all DeGrooteFregly2016 with compliant tendons")
+        return cls({key: terms[f"dgf_{key}"] for key in dgf.PARAMETERS}, terms["L"], terms["Ldot"],
+                   terms["min_control"], terms["max_control"])
+
+    def take(self, idx) -> "MuscleTendon":
+        """At the frames ``idx`` only."""
+        return MuscleTendon(self.params, self.lmt_m[idx], self.vmt_m_s[idx], self.min_control, self.max_control)
+
 
 def faced_frames(fs_raw: Frames, mt: MuscleTendon, pcsa_cm2: np.ndarray, ft: np.ndarray, dft: np.ndarray):
     """The frames a row at tendon-force states ``ft``, ``dft`` (F, m) faced, and its stresses' passive part:
