@@ -225,6 +225,34 @@ def contact_force(ax, frames: pd.DataFrame, rows: pd.DataFrame, label=None) -> b
     return True
 
 
+def tendon_compliance(axes, case_frames: pd.DataFrame, shown: int = 16) -> bool:
+    """A compliant-tendon row against the rigid-tendon answer of the same muscles (one case's frames): left,
+    each muscle's largest |compliant - rigid| tendon force over the motion (the ``shown`` largest); right, the
+    three muscles where they part most, both answers over time.  False where the case has no such columns."""
+    names = [c[len("tendon_force_"):-len("_N")] for c in case_frames.columns
+             if c.startswith("tendon_force_") and f"rigid_{c}" in case_frames]
+    if not names:
+        return False
+    t = case_frames["t_s"].to_numpy(dtype=float)
+    comp = case_frames[[f"tendon_force_{m}_N" for m in names]].to_numpy(dtype=float)
+    rigid = case_frames[[f"rigid_tendon_force_{m}_N" for m in names]].to_numpy(dtype=float)
+    peak = np.nanmax(np.abs(comp - rigid), axis=0)
+    order = np.argsort(-np.nan_to_num(peak, nan=-1.0))
+    top = order[:shown][::-1]
+    axes[0].barh(np.arange(top.size), peak[top], color="0.35")
+    axes[0].set_yticks(np.arange(top.size), [names[i] for i in top])
+    axes[0].set_xlabel("largest |compliant − rigid| tendon force (N)")
+    axes[0].set_title(f"{min(shown, len(names))} of {len(names)} muscles", loc="left")
+    for k, i in enumerate(order[:3]):
+        style = {**distinct(k, t.size), "ls": "-"}
+        axes[1].plot(t, comp[:, i], lw=1.0, label=f"{names[i]} compliant", **style)
+        axes[1].plot(t, rigid[:, i], lw=1.0, ls="--", color=axes[1].lines[-1].get_color(), label=f"{names[i]} rigid")
+    axes[1].set_xlabel("time (s)")
+    axes[1].set_ylabel("tendon force (N)")
+    legend_beside(axes[1])
+    return True
+
+
 def failed_title(title: str, summary_rows: pd.DataFrame) -> str:
     """A plot's title, with "failed" (or the status) when its case did not pass the certificate."""
     statuses = set(summary_rows["status"]) if len(summary_rows) else {"ok"}
@@ -344,6 +372,11 @@ def _figure_tasks(data: dict) -> list[tuple]:
             if plotted(solver, backend, all_backends):
                 stem = f"stresses_{prob}_{solver}_{mode}" + ("" if is_primary(solver, backend) else f"_{backend}")
                 tasks.append((stem, "stresses", prob, solver, backend, mode))
+        if "tendon_rigid_diff_peak_N" in data["summary"]:
+            summary = data["summary"]
+            rows = summary[(summary["problem"] == prob) & summary["tendon_rigid_diff_peak_N"].notna()]
+            for case_id, solver, backend in zip(rows["case_id"], rows["solver"], rows["backend"]):
+                tasks.append((f"tendon_compliance_{prob}_{solver}_{backend}", "tendon_compliance", prob, case_id))
         pin = fr[(fr["solver"] == "pinv") & (fr["mode"] == "tracking")]
         own = data["models"].get(prob, {})
         dofs = own.get("dofs", data["dofs"])
@@ -393,6 +426,14 @@ def _draw(task: tuple, data: dict, record: bool = True) -> list[Path]:
         fig, ax = plt.subplots(figsize=(SINGLE_COLUMN_IN, 2.6))
         trajectories(ax, pin["t_s"].to_numpy(), qd, qs, dofs)
         ax.set_title(f"{prob}: pinv[{pin['backend'].iloc[0]}] tracking")
+    elif kind == "tendon_compliance":
+        case = fr[fr["case_id"] == task[3]] if "case_id" in fr else fr.iloc[:0]
+        fig, axes = plt.subplots(1, 2, figsize=(DOUBLE_COLUMN_IN, 3.2), gridspec_kw={"width_ratios": [1, 1.4]})
+        if not tendon_compliance(axes, case):
+            plt.close(fig)
+            return []
+        fig.suptitle(f"{prob}: {task[3].split('/')[1]} with compliant tendons against rigid ones", fontsize="medium")
+        fig.tight_layout()
     else:
         raise ValueError(f"unknown figure kind {kind!r}")
     return save(fig, out, stem, pdf, record=record)

@@ -146,14 +146,19 @@ def test_dc_rows_with_compliant_tendons_on_a_users_model(tmp_path):
     from bench.cli import main
 
     assert main(["run", "--osim", str(arm26 / "arm26.osim"), "--motion", str(arm26 / "arm26_InverseKinematics.mot"),
-                 "--lowpass-hz", "6", "--no-plots", "--solver", "dc_p2", "--set", "collocation.tendon=compliant",
+                 "--lowpass-hz", "6", "--solver", "dc_p2", "--set", "collocation.tendon=compliant",
                  "--out", str(tmp_path / "c")]) == 0
+    assert (tmp_path / "c" / "tendon_compliance_arm26_dc_p2_trapezoidal.png").is_file()
     row = pd.read_csv(tmp_path / "c" / "summary.csv").iloc[0]
     assert row["status"] == "ok", row["message"]
     assert row["tendon"] == "compliant"
     assert row["constraint_violation_max"] <= 1e-8
     # the tendon's own dynamics cost something over the static optimum on the same frames, never less
     assert row["gap_p2_pct"] >= -1e-6
+    # beside it the same muscles with rigid tendons: compared muscle by muscle, in a figure
+    assert row["rigid_status"] == "Solve_Succeeded"
+    assert row["tendon_rigid_diff_muscle"] in {"TRIlong", "TRIlat", "TRImed", "BIClong", "BICshort", "BRA"}
+    assert 0 <= row["tendon_rigid_diff_of_peak"] < 1
 
 
 def test_compliant_tendons_are_refused_on_our_own_model():
@@ -166,3 +171,55 @@ def test_compliant_tendons_are_refused_on_our_own_model():
     settings = Settings().with_overrides({"collocation.tendon": "compliant"})
     with pytest.raises(ValueError, match="collocation.tendon"):
         get_method("dc_p2").run(get_problem("salute"), "trapezoidal", "trajectory", settings, None)
+
+
+def _solve_both(tmp_path, arm26, tool, strain: float | None, rate_weight: float = 0.0):
+    """Compliant and rigid tendons on arm26's muscles (DeGrooteFregly2016, passive force off), the compliant
+    model's tendon strain at F_max replaced by ``strain``, the tendon force's derivative weighted by
+    ``rate_weight`` (the rigid answer has no such term): the two answers' tendon forces (F, m)."""
+    import re
+    from dataclasses import replace
+
+    from problems.arm.model_data import load_model_data
+    from problems.opensim.problem import frames_from_terms
+    from solvers.trajectory.collocation import CollocationSettings
+    from solvers.trajectory.frames_collocation import solve_on_frames
+    from solvers.trajectory.tendon_collocation import MuscleTendon, solve_compliant
+
+    out = {}
+    for tendon in ("compliant", "rigid"):
+        model = tmp_path / f"{tendon}.osim"
+        tool.run("dgf_model", "--model", str(arm26 / "arm26.osim"), "--tendon", tendon, "--out", str(model))
+        if tendon == "compliant" and strain is not None:
+            text = re.sub(r"<tendon_strain_at_one_norm_force>[^<]*<", f"<tendon_strain_at_one_norm_force>{strain!r}<",
+                          model.read_text())
+            model.write_text(text)
+        tool.run("frames", "--model", str(model), "--motion", str(arm26 / "arm26_InverseKinematics.mot"),
+                 "--lowpass-hz", "6", "--capacity", "tendon_force", "--out", str(tmp_path / f"{tendon}.npz"))
+        terms = dict(np.load(tmp_path / f"{tendon}.npz"))
+        raw, _ = frames_from_terms(terms, load_model_data().max_stress_Ncm2, physiology=True)
+        passive0 = terms["tendon_force_at_zero_N"] / raw.pcsa_cm2
+        static = replace(raw.problems(), b=raw.b - np.einsum("fnm,fm->fn", raw.A[:, :, :6], passive0))
+        settings = CollocationSettings(tendon=tendon, activation_smoothing=0.1, tendon_force_rate_weight=rate_weight)
+        if tendon == "compliant":
+            res = solve_compliant(static, passive0, MuscleTendon.from_terms(terms), raw.pcsa_cm2, settings)
+            assert res.success and res.max_violation <= 1e-8
+            out[tendon] = res.info["norm_tendon_force"] * terms["max_isometric_force_N"][None, :]
+        else:
+            res = solve_on_frames(static, settings)
+            assert res.success
+            out[tendon] = (res.sigma_Ncm2[:, :6] + passive0) * raw.pcsa_cm2[None, :]
+    return out["compliant"], out["rigid"]
+
+
+def test_a_stiffer_tendon_brings_the_compliant_answer_to_the_rigid_one(tmp_path):
+    """The rigid tendon is the compliant one's limit: with the tendon's strain at F_max cut from arm26's 0.033
+    to 1e-3 and 1e-5 the compliant answer's tendon forces come closer and closer to the rigid answer's, within
+    1e-3 of its peak at 1e-5 (same objective without the derivative's term, points, activation dynamics)."""
+    tool, arm26 = _arm26()
+    gaps = []
+    for strain in (None, 1e-3, 1e-5):
+        compliant, rigid = _solve_both(tmp_path, arm26, tool, strain)
+        gaps.append(np.abs(compliant - rigid).max() / np.abs(rigid).max())
+    assert gaps[2] < gaps[1] < gaps[0]
+    assert gaps[2] <= 1e-3, gaps

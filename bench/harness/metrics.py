@@ -886,3 +886,32 @@ def against_desired(ctx: Scoring) -> dict:
     out["interior_nodes_off_desired_share"] = float(share)
     out["transcription_artefact"] = bool(tracks and share > ARTEFACT_NODE_SHARE)
     return out
+
+
+@metric("tendon_compliance", columns={
+    "tendon_rigid_diff_peak_N": "with compliant tendons beside the same muscles' rigid-tendon answer (collocation."
+                                "compare_rigid_tendons): the largest |tendon force compliant - rigid| over muscles and "
+                                "points (N); per point tendon_force_<muscle>_N and rigid_tendon_force_<muscle>_N",
+    "tendon_rigid_diff_of_peak": "the same over the rigid answer's peak muscle force",
+    "tendon_rigid_diff_muscle": "the muscle where it is",
+    "tendon_rigid_diff_t_s": "and when (s)"})
+def tendon_compliance(ctx: Scoring) -> dict:
+    """A compliant-tendon row against the rigid-tendon answer solved beside it, muscle by muscle."""
+    extras = ctx.run.answer.extras
+    compliant, rigid = extras.get("tendon_force_N"), extras.get("rigid_tendon_force_N")
+    if compliant is None or rigid is None:
+        return {}
+    compliant, rigid = np.asarray(compliant, dtype=float), np.asarray(rigid, dtype=float)
+    muscles = list(ctx.muscles[:compliant.shape[1]])
+    columns = {}
+    for j, mu in enumerate(muscles):
+        columns[f"tendon_force_{mu}_N"] = compliant[:, j]
+        columns[f"rigid_tendon_force_{mu}_N"] = rigid[:, j]
+    ctx.frames = pd.concat([ctx.frames, pd.DataFrame(columns, index=ctx.frames.index)], axis=1)
+    diff = np.abs(compliant - rigid)
+    if not np.isfinite(diff).any():
+        return {}
+    f, j = np.unravel_index(int(np.nanargmax(diff)), diff.shape)
+    peak = float(np.nanmax(np.abs(rigid))) or 1.0
+    return {"tendon_rigid_diff_peak_N": float(diff[f, j]), "tendon_rigid_diff_of_peak": float(diff[f, j]) / peak,
+            "tendon_rigid_diff_muscle": muscles[j], "tendon_rigid_diff_t_s": float(ctx.run.faced.t_s[f])}

@@ -187,9 +187,10 @@ def opensim_residuals(model_path, lmt, vmt, a, ft, dft) -> dict:
     return {"residual": out, **{key: params[key] for key in PARAMETERS}}
 
 
-def processor(model, compliant: bool, passive: bool, reserves_Nm: float = 0.0):
-    """The osim.ModelProcessor turning ``model``'s muscles into DeGrooteFregly2016 as Moco wants them: rigid
-    tendons, or compliant ones in Moco's implicit form (the tendon force's derivative a variable); the
+def processed(model, compliant: bool, passive: bool, reserves_Nm: float = 0.0):
+    """``model`` (an osim.Model) with its muscles DeGrooteFregly2016 as Moco wants them, processed: rigid
+    tendons, or compliant ones in Moco's implicit form (the tendon force's derivative a variable) for every
+    muscle, also those whose own file ignores its tendon's compliance (the replacement keeps that flag); the
     passive fibre force off unless ``passive``; reserves of ``reserves_Nm`` where > 0.  Child process only."""
     import opensim as osim
 
@@ -203,4 +204,13 @@ def processor(model, compliant: bool, passive: bool, reserves_Nm: float = 0.0):
         proc.append(osim.ModOpIgnorePassiveFiberForcesDGF())
     if reserves_Nm > 0:
         proc.append(osim.ModOpAddReserves(float(reserves_Nm)))
-    return proc
+    out = proc.process()
+    if compliant:
+        muscles = out.updMuscles()
+        for i in range(muscles.getSize()):
+            mu = osim.DeGrooteFregly2016Muscle.safeDownCast(muscles.get(i))
+            if mu is not None:  # Moco's operator sets the implicit form only where compliance was on already
+                mu.set_ignore_tendon_compliance(False)
+                mu.set_tendon_compliance_dynamics_mode("implicit")
+    out.finalizeConnections()
+    return out

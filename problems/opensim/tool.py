@@ -373,7 +373,7 @@ def moco_inverse_on_files(model_path: Path, motion_path: Path, out_dir: Path, t0
     import opensim as osim
 
     from problems.opensim.builder import _add_actuators, consistent_motion
-    from problems.opensim.dgf import processor as dgf_processor
+    from problems.opensim.dgf import processed as dgf_processed
 
     osim.Logger.setLevelString("error")
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -382,7 +382,7 @@ def moco_inverse_on_files(model_path: Path, motion_path: Path, out_dir: Path, t0
         _add_actuators(model, Path(actuators))
     model.finalizeConnections()
     welded = weld_locked(model)  # Moco supports no locked coordinate
-    processed = dgf_processor(model, tendon == "compliant", passive, reserves_Nm).process()
+    processed = dgf_processed(model, tendon == "compliant", passive, reserves_Nm)
     processed.initSystem()
     processed.printToXML(str(out_dir / "processed.osim"))
     used = osim.ModelProcessor(str(out_dir / "processed.osim"))
@@ -711,10 +711,10 @@ def main(argv: list[str] | None = None) -> int:
     elif args.cmd == "dgf_model":
         import opensim as osim
 
-        from problems.opensim.dgf import processor as dgf_processor
+        from problems.opensim.dgf import processed as dgf_processed
 
         osim.Logger.setLevelString("error")
-        processed = dgf_processor(osim.Model(args.model), args.tendon == "compliant", bool(args.passive)).process()
+        processed = dgf_processed(osim.Model(args.model), args.tendon == "compliant", bool(args.passive))
         processed.initSystem()
         processed.printToXML(args.out)
     elif args.cmd == "dgf_residual":

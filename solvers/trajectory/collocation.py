@@ -136,6 +136,9 @@ class CollocationSettings:
     tendon: str = "rigid"
     #: w of Moco's term for the implicit form's derivatives, w int sum (dF~t/dt)^2 dt (MocoInverse: 0.01)
     tendon_force_rate_weight: float = field(default=0.01, metadata=within(0.0, 1e6))
+    #: with compliant tendons: also solve the same muscles with rigid tendons on the same points, for the
+    #: per-muscle comparison (the tendon_compliance metric and figure)
+    compare_rigid_tendons: bool = True
     tol: float = field(default=1e-8, metadata=within(0.0, 1.0, low_open=True))
     max_iter: int = field(default=500, metadata=within(1, 1_000_000))
     print_level: int = field(default=0, metadata=within(0, 12, why="IPOPT's print levels"))

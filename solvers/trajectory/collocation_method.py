@@ -25,6 +25,10 @@ class CollocationMethod(BaseMethod):
     #: case, whose solve time is its own; the harness runs it beside the per-frame methods' cases
     runs_beside = True
     extra_columns = {**IPOPT_COLUMNS,
+                     "rigid_objective_value": "with compliant tendons: the objective of the same muscles with "
+                                              "rigid tendons on the same points (collocation.compare_rigid_tendons)",
+                     "rigid_status": "IPOPT's status of that rigid-tendon solve",
+                     "rigid_time_s": "its frames' build and solve time (s)",
                      "replay_drift_deg_max": "largest angle drift when the stresses are replayed forward (deg)",
                      "replay_time_to_1deg_s": "time until the forward replay drifts 1 deg (s)",
                      "constraint_violation_max": "IPOPT's largest constraint violation at its solution",
@@ -131,10 +135,11 @@ class CollocationMethod(BaseMethod):
         (processed by OpenSim in the child process, passive fibre force off as MocoInverse's), its frames at
         the problem's own kinematics (static capacity: equilibrium at full activation, the tendon steady), and
         :func:`~solvers.trajectory.tendon_collocation.solve_compliant` on them; certified on the frames the
-        answer faced (its own fibre states)."""
-        from problems.arm.model_data import load_model_data
+        answer faced (its own fibre states).  With ``collocation.compare_rigid_tendons`` the same muscles with
+        rigid tendons are solved beside it on the same points and objective: both answers' tendon forces go
+        to the row (``extras``: the tendon_compliance metric and figure compare them muscle by muscle)."""
         from problems.opensim import tool as opensim_tool
-        from problems.opensim.problem import frames_from_terms
+        from solvers.trajectory.frames_collocation import solve_on_frames
         from solvers.trajectory.tendon_collocation import MuscleTendon, solve_compliant
 
         source = getattr(problem, "source", None)
@@ -147,27 +152,24 @@ class CollocationMethod(BaseMethod):
         work = Path(workdir) / "compliant_tendons"
         work.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
-        opensim_tool.run("dgf_model", "--model", str(source.model), "--tendon", "compliant", "--passive", "0",
-                         "--out", str(work / "processed.osim"))
-        np.savez(work / "states.npz", t=every.t_s, q=every.q_rad, qd=every.qd_rad_s, qdd=every.qdd_rad_s2)
-        args = ["frames", "--model", str(work / "processed.osim"), "--states", str(work / "states.npz"),
-                "--capacity", "tendon_force", "--out", str(work / "terms.npz")]
-        for flag, path in (("--external-loads", source.external_loads), ("--actuators", source.actuators)):
-            if path is not None:
-                args += [flag, str(path)]
-        opensim_tool.run(*args)
-        terms = dict(np.load(work / "terms.npz"))
-        raw, _ = frames_from_terms(terms, load_model_data().max_stress_Ncm2, physiology=True)
-        m = raw.n_muscles
-        passive0 = terms["tendon_force_at_zero_N"] / raw.pcsa_cm2
-        static = replace(raw.problems(), b=raw.b - np.einsum("fnm,fm->fn", raw.A[:, :, :m], passive0))
+        raw, passive0, static, terms = _dgf_frames(source, every, work, "compliant")
         idx = self._points(static.t_s, opts)
         build_s = time.perf_counter() - t0
         res = solve_compliant(static.take(idx), passive0[idx], MuscleTendon.from_terms(terms).take(idx),
                               raw.pcsa_cm2, opts)
         res = replace(res, time_setup_s=res.time_setup_s + build_s)
-        return self._answer(res.info["faced"], res, opts, {"tendon": "compliant",
-                                                           "passive_Ncm2": res.info["passive_Ncm2"]})
+        f_max = terms["max_isometric_force_N"]
+        more = {"tendon": "compliant", "passive_Ncm2": res.info["passive_Ncm2"],
+                "tendon_force_N": res.info["norm_tendon_force"] * f_max[None, :]}
+        if opts.compare_rigid_tendons:
+            t1 = time.perf_counter()
+            raw_r, passive_r, static_r, _ = _dgf_frames(source, every, work, "rigid")
+            rigid = solve_on_frames(static_r.take(idx), replace(opts, tendon="rigid"))
+            m = raw_r.n_muscles
+            more.update({"rigid_tendon_force_N": (rigid.sigma_Ncm2[:, :m] + passive_r[idx]) * raw_r.pcsa_cm2[None, :],
+                         "rigid_objective_value": rigid.info["objective"],
+                         "rigid_status": rigid.status, "rigid_time_s": time.perf_counter() - t1})
+        return self._answer(res.info["faced"], res, opts, more)
 
     @staticmethod
     def _answer(fs, res, opts, more: dict | None = None) -> Run:
@@ -188,6 +190,32 @@ class CollocationMethod(BaseMethod):
                                 "ipopt_own_share": ipopt_own_share(res.info["timings_s"], res.time_solve_s),
                                 "tendon": opts.tendon, **(more or {})})
         return Run(faced=fs, answer=answer)
+
+
+def _dgf_frames(source, every, work: Path, tendon: str):
+    """The frames of ``source``'s model with its muscles DeGrooteFregly2016 (``tendon``: "rigid" or "compliant",
+    passive fibre force off as MocoInverse's) at the kinematics of ``every``, built by OpenSim in the child
+    process: (the frames with whole tendon forces in b, the muscles' stress at activation 0 (F, m), the frames
+    as the static methods face them, the builder's terms)."""
+    from problems.arm.model_data import load_model_data
+    from problems.opensim import tool as opensim_tool
+    from problems.opensim.problem import frames_from_terms
+
+    model, states, out = work / f"processed_{tendon}.osim", work / "states.npz", work / f"terms_{tendon}.npz"
+    opensim_tool.run("dgf_model", "--model", str(source.model), "--tendon", tendon, "--passive", "0",
+                     "--out", str(model))
+    np.savez(states, t=every.t_s, q=every.q_rad, qd=every.qd_rad_s, qdd=every.qdd_rad_s2)
+    args = ["frames", "--model", str(model), "--states", str(states), "--capacity", "tendon_force", "--out", str(out)]
+    for flag, path in (("--external-loads", source.external_loads), ("--actuators", source.actuators)):
+        if path is not None:
+            args += [flag, str(path)]
+    opensim_tool.run(*args)
+    terms = dict(np.load(out))
+    raw, _ = frames_from_terms(terms, load_model_data().max_stress_Ncm2, physiology=True)
+    m = raw.n_muscles
+    passive0 = terms["tendon_force_at_zero_N"] / raw.pcsa_cm2
+    static = replace(raw.problems(), b=raw.b - np.einsum("fnm,fm->fn", raw.A[:, :, :m], passive0))
+    return raw, passive0, static, terms
 
 
 def ipopt_own_share(timings_s: dict, solve_s: float) -> float:
