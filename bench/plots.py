@@ -375,8 +375,11 @@ def _figure_tasks(data: dict) -> list[tuple]:
         if "tendon_rigid_diff_peak_N" in data["summary"]:
             summary = data["summary"]
             rows = summary[(summary["problem"] == prob) & summary["tendon_rigid_diff_peak_N"].notna()]
+            seen: dict[str, int] = {}
             for case_id, solver, backend in zip(rows["case_id"], rows["solver"], rows["backend"]):
-                tasks.append((f"tendon_compliance_{prob}_{solver}_{backend}", "tendon_compliance", prob, case_id))
+                stem = f"tendon_compliance_{prob}_{solver}_{backend}"
+                seen[stem] = seen.get(stem, 0) + 1  # two such cases (other settings): _2, _3, in the summary's order
+                tasks.append((stem + (f"_{seen[stem]}" if seen[stem] > 1 else ""), "tendon_compliance", prob, case_id))
         pin = fr[(fr["solver"] == "pinv") & (fr["mode"] == "tracking")]
         own = data["models"].get(prob, {})
         dofs = own.get("dofs", data["dofs"])

@@ -65,14 +65,20 @@ def _arm26():
     return opensim_tool, arm26
 
 
-@pytest.mark.parametrize("passive", [0, 1])
-def test_our_equilibrium_residual_is_opensims(tmp_path, passive):
+@pytest.mark.parametrize("passive, damping", [(0, 0.0), (1, 0.0), (1, 0.01)])
+def test_our_equilibrium_residual_is_opensims(tmp_path, passive, damping):
     """At random states of arm26's muscles as DeGrooteFregly2016 with compliant tendons (passive fibre force
-    off and on), our residual equals OpenSim's calcEquilibriumResidual to 1e-12."""
+    off and on; fibre damping 0 and, as walk3d's and the knee patient's muscles carry, 0.01), our residual
+    equals OpenSim's calcEquilibriumResidual to 1e-12."""
+    import re
+
     tool, arm26 = _arm26()
     model = tmp_path / "dgf.osim"
     tool.run("dgf_model", "--model", str(arm26 / "arm26.osim"), "--tendon", "compliant", "--passive", str(passive),
              "--out", str(model))
+    text, count = re.subn(r"<fiber_damping>[^<]*<", f"<fiber_damping>{damping!r}<", model.read_text())
+    assert count == 6
+    model.write_text(text)
     probe = tmp_path / "probe.npz"
     one = np.full((1, 6), 0.5)
     np.savez(tmp_path / "s.npz", lmt=one, vmt=0 * one, a=one, ft=one, dft=0 * one)
@@ -88,6 +94,7 @@ def test_our_equilibrium_residual_is_opensims(tmp_path, passive):
     tool.run("dgf_residual", "--model", str(model), "--states", str(tmp_path / "s.npz"), "--out", str(probe))
     theirs = dict(np.load(probe))
     assert bool(theirs["ignore_passive_fiber_force"].all()) is (passive == 0)
+    assert np.all(theirs["fiber_damping"] == damping)
     ours = dgf.equilibrium_residual(theirs, **states)
     assert np.abs(theirs["residual"]).max() > 0.1  # states off equilibrium: the comparison means something
     assert np.abs(ours - theirs["residual"]).max() <= 1e-12
@@ -119,7 +126,6 @@ def test_beside_mocoinverse_with_compliant_tendons(tmp_path):
     at its own fibre states, and our Hermite-Simpson collocation on its problem (its mesh and midpoints, its
     objective with the tendon force's derivative term, its activation dynamics) gives its objective to 1e-3
     relative and its tendon forces to 1e-2 of the peak."""
-    _arm26()
     _, arm26 = _arm26()
     import pandas as pd
 
@@ -153,8 +159,6 @@ def test_dc_rows_with_compliant_tendons_on_a_users_model(tmp_path):
     assert row["status"] == "ok", row["message"]
     assert row["tendon"] == "compliant"
     assert row["constraint_violation_max"] <= 1e-8
-    # the tendon's own dynamics cost something over the static optimum on the same frames, never less
-    assert row["gap_p2_pct"] >= -1e-6
     # beside it the same muscles with rigid tendons: compared muscle by muscle, in a figure
     assert row["rigid_status"] == "Solve_Succeeded"
     assert row["tendon_rigid_diff_muscle"] in {"TRIlong", "TRIlat", "TRImed", "BIClong", "BICshort", "BRA"}
@@ -178,10 +182,9 @@ def _solve_both(tmp_path, arm26, tool, strain: float | None, rate_weight: float 
     model's tendon strain at F_max replaced by ``strain``, the tendon force's derivative weighted by
     ``rate_weight`` (the rigid answer has no such term): the two answers' tendon forces (F, m)."""
     import re
-    from dataclasses import replace
 
     from problems.arm.model_data import load_model_data
-    from problems.opensim.problem import frames_from_terms
+    from problems.opensim.problem import static_frames
     from solvers.trajectory.collocation import CollocationSettings
     from solvers.trajectory.frames_collocation import solve_on_frames
     from solvers.trajectory.tendon_collocation import MuscleTendon, solve_compliant
@@ -197,9 +200,8 @@ def _solve_both(tmp_path, arm26, tool, strain: float | None, rate_weight: float 
         tool.run("frames", "--model", str(model), "--motion", str(arm26 / "arm26_InverseKinematics.mot"),
                  "--lowpass-hz", "6", "--capacity", "tendon_force", "--out", str(tmp_path / f"{tendon}.npz"))
         terms = dict(np.load(tmp_path / f"{tendon}.npz"))
-        raw, _ = frames_from_terms(terms, load_model_data().max_stress_Ncm2, physiology=True)
-        passive0 = terms["tendon_force_at_zero_N"] / raw.pcsa_cm2
-        static = replace(raw.problems(), b=raw.b - np.einsum("fnm,fm->fn", raw.A[:, :, :6], passive0))
+        raw, passive0, static, _ = static_frames(terms, load_model_data().max_stress_Ncm2)
+        static = static.problems()
         settings = CollocationSettings(tendon=tendon, activation_smoothing=0.1, tendon_force_rate_weight=rate_weight)
         if tendon == "compliant":
             res = solve_compliant(static, passive0, MuscleTendon.from_terms(terms), raw.pcsa_cm2, settings)

@@ -187,6 +187,10 @@ def opensim_residuals(model_path, lmt, vmt, a, ft, dft) -> dict:
     return {"residual": out, **{key: params[key] for key in PARAMETERS}}
 
 
+class NotAllMuscles(ValueError):
+    """A model with compliant tendons asked for has a path actuator that is no muscle (a one-line message)."""
+
+
 def processed(model, compliant: bool, passive: bool, reserves_Nm: float = 0.0):
     """``model`` (an osim.Model) with its muscles DeGrooteFregly2016 as Moco wants them, processed: rigid
     tendons, or compliant ones in Moco's implicit form (the tendon force's derivative a variable) for every
@@ -206,6 +210,13 @@ def processed(model, compliant: bool, passive: bool, reserves_Nm: float = 0.0):
         proc.append(osim.ModOpAddReserves(float(reserves_Nm)))
     out = proc.process()
     if compliant:
+        out.initSystem()
+        acts = [out.getActuators().get(i) for i in range(out.getActuators().getSize())]
+        others = [a.getName() for a in acts if a.get_appliesForce() and osim.PathActuator.safeDownCast(a) is not None
+                  and osim.DeGrooteFregly2016Muscle.safeDownCast(a) is None]
+        if others:  # a path actuator that is no muscle has no tendon: the transcription's muscles are all DGF
+            raise NotAllMuscles(f"compliant tendons need every path actuator to be a muscle; {', '.join(others[:4])}"
+                             f"{' ...' if len(others) > 4 else ''} {'is' if len(others) == 1 else 'are'} not")
         muscles = out.updMuscles()
         for i in range(muscles.getSize()):
             mu = osim.DeGrooteFregly2016Muscle.safeDownCast(muscles.get(i))

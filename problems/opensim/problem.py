@@ -266,6 +266,20 @@ def frames_from_terms(terms: dict, max_stress_Ncm2: float, min_control: float | 
     return frames, tuple(names)
 
 
+def static_frames(terms: dict, max_stress_Ncm2: float):
+    """The frames of a model whose capacity is its muscles' own tendon force (``--capacity tendon_force``): (the
+    frames with the whole tendon forces in b, the muscles' stress at activation 0 (F, m), the frames as the
+    static methods face them: that stress moved into b, the variables the activation-driven stresses), and
+    the actuators' names."""
+    from dataclasses import replace
+
+    raw, actuators = frames_from_terms(terms, max_stress_Ncm2, physiology=True)
+    m = raw.n_muscles
+    passive0 = terms["tendon_force_at_zero_N"] / raw.pcsa_cm2
+    static = replace(raw, b=raw.b - np.einsum("fnm,fm->fn", raw.A[:, :, :m], passive0))
+    return raw, passive0, static, actuators
+
+
 def _leaves_range(values: np.ndarray, lo: float, hi: float) -> bool:
     """Whether a coordinate's values leave its range by more than a tenth of the range."""
     span = max(hi - lo, 1e-9)

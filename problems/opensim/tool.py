@@ -711,10 +711,15 @@ def main(argv: list[str] | None = None) -> int:
     elif args.cmd == "dgf_model":
         import opensim as osim
 
+        from problems.opensim.dgf import NotAllMuscles
         from problems.opensim.dgf import processed as dgf_processed
 
         osim.Logger.setLevelString("error")
-        processed = dgf_processed(osim.Model(args.model), args.tendon == "compliant", bool(args.passive))
+        try:
+            processed = dgf_processed(osim.Model(args.model), args.tendon == "compliant", bool(args.passive))
+        except NotAllMuscles as exc:
+            print(f"{args.model}: {exc}", file=sys.stderr)
+            return INPUT_ERROR
         processed.initSystem()
         processed.printToXML(args.out)
     elif args.cmd == "dgf_residual":
@@ -739,13 +744,14 @@ def main(argv: list[str] | None = None) -> int:
         (Path(args.out) / "cmc_run.json").write_text(json.dumps(res))
     elif args.cmd == "moco_files":
         from problems.opensim.builder import InputError
+        from problems.opensim.dgf import NotAllMuscles
 
         try:
             res = moco_inverse_on_files(Path(args.model), Path(args.motion), Path(args.out), args.t0, args.t1,
                                         args.mesh, args.tolerance, args.constraint_tolerance, args.external_loads,
                                         args.actuators, args.lowpass_hz, args.reserves_nm, bool(args.passive),
                                         name=args.name, tendon=args.tendon)
-        except InputError as exc:
+        except (InputError, NotAllMuscles) as exc:
             print(exc, file=sys.stderr)
             return INPUT_ERROR
         (Path(args.out) / "moco_run.json").write_text(json.dumps(res))

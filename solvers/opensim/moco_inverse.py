@@ -144,7 +144,7 @@ class MocoInverse(OpenSimMethod):
         its mesh times on the kinematics it prescribed, with its own tendon forces and actuations.
         Bounds: the processed muscles' own force at full activation."""
         from problems.arm.model_data import load_model_data
-        from problems.opensim.problem import frames_from_terms
+        from problems.opensim.problem import static_frames
 
         opts = settings.opensim
         work.mkdir(parents=True, exist_ok=True)
@@ -174,12 +174,10 @@ class MocoInverse(OpenSimMethod):
             frame_args += ["--external-loads", str(external_loads)]
         opensim_tool.run(*frame_args)
         terms = dict(np.load(work / "terms.npz"))
-        raw, actuators = frames_from_terms(terms, load_model_data().max_stress_Ncm2, physiology=True)
         # what the muscles exert whatever their activation (fibre damping) belongs to the frame's b: the
         # variables are the activation-driven stresses, bounded by [min, max] activation times the capacity
+        raw, sigma0, frames, actuators = static_frames(terms, load_model_data().max_stress_Ncm2)
         nm = raw.n_muscles
-        sigma0 = terms["tendon_force_at_zero_N"] / raw.pcsa_cm2
-        frames = replace(raw, b=raw.b - np.einsum("fnm,fm->fn", raw.A[:, :, :nm], sigma0))
         tendon = MuscleTendon.from_terms(terms) if run.get("tendon") == "compliant" else None
         setup_s = time.perf_counter() - t0
         _, labels, t_mesh, table = read_storage(Path(run["solution_file"]))

@@ -26,7 +26,10 @@ class CollocationMethod(BaseMethod):
     runs_beside = True
     extra_columns = {**IPOPT_COLUMNS,
                      "rigid_objective_value": "with compliant tendons: the objective of the same muscles with "
-                                              "rigid tendons on the same points (collocation.compare_rigid_tendons)",
+                                              "rigid tendons on the same points (collocation.compare_rigid_tendons; "
+                                              "compare with objective_value less tendon_force_rate_term)",
+                     "tendon_force_rate_term": "with compliant tendons: Moco's term for the tendon force's "
+                                               "derivative in objective_value, w int sum (dF~t/dt)^2 dt",
                      "rigid_status": "IPOPT's status of that rigid-tendon solve",
                      "rigid_time_s": "its frames' build and solve time (s)",
                      "replay_drift_deg_max": "largest angle drift when the stresses are replayed forward (deg)",
@@ -161,14 +164,19 @@ class CollocationMethod(BaseMethod):
         f_max = terms["max_isometric_force_N"]
         more = {"tendon": "compliant", "passive_Ncm2": res.info["passive_Ncm2"],
                 "tendon_force_N": res.info["norm_tendon_force"] * f_max[None, :]}
+        more["tendon_force_rate_term"] = res.info["tendon_force_rate_term"]
         if opts.compare_rigid_tendons:
             t1 = time.perf_counter()
-            raw_r, passive_r, static_r, _ = _dgf_frames(source, every, work, "rigid")
-            rigid = solve_on_frames(static_r.take(idx), replace(opts, tendon="rigid"))
-            m = raw_r.n_muscles
-            more.update({"rigid_tendon_force_N": (rigid.sigma_Ncm2[:, :m] + passive_r[idx]) * raw_r.pcsa_cm2[None, :],
-                         "rigid_objective_value": rigid.info["objective"],
-                         "rigid_status": rigid.status, "rigid_time_s": time.perf_counter() - t1})
+            try:
+                raw_r, passive_r, static_r, _ = _dgf_frames(source, every, work, "rigid")
+                rigid = solve_on_frames(static_r.take(idx), replace(opts, tendon="rigid"))
+            except Exception as exc:  # the comparison never costs the compliant row
+                more["rigid_status"] = f"not run: {type(exc).__name__}: {str(exc).strip().splitlines()[0][:200]}"
+            else:
+                m = raw_r.n_muscles
+                more.update({"rigid_tendon_force_N": (rigid.sigma_Ncm2[:, :m] + passive_r[idx])
+                             * raw_r.pcsa_cm2[None, :], "rigid_objective_value": rigid.info["objective"],
+                             "rigid_status": rigid.status, "rigid_time_s": time.perf_counter() - t1})
         return self._answer(res.info["faced"], res, opts, more)
 
     @staticmethod
@@ -199,7 +207,7 @@ def _dgf_frames(source, every, work: Path, tendon: str):
     as the static methods face them, the builder's terms)."""
     from problems.arm.model_data import load_model_data
     from problems.opensim import tool as opensim_tool
-    from problems.opensim.problem import frames_from_terms
+    from problems.opensim.problem import static_frames
 
     model, states, out = work / f"processed_{tendon}.osim", work / "states.npz", work / f"terms_{tendon}.npz"
     opensim_tool.run("dgf_model", "--model", str(source.model), "--tendon", tendon, "--passive", "0",
@@ -211,11 +219,8 @@ def _dgf_frames(source, every, work: Path, tendon: str):
             args += [flag, str(path)]
     opensim_tool.run(*args)
     terms = dict(np.load(out))
-    raw, _ = frames_from_terms(terms, load_model_data().max_stress_Ncm2, physiology=True)
-    m = raw.n_muscles
-    passive0 = terms["tendon_force_at_zero_N"] / raw.pcsa_cm2
-    static = replace(raw.problems(), b=raw.b - np.einsum("fnm,fm->fn", raw.A[:, :, :m], passive0))
-    return raw, passive0, static, terms
+    raw, passive0, static, _ = static_frames(terms, load_model_data().max_stress_Ncm2)
+    return raw, passive0, static.problems(), terms
 
 
 def ipopt_own_share(timings_s: dict, solve_s: float) -> float:

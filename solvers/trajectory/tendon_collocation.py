@@ -13,7 +13,9 @@ At every point:
   points and midpoints).
 
 The cost adds Moco's term for the implicit form's derivatives, ``w int sum dF~t^2`` (MocoInverse: w = 0.01,
-``collocation.tendon_force_rate_weight``), to the objective of ``collocation.objective``.
+``collocation.tendon_force_rate_weight``), to the objective of ``collocation.objective``; with ``"stress"``
+that objective's stresses are the activation-driven part of the tendon forces (what the row reports and is
+scored on: the tendon force less what the muscle exerts at activation 0 at its fibre state, fibre damping).
 
 A row of this method is certified on the frames it faced: at each point's own fibre state, the muscle's
 capacity is ``gain`` (the tendon force a unit of activation adds there) and what it exerts at activation 0
@@ -141,17 +143,20 @@ def solve_compliant(fs_static: Frames, passive0_Ncm2: np.ndarray, mt: MuscleTend
         if excitation:  # Moco's initial activation goal
             parts.append(a_mx[:, 0] - e_mx[:, 0])
     g_expr = ca.vertcat(*parts)
-    sigma_all = ca.vertcat(ft_mx, s_mx) * ca.DM(unit.T)
     if excitation:
         terms = ca.vertcat(e_mx if act else a_mx, s_mx)
-    else:
-        terms = sigma_all
+    else:  # the static criterion's stresses: the activation-driven part of the tendon forces (as the row's)
+        passive = ca.reshape(dgf.terms_function().map(m * big_f)(
+            ca.DM(mt.lmt_m.ravel()[None, :]), ca.DM(mt.vmt_m_s.ravel()[None, :]), flat[1], flat[2], ca.DM(par))[1],
+            m, big_f) * ca.DM(np.repeat(f_max[:, None], big_f, axis=1))
+        terms = ca.vertcat((ft_mx * ca.DM(np.repeat(f_max[:, None], big_f, axis=1)) - passive)
+                           / ca.DM(np.repeat(pcsa_cm2[:, None], big_f, axis=1)), s_mx * ca.DM(unit[:, m:].T))
     per = ca.DM(np.repeat(weights[None, :], width, axis=0))
     effort = terms ** 2 if p == 2 else ca.fabs(terms) ** p
     w_rate = float(settings.tendon_force_rate_weight)
     rate_term = ca.sum1(ca.sum2(ca.DM(np.repeat(weights[None, :], m, axis=0)) * dft_mx ** 2))
     f_expr = ca.sum1(ca.sum2(per * effort)) + w_rate * rate_term
-    outputs = ca.Function("tendon_collocation_values", [x], [local, g_expr[local.size1():], f_expr])
+    outputs = ca.Function("tendon_collocation_values", [x], [local, g_expr[local.size1():], f_expr, rate_term])
 
     # bounds
     lbw, ubw = np.empty((nv, big_f)), np.empty((nv, big_f))
@@ -192,7 +197,7 @@ def solve_compliant(fs_static: Frames, passive0_Ncm2: np.ndarray, mt: MuscleTend
     setup_s = time.perf_counter() - t_setup - solve_s
 
     w_opt = x_opt.reshape(big_f, nv).T
-    local_v, others_v, objective_v = (np.asarray(v) for v in outputs(x_opt))
+    local_v, others_v, objective_v, rate_v = (np.asarray(v) for v in outputs(x_opt))
     ft, dft = w_opt[i_ft:i_dft].T, w_opt[i_dft:i_s].T
     faced, passive = faced_frames(fs_raw, mt, pcsa_cm2, ft, dft)
     sigma = np.concatenate([ft * (f_max / pcsa_cm2)[None, :] - passive, (w_opt[i_s:] * unit[:, m:].T).T], axis=1)
@@ -213,9 +218,4 @@ def solve_compliant(fs_static: Frames, passive0_Ncm2: np.ndarray, mt: MuscleTend
         info={"variables": int(x.numel()), "constraints": int(g_expr.size1()), "timings_s": timings, "note": note,
               "nodes": int(big_f), "objective": float(objective_v.item()), "objective_kind": settings.objective,
               "faced": faced, "passive_Ncm2": passive, "norm_tendon_force": ft, "norm_tendon_force_rate": dft,
-              "tendon_force_rate_term": float(w_rate * _rate_value(weights, dft))})
-
-
-def _rate_value(weights: np.ndarray, dft: np.ndarray) -> float:
-    """``int sum dF~t^2`` by the scheme's weights."""
-    return float(weights @ (dft ** 2).sum(axis=1))
+              "tendon_force_rate_term": float(w_rate * rate_v.item())})
