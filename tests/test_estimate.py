@@ -177,3 +177,33 @@ def test_the_machine_line_names_the_cpu_and_its_vector_extensions(monkeypatch):
     flags = open("/proc/cpuinfo").read() if __import__("os").path.exists("/proc/cpuinfo") else ""
     if " avx2 " in flags:
         assert "avx2" in feats["vector_extensions"]
+
+
+def test_a_case_never_run_is_scaled_by_how_long_its_problems_other_cases_take():
+    """dc_p3 never ran on the user's model: its arm time times the model's median ratio over the cases known
+    on both (SO and the QP: 10x and 30x the arm's) = 2 s x 20."""
+    history = {estimate.key(c, "f"): {"wall_s": w, "compile_s": 0.0} for c, w in (
+        ("salute/opensim_so[none]/open_loop", 1.0), ("salute/qp_bounded[daqp]/open_loop", 0.1),
+        ("salute/dc_p3[trapezoidal]/trajectory", 2.0), ("knee/opensim_so[none]/open_loop", 10.0),
+        ("knee/qp_bounded[daqp]/open_loop", 3.0))}
+    case = ("knee/dc_p3[trapezoidal]/trajectory", "f")
+    guess = estimate.estimate([case], history, ({}, ""))
+    assert guess.source[case[0]] == "scaled"
+    assert guess.seconds[case[0]] == pytest.approx(2.0 * 20.0)
+    assert "scaled by how long their problem's other cases take" in guess.describe()
+
+
+def test_the_eta_learns_each_problems_own_pace():
+    """A user's model whose first case takes 10x its estimate scales its own other cases by about that, the
+    arm's by what the arm's cases taught (here: as estimated)."""
+    cases = [("knee/a[x]/open_loop", "f"), ("knee/b[x]/open_loop", "f"), ("salute/a[x]/open_loop", "f"),
+             ("salute/b[x]/open_loop", "f")]
+    history = {estimate.key(*c): {"wall_s": 10.0, "compile_s": 0.0} for c in cases}
+    guess = estimate.estimate(cases, history, ({}, ""))
+    guess.finished("salute/a[x]/open_loop", 10.0)
+    guess.finished("knee/a[x]/open_loop", 100.0)
+    knee = (100.0 + estimate.PRIOR_WEIGHT_S) / (10.0 + estimate.PRIOR_WEIGHT_S)
+    assert guess.problem_ratio("knee") == pytest.approx(knee)
+    assert guess.problem_ratio("salute") == pytest.approx(1.0)  # its own case took its estimate
+    assert guess.remaining_s() == pytest.approx(10.0 * knee + 10.0)
+    assert guess.problem_ratio("other") == pytest.approx(guess.ratio())  # nothing of its own yet: every case's

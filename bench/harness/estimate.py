@@ -4,9 +4,12 @@ Every case's wall time is recorded on this machine (``case-times.json`` in the s
 ``problems.cache.cache_dir``), without the compile time a collocation row reports (``compile_s``), which
 is kept apart.  A case is estimated from this machine's record of it; one never timed here from the
 committed reference run (``results/reference/summary.csv``, with the machine it ran on); one in neither
-from the median of its method's known cases (else of all known cases).  The ETA is the remaining cases'
-estimates times what the run has learned: the ratio of the finished cases' times to their estimates
-(started at 1 with the weight of :data:`PRIOR_WEIGHT_S` of estimate, so one slow case moves it a little)."""
+from its method's known cases on other problems scaled by how much longer this problem's cases take than
+theirs (the median ratio over the cases known on both), else from the median of its method's known cases
+(else of all known cases).  The ETA is the remaining cases' estimates times what the run has learned, per
+problem: the ratio of its finished cases' times to their estimates (started at 1 with the weight of
+:data:`PRIOR_WEIGHT_S` of estimate, so one slow case moves it a little), and for a problem none of whose
+cases has finished yet, that of all finished cases."""
 
 from __future__ import annotations
 
@@ -108,6 +111,7 @@ class Estimate:
     done_s: float = 0.0  # finished cases' estimates
     took_s: float = 0.0  # and what they took
     left: dict[str, float] = field(default_factory=dict)
+    by_problem: dict[str, tuple[float, float]] = field(default_factory=dict)  # problem: (estimated, taken) s
 
     def __post_init__(self):
         self.left = dict(self.seconds)
@@ -142,20 +146,36 @@ class Estimate:
         """Time taken over time estimated, learned from the finished cases."""
         return (self.took_s + PRIOR_WEIGHT_S) / (self.done_s + PRIOR_WEIGHT_S)
 
+    def problem_ratio(self, problem: str) -> float:
+        """The same, for one problem's cases: its own finished cases' ratio (started at 1, with the prior's
+        weight), or, until one of them finished, what the other problems' cases taught.  A user's model whose
+        first case takes ten times its estimate (made from another problem's cases) scales its own other
+        cases, not the arm's."""
+        done, took = self.by_problem.get(problem, (0.0, 0.0))
+        if done <= 0:
+            return self.ratio()
+        return (took + PRIOR_WEIGHT_S) / (done + PRIOR_WEIGHT_S)
+
     def finished(self, case_id: str, wall_s: float) -> None:
         est = self.left.pop(case_id, None)
         if est is not None and np.isfinite(wall_s):
             self.done_s += est
             self.took_s += wall_s
+            done, took = self.by_problem.get(_problem(case_id), (0.0, 0.0))
+            self.by_problem[_problem(case_id)] = (done + est, took + wall_s)
 
     def remaining_s(self) -> float:
-        return self._span(dict(self.left)) * self.ratio()
+        ratios = {p: self.problem_ratio(p) for p in {_problem(c) for c in self.left}}
+        return self._span({c: s * ratios[_problem(c)] for c, s in self.left.items()})
 
     def describe(self, compile_s: float = 0.0) -> str:
-        counts = {k: list(self.source.values()).count(k) for k in ("here", "reference", "method")}
+        counts = {k: list(self.source.values()).count(k) for k in ("here", "reference", "scaled", "method")}
         parts = [f"{counts['here']} timed on this machine"] if counts["here"] else []
         if counts["reference"]:
             parts.append(f"{counts['reference']} from the reference run ({self.machine})")
+        if counts["scaled"]:
+            parts.append(f"{counts['scaled']} from their method's cases on other problems, scaled by how long their "
+                         "problem's other cases take")
         if counts["method"]:
             parts.append(f"{counts['method']} from their method's other cases")
         extra = f", compiles {duration(compile_s)}" if compile_s > 0 else ""
@@ -192,9 +212,24 @@ def estimate(cases: list[tuple[str, str]], history: dict | None = None, referenc
         if cid in seconds:
             continue
         solver = _solver(cid)
+        scaled = [v * factor for k, v in known.items() if _solver(k) == solver
+                  for factor in [_problem_factor(_problem(cid), _problem(k), known)] if factor is not None]
+        if scaled:  # the method's cases on other problems, times how much longer this problem's cases take
+            seconds[cid], source[cid] = float(np.median(scaled)), "scaled"
+            continue
         same = [v for k, v in known.items() if _solver(k) == solver]
         seconds[cid], source[cid] = float(np.median(same or list(known.values()))), "method"
     return Estimate(seconds, source, machine)
+
+
+def _problem_factor(problem: str, other: str, known: dict[str, float]) -> float | None:
+    """How much longer ``problem``'s cases take than ``other``'s: the median ratio over the cases (method,
+    backend, mode, settings) known on both; None where they share none."""
+    if problem == other:
+        return None
+    mine = {_rest(k): v for k, v in known.items() if _problem(k) == problem}
+    ratios = [mine[r] / v for k, v in known.items() if _problem(k) == other and (r := _rest(k)) in mine and v > 0]
+    return float(np.median(ratios)) if ratios else None
 
 
 def compile_estimate(kernels: tuple[str, ...], case_ids: list[str], history: dict | None = None,
@@ -264,6 +299,15 @@ def _newest(history: dict) -> dict:
             if cid not in out or (_number(v.get("at")) or 0) >= (_number(out[cid].get("at")) or 0):
                 out[cid] = v
     return out
+
+
+def _problem(case_id: str) -> str:
+    return case_id.split("/", 1)[0]
+
+
+def _rest(case_id: str) -> str:
+    """A case id without its problem: the same case on another problem has the same rest."""
+    return case_id.split("/", 1)[1] if "/" in case_id else case_id
 
 
 def _solver(case_id: str) -> str:
