@@ -185,6 +185,43 @@ def test_on_a_problem_from_opensim_files_the_rows_are_certified_on_every_node(tm
     assert hs["frames_solved"] == hs["frames"] == 2 * hs["mesh_intervals"] + 1
 
 
+def test_a_mesh_off_the_frames_builds_its_frames_on_the_motions_own_curves(tmp_path):
+    """collocation.mesh = even: frames built by OpenSim at an even mesh's points and midpoints (arm26's 121
+    frames fit no 25-interval Hermite-Simpson mesh); at the motion's own sample times those frames are the
+    problem's frames (A, b, bounds to 1e-12), and without activation dynamics every point is its frame's exact
+    static optimum there too."""
+    from problems.opensim import tool as opensim_tool
+    from problems.shared_data import WHERE, shared_root
+
+    if not opensim_tool.available():
+        pytest.skip("OpenSim is not installed (pip install opensim): the frames come from OpenSim")
+    arm26 = shared_root() / "opensim-models" / "arm26"
+    if not (arm26 / "arm26.osim").is_file():
+        pytest.skip(f"OpenSim's arm26 example is not at {arm26} " + WHERE)
+    import pandas as pd
+
+    from bench.cli import main
+    from problems.opensim.problem import OsimProblem, OsimSource
+
+    source = OsimSource.make(arm26 / "arm26.osim", arm26 / "arm26_InverseKinematics.mot", lowpass_hz=6.0)
+    problem = OsimProblem("arm26", source)
+    own = problem.frames()
+    again = problem.frames_at(own.t_s[::7])
+    for key in ("A", "b", "lb", "ub", "q_rad", "qd_rad_s", "qdd_rad_s2"):
+        ref = getattr(own, key)[::7]
+        assert np.abs(getattr(again, key) - ref).max() <= 1e-12 * max(1.0, np.abs(ref).max()), key
+    base = ["run", "--osim", str(arm26 / "arm26.osim"), "--motion", str(arm26 / "arm26_InverseKinematics.mot"),
+            "--lowpass-hz", "6", "--no-plots", "--solver", "dc_p2", "--backend", "hermite_simpson",
+            "--set", "collocation.mesh=even", "--set", "collocation.intervals=25"]
+    assert main(base + ["--out", str(tmp_path / "a")]) == 0
+    assert main(base + ["--no-activation-dynamics", "--out", str(tmp_path / "b")]) == 0
+    dynamic, static = (pd.read_csv(tmp_path / d / "summary.csv").iloc[0] for d in ("a", "b"))
+    for row in (dynamic, static):
+        assert row["status"] == "ok", row["message"]
+        assert row["frames_solved"] == row["frames"] == 51 and row["mesh_intervals"] == 25
+    assert abs(static["gap_p2_pct"]) <= 1e-4
+
+
 def test_hermite_simpson_meets_its_own_defects_and_points_are_mesh_and_midpoints():
     fs = _frames(count=25)
     idx = hermite_simpson_points(fs.t_s, 100)

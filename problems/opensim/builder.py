@@ -277,10 +277,12 @@ def _storage_rows(store) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _kinematics(model, motion_path: Path, model_path: Path, lowpass_hz: float | None, free: list[str],
-                all_names: list[str], chain: list[Coupler]):
+                all_names: list[str], chain: list[Coupler], at: np.ndarray | None = None):
     """Sample times, q of every coordinate, and q', q'' of every coordinate (OpenSim's recipe; the
     dependent coordinates from their constraints), and the notes on what the file lacks or holds
-    that its constraints override."""
+    that its constraints override.  ``at``: the kinematics at these times instead of the samples' (q from
+    the spline of the samples' q, q' its derivative, q'' the derivative of the spline of the samples' q':
+    the recipe's own curves between its samples)."""
     import opensim as osim
 
     if not motion_path.is_file():
@@ -355,6 +357,16 @@ def _kinematics(model, motion_path: Path, model_path: Path, lowpass_hz: float | 
                              f"{off.max():.4g} rad at {at:g} s; the coordinate is taken from the constraint, as "
                              "OpenSim's tools do when they assemble each frame (they get a consistent copy, "
                              "motion_consistent.sto)")
+    if at is not None:  # the same curves at other times
+        at = np.asarray(at, dtype=float)
+        q_at = np.repeat(q_all[:1], at.size, axis=0)  # coordinates the splines are not of: as at the samples
+        qd_at, qdd_at, qdd_of_q_at = (np.zeros_like(q_at) for _ in range(3))
+        q_at[:, own_idx], qd_at[:, own_idx], qdd_of_q_at[:, own_idx] = _spline_derivative(q_store, own, (0, 1, 2), at)
+        (qdd_at[:, own_idx],) = _spline_derivative(_make_storage(t_all, qd_own, own), own, at=at)
+        if chain:
+            for r in range(at.size):
+                couple(chain, pos, free_idx, q_at[r], qd_at[r], (qdd_at[r], qdd_of_q_at[r]))
+        return t_raw, at, q_at, qd_at, qdd_at, qdd_of_q_at, notes
     return t_raw, t_all, q_all, qd, qdd, qdd_of_q, notes
 
 
@@ -375,12 +387,13 @@ def _make_storage(t: np.ndarray, values: np.ndarray, names: list[str]):
     return store
 
 
-def _spline_derivative(store, names: list[str], orders=(1,)) -> list[np.ndarray]:
-    """Derivatives of a quintic GCV spline of every column, at the storage's times."""
+def _spline_derivative(store, names: list[str], orders=(1,), at: np.ndarray | None = None) -> list[np.ndarray]:
+    """Derivatives (order 0: the value) of a quintic GCV spline of every column, at the storage's times or at
+    ``at``."""
     import opensim as osim
 
     splines = osim.GCVSplineSet(5, store)
-    t, _ = _storage_rows(store)
+    t = _storage_rows(store)[0] if at is None else at
     index = [splines.getIndex(n) for n in names]
     return [np.array([[splines.evaluate(i, k, float(time)) for i in index] for time in t]) for k in orders]
 
@@ -444,7 +457,7 @@ def _unit(act, model) -> str:
 def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float | None = None,
           start_s: float | None = None, end_s: float | None = None, states: dict | None = None,
           external_loads: Path | None = None, actuators_file: Path | None = None,
-          frame_step: int | None = None, capacity: str = "inextensible") -> dict:
+          frame_step: int | None = None, capacity: str = "inextensible", times: np.ndarray | None = None) -> dict:
     """The frame terms of ``model_path`` along the motion (or at given ``states``: t, q, qd,
     qdd (T, n) over the model's free coordinates, no filter or spline), as arrays for .npz.
     External loads are applied in the bias at each frame's time; the non-path actuators (the
@@ -452,7 +465,9 @@ def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float |
     ``frame_step`` k: frames where SO's step_interval k puts them (the splines still of every sample).
     ``capacity``: a muscle's force at full activation as SO computes it (``inextensible``: its active
     fibre force along a rigid tendon), or as the muscle model itself gives it (``tendon_force``: its
-    tendon force at activation 1 less that at 0, e.g. for the DeGrooteFregly2016 muscles Moco uses)."""
+    tendon force at activation 1 less that at 0, e.g. for the DeGrooteFregly2016 muscles Moco uses).
+    ``times``: frames at these times of the motion (inside the window) instead of at its samples, on the
+    recipe's own curves (a collocation mesh that is not the samples)."""
     import time
 
     import opensim as osim
@@ -473,12 +488,17 @@ def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float |
         if motion_path is None:
             raise InputError("a motion file is needed")
         t_raw, t_all, q_all, qd_all, qdd_all, qdd_q, notes = _kinematics(model, Path(motion_path), model_path,
-                                                                         lowpass_hz, free, all_names, chain)
+                                                                         lowpass_hz, free, all_names, chain, times)
         lo = t_raw[0] if start_s is None else start_s
         hi = t_raw[-1] if end_s is None else end_s
         if lo < t_raw[0] - 1e-9 or hi > t_raw[-1] + 1e-9 or hi <= lo:
             raise InputError(f"{motion_path}: window [{lo:g}, {hi:g}] s is not inside the motion "
                              f"[{t_raw[0]:g}, {t_raw[-1]:g}] s")
+        if times is not None:
+            outside = t_all[(t_all < lo - 1e-6) | (t_all > hi + 1e-6)]
+            if outside.size:
+                raise InputError(f"{motion_path}: time {outside[0]:g} s is outside the window [{lo:g}, {hi:g}] s")
+            frame_step = None
         # The padding lies outside the motion; a filter on unevenly spaced times resamples it
         # (as OpenSim does), and the frames are then at the resampled times.
         keep = np.flatnonzero((t_all >= lo - 1e-6) & (t_all <= hi + 1e-6))  # times as files print them

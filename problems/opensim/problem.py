@@ -31,7 +31,8 @@ from problems.cache import cache_dir
 from problems.errors import UsageError
 
 #: Bump when the builder's output changes, so that cached frames are rebuilt.
-BUILDER_VERSION = 10  # 4: ranges; 5: coupler constraints, notes; 6: frame_step; 9: rotational; 10: notes in one unit
+BUILDER_VERSION = 11  # 4: ranges; 5: coupler constraints, notes; 6: frame_step; 9: rotational; 10: notes in one unit;
+# 11: DeGrooteFregly2016 parameters, frames at given times
 MOTION_SUFFIXES = (".mot", ".sto")
 
 
@@ -189,11 +190,13 @@ TERM_KEYS = ("M", "bias", "R", "L", "Ldot", "actuator_gen_force", "active_force_
              "build_s_per_frame")
 
 
-def build_terms(source: OsimSource, use_cache: bool = True) -> dict[str, np.ndarray]:
-    """OpenSim's frame terms along the motion (from the cache when the files are unchanged)."""
+def build_terms(source: OsimSource, use_cache: bool = True, times: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """OpenSim's frame terms along the motion (from the cache when the files are unchanged); at ``times``
+    (inside the window) instead of the motion's samples where given, on the same curves."""
     from problems.opensim import tool as opensim_tool
 
-    cached = cache_dir() / "osim_frames" / f"{source.digest}.npz"
+    at = "" if times is None else "_at_" + hashlib.sha256(np.asarray(times, dtype=float).tobytes()).hexdigest()[:16]
+    cached = cache_dir() / "osim_frames" / f"{source.digest}{at}.npz"
     if use_cache and cached.is_file():
         try:
             with np.load(cached) as d:
@@ -218,11 +221,15 @@ def build_terms(source: OsimSource, use_cache: bool = True) -> dict[str, np.ndar
     for flag, path in (("--external-loads", source.external_loads), ("--actuators", source.actuators)):
         if path is not None:
             args += [flag, path]
+    if times is not None:
+        np.save(Path(tmp).with_suffix(".times.npy"), np.asarray(times, dtype=float))
+        args += ["--times", str(Path(tmp).with_suffix(".times.npy"))]
     try:
         opensim_tool.run(*args)
         os.replace(tmp, cached)  # whole or not at all
     finally:
         Path(tmp).unlink(missing_ok=True)
+        Path(tmp).with_suffix(".times.npy").unlink(missing_ok=True)
     with np.load(cached) as d:
         return dict(d)
 
@@ -440,6 +447,16 @@ class OsimProblem:
 
     def frames(self):
         return self._built[0]
+
+    def frames_at(self, times: np.ndarray):
+        """The frames at ``times`` inside the window (a collocation mesh off the motion's samples), on the
+        curves the frames at the samples are on (the spline of the filtered samples: at a sample's time they
+        are its frame, to 1e-15 on arm26)."""
+        from problems.arm.model_data import load_model_data
+
+        terms = build_terms(self.source, times=np.asarray(times, dtype=float))
+        return frames_from_terms(terms, load_model_data().max_stress_Ncm2, self.source.min_control,
+                                 self.source.physiology)[0]
 
     def warnings(self) -> tuple[str, ...]:
         """What is odd but allowed in the files (shown once, where the command line builds the problem)."""

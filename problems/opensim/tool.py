@@ -626,6 +626,7 @@ def main(argv: list[str] | None = None) -> int:
     fr.add_argument("--start", type=float)
     fr.add_argument("--end", type=float)
     fr.add_argument("--frame-step", type=int, help="frames at every k-th sample of the window")
+    fr.add_argument("--times", help=".npy of times: frames there (on the motion's own curves), not at its samples")
     fr.add_argument("--capacity", choices=("inextensible", "tendon_force"), default="inextensible",
                     help="a muscle's force at full activation: SO's, or its own tendon force's")
     fr.add_argument("--external-loads", help="an OpenSim ExternalLoads .xml")
@@ -681,7 +682,8 @@ def main(argv: list[str] | None = None) -> int:
             res = build(Path(args.model), Path(args.motion) if args.motion else None, args.lowpass_hz,
                         args.start, args.end, dict(np.load(args.states)) if args.states else None,
                         Path(args.external_loads) if args.external_loads else None,
-                        Path(args.actuators) if args.actuators else None, args.frame_step, args.capacity)
+                        Path(args.actuators) if args.actuators else None, args.frame_step, args.capacity,
+                        np.load(args.times) if args.times else None)
         except InputError as exc:
             print(exc, file=sys.stderr)
             return INPUT_ERROR

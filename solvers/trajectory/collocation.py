@@ -98,6 +98,7 @@ IPOPT_LINEAR_OPTIONS = {"mumps_pivot_order": 5, "mumps_permuting_scaling": 0, "m
 
 TRACKING = ("weighted", "hard", "prescribed")
 TENDONS = ("rigid", "compliant")
+MESHES = ("frames", "even")
 OBJECTIVES = ("stress", "excitation")
 #: The most mesh intervals a case may ask for.  Peak memory of dc_p2 on the salute grew by 0.24 MB an
 #: interval (163 MB at 100, 387 MB at 1000, 868 MB at 3000 intervals; IPOPT with MUMPS, 2026-12-22), so
@@ -131,6 +132,11 @@ class CollocationSettings:
     #: "excitation", MocoInverse's: integral (sum_muscles e^p + sum_actuators |control|^p) dt with the initial
     #: activation equal to the initial excitation (its MocoControlGoal and MocoInitialActivationGoal)
     objective: str = "stress"
+    #: on problems from OpenSim files: the points of the transcription, "frames" (the problem's own: every frame,
+    #: or ``intervals`` + 1 of them evenly spread; Hermite-Simpson where midpoints are frames), or "even" (a mesh
+    #: of ``intervals`` equal intervals over the problem's time span, with midpoints for Hermite-Simpson, its
+    #: frames built there by OpenSim on the motion's own curves)
+    mesh: str = "frames"
     #: on problems from OpenSim files: "rigid" tendons, or "compliant" ones (DeGrooteFregly2016 muscles with a
     #: normalised tendon-force state in Moco's implicit form: solvers.trajectory.tendon_collocation)
     tendon: str = "rigid"
@@ -164,6 +170,8 @@ class CollocationSettings:
                              f"needs), got {self.p!r}")
         if self.objective not in OBJECTIVES:
             raise ValueError(f"unknown objective '{self.objective}' (valid: {', '.join(OBJECTIVES)})")
+        if self.mesh not in MESHES:
+            raise ValueError(f"unknown mesh '{self.mesh}' (valid: {', '.join(MESHES)})")
         if self.tendon not in TENDONS:
             raise ValueError(f"unknown tendon '{self.tendon}' (valid: {', '.join(TENDONS)})")
         for name in ("tol", "tracking_weight", "tau_activation_s", "tau_deactivation_s", "activation_smoothing"):

@@ -83,7 +83,7 @@ class CollocationMethod(BaseMethod):
             if opts.tendon == "compliant":
                 return self._run_compliant(problem, opts, workdir)
             return self._run_on_frames(problem, opts)
-        for key, value in (("objective", "stress"), ("tendon", "rigid")):
+        for key, value in (("objective", "stress"), ("tendon", "rigid")):  # (the arm's mesh is even, any mesh)
             if getattr(opts, key) != value:
                 raise ValueError(f"collocation.{key} = {getattr(opts, key)!r} is for problems from OpenSim files; on "
                                  f"our own model it is {value!r}")
@@ -111,11 +111,27 @@ class CollocationMethod(BaseMethod):
                    q_desired_rad=res.q_desired_rad)
 
     @staticmethod
+    def _point_frames(problem, opts):
+        """The problem's frames at the transcription's points (``collocation.mesh``): its own frames, all of
+        them (the points are then picked among them: :meth:`_points`), or, "even", frames built at an even mesh
+        of ``collocation.intervals`` intervals over its span (with midpoints for Hermite-Simpson)."""
+        every = problem.frames()
+        if opts.mesh == "frames":
+            return every
+        if not hasattr(problem, "frames_at"):
+            raise ValueError("collocation.mesh = 'even' builds frames at other times than the problem's: problems "
+                             "from OpenSim files only")
+        points = opts.intervals * (2 if opts.scheme == "hermite_simpson" else 1) + 1
+        return problem.frames_at(np.linspace(float(every.t_s[0]), float(every.t_s[-1]), points))
+
+    @staticmethod
     def _points(t_s: np.ndarray, opts) -> np.ndarray:
         """The frames that are the transcription's points: every frame, or ``collocation.intervals`` + 1
         of them evenly spread (trapezoidal); mesh points and midpoints that are frames (Hermite-Simpson)."""
         from solvers.trajectory.frames_collocation import hermite_simpson_points, node_frames
 
+        if opts.mesh == "even":  # the frames are the mesh's points already
+            return np.arange(t_s.size)
         if opts.scheme == "hermite_simpson":
             points = hermite_simpson_points(t_s, opts.intervals)
             if isinstance(points, str):
@@ -128,7 +144,7 @@ class CollocationMethod(BaseMethod):
         node, or ``collocation.intervals`` + 1 of them evenly spread where the problem has more."""
         from solvers.trajectory.frames_collocation import solve_on_frames
 
-        every = problem.frames().problems()
+        every = self._point_frames(problem, opts).problems()
         fs = every.take(self._points(every.t_s, opts))
         res = solve_on_frames(fs, opts)
         return self._answer(fs, res, opts)
@@ -151,7 +167,7 @@ class CollocationMethod(BaseMethod):
                              "installed (the muscles become DeGrooteFregly2016 in OpenSim)")
         if source.min_control is not None:
             raise ValueError("collocation.tendon = 'compliant' runs on the model's own min_control (no --min-control)")
-        every = problem.frames()
+        every = self._point_frames(problem, opts)
         work = Path(workdir) / "compliant_tendons"
         work.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
