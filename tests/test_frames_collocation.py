@@ -222,6 +222,35 @@ def test_a_mesh_off_the_frames_builds_its_frames_on_the_motions_own_curves(tmp_p
     assert abs(static["gap_p2_pct"]) <= 1e-4
 
 
+def test_frames_at_other_times_on_a_model_with_coupler_constraints():
+    """walk3d (each patella follows its knee): frames at the motion's own sample times are its frames (the
+    dependent coordinates from their constraints there too), and a frame between two samples lies between
+    theirs."""
+    from problems.opensim import tool as opensim_tool
+    from problems.shared_data import WHERE, shared_root
+
+    if not opensim_tool.available():
+        pytest.skip("OpenSim is not installed (pip install opensim): the frames come from OpenSim")
+    walk = shared_root() / "opensim-models" / "walk3d"
+    if not (walk / "subject_walk_scaled.osim").is_file():
+        pytest.skip(f"OpenSim Moco's walk3d example is not at {walk} " + WHERE)
+    from problems.opensim.problem import OsimProblem, OsimSource
+
+    source = OsimSource.make(walk / "subject_walk_scaled.osim", walk / "coordinates.sto", lowpass_hz=6.0,
+                             start_s=0.7, end_s=0.8, external_loads=walk / "grf_walk.xml",
+                             actuators=walk / "walk3d_reserves.xml")
+    problem = OsimProblem("walk3d", source)
+    own = problem.frames()
+    picks = [0, 5, own.n_frames - 1]
+    again = problem.frames_at(own.t_s[picks])
+    for key in ("q_rad", "qd_rad_s", "qdd_rad_s2", "b"):
+        ref = getattr(own, key)[picks]
+        assert np.abs(getattr(again, key) - ref).max() <= 1e-9 * max(1.0, np.abs(ref).max()), key
+    half = problem.frames_at(0.5 * (own.t_s[[5]] + own.t_s[[6]]))
+    lo, hi = np.minimum(own.q_rad[5], own.q_rad[6]), np.maximum(own.q_rad[5], own.q_rad[6])
+    assert np.all(half.q_rad[0] >= lo - 1e-6) and np.all(half.q_rad[0] <= hi + 1e-6)
+
+
 def test_hermite_simpson_meets_its_own_defects_and_points_are_mesh_and_midpoints():
     fs = _frames(count=25)
     idx = hermite_simpson_points(fs.t_s, 100)

@@ -343,7 +343,7 @@ def _kinematics(model, motion_path: Path, model_path: Path, lowpass_hz: float | 
             off = np.abs(column - value)
             if off.max() <= 1e-6:
                 continue
-            at = t_all[inside][int(np.argmax(off))]
+            worst_t = t_all[inside][int(np.argmax(off))]
             in_degrees = np.abs(column - np.degrees(value))
             if in_degrees.max() <= 1e-3 * max(1.0, float(np.abs(column).max())):
                 # a Coupled coordinate's column of a degrees file: OpenSim 4.6 converts only Rotational ones
@@ -354,7 +354,7 @@ def _kinematics(model, motion_path: Path, model_path: Path, lowpass_hz: float | 
                              "(motion_consistent.sto, in radians, in each case's OpenSim files)")
             else:
                 notes.append(f"{motion_path}: column '{c.dependent}' disagrees with constraint '{c.name}' by up to "
-                             f"{off.max():.4g} rad at {at:g} s; the coordinate is taken from the constraint, as "
+                             f"{off.max():.4g} rad at {worst_t:g} s; the coordinate is taken from the constraint, as "
                              "OpenSim's tools do when they assemble each frame (they get a consistent copy, "
                              "motion_consistent.sto)")
     if at is not None:  # the same curves at other times
