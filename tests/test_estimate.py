@@ -202,8 +202,30 @@ def test_the_eta_learns_each_problems_own_pace():
     guess = estimate.estimate(cases, history, ({}, ""))
     guess.finished("salute/a[x]/open_loop", 10.0)
     guess.finished("knee/a[x]/open_loop", 100.0)
-    knee = (100.0 + estimate.PRIOR_WEIGHT_S) / (10.0 + estimate.PRIOR_WEIGHT_S)
+    w = estimate.PRIOR_WEIGHT_S
+    knee = (100.0 + w * (10.0 + w) / (10.0 + w)) / (10.0 + w)  # from the arm's ratio (1) and its own case
+    salute = (10.0 + w * (100.0 + w) / (10.0 + w)) / (10.0 + w)  # from the knee's ratio and its own case
     assert guess.problem_ratio("knee") == pytest.approx(knee)
-    assert guess.problem_ratio("salute") == pytest.approx(1.0)  # its own case took its estimate
-    assert guess.remaining_s() == pytest.approx(10.0 * knee + 10.0)
-    assert guess.problem_ratio("other") == pytest.approx(guess.ratio())  # nothing of its own yet: every case's
+    assert guess.problem_ratio("salute") == pytest.approx(salute)
+    assert guess.remaining_s() == pytest.approx(10.0 * knee + 10.0 * salute)
+
+
+def test_a_short_first_case_of_a_problem_does_not_undo_what_the_run_learnt():
+    """Cases of the arm took 3x their estimate; a first case of the user's model that took its 0.2 s estimate
+    leaves its other cases' ETA where the run had it (it moves by 0.2 s of evidence, not back to 1)."""
+    cases = [("salute/a[x]/open_loop", "f"), ("knee/a[x]/open_loop", "f"), ("knee/b[x]/open_loop", "f")]
+    history = {estimate.key(*cases[0]): {"wall_s": 100.0, "compile_s": 0.0},
+               estimate.key(*cases[1]): {"wall_s": 0.2, "compile_s": 0.0},
+               estimate.key(*cases[2]): {"wall_s": 100.0, "compile_s": 0.0}}
+    guess = estimate.estimate(cases, history, ({}, ""))
+    guess.finished("salute/a[x]/open_loop", 300.0)
+    before = guess.remaining_s()
+    guess.finished("knee/a[x]/open_loop", 0.2)
+    assert guess.remaining_s() == pytest.approx(before - 0.2 * guess.ratio(), rel=0.02)
+
+
+def test_cases_too_short_to_measure_a_problem_do_not_scale_its_estimates():
+    history = {estimate.key(c, "f"): {"wall_s": w, "compile_s": 0.0} for c, w in (
+        ("salute/qp[x]/open_loop", 0.01), ("salute/dc[x]/trajectory", 2.0), ("knee/qp[x]/open_loop", 0.0))}
+    guess = estimate.estimate([("knee/dc[x]/trajectory", "f")], history, ({}, ""))
+    assert guess.source["knee/dc[x]/trajectory"] == "method" and guess.seconds["knee/dc[x]/trajectory"] == 2.0

@@ -224,8 +224,8 @@ def test_a_mesh_off_the_frames_builds_its_frames_on_the_motions_own_curves(tmp_p
 
 def test_frames_at_other_times_on_a_model_with_coupler_constraints():
     """walk3d (each patella follows its knee): frames at the motion's own sample times are its frames (the
-    dependent coordinates from their constraints there too), and a frame between two samples lies between
-    theirs."""
+    dependent coordinates from their constraints there too), and a frame halfway between two samples is its
+    own, close to their average."""
     from problems.opensim import tool as opensim_tool
     from problems.shared_data import WHERE, shared_root
 
@@ -247,8 +247,10 @@ def test_frames_at_other_times_on_a_model_with_coupler_constraints():
         ref = getattr(own, key)[picks]
         assert np.abs(getattr(again, key) - ref).max() <= 1e-9 * max(1.0, np.abs(ref).max()), key
     half = problem.frames_at(0.5 * (own.t_s[[5]] + own.t_s[[6]]))
-    lo, hi = np.minimum(own.q_rad[5], own.q_rad[6]), np.maximum(own.q_rad[5], own.q_rad[6])
-    assert np.all(half.q_rad[0] >= lo - 1e-6) and np.all(half.q_rad[0] <= hi + 1e-6)
+    # a frame of its own (neither neighbour's), on a curve that bends little over half a sample (5 ms)
+    for k in (5, 6):
+        assert np.abs(half.q_rad[0] - own.q_rad[k]).max() > 1e-6
+    assert np.abs(half.q_rad[0] - 0.5 * (own.q_rad[5] + own.q_rad[6])).max() <= 5e-3
 
 
 def test_hermite_simpson_meets_its_own_defects_and_points_are_mesh_and_midpoints():

@@ -7,9 +7,9 @@ committed reference run (``results/reference/summary.csv``, with the machine it 
 from its method's known cases on other problems scaled by how much longer this problem's cases take than
 theirs (the median ratio over the cases known on both), else from the median of its method's known cases
 (else of all known cases).  The ETA is the remaining cases' estimates times what the run has learned, per
-problem: the ratio of its finished cases' times to their estimates (started at 1 with the weight of
-:data:`PRIOR_WEIGHT_S` of estimate, so one slow case moves it a little), and for a problem none of whose
-cases has finished yet, that of all finished cases."""
+problem: the ratio of its finished cases' times to their estimates, started (with the weight of
+:data:`PRIOR_WEIGHT_S` of estimate, so one case moves it a little) at that of the other problems' finished
+cases, itself started at 1."""
 
 from __future__ import annotations
 
@@ -22,6 +22,8 @@ import numpy as np
 
 #: The estimate's own weight (s) when the learned ratio is formed: a ratio from 30 s of cases moves it halfway.
 PRIOR_WEIGHT_S = 30.0
+#: Cases shorter than this (s) do not scale one problem's estimates to another's.
+MIN_SCALING_S = 0.05
 #: The committed reference run, the estimate for cases this machine has not timed.
 REFERENCE = Path(__file__).resolve().parents[2] / "results" / "reference"
 
@@ -147,14 +149,13 @@ class Estimate:
         return (self.took_s + PRIOR_WEIGHT_S) / (self.done_s + PRIOR_WEIGHT_S)
 
     def problem_ratio(self, problem: str) -> float:
-        """The same, for one problem's cases: its own finished cases' ratio (started at 1, with the prior's
-        weight), or, until one of them finished, what the other problems' cases taught.  A user's model whose
-        first case takes ten times its estimate (made from another problem's cases) scales its own other
-        cases, not the arm's."""
+        """The same, for one problem's cases: its own finished cases' ratio, started (with the prior's weight)
+        at what the other problems' finished cases taught, so that it is the run's ratio until the problem's
+        own cases teach otherwise and a short first case moves it little.  A user's model whose first case
+        takes ten times its estimate (made from another problem's cases) scales its own other cases most."""
         done, took = self.by_problem.get(problem, (0.0, 0.0))
-        if done <= 0:
-            return self.ratio()
-        return (took + PRIOR_WEIGHT_S) / (done + PRIOR_WEIGHT_S)
+        rest = (self.took_s - took + PRIOR_WEIGHT_S) / (self.done_s - done + PRIOR_WEIGHT_S)
+        return (took + PRIOR_WEIGHT_S * rest) / (done + PRIOR_WEIGHT_S)
 
     def finished(self, case_id: str, wall_s: float) -> None:
         est = self.left.pop(case_id, None)
@@ -228,7 +229,9 @@ def _problem_factor(problem: str, other: str, known: dict[str, float]) -> float 
     if problem == other:
         return None
     mine = {_rest(k): v for k, v in known.items() if _problem(k) == problem}
-    ratios = [mine[r] / v for k, v in known.items() if _problem(k) == other and (r := _rest(k)) in mine and v > 0]
+    # cases under MIN_SCALING_S are mostly process overhead: no measure of a problem's size
+    ratios = [mine[r] / v for k, v in known.items()
+              if _problem(k) == other and (r := _rest(k)) in mine and v >= MIN_SCALING_S and mine[r] >= MIN_SCALING_S]
     return float(np.median(ratios)) if ratios else None
 
 

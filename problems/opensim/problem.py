@@ -451,7 +451,7 @@ class OsimProblem:
     def frames_at(self, times: np.ndarray):
         """The frames at ``times`` inside the window (a collocation mesh off the motion's samples), on the
         curves the frames at the samples are on (the spline of the filtered samples: at a sample's time they
-        are its frame, to 1e-15 on arm26)."""
+        are its frame, 4e-16 measured on arm26)."""
         from problems.arm.model_data import load_model_data
 
         terms = build_terms(self.source, times=np.asarray(times, dtype=float))
