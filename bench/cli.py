@@ -109,7 +109,9 @@ def _problems(args, default: list[str] | None = None) -> tuple[list[str], dict]:
 def cmd_all(args) -> int:
     started = time.perf_counter()
     problems, files = _problems(args, default=["salute"] if args.quick else None)
-    cases = all_cases(problems, quick=args.quick)
+    from bench.studies.sweep import bench_all_table
+
+    cases = all_cases(problems, quick=args.quick, table=bench_all_table())
     settings = _harness_settings(args)
     settings = settings.with_overrides({"problem_files": files})
     for c in cases:
@@ -402,42 +404,13 @@ def cmd_scale(args) -> int:
         output.mark_run_folder(out)
     df = scale(out, plan, include_slow=not args.batched_only)
     print(f"results in {out}")
-    from bench.studies.scale import (
-        ACTUATOR_GOAL_SIZE,
-        ACTUATOR_GOALS,
-        GAIT_GOAL_RATIO,
-        GAIT_GOAL_SIZE,
-        LINEAR_IN_FRAMES,
-        gait_ratios,
-        not_linear_in_frames,
-        slopes,
-    )
+    from bench.studies.scale import verdict
 
-    gr = gait_ratios(df)
-    goal = gr[(gr["n"] == GAIT_GOAL_SIZE[0]) & (gr["m"] == GAIT_GOAL_SIZE[1])
-              & (gr["method"] == "qp_bounded") & (gr["backend"] == "dual_newton")] if len(gr) else gr
     missed = 0
-    for r in goal.itertuples():
-        met = r.ratio_to_daqp <= GAIT_GOAL_RATIO and r.certified_share == 1.0
+    for met, line in verdict(df):
         missed += not met
-        print(f"scale: gait-shaped {r.n} x {r.m}: qp_bounded[dual_newton] {1e6 * r.time_per_frame_s:.3g} us a frame, "
-              f"{r.ratio_to_daqp:.3g}x DAQP, {100 * r.certified_share:.0f} % certified (goal <= {GAIT_GOAL_RATIO:g}x "
-              f"and 100 %: {'ok' if met else 'MISSED'})", file=sys.stdout if met else sys.stderr)
-    ar = gait_ratios(df, "actuators")
-    for method, limit in ACTUATOR_GOALS.items():
-        for r in (ar[(ar["n"] == ACTUATOR_GOAL_SIZE[0]) & (ar["m"] == ACTUATOR_GOAL_SIZE[1]) & (ar["method"] == method)
-                     & (ar["backend"] == "dual_newton")].itertuples() if len(ar) else ()):
-            met = r.ratio_to_daqp <= limit and r.certified_share == 1.0
-            missed += not met
-            print(f"scale: actuator-heavy {r.n} x {r.m}: {method}[dual_newton] {1e6 * r.time_per_frame_s:.3g} us a "
-                  f"frame, {r.ratio_to_daqp:.3g}x DAQP's p = 2, {100 * r.certified_share:.0f} % certified (goal <= "
-                  f"{limit:g}x and 100 %: {'ok' if met else 'MISSED'}; where the time goes: bench perf --phases)",
-                  file=sys.stdout if met else sys.stderr)
-    bad = not_linear_in_frames(slopes(df))
-    for r in bad.itertuples():
-        print(f"scale: {r.method}[{r.backend}] grows with frames at slope {r.slope:.2f}, outside "
-              f"{LINEAR_IN_FRAMES} (a busy machine, or a kernel that stopped being linear)", file=sys.stderr)
-    return 1 if len(bad) or missed else 0
+        print(line, file=sys.stdout if met else sys.stderr)
+    return 1 if missed else 0
 
 
 def cmd_sweep(args) -> int:

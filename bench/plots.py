@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from functools import lru_cache
 from pathlib import Path
 
 import matplotlib
@@ -12,11 +13,23 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from solvers.registry import primary_backend  # noqa: E402
+from solvers.registry import distinct_backends, primary_backend  # noqa: E402
 
-#: Backends that solve a different problem from their method's primary one (muscle physiology,
-#: another transcription): plotted beside the primary backends.
-DISTINCT_BACKENDS = ("physiology_on", "hermite_simpson")
+#: What the report shows beyond every row (the note's method, the README's table): a study spec.
+REPORT_SPEC = Path(__file__).resolve().parent / "studies" / "reports" / "report.toml"
+
+
+@lru_cache(maxsize=1)
+def report_spec() -> dict:
+    """The report's spec (:data:`REPORT_SPEC`): ``focus.method`` and the ``glance`` rows."""
+    import tomllib
+
+    return tomllib.loads(REPORT_SPEC.read_text())
+
+
+def focus_method() -> str:
+    """The method at the centre of the report's own figures (the note's: ``pinv``)."""
+    return str(report_spec()["focus"]["method"])
 
 
 def _case_label(row) -> str:
@@ -33,7 +46,7 @@ def is_primary(solver: str, backend: str) -> bool:
 def plotted(solver: str, backend: str, all_backends: bool = False) -> bool:
     """Whether a backend gets its own per-case plots (the others give the same stresses to
     solver precision, as summary.csv shows); ``all_backends``: every one."""
-    return all_backends or is_primary(solver, backend) or backend in DISTINCT_BACKENDS
+    return all_backends or is_primary(solver, backend) or backend in distinct_backends(solver)
 
 
 #: Text sizes for a journal's figure (pt): nothing below 7 at the printed width.
@@ -185,15 +198,16 @@ def active_counts(ax, frames: pd.DataFrame) -> None:
 
 
 def pinv_gap(ax, frames: pd.DataFrame) -> None:
-    """Per-frame gap of pinv to the exact bounded optimum (p = 2): one line per backend and mode,
-    each over its own frames in time order."""
-    pinv = frames[frames["solver"] == "pinv"]
+    """Per-frame gap of the report's focus method (the note's pinv) to the exact bounded optimum (p = 2):
+    one line per backend and mode, each over its own frames in time order."""
+    focus = focus_method()
+    pinv = frames[frames["solver"] == focus]
     for i, ((backend, mode), g) in enumerate(pinv.groupby(["backend", "mode"], sort=False)):
         g = g.sort_values("t_s")
         ax.plot(g["t_s"], g["gap_p2_pct"], label=f"{backend}, {mode.replace('_', ' ')}", lw=0.9,
                 **distinct(i, len(g)))
     ax.set_xlabel("time (s)")
-    ax.set_ylabel("pinv above the exact Σσ² optimum (%)")
+    ax.set_ylabel(f"{focus} above the exact Σσ² optimum (%)")
     legend_beside(ax)
 
 
@@ -362,7 +376,7 @@ def _figure_tasks(data: dict) -> list[tuple]:
     for prob, fr in data["frames"].groupby("problem", sort=False):
         tasks.append((f"cost_vs_runtime_{prob}", "cost_vs_runtime", prob))
         tasks.append((f"active_counts_{prob}", "active_counts", prob))
-        if fr["gap_p2_pct"][fr["solver"] == "pinv"].notna().any():  # no pinv frames: no empty plot
+        if fr["gap_p2_pct"][fr["solver"] == focus_method()].notna().any():  # none of its frames: no empty plot
             tasks.append((f"pinv_gap_{prob}", "pinv_gap", prob))
         tasks.append((f"contact_force_{prob}", "contact_force", prob))  # drawn only where there is one
         if (fr["mode"] == "tracking").any():
@@ -380,7 +394,7 @@ def _figure_tasks(data: dict) -> list[tuple]:
                 stem = f"tendon_compliance_{prob}_{solver}_{backend}"
                 seen[stem] = seen.get(stem, 0) + 1  # two such cases (other settings): _2, _3, in the summary's order
                 tasks.append((stem + (f"_{seen[stem]}" if seen[stem] > 1 else ""), "tendon_compliance", prob, case_id))
-        pin = fr[(fr["solver"] == "pinv") & (fr["mode"] == "tracking")]
+        pin = fr[(fr["solver"] == focus_method()) & (fr["mode"] == "tracking")]
         own = data["models"].get(prob, {})
         dofs = own.get("dofs", data["dofs"])
         if len(pin) and f"q_{dofs[0]}_rad" in pin:
@@ -422,13 +436,13 @@ def _draw(task: tuple, data: dict, record: bool = True) -> list[Path]:
         case_rows = rows[(rows["solver"] == solver) & (rows["backend"] == backend) & (rows["mode"] == mode)]
         ax.set_title(failed_title(f"{prob}: {solver}[{backend}] {mode}", case_rows))
     elif kind == "trajectories":
-        pin = fr[(fr["solver"] == "pinv") & (fr["mode"] == "tracking")]
+        pin = fr[(fr["solver"] == focus_method()) & (fr["mode"] == "tracking")]
         pin = pin[pin["backend"] == pin["backend"].iloc[0]]  # one backend's run
         qs = np.degrees(pin[[f"q_{d}_rad" for d in dofs]].to_numpy())
         qd = qs - pin[[f"err_{d}_deg" for d in dofs]].to_numpy()
         fig, ax = plt.subplots(figsize=(SINGLE_COLUMN_IN, 2.6))
         trajectories(ax, pin["t_s"].to_numpy(), qd, qs, dofs)
-        ax.set_title(f"{prob}: pinv[{pin['backend'].iloc[0]}] tracking")
+        ax.set_title(f"{prob}: {focus_method()}[{pin['backend'].iloc[0]}] tracking")
     elif kind == "tendon_compliance":
         case = fr[fr["case_id"] == task[3]] if "case_id" in fr else fr.iloc[:0]
         fig, axes = plt.subplots(1, 2, figsize=(DOUBLE_COLUMN_IN, 3.2), gridspec_kw={"width_ratios": [1, 1.4]})

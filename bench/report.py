@@ -335,13 +335,11 @@ def _status(row) -> str:
     return str(row["status"])
 
 
-#: The rows of the README's "Results at a glance": (problem, method, backend, mode).
-GLANCE_ROWS = [(prob, *row) for prob in ("salute", "salute_load_step") for row in (
-    ("pinv", "numba", "open_loop"), ("pinv", "numba", "tracking"), ("qp_bounded", "dual_newton", "open_loop"),
-    ("qp_bounded", "dual_newton", "tracking"), ("nlp_p3", "dual_newton", "open_loop"),
-    ("dc_p2", "trapezoidal", "trajectory"), ("dc_p3", "trapezoidal", "trajectory"),
-    ("opensim_so", "physiology_off", "open_loop"), ("opensim_so", "physiology_on", "open_loop"),
-    ("opensim_cmc", "degroote_fregly", "tracking"), ("moco_inverse", "degroote_fregly", "trajectory"))]
+def glance_rows() -> list[tuple[str, str, str, str]]:
+    """The rows of the README's "Results at a glance": (problem, method, backend, mode), from the report's
+    spec (``bench/studies/report.toml``)."""
+    glance = plots.report_spec()["glance"]
+    return [(prob, *row) for prob in glance["problems"] for row in glance["rows"]]
 
 
 def glance_table(summary: pd.DataFrame) -> str:
@@ -353,7 +351,7 @@ def glance_table(summary: pd.DataFrame) -> str:
     lines = ["| problem | method | mode | status (certified frames) | gap p=2 (%) | gap p=3 (%) | frames >1 % above "
              "p=2 optimum | tracking RMS, worst DOF (deg) | active muscles (mean) | worst uncertified residual "
              "(rad/s²) | solve time (s) |", "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for prob, solver, backend, mode in GLANCE_ROWS:
+    for prob, solver, backend, mode in glance_rows():
         hit = summary[(summary["problem"] == prob) & (summary["solver"] == solver) & (summary["backend"] == backend)
                       & (summary["mode"] == mode) & ~summary["case_id"].str.contains("?", regex=False)]
         if hit.empty:

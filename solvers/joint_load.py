@@ -45,6 +45,7 @@ class JointLoadQP(BaseMethod):
     modes = ("open_loop",)
     frame_modes = ("open_loop",)
     settings_sections = ("joint_load",)
+    sections = {"joint_load": JointLoadSettings}
     extra_columns = {"joint_load_joint": "the joint whose reaction force the qp_joint_load criterion penalises",
                      "joint_load_weight": "its weight w in sum sigma^2 + w |F/BW|^2",
                      "kkt_joint_load_max": "largest stationarity residual of that QP at the row's answer over the "

@@ -178,6 +178,24 @@ class Method(Protocol):
     def time_limit_s(self, settings) -> float | None:
         """This method's own time limit per case (s), or None: the harness's ``case_time_limit_s``."""
 
+    #: The settings sections this method declares (name -> its dataclass, each default stated there): the
+    #: harness's Settings holds one of each registered method's (``--set <section>.<entry>``, sweeps, case ids).
+    sections: Mapping[str, type]
+    #: Backends that solve another problem than the method's first one (muscle physiology, another
+    #: transcription): plotted beside the first.
+    distinct_backends: tuple[str, ...]
+    #: Its stresses leave out what the muscles exert whatever their activation; its runs carry that force in
+    #: ``extras['passive_Ncm2']`` (a run stored without it cannot give joint loads).
+    stress_excludes_passive: bool
+
+    def kernels(self, backend: str) -> tuple:
+        """The compiled kernels this backend needs (``solvers.kernels.precompile.Kernel``): the harness
+        compiles them before its first case, announced and timed, never inside a case's time."""
+
+    def exact_criterion_p(self, backend: str, settings) -> float | None:
+        """The exponent p of the criterion sum |s|^p this backend minimises exactly on the frames' own
+        bounds (its KKT point is checked: metric ``kkt``), or None."""
+
     def headline_criterion(self, backend: str) -> str:
         """The criterion its rows' headline gap (``gap_headline_pct``) is taken in: "p2" (C_2, the default)
         or "activation_p2" (the activation criterion, for a method that minimises activations)."""
@@ -218,6 +236,15 @@ class BaseMethod:
 
     #: Summary columns this method reports itself (``Run.extras``): name -> description with unit
     extra_columns: Mapping[str, str] = {}
+    sections: Mapping[str, type] = {}
+    distinct_backends: tuple[str, ...] = ()
+    stress_excludes_passive = False
+
+    def kernels(self, backend: str) -> tuple:
+        return ()
+
+    def exact_criterion_p(self, backend: str, settings) -> float | None:
+        return None
 
     def skip(self, problem, backend: str, mode: str) -> str | None:
         return None
@@ -327,6 +354,12 @@ class PerFrameMethod(BaseMethod):
     same_kernel_as: str | None = None
     #: Only frames whose lower bounds are all 0 (the note's pinv removes negative stresses only).
     zero_lower_bounds_only: bool = False
+    sections: Mapping[str, type] = field(default_factory=dict)
+    #: backend -> the compiled kernels it needs (``solvers.kernels.precompile.Kernel``)
+    kernel_table: Mapping[str, tuple] = field(default_factory=dict)
+    #: the exponent of the criterion it minimises exactly (every backend), a function of the settings
+    #: (``nlp_p``: its ``criterion.p``), or None
+    exact_p: float | Callable[[Any], float] | None = None
 
     @property
     def backends(self) -> Mapping[str, str]:  # type: ignore[override]
@@ -347,6 +380,13 @@ class PerFrameMethod(BaseMethod):
 
     def make(self, backend: str, settings):
         return self.factory(backend, settings)
+
+    def kernels(self, backend: str) -> tuple:
+        return tuple(self.kernel_table.get(backend, ()))
+
+    def exact_criterion_p(self, backend: str, settings) -> float | None:
+        p = self.exact_p
+        return float(p(settings)) if callable(p) else (None if p is None else float(p))
 
     def check(self, backend: str, mode: str, settings) -> None:
         """Building the solver runs its own checks of the settings (Z, xi, reserve weight)."""

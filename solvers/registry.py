@@ -5,6 +5,7 @@ adding a method is that module plus its name in :data:`BUILTIN` (or one call of
 from __future__ import annotations
 
 import importlib
+from dataclasses import is_dataclass
 
 from problems.errors import UsageError
 from solvers.kernels.qp import UnknownBackendError
@@ -40,6 +41,18 @@ def register(method: Method) -> Method:
     old = _METHODS.get(method.name)
     if old is not None and old is not method:
         raise ValueError(f"a method named '{method.name}' is already registered")
+    owned = _owners(exclude=method.name)
+    for section, cls in dict(getattr(method, "sections", {}) or {}).items():
+        if section in HARNESS_NAMES:
+            raise ValueError(f"method '{method.name}' declares a settings section '{section}', a name the "
+                             f"harness's own settings use ({', '.join(HARNESS_NAMES)})")
+        if not isinstance(cls, type) or not is_dataclass(cls):
+            raise ValueError(f"method '{method.name}': its settings section '{section}' must be a dataclass "
+                             f"(got {cls!r})")
+        if section in owned and owned[section][1] is not cls:
+            raise ValueError(f"method '{method.name}' declares the settings section '{section}' as "
+                             f"{cls.__qualname__}, which '{owned[section][0]}' declares as "
+                             f"{owned[section][1].__qualname__}")
     _METHODS[method.name] = method
     _OBJECT_ONLY.add(method.name)
     return method
@@ -63,6 +76,13 @@ def extra_modules() -> list[str]:
     (a worker process registers them too)."""
     return [mod for mod, names in _EXTRA_MODULES.items()
             if any(_METHODS.get(n) is not None for n in names)]
+
+
+def plugin_names() -> list[str]:
+    """Methods registered beyond the suite's own modules (a plugin's, an entry point's, a test's), in order."""
+    _ensure()
+    builtin = {m.name for mod in BUILTIN for m in getattr(importlib.import_module(mod), "METHODS", ())}
+    return [n for n in _METHODS if n not in builtin]
 
 
 def importable(name: str) -> bool:
@@ -129,8 +149,25 @@ def methods() -> dict[str, Method]:
     return dict(_METHODS)
 
 
-def solver_names() -> tuple[str, ...]:
-    return tuple(methods())
+#: Top-level names of the harness's own settings (``bench.harness.settings.Settings``): no method's section.
+HARNESS_NAMES = ("tracking", "problem", "active_threshold_Ncm2", "reserve_weight", "case_time_limit_s",
+                 "problem_files", "method_sections")
+
+
+def _owners(exclude: str = "") -> dict[str, tuple[str, type]]:
+    """Each declared settings section: the first method that declares it, and its type."""
+    out: dict[str, tuple[str, type]] = {}
+    for name, method in _METHODS.items():
+        if name != exclude:
+            for section, cls in dict(getattr(method, "sections", {}) or {}).items():
+                out.setdefault(section, (name, cls))
+    return out
+
+
+def settings_sections() -> dict[str, type]:
+    """Every registered method's settings sections, name -> dataclass, in the order they were registered."""
+    _ensure()
+    return {section: cls for section, (_, cls) in _owners().items()}
 
 
 def get_method(name: str) -> Method:
@@ -155,6 +192,15 @@ def check_case(name: str, backend: str, mode: str) -> Method:
     if mode not in method.modes:
         raise UsageError(f"{name} has no mode '{mode}' (valid: {', '.join(method.modes)})")
     return method
+
+
+def distinct_backends(name: str) -> tuple[str, ...]:
+    """The backends of a method that solve another problem than its first one (``distinct_backends``:
+    muscle physiology, another transcription); () for a method not registered here."""
+    try:
+        return tuple(getattr(get_method(name), "distinct_backends", ()) or ())
+    except UnknownSolverError:
+        return ()
 
 
 def primary_backend(name: str) -> str | None:

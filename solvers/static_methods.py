@@ -17,7 +17,8 @@ from problems.schema import within
 from solvers.base import TOLERANCES, Tolerances
 from solvers.kernels.nlp import NLP_BACKENDS, NLPSolver
 from solvers.kernels.pinv import BACKENDS as PINV_BACKENDS
-from solvers.kernels.pinv import PinvSolver
+from solvers.kernels.pinv import PinvSettings, PinvSolver
+from solvers.kernels.precompile import DUAL_NEWTON, PINV, PRIMAL_NEWTON
 from solvers.kernels.qp import OWN_BACKENDS, QPSolver, backend_names
 from solvers.method import Answer, BaseMethod, PerFrameMethod, Run
 
@@ -127,20 +128,27 @@ class SOCriterion(BaseMethod):
         return Run(faced=frames.problems(), answer=answer)
 
 
+#: The compiled kernels each backend needs, compiled by the harness before its first case.
+_DUAL = {"dual_newton": (DUAL_NEWTON,)}
+_DUAL_PRIMAL = {"dual_newton": (DUAL_NEWTON, PRIMAL_NEWTON)}
+
 METHODS = [
     PerFrameMethod(name="pinv", description=PinvSolver.description, factory=_pinv,
-                   backend_table=PINV_BACKENDS, settings_sections=("pinv",), skip_rule=_pinv_skip,
-                   tolerance_rule=_pinv_tolerances, zero_lower_bounds_only=True),
+                   backend_table=PINV_BACKENDS, settings_sections=("pinv",), sections={"pinv": PinvSettings},
+                   kernel_table={"numba": (PINV,)}, skip_rule=_pinv_skip, tolerance_rule=_pinv_tolerances,
+                   zero_lower_bounds_only=True),
     PerFrameMethod(name="qp_nonneg", factory=_qp(False), backend_table=_qp_backends,
                    description="exact QP: min sum s^2, A s = b, s >= lb (what the note's heuristic approximates)",
-                   settings_sections=("reserve_weight",), same_kernel_as="qp_bounded"),
+                   settings_sections=("reserve_weight",), same_kernel_as="qp_bounded", kernel_table=_DUAL),
     PerFrameMethod(name="qp_bounded", factory=_qp(True), backend_table=_qp_backends,
                    description="exact QP: min sum s^2, A s = b, lb <= s <= ub (deliverable stress)",
-                   settings_sections=("reserve_weight",)),
+                   settings_sections=("reserve_weight",), kernel_table=_DUAL, exact_p=2.0),
     PerFrameMethod(name="nlp_p3", factory=lambda backend, settings: NLPSolver(p=3.0, backend=backend),
-                   backend_table=NLP_BACKENDS,
+                   backend_table=NLP_BACKENDS, kernel_table=_DUAL_PRIMAL, exact_p=3.0,
                    description="exact min sum s^3, A s = b, lb <= s <= ub (Crowninshield-Brand p = 3)"),
     PerFrameMethod(name="nlp_p", factory=_nlp_p, backend_table=NLP_BACKENDS, settings_sections=("criterion",),
+                   sections={"criterion": CriterionSettings}, kernel_table=_DUAL_PRIMAL,
+                   exact_p=lambda settings: float(settings.criterion.p),
                    description="exact min sum |s|^p, A s = b, lb <= s <= ub, p = criterion.p (default 3; sweeps)"),
     SOCriterion(),
 ]

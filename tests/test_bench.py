@@ -9,10 +9,11 @@ import pandas as pd
 import pytest
 
 from bench.cli import main, run_cases
-from bench.harness.cases import BENCH_ALL, Case, all_cases
+from bench.harness.cases import Case, all_cases
 from bench.harness.settings import default_settings
 from bench.harness.store import Store
 from bench.report import build
+from bench.studies.sweep import bench_all_table
 from solvers import registry
 
 
@@ -111,12 +112,13 @@ def test_cli_errors_name_valid_choices(capsys, tmp_path):
 
 
 def test_case_list_is_data_and_every_entry_is_valid():
-    for e in BENCH_ALL:
+    table = bench_all_table()
+    for e in table:
         method = registry.get_method(e.method)
         assert set(e.modes) <= set(method.modes) and set(e.quick_modes) <= set(e.modes)
-    quick = all_cases(["salute"], quick=True)
+    quick = all_cases(["salute"], quick=True, table=table)
     assert len(quick) == 13 and len({c.id for c in quick}) == 13
-    full = all_cases(["salute", "salute_loaded"], quick=False)
+    full = all_cases(["salute", "salute_loaded"], quick=False, table=table)
     assert len({c.id for c in full}) == len(full)
 
 

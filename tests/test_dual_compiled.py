@@ -180,9 +180,9 @@ def test_every_kernel_function_is_compiled_for_one_signature_only():
 
     import solvers.kernels.dual_newton_compiled as dual
     import solvers.kernels.primal_newton as primal
-    from solvers.kernels.precompile import _every_entry
+    from solvers.kernels.precompile import DUAL_NEWTON
 
-    _every_entry()
+    DUAL_NEWTON.compile()
     primal.primal_newton(*[x[:3] for x in _warm_frames()], p=3.0)
     for module in (dual, primal):
         for name in dir(module):

@@ -229,16 +229,16 @@ def test_a_changed_case_file_is_read_as_it_was_or_named_as_damaged(stored_run):
 def _setting_keys() -> list[str]:
     from dataclasses import fields, is_dataclass
 
-    from bench.harness.settings import FIXED, Settings
+    from bench.harness.settings import Settings, set_by_method
 
     keys = []
     base = Settings()
-    for f in fields(Settings):
-        value = getattr(base, f.name)
+    for name in base.names():  # the harness's own, then every registered method's section
+        value = getattr(base, name)
         if is_dataclass(value):
-            keys += [f"{f.name}.{g.name}" for g in fields(value) if g.name not in FIXED.get(f.name, ())]
+            keys += [f"{name}.{g.name}" for g in fields(value) if g.name not in set_by_method(value)]
         else:
-            keys.append(f.name)
+            keys.append(name)
     return keys
 
 

@@ -149,3 +149,40 @@ def test_no_import_circle(package):
     graph = {m: {d for d in deps if d.split(".")[0] == package} for m, deps in _graph().items()
              if m.split(".")[0] == package}
     assert _cycles(graph) == []
+
+
+def _names_compared(path: Path, names: set[str]) -> list[str]:
+    """Where ``path`` compares something with a method's or backend's name (``==``, ``!=``, ``in`` with a
+    literal, ``.startswith``)."""
+    def literals(node) -> list[str]:
+        if isinstance(node, ast.Constant) and isinstance(node.value, str):
+            return [node.value]
+        if isinstance(node, (ast.Tuple, ast.List, ast.Set)):
+            return [v for e in node.elts for v in literals(e)]
+        return []
+
+    hits = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        found = []
+        if isinstance(node, ast.Compare):
+            found = [v for side in (node.left, *node.comparators) for v in literals(side)]
+        elif isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "startswith":
+            found = [v for a in node.args for v in literals(a)]
+        hits += [f"{path.relative_to(ROOT)}:{node.lineno}: {v!r}" for v in found if v in names]
+    return hits
+
+
+def test_the_harness_and_front_ends_name_no_method_or_backend():
+    """Methods declare what they are (their settings section, exact criterion, kernels, distinct backends, ...);
+    the harness, the command line, the report and the plots compare no method's or backend's name: what is
+    particular to one method lives in the method, what a report or study shows lives in a study spec
+    (``bench/studies``)."""
+    from solvers.registry import methods
+
+    names = set()
+    for name, method in methods().items():
+        names |= {name, *method.backends}
+    files = [ROOT / "bench" / f"{m.split('.')[-1]}.py" for m in FRONT if m not in ("bench", "bench.__main__")]
+    files += sorted((ROOT / "bench" / "harness").glob("*.py"))
+    hits = [h for f in files for h in _names_compared(f, names)]
+    assert hits == [], "\n".join(hits)

@@ -1232,3 +1232,129 @@ def test_a_scheduler_that_is_not_there_is_one_line(tmp_path, capsys, address, wo
     out = tmp_path / "out"
     _refused(["sweep", "z_and_load", "--scheduler", address, "--out", str(out)], capsys, *words, out=out)
     _refused(["all", "--quick", "--scheduler", address, "--out", str(out)], capsys, *words, out=out)
+
+
+# --- a plugin that declares what it is: its own settings section, exact criterion and compiled kernel --------
+
+DECLARING_PLUGIN = '''
+from dataclasses import dataclass, field
+
+from problems.schema import within
+from solvers.kernels.nlp import NLPSolver
+from solvers.kernels.precompile import Kernel
+from solvers.method import PerFrameMethod
+
+
+@dataclass(frozen=True)
+class MineSettings:
+    """The plugin's own section: its criterion's exponent."""
+
+    p: float = field(default=2.5, metadata=within(1.0, 4.0, low_open=True))
+
+
+class Solver:
+    """Exact min sum |s|^p (the suite's dual Newton), its equations' residual computed by the plugin's kernel."""
+
+    def __init__(self, p):
+        self._nlp = NLPSolver(p=p, backend="dual_newton")
+
+    def setup(self, n, m):
+        self._nlp.setup(n, m)
+
+    def solve_frames(self, A, b, lb, ub):
+        from bench_declaring_pkg.kernel import residuals
+
+        sol = self._nlp.solve_frames(A, b, lb, ub)
+        res = residuals(A, sol.sigma_Ncm2, b)
+        sol.messages[:] = [f"residual {r:.1e}" for r in res]
+        return sol
+
+    def solve_frame(self, A, b, lb, ub):
+        return self._nlp.solve_frame(A, b, lb, ub)
+
+
+KERNEL = Kernel("bench_declaring_pkg.kernel", "the plugin's residual kernel", "bench_declaring_pkg.kernel:warm")
+
+METHODS = [PerFrameMethod(name="plugin_p", description="a plugin: exact min sum |s|^p, p = mine.p",
+                          factory=lambda backend, settings: Solver(settings.mine.p),
+                          backend_table={"default": "the dual Newton"}, settings_sections=("mine",),
+                          sections={"mine": MineSettings}, kernel_table={"default": (KERNEL,)},
+                          exact_p=lambda settings: settings.mine.p)]
+'''
+
+DECLARING_KERNEL = '''
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True)
+def residuals(A, x, b):
+    out = np.empty(A.shape[0])
+    for k in range(A.shape[0]):
+        worst = 0.0
+        for i in range(A.shape[1]):
+            r = -b[k, i]
+            for j in range(A.shape[2]):
+                r += A[k, i, j] * x[k, j]
+            worst = max(worst, abs(r))
+        out[k] = worst
+    return out
+
+
+def warm():
+    residuals(np.ones((1, 2, 3)), np.ones((1, 3)), np.ones((1, 2)))
+'''
+
+
+def test_a_plugin_declares_its_section_criterion_and_kernel_and_runs_everywhere_without_editing_the_suite(tmp_path):
+    """The plugin's section takes --set and sweeps (a bad entry refused in one line), its declared exact
+    criterion is the KKT metric's (its KKT point checked at p = mine.p), its kernel is compiled by the harness
+    before the first case (announced, in the manifest's compile_s), through run, a Dask sweep and --rescore."""
+    import json
+
+    site = tmp_path / "site"
+    (site / "bench_declaring_pkg").mkdir(parents=True)
+    (site / "bench_declaring_pkg" / "__init__.py").write_text("")
+    (site / "bench_declaring_pkg" / "methods.py").write_text(DECLARING_PLUGIN)
+    (site / "bench_declaring_pkg" / "kernel.py").write_text(DECLARING_KERNEL)
+    plug = ["--plugin", "bench_declaring_pkg.methods"]
+    out = tmp_path / "run"
+    ran = _bench(["run", "--problem", "salute", "--solver", "plugin_p", "--set", "mine.p=3.5", "--out", str(out),
+                  "--no-plots", *plug], site)
+    assert ran.returncode == 0, ran.stderr
+    assert "compiling the plugin's residual kernel" in ran.stderr, ran.stderr
+    assert "bench_declaring_pkg.kernel" in json.loads((out / "manifest.json").read_text())["compile_s"]
+    row = pd.read_csv(out / "summary.csv").iloc[0]
+    assert row["status"] == "ok" and row["kkt_p"] == 3.5 and row["kkt_p_max"] <= 1e-9, row.to_dict()
+    bad = _bench(["run", "--problem", "salute", "--solver", "plugin_p", "--set", "mine.q=1", "--out",
+                  str(tmp_path / "bad"), *plug], site)
+    assert bad.returncode == 2 and "unknown setting 'mine.q' (valid here: p)" in bad.stderr, bad.stderr
+    bad = _bench(["run", "--problem", "salute", "--solver", "plugin_p", "--set", "mine.p=9", "--out",
+                  str(tmp_path / "bad"), *plug], site)
+    assert bad.returncode == 2 and "mine.p" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+
+    (tmp_path / "s.toml").write_text('[[methods]]\nmethod = "plugin_p"\n[grid]\n"mine.p" = [2.0, 3.0]\n')
+    swept = _bench(["sweep", str(tmp_path / "s.toml"), "--jobs", "1", "--out", str(tmp_path / "sweep"), *plug], site)
+    assert swept.returncode == 0, swept.stderr
+    rows = pd.read_csv(tmp_path / "sweep" / "summary.csv").sort_values("kkt_p")
+    assert list(rows["status"]) == ["ok", "ok"] and list(rows["kkt_p"]) == [2.0, 3.0]
+    assert (rows["kkt_p_max"] <= 1e-9).all()
+    # at p = 2 the answer is the exact QP's, whatever name the method has
+    assert abs(rows["gap_p2_pct"].iloc[0]) < 1e-6
+
+    summary = out / "summary.csv"
+    rescored = _bench(["report", str(out), "--rescore", "--no-plots", *plug], site)
+    assert rescored.returncode == 0, rescored.stderr
+    row = pd.read_csv(summary).iloc[0]
+    assert row["kkt_p"] == 3.5 and row["kkt_p_max"] <= 1e-9
+
+
+def test_bench_all_runs_a_plugin_method_beside_its_own_spec(plugin):
+    """``bench all``'s case list is its spec (bench/studies/all.toml) and every plugin method it names nowhere."""
+    from bench.harness.cases import all_cases
+    from bench.studies.sweep import bench_all_table
+
+    before = all_cases(["salute"], quick=True, table=bench_all_table())
+    plugin("all_plugin_methods", PLUGIN.replace("{name}", "all_plugin_qp"))
+    after = all_cases(["salute"], quick=True, table=bench_all_table())
+    assert [c.id for c in after] == [c.id for c in before] + ["salute/all_plugin_qp[default]/open_loop"]

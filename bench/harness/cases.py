@@ -101,38 +101,12 @@ class Entry:
     problems: tuple[str, ...] | None = None
 
 
-OL, TR, TJ = ("open_loop",), ("open_loop", "tracking"), ("trajectory",)
-_QP = [("dual_newton", TR, TR), ("osqp_warm", TR, ()), ("cvxpy", OL, ()), ("daqp", TR, ()),
-       ("quadprog", TR, ()), ("proxqp", TR, ()), ("osqp", OL, ()), ("clarabel", OL, ()), ("highs", OL, ()),
-       ("piqp", OL, ()), ("scs", OL, ())]
-#: The case list of ``bench all``, per problem, in this order.
-BENCH_ALL: list[Entry] = [
-    Entry("pinv", "numba", TR, TR),
-    Entry("pinv", "numpy", OL),
-    *[Entry("qp_nonneg", b, m, q) for b, m, q in _QP],
-    *[Entry("qp_bounded", b, m, q + (OL if b in ("daqp", "osqp_warm") and not q else ())) for b, m, q in _QP],
-    Entry("nlp_p3", "dual_newton", TR, TR),
-    Entry("nlp_p3", "casadi", TR),
-    Entry("nlp_p3", "cvxpy", OL),
-    Entry("so_criterion", "dual_newton", OL),
-    Entry("opensim_so", "physiology_off", OL, OL),
-    Entry("opensim_so", "physiology_on", OL),
-    Entry("moco_inverse", "degroote_fregly", TJ),
-    Entry("opensim_cmc", "degroote_fregly", ("tracking",)),
-    Entry("dc_p2", "trapezoidal", TJ, TJ),
-    # Hermite-Simpson costs about four times the trapezoidal solve: on the salute only.
-    Entry("dc_p2", "hermite_simpson", TJ, problems=("salute",)),
-    Entry("dc_p3", "trapezoidal", TJ, TJ),
-    Entry("dc_p3", "hermite_simpson", TJ, problems=("salute",)),
-]
-
-
-def all_cases(problems: list[str], quick: bool, table: list[Entry] | None = None) -> list[Case]:
-    """Expand the case list (``quick``: the CI subset); entries whose backend is not
-    installed here are left out."""
+def all_cases(problems: list[str], quick: bool, table: list[Entry]) -> list[Case]:
+    """Expand a case list (``bench all``'s: ``bench.studies.sweep.bench_all_table``; ``quick``: the CI
+    subset); entries whose backend is not installed here are left out."""
     cases = []
     for prob in problems:
-        for e in table or BENCH_ALL:
+        for e in table:
             if e.problems is not None and prob not in e.problems:
                 continue
             if e.backend not in get_method(e.method).backends:

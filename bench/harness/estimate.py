@@ -235,9 +235,10 @@ def _problem_factor(problem: str, other: str, known: dict[str, float]) -> float 
     return float(np.median(ratios)) if ratios else None
 
 
-def compile_estimate(kernels: tuple[str, ...], case_ids: list[str], history: dict | None = None,
+def compile_estimate(kernels: tuple, case_ids: list[str], history: dict | None = None,
                      collocation: bool = True) -> float:
-    """The compiles this run will do, estimated (s): each numba kernel of ``kernels`` not yet cached here
+    """The compiles this run will do, estimated (s): each numba kernel of ``kernels`` (``solvers.kernels.
+    precompile.Kernel``) not yet cached here
     (its last compile time here, else the reference run's), and (``collocation``), where this machine holds
     no compiled collocation derivatives for the current code yet, the compile times recorded with the
     collocation cases (:func:`case_compiles`; the harness adds those to their cases instead)."""
@@ -250,7 +251,7 @@ def compile_estimate(kernels: tuple[str, ...], case_ids: list[str], history: dic
     except (OSError, ValueError):
         ref_compiles = {}
     total = 0.0
-    for name in set(uncompiled()) & set(kernels):
+    for name in uncompiled(kernels):
         took = history.get(f"compile:{name}", {}).get("compile_s", ref_compiles.get(name))
         total += _number(took) or 0.0
     return total + (sum(case_compiles(case_ids, history, ref).values()) if collocation else 0.0)

@@ -400,18 +400,19 @@ def certificate(ctx: Scoring) -> dict:
 
 
 def own_criterion_p(case) -> float:
-    """The exponent p of the criterion the row's method minimises exactly on the problem's own bounds
-    (qp_bounded 2, nlp_p3 3, nlp_p its criterion.p), NaN for the others."""
-    solver = getattr(case, "solver", None)
-    if solver == "qp_bounded":
-        return 2.0
-    if solver == "nlp_p3":
-        return 3.0
-    if solver == "nlp_p":
-        from solvers.static_methods import CriterionSettings
+    """The exponent p of the criterion the row's method minimises exactly on the problem's own bounds, as the
+    method declares it (``Method.exact_criterion_p``: qp_bounded 2, nlp_p3 3, nlp_p its criterion.p), NaN
+    for the others and for a method not registered in this process."""
+    from bench.harness.settings import default_settings
+    from solvers.registry import UnknownSolverError, get_method
 
-        return float(dict(case.params).get("criterion.p", CriterionSettings().p))
-    return float("nan")
+    try:
+        method = get_method(getattr(case, "solver", ""))
+    except UnknownSolverError:
+        return float("nan")
+    declared = getattr(method, "exact_criterion_p", None)
+    p = declared(case.backend, case.settings(default_settings())) if declared is not None else None
+    return float("nan") if p is None else float(p)
 
 
 def _kkt_at(ctx: Scoring, p: float, fixed) -> np.ndarray:
@@ -428,8 +429,8 @@ def _kkt_at(ctx: Scoring, p: float, fixed) -> np.ndarray:
     "kkt_p2_max": "largest stationarity residual of the bounded p = 2 problem at the row's stresses, over "
                   "certified frames (0 at its optimum)",
     "kkt_p3_max": "as kkt_p2_max for p = 3",
-    "kkt_p": "the exponent of the criterion the row's method minimises (qp_bounded 2, nlp_p3 3, nlp_p its "
-             "criterion.p; empty for the others)",
+    "kkt_p": "the exponent of the criterion the row's method minimises exactly, as the method declares it "
+             "(qp_bounded 2, nlp_p3 3, nlp_p its criterion.p; empty for the others)",
     "kkt_p_max": "as kkt_p2_max for the row's own criterion kkt_p: at most 1e-9 where the answer is its exact "
                  "optimum (stationarity and the bound multipliers' signs, relative to max(1, |grad f|) over the "
                  "variables the equations do not fix)",
@@ -622,8 +623,15 @@ def emg_agreement(ctx: Scoring) -> dict:
                                          allow_nan=True)}
 
 
-#: Methods whose stresses leave out what the muscles exert whatever their activation (``extras['passive_Ncm2']``).
-PASSIVE_METHODS = ("moco_inverse", "opensim_cmc")
+def _excludes_passive(solver: str) -> bool:
+    """Whether the method's stresses leave out what the muscles exert whatever their activation (it declares
+    ``stress_excludes_passive``; its runs carry that force in ``extras['passive_Ncm2']``)."""
+    from solvers.registry import UnknownSolverError, get_method
+
+    try:
+        return bool(getattr(get_method(solver), "stress_excludes_passive", False))
+    except UnknownSolverError:
+        return False
 
 
 def row_forces(ctx: Scoring, names: tuple[str, ...], force_per_unit_control: np.ndarray,
@@ -676,7 +684,7 @@ def joint_loads(ctx: Scoring) -> dict:
     loads, run = ctx.loads, ctx.run
     if loads is None or ctx.n_solved == 0:
         return {}
-    if getattr(ctx.case, "solver", None) in PASSIVE_METHODS and "passive_Ncm2" not in run.answer.extras:
+    if _excludes_passive(getattr(ctx.case, "solver", "")) and "passive_Ncm2" not in run.answer.extras:
         return {"joint_loads_note": f"a {ctx.case.solver} run stored before its muscles' passive force was kept "
                                     "(extras['passive_Ncm2']): its joint loads would leave that force out; rerun it"}
     try:

@@ -383,14 +383,23 @@ def _two_lanes(pending, settings, out: Path, write_stresses: bool, dofs, muscles
         raise failure[0]
 
 
-def _kernels_needed(cases) -> tuple[str, ...]:
-    needed = ["solvers.kernels.dual_newton_compiled"]  # scoring's exact optimum, for every case
-    if any(c.solver == "pinv" and c.backend == "numba" for c in cases):
-        needed.append("solvers.kernels.pinv_compiled")
-    return tuple(needed)
+def _kernels_needed(cases) -> tuple:
+    """The compiled kernels (``solvers.kernels.precompile.Kernel``) the cases' methods declare for their
+    backends, and what scoring needs for every case."""
+    from solvers.kernels.precompile import SCORING
+    from solvers.registry import get_method
+
+    needed = {k.module: k for k in SCORING}
+    for solver, backend in sorted({(c.solver, c.backend) for c in cases}):
+        try:
+            method = get_method(solver)
+        except UsageError:
+            continue  # an unknown method: its row says so
+        needed.update((k.module, k) for k in getattr(method, "kernels", lambda _backend: ())(backend))
+    return tuple(needed.values())
 
 
-def _compile_first(needed: tuple[str, ...], progress: bool, log=None) -> dict[str, float]:
+def _compile_first(needed: tuple, progress: bool, log=None) -> dict[str, float]:
     """On a new machine, compile the numba kernels here, announced and timed, before any case of our
     lane starts; the case processes then load them from the cache.  Returns each compile's time (s).
     ``log``: where the announcements go (above a running progress bar); standard error by default."""

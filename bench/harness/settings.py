@@ -1,9 +1,10 @@
 """The harness's settings: one typed :class:`Settings`, one dataclass per section, each default
-stated once, in the section's own class (``solvers.trajectory.tracking.TrackingSettings``,
-``solvers.kernels.pinv.PinvSettings``, ``solvers.trajectory.collocation.CollocationSettings``,
-``solvers.opensim.common.OpenSimSettings``, ``solvers.static_methods.CriterionSettings``,
-``solvers.joint_load.JointLoadSettings``,
-``problems.arm.variants.ProblemSettings``).
+stated once, in the section's own class.  The harness's own sections are ``tracking``
+(``solvers.trajectory.tracking.TrackingSettings``) and ``problem``
+(``problems.arm.variants.ProblemSettings``), beside a few top-level values; every other section is
+a method's: each registered method declares its own (``Method.sections``: ``pinv``, ``criterion``,
+``collocation``, ``opensim``, ``joint_load``, and a plugin's), and :class:`Settings` holds one of each,
+so that a plugin's section works with ``--set``, in sweeps and in case ids like the suite's.
 
 A case may override any entry by a dotted key (``pinv.Z``, ``collocation.intervals``,
 ``reserve_weight``); :meth:`Settings.with_overrides` checks the key and the section checks the
@@ -15,21 +16,30 @@ import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
 from functools import lru_cache
-from typing import get_type_hints
+from typing import Any, get_type_hints
 
 from problems.arm.model_data import load_model_data
 from problems.arm.variants import ProblemSettings
 from problems.errors import UsageError
 from problems.schema import range_of, within
-from solvers.joint_load import JointLoadSettings
-from solvers.kernels.pinv import PinvSettings
-from solvers.opensim.common import OpenSimSettings
-from solvers.static_methods import CriterionSettings
-from solvers.trajectory.collocation import CollocationSettings
 from solvers.trajectory.tracking import TrackingSettings
 
-#: Section entries the method and backend set (not settings a case can override).
-FIXED = {"collocation": ("p", "scheme")}
+
+def method_sections() -> dict[str, type]:
+    """Every registered method's settings sections (name -> dataclass; ``solvers.registry``)."""
+    from solvers.registry import settings_sections
+
+    return settings_sections()
+
+
+def _default_sections() -> dict:
+    return {name: cls() for name, cls in method_sections().items()}
+
+
+def set_by_method(section) -> tuple[str, ...]:
+    """A section's entries that its method and backend set (``SET_BY_METHOD``; the collocation's p and
+    scheme): not settings a case can override."""
+    return tuple(getattr(type(section), "SET_BY_METHOD", ()))
 
 
 @lru_cache(maxsize=1)
@@ -103,13 +113,8 @@ def check_problem_files(value) -> None:
 @dataclass(frozen=True)
 class Settings:
     tracking: TrackingSettings = field(default_factory=TrackingSettings)
-    pinv: PinvSettings = field(default_factory=PinvSettings)
-    criterion: CriterionSettings = field(default_factory=CriterionSettings)  # nlp_p's exponent
     #: the problem itself (problems.arm.variants): load, speed, noise, strength; part of every case id
     problem: ProblemSettings = field(default_factory=ProblemSettings)
-    collocation: CollocationSettings = field(default_factory=CollocationSettings)
-    opensim: OpenSimSettings = field(default_factory=OpenSimSettings)
-    joint_load: JointLoadSettings = field(default_factory=JointLoadSettings)  # qp_joint_load's term
     #: a muscle is active when its stress is this far above its lower bound (N/cm²)
     active_threshold_Ncm2: float = field(default_factory=_default_threshold, metadata=within(0.0, 1e4))
     #: acceleration reserves for the QP solvers (cost w r^2; relaxes the problem); None: none
@@ -119,6 +124,9 @@ class Settings:
     #: problems from OpenSim (or our) files, by name (problems.opensim.problem.OsimSource as dicts):
     #: set by --osim/--motion and problem files; a case's fingerprint covers the files' content
     problem_files: Mapping[str, dict] = field(default_factory=dict)
+    #: the methods' own sections by name (each registered method's ``sections``), read as attributes
+    #: (``settings.pinv``); one missing here (a plugin registered after these were made) is its default
+    method_sections: Mapping[str, Any] = field(default_factory=_default_sections)
 
     def __post_init__(self) -> None:
         for name, positive in (("active_threshold_Ncm2", False), ("case_time_limit_s", True)):
@@ -131,6 +139,27 @@ class Settings:
                               or not w > 0):
             raise SettingError(f"reserve_weight must be a finite number > 0 (or none), got {w!r}")
 
+    def __getattr__(self, name: str):
+        """A method's section (``settings.pinv``); only called where no field has the name."""
+        own = self.__dict__.get("method_sections")
+        if own is None or name.startswith("__"):
+            raise AttributeError(name)
+        if name in own:
+            return own[name]
+        cls = method_sections().get(name)
+        if cls is None:
+            raise AttributeError(f"no settings section '{name}' (sections: {', '.join(self.names())})")
+        return cls()
+
+    @staticmethod
+    def _own_fields() -> list[str]:
+        return [f.name for f in fields(Settings) if f.name != "method_sections"]
+
+    def names(self) -> list[str]:
+        """Every top-level name: the harness's own fields, then each method's section."""
+        return self._own_fields() + [n for n in {**method_sections(), **self.method_sections} if n not in
+                                     self._own_fields()]
+
     def section(self, name: str, without: tuple[str, ...] = ()):
         """A section as a plain dict (or a top-level value as it is), for case fingerprints."""
         value = getattr(self, name)
@@ -140,7 +169,7 @@ class Settings:
 
     def to_dict(self) -> dict:
         """Every setting as plain data (the manifest's ``settings``)."""
-        return {f.name: self.section(f.name) for f in fields(self)}
+        return {name: self.section(name) for name in self.names()}
 
     def with_overrides(self, params: Mapping) -> "Settings":
         """These settings with dotted-key overrides applied; an unknown key is an error naming the
@@ -148,7 +177,7 @@ class Settings:
         out = self
         for key, value in params.items():
             head, _, rest = key.partition(".")
-            names = [f.name for f in fields(self)]
+            names = self.names()
             if head not in names:
                 raise SettingError(f"unknown setting '{key}' (valid: {', '.join(names)})")
             current = getattr(out, head)
@@ -163,32 +192,39 @@ class Settings:
                 out = replace(out, **{head: value})
                 continue
             if not is_dataclass(current):
-                sections = [f.name for f in fields(self) if is_dataclass(getattr(self, f.name))]
+                sections = [n for n in names if is_dataclass(getattr(self, n))]
                 raise SettingError(f"unknown setting '{key}' ('{head}' is not a section; sections: "
                                    f"{', '.join(sections)})")
-            entries = [f.name for f in fields(current) if f.name not in FIXED.get(head, ())]
+            entries = [f.name for f in fields(current) if f.name not in set_by_method(current)]
             if rest not in entries:
                 raise SettingError(f"unknown setting '{key}' (valid here: {', '.join(entries)})")
             value = check_type(key, value, get_type_hints(type(current))[rest])
             check_range(key, value, _field(type(current), rest))
             try:
-                out = replace(out, **{head: replace(current, **{rest: value})})
+                changed = replace(current, **{rest: value})
             except (TypeError, ValueError) as exc:
                 if isinstance(exc, UsageError):
                     raise
                 raise SettingError(f"setting '{key}' = {value!r}: {exc}") from None
+            if head in self._own_fields():
+                out = replace(out, **{head: changed})
+            else:
+                out = replace(out, method_sections={**out.method_sections, head: changed})
         return out
 
     @classmethod
     def from_dict(cls, data: Mapping) -> "Settings":
         """Settings from :meth:`to_dict`'s form (a run's manifest)."""
         flat = {}
+        base = cls()
         for key, value in data.items():
             if isinstance(value, dict) and key != "problem_files":
-                flat.update({f"{key}.{k}": v for k, v in value.items() if k not in FIXED.get(key, ())})
+                section = getattr(base, key, None) if key in base.names() else None
+                fixed = set_by_method(section) if section is not None else ()
+                flat.update({f"{key}.{k}": v for k, v in value.items() if k not in fixed})
             else:
                 flat[key] = value
-        return cls().with_overrides(flat)
+        return base.with_overrides(flat)
 
 
 def default_settings() -> Settings:

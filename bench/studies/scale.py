@@ -356,3 +356,31 @@ def _write_summary(out: Path, df: pd.DataFrame, sl: pd.DataFrame, wall_s: float,
         lines.append("")
     lines += ["![time vs m](time_vs_m.png)", "![time vs n](time_vs_n.png)", "![time vs F](time_vs_F.png)", ""]
     (out / "summary.md").write_text("\n".join(lines))
+
+
+def verdict(df: pd.DataFrame) -> list[tuple[bool, str]]:
+    """The study's goals judged on its table, one (met, line) each: the exact p = 2 kernel against DAQP at
+    the gait goal's size, each actuator-heavy goal (ACTUATOR_GOALS), and every batched kernel linear in the
+    frames (a slope outside LINEAR_IN_FRAMES is a goal missed)."""
+    out = []
+    gr = gait_ratios(df)
+    goal = gr[(gr["n"] == GAIT_GOAL_SIZE[0]) & (gr["m"] == GAIT_GOAL_SIZE[1])
+              & (gr["method"] == "qp_bounded") & (gr["backend"] == "dual_newton")] if len(gr) else gr
+    for r in goal.itertuples():
+        met = r.ratio_to_daqp <= GAIT_GOAL_RATIO and r.certified_share == 1.0
+        out.append((met, f"scale: gait-shaped {r.n} x {r.m}: qp_bounded[dual_newton] {1e6 * r.time_per_frame_s:.3g} "
+                         f"us a frame, {r.ratio_to_daqp:.3g}x DAQP, {100 * r.certified_share:.0f} % certified (goal <= "
+                         f"{GAIT_GOAL_RATIO:g}x and 100 %: {'ok' if met else 'MISSED'})"))
+    ar = gait_ratios(df, "actuators")
+    for method, limit in ACTUATOR_GOALS.items():
+        for r in (ar[(ar["n"] == ACTUATOR_GOAL_SIZE[0]) & (ar["m"] == ACTUATOR_GOAL_SIZE[1]) & (ar["method"] == method)
+                     & (ar["backend"] == "dual_newton")].itertuples() if len(ar) else ()):
+            met = r.ratio_to_daqp <= limit and r.certified_share == 1.0
+            out.append((met, f"scale: actuator-heavy {r.n} x {r.m}: {method}[dual_newton] "
+                             f"{1e6 * r.time_per_frame_s:.3g} us a frame, {r.ratio_to_daqp:.3g}x DAQP's p = 2, "
+                             f"{100 * r.certified_share:.0f} % certified (goal <= {limit:g}x and 100 %: "
+                             f"{'ok' if met else 'MISSED'}; where the time goes: bench perf --phases)"))
+    for r in not_linear_in_frames(slopes(df)).itertuples():
+        out.append((False, f"scale: {r.method}[{r.backend}] grows with frames at slope {r.slope:.2f}, outside "
+                           f"{LINEAR_IN_FRAMES} (a busy machine, or a kernel that stopped being linear)"))
+    return out

@@ -17,6 +17,7 @@ The spec (TOML)::
     backends = ["numba"]                 # default: the method's first backend
     modes = ["open_loop", "tracking"]    # optional: overrides [sweep].modes for this method
     problems = ["salute"]                # optional: this method on these of the sweep's problems only
+    quick_modes = ["open_loop"]          # optional: read by ``bench all --quick`` only (its spec, all.toml)
 
     [grid]                               # every combination of these (dotted setting keys)
     "pinv.Z" = [10.0, 1000.0, 1e6]
@@ -52,7 +53,9 @@ if TYPE_CHECKING:  # for the hints: the modules import the settings where they u
 STUDIES = Path(__file__).resolve().parent
 _TOP = {"sweep", "methods", "grid", "points"}
 _SWEEP_KEYS = {"name", "description", "problems", "problem_files", "problem_files_if_present", "modes", "plots"}
-_METHOD_KEYS = {"method", "backends", "modes", "problems"}
+_METHOD_KEYS = {"method", "backends", "modes", "problems", "quick_modes"}
+#: ``bench all``'s case list (a spec in this format: each entry's ``quick_modes`` are what ``--quick`` runs).
+BENCH_ALL = STUDIES / "all.toml"
 
 
 def spec_path(name_or_path: str) -> Path:
@@ -94,7 +97,7 @@ def load_spec(path: Path) -> dict:
         if "method" not in entry or set(entry) - _METHOD_KEYS:
             raise UsageError(f"{path}: [[methods]] entry {k + 1} needs 'method' and takes only "
                              f"{', '.join(sorted(_METHOD_KEYS))}")
-        for key in ("backends", "modes", "problems"):
+        for key in ("backends", "modes", "problems", "quick_modes"):
             if key in entry and not (isinstance(entry[key], list) and all(isinstance(v, str) for v in entry[key])):
                 raise UsageError(f"{path}: [[methods]] entry {k + 1}: '{key}' must be a list of strings")
     grid = spec.get("grid", {})
@@ -118,6 +121,36 @@ def load_spec(path: Path) -> dict:
             raise UsageError(f"{path}: plot [{metric!r}, {param!r}]: '{param}' is not a parameter of this sweep "
                              f"(its parameters: {', '.join(sorted(swept)) or 'none'})")
     return spec
+
+
+def bench_all_table(path: Path = BENCH_ALL) -> list:
+    """``bench all``'s case list: the entries of its spec (``bench/studies/all.toml``), then each method a
+    plugin registered (``--plugin``, an entry point) that the spec names nowhere: its first backend in every
+    mode it has, its first mode in the CI subset (``--quick``)."""
+    from bench.harness.cases import Entry
+    from solvers.registry import methods, plugin_names
+
+    spec = load_spec(path)
+    table = []
+    for e in spec["methods"]:
+        method = methods().get(e["method"])
+        if method is None:
+            raise UsageError(f"{path}: unknown method '{e['method']}' (valid: {', '.join(methods())})")
+        modes = tuple(e.get("modes", spec.get("sweep", {}).get("modes", ["open_loop"])))
+        quick = tuple(e.get("quick_modes", ()))
+        if not set(quick) <= set(modes):
+            raise UsageError(f"{path}: method '{e['method']}': quick_modes {list(quick)} are not all among its "
+                             f"modes {list(modes)}")
+        problems = tuple(e["problems"]) if "problems" in e else None
+        for backend in e.get("backends") or list(method.backends)[:1]:
+            table.append(Entry(e["method"], backend, modes, quick, problems))
+    named = {e["method"] for e in spec["methods"]}
+    for name in plugin_names():
+        method = methods()[name]
+        backend = next(iter(method.backends), None)
+        if name not in named and backend is not None and method.modes:
+            table.append(Entry(name, backend, tuple(method.modes), tuple(method.modes[:1])))
+    return table
 
 
 def _check_settings(path: Path, grid: dict, points: list) -> None:

@@ -40,6 +40,7 @@ class OpenSimCMC(OpenSimMethod):
                                    "10 ms window"}
     modes = ("tracking",)
     settings_sections = ("opensim", "tracking")
+    stress_excludes_passive = True
 
     def time_limit_s(self, settings) -> float | None:
         return float(settings.opensim.cmc_time_limit_s)  # CMC's own (it is slow by nature)

@@ -66,6 +66,7 @@ class OpenSimMethod(BaseMethod):
     """Base of the OpenSim methods: skipped (with the reason) where OpenSim is not installed."""
 
     settings_sections = ("opensim",)
+    sections = {"opensim": OpenSimSettings}
     #: its work is an external program's (OpenSim's tool, single-threaded, in a process of its own): the harness
     #: runs such cases in a lane beside ours (bench.harness.run.lanes)
     runs_beside = True

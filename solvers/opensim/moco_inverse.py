@@ -99,6 +99,7 @@ class MocoInverse(OpenSimMethod):
     #: Moco's CasADi solver takes every CPU: it runs in our lane, and alone (the other lane paused meanwhile)
     runs_beside = False
     takes_every_cpu = True
+    stress_excludes_passive = True
 
     def time_limit_s(self, settings) -> float | None:
         return float(settings.opensim.moco_time_limit_s)  # Moco's own (minutes on a gait model)

@@ -28,6 +28,7 @@ class OpenSimSO(OpenSimMethod):
                 "physiology_on": "Thelen2003 muscles, F = a F_max f_L f_V cos(alpha)"}
     modes = ("open_loop",)
     file_modes = ("open_loop",)  # runs on problems from OpenSim files too
+    distinct_backends = ("physiology_on",)  # muscle physiology: another problem than physiology_off's
 
     @staticmethod
     def headline_criterion(backend: str) -> str:

@@ -33,6 +33,7 @@ import hashlib
 import pickle
 import time
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import casadi as ca
 import numpy as np
@@ -112,6 +113,8 @@ INTERVALS_WHY = (f"~{MB_PER_INTERVAL:g} MB of memory an interval; {MAX_INTERVALS
 
 @dataclass(frozen=True)
 class CollocationSettings:
+    #: entries the method and its backend set (dc_p2 / dc_p3, the scheme): not settings a case overrides
+    SET_BY_METHOD: ClassVar[tuple[str, ...]] = ("p", "scheme")
     # the criterion's exponent, >= 1 (an input of the compiled point functions, so that every p
     # shares one compiled library: one C compile per model and dynamics, not one per criterion)
     p: float = field(default=2.0, metadata=within(2.0, 1e3, why="sum |sigma|^p twice differentiable from p = 2"))

@@ -14,6 +14,7 @@ import numpy as np
 
 from solvers.base import Status
 from solvers.method import IPOPT_COLUMNS, Answer, BaseMethod, Run
+from solvers.trajectory.collocation import CollocationSettings
 
 
 class CollocationMethod(BaseMethod):
@@ -21,6 +22,8 @@ class CollocationMethod(BaseMethod):
     #: on a problem from OpenSim files: the motion prescribed, the nodes its frames
     file_modes = ("trajectory",)
     settings_sections = ("collocation",)
+    sections = {"collocation": CollocationSettings}
+    distinct_backends = ("hermite_simpson",)  # another transcription: plotted beside the trapezoidal rows
     #: IPOPT with sequential MUMPS and one BLAS thread (problems/__init__.py): one single-threaded program a
     #: case, whose solve time is its own; the harness runs it beside the per-frame methods' cases
     runs_beside = True
