@@ -65,7 +65,8 @@ def test_static_optimization_agrees_with_our_exact_qp(tmp_path, name, frames):
                              model.data.hand_point.location_m)
         extra = ["--external-loads", str(tmp_path / "hand_load.xml")]
     opensim_tool.run("so", *extra, "--model", str(tmp_path / "arm30.osim"), "--motion", str(tmp_path / "m.mot"),
-                     "--out", str(tmp_path), "--tolerance", "1e-8", "--t0", str(t0), "--t1", str(t1))
+                     "--out", str(tmp_path), "--physiology", "0", "--tolerance", "1e-8", "--t0", str(t0),
+                     "--t1", str(t1))
     _, labels, t, force = read_storage(tmp_path / "model_StaticOptimization_force.sto")  # --name: model
     assert np.allclose(t, motion.t_s[frames])
     sigma_so = force[:, [labels.index(m) for m in model.data.muscle_names]] / model.data.pcsa_cm2
@@ -97,7 +98,8 @@ def test_cmc_runs_on_a_short_motion_and_tracks(tmp_path, salute):
     _write_short(tmp_path, salute, 31, "rigid_muscles", reserves=1.0)
     opensim_tool.run("cmc", "--model", str(tmp_path / "arm30.osim"), "--motion", str(tmp_path / "m.mot"),
                      "--out", str(tmp_path), "--coordinates", ",".join(salute.model.data.coordinates),
-                     "--t0", "0", "--t1", "0.12")
+                     "--kp", "400", "--kv", "40", "--window", "0.01", "--integrator-tolerance", "1e-5",
+                     "--optimizer-tolerance", "1e-5", "--t0", "0", "--t1", "0.12")
     run = json.loads((tmp_path / "cmc_run.json").read_text())
     assert run["success"]
     _, labels, t, states = read_storage(tmp_path / "model_states.sto")  # the tool named by --name (model)
@@ -106,17 +108,6 @@ def test_cmc_runs_on_a_short_motion_and_tracks(tmp_path, salute):
     from problems.arm.motions import salute_kinematics
 
     assert np.degrees(np.abs(q - salute_kinematics(t)[0])).max() < 1.0
-
-
-def test_moco_inverse_runs_on_a_short_motion(tmp_path, salute):
-    import json
-
-    _write_short(tmp_path, salute, 41, "muscles")
-    opensim_tool.run("moco", "--model", str(tmp_path / "arm30.osim"), "--motion", str(tmp_path / "m.mot"),
-                     "--out", str(tmp_path), "--mesh", "0.05", "--t0", "0", "--t1", "0.2")
-    run = json.loads((tmp_path / "moco_run.json").read_text())
-    assert run["status"] and run["success"], run
-    assert (tmp_path / "moco_inverse_solution.sto").exists()
 
 
 def test_moco_inverse_on_the_arm_is_certified_with_its_reserves_declared(tmp_path):

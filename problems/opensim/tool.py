@@ -243,32 +243,6 @@ def _solve_inverse(name: str, processor, table, out_dir: Path, t0: float, t1: fl
     return inverse, solution, wall, success, path
 
 
-def moco_inverse(model_path: Path, motion_path: Path, out_dir: Path, mesh_interval_s: float,
-                 t0: float, t1: float, tolerance: float, external_loads: Path | None = None,
-                 name: str = "model") -> dict:
-    """OpenSim MocoInverse on our model (muscles replaced by DeGrooteFregly2016, rigid tendons,
-    no passive fibre force, reserves of 1 N m on each coordinate); writes the solution .sto."""
-
-    import opensim as osim
-
-    osim.Logger.setLevelString("error")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    processor = osim.ModelProcessor(str(model_path))
-    if external_loads is not None:
-        processor.append(osim.ModOpAddExternalLoads(str(external_loads.resolve())))
-    processor.append(osim.ModOpReplaceMusclesWithDeGrooteFregly2016())
-    processor.append(osim.ModOpIgnoreTendonCompliance())
-    processor.append(osim.ModOpIgnorePassiveFiberForcesDGF())
-    processor.append(osim.ModOpAddReserves(1.0))
-    inverse, solution, wall, success, path = _solve_inverse(f"{file_stem(name)}_moco_inverse", processor,
-                                                            osim.TableProcessor(str(motion_path)), out_dir, t0,
-                                                            t1, mesh_interval_s, tolerance)
-    sol = solution.getMocoSolution()
-    return {"wall_s": wall, "success": success, "status": sol.getStatus(),
-            "iterations": int(sol.getNumIterations()), "objective": float(sol.getObjective()),
-            "solution_file": str(path)}
-
-
 def weld_locked(model) -> list[str]:
     """Each joint whose coordinates are all locked replaced by a WeldJoint holding its child where the lock
     holds it (in the default state: the locked values), as Moco's own message suggests (Moco does not support
@@ -436,7 +410,7 @@ CMC_SETUP = """<?xml version="1.0" encoding="UTF-8" ?>
 <maximum_number_of_integrator_steps>30000</maximum_number_of_integrator_steps>
 <maximum_integrator_step_size>1</maximum_integrator_step_size>
 <minimum_integrator_step_size>1e-8</minimum_integrator_step_size>
-<integrator_error_tolerance>1e-5</integrator_error_tolerance>
+<integrator_error_tolerance>{integrator_tolerance!r}</integrator_error_tolerance>
 <AnalysisSet name="Analyses"><objects /><groups /></AnalysisSet>
 <ControllerSet name="Controllers"><objects /><groups /></ControllerSet>
 <external_loads_file>{external}</external_loads_file><desired_kinematics_file>{motion}</desired_kinematics_file>
@@ -444,7 +418,7 @@ CMC_SETUP = """<?xml version="1.0" encoding="UTF-8" ?>
 <lowpass_cutoff_frequency>-1</lowpass_cutoff_frequency><cmc_time_window>{window}</cmc_time_window>
 <use_curvature_filter>false</use_curvature_filter><use_fast_optimization_target>true</use_fast_optimization_target>
 <optimizer_algorithm>ipopt</optimizer_algorithm><numerical_derivative_step_size>0.0001</numerical_derivative_step_size>
-<optimization_convergence_tolerance>1e-05</optimization_convergence_tolerance>
+<optimization_convergence_tolerance>{optimizer_tolerance!r}</optimization_convergence_tolerance>
 <optimizer_max_iterations>2000</optimizer_max_iterations><use_verbose_printing>false</use_verbose_printing>
 </CMCTool></OpenSimDocument>
 """
@@ -456,7 +430,8 @@ CMC_TASK = ("<CMC_Joint name=\"{c}\"><on>true</on><wrt_body>-1</wrt_body><expres
 
 def computed_muscle_control(model_path: Path, motion_path: Path, out_dir: Path, coordinates: list[str],
                             kp: float, kv: float, window_s: float, t0: float, t1: float,
-                            external_loads: Path | None = None, name: str = "model") -> dict:
+                            external_loads: Path | None = None, name: str = "model", *,
+                            integrator_tolerance: float, optimizer_tolerance: float) -> dict:
     """OpenSim CMC on our exported model (its muscles as ``settings.opensim.cmc_muscles``
     chose them: rigid-tendon DeGrooteFregly2016 by default) tracking the motion: joint tasks with
     gains ``kp``, ``kv`` (the same law as our tracking loop), fast target, IPOPT."""
@@ -476,7 +451,9 @@ def computed_muscle_control(model_path: Path, motion_path: Path, out_dir: Path, 
     setup.write_text(CMC_SETUP.format(name=name, model=model_path.resolve(), out=out_dir.resolve(), t0=t0, t1=t1,
                                       force_set=_force_set(None),
                                       motion=motion_path.resolve(), tasks=tasks.resolve(), window=window_s,
-                                      external=_external(external_loads)))
+                                      external=_external(external_loads),
+                                      integrator_tolerance=float(integrator_tolerance),
+                                      optimizer_tolerance=float(optimizer_tolerance)))
     tool = osim.CMCTool(str(setup))
     start = time.perf_counter()
     ok = bool(tool.run())
@@ -596,28 +573,29 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--muscles", required=True, help="comma-separated names")
     r.add_argument("--out", required=True)
     so = _tool_parser(sub, "so")
-    so.add_argument("--physiology", type=int, default=0)
-    so.add_argument("--tolerance", type=float, default=1e-4)
+    # every value that is one of the harness's settings is required here: its one default is the setting's
+    # (solvers.opensim.common.OpenSimSettings), never a second one in the child
+    so.add_argument("--physiology", type=int, required=True)
+    so.add_argument("--tolerance", type=float, required=True)
     so.add_argument("--lowpass-hz", type=float, default=None)
     so.add_argument("--actuators", type=Path, default=None, help="a ForceSet .xml added to the model's forces")
     so.add_argument("--step", type=int, default=1, help="SO's step_interval: every k-th sample")
-    mo = _tool_parser(sub, "moco")
-    mo.add_argument("--mesh", type=float, default=0.02)
-    mo.add_argument("--tolerance", type=float, default=1e-3)
     mf = _tool_parser(sub, "moco_files")
     mf.add_argument("--mesh", type=float, required=True)
     mf.add_argument("--tolerance", type=float, required=True)
     mf.add_argument("--constraint-tolerance", type=float, required=True)
     mf.add_argument("--actuators", type=Path, default=None)
     mf.add_argument("--lowpass-hz", type=float, default=None)
-    mf.add_argument("--reserves-nm", type=float, default=0.0)
+    mf.add_argument("--reserves-nm", type=float, required=True)
     mf.add_argument("--passive", type=int, default=0)
-    mf.add_argument("--tendon", choices=("rigid", "compliant"), default="rigid")
+    mf.add_argument("--tendon", choices=("rigid", "compliant"), required=True)
     cm = _tool_parser(sub, "cmc")
     cm.add_argument("--coordinates", required=True)
-    cm.add_argument("--kp", type=float, default=400.0)
-    cm.add_argument("--kv", type=float, default=40.0)
-    cm.add_argument("--window", type=float, default=0.01)
+    cm.add_argument("--kp", type=float, required=True)
+    cm.add_argument("--kv", type=float, required=True)
+    cm.add_argument("--window", type=float, required=True)
+    cm.add_argument("--integrator-tolerance", type=float, required=True)
+    cm.add_argument("--optimizer-tolerance", type=float, required=True)
     fr = sub.add_parser("frames", help="frame terms of a model along a motion (problems.opensim.builder)")
     fr.add_argument("--model", required=True)
     fr.add_argument("--motion")
@@ -670,7 +648,7 @@ def main(argv: list[str] | None = None) -> int:
     k.add_argument("--times", required=True, help=".npy of times (s)")
     k.add_argument("--out", required=True, help="output .npz")
     args = parser.parse_args(argv)
-    _log_to(Path(args.out) if args.cmd in ("so", "moco", "moco_files", "cmc", "id") else None)
+    _log_to(Path(args.out) if args.cmd in ("so", "moco_files", "cmc", "id") else None)
     if args.cmd == "id":
         res = inverse_dynamics(Path(args.model), Path(args.motion), Path(args.out), args.t0, args.t1,
                                args.lowpass_hz, args.external_loads)
@@ -742,7 +720,9 @@ def main(argv: list[str] | None = None) -> int:
     elif args.cmd == "cmc":
         res = computed_muscle_control(Path(args.model), Path(args.motion), Path(args.out),
                                       args.coordinates.split(","), args.kp, args.kv, args.window,
-                                      args.t0, args.t1, args.external_loads, name=args.name)
+                                      args.t0, args.t1, args.external_loads, name=args.name,
+                                      integrator_tolerance=args.integrator_tolerance,
+                                      optimizer_tolerance=args.optimizer_tolerance)
         (Path(args.out) / "cmc_run.json").write_text(json.dumps(res))
     elif args.cmd == "moco_files":
         from problems.opensim.builder import InputError
@@ -756,10 +736,6 @@ def main(argv: list[str] | None = None) -> int:
         except (InputError, NotAllMuscles) as exc:
             print(exc, file=sys.stderr)
             return INPUT_ERROR
-        (Path(args.out) / "moco_run.json").write_text(json.dumps(res))
-    elif args.cmd == "moco":
-        res = moco_inverse(Path(args.model), Path(args.motion), Path(args.out), args.mesh, args.t0,
-                           args.t1, args.tolerance, args.external_loads, name=args.name)
         (Path(args.out) / "moco_run.json").write_text(json.dumps(res))
     elif args.cmd == "so":
         res = static_optimization(Path(args.model), Path(args.motion), Path(args.out),

@@ -53,7 +53,10 @@ class OpenSimCMC(OpenSimMethod):
         t_end = min(motion.t_s[-1], motion.t_s[0] + opts.cmc_duration_s)
         opensim_tool.run("cmc", *extra, "--model", str(work / "arm30.osim"), "--motion", str(work / "motion.mot"),
                          "--out", str(work), "--coordinates", ",".join(data.coordinates),
-                         "--kp", str(tr.omega_rad_s ** 2), "--kv", str(2 * tr.omega_rad_s),
+                         "--kp", repr(tr.omega_rad_s ** 2), "--kv", repr(2 * tr.omega_rad_s),
+                         "--window", repr(opts.cmc_window_s),
+                         "--integrator-tolerance", repr(opts.cmc_integrator_tolerance),
+                         "--optimizer-tolerance", repr(opts.cmc_optimizer_tolerance),
                          "--t0", str(motion.t_s[0]), "--t1", str(t_end), "--name", "arm30")  # see below
         # CMC runs on the built-in arm only (arm30.osim): its files keep the arm's name.  Named after a loaded
         # problem (salute_loaded), CMC 4.6 wrote its states file twice over itself (a second header inside it)

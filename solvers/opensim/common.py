@@ -41,6 +41,10 @@ class OpenSimSettings:
     cmc_reserve_Nm: float = field(default=1.0, metadata=within(0.0, 1e6))
     cmc_duration_s: float = field(default=3.0, metadata=within(0.0, 3600.0, low_open=True))
     cmc_time_limit_s: float = field(default=1200.0, metadata=within(0.0, 1e7, low_open=True))
+    #: CMC's look-ahead window (s), its integrator's error tolerance and its optimizer's convergence tolerance
+    cmc_window_s: float = field(default=0.01, metadata=within(0.0, 1.0, low_open=True))
+    cmc_integrator_tolerance: float = field(default=1e-5, metadata=within(0.0, 1.0, low_open=True))
+    cmc_optimizer_tolerance: float = field(default=1e-5, metadata=within(0.0, 1.0, low_open=True))
     #: MocoInverse's own limit: a gait cycle of an 80-muscle model takes minutes (the knee patient's: 196 s
     #: alone on 2 CPUs, past the harness's default 300 s on a busy machine)
     moco_time_limit_s: float = field(default=1200.0, metadata=within(0.0, 1e7, low_open=True))
