@@ -18,7 +18,7 @@ from bench import report
 from bench.harness import output
 from bench.harness.cases import Case, all_cases, validate_case
 from bench.harness.metrics import summary_columns
-from bench.harness.run import run_cases  # noqa: F401  (the harness's entry point, as imported from here before)
+from bench.harness.run import export_tables, run_cases
 from bench.harness.settings import default_settings
 from bench.harness.store import Store
 from bench.studies.sweep import MAX_CASES
@@ -97,7 +97,8 @@ def _problems(args, default: list[str] | None = None) -> tuple[list[str], dict]:
     """The problems a command line selects (names, and any from OpenSim files) and the
     settings' ``problem_files``; a problem from files is built here (or read from the cache), so
     that a mistake in the files is found before an output folder is made."""
-    from problems.registry import build_file_problems, file_problems, select
+    from bench.options import file_problems
+    from problems.registry import build_file_problems, select
 
     files = file_problems(args)
     names = select(args.problem, default=default, files=files)
@@ -271,12 +272,12 @@ def cmd_report(args) -> int:
         print(done.describe())
         refused = bool(done.refused)
         man = output.read_manifest(Path(args.dir))
-        report.export_tables(Store(Path(args.dir)), summary_columns(man.get("dofs") or []), man.get("cases"),
+        export_tables(Store(Path(args.dir)), summary_columns(man.get("dofs") or []), man.get("cases"),
                              csv=args.csv or None)  # with --csv, frames.csv and .sto too
     elif args.csv:
         out = Path(args.dir)
         summary = report.read_summary(out)
-        report.export_tables(Store(out), list(summary.columns), list(summary["case_id"]), csv=True)
+        export_tables(Store(out), list(summary.columns), list(summary["case_id"]), csv=True)
     path = report.build(Path(args.dir), with_plots=not args.no_plots, all_backends=args.all_backends, progress=True,
                         pdf="all" if args.pdf else "report")
     print(f"wrote {path}")
@@ -473,8 +474,8 @@ _number = _argument(float, lambda v: v == v, "a number, not NaN")
 
 def build_parser() -> argparse.ArgumentParser:
     from bench.harness.cases import MODES
+    from bench.options import add_selector
     from bench.studies.regress import DEFAULT_FACTOR
-    from problems.registry import add_selector
 
     p = _Parser(prog="python -m bench", description=(
         "Benchmark of muscle-force distribution methods on one 5-DOF, 30-muscle arm: the "

@@ -13,7 +13,7 @@ from bench import plots
 from bench.harness.estimate import duration
 from bench.harness.metrics import glossary, report_columns, summary_columns
 from bench.harness.output import RefusedSettings, read_manifest
-from bench.harness.run import emg_table, export_tables  # noqa: F401  (export_tables here before; the harness writes the tables)
+from bench.harness.run import emg_table
 from bench.harness.store import Store, stresses_long, warn
 from problems.errors import UsageError
 

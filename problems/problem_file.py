@@ -32,9 +32,12 @@ filter, in one schema::
                                          # the measured side's plate falls below 20 N
 
 Every key but ``model`` and ``motion`` is optional; a key outside this list is refused naming it.
-A ``model`` ending in ``.json`` is a model of the suite's own data format (like
-``problems/data/arm30.json``; :mod:`problems.native_problem`): every method and mode runs on it;
-it takes ``name``, ``model``, ``motion``, ``lowpass_hz``, ``start_s``, ``end_s``, ``emg`` and ``emg_map``.
+The ``model``'s suffix says which problem source reads it (:mod:`problems.sources`), and each takes its own
+keys: ``.osim`` every key above; ``.json``, a model of the suite's own data format (like
+``problems/data/arm30.json``; :mod:`problems.native_problem`: every method and mode runs on it), ``name``,
+``model``, ``motion``, ``lowpass_hz``, ``start_s``, ``end_s`` and the ``emg`` keys; ``.npz``, frame problems
+as ``bench export --frames`` writes them (:mod:`problems.frame_file`: the methods on a problem's own frames
+run on it), ``name``, ``model``, ``start_s`` and ``end_s``, no motion.
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ from pathlib import Path
 
 from problems.errors import UsageError
 from problems.shared_data import expand
+from problems.sources import source_for_model, sources
 
 KEYS = {"name": str, "model": str, "motion": str, "lowpass_hz": (int, float), "start_s": (int, float),
         "end_s": (int, float), "external_loads": str, "actuators": str, "min_control": (int, float),
@@ -53,9 +57,6 @@ KEYS = {"name": str, "model": str, "motion": str, "lowpass_hz": (int, float), "s
         "contact_quantity": str, "contact_time": str, "contact_time_column": str, "foot_off_s": (int, float),
         "emg_c3d_frame_at_t0": int, "emg_bandpass_hz": list, "emg_lowpass_hz": (int, float)}
 PATH_KEYS = ("model", "motion", "external_loads", "actuators", "emg", "emg_map", "contact_force")
-#: A model of the suite's own format (``.json``, problems.native_problem) takes these only.
-NATIVE_KEYS = {"name", "model", "motion", "lowpass_hz", "start_s", "end_s", "emg", "emg_map", "emg_c3d_frame_at_t0",
-               "emg_bandpass_hz", "emg_lowpass_hz"}
 
 
 def read(path: Path | str, skip_absent: bool = False, reserved=()) -> dict[str, dict]:
@@ -64,8 +65,6 @@ def read(path: Path | str, skip_absent: bool = False, reserved=()) -> dict[str, 
     not there is left out, with a note on stderr (reference data that may not be present).
     ``reserved``: names a file problem may not take (the registry's built-in problems)."""
     import sys
-
-    from problems.opensim.problem import OsimSource
 
     path = Path(path)
     if not path.is_file():
@@ -85,13 +84,15 @@ def read(path: Path | str, skip_absent: bool = False, reserved=()) -> dict[str, 
         if not isinstance(table, dict):
             raise UsageError(f"{where}: a problem is a [[problem]] table of keys, got {type(table).__name__} "
                              f"{table!r}")
-        unknown = set(table) - set(KEYS)
+        known = [*KEYS, *sorted({k for s in sources().values() for k in s.keys} - set(KEYS))]
+        unknown = set(table) - set(known)
         if unknown:
-            raise UsageError(f"{where}: unknown key(s) {', '.join(sorted(unknown))} (valid: {', '.join(KEYS)})")
-        for key in ("model", "motion"):
-            if key not in table:
-                raise UsageError(f"{where}: '{key}' is required")
+            raise UsageError(f"{where}: unknown key(s) {', '.join(sorted(unknown))} (valid: {', '.join(known)})")
+        if not isinstance(table.get("model"), str):
+            raise UsageError(f"{where}: 'model' is required (a path)")
         for key, value in table.items():
+            if key not in KEYS:
+                continue  # a key of a plugin's source: its source checks it
             kind = KEYS[key]
             if not isinstance(value, kind) or (kind is not bool and isinstance(value, bool)):
                 raise UsageError(f"{where}: '{key}' has the wrong type ({type(value).__name__})")
@@ -104,19 +105,15 @@ def read(path: Path | str, skip_absent: bool = False, reserved=()) -> dict[str, 
         check_name(name, where, reserved)
         if name in out:
             raise UsageError(f"{where}: problem name '{name}' repeats")
-        if files["model"].suffix.lower() == ".json":  # a model of our own data format
-            from problems.native_problem import NativeSource
-
-            other = sorted(set(table) - NATIVE_KEYS)
-            if other:
-                raise UsageError(f"{where}: {', '.join(other)} apply to OpenSim models only (this is a .json model)")
-            out[name] = NativeSource.make(files["model"], files["motion"], table.get("lowpass_hz"),
-                                          table.get("start_s"), table.get("end_s")).as_dict()
-        else:
-            out[name] = OsimSource.make(files["model"], files["motion"], table.get("lowpass_hz"),
-                                        table.get("start_s"), table.get("end_s"), table.get("min_control"),
-                                        files.get("external_loads"), files.get("actuators"),
-                                        table.get("physiology", False), table.get("frame_step")).as_dict()
+        source = source_for_model(files["model"], where)  # the model's suffix says which source reads it
+        other = sorted(set(table) - {"name", "model"} - set(source.keys))
+        if other:
+            raise UsageError(f"{where}: {', '.join(other)} do not apply to a {files['model'].suffix} model "
+                             f"({source.kind}: {source.description}; it takes {', '.join(sorted(source.keys))})")
+        needed = sorted(set(source.requires) - set(table))
+        if needed:
+            raise UsageError(f"{where}: '{needed[0]}' is required (for a {files['model'].suffix} model)")
+        out[name] = source.entry(table, files, where)
         if ("emg" in files) != ("emg_map" in files):
             raise UsageError(f"{where}: 'emg' and 'emg_map' go together (the map says which muscles each channel "
                              "stands for)")
@@ -128,13 +125,6 @@ def read(path: Path | str, skip_absent: bool = False, reserved=()) -> dict[str, 
                                                   table.get("emg_bandpass_hz"), table.get("emg_lowpass_hz")).as_dict()
             except UsageError as exc:
                 raise UsageError(f"{where}: {exc}") from None
-        if "kind" not in out[name]:  # joint loads and a measured contact force: problems from OpenSim files
-            from problems.opensim.contact import add_joint_data
-
-            add_joint_data(out[name], where, table.get("joints"), table.get("body_mass_kg"),
-                           files.get("contact_force"), table.get("contact_joint"), table.get("contact_column"),
-                           table.get("contact_quantity", "resultant"), table.get("contact_time", "s"),
-                           table.get("contact_time_column"), table.get("foot_off_s"))
     return out
 
 

@@ -10,6 +10,23 @@ from typing import TYPE_CHECKING, Protocol, runtime_checkable
 if TYPE_CHECKING:
     from problems.frames import FrameSet
 
+#: What a problem may offer beyond its frames, each a name a method can require (``Method.requires``).
+EQUATIONS = "equations"
+OPENSIM_MODEL = "opensim_model"
+OPENSIM_FILES = "opensim_files"
+FRAMES_AT = "frames_at"
+CAPABILITIES = {
+    EQUATIONS: "our equations of its model (a forward simulation, the tracking loop, our collocation on them)",
+    OPENSIM_MODEL: "an OpenSim model of it (its own, or ours exported): OpenSim's tools run on it",
+    OPENSIM_FILES: "the user's own OpenSim files (the model as it is, its reaction maps, Moco on it)",
+    FRAMES_AT: "frame problems at any time of its span (a collocation mesh of the user's own)",
+}
+
+
+def capabilities(problem) -> frozenset[str]:
+    """What ``problem`` offers (its ``capabilities``; none declared: none)."""
+    return frozenset(getattr(problem, "capabilities", ()) or ())
+
 
 @runtime_checkable
 class Problem(Protocol):
@@ -37,6 +54,11 @@ class Problem(Protocol):
     @property
     def has_lower_bounds(self) -> bool:
         """Whether any variable must carry a stress above zero on some frame (``lb > 0``)."""
+
+    @property
+    def capabilities(self) -> frozenset[str]:
+        """What it offers beyond its frames (:data:`CAPABILITIES`); a method that requires one it lacks is
+        skipped, with the reason, by one rule of the harness."""
 
     def frames(self) -> FrameSet:
         """The frame problems on the desired motion (built once)."""

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from problems.errors import UsageError
+from problems.protocol import OPENSIM_FILES
 from problems.schema import within
 from solvers.base import Status, kkt_residual
 from solvers.method import Answer, BaseMethod, Run
@@ -46,6 +47,10 @@ class JointLoadQP(BaseMethod):
     frame_modes = ("open_loop",)
     settings_sections = ("joint_load",)
     sections = {"joint_load": JointLoadSettings}
+
+    def requires(self, mode: str) -> frozenset[str]:
+        # the joint to penalise and its reaction map come from the user's OpenSim files
+        return frozenset({OPENSIM_FILES})
     extra_columns = {"joint_load_joint": "the joint whose reaction force the qp_joint_load criterion penalises",
                      "joint_load_weight": "its weight w in sum sigma^2 + w |F/BW|^2",
                      "kkt_joint_load_max": "largest stationarity residual of that QP at the row's answer over the "
@@ -54,9 +59,6 @@ class JointLoadQP(BaseMethod):
     def skip(self, problem, backend: str, mode: str) -> str | None:
         from problems.opensim import tool as opensim_tool
 
-        if getattr(problem, "source", None) is None:  # a joint to penalise comes from a measured contact force
-            return (f"{self.name}: needs a problem from OpenSim files (the joint of its measured contact force, "
-                    "or joint_load.joint)")
         if not opensim_tool.available():
             return f"{self.name}: needs OpenSim to build the reaction map (pip install opensim)"
         return None

@@ -188,6 +188,10 @@ class Method(Protocol):
     #: ``extras['passive_Ncm2']`` (a run stored without it cannot give joint loads).
     stress_excludes_passive: bool
 
+    def requires(self, mode: str) -> frozenset[str]:
+        """What a problem must offer for this mode to run on it (``problems.protocol.CAPABILITIES``): the
+        harness skips it, with the reason, on a problem that lacks any (one rule for every method)."""
+
     def kernels(self, backend: str) -> tuple:
         """The compiled kernels this backend needs (``solvers.kernels.precompile.Kernel``): the harness
         compiles them before its first case, announced and timed, never inside a case's time."""
@@ -242,6 +246,9 @@ class BaseMethod:
 
     def kernels(self, backend: str) -> tuple:
         return ()
+
+    def requires(self, mode: str) -> frozenset[str]:
+        return frozenset()
 
     def exact_criterion_p(self, backend: str, settings) -> float | None:
         return None

@@ -59,12 +59,19 @@ def register(method: Method) -> Method:
 
 
 def register_module(module_name: str) -> list[Method]:
-    """Import a module and register every method in its ``METHODS`` list."""
+    """Import a module and register every method in its ``METHODS`` list and every problem source in its
+    ``SOURCES`` list (``problems.sources``); a module needs one of them."""
     module = importlib.import_module(module_name)
     methods = getattr(module, "METHODS", None)
-    if methods is None:
-        raise ValueError(f"module '{module_name}' has no METHODS list")
-    out = [register(m) for m in methods]
+    sources = getattr(module, "SOURCES", None)
+    if methods is None and sources is None:
+        raise ValueError(f"module '{module_name}' has no METHODS list (nor a SOURCES list of problem sources)")
+    if sources is not None:
+        from problems.sources import register as register_source
+
+        for source in sources:
+            register_source(source)
+    out = [register(m) for m in methods or ()]
     _OBJECT_ONLY.difference_update(m.name for m in out)
     if module_name not in BUILTIN:
         _EXTRA_MODULES[module_name] = tuple(m.name for m in out)
@@ -75,7 +82,7 @@ def extra_modules() -> list[str]:
     """Modules registered beyond :data:`BUILTIN` whose methods are still registered, in order
     (a worker process registers them too)."""
     return [mod for mod, names in _EXTRA_MODULES.items()
-            if any(_METHODS.get(n) is not None for n in names)]
+            if not names or any(_METHODS.get(n) is not None for n in names)]  # (no names: a module of sources)
 
 
 def plugin_names() -> list[str]:

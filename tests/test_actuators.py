@@ -6,12 +6,13 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bench.cli import run_cases
 from bench.harness.cases import Case, make_solver
+from bench.harness.run import run_cases
 from bench.harness.settings import default_settings
 from bench.harness.store import Store
 from problems.actuators import Actuator, ActuatorError, reserves, with_actuators
-from problems.registry import Problem, get_problem
+from problems.arm.problem import Problem
+from problems.registry import get_problem
 from solvers.kernels.dual_newton import dual_newton
 
 

@@ -8,8 +8,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bench.cli import main, run_cases
+from bench.cli import main
 from bench.harness.cases import Case, all_cases
+from bench.harness.run import run_cases
 from bench.harness.settings import default_settings
 from bench.harness.store import Store
 from bench.report import build

@@ -189,8 +189,8 @@ def test_trajectory_rows_are_scored_against_the_desired_motion(tmp_path):
     exact: flagged as a transcription artefact); the row still matches its own-state optimum."""
     import pandas as pd
 
-    from bench.cli import run_cases
     from bench.harness.cases import Case
+    from bench.harness.run import run_cases
     from bench.harness.settings import default_settings
     from bench.harness.store import Store
 

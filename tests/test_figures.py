@@ -12,8 +12,8 @@ import pytest  # noqa: E402
 from matplotlib.text import Text  # noqa: E402
 
 from bench import plots  # noqa: E402
-from bench.cli import run_cases  # noqa: E402
 from bench.harness.cases import Case  # noqa: E402
+from bench.harness.run import run_cases  # noqa: E402
 from bench.harness.settings import default_settings  # noqa: E402
 from bench.report import build  # noqa: E402
 

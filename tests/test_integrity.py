@@ -13,8 +13,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bench.cli import run_cases
 from bench.harness.cases import Case
+from bench.harness.run import run_cases
 from bench.harness.settings import default_settings
 from bench.harness.store import Store
 
@@ -122,7 +122,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 
 from bench.harness.cases import Case
-from bench.cli import run_cases
+from bench.harness.run import run_cases
 from bench.harness.settings import default_settings
 
 out, kill_at = Path(sys.argv[1]), int(sys.argv[2])

@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("bench", "solvers", "problems")
 #: bench's front ends: the command line, the report and the plots; the rest is the harness proper
 #: (bench.harness) or the studies and speed checks built on it (bench.studies).
-FRONT = {"bench", "bench.__main__", "bench.cli", "bench.report", "bench.plots"}
+FRONT = {"bench", "bench.__main__", "bench.cli", "bench.options", "bench.report", "bench.plots"}
 #: Imports against the direction of the data: none (make_solver, which needs the harness's
 #: settings, lives in bench.harness.cases).
 KNOWN_UPWARD: set = set()

@@ -59,8 +59,8 @@ def test_pinv_gap_is_never_below_the_optimum_of_the_problem_it_was_certified_on(
 
 
 def test_a_finished_run_leaves_no_lock_file_and_osqp_says_nothing(tmp_path):
-    from bench.cli import run_cases
     from bench.harness.cases import Case
+    from bench.harness.run import run_cases
     from bench.harness.settings import default_settings
 
     with warnings.catch_warnings():

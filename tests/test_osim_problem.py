@@ -107,7 +107,7 @@ def test_arm26_through_the_harness(tmp_path, capsys):
     code = main(["run", "--osim", str(ARM26 / "arm26.osim"), "--motion", str(ARM26 / "arm26_InverseKinematics.mot"),
                  "--lowpass-hz", "6", "--solver", "qp_bounded", "--mode", "tracking", "--out", str(tmp_path / "t")])
     row = pd.read_csv(tmp_path / "t" / "summary.csv").iloc[0]
-    assert row["status"] == "skipped" and "comes from OpenSim files" in row["message"]
+    assert row["status"] == "skipped" and "needs our equations of its model" in row["message"]
 
 
 @needs_arm26
@@ -190,7 +190,7 @@ def test_a_name_of_a_built_in_problem_is_refused(tmp_path):
     motion.write_text("")
     from argparse import Namespace
 
-    from problems.registry import file_problems
+    from bench.options import file_problems
 
     args = Namespace(osim=str(model), motion=str(motion), lowpass_hz=None, start=None, end=None, name=None,
                      min_control=None, external_loads=None, actuators=None, physiology=False)

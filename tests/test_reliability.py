@@ -10,8 +10,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bench.cli import main, run_cases
+from bench.cli import main
 from bench.harness.cases import Case
+from bench.harness.run import run_cases
 from bench.harness.settings import default_settings
 from bench.harness.store import Store
 
@@ -944,7 +945,7 @@ from pathlib import Path
 
 sys.path.insert(0, sys.argv[1])
 from bench.harness.cases import Case
-from bench.cli import run_cases
+from bench.harness.run import run_cases
 from bench.harness.settings import default_settings
 from solvers import registry
 

@@ -9,10 +9,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bench.cli import main, run_cases
+from bench.cli import main
 from bench.harness import metrics
 from bench.harness.cases import Case
 from bench.harness.rescore import rescore
+from bench.harness.run import run_cases
 from bench.harness.settings import default_settings
 from bench.harness.store import Store, file_metadata
 from problems.opensim.io import write_motion

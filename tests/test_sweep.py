@@ -7,7 +7,7 @@ import signal
 import pandas as pd
 import pytest
 
-from bench.cli import run_cases
+from bench.harness.run import run_cases
 from bench.harness.settings import default_settings
 from bench.harness.store import Store
 from bench.studies.sweep import expand, load_spec, spec_path

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from problems.errors import UsageError
+from problems.protocol import CAPABILITIES, EQUATIONS, capabilities
 from solvers.method import MODES, Run  # noqa: F401  (MODES re-exported for the CLI)
 from solvers.registry import check_case, get_method
 
@@ -169,10 +170,16 @@ def run_case(case: Case, settings, problems: dict, workdir: Path) -> tuple[Run |
     problem = case_problem(case, settings, problems)
     honoured = getattr(method, "frame_modes", ())  # a registered object need not subclass BaseMethod
     on_files = getattr(method, "file_modes", honoured)  # modes that work on problems from OpenSim files
-    if problem.model is None and case.mode not in on_files:
-        reason = (f"problem {case.problem} comes from OpenSim files: {case.solver} in mode {case.mode} needs "
-                  f"our CasADi model or a forward simulation of the OpenSim model "
-                  f"(modes that work on it: {', '.join(on_files) or 'none'})")
+    # what the method's mode requires of a problem (Method.requires), and our equations for a mode that is
+    # not one of its file modes (it simulates our model): one rule, one kind of row
+    needs = set(getattr(method, "requires", lambda _mode: frozenset())(case.mode))
+    if case.mode not in on_files:
+        needs.add(EQUATIONS)
+    missing = sorted(needs - capabilities(problem))
+    if missing:
+        reason = (f"{case.solver} in mode {case.mode} needs {'; and '.join(CAPABILITIES.get(c, c) for c in missing)}, "
+                  f"which problem {case.problem} ({problem.description}) does not offer "
+                  f"(modes of {case.solver} that need no more than its frames: {', '.join(on_files) or 'none'})")
     elif problem.frame_only and case.mode not in honoured:
         reason = (f"problem setting strength_scale changes the frame problems, not the model that "
                   f"{case.solver} in mode {case.mode} works on (modes that do: {', '.join(honoured) or 'none'})")

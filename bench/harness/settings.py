@@ -105,7 +105,13 @@ def check_problem_files(value) -> None:
         if not isinstance(name, str) or not isinstance(entry, Mapping) or not all(isinstance(k, str) for k in entry):
             raise SettingError(f"setting 'problem_files': entry {name!r} = {entry!r}: expected a table of its "
                                "source's fields")
-        for k in ("model", "motion"):
+        from problems.sources import source_of
+
+        try:
+            source = source_of(entry)  # its kind names a registered source
+        except UsageError as exc:
+            raise SettingError(f"setting 'problem_files': problem {name!r}: {exc}") from None
+        for k in getattr(source, "entry_paths", ("model", "motion")):
             if not isinstance(entry.get(k), str):
                 raise SettingError(f"setting 'problem_files': problem {name!r} has no {k} path (got {entry.get(k)!r})")
 

@@ -480,14 +480,15 @@ def frame_build(problem_file: str, names: list[str] | None = None) -> int:
     from problems import problem_file as pf
     from problems.opensim.problem import build_terms
     from problems.registry import get_problem, problem_names
+    from problems.sources import source_of
     from solvers.registry import get_method
 
     files = pf.read(Path(problem_file), skip_absent=True, reserved=problem_names())
     chosen = [n for n in files if not names or n in names]
     status = 0
     for name in chosen:
-        if files[name].get("kind") == "native":
-            continue
+        if source_of(files[name]).kind != "osim":
+            continue  # OpenSim's frame builder is what this times
         problem = get_problem(name, files=files)
         start = time.perf_counter()
         terms = build_terms(problem.source, use_cache=False)

@@ -201,6 +201,7 @@ def spec_problem_files(spec: dict, path: Path, only: list[str] | None = None) ->
     from problems import problem_file
     from problems.opensim import tool as opensim_tool
     from problems.registry import build_file_problems, problem_names
+    from problems.sources import source_of
 
     out: dict = {}
     sweep = spec.get("sweep", {})
@@ -213,7 +214,7 @@ def spec_problem_files(spec: dict, path: Path, only: list[str] | None = None) ->
                 raise UsageError(f"{path}: problem name '{name}' repeats across its problem files")
             if only is not None and name not in only:
                 continue
-            if optional and source.get("kind") != "native" and not opensim_tool.available():
+            if optional and source_of(source).needs_opensim and not opensim_tool.available():
                 print(f"note: {file}: problem '{name}' left out: OpenSim is not installed "
                       "(pip install opensim)", file=sys.stderr)
                 continue

@@ -12,6 +12,7 @@ from problems.actuators import Actuator, with_actuators
 from problems.arm.equations import ArmModel
 from problems.arm.motions import Motion
 from problems.arm.variants import vary_frames
+from problems.protocol import EQUATIONS, OPENSIM_MODEL
 
 
 @dataclass(frozen=True, eq=False)
@@ -24,6 +25,8 @@ class Problem:
     declared_actuators: tuple[Actuator, ...] = ()
     description_text: str = ""
     params: tuple = ()  # (key, value) problem settings applied (problems.arm.variants), sorted
+    #: our equations of the model; OpenSim's tools run on the model exported (problems.arm.export)
+    capabilities = frozenset({EQUATIONS, OPENSIM_MODEL})
 
     @property
     def frame_only(self) -> bool:

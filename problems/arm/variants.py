@@ -44,10 +44,6 @@ class ProblemSettings:
 DEFAULTS = {f.name: f.default for f in fields(ProblemSettings)}
 
 
-def is_default(params: dict) -> bool:
-    return all(params.get(k, v) == v for k, v in DEFAULTS.items())
-
-
 def check(params: dict) -> None:
     unknown = set(params) - set(DEFAULTS)
     if unknown:

@@ -139,7 +139,7 @@ def loads_of(files: dict | None, problem: str) -> JointLoads | None:
     """The joint loads of a problem from OpenSim files (``Settings.problem_files``' entry), or None (the
     built-in problems, a native problem file)."""
     entry = (files or {}).get(problem)
-    if entry is None or entry.get("kind") == "native":
+    if entry is None or (entry.get("kind") or "osim") != "osim":
         return None
     from problems.errors import UsageError
     from problems.opensim.contact import DATA_KEYS, contact_of

@@ -29,6 +29,7 @@ import numpy as np
 from problems.actuators import append_actuator_columns
 from problems.cache import cache_dir
 from problems.errors import UsageError
+from problems.protocol import FRAMES_AT, OPENSIM_FILES, OPENSIM_MODEL
 
 #: Bump when the builder's output changes, so that cached frames are rebuilt.
 BUILDER_VERSION = 11  # 4: ranges; 5: coupler constraints, notes; 6: frame_step; 9: rotational; 10: notes in one unit;
@@ -428,6 +429,7 @@ class OsimProblem:
     model = None
     motion = None
     frame_only = False
+    capabilities = frozenset({OPENSIM_MODEL, OPENSIM_FILES, FRAMES_AT})
 
     @property
     def description(self) -> str:

@@ -16,6 +16,7 @@ from problems.arm.osim_export import write_osim
 from problems.frames import build_frames
 from problems.opensim import tool as opensim_tool
 from problems.opensim.io import write_external_loads, write_motion
+from problems.protocol import OPENSIM_MODEL
 from problems.schema import within
 from solvers.method import BaseMethod
 
@@ -71,6 +72,9 @@ class OpenSimMethod(BaseMethod):
 
     settings_sections = ("opensim",)
     sections = {"opensim": OpenSimSettings}
+
+    def requires(self, mode: str) -> frozenset[str]:
+        return frozenset({OPENSIM_MODEL})  # OpenSim's tools run on an OpenSim model (ours exported, or the user's)
     #: its work is an external program's (OpenSim's tool, single-threaded, in a process of its own): the harness
     #: runs such cases in a lane beside ours (bench.harness.run.lanes)
     runs_beside = True

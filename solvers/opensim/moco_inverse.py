@@ -18,6 +18,7 @@ import numpy as np
 
 from problems.opensim import tool as opensim_tool
 from problems.opensim.io import read_storage
+from problems.protocol import OPENSIM_FILES, capabilities
 from solvers.base import Status
 from solvers.method import IPOPT_COLUMNS, Answer, Run
 from solvers.opensim.common import OpenSimMethod
@@ -105,7 +106,7 @@ class MocoInverse(OpenSimMethod):
         return float(settings.opensim.moco_time_limit_s)  # Moco's own (minutes on a gait model)
 
     def skip(self, problem, backend: str, mode: str) -> str | None:
-        if getattr(problem, "source", None) is None or not opensim_tool.available():
+        if OPENSIM_FILES not in capabilities(problem) or not opensim_tool.available():
             return super().skip(problem, backend, mode)
         if problem.source.min_control is not None:
             return (f"{self.name}: the problem replaces the model's min_control (--min-control); MocoInverse runs "
@@ -118,7 +119,7 @@ class MocoInverse(OpenSimMethod):
         return "activation_p2"
 
     def run(self, problem, backend: str, mode: str, settings, workdir: Path) -> Run:
-        if getattr(problem, "source", None) is not None:
+        if OPENSIM_FILES in capabilities(problem):
             return self._run_on_files(problem, backend, settings, workdir)
         # our arm, exported: the same path as a user's files, with 1 N m reserves on every coordinate
         # declared as actuators, certified on the processed model's frames (its DGF muscle curves)

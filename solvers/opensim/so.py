@@ -16,6 +16,7 @@ import numpy as np
 
 from problems.opensim import tool as opensim_tool
 from problems.opensim.io import read_storage
+from problems.protocol import OPENSIM_FILES, capabilities
 from solvers.base import Status
 from solvers.method import Answer, Run
 from solvers.opensim.common import NOT_INSTALLED, OpenSimMethod, nearest_frames, opensim_frames
@@ -41,7 +42,7 @@ class OpenSimSO(OpenSimMethod):
         return "physiology_on" if source.get("physiology") else None
 
     def skip(self, problem, backend: str, mode: str) -> str | None:
-        if getattr(problem, "source", None) is None or not opensim_tool.available():
+        if OPENSIM_FILES not in capabilities(problem) or not opensim_tool.available():
             return super().skip(problem, backend, mode)
         if problem.source.min_control is not None:
             return (f"{self.name}: the problem replaces the model's min_control (--min-control); SO runs on the "
@@ -54,7 +55,7 @@ class OpenSimSO(OpenSimMethod):
         return None
 
     def run(self, problem, backend: str, mode: str, settings, workdir: Path) -> Run:
-        if getattr(problem, "source", None) is not None:
+        if OPENSIM_FILES in capabilities(problem):
             return self._run_on_files(problem, backend, settings, workdir)
         opts = settings.opensim
         physiology = backend == "physiology_on"

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from problems.protocol import FRAMES_AT, OPENSIM_FILES, capabilities
 from solvers.base import Status
 from solvers.method import IPOPT_COLUMNS, Answer, BaseMethod, Run
 from solvers.trajectory.collocation import CollocationSettings
@@ -121,7 +122,7 @@ class CollocationMethod(BaseMethod):
         every = problem.frames()
         if opts.mesh == "frames":
             return every
-        if not hasattr(problem, "frames_at"):
+        if FRAMES_AT not in capabilities(problem):
             raise ValueError("collocation.mesh = 'even' builds frames at other times than the problem's: problems "
                              "from OpenSim files only")
         points = opts.intervals * (2 if opts.scheme == "hermite_simpson" else 1) + 1
@@ -164,7 +165,7 @@ class CollocationMethod(BaseMethod):
         from solvers.trajectory.frames_collocation import solve_on_frames
         from solvers.trajectory.tendon_collocation import MuscleTendon, solve_compliant
 
-        source = getattr(problem, "source", None)
+        source = problem.source if OPENSIM_FILES in capabilities(problem) else None
         if source is None or not opensim_tool.available():
             raise ValueError("collocation.tendon = 'compliant' needs a problem from OpenSim files and OpenSim "
                              "installed (the muscles become DeGrooteFregly2016 in OpenSim)")

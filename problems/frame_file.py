@@ -1,0 +1,172 @@
+"""A problem source of frame problems alone: a ``.npz`` as ``bench export --frames`` writes it (A, b, lb, ub
+and the states they were built at, the muscles' and coordinates' names, PCSA; declared actuators with their
+per-unit forces), from this suite or from any other tool that writes those keys.  Every method that works on
+a problem's own frames runs on it (the per-frame methods open loop, our collocation with the motion
+prescribed); nothing that needs a model (a forward simulation, OpenSim's tools, joint loads) does.
+
+Declared in a problem file with ``model = "frames.npz"`` (and optionally ``start_s``/``end_s``: the frames
+inside that window).  The file is read with ``allow_pickle=False``: a file someone sends runs no code."""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import asdict, dataclass
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+
+from problems.errors import UsageError
+
+#: Keys every frames file has, and what each is.
+REQUIRED = {"t": "time (F,) s", "q": "coordinates (F, n) rad", "qd": "speeds (F, n) rad/s",
+            "qdd": "desired accelerations (F, n) rad/s^2", "A": "(F, n, m + k) rad/s^2 per N/cm^2",
+            "b": "(F, n) rad/s^2", "lb": "(F, m + k) N/cm^2", "ub": "(F, m + k) N/cm^2",
+            "pcsa": "(m,) cm^2", "muscles": "(m,) names", "dofs": "(n,) names"}
+
+
+@dataclass(frozen=True)
+class FrameFileSource:
+    path: str  # absolute path of the .npz
+    start_s: float | None = None
+    end_s: float | None = None
+    kind: str = "frames"
+    digest: str = ""
+
+    @classmethod
+    def make(cls, path, start_s=None, end_s=None) -> "FrameFileSource":
+        path = Path(path)
+        if not path.is_file():
+            raise UsageError(f"{path}: no such frames file")
+        fields = {"path": str(path.resolve()), "start_s": None if start_s is None else float(start_s),
+                  "end_s": None if end_s is None else float(end_s)}
+        digest = hashlib.sha256(path.read_bytes() + repr(sorted(fields.items())).encode()).hexdigest()[:20]
+        source = cls(**fields, digest=digest)
+        read_frames(source)  # every mistake in the file is found now
+        return source
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def _names(data, key: str) -> tuple[str, ...]:
+    return tuple(str(x) for x in np.asarray(data[key]).reshape(-1))
+
+
+def read_frames(source: FrameFileSource):
+    """The :class:`problems.frames.FrameSet` in the file (inside the source's window), every array checked."""
+    from problems.frames import FrameSet, check_problem_arrays
+
+    path = Path(source.path)
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            data = {k: npz[k] for k in npz.files}
+    except (OSError, ValueError, EOFError) as exc:  # not a zip of arrays, or an array of objects (pickled)
+        raise UsageError(f"{path}: not a frames .npz of plain arrays ({type(exc).__name__}: {exc})") from None
+    missing = [k for k in REQUIRED if k not in data]
+    if missing:
+        raise UsageError(f"{path}: no {', '.join(missing)} (a frames file has {', '.join(REQUIRED)}: "
+                         "what `bench export --frames` writes)")
+    t = np.asarray(data["t"], dtype=float).reshape(-1)
+    muscles, dofs = _names(data, "muscles"), _names(data, "dofs")
+    actuators = _names(data, "actuators") if "actuators" in data else ()
+    F, n, m, k = t.size, len(dofs), len(muscles), len(actuators)
+    shapes = {"q": (F, n), "qd": (F, n), "qdd": (F, n), "A": (F, n, m + k), "b": (F, n), "lb": (F, m + k),
+              "ub": (F, m + k), "pcsa": (m,)}
+    for key, shape in shapes.items():
+        if np.shape(data[key]) != shape:
+            raise UsageError(f"{path}: '{key}' has shape {np.shape(data[key])}, expected {shape} ({F} frames, "
+                             f"{n} coordinates, {m} muscles, {k} actuators)")
+    if F == 0 or not np.all(np.diff(t) > 0) or not np.isfinite(t).all():
+        raise UsageError(f"{path}: 't' must be finite times that increase ({F} given)")
+    for key in ("q", "qd", "qdd", "pcsa"):
+        if not np.isfinite(np.asarray(data[key], dtype=float)).all():
+            raise UsageError(f"{path}: '{key}' holds NaN or inf")
+    keep = np.ones(F, dtype=bool)
+    if source.start_s is not None:
+        keep &= t >= source.start_s - 1e-9
+    if source.end_s is not None:
+        keep &= t <= source.end_s + 1e-9
+    if not keep.any():
+        raise UsageError(f"{path}: no frame inside the window {source.start_s}-{source.end_s} s "
+                         f"(its frames: {t[0]:g}-{t[-1]:g} s)")
+
+    def arr(key, shape=None):
+        if key in data:
+            return np.ascontiguousarray(np.asarray(data[key], dtype=float)[keep])
+        return np.full((int(keep.sum()), *shape), np.nan)  # a term the file does not give: unknown
+
+    A, b, lb, ub = arr("A"), arr("b"), arr("lb"), arr("ub")
+    check_problem_arrays(A, b, lb, ub, where=str(path))  # a FrameError (a UsageError) naming array and frame
+    per_unit = np.asarray(data["actuator_force_per_unit"], dtype=float) if k else None
+    units = _names(data, "actuator_units") if k and "actuator_units" in data else ()
+    return FrameSet(t_s=t[keep], q_rad=arr("q"), qd_rad_s=arr("qd"), qdd_rad_s2=arr("qdd"),
+                    f_hand_N=arr("f_hand", (3,)), A=A, b=b, lb=lb, ub=ub, muscles=muscles, dofs=dofs,
+                    actuators=actuators, actuator_force_per_unit=per_unit, actuator_units=units,
+                    M_kgm2=arr("M", (n, n)), bias_Nm=arr("bias", (n,)), R_m=arr("R", (n, m)), L_m=arr("L", (m,)),
+                    Ldot_m_s=arr("Ldot", (m,)), qdd_ge_rad_s2=arr("qdd_ge", (n,)), f_L=arr("f_L", (m,)),
+                    f_V=arr("f_V", (m,)), cos_alpha=arr("cos_alpha", (m,)),
+                    pcsa_cm2=np.asarray(data["pcsa"], dtype=float))
+
+
+@dataclass(frozen=True, eq=False)
+class FrameFileProblem:
+    """A problem that is its frames: no model (``model`` is None), no motion to simulate."""
+
+    name: str
+    source: FrameFileSource
+    params: tuple = ()
+    model = None
+    motion = None
+    frame_only = False
+    capabilities = frozenset()
+
+    @property
+    def description(self) -> str:
+        return f"frame problems from {Path(self.source.path).name}"
+
+    @cached_property
+    def _frames(self):
+        return read_frames(self.source)
+
+    def frames(self):
+        return self._frames
+
+    def warnings(self) -> tuple[str, ...]:
+        return ()
+
+    @property
+    def actuators(self) -> tuple[str, ...]:
+        return self._frames.actuators
+
+    @property
+    def has_lower_bounds(self) -> bool:
+        return bool((self._frames.lb != 0).any())
+
+
+class FrameFile:
+    """The problem source of ``.npz`` frames files (``problems.sources``)."""
+
+    kind = "frames"
+    description = "frame problems in a .npz (bench export --frames): the methods on a problem's own frames run"
+    suffixes = (".npz",)
+    keys = frozenset({"start_s", "end_s"})
+    entry_paths = ("path",)
+    requires = frozenset()
+    needs_opensim = False
+
+    def entry(self, table: dict, files: dict[str, Path], where: str) -> dict:
+        try:
+            return FrameFileSource.make(files["model"], table.get("start_s"), table.get("end_s")).as_dict()
+        except UsageError as exc:
+            raise UsageError(f"{where}: {exc}") from None
+
+    def problem(self, name: str, entry: dict):
+        return FrameFileProblem(name, FrameFileSource(**{k: v for k, v in entry.items() if k != "kind"}))
+
+    def changed_since(self, entry: dict) -> str | None:
+        now = FrameFileSource.make(entry["path"], entry.get("start_s"), entry.get("end_s"))
+        return None if now.digest == entry.get("digest") else "changed"
+
+    def joint_loads(self, files: dict, name: str):
+        return None
