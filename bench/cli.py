@@ -285,7 +285,7 @@ def cmd_report(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from problems.export import export_frames
+    from problems.files.frame_file import export_frames
     from problems.registry import get_problem
 
     if not (args.frames or args.model_out):

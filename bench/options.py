@@ -1,7 +1,7 @@
 """The command line's problem options, shared by its subcommands: ``--problem NAME [NAME ...]`` and the
 options that declare problems from files (``--problem-file``, ``--osim``/``--motion`` with their window,
 filter, loads, actuators, EMG and joint data), and the problems they give (``problems.registry`` and
-``problems.sources`` make them; this module only reads the command line)."""
+``problems.registry`` make them; this module only reads the command line)."""
 
 from __future__ import annotations
 
@@ -11,11 +11,11 @@ from problems.registry import PROBLEMS
 
 def file_problems(args) -> dict:
     """``{name: source}`` of the problems a command line gives from files: ``--osim M.osim
-    --motion ik.mot [...]`` and/or ``--problem-file P.toml ...`` (:mod:`problems.problem_file`);
+    --motion ik.mot [...]`` and/or ``--problem-file P.toml ...`` (:mod:`problems.files.problem_file`);
     empty without either.  The files are checked here, before anything runs."""
     from pathlib import Path
 
-    from problems import problem_file
+    from problems.files import problem_file
 
     out: dict = {}
     for path in getattr(args, "problem_file", None) or []:
@@ -67,7 +67,7 @@ def add_selector(parser, required: bool = False, help_default: str = "every prob
         return
     g = parser.add_argument_group("problems from OpenSim files (need OpenSim)")
     g.add_argument("--problem-file", nargs="+", metavar="P.toml",
-                   help="problems declared in TOML files (schema: problems/problem_file.py, README)")
+                   help="problems declared in TOML files (schema: problems/files/problem_file.py, README)")
     g.add_argument("--osim", metavar="M.osim", help="an OpenSim model (with --motion)")
     g.add_argument("--motion", metavar="IK.mot", help="its coordinates over time (.mot/.sto, e.g. from IK)")
     g.add_argument("--lowpass-hz", type=float, metavar="F",

@@ -1,9 +1,10 @@
 """Models, motions and frame problems.  Here at the top: what every problem shares (the frame problems,
-:mod:`problems.frames`; declared actuators; EMG; a joint-reaction map, :mod:`problems.joint_loads`; the
-registry and problem files; errors, caches) and
-problems on a model of our own format from files (:mod:`problems.native_problem`); below,
-``problems.arm`` (our model format and the built-in arm) and ``problems.opensim`` (problems from a
-user's OpenSim files, OpenSim in a process of its own).  It imports neither ``solvers`` nor ``bench``.
+:mod:`problems.frames`; what a problem offers, :mod:`problems.protocol`; declared actuators; EMG; a
+joint-reaction map, :mod:`problems.joint_loads`; the registry of built-in problems and of problem sources;
+errors, caches, the environment); below, ``problems.arm`` (our model format and the built-in arm),
+``problems.files`` (problem files, a model of our format from files, frame problems in a ``.npz``) and
+``problems.opensim`` (problems from a user's OpenSim files, OpenSim in a process of its own).  It imports
+neither ``solvers`` nor ``bench``.
 
 Importing the suite (any of ``problems``, ``solvers``, ``bench``) first caps the thread pools
 of BLAS and OpenMP (IPOPT's MUMPS, OpenBLAS) at one thread unless the user set them: the

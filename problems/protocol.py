@@ -1,6 +1,6 @@
 """What the harness and the methods may rely on of a problem, whatever its kind: one on a model of our
 own format (:class:`problems.arm.problem.Problem`: the built-in arm, or a ``.json`` model from files,
-:mod:`problems.native_problem`) or one from a user's OpenSim files
+:mod:`problems.files.native_problem`) or one from a user's OpenSim files
 (:class:`problems.opensim.problem.OsimProblem`)."""
 
 from __future__ import annotations

@@ -60,14 +60,14 @@ def register(method: Method) -> Method:
 
 def register_module(module_name: str) -> list[Method]:
     """Import a module and register every method in its ``METHODS`` list and every problem source in its
-    ``SOURCES`` list (``problems.sources``); a module needs one of them."""
+    ``SOURCES`` list (``problems.registry``); a module needs one of them."""
     module = importlib.import_module(module_name)
     methods = getattr(module, "METHODS", None)
     sources = getattr(module, "SOURCES", None)
     if methods is None and sources is None:
         raise ValueError(f"module '{module_name}' has no METHODS list (nor a SOURCES list of problem sources)")
     if sources is not None:
-        from problems.sources import register as register_source
+        from problems.registry import register_source
 
         for source in sources:
             register_source(source)

@@ -133,8 +133,8 @@ def test_every_kind_of_problem_meets_the_problem_protocol(heavy):
     files, and (by its class: building it needs OpenSim) on a problem from OpenSim files."""
     from pathlib import Path
 
+    from problems.files.problem_file import read
     from problems.opensim.problem import OsimProblem
-    from problems.problem_file import read
     from problems.protocol import Problem as ProblemProtocol
 
     assert isinstance(heavy, ProblemProtocol)

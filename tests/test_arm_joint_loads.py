@@ -241,7 +241,7 @@ def test_a_native_models_joint_loads_use_its_own_max_stress(tmp_path):
 
     from bench.cli import main
     from problems.arm.model_data import load_model_data
-    from problems.native_problem import NativeSource, native_problem
+    from problems.files.native_problem import NativeSource, native_problem
     from problems.opensim.io import read_storage
 
     here = Path(__file__).parent / "data"

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from problems.files.shared_data import WHERE, shared_root
 from problems.random_frames import random_frames
-from problems.shared_data import WHERE, shared_root
 from solvers.base import TOLERANCES, certify, kkt_residual
 from solvers.kernels.nlp import NLPSolver
 

@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from problems.files.shared_data import WHERE, shared_root
 from problems.opensim import tool as opensim_tool
 from problems.opensim.builder import Coupler, couple
-from problems.shared_data import WHERE, shared_root
 
 WALK = shared_root() / "opensim-models" / "walk3d"
 MOBL = shared_root() / "reference-models" / "MoBL_ARMS_41" / "MOBL_ARMS_41.osim"

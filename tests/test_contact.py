@@ -5,8 +5,8 @@ every mistake in its files refused in one line.  None of these needs OpenSim: th
 import numpy as np
 import pytest
 
-from problems import problem_file
 from problems.errors import UsageError
+from problems.files import problem_file
 from problems.opensim.contact import Contact, ContactSource, model_joints, scores
 
 MODEL = """<?xml version="1.0" encoding="UTF-8" ?>
@@ -97,7 +97,7 @@ def test_the_contact_joint_joins_the_joints_a_problem_names(tmp_path):
     assert entry["joints"] == ["hip_l", "walker_knee_l"]
 
 
-GC5 = __import__("problems.shared_data", fromlist=["shared_root"]).shared_root() / "opensim-models" / "gc5"
+GC5 = __import__("problems.files.shared_data", fromlist=["shared_root"]).shared_root() / "opensim-models" / "gc5"
 
 
 @pytest.mark.skipif(not (GC5 / "PS_ngait_og_ss1_External_Forces.xml").is_file(), reason="the gc5 data is absent "

@@ -10,7 +10,7 @@ import pytest
 
 from problems.emg import EmgSource, envelope, load_c3d, read_c3d
 from problems.errors import UsageError
-from problems.shared_data import WHERE, shared_root
+from problems.files.shared_data import WHERE, shared_root
 
 GC5 = shared_root() / "opensim-models" / "gc5"
 POINT_HZ, ANALOG_HZ, PER_FRAME, FRAMES, FIRST = 100.0, 1000.0, 10, 200, 50

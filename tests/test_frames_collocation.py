@@ -155,8 +155,8 @@ def test_frames_it_cannot_transcribe_say_why():
 def test_on_a_problem_from_opensim_files_the_rows_are_certified_on_every_node(tmp_path):
     """dc_p2 on OpenSim's arm26 through the harness (the frames from OpenSim in a child process): certified
     on every frame; without activation dynamics its gap to the exact static optimum is nil."""
+    from problems.files.shared_data import WHERE, shared_root
     from problems.opensim import tool as opensim_tool
-    from problems.shared_data import WHERE, shared_root
 
     if not opensim_tool.available():
         pytest.skip("OpenSim is not installed (pip install opensim): the frames come from OpenSim")
@@ -190,8 +190,8 @@ def test_a_mesh_off_the_frames_builds_its_frames_on_the_motions_own_curves(tmp_p
     frames fit no 25-interval Hermite-Simpson mesh); at the motion's own sample times those frames are the
     problem's frames (A, b, bounds to 1e-12), and without activation dynamics every point is its frame's exact
     static optimum there too."""
+    from problems.files.shared_data import WHERE, shared_root
     from problems.opensim import tool as opensim_tool
-    from problems.shared_data import WHERE, shared_root
 
     if not opensim_tool.available():
         pytest.skip("OpenSim is not installed (pip install opensim): the frames come from OpenSim")
@@ -226,8 +226,8 @@ def test_frames_at_other_times_on_a_model_with_coupler_constraints():
     """walk3d (each patella follows its knee): frames at the motion's own sample times are its frames (the
     dependent coordinates from their constraints there too), and a frame halfway between two samples is its
     own, close to their average."""
+    from problems.files.shared_data import WHERE, shared_root
     from problems.opensim import tool as opensim_tool
-    from problems.shared_data import WHERE, shared_root
 
     if not opensim_tool.available():
         pytest.skip("OpenSim is not installed (pip install opensim): the frames come from OpenSim")
@@ -335,8 +335,8 @@ def test_beside_mocoinverse_on_its_own_problem_our_collocation_gives_its_objecti
     and our Hermite-Simpson collocation with Moco's objective on the frames Moco faced (its processed model
     at its mesh points and midpoints, its muscles' activation dynamics): the objectives agree to 1e-4
     relative and the muscle forces to 1e-3 of the peak."""
+    from problems.files.shared_data import WHERE, shared_root
     from problems.opensim import tool as opensim_tool
-    from problems.shared_data import WHERE, shared_root
 
     if not opensim_tool.available():
         pytest.skip("OpenSim is not installed (pip install opensim): MocoInverse is OpenSim's")

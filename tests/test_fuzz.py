@@ -108,7 +108,7 @@ def _tiny_folder(tmp: Path) -> Path:
 
 
 def _build(toml: Path):
-    from problems import problem_file
+    from problems.files import problem_file
     from problems.registry import build_file_problems, get_problem
 
     files = problem_file.read(toml)
@@ -355,8 +355,8 @@ def test_any_value_of_an_environment_variable_is_taken_or_refused_in_one_line(na
 # --- OpenSim's own files: read in the child process, a crash mapped to one line ------------------------
 
 def _osim_case():
+    from problems.files.shared_data import shared_root
     from problems.opensim import tool
-    from problems.shared_data import shared_root
 
     if not tool.available():
         pytest.skip("OpenSim is not installed: its .osim and external-loads readers are not fuzzed here")
@@ -392,8 +392,8 @@ def test_a_mutated_osim_model_is_read_or_refused_in_one_line():
 def test_mutated_external_loads_are_read_or_refused_in_one_line(tmp_path, monkeypatch):
     """OpenSim's external-loads .xml (gait10dof18musc's ground reactions), mutated, for a short window of
     the gait (7 frames, about 1.5 s an input: budgeted apart, as the .osim models)."""
+    from problems.files.shared_data import shared_root
     from problems.opensim import tool
-    from problems.shared_data import shared_root
 
     if not tool.available():
         pytest.skip("OpenSim is not installed: its external-loads reader is not fuzzed here")

@@ -108,9 +108,9 @@ def test_what_it_claims_meets_the_certificate_and_the_kkt_conditions(p):
 
 
 def _gait():
-    from problems.problem_file import read
+    from problems.files.problem_file import read
+    from problems.files.shared_data import shared_root
     from problems.registry import get_problem
-    from problems.shared_data import shared_root
 
     spec = __import__("pathlib").Path(__file__).parents[1] / "bench/studies/problems/opensim_examples.toml"
     if not (shared_root() / "opensim-models/gait10dof18musc/subject01.osim").is_file():

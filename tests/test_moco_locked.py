@@ -13,8 +13,8 @@ import pandas as pd
 import pytest
 
 from bench.cli import main
+from problems.files.shared_data import WHERE, shared_root
 from problems.opensim import tool as opensim_tool
-from problems.shared_data import WHERE, shared_root
 
 pytestmark = pytest.mark.skipif(not opensim_tool.available(), reason="OpenSim is not installed (pip install opensim)")
 

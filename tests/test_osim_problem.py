@@ -15,9 +15,9 @@ from bench.harness.scoring import certify_run
 from bench.harness.settings import default_settings
 from problems.arm.osim_export import write_osim
 from problems.errors import UsageError
+from problems.files.shared_data import WHERE, shared_root
 from problems.opensim import tool as opensim_tool
 from problems.opensim.problem import OsimProblem, OsimSource, build_terms, frames_from_terms, terms_at_states
-from problems.shared_data import WHERE, shared_root
 from solvers.registry import get_method
 
 pytestmark = pytest.mark.skipif(not opensim_tool.available(), reason="OpenSim is not installed (pip install opensim)")
@@ -339,7 +339,7 @@ def _arm26_toml(path: Path, **extra) -> Path:
 
 @needs_arm26
 def test_problem_file_declares_the_same_problem_as_the_command_line(tmp_path):
-    from problems import problem_file
+    from problems.files import problem_file
 
     files = problem_file.read(_arm26_toml(tmp_path / "p.toml"))
     cli = OsimSource.make(ARM26 / "arm26.osim", ARM26 / "arm26_InverseKinematics.mot", lowpass_hz=6.0)
@@ -358,7 +358,7 @@ def test_problem_file_declares_the_same_problem_as_the_command_line(tmp_path):
                                           ({"lowpass_hz": '"six"'}, "'lowpass_hz' has the wrong type"),
                                           ({"name": '"salute"'}, "built-in problem")])
 def test_problem_file_mistakes_are_named(tmp_path, extra, words):
-    from problems import problem_file
+    from problems.files import problem_file
 
     path = tmp_path / "p.toml"
     text = _arm26_toml(path).read_text()

@@ -1,4 +1,4 @@
-"""Problem sources (problems/sources.py): one registry of where problems from files come from, the frames
+"""Problem sources (problems/registry.py): one registry of where problems from files come from, the frames
 files ``bench export`` writes read back as a problem, a new source as one module, and the one rule that
 skips a method on a problem that lacks what it requires."""
 
@@ -62,7 +62,7 @@ def test_exported_frames_are_a_problem_every_frame_method_runs_on(salute_frames,
 
 
 def test_a_frames_file_with_a_mistake_is_refused_in_one_line(tmp_path):
-    from problems import problem_file
+    from problems.files import problem_file
 
     good = {"t": np.array([0.0, 0.1]), "q": np.zeros((2, 1)), "qd": np.zeros((2, 1)), "qdd": np.ones((2, 1)),
             "A": np.ones((2, 1, 2)), "b": np.ones((2, 1)), "lb": np.zeros((2, 2)), "ub": np.full((2, 2), 10.0),

@@ -4,8 +4,8 @@
 import numpy as np
 import pytest
 
+from problems.files.shared_data import WHERE, shared_root
 from problems.opensim import tool as opensim_tool
-from problems.shared_data import WHERE, shared_root
 
 REFERENCE = shared_root() / "reference-models"
 

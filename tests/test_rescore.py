@@ -16,8 +16,8 @@ from bench.harness.rescore import rescore
 from bench.harness.run import run_cases
 from bench.harness.settings import default_settings
 from bench.harness.store import Store, file_metadata
+from problems.files.problem_file import read
 from problems.opensim.io import write_motion
-from problems.problem_file import read
 
 DATA = Path(__file__).parent / "data"
 

@@ -54,8 +54,8 @@ def test_the_force_velocity_curve_passes_through_its_anchors():
 
 
 def _arm26():
+    from problems.files.shared_data import WHERE, shared_root
     from problems.opensim import tool as opensim_tool
-    from problems.shared_data import WHERE, shared_root
 
     if not opensim_tool.available():
         pytest.skip("OpenSim is not installed (pip install opensim): the residual to compare with is OpenSim's")

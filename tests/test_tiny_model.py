@@ -16,8 +16,8 @@ from bench.cli import main
 from bench.harness.cases import Case, run_case
 from bench.harness.scoring import score
 from bench.harness.settings import default_settings
+from problems.files.problem_file import read
 from problems.opensim.io import write_motion
-from problems.problem_file import read
 from solvers.registry import get_method, methods
 
 TINY = Path(__file__).parent / "data" / "tiny2dof.json"

@@ -105,7 +105,7 @@ def check_problem_files(value) -> None:
         if not isinstance(name, str) or not isinstance(entry, Mapping) or not all(isinstance(k, str) for k in entry):
             raise SettingError(f"setting 'problem_files': entry {name!r} = {entry!r}: expected a table of its "
                                "source's fields")
-        from problems.sources import source_of
+        from problems.registry import source_of
 
         try:
             source = source_of(entry)  # its kind names a registered source

@@ -477,10 +477,9 @@ def frame_build(problem_file: str, names: list[str] | None = None) -> int:
     from pathlib import Path
 
     from bench.harness.settings import default_settings
-    from problems import problem_file as pf
+    from problems.files import problem_file as pf
     from problems.opensim.problem import build_terms
-    from problems.registry import get_problem, problem_names
-    from problems.sources import source_of
+    from problems.registry import get_problem, problem_names, source_of
     from solvers.registry import get_method
 
     files = pf.read(Path(problem_file), skip_absent=True, reserved=problem_names())
@@ -532,7 +531,7 @@ def exact_on_files(problem_file: str, names: list[str] | None = None, repeats: i
     from pathlib import Path
 
     from bench.harness.settings import default_settings
-    from problems import problem_file as pf
+    from problems.files import problem_file as pf
     from problems.registry import problem_names
     from solvers.base import TOLERANCES, certify
     from solvers.registry import get_method

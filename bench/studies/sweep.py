@@ -6,7 +6,7 @@ The spec (TOML)::
     name = "pinv_z"                      # optional; the default output folder's label
     description = "..."                  # optional
     problems = ["salute", "salute_loaded"]
-    problem_files = ["gait.toml"]        # optional: problems from OpenSim files (problems/problem_file.py),
+    problem_files = ["gait.toml"]        # optional: problems from OpenSim files (problems/files/problem_file.py),
                                          # paths relative to this spec; they join `problems` by name
     problem_files_if_present = ["x.toml"]  # the same, but a problem whose files are absent is left out
     modes = ["open_loop"]                # default ["open_loop"]; each method runs the ones it has
@@ -198,10 +198,9 @@ def spec_problem_files(spec: dict, path: Path, only: list[str] | None = None) ->
     ``only`` (problems named on the command line) keeps those alone.  A problem of a
     ``problem_files_if_present`` file that needs OpenSim is left out, with a warning, where
     OpenSim is not installed (like the file's own absence); one of ``problem_files`` is not."""
-    from problems import problem_file
+    from problems.files import problem_file
     from problems.opensim import tool as opensim_tool
-    from problems.registry import build_file_problems, problem_names
-    from problems.sources import source_of
+    from problems.registry import build_file_problems, problem_names, source_of
 
     out: dict = {}
     sweep = spec.get("sweep", {})

@@ -1,6 +1,6 @@
 """A problem on a model of this suite's own format: a model, a desired motion, declared
 actuators and problem settings, and its frame problems (built once).  The registry
-(:mod:`problems.registry`) names the built-in ones; :mod:`problems.native_problem` builds one from
+(:mod:`problems.registry`) names the built-in ones; :mod:`problems.files.native_problem` builds one from
 a ``.json`` model and a motion file."""
 
 from __future__ import annotations

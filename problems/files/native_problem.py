@@ -1,7 +1,7 @@
 """A problem on any model of the suite's own data format (a ``.json`` like
 ``problems/data/arm30.json``) and a coordinates motion file: our CasADi model builds the frames,
 so every method runs on it, tracking and collocation included.  Declared in a problem file
-(:mod:`problems.problem_file`) with ``model = "my_model.json"``.
+(:mod:`problems.files.problem_file`) with ``model = "my_model.json"``.
 
 The motion (``.mot``/``.sto``, degrees or radians as its header says) gives q; speeds and
 accelerations are the derivatives of a quintic interpolating spline of q (scipy), after an

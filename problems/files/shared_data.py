@@ -24,7 +24,7 @@ WHERE = f"(reference data: put it there or set {ENV}; docs/opensim-data.md says 
 def shared_root() -> Path:
     """The reference-data folder (it may not exist)."""
     value = os.environ.get(ENV)
-    return Path(value).expanduser() if value else Path(__file__).resolve().parents[2] / "shared"
+    return Path(value).expanduser() if value else Path(__file__).resolve().parents[3] / "shared"
 
 
 def expand(text: str) -> str:

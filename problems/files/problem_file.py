@@ -6,7 +6,7 @@ filter, in one schema::
     name = "gait"                        # default: the model file's stem
     model = "subject01.osim"             # paths are relative to this file
     motion = "subject01_walk_IK.mot"     # coordinates (.mot/.sto), degrees or radians; a path may start
-                                         # with ${REDUNDANCY_BENCH_SHARED} (problems/shared_data.py)
+                                         # with ${REDUNDANCY_BENCH_SHARED} (problems/files/shared_data.py)
     lowpass_hz = 6.0                     # default: no filter (OpenSim's default)
     start_s = 0.6                        # default: the motion's own window
     end_s = 1.8
@@ -32,11 +32,11 @@ filter, in one schema::
                                          # the measured side's plate falls below 20 N
 
 Every key but ``model`` and ``motion`` is optional; a key outside this list is refused naming it.
-The ``model``'s suffix says which problem source reads it (:mod:`problems.sources`), and each takes its own
+The ``model``'s suffix says which problem source reads it (:mod:`problems.registry`), and each takes its own
 keys: ``.osim`` every key above; ``.json``, a model of the suite's own data format (like
-``problems/data/arm30.json``; :mod:`problems.native_problem`: every method and mode runs on it), ``name``,
+``problems/data/arm30.json``; :mod:`problems.files.native_problem`: every method and mode runs on it), ``name``,
 ``model``, ``motion``, ``lowpass_hz``, ``start_s``, ``end_s`` and the ``emg`` keys; ``.npz``, frame problems
-as ``bench export --frames`` writes them (:mod:`problems.frame_file`: the methods on a problem's own frames
+as ``bench export --frames`` writes them (:mod:`problems.files.frame_file`: the methods on a problem's own frames
 run on it), ``name``, ``model``, ``start_s`` and ``end_s``, no motion.
 """
 
@@ -47,8 +47,8 @@ import tomllib
 from pathlib import Path
 
 from problems.errors import UsageError
-from problems.shared_data import expand
-from problems.sources import source_for_model, sources
+from problems.files.shared_data import expand
+from problems.registry import source_for_model, sources
 
 KEYS = {"name": str, "model": str, "motion": str, "lowpass_hz": (int, float), "start_s": (int, float),
         "end_s": (int, float), "external_loads": str, "actuators": str, "min_control": (int, float),
