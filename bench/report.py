@@ -337,7 +337,7 @@ def _status(row) -> str:
 
 def glance_rows() -> list[tuple[str, str, str, str]]:
     """The rows of the README's "Results at a glance": (problem, method, backend, mode), from the report's
-    spec (``bench/studies/report.toml``)."""
+    spec (``bench/studies/reports/report.toml``)."""
     glance = plots.report_spec()["glance"]
     return [(prob, *row) for prob in glance["problems"] for row in glance["rows"]]
 

@@ -135,8 +135,8 @@ def changed_since(name: str, entry: dict) -> str | None:
     try:
         source = source_of(entry)
         why = source.changed_since({**data_free(entry), "digest": entry.get("digest")})
-    except (UsageError, TypeError, KeyError) as exc:
-        return f"its files cannot be read as they were ({exc})"
+    except Exception as exc:  # a file that cannot be read as it was (gone, damaged): the reason, never a crash
+        return f"its files cannot be read as they were ({type(exc).__name__}: {exc})"
     if why:
         fields = data_free(entry)
         files = ", ".join(str(v) for k, v in fields.items() if k in ("model", "motion", "path", "external_loads",
@@ -320,7 +320,8 @@ _SOURCES: dict[str, ProblemSource] = {}
 
 def register_source(source: ProblemSource) -> ProblemSource:
     """Add a source (its ``kind`` new, or the same object again; no other source may read its suffixes)."""
-    for attr in ("kind", "suffixes", "keys", "entry", "problem", "changed_since"):
+    for attr in ("kind", "description", "suffixes", "keys", "requires", "needs_opensim", "entry_paths", "entry",
+                 "problem", "changed_since", "joint_loads"):
         if not hasattr(source, attr):
             raise TypeError(f"{source!r} is not a ProblemSource: it has no '{attr}' (see problems.registry)")
     _ensure_sources()

@@ -21,7 +21,7 @@ import pyarrow.parquet as pq
 
 #: Columns that measure time or where a case ran, not what it answered.
 TIMING = ("time_setup_s", "time_solve_s", "time_frame_median_s", "time_frame_p90_s", "wall_s", "timing",
-          "worker", "compile_s")
+          "worker", "compile_s", "rigid_time_s", "dc_same_time_ratio", "ipopt_own_share")
 
 
 def _close(a: np.ndarray, b: np.ndarray, rtol: float) -> np.ndarray:

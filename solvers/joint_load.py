@@ -47,14 +47,14 @@ class JointLoadQP(BaseMethod):
     frame_modes = ("open_loop",)
     settings_sections = ("joint_load",)
     sections = {"joint_load": JointLoadSettings}
-
-    def requires(self, mode: str) -> frozenset[str]:
-        # the joint to penalise and its reaction map come from the user's OpenSim files
-        return frozenset({OPENSIM_FILES})
     extra_columns = {"joint_load_joint": "the joint whose reaction force the qp_joint_load criterion penalises",
                      "joint_load_weight": "its weight w in sum sigma^2 + w |F/BW|^2",
                      "kkt_joint_load_max": "largest stationarity residual of that QP at the row's answer over the "
                                            "frames (relative to max(1, |grad|); 0 at its optimum)"}
+
+    def requires(self, mode: str) -> frozenset[str]:
+        # the joint to penalise and its reaction map come from the user's OpenSim files
+        return frozenset({OPENSIM_FILES})
 
     def skip(self, problem, backend: str, mode: str) -> str | None:
         from problems.opensim import tool as opensim_tool

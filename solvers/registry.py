@@ -38,11 +38,15 @@ def register(method: Method) -> Method:
     for attr in ("name", "backends", "modes", "run"):
         if not hasattr(method, attr):
             raise TypeError(f"{method!r} is not a Method: it has no '{attr}' (see solvers.method.Method)")
+    _ensure()  # the suite's own first: a plugin's section is checked against theirs
     old = _METHODS.get(method.name)
     if old is not None and old is not method:
         raise ValueError(f"a method named '{method.name}' is already registered")
     owned = _owners(exclude=method.name)
     for section, cls in dict(getattr(method, "sections", {}) or {}).items():
+        if not isinstance(section, str) or not section.isidentifier() or section.startswith("_"):
+            raise ValueError(f"method '{method.name}': a settings section is named like a Python identifier, "
+                             f"not starting with '_' (got {section!r})")
         if section in HARNESS_NAMES:
             raise ValueError(f"method '{method.name}' declares a settings section '{section}', a name the "
                              f"harness's own settings use ({', '.join(HARNESS_NAMES)})")
@@ -158,7 +162,7 @@ def methods() -> dict[str, Method]:
 
 #: Top-level names of the harness's own settings (``bench.harness.settings.Settings``): no method's section.
 HARNESS_NAMES = ("tracking", "problem", "active_threshold_Ncm2", "reserve_weight", "case_time_limit_s",
-                 "problem_files", "method_sections")
+                 "problem_files", "method_sections", "section", "names", "to_dict", "with_overrides", "from_dict")
 
 
 def _owners(exclude: str = "") -> dict[str, tuple[str, type]]:

@@ -69,8 +69,19 @@ def test_a_frames_file_with_a_mistake_is_refused_in_one_line(tmp_path):
             "pcsa": np.ones(2), "muscles": np.array(["a", "b"]), "dofs": np.array(["x"])}
     cases = [({"A": np.ones((2, 1, 3))}, "'A' has shape (2, 1, 3), expected (2, 1, 2)"),
              ({"A": np.full((2, 1, 2), np.nan)}, "A is not finite at frame 0"),
+             ({"A": np.ones((2, 1, 2)) * (1 + 1j)}, "'A' holds complex128 values, not real numbers"),
+             ({"q": np.array([["a"], ["b"]])}, "'q' holds <U1 values, not real numbers"),
              ({"t": np.array([0.1, 0.0])}, "'t' must be finite times that increase"),
+             ({"t": np.zeros((2, 1))}, "'t' must be one time per frame (1-D)"),
              ({"muscles": np.array([{"x": 1}, None], dtype=object)}, "not a frames .npz of plain arrays"),
+             ({"muscles": np.array(["a", "a"])}, "'muscles' names 'a' twice"),
+             ({"muscles": np.array([], dtype=str), "A": np.ones((2, 1, 0)), "lb": np.zeros((2, 0)),
+               "ub": np.zeros((2, 0)), "pcsa": np.ones(0)}, "'muscles' is empty (a file written by an earlier"),
+             ({"pcsa": np.array([1.0, 0.0])}, "'pcsa' must be > 0"),
+             ({"M": np.ones((2, 5))}, "'M' has shape (2, 5), expected (2, 1, 1)"),
+             ({"f_L": np.ones((3, 2))}, "'f_L' has shape (3, 2), expected (2, 2)"),
+             ({"actuators": np.array(["r"]), "A": np.ones((2, 1, 3)), "lb": np.zeros((2, 3)),
+               "ub": np.ones((2, 3))}, "1 actuators and no 'actuator_force_per_unit'"),
              ({"b": None}, "no b")]
     for change, words in cases:
         data = {**good, **change}
@@ -78,6 +89,15 @@ def test_a_frames_file_with_a_mistake_is_refused_in_one_line(tmp_path):
         with open(tmp_path / "f.npz", "wb") as fh:
             np.savez(fh, **data)
         (tmp_path / "p.toml").write_text('[[problem]]\nmodel = "f.npz"\n')
+        with pytest.raises(UsageError) as info:
+            problem_file.read(tmp_path / "p.toml")
+        assert words in str(info.value) and "\n" not in str(info.value), str(info.value)
+    for damaged, words in ((b"PK\x03\x04 cut short", "BadZipFile"), (None, "not a frames .npz of plain arrays")):
+        if damaged is None:  # an .npy (one array, no zip) under the .npz name
+            with open(tmp_path / "f.npz", "wb") as fh:
+                np.save(fh, np.ones(3))
+        else:
+            (tmp_path / "f.npz").write_bytes(damaged)
         with pytest.raises(UsageError) as info:
             problem_file.read(tmp_path / "p.toml")
         assert words in str(info.value) and "\n" not in str(info.value), str(info.value)

@@ -1359,3 +1359,46 @@ def test_bench_all_runs_a_plugin_method_beside_its_own_spec(plugin):
     plugin("all_plugin_methods", PLUGIN.replace("{name}", "all_plugin_qp"))
     after = all_cases(["salute"], quick=True, table=bench_all_table())
     assert [c.id for c in after] == [c.id for c in before] + ["salute/all_plugin_qp[default]/open_loop"]
+
+
+CLAIMING_PLUGIN = '''
+from dataclasses import dataclass
+
+from solvers.kernels.qp import QPSolver
+from solvers.method import PerFrameMethod
+
+
+@dataclass(frozen=True)
+class Other:
+    tolerance: float = 1.0
+
+
+METHODS = [PerFrameMethod(name="claiming_qp", description="claims a section of the suite's",
+                          factory=lambda backend, settings: QPSolver(bounded=True, backend="dual_newton_numpy"),
+                          backend_table={"default": "x"}, sections={"{section}": Other})]
+'''
+
+
+@pytest.mark.parametrize("section, words", [("opensim", "which 'opensim_so' declares as OpenSimSettings"),
+                                            ("section", "a name the harness's own settings use"),
+                                            ("my.section", "named like a Python identifier")])
+def test_a_plugin_cannot_take_a_section_of_the_suite_or_a_name_of_the_settings(tmp_path, section, words):
+    """Refused in one line naming the plugin's method, before anything runs; the suite's methods and their
+    settings stay as they were (the built-ins are registered before any plugin)."""
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "claiming_methods.py").write_text(CLAIMING_PLUGIN.replace("{section}", section))
+    listed = _bench(["list", "--plugin", "claiming_methods"], site)
+    assert listed.returncode == 2 and "method 'claiming_qp'" in listed.stderr and words in listed.stderr, \
+        listed.stderr
+    assert len(listed.stderr.strip().splitlines()) == 1, listed.stderr
+
+
+def test_settings_made_before_a_plugin_registered_equal_the_same_settings_after(plugin):
+    from bench.harness.settings import Settings
+
+    before = Settings().with_overrides({"pinv.Z": 10.0})
+    plugin("late_section_methods", DECLARING_PLUGIN.replace("bench_declaring_pkg.kernel", "late_kernel"))
+    after = Settings().with_overrides({"pinv.Z": 10.0})
+    assert before == after and before.mine == after.mine  # the late section: its default in both
+    assert Settings.from_dict(before.to_dict()) == before and before != Settings()

@@ -178,8 +178,9 @@ def run_case(case: Case, settings, problems: dict, workdir: Path) -> tuple[Run |
     missing = sorted(needs - capabilities(problem))
     if missing:
         reason = (f"{case.solver} in mode {case.mode} needs {'; and '.join(CAPABILITIES.get(c, c) for c in missing)}, "
-                  f"which problem {case.problem} ({problem.description}) does not offer "
-                  f"(modes of {case.solver} that need no more than its frames: {', '.join(on_files) or 'none'})")
+                  f"which problem {case.problem} ({problem.description}) does not offer")
+        if EQUATIONS in missing:
+            reason += f" (modes of {case.solver} without our equations: {', '.join(on_files) or 'none'})"
     elif problem.frame_only and case.mode not in honoured:
         reason = (f"problem setting strength_scale changes the frame problems, not the model that "
                   f"{case.solver} in mode {case.mode} works on (modes that do: {', '.join(honoured) or 'none'})")

@@ -404,6 +404,7 @@ def own_criterion_p(case) -> float:
     method declares it (``Method.exact_criterion_p``: qp_bounded 2, nlp_p3 3, nlp_p its criterion.p), NaN
     for the others and for a method not registered in this process."""
     from bench.harness.settings import default_settings
+    from problems.errors import UsageError
     from solvers.registry import UnknownSolverError, get_method
 
     try:
@@ -411,7 +412,10 @@ def own_criterion_p(case) -> float:
     except UnknownSolverError:
         return float("nan")
     declared = getattr(method, "exact_criterion_p", None)
-    p = declared(case.backend, case.settings(default_settings())) if declared is not None else None
+    try:
+        p = declared(case.backend, case.settings(default_settings())) if declared is not None else None
+    except UsageError:  # a stored row's parameter this version refuses: no criterion to check it against
+        return float("nan")
     return float("nan") if p is None else float(p)
 
 

@@ -230,7 +230,8 @@ def check_manifest_settings(path: Path, data: dict) -> None:
     try:
         Settings.from_dict(settings)
     except UsageError as exc:
-        raise RefusedSettings(f"{path}: its settings are refused ({exc})") from None
+        hint = ("; a plugin's settings section? give its --plugin" if "unknown setting" in str(exc) else "")
+        raise RefusedSettings(f"{path}: its settings are refused ({exc}{hint})") from None
 
 
 def read_json_object(path: Path, what: str, hint: str = "") -> dict:

@@ -116,7 +116,7 @@ def check_problem_files(value) -> None:
                 raise SettingError(f"setting 'problem_files': problem {name!r} has no {k} path (got {entry.get(k)!r})")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Settings:
     tracking: TrackingSettings = field(default_factory=TrackingSettings)
     #: the problem itself (problems.arm.variants): load, speed, noise, strength; part of every case id
@@ -144,6 +144,13 @@ class Settings:
         if w is not None and (isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w)
                               or not w > 0):
             raise SettingError(f"reserve_weight must be a finite number > 0 (or none), got {w!r}")
+
+    def __eq__(self, other) -> bool:
+        """Equal when every setting is (a method's section missing from one, registered after it was made, is
+        its default there)."""
+        return isinstance(other, Settings) and self.to_dict() == other.to_dict()
+
+    __hash__ = None  # mutable mappings inside: no hash, as the dataclass's own eq gave
 
     def __getattr__(self, name: str):
         """A method's section (``settings.pinv``); only called where no field has the name."""

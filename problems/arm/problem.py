@@ -25,7 +25,7 @@ class Problem:
     declared_actuators: tuple[Actuator, ...] = ()
     description_text: str = ""
     params: tuple = ()  # (key, value) problem settings applied (problems.arm.variants), sorted
-    #: our equations of the model; OpenSim's tools run on the model exported (problems.arm.export)
+    #: our equations of the model; OpenSim's tools run on the model exported (problems.arm.osim_export)
     capabilities = frozenset({EQUATIONS, OPENSIM_MODEL})
 
     @property

@@ -50,39 +50,95 @@ class FrameFileSource:
         return asdict(self)
 
 
-def _names(data, key: str) -> tuple[str, ...]:
-    return tuple(str(x) for x in np.asarray(data[key]).reshape(-1))
+#: Optional per-frame terms and their shapes after the frame axis (n coordinates, m muscles).
+OPTIONAL = {"f_hand": lambda n, m: (3,), "M": lambda n, m: (n, n), "bias": lambda n, m: (n,),
+            "R": lambda n, m: (n, m), "L": lambda n, m: (m,), "Ldot": lambda n, m: (m,), "qdd_ge": lambda n, m: (n,),
+            "f_L": lambda n, m: (m,), "f_V": lambda n, m: (m,), "cos_alpha": lambda n, m: (m,)}
+#: The most a frames file may hold uncompressed (bytes): a larger one is refused before it is read.
+MAX_BYTES = 8 * 2 ** 30
+
+
+def _load(path: Path) -> dict:
+    """The arrays of the file that a frames problem reads (nothing else is decompressed), refused in one line
+    where the file is not a zip of plain arrays or would hold more than :data:`MAX_BYTES` uncompressed."""
+    import zipfile
+
+    wanted = {*REQUIRED, *OPTIONAL, "actuators", "actuator_force_per_unit", "actuator_units"}
+    try:
+        with zipfile.ZipFile(path) as zf:
+            size = sum(i.file_size for i in zf.infolist() if i.filename.removesuffix(".npy") in wanted)
+        if size > MAX_BYTES:
+            raise UsageError(f"{path}: its arrays would take {size / 2 ** 30:.1f} GiB uncompressed (at most "
+                             f"{MAX_BYTES / 2 ** 30:g} GiB read)")
+        with np.load(path, allow_pickle=False) as npz:
+            return {k: npz[k] for k in npz.files if k in wanted}
+    except UsageError:
+        raise
+    except Exception as exc:  # not a zip of arrays (zipfile, numpy), an array of objects (pickled), a damaged file
+        raise UsageError(f"{path}: not a frames .npz of plain arrays ({type(exc).__name__}: "
+                         f"{str(exc).splitlines()[0][:200] if str(exc) else ''})") from None
+
+
+def _numbers(path: Path, data: dict, key: str) -> np.ndarray:
+    value = np.asarray(data[key])
+    if value.dtype.kind not in "biuf":  # text, objects, complex numbers: not a real number array
+        raise UsageError(f"{path}: '{key}' holds {value.dtype} values, not real numbers")
+    return value.astype(float)
+
+
+def _names(path: Path, data, key: str) -> tuple[str, ...]:
+    value = np.asarray(data[key])
+    if value.ndim != 1 or value.dtype.kind not in "US":
+        raise UsageError(f"{path}: '{key}' must be a list of names (a 1-D array of text), got {value.dtype} "
+                         f"of shape {value.shape}")
+    names = tuple(str(x) for x in value)
+    if len(set(names)) != len(names):
+        raise UsageError(f"{path}: '{key}' names {sorted({x for x in names if names.count(x) > 1})[0]!r} twice")
+    return names
 
 
 def read_frames(source: FrameFileSource):
-    """The :class:`problems.frames.FrameSet` in the file (inside the source's window), every array checked."""
+    """The :class:`problems.frames.FrameSet` in the file (inside the source's window), every array checked;
+    any mistake is a UsageError in one line naming the file and the key."""
     from problems.frames import FrameSet, check_problem_arrays
 
     path = Path(source.path)
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            data = {k: npz[k] for k in npz.files}
-    except (OSError, ValueError, EOFError) as exc:  # not a zip of arrays, or an array of objects (pickled)
-        raise UsageError(f"{path}: not a frames .npz of plain arrays ({type(exc).__name__}: {exc})") from None
+    data = _load(path)
     missing = [k for k in REQUIRED if k not in data]
     if missing:
         raise UsageError(f"{path}: no {', '.join(missing)} (a frames file has {', '.join(REQUIRED)}: "
                          "what `bench export --frames` writes)")
-    t = np.asarray(data["t"], dtype=float).reshape(-1)
-    muscles, dofs = _names(data, "muscles"), _names(data, "dofs")
-    actuators = _names(data, "actuators") if "actuators" in data else ()
+    t = _numbers(path, data, "t")
+    if t.ndim != 1:
+        raise UsageError(f"{path}: 't' must be one time per frame (1-D), got shape {t.shape}")
+    muscles, dofs = _names(path, data, "muscles"), _names(path, data, "dofs")
+    if not muscles:
+        raise UsageError(f"{path}: 'muscles' is empty (a file written by an earlier `bench export` of the "
+                         "built-in arm: export it again)")
+    actuators = _names(path, data, "actuators") if "actuators" in data else ()
     F, n, m, k = t.size, len(dofs), len(muscles), len(actuators)
     shapes = {"q": (F, n), "qd": (F, n), "qdd": (F, n), "A": (F, n, m + k), "b": (F, n), "lb": (F, m + k),
               "ub": (F, m + k), "pcsa": (m,)}
+    shapes.update({key: (F, *shape(n, m)) for key, shape in OPTIONAL.items() if key in data})
+    if k:
+        if "actuator_force_per_unit" not in data:
+            raise UsageError(f"{path}: {k} actuators and no 'actuator_force_per_unit' (their force per unit)")
+        shapes["actuator_force_per_unit"] = (k,)
+    values = {key: _numbers(path, data, key) for key in shapes}
     for key, shape in shapes.items():
-        if np.shape(data[key]) != shape:
-            raise UsageError(f"{path}: '{key}' has shape {np.shape(data[key])}, expected {shape} ({F} frames, "
+        if values[key].shape != shape:
+            raise UsageError(f"{path}: '{key}' has shape {values[key].shape}, expected {shape} ({F} frames, "
                              f"{n} coordinates, {m} muscles, {k} actuators)")
-    if F == 0 or not np.all(np.diff(t) > 0) or not np.isfinite(t).all():
+    units = _names(path, data, "actuator_units") if k and "actuator_units" in data else ()
+    if units and len(units) != k:
+        raise UsageError(f"{path}: 'actuator_units' has {len(units)} entries for {k} actuators")
+    if F == 0 or not np.isfinite(t).all() or not np.all(np.diff(t) > 0):
         raise UsageError(f"{path}: 't' must be finite times that increase ({F} given)")
     for key in ("q", "qd", "qdd", "pcsa"):
-        if not np.isfinite(np.asarray(data[key], dtype=float)).all():
+        if not np.isfinite(values[key]).all():
             raise UsageError(f"{path}: '{key}' holds NaN or inf")
+    if not (values["pcsa"] > 0).all():
+        raise UsageError(f"{path}: 'pcsa' must be > 0 for every muscle (cm^2)")
     keep = np.ones(F, dtype=bool)
     if source.start_s is not None:
         keep &= t >= source.start_s - 1e-9
@@ -92,22 +148,19 @@ def read_frames(source: FrameFileSource):
         raise UsageError(f"{path}: no frame inside the window {source.start_s}-{source.end_s} s "
                          f"(its frames: {t[0]:g}-{t[-1]:g} s)")
 
-    def arr(key, shape=None):
-        if key in data:
-            return np.ascontiguousarray(np.asarray(data[key], dtype=float)[keep])
-        return np.full((int(keep.sum()), *shape), np.nan)  # a term the file does not give: unknown
+    def arr(key):
+        if key in values:
+            return np.ascontiguousarray(values[key][keep])
+        return np.full((int(keep.sum()), *OPTIONAL[key](n, m)), np.nan)  # a term the file does not give: unknown
 
     A, b, lb, ub = arr("A"), arr("b"), arr("lb"), arr("ub")
     check_problem_arrays(A, b, lb, ub, where=str(path))  # a FrameError (a UsageError) naming array and frame
-    per_unit = np.asarray(data["actuator_force_per_unit"], dtype=float) if k else None
-    units = _names(data, "actuator_units") if k and "actuator_units" in data else ()
-    return FrameSet(t_s=t[keep], q_rad=arr("q"), qd_rad_s=arr("qd"), qdd_rad_s2=arr("qdd"),
-                    f_hand_N=arr("f_hand", (3,)), A=A, b=b, lb=lb, ub=ub, muscles=muscles, dofs=dofs,
-                    actuators=actuators, actuator_force_per_unit=per_unit, actuator_units=units,
-                    M_kgm2=arr("M", (n, n)), bias_Nm=arr("bias", (n,)), R_m=arr("R", (n, m)), L_m=arr("L", (m,)),
-                    Ldot_m_s=arr("Ldot", (m,)), qdd_ge_rad_s2=arr("qdd_ge", (n,)), f_L=arr("f_L", (m,)),
-                    f_V=arr("f_V", (m,)), cos_alpha=arr("cos_alpha", (m,)),
-                    pcsa_cm2=np.asarray(data["pcsa"], dtype=float))
+    return FrameSet(t_s=t[keep], q_rad=arr("q"), qd_rad_s=arr("qd"), qdd_rad_s2=arr("qdd"), f_hand_N=arr("f_hand"),
+                    A=A, b=b, lb=lb, ub=ub, muscles=muscles, dofs=dofs, actuators=actuators,
+                    actuator_force_per_unit=values.get("actuator_force_per_unit"), actuator_units=units,
+                    M_kgm2=arr("M"), bias_Nm=arr("bias"), R_m=arr("R"), L_m=arr("L"), Ldot_m_s=arr("Ldot"),
+                    qdd_ge_rad_s2=arr("qdd_ge"), f_L=arr("f_L"), f_V=arr("f_V"), cos_alpha=arr("cos_alpha"),
+                    pcsa_cm2=values["pcsa"])
 
 
 @dataclass(frozen=True, eq=False)

@@ -40,6 +40,7 @@ class OpenSimCMC(OpenSimMethod):
                                    "10 ms window"}
     modes = ("tracking",)
     settings_sections = ("opensim", "tracking")
+    reads_cmc = True
     stress_excludes_passive = True
 
     def time_limit_s(self, settings) -> float | None:

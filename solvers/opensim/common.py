@@ -73,11 +73,21 @@ class OpenSimMethod(BaseMethod):
     settings_sections = ("opensim",)
     sections = {"opensim": OpenSimSettings}
 
-    def requires(self, mode: str) -> frozenset[str]:
-        return frozenset({OPENSIM_MODEL})  # OpenSim's tools run on an OpenSim model (ours exported, or the user's)
     #: its work is an external program's (OpenSim's tool, single-threaded, in a process of its own): the harness
     #: runs such cases in a lane beside ours (bench.harness.run.lanes)
     runs_beside = True
+    #: entries of the opensim section only CMC reads (left out of the other tools' case ids)
+    CMC_ONLY = ("cmc_window_s", "cmc_integrator_tolerance", "cmc_optimizer_tolerance")
+
+    def requires(self, mode: str) -> frozenset[str]:
+        return frozenset({OPENSIM_MODEL})  # OpenSim's tools run on an OpenSim model (ours exported, or the user's)
+
+    def parameters(self, backend: str, mode: str, settings) -> dict:
+        own = {s: settings.section(s) for s in self.settings_sections}
+        own["opensim"] = settings.section("opensim", without=() if self.reads_cmc else self.CMC_ONLY)
+        return own
+
+    reads_cmc = False
 
     def skip(self, problem, backend: str, mode: str) -> str | None:
         if not opensim_tool.available():
