@@ -229,3 +229,10 @@ def test_cases_too_short_to_measure_a_problem_do_not_scale_its_estimates():
         ("salute/qp[x]/open_loop", 0.01), ("salute/dc[x]/trajectory", 2.0), ("knee/qp[x]/open_loop", 0.0))}
     guess = estimate.estimate([("knee/dc[x]/trajectory", "f")], history, ({}, ""))
     assert guess.source["knee/dc[x]/trajectory"] == "method" and guess.seconds["knee/dc[x]/trajectory"] == 2.0
+
+
+@pytest.mark.parametrize("seconds, text", [(44.4, "44 s"), (89.4, "89 s"), (89.6, "1 min 30 s"), (119.6, "2 min 00 s"),
+                                           (125.0, "2 min 05 s"), (3599.7, "60 min 00 s")])
+def test_a_duration_is_rounded_before_it_is_split_into_minutes_and_seconds(seconds, text):
+    """The bar once read '~1 min 60 s left' (119.6 s split first, then rounded)."""
+    assert estimate.duration(seconds) == text

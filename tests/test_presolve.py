@@ -70,6 +70,46 @@ def test_a_problem_without_such_variables_fixes_none():
     assert not fixed_by_equations(r.A, r.b)[0].any()
 
 
+def _leverage_fixed(A, gap=1e-10):
+    """Independently of the kernel: variable j is fixed where its leverage, the squared norm of row j of an
+    orthonormal basis of range(A^T) (columns normalised; numpy's SVD), is within ``gap`` of 1."""
+    out = []
+    for a in A:
+        an = a / np.linalg.norm(a, axis=0)
+        v = np.linalg.svd(an, full_matrices=False)[2]  # (n, m): rows span range(A^T)
+        out.append(1.0 - np.sum(v * v, axis=0) <= gap)
+    return np.array(out)
+
+
+def test_frames_that_fix_some_and_frames_that_fix_none_are_told_apart_frame_by_frame():
+    """The Cholesky screen clears a frame only where it proves every leverage far below 1; frames that fix
+    variables (a pelvis row held by its residual alone, rows mixed by a rotation as M^-1 G mixes them), frames
+    that fix none and an ill-conditioned frame (the screen must hand it to the QR) in turn, in both orders:
+    the fixed variables frame by frame as an SVD's leverages say, and their values those every feasible point
+    has."""
+    rng = np.random.default_rng(4)
+    n, m = 8, 24
+    frames = []
+    for f in range(12):
+        a = rng.standard_normal((n, m))
+        if f % 3 == 1:
+            a[0, :] = 0.0
+            a[0, 5] = 2.0  # row 0 held by variable 5 alone: x_5 = b_0 / 2
+        elif f % 3 == 2:
+            a[:, 3] = a[:, 4] * (1 + 1e-9)  # two columns nearly alike: K ill-conditioned
+        q = np.linalg.qr(rng.standard_normal((n, n)))[0]
+        frames.append(q @ a)
+    A = np.array(frames)
+    sigma = rng.uniform(0.0, 5.0, size=(A.shape[0], m))
+    b = np.einsum("fnm,fm->fn", A, sigma)
+    for order in (slice(None), slice(None, None, -1)):
+        fixed, value, _ = fixed_by_equations(A[order], b[order])
+        expected = _leverage_fixed(A[order])
+        assert (fixed == expected).all()
+        assert expected[:, 5].sum() == 4 and expected.sum() == 4
+        assert np.abs(value[fixed] - sigma[order][fixed]).max() <= 1e-12 * np.abs(sigma).max()
+
+
 def test_the_kkt_test_is_not_passed_by_a_point_that_is_not_the_optimum():
     """Before the presolve the KKT scale was the fixed actuators' gradients: the p = 2 optimum passed
     the p = 10 test on gait10dof18musc.  Now it fails it, and the p = 10 answer passes."""

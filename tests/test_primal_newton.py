@@ -62,6 +62,37 @@ def test_claims_on_gait_shaped_frames_meet_kkt_and_agree_with_casadi(p):
         assert np.all(k_ours <= np.maximum(k_ref, 1e-12))
 
 
+@pytest.mark.parametrize("p", [3.0, 4.0])
+def test_on_actuator_heavy_frames_the_normal_equations_steps_reach_the_optimum(p):
+    """Up to p = 4 the Newton steps come from the normal equations (refined once); on frames with unbounded
+    residuals and reserves whose columns lie 1e2-1e4 below the muscles' (bench scale's actuator-heavy shape),
+    every frame is claimed, certified and a KKT point to 1e-9; its costs equal CasADi/IPOPT's (independent)
+    to 1e-8 where that certifies, ours never the higher; and on three frames the answer is the optimum found
+    at 50 digits to 1e-9 of the largest stress (IPOPT's own stresses are not a referee here: at p = 4 the
+    cost is so flat in the reserves that they lie 1.5e-5 of the largest off, KKT residual 1.6e-11 to ours
+    2e-15)."""
+    from extended_precision import optimum_at_50_digits
+
+    from problems.random_frames import actuator_frames
+
+    r = actuator_frames(10, 40, 12, seed=3)
+    x, _, ok = primal_newton(r.A, r.b, r.lb, r.ub, p)
+    assert ok.all()
+    assert certify(r.A, r.b, r.lb, r.ub, x)[2].all()
+    assert kkt_residual(r.A, x, r.lb, r.ub, _grad(x, p)).max() <= 1e-9
+    casadi = NLPSolver(p=p, backend="casadi")
+    casadi.setup(*r.A.shape[1:])
+    ref = casadi.solve_frames(r.A, r.b, r.lb, r.ub).sigma_Ncm2
+    both = certify(r.A, r.b, r.lb, r.ub, ref)[2]
+    assert both.sum() >= 6
+    c, c_ref = (np.sum(np.abs(v[both]) ** p, axis=1) for v in (x, ref))
+    assert np.max(np.abs(c - c_ref) / c_ref) <= 1e-8
+    assert np.all(c <= c_ref * (1 + 1e-12))
+    for f in (0, 5, 11):
+        exact = optimum_at_50_digits(r.A[f], r.b[f], r.lb[f], r.ub[f], x[f], p)
+        assert np.abs(x[f] - exact).max() <= 1e-9 * np.abs(exact).max()
+
+
 def test_warm_and_cold_starts_give_the_same_optimum():
     """The optimum is unique (strictly convex): starting each frame from the previous one's answer
     or from its own p = 2 optimum gives the same stresses."""

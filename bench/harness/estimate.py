@@ -320,7 +320,10 @@ def _solver(case_id: str) -> str:
 
 
 def duration(seconds: float) -> str:
+    """``"45 s"`` below 90 s, else ``"2 min 05 s"``: rounded to the second first, so that 119.6 s reads
+    ``2 min 00 s``, never ``1 min 60 s``."""
     seconds = float(seconds)
-    if seconds < 90:
+    if seconds < 89.5:
         return f"{seconds:.0f} s"
-    return f"{int(seconds // 60)} min {seconds % 60:02.0f} s"
+    whole = int(round(seconds))
+    return f"{whole // 60} min {whole % 60:02d} s"

@@ -22,7 +22,8 @@ solve ``A_K x_K = b - A_D x_D``, of rank n - k; its rows are rotated onto an ort
 range(A_K), the complement of span(v_j) (``A_K^T v_j = 0``), so the reduced system has full row
 rank and the same singular values.  The cost of the fixed variables is a constant: the reduced
 problem has the same minimisers.  Compiled (numba) with the Householder QR of
-:mod:`solvers.kernels.qr_compiled`; a few microseconds a frame.
+:mod:`solvers.kernels.qr_compiled`; a frame that a Cholesky factor of ``A A^T`` proves fixes nothing (every
+leverage, with its error bound, below 1 - gap) skips the QR, a third of the time on 23 x 121.
 """
 
 from __future__ import annotations
@@ -39,6 +40,72 @@ from solvers.kernels.qr_compiled import FAST, apply_q, householder, solve_r
 FIXED_LEVERAGE_GAP = 1e-10
 
 
+EPS = np.finfo(np.float64).eps
+
+
+@njit(cache=True, fastmath=FAST, inline="always")
+def _none_fixed(Mt, n, m, gap, K, Linv, W, h) -> bool:
+    """Whether a Cholesky factor of ``Mt Mt^T`` (the column-normalised frame, n x m) proves that no leverage
+    lies within ``gap`` of 1: every variable is then free of the equations and the Householder QR below is not
+    needed (a third of the work on a frame of 23 x 121).  The leverages ``h_j = ||L^-1 a_j||^2`` computed so
+    carry an error of at most ``(m + 4n) eps kappa_F`` (forming ``Mt Mt^T``, the factor and the substitution;
+    ``kappa_F = ||K||_F ||L^-1||_F^2``, an upper bound of K's condition number): the proof is taken only where
+    that bound is below ``gap / 4`` and every computed leverage lies below ``1 - gap`` by more than it.  A frame
+    it does not clear goes to the QR, which decides as before.  (K, Linv: (n, n); W: (n, m); h: (m,) scratch.)"""
+    knorm2 = 0.0
+    for i in range(n):
+        for c in range(i + 1):
+            t = 0.0
+            for j in range(m):
+                t += Mt[i, j] * Mt[c, j]
+            K[i, c] = t
+            knorm2 += t * t if c == i else 2.0 * t * t
+    for c in range(n):  # K = L L^T in place (lower triangle)
+        d = K[c, c]
+        for q in range(c):
+            d -= K[c, q] * K[c, q]
+        if not d > 0.0:
+            return False
+        d = np.sqrt(d)
+        K[c, c] = d
+        for i in range(c + 1, n):
+            t = K[i, c]
+            for q in range(c):
+                t -= K[i, q] * K[c, q]
+            K[i, c] = t / d
+    linv2 = 0.0
+    for c in range(n):  # L^-1, lower triangle, column by column
+        for i in range(c):
+            Linv[i, c] = 0.0
+        Linv[c, c] = 1.0 / K[c, c]
+        linv2 += Linv[c, c] * Linv[c, c]
+        for i in range(c + 1, n):
+            t = 0.0
+            for q in range(c, i):
+                t -= K[i, q] * Linv[q, c]
+            Linv[i, c] = t / K[i, i]
+            linv2 += Linv[i, c] * Linv[i, c]
+    err = (m + 4.0 * n) * EPS * np.sqrt(knorm2) * linv2
+    if not err <= 0.25 * gap:
+        return False
+    for j in range(m):
+        h[j] = 0.0
+    for i in range(n):  # W = L^-1 Mt row by row (contiguous), h_j = sum_i W[i, j]^2
+        for j in range(m):
+            W[i, j] = 0.0
+        for q in range(i + 1):
+            c = Linv[i, q]
+            for j in range(m):
+                W[i, j] += c * Mt[q, j]
+        for j in range(m):
+            h[j] += W[i, j] * W[i, j]
+    limit = 1.0 - gap - err
+    for j in range(m):
+        if not h[j] < limit:
+            return False
+    return True
+
+
 @njit(cache=True, fastmath=FAST)
 def _fixed(A, b, gap, fixed, value, v):
     """Per frame: which variables the equations fix (``fixed``), their values and the vectors
@@ -52,6 +119,12 @@ def _fixed(A, b, gap, fixed, value, v):
     vj = np.empty(n)
     norms = np.empty(m)
     inv = np.empty(m)
+    K = np.empty((n, n))
+    Linv = np.empty((n, n))
+    W = np.empty((n, m))
+    h_all = np.empty(m)
+    screen = True  # the Cholesky screen is tried where the frame before had no fixed variable (frames of a
+    # motion fix the same ones: a gait model's pelvis residuals on every frame, where it would only cost)
     for f in range(F):
         norms[:] = 0.0
         for i in range(n):  # rows outer: contiguous
@@ -63,7 +136,10 @@ def _fixed(A, b, gap, fixed, value, v):
         for i in range(n):
             for j in range(m):
                 Mt[i, j] = A[f, i, j] * inv[j]
-        if n > m or not householder(Mt, m, n, head, vtv):
+        if n > m or (screen and _none_fixed(Mt, n, m, gap, K, Linv, W, h_all)):
+            continue
+        screen = True
+        if not householder(Mt, m, n, head, vtv):
             continue
         for i in range(n):
             rinv[i] = 1.0 / Mt[i, i]
@@ -85,6 +161,7 @@ def _fixed(A, b, gap, fixed, value, v):
                     t += vj[i] * b[f, i]
                 fixed[f, j] = True
                 value[f, j] = t / norms[j]
+                screen = False
 
 
 @njit(cache=True, fastmath=FAST)

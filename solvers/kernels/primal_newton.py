@@ -13,7 +13,10 @@ or from its own p = 2 optimum (feasible: the dual Newton's exact answer) where t
 solves the equality-constrained Newton problem on the free variables in the scaled variables
 ``e = H^(1/2) d``: with ``B = A_F H^-1/2`` and ``B^T = QR`` (Householder, :mod:`solvers.kernels.qr_compiled`),
 ``e = -Q [R^-T r; (Q^T c)_tail]`` for ``c = H^-1/2 g`` and the equations' residual ``r``, and the
-multipliers ``nu`` solve ``R nu = (Q^T c)_head``.  The step goes to the first bound it meets (that
+multipliers ``nu`` solve ``R nu = (Q^T c)_head``.  Up to p = NE_MAX_P the same step comes from the normal
+equations ``B B^T nu = B c`` (Cholesky, each part refined once: the corrected semi-normal equations) wherever
+a bound on their condition number allows (NE_MAX_COND), five times faster than the QR on 23 x 85; the QR
+takes the rest.  The step goes to the first bound it meets (that
 variable joins the active set), backtracking on the cost (Armijo) while the equations hold.  Once
 the free variables are nearly stationary, the bound variable whose multiplier has the most wrong sign is freed.
 
@@ -83,12 +86,134 @@ def _cost(x, p):
     return total
 
 
+#: Up to this exponent a Newton step is solved from the normal equations B B^T (:func:`_normal_step`) where they
+#: are well conditioned; above it (and where they are not) from the QR of B^T.
+NE_MAX_P = 4.0
+#: The normal equations are used where ``||K||_F ||L^-1||_F^2`` (an upper bound of K's condition number, the
+#: square of B's) is at most this: B's condition number at most 1e5, well inside where one step of
+#: refinement makes them as accurate as the QR (corrected semi-normal equations, Bjorck 1996, sec. 6.6).
+NE_MAX_COND = 1e10
+
+
+@njit(cache=True, fastmath=FAST, inline="always")
+def _cholesky_solve(K, n, rhs, out):
+    """``out = (L L^T)^-1 rhs`` with L in K's lower triangle."""
+    for i in range(n):
+        t = rhs[i]
+        for q in range(i):
+            t -= K[i, q] * out[q]
+        out[i] = t / K[i, i]
+    for i in range(n - 1, -1, -1):
+        t = out[i]
+        for q in range(i + 1, n):
+            t -= K[q, i] * out[q]
+        out[i] = t / K[i, i]
+
+
+@njit(cache=True, fastmath=FAST, inline="always")
+def _times(M, k, n, u, out):
+    """``out = B u`` (B: M's first k columns)."""
+    for i in range(n):
+        row = M[i]
+        t = 0.0
+        for q in range(k):
+            t += row[q] * u[q]
+        out[i] = t
+
+
+@njit(cache=True, fastmath=FAST, inline="always")
+def _add_transpose_times(M, k, n, v, scale, out):
+    """``out += scale B^T v``."""
+    for i in range(n):
+        row = M[i]
+        vi = scale * v[i]
+        for q in range(k):
+            out[q] += row[q] * vi
+
+
+@njit(cache=True, fastmath=FAST)
+def _normal_step(M, k, n, K, c, r, nu, e, trial, w1, w2) -> bool:
+    """The Newton step's parts from the normal equations ``K = B B^T`` (B = M's first k columns, n x k):
+    multipliers ``nu`` (K nu = B c), the optimality part ``e = -(c - B^T nu)`` and the correction
+    ``trial = -B^T K^-1 r``, each refined once against its own residual.  False (nothing written that the QR
+    path needs) where K is not positive definite or its condition bound exceeds NE_MAX_COND."""
+    knorm2 = 0.0
+    for i in range(n):
+        mi = M[i]
+        for cc in range(i + 1):
+            mc = M[cc]
+            t = 0.0
+            for q in range(k):
+                t += mi[q] * mc[q]
+            K[i, cc] = t
+            knorm2 += t * t if cc == i else 2.0 * t * t
+    for cc in range(n):  # Cholesky in place (lower)
+        d = K[cc, cc]
+        for q in range(cc):
+            d -= K[cc, q] * K[cc, q]
+        if not d > 0.0:
+            return False
+        d = np.sqrt(d)
+        K[cc, cc] = d
+        for i in range(cc + 1, n):
+            t = K[i, cc]
+            for q in range(cc):
+                t -= K[i, q] * K[cc, q]
+            K[i, cc] = t / d
+    # ||L^-1||_F^2 column by column of L^-1 (w1 holds a column)
+    linv2 = 0.0
+    for cc in range(n):
+        for i in range(n):
+            w1[i] = 0.0
+        w1[cc] = 1.0 / K[cc, cc]
+        linv2 += w1[cc] * w1[cc]
+        for i in range(cc + 1, n):
+            t = 0.0
+            for q in range(cc, i):
+                t -= K[i, q] * w1[q]
+            w1[i] = t / K[i, i]
+            linv2 += w1[i] * w1[i]
+    if not np.sqrt(knorm2) * linv2 <= NE_MAX_COND:
+        return False
+    _times(M, k, n, c, w1)
+    _cholesky_solve(K, n, w1, nu)
+    for q in range(k):
+        e[q] = -c[q]
+    _add_transpose_times(M, k, n, nu, 1.0, e)  # e = -(c - B^T nu)
+    _times(M, k, n, e, w1)  # refinement: B s = -B e, s = c - B^T nu; K delta = B s
+    _cholesky_solve(K, n, w1, w2)
+    for i in range(n):
+        nu[i] -= w2[i]
+    _add_transpose_times(M, k, n, w2, -1.0, e)
+    _cholesky_solve(K, n, r, w1)
+    for q in range(k):
+        trial[q] = 0.0
+    _add_transpose_times(M, k, n, w1, -1.0, trial)  # trial = -B^T K^-1 r
+    _times(M, k, n, trial, w1)  # refinement: B trial + r
+    for i in range(n):
+        w1[i] += r[i]
+    _cholesky_solve(K, n, w1, w2)
+    _add_transpose_times(M, k, n, w2, -1.0, trial)
+    return True
+
+
+@njit(cache=True, fastmath=FAST, inline="always")
+def _root(t, p):
+    """``(t / p)^(1 / (p - 1))`` for t >= 0: the size of the stationary point of |x|^p where its gradient is t (a
+    square root at p = 3, a power's cost saved in every claim test)."""
+    return np.sqrt(t / 3.0) if p == 3.0 else (t / p) ** (1.0 / (p - 1.0))
+
+
 @njit(cache=True, fastmath=FAST)
 def _frame(A, b, lb, ub, p, tol_rel, max_iterations, x, at, g, h, dinv, free, M, head, vtv, y, r, wv, nu, e, d,
-           trial):
+           trial, At, K, t2):
     """One frame from ``x`` (feasible) and its active set ``at`` (-1 at lb, +1 at ub, 0 free), both
-    updated in place; returns (iterations, claimed)."""
+    updated in place; returns (iterations, claimed).  ``At`` (m, n): scratch for A's columns, contiguous; ``K``
+    (n, n), ``t2`` (n,): the normal equations' scratch."""
     n, m = A.shape
+    for i in range(n):
+        for j in range(m):
+            At[j, i] = A[i, j]
     bmax = 1.0
     for i in range(n):
         bmax = max(bmax, abs(b[i]))
@@ -115,29 +240,6 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, x, at, g, h, dinv, free, M,
                 k += 1
         if k < n:
             return it, False
-        # rows of B^T by decreasing norm (insertion sort; Householder QR of a matrix whose rows differ
-        # by many orders, as the reserves' scaled columns do at large p, is accurate in that order)
-        for q in range(k):
-            t = 0.0
-            for i in range(n):
-                t += A[i, free[q]] * A[i, free[q]]
-            y[q] = t * dinv[q] * dinv[q]
-        for q in range(1, k):
-            key, jf, dq = y[q], free[q], dinv[q]
-            c = q - 1
-            while c >= 0 and y[c] < key:
-                y[c + 1] = y[c]
-                free[c + 1] = free[c]
-                dinv[c + 1] = dinv[c]
-                c -= 1
-            y[c + 1] = key
-            free[c + 1] = jf
-            dinv[c + 1] = dq
-        for i in range(n):
-            for q in range(k):
-                M[i, q] = A[i, free[q]] * dinv[q]
-        if not householder(M, k, n, head, vtv):
-            return it, False
         res = 0.0
         for i in range(n):
             t = -b[i]
@@ -145,21 +247,57 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, x, at, g, h, dinv, free, M,
                 t += A[i, j] * x[j]
             r[i] = t
             res = max(res, abs(t))
-        for q in range(k):  # y = Q^T c (all k entries), c = H^-1/2 g on the free variables
-            y[q] = dinv[q] * g[free[q]]
-        apply_qt(M, k, n, head, vtv, y)
-        solve_r(M, n, y, nu)  # R nu = y_head
-        solve_rt(M, n, r, wv)  # the step's correction of the residual: -Q [R^-T r; 0]
-        # its optimality part -Q [0; y_tail] (in e) and its correction of the equations' residual
-        # -Q [R^-T r; 0] (in trial), apart.  How far from stationary a point is (its largest step
-        # beside its largest variable) is the first: it comes from the projected gradient y_tail, with no
-        # cancellation (the multipliers have it: they are large where reserve columns are small),
-        # and rounding's residual needs corrections that are large beside small stresses there.
-        for q in range(k):
-            e[q] = 0.0 if q < n else -y[q]
-            trial[q] = -wv[q] if q < n else 0.0
-        apply_q(M, k, n, head, vtv, e)
-        apply_q(M, k, n, head, vtv, trial)
+        # the step's optimality part -(c - B^T nu) (in e) and its correction of the equations' residual
+        # -B^T (B B^T)^-1 r (in trial), apart.  How far from stationary a point is (its largest step beside
+        # its largest variable) is the first: the projected gradient.  Up to NE_MAX_P from the normal
+        # equations with a step of refinement (when K = B B^T is well conditioned: 5x faster than the QR),
+        # else, or when they are not, from the QR, where the projected gradient comes without cancellation.
+        normal = False
+        if p <= NE_MAX_P:
+            for i in range(n):
+                row = M[i]
+                for q in range(k):
+                    row[q] = A[i, free[q]] * dinv[q]
+            for q in range(k):
+                y[q] = dinv[q] * g[free[q]]
+            normal = _normal_step(M, k, n, K, y, r, nu, e, trial, wv, t2)
+        if not normal:
+            # rows of B^T by decreasing norm (insertion sort; Householder QR of a matrix whose rows differ
+            # by many orders, as the reserves' scaled columns do at large p, is accurate in that order)
+            for q in range(k):
+                t = 0.0
+                for i in range(n):
+                    t += At[free[q], i] * At[free[q], i]
+                y[q] = t * dinv[q] * dinv[q]
+            for q in range(1, k):
+                key, jf, dq = y[q], free[q], dinv[q]
+                c = q - 1
+                while c >= 0 and y[c] < key:
+                    y[c + 1] = y[c]
+                    free[c + 1] = free[c]
+                    dinv[c + 1] = dinv[c]
+                    c -= 1
+                y[c + 1] = key
+                free[c + 1] = jf
+                dinv[c + 1] = dq
+            for i in range(n):
+                for q in range(k):
+                    M[i, q] = A[i, free[q]] * dinv[q]
+            if not householder(M, k, n, head, vtv):
+                return it, False
+            for q in range(k):  # y = Q^T c (all k entries), c = H^-1/2 g on the free variables
+                y[q] = dinv[q] * g[free[q]]
+            apply_qt(M, k, n, head, vtv, y)
+            solve_r(M, n, y, nu)  # R nu = y_head
+            solve_rt(M, n, r, wv)  # the step's correction of the residual: -Q [R^-T r; 0]
+            # -Q [0; y_tail] and -Q [R^-T r; 0]: the projected gradient y_tail has no cancellation (the
+            # multipliers have it: they are large where reserve columns are small), and rounding's residual
+            # needs corrections that are large beside small stresses there
+            for q in range(k):
+                e[q] = 0.0 if q < n else -y[q]
+                trial[q] = -wv[q] if q < n else 0.0
+            apply_q(M, k, n, head, vtv, e)
+            apply_q(M, k, n, head, vtv, trial)
         for j in range(m):
             d[j] = 0.0
         far = 0.0
@@ -172,7 +310,7 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, x, at, g, h, dinv, free, M,
             # that this is its whole step (salute, p = 10: 1e-4-1e-3 of the largest stress)
             s = abs(g[j])
             for i in range(n):
-                s += abs(A[i, j] * nu[i])
+                s += abs(At[j, i] * nu[i])
             noise = min((n + 2.0) * EPS * s * dinv[q] * dinv[q], NOISE_CAP_REL * max(1.0, xmax))
             far = max(far, abs(step_opt) - noise)
         far = max(far, 0.0) / max(1.0, xmax)
@@ -193,7 +331,7 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, x, at, g, h, dinv, free, M,
                     continue
                 s = g[j]
                 for i in range(n):
-                    s -= A[i, j] * nu[i]
+                    s -= At[j, i] * nu[i]
                 bad = -s if at[j] < 0 else s
                 if bad > most:
                     most = bad
@@ -210,12 +348,12 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, x, at, g, h, dinv, free, M,
                     t = 0.0
                     size = abs(g[j])
                     for i in range(n):
-                        t += A[i, j] * nu[i]
-                        size += abs(A[i, j] * nu[i])
+                        t += At[j, i] * nu[i]
+                        size += abs(At[j, i] * nu[i])
                     s = g[j] - t
                     if (s >= 0.0 if at[j] < 0 else s <= 0.0) or abs(s) <= (n + 2.0) * EPS * size:
                         continue  # the right sign, or within the rounding error bound of g_j - a_j^T nu
-                    root = (abs(t) / p) ** (1.0 / (p - 1.0))
+                    root = _root(abs(t), p)
                     root = root if t > 0.0 else -root
                     excess = root - lb[j] if at[j] < 0 else ub[j] - root
                     if excess > most:
@@ -239,13 +377,13 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, x, at, g, h, dinv, free, M,
                     t = 0.0
                     size = abs(g[j])
                     for i in range(n):
-                        t += A[i, j] * nu[i]
-                        size += abs(A[i, j] * nu[i])
+                        t += At[j, i] * nu[i]
+                        size += abs(At[j, i] * nu[i])
                     worst = max(worst, abs(g[j] - t))
                     band = (n + 2.0) * EPS * size
-                    root = (abs(t) / p) ** (1.0 / (p - 1.0))
-                    high = ((abs(t) + band) / p) ** (1.0 / (p - 1.0))
-                    low = (max(abs(t) - band, 0.0) / p) ** (1.0 / (p - 1.0))
+                    root = _root(abs(t), p)
+                    high = _root(abs(t) + band, p)
+                    low = _root(max(abs(t) - band, 0.0), p)
                     root = root if t > 0.0 else -root
                     off = max(off, abs(x[j] - root) - (high - low))
                 if worst <= STAT_REL * gmax and off <= RELEASE_REL * max(1.0, xmax):
@@ -331,6 +469,9 @@ def _serial(A, b, lb, ub, p, tol_rel, max_iterations, warm, x, iters, conv):
     e = np.empty(m)
     d = np.empty(m)
     trial = np.empty(m)
+    At = np.empty((m, n))
+    K = np.empty((n, n))
+    t2 = np.empty(n)
     # the p = 2 start's scratch (solvers.kernels.dual_newton_compiled._frame)
     lam = np.empty(n)
     z = np.empty(m)
@@ -359,7 +500,7 @@ def _serial(A, b, lb, ub, p, tol_rel, max_iterations, warm, x, iters, conv):
                 else:
                     x[f, j] = min(max(x[f - 1, j], lb[f, j]), ub[f, j])
             it, ok = _frame(A[f], b[f], lb[f], ub[f], p, tol_rel, warm_iterations, x[f], at, g, h, dinv, free, M,
-                            head, vtv, y, r, wv, nu, e, d, trial)
+                            head, vtv, y, r, wv, nu, e, d, trial, At, K, t2)
         if not ok:
             # (the p = 2 start: arguments as variables, so numba compiles the dual's frame once for
             # every caller rather than once more for these constants' literal types)
@@ -378,7 +519,7 @@ def _serial(A, b, lb, ub, p, tol_rel, max_iterations, warm, x, iters, conv):
                     else:
                         at[j] = 0
                 it2, ok = _frame(A[f], b[f], lb[f], ub[f], p, tol_rel, max_iterations, x[f], at, g, h, dinv, free,
-                                 M, head, vtv, y, r, wv, nu, e, d, trial)
+                                 M, head, vtv, y, r, wv, nu, e, d, trial, At, K, t2)
                 it += it2
         iters[f] = it
         conv[f] = ok
