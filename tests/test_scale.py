@@ -43,6 +43,53 @@ def test_sweep_times_certifies_and_stops_at_the_budget():
     assert "budget" in tight["note"].iloc[1]
 
 
+def test_a_backend_whose_warm_up_overruns_the_budget_stops_its_sweep_at_once(monkeypatch):
+    """HiGHS never finished the actuator-heavy 23 x 121 frames (a quick `bench scale` sat in its warm-up for
+    over 10 minutes): a warm-up over the budget is a 'not run' row for that point and the method's larger
+    ones, and the sweep goes on with the next method."""
+    import time
+
+    class Slow:
+        def setup(self, n, m):
+            pass
+
+        def solve_frames(self, A, b, lb, ub):
+            time.sleep(0.05)
+
+    real = scale._solver
+    monkeypatch.setattr(scale, "_solver", lambda name, backend: ((Slow(), None) if name == "slow"
+                                                                  else real(name, backend)))
+    monkeypatch.setattr(scale, "WARM_UP_FLOOR_S", 0.0)
+    rows = pd.DataFrame(scale._sweep("frames", "F", [(5, 30, f) for f in (50, 100)],
+                                     [("slow", "any"), ("qp_bounded", "dual_newton")], budget_s=0.02,
+                                     progress=lambda msg: None))
+    slow, fast = rows[rows["method"] == "slow"], rows[rows["method"] == "qp_bounded"]
+    assert list(slow["status"]) == ["not run", "not run"]
+    assert "warm-up on 2 frames took" in slow["note"].iloc[0]
+    assert fast["status"].iloc[0] == "ok"
+
+
+def test_highs_on_a_frame_it_never_finishes_gives_a_failed_frame_within_its_time_limit():
+    """The frame HiGHS's QP solver ran on for 10 minutes (actuator-heavy 23 x 121) ends at its time limit as a
+    frame that is not solved (or, should a later HiGHS solve it, as a certified one)."""
+    import time
+
+    from problems.random_frames import actuator_frames
+    from solvers.base import Status, certify
+    from solvers.kernels.qp import HIGHS_TIME_LIMIT_S, QPSolver, qpsolvers_backends
+
+    if "highs" not in qpsolvers_backends():
+        pytest.skip("HiGHS is not installed (qpsolvers lists no 'highs')")
+    r = actuator_frames(23, 121, 1, seed=23139)
+    solver = QPSolver(bounded=True, backend="highs")
+    solver.setup(23, 121)
+    t0 = time.perf_counter()
+    out = solver.solve_frames(r.A, r.b, r.lb, r.ub)
+    assert time.perf_counter() - t0 <= 4 * HIGHS_TIME_LIMIT_S
+    if out.status[0] is Status.SOLVED:
+        assert certify(r.A, r.b, r.lb, r.ub, out.sigma_Ncm2)[2].all()
+
+
 def test_slopes_recover_a_known_power_law():
     """time = c x^k on every point gives slope k exactly; fewer than 3 points give none."""
     x = np.array([10, 20, 40, 80, 160])

@@ -95,17 +95,34 @@ def _solver(name: str, backend: str):
     return make_solver(name, backend), get_method(name).tolerances(backend, default_settings())
 
 
-def _time_point(name: str, backend: str, n: int, m: int, frames: int, seed: int, make=random_frames) -> dict:
-    """Solve ``frames`` frames of size n x m from ``make`` (in chunks), certificate included; returns a row."""
+#: A warm-up (set-up and 2 frames) within this many seconds never stops a sweep, whatever its budget (a
+#: compile on first use, a tiny budget in a test).
+WARM_UP_FLOOR_S = 1.0
+
+
+class OverBudget(Exception):
+    """A point not timed: the method's warm-up alone took longer than the sweep's budget."""
+
+
+def _time_point(name: str, backend: str, n: int, m: int, frames: int, seed: int, make=random_frames,
+                budget_s: float | None = None) -> dict:
+    """Solve ``frames`` frames of size n x m from ``make`` (in chunks), certificate included; returns a row.
+    :class:`OverBudget` where the warm-up on 2 frames alone took more than ``budget_s`` (a backend that
+    hangs on this shape would otherwise hold the sweep for 10 frames' worth of its time limit)."""
     from bench.studies.perf import daqp_direct
 
     solver, tol = _solver(name, backend)
     warm = make(n, m, 2, seed=seed + 1)
+    t0 = time.perf_counter()
     if solver is not None:
         solver.setup(n, m)
         solver.solve_frames(warm.A, warm.b, warm.lb, warm.ub)
     else:
         daqp_direct(warm.A, warm.b, warm.lb, warm.ub)
+    warm_s = time.perf_counter() - t0
+    if budget_s is not None and warm_s > max(budget_s, WARM_UP_FLOOR_S):
+        raise OverBudget(f"its set-up and warm-up on 2 frames took {warm_s:.3g} s > budget "
+                         f"{max(budget_s, WARM_UP_FLOOR_S):g} s")
     total, certified = 0.0, 0
     for start in range(0, frames, CHUNK):
         chunk = make(n, m, min(CHUNK, frames - start), seed=seed, start=start)
@@ -143,7 +160,12 @@ def _sweep(label: str, axis: str, points: list[tuple[int, int, int]], methods: l
                     continue
             progress(f"{label}: {name}[{backend}] n={n} m={m} F={frames}")
             try:
-                result = _time_point(name, backend, n, m, frames, seed=17 + n * 1000 + m, make=make)
+                result = _time_point(name, backend, n, m, frames, seed=17 + n * 1000 + m, make=make,
+                                     budget_s=budget_s)
+            except OverBudget as exc:
+                stopped = str(exc)
+                rows.append({**row, "status": "not run", "note": stopped})
+                continue
             except Exception as exc:  # a backend that cannot do a size is a row, not a dead run
                 rows.append({**row, "status": "error", "note": f"{type(exc).__name__}: {exc}"[:200]})
                 stopped = "an earlier size failed"

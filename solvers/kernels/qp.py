@@ -20,6 +20,10 @@ from solvers.base import TOLERANCES, BatchSolution, Solution, Status, UnknownBac
 from solvers.kernels.dual_newton import solve_dual
 from solvers.kernels.feasibility import min_residual, reserve_accelerations, with_reserves
 
+#: A frame HiGHS has not solved in this many seconds is a failed frame: its QP solver never ends on some frames
+#: with unbounded reserves 1e2-1e4 below the muscles (bench scale's actuator-heavy 23 x 121: still running after
+#: 20 s and after 10 minutes, where DAQP takes 0.2 ms).
+HIGHS_TIME_LIMIT_S = 5.0
 #: Tight options per qpsolvers backend, so that every backend is exact to ~1e-9.
 QPSOLVERS_OPTIONS = {
     "daqp": {},
@@ -29,7 +33,7 @@ QPSOLVERS_OPTIONS = {
              "verbose": False, "raise_error": False},
     "clarabel": {"tol_gap_abs": 1e-11, "tol_gap_rel": 1e-11, "tol_feas": 1e-11},
     "highs": {"primal_feasibility_tolerance": 1e-10, "dual_feasibility_tolerance": 1e-10,
-              "output_flag": False},
+              "output_flag": False, "time_limit": HIGHS_TIME_LIMIT_S},
     "piqp": {"eps_abs": 1e-10, "eps_rel": 1e-12},
     "scs": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200000},
 }
