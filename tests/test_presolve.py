@@ -81,8 +81,27 @@ def _leverage_fixed(A, gap=1e-10):
     return np.array(out)
 
 
+@pytest.mark.parametrize("n, m, pelvis", [(10, 28, 3), (23, 100, 6)])
+def test_the_cholesky_path_fixes_what_the_qr_fixes_and_nearer_the_true_values(n, m, pelvis):
+    """Leverages from the Cholesky factor (where their error bound allows) against every frame by the QR: the
+    same variables fixed, ``A^T v_j = e_j`` to 1e-13, and the values those every feasible point has (the
+    generator's own stresses) to 1e-11 of the largest, as the QR's are."""
+    r = gait_frames(n, m, 30, seed=5, pelvis=pelvis)
+    fixed, value, v = fixed_by_equations(r.A, r.b)
+    fixed_qr, value_qr, _ = fixed_by_equations(r.A, r.b, cholesky=False)
+    assert (fixed == fixed_qr).all() and fixed.sum(axis=1).min() == pelvis
+    eye = np.eye(m)
+    for f in range(r.A.shape[0]):
+        for j in np.flatnonzero(fixed[f]):
+            assert np.abs(r.A[f].T @ v[f, j] - eye[j]).max() <= 1e-13
+    truth = r.sigma_feasible_Ncm2[fixed]
+    for got in (value[fixed], value_qr[fixed]):
+        assert np.abs(got - truth).max() <= 1e-11 * np.abs(truth).max()
+
+
 def test_frames_that_fix_some_and_frames_that_fix_none_are_told_apart_frame_by_frame():
-    """The Cholesky screen clears a frame only where it proves every leverage far below 1; frames that fix
+    """The Cholesky path decides a frame only where its error bound leaves every leverage clear of 1 - gap;
+    frames that fix
     variables (a pelvis row held by its residual alone, rows mixed by a rotation as M^-1 G mixes them), frames
     that fix none and an ill-conditioned frame (the screen must hand it to the QR) in turn, in both orders:
     the fixed variables frame by frame as an SVD's leverages say, and their values those every feasible point

@@ -21,9 +21,10 @@ is 1.  Then ``A^T v_j = e_j`` for some ``v_j`` and ``x_j = v_j^T b``.  The remai
 solve ``A_K x_K = b - A_D x_D``, of rank n - k; its rows are rotated onto an orthonormal basis of
 range(A_K), the complement of span(v_j) (``A_K^T v_j = 0``), so the reduced system has full row
 rank and the same singular values.  The cost of the fixed variables is a constant: the reduced
-problem has the same minimisers.  Compiled (numba) with the Householder QR of
-:mod:`solvers.kernels.qr_compiled`; a frame that a Cholesky factor of ``A A^T`` proves fixes nothing (every
-leverage, with its error bound, below 1 - gap) skips the QR, a third of the time on 23 x 121.
+problem has the same minimisers.  Compiled (numba): the leverages from a Cholesky factor of ``A A^T``
+(columns normalised) wherever a bound on their error leaves every decision clear, ``v_j`` from it refined once
+(on gait-shaped frames nearer the generator's own values than the QR's: 2.5e-13 of the largest against
+1.7e-12), and the Householder QR of :mod:`solvers.kernels.qr_compiled` on the other frames.
 """
 
 from __future__ import annotations
@@ -44,20 +45,20 @@ EPS = np.finfo(np.float64).eps
 
 
 @njit(cache=True, fastmath=FAST, inline="always")
-def _none_fixed(Mt, n, m, gap, K, Linv, W, h) -> bool:
-    """Whether a Cholesky factor of ``Mt Mt^T`` (the column-normalised frame, n x m) proves that no leverage
-    lies within ``gap`` of 1: every variable is then free of the equations and the Householder QR below is not
-    needed (a third of the work on a frame of 23 x 121).  The leverages ``h_j = ||L^-1 a_j||^2`` computed so
-    carry an error of at most ``(m + 4n) eps kappa_F`` (forming ``Mt Mt^T``, the factor and the substitution;
-    ``kappa_F = ||K||_F ||L^-1||_F^2``, an upper bound of K's condition number): the proof is taken only where
-    that bound is below ``gap / 4`` and every computed leverage lies below ``1 - gap`` by more than it.  A frame
-    it does not clear goes to the QR, which decides as before.  (K, Linv: (n, n); W: (n, m); h: (m,) scratch.)"""
+def _cholesky_leverages(Mt, n, m, K, Linv, W, h) -> float:
+    """The leverages ``h_j = ||L^-1 a_j||^2`` of the column-normalised frame ``Mt`` (n x m) from a Cholesky
+    factor ``K = Mt Mt^T = L L^T`` (L in K's lower triangle, L^-1 in Linv, ``W = L^-1 Mt``), and the bound
+    on their error it returns: ``(m + 4n) eps kappa_F`` for forming K, the factor and the substitution, with
+    ``kappa_F = ||K||_F ||L^-1||_F^2`` an upper bound of K's condition number (inf where K is not positive
+    definite).  Half the work of the Householder QR on 23 x 121."""
     knorm2 = 0.0
     for i in range(n):
+        mi = Mt[i]
         for c in range(i + 1):
+            mc = Mt[c]
             t = 0.0
             for j in range(m):
-                t += Mt[i, j] * Mt[c, j]
+                t += mi[j] * mc[j]
             K[i, c] = t
             knorm2 += t * t if c == i else 2.0 * t * t
     for c in range(n):  # K = L L^T in place (lower triangle)
@@ -65,7 +66,7 @@ def _none_fixed(Mt, n, m, gap, K, Linv, W, h) -> bool:
         for q in range(c):
             d -= K[c, q] * K[c, q]
         if not d > 0.0:
-            return False
+            return np.inf
         d = np.sqrt(d)
         K[c, c] = d
         for i in range(c + 1, n):
@@ -85,31 +86,70 @@ def _none_fixed(Mt, n, m, gap, K, Linv, W, h) -> bool:
                 t -= K[i, q] * Linv[q, c]
             Linv[i, c] = t / K[i, i]
             linv2 += Linv[i, c] * Linv[i, c]
-    err = (m + 4.0 * n) * EPS * np.sqrt(knorm2) * linv2
-    if not err <= 0.25 * gap:
-        return False
     for j in range(m):
         h[j] = 0.0
     for i in range(n):  # W = L^-1 Mt row by row (contiguous), h_j = sum_i W[i, j]^2
+        wi = W[i]
         for j in range(m):
-            W[i, j] = 0.0
+            wi[j] = 0.0
         for q in range(i + 1):
             c = Linv[i, q]
+            mq = Mt[q]
             for j in range(m):
-                W[i, j] += c * Mt[q, j]
+                wi[j] += c * mq[j]
         for j in range(m):
-            h[j] += W[i, j] * W[i, j]
-    limit = 1.0 - gap - err
-    for j in range(m):
-        if not h[j] < limit:
-            return False
-    return True
+            h[j] += wi[j] * wi[j]
+    return (m + 4.0 * n) * EPS * np.sqrt(knorm2) * linv2
+
+
+@njit(cache=True, fastmath=FAST, inline="always")
+def _cholesky_solve_t(K, n, w, out):
+    """``out = L^-T w`` (back substitution, L in K's lower triangle)."""
+    for i in range(n - 1, -1, -1):
+        t = w[i]
+        for q in range(i + 1, n):
+            t -= K[q, i] * out[q]
+        out[i] = t / K[i, i]
+
+
+@njit(cache=True, fastmath=FAST, inline="always")
+def _fixed_vector(Mt, n, m, j, K, Linv, W, vj, r, s, d):
+    """``v`` with ``Mt^T v = e_j`` for a fixed variable j: ``v = K^-1 a_j = L^-T W[:, j]``, then refined once
+    against its own residual ``e_j - Mt^T v`` (corrected semi-normal equations: as exact as the QR's where K
+    is well conditioned).  (r: (m,), s, d: (n,) scratch.)"""
+    for i in range(n):
+        s[i] = W[i, j]
+    _cholesky_solve_t(K, n, s, vj)
+    for q in range(m):
+        r[q] = 0.0
+    r[j] = 1.0
+    for i in range(n):
+        mi = Mt[i]
+        vi = vj[i]
+        for q in range(m):
+            r[q] -= mi[q] * vi
+    for i in range(n):  # s = L^-1 (Mt r), d = L^-T s
+        mi = Mt[i]
+        t = 0.0
+        for q in range(m):
+            t += mi[q] * r[q]
+        s[i] = t
+    for i in range(n):
+        t = 0.0
+        for q in range(i + 1):
+            t += Linv[i, q] * s[q]
+        d[i] = t
+    _cholesky_solve_t(K, n, d, s)
+    for i in range(n):
+        vj[i] += s[i]
 
 
 @njit(cache=True, fastmath=FAST)
-def _fixed(A, b, gap, fixed, value, v):
+def _fixed(A, b, gap, cholesky, fixed, value, v):
     """Per frame: which variables the equations fix (``fixed``), their values and the vectors
-    ``v_j`` with ``A^T v_j = e_j`` (``v[f, j]``).  A frame whose rows are dependent fixes none."""
+    ``v_j`` with ``A^T v_j = e_j`` (``v[f, j]``).  A frame whose rows are dependent fixes none.
+    With ``cholesky`` the leverages come from :func:`_cholesky_leverages` wherever its error bound is
+    below gap / 4 and no leverage lies within it of the threshold 1 - gap; the QR decides the rest."""
     F, n, m = A.shape
     Mt = np.empty((n, m))
     head = np.empty(n)
@@ -123,8 +163,9 @@ def _fixed(A, b, gap, fixed, value, v):
     Linv = np.empty((n, n))
     W = np.empty((n, m))
     h_all = np.empty(m)
-    screen = True  # the Cholesky screen is tried where the frame before had no fixed variable (frames of a
-    # motion fix the same ones: a gait model's pelvis residuals on every frame, where it would only cost)
+    r_m = np.empty(m)
+    s_n = np.empty(n)
+    d_n = np.empty(n)
     for f in range(F):
         norms[:] = 0.0
         for i in range(n):  # rows outer: contiguous
@@ -136,9 +177,27 @@ def _fixed(A, b, gap, fixed, value, v):
         for i in range(n):
             for j in range(m):
                 Mt[i, j] = A[f, i, j] * inv[j]
-        if n > m or (screen and _none_fixed(Mt, n, m, gap, K, Linv, W, h_all)):
+        if n > m:
             continue
-        screen = True
+        if cholesky:
+            err = _cholesky_leverages(Mt, n, m, K, Linv, W, h_all)
+            decided = err <= 0.25 * gap
+            if decided:
+                for j in range(m):
+                    if norms[j] > 0.0 and abs((1.0 - h_all[j]) - gap) <= err:
+                        decided = False  # a leverage within the error bound of the threshold: the QR decides
+            if decided:
+                for j in range(m):
+                    if not (norms[j] > 0.0 and 1.0 - h_all[j] <= gap):
+                        continue
+                    _fixed_vector(Mt, n, m, j, K, Linv, W, vj, r_m, s_n, d_n)
+                    t = 0.0
+                    for i in range(n):
+                        v[f, j, i] = vj[i] / norms[j]  # for A itself: A^T v = e_j
+                        t += vj[i] * b[f, i]
+                    fixed[f, j] = True
+                    value[f, j] = t / norms[j]
+                continue
         if not householder(Mt, m, n, head, vtv):
             continue
         for i in range(n):
@@ -161,7 +220,6 @@ def _fixed(A, b, gap, fixed, value, v):
                     t += vj[i] * b[f, i]
                 fixed[f, j] = True
                 value[f, j] = t / norms[j]
-                screen = False
 
 
 @njit(cache=True, fastmath=FAST)
@@ -208,9 +266,10 @@ def _reduce(A, b, fixed_idx, keep_idx, value, v, Ar, br):
                     row[c] += tq * Ak[q, c]
 
 
-def fixed_by_equations(A: np.ndarray, b: np.ndarray | None = None):
+def fixed_by_equations(A: np.ndarray, b: np.ndarray | None = None, cholesky: bool = True):
     """(fixed (F, m) bool, value (F, m): the fixed variables' values, NaN elsewhere, v (F, m, n))
-    for frames A (F, n, m) and b (F, n) (b None: values NaN)."""
+    for frames A (F, n, m) and b (F, n) (b None: values NaN).  ``cholesky`` False: every frame by the QR (the
+    reference the Cholesky path is tested against)."""
     A = writable(A)
     F, n, m = A.shape
     bb = np.zeros((F, n)) if b is None else writable(b)
@@ -218,12 +277,12 @@ def fixed_by_equations(A: np.ndarray, b: np.ndarray | None = None):
     value = np.full((F, m), np.nan)
     v = np.zeros((F, m, n))
     if F and np.isfinite(A).all():
-        _fixed(A, bb, FIXED_LEVERAGE_GAP, fixed, value, v)
+        _fixed(A, bb, FIXED_LEVERAGE_GAP, bool(cholesky), fixed, value, v)
     elif F:
         ok = np.isfinite(A).all(axis=(1, 2))
         sub = [writable(x) for x in (A[ok], bb[ok])]
         fo, vo, wo = np.zeros((ok.sum(), m), dtype=np.bool_), np.full((ok.sum(), m), np.nan), np.zeros((ok.sum(), m, n))
-        _fixed(sub[0], sub[1], FIXED_LEVERAGE_GAP, fo, vo, wo)
+        _fixed(sub[0], sub[1], FIXED_LEVERAGE_GAP, bool(cholesky), fo, vo, wo)
         fixed[ok], value[ok], v[ok] = fo, vo, wo
     if b is None:
         value[:] = np.nan
