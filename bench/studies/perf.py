@@ -569,7 +569,9 @@ def exact_on_files(problem_file: str, names: list[str] | None = None, repeats: i
             lines.append((what, t / t_daqp, goal, f"{_fmt(t)} against {_fmt(t_daqp)} a frame, {both.size} frames"))
         if opensim:
             method = get_method("opensim_so")
-            reason = method.skip(problem, "physiology_off", "open_loop")
+            # the backend that follows the problem (physiology_on where its muscles' physiology is on), as bench run
+            backend = method.default_backend(files.get(name) or {}) or next(iter(method.backends))
+            reason = method.skip(problem, backend, "open_loop")
             t2 = _median(lambda: p2.solve_frames(A, b, lb, ub), repeats) / fs.n_frames
             for tol in (default_settings().opensim.so_tolerance, 1e-8):
                 if reason:
@@ -578,10 +580,10 @@ def exact_on_files(problem_file: str, names: list[str] | None = None, repeats: i
                     continue
                 settings = default_settings().with_overrides({"opensim.so_tolerance": tol})
                 with tempfile.TemporaryDirectory() as tmp:
-                    run = method.run(problem, "physiology_off", "open_loop", settings, Path(tmp))
+                    run = method.run(problem, backend, "open_loop", settings, Path(tmp))
                 so = run.answer.time_solve_s / run.n_frames
                 lines.append((f"OpenSim SO (tolerance {tol:g}) / exact p = 2", so / t2, SO_FACTOR_GOAL,
-                              f"{_fmt(so)} against {_fmt(t2)} a frame"))
+                              f"{_fmt(so)} against {_fmt(t2)} a frame (opensim_so[{backend}])"))
         entry = {"problem": name, "frames": fs.n_frames, "muscles": fs.n_muscles, "actuators": len(fs.actuators),
                  "certified": {"daqp": int(ok_daqp.sum()), "exact_p2": int(ok_p2.sum()), "exact_p3": int(ok_p3.sum())},
                  "ratios": []}

@@ -42,6 +42,8 @@ FIXED_LEVERAGE_GAP = 1e-10
 
 
 EPS = np.finfo(np.float64).eps
+#: Frames decided by the QR alone after the Cholesky path's error bound refused one, before it is tried again.
+CHOLESKY_RETRY_FRAMES = 15
 
 
 @njit(cache=True, fastmath=FAST, inline="always")
@@ -166,6 +168,7 @@ def _fixed(A, b, gap, cholesky, fixed, value, v):
     r_m = np.empty(m)
     s_n = np.empty(n)
     d_n = np.empty(n)
+    skip = 0  # frames left before the Cholesky path is tried again, after its bound refused a frame
     for f in range(F):
         norms[:] = 0.0
         for i in range(n):  # rows outer: contiguous
@@ -179,9 +182,15 @@ def _fixed(A, b, gap, cholesky, fixed, value, v):
                 Mt[i, j] = A[f, i, j] * inv[j]
         if n > m:
             continue
-        if cholesky:
+        if cholesky and skip > 0:
+            skip -= 1
+        elif cholesky:
             err = _cholesky_leverages(Mt, n, m, K, Linv, W, h_all)
             decided = err <= 0.25 * gap
+            if not decided:
+                # a model whose normalised columns are this ill-conditioned (walk3d: its coupled and residual
+                # columns) is so on the next frames too: the QR alone for a while
+                skip = CHOLESKY_RETRY_FRAMES
             if decided:
                 for j in range(m):
                     if norms[j] > 0.0 and abs((1.0 - h_all[j]) - gap) <= err:
@@ -202,17 +211,28 @@ def _fixed(A, b, gap, cholesky, fixed, value, v):
             continue
         for i in range(n):
             rinv[i] = 1.0 / Mt[i, i]
+        # W = R^-T A_hat, every column at once, row by row (contiguous): W[:, j] = Q_n[j, :], h_j = |W[:, j]|^2
+        for j in range(m):
+            h_all[j] = 0.0
+        for i in range(n):
+            wi = W[i]
+            for j in range(m):
+                wi[j] = A[f, i, j] * inv[j]
+            for q in range(i):
+                c = Mt[i, q]
+                wq = W[q]
+                for j in range(m):
+                    wi[j] -= c * wq[j]
+            r = rinv[i]
+            for j in range(m):
+                wi[j] *= r
+                h_all[j] += wi[j] * wi[j]
         for j in range(m):
             if not norms[j] > 0.0:
                 continue
-            h = 0.0
-            for i in range(n):  # w = Q_n[j, :] from R^T w = a_j (forward substitution), h = |w|^2
-                t = A[f, i, j] * inv[j]
-                for q in range(i):
-                    t -= Mt[i, q] * w[q]
-                w[i] = t * rinv[i]
-                h += w[i] * w[i]
-            if 1.0 - h <= gap:
+            if 1.0 - h_all[j] <= gap:
+                for i in range(n):
+                    w[i] = W[i, j]
                 solve_r(Mt, n, w, vj)  # R v = w: A_hat^T v = e_j
                 t = 0.0
                 for i in range(n):
@@ -223,10 +243,12 @@ def _fixed(A, b, gap, cholesky, fixed, value, v):
 
 
 @njit(cache=True, fastmath=FAST)
-def _reduce(A, b, fixed_idx, keep_idx, value, v, Ar, br):
-    """The reduced frames: ``Ar = T^T A_K``, ``br = T^T (b - A_D x_D)`` with T (n x (n - k)) the
+def _reduce(A, b, frames, fixed_idx, keep_idx, value, v, Ar, br):
+    """The reduced frames (``frames``: indices into A, b, value and v; row g of Ar and br is frame
+    ``frames[g]``, so that a group's frames are never copied out: 8 MB of v a group on walk3d):
+    ``Ar = T^T A_K``, ``br = T^T (b - A_D x_D)`` with T (n x (n - k)) the
     orthonormal complement of span(v_j): the last n - k columns of the Householder Q of [v_j]."""
-    F, n, m = A.shape
+    n = A.shape[1]
     k = fixed_idx.shape[0]
     r = n - k
     Vt = np.empty((k, n))
@@ -236,7 +258,8 @@ def _reduce(A, b, fixed_idx, keep_idx, value, v, Ar, br):
     u = np.empty(n)
     kept = keep_idx.shape[0]
     Ak = np.empty((n, kept))
-    for f in range(F):
+    for g in range(frames.shape[0]):
+        f = frames[g]
         for c in range(k):
             for i in range(n):
                 Vt[c, i] = v[f, fixed_idx[c], i]
@@ -257,8 +280,8 @@ def _reduce(A, b, fixed_idx, keep_idx, value, v, Ar, br):
             t = 0.0
             for q in range(n):
                 t += T[i, q] * u[q]
-            br[f, i] = t
-            row = Ar[f, i]
+            br[g, i] = t
+            row = Ar[g, i]
             row[:] = 0.0
             for q in range(n):
                 tq = T[i, q]
@@ -291,11 +314,14 @@ def fixed_by_equations(A: np.ndarray, b: np.ndarray | None = None, cholesky: boo
 
 def _groups(fixed: np.ndarray):
     """(pattern, frames) per distinct row of ``fixed`` (one group, without sorting, on a motion
-    whose actuators are the same on every frame)."""
+    whose actuators are the same on every frame), in order of first appearance.  Rows are told apart by their
+    packed bits (np.unique over rows of booleans sorts them as records: 3.5 ms on walk3d's 301 x 111)."""
     if (fixed == fixed[0]).all():
         return [(fixed[0], slice(None))]
-    patterns, group = np.unique(fixed, axis=0, return_inverse=True)
-    return [(pattern, np.flatnonzero(group.ravel() == g)) for g, pattern in enumerate(patterns)]
+    ids: dict[bytes, int] = {}
+    group = np.array([ids.setdefault(row.tobytes(), len(ids)) for row in np.packbits(fixed, axis=1)])
+    firsts = np.unique(group, return_index=True)[1]  # each group's first frame
+    return [(fixed[firsts[g]], np.flatnonzero(group == g)) for g in range(len(ids))]
 
 
 def solve_presolved(solve, A, b, lb, ub, start=None):
@@ -313,13 +339,15 @@ def solve_presolved(solve, A, b, lb, ub, start=None):
         return call(A, b, lb, ub, slice(None), slice(None))
     sigma, lam = np.full((F, m), np.nan), np.full((F, n), np.nan)
     iters, conv = np.zeros(F, dtype=np.int64), np.zeros(F, dtype=bool)
+    A_c, b_c, value_c, v_c = writable(A), writable(b), writable(value), writable(v)
     for pattern, frames in _groups(fixed):
-        a_g, b_g, lb_g, ub_g = A[frames], b[frames], lb[frames], ub[frames]
+        lb_g, ub_g = lb[frames], ub[frames]
         if not pattern.any():
-            sigma[frames], lam[frames], iters[frames], conv[frames] = call(a_g, b_g, lb_g, ub_g, frames, slice(None))
+            sigma[frames], lam[frames], iters[frames], conv[frames] = call(A[frames], b[frames], lb_g, ub_g, frames,
+                                                                         slice(None))
             continue
         fixed_idx, keep_idx = np.flatnonzero(pattern), np.flatnonzero(~pattern)
-        k, count = fixed_idx.size, a_g.shape[0]
+        k, count = fixed_idx.size, lb_g.shape[0]
         held = value[frames][:, fixed_idx]
         # a fixed value outside its bounds: the frame is infeasible, never claimed
         inside = np.all((held >= lb_g[:, fixed_idx]) & (held <= ub_g[:, fixed_idx]), axis=1)
@@ -330,8 +358,8 @@ def solve_presolved(solve, A, b, lb, ub, start=None):
             sigma[frames], conv[frames] = out, inside
             continue
         Ar, br = np.empty((count, n - k, keep_idx.size)), np.empty((count, n - k))
-        _reduce(writable(a_g), writable(b_g), fixed_idx, keep_idx, writable(value[frames]), writable(v[frames]),
-                Ar, br)
+        index = np.arange(F)[frames]  # a slice (one group) or the group's frames, as indices
+        _reduce(A_c, b_c, index, fixed_idx, keep_idx, value_c, v_c, Ar, br)
         s, _, i_, c_ = call(Ar, br, lb_g[:, keep_idx], ub_g[:, keep_idx], frames, keep_idx)
         out[:, keep_idx] = s
         sigma[frames], iters[frames], conv[frames] = out, i_, c_ & inside
