@@ -337,6 +337,10 @@ def cmd_perf(args) -> int:
         raise UsageError(f"--record keeps the default mode's and --problem-file's measurements, not {other[0]}'s")
     if args.first_call:
         return first_call(repeats=args.repeats)
+    if args.harness and args.problem_file:
+        from bench.studies.perf import harness_on_files
+
+        return harness_on_files(args.problem_file, args.problem, repeats=args.repeats)
     if args.harness:
         from bench.studies.perf import harness_against_daqp
 
@@ -582,7 +586,9 @@ def build_parser() -> argparse.ArgumentParser:
     pf.add_argument("--harness", action="store_true",
                     help="qp_bounded, pinv and nlp_p3 on the salute run alone through the harness (as bench run), "
                          "their time_solve_s against DAQP called directly on the same frames and against their own "
-                         "kernel, in the same run; exit 1 where a goal is missed (bench.studies.perf.HARNESS_GOALS)")
+                         "kernel, in the same run; exit 1 where a goal is missed (bench.studies.perf.HARNESS_GOALS); "
+                         "with --problem-file, the exact kernels on each problem of the file, their time_solve_s "
+                         "and per-frame median against the kernel's (bench.studies.perf.HARNESS_KERNEL_FACTOR)")
     pf.add_argument("--phases", action="store_true",
                     help="where the exact kernel's time goes (dual Newton, primal Newton, polish, presolve, interior "
                          "point) at p = 2 and 3 on bench scale's actuator-heavy and gait-shaped frames, against DAQP")

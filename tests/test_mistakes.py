@@ -166,6 +166,24 @@ def test_perf_exits_1_when_a_target_is_missed(monkeypatch, capsys):
     assert module.perf() == 1
 
 
+def test_perf_harness_on_a_problem_file_sets_each_case_run_alone_beside_its_kernel(monkeypatch, capsys):
+    """``bench perf --harness --problem-file``: both exact kernels on each problem of the file, run alone
+    through the harness and timed directly; a case whose harness time is far above its kernel's (here 10 s)
+    is MISSED, exit 1."""
+    from pathlib import Path
+
+    from bench.studies import perf as module
+
+    path = str(Path(__file__).parent / "data" / "tiny2dof.toml")
+    code = module.harness_on_files(path, repeats=1)
+    out = capsys.readouterr().out
+    assert sum(line.startswith("tiny2dof_reach/") for line in out.splitlines()) == len(module.FILE_CASES)
+    assert ("MISSED" in out) == (code == 1)
+    monkeypatch.setattr(module, "harness_solve_s", lambda case, repeats, settings=None, column="": [10.0])
+    assert module.harness_on_files(path, repeats=1) == 1
+    assert "MISSED" in capsys.readouterr().out
+
+
 # --- solver input: refused with its name, or a per-frame status -------------------------------
 
 @pytest.fixture(scope="module")

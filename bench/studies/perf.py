@@ -380,6 +380,67 @@ def harness_against_daqp(repeats: int = 5) -> int:
     return 0
 
 
+#: ``perf --harness --problem-file``: a case run alone through the harness against its kernel timed directly on
+#: the same frames in the same invocation: its ``time_solve_s`` and its per-frame median at most this multiple
+#: (issue 41: first-call costs belong to set-up).
+HARNESS_KERNEL_FACTOR = 1.5
+#: The cases of ``perf --harness --problem-file``, on each problem of the file.
+FILE_CASES = (("qp_bounded", "dual_newton"), ("nlp_p3", "dual_newton"))
+
+
+def harness_on_files(problem_file: str, names: list[str] | None = None, repeats: int = 5) -> int:
+    """What a user sees on problems of their own: each case of :data:`FILE_CASES` on each problem of the file run
+    alone through the harness (as ``bench run --problem-file``: its first call in a fresh worker), its
+    ``time_solve_s`` and its per-frame median (``time_frame_median_s``) against the ``time_solve_s`` the kernel
+    reports when called directly on the same frames, warm, in turn round after round; and against DAQP called
+    directly.  Exit 1 where a ratio to the kernel exceeds
+    :data:`HARNESS_KERNEL_FACTOR`."""
+    from pathlib import Path
+
+    from bench.harness.cases import Case
+    from bench.harness.settings import default_settings
+    from problems.files import problem_file as pf
+    from problems.registry import problem_names
+
+    files = pf.read(Path(problem_file), skip_absent=True, reserved=problem_names())
+    settings = default_settings().with_overrides({"problem_files": files})
+    chosen = [n for n in files if not names or n in names]
+    if not chosen:
+        print(f"{problem_file}: no problem here (its files are absent)")
+        return 0
+    print(f"{repeats} rounds of DAQP called directly, the kernel, the case run alone through the harness; the "
+          f"harness's time_solve_s and per-frame median against the kernel's (goal <= {HARNESS_KERNEL_FACTOR:g}x)")
+    missed = []
+    for name in chosen:
+        fs = get_problem(name, files=files).frames()
+        args = (fs.A, fs.b, fs.lb, fs.ub)
+        daqp_direct(*args)  # warm-up
+        for solver, backend in FILE_CASES:
+            case = Case.make(name, solver, backend, "open_loop", {})
+            kernel = make_solver(solver, backend)
+            kernel.setup(*fs.A.shape[1:])
+            kernel.solve_frames(*args)  # warm-up
+            daqp, kern, runs, medians = [], [], [], []
+            for _ in range(repeats):
+                daqp.append(median_time(lambda: daqp_direct(*args), 1))
+                kern.append(kernel.solve_frames(*args).time_solve_s)  # as a warm batch reports it
+                runs += harness_solve_s(case, 1, settings)
+                medians += harness_solve_s(case, 1, settings, column="time_frame_median_s")
+            t, t_kernel, t_daqp, t_median = (float(np.median(x)) for x in (runs, kern, daqp, medians))
+            per_frame = t_kernel / fs.n_frames
+            ratios = (t / t_kernel, t_median / per_frame)
+            flag = "ok" if max(ratios) <= HARNESS_KERNEL_FACTOR else "MISSED"
+            if flag == "MISSED":
+                missed.append(case.id)
+            print(f"{case.id} ({fs.n_frames} frames): time_solve_s {_fmt(t)} against the kernel's warm {_fmt(t_kernel)} "
+                  f"({ratios[0]:.2f}x); per-frame median {_fmt(t_median)} against {_fmt(per_frame)} "
+                  f"({ratios[1]:.2f}x); {flag}; / DAQP {t / t_daqp:.3f}x (the kernel {t_kernel / t_daqp:.3f}x)")
+    if missed:
+        print(f"{len(missed)} goal(s) missed: {', '.join(missed)}")
+        return 1
+    return 0
+
+
 #: The phases of the exact kernel (solvers.kernels.dual_newton.solve_dual) that ``perf --phases`` times: (module,
 #: function, what it is).  Each is wrapped in a timer for the measurement only.
 PHASES = (("solvers.kernels.presolve", "solve_presolved", "presolve and everything inside it (p != 2)"),

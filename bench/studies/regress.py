@@ -40,9 +40,10 @@ def median_time(fn, repeats: int) -> float:
     return float(np.median(times))
 
 
-def harness_solve_s(case, repeats: int) -> list[float]:
-    """``time_solve_s`` of ``case`` run alone through the harness ``repeats`` times, each as ``bench run`` runs it
-    (a fresh run folder, a fresh case worker: its first call in a process)."""
+def harness_solve_s(case, repeats: int, settings=None, column: str = "time_solve_s") -> list[float]:
+    """``time_solve_s`` (or another time ``column`` of its row) of ``case`` run alone through the harness
+    ``repeats`` times, each as ``bench run`` runs it (a fresh run folder, a fresh case worker: its first call in a
+    process); ``settings``: the harness's (default: its defaults; a problem file's problems in them)."""
     import tempfile
     from pathlib import Path
 
@@ -52,12 +53,12 @@ def harness_solve_s(case, repeats: int) -> list[float]:
     out = []
     with tempfile.TemporaryDirectory() as tmp:
         for k in range(repeats):
-            df = run_cases([case], Path(tmp) / f"alone{k}", default_settings(), resume=False, write_stresses=False,
-                           progress=False)
+            df = run_cases([case], Path(tmp) / f"alone{k}", settings or default_settings(), resume=False,
+                           write_stresses=False, progress=False)
             row = df[df["case_id"] == case.id].iloc[0]
             if row["status"] != "ok":
                 raise RuntimeError(f"{case.id}: {row['status']} ({row.get('message', '')})")
-            out.append(float(row["time_solve_s"]))
+            out.append(float(row[column]))
     return out
 
 
