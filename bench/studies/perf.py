@@ -432,8 +432,8 @@ def harness_on_files(problem_file: str, names: list[str] | None = None, repeats:
             flag = "ok" if max(ratios) <= HARNESS_KERNEL_FACTOR else "MISSED"
             if flag == "MISSED":
                 missed.append(case.id)
-            print(f"{case.id} ({fs.n_frames} frames): time_solve_s {_fmt(t)} against the kernel's warm {_fmt(t_kernel)} "
-                  f"({ratios[0]:.2f}x); per-frame median {_fmt(t_median)} against {_fmt(per_frame)} "
+            print(f"{case.id} ({fs.n_frames} frames): time_solve_s {_fmt(t)} against the kernel's warm "
+                  f"{_fmt(t_kernel)} ({ratios[0]:.2f}x); per-frame median {_fmt(t_median)} against {_fmt(per_frame)} "
                   f"({ratios[1]:.2f}x); {flag}; / DAQP {t / t_daqp:.3f}x (the kernel {t_kernel / t_daqp:.3f}x)")
     if missed:
         print(f"{len(missed)} goal(s) missed: {', '.join(missed)}")
