@@ -15,8 +15,8 @@ solves the equality-constrained Newton problem on the free variables in the scal
 ``e = -Q [R^-T r; (Q^T c)_tail]`` for ``c = H^-1/2 g`` and the equations' residual ``r``, and the
 multipliers ``nu`` solve ``R nu = (Q^T c)_head``.  Up to p = NE_MAX_P the same step comes from the normal
 equations ``B B^T nu = B c`` (Cholesky, each part refined once: the corrected semi-normal equations) wherever
-a bound on their condition number allows (NE_MAX_COND), five times faster than the QR on 23 x 85; the QR
-takes the rest.  The step goes to the first bound it meets (that
+a bound on their condition number allows (NE_MAX_COND), several times faster than the QR; the QR takes
+the rest.  The step goes to the first bound it meets (that
 variable joins the active set), backtracking on the cost (Armijo) while the equations hold.  Once
 the free variables are nearly stationary, the bound variable whose multiplier has the most wrong sign is freed.
 

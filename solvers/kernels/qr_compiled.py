@@ -37,7 +37,7 @@ def householder(Mt, k, n, head, vtv):
         head[j] = v0
         vtv[j] = vv
         Mt[j, j] = alpha
-        # rows as views: indexing a row of a view, numba's loops vectorise (1.5x on 23 x 85, measured)
+        # rows as views: on a row of a view numba's loops vectorise (faster than indexing Mt[c, q] here)
         vj = Mt[j]
         for c in range(j + 1, n):
             row = Mt[c]
