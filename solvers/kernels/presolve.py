@@ -23,7 +23,8 @@ range(A_K), the complement of span(v_j) (``A_K^T v_j = 0``), so the reduced syst
 rank and the same singular values.  The cost of the fixed variables is a constant: the reduced
 problem has the same minimisers.  Compiled (numba): the leverages from a Cholesky factor of ``A A^T``
 (columns normalised) wherever a bound on their error leaves every decision clear, ``v_j`` from it refined once
-(on gait-shaped frames as near the generator's own values as the QR's, tests/test_presolve.py), and the Householder QR of :mod:`solvers.kernels.qr_compiled` on the other frames.
+(on gait-shaped frames as near the generator's own values as the QR's, tests/test_presolve.py), and the
+Householder QR of :mod:`solvers.kernels.qr_compiled` on the other frames.
 """
 
 from __future__ import annotations
