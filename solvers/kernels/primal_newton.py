@@ -131,7 +131,7 @@ def _add_transpose_times(M, k, n, v, scale, out):
             out[q] += row[q] * vi
 
 
-@njit(cache=True, fastmath=FAST)
+@njit(cache=True, fastmath=FAST, inline="always")
 def _normal_step(M, k, n, K, c, r, nu, e, trial, w1, w2) -> bool:
     """The Newton step's parts from the normal equations ``K = B B^T`` (B = M's first k columns, n x k):
     multipliers ``nu`` (K nu = B c), the optimality part ``e = -(c - B^T nu)`` and the correction
