@@ -27,6 +27,7 @@ import numpy as np  # noqa: E402
 from numba import njit, prange  # noqa: E402
 
 from solvers.base import writable  # noqa: E402
+from solvers.kernels import cholesky_compiled as cholesky  # noqa: E402
 from solvers.kernels.qr_compiled import apply_q, householder, solve_r, solve_rt  # noqa: E402
 
 MAX_SLOPE = 1e8  # as in solvers.kernels.dual_newton
@@ -117,40 +118,12 @@ def _psi(A, b, lb, ub, p, lam, z, sigma, slope):
 
 
 @njit(cache=True, fastmath=FAST, inline="always")
-def _cholesky_apply(L, rhs, out):
-    """Solve L L^T out = rhs with the factor :func:`_cholesky_solve` left in L's lower triangle."""
-    n = L.shape[0]
-    for i in range(n):
-        t = rhs[i]
-        for q in range(i):
-            t -= L[i, q] * out[q]
-        out[i] = t / L[i, i]
-    for i in range(n - 1, -1, -1):
-        t = out[i]
-        for q in range(i + 1, n):
-            t -= L[q, i] * out[q]
-        out[i] = t / L[i, i]
-
-
-@njit(cache=True, fastmath=FAST, inline="always")
 def _cholesky_solve(H, rhs, out):
     """Solve H out = rhs for symmetric positive definite H (lower triangle of H is
     overwritten by its factor).  Returns False when a pivot is not positive."""
-    n = H.shape[0]
-    for k in range(n):
-        d = H[k, k]
-        for q in range(k):
-            d -= H[k, q] * H[k, q]
-        if not d > 0.0:
-            return False
-        d = np.sqrt(d)
-        H[k, k] = d
-        for i in range(k + 1, n):
-            s = H[i, k]
-            for q in range(k):
-                s -= H[i, q] * H[k, q]
-            H[i, k] = s / d
-    _cholesky_apply(H, rhs, out)
+    if not cholesky.factor(H):
+        return False
+    cholesky.solve(H, rhs, out)
     return True
 
 
@@ -240,7 +213,7 @@ def _exact_p2(A, b, lb, ub, slope, tol, sigma, lam, z, free, M, H, head, vtv, r,
             if worst > 0.1 * last:  # refinement not converging (too ill-conditioned): the QR
                 break
             last = worst
-            _cholesky_apply(H, wt, u)
+            cholesky.solve(H, wt, u)
             for i in range(n):
                 r[i] += u[i]
     if not solved:

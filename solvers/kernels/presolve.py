@@ -33,6 +33,7 @@ import numpy as np
 from numba import njit
 
 from solvers.arrays import writable
+from solvers.kernels import cholesky_compiled as cholesky
 from solvers.kernels.qr_compiled import FAST, apply_q, householder, solve_r
 
 #: A variable is fixed by the equations where 1 - h_j is at most this (h_j its leverage; exactly 1
@@ -47,81 +48,43 @@ CHOLESKY_RETRY_FRAMES = 15
 
 
 @njit(cache=True, fastmath=FAST, inline="always")
-def _cholesky_leverages(Mt, n, m, K, Linv, W, h) -> float:
+def _cholesky_leverages(Mt, n, m, K, W, h, w) -> float:
     """The leverages ``h_j = ||L^-1 a_j||^2`` of the column-normalised frame ``Mt`` (n x m) from a Cholesky
-    factor ``K = Mt Mt^T = L L^T`` (L in K's lower triangle, L^-1 in Linv, ``W = L^-1 Mt``), and the bound
-    on their error it returns: ``(m + 4n) eps kappa_F`` for forming K, the factor and the substitution, with
+    factor ``K = Mt Mt^T = L L^T`` (L in K's lower triangle, ``W = L^-1 Mt``), and the bound on their error
+    it returns: ``(m + 4n) eps kappa_F`` for forming K, the factor and the substitution, with
     ``kappa_F = ||K||_F ||L^-1||_F^2`` an upper bound of K's condition number (inf where K is not positive
-    definite).  Half the work of the Householder QR on 23 x 121."""
-    knorm2 = 0.0
-    for i in range(n):
-        mi = Mt[i]
-        for c in range(i + 1):
-            mc = Mt[c]
-            t = 0.0
-            for j in range(m):
-                t += mi[j] * mc[j]
-            K[i, c] = t
-            knorm2 += t * t if c == i else 2.0 * t * t
-    for c in range(n):  # K = L L^T in place (lower triangle)
-        d = K[c, c]
-        for q in range(c):
-            d -= K[c, q] * K[c, q]
-        if not d > 0.0:
-            return np.inf
-        d = np.sqrt(d)
-        K[c, c] = d
-        for i in range(c + 1, n):
-            t = K[i, c]
-            for q in range(c):
-                t -= K[i, q] * K[c, q]
-            K[i, c] = t / d
-    linv2 = 0.0
-    for c in range(n):  # L^-1, lower triangle, column by column
-        for i in range(c):
-            Linv[i, c] = 0.0
-        Linv[c, c] = 1.0 / K[c, c]
-        linv2 += Linv[c, c] * Linv[c, c]
-        for i in range(c + 1, n):
-            t = 0.0
-            for q in range(c, i):
-                t -= K[i, q] * Linv[q, c]
-            Linv[i, c] = t / K[i, i]
-            linv2 += Linv[i, c] * Linv[i, c]
+    definite).  Half the work of the Householder QR on 23 x 121.  (w: scratch of n.)"""
+    knorm2 = cholesky.gram_lower(Mt, m, K)
+    if not cholesky.factor(K):
+        return np.inf
+    linv2 = cholesky.inverse_norm2(K, w)
     for j in range(m):
         h[j] = 0.0
-    for i in range(n):  # W = L^-1 Mt row by row (contiguous), h_j = sum_i W[i, j]^2
+    for i in range(n):  # W = L^-1 Mt by forward substitution, row by row (contiguous); h_j = sum_i W[i, j]^2
         wi = W[i]
+        mi = Mt[i]
         for j in range(m):
-            wi[j] = 0.0
-        for q in range(i + 1):
-            c = Linv[i, q]
-            mq = Mt[q]
+            wi[j] = mi[j]
+        for q in range(i):
+            c = K[i, q]
+            wq = W[q]
             for j in range(m):
-                wi[j] += c * mq[j]
+                wi[j] -= c * wq[j]
+        r = 1.0 / K[i, i]
         for j in range(m):
+            wi[j] *= r
             h[j] += wi[j] * wi[j]
     return (m + 4.0 * n) * EPS * np.sqrt(knorm2) * linv2
 
 
 @njit(cache=True, fastmath=FAST, inline="always")
-def _cholesky_solve_t(K, n, w, out):
-    """``out = L^-T w`` (back substitution, L in K's lower triangle)."""
-    for i in range(n - 1, -1, -1):
-        t = w[i]
-        for q in range(i + 1, n):
-            t -= K[q, i] * out[q]
-        out[i] = t / K[i, i]
-
-
-@njit(cache=True, fastmath=FAST, inline="always")
-def _fixed_vector(Mt, n, m, j, K, Linv, W, vj, r, s, d):
+def _fixed_vector(Mt, n, m, j, K, W, vj, r, s):
     """``v`` with ``Mt^T v = e_j`` for a fixed variable j: ``v = K^-1 a_j = L^-T W[:, j]``, then refined once
     against its own residual ``e_j - Mt^T v`` (corrected semi-normal equations: as exact as the QR's where K
-    is well conditioned).  (r: (m,), s, d: (n,) scratch.)"""
+    is well conditioned).  (r: (m,), s: (n,) scratch.)"""
     for i in range(n):
         s[i] = W[i, j]
-    _cholesky_solve_t(K, n, s, vj)
+    cholesky.solve_upper(K, s, vj)
     for q in range(m):
         r[q] = 0.0
     r[j] = 1.0
@@ -130,20 +93,27 @@ def _fixed_vector(Mt, n, m, j, K, Linv, W, vj, r, s, d):
         vi = vj[i]
         for q in range(m):
             r[q] -= mi[q] * vi
-    for i in range(n):  # s = L^-1 (Mt r), d = L^-T s
+    for i in range(n):  # s = Mt r; vj += K^-1 s
         mi = Mt[i]
         t = 0.0
         for q in range(m):
             t += mi[q] * r[q]
         s[i] = t
-    for i in range(n):
-        t = 0.0
-        for q in range(i + 1):
-            t += Linv[i, q] * s[q]
-        d[i] = t
-    _cholesky_solve_t(K, n, d, s)
+    cholesky.solve(K, s, s)
     for i in range(n):
         vj[i] += s[i]
+
+
+@njit(cache=True, fastmath=FAST, inline="always")
+def _keep_fixed(f, j, b, norms, vj, fixed, value, v):
+    """Variable j of frame f is fixed: its ``v_j`` (for A itself: ``A^T v = e_j``) and value ``v_j^T b``."""
+    n = vj.shape[0]
+    t = 0.0
+    for i in range(n):
+        v[f, j, i] = vj[i] / norms[j]
+        t += vj[i] * b[f, i]
+    fixed[f, j] = True
+    value[f, j] = t / norms[j]
 
 
 @njit(cache=True, fastmath=FAST)
@@ -162,12 +132,10 @@ def _fixed(A, b, gap, cholesky, fixed, value, v):
     norms = np.empty(m)
     inv = np.empty(m)
     K = np.empty((n, n))
-    Linv = np.empty((n, n))
     W = np.empty((n, m))
     h_all = np.empty(m)
     r_m = np.empty(m)
     s_n = np.empty(n)
-    d_n = np.empty(n)
     skip = 0  # frames left before the Cholesky path is tried again, after its bound refused a frame
     for f in range(F):
         norms[:] = 0.0
@@ -185,7 +153,7 @@ def _fixed(A, b, gap, cholesky, fixed, value, v):
         if cholesky and skip > 0:
             skip -= 1
         elif cholesky:
-            err = _cholesky_leverages(Mt, n, m, K, Linv, W, h_all)
+            err = _cholesky_leverages(Mt, n, m, K, W, h_all, s_n)
             decided = err <= 0.25 * gap
             if not decided:
                 # a model whose normalised columns are this ill-conditioned (walk3d: its coupled and residual
@@ -199,13 +167,8 @@ def _fixed(A, b, gap, cholesky, fixed, value, v):
                 for j in range(m):
                     if not (norms[j] > 0.0 and 1.0 - h_all[j] <= gap):
                         continue
-                    _fixed_vector(Mt, n, m, j, K, Linv, W, vj, r_m, s_n, d_n)
-                    t = 0.0
-                    for i in range(n):
-                        v[f, j, i] = vj[i] / norms[j]  # for A itself: A^T v = e_j
-                        t += vj[i] * b[f, i]
-                    fixed[f, j] = True
-                    value[f, j] = t / norms[j]
+                    _fixed_vector(Mt, n, m, j, K, W, vj, r_m, s_n)
+                    _keep_fixed(f, j, b, norms, vj, fixed, value, v)
                 continue
         if not householder(Mt, m, n, head, vtv):
             continue
@@ -234,12 +197,7 @@ def _fixed(A, b, gap, cholesky, fixed, value, v):
                 for i in range(n):
                     w[i] = W[i, j]
                 solve_r(Mt, n, w, vj)  # R v = w: A_hat^T v = e_j
-                t = 0.0
-                for i in range(n):
-                    v[f, j, i] = vj[i] / norms[j]  # for A itself: A^T v = e_j
-                    t += vj[i] * b[f, i]
-                fixed[f, j] = True
-                value[f, j] = t / norms[j]
+                _keep_fixed(f, j, b, norms, vj, fixed, value, v)
 
 
 @njit(cache=True, fastmath=FAST)

@@ -39,6 +39,7 @@ import numpy as np
 from numba import njit
 
 from solvers.base import writable
+from solvers.kernels import cholesky_compiled as cholesky
 from solvers.kernels.dual_newton_compiled import _frame as _dual_frame
 from solvers.kernels.qr_compiled import FAST, apply_q, apply_qt, householder, solve_r, solve_rt
 
@@ -96,21 +97,6 @@ NE_MAX_COND = 1e10
 
 
 @njit(cache=True, fastmath=FAST, inline="always")
-def _cholesky_solve(K, n, rhs, out):
-    """``out = (L L^T)^-1 rhs`` with L in K's lower triangle."""
-    for i in range(n):
-        t = rhs[i]
-        for q in range(i):
-            t -= K[i, q] * out[q]
-        out[i] = t / K[i, i]
-    for i in range(n - 1, -1, -1):
-        t = out[i]
-        for q in range(i + 1, n):
-            t -= K[q, i] * out[q]
-        out[i] = t / K[i, i]
-
-
-@njit(cache=True, fastmath=FAST, inline="always")
 def _times(M, k, n, u, out):
     """``out = B u`` (B: M's first k columns)."""
     for i in range(n):
@@ -137,62 +123,30 @@ def _normal_step(M, k, n, K, c, r, nu, e, trial, w1, w2) -> bool:
     multipliers ``nu`` (K nu = B c), the optimality part ``e = -(c - B^T nu)`` and the correction
     ``trial = -B^T K^-1 r``, each refined once against its own residual.  False (nothing written that the QR
     path needs) where K is not positive definite or its condition bound exceeds NE_MAX_COND."""
-    knorm2 = 0.0
-    for i in range(n):
-        mi = M[i]
-        for cc in range(i + 1):
-            mc = M[cc]
-            t = 0.0
-            for q in range(k):
-                t += mi[q] * mc[q]
-            K[i, cc] = t
-            knorm2 += t * t if cc == i else 2.0 * t * t
-    for cc in range(n):  # Cholesky in place (lower)
-        d = K[cc, cc]
-        for q in range(cc):
-            d -= K[cc, q] * K[cc, q]
-        if not d > 0.0:
-            return False
-        d = np.sqrt(d)
-        K[cc, cc] = d
-        for i in range(cc + 1, n):
-            t = K[i, cc]
-            for q in range(cc):
-                t -= K[i, q] * K[cc, q]
-            K[i, cc] = t / d
-    # ||L^-1||_F^2 column by column of L^-1 (w1 holds a column)
-    linv2 = 0.0
-    for cc in range(n):
-        for i in range(n):
-            w1[i] = 0.0
-        w1[cc] = 1.0 / K[cc, cc]
-        linv2 += w1[cc] * w1[cc]
-        for i in range(cc + 1, n):
-            t = 0.0
-            for q in range(cc, i):
-                t -= K[i, q] * w1[q]
-            w1[i] = t / K[i, i]
-            linv2 += w1[i] * w1[i]
+    knorm2 = cholesky.gram_lower(M, k, K)
+    if not cholesky.factor(K):
+        return False
+    linv2 = cholesky.inverse_norm2(K, w1)
     if not np.sqrt(knorm2) * linv2 <= NE_MAX_COND:
         return False
     _times(M, k, n, c, w1)
-    _cholesky_solve(K, n, w1, nu)
+    cholesky.solve(K, w1, nu)
     for q in range(k):
         e[q] = -c[q]
     _add_transpose_times(M, k, n, nu, 1.0, e)  # e = -(c - B^T nu)
     _times(M, k, n, e, w1)  # refinement: B s = -B e, s = c - B^T nu; K delta = B s
-    _cholesky_solve(K, n, w1, w2)
+    cholesky.solve(K, w1, w2)
     for i in range(n):
         nu[i] -= w2[i]
     _add_transpose_times(M, k, n, w2, -1.0, e)
-    _cholesky_solve(K, n, r, w1)
+    cholesky.solve(K, r, w1)
     for q in range(k):
         trial[q] = 0.0
     _add_transpose_times(M, k, n, w1, -1.0, trial)  # trial = -B^T K^-1 r
     _times(M, k, n, trial, w1)  # refinement: B trial + r
     for i in range(n):
         w1[i] += r[i]
-    _cholesky_solve(K, n, w1, w2)
+    cholesky.solve(K, w1, w2)
     _add_transpose_times(M, k, n, w2, -1.0, trial)
     return True
 
