@@ -2,6 +2,7 @@
 results folder left behind); bad solver input is refused or becomes a per-frame status."""
 
 import json
+import re
 import subprocess
 import sys
 
@@ -175,13 +176,17 @@ def test_perf_harness_on_a_problem_file_sets_each_case_run_alone_beside_its_kern
     from bench.studies import perf as module
 
     path = str(Path(__file__).parent / "data" / "tiny2dof.toml")
-    code = module.harness_on_files(path, repeats=1)
-    out = capsys.readouterr().out
-    assert sum(line.startswith("tiny2dof_reach/") for line in out.splitlines()) == len(module.FILE_CASES)
-    assert ("MISSED" in out) == (code == 1)
-    monkeypatch.setattr(module, "harness_solve_s", lambda case, repeats, settings=None, column="": [10.0])
+    module.harness_on_files(path, repeats=1)
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("tiny2dof_reach/")]
+    assert len(lines) == len(module.FILE_CASES)
+    for line in lines:  # both ratios measured: finite and positive
+        ratios = [float(x) for x in re.findall(r"\(([0-9.]+)x\)", line)]
+        assert len(ratios) == 2 and all(np.isfinite(ratios)) and min(ratios) > 0
+    real = module.harness_rows
+    monkeypatch.setattr(module, "harness_rows", lambda case, repeats, settings=None: [
+        {**row, "time_solve_s": 10.0, "time_frame_median_s": 0.1} for row in real(case, repeats, settings)])
     assert module.harness_on_files(path, repeats=1) == 1
-    assert "MISSED" in capsys.readouterr().out
+    assert capsys.readouterr().out.count("MISSED") == len(module.FILE_CASES)
 
 
 # --- solver input: refused with its name, or a per-frame status -------------------------------

@@ -82,13 +82,13 @@ def _leverage_fixed(A, gap=1e-10):
 
 
 @pytest.mark.parametrize("n, m, pelvis", [(10, 28, 3), (23, 100, 6)])
-def test_the_cholesky_path_fixes_what_the_qr_fixes_and_nearer_the_true_values(n, m, pelvis):
+def test_the_cholesky_path_fixes_what_the_qr_fixes_and_as_near_the_true_values(n, m, pelvis):
     """Leverages from the Cholesky factor (where their error bound allows) against every frame by the QR: the
     same variables fixed, ``A^T v_j = e_j`` to 1e-13, and the values those every feasible point has (the
     generator's own stresses) to 1e-11 of the largest, as the QR's are."""
     r = gait_frames(n, m, 30, seed=5, pelvis=pelvis)
     fixed, value, v = fixed_by_equations(r.A, r.b)
-    fixed_qr, value_qr, _ = fixed_by_equations(r.A, r.b, cholesky=False)
+    fixed_qr, value_qr, _ = fixed_by_equations(r.A, r.b, use_cholesky=False)
     assert (fixed == fixed_qr).all() and fixed.sum(axis=1).min() == pelvis
     eye = np.eye(m)
     for f in range(r.A.shape[0]):
@@ -101,32 +101,41 @@ def test_the_cholesky_path_fixes_what_the_qr_fixes_and_nearer_the_true_values(n,
 
 def test_frames_that_fix_some_and_frames_that_fix_none_are_told_apart_frame_by_frame():
     """The Cholesky path decides a frame only where its error bound leaves every leverage clear of 1 - gap;
-    frames that fix
-    variables (a pelvis row held by its residual alone, rows mixed by a rotation as M^-1 G mixes them), frames
-    that fix none and an ill-conditioned frame (the screen must hand it to the QR) in turn, in both orders:
-    the fixed variables frame by frame as an SVD's leverages say, and their values those every feasible point
-    has."""
+    frames that fix variables (a row held by one variable alone, rows mixed by a rotation as M^-1 G mixes
+    them), frames that fix none and ill-conditioned frames (two rows nearly alike: the bound refuses them, the
+    QR decides them and the 15 after them, then the Cholesky path is tried again), in both orders: the fixed
+    variables frame by frame as an SVD's leverages say, their values those every feasible point has, and the
+    same answers as the QR on every frame."""
+    from solvers.kernels.presolve import CHOLESKY_RETRY_FRAMES, PATH_CHOLESKY, PATH_QR
+
     rng = np.random.default_rng(4)
     n, m = 8, 24
-    frames = []
-    for f in range(12):
+    frames, ill = [], []
+    for f in range(40):
         a = rng.standard_normal((n, m))
-        if f % 3 == 1:
+        if f % 4 == 1:
             a[0, :] = 0.0
             a[0, 5] = 2.0  # row 0 held by variable 5 alone: x_5 = b_0 / 2
-        elif f % 3 == 2:
-            a[:, 3] = a[:, 4] * (1 + 1e-9)  # two columns nearly alike: K ill-conditioned
+        elif f in (2, 30):
+            a[1] = a[0] + 1e-6 * rng.standard_normal(m)  # A A^T's condition number ~1e12: the bound refuses
+            ill.append(f)
         q = np.linalg.qr(rng.standard_normal((n, n)))[0]
         frames.append(q @ a)
     A = np.array(frames)
     sigma = rng.uniform(0.0, 5.0, size=(A.shape[0], m))
     b = np.einsum("fnm,fm->fn", A, sigma)
     for order in (slice(None), slice(None, None, -1)):
-        fixed, value, _ = fixed_by_equations(A[order], b[order])
+        fixed, value, v, path = fixed_by_equations(A[order], b[order], with_paths=True)
         expected = _leverage_fixed(A[order])
         assert (fixed == expected).all()
-        assert expected[:, 5].sum() == 4 and expected.sum() == 4
+        assert expected[:, 5].sum() == 10 and expected.sum() == 10
         assert np.abs(value[fixed] - sigma[order][fixed]).max() <= 1e-12 * np.abs(sigma).max()
+        qr = fixed_by_equations(A[order], b[order], use_cholesky=False)
+        assert (qr[0] == fixed).all() and np.allclose(qr[1], value, rtol=1e-12, atol=0.0, equal_nan=True)
+        refused = sorted(np.arange(40)[order].tolist().index(f) for f in ill)
+        for f in refused:  # the refused frame and the next CHOLESKY_RETRY_FRAMES by the QR, then tried again
+            assert (path[f:f + CHOLESKY_RETRY_FRAMES + 1] == PATH_QR).all()
+        assert path[0] == PATH_CHOLESKY and path[refused[0] + CHOLESKY_RETRY_FRAMES + 1] == PATH_CHOLESKY
 
 
 def test_the_kkt_test_is_not_passed_by_a_point_that_is_not_the_optimum():

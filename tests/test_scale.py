@@ -54,19 +54,19 @@ def test_a_backend_whose_warm_up_overruns_the_budget_stops_its_sweep_at_once(mon
             pass
 
         def solve_frames(self, A, b, lb, ub):
-            time.sleep(0.05)
+            time.sleep(0.1)
 
     real = scale._solver
     monkeypatch.setattr(scale, "_solver", lambda name, backend: ((Slow(), None) if name == "slow"
                                                                   else real(name, backend)))
     monkeypatch.setattr(scale, "WARM_UP_FLOOR_S", 0.0)
     rows = pd.DataFrame(scale._sweep("frames", "F", [(5, 30, f) for f in (50, 100)],
-                                     [("slow", "any"), ("qp_bounded", "dual_newton")], budget_s=0.02,
+                                     [("slow", "any"), ("qp_bounded", "dual_newton")], budget_s=0.03,
                                      progress=lambda msg: None))
     slow, fast = rows[rows["method"] == "slow"], rows[rows["method"] == "qp_bounded"]
     assert list(slow["status"]) == ["not run", "not run"]
     assert "warm-up on 2 frames took" in slow["note"].iloc[0]
-    assert fast["status"].iloc[0] == "ok"
+    assert fast["status"].iloc[0] == "ok"  # its set-up (a compile or a cache load) is not its warm-up
 
 
 def test_highs_on_a_frame_it_never_finishes_gives_a_failed_frame_within_its_time_limit():

@@ -15,7 +15,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from bench.harness.cases import make_solver
-from bench.studies.regress import harness_solve_s, median_time
+from bench.studies.regress import harness_rows, harness_solve_s, median_time
 from problems.frames import motion_frames
 from problems.registry import get_problem
 from solvers.trajectory.tracking import TrackingSettings, track
@@ -420,14 +420,17 @@ def harness_on_files(problem_file: str, names: list[str] | None = None, repeats:
             kernel = make_solver(solver, backend)
             kernel.setup(*fs.A.shape[1:])
             kernel.solve_frames(*args)  # warm-up
-            daqp, kern, runs, medians = [], [], [], []
+            daqp, kern, kern_median, runs, medians = [], [], [], [], []
             for _ in range(repeats):
                 daqp.append(median_time(lambda: daqp_direct(*args), 1))
-                kern.append(kernel.solve_frames(*args).time_solve_s)  # as a warm batch reports it
-                runs += harness_solve_s(case, 1, settings)
-                medians += harness_solve_s(case, 1, settings, column="time_frame_median_s")
-            t, t_kernel, t_daqp, t_median = (float(np.median(x)) for x in (runs, kern, daqp, medians))
-            per_frame = t_kernel / fs.n_frames
+                warm = kernel.solve_frames(*args)  # as a warm batch reports it
+                kern.append(warm.time_solve_s)
+                kern_median.append(float(np.median(warm.time_frame_s)))
+                row = harness_rows(case, 1, settings)[0]  # both times from one run
+                runs.append(float(row["time_solve_s"]))
+                medians.append(float(row["time_frame_median_s"]))
+            t, t_kernel, t_daqp, t_median, per_frame = (float(np.median(x))
+                                                         for x in (runs, kern, daqp, medians, kern_median))
             ratios = (t / t_kernel, t_median / per_frame)
             flag = "ok" if max(ratios) <= HARNESS_KERNEL_FACTOR else "MISSED"
             if flag == "MISSED":

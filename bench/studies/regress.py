@@ -40,10 +40,10 @@ def median_time(fn, repeats: int) -> float:
     return float(np.median(times))
 
 
-def harness_solve_s(case, repeats: int, settings=None, column: str = "time_solve_s") -> list[float]:
-    """``time_solve_s`` (or another time ``column`` of its row) of ``case`` run alone through the harness
-    ``repeats`` times, each as ``bench run`` runs it (a fresh run folder, a fresh case worker: its first call in a
-    process); ``settings``: the harness's (default: its defaults; a problem file's problems in them)."""
+def harness_rows(case, repeats: int, settings=None) -> list[dict]:
+    """The summary rows of ``case`` run alone through the harness ``repeats`` times, each as ``bench run`` runs it
+    (a fresh run folder, a fresh case worker: its first call in a process); ``settings``: the harness's (default:
+    its defaults; a problem file's problems in them)."""
     import tempfile
     from pathlib import Path
 
@@ -58,8 +58,13 @@ def harness_solve_s(case, repeats: int, settings=None, column: str = "time_solve
             row = df[df["case_id"] == case.id].iloc[0]
             if row["status"] != "ok":
                 raise RuntimeError(f"{case.id}: {row['status']} ({row.get('message', '')})")
-            out.append(float(row[column]))
+            out.append(row.to_dict())
     return out
+
+
+def harness_solve_s(case, repeats: int) -> list[float]:
+    """``time_solve_s`` of ``case`` run alone through the harness ``repeats`` times (:func:`harness_rows`)."""
+    return [float(row["time_solve_s"]) for row in harness_rows(case, repeats)]
 
 
 def measure(repeats: int = 7) -> dict:

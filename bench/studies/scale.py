@@ -95,8 +95,8 @@ def _solver(name: str, backend: str):
     return make_solver(name, backend), get_method(name).tolerances(backend, default_settings())
 
 
-#: A warm-up (set-up and 2 frames) within this many seconds never stops a sweep, whatever its budget (a
-#: compile on first use, a tiny budget in a test).
+#: A warm-up (2 frames, after the method's set-up) within this many seconds never stops a sweep, whatever its
+#: budget (a tiny budget in a test; loading a cache on first use).
 WARM_UP_FLOOR_S = 1.0
 
 
@@ -107,21 +107,22 @@ class OverBudget(Exception):
 def _time_point(name: str, backend: str, n: int, m: int, frames: int, seed: int, make=random_frames,
                 budget_s: float | None = None) -> dict:
     """Solve ``frames`` frames of size n x m from ``make`` (in chunks), certificate included; returns a row.
-    :class:`OverBudget` where the warm-up on 2 frames alone took more than ``budget_s`` (a backend that
-    hangs on this shape would otherwise hold the sweep for 10 frames' worth of its time limit)."""
+    :class:`OverBudget` where the warm-up on 2 frames (after the set-up, untimed) took more than ``budget_s`` (a
+    backend that hangs on this shape would otherwise hold the sweep for every frame's time limit)."""
     from bench.studies.perf import daqp_direct
 
     solver, tol = _solver(name, backend)
     warm = make(n, m, 2, seed=seed + 1)
+    if solver is not None:
+        solver.setup(n, m)  # numba's compiles (20-40 s from a cold cache) are set-up: never against the budget
     t0 = time.perf_counter()
     if solver is not None:
-        solver.setup(n, m)
         solver.solve_frames(warm.A, warm.b, warm.lb, warm.ub)
     else:
         daqp_direct(warm.A, warm.b, warm.lb, warm.ub)
     warm_s = time.perf_counter() - t0
     if budget_s is not None and warm_s > max(budget_s, WARM_UP_FLOOR_S):
-        raise OverBudget(f"its set-up and warm-up on 2 frames took {warm_s:.3g} s > budget "
+        raise OverBudget(f"its warm-up on 2 frames took {warm_s:.3g} s > budget "
                          f"{max(budget_s, WARM_UP_FLOOR_S):g} s")
     total, certified = 0.0, 0
     for start in range(0, frames, CHUNK):

@@ -45,6 +45,8 @@ FIXED_LEVERAGE_GAP = 1e-10
 EPS = np.finfo(np.float64).eps
 #: Frames decided by the QR alone after the Cholesky path's error bound refused one, before it is tried again.
 CHOLESKY_RETRY_FRAMES = 15
+#: How a frame's fixed variables were decided (``fixed_by_equations(..., with_paths=True)``).
+PATH_NONE, PATH_CHOLESKY, PATH_QR = 0, 1, 2
 
 
 @njit(cache=True, fastmath=FAST, inline="always")
@@ -80,8 +82,8 @@ def _cholesky_leverages(Mt, n, m, K, W, h, w) -> float:
 @njit(cache=True, fastmath=FAST, inline="always")
 def _fixed_vector(Mt, n, m, j, K, W, vj, r, s):
     """``v`` with ``Mt^T v = e_j`` for a fixed variable j: ``v = K^-1 a_j = L^-T W[:, j]``, then refined once
-    against its own residual ``e_j - Mt^T v`` (corrected semi-normal equations: as exact as the QR's where K
-    is well conditioned).  (r: (m,), s: (n,) scratch.)"""
+    against its own residual ``e_j - Mt^T v`` (as exact as the QR's where K is well
+    conditioned).  (r: (m,), s: (n,) scratch.)"""
     for i in range(n):
         s[i] = W[i, j]
     cholesky.solve_upper(K, s, vj)
@@ -117,11 +119,12 @@ def _keep_fixed(f, j, b, norms, vj, fixed, value, v):
 
 
 @njit(cache=True, fastmath=FAST)
-def _fixed(A, b, gap, cholesky, fixed, value, v):
+def _fixed(A, b, gap, use_cholesky, fixed, value, v, path):
     """Per frame: which variables the equations fix (``fixed``), their values and the vectors
     ``v_j`` with ``A^T v_j = e_j`` (``v[f, j]``).  A frame whose rows are dependent fixes none.
-    With ``cholesky`` the leverages come from :func:`_cholesky_leverages` wherever its error bound is
-    below gap / 4 and no leverage lies within it of the threshold 1 - gap; the QR decides the rest."""
+    With ``use_cholesky`` the leverages come from :func:`_cholesky_leverages` wherever its error bound is
+    below gap / 4 and no leverage lies within it of the threshold 1 - gap; the QR decides the rest.  ``path[f]``:
+    PATH_CHOLESKY or PATH_QR, the way frame f was decided (PATH_NONE: more rows than columns, none fixed)."""
     F, n, m = A.shape
     Mt = np.empty((n, m))
     head = np.empty(n)
@@ -150,9 +153,9 @@ def _fixed(A, b, gap, cholesky, fixed, value, v):
                 Mt[i, j] = A[f, i, j] * inv[j]
         if n > m:
             continue
-        if cholesky and skip > 0:
+        if use_cholesky and skip > 0:
             skip -= 1
-        elif cholesky:
+        elif use_cholesky:
             err = _cholesky_leverages(Mt, n, m, K, W, h_all, s_n)
             decided = err <= 0.25 * gap
             if not decided:
@@ -169,7 +172,9 @@ def _fixed(A, b, gap, cholesky, fixed, value, v):
                         continue
                     _fixed_vector(Mt, n, m, j, K, W, vj, r_m, s_n)
                     _keep_fixed(f, j, b, norms, vj, fixed, value, v)
+                path[f] = PATH_CHOLESKY
                 continue
+        path[f] = PATH_QR
         if not householder(Mt, m, n, head, vtv):
             continue
         for i in range(n):
@@ -247,27 +252,30 @@ def _reduce(A, b, frames, fixed_idx, keep_idx, value, v, Ar, br):
                     row[c] += tq * Ak[q, c]
 
 
-def fixed_by_equations(A: np.ndarray, b: np.ndarray | None = None, cholesky: bool = True):
+def fixed_by_equations(A: np.ndarray, b: np.ndarray | None = None, use_cholesky: bool = True,
+                       with_paths: bool = False):
     """(fixed (F, m) bool, value (F, m): the fixed variables' values, NaN elsewhere, v (F, m, n))
-    for frames A (F, n, m) and b (F, n) (b None: values NaN).  ``cholesky`` False: every frame by the QR (the
-    reference the Cholesky path is tested against)."""
+    for frames A (F, n, m) and b (F, n) (b None: values NaN).  ``use_cholesky`` False: every frame by the QR
+    (the reference the Cholesky path is tested against); ``with_paths``: also each frame's PATH_* (F,)."""
     A = writable(A)
     F, n, m = A.shape
     bb = np.zeros((F, n)) if b is None else writable(b)
     fixed = np.zeros((F, m), dtype=np.bool_)
     value = np.full((F, m), np.nan)
     v = np.zeros((F, m, n))
+    path = np.zeros(F, dtype=np.int8)
     if F and np.isfinite(A).all():
-        _fixed(A, bb, FIXED_LEVERAGE_GAP, bool(cholesky), fixed, value, v)
+        _fixed(A, bb, FIXED_LEVERAGE_GAP, bool(use_cholesky), fixed, value, v, path)
     elif F:
         ok = np.isfinite(A).all(axis=(1, 2))
         sub = [writable(x) for x in (A[ok], bb[ok])]
         fo, vo, wo = np.zeros((ok.sum(), m), dtype=np.bool_), np.full((ok.sum(), m), np.nan), np.zeros((ok.sum(), m, n))
-        _fixed(sub[0], sub[1], FIXED_LEVERAGE_GAP, bool(cholesky), fo, vo, wo)
-        fixed[ok], value[ok], v[ok] = fo, vo, wo
+        po = np.zeros(ok.sum(), dtype=np.int8)
+        _fixed(sub[0], sub[1], FIXED_LEVERAGE_GAP, bool(use_cholesky), fo, vo, wo, po)
+        fixed[ok], value[ok], v[ok], path[ok] = fo, vo, wo, po
     if b is None:
         value[:] = np.nan
-    return fixed, value, v
+    return (fixed, value, v, path) if with_paths else (fixed, value, v)
 
 
 def _groups(fixed: np.ndarray):

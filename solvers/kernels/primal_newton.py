@@ -14,9 +14,9 @@ solves the equality-constrained Newton problem on the free variables in the scal
 ``e = H^(1/2) d``: with ``B = A_F H^-1/2`` and ``B^T = QR`` (Householder, :mod:`solvers.kernels.qr_compiled`),
 ``e = -Q [R^-T r; (Q^T c)_tail]`` for ``c = H^-1/2 g`` and the equations' residual ``r``, and the
 multipliers ``nu`` solve ``R nu = (Q^T c)_head``.  Up to p = NE_MAX_P the same step comes from the normal
-equations ``B B^T nu = B c`` (Cholesky, each part refined once: the corrected semi-normal equations) wherever
-a bound on their condition number allows (NE_MAX_COND), several times faster than the QR; the QR takes
-the rest.  The step goes to the first bound it meets (that
+equations ``B B^T nu = B c`` (Cholesky, each part refined once against its own residual) wherever a bound
+on their condition number allows (NE_MAX_COND): n^2 k / 2 multiplications for B B^T against the QR's 2 n^2 k;
+the QR takes the rest (and the rest of a frame once they refuse it).  The step goes to the first bound it meets (that
 variable joins the active set), backtracking on the cost (Armijo) while the equations hold.  Once
 the free variables are nearly stationary, the bound variable whose multiplier has the most wrong sign is freed.
 
@@ -91,8 +91,8 @@ def _cost(x, p):
 #: are well conditioned; above it (and where they are not) from the QR of B^T.
 NE_MAX_P = 4.0
 #: The normal equations are used where ``||K||_F ||L^-1||_F^2`` (an upper bound of K's condition number, the
-#: square of B's) is at most this: B's condition number at most 1e5, well inside where one step of
-#: refinement makes them as accurate as the QR (corrected semi-normal equations, Bjorck 1996, sec. 6.6).
+#: square of B's) is at most this: B's condition number at most 1e5, where one step of refinement against
+#: each part's own residual leaves them as accurate as the QR (for least squares, Bjorck 1996, sec. 6.6).
 NE_MAX_COND = 1e10
 
 
@@ -175,6 +175,7 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, x, at, g, h, dinv, free, M,
     best = np.inf  # the smallest step so far on this active set, and the steps since it halved
     stalled = 0
     freed = np.zeros(m, dtype=np.int64)  # times each variable was freed by its stationary point
+    refused = False  # the normal equations refused once in this frame
     for it in range(max_iterations + 1):
         hmax = 0.0
         xmax = 0.0
@@ -204,10 +205,11 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, x, at, g, h, dinv, free, M,
         # the step's optimality part -(c - B^T nu) (in e) and its correction of the equations' residual
         # -B^T (B B^T)^-1 r (in trial), apart.  How far from stationary a point is (its largest step beside
         # its largest variable) is the first: the projected gradient.  Up to NE_MAX_P from the normal
-        # equations with a step of refinement (when K = B B^T is well conditioned: 5x faster than the QR),
-        # else, or when they are not, from the QR, where the projected gradient comes without cancellation.
+        # equations with a step of refinement (when K = B B^T is well conditioned: a quarter of the QR's
+        # multiplications), else, or when they are not, from the QR, where the projected gradient comes
+        # without cancellation.
         normal = False
-        if p <= NE_MAX_P:
+        if p <= NE_MAX_P and not refused:
             for i in range(n):
                 row = M[i]
                 for q in range(k):
@@ -215,6 +217,7 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, x, at, g, h, dinv, free, M,
             for q in range(k):
                 y[q] = dinv[q] * g[free[q]]
             normal = _normal_step(M, k, n, K, y, r, nu, e, trial, wv, t2)
+            refused = not normal  # this frame's K is as ill-conditioned on its next steps: the QR from here on
         if not normal:
             # rows of B^T by decreasing norm (insertion sort; Householder QR of a matrix whose rows differ
             # by many orders, as the reserves' scaled columns do at large p, is accurate in that order)
