@@ -125,7 +125,8 @@ class PinvSolver:
 
     def setup(self, n: int, m: int) -> None:
         """The method is closed form; for the compiled backend this loads (or JIT-compiles)
-        the kernel on a tiny frame, so that compilation counts as setup, not as solve time."""
+        the kernel on a tiny frame and solves a few random frames of the case's size, so that compilation and
+        whatever a first batch costs count as setup, not as solve time."""
         if self.backend == "numba":
             from solvers.jit_cache import healed
             from solvers.kernels import pinv_compiled
@@ -139,6 +140,15 @@ class PinvSolver:
                 pinv_frames(a[None], np.ones((1, n)), np.full((1, m), 30.0), *self._args(), threads=2)
 
             healed(pinv_compiled, warm)  # a damaged cache is rebuilt, not an error row
+            from solvers.kernels.dual_newton import warm_frames
+
+            frames = warm_frames(n, m)
+            if frames is not None:
+                # a batch of real-looking frames through the whole path (eliminations, Sherman-Morrison steps,
+                # refactorisations, the records): on the salute a first batch after a warm-up on one easy frame
+                # still took ~1.3 ms more than the next (bench perf --harness: 1.29x its kernel's time)
+                A, b, _, ub = frames
+                self.solve_frames(A, b, np.zeros_like(ub), ub)
 
     def _args(self):
         s = self.settings
