@@ -33,6 +33,20 @@ def test_one_equation_free_variables_closed_form(p):
     assert np.abs(x - exact).max() <= 1e-9 * np.abs(exact).max()
 
 
+def _casadi_costs_agree(r, x, p, at_least):
+    """CasADi/IPOPT (independent) on the same frames: where it certifies (at least ``at_least`` frames), the
+    costs agree to 1e-8 relative and ours is never the higher.  Returns (its stresses, the frames both certify)."""
+    casadi = NLPSolver(p=p, backend="casadi")
+    casadi.setup(*r.A.shape[1:])
+    ref = casadi.solve_frames(r.A, r.b, r.lb, r.ub).sigma_Ncm2
+    both = certify(r.A, r.b, r.lb, r.ub, ref)[2]
+    assert both.sum() >= at_least
+    c, c_ref = (np.sum(np.abs(v[both]) ** p, axis=1) for v in (x, ref))
+    assert np.max(np.abs(c - c_ref) / c_ref) <= 1e-8
+    assert np.all(c <= c_ref * (1 + 1e-12))  # ours is never the worse of the two
+    return ref, both
+
+
 @pytest.mark.parametrize("p", [3.0, 4.0, 6.0, 10.0])
 def test_claims_on_gait_shaped_frames_meet_kkt_and_agree_with_casadi(p):
     """Every claimed frame is certified and meets the KKT conditions to 1e-9; where CasADi/IPOPT
@@ -46,14 +60,7 @@ def test_claims_on_gait_shaped_frames_meet_kkt_and_agree_with_casadi(p):
     assert certify(r.A, r.b, r.lb, r.ub, x)[2].all()
     assert np.all(x >= r.lb) and np.all(x <= r.ub)
     assert kkt_residual(r.A, x, r.lb, r.ub, _grad(x, p)).max() <= 1e-9
-    casadi = NLPSolver(p=p, backend="casadi")
-    casadi.setup(*r.A.shape[1:])
-    ref = casadi.solve_frames(r.A, r.b, r.lb, r.ub).sigma_Ncm2
-    both = certify(r.A, r.b, r.lb, r.ub, ref)[2]
-    assert both.sum() >= 8
-    c, c_ref = (np.sum(np.abs(v[both]) ** p, axis=1) for v in (x, ref))
-    assert np.max(np.abs(c - c_ref) / c_ref) <= 1e-8
-    assert np.all(c <= c_ref * (1 + 1e-12))  # ours is never the worse of the two
+    ref, both = _casadi_costs_agree(r, x, p, 8)
     if p <= 6:
         assert np.abs(x[both] - ref[both]).max() <= 1e-4 * np.abs(ref[both]).max()
     else:
@@ -80,14 +87,7 @@ def test_on_actuator_heavy_frames_the_normal_equations_steps_reach_the_optimum(p
     assert ok.all()
     assert certify(r.A, r.b, r.lb, r.ub, x)[2].all()
     assert kkt_residual(r.A, x, r.lb, r.ub, _grad(x, p)).max() <= 1e-9
-    casadi = NLPSolver(p=p, backend="casadi")
-    casadi.setup(*r.A.shape[1:])
-    ref = casadi.solve_frames(r.A, r.b, r.lb, r.ub).sigma_Ncm2
-    both = certify(r.A, r.b, r.lb, r.ub, ref)[2]
-    assert both.sum() >= 6
-    c, c_ref = (np.sum(np.abs(v[both]) ** p, axis=1) for v in (x, ref))
-    assert np.max(np.abs(c - c_ref) / c_ref) <= 1e-8
-    assert np.all(c <= c_ref * (1 + 1e-12))
+    _casadi_costs_agree(r, x, p, 6)
     for f in (0, 5, 11):
         exact = optimum_at_50_digits(r.A[f], r.b[f], r.lb[f], r.ub[f], x[f], p)
         assert np.abs(x[f] - exact).max() <= 1e-9 * np.abs(exact).max()
