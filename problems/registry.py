@@ -39,6 +39,7 @@ from problems.arm.motions import MOTIONS, Motion, salute_loaded
 from problems.arm.problem import Problem
 from problems.arm.variants import DEFAULTS, vary_motion
 from problems.errors import UsageError
+from problems.protocol import EQUATIONS, capabilities
 
 
 class UnknownProblemError(UsageError, KeyError):
@@ -183,7 +184,7 @@ def model_names(name: str, files: dict | None = None) -> dict:
         problem = get_problem(name, files=files)
     except UsageError:
         problem = None
-    if problem is not None and problem.model is None:  # from OpenSim files: its frames say
+    if problem is not None and EQUATIONS not in capabilities(problem):  # no model of ours: its frames say
         fs = problem.frames()
         dofs, muscles, pcsa = fs.dofs, fs.muscles, fs.pcsa_cm2
         max_stress = load_model().data.max_stress_Ncm2  # PCSA = F_max / the built-in model's sigma_max

@@ -52,16 +52,14 @@ class JointLoadQP(BaseMethod):
                      "kkt_joint_load_max": "largest stationarity residual of that QP at the row's answer over the "
                                            "frames (relative to max(1, |grad|); 0 at its optimum)"}
 
-    def requires(self, mode: str) -> frozenset[str]:
+    def requires(self, mode: str, backend: str) -> frozenset[str]:
         # the joint to penalise and its reaction map come from the user's OpenSim files
         return frozenset({OPENSIM_FILES})
 
-    def skip(self, problem, backend: str, mode: str) -> str | None:
+    def unavailable(self, backend: str) -> str | None:
         from problems.opensim import tool as opensim_tool
 
-        if not opensim_tool.available():
-            return f"{self.name}: needs OpenSim to build the reaction map (pip install opensim)"
-        return None
+        return None if opensim_tool.available() else "needs OpenSim to build the reaction map (pip install opensim)"
 
     def run(self, problem, backend: str, mode: str, settings, workdir) -> Run:
         import qpsolvers

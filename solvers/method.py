@@ -169,8 +169,17 @@ class Method(Protocol):
     #: modes (:class:`BaseMethod`'s default), or a method's own (OpenSim's tools: their modes).
     file_modes: tuple[str, ...]
 
+    def unavailable(self, backend: str) -> str | None:
+        """Why this backend cannot run on this machine (a package not installed: what to install), or None."""
+
+    def requires(self, mode: str, backend: str) -> frozenset[str]:
+        """What a problem must offer for this mode and backend to run on it (``problems.protocol.CAPABILITIES``);
+        a mode outside ``file_modes`` also requires our equations, one outside ``frame_modes`` frames that are
+        the model's own with its declared actuators in the model (the harness adds these)."""
+
     def skip(self, problem, backend: str, mode: str) -> str | None:
-        """Why this (problem, backend, mode) cannot run, or None."""
+        """What else in the problem's data refuses this case (a check of the frames no capability states),
+        or None.  The harness asks it last, in its one rule (``bench.harness.cases.skip_reason``)."""
 
     def tolerances(self, backend: str, settings) -> Tolerances:
         """The certificate's tolerances for this method (documented where they differ)."""
@@ -187,10 +196,6 @@ class Method(Protocol):
     #: Its stresses leave out what the muscles exert whatever their activation; its runs carry that force in
     #: ``extras['passive_Ncm2']`` (a run stored without it cannot give joint loads).
     stress_excludes_passive: bool
-
-    def requires(self, mode: str) -> frozenset[str]:
-        """What a problem must offer for this mode to run on it (``problems.protocol.CAPABILITIES``): the
-        harness skips it, with the reason, on a problem that lacks any (one rule for every method)."""
 
     def kernels(self, backend: str) -> tuple:
         """The compiled kernels this backend needs (``solvers.kernels.precompile.Kernel``): the harness
@@ -247,8 +252,11 @@ class BaseMethod:
     def kernels(self, backend: str) -> tuple:
         return ()
 
-    def requires(self, mode: str) -> frozenset[str]:
+    def requires(self, mode: str, backend: str) -> frozenset[str]:
         return frozenset()
+
+    def unavailable(self, backend: str) -> str | None:
+        return None
 
     def exact_criterion_p(self, backend: str, settings) -> float | None:
         return None
@@ -355,12 +363,14 @@ class PerFrameMethod(BaseMethod):
     modes: tuple[str, ...] = ("open_loop", "tracking")
     frame_modes: tuple[str, ...] = ("open_loop",)
     settings_sections: tuple[str, ...] = ()
-    skip_rule: Callable[[Any, str, str], str | None] | None = None
     tolerance_rule: Callable[[str, Any], Tolerances] | None = None
     #: Another method whose solver code this one runs (with other bounds): speed checks time it once.
     same_kernel_as: str | None = None
-    #: Only frames whose lower bounds are all 0 (the note's pinv removes negative stresses only).
-    zero_lower_bounds_only: bool = False
+    #: What a problem must offer (``problems.protocol.CAPABILITIES``), every mode and backend: e.g. the note's
+    #: pinv, which only removes negative stresses, requires lower bounds 0.
+    required: frozenset[str] = frozenset()
+    #: backend -> why it cannot run here (a package not installed), or None: ``unavailable``
+    availability: Callable[[str], str | None] | None = None
     sections: Mapping[str, type] = field(default_factory=dict)
     #: backend -> the compiled kernels it needs (``solvers.kernels.precompile.Kernel``)
     kernel_table: Mapping[str, tuple] = field(default_factory=dict)
@@ -373,8 +383,11 @@ class PerFrameMethod(BaseMethod):
         table = self.backend_table
         return table() if callable(table) else table
 
-    def skip(self, problem, backend: str, mode: str) -> str | None:
-        return self.skip_rule(problem, backend, mode) if self.skip_rule else None
+    def requires(self, mode: str, backend: str) -> frozenset[str]:
+        return frozenset(self.required)
+
+    def unavailable(self, backend: str) -> str | None:
+        return self.availability(backend) if self.availability else None
 
     def tolerances(self, backend: str, settings) -> Tolerances:
         return self.tolerance_rule(backend, settings) if self.tolerance_rule else TOLERANCES

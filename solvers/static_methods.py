@@ -13,13 +13,14 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from problems.errors import UsageError
+from problems.protocol import FINITE_STRENGTH, ZERO_LOWER_BOUNDS
 from problems.schema import within
 from solvers.base import TOLERANCES, Tolerances
 from solvers.kernels.nlp import NLP_BACKENDS, NLPSolver
 from solvers.kernels.pinv import BACKENDS as PINV_BACKENDS
 from solvers.kernels.pinv import PinvSettings, PinvSolver
 from solvers.kernels.precompile import DUAL_NEWTON, PINV, PRIMAL_NEWTON
-from solvers.kernels.qp import OWN_BACKENDS, QPSolver, backend_names
+from solvers.kernels.qp import OWN_BACKENDS, QPSolver, backend_unavailable, known_backend_names
 from solvers.method import Answer, BaseMethod, PerFrameMethod, Run
 
 
@@ -28,19 +29,13 @@ def _pinv(backend: str, settings) -> PinvSolver:
     return PinvSolver(settings.pinv, backend=backend)
 
 
-def _pinv_skip(problem, backend: str, mode: str) -> str | None:
-    if problem.has_lower_bounds:
-        return ("pinv cannot honour lower bounds other than 0: the note's method only removes "
-                "negative stresses (this problem has lb != 0)")
-    return None
-
-
 def _pinv_tolerances(backend: str, settings) -> Tolerances:
     return replace(TOLERANCES, bound_Ncm2=max(TOLERANCES.bound_Ncm2, -float(settings.pinv.xi_Ncm2)))
 
 
 def _qp_backends() -> dict:
-    return {b: OWN_BACKENDS.get(b, f"{b} through qpsolvers (tight tolerances)") for b in backend_names()}
+    """Every QP backend the suite knows: one not installed here is skipped, saying what to install."""
+    return {b: OWN_BACKENDS.get(b, f"{b} through qpsolvers (tight tolerances)") for b in known_backend_names()}
 
 
 def _qp(bounded: bool):
@@ -94,12 +89,8 @@ class SOCriterion(BaseMethod):
         u[:, m:] = load_model_data().max_stress_Ncm2
         return u
 
-    def skip(self, problem, backend: str, mode: str) -> str | None:
-        fs = problem.frames()
-        ub = np.asarray(fs.ub[:, :fs.n_muscles], dtype=float)
-        if not (np.isfinite(ub).all() and (ub > 0).all()):
-            return "SO's criterion needs every muscle's deliverable stress finite and > 0 (its activation's scale)"
-        return None
+    def requires(self, mode: str, backend: str) -> frozenset[str]:
+        return frozenset({FINITE_STRENGTH})  # SO's criterion: the deliverable stress is its activation's scale
 
     def run(self, problem, backend: str, mode: str, settings, workdir) -> Run:
         import time
@@ -135,14 +126,16 @@ _DUAL_PRIMAL = {"dual_newton": (DUAL_NEWTON, PRIMAL_NEWTON)}
 METHODS = [
     PerFrameMethod(name="pinv", description=PinvSolver.description, factory=_pinv,
                    backend_table=PINV_BACKENDS, settings_sections=("pinv",), sections={"pinv": PinvSettings},
-                   kernel_table={"numba": (PINV,)}, skip_rule=_pinv_skip, tolerance_rule=_pinv_tolerances,
-                   zero_lower_bounds_only=True),
+                   kernel_table={"numba": (PINV,)}, tolerance_rule=_pinv_tolerances,
+                   required=frozenset({ZERO_LOWER_BOUNDS})),  # the note's method only removes negative stresses
     PerFrameMethod(name="qp_nonneg", factory=_qp(False), backend_table=_qp_backends,
                    description="exact QP: min sum s^2, A s = b, s >= lb (what the note's heuristic approximates)",
-                   settings_sections=("reserve_weight",), same_kernel_as="qp_bounded", kernel_table=_DUAL),
+                   settings_sections=("reserve_weight",), same_kernel_as="qp_bounded", kernel_table=_DUAL,
+                   availability=backend_unavailable),
     PerFrameMethod(name="qp_bounded", factory=_qp(True), backend_table=_qp_backends,
                    description="exact QP: min sum s^2, A s = b, lb <= s <= ub (deliverable stress)",
-                   settings_sections=("reserve_weight",), kernel_table=_DUAL, exact_p=2.0),
+                   settings_sections=("reserve_weight",), kernel_table=_DUAL, exact_p=2.0,
+                   availability=backend_unavailable),
     PerFrameMethod(name="nlp_p3", factory=lambda backend, settings: NLPSolver(p=3.0, backend=backend),
                    backend_table=NLP_BACKENDS, kernel_table=_DUAL_PRIMAL, exact_p=3.0,
                    description="exact min sum s^3, A s = b, lb <= s <= ub (Crowninshield-Brand p = 3)"),

@@ -85,9 +85,11 @@ def test_declared_actuators_through_the_harness(tmp_path, heavy):
     assert abs(p3["gap_p3_pct"]) < 1e-6
     # active counts are muscles only
     assert dn["active_max"] <= heavy.model.data.n_muscles
-    for row, words in ((tr, "does not honour declared actuators"), (pv, "lower bounds"),
-                       (dc, "does not honour declared actuators")):
-        assert row["status"] == "skipped" and words in row["message"]
+    from problems.protocol import ACTUATORS_IN_MODEL, CAPABILITIES, ZERO_LOWER_BOUNDS
+
+    # one rule, one kind of row: each names what the problem lacks
+    for row, lacks in ((tr, ACTUATORS_IN_MODEL), (pv, ZERO_LOWER_BOUNDS), (dc, ACTUATORS_IN_MODEL)):
+        assert row["status"] == "skipped" and CAPABILITIES[lacks] in row["message"], row["message"]
     frames = Store(tmp_path).case_frames(cases[0].id)
     cols = [f"actuator_{name}_Nm" for name in heavy.actuators]
     assert set(cols) <= set(frames.columns)

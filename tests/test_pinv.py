@@ -136,24 +136,34 @@ def test_compiled_backend_honours_a_singular_final_solve(salute_frames):
 
 
 def test_pinv_skips_problems_with_lower_bounds(salute):
+    """The harness's one rule: pinv requires lower bounds 0 (the note's method only removes negative stresses);
+    the exact QP runs on the same problem."""
     from dataclasses import replace
 
+    from bench.harness.cases import Case, skip_reason
+    from problems.protocol import CAPABILITIES, ZERO_LOWER_BOUNDS
     from solvers.registry import get_method
 
     frames = salute.frames()
     bounded = replace(frames, lb=np.full_like(frames.lb, 0.3139))
 
     class WithBounds:
-        name, model, motion = salute.name, salute.model, salute.motion
-        has_lower_bounds = True
+        name, model, motion, actuators, frame_only = salute.name, salute.model, salute.motion, (), False
+        capabilities, description = salute.capabilities, "the salute with lb = 0.3139 N/cm^2"
+
+        @property
+        def has_lower_bounds(self):
+            return bool((self.frames().lb != 0).any())
 
         def frames(self):
             return bounded
 
-    reason = get_method("pinv").skip(WithBounds(), "numba", "open_loop")
-    assert reason and "lower bounds" in reason
-    assert get_method("pinv").skip(salute, "numba", "open_loop") is None
-    assert get_method("qp_bounded").skip(WithBounds(), "dual_newton", "open_loop") is None
+    def reason(problem, method, backend):
+        return skip_reason(get_method(method), problem, Case(salute.name, method, backend, "open_loop"))
+
+    assert CAPABILITIES[ZERO_LOWER_BOUNDS] in reason(WithBounds(), "pinv", "numba")
+    assert reason(salute, "pinv", "numba") is None
+    assert reason(WithBounds(), "qp_bounded", "dual_newton") is None
 
 
 @pytest.mark.parametrize("z", [10.0, 1000.0, 1e6, np.inf])

@@ -207,3 +207,28 @@ def test_a_new_problem_source_is_one_module(tmp_path):
     bad = bench("run", "--problem-file", str(tmp_path / "p.toml"), "--solver", "qp_bounded", "--out",
                 str(tmp_path / "bad"))
     assert bad.returncode == 2 and "the file holds no number" in bad.stderr, bad.stderr
+
+
+def test_a_backend_or_a_program_not_installed_gives_a_skipped_row_saying_what_to_install(tmp_path, monkeypatch):
+    """A qpsolvers backend that is not installed and OpenSim absent are skipped by the same rule as a problem
+    that lacks what a method requires: a row each, saying what to install; the other cases run."""
+    from bench.harness.cases import Case
+    from bench.harness.run import run_cases
+    from bench.harness.settings import default_settings
+    from problems.opensim import tool as opensim_tool
+    from solvers.kernels import qp
+
+    installed = qp.qpsolvers_backends()
+    monkeypatch.setattr(qp, "qpsolvers_backends", lambda: [b for b in installed if b != "scs"])
+    monkeypatch.setattr(opensim_tool, "available", lambda: False)
+    cases = [Case("salute", "qp_bounded", "scs", "open_loop"), Case("salute", "opensim_so", "physiology_off",
+                                                                     "open_loop"),
+             Case("salute", "qp_bounded", "dual_newton", "open_loop")]
+    run_cases(cases, tmp_path, default_settings(), resume=False, progress=False, in_process=True)
+    rows = pd.read_csv(tmp_path / "summary.csv").set_index("case_id")
+    scs, so, exact = (rows.loc[c.id] for c in cases)
+    assert scs["status"] == "skipped" and "pip install 'qpsolvers[scs]'" in scs["message"], scs["message"]
+    assert so["status"] == "skipped" and "pip install opensim" in so["message"], so["message"]
+    assert exact["status"] == "ok"
+    with pytest.raises(Exception, match=r"qpsolvers\[scs\]"):  # a direct call says the same
+        qp.QPSolver(bounded=True, backend="scs")

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from problems.errors import UsageError
-from problems.protocol import CAPABILITIES, EQUATIONS, capabilities
+from problems.protocol import ACTUATORS_IN_MODEL, CAPABILITIES, EQUATIONS, MODEL_FRAMES, lacking
 from solvers.method import MODES, Run  # noqa: F401  (MODES re-exported for the CLI)
 from solvers.registry import check_case, get_method
 
@@ -104,7 +104,7 @@ class Entry:
 
 def all_cases(problems: list[str], quick: bool, table: list[Entry]) -> list[Case]:
     """Expand a case list (``bench all``'s: ``bench.studies.sweep.bench_all_table``; ``quick``: the CI
-    subset); entries whose backend is not installed here are left out."""
+    subset); an entry whose backend is not installed here is kept: its rows say what to install."""
     cases = []
     for prob in problems:
         for e in table:
@@ -139,8 +139,8 @@ def validate_case(case: Case, base) -> None:
             raise UsageError(f"{case.id}: setting '{key}' does not change what {case.solver} "
                              f"({case.mode}) computes; it reads: {', '.join(used) or 'no settings'}")
     check = getattr(method, "check", None)
-    if check is None:
-        return
+    if check is None or getattr(method, "unavailable", lambda _backend: None)(case.backend):
+        return  # (a backend not installed here: its row says so, skipped)
     try:
         check(case.backend, case.mode, settings)
     except UsageError as exc:
@@ -162,34 +162,45 @@ def case_problem(case: Case, settings, problems: dict):
     return problems[key]
 
 
+def skip_reason(method, problem, case: Case) -> str | None:
+    """Why ``case`` does not run on ``problem``, or None: the one rule of every skip, one kind of row.
+
+    In this order: the problem lacks what the mode and backend require (``method.requires``, and what the
+    mode's kind adds: our equations outside the method's ``file_modes``, the model's own frames with its
+    declared actuators in it outside its ``frame_modes``), which no installation changes; the backend cannot run
+    on this machine (``method.unavailable``: what to install); the method's own check of the problem's data
+    (``method.skip``)."""
+    # (a registered object need not subclass solvers.method.BaseMethod: its defaults where it says nothing)
+    frame_modes = getattr(method, "frame_modes", ())
+    file_modes = getattr(method, "file_modes", frame_modes)
+    needs = set(getattr(method, "requires", lambda _mode, _backend: frozenset())(case.mode, case.backend))
+    if case.mode not in file_modes:
+        needs.add(EQUATIONS)
+    if case.mode not in frame_modes:
+        needs |= {MODEL_FRAMES, ACTUATORS_IN_MODEL}
+    missing = lacking(problem, needs)
+    if missing:
+        reason = (f"{case.solver}[{case.backend}] in mode {case.mode} needs "
+                  f"{'; and '.join(CAPABILITIES.get(c, c) for c in missing)}, which problem {case.problem} "
+                  f"({problem.description}) does not offer")
+        if EQUATIONS in missing:
+            reason += f" (modes of {case.solver} without our equations: {', '.join(file_modes) or 'none'})"
+        elif not set(missing) - {MODEL_FRAMES, ACTUATORS_IN_MODEL}:
+            reason += f" (modes of {case.solver} on the frames alone: {', '.join(frame_modes) or 'none'})"
+        return reason
+    why = getattr(method, "unavailable", lambda _backend: None)(case.backend)
+    if why:
+        return f"{case.solver}[{case.backend}]: {why}"
+    return getattr(method, "skip", lambda *_: None)(problem, case.backend, case.mode)
+
+
 def run_case(case: Case, settings, problems: dict, workdir: Path) -> tuple[Run | None, str | None]:
-    """Run one case: (Run, None), or (None, reason) when the method skips it.  ``problems``
+    """Run one case: (Run, None), or (None, reason) when it is skipped (:func:`skip_reason`).  ``problems``
     caches Problem objects (and so their desired frames) between cases."""
     method = check_case(case.solver, case.backend, case.mode)
     settings = case.settings(settings)
     problem = case_problem(case, settings, problems)
-    honoured = getattr(method, "frame_modes", ())  # a registered object need not subclass BaseMethod
-    on_files = getattr(method, "file_modes", honoured)  # modes that work on problems from OpenSim files
-    # what the method's mode requires of a problem (Method.requires), and our equations for a mode that is
-    # not one of its file modes (it simulates our model): one rule, one kind of row
-    needs = set(getattr(method, "requires", lambda _mode: frozenset())(case.mode))
-    if case.mode not in on_files:
-        needs.add(EQUATIONS)
-    missing = sorted(needs - capabilities(problem))
-    if missing:
-        reason = (f"{case.solver} in mode {case.mode} needs {'; and '.join(CAPABILITIES.get(c, c) for c in missing)}, "
-                  f"which problem {case.problem} ({problem.description}) does not offer")
-        if EQUATIONS in missing:
-            reason += f" (modes of {case.solver} without our equations: {', '.join(on_files) or 'none'})"
-    elif problem.frame_only and case.mode not in honoured:
-        reason = (f"problem setting strength_scale changes the frame problems, not the model that "
-                  f"{case.solver} in mode {case.mode} works on (modes that do: {', '.join(honoured) or 'none'})")
-    elif problem.actuators and case.mode not in honoured and not (problem.model is None and case.mode in on_files):
-        reason = (f"{case.solver} in mode {case.mode} does not honour declared actuators "
-                  f"(problem {case.problem} declares {len(problem.actuators)}; "
-                  f"modes that do: {', '.join(honoured) or 'none'})")
-    else:
-        reason = method.skip(problem, case.backend, case.mode)
+    reason = skip_reason(method, problem, case)
     if reason:
         return None, reason
     from dataclasses import replace

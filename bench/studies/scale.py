@@ -78,6 +78,8 @@ def per_frame_methods(include_slow: bool = True) -> list[tuple[str, str]]:
         if not isinstance(method, PerFrameMethod) or method.same_kernel_as:
             continue
         for backend in method.backends:
+            if method.unavailable(backend):  # not installed here
+                continue
             if include_slow or (name, backend) in BATCHED:
                 out.append((name, backend))
     return out
@@ -179,11 +181,13 @@ def _sweep(label: str, axis: str, points: list[tuple[int, int, int]], methods: l
     return rows
 
 
-def _zero_lb_only(name: str) -> bool:
-    """A method that needs lb = 0 (pinv) cannot run the gait-shaped frames (lb = 1 % of ub)."""
+def _zero_lb_only(name: str, backend: str) -> bool:
+    """A method that requires lower bounds 0 (pinv: ``Method.requires``) cannot run the gait-shaped frames (lb =
+    1 % of ub)."""
+    from problems.protocol import ZERO_LOWER_BOUNDS
     from solvers.registry import get_method
 
-    return name != "daqp_direct" and bool(getattr(get_method(name), "zero_lower_bounds_only", False))
+    return name != "daqp_direct" and ZERO_LOWER_BOUNDS in get_method(name).requires("open_loop", backend)
 
 
 def gait_ratios(df: pd.DataFrame, sweep: str = "gait") -> pd.DataFrame:
@@ -200,19 +204,22 @@ def gait_ratios(df: pd.DataFrame, sweep: str = "gait") -> pd.DataFrame:
 
 def _real_rows(methods: list[tuple[str, str]], progress) -> list[dict]:
     """Every real problem (its desired frames) at its own size, for every method."""
+    from bench.harness.cases import Case, skip_reason
     from problems.registry import get_problem, problem_names
     from solvers.registry import get_method
 
     rows = []
     for pname in problem_names():
-        fs = get_problem(pname).frames()
+        problem = get_problem(pname)
+        fs = problem.frames()
         frames, n, m = fs.A.shape
         for name, backend in methods:
             progress(f"real: {pname} {name}[{backend}]")
             solver, tol = _solver(name, backend)
-            if getattr(get_method(name), "zero_lower_bounds_only", False) and (fs.lb != 0).any():
+            why = skip_reason(get_method(name), problem, Case(pname, name, backend, "open_loop"))
+            if why:  # the harness's one rule, as a case of bench run would be skipped
                 rows.append({"sweep": "real", "axis": "problem", "method": name, "backend": backend, "n": n,
-                             "m": m, "F": frames, "x": pname, "status": "not run", "note": "lb != 0"})
+                             "m": m, "F": frames, "x": pname, "status": "not run", "note": why})
                 continue
             solver.setup(n, m)
             solver.solve_frames(fs.A[:2], fs.b[:2], fs.lb[:2], fs.ub[:2])
@@ -290,7 +297,7 @@ def scale(out: Path, plan: Plan = Plan(), include_slow: bool = True, verbose: bo
     rows += _sweep("dof", "n", [(n, max(N_SWEEP_M, 2 * n), plan.size_frames) for n in plan.n_sweep], everything,
                    plan.budget_s, log)
     rows += _sweep("frames", "F", [(5, 30, f) for f in plan.f_sweep], batched, plan.budget_s, log)
-    general_lb = [mb for mb in everything if not _zero_lb_only(mb[0])]
+    general_lb = [mb for mb in everything if not _zero_lb_only(*mb)]
     rows += _sweep("gait", "m", [(n, m, plan.size_frames) for n, m in plan.gait_sweep], general_lb, plan.budget_s,
                    log, make=gait_frames)
     rows += _sweep("actuators", "m", [(n, m, plan.size_frames) for n, m in plan.actuator_sweep], general_lb,

@@ -484,7 +484,14 @@ def read_emg(out: Path, summary: pd.DataFrame) -> list[str]:
                          + "; ".join(f"{k.replace('_', ' ')} {', '.join(f'{t:.3g} s' for t in v)}"
                                      for k, v in events.items() if v) + ".")
     lines.append("")
-    skipped = summary[(summary["status"] == "skipped") & ~summary["message"].str.contains("backend runs on it")]
+    from problems.protocol import CAPABILITIES, PHYSIOLOGY_OFF, PHYSIOLOGY_ON
+
+    # (a backend for the physiology the problem does not have: the other backend's row is the method's; "backend
+    # runs on it" said so in runs made before the one skip rule)
+    other_physiology = summary["message"].fillna("").map(
+        lambda text: "backend runs on it" in text or any(CAPABILITIES[c] in text for c in (PHYSIOLOGY_ON,
+                                                                                           PHYSIOLOGY_OFF)))
+    skipped = summary[(summary["status"] == "skipped") & ~other_physiology]
     skipped = skipped.drop_duplicates(["solver", "backend"])
     if len(skipped):
         lines += ["Not run: " + "; ".join(f"{r['solver']}[{r['backend']}]: {r['message']}"

@@ -12,7 +12,7 @@ from problems.actuators import Actuator, with_actuators
 from problems.arm.equations import ArmModel
 from problems.arm.motions import Motion
 from problems.arm.variants import vary_frames
-from problems.protocol import EQUATIONS, OPENSIM_MODEL
+from problems.protocol import EQUATIONS, MODEL_CONTROL_BOUNDS, OPENSIM_MODEL, PHYSIOLOGY_OFF, PHYSIOLOGY_ON
 
 
 @dataclass(frozen=True, eq=False)
@@ -26,7 +26,15 @@ class Problem:
     description_text: str = ""
     params: tuple = ()  # (key, value) problem settings applied (problems.arm.variants), sorted
     #: our equations of the model; OpenSim's tools run on the model exported (problems.arm.osim_export)
-    capabilities = frozenset({EQUATIONS, OPENSIM_MODEL})
+    #: (its export can be made with muscle physiology or without: OpenSim's SO runs either on it)
+    capabilities = frozenset({EQUATIONS, OPENSIM_MODEL, PHYSIOLOGY_ON, PHYSIOLOGY_OFF})
+
+    def offers(self, capability: str) -> bool | None:
+        """What follows from its frames (``problems.protocol.offers``): our export gives every muscle
+        min_control 0, so its controls' bounds are the frames' where every lower bound is 0."""
+        if capability == MODEL_CONTROL_BOUNDS:
+            return not self.has_lower_bounds
+        return None
 
     @property
     def frame_only(self) -> bool:

@@ -29,7 +29,15 @@ import numpy as np
 from problems.actuators import append_actuator_columns
 from problems.cache import cache_dir
 from problems.errors import UsageError
-from problems.protocol import FRAMES_AT, OPENSIM_FILES, OPENSIM_MODEL
+from problems.protocol import (
+    ACTUATORS_IN_MODEL,
+    FRAMES_AT,
+    MODEL_CONTROL_BOUNDS,
+    OPENSIM_FILES,
+    OPENSIM_MODEL,
+    PHYSIOLOGY_OFF,
+    PHYSIOLOGY_ON,
+)
 
 #: Bump when the builder's output changes, so that cached frames are rebuilt.
 BUILDER_VERSION = 11  # 4: ranges; 5: coupler constraints, notes; 6: frame_step; 9: rotational; 10: notes in one unit;
@@ -429,7 +437,16 @@ class OsimProblem:
     model = None
     motion = None
     frame_only = False
-    capabilities = frozenset({OPENSIM_MODEL, OPENSIM_FILES, FRAMES_AT})
+    capabilities = frozenset({OPENSIM_MODEL, OPENSIM_FILES, FRAMES_AT, ACTUATORS_IN_MODEL})
+
+    def offers(self, capability: str) -> bool | None:
+        """What its source says (``problems.protocol.offers``): its physiology, and whether OpenSim's tools
+        see the frames' control bounds in the model as it is (not where --min-control replaced them)."""
+        if capability in (PHYSIOLOGY_ON, PHYSIOLOGY_OFF):
+            return self.source.physiology == (capability == PHYSIOLOGY_ON)
+        if capability == MODEL_CONTROL_BOUNDS:
+            return self.source.min_control is None
+        return None
 
     @property
     def description(self) -> str:

@@ -52,7 +52,22 @@ def qpsolvers_backends() -> list[str]:
 
 
 def backend_names() -> list[str]:
+    """The backends that run here: ours and the qpsolvers ones installed."""
     return list(OWN_BACKENDS) + qpsolvers_backends()
+
+
+def known_backend_names() -> list[str]:
+    """Every backend the suite knows, installed or not (one not installed gives a skipped row saying what to
+    install: :func:`backend_unavailable`)."""
+    return list(OWN_BACKENDS) + list(QPSOLVERS_OPTIONS)
+
+
+def backend_unavailable(backend: str) -> str | None:
+    """Why a known backend cannot run here (its package is not installed), or None."""
+    if backend in QPSOLVERS_OPTIONS and backend not in qpsolvers_backends():
+        # qpsolvers names an extra after each solver it wraps
+        return f"qpsolvers finds no '{backend}' here (pip install 'qpsolvers[{backend}]')"
+    return None
 
 
 def judge(A, b, lb, ub, sigma, solver_ok: np.ndarray, first_frame: int = 0,
@@ -98,7 +113,9 @@ class QPSolver:
                  reserve_weight: float | None = None):
         names = backend_names()
         if backend not in names:
-            raise UnknownBackendError(f"unknown QP backend '{backend}' (valid: {', '.join(names)})")
+            why = backend_unavailable(backend)
+            raise UnknownBackendError(f"QP backend '{backend}': {why}" if why else
+                                      f"unknown QP backend '{backend}' (valid: {', '.join(names)})")
         self.bounded = bounded
         self.backend = backend
         self.warm = warm

@@ -16,7 +16,7 @@ from problems.arm.osim_export import write_osim
 from problems.frames import build_frames
 from problems.opensim import tool as opensim_tool
 from problems.opensim.io import write_external_loads, write_motion
-from problems.protocol import OPENSIM_MODEL
+from problems.protocol import MODEL_CONTROL_BOUNDS, OPENSIM_MODEL
 from problems.schema import within
 from solvers.method import BaseMethod
 
@@ -63,7 +63,7 @@ class OpenSimSettings:
                 raise ValueError(f"opensim.{name} must be a number > 0, got {value!r}")
 
 
-#: The skip reason of every OpenSim method where OpenSim is absent (its one channel: ``skip``).
+#: Why every OpenSim method cannot run where OpenSim is absent (``unavailable``).
 NOT_INSTALLED = "OpenSim is not installed (pip install opensim, or the project's [opensim] extra)"
 
 
@@ -79,8 +79,13 @@ class OpenSimMethod(BaseMethod):
     #: entries of the opensim section only CMC reads (left out of the other tools' case ids)
     CMC_ONLY = ("cmc_window_s", "cmc_integrator_tolerance", "cmc_optimizer_tolerance")
 
-    def requires(self, mode: str) -> frozenset[str]:
-        return frozenset({OPENSIM_MODEL})  # OpenSim's tools run on an OpenSim model (ours exported, or the user's)
+    def requires(self, mode: str, backend: str) -> frozenset[str]:
+        # OpenSim's tools run on an OpenSim model (ours exported, or the user's) as it is: its controls' bounds
+        # must be the frames'
+        return frozenset({OPENSIM_MODEL, MODEL_CONTROL_BOUNDS})
+
+    def unavailable(self, backend: str) -> str | None:
+        return None if opensim_tool.available() else NOT_INSTALLED
 
     def parameters(self, backend: str, mode: str, settings) -> dict:
         own = {s: settings.section(s) for s in self.settings_sections}
@@ -88,13 +93,6 @@ class OpenSimMethod(BaseMethod):
         return own
 
     reads_cmc = False
-
-    def skip(self, problem, backend: str, mode: str) -> str | None:
-        if not opensim_tool.available():
-            return NOT_INSTALLED
-        if problem.has_lower_bounds:
-            return f"{self.name}: our export gives every muscle min_control 0 (this problem has lb != 0)"
-        return None
 
     @staticmethod
     def work_folder(workdir: Path) -> Path:
@@ -118,7 +116,7 @@ class OpenSimMethod(BaseMethod):
                 ) -> tuple[Path, float, list[str]]:
         """Write the model, the desired motion and (for a loaded problem) the hand load as
         ExternalLoads; returns (work dir, seconds taken, extra tool arguments)."""
-        if not opensim_tool.available():  # skip() says so first: reaching here is a bug
+        if not opensim_tool.available():  # unavailable() says so first: reaching here is a bug
             raise RuntimeError(NOT_INSTALLED)
         work = cls.work_folder(workdir)
         t0 = time.perf_counter()

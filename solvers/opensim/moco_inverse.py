@@ -105,14 +105,6 @@ class MocoInverse(OpenSimMethod):
     def time_limit_s(self, settings) -> float | None:
         return float(settings.opensim.moco_time_limit_s)  # Moco's own (minutes on a gait model)
 
-    def skip(self, problem, backend: str, mode: str) -> str | None:
-        if OPENSIM_FILES not in capabilities(problem) or not opensim_tool.available():
-            return super().skip(problem, backend, mode)
-        if problem.source.min_control is not None:
-            return (f"{self.name}: the problem replaces the model's min_control (--min-control); MocoInverse runs "
-                    "on the model as it is")
-        return None
-
     @staticmethod
     def headline_criterion(backend: str) -> str:
         """MocoInverse minimises squared activations (and controls): its headline gap is taken in that."""

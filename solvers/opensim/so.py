@@ -16,7 +16,7 @@ import numpy as np
 
 from problems.opensim import tool as opensim_tool
 from problems.opensim.io import read_storage
-from problems.protocol import OPENSIM_FILES, capabilities
+from problems.protocol import OPENSIM_FILES, PHYSIOLOGY_OFF, PHYSIOLOGY_ON, capabilities
 from solvers.base import Status
 from solvers.method import Answer, Run
 from solvers.opensim.common import NOT_INSTALLED, OpenSimMethod, nearest_frames, opensim_frames
@@ -41,18 +41,10 @@ class OpenSimSO(OpenSimMethod):
         """The backend for a problem from files: physiology_on where its muscles' physiology is on."""
         return "physiology_on" if source.get("physiology") else None
 
-    def skip(self, problem, backend: str, mode: str) -> str | None:
-        if OPENSIM_FILES not in capabilities(problem) or not opensim_tool.available():
-            return super().skip(problem, backend, mode)
-        if problem.source.min_control is not None:
-            return (f"{self.name}: the problem replaces the model's min_control (--min-control); SO runs on the "
-                    "model as it is (OpenSim's Thelen muscles refuse a min_control below 0.01)")
-        physiology = problem.source.physiology
-        if (backend == "physiology_on") != physiology:  # (bench run picks the right one: default_backend)
-            wanted = "physiology_on" if physiology else "physiology_off"
-            return (f"{self.name}[{backend}]: problem {problem.name} has muscle physiology "
-                    f"{'on' if physiology else 'off'} (its bounds); the {wanted} backend runs on it")
-        return None
+    def requires(self, mode: str, backend: str) -> frozenset[str]:
+        # each backend solves the problem of its own muscles: bounds with physiology or without (bench run picks
+        # the one a problem from files has: default_backend)
+        return super().requires(mode, backend) | {PHYSIOLOGY_ON if backend == "physiology_on" else PHYSIOLOGY_OFF}
 
     def run(self, problem, backend: str, mode: str, settings, workdir: Path) -> Run:
         if OPENSIM_FILES in capabilities(problem):
@@ -82,7 +74,7 @@ class OpenSimSO(OpenSimMethod):
 
     def _run_on_files(self, problem, backend: str, settings, workdir: Path) -> Run:
         """SO on the user's model and motion (physiology as the problem has it), over its frames."""
-        if not opensim_tool.available():  # skip() says so first: reaching here is a bug
+        if not opensim_tool.available():  # unavailable() says so first: reaching here is a bug
             raise RuntimeError(NOT_INSTALLED)
         source, fs = problem.source, problem.frames()
         work = self.work_folder(workdir)

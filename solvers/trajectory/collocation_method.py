@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from problems.protocol import FRAMES_AT, OPENSIM_FILES, capabilities
+from problems.protocol import EQUATIONS, FRAMES_AT, OPENSIM_FILES, capabilities
 from solvers.base import Status
 from solvers.method import IPOPT_COLUMNS, Answer, BaseMethod, Run
 from solvers.trajectory.collocation import CollocationSettings
@@ -59,7 +59,7 @@ class CollocationMethod(BaseMethod):
         return {s: f"{s} transcription" for s in SCHEMES}
 
     def skip(self, problem, backend: str, mode: str) -> str | None:
-        if problem.model is None:  # from OpenSim files: the nodes are the problem's frames
+        if EQUATIONS not in capabilities(problem):  # no model of ours: the nodes are the problem's frames
             from solvers.trajectory.frames_collocation import check_frames
 
             # what holds with activation dynamics or without (the run refuses the rest, in one line)
@@ -83,7 +83,7 @@ class CollocationMethod(BaseMethod):
         from solvers.trajectory.collocation import forward_replay, nodes_frame_problems, solve_collocation
 
         opts = self.options(backend, settings)
-        if problem.model is None:
+        if EQUATIONS not in capabilities(problem):
             if opts.tendon == "compliant":
                 return self._run_compliant(problem, opts, workdir)
             return self._run_on_frames(problem, opts)
