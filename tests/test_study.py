@@ -64,7 +64,9 @@ def test_emg_study_reading_is_computed_from_its_committed_results():
     """results/studies/emg_criterion: each table row of the reading is the summary's row the
     reading says it uses (for each p the backend with more certified frames), and the criterion
     it names best is the one with the largest mean r_best."""
-    from bench.studies.study import COMMITTED, _fmt, emg_rows
+    from bench.studies.readings.common import fmt as _fmt
+    from bench.studies.readings.emg import emg_rows
+    from bench.studies.study import COMMITTED
 
     folder = COMMITTED / "emg_criterion"
     summary = pd.read_csv(folder / "summary.csv")
@@ -91,7 +93,7 @@ def test_gait_events_are_the_contact_changes_of_the_ground_reactions(tmp_path):
     force above 20 N): heel strikes and toe-offs at those times."""
     import numpy as np
 
-    from bench.studies.study import gait_events
+    from bench.studies.readings.emg import gait_events
 
     t = np.round(np.arange(0.0, 1.5, 0.001), 6)
     right = np.where((t >= 0.2) & (t < 0.9), 700.0, 0.0)
@@ -113,7 +115,7 @@ def test_the_knee_reading_averages_each_variant_and_criterion_over_the_trials(tm
 
     import numpy as np
 
-    import bench.studies.study as study
+    import bench.studies.readings.knee as study
 
     monkeypatch.setattr(study, "_knee_figure", lambda *a, **k: None)
     rng = np.random.default_rng(4)

@@ -5,5 +5,5 @@ Dask (:mod:`~bench.harness.run`, :mod:`~bench.harness.engine`, :mod:`~bench.harn
 :mod:`~bench.harness.runs`, :mod:`~bench.harness.output`, :mod:`~bench.harness.rescore`).
 
 It may import ``solvers`` and ``problems``; never a front end (:mod:`bench.cli`, :mod:`bench.report`,
-:mod:`bench.plots`) nor a study (:mod:`bench.studies`) (``tests/test_layers.py``).
+:mod:`bench.plots`) nor a study (:mod:`bench.studies`) (``tests/test_layout.py``).
 """
