@@ -100,7 +100,7 @@ def peak_metric():
         m = ctx.run.n_muscles
         return {"test_peak_stress_Ncm2": ctx.worst_of(np.nanmax(ctx.sigma[:, :m], axis=1))}
     yield "test_peak_stress_Ncm2"
-    metrics._METRICS.pop("test_peak_stress")
+    metrics.registry._METRICS.pop("test_peak_stress")
 
 
 def test_a_metric_added_later_appears_on_rescore(stored, tmp_path, peak_metric, capsys):
