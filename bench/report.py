@@ -363,3 +363,55 @@ def glance_table(summary: pd.DataFrame) -> str:
                      f"{g(r['gap_p2_pct'])} | {g(r['gap_p3_pct'])} | {over} | {g(r['rms_error_deg_max'])} | "
                      f"{g(r['active_mean'])} | {g(r['residual_uncertified_max'])} | {g(r['time_solve_s'])} |")
     return "\n".join(lines)
+
+
+def status_text(row) -> str:
+    """``ok``, or ``partial (1/73)``: the certified count beside every status that has frames."""
+    status = str(row.get("status"))
+    frames, solved = row.get("frames"), row.get("frames_solved")
+    if status in ("ok", "skipped", "error", "timeout") or pd.isna(frames) or pd.isna(solved):
+        return status
+    return f"{status} ({int(solved)}/{int(frames)})"
+
+
+def terminal_notes(df: pd.DataFrame) -> list[str]:
+    """One line per row that needs a word: why it was skipped or failed, why a gap is empty."""
+    lines = []
+    for k, row in enumerate(df.to_dict("records"), start=1):
+        why = []
+        if row.get("status") != "ok" and isinstance(row.get("message"), str) and row["message"]:
+            why.append(row["message"])
+        solved = row.get("frames_solved")
+        for p in (2, 3):
+            gap = row.get(f"gap_p{p}_pct")
+            if row.get("status") in ("skipped", "error", "timeout") or not (pd.isna(gap) and solved):
+                continue
+            without = row.get(f"frames_without_optimum_p{p}")
+            if p == 3 and not pd.isna(without) and without == solved:
+                why.append("gap_p3_pct empty: the exact p = 3 optimum did not converge on any certified frame")
+            else:
+                why.append(f"gap_p{p}_pct empty: no exact p = {p} optimum on the certified frames")
+        if why:
+            lines.append(f"  [{k}] {row.get('solver')}[{row.get('backend')}] {row.get('mode')}: " + "; ".join(why))
+    return lines
+
+
+def print_summary(df: pd.DataFrame) -> None:
+    """The summary as the terminal shows it after a run: the key columns, then a note per row that needs one."""
+    cols = [c for c in ("problem", "solver", "backend", "mode", "status", "gap_p2_pct", "gap_p3_pct",
+                        "rms_error_deg_max", "active_mean", "time_solve_s") if c in df]
+    table = pd.DataFrame(index=range(1, len(df) + 1))
+    for c in cols:
+        values = df[c].tolist()
+        if c == "status":
+            values = [status_text(r) for r in df.to_dict("records")]
+        elif c not in ("problem", "solver", "backend", "mode"):  # numbers; an empty one stays blank
+            values = ["" if v is None or (isinstance(v, float) and np.isnan(v)) else
+                      f"{float(v):.4g}" if isinstance(v, (int, float)) else str(v) for v in values]
+        table[c] = values
+    with pd.option_context("display.width", 200, "display.max_rows", 500):
+        print(table.to_string())
+    notes = terminal_notes(df)
+    if notes:
+        print("notes:")
+        print("\n".join(notes))

@@ -145,7 +145,7 @@ def test_regress_catches_a_first_call_cost_in_the_harness_solve_time(tmp_path, m
 def test_factor_has_one_default():
     import inspect
 
-    from bench.cli import build_parser
+    from bench.options import build_parser
     from bench.studies.regress import DEFAULT_FACTOR, regress
 
     assert inspect.signature(regress).parameters["factor"].default == DEFAULT_FACTOR == 3.0
