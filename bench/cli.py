@@ -284,7 +284,7 @@ def cmd_perf(args) -> int:
     if args.first_call:
         return first_call(repeats=args.repeats)
     if args.harness and args.problem_file:
-        from bench.studies.perf import harness_on_files
+        from bench.studies.perf_files import harness_on_files
 
         return harness_on_files(args.problem_file, args.problem, repeats=args.repeats)
     if args.harness:
@@ -296,11 +296,11 @@ def cmd_perf(args) -> int:
 
         return phases(repeats=args.repeats)
     if args.frame_build:
-        from bench.studies.perf import frame_build
+        from bench.studies.perf_files import frame_build
 
         return frame_build(args.frame_build, args.problem)
     if args.problem_file:
-        from bench.studies.perf import exact_on_files
+        from bench.studies.perf_files import exact_on_files
 
         return exact_on_files(args.problem_file, args.problem, repeats=args.repeats, backends=args.backends,
                               record=args.record)

@@ -244,17 +244,17 @@ def build_parser() -> argparse.ArgumentParser:
                          "their time_solve_s against DAQP called directly on the same frames and against their own "
                          "kernel, in the same run; exit 1 where a goal is missed (bench.studies.perf.HARNESS_GOALS); "
                          "with --problem-file, the exact kernels on each problem of the file, their time_solve_s "
-                         "and per-frame median against the kernel's (bench.studies.perf.HARNESS_KERNEL_FACTOR)")
+                         "and per-frame median against the kernel's (bench.studies.perf_files.HARNESS_KERNEL_FACTOR)")
     pf.add_argument("--phases", action="store_true",
                     help="where the exact kernel's time goes (dual Newton, primal Newton, polish, presolve, interior "
                          "point) at p = 2 and 3 on bench scale's actuator-heavy and gait-shaped frames, against DAQP")
     pf.add_argument("--frame-build", metavar="PROBLEM_FILE",
                     help="frames of each OpenSim problem of a problem file built afresh, against OpenSim SO's time "
-                         "per frame on the same files; exit 1 above 0.3x (bench.studies.perf.FRAME_BUILD_GOAL)")
+                         "per frame on the same files; exit 1 above 0.3x (bench.studies.perf_files.FRAME_BUILD_GOAL)")
     pf.add_argument("--problem-file", metavar="PROBLEM_FILE",
                     help="the exact kernels (p = 2 and p = 3) on each problem of a problem file against DAQP called "
                          "directly, on the frames both certify, and OpenSim SO per frame at its default tolerance "
-                         "and at 1e-8; exit 1 where a goal is missed (bench.studies.perf.EXACT_P2_GOAL, ...)")
+                         "and at 1e-8; exit 1 where a goal is missed (bench.studies.perf_files.EXACT_P2_GOAL, ...)")
     pf.add_argument("--problem", action="append",
                     help="with --frame-build or --problem-file: this problem of the file alone")
     pf.add_argument("--record", metavar="FILE.json",

@@ -173,7 +173,7 @@ def test_perf_harness_on_a_problem_file_sets_each_case_run_alone_beside_its_kern
     is MISSED, exit 1."""
     from pathlib import Path
 
-    from bench.studies import perf as module
+    from bench.studies import perf_files as module
 
     path = str(Path(__file__).parent / "data" / "tiny2dof.toml")
     module.harness_on_files(path, repeats=1)

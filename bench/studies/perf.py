@@ -15,13 +15,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from bench.harness.cases import make_solver
-from bench.studies.regress import harness_rows, harness_solve_s, median_time
+from bench.studies.regress import harness_solve_s, median_time
 from problems.frames import motion_frames
 from problems.registry import get_problem
 from solvers.trajectory.tracking import TrackingSettings, track
 
 
-def _median(fn, repeats: int) -> float:
+def median(fn, repeats: int) -> float:
     fn()  # warm-up: JIT, CasADi maps, imports
     return median_time(fn, repeats)
 
@@ -100,20 +100,20 @@ def measure(repeats: int = 5, collocation: bool = False, opensim: bool = True) -
     rows = []
     pinv = make_solver("pinv")
     rows.append(Row("pinv, one 5x30 frame (median over 601)", _per_frame(pinv, fs), 20e-6, "per frame"))
-    t_pinv = _median(lambda: pinv.solve_frames(*args), repeats)
+    t_pinv = median(lambda: pinv.solve_frames(*args), repeats)
     rows.append(Row("pinv, 601 frames batched", t_pinv, 5e-3))
     qp = make_solver("qp_bounded", "dual_newton")
     qp.setup(n, m)
-    t_qp = _median(lambda: qp.solve_frames(*args), repeats)
+    t_qp = median(lambda: qp.solve_frames(*args), repeats)
     rows.append(Row("qp_bounded dual Newton (compiled), 601 frames", t_qp, 10e-3))
     qp_np = make_solver("qp_bounded", "dual_newton_numpy")
-    rows.append(Row("qp_bounded dual Newton (numpy), 601 frames", _median(lambda: qp_np.solve_frames(*args), repeats)))
+    rows.append(Row("qp_bounded dual Newton (numpy), 601 frames", median(lambda: qp_np.solve_frames(*args), repeats)))
     p3 = make_solver("nlp_p3", "dual_newton")
     p3.setup(n, m)
-    t_p3 = _median(lambda: p3.solve_frames(*args), repeats)
+    t_p3 = median(lambda: p3.solve_frames(*args), repeats)
     rows.append(Row("nlp_p3 dual Newton (compiled), 601 frames", t_p3, 50e-3))
     try:
-        t_daqp = _median(lambda: daqp_direct(*args), repeats)
+        t_daqp = median(lambda: daqp_direct(*args), repeats)
     except ImportError:
         t_daqp = float("nan")
     rows.append(Row("DAQP called directly (C library, per frame), 601 frames", t_daqp, note="reference"))
@@ -123,7 +123,7 @@ def measure(repeats: int = 5, collocation: bool = False, opensim: bool = True) -
         rows += _opensim_rows(p, t_qp / fs.n_frames)
     for mode, target in (("instantaneous", 1.0), ("interval", 3.0)):
         settings = TrackingSettings(accelerations=mode)
-        t = _median(lambda: track(p.model, p.motion, make_solver("pinv"), settings), max(1, repeats // 2))
+        t = median(lambda: track(p.model, p.motion, make_solver("pinv"), settings), max(1, repeats // 2))
         rows.append(Row(f"tracking loop, pinv, {mode} accelerations, 3 s", t, target))
     if collocation:
         rows += _collocation_rows(max(1, repeats // 2))
@@ -195,13 +195,13 @@ def perf(repeats: int = 5, collocation: bool = False, busy: bool = False, record
         rows = measure(repeats, collocation)
     table = backend_table() if backends else []  # after the busy process, as before --record
     if record:
-        write_record(record, rows, busy, repeats, backends=[{k: _clean(v) for k, v in r.items()} for r in table])
+        write_record(record, rows, busy, repeats, backends=[{k: clean(v) for k, v in r.items()} for r in table])
     if busy:
         print("(measured beside one busy single-threaded process)")
     print(f"{'measurement':66s} {'measured':>12s} {'target':>12s}  ")
     for r in rows:
-        target = ("" if np.isnan(r.target) else (">= " if r.at_least else "<= ") + _fmt(r.target, r.unit))
-        print(f"{r.what:66s} {_fmt(r.value, r.unit):>12s} {target:>12s}  {r.flag} {r.note}")
+        target = ("" if np.isnan(r.target) else (">= " if r.at_least else "<= ") + show(r.target, r.unit))
+        print(f"{r.what:66s} {show(r.value, r.unit):>12s} {target:>12s}  {r.flag} {r.note}")
     if table:
         print()
         print_backend_table(table)
@@ -212,7 +212,7 @@ def perf(repeats: int = 5, collocation: bool = False, busy: bool = False, record
     return 0
 
 
-def _clean(v):
+def clean(v):
     """A JSON value: NaN as null, numpy scalars as Python's."""
     if isinstance(v, (np.floating, float)):
         return None if np.isnan(v) else float(v)
@@ -229,11 +229,11 @@ def write_record(path: str, rows: list[Row], busy: bool, repeats: int, **more) -
     from bench.harness.output import write_record_json
 
     write_record_json(path, {"busy": busy, "repeats": repeats,
-                      "rows": [{k: _clean(v) for k, v in asdict(r).items()} | {"flag": r.flag} for r in rows],
+                      "rows": [{k: clean(v) for k, v in asdict(r).items()} | {"flag": r.flag} for r in rows],
                       **more})
 
 
-def _fmt(value: float, unit: str = "s") -> str:
+def show(value: float, unit: str = "s") -> str:
     if np.isnan(value):
         return "-"
     if unit == "x":
@@ -371,73 +371,9 @@ def harness_against_daqp(repeats: int = 5) -> int:
         flag = "ok" if ratio <= goal else "MISSED"
         if flag == "MISSED":
             missed.append(case_id)
-        print(f"{case_id:44s} {_fmt(t):>13s} {_fmt(t_kernel):>10s} {_fmt(t_daqp):>10s} {t / t_kernel:14.2f}x "
+        print(f"{case_id:44s} {show(t):>13s} {show(t_kernel):>10s} {show(t_daqp):>10s} {t / t_kernel:14.2f}x "
               f"{ratio:7.3f}x {goal:6.2f}x  {flag}  (kernel / DAQP {t_kernel / t_daqp:.3f}x; every run: "
-              f"{', '.join(_fmt(x) for x in runs)})")
-    if missed:
-        print(f"{len(missed)} goal(s) missed: {', '.join(missed)}")
-        return 1
-    return 0
-
-
-#: ``perf --harness --problem-file``: a case run alone through the harness against its kernel timed directly on
-#: the same frames in the same invocation: its ``time_solve_s`` and its per-frame median at most this multiple
-#: (issue 41: first-call costs belong to set-up).
-HARNESS_KERNEL_FACTOR = 1.5
-#: The cases of ``perf --harness --problem-file``, on each problem of the file.
-FILE_CASES = (("qp_bounded", "dual_newton"), ("nlp_p3", "dual_newton"))
-
-
-def harness_on_files(problem_file: str, names: list[str] | None = None, repeats: int = 5) -> int:
-    """What a user sees on problems of their own: each case of :data:`FILE_CASES` on each problem of the file run
-    alone through the harness (as ``bench run --problem-file``: its first call in a fresh worker), its
-    ``time_solve_s`` and its per-frame median (``time_frame_median_s``) against the ``time_solve_s`` the kernel
-    reports when called directly on the same frames, warm, in turn round after round; and against DAQP called
-    directly.  Exit 1 where a ratio to the kernel exceeds
-    :data:`HARNESS_KERNEL_FACTOR`."""
-    from pathlib import Path
-
-    from bench.harness.cases import Case
-    from bench.harness.settings import default_settings
-    from problems.files import problem_file as pf
-    from problems.registry import problem_names
-
-    files = pf.read(Path(problem_file), skip_absent=True, reserved=problem_names())
-    settings = default_settings().with_overrides({"problem_files": files})
-    chosen = [n for n in files if not names or n in names]
-    if not chosen:
-        print(f"{problem_file}: no problem here (its files are absent)")
-        return 0
-    print(f"{repeats} rounds of DAQP called directly, the kernel, the case run alone through the harness; the "
-          f"harness's time_solve_s and per-frame median against the kernel's (goal <= {HARNESS_KERNEL_FACTOR:g}x)")
-    missed = []
-    for name in chosen:
-        fs = get_problem(name, files=files).frames()
-        args = (fs.A, fs.b, fs.lb, fs.ub)
-        daqp_direct(*args)  # warm-up
-        for solver, backend in FILE_CASES:
-            case = Case.make(name, solver, backend, "open_loop", {})
-            kernel = make_solver(solver, backend)
-            kernel.setup(*fs.A.shape[1:])
-            kernel.solve_frames(*args)  # warm-up
-            daqp, kern, kern_median, runs, medians = [], [], [], [], []
-            for _ in range(repeats):
-                daqp.append(median_time(lambda: daqp_direct(*args), 1))
-                warm = kernel.solve_frames(*args)  # as a warm batch reports it
-                kern.append(warm.time_solve_s)
-                kern_median.append(float(np.median(warm.time_frame_s)))
-                row = harness_rows(case, 1, settings)[0]  # both times from one run
-                runs.append(float(row["time_solve_s"]))
-                medians.append(float(row["time_frame_median_s"]))
-            t, t_kernel, t_daqp, t_median, per_frame = (float(np.median(x))
-                                                         for x in (runs, kern, daqp, medians, kern_median))
-            ratios = (t / t_kernel, t_median / per_frame)
-            flag = "ok" if max(ratios) <= HARNESS_KERNEL_FACTOR else "MISSED"
-            if flag == "MISSED":
-                missed.append(case.id)
-            print(f"{case.id} ({fs.n_frames} frames): time_solve_s {_fmt(t)} against the kernel's warm "
-                  f"{_fmt(t_kernel)} ({ratios[0]:.2f}x); per-frame median {_fmt(t_median)} against {_fmt(per_frame)} "
-                  f"({ratios[1]:.2f}x); {flag}; / DAQP {t / t_daqp:.3f}x (the kernel {t_kernel / t_daqp:.3f}x)")
+              f"{', '.join(show(x) for x in runs)})")
     if missed:
         print(f"{len(missed)} goal(s) missed: {', '.join(missed)}")
         return 1
@@ -520,153 +456,9 @@ def phases(repeats: int = 3) -> int:
         for p in (2.0, 3.0):
             rows = phase_profile(r.A, r.b, r.lb, r.ub, p, repeats)
             whole, daqp = rows[0]["time_s"], rows[-1]["time_s"]
-            print(f"{label}, p = {p:g}: {_fmt(whole / r.A.shape[0])} a frame, {whole / daqp:.3g}x DAQP's p = 2, "
+            print(f"{label}, p = {p:g}: {show(whole / r.A.shape[0])} a frame, {whole / daqp:.3g}x DAQP's p = 2, "
                   f"{rows[0]['converged']}/{r.A.shape[0]} claimed")
             for row in rows[1:-1]:
-                print(f"    {row['phase']:72s} {_fmt(row['time_s']):>10s} {100 * row['time_s'] / whole:5.1f} %  "
+                print(f"    {row['phase']:72s} {show(row['time_s']):>10s} {100 * row['time_s'] / whole:5.1f} %  "
                       f"{row['calls']} calls, {row['frames']} frames")
     return 0
-
-
-#: Frame building against OpenSim SO's own time per frame on the same model: the goal.
-FRAME_BUILD_GOAL = 0.3
-
-
-def frame_build(problem_file: str, names: list[str] | None = None) -> int:
-    """Per OpenSim problem of a problem file: the frames built afresh (no cache; the builder's own
-    time per frame, OpenSim's evaluations only, and the child process's wall time per frame) and
-    OpenSim SO's solve time per frame on the same files; exit 1 where building takes more than
-    ``FRAME_BUILD_GOAL`` of SO's time (both measured here, in this run)."""
-    import tempfile
-    from pathlib import Path
-
-    from bench.harness.settings import default_settings
-    from problems.files import problem_file as pf
-    from problems.opensim.problem import build_terms
-    from problems.registry import get_problem, problem_names, source_of
-    from solvers.registry import get_method
-
-    files = pf.read(Path(problem_file), skip_absent=True, reserved=problem_names())
-    chosen = [n for n in files if not names or n in names]
-    status = 0
-    for name in chosen:
-        if source_of(files[name]).kind != "osim":
-            continue  # OpenSim's frame builder is what this times
-        problem = get_problem(name, files=files)
-        start = time.perf_counter()
-        terms = build_terms(problem.source, use_cache=False)
-        wall = time.perf_counter() - start
-        frames = int(terms["t"].size)
-        method = get_method("opensim_so")
-        reason = method.skip(problem, "physiology_off", "open_loop")
-        if reason:
-            print(f"{name}: SO skipped ({reason})")
-            continue
-        with tempfile.TemporaryDirectory() as tmp:
-            run = method.run(problem, "physiology_off", "open_loop", default_settings(), Path(tmp))
-        so = run.answer.time_solve_s / run.n_frames
-        build = float(terms["build_s_per_frame"])
-        ratio = build / so
-        ok = ratio <= FRAME_BUILD_GOAL
-        status |= 0 if ok else 1
-        print(f"{name}: {frames} frames, {terms['muscles'].size} muscles, {terms['dofs'].size} coordinates; "
-              f"frames built in {_fmt(build)}/frame (child process {_fmt(wall / frames)}/frame with model loading "
-              f"and splines); OpenSim SO {_fmt(so)}/frame; build / SO = {ratio:.3f}x "
-              f"(goal <= {FRAME_BUILD_GOAL}x) {'ok' if ok else 'ABOVE GOAL'}")
-    if not chosen:
-        print(f"{problem_file}: no problem here (its files are absent)")
-    return status
-
-
-#: Goals of ``perf --problem-file`` (issue "Exact on the models people bring"): per frame, over the
-#: frames both certify, the exact p = 2 against DAQP, the exact p = 3 against DAQP's p = 2, and
-#: OpenSim SO (at its default tolerance) against the exact p = 2.
-EXACT_P2_GOAL, EXACT_P3_GOAL, SO_FACTOR_GOAL = 0.3, 1.0, 1000.0
-
-
-def exact_on_files(problem_file: str, names: list[str] | None = None, repeats: int = 5,
-                   opensim: bool = True, backends: bool = False, record: str | None = None) -> int:
-    """Per problem of a problem file: the exact kernels (qp_bounded and nlp_p3, backend
-    dual_newton: Newton on the dual, then the interior point for the frames it leaves) against DAQP
-    called directly, each timed on the frames both it and DAQP certify, in this run; and OpenSim
-    SO's solve time per frame on the same files at its default tolerance and at 1e-8.  Prints each
-    ratio against its goal; exit 1 where one is missed."""
-    import tempfile
-    from pathlib import Path
-
-    from bench.harness.settings import default_settings
-    from problems.files import problem_file as pf
-    from problems.registry import problem_names
-    from solvers.base import TOLERANCES, certify
-    from solvers.registry import get_method
-
-    files = pf.read(Path(problem_file), skip_absent=True, reserved=problem_names())
-    chosen = [n for n in files if not names or n in names]
-    status = 0
-    kept = []
-    for name in chosen:
-        problem = get_problem(name, files=files)
-        fs = problem.frames()
-        A, b, lb, ub = fs.A, fs.b, fs.lb, fs.ub
-        p2 = make_solver("qp_bounded", "dual_newton")
-        p3 = make_solver("nlp_p3", "dual_newton")
-        p2.setup(*A.shape[1:])
-        p3.setup(*A.shape[1:])
-
-        def certified(sigma):
-            return certify(A, b, lb, ub, np.nan_to_num(sigma), TOLERANCES)[2] & np.isfinite(sigma).all(axis=1)
-        ok_daqp = certified(daqp_direct(A, b, lb, ub))
-        ok_p2 = certified(p2.solve_frames(A, b, lb, ub).sigma_Ncm2)
-        ok_p3 = certified(p3.solve_frames(A, b, lb, ub).sigma_Ncm2)
-        print(f"{name}: {fs.n_frames} frames, {fs.n_muscles} muscles, {len(fs.actuators)} actuators; certified: "
-              f"DAQP {ok_daqp.sum()}, exact p = 2 {ok_p2.sum()}, exact p = 3 {ok_p3.sum()}")
-        lines = []
-        for what, solver, ok, goal in (("exact p = 2 / DAQP (p = 2)", p2, ok_p2, EXACT_P2_GOAL),
-                                       ("exact p = 3 / DAQP (p = 2)", p3, ok_p3, EXACT_P3_GOAL)):
-            both = np.flatnonzero(ok & ok_daqp)
-            if not both.size:
-                lines.append((what, float("nan"), goal, "no frame both certify"))
-                continue
-            sub = (A[both], b[both], lb[both], ub[both])
-            t = _median(lambda: solver.solve_frames(*sub), repeats) / both.size
-            t_daqp = _median(lambda: daqp_direct(*sub), repeats) / both.size
-            lines.append((what, t / t_daqp, goal, f"{_fmt(t)} against {_fmt(t_daqp)} a frame, {both.size} frames"))
-        if opensim:
-            method = get_method("opensim_so")
-            # the backend that follows the problem (physiology_on where its muscles' physiology is on), as bench run
-            backend = method.default_backend(files.get(name) or {}) or next(iter(method.backends))
-            reason = method.skip(problem, backend, "open_loop")
-            t2 = _median(lambda: p2.solve_frames(A, b, lb, ub), repeats) / fs.n_frames
-            for tol in (default_settings().opensim.so_tolerance, 1e-8):
-                if reason:
-                    lines.append((f"OpenSim SO (tolerance {tol:g}) / exact p = 2", float("nan"), SO_FACTOR_GOAL,
-                                  f"skipped: {reason}"))
-                    continue
-                settings = default_settings().with_overrides({"opensim.so_tolerance": tol})
-                with tempfile.TemporaryDirectory() as tmp:
-                    run = method.run(problem, backend, "open_loop", settings, Path(tmp))
-                so = run.answer.time_solve_s / run.n_frames
-                lines.append((f"OpenSim SO (tolerance {tol:g}) / exact p = 2", so / t2, SO_FACTOR_GOAL,
-                              f"{_fmt(so)} against {_fmt(t2)} a frame (opensim_so[{backend}])"))
-        entry = {"problem": name, "frames": fs.n_frames, "muscles": fs.n_muscles, "actuators": len(fs.actuators),
-                 "certified": {"daqp": int(ok_daqp.sum()), "exact_p2": int(ok_p2.sum()), "exact_p3": int(ok_p3.sum())},
-                 "ratios": []}
-        for what, ratio, goal, note in lines:
-            at_least = what.startswith("OpenSim")
-            met = (ratio >= goal) if at_least else (ratio <= goal)
-            flag = "ok" if met else "MISSED"
-            status |= 0 if met or np.isnan(ratio) and "skipped" in note else 1
-            print(f"  {what:44s} {_fmt(ratio, 'x'):>9s}  goal {'>=' if at_least else '<='} {goal:g}x  {flag}  {note}")
-            entry["ratios"].append({"what": what, "ratio": _clean(ratio), "goal": goal, "at_least": at_least,
-                                    "flag": flag, "note": note})
-        kept.append(entry)
-        if backends:  # every QP backend on this problem's frames, with the options it ran with
-            print(f"  every qp_bounded backend on {name}'s frames (options: solvers.kernels.qp.QPSOLVERS_OPTIONS):")
-            print_backend_table(backend_table(frames=(A, b, lb, ub)))
-    if not chosen:
-        print(f"{problem_file}: no problem here (its files are absent)")
-    if record:
-        from bench.harness.output import write_record_json
-
-        write_record_json(record, {"problem_file": str(problem_file), "repeats": repeats, "problems": kept})
-    return status
