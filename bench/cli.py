@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 import pandas as pd
 
 from bench import report
-from bench.harness import output
+from bench.harness import output, provenance
 from bench.harness.cases import Case, all_cases, validate_case
 from bench.harness.metrics import summary_columns
 from bench.harness.run import export_tables, run_cases
@@ -276,7 +276,7 @@ def cmd_regress(args) -> int:
 def cmd_perf(args) -> int:
     from bench.studies.perf import first_call, perf
 
-    print(output.machine_line())  # the ratios below depend on the CPU: named beside them
+    print(provenance.machine_line())  # the ratios below depend on the CPU: named beside them
     other = [flag for flag, on in (("--first-call", args.first_call), ("--harness", args.harness),
                                    ("--phases", args.phases), ("--frame-build", args.frame_build)) if on]
     if args.record and other:
@@ -344,7 +344,7 @@ def cmd_scale(args) -> int:
 
     if args.update_committed and args.out:
         raise UsageError("scale: give --out DIR or --update-committed, not both")
-    print(output.machine_line())  # the ratios below depend on the CPU: named beside them
+    print(provenance.machine_line())  # the ratios below depend on the CPU: named beside them
     out = COMMITTED if args.update_committed else output.prepare_out(args.out, resume=False)
     plan = QUICK if args.quick else Plan()
     if args.budget is not None:

@@ -166,7 +166,7 @@ def test_the_newest_entry_of_a_case_wins_whatever_its_settings():
 
 
 def test_the_machine_line_names_the_cpu_and_its_vector_extensions(monkeypatch):
-    from bench.harness.output import VECTOR_FLAGS, cpu_features, machine_line
+    from bench.harness.provenance import VECTOR_FLAGS, cpu_features, machine_line
 
     monkeypatch.setenv("NUMBA_CPU_NAME", "generic")
     feats = cpu_features()

@@ -16,7 +16,7 @@ from pathlib import Path
 import pandas as pd
 from tqdm import tqdm
 
-from bench.harness import estimate, output
+from bench.harness import estimate, output, provenance
 from bench.harness.cases import Case
 from bench.harness.execute import Job, Outcome, key_row, one_case
 from bench.harness.metrics import summary_columns
@@ -51,7 +51,7 @@ def _run_locked(cases, out: Path, settings: Settings, resume, write_stresses, pr
     models = {p: model_names(p, files) for p in dict.fromkeys(c.problem for c in cases)}
     dofs = {p: m["dofs"] for p, m in models.items()}
     muscles = {p: m["muscles"] for p, m in models.items()}
-    man = output.manifest(settings.to_dict(), sys.argv)
+    man = provenance.manifest(settings.to_dict(), sys.argv)
     man["models"] = models  # each problem's coordinates, muscles and PCSA
     # every problem's names together (the columns of summary.csv and the plots' labels)
     man["dofs"] = list(dict.fromkeys(d for m in models.values() for d in m["dofs"]))

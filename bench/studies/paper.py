@@ -61,7 +61,7 @@ def paper(out: Path) -> pd.DataFrame:
 
     with plt.rc_context(plots.PAPER_STYLE):  # a journal's text sizes at its column widths
         _figures(out, prob, motion, runs, dofs)
-    from bench.harness.output import write_record_json
+    from bench.harness.provenance import write_record_json
 
     write_record_json(out / "record.json", {"study": "paper"}, say=False)  # the machine docs/paper.md names
     print(_markdown(table))

@@ -226,7 +226,7 @@ def write_record(path: str, rows: list[Row], busy: bool, repeats: int, **more) -
     that a page quoting them is generated from the record (``scripts/run_figures.py``), not typed."""
     from dataclasses import asdict
 
-    from bench.harness.output import write_record_json
+    from bench.harness.provenance import write_record_json
 
     write_record_json(path, {"busy": busy, "repeats": repeats,
                       "rows": [{k: clean(v) for k, v in asdict(r).items()} | {"flag": r.flag} for r in rows],

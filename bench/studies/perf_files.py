@@ -216,7 +216,7 @@ def exact_on_files(problem_file: str, names: list[str] | None = None, repeats: i
     if not chosen:
         print(f"{problem_file}: no problem here (its files are absent)")
     if record:
-        from bench.harness.output import write_record_json
+        from bench.harness.provenance import write_record_json
 
         write_record_json(record, {"problem_file": str(problem_file), "repeats": repeats, "problems": kept})
     return status

@@ -324,7 +324,7 @@ def _write_record(out: Path, wall_s: float, peak_mb: float, plan) -> None:
     folder's own manifest.json is the harness's)."""
     from dataclasses import asdict, is_dataclass
 
-    from bench.harness.output import write_record_json
+    from bench.harness.provenance import write_record_json
 
     write_record_json(out / "record.json", {"wall_s": round(wall_s, 1), "peak_rss_mb": round(peak_mb),
                                               "plan": asdict(plan) if is_dataclass(plan) else repr(plan)}, say=False)
