@@ -8,7 +8,7 @@ its scratch arrays once), Armijo backtracking on the dual function.  Each frame 
 the previous frame's multipliers (frames of a motion are close: 1.7 instead of 3.3 Newton
 steps on the salute), or with ``warm=False`` from the numpy path's start.  Frames run in
 fixed chunks (so the answer does not depend on the thread count), in parallel only for large
-batches: see :data:`PARALLEL_FROM_FRAMES`.
+batches: see :data:`solvers.kernels.batching.PARALLEL_FROM_FRAMES`.
 
 The numpy path stays as the independent implementation the tests compare this one with
 (``qp_bounded[dual_newton_numpy]``, ``nlp_p3[dual_newton_numpy]``).
@@ -28,6 +28,7 @@ from numba import njit, prange  # noqa: E402
 
 from solvers.base import writable  # noqa: E402
 from solvers.kernels import cholesky_compiled as cholesky  # noqa: E402
+from solvers.kernels.batching import CHUNK_FRAMES, run_batched  # noqa: E402
 from solvers.kernels.qr_compiled import apply_q, householder, solve_r, solve_rt  # noqa: E402
 
 MAX_SLOPE = 1e8  # as in solvers.kernels.dual_newton
@@ -39,17 +40,7 @@ NEAR_ITERATIONS = 5
 #: Reassociation and contraction let LLVM vectorise the sums; no "finite-math" flags, since
 #: bounds may be infinite (qp_nonneg's ub).
 FAST = {"reassoc", "contract", "nsz"}
-#: Below this many frames one thread does the batch.  Measured on the 2-core machine (601
-#: salute frames, beside one busy process): two threads cost 1.0-11.7x their idle time, varying
-#: from run to run (``BENCH_THREADS=2 python -m bench perf --busy``), since a thread preempted
-#: mid-chunk holds the others at the barrier for a scheduler time slice (ms), as long as the
-#: whole batch; one thread costs 1.0-1.08x.  Above
-#: this size (>= ~50 ms of work) a time slice is small beside the batch.
-PARALLEL_FROM_FRAMES = 50000
-#: Frames per chunk: the unit of parallel work (many chunks per thread, so that a thread
-#: slowed by another process leaves its share to the others) and of warm starts.  The
-#: serial path walks the same chunks, so the answer does not depend on the thread count.
-CHUNK_FRAMES = 64
+
 
 
 @njit(cache=True, fastmath=FAST, inline="always")
@@ -472,19 +463,6 @@ def _parallel(A, b, lb, ub, p, tol_rel, max_iterations, warm, sigma, lam, iters,
                sigma, lam, iters, conv)
 
 
-def threads_for(frames: int) -> int:
-    """Threads for a batch: one below PARALLEL_FROM_FRAMES, else the cores this process may
-    use (``$BENCH_THREADS`` overrides)."""
-    from problems.environment import bench_threads
-
-    forced = bench_threads()
-    if forced:
-        return forced
-    if frames < PARALLEL_FROM_FRAMES:
-        return 1
-    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
-
-
 def dual_newton_compiled(A, b, ub, p: float = 2.0, tol_rel: float = 1e-12, max_iterations: int = 100,
                          lb=None, threads: int | None = None, warm: bool = True):
     """As :func:`solvers.kernels.dual_newton.dual_newton` (same returns); p <= 4 (above it the numpy
@@ -502,26 +480,6 @@ def dual_newton_compiled(A, b, ub, p: float = 2.0, tol_rel: float = 1e-12, max_i
     args = (A, b, lb, ub, float(p), float(tol_rel), int(max_iterations), bool(warm), sigma, lam, iters, conv)
     run_batched(_serial, _parallel, args, frames, threads)
     return sigma, lam, iters, conv
-
-
-def run_batched(serial, parallel, args: tuple, frames: int, threads: int | None) -> None:
-    """Call ``serial(*args)`` on one thread, or ``parallel(*args)`` with the thread count
-    :func:`threads_for` picks (restored afterwards)."""
-    import numba
-
-    k = min(threads or threads_for(frames), numba.config.NUMBA_NUM_THREADS)
-    if k <= 1:
-        serial(*args)
-        return
-    previous = numba.get_num_threads()
-    numba.set_num_threads(k)
-    try:
-        # chunks handed out one at a time (dynamic scheduling): a thread that shares its core
-        # with another process takes fewer chunks instead of holding everyone up
-        with numba.parallel_chunksize(1):
-            parallel(*args)
-    finally:
-        numba.set_num_threads(previous)
 
 
 def warm_up(n: int, m: int, p: float = 2.0) -> None:

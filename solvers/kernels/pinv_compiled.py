@@ -19,10 +19,10 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
+from solvers.kernels.batching import CHUNK_FRAMES, run_batched
 from solvers.kernels.dual_newton_compiled import transpose_times
 
 SOLVED, RANK_DEFICIENT, INFEASIBLE, FAILED, INVALID_INPUT = 0, 1, 2, 3, 4
-CHUNK_FRAMES = 64  # frames per unit of parallel work (as solvers.kernels.dual_newton_compiled)
 PIVOT_RTOL = 1e-13
 
 
@@ -289,9 +289,7 @@ def pinv_frames(A, b, ub, xi, z, saturation, sat_tol, max_iter, threads: int | N
     """All frames: A (F, n, m), b (F, n), ub (F, m) -> sigma (F, m), status (F,), iterations
     (F,), eliminated (F, max_iter) and saturated (F, m) muscle indices in order (-1 padded),
     and their counts with the factorisations of ``A_s A_s^T`` made (F, 3).  One thread for small batches,
-    chunks in parallel for large ones (:func:`solvers.kernels.dual_newton_compiled.run_batched`)."""
-    from solvers.kernels.dual_newton_compiled import run_batched
-
+    chunks in parallel for large ones (:func:`solvers.kernels.batching.run_batched`)."""
     frames, _, m = A.shape
     sigma = np.full((frames, m), np.nan)
     status = np.empty(frames, dtype=np.int64)
