@@ -5,13 +5,8 @@ import numpy as np
 import pytest
 
 from solvers.kernels.dual_newton import dual_newton
-from solvers.trajectory.collocation import (
-    CollocationSettings,
-    forward_replay,
-    nodes_frame_problems,
-    solve_collocation,
-    transcribe,
-)
+from solvers.trajectory.collocation import forward_replay, nodes_frame_problems, solve_collocation, transcribe
+from solvers.trajectory.collocation_settings import CollocationSettings
 from solvers.trajectory.compiled import compiler
 
 # The formulation tests run the per-point blocks in CasADi's VM (the same functions the C

@@ -11,7 +11,7 @@ import pytest
 from problems.frames import Frames
 from problems.random_frames import gait_frames
 from solvers.kernels.dual_newton import solve_dual
-from solvers.trajectory.collocation import CollocationSettings
+from solvers.trajectory.collocation_settings import CollocationSettings
 from solvers.trajectory.frames_collocation import (
     check_frames,
     hermite_simpson_points,

@@ -185,7 +185,7 @@ def _solve_both(tmp_path, arm26, tool, strain: float | None, rate_weight: float 
 
     from problems.arm.model_data import load_model_data
     from problems.opensim.problem import static_frames
-    from solvers.trajectory.collocation import CollocationSettings
+    from solvers.trajectory.collocation_settings import CollocationSettings
     from solvers.trajectory.frames_collocation import solve_on_frames
     from solvers.trajectory.tendon_collocation import MuscleTendon, solve_compliant
 

@@ -157,7 +157,8 @@ def _collocation_rows(repeats: int) -> list[Row]:
     The first call compiles the per-point C code (once per machine, then cached on disk); it
     is its own row, and the timed runs are whole calls of ``solve_collocation`` (setup, which
     loads the cached library and builds the NLP, plus IPOPT's solve)."""
-    from solvers.trajectory.collocation import CollocationSettings, solve_collocation
+    from solvers.trajectory.collocation import solve_collocation
+    from solvers.trajectory.collocation_settings import CollocationSettings
 
     settings = CollocationSettings()  # the harness default: 100 intervals, activation dynamics
     first = solve_collocation(get_problem("salute").model, get_problem("salute").motion,

@@ -118,7 +118,8 @@ HARNESS_CASES = {"salute/qp_bounded[dual_newton]/open_loop": "qp_bounded/dual_ne
 def _collocation_job(problem):
     """Whole ``solve_collocation`` calls (setup and IPOPT) of dc_p2 with activation dynamics,
     30 intervals on the salute: catches a slower transcription, derivative path or IPOPT setup."""
-    from solvers.trajectory.collocation import CollocationSettings, solve_collocation
+    from solvers.trajectory.collocation import solve_collocation
+    from solvers.trajectory.collocation_settings import CollocationSettings
 
     settings = CollocationSettings(intervals=30)
 

@@ -46,7 +46,7 @@ def same_problem_collocation(faced, sigma_moco: np.ndarray, pcsa_cm2: np.ndarray
     frames are the static ones and the comparison is :mod:`solvers.trajectory.tendon_collocation`'s, its
     objective with Moco's term for the tendon force's derivative (weight 0.01), the forces whole tendon
     forces (``sigma_moco`` then Moco's tendon force / pcsa less ``tendon[0]``)."""
-    from solvers.trajectory.collocation import CollocationSettings
+    from solvers.trajectory.collocation_settings import CollocationSettings
     from solvers.trajectory.frames_collocation import solve_on_frames
     from solvers.trajectory.tendon_collocation import solve_compliant
 

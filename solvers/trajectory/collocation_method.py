@@ -15,7 +15,7 @@ import numpy as np
 from problems.protocol import EQUATIONS, FRAMES_AT, OPENSIM_FILES, capabilities
 from solvers.base import Status
 from solvers.method import IPOPT_COLUMNS, Answer, BaseMethod, Run
-from solvers.trajectory.collocation import CollocationSettings
+from solvers.trajectory.collocation_settings import CollocationSettings
 
 
 class CollocationMethod(BaseMethod):
@@ -54,7 +54,7 @@ class CollocationMethod(BaseMethod):
 
     @property
     def backends(self) -> dict:
-        from solvers.trajectory.collocation import SCHEMES
+        from solvers.trajectory.collocation_settings import SCHEMES
 
         return {s: f"{s} transcription" for s in SCHEMES}
 

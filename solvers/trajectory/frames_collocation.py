@@ -38,7 +38,7 @@ import casadi as ca
 import numpy as np
 
 from problems.frames import Frames
-from solvers.trajectory.collocation import IPOPT_LINEAR_OPTIONS, CollocationSettings, _activation_rate
+from solvers.trajectory.collocation_settings import IPOPT_LINEAR_OPTIONS, CollocationSettings, activation_rate
 
 
 @dataclass
@@ -115,10 +115,11 @@ def check_frames(fs: Frames, activation_dynamics: bool) -> str | None:
 
 
 def _rate_function(settings: CollocationSettings) -> ca.Function:
-    """One muscle's activation rate ``da/dt (e, a)`` (the arm collocation's, :func:`_activation_rate`), a
-    scalar function that the transcription maps over every muscle at every node."""
+    """One muscle's activation rate ``da/dt (e, a)`` (the arm collocation's,
+    :func:`solvers.trajectory.collocation_settings.activation_rate`), a scalar function that the transcription
+    maps over every muscle at every node."""
     e, a = ca.SX.sym("e"), ca.SX.sym("a")
-    return ca.Function("activation_rate", [e, a], [_activation_rate(e, a, settings)])
+    return ca.Function("activation_rate", [e, a], [activation_rate(e, a, settings)])
 
 
 def _max_stress_Ncm2() -> float:

@@ -34,7 +34,7 @@ import numpy as np
 
 from problems.frames import Frames
 from problems.opensim import dgf
-from solvers.trajectory.collocation import CollocationSettings
+from solvers.trajectory.collocation_settings import CollocationSettings
 from solvers.trajectory.frames_collocation import (
     FramesCollocationResult,
     _block_rows,
