@@ -106,7 +106,8 @@ def test_arm26_through_the_harness(tmp_path, capsys):
     from problems.protocol import CAPABILITIES, ZERO_LOWER_BOUNDS
 
     # the one skip rule: its row names what the problem lacks (min_control > 0: lb != 0)
-    assert row["problem"] == "arm26" and row["status"] == "skipped" and CAPABILITIES[ZERO_LOWER_BOUNDS] in row["message"]
+    assert row["problem"] == "arm26" and row["status"] == "skipped"
+    assert CAPABILITIES[ZERO_LOWER_BOUNDS] in row["message"]
     code = main(["run", "--osim", str(ARM26 / "arm26.osim"), "--motion", str(ARM26 / "arm26_InverseKinematics.mot"),
                  "--lowpass-hz", "6", "--solver", "qp_bounded", "--mode", "tracking", "--out", str(tmp_path / "t")])
     row = pd.read_csv(tmp_path / "t" / "summary.csv").iloc[0]
