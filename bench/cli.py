@@ -292,7 +292,7 @@ def cmd_perf(args) -> int:
 
         return harness_against_daqp(repeats=args.repeats)
     if args.phases:
-        from bench.studies.perf import phases
+        from bench.studies.perf_phases import phases
 
         return phases(repeats=args.repeats)
     if args.frame_build:

@@ -139,9 +139,9 @@ _number = _argument(float, lambda v: v == v, "a number, not NaN")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from bench.harness.cases import MODES
     from bench.studies.regress import DEFAULT_FACTOR
     from bench.studies.sweep import MAX_CASES
+    from solvers.method import MODES
 
     p = _Parser(prog="python -m bench", description=(
         "Benchmark of muscle-force distribution methods on one 5-DOF, 30-muscle arm: the "
@@ -247,7 +247,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "and per-frame median against the kernel's (bench.studies.perf_files.HARNESS_KERNEL_FACTOR)")
     pf.add_argument("--phases", action="store_true",
                     help="where the exact kernel's time goes (dual Newton, primal Newton, polish, presolve, interior "
-                         "point) at p = 2 and 3 on bench scale's actuator-heavy and gait-shaped frames, against DAQP")
+                         "point) at p = 2 and 3 on bench scale's actuator-heavy and gait-shaped frames, and pinv's "
+                         "passes on the salute, against DAQP")
     pf.add_argument("--frame-build", metavar="PROBLEM_FILE",
                     help="frames of each OpenSim problem of a problem file built afresh, against OpenSim SO's time "
                          "per frame on the same files; exit 1 above 0.3x (bench.studies.perf_files.FRAME_BUILD_GOAL)")

@@ -12,7 +12,6 @@ from enum import Enum
 import numpy as np
 
 from problems.errors import UsageError
-from solvers.arrays import writable  # noqa: F401  (re-exported: the kernels' callers import it from here)
 
 
 class UnknownBackendError(UsageError):

@@ -15,7 +15,7 @@ import pytest
 
 from problems.files.shared_data import WHERE, shared_root
 from problems.opensim import tool as opensim_tool
-from problems.opensim.builder import Coupler, couple
+from problems.opensim.couplers import Coupler, couple
 
 WALK = shared_root() / "opensim-models" / "walk3d"
 MOBL = shared_root() / "reference-models" / "MoBL_ARMS_41" / "MOBL_ARMS_41.osim"

@@ -299,8 +299,9 @@ OPTIONS = [("pinv", "open_loop", "--Z"), ("pinv", "open_loop", "--xi"), ("pinv",
 def test_any_value_of_a_run_option_is_taken_or_refused_in_one_line(solver, mode, option, capsys):
     """``bench run`` options with any text: argparse's one-line refusal (exit 2), the settings' own (a
     UsageError), or a case that validates -- everything ``bench run`` checks before it makes a folder."""
-    from bench.cli import _harness_settings, build_parser, case_params
+    from bench.cli import _harness_settings, case_params
     from bench.harness.cases import Case, validate_case
+    from bench.options import build_parser
 
     words = st.one_of(st.floats(allow_nan=True, allow_infinity=True).map(repr), st.integers(-10**12, 10**12).map(str),
                       st.text(max_size=12), st.sampled_from(["1e10", "1e400", "-0", "nan", "inf", "0x10", "1_000"]))

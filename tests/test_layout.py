@@ -186,3 +186,14 @@ def test_the_harness_and_front_ends_name_no_method_or_backend():
     files += sorted((ROOT / "bench" / "harness").glob("*.py"))
     hits = [h for f in files for h in _names_compared(f, names)]
     assert hits == [], "\n".join(hits)
+
+
+@pytest.mark.parametrize("entry", ["problems.opensim.tool", "solvers.opensim.tool_runs"])
+def test_the_opensim_child_entries_never_import_casadi(entry):
+    """OpenSim's wheel bundles a CasADi of its own that cannot share a process with the casadi package: the
+    modules that run as OpenSim's child process (``python -m <entry>``) must not load it, whatever they import."""
+    import subprocess
+
+    code = f"import sys, {entry}; print(sorted(m for m in ('casadi', 'numba') if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    assert "casadi" not in out, f"{entry} loads casadi: {out}"

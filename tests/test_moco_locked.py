@@ -28,8 +28,8 @@ SCRIPT = r"""
 import json, sys
 import numpy as np
 import opensim as osim
-from problems.opensim.builder import InputError
-from problems.opensim.tool import weld_locked, _pose
+from problems.opensim.io import InputError
+from solvers.opensim.tool_runs import _pose, weld_locked
 
 model_path, edits, free = sys.argv[1], json.loads(sys.argv[2]), json.loads(sys.argv[3])
 osim.Logger.setLevelString("error")

@@ -7,6 +7,7 @@ import pytest
 from problems.arm.equations import evaluate_batched
 from problems.arm.osim_export import write_osim
 from problems.opensim import tool as opensim_tool
+from solvers.opensim import tool_runs
 
 pytestmark = pytest.mark.skipif(not opensim_tool.available(),
                                 reason="OpenSim is not installed (pip install opensim)")
@@ -64,7 +65,7 @@ def test_static_optimization_agrees_with_our_exact_qp(tmp_path, name, frames):
         write_external_loads(tmp_path / "hand_load.xml", motion.t_s, motion.f_hand_N, model.data.hand_point.body,
                              model.data.hand_point.location_m)
         extra = ["--external-loads", str(tmp_path / "hand_load.xml")]
-    opensim_tool.run("so", *extra, "--model", str(tmp_path / "arm30.osim"), "--motion", str(tmp_path / "m.mot"),
+    tool_runs.run("so", *extra, "--model", str(tmp_path / "arm30.osim"), "--motion", str(tmp_path / "m.mot"),
                      "--out", str(tmp_path), "--physiology", "0", "--tolerance", "1e-8", "--t0", str(t0),
                      "--t1", str(t1))
     _, labels, t, force = read_storage(tmp_path / "model_StaticOptimization_force.sto")  # --name: model
@@ -96,7 +97,7 @@ def test_cmc_runs_on_a_short_motion_and_tracks(tmp_path, salute):
     from problems.opensim.io import read_storage
 
     _write_short(tmp_path, salute, 31, "rigid_muscles", reserves=1.0)
-    opensim_tool.run("cmc", "--model", str(tmp_path / "arm30.osim"), "--motion", str(tmp_path / "m.mot"),
+    tool_runs.run("cmc", "--model", str(tmp_path / "arm30.osim"), "--motion", str(tmp_path / "m.mot"),
                      "--out", str(tmp_path), "--coordinates", ",".join(salute.model.data.coordinates),
                      "--kp", "400", "--kv", "40", "--window", "0.01", "--integrator-tolerance", "1e-5",
                      "--optimizer-tolerance", "1e-5", "--t0", "0", "--t1", "0.12")

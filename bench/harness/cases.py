@@ -11,7 +11,7 @@ from pathlib import Path
 
 from problems.errors import UsageError
 from problems.protocol import ACTUATORS_IN_MODEL, CAPABILITIES, EQUATIONS, MODEL_FRAMES, lacking
-from solvers.method import MODES, Run  # noqa: F401  (MODES re-exported for the CLI)
+from solvers.method import Run
 from solvers.registry import check_case, get_method
 
 #: Characters a value in a case id stands in for (the id's own separators, and the escape).

@@ -9,7 +9,7 @@ from __future__ import annotations
 import subprocess
 import sys
 import time
-from contextlib import ExitStack, contextmanager
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -378,88 +378,4 @@ def harness_against_daqp(repeats: int = 5) -> int:
     if missed:
         print(f"{len(missed)} goal(s) missed: {', '.join(missed)}")
         return 1
-    return 0
-
-
-#: The phases of the exact kernel (solvers.kernels.dual_newton.solve_dual) that ``perf --phases`` times: (module,
-#: function, what it is).  Each is wrapped in a timer for the measurement only.
-PHASES = (("solvers.kernels.presolve", "solve_presolved", "presolve and everything inside it (p != 2)"),
-          ("solvers.kernels.dual_newton", "_dual", "dual Newton iterations (compiled)"),
-          ("solvers.kernels.dual_newton", "_primal_on", "primal active-set Newton (p > 2)"),
-          ("solvers.kernels.dual_newton", "polish_p2", "active-set polish of a frame the dual leaves (p = 2)"),
-          ("solvers.kernels.ipm", "solve_ipm", "interior point, on the frames both Newton methods leave"))
-
-
-def phase_profile(A, b, lb, ub, p: float, repeats: int = 3) -> list[dict]:
-    """Where the exact kernel's time goes on these frames at exponent ``p``: per phase of :data:`PHASES`, its
-    time (median over ``repeats`` solves after a warm-up), calls and frames handed to it, beside the whole solve
-    and DAQP called directly (p = 2's optimum) on the same frames."""
-    import importlib
-    from unittest import mock
-
-    from solvers.kernels.dual_newton import solve_dual
-
-    A, b, lb, ub = (np.ascontiguousarray(x, dtype=float) for x in (A, b, lb, ub))
-    solve_dual(A[:2], b[:2], ub[:2], p, lb[:2])  # warm-up: compiled entries loaded
-    totals: dict = {}
-
-    def frames_of(name, args) -> int:  # the frames a call is handed
-        if name == "polish_p2":
-            return 1
-        if name == "_primal_on":
-            return len(args[5])
-        return int(args[1 if name == "solve_presolved" else 0].shape[0])
-
-    def timed(key, fn):
-        def wrapper(*args, **kwargs):
-            frames = frames_of(key[1], args)
-            t0 = time.perf_counter()
-            try:
-                return fn(*args, **kwargs)
-            finally:
-                rec = totals.setdefault(key, [0.0, 0, 0])
-                rec[0] += time.perf_counter() - t0
-                rec[1] += 1
-                rec[2] += frames
-        return wrapper
-
-    runs, whole = [], []
-    for _ in range(repeats):
-        totals.clear()
-        with ExitStack() as stack:  # solve_dual imports presolve and ipm when called: patched where they live
-            for mod, name, _ in PHASES:
-                module = importlib.import_module(mod)
-                stack.enter_context(mock.patch.object(module, name, timed((mod, name), getattr(module, name))))
-            t0 = time.perf_counter()
-            _, _, _, conv = solve_dual(A, b, ub, p, lb)
-            whole.append(time.perf_counter() - t0)
-        runs.append({k: list(v) for k, v in totals.items()})
-    t_daqp = median_time(lambda: daqp_direct(A, b, lb, ub), repeats)
-    k = int(np.argsort(whole)[len(whole) // 2])
-    out = [{"phase": "whole solve", "time_s": whole[k], "calls": 1, "frames": A.shape[0],
-            "converged": int(conv.sum())}]
-    for mod, name, what in PHASES:
-        rec = runs[k].get((mod, name))
-        if rec:
-            out.append({"phase": f"{name}: {what}", "time_s": rec[0], "calls": rec[1], "frames": rec[2]})
-    out.append({"phase": "DAQP called directly (p = 2)", "time_s": t_daqp, "calls": 1, "frames": A.shape[0]})
-    return out
-
-
-def phases(repeats: int = 3) -> int:
-    """``perf --phases``: the exact kernel's per-phase profile at p = 2 and p = 3 on the actuator-heavy and the
-    gait-shaped frames of ``bench scale`` (23 joints), with each exponent's whole time against DAQP's p = 2."""
-    from problems.random_frames import actuator_frames, gait_frames
-
-    shapes = {"actuator-heavy 23 x 121 (92 muscles, 6 residuals, 23 reserves)": actuator_frames(23, 121, 200, seed=5),
-              "gait-shaped 23 x 100": gait_frames(23, 100, 200, seed=5)}
-    for label, r in shapes.items():
-        for p in (2.0, 3.0):
-            rows = phase_profile(r.A, r.b, r.lb, r.ub, p, repeats)
-            whole, daqp = rows[0]["time_s"], rows[-1]["time_s"]
-            print(f"{label}, p = {p:g}: {show(whole / r.A.shape[0])} a frame, {whole / daqp:.3g}x DAQP's p = 2, "
-                  f"{rows[0]['converged']}/{r.A.shape[0]} claimed")
-            for row in rows[1:-1]:
-                print(f"    {row['phase']:72s} {show(row['time_s']):>10s} {100 * row['time_s'] / whole:5.1f} %  "
-                      f"{row['calls']} calls, {row['frames']} frames")
     return 0

@@ -168,7 +168,7 @@ def _check_settings(path: Path, grid: dict, points: list) -> None:
 
 
 def _check_modes(path: Path, spec: dict) -> None:
-    from bench.harness.cases import MODES
+    from solvers.method import MODES
 
     asked = list(spec.get("sweep", {}).get("modes", [])) + [m for e in spec["methods"] for m in e.get("modes", [])]
     unknown = [m for m in asked if m not in MODES]

@@ -22,171 +22,21 @@ M_ind = G^T M G, bias_ind = G^T (bias - M G' q'_ind), a muscle's moment arms G^T
 mobility forces of a unit tension, projected: what OpenSim's ``computeMomentArm`` returns about an
 independent coordinate, for all of them at once).  Other enforced constraints are refused by name.
 
-Input mistakes raise :class:`InputError`; the tool prints its message on one line.
+Input mistakes raise :class:`problems.opensim.io.InputError`; the tool prints its message on one line.  The
+model files are opened by :mod:`problems.opensim.model_files`, the motion's kinematics come from
+:mod:`problems.opensim.motion`, the couplers' from :mod:`problems.opensim.couplers`.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-
-class InputError(ValueError):
-    """A problem with the user's files, named in one line."""
-
-
-def _load_model(model_path: Path, external_loads: Path | None = None, actuators_file: Path | None = None):
-    """The model with the external loads and the actuators of a ForceSet file added, built."""
-    import opensim as osim
-
-    if not model_path.is_file():
-        raise InputError(f"{model_path}: no such model file")
-    try:
-        model = osim.Model(str(model_path))
-    except Exception as exc:  # OpenSim's own parse error
-        raise InputError(f"{model_path}: OpenSim cannot read this model ({_first_line(exc)})") from None
-    if actuators_file is not None:
-        _add_actuators(model, Path(actuators_file))
-    if external_loads is not None:
-        try:
-            model.addModelComponent(osim.ExternalLoads(str(external_loads), True))
-        except Exception as exc:
-            raise InputError(f"{external_loads}: OpenSim cannot read these external loads ({_first_line(exc)})"
-                             ) from None
-    try:
-        state = model.initSystem()
-    except Exception as exc:  # e.g. a load applied to a body the model lacks
-        where = external_loads if external_loads is not None else model_path
-        raise InputError(f"{where}: OpenSim cannot build the model with it ({_first_line(exc)})") from None
-    return model, state
-
-
-def _first_line(exc: Exception) -> str:
-    text = str(exc).strip()
-    return (text.splitlines()[0] if text else type(exc).__name__)[:300]
-
-
-ACTUATOR_KINDS = ("CoordinateActuator", "PointActuator", "TorqueActuator")
-#: The least force per unit control a muscle may have (N): below it its column of A is noise.
-MIN_FORCE_N = 1e-3
-
-
-def _add_actuators(model, path: Path) -> None:
-    """The actuators of an OpenSim ForceSet file (a pipeline's reserves), added to the model."""
-    import opensim as osim
-
-    try:
-        forces = osim.ForceSet(str(path))
-    except Exception as exc:
-        raise InputError(f"{path}: OpenSim cannot read this ForceSet ({_first_line(exc)})") from None
-    if forces.getSize() == 0:
-        raise InputError(f"{path}: OpenSim reads no actuator in this ForceSet file (an empty or unreadable "
-                         "<objects> list); an actuator file holds " + ", ".join(ACTUATOR_KINDS))
-    coords = model.getCoordinateSet()
-    for i in range(forces.getSize()):
-        force = forces.get(i)
-        kind = force.getConcreteClassName()
-        if kind not in ACTUATOR_KINDS:
-            raise InputError(f"{path}: '{force.getName()}' is a {kind}; an actuator file holds "
-                             f"{', '.join(ACTUATOR_KINDS)}")
-        if kind == "CoordinateActuator":
-            coordinate = osim.CoordinateActuator.safeDownCast(force).get_coordinate()
-            if not coords.contains(coordinate):
-                raise InputError(f"{path}: actuator '{force.getName()}' acts on coordinate '{coordinate}', "
-                                 "which the model does not have")
-        model.addForce(force.clone())
-
-
-@dataclass(frozen=True)
-class Coupler:
-    """A ``CoordinateCouplerConstraint``: ``dependent = scale * function(independent...)``."""
-
-    name: str
-    dependent: str
-    independent: tuple[str, ...]
-    function: object  # the constraint's OpenSim Function
-    scale: float
-
-    def terms(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-        """Value, gradient (k,) and Hessian (k, k) of ``scale * function`` at ``x`` (k,)."""
-        import opensim as osim
-
-        k = x.size
-        vec = osim.Vector(k, 0.0)
-        for j, v in enumerate(x):
-            vec.set(j, float(v))
-        f = self.function
-        grad = np.array([f.calcDerivative(osim.StdVectorInt([j]), vec) for j in range(k)])
-        hess = np.array([[f.calcDerivative(osim.StdVectorInt([i, j]), vec) for j in range(k)] for i in range(k)])
-        return self.scale * f.calcValue(vec), self.scale * grad, self.scale * hess
-
-
-def couplers(model, state, model_path: Path) -> list[Coupler]:
-    """The model's enforced coupler constraints, each after those that define its independent
-    coordinates; any other enforced constraint is refused by name, with the reason."""
-    import opensim as osim
-
-    found = []
-    constraints = model.getConstraintSet()
-    for i in range(constraints.getSize()):
-        c = constraints.get(i)
-        if not c.isEnforced(state):
-            continue
-        cc = osim.CoordinateCouplerConstraint.safeDownCast(c)
-        if cc is None:
-            raise InputError(
-                f"{model_path}: constraint '{c.getName()}' ({c.getConcreteClassName()}) is not handled by the frame "
-                "builder: it takes CoordinateCouplerConstraints (a coordinate as a function of others) and locked "
-                "coordinates; a constraint between bodies has no independent coordinates to pose the problem on")
-        names = cc.getIndependentCoordinateNames()
-        scale = osim.PropertyHelper.getValueDouble(cc.getPropertyByName("scale_factor"))
-        found.append(Coupler(cc.getName(), cc.getDependentCoordinateName(),
-                             tuple(names.get(j) for j in range(names.getSize())), cc.getFunction(), scale))
-    by_dependent: dict[str, Coupler] = {}
-    for c in found:
-        if c.dependent in by_dependent:
-            raise InputError(f"{model_path}: constraints '{by_dependent[c.dependent].name}' and '{c.name}' both "
-                             f"define coordinate '{c.dependent}'")
-        by_dependent[c.dependent] = c
-    ordered: list[Coupler] = []
-
-    def visit(c: Coupler, path: tuple[str, ...]) -> None:
-        if any(o.name == c.name for o in ordered):
-            return
-        if c.dependent in path:
-            raise InputError(f"{model_path}: coupler constraints form a cycle through {' -> '.join(path)}")
-        for name in c.independent:
-            if name in by_dependent:
-                visit(by_dependent[name], path + (c.dependent,))
-        ordered.append(c)
-
-    for c in found:
-        visit(c, ())
-    return ordered
-
-
-def couple(chain: list[Coupler], index: dict[str, int], free_idx: list[int], q: np.ndarray, qd: np.ndarray,
-           qdds: tuple[np.ndarray, ...] = ()) -> tuple[np.ndarray, np.ndarray]:
-    """The dependent coordinates of one sample from their constraints, in place: q, qd and each
-    acceleration vector of ``qdds`` (all over every coordinate).  Returns G = dq/dq_free (n, f) and
-    h = G' q'_free (n,): a consistent q'' is G q''_free + h."""
-    G = np.zeros((q.size, len(free_idx)))
-    G[free_idx, np.arange(len(free_idx))] = 1.0
-    h = np.zeros(q.size)
-    for c in chain:
-        ks = [index[n] for n in c.independent]
-        d = index[c.dependent]
-        value, grad, hess = c.terms(q[ks])
-        q[d] = value
-        qd[d] = grad @ qd[ks]
-        G[d] = grad @ G[ks]
-        quad = qd[ks] @ hess @ qd[ks]
-        h[d] = grad @ h[ks] + quad
-        for qdd in qdds:
-            qdd[d] = grad @ qdd[ks] + quad
-    return G, h
+from problems.opensim.couplers import couple, couplers, set_state
+from problems.opensim.io import InputError
+from problems.opensim.model_files import ACTUATOR_KINDS, MIN_FORCE_N, load_model
+from problems.opensim.motion import is_rotational, motion_kinematics, speed_index
 
 
 def _check_model(model, state, model_path: Path) -> None:
@@ -249,172 +99,6 @@ def _paths(model) -> list:
     return [p for p in (_path_actuator(a) for a in acts if a.get_appliesForce()) if p is not None]
 
 
-def _columns(store, model, motion_path: Path, model_path: Path) -> dict[str, int]:
-    """Motion column index (in the storage's data, time excluded) of every coordinate it has."""
-    labels = store.getColumnLabels()
-    names = [labels.get(i) for i in range(1, labels.getSize())]
-    coords = model.getCoordinateSet()
-    by_path = {}
-    for i in range(coords.getSize()):
-        c = coords.get(i)
-        by_path[c.getName()] = c.getName()
-        by_path[c.getAbsolutePathString() + "/value"] = c.getName()
-    extra = [n for n in names if n not in by_path]
-    if extra:
-        raise InputError(f"{motion_path}: column(s) {', '.join(extra)} name no coordinate of {model_path}")
-    return {by_path[n]: j for j, n in enumerate(names)}
-
-
-def _storage_rows(store) -> tuple[np.ndarray, np.ndarray]:
-    """(times (T,), data (T, columns)) of a Storage."""
-    size = store.getSize()
-    t = np.array([store.getStateVector(i).getTime() for i in range(size)])
-    rows = []
-    for i in range(size):
-        data = store.getStateVector(i).getData()
-        rows.append([data.get(j) for j in range(data.getSize())])
-    return t, np.array(rows, dtype=float)
-
-
-def _kinematics(model, motion_path: Path, model_path: Path, lowpass_hz: float | None, free: list[str],
-                all_names: list[str], chain: list[Coupler], at: np.ndarray | None = None):
-    """Sample times, q of every coordinate, and q', q'' of every coordinate (OpenSim's recipe; the
-    dependent coordinates from their constraints), and the notes on what the file lacks or holds
-    that its constraints override.  ``at``: the kinematics at these times instead of the samples' (q from
-    the spline of the samples' q, q' its derivative, q'' the derivative of the spline of the samples' q':
-    the recipe's own curves between its samples)."""
-    import opensim as osim
-
-    if not motion_path.is_file():
-        raise InputError(f"{motion_path}: no such motion file")
-    try:
-        store = osim.Storage(str(motion_path))
-    except Exception as exc:
-        raise InputError(f"{motion_path}: OpenSim cannot read it ({str(exc).strip()[:200]})") from None
-    if store.getSize() < 6:
-        raise InputError(f"{motion_path}: {store.getSize()} rows; a quintic spline needs at least 6")
-    index = _columns(store, model, motion_path, model_path)
-    t_raw, raw = _storage_rows(store)
-    bad = np.argwhere(~np.isfinite(raw))
-    if bad.size:
-        labels = store.getColumnLabels()
-        raise InputError(f"{motion_path}: value not finite at time {t_raw[bad[0][0]]:g} s, column "
-                         f"'{labels.get(int(bad[0][1]) + 1)}'")
-    if np.any(np.diff(t_raw) <= 0):
-        raise InputError(f"{motion_path}: times do not increase (row {int(np.argmax(np.diff(t_raw) <= 0)) + 1})")
-    if lowpass_hz is not None:
-        store.pad(store.getSize() // 2)
-        store.lowpassIIR(float(lowpass_hz))
-    if store.isInDegrees():
-        model.getSimbodyEngine().convertDegreesToRadians(store)
-    t_all, data = _storage_rows(store)
-    coords = model.getCoordinateSet()
-    dependent = {c.dependent for c in chain}
-    notes = []
-    absent = [n for n in free if n not in index]
-    if absent:
-        values = ", ".join(f"{coords.get(n).getDefaultValue():g}" for n in absent)
-        notes.append(f"{motion_path}: no column for free coordinate(s) {', '.join(absent)} of {model_path}: each "
-                     f"held at the model's default value ({values}), as OpenSim's tools do")
-    q_all = np.empty((t_all.size, len(all_names)))
-    for k, name in enumerate(all_names):
-        if name in index and name not in dependent:
-            q_all[:, k] = data[:, index[name]]
-        else:  # a coordinate the motion leaves out: its default value; a dependent one: below
-            q_all[:, k] = coords.get(name).getDefaultValue()
-    own = [n for n in all_names if n not in dependent]  # the columns the splines are of
-    own_idx = [all_names.index(n) for n in own]
-    q_store = _make_storage(t_all, q_all[:, own_idx], own)
-    qd_own, qdd_q_own = _spline_derivative(q_store, own, orders=(1, 2))
-    (qdd_own,) = _spline_derivative(_make_storage(t_all, qd_own, own), own)
-    qd, qdd, qdd_of_q = (np.zeros_like(q_all) for _ in range(3))
-    qd[:, own_idx], qdd[:, own_idx], qdd_of_q[:, own_idx] = qd_own, qdd_own, qdd_q_own
-    if chain:
-        pos = {n: k for k, n in enumerate(all_names)}
-        free_idx = [pos[n] for n in free]
-        for r in range(t_all.size):
-            couple(chain, pos, free_idx, q_all[r], qd[r], (qdd[r], qdd_of_q[r]))
-        inside = (t_all >= t_raw[0] - 1e-9) & (t_all <= t_raw[-1] + 1e-9)  # not the padding
-        for c in chain:
-            if c.dependent not in index:
-                continue
-            k = pos[c.dependent]
-            column, value = data[inside, index[c.dependent]], q_all[inside, k]
-            off = np.abs(column - value)
-            if off.max() <= 1e-6:
-                continue
-            worst_t = t_all[inside][int(np.argmax(off))]
-            in_degrees = np.abs(column - np.degrees(value))
-            if in_degrees.max() <= 1e-3 * max(1.0, float(np.abs(column).max())):
-                # a Coupled coordinate's column of a degrees file: OpenSim 4.6 converts only Rotational ones
-                notes.append(f"{motion_path}: column '{c.dependent}' (a coupled coordinate) holds degrees, which "
-                             f"OpenSim 4.6 reads unconverted (its own tools would get its values and speeds 57x too "
-                             f"large); in one unit it agrees with constraint '{c.name}' to {in_degrees.max():.3g} deg. "
-                             "The suite takes it from the constraint, and OpenSim's tools get a consistent copy "
-                             "(motion_consistent.sto, in radians, in each case's OpenSim files)")
-            else:
-                notes.append(f"{motion_path}: column '{c.dependent}' disagrees with constraint '{c.name}' by up to "
-                             f"{off.max():.4g} rad at {worst_t:g} s; the coordinate is taken from the constraint, as "
-                             "OpenSim's tools do when they assemble each frame (they get a consistent copy, "
-                             "motion_consistent.sto)")
-    if at is not None:  # the same curves at other times
-        at = np.asarray(at, dtype=float)
-        q_at = np.repeat(q_all[:1], at.size, axis=0)  # coordinates the splines are not of: as at the samples
-        qd_at, qdd_at, qdd_of_q_at = (np.zeros_like(q_at) for _ in range(3))
-        q_at[:, own_idx], qd_at[:, own_idx], qdd_of_q_at[:, own_idx] = _spline_derivative(q_store, own, (0, 1, 2), at)
-        (qdd_at[:, own_idx],) = _spline_derivative(_make_storage(t_all, qd_own, own), own, at=at)
-        if chain:
-            for r in range(at.size):
-                couple(chain, pos, free_idx, q_at[r], qd_at[r], (qdd_at[r], qdd_of_q_at[r]))
-        return t_raw, at, q_at, qd_at, qdd_at, qdd_of_q_at, notes
-    return t_raw, t_all, q_all, qd, qdd, qdd_of_q, notes
-
-
-def _make_storage(t: np.ndarray, values: np.ndarray, names: list[str]):
-    import opensim as osim
-
-    store = osim.Storage()
-    labels = osim.ArrayStr()
-    labels.append("time")
-    for n in names:
-        labels.append(n)
-    store.setColumnLabels(labels)
-    for time, row in zip(t, values):
-        vec = osim.Vector(len(names), 0.0)
-        for j, v in enumerate(row):
-            vec.set(j, float(v))
-        store.append(float(time), vec)
-    return store
-
-
-def _spline_derivative(store, names: list[str], orders=(1,), at: np.ndarray | None = None) -> list[np.ndarray]:
-    """Derivatives (order 0: the value) of a quintic GCV spline of every column, at the storage's times or at
-    ``at``."""
-    import opensim as osim
-
-    splines = osim.GCVSplineSet(5, store)
-    t = _storage_rows(store)[0] if at is None else at
-    index = [splines.getIndex(n) for n in names]
-    return [np.array([[splines.evaluate(i, k, float(time)) for i in index] for time in t]) for k in orders]
-
-
-def _speed_index(model, state, coords) -> list[int]:
-    """The mobility (u) index of each coordinate: set its speed alone to 1 and look."""
-    out = []
-    for c in coords:
-        for other in coords:
-            other.setSpeedValue(state, 0.0)
-        c.setSpeedValue(state, 1.0)
-        u = state.getU()
-        hits = [i for i in range(u.size()) if u.get(i) == 1.0]
-        if len(hits) != 1:
-            raise InputError(f"coordinate '{c.getName()}' has no single generalized speed (quaternion joint?)")
-        out.append(hits[0])
-    for c in coords:
-        c.setSpeedValue(state, 0.0)
-    return out
-
-
 def _tendon_force_capacity(model, state, as_muscle, paths, compliant=()) -> tuple[list[float], list[float]]:
     """Each muscle's tendon force at activation 1 less that at activation 0, at the current state
     (what a unit of activation adds, by the muscle model's own equations; a path actuator that is no
@@ -474,7 +158,7 @@ def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float |
 
     osim.Logger.setLevelString("error")
     model_path = Path(model_path)
-    model, state = _load_model(model_path, external_loads, actuators_file)
+    model, state = load_model(model_path, external_loads, actuators_file)
     _check_model(model, state, model_path)
     chain = couplers(model, state, model_path)
     coords_set = model.getCoordinateSet()
@@ -487,7 +171,7 @@ def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float |
     if states is None:
         if motion_path is None:
             raise InputError("a motion file is needed")
-        t_raw, t_all, q_all, qd_all, qdd_all, qdd_q, notes = _kinematics(model, Path(motion_path), model_path,
+        t_raw, t_all, q_all, qd_all, qdd_all, qdd_q, notes = motion_kinematics(model, Path(motion_path), model_path,
                                                                          lowpass_hz, free, all_names, chain, times)
         lo = t_raw[0] if start_s is None else start_s
         hi = t_raw[-1] if end_s is None else end_s
@@ -522,7 +206,7 @@ def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float |
     actuators = [model.getActuators().get(i) for i in range(model.getActuators().getSize())]
     others = [osim.ScalarActuator.safeDownCast(a) for a in actuators
               if a.get_appliesForce() and a.getConcreteClassName() in ACTUATOR_KINDS]
-    u_index = _speed_index(model, state, coords)
+    u_index = speed_index(model, state, coords)
     for act in actuators:  # the bias: every force but the actuators'
         act.setAppliesForce(state, False)
     solver = osim.InverseDynamicsSolver(model)
@@ -613,7 +297,7 @@ def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float |
         dofs=np.array(free), muscles=np.array([mu.getName() for mu in muscles]),
         range_min=np.array([coords[k].getRangeMin() for k in free_idx], dtype=float),
         range_max=np.array([coords[k].getRangeMax() for k in free_idx], dtype=float),
-        rotational=np.array([_is_rotational(coords[k]) for k in free_idx], dtype=bool),
+        rotational=np.array([is_rotational(coords[k]) for k in free_idx], dtype=bool),
         max_isometric_force_N=np.array([_force_per_unit_control(mu) for mu in muscles]),
         min_control=np.array([mu.getMinControl() for mu in muscles]),
         max_control=np.array([mu.getMaxControl() for mu in muscles]),
@@ -628,68 +312,6 @@ def build(model_path: Path, motion_path: Path | None = None, lowpass_hz: float |
     return result
 
 
-def _is_rotational(coordinate) -> bool:
-    """Whether a coordinate is an angle (what a file's inDegrees converts)."""
-    import opensim as osim
-
-    return coordinate.getMotionType() == osim.Coordinate.Rotational
-
-
-def consistent_motion(model_path: Path, motion_path: Path, out_path: Path, complete: bool = False) -> Path:
-    """A copy of the motion whose dependent coordinates follow the model's coupler constraints,
-    in radians, for OpenSim's own tools (SO, ID), which spline the file's columns as they are:
-    on it they solve the problem the user meant.  The motion itself where the model has no
-    coupler (nothing written), unless ``complete``: then always a copy, with a column for every
-    coordinate (those the file lacks at the model's default, as the frame builder holds them; Moco's
-    kinematics need every coordinate)."""
-    import opensim as osim
-
-    osim.Logger.setLevelString("error")
-    model, state = _load_model(Path(model_path))
-    chain = couplers(model, state, Path(model_path))
-    if not chain and not complete:
-        return Path(motion_path)
-    store = osim.Storage(str(motion_path))
-    index = _columns(store, model, Path(motion_path), Path(model_path))
-    if store.isInDegrees():
-        model.getSimbodyEngine().convertDegreesToRadians(store)
-    t, data = _storage_rows(store)
-    coords = model.getCoordinateSet()
-    names = [coords.get(i).getName() for i in range(coords.getSize())]
-    pos = {n: k for k, n in enumerate(names)}
-    q = np.array([[coords.get(n).getDefaultValue() for n in names]] * t.size)
-    for name, j in index.items():
-        q[:, pos[name]] = data[:, j]
-    free_idx = [pos[n] for n in names if not coords.get(n).isConstrained(state)]
-    for r in range(t.size):
-        couple(chain, pos, free_idx, q[r], np.zeros(len(names)))
-    kept = [n for n in names if complete or n in index or n in {c.dependent for c in chain}]
-    out = _make_storage(t, q[:, [pos[n] for n in kept]], kept)
-    out.setInDegrees(False)
-    out.setName(f"{Path(motion_path).stem}, dependent coordinates from their constraints")
-    out.printToFile(str(out_path), "w")
-    return Path(out_path)
-
-
-def full_state(coords, chain, pos, free_idx, q_free, qd_free) -> tuple[np.ndarray, np.ndarray]:
-    """Every coordinate's value and speed from the free ones' (the others at their defaults, the dependent ones
-    from their constraints)."""
-    q_all = np.array([c.getDefaultValue() for c in coords])
-    qd_all = np.zeros(len(coords))
-    q_all[free_idx], qd_all[free_idx] = q_free, qd_free
-    couple(chain, pos, free_idx, q_all, qd_all)
-    return q_all, qd_all
-
-
-def set_state(state, coords, chain, pos, free_idx, t, q_free, qd_free) -> None:
-    """An OpenSim state at time t with the free coordinates' values and speeds (:func:`full_state`)."""
-    q_all, qd_all = full_state(coords, chain, pos, free_idx, q_free, qd_free)
-    state.setTime(float(t))
-    for c, v, w in zip(coords, q_all, qd_all):
-        c.setValue(state, float(v), False)
-        c.setSpeedValue(state, float(w))
-
-
 def forward_accelerations(model_path: Path, t: np.ndarray, q: np.ndarray, qd: np.ndarray, names: list[str],
                           forces: np.ndarray, external_loads: Path | None = None,
                           actuators_file: Path | None = None) -> np.ndarray:
@@ -701,7 +323,7 @@ def forward_accelerations(model_path: Path, t: np.ndarray, q: np.ndarray, qd: np
     import opensim as osim
 
     osim.Logger.setLevelString("error")
-    model, state = _load_model(Path(model_path), external_loads, actuators_file)
+    model, state = load_model(Path(model_path), external_loads, actuators_file)
     chain = couplers(model, state, Path(model_path))
     cs = model.getCoordinateSet()
     coords = [cs.get(i) for i in range(cs.getSize())]

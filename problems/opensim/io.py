@@ -2,7 +2,8 @@
 
 Plain text, numpy only, so it works without OpenSim.  Coordinates are written in degrees
 (``inDegrees=yes``, OpenSim's convention for rotational coordinates); stresses, activations
-and states keep their own units (named in the column labels where we choose them).
+and states keep their own units (named in the column labels where we choose them).  A mistake in the user's
+files, wherever it is found, is an :class:`InputError` (the OpenSim child prints it on one line).
 """
 
 from __future__ import annotations
@@ -171,3 +172,13 @@ def write_external_loads(xml_path: Path, t_s: np.ndarray, f_hand_N: np.ndarray, 
     Path(xml_path).write_text(EXTERNAL_LOADS.format(body=body, data_name=data_file.stem,
                                                     data_file=data_file.resolve()))
     return data_file
+
+
+class InputError(ValueError):
+    """A problem with the user's files, named in one line."""
+
+
+def first_line(exc: Exception) -> str:
+    """An exception's first line (or its type's name), at most 300 characters: OpenSim's messages run long."""
+    text = str(exc).strip()
+    return (text.splitlines()[0] if text else type(exc).__name__)[:300]

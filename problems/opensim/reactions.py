@@ -32,7 +32,7 @@ MAP_KEYS = ("C", "d", "point", "t", "joints", "bodies", "actuators", "force_per_
 
 
 def _joints(model, names: list[str] | None, model_path: Path) -> list:
-    from problems.opensim.builder import InputError
+    from problems.opensim.io import InputError
 
     js = model.getJointSet()
     every = [js.get(i) for i in range(js.getSize())]
@@ -67,20 +67,14 @@ def reaction_terms(model_path: Path, t: np.ndarray, q: np.ndarray, qd: np.ndarra
 
     import opensim as osim
 
-    from problems.opensim.builder import (
-        ACTUATOR_KINDS,
-        InputError,
-        _check_model,
-        _force_per_unit_control,
-        _load_model,
-        _paths,
-        couplers,
-        set_state,
-    )
+    from problems.opensim.builder import _check_model, _force_per_unit_control, _paths
+    from problems.opensim.couplers import couplers, set_state
+    from problems.opensim.io import InputError
+    from problems.opensim.model_files import ACTUATOR_KINDS, load_model
 
     osim.Logger.setLevelString("error")
     model_path = Path(model_path)
-    model, state = _load_model(model_path, external_loads, actuators_file)
+    model, state = load_model(model_path, external_loads, actuators_file)
     _check_model(model, state, model_path)
     chain = couplers(model, state, model_path)
     cs = model.getCoordinateSet()
@@ -181,9 +175,11 @@ def write_states(path: Path, model_path: Path, t: np.ndarray, q: np.ndarray, qd:
     coordinates from their constraints) at exactly these times: what an AnalyzeTool reads without splining."""
     import opensim as osim
 
-    from problems.opensim.builder import _load_model, _make_storage, couplers, full_state
+    from problems.opensim.couplers import couplers, full_state
+    from problems.opensim.model_files import load_model
+    from problems.opensim.motion import make_storage
 
-    model, state = _load_model(Path(model_path))
+    model, state = load_model(Path(model_path))
     chain = couplers(model, state, Path(model_path))
     cs = model.getCoordinateSet()
     coords = [cs.get(i) for i in range(cs.getSize())]
@@ -196,7 +192,7 @@ def write_states(path: Path, model_path: Path, t: np.ndarray, q: np.ndarray, qd:
         rows.append(np.concatenate(full_state(coords, chain, pos, free_idx, q[r], qd[r])))
     labels = [c.getAbsolutePathString() + "/value" for c in coords] + \
              [c.getAbsolutePathString() + "/speed" for c in coords]
-    store = _make_storage(np.asarray(t, dtype=float), np.array(rows), labels)
+    store = make_storage(np.asarray(t, dtype=float), np.array(rows), labels)
     store.setInDegrees(False)
     store.setName("states")
     store.printToFile(str(path), "w")
@@ -212,12 +208,12 @@ def joint_reaction_analysis(model_path: Path, states_path: Path, forces_path: Pa
     forces file (StaticOptimization_force.sto layout); returns its ``_JointReaction_ReactionLoads.sto``."""
     import opensim as osim
 
-    from problems.opensim.builder import _load_model
+    from problems.opensim.model_files import load_model
 
     osim.Logger.setLevelString("error")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    model, _ = _load_model(Path(model_path), external_loads, actuators_file)
+    model, _ = load_model(Path(model_path), external_loads, actuators_file)
     jr = osim.JointReaction()
     jr.setName("JointReaction")
     jr.setForcesFileName(str(forces_path))

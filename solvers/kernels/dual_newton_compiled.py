@@ -26,7 +26,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np  # noqa: E402
 from numba import njit, prange  # noqa: E402
 
-from solvers.base import writable  # noqa: E402
+from solvers.arrays import writable  # noqa: E402
 from solvers.kernels import cholesky_compiled as cholesky  # noqa: E402
 from solvers.kernels.batching import CHUNK_FRAMES, run_batched  # noqa: E402
 from solvers.kernels.qr_compiled import apply_q, householder, solve_r, solve_rt  # noqa: E402

@@ -29,7 +29,8 @@ import numpy as np
 from problems.errors import UsageError
 from problems.frames import FrameError, check_problem_arrays
 from problems.schema import within
-from solvers.base import BatchSolution, Solution, Status, UnknownBackendError, per_frame_times, writable
+from solvers.arrays import writable
+from solvers.base import BatchSolution, Solution, Status, UnknownBackendError, per_frame_times
 
 #: A A^T counts as singular when a (squared) Cholesky pivot falls below this times its
 #: largest diagonal entry; the compiled backend applies the same rule.

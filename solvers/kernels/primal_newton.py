@@ -38,7 +38,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from solvers.base import writable
+from solvers.arrays import writable
 from solvers.kernels.dual_newton_compiled import _frame as _dual_frame
 from solvers.kernels.normal_equations import NE_MAX_P, normal_step
 from solvers.kernels.qr_compiled import FAST, apply_q, apply_qt, householder, solve_r, solve_rt

@@ -21,6 +21,7 @@ from problems.opensim import tool as opensim_tool
 from problems.opensim.io import read_storage
 from solvers.base import Status
 from solvers.method import Answer, Run
+from solvers.opensim import tool_runs
 from solvers.opensim.common import OpenSimMethod
 
 
@@ -52,7 +53,7 @@ class OpenSimCMC(OpenSimMethod):
         work, setup_s, extra = self.prepare(self.name, problem, backend, workdir, opts.cmc_muscles,
                                             opts.cmc_reserve_Nm)
         t_end = min(motion.t_s[-1], motion.t_s[0] + opts.cmc_duration_s)
-        opensim_tool.run("cmc", *extra, "--model", str(work / "arm30.osim"), "--motion", str(work / "motion.mot"),
+        tool_runs.run("cmc", *extra, "--model", str(work / "arm30.osim"), "--motion", str(work / "motion.mot"),
                          "--out", str(work), "--coordinates", ",".join(data.coordinates),
                          "--kp", repr(tr.omega_rad_s ** 2), "--kv", repr(2 * tr.omega_rad_s),
                          "--window", repr(opts.cmc_window_s),

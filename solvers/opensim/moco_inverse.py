@@ -21,6 +21,7 @@ from problems.opensim.io import read_storage
 from problems.protocol import OPENSIM_FILES, capabilities
 from solvers.base import Status
 from solvers.method import IPOPT_COLUMNS, Answer, Run
+from solvers.opensim import tool_runs
 from solvers.opensim.common import OpenSimMethod
 from solvers.trajectory.tendon_collocation import MuscleTendon
 
@@ -152,7 +153,7 @@ class MocoInverse(OpenSimMethod):
         for flag, path in (("--external-loads", external_loads), ("--actuators", actuators)):
             if path is not None:
                 args += [flag, str(path)]
-        opensim_tool.run(*args, cwd=work)  # its stop file (delete_this_to_stop_optimization_*) lands there
+        tool_runs.run(*args, cwd=work)  # its stop file (delete_this_to_stop_optimization_*) lands there
         run = json.loads((work / "moco_run.json").read_text())
         kin = np.load(run["kinematics_file"])
         bad = [str(d) for d, ok in zip(kin["dofs"], np.isfinite(kin["qdd"]).all(axis=0)) if not ok]

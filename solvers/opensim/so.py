@@ -19,6 +19,7 @@ from problems.opensim.io import read_storage
 from problems.protocol import OPENSIM_FILES, PHYSIOLOGY_OFF, PHYSIOLOGY_ON, capabilities
 from solvers.base import Status
 from solvers.method import Answer, Run
+from solvers.opensim import tool_runs
 from solvers.opensim.common import NOT_INSTALLED, OpenSimMethod, nearest_frames, opensim_frames
 
 
@@ -54,7 +55,7 @@ class OpenSimSO(OpenSimMethod):
         data, motion = problem.model.data, problem.motion
         work, setup_s, extra = self.prepare(self.name, problem, backend, workdir,
                                             "muscles" if physiology else "path_actuators")
-        opensim_tool.run("so", *extra, "--model", str(work / "arm30.osim"), "--motion", str(work / "motion.mot"),
+        tool_runs.run("so", *extra, "--model", str(work / "arm30.osim"), "--motion", str(work / "motion.mot"),
                          "--out", str(work), "--name", problem.name, "--physiology", str(int(physiology)),
                          "--tolerance", str(opts.so_tolerance),
                          "--t0", str(motion.t_s[0]), "--t1", str(motion.t_s[-1]))
@@ -90,7 +91,7 @@ class OpenSimSO(OpenSimMethod):
             if path is not None:
                 args += [flag, path]
 
-        opensim_tool.run(*args)
+        tool_runs.run(*args)
         run = json.loads((work / "so_run.json").read_text())
         _, labels, t_so, force = read_storage(Path(run["force_file"]))
         idx = nearest_frames(fs.t_s, t_so)
