@@ -82,6 +82,16 @@ def solve(L, rhs, out):
 
 
 @njit(cache=True, fastmath=FAST, inline="always")
+def factor_solve(H, rhs, out) -> bool:
+    """Solve H out = rhs for symmetric positive definite H (its lower triangle overwritten by the factor);
+    False where a pivot is not positive."""
+    if not factor(H):
+        return False
+    solve(H, rhs, out)
+    return True
+
+
+@njit(cache=True, fastmath=FAST, inline="always")
 def inverse_norm2(L, w) -> float:
     """``||L^-1||_F^2``, column by column of ``L^-1`` (``w``: scratch of n): with ``||K||_F`` an upper bound of
     ``K = L L^T``'s condition number, ``||K||_F ||L^-1||_F^2``."""

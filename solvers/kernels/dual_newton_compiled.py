@@ -109,16 +109,6 @@ def _psi(A, b, lb, ub, p, lam, z, sigma, slope):
 
 
 @njit(cache=True, fastmath=FAST, inline="always")
-def _cholesky_solve(H, rhs, out):
-    """Solve H out = rhs for symmetric positive definite H (lower triangle of H is
-    overwritten by its factor).  Returns False when a pivot is not positive."""
-    if not cholesky.factor(H):
-        return False
-    cholesky.solve(H, rhs, out)
-    return True
-
-
-@njit(cache=True, fastmath=FAST, inline="always")
 def _weighted_gram(A, w, H):
     """H = A diag(w) A^T (full), returns its trace (inner loops over the m columns, which
     are contiguous: they vectorise)."""
@@ -183,7 +173,7 @@ def _exact_p2(A, b, lb, ub, slope, tol, sigma, lam, z, free, M, H, head, vtv, r,
         skip[0] -= 1
     if chol:
         _weighted_gram(A, slope, H)
-    if chol and _cholesky_solve(H, w, r):  # lam in r; H's lower triangle holds the factor
+    if chol and cholesky.factor_solve(H, w, r):  # lam in r; H's lower triangle holds the factor
         last = np.inf
         for _ in range(CHOLESKY_REFINEMENTS + 1):
             for q in range(k):  # x = A_F^T lam
@@ -297,12 +287,12 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, lam, z, sigma, slope, grad,
         # path falls back to a pseudoinverse)
         tr_a = _weighted_gram(A, ones, H)
         scale_a = tr_a / n
-    if not warm and not _cholesky_solve(H, b, lam):
+    if not warm and not cholesky.factor_solve(H, b, lam):
         _weighted_gram(A, ones, H)
         eps = 1e-12 * max(tr_a, 1e-300) / n + 1e-300
         for i in range(n):
             H[i, i] += eps
-        if not _cholesky_solve(H, b, lam):
+        if not cholesky.factor_solve(H, b, lam):
             for i in range(n):
                 lam[i] = 0.0
     bmax = 1.0
@@ -353,7 +343,7 @@ def _frame(A, b, lb, ub, p, tol_rel, max_iterations, lam, z, sigma, slope, grad,
         for i in range(n):
             H[i, i] += reg
             trial[i] = -grad[i]
-        if not _cholesky_solve(H, trial, step):
+        if not cholesky.factor_solve(H, trial, step):
             break
         slope_dir = 0.0
         for i in range(n):
