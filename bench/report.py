@@ -305,6 +305,7 @@ def _reasons(skipped: pd.DataFrame) -> pd.Series:
         text = str(r.get("message") or "")
         for name in (f"{r['solver']}[{r['backend']}]", str(r["solver"])):
             text = text.replace(f"{name}: ", "").replace(name, "the method")
+        text = text.replace(f" in mode {r['mode']} ", " ")  # (each row's mode is in its name on the line)
         out.append(text)
     return pd.Series(out, index=skipped.index)
 

@@ -39,8 +39,10 @@ CAPABILITIES = {
     MODEL_CONTROL_BOUNDS: "an OpenSim model whose controls' lower bounds are the frames' (the user's model as it "
                           "is, without --min-control; our export gives every muscle min_control 0, so frames whose "
                           "lower bounds are all 0)",
-    PHYSIOLOGY_ON: "bounds from the muscles' physiology (force-length-velocity; problem setting physiology on)",
-    PHYSIOLOGY_OFF: "bounds from the muscles' peak isometric force alone (problem setting physiology off)",
+    PHYSIOLOGY_ON: "bounds from the muscles' physiology, force-length-velocity (--physiology, or physiology = true "
+                   "in a problem file; without it the method's backend for physiology off runs)",
+    PHYSIOLOGY_OFF: "bounds from the muscles' peak isometric force alone (physiology off; with --physiology the "
+                    "method's backend for physiology on runs)",
 }
 
 
@@ -68,19 +70,29 @@ def offers(problem, capability: str) -> bool:
     """Whether ``problem`` offers ``capability``: declared (``capabilities``), else said by the problem itself
     (its ``offers(capability)``, True, False or None for "ask the frames"), else decided from its frames
     (:data:`DERIVED`); a capability none of these knows is not offered."""
+    said = _said(problem, capability)
+    return bool(DERIVED[capability](problem)) if said is None else said
+
+
+def _said(problem, capability: str) -> bool | None:
+    """What ``problem`` declares or says of ``capability`` without its frames (None: only its frames can say)."""
     if capability in capabilities(problem):
         return True
     own = getattr(problem, "offers", None)
     said = own(capability) if callable(own) else None
     if said is not None:
         return bool(said)
-    rule = DERIVED.get(capability)
-    return bool(rule(problem)) if rule else False
+    return None if capability in DERIVED else False
 
 
 def lacking(problem, needs) -> list[str]:
-    """The capabilities of ``needs`` that ``problem`` does not offer, sorted (each asked once, in this order)."""
-    return [c for c in sorted(needs) if not offers(problem, c)]
+    """The capabilities of ``needs`` that ``problem`` does not offer, sorted.  What it declares or says of itself
+    is asked first; its frames (which may take minutes to build, or fail to) only where that lacks nothing."""
+    said = {c: _said(problem, c) for c in sorted(needs)}
+    missing = [c for c, v in said.items() if v is False]
+    if missing:
+        return missing
+    return [c for c, v in said.items() if v is None and not DERIVED[c](problem)]
 
 
 @runtime_checkable

@@ -183,7 +183,7 @@ def test_report_md_is_one_short_page_and_details_md_holds_every_column(tmp_path)
     assert len(agree) == 1 and "percentage points of [dual_newton]'s" in agree[0]
     skipped = [line for line in text.splitlines() if line.startswith("- not run")]
     assert skipped == ["- not run (2 cases): dc_p2 trajectory [trapezoidal], dc_p3 trajectory [trapezoidal]: "
-                       "the method in mode trajectory needs our model"]
+                       "the method needs our model"]  # the mode is on the line already
     details = (out / "details.md").read_text()
     assert "| problem | solver | backend | mode | status |" in details
     assert sum(line.startswith("| salute |") for line in details.splitlines()) >= len(summary) - 2

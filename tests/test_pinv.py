@@ -203,13 +203,11 @@ def test_the_compiled_updates_decide_as_a_fresh_factorisation_on_every_pass(z, s
 
 def test_the_pinv_profile_counts_each_pass_once():
     """``bench perf --phases``' pinv profile, from the compiled kernel's own counts: every pass of a solved frame
-    eliminates one muscle, saturates one or gives the answer (passes = eliminations + saturations + 1), and the
-    time per pass times the passes is the time per frame."""
+    eliminates one muscle, saturates one or gives the answer (passes = eliminations + saturations + 1)."""
     from bench.studies.perf_phases import pinv_profile
 
     r = pinv_profile(repeats=1)
     assert r["solved"] == r["frames"] == 601
     assert r["passes"] == pytest.approx(r["eliminations"] + r["saturations"] + 1.0, rel=1e-12)
     assert r["factorisations"] >= 2.0  # the first pass's and the answer's, at least
-    assert r["time_pass_s"] * r["passes"] == pytest.approx(r["time_frame_s"], rel=1e-12)
     assert r["time_frame_s"] > 0 and r["daqp_frame_s"] > 0

@@ -232,3 +232,45 @@ def test_a_backend_or_a_program_not_installed_gives_a_skipped_row_saying_what_to
     assert exact["status"] == "ok"
     with pytest.raises(Exception, match=r"qpsolvers\[scs\]"):  # a direct call says the same
         qp.QPSolver(bounded=True, backend="scs")
+
+
+def test_the_skip_rule_asks_a_problem_its_frames_only_where_nothing_else_is_missing():
+    """A problem from files may take minutes to build its frames, or fail to: where what it declares already lacks
+    what the mode needs (our equations), the rule says so without building them."""
+    from bench.harness.cases import Case, skip_reason
+    from problems.protocol import CAPABILITIES, EQUATIONS
+    from solvers.registry import get_method
+
+    class Unbuilt:
+        name, description, capabilities, actuators, frame_only = "unbuilt", "frames never built", frozenset(), (), False
+
+        def frames(self):
+            raise AssertionError("the frames were built")
+
+        @property
+        def has_lower_bounds(self):
+            return bool((self.frames().lb != 0).any())
+
+    why = skip_reason(get_method("pinv"), Unbuilt(), Case("unbuilt", "pinv", "numba", "tracking"))
+    assert CAPABILITIES[EQUATIONS] in why and "pinv" in why
+
+
+def test_exported_frames_with_declared_actuators_run_our_collocation(tmp_path):
+    """Frames exported with declared actuators (reserves) are a problem whose model is its frames: the
+    collocation on its frames runs on them (the reserves are in that model); the tracking loop, which simulates
+    our equations, is skipped saying so."""
+    from bench.harness.cases import Case, skip_reason
+    from problems.protocol import CAPABILITIES, EQUATIONS
+    from problems.registry import get_problem, problem_names
+    from solvers.registry import get_method
+
+    assert main(["export", "--problem", "salute_heavy_reserves", "--frames", str(tmp_path / "r.npz")]) == 0
+    (tmp_path / "p.toml").write_text('[[problem]]\nname = "reserved"\nmodel = "r.npz"\nend_s = 0.3\n')
+    from problems.files import problem_file as pf
+
+    files = pf.read(tmp_path / "p.toml", skip_absent=False, reserved=problem_names())
+    problem = get_problem("reserved", files=files)
+    assert problem.actuators  # the reserves came along
+    assert skip_reason(get_method("dc_p2"), problem, Case("reserved", "dc_p2", "trapezoidal", "trajectory")) is None
+    why = skip_reason(get_method("qp_bounded"), problem, Case("reserved", "qp_bounded", "dual_newton", "tracking"))
+    assert CAPABILITIES[EQUATIONS] in why

@@ -150,3 +150,19 @@ def test_the_knee_reading_averages_each_variant_and_criterion_over_the_trials(tm
             assert got == pytest.approx(want, rel=6e-3)  # printed to 3 digits
     one = summary[summary["problem"].str.startswith("gc5_ss1")]
     assert "One trial: no mean ± SD" in "\n".join(study.read_knee(tmp_path, one))
+
+
+def test_a_study_declares_its_question_cases_and_verdict():
+    """Every study of ``bench studies`` is a Study: a question, its cases expanded from its own spec (each case
+    valid), its reading, and a verdict naming the cases that gave no result."""
+    from bench.harness.cases import validate_case
+    from bench.harness.settings import default_settings
+    from bench.studies.study import STUDIES, Study
+
+    for name, study in STUDIES.items():
+        assert study.name == name and study.question.endswith("?")
+        settings, cases = study.cases(default_settings(), problems=["salute"])
+        for case in cases:
+            validate_case(case, settings)
+    summary = pd.DataFrame({"case_id": ["a", "b", "c", "d"], "status": ["ok", "skipped", "error", "timeout"]})
+    assert Study.verdict(summary) == "2/4 cases ok, partial or skipped; not: c (error), d (timeout)"

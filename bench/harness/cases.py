@@ -194,6 +194,11 @@ def skip_reason(method, problem, case: Case) -> str | None:
     return getattr(method, "skip", lambda *_: None)(problem, case.backend, case.mode)
 
 
+def why_not(problem, solver: str, backend: str, mode: str = "open_loop") -> str | None:
+    """:func:`skip_reason` for a method called outside a case (the speed checks' own calls of OpenSim SO)."""
+    return skip_reason(check_case(solver, backend, mode), problem, Case(problem.name, solver, backend, mode))
+
+
 def run_case(case: Case, settings, problems: dict, workdir: Path) -> tuple[Run | None, str | None]:
     """Run one case: (Run, None), or (None, reason) when it is skipped (:func:`skip_reason`).  ``problems``
     caches Problem objects (and so their desired frames) between cases."""

@@ -136,11 +136,12 @@ def _opensim_rows(problem, qp_per_frame_s: float) -> list[Row]:
     import tempfile
     from pathlib import Path
 
+    from bench.harness.cases import why_not
     from bench.harness.settings import default_settings
     from solvers.registry import get_method
 
     method = get_method("opensim_so")
-    reason = method.skip(problem, "physiology_off", "open_loop")
+    reason = why_not(problem, "opensim_so", "physiology_off")  # the harness's one rule
     if reason:
         return [Row(f"OpenSim SO: skipped ({reason})", float("nan"))]
     with tempfile.TemporaryDirectory() as tmp:

@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 
-from bench.harness.cases import make_solver
+from bench.harness.cases import make_solver, why_not
 from bench.studies.perf import backend_table, clean, daqp_direct, median, print_backend_table, show
 from bench.studies.regress import harness_rows, median_time
 from problems.registry import get_problem
@@ -108,12 +108,14 @@ def frame_build(problem_file: str, names: list[str] | None = None) -> int:
         wall = time.perf_counter() - start
         frames = int(terms["t"].size)
         method = get_method("opensim_so")
-        reason = method.skip(problem, "physiology_off", "open_loop")
+        # the backend that follows the problem (physiology_on where its muscles' physiology is on), as bench run
+        backend = method.default_backend(files.get(name) or {}) or next(iter(method.backends))
+        reason = why_not(problem, "opensim_so", backend)  # the harness's one rule
         if reason:
             print(f"{name}: SO skipped ({reason})")
             continue
         with tempfile.TemporaryDirectory() as tmp:
-            run = method.run(problem, "physiology_off", "open_loop", default_settings(), Path(tmp))
+            run = method.run(problem, backend, "open_loop", default_settings(), Path(tmp))
         so = run.answer.time_solve_s / run.n_frames
         build = float(terms["build_s_per_frame"])
         ratio = build / so
@@ -121,7 +123,7 @@ def frame_build(problem_file: str, names: list[str] | None = None) -> int:
         status |= 0 if ok else 1
         print(f"{name}: {frames} frames, {terms['muscles'].size} muscles, {terms['dofs'].size} coordinates; "
               f"frames built in {show(build)}/frame (child process {show(wall / frames)}/frame with model loading "
-              f"and splines); OpenSim SO {show(so)}/frame; build / SO = {ratio:.3f}x "
+              f"and splines); OpenSim SO[{backend}] {show(so)}/frame; build / SO = {ratio:.3f}x "
               f"(goal <= {FRAME_BUILD_GOAL}x) {'ok' if ok else 'ABOVE GOAL'}")
     if not chosen:
         print(f"{problem_file}: no problem here (its files are absent)")
@@ -185,7 +187,7 @@ def exact_on_files(problem_file: str, names: list[str] | None = None, repeats: i
             method = get_method("opensim_so")
             # the backend that follows the problem (physiology_on where its muscles' physiology is on), as bench run
             backend = method.default_backend(files.get(name) or {}) or next(iter(method.backends))
-            reason = method.skip(problem, backend, "open_loop")
+            reason = why_not(problem, "opensim_so", backend)  # the harness's one rule
             t2 = median(lambda: p2.solve_frames(A, b, lb, ub), repeats) / fs.n_frames
             for tol in (default_settings().opensim.so_tolerance, 1e-8):
                 if reason:

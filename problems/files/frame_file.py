@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from problems.errors import UsageError
+from problems.protocol import ACTUATORS_IN_MODEL
 
 #: Keys every frames file has, and what each is.
 REQUIRED = {"t": "time (F,) s", "q": "coordinates (F, n) rad", "qd": "speeds (F, n) rad/s",
@@ -86,13 +87,13 @@ def _numbers(path: Path, data: dict, key: str) -> np.ndarray:
     return value.astype(float)
 
 
-def _names(path: Path, data, key: str) -> tuple[str, ...]:
+def _names(path: Path, data, key: str, unique: bool = True) -> tuple[str, ...]:
     value = np.asarray(data[key])
     if value.ndim != 1 or value.dtype.kind not in "US":
         raise UsageError(f"{path}: '{key}' must be a list of names (a 1-D array of text), got {value.dtype} "
                          f"of shape {value.shape}")
     names = tuple(str(x) for x in value)
-    if len(set(names)) != len(names):
+    if unique and len(set(names)) != len(names):
         raise UsageError(f"{path}: '{key}' names {sorted({x for x in names if names.count(x) > 1})[0]!r} twice")
     return names
 
@@ -129,9 +130,14 @@ def read_frames(source: FrameFileSource):
         if values[key].shape != shape:
             raise UsageError(f"{path}: '{key}' has shape {values[key].shape}, expected {shape} ({F} frames, "
                              f"{n} coordinates, {m} muscles, {k} actuators)")
-    units = _names(path, data, "actuator_units") if k and "actuator_units" in data else ()
+    # one unit per actuator, shared by many: "Nm" (a torque) or "N" (a force)
+    units = _names(path, data, "actuator_units", unique=False) if k and "actuator_units" in data else ()
     if units and len(units) != k:
         raise UsageError(f"{path}: 'actuator_units' has {len(units)} entries for {k} actuators")
+    odd = sorted(set(units) - {"Nm", "N"})
+    if odd:
+        raise UsageError(f"{path}: 'actuator_units' holds {odd[0]!r}; each actuator's unit is 'Nm' (a torque) or "
+                         f"'N' (a force)")
     if F == 0 or not np.isfinite(t).all() or not np.all(np.diff(t) > 0):
         raise UsageError(f"{path}: 't' must be finite times that increase ({F} given)")
     for key in ("q", "qd", "qdd", "pcsa"):
@@ -173,7 +179,8 @@ class FrameFileProblem:
     model = None
     motion = None
     frame_only = False
-    capabilities = frozenset()
+    #: its model is its frames: its declared actuators are in it (our collocation transcribes them)
+    capabilities = frozenset({ACTUATORS_IN_MODEL})
 
     @property
     def description(self) -> str:
