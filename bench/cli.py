@@ -190,7 +190,8 @@ def cmd_list(args) -> int:
     for name, method in methods().items():
         print(f"  {name:18s} {method.description} [{', '.join(method.modes)}]")
         for b, desc in method.backends.items():
-            print(f"      {b:14s} {desc}")
+            why = getattr(method, "unavailable", lambda _backend: None)(b)  # its rows are skipped, saying so
+            print(f"      {b:14s} {desc}" + (f"; {why}" if why else ""))
     print("modes: open_loop (desired frames), tracking (forward-dynamic loop with correction), "
           "trajectory (whole motion)")
     return 0

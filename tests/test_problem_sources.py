@@ -209,9 +209,11 @@ def test_a_new_problem_source_is_one_module(tmp_path):
     assert bad.returncode == 2 and "the file holds no number" in bad.stderr, bad.stderr
 
 
-def test_a_backend_or_a_program_not_installed_gives_a_skipped_row_saying_what_to_install(tmp_path, monkeypatch):
+def test_a_backend_or_a_program_not_installed_gives_a_skipped_row_saying_what_to_install(tmp_path, monkeypatch,
+                                                                                         capsys):
     """A qpsolvers backend that is not installed and OpenSim absent are skipped by the same rule as a problem
-    that lacks what a method requires: a row each, saying what to install; the other cases run."""
+    that lacks what a method requires: a row each, saying what to install; the other cases run; ``bench list``
+    says so beside the backend."""
     from bench.harness.cases import Case
     from bench.harness.run import run_cases
     from bench.harness.settings import default_settings
@@ -232,6 +234,14 @@ def test_a_backend_or_a_program_not_installed_gives_a_skipped_row_saying_what_to
     assert exact["status"] == "ok"
     with pytest.raises(Exception, match=r"qpsolvers\[scs\]"):  # a direct call says the same
         qp.QPSolver(bounded=True, backend="scs")
+    capsys.readouterr()
+    assert main(["list"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    listed = [line for line in lines if line.strip().startswith("scs ")]
+    assert listed and all("pip install 'qpsolvers[scs]'" in line for line in listed)
+    # the QPs' daqp (installed; qp_joint_load's daqp says it needs OpenSim, absent here)
+    installed = [line for line in lines if line.strip().startswith("daqp ") and "(tight tolerances)" in line]
+    assert len(installed) == 2 and not any("pip install" in line for line in installed)
 
 
 def test_the_skip_rule_asks_a_problem_its_frames_only_where_nothing_else_is_missing():

@@ -66,7 +66,7 @@ def backend_unavailable(backend: str) -> str | None:
     """Why a known backend cannot run here (its package is not installed), or None."""
     if backend in QPSOLVERS_OPTIONS and backend not in qpsolvers_backends():
         # qpsolvers names an extra after each solver it wraps
-        return f"qpsolvers finds no '{backend}' here (pip install 'qpsolvers[{backend}]')"
+        return f"qpsolvers finds no '{backend}' here: pip install 'qpsolvers[{backend}]'"
     return None
 
 
